@@ -120,7 +120,18 @@ def build_sim_cell(
     from sim_adapters.inproc import SimCamera, SimClock, SimFeeder, SimIO, SimRobot
     from sim_adapters.twin import Twin
 
-    twin = Twin(twin_config(cfg, recipe, calibration, seed=seed, hopper_parts=hopper_parts))
+    if cfg.simulation.served_twin:
+        from sim_adapters.twin_link import connect_twin
+
+        try:
+            twin = connect_twin(cfg.simulation.twin_socket)
+        except (OSError, EOFError) as exc:
+            raise ConfigError(
+                "simulation.twin_socket",
+                f"no twin served at {cfg.simulation.twin_socket} ({exc}): start `cell sim twin --config ...` first",
+            ) from None
+    else:
+        twin = Twin(twin_config(cfg, recipe, calibration, seed=seed, hopper_parts=hopper_parts))
     clock = SimClock(cfg.simulation.time_scale if time_scale is None else time_scale)
     devices = Devices(
         feeder=SimFeeder(twin, clock),
@@ -222,7 +233,8 @@ def build_controller(
     parts: int,
     model_version: str | None,
     on_progress=None,
-    pallet_operator=None,
+    operator=None,
+    resume: bool = False,
 ) -> CellController:
     return CellController(
         devices,
@@ -235,5 +247,6 @@ def build_controller(
         recipe_digest=recipe.digest,
         model_version=model_version,
         on_progress=on_progress,
-        pallet_operator=pallet_operator,
+        operator=operator,
+        resume=resume,
     )

@@ -151,7 +151,18 @@ class SimulationSection(_Section):
     time_scale: float = Field(default=0.0, ge=0, le=10, description="1 = real time, 0 = as fast as possible")
     miss_rate: float = Field(default=0.0, ge=0, le=1)
     drop_rate: float = Field(default=0.0, ge=0, le=1)
-    auto_pallet_exchange: bool = Field(default=True, description="a simulated operator swaps full pallets")
+    operator: bool = Field(
+        default=False,
+        description="a simulated operator exchanges full pallets, empties the reject bin, refills the hopper "
+        "and answers the cell's questions from the twin's truth (off: nobody does, as on a real cell)",
+    )
+    refill_parts: int = Field(default=0, ge=0, le=100_000, description="washers the simulated operator pours "
+                              "into an empty hopper (0: never refills)")
+    served_twin: bool = Field(
+        default=False,
+        description="in-process devices act on a twin served by `cell sim twin` at twin_socket, so the physical "
+        "state outlives the cell process (restart and kill tests)",
+    )
     twin_socket: str = Field(default="/tmp/washer-cell-twin.sock")
     feeder_port: int = Field(default=4001, ge=1024, le=65535)
     robot_port: int = Field(default=1234, ge=1024, le=65535)

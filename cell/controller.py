@@ -1,52 +1,76 @@
-"""The cell controller: runs a lot of washers through PackML Execute with the recipe's workflow.
+"""The runner: performs what the workflow core (``cell.core.workflow``) decides, through the device protocols.
 
-One asyncio task owns the PackML machine (``cell.packml``) and the devices. The workflow steps are Execute's
-substates::
+One asyncio task owns the PackML machine (``cell.packml``), the devices and the core. In Execute it asks the
+core for the next action, performs it and feeds the result back; the core's step is mirrored in Execute's
+substate. While the robot carries a part to the inspection rig and the pallet, the next feeder image is taken
+and analysed in the background (the robot is then clear of the feeder camera), so the robot rarely waits for
+vision.
 
-    identify -> pick -> inspect -> palletize -> identify ...
-        \\-> flip / feed (dispense, feed forward/backward, purge) -> identify
-
-``identify`` grabs a feeder image, runs the vision and asks the recipe's decision table
-(``cell.strategy``) what to do. While the robot carries a part to the inspection rig and the pallet, the next
-feeder image is taken and analysed in the background (the robot is then clear of the feeder camera), so the
-robot rarely waits for vision.
+Write-ahead
+-----------
+Every motion that changes where a washer is (pick, place, reject) is committed to the trace as an intent
+*before* the motion is sent and settled after, so a crash or a fault at any instant leaves a record from which
+the restart knows where the washer can be (``Workflow.reconcile``). The physical state (pallet map, reject bin,
+gripper) lives in the trace DB and a new run continues from it.
 
 Safe points
 -----------
-Operator commands are queued and acted on only at the start of a step (or while waiting), never in the middle
-of a motion. A washer in the gripper always has a defined next step, kept in ``self.in_flight``:
+Operator commands (console, HMI, PLC) are queued and acted on only at the start of a step (or while waiting),
+never in the middle of a motion. A washer in the gripper always has a defined next step:
 
 * Hold / Suspend keep it in the gripper; Unhold / Unsuspend continue where the step sequence left off.
 * Stop finishes it (inspect if needed, then pallet or reject bin) before the unit stops.
-* Abort leaves it where it is; Clear checks the part-present sensor: a part still held is inspected and
-  palletized after Reset and Start, a part no longer held is recorded as lost with an alarm.
-
-Every part that the gripper has taken is traced exactly once (``cell.trace``); the lot counts only parts
-that reached the pallet or the reject bin.
+* Abort leaves it where it is; Clear reconciles from the part-present sensor: still held, it continues after
+  Reset and Start; gone, it is lost with an alarm, or (a placement intended but not confirmed) the operator is
+  asked whether the slot is occupied.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import structlog
 
 from adapters.errors import DeviceError
 from adapters.protocols import Camera, CellIO, Feeder, Light, Pose, Robot
+from cell.core.workflow import (
+    STEPS,
+    CellMemory,
+    Complete,
+    Counts,
+    Fault,
+    Feed,
+    Finding,
+    Hold,
+    InFlight,
+    Inspect,
+    Intent,
+    Look,
+    PalletMap,
+    Pick,
+    Place,
+    Question,
+    Reject,
+    RejectBin,
+    Suspend,
+    Workflow,
+    WorkflowSettings,
+)
 from cell.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
-from cell.strategy import Action, Decision, FeederCounts, FeederStrategy
+from cell.strategy import Decision, FeederStrategy
 from cell.vision_stack import FeederView, InspectionView, Target, VisionStack
 from vision.calibration import zyz_to_matrix
 
 log = structlog.get_logger("cell.controller")
 
-STEPS = ("feed", "flip", "identify", "pick", "inspect", "palletize")
+__all__ = ["STEPS", "CellController", "CellPoses", "Devices", "RunSettings", "Stats", "load_memory"]
+
+Stats = Counts  # the lot's numbers, kept by the core
 
 
 @dataclass(frozen=True)
@@ -93,61 +117,31 @@ class RunSettings:
     lookahead: bool = True
     background_feeder_actions: int = 2  # feeder motions the look-ahead may run while the robot is away
 
-
-@dataclass
-class PartInFlight:
-    part_id: str
-    target: Target
-    inspected: bool = False
-    verdict: str | None = None
-    defects: tuple[str, ...] = ()
-    destination: str | None = None
-
-
-@dataclass
-class Stats:
-    parts_done: int = 0
-    good: int = 0
-    reject: int = 0
-    lost: int = 0
-    picks_failed: int = 0
-    feeder_actions: dict[str, int] = field(default_factory=dict)
-    vision_s: float = 0.0
-    device_s: float = 0.0
-    lookahead_used: int = 0
-    background_feeder_actions: int = 0
+    def workflow(self) -> WorkflowSettings:
+        return WorkflowSettings(
+            lot_id=self.lot_id,
+            target_parts=self.target_parts,
+            pallet_rows=self.pallet_rows,
+            pallet_cols=self.pallet_cols,
+            reject_capacity=self.reject_capacity,
+            max_flips_without_pick=self.max_flips_without_pick,
+            max_failed_picks=self.max_failed_picks,
+            max_empty_dispenses=self.max_empty_dispenses,
+        )
 
 
-class Pallet:
-    """Slot bookkeeping of the current pallet and the reject bin (what the controller believes)."""
-
-    def __init__(self, rows: int, cols: int, reject_capacity: int) -> None:
-        self.rows, self.cols, self.reject_capacity = rows, cols, reject_capacity
-        self.number = 1
-        self.used: set[tuple[int, int]] = set()
-        self.rejects = 0
-
-    def next_slot(self) -> tuple[int, int] | None:
-        for r in range(self.rows):
-            for c in range(self.cols):
-                if (r, c) not in self.used:
-                    return (r, c)
-        return None
-
-    def exchange(self) -> None:
-        self.number += 1
-        self.used.clear()
-
-    def empty_reject_bin(self) -> None:
-        self.rejects = 0
+#: device methods that move something physical (the first one after a restart is announced)
+MOTIONS = frozenset({"move_to", "approach", "depart", "gripper", "run"})
 
 
 class _Timed:
-    """Wraps a device so the time spent awaiting its commands is accounted (benchmarks, OEE)."""
+    """Wraps a device so the time spent awaiting its commands is accounted (benchmarks, OEE), and the first
+    motion after a restart is announced."""
 
-    def __init__(self, device, stats: Stats) -> None:
+    def __init__(self, device, stats: Counts, on_motion: Callable[[str, str], None]) -> None:
         self._device = device
         self._stats = stats
+        self._on_motion = on_motion
         self.name = getattr(device, "name", type(device).__name__)
 
     def __getattr__(self, item):
@@ -156,6 +150,8 @@ class _Timed:
             return attr
 
         async def timed(*args, **kwargs):
+            if item in MOTIONS:
+                self._on_motion(self.name, item)
             t0 = time.perf_counter()
             try:
                 return await attr(*args, **kwargs)
@@ -163,6 +159,47 @@ class _Timed:
                 self._stats.device_s += time.perf_counter() - t0
 
         return timed
+
+
+def load_memory(trace, settings: RunSettings) -> tuple[CellMemory, Counts, bool]:
+    """The core's memory from the trace's physical state (and the lot's counts when it is resumed). Returns
+    the memory, the counts, and whether a restart left something to reconcile (an open intent or a part in the
+    gripper)."""
+    ps = trace.physical_state()
+    if ps.pallet_id is None:
+        pallet_id = trace.load_pallet(settings.pallet_rows, settings.pallet_cols)
+        pallet = PalletMap(pallet_id, settings.pallet_rows, settings.pallet_cols)
+    else:
+        pallet = PalletMap(ps.pallet_id, ps.pallet_rows, ps.pallet_cols)
+        for slot, (pid, state) in ps.slots.items():
+            (pallet.occupied if state == "occupied" else pallet.uncertain)[slot] = pid
+    bin_ = RejectBin(ps.reject_bin_count, settings.reject_capacity, ps.reject_bin_uncertain)
+    in_flight = None
+    it = ps.open_intent
+    if ps.gripper_part is not None:
+        p = trace.part(ps.gripper_part)
+        in_flight = InFlight(
+            p.part_id,
+            None,
+            held=True,
+            inspected=p.status == "inspected",
+            verdict=p.verdict,
+            defects=tuple(d.get("kind", str(d)) if isinstance(d, dict) else str(d) for d in (p.defects or ())),
+        )
+        if it is not None and it.part_id == p.part_id and it.kind in ("place", "reject"):
+            in_flight.intent = Intent(it.kind, it.part_id, it.pallet_id, it.slot)
+    elif it is not None and it.kind == "pick":
+        in_flight = InFlight(it.part_id, None, intent=Intent("pick", it.part_id))
+    memory = CellMemory(pallet, bin_, in_flight, trace.max_part_number(settings.lot_id))
+    counts = Counts()
+    for p in trace.parts(settings.lot_id):
+        if p.status == "done":
+            counts.parts_done += 1
+            counts.good += p.verdict == "good"
+            counts.reject += p.verdict == "reject"
+        elif p.status == "lost":
+            counts.lost += 1
+    return memory, counts, in_flight is not None or it is not None
 
 
 class CellController:
@@ -180,45 +217,68 @@ class CellController:
         model_version: str | None,
         mode: UnitMode = UnitMode.PRODUCTION,
         on_progress: Callable[[CellController], None] | None = None,
-        pallet_operator: Callable[[], bool] | None = None,
+        operator=None,
+        resume: bool = False,
     ) -> None:
-        self.stats = Stats()
-        self.devices = Devices(*(_Timed(d, self.stats) for d in devices.all()))
+        self.settings = settings
+        self.trace = trace
+        memory, counts, self.restart_pending = load_memory(trace, settings)
+        if not resume:
+            counts = Counts()
+        self.core = Workflow(settings.workflow(), strategy, memory, counts)
+        self.devices = Devices(*(_Timed(d, self.core.counts, self._on_motion) for d in devices.all()))
         self.raw_devices = devices
         self.vision = vision
         self.strategy = strategy
         self.poses = poses
-        self.settings = settings
-        self.trace = trace
         self.recipe_name = recipe_name
         self.recipe_digest = recipe_digest
         self.model_version = model_version
         self.on_progress = on_progress
-        self.pallet_operator = pallet_operator
+        # the simulated operator (configs that ask for one): exchanges pallets, empties the bin, refills the
+        # hopper, answers questions from the twin's truth (cell.sim_operator)
+        self.operator = operator
         self.machine = PackMLMachine(steps=STEPS, mode=mode, on_enter=None)
         self.machine.add_listener(self._on_state_change)
-        self.pallet = Pallet(settings.pallet_rows, settings.pallet_cols, settings.reject_capacity)
-        self.in_flight: PartInFlight | None = None
         self._commands: asyncio.Queue[tuple[Command, asyncio.Future]] = asyncio.Queue()
-        self._decision: Decision | None = None
-        self._target: Target | None = None
-        self._view: FeederView | None = None
+        self._operator_events: list[tuple[str, tuple, str]] = []
+        self._view_waiting: FeederView | None = None
         self._lookahead: asyncio.Task | None = None
         self._suspend_reason: str | None = None
-        self._pallet_exchanged = False
-        self._flips_since_pick = 0
-        self._moves_since_pick = 0
-        self._failed_picks = 0
-        self._empty_dispenses = 0
-        self._last_feeder_action: Action | None = None
-        self._part_seq = 0
-        self._lot_started = False
+        self._lot_started = resume
         self._active_alarm: tuple[str, int] | None = None
+        self._announce_motion = self.restart_pending
         self.alarms: list[tuple[str, str]] = []
         self.finished = asyncio.Event()
         self._state_entered_wall = time.time()
-        self._t_start = time.perf_counter()
         self._log = log.bind(lot=settings.lot_id)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def stats(self) -> Counts:
+        return self.core.counts
+
+    @property
+    def in_flight(self) -> InFlight | None:
+        """The washer in the gripper (None while a pick is only intended)."""
+        part = self.core.in_flight
+        return part if part is not None and part.held else None
+
+    @property
+    def pallet(self) -> PalletMap:
+        return self.core.memory.pallet
+
+    @property
+    def questions(self) -> list[Question]:
+        return list(self.core.questions)
+
+    @property
+    def state(self) -> State:
+        return self.machine.state
+
+    @property
+    def active_alarm(self) -> str | None:
+        return self._active_alarm[0] if self._active_alarm else None
 
     # ------------------------------------------------------------------ operator interface
     def send(self, cmd: Command) -> asyncio.Future:
@@ -227,16 +287,22 @@ class CellController:
         self._commands.put_nowait((cmd, fut))
         return fut
 
-    def pallet_exchanged(self) -> None:
-        """The operator has put an empty pallet in place (clears a blocked suspension)."""
-        self._pallet_exchanged = True
+    def pallet_exchanged(self, source: str = "console") -> None:
+        """The operator has put an empty pallet in place (acted on at the next safe point)."""
+        self._operator_events.append(("pallet", (), source))
+
+    def bin_emptied(self, source: str = "console") -> None:
+        self._operator_events.append(("bin", (), source))
+
+    def hopper_refilled(self, source: str = "console") -> None:
+        self._operator_events.append(("hopper", (), source))
+
+    def answer(self, part_id: str, there: bool, source: str = "console") -> None:
+        """The operator's answer to a question about ``part_id`` (is it in the slot / the bin?)."""
+        self._operator_events.append(("answer", (part_id, there), source))
 
     def shutdown(self) -> None:
         self.finished.set()
-
-    @property
-    def state(self) -> State:
-        return self.machine.state
 
     # ------------------------------------------------------------------ main loop
     async def run(
@@ -255,7 +321,7 @@ class CellController:
                 if st in ACTING_STATES:
                     await self._act(st)
                 elif st == State.EXECUTE:
-                    await self._guard(self._run_step())
+                    await self._guard(self._execute())
                 elif st == State.SUSPENDED:
                     await self._suspended()
                 else:
@@ -276,6 +342,7 @@ class CellController:
             await getattr(dev, how)()
 
     async def _safe_point(self) -> None:
+        self._operator_actions()
         # One command per acting state: a command queued behind Reset waits until Resetting has finished.
         while not self._commands.empty() and self.machine.state not in ACTING_STATES:
             cmd, fut = self._commands.get_nowait()
@@ -312,6 +379,57 @@ class CellController:
             if self.machine.accepts("abort"):
                 self.machine.event("abort")
 
+    def _on_motion(self, device: str, command: str) -> None:
+        if self._announce_motion:
+            self._announce_motion = False
+            self._log.warning("cell.first_motion", device=device, command=command, note="first motion after restart")
+
+    # ------------------------------------------------------------------ operator actions on physical state
+    def _operator_actions(self) -> None:
+        events, self._operator_events = self._operator_events, []
+        for kind, args, source in events:
+            try:
+                self._operator_action(kind, args, source)
+            except ValueError as exc:
+                self._log.warning("cell.operator_refused", action=kind, source=source, reason=str(exc))
+                print(f"refused: {exc}")
+
+    def _operator_action(self, kind: str, args: tuple, source: str) -> None:
+        lot = self.settings.lot_id if self._lot_started else None
+        if kind == "pallet":
+            old = self.core.memory.pallet.pallet_id
+            self.core.pallet_exchanged(old + 1)  # refuses while slots are unconfirmed
+            new = self.trace.load_pallet(self.settings.pallet_rows, self.settings.pallet_cols)
+            self.core.memory.pallet.pallet_id = new
+            self.trace.operator_action("pallet_exchanged", {"removed": old, "loaded": new}, source=source, lot_id=lot)
+            self._log.info("cell.pallet_exchanged", removed=old, loaded=new, source=source)
+        elif kind == "bin":
+            self.core.bin_emptied()
+            self.trace.empty_reject_bin(source=source)
+            self._log.info("cell.bin_emptied", source=source)
+        elif kind == "hopper":
+            self.core.refilled()
+            self.trace.operator_action("hopper_refilled", None, source=source, lot_id=lot)
+        elif kind == "answer":
+            part_id, there = args
+            q = next((q for q in self.core.questions if q.part_id == part_id), None)
+            if q is None:
+                raise ValueError(f"no open question about part {part_id}")
+            finding = self.core.answer(q, there)
+            self.trace.answer_uncertain(part_id, there, source=source)
+            if there:
+                fields = {"status": "done", "t_done": time.time()}
+                if q.where == "slot":
+                    fields |= {"pallet_id": str(q.pallet_id), "slot_row": q.slot[0], "slot_col": q.slot[1]}
+                else:
+                    fields |= {"reject_bin": "reject"}
+                self.trace.update_part(part_id, **fields)
+            else:
+                self._trace_lost(part_id, finding.message)
+            self._log.info("cell.answered", part=part_id, there=there, source=source)
+            if self._active_alarm and self._active_alarm[0] in ("PLACE_UNCONFIRMED", "REJECT_UNCONFIRMED"):
+                self._clear_alarm()
+
     # ------------------------------------------------------------------ acting states
     async def _act(self, st: State) -> None:
         work = {
@@ -344,12 +462,12 @@ class CellController:
         await d.feeder.init()
         await d.robot.set_speed(s.speed_pct)
         await d.robot.move_to(self.poses.safe)
-        if self.in_flight is None and (await d.io.read_inputs()).part_present:
-            self._adopt_found_part()  # never open the fingers on a washer nobody accounted for
+        # never open the fingers on a washer nobody accounted for: where is the washer in flight?
+        await self._reconcile()
         if self.in_flight is None:
             await d.robot.gripper(open_=not s.grip_with_open)  # fingers in the "not holding" position
 
-    async def _starting(self) -> None:
+    def _ensure_lot(self) -> None:
         if not self._lot_started:
             self.trace.start_lot(
                 self.settings.lot_id,
@@ -359,7 +477,10 @@ class CellController:
                 target_parts=self.settings.target_parts,
             )
             self._lot_started = True
-        self._decision = self._target = None
+
+    async def _starting(self) -> None:
+        self._ensure_lot()
+        self.core.decision = self.core.target = None
         await self._light(Light.GREEN)
 
     async def _holding(self) -> None:
@@ -373,11 +494,17 @@ class CellController:
 
     async def _stopping(self) -> None:
         await self._settle_lookahead()
-        if self.in_flight is not None:
+        self.core.stopping = True
+        try:
             # A held washer is finished, never abandoned: inspect it if needed, then pallet or reject bin.
-            if not self.in_flight.inspected:
-                await self._do_inspect()
-            await self._do_palletize(allow_suspend=False)
+            while self.in_flight is not None:
+                action = self.core.next_action()
+                if isinstance(action, Inspect | Place | Reject):
+                    await self._perform(action)
+                else:
+                    break
+        finally:
+            self.core.stopping = False
         await self.devices.robot.move_to(self.poses.safe)
         await self._light(Light.OFF)
 
@@ -392,43 +519,73 @@ class CellController:
         st = await d.robot.state()
         if st.estop or not st.power_on:
             raise DeviceError(d.robot.name, "cannot clear: E-stop pressed or power off", code=st.error_code)
-        inputs = await d.io.read_inputs()
-        if self.in_flight is not None and not inputs.part_present:
-            part = self.in_flight
-            self.in_flight = None
-            self.stats.lost += 1
-            self.trace.update_part(part.part_id, verdict="lost", status="lost", t_done=time.time())
-            self._alarm(
-                "PART_LOST", "fault", f"part {part.part_id} is no longer in the gripper after the abort"
-            )
-        elif self.in_flight is None and inputs.part_present:
-            self._adopt_found_part()
+        await self._reconcile()
         await self._light(Light.OFF)
 
-    def _adopt_found_part(self) -> None:
-        """A washer in the gripper that no record accounts for (manual intervention, a restart after a crash):
-        trace it now; it is inspected like any other part once the lot runs."""
-        if not self._lot_started:
-            self.trace.start_lot(
-                self.settings.lot_id,
-                recipe_name=self.recipe_name,
-                recipe_digest=self.recipe_digest,
-                model_version=self.model_version,
-                target_parts=self.settings.target_parts,
-            )
-            self._lot_started = True
-        pid = self._new_part_id()
-        self.trace.new_part(
-            self.settings.lot_id,
-            part_id=pid,
-            recipe_name=self.recipe_name,
-            recipe_digest=self.recipe_digest,
-            model_version=self.model_version,
-            status="found_in_gripper",
-        )
-        self._alarm("PART_FOUND", "warning", f"a washer was in the gripper with no record: traced as {pid}")
-        self._clear_alarm()
-        self.in_flight = PartInFlight(pid, Target.unknown(), inspected=False)
+    async def _reconcile(self) -> None:
+        """Where is the washer in flight? Ask the part-present sensor; trace what the core concludes."""
+        inputs = await self.devices.io.read_inputs()
+        if self.core.in_flight is None and inputs.part_present:
+            self._ensure_lot()  # a found washer belongs to this lot
+        for finding in self.core.reconcile(inputs.part_present):
+            self._trace_finding(finding)
+
+    def _trace_finding(self, f: Finding) -> None:
+        lot = self.settings.lot_id
+        self._log.warning("cell.reconciled", kind=f.kind, part=f.part_id, message=f.message)
+        if f.kind == "found":
+            with self.trace.transaction():
+                self.trace.new_part(
+                    lot,
+                    part_id=f.part_id,
+                    recipe_name=self.recipe_name,
+                    recipe_digest=self.recipe_digest,
+                    model_version=self.model_version,
+                    status="found_in_gripper",
+                )
+                self.trace.set_gripper(f.part_id)
+            self._alarm("PART_FOUND", "warning", f.message)
+            self._clear_alarm()
+        elif f.kind == "pick_confirmed":
+            intent = self.trace.physical_state().open_intent
+            fields = dict(intent.detail or {}) if intent is not None else {}
+            pick_lot = intent.lot_id if intent is not None else lot
+            with self.trace.transaction():
+                if not self._part_recorded(f.part_id):
+                    self.trace.new_part(pick_lot, part_id=f.part_id, **fields)
+                self.trace.settle_intent("picked")
+        elif f.kind == "continues":
+            if self.trace.physical_state().open_intent is not None:
+                self.trace.settle_intent("not_done")
+        elif f.kind == "pick_missed":
+            self.trace.settle_intent("missed")
+        elif f.kind == "ask":
+            with self.trace.transaction():
+                self.trace.settle_intent("asked")
+                self.trace.update_part(f.part_id, status="unconfirmed")
+            code = "PLACE_UNCONFIRMED" if f.question.where == "slot" else "REJECT_UNCONFIRMED"
+            self._alarm(code, "warning", f.message + " (answer: slot occupied|empty, or part ID there|gone)")
+            self._answer_from_operator(f.question)
+        elif f.kind == "lost":
+            self.trace.set_gripper(None)
+            self._trace_lost(f.part_id, f.message)
+
+    def _part_recorded(self, part_id: str) -> bool:
+        try:
+            self.trace.part(part_id)
+        except Exception:  # noqa: BLE001 - TraceError: not recorded yet
+            return False
+        return True
+
+    def _trace_lost(self, part_id: str, message: str) -> None:
+        self.trace.update_part(part_id, verdict="lost", status="lost", t_done=time.time())
+        self._alarm("PART_LOST", "fault", message)
+
+    def _answer_from_operator(self, q: Question) -> None:
+        if self.operator is not None:
+            there = self.operator.answer(q)
+            if there is not None:
+                self.answer(q.part_id, there, source="sim-operator")
 
     async def _completing(self) -> None:
         await self._settle_lookahead()
@@ -436,34 +593,49 @@ class CellController:
         self.trace.end_lot(self.settings.lot_id, end_state="complete")
         await self._light(Light.OFF)
 
+    def end_lot(self, end_state: str) -> None:
+        """Close the lot with the state the unit ended in (any but Complete, which Completing records)."""
+        if self._lot_started and self.machine.state != State.COMPLETE:
+            self.trace.end_lot(self.settings.lot_id, end_state=end_state)
+
     # ------------------------------------------------------------------ suspended (starved / blocked)
     async def _suspended(self) -> None:
         reason = self._suspend_reason
         if reason == "blocked":
-            if self.pallet_operator is not None and self.pallet_operator():
-                self._pallet_exchanged = True
-            if self._pallet_exchanged:
-                self._pallet_exchanged = False
-                self.pallet.exchange()
-                self.pallet.empty_reject_bin()
-                self._unsuspend("pallet exchanged")
+            self._blocked_operator()
+            self._operator_actions()
+            action = self.core.next_action() if self.core.in_flight is not None else None
+            if action is None or isinstance(action, Place | Reject):
+                self._unsuspend("cleared by the operator")
                 return
             await self._wait_command(0.05)
             return
         # starved: try to dispense again now and then; unsuspend as soon as washers show up
+        if self.active_alarm == "HOPPER_EMPTY" and self.operator is not None and self.operator.refill_hopper():
+            self.hopper_refilled(source="sim-operator")
+            self._operator_actions()
         await self._wait_command(self.settings.starved_retry_s * max(self._time_scale(), 0.0))
         if not self._commands.empty() or self.machine.state != State.SUSPENDED:
             return
 
         async def probe():
-            decision = self.strategy.decide(FeederCounts(total=0, empty_dispenses=self._empty_dispenses))
+            decision = self.core.starved_probe()
             await self._feeder(decision)
             view = await self._see_feeder(fresh=True)
             if view.counts.total > 0:
-                self._empty_dispenses = 0
+                self.core.refilled()
                 self._unsuspend("washers on the surface again")
 
         await self._guard(probe())
+
+    def _blocked_operator(self) -> None:
+        """The simulated operator, where the config has one, clears what blocks the cell."""
+        code = self.active_alarm
+        if code == "PALLET_FULL":
+            if self.operator is not None and self.operator.exchange_pallet():
+                self.pallet_exchanged(source="sim-operator")
+        elif code == "REJECT_BIN_FULL" and self.operator is not None and self.operator.empty_bin():
+            self.bin_emptied(source="sim-operator")
 
     def _time_scale(self) -> float:
         return float(getattr(getattr(self.raw_devices.robot, "clock", None), "time_scale", 1.0))
@@ -474,107 +646,77 @@ class CellController:
         self._suspend_reason = None
         self.machine.event("unsuspend")
 
-    def _suspend(self, reason: str, code: str, message: str) -> None:
-        self._suspend_reason = reason
-        self._alarm(code, "warning", message)
-        self.machine.event("suspend")
-
-    # ------------------------------------------------------------------ Execute steps
-    async def _run_step(self) -> None:
-        step = self.machine.step
-        if self.in_flight is not None and step in ("feed", "flip", "identify", "pick"):
-            # resuming with a washer in the gripper: its next step comes first
-            self.machine.goto_step("palletize" if self.in_flight.inspected else "inspect")
-            return
-        handler = {
-            "feed": self._step_feed,
-            "flip": self._step_feed,
-            "identify": self._step_identify,
-            "pick": self._step_pick,
-            "inspect": self._step_inspect,
-            "palletize": self._step_palletize,
-        }[step]
+    # ------------------------------------------------------------------ Execute
+    async def _execute(self) -> None:
+        action = self.core.next_action()
+        if self.machine.step != self.core.step:
+            self.machine.goto_step(self.core.step)
+        part = self.core.in_flight
         with structlog.contextvars.bound_contextvars(
-            lot=self.settings.lot_id,
-            state="Execute",
-            step=step,
-            part=self.in_flight.part_id if self.in_flight else None,
+            lot=self.settings.lot_id, state="Execute", step=self.core.step, part=part.part_id if part else None
         ):
-            await handler()
+            if isinstance(action, Suspend | Hold | Fault | Complete):
+                await self._machine_action(action)
+            else:
+                await self._perform(action)
 
-    def _goto(self, step: str) -> None:
-        if self.machine.state == State.EXECUTE:
-            self.machine.goto_step(step)
+    async def _machine_action(self, action) -> None:
+        if isinstance(action, Suspend):
+            self._suspend_reason = action.reason
+            self._alarm(action.code, "warning", action.message)
+            self.machine.event("suspend")
+            if action.reason == "blocked" and self.core.questions:
+                for q in self.core.questions:
+                    self._answer_from_operator(q)
+        elif isinstance(action, Hold):
+            self._alarm(action.code, "warning", action.message)
+            self.machine.event("hold")
+        elif isinstance(action, Fault):
+            raise DeviceError(action.device, action.message, code=action.code)
+        elif isinstance(action, Complete):
+            await self._settle_lookahead()
+            self.machine.event("complete")
 
-    async def _step_feed(self) -> None:
-        decision = self._decision
-        if decision is None or decision.action is Action.PICK:
-            self._goto("identify")  # nothing decided yet (start of Execute): look first
+    async def _perform(self, action) -> None:
+        try:
+            if isinstance(action, Look):
+                view = await self._see_feeder(fresh=action.fresh)
+                if view is not None:
+                    outcome = self.core.seen(view.counts, view.targets)
+                    self._log_decision(view)
+                    if outcome is not None:
+                        await self._machine_action(outcome)
+            elif isinstance(action, Feed):
+                await self._feeder(action.decision)
+            elif isinstance(action, Pick):
+                await self._pick(action)
+            elif isinstance(action, Inspect):
+                await self._inspect(action)
+            elif isinstance(action, Place | Reject):
+                await self._release(action)
+        except DeviceError:
+            self.core.failed(action)
+            raise
+
+    def _log_decision(self, view: FeederView) -> None:
+        counts, decision = self.core.feeder_counts(view.counts), self.core.last_decision
+        if decision is None:
             return
-        await self._feeder(decision)
-        self._decision = None
-        self._goto("identify")
+        self._log.info(
+            "cell.decision",
+            action=decision.action.value,
+            rule=decision.rule_index,
+            rule_text=decision.rule_text,
+            **{k: getattr(counts, k) for k in ("pickable_correct", "correct", "incorrect", "unknown", "total")},
+        )
 
     async def _feeder(self, decision: Decision) -> None:
         await self._settle_lookahead()  # the surface is about to change: a look-ahead image would be stale
         await self._run_feeder(decision)
 
     async def _run_feeder(self, decision: Decision) -> None:
-        action = decision.feeder_action
-        await self.devices.feeder.run(action, decision.reps, decision.speed)
-        self.stats.feeder_actions[action.value] = self.stats.feeder_actions.get(action.value, 0) + 1
-        self._moves_since_pick += 1
-        if decision.action in (Action.FLIP, Action.FLIP_FORWARD, Action.FLIP_BACKWARD):
-            self._flips_since_pick += 1
-        self._last_feeder_action = decision.action
-
-    async def _step_identify(self) -> None:
-        view = await self._see_feeder()
-        if view is None:
-            return
-        if self._last_feeder_action is Action.DISPENSE and view.counts.total == 0:
-            self._empty_dispenses += 1
-        elif view.counts.total > 0:
-            self._empty_dispenses = 0
-        self._last_feeder_action = None
-        counts = self._counts(view)
-        s = self.settings
-        if self._empty_dispenses >= s.max_empty_dispenses:
-            self._suspend(
-                "starved",
-                "HOPPER_EMPTY",
-                f"no washers after {self._empty_dispenses} dispenses: refill the hopper",
-            )
-            return
-        decision = self.strategy.decide(counts)
-        self._log.info(
-            "cell.decision",
-            action=decision.action.value,
-            rule=decision.rule_index,
-            rule_text=decision.rule_text,
-            **{
-                k: getattr(counts, k)
-                for k in ("pickable_correct", "correct", "incorrect", "unknown", "total")
-            },
-        )
-        if decision.action is not Action.PICK and self._flips_since_pick >= s.max_flips_without_pick:
-            self._hold_alarm(
-                "FLIP_BUDGET", f"{self._flips_since_pick} feeder motions without a pickable washer"
-            )
-            return
-        self._decision = decision
-        if decision.action is Action.PICK:
-            self._target = view.targets[0]
-            self._goto("pick")
-        elif decision.action in (Action.FLIP, Action.FLIP_FORWARD, Action.FLIP_BACKWARD):
-            self._goto("flip")
-        else:
-            self._goto("feed")
-
-    def _counts(self, view: FeederView) -> FeederCounts:
-        return dataclasses.replace(
-            view.counts, flips_since_pick=self._flips_since_pick, empty_dispenses=self._empty_dispenses
-        )
+        await self.devices.feeder.run(decision.feeder_action, decision.reps, decision.speed)
+        self.core.fed(decision)
 
     async def _see_feeder(self, fresh: bool = False) -> FeederView | None:
         """The current feeder view: the look-ahead result if one is ready, else a new image (with retries)."""
@@ -582,7 +724,7 @@ class CellController:
             task, self._lookahead = self._lookahead, None
             try:
                 view = await task
-                self.stats.lookahead_used += 1
+                self.core.counts.lookahead_used += 1
                 return view
             except DeviceError as exc:
                 if exc.device != self.devices.feeder_camera.name:
@@ -602,7 +744,7 @@ class CellController:
         frame = await self.devices.feeder_camera.grab(self.settings.camera_timeout_s)
         t0 = time.perf_counter()
         view = await asyncio.to_thread(self.vision.see_feeder, frame.image, frame.frame_id)
-        self.stats.vision_s += time.perf_counter() - t0
+        self.core.counts.vision_s += time.perf_counter() - t0
         return view
 
     def _start_lookahead(self) -> None:
@@ -614,17 +756,12 @@ class CellController:
         decision table asks for a feeder motion, perform it now instead of when the robot is back."""
         for _ in range(self.settings.background_feeder_actions):
             view = await self._grab_and_see()
-            if view.counts.total == 0 and self._last_feeder_action is Action.DISPENSE:
-                return view  # an empty dispense: the main path counts it (starvation)
-            decision = self.strategy.decide(self._counts(view))
-            if (
-                decision.action is Action.PICK
-                or self._flips_since_pick + 1 >= self.settings.max_flips_without_pick
-            ):
+            decision = self.core.background_decision(view.counts)
+            if decision is None:
                 return view
             self._log.info("cell.background_feeder", action=decision.action.value, rule=decision.rule_index)
             await self._run_feeder(decision)
-            self.stats.background_feeder_actions += 1
+            self.core.counts.background_feeder_actions += 1
         return await self._grab_and_see()
 
     async def _settle_lookahead(self) -> None:
@@ -641,54 +778,39 @@ class CellController:
             with contextlib.suppress(asyncio.CancelledError, DeviceError, Exception):
                 await task
 
-    def _new_part_id(self) -> str:
-        self._part_seq += 1
-        return f"{self.settings.lot_id}-{self._part_seq:05d}"
-
-    async def _step_pick(self) -> None:
-        target = self._target
-        if target is None:
-            self._goto("identify")  # resumed after a hold: look again before picking
-            return
+    # ------------------------------------------------------------------ the motions that move a washer
+    async def _pick(self, action: Pick) -> None:
         d, s = self.devices, self.settings
+        target: Target = action.target
         t0 = time.time()
         pose = target.robot_pose.offset(dz_mm=s.pick_dz_mm)
+        record = self._pick_record(target, pose)
+        # write-ahead: the reserved part id and what it would be recorded with, committed before the motion
+        self.trace.intend(s.lot_id, action.part_id, "pick", detail=record)
         await d.robot.approach(pose, s.approach_dz_mm)
         await d.robot.move_to(pose, straight=True)
         await d.robot.gripper(open_=s.grip_with_open)
         await d.robot.depart(s.approach_dz_mm)
         inputs = await d.io.read_inputs()
-        self._target = None
-        self._decision = None
+        outcome = self.core.picked(inputs.part_present)
         if not inputs.part_present:
-            self.stats.picks_failed += 1
-            self._failed_picks += 1
+            self.trace.settle_intent("missed")
+            self._log.warning("cell.pick_failed", x_px=target.x_px, y_px=target.y_px, failed=self.core.failed_picks)
             await d.robot.gripper(open_=not s.grip_with_open)
-            self._log.warning(
-                "cell.pick_failed", x_px=target.x_px, y_px=target.y_px, failed=self._failed_picks
-            )
-            if self._failed_picks >= s.max_failed_picks:
-                self._hold_alarm(
-                    "PICK_BUDGET", f"{self._failed_picks} picks in a row found no part in the gripper"
-                )
-                return
-            self._goto("identify")
+            if isinstance(outcome, Hold):
+                await self._machine_action(outcome)
             return
-        attempts, flips, moves = self._failed_picks + 1, self._flips_since_pick, self._moves_since_pick
-        self._failed_picks = self._flips_since_pick = self._moves_since_pick = 0
-        pid = self._new_part_id()
+        attempts, flips, moves = outcome
         with self.trace.transaction():
-            self._trace_pick(pid, target, pose, t0, attempts, flips, moves)
-        self.in_flight = PartInFlight(pid, target)
-        self._goto("inspect")
+            self.trace.new_part(
+                s.lot_id, part_id=action.part_id, **record, pick_attempts=attempts, flips=flips, feeder_moves=moves
+            )
+            self.trace.settle_intent("picked")
+            self.trace.step(action.part_id, "identify", target.t_seen, target.t_seen)
+            self.trace.step(action.part_id, "pick", t0, time.time())
 
-    def _trace_pick(
-        self, pid: str, target: Target, pose: Pose, t0: float, attempts: int, flips: int, moves: int
-    ) -> None:
-        s = self.settings
-        self.trace.new_part(
-            s.lot_id,
-            part_id=pid,
+    def _pick_record(self, target: Target, pose: Pose) -> dict:
+        return dict(
             recipe_name=self.recipe_name,
             recipe_digest=self.recipe_digest,
             model_version=self.model_version,
@@ -698,21 +820,10 @@ class CellController:
             pick_robot=list(pose.as_tuple()),
             orientation_label=target.orientation,
             orientation_score=target.score,
-            pick_attempts=attempts,
-            flips=flips,
-            feeder_moves=moves,
             status="picked",
         )
-        self.trace.step(pid, "identify", target.t_seen, target.t_seen)
-        self.trace.step(pid, "pick", t0, time.time())
 
-    async def _step_inspect(self) -> None:
-        await self._do_inspect()
-        self._goto("palletize")
-
-    async def _do_inspect(self) -> None:
-        part = self.in_flight
-        assert part is not None
+    async def _inspect(self, action: Inspect) -> None:
         d = self.devices
         t0 = time.time()
         await d.robot.move_to(self.poses.inspection)
@@ -723,99 +834,71 @@ class CellController:
             frame = await d.inspection_camera.grab(self.settings.camera_timeout_s)
             t_v = time.perf_counter()
             view = await asyncio.to_thread(self.vision.inspect, frame.image)
-            self.stats.vision_s += time.perf_counter() - t_v
+            self.core.counts.vision_s += time.perf_counter() - t_v
             if view.ok_image:
                 break
             last_error = view.error or last_error
             self._log.warning("cell.inspect_retry", attempt=attempt + 1, error=last_error)
         assert view is not None
         if not view.ok_image:
-            part.verdict, part.defects = "reject", ("not_inspectable",)
-            self._alarm("INSPECTION_FAILED", "warning", f"part {part.part_id}: {last_error}")
+            verdict, defects = "reject", ("not_inspectable",)
+            self._alarm("INSPECTION_FAILED", "warning", f"part {action.part_id}: {last_error}")
             self._clear_alarm()
         else:
-            part.verdict = "good" if view.verdict == "ok" else "reject"
-            part.defects = tuple(view.defect_kinds)
-        part.inspected = True
+            verdict, defects = ("good" if view.verdict == "ok" else "reject"), tuple(view.defect_kinds)
+        self.core.inspected(verdict, defects)
         with self.trace.transaction():
             self.trace.update_part(
-                part.part_id,
-                verdict=part.verdict,
-                defects=view.defects_json,
+                action.part_id,
+                verdict=verdict,
+                defects=view.defects_json if view.ok_image else [{"kind": "not_inspectable"}],
                 teeth=view.teeth_json,
                 tooth_count=view.tooth_count,
                 status="inspected",
             )
-            self.trace.step(part.part_id, "inspect", t0, time.time())
+            self.trace.step(action.part_id, "inspect", t0, time.time())
 
-    async def _step_palletize(self) -> None:
-        done = await self._do_palletize(allow_suspend=True)
-        if not done:
-            return
-        if self.stats.parts_done >= self.settings.target_parts:
-            await self._settle_lookahead()
-            self.machine.event("complete")
-        else:
-            self._goto("identify")
-
-    async def _do_palletize(self, *, allow_suspend: bool) -> bool:
-        part = self.in_flight
-        assert part is not None
+    async def _release(self, action: Place | Reject) -> None:
         d, s = self.devices, self.settings
         t0 = time.time()
-        if part.verdict == "good":
-            slot = self.pallet.next_slot()
-            if slot is None:
-                if allow_suspend:
-                    self._suspend(
-                        "blocked", "PALLET_FULL", f"pallet {self.pallet.number} is full: exchange it"
-                    )
-                    return False
-                part.verdict, part.defects = "reject", (*part.defects, "pallet_full_at_stop")
-            else:
-                pose = self._slot_pose(*slot)
-                await d.robot.approach(pose, s.approach_dz_mm)
-                await d.robot.move_to(pose, straight=True)
-                await d.robot.gripper(open_=not s.grip_with_open)
-                await d.robot.depart(s.approach_dz_mm)
-                self.pallet.used.add(slot)
-                part.destination = f"pallet {self.pallet.number} slot {slot[0]},{slot[1]}"
-                self.trace.update_part(
-                    part.part_id, pallet_id=str(self.pallet.number), slot_row=slot[0], slot_col=slot[1]
-                )
-        if part.verdict != "good":
-            if self.pallet.rejects >= self.pallet.reject_capacity and allow_suspend:
-                self._suspend("blocked", "REJECT_BIN_FULL", "reject bin is full: empty it")
-                return False
+        part = self.core.in_flight
+        assert part is not None
+        intent = action.intent
+        # write-ahead: where the washer is about to go, committed before the motion
+        self.trace.intend(s.lot_id, part.part_id, intent.kind, pallet_id=intent.pallet_id, slot=intent.slot)
+        if isinstance(action, Place):
+            pose = self._slot_pose(*action.slot)
+            await d.robot.approach(pose, s.approach_dz_mm)
+            await d.robot.move_to(pose, straight=True)
+            await d.robot.gripper(open_=not s.grip_with_open)
+            await d.robot.depart(s.approach_dz_mm)
+        else:
             await d.robot.move_to(self.poses.reject_drop)
             await d.robot.gripper(open_=not s.grip_with_open)
-            self.pallet.rejects += 1
-            part.destination = "reject bin"
-            self.trace.update_part(part.part_id, reject_bin="reject")
         inputs = await d.io.read_inputs()
-        if inputs.part_present:
-            raise DeviceError(
-                d.io.name, f"part {part.part_id} still in the gripper after release", code="PART_STUCK"
-            )
-        with self.trace.transaction():
-            self.trace.update_part(part.part_id, status="done", t_done=time.time())
-            self.trace.step(part.part_id, "palletize", t0, time.time(), detail=part.destination)
-        self.in_flight = None
-        self.stats.parts_done += 1
-        if part.verdict == "good":
-            self.stats.good += 1
+        verdict = part.verdict
+        fault = self.core.released(inputs.part_present)
+        if isinstance(fault, Fault):
+            await self._machine_action(fault)
+            return
+        fields: dict = {"status": "done", "t_done": time.time(), "verdict": verdict}
+        if isinstance(action, Place):
+            fields |= {"pallet_id": str(action.pallet_id), "slot_row": action.slot[0], "slot_col": action.slot[1]}
         else:
-            self.stats.reject += 1
+            fields["reject_bin"] = "reject"
+        with self.trace.transaction():
+            self.trace.settle_intent("placed" if isinstance(action, Place) else "rejected")
+            self.trace.update_part(part.part_id, **fields)
+            self.trace.step(part.part_id, "palletize", t0, time.time(), detail=part.destination)
         self._log.info(
             "cell.part_done",
             part=part.part_id,
-            verdict=part.verdict,
+            verdict=verdict,
             defects=list(part.defects),
             destination=part.destination,
         )
         if self.on_progress:
             self.on_progress(self)
-        return True
 
     def _slot_pose(self, row: int, col: int) -> Pose:
         o = self.poses.pallet_origin
@@ -828,22 +911,18 @@ class CellController:
     # ------------------------------------------------------------------ alarms, lights, trace
     def _alarm(self, code: str, category: str, message: str) -> None:
         self.alarms.append((code, message))
-        part = self.in_flight.part_id if self.in_flight else None
+        part = self.core.in_flight.part_id if self.core.in_flight and self.core.in_flight.held else None
         lot = self.settings.lot_id if self._lot_started else None  # a fault before Start belongs to no lot
         alarm_id = self.trace.raise_alarm(lot, code=code, category=category, message=message, part_id=part)
         self._active_alarm = (code, alarm_id)
         self._log.warning("cell.alarm", code=code, category=category, message=message)
+        if self.on_progress:
+            self.on_progress(self)
 
     def _clear_alarm(self) -> None:
         if self._active_alarm is not None:
             self.trace.clear_alarm(self._active_alarm[1])
             self._active_alarm = None
-
-    def _hold_alarm(self, code: str, message: str) -> None:
-        self._alarm(code, "warning", message)
-        self._flips_since_pick = 0
-        self._failed_picks = 0
-        self.machine.event("hold")
 
     async def _light(self, light: Light, buzzer: bool = False) -> None:
         await self.devices.io.set_light_tower(light, buzzer)
@@ -863,6 +942,7 @@ class CellController:
             new in (State.STOPPED, State.IDLE, State.EXECUTE)
             and self._active_alarm
             and old in (State.CLEARING, State.RESETTING, State.UNHOLDING)
+            and self._active_alarm[0] not in ("PLACE_UNCONFIRMED", "REJECT_UNCONFIRMED")
         ):
             self._clear_alarm()
         if self.on_progress:

@@ -13,6 +13,7 @@ from cell.model_store import obtain_model
 from cell.packml import State
 from cell.recipe import Recipe
 from cell.report import build_report
+from cell.sim_operator import TwinOperator
 from cell.trace_writer import TraceWriter
 from cell.vision_stack import VisionStack
 
@@ -27,12 +28,18 @@ class Session:
     trace: TraceWriter
     sim: assemble.SimCell | None
 
-    async def run(self, exit_states: frozenset[State] = frozenset({State.COMPLETE})) -> State:
+    async def run(
+        self, exit_states: frozenset[State] = frozenset({State.COMPLETE}), *, autostart: bool = True
+    ) -> State:
         """Run until the unit rests in one of ``exit_states`` (an unattended run also ends in Aborted or
-        Stopped: nobody is there to clear it)."""
+        Stopped: nobody is there to clear it). The lot is closed with the state the unit ended in."""
+        final = None
         try:
-            return await self.controller.run(exit_states=exit_states)
+            final = await self.controller.run(exit_states=exit_states, autostart=autostart)
+            return final
         finally:
+            with contextlib.suppress(Exception):  # closing the lot must not hide the run's outcome
+                self.controller.end_lot((final or self.controller.state).label.lower())
             for dev in self.controller.raw_devices.all():
                 close = getattr(dev, "close", None)
                 if close is not None:
@@ -58,6 +65,7 @@ def open_session(
     on_progress=None,
     lookahead: bool = True,
     trace_sync: str = "NORMAL",
+    resume: bool = False,
 ) -> Session:
     calibration = assemble.load_calibration(cfg, cfg_path)
     model, model_version = obtain_model(cfg, cfg_path, recipe, calibration)
@@ -70,22 +78,19 @@ def open_session(
         tool_ypr_deg=tuple(cfg.poses.tool_ypr_deg),
     )
     sim = None
-    pallet_operator = None
+    operator = None
     if cfg.all_simulated:
         sim = assemble.build_sim_cell(
             cfg, recipe, calibration, seed=seed, hopper_parts=hopper_parts, time_scale=time_scale
         )
         devices = sim.devices
-        if cfg.simulation.auto_pallet_exchange:
-
-            def pallet_operator(twin=sim.twin) -> bool:
-                twin.exchange_pallet()
-                return True
+        if cfg.simulation.operator:
+            operator = TwinOperator(sim.twin, refill_parts=cfg.simulation.refill_parts)
     else:
-        from cell.wire_sim import twin_pallet_operator
+        from cell.wire_sim import served_twin_operator
 
         devices = assemble.build_real_devices(cfg)
-        pallet_operator = twin_pallet_operator(cfg)  # None unless a simulated twin is served for this cell
+        operator = served_twin_operator(cfg)  # None unless a simulated twin is served for this cell
     db_path = Path(db_path)
     db_path.parent.mkdir(parents=True, exist_ok=True)
     # Written by a writer thread, WAL + synchronous=NORMAL: a crash or power cut can lose the last queued
@@ -101,7 +106,8 @@ def open_session(
         parts=parts,
         model_version=model_version,
         on_progress=on_progress,
-        pallet_operator=pallet_operator,
+        operator=operator,
+        resume=resume,
     )
     if not lookahead:
         controller.settings = type(controller.settings)(

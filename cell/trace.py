@@ -39,10 +39,53 @@ from cell.errors import InputError
 
 log = structlog.get_logger("cell.trace")
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 VERDICTS = ("good", "reject", "lost", "unknown")
 #: Part statuses after which a part is no longer in flight.
 FINAL_STATUSES = frozenset({"done", "placed", "rejected", "lost", "unknown"})
+
+#: Physical state (schema 2): where the washers are, kept across lots and restarts.
+_PHYSICAL = """
+CREATE TABLE pallets (
+    pallet_id INTEGER PRIMARY KEY,
+    rows INTEGER NOT NULL,
+    cols INTEGER NOT NULL,
+    t_loaded REAL NOT NULL,
+    t_removed REAL
+);
+CREATE TABLE pallet_slots (
+    pallet_id INTEGER NOT NULL REFERENCES pallets(pallet_id),
+    slot_row INTEGER NOT NULL,
+    slot_col INTEGER NOT NULL,
+    part_id TEXT NOT NULL,
+    state TEXT NOT NULL CHECK (state IN ('occupied', 'uncertain')),
+    t REAL NOT NULL,
+    PRIMARY KEY (pallet_id, slot_row, slot_col)
+);
+CREATE TABLE cell_state (key TEXT PRIMARY KEY, value TEXT);
+CREATE TABLE intents (
+    id INTEGER PRIMARY KEY,
+    lot_id TEXT NOT NULL REFERENCES lots(lot_id),
+    part_id TEXT NOT NULL,
+    kind TEXT NOT NULL CHECK (kind IN ('pick', 'place', 'reject')),
+    pallet_id INTEGER,
+    slot_row INTEGER,
+    slot_col INTEGER,
+    detail TEXT,
+    t_intent REAL NOT NULL,
+    t_done REAL,
+    outcome TEXT
+);
+CREATE TABLE operator_actions (
+    id INTEGER PRIMARY KEY,
+    action TEXT NOT NULL,
+    detail TEXT,
+    source TEXT NOT NULL,
+    lot_id TEXT,
+    t REAL NOT NULL
+);
+CREATE INDEX intents_open ON intents(t_done);
+"""
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -202,6 +245,32 @@ class Alarm:
 
 
 @dataclass(frozen=True)
+class IntentRow:
+    intent_id: int
+    lot_id: str
+    part_id: str
+    kind: str
+    pallet_id: int | None
+    slot: tuple[int, int] | None
+    detail: Any
+    t_intent: float
+    t_done: float | None
+    outcome: str | None
+
+
+@dataclass(frozen=True)
+class PhysicalState:
+    pallet_id: int | None
+    pallet_rows: int | None
+    pallet_cols: int | None
+    slots: dict[tuple[int, int], tuple[str, str]]  # (row, col) -> (part id, "occupied" | "uncertain")
+    reject_bin_count: int
+    reject_bin_uncertain: str | None
+    gripper_part: str | None
+    open_intent: IntentRow | None
+
+
+@dataclass(frozen=True)
 class StateChange:
     lot_id: str | None
     state: int
@@ -345,7 +414,7 @@ class TraceDB:
             if tables or self.readonly:
                 raise InputError(str(self.path), "not a trace DB (no meta table)")
             with self.transaction():
-                for statement in filter(str.strip, _SCHEMA.split(";")):
+                for statement in filter(str.strip, (_SCHEMA + _PHYSICAL).split(";")):
                     self._conn.execute(statement)
                 self._conn.executemany(
                     "INSERT INTO meta(key, value) VALUES (?, ?)",
@@ -354,6 +423,14 @@ class TraceDB:
             return
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         version = int(row[0]) if row else None
+        if version == 1 and not self.readonly:
+            # schema 1 -> 2 adds the physical state tables; nothing existing changes
+            with self.transaction():
+                for statement in filter(str.strip, _PHYSICAL.split(";")):
+                    self._conn.execute(statement)
+                self._conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),))
+            log.info("trace.migrated", db=str(self.path), from_version=1, to_version=SCHEMA_VERSION)
+            version = SCHEMA_VERSION
         if version != SCHEMA_VERSION:
             raise InputError(
                 str(self.path), f"trace DB schema version {version}, this cell reads {SCHEMA_VERSION}"
@@ -665,6 +742,238 @@ class TraceDB:
             StateChange(r["lot_id"], r["state"], r["state_name"], r["step"], r["t_enter"], r["duration_s"])
             for r in rows
         ]
+
+    # --- physical state: pallets, reject bin, gripper, intents (schema 2) ----------------------------------
+
+    def physical_state(self) -> PhysicalState:
+        """Where the washers are according to the trace: the pallet in place with its slots, the reject bin,
+        the part in the gripper and the open intent (at most one)."""
+        cur = self._conn.execute(
+            "SELECT * FROM pallets WHERE t_removed IS NULL ORDER BY pallet_id DESC LIMIT 1"
+        ).fetchone()
+        slots: dict[tuple[int, int], tuple[str, str]] = {}
+        if cur is not None:
+            for r in self._conn.execute(
+                "SELECT slot_row, slot_col, part_id, state FROM pallet_slots WHERE pallet_id=?", (cur["pallet_id"],)
+            ):
+                slots[(r[0], r[1])] = (r[2], r[3])
+        state = dict(self._conn.execute("SELECT key, value FROM cell_state").fetchall())
+        intent = self._conn.execute("SELECT * FROM intents WHERE t_done IS NULL ORDER BY id DESC LIMIT 1").fetchone()
+        return PhysicalState(
+            pallet_id=cur["pallet_id"] if cur else None,
+            pallet_rows=cur["rows"] if cur else None,
+            pallet_cols=cur["cols"] if cur else None,
+            slots=slots,
+            reject_bin_count=int(state.get("reject_bin_count") or 0),
+            reject_bin_uncertain=state.get("reject_bin_uncertain") or None,
+            gripper_part=state.get("gripper") or None,
+            open_intent=_intent(intent) if intent else None,
+        )
+
+    def pallet_map(self, pallet_id: int | None = None) -> dict[tuple[int, int, int], str]:
+        """``(pallet, row, col) -> part id`` of the occupied slots (every pallet, or one)."""
+        sql = "SELECT pallet_id, slot_row, slot_col, part_id FROM pallet_slots WHERE state='occupied'"
+        rows = self._conn.execute(sql + (" AND pallet_id=?" if pallet_id else ""), (pallet_id,) if pallet_id else ())
+        return {(r[0], r[1], r[2]): r[3] for r in rows}
+
+    def load_pallet(self, rows: int, cols: int, *, pallet_id: int | None = None, t: float | None = None) -> int:
+        """Put a new empty pallet in place (the one in place, if any, is removed) and return its id."""
+        t = self._clock() if t is None else t
+        with self.transaction():
+            if self._conn.execute(
+                "SELECT 1 FROM pallet_slots s JOIN pallets p USING (pallet_id) WHERE p.t_removed IS NULL "
+                "AND s.state='uncertain'"
+            ).fetchone():
+                raise TraceError("the pallet in place has unconfirmed slots: answer them before exchanging it")
+            self._conn.execute("UPDATE pallets SET t_removed=? WHERE t_removed IS NULL", (t,))
+            if pallet_id is None:
+                pallet_id = self._conn.execute("SELECT coalesce(max(pallet_id), 0) + 1 FROM pallets").fetchone()[0]
+            self._conn.execute(
+                "INSERT INTO pallets(pallet_id, rows, cols, t_loaded) VALUES (?, ?, ?, ?)", (pallet_id, rows, cols, t)
+            )
+        return int(pallet_id)
+
+    def intend(
+        self,
+        lot_id: str,
+        part_id: str,
+        kind: str,
+        *,
+        pallet_id: int | None = None,
+        slot: tuple[int, int] | None = None,
+        detail: Any = None,
+        t: float | None = None,
+    ) -> int:
+        """Write-ahead: record a motion that changes where a washer is, before it is sent. Returns its id."""
+        t = self._clock() if t is None else t
+        with self.transaction():
+            if self._conn.execute("SELECT 1 FROM intents WHERE t_done IS NULL").fetchone():
+                raise TraceError(f"an intent is still open: {kind} {part_id} must wait for its confirmation")
+            cur = self._conn.execute(
+                "INSERT INTO intents(lot_id, part_id, kind, pallet_id, slot_row, slot_col, detail, t_intent)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    lot_id,
+                    part_id,
+                    kind,
+                    pallet_id,
+                    slot[0] if slot else None,
+                    slot[1] if slot else None,
+                    None if detail is None else _dumps(detail),
+                    t,
+                ),
+            )
+        return int(cur.lastrowid)
+
+    def settle_intent(self, outcome: str, *, t: float | None = None) -> None:
+        """Close the open intent with its outcome; a confirmed place or reject moves the washer in the books
+        in the same transaction (slot occupied / bin count + 1, gripper empty). Outcomes: ``picked``,
+        ``missed``, ``placed``, ``rejected``, ``not_done`` (the washer is still in the gripper), ``asked``
+        (the operator must tell), ``lost``."""
+        t = self._clock() if t is None else t
+        with self.transaction():
+            row = self._conn.execute("SELECT * FROM intents WHERE t_done IS NULL ORDER BY id DESC LIMIT 1").fetchone()
+            if row is None:
+                raise TraceError(f"no open intent to settle as {outcome!r}")
+            it = _intent(row)
+            if outcome == "picked":
+                self._set_state("gripper", it.part_id)
+            elif outcome == "placed":
+                self._occupy(it.pallet_id, it.slot, it.part_id, "occupied", t)
+                self._set_state("gripper", None)
+            elif outcome == "rejected":
+                self._bin_add(1)
+                self._set_state("gripper", None)
+            elif outcome == "asked":
+                if it.kind == "place":
+                    self._occupy(it.pallet_id, it.slot, it.part_id, "uncertain", t)
+                else:
+                    self._set_state("reject_bin_uncertain", it.part_id)
+                self._set_state("gripper", None)
+            elif outcome == "lost":
+                self._set_state("gripper", None)
+            elif outcome not in ("missed", "not_done"):
+                raise TraceError(f"intent outcome {outcome!r} is not one of picked, missed, placed, rejected, "
+                                 "not_done, asked, lost")
+            self._conn.execute("UPDATE intents SET t_done=?, outcome=? WHERE id=?", (t, outcome, it.intent_id))
+
+    def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> None:
+        """The operator's answer for an unconfirmed placement or drop of ``part_id``."""
+        t = self._clock() if t is None else t
+        with self.transaction():
+            slot = self._conn.execute(
+                "SELECT pallet_id, slot_row, slot_col FROM pallet_slots WHERE part_id=? AND state='uncertain'",
+                (part_id,),
+            ).fetchone()
+            if slot is not None:
+                if there:
+                    self._conn.execute(
+                        "UPDATE pallet_slots SET state='occupied', t=? WHERE pallet_id=? AND slot_row=? AND slot_col=?",
+                        (t, *slot),
+                    )
+                else:
+                    self._conn.execute(
+                        "DELETE FROM pallet_slots WHERE pallet_id=? AND slot_row=? AND slot_col=?", tuple(slot)
+                    )
+            elif self._state("reject_bin_uncertain") == part_id:
+                self._set_state("reject_bin_uncertain", None)
+                if there:
+                    self._bin_add(1)
+            else:
+                raise TraceError(f"part {part_id!r} has no unconfirmed placement")
+            self.operator_action("confirm_part", {"part_id": part_id, "there": there}, source=source, t=t)
+
+    def set_gripper(self, part_id: str | None) -> None:
+        with self.transaction():
+            self._set_state("gripper", part_id)
+
+    def empty_reject_bin(self, *, source: str, t: float | None = None) -> None:
+        with self.transaction():
+            if self._state("reject_bin_uncertain"):
+                raise TraceError("the reject bin has an unconfirmed drop: answer it before emptying the bin")
+            self._set_state("reject_bin_count", "0")
+            self.operator_action("bin_emptied", None, source=source, t=t)
+
+    def operator_action(
+        self, action: str, detail: Any = None, *, source: str, lot_id: str | None = None, t: float | None = None
+    ) -> None:
+        """Record an operator action on the physical cell (pallet exchanged, bin emptied, hopper refilled, part
+        confirmed) with its source (console, cli, hmi, plc, sim-operator)."""
+        t = self._clock() if t is None else t
+        with self.transaction():
+            self._conn.execute(
+                "INSERT INTO operator_actions(action, detail, source, lot_id, t) VALUES (?, ?, ?, ?, ?)",
+                (action, None if detail is None else _dumps(detail), source, lot_id, t),
+            )
+
+    def operator_actions(self) -> list[dict[str, Any]]:
+        return [
+            {**dict(r), "detail": _loads(r["detail"])}
+            for r in self._conn.execute("SELECT * FROM operator_actions ORDER BY id")
+        ]
+
+    def intents(self, lot_id: str | None = None) -> list[IntentRow]:
+        sql = "SELECT * FROM intents" + (" WHERE lot_id=?" if lot_id else "") + " ORDER BY id"
+        return [_intent(r) for r in self._conn.execute(sql, (lot_id,) if lot_id else ())]
+
+    def max_part_number(self, lot_id: str) -> int:
+        """The highest part number of ``lot_id`` given out, by a part record or a pick intent."""
+        a = self._conn.execute("SELECT coalesce(max(n), 0) FROM parts WHERE lot_id=?", (lot_id,)).fetchone()[0]
+        best = int(a)
+        for (pid,) in self._conn.execute("SELECT part_id FROM intents WHERE lot_id=? AND kind='pick'", (lot_id,)):
+            suffix = pid.rsplit("-", 1)[-1]
+            if suffix.isdigit():
+                best = max(best, int(suffix))
+        return best
+
+    def open_lots(self) -> list[Lot]:
+        return [Lot(**dict(r)) for r in self._conn.execute("SELECT * FROM lots WHERE end_state IS NULL ORDER BY t_started")]
+
+    def reopen_lot(self, lot_id: str) -> None:
+        """Resume a lot that ended without completing (its end state is cleared while it runs again)."""
+        with self.transaction():
+            row = self._conn.execute("SELECT end_state FROM lots WHERE lot_id=?", (lot_id,)).fetchone()
+            if row is None:
+                raise TraceError(f"no lot {lot_id!r}")
+            if row[0] == "complete":
+                raise TraceError(f"lot {lot_id!r} is complete: nothing to resume")
+            self._conn.execute("UPDATE lots SET end_state=NULL, t_ended=NULL WHERE lot_id=?", (lot_id,))
+
+    def _state(self, key: str) -> str | None:
+        row = self._conn.execute("SELECT value FROM cell_state WHERE key=?", (key,)).fetchone()
+        return row[0] if row else None
+
+    def _set_state(self, key: str, value: str | None) -> None:
+        self._conn.execute(
+            "INSERT INTO cell_state(key, value) VALUES (?, ?) ON CONFLICT(key) DO UPDATE SET value=excluded.value",
+            (key, value),
+        )
+
+    def _bin_add(self, n: int) -> None:
+        self._set_state("reject_bin_count", str(int(self._state("reject_bin_count") or 0) + n))
+
+    def _occupy(self, pallet_id: int, slot: tuple[int, int], part_id: str, state: str, t: float) -> None:
+        try:
+            self._conn.execute(
+                "INSERT INTO pallet_slots(pallet_id, slot_row, slot_col, part_id, state, t) VALUES (?, ?, ?, ?, ?, ?)",
+                (pallet_id, slot[0], slot[1], part_id, state, t),
+            )
+        except sqlite3.IntegrityError:
+            holder = self._conn.execute(
+                "SELECT part_id FROM pallet_slots WHERE pallet_id=? AND slot_row=? AND slot_col=?",
+                (pallet_id, *slot),
+            ).fetchone()
+            raise TraceError(
+                f"pallet {pallet_id} slot {slot[0]},{slot[1]} already holds {holder[0] if holder else '?'}"
+            ) from None
+
+
+def _intent(r: sqlite3.Row) -> IntentRow:
+    slot = None if r["slot_row"] is None else (r["slot_row"], r["slot_col"])
+    return IntentRow(
+        r["id"], r["lot_id"], r["part_id"], r["kind"], r["pallet_id"], slot, _loads(r["detail"]),
+        r["t_intent"], r["t_done"], r["outcome"],
+    )
 
 
 def _pair(row: sqlite3.Row, key: str) -> tuple[float, ...] | None:

@@ -26,7 +26,18 @@ _STOP = object()
 class TraceWriter:
     #: calls handed to the writer without waiting
     DEFERRED = frozenset(
-        {"start_lot", "end_lot", "new_part", "update_part", "step", "state_change", "clear_alarm"}
+        {
+            "start_lot",
+            "end_lot",
+            "new_part",
+            "update_part",
+            "step",
+            "state_change",
+            "clear_alarm",
+            "settle_intent",
+            "set_gripper",
+            "operator_action",
+        }
     )
 
     def __init__(self, path: str | Path, **db_kwargs: Any) -> None:
@@ -35,6 +46,7 @@ class TraceWriter:
         self._error: BaseException | None = None
         self._ready = threading.Event()
         self._db_kwargs = db_kwargs
+        self._group: list | None = None
         self._thread = threading.Thread(target=self._run, name="trace-writer", daemon=True)
         self._thread.start()
         self._ready.wait()
@@ -53,7 +65,14 @@ class TraceWriter:
                 batch = [self._queue.get()]
                 while batch[-1] is not _STOP and not self._queue.empty():
                     batch.append(self._queue.get_nowait())
-                calls = [entry for entry in batch if entry is not _STOP]
+                calls = []
+                for entry in batch:
+                    if entry is _STOP:
+                        continue
+                    if entry[0] == "_group":  # one transaction() block: never split across commits
+                        calls.extend(entry[1])
+                    else:
+                        calls.append(entry)
                 replies: list[tuple[queue.Queue, Any]] = []
                 try:
                     with db.transaction():
@@ -91,6 +110,11 @@ class TraceWriter:
 
     def _call(self, name: str, args: tuple, kwargs: dict) -> Any:
         self._raise_pending()
+        if self._group is not None:
+            if name not in self.DEFERRED:
+                raise RuntimeError(f"trace.{name} returns a value: call it outside a transaction() block")
+            self._group.append((name, args, kwargs, None))
+            return None
         if name in self.DEFERRED:
             self._queue.put((name, args, kwargs, None))
             return None
@@ -111,8 +135,19 @@ class TraceWriter:
 
     @contextlib.contextmanager
     def transaction(self):
-        # writes are already grouped by the writer; a block of calls stays in order
-        yield
+        """The writes of the block are committed together (one queue entry: the writer cannot split them)."""
+        if self._group is not None:
+            yield  # nested: joins the outer block
+            return
+        self._group = []
+        try:
+            yield
+        except BaseException:
+            self._group = None
+            raise
+        group, self._group = self._group, None
+        if group:
+            self._queue.put(("_group", group, None, None))
 
     def flush(self) -> None:
         """Wait until every queued write is committed; raise a failed one."""

@@ -21,9 +21,8 @@ listens on UDP 3956); 127.0.0.2 exists on ``lo`` only inside a network namespace
 :func:`reexec_in_private_netns` creates (root only) and :func:`setup_private_loopback` configures from inside.
 The host's network configuration is never touched: the set-up refuses to run in a namespace it did not make.
 
-The pallet operator: when the cell reports its pallet full, :class:`TwinPalletOperator` (a callable the
-session gives the controller as ``pallet_operator``) exchanges the pallet on the served twin, as the
-in-process simulated cell does with ``simulation.auto_pallet_exchange``.
+The simulated operator (``simulation.operator``): :func:`served_twin_operator` gives the controller a
+``cell.sim_operator.TwinOperator`` over the served twin, as the in-process simulated cell has one over its own.
 """
 
 from __future__ import annotations
@@ -738,43 +737,29 @@ def _console(sim: WireSim, emit: Callable[[dict], None], stop: threading.Event) 
 # ------------------------------------------------------------------------------------ the pallet operator
 
 
-class TwinPalletOperator:
-    """A simulated operator: when the cell reports a full pallet, take it away and put an empty one in place
-    on the twin served at ``address``. Returns False (the cell keeps waiting) while the twin is unreachable."""
+def served_twin_operator(cfg: CellConfig):
+    """The simulated operator for a wire-level simulated cell: when ``simulation.operator`` is set, the devices
+    are real adapters and a twin is being served at ``simulation.twin_socket``; else None (a real cell's operator
+    acts by hand)."""
+    from cell.sim_operator import TwinOperator
+    from sim_adapters.twin_link import connect_twin
 
-    def __init__(self, address: str) -> None:
-        self.address = address
-        self._twin = None
-        self.exchanged = 0
-
-    def __call__(self) -> bool:
-        from sim_adapters.twin_link import connect_twin
-
-        try:
-            if self._twin is None:
-                self._twin = connect_twin(self.address)
-            self._twin.exchange_pallet()
-        except (OSError, EOFError) as exc:
-            self._twin = None
-            log.warning("wire_sim.operator_unreachable", twin_socket=self.address, error=str(exc))
-            return False
-        self.exchanged += 1
-        return True
-
-
-def twin_pallet_operator(cfg: CellConfig) -> TwinPalletOperator | None:
-    """The simulated operator for a wire-level simulated cell: when ``simulation.auto_pallet_exchange`` is set,
-    the devices are real adapters and a twin is being served at ``simulation.twin_socket``; else None (a real
-    cell's operator exchanges pallets by hand)."""
     sim = cfg.simulation
-    if not sim.auto_pallet_exchange or cfg.all_simulated:
+    if not sim.operator or cfg.all_simulated:
         return None
     try:
         if not stat.S_ISSOCK(os.stat(sim.twin_socket).st_mode):
             return None
     except OSError:
         return None
-    return TwinPalletOperator(sim.twin_socket)
+    proxy: list = []
+
+    def twin():
+        if not proxy:
+            proxy.append(connect_twin(sim.twin_socket))
+        return proxy[0]
+
+    return TwinOperator(twin, refill_parts=sim.refill_parts)
 
 
 def describe(cfg: CellConfig, cfg_path: Path, *, time_scale: float | None = None) -> dict[str, Any]:

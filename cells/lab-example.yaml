@@ -81,6 +81,6 @@ model:
   # recipe digest; a model trained for another recipe or feature set is refused at start-up).
   file: models/ka-real.joblib
 simulation:
-  # No simulated operator on a real cell: with a simulator twin served on this PC (`cell sim serve`), the
-  # default (true) would let that twin "exchange" the real pallet.
-  auto_pallet_exchange: false
+  # No simulated operator on a real cell (the default): the operator exchanges pallets and answers the
+  # cell's questions at the console.
+  operator: false

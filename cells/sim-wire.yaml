@@ -55,7 +55,7 @@ simulation:
   seed: 1
   time_scale: 0.0          # simulators answer as fast as the wire allows; 1.0 for real-time motions
   miss_rate: 0.01
-  auto_pallet_exchange: true
+  operator: true           # a simulated operator exchanges pallets and answers questions
   twin_socket: /tmp/washer-cell-twin.sock
   feeder_port: 4001
   robot_port: 1234

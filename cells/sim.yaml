@@ -38,3 +38,4 @@ simulation:
   seed: 1
   time_scale: 0.0
   miss_rate: 0.01
+  operator: true           # a simulated operator exchanges pallets, empties the bin, answers questions

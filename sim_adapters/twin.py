@@ -103,6 +103,7 @@ class Twin:
         self.pallets_done = 0
         self.robot_pose: tuple[float, ...] | None = None
         self.gripping = False
+        self._last_release: str | None = None
         self.door_closed = True
         self.estop_ok = True
         self.events: list[
@@ -174,6 +175,12 @@ class Twin:
     def pallet_contents(self) -> dict[tuple[int, int, int], int]:
         with self._lock:
             return {p.slot: p.uid for p in self.parts if p.location == "pallet" and p.slot}
+
+    def last_release(self) -> str | None:
+        """Where the last washer the gripper let go of ended up (``pallet``, ``reject_bin``, ``surface``,
+        ``floor``), or None if none was released yet: what an operator sees by looking."""
+        with self._lock:
+            return self._last_release
 
     def exchange_pallet(self) -> None:
         """The operator takes the full pallet away and puts an empty one in place."""
@@ -332,6 +339,10 @@ class Twin:
         held = self.held_part()
         if held is None:
             return
+        self._place(held, pose)
+        self._last_release = held.location
+
+    def _place(self, held: TwinPart, pose) -> None:
         c = self.config
         x, y, z = (pose or (math.nan, math.nan, math.nan))[:3]
         slot = self._slot_at(x, y, z)

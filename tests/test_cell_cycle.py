@@ -171,7 +171,7 @@ def test_full_pallet_suspends_blocked_and_resumes_after_exchange(cell_files, tmp
 
     small = derive_recipe(recipe, ["pallet.rows=1", "pallet.cols=3"])
     s = open_session(cfg, path, small, db_path=tmp_path / "c.db", lot_id="LOT-P", parts=8)
-    s.controller.pallet_operator = None  # nobody exchanges pallets by themselves in this test
+    s.controller.operator = None  # nobody exchanges pallets by themselves in this test
     twin = s.sim.twin
 
     exchanges = []

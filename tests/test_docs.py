@@ -184,7 +184,7 @@ def test_lab_example_validates_as_a_real_cell():
     assert resolve_path(path, cfg.calibration.file) == REPO / "cells" / "calib" / "feeder.yaml"
     assert resolve_path(path, cfg.model.file).parent == REPO / "cells" / "models"
     # a real cell must never take a served simulator twin for its pallet operator
-    assert cfg.simulation.auto_pallet_exchange is False
+    assert cfg.simulation.operator is False
 
 
 def test_lab_example_io_map_and_poses_are_usable_by_the_adapters():
