@@ -47,6 +47,10 @@ class Session:
                         await close()
             self.trace.close()  # every queued write committed (a failed one is raised here)
 
+    def close(self) -> None:
+        """Release what the session holds without running (the trace's queued writes are committed)."""
+        self.trace.close()
+
     def report(self):
         return build_report(self.db_path, self.lot_id)
 

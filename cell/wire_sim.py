@@ -453,7 +453,7 @@ class Child:
 # --------------------------------------------------------------------------------------------- the cell
 
 
-def _socket_alive(path: str) -> bool:
+def socket_alive(path: str) -> bool:
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(1.0)
         try:
@@ -528,7 +528,7 @@ class WireSim:
                 f"sim_adapters/gige_sim.py)",
             )
         if os.path.exists(self.twin_socket):
-            if _socket_alive(self.twin_socket):
+            if socket_alive(self.twin_socket):
                 raise ConfigError(
                     f"{self.cfg_path}: simulation.twin_socket",
                     f"{self.twin_socket} is served by another process (another 'cell sim serve'?)",

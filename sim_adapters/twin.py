@@ -104,6 +104,7 @@ class Twin:
         self.robot_pose: tuple[float, ...] | None = None
         self.gripping = False
         self._last_release: str | None = None
+        self._motions = 0
         self.door_closed = True
         self.estop_ok = True
         self.events: list[
@@ -285,8 +286,14 @@ class Twin:
         p = np.asarray(pose[:3], float)
         return self._feeder_R.T @ (p - self._feeder_t)
 
+    def motions(self) -> int:
+        """Robot motions and gripper actuations applied so far (what a test watches for 'nothing moved')."""
+        with self._lock:
+            return self._motions
+
     def robot_at(self, pose: tuple[float, ...]) -> None:
         with self._lock:
+            self._motions += 1
             self.robot_pose = tuple(float(v) for v in pose)
             held = self.held_part()
             if held is not None and self.config.drop_rate and self._rng.random() < self.config.drop_rate:
@@ -299,6 +306,7 @@ class Twin:
         or lets go of a part depends on the gripper (``grip_with_open``)."""
         grip = open_ == self.config.grip_with_open
         with self._lock:
+            self._motions += 1
             if pose is not None:
                 self.robot_pose = tuple(float(v) for v in pose)
             if grip == self.gripping:

@@ -302,7 +302,7 @@ def test_wal_schema_version_and_refused_files(tmp_path: Path):
     conn.execute("UPDATE meta SET value='99' WHERE key='schema_version'")
     conn.commit()
     conn.close()
-    with pytest.raises(InputError, match="schema version 99, this cell reads 1"):
+    with pytest.raises(InputError, match=f"schema version 99, this cell reads {SCHEMA_VERSION}"):
         TraceDB(path)
     junk = tmp_path / "junk.db"
     junk.write_bytes(b"this is not sqlite" * 100)

@@ -17,7 +17,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "run",
         help="run a production lot",
         description="Run a lot of washers: feed, flip, identify, pick, inspect, palletize, every part traced. "
-        "Exit 0 when the lot completes, 1 when it ends aborted or stopped.",
+        "The cell continues from the physical state in the trace DB (pallet map, reject bin, gripper). "
+        "Exit codes: 0 the lot completed; 1 it ended otherwise (stopped, aborted, held unattended) or a device "
+        "fault; 2 bad input; 3 a restart found an interrupted lot or a washer in flight and the operator's Reset "
+        "is needed (attended: type reset; unattended: --reset); 130 / 143 stopped by SIGINT / SIGTERM (the "
+        "washer in hand finished, the lot closed).",
     )
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--sim", action="store_true", help="the in-process simulated cell (cells/sim.yaml)")
@@ -26,6 +30,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--parts", type=int, default=50, help="parts to palletize or reject (default: 50)")
     p.add_argument("--db", default="out/cell.db", help="traceability database (default: out/cell.db)")
     p.add_argument("--lot", help="lot id (default: LOT-<date>-<time>)")
+    p.add_argument(
+        "--resume", metavar="LOT", help="continue LOT (interrupted or ended without completing) instead of a new lot"
+    )
+    p.add_argument(
+        "--reset",
+        action="store_true",
+        help="the operator gives Reset now: after a restart that left a washer in flight, motion may begin",
+    )
+    p.add_argument(
+        "--stop-timeout-s",
+        type=float,
+        default=30.0,
+        help="after SIGTERM/SIGINT, abort if the Stop path has not ended after this long (default 30)",
+    )
     p.add_argument("--realtime", action="store_true", help="simulated devices move in real time")
     p.add_argument(
         "--time-scale", type=float, help="simulated device time scale (1 = real time, 0 = fastest)"
@@ -47,9 +65,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if args.parts < 1:
         raise InputError("--parts", f"{args.parts}: must be >= 1")
+    if args.resume and args.lot and args.lot != args.resume:
+        raise InputError("--lot", f"{args.lot}: --resume {args.resume} continues that lot")
     cfg, cfg_path = load_config(args.config or "sim")
     recipe = load_recipe(args.recipe)
-    lot = args.lot or time.strftime("LOT-%Y%m%d-%H%M%S")
+    lot = args.resume or args.lot or time.strftime("LOT-%Y%m%d-%H%M%S")
+    interrupted = check_restart(Path(args.db), lot, resume=bool(args.resume))
     log_path = Path(args.log or f"out/logs/{lot}.jsonl")
     configure_logging(log_path)
     time_scale = 1.0 if args.realtime else args.time_scale
@@ -65,9 +86,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         hopper_parts=args.hopper,
         time_scale=time_scale,
         on_progress=progress,
+        resume=bool(args.resume),
     )
     attended = sys.stdin is not None and sys.stdin.isatty()
-    final = asyncio.run(_run(session, attended))
+    controller = session.controller
+    needs_reset = controller.restart_pending or interrupted
+    if needs_reset:
+        print(f"restart: {restart_summary(session, interrupted)}", file=sys.stderr)
+        if not args.reset and not attended:
+            session.close()
+            print(
+                "restart: no motion until the operator's Reset: run again with --reset (or attended, type reset)",
+                file=sys.stderr,
+            )
+            return EXIT_NEEDS_RESET
+    stopper = _SignalStop(controller, args.stop_timeout_s)
+    autostart = args.reset or not needs_reset
+    final = asyncio.run(_run(session, attended, stopper, autostart=autostart))
     if progress:
         progress.finish()
     report = session.report()
@@ -78,39 +113,136 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"end state: {final.label}   log: {log_path}   db: {args.db}")
         for code, message in session.controller.alarms:
             print(f"alarm {code}: {message}")
+    if stopper.signum is not None:
+        return 128 + stopper.signum
     return 0 if final.label == "Complete" else 1
 
 
-async def _run(session, attended: bool):
-    """Run the lot. Attended (a terminal on stdin): the operator types PackML commands (hold, unhold, stop, abort,
-    clear, reset, start, suspend, unsuspend), ``pallet`` after exchanging a full pallet, ``quit`` to leave.
-    Unattended: the run also ends when the cell needs an operator (Held, Aborted, Stopped)."""
-    from cell.packml import Command, State
+EXIT_NEEDS_RESET = 3
 
+
+def check_restart(db_path: Path, lot: str, *, resume: bool) -> bool:
+    """Before anything connects: close the lots a previous run left open (other than a resumed ``lot``), each
+    with an alarm naming why. Returns True when ``lot`` itself was interrupted (its run ended without closing
+    it: a kill or a crash), which makes this run a restart."""
+    from cell.trace import TraceDB
+
+    if not db_path.exists():
+        if resume:
+            raise InputError("--resume", f"{lot}: no trace DB at {db_path}")
+        return False
+    interrupted = False
+    with TraceDB(db_path) as db:
+        known = {x.lot_id: x for x in db.lots()}
+        if resume:
+            if lot not in known:
+                raise InputError("--resume", f"{lot}: no such lot in {db_path}")
+            if known[lot].end_state == "complete":
+                raise InputError("--resume", f"{lot}: the lot is complete")
+            interrupted = known[lot].end_state is None
+            db.reopen_lot(lot)
+        elif lot in known:
+            raise InputError("--lot", f"{lot}: the lot already exists in {db_path} (use --resume {lot})")
+        for open_lot in db.open_lots():
+            if open_lot.lot_id == lot:
+                continue
+            reason = f"lot {open_lot.lot_id} was interrupted and not resumed: closed as aborted at restart"
+            with db.transaction():
+                db.raise_alarm(open_lot.lot_id, "LOT_CLOSED_AT_RESTART", "warning", reason)
+                db.end_lot(open_lot.lot_id, "aborted")
+            print(f"restart: {reason}", file=sys.stderr)
+    return interrupted
+
+
+def restart_summary(session, interrupted: bool) -> str:
+    c = session.controller
+    part = c.core.in_flight
+    ps = session.trace.physical_state()
+    bits = [f"lot {c.settings.lot_id} was interrupted"] if interrupted else []
+    if part is not None:
+        bits.append(f"part {part.part_id} in flight" + (f" ({part.intent.text} not confirmed)" if part.intent else ""))
+    if ps.open_intent is not None and part is None:
+        bits.append(f"open intent: {ps.open_intent.kind} {ps.open_intent.part_id}")
+    return "; ".join(bits) + "; Reset reads the part-present sensor and reconciles before anything moves"
+
+
+class _SignalStop:
+    """SIGTERM / SIGINT take the Stop path: the washer in hand is finished, the lot closed, the trace flushed. A
+    second signal, or the Stop path lasting longer than ``timeout_s``, aborts (the washer stays accounted for
+    as in flight)."""
+
+    def __init__(self, controller, timeout_s: float) -> None:
+        self.controller = controller
+        self.timeout_s = timeout_s
+        self.signum: int | None = None
+        self._timer: asyncio.TimerHandle | None = None
+
+    def install(self, loop: asyncio.AbstractEventLoop) -> None:
+        import signal
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self._on_signal, sig, loop)
+
+    def _on_signal(self, sig: int, loop: asyncio.AbstractEventLoop) -> None:
+        from cell.packml import Command
+
+        c = self.controller
+        if self.signum is None:
+            self.signum = int(sig)
+            c._log.warning("cell.signal", signal=int(sig), action="stop")
+            c.send(Command.STOP).add_done_callback(lambda f: f.cancelled() or f.exception())
+            self._timer = loop.call_later(self.timeout_s, self._abort, "stop timed out")
+        else:
+            self._abort("second signal")
+
+    def _abort(self, why: str) -> None:
+        from cell.packml import Command
+
+        c = self.controller
+        c._log.warning("cell.signal", action="abort", why=why)
+        c.send(Command.ABORT).add_done_callback(lambda f: f.cancelled() or f.exception())
+
+    def watch(self) -> None:
+        """Called on every progress tick: once stopped after a signal, end the run."""
+        from cell.packml import State
+
+        if self.signum is not None and self.controller.state in (
+            State.STOPPED, State.ABORTED, State.COMPLETE, State.IDLE
+        ):
+            if self._timer is not None:
+                self._timer.cancel()
+            self.controller.shutdown()
+
+
+async def _run(session, attended: bool, stopper: _SignalStop, *, autostart: bool = True):
+    """Run the lot. Attended (a terminal on stdin): the operator types PackML commands (hold, unhold, stop, abort,
+    clear, reset, start, suspend, unsuspend) and the physical actions (``pallet`` after exchanging a full pallet,
+    ``bin`` after emptying the reject bin, ``hopper`` after a refill, ``slot occupied|empty`` or ``part ID
+    there|gone`` to answer a question), ``quit`` to leave. Unattended: the run also ends when the cell needs an
+    operator (Held, Aborted, Stopped)."""
+    from cell.packml import State
+
+    loop = asyncio.get_running_loop()
+    stopper.install(loop)
+    controller = session.controller
+    previous = controller.on_progress
+
+    def tick(c) -> None:
+        if previous is not None:
+            previous(c)
+        stopper.watch()
+
+    controller.on_progress = tick
     if not attended:
         return await session.run(
-            exit_states=frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD})
+            exit_states=frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD}),
+            autostart=autostart,
         )
-    loop = asyncio.get_running_loop()
-    controller = session.controller
 
     def perform(line: str) -> None:
-        word = line.strip().lower()
-        if not word:
-            return
-        if word == "quit":
-            controller.shutdown()
-        elif word == "pallet":
-            controller.pallet_exchanged()
-        else:
-            try:
-                fut = controller.send(Command.parse(word))
-            except ValueError as exc:
-                print(f"\n{exc}; also: pallet, quit", file=sys.stderr)
-                return
-            fut.add_done_callback(
-                lambda f: f.cancelled() or (f.exception() and print(f"\n{f.exception()}", file=sys.stderr))
-            )
+        reply = console_word(controller, line)
+        if reply:
+            print(f"\n{reply}", file=sys.stderr)
 
     def console() -> None:
         for line in sys.stdin:
@@ -119,8 +251,48 @@ async def _run(session, attended: bool):
     import threading
 
     threading.Thread(target=console, name="operator-console", daemon=True).start()
-    print("operator: type hold, unhold, stop, abort, clear, reset, start, pallet or quit", file=sys.stderr)
-    return await session.run()
+    print(f"operator: {CONSOLE_HELP}", file=sys.stderr)
+    return await session.run(autostart=autostart)
+
+
+CONSOLE_HELP = (
+    "type hold, unhold, stop, abort, clear, reset, start, suspend, unsuspend; pallet (exchanged), bin (emptied), "
+    "hopper (refilled), slot occupied|empty, part ID there|gone; quit"
+)
+
+
+def console_word(controller, line: str) -> str | None:
+    """Perform one console line on ``controller``; returns a message for the operator or None."""
+    from cell.packml import Command
+
+    words = line.strip().lower().split()
+    if not words:
+        return None
+    word = words[0]
+    if word == "quit":
+        controller.shutdown()
+    elif word == "pallet":
+        controller.pallet_exchanged(source="console")
+    elif word == "bin":
+        controller.bin_emptied(source="console")
+    elif word == "hopper":
+        controller.hopper_refilled(source="console")
+    elif word == "slot" and len(words) == 2 and words[1] in ("occupied", "empty"):
+        slots = [q for q in controller.questions if q.where == "slot"]
+        if not slots:
+            return "no slot question is open"
+        controller.answer(slots[0].part_id, words[1] == "occupied", source="console")
+    elif word == "part" and len(words) == 3 and words[2] in ("there", "gone"):
+        controller.answer(line.split()[1], words[2] == "there", source="console")
+    else:
+        try:
+            fut = controller.send(Command.parse(word))
+        except ValueError as exc:
+            return f"{exc}; {CONSOLE_HELP}"
+        fut.add_done_callback(
+            lambda f: f.cancelled() or (f.exception() and print(f"\n{f.exception()}", file=sys.stderr))
+        )
+    return None
 
 
 class _Progress:
@@ -140,6 +312,8 @@ class _Progress:
             f"{controller.state.label:<12} parts {s.parts_done:>4}/{self.target}  good {s.good:>4}  "
             f"reject {s.reject:>3}  {ppm:7.1f} parts/min"
         )
+        if controller.active_alarm:  # what the cell waits for, and what to do about it
+            line += f"  {controller.active_alarm}: {controller.alarms[-1][1]}"
         now = time.perf_counter()
         if self.tty:
             sys.stderr.write("\r" + line)

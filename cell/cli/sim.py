@@ -82,6 +82,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     lot.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
     lot.set_defaults(func=cmd_lot)
 
+    tw = ss.add_parser(
+        "twin",
+        help="serve only the digital twin, for in-process devices (simulation.served_twin: true)",
+        description="Create the twin from the config and recipe and serve it on simulation.twin_socket until "
+        "SIGINT/SIGTERM or 'quit' on stdin, so that 'cell run --config FILE' with simulation.served_twin: true "
+        "drives in-process simulated devices over a physical state that outlives the cell process (restarts, "
+        "kill -9). Prints one JSON line when ready; 'twin' on stdin answers where every washer is.",
+    )
+    _common(tw)
+    tw.set_defaults(func=cmd_twin)
+
     ep = ss.add_parser(
         "endpoints",
         help="show what 'serve' would start, without starting it",
@@ -140,6 +151,66 @@ def cmd_serve(args: argparse.Namespace) -> int:
         serve_forever(sim, status_out=Path(args.status_out) if args.status_out else None)
     except WireSimError as exc:
         raise DeviceError("sim", str(exc)) from None
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------- twin
+
+
+def cmd_twin(args: argparse.Namespace) -> int:
+    import stat
+
+    from cell import assemble
+    from cell.config import load_config
+    from cell.logs import configure_logging
+    from cell.recipe import load_recipe
+    from cell.wire_sim import socket_alive
+    from sim_adapters.twin import Twin, serve_twin
+
+    _check_common(args)
+    cfg, cfg_path = load_config(args.config)
+    recipe = load_recipe(args.recipe)
+    configure_logging()
+    path = cfg.simulation.twin_socket
+    if os.path.lexists(path):
+        if not stat.S_ISSOCK(os.lstat(path).st_mode):
+            raise InputError("simulation.twin_socket", f"{path} exists and is not a socket: refusing to replace it")
+        if socket_alive(path):
+            raise InputError("simulation.twin_socket", f"{path} is served by another process")
+        os.unlink(path)  # a socket left behind by a killed twin server
+    calibration = assemble.load_calibration(cfg, cfg_path)
+    twin = Twin(assemble.twin_config(cfg, recipe, calibration, seed=args.seed, hopper_parts=args.hopper))
+    server = serve_twin(twin, path)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+
+    def status() -> dict[str, Any]:
+        return {
+            **twin.conservation(),
+            "pallet_number": twin.pallet_number,
+            "pallet": {",".join(map(str, k)): v for k, v in twin.pallet_contents().items()},
+        }
+
+    def console() -> None:  # end of stdin is not 'quit': a twin served in the background keeps serving
+        for line in sys.stdin:
+            word = line.strip()
+            if word == "quit":
+                stop.set()
+                return
+            if word == "twin":
+                print(json.dumps(status()), flush=True)
+
+    print(json.dumps({"twin_socket": path, "ready": True}), flush=True)
+    threading.Thread(target=console, name="twin-console", daemon=True).start()
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        print(json.dumps({"stopped": True, **status()}), flush=True)
+        server.stop_event.set()
+        with contextlib.suppress(OSError):
+            os.unlink(path)
     return 0
 
 
