@@ -286,7 +286,12 @@ class Workflow:
         self.empty_dispenses = 0
         self.last_feeder_action: Action | None = None
         self.stopping = False  # Stop: finish the washer in hand, never suspend for it
-        self.questions: list[Question] = []
+        # questions a previous run left open (restored memory) are asked again
+        self.questions: list[Question] = [
+            Question(pid, "slot", memory.pallet.pallet_id, slot) for slot, pid in memory.pallet.uncertain.items()
+        ]
+        if memory.reject_bin.uncertain:
+            self.questions.append(Question(memory.reject_bin.uncertain, "bin"))
         if memory.in_flight is not None and memory.in_flight.held:
             self.step = "palletize" if memory.in_flight.inspected else "inspect"
 
