@@ -156,8 +156,12 @@ class SimulationSection(_Section):
         description="a simulated operator exchanges full pallets, empties the reject bin, refills the hopper "
         "and answers the cell's questions from the twin's truth (off: nobody does, as on a real cell)",
     )
-    refill_parts: int = Field(default=0, ge=0, le=100_000, description="washers the simulated operator pours "
-                              "into an empty hopper (0: never refills)")
+    refill_parts: int = Field(
+        default=0,
+        ge=0,
+        le=100_000,
+        description="washers the simulated operator pours into an empty hopper (0: never refills)",
+    )
     served_twin: bool = Field(
         default=False,
         description="in-process devices act on a twin served by `cell sim twin` at twin_socket, so the physical "

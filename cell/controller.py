@@ -184,7 +184,9 @@ def load_memory(trace, settings: RunSettings) -> tuple[CellMemory, Counts, bool]
             held=True,
             inspected=p.status == "inspected",
             verdict=p.verdict,
-            defects=tuple(d.get("kind", str(d)) if isinstance(d, dict) else str(d) for d in (p.defects or ())),
+            defects=tuple(
+                d.get("kind", str(d)) if isinstance(d, dict) else str(d) for d in (p.defects or ())
+            ),
         )
         if it is not None and it.part_id == p.part_id and it.kind in ("place", "reject"):
             in_flight.intent = Intent(it.kind, it.part_id, it.pallet_id, it.slot)
@@ -382,7 +384,9 @@ class CellController:
     def _on_motion(self, device: str, command: str) -> None:
         if self._announce_motion:
             self._announce_motion = False
-            self._log.warning("cell.first_motion", device=device, command=command, note="first motion after restart")
+            self._log.warning(
+                "cell.first_motion", device=device, command=command, note="first motion after restart"
+            )
 
     # ------------------------------------------------------------------ operator actions on physical state
     def _operator_actions(self) -> None:
@@ -401,7 +405,9 @@ class CellController:
             self.core.pallet_exchanged(old + 1)  # refuses while slots are unconfirmed
             new = self.trace.load_pallet(self.settings.pallet_rows, self.settings.pallet_cols)
             self.core.memory.pallet.pallet_id = new
-            self.trace.operator_action("pallet_exchanged", {"removed": old, "loaded": new}, source=source, lot_id=lot)
+            self.trace.operator_action(
+                "pallet_exchanged", {"removed": old, "loaded": new}, source=source, lot_id=lot
+            )
             self._log.info("cell.pallet_exchanged", removed=old, loaded=new, source=source)
         elif kind == "bin":
             self.core.bin_emptied()
@@ -611,7 +617,11 @@ class CellController:
             await self._wait_command(0.05)
             return
         # starved: try to dispense again now and then; unsuspend as soon as washers show up
-        if self.active_alarm == "HOPPER_EMPTY" and self.operator is not None and self.operator.refill_hopper():
+        if (
+            self.active_alarm == "HOPPER_EMPTY"
+            and self.operator is not None
+            and self.operator.refill_hopper()
+        ):
             self.hopper_refilled(source="sim-operator")
             self._operator_actions()
         await self._wait_command(self.settings.starved_retry_s * max(self._time_scale(), 0.0))
@@ -653,7 +663,10 @@ class CellController:
             self.machine.goto_step(self.core.step)
         part = self.core.in_flight
         with structlog.contextvars.bound_contextvars(
-            lot=self.settings.lot_id, state="Execute", step=self.core.step, part=part.part_id if part else None
+            lot=self.settings.lot_id,
+            state="Execute",
+            step=self.core.step,
+            part=part.part_id if part else None,
         ):
             if isinstance(action, Suspend | Hold | Fault | Complete):
                 await self._machine_action(action)
@@ -707,7 +720,10 @@ class CellController:
             action=decision.action.value,
             rule=decision.rule_index,
             rule_text=decision.rule_text,
-            **{k: getattr(counts, k) for k in ("pickable_correct", "correct", "incorrect", "unknown", "total")},
+            **{
+                k: getattr(counts, k)
+                for k in ("pickable_correct", "correct", "incorrect", "unknown", "total")
+            },
         )
 
     async def _feeder(self, decision: Decision) -> None:
@@ -795,7 +811,9 @@ class CellController:
         outcome = self.core.picked(inputs.part_present)
         if not inputs.part_present:
             self.trace.settle_intent("missed")
-            self._log.warning("cell.pick_failed", x_px=target.x_px, y_px=target.y_px, failed=self.core.failed_picks)
+            self._log.warning(
+                "cell.pick_failed", x_px=target.x_px, y_px=target.y_px, failed=self.core.failed_picks
+            )
             await d.robot.gripper(open_=not s.grip_with_open)
             if isinstance(outcome, Hold):
                 await self._machine_action(outcome)
@@ -803,7 +821,12 @@ class CellController:
         attempts, flips, moves = outcome
         with self.trace.transaction():
             self.trace.new_part(
-                s.lot_id, part_id=action.part_id, **record, pick_attempts=attempts, flips=flips, feeder_moves=moves
+                s.lot_id,
+                part_id=action.part_id,
+                **record,
+                pick_attempts=attempts,
+                flips=flips,
+                feeder_moves=moves,
             )
             self.trace.settle_intent("picked")
             self.trace.step(action.part_id, "identify", target.t_seen, target.t_seen)
@@ -883,7 +906,11 @@ class CellController:
             return
         fields: dict = {"status": "done", "t_done": time.time(), "verdict": verdict}
         if isinstance(action, Place):
-            fields |= {"pallet_id": str(action.pallet_id), "slot_row": action.slot[0], "slot_col": action.slot[1]}
+            fields |= {
+                "pallet_id": str(action.pallet_id),
+                "slot_row": action.slot[0],
+                "slot_col": action.slot[1],
+            }
         else:
             fields["reject_bin"] = "reject"
         with self.trace.transaction():

@@ -428,7 +428,9 @@ class TraceDB:
             with self.transaction():
                 for statement in filter(str.strip, _PHYSICAL.split(";")):
                     self._conn.execute(statement)
-                self._conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),))
+                self._conn.execute(
+                    "UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),)
+                )
             log.info("trace.migrated", db=str(self.path), from_version=1, to_version=SCHEMA_VERSION)
             version = SCHEMA_VERSION
         if version != SCHEMA_VERSION:
@@ -754,11 +756,14 @@ class TraceDB:
         slots: dict[tuple[int, int], tuple[str, str]] = {}
         if cur is not None:
             for r in self._conn.execute(
-                "SELECT slot_row, slot_col, part_id, state FROM pallet_slots WHERE pallet_id=?", (cur["pallet_id"],)
+                "SELECT slot_row, slot_col, part_id, state FROM pallet_slots WHERE pallet_id=?",
+                (cur["pallet_id"],),
             ):
                 slots[(r[0], r[1])] = (r[2], r[3])
         state = dict(self._conn.execute("SELECT key, value FROM cell_state").fetchall())
-        intent = self._conn.execute("SELECT * FROM intents WHERE t_done IS NULL ORDER BY id DESC LIMIT 1").fetchone()
+        intent = self._conn.execute(
+            "SELECT * FROM intents WHERE t_done IS NULL ORDER BY id DESC LIMIT 1"
+        ).fetchone()
         return PhysicalState(
             pallet_id=cur["pallet_id"] if cur else None,
             pallet_rows=cur["rows"] if cur else None,
@@ -773,10 +778,14 @@ class TraceDB:
     def pallet_map(self, pallet_id: int | None = None) -> dict[tuple[int, int, int], str]:
         """``(pallet, row, col) -> part id`` of the occupied slots (every pallet, or one)."""
         sql = "SELECT pallet_id, slot_row, slot_col, part_id FROM pallet_slots WHERE state='occupied'"
-        rows = self._conn.execute(sql + (" AND pallet_id=?" if pallet_id else ""), (pallet_id,) if pallet_id else ())
+        rows = self._conn.execute(
+            sql + (" AND pallet_id=?" if pallet_id else ""), (pallet_id,) if pallet_id else ()
+        )
         return {(r[0], r[1], r[2]): r[3] for r in rows}
 
-    def load_pallet(self, rows: int, cols: int, *, pallet_id: int | None = None, t: float | None = None) -> int:
+    def load_pallet(
+        self, rows: int, cols: int, *, pallet_id: int | None = None, t: float | None = None
+    ) -> int:
         """Put a new empty pallet in place (the one in place, if any, is removed) and return its id."""
         t = self._clock() if t is None else t
         with self.transaction():
@@ -784,12 +793,17 @@ class TraceDB:
                 "SELECT 1 FROM pallet_slots s JOIN pallets p USING (pallet_id) WHERE p.t_removed IS NULL "
                 "AND s.state='uncertain'"
             ).fetchone():
-                raise TraceError("the pallet in place has unconfirmed slots: answer them before exchanging it")
+                raise TraceError(
+                    "the pallet in place has unconfirmed slots: answer them before exchanging it"
+                )
             self._conn.execute("UPDATE pallets SET t_removed=? WHERE t_removed IS NULL", (t,))
             if pallet_id is None:
-                pallet_id = self._conn.execute("SELECT coalesce(max(pallet_id), 0) + 1 FROM pallets").fetchone()[0]
+                pallet_id = self._conn.execute(
+                    "SELECT coalesce(max(pallet_id), 0) + 1 FROM pallets"
+                ).fetchone()[0]
             self._conn.execute(
-                "INSERT INTO pallets(pallet_id, rows, cols, t_loaded) VALUES (?, ?, ?, ?)", (pallet_id, rows, cols, t)
+                "INSERT INTO pallets(pallet_id, rows, cols, t_loaded) VALUES (?, ?, ?, ?)",
+                (pallet_id, rows, cols, t),
             )
         return int(pallet_id)
 
@@ -832,7 +846,9 @@ class TraceDB:
         (the operator must tell), ``lost``."""
         t = self._clock() if t is None else t
         with self.transaction():
-            row = self._conn.execute("SELECT * FROM intents WHERE t_done IS NULL ORDER BY id DESC LIMIT 1").fetchone()
+            row = self._conn.execute(
+                "SELECT * FROM intents WHERE t_done IS NULL ORDER BY id DESC LIMIT 1"
+            ).fetchone()
             if row is None:
                 raise TraceError(f"no open intent to settle as {outcome!r}")
             it = _intent(row)
@@ -853,9 +869,13 @@ class TraceDB:
             elif outcome == "lost":
                 self._set_state("gripper", None)
             elif outcome not in ("missed", "not_done"):
-                raise TraceError(f"intent outcome {outcome!r} is not one of picked, missed, placed, rejected, "
-                                 "not_done, asked, lost")
-            self._conn.execute("UPDATE intents SET t_done=?, outcome=? WHERE id=?", (t, outcome, it.intent_id))
+                raise TraceError(
+                    f"intent outcome {outcome!r} is not one of picked, missed, placed, rejected, "
+                    "not_done, asked, lost"
+                )
+            self._conn.execute(
+                "UPDATE intents SET t_done=?, outcome=? WHERE id=?", (t, outcome, it.intent_id)
+            )
 
     def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> None:
         """The operator's answer for an unconfirmed placement or drop of ``part_id``."""
@@ -873,7 +893,8 @@ class TraceDB:
                     )
                 else:
                     self._conn.execute(
-                        "DELETE FROM pallet_slots WHERE pallet_id=? AND slot_row=? AND slot_col=?", tuple(slot)
+                        "DELETE FROM pallet_slots WHERE pallet_id=? AND slot_row=? AND slot_col=?",
+                        tuple(slot),
                     )
             elif self._state("reject_bin_uncertain") == part_id:
                 self._set_state("reject_bin_uncertain", None)
@@ -895,7 +916,13 @@ class TraceDB:
             self.operator_action("bin_emptied", None, source=source, t=t)
 
     def operator_action(
-        self, action: str, detail: Any = None, *, source: str, lot_id: str | None = None, t: float | None = None
+        self,
+        action: str,
+        detail: Any = None,
+        *,
+        source: str,
+        lot_id: str | None = None,
+        t: float | None = None,
     ) -> None:
         """Record an operator action on the physical cell (pallet exchanged, bin emptied, hopper refilled, part
         confirmed) with its source (console, cli, hmi, plc, sim-operator)."""
@@ -918,16 +945,23 @@ class TraceDB:
 
     def max_part_number(self, lot_id: str) -> int:
         """The highest part number of ``lot_id`` given out, by a part record or a pick intent."""
-        a = self._conn.execute("SELECT coalesce(max(n), 0) FROM parts WHERE lot_id=?", (lot_id,)).fetchone()[0]
+        a = self._conn.execute("SELECT coalesce(max(n), 0) FROM parts WHERE lot_id=?", (lot_id,)).fetchone()[
+            0
+        ]
         best = int(a)
-        for (pid,) in self._conn.execute("SELECT part_id FROM intents WHERE lot_id=? AND kind='pick'", (lot_id,)):
+        for (pid,) in self._conn.execute(
+            "SELECT part_id FROM intents WHERE lot_id=? AND kind='pick'", (lot_id,)
+        ):
             suffix = pid.rsplit("-", 1)[-1]
             if suffix.isdigit():
                 best = max(best, int(suffix))
         return best
 
     def open_lots(self) -> list[Lot]:
-        return [Lot(**dict(r)) for r in self._conn.execute("SELECT * FROM lots WHERE end_state IS NULL ORDER BY t_started")]
+        return [
+            Lot(**dict(r))
+            for r in self._conn.execute("SELECT * FROM lots WHERE end_state IS NULL ORDER BY t_started")
+        ]
 
     def reopen_lot(self, lot_id: str) -> None:
         """Resume a lot that ended without completing (its end state is cleared while it runs again)."""
@@ -971,8 +1005,16 @@ class TraceDB:
 def _intent(r: sqlite3.Row) -> IntentRow:
     slot = None if r["slot_row"] is None else (r["slot_row"], r["slot_col"])
     return IntentRow(
-        r["id"], r["lot_id"], r["part_id"], r["kind"], r["pallet_id"], slot, _loads(r["detail"]),
-        r["t_intent"], r["t_done"], r["outcome"],
+        r["id"],
+        r["lot_id"],
+        r["part_id"],
+        r["kind"],
+        r["pallet_id"],
+        slot,
+        _loads(r["detail"]),
+        r["t_intent"],
+        r["t_done"],
+        r["outcome"],
     )
 
 

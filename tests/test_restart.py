@@ -152,7 +152,9 @@ def test_signal_mid_lot_stops_finishes_the_part_and_closes_the_lot(served, tmp_p
     p = start_cell(cfg, db, "--parts", "200", "--lot", "S", "--time-scale", "0.05")
     deadline = time.monotonic() + 90
     while parts_done(db) < 3:
-        assert p.poll() is None and time.monotonic() < deadline, p.stderr.read() if p.poll() is not None else "slow"
+        assert p.poll() is None and time.monotonic() < deadline, (
+            p.stderr.read() if p.poll() is not None else "slow"
+        )
         time.sleep(0.1)
     t0 = time.monotonic()
     p.send_signal(sig)

@@ -56,11 +56,10 @@ def core(*, target=3, rows=2, cols=2, bin_capacity=2, flips=4, picks=3, dispense
 
 
 def test_no_simulator_renderer_classifier_or_event_loop_is_imported():
-    code = (
-        "import sys, cell.core.workflow; "
-        "print(' '.join(sorted({m.split('.')[0] for m in sys.modules})))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    code = "import sys, cell.core.workflow; print(' '.join(sorted({m.split('.')[0] for m in sys.modules})))"
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()
     for name in ("sim_adapters", "vision", "sklearn", "cv2", "asyncio", "serial", "pymodbus"):
         assert name not in out, f"the core pulls in {name}"
 
@@ -426,7 +425,11 @@ def test_random_outcomes_and_faults_never_lose_or_duplicate_a_washer(script):
                 c.bin_emptied()
                 world["bin"] = []
             for q in list(c.questions):
-                truth = (world["slots"].get(q.slot) == q.part_id) if q.where == "slot" else q.part_id in world["bin"]
+                truth = (
+                    (world["slots"].get(q.slot) == q.part_id)
+                    if q.where == "slot"
+                    else q.part_id in world["bin"]
+                )
                 c.answer(q, truth)
             continue
         if isinstance(a, Hold | Complete | Fault):

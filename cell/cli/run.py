@@ -31,7 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--db", default="out/cell.db", help="traceability database (default: out/cell.db)")
     p.add_argument("--lot", help="lot id (default: LOT-<date>-<time>)")
     p.add_argument(
-        "--resume", metavar="LOT", help="continue LOT (interrupted or ended without completing) instead of a new lot"
+        "--resume",
+        metavar="LOT",
+        help="continue LOT (interrupted or ended without completing) instead of a new lot",
     )
     p.add_argument(
         "--reset",
@@ -160,7 +162,9 @@ def restart_summary(session, interrupted: bool) -> str:
     ps = session.trace.physical_state()
     bits = [f"lot {c.settings.lot_id} was interrupted"] if interrupted else []
     if part is not None:
-        bits.append(f"part {part.part_id} in flight" + (f" ({part.intent.text} not confirmed)" if part.intent else ""))
+        bits.append(
+            f"part {part.part_id} in flight" + (f" ({part.intent.text} not confirmed)" if part.intent else "")
+        )
     if ps.open_intent is not None and part is None:
         bits.append(f"open intent: {ps.open_intent.kind} {ps.open_intent.part_id}")
     return "; ".join(bits) + "; Reset reads the part-present sensor and reconciles before anything moves"
@@ -207,7 +211,10 @@ class _SignalStop:
         from cell.packml import State
 
         if self.signum is not None and self.controller.state in (
-            State.STOPPED, State.ABORTED, State.COMPLETE, State.IDLE
+            State.STOPPED,
+            State.ABORTED,
+            State.COMPLETE,
+            State.IDLE,
         ):
             if self._timer is not None:
                 self._timer.cancel()

@@ -174,7 +174,9 @@ def cmd_twin(args: argparse.Namespace) -> int:
     path = cfg.simulation.twin_socket
     if os.path.lexists(path):
         if not stat.S_ISSOCK(os.lstat(path).st_mode):
-            raise InputError("simulation.twin_socket", f"{path} exists and is not a socket: refusing to replace it")
+            raise InputError(
+                "simulation.twin_socket", f"{path} exists and is not a socket: refusing to replace it"
+            )
         if socket_alive(path):
             raise InputError("simulation.twin_socket", f"{path} is served by another process")
         os.unlink(path)  # a socket left behind by a killed twin server

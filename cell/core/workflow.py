@@ -34,17 +34,34 @@ STEPS = ("feed", "flip", "identify", "pick", "inspect", "palletize")
 #: step -> (action performed, outcome -> next step). Printed by ``cell packml table --workflow``; the tests
 #: hold :class:`Workflow` to it.
 STEP_TABLE: tuple[tuple[str, str, tuple[tuple[str, str], ...]], ...] = (
-    ("identify", "Look", (("pick decided", "pick"), ("feeder motion decided", "feed/flip"),
-                          ("no washers after the dispense budget", "Suspended (HOPPER_EMPTY)"),
-                          ("flip budget spent", "Held (FLIP_BUDGET)"))),
+    (
+        "identify",
+        "Look",
+        (
+            ("pick decided", "pick"),
+            ("feeder motion decided", "feed/flip"),
+            ("no washers after the dispense budget", "Suspended (HOPPER_EMPTY)"),
+            ("flip budget spent", "Held (FLIP_BUDGET)"),
+        ),
+    ),
     ("feed", "Feed", (("done", "identify"),)),
     ("flip", "Feed", (("done", "identify"),)),
-    ("pick", "Pick", (("part present", "inspect"), ("no part", "identify"),
-                      ("pick budget spent", "Held (PICK_BUDGET)"))),
+    (
+        "pick",
+        "Pick",
+        (("part present", "inspect"), ("no part", "identify"), ("pick budget spent", "Held (PICK_BUDGET)")),
+    ),
     ("inspect", "Inspect", (("verdict", "palletize"),)),
-    ("palletize", "Place | Reject", (("released", "identify | Complete"), ("still held", "fault PART_STUCK"),
-                                     ("pallet full / unconfirmed", "Suspended (PALLET_FULL)"),
-                                     ("bin full", "Suspended (REJECT_BIN_FULL)"))),
+    (
+        "palletize",
+        "Place | Reject",
+        (
+            ("released", "identify | Complete"),
+            ("still held", "fault PART_STUCK"),
+            ("pallet full / unconfirmed", "Suspended (PALLET_FULL)"),
+            ("bin full", "Suspended (REJECT_BIN_FULL)"),
+        ),
+    ),
 )
 
 
@@ -270,7 +287,11 @@ class Finding:
 
 class Workflow:
     def __init__(
-        self, settings: WorkflowSettings, strategy: FeederStrategy, memory: CellMemory, counts: Counts | None = None
+        self,
+        settings: WorkflowSettings,
+        strategy: FeederStrategy,
+        memory: CellMemory,
+        counts: Counts | None = None,
     ) -> None:
         self.settings = settings
         self.strategy = strategy
@@ -288,7 +309,8 @@ class Workflow:
         self.stopping = False  # Stop: finish the washer in hand, never suspend for it
         # questions a previous run left open (restored memory) are asked again
         self.questions: list[Question] = [
-            Question(pid, "slot", memory.pallet.pallet_id, slot) for slot, pid in memory.pallet.uncertain.items()
+            Question(pid, "slot", memory.pallet.pallet_id, slot)
+            for slot, pid in memory.pallet.uncertain.items()
         ]
         if memory.reject_bin.uncertain:
             self.questions.append(Question(memory.reject_bin.uncertain, "bin"))
@@ -357,12 +379,18 @@ class Workflow:
                         f"pallet {pallet.pallet_id} slot {r},{c} (part {pid}) unconfirmed: tell whether it is "
                         "occupied (slot occupied|empty)",
                     )
-                return Suspend("blocked", "PALLET_FULL", f"pallet {pallet.pallet_id} is full: exchange it, then type `pallet`")
+                return Suspend(
+                    "blocked",
+                    "PALLET_FULL",
+                    f"pallet {pallet.pallet_id} is full: exchange it, then type `pallet`",
+                )
             # stopping with no free slot: the washer goes to the bin rather than stay in the gripper
             part.verdict, part.defects = "reject", (*part.defects, "pallet_full_at_stop")
         if (bin_.full or bin_.uncertain) and not self.stopping:
             if bin_.uncertain:
-                return Suspend("blocked", "REJECT_UNCONFIRMED", f"reject bin: part {bin_.uncertain} unconfirmed")
+                return Suspend(
+                    "blocked", "REJECT_UNCONFIRMED", f"reject bin: part {bin_.uncertain} unconfirmed"
+                )
             return Suspend("blocked", "REJECT_BIN_FULL", "reject bin is full: empty it, then type `bin`")
         intent = Intent("reject", part.part_id)
         part.intent = intent
@@ -383,7 +411,9 @@ class Workflow:
         self.last_feeder_action = None
         if self.empty_dispenses >= s.max_empty_dispenses:
             return Suspend(
-                "starved", "HOPPER_EMPTY", f"no washers after {self.empty_dispenses} dispenses: refill the hopper"
+                "starved",
+                "HOPPER_EMPTY",
+                f"no washers after {self.empty_dispenses} dispenses: refill the hopper",
             )
         decision = self.strategy.decide(self.feeder_counts(image_counts))
         self.last_decision = decision
@@ -408,7 +438,10 @@ class Workflow:
         if image_counts.total == 0 and self.last_feeder_action is Action.DISPENSE:
             return None  # an empty dispense: the main path counts it (starvation)
         decision = self.strategy.decide(self.feeder_counts(image_counts))
-        if decision.action is Action.PICK or self.flips_since_pick + 1 >= self.settings.max_flips_without_pick:
+        if (
+            decision.action is Action.PICK
+            or self.flips_since_pick + 1 >= self.settings.max_flips_without_pick
+        ):
             return None
         return decision
 
