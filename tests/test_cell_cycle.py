@@ -20,6 +20,7 @@ from cell.packml import Command, CommandRefused, State
 from cell.recipe import load_recipe
 from cell.session import open_session
 from cell.strategy import Action
+from cell.trace import TraceDB
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +56,10 @@ def check_books(s, *, lost_ok: int = 0):
     assert in_gripper == (1 if s.controller.in_flight else 0)
     taken = books["pallet"] + books["reject_bin"] + books["floor"] + in_gripper
     assert taken == len(parts), "every part taken from the feeder is traced once"
+    with TraceDB(s.db_path, readonly=True) as db:
+        assert set(twin.pallet_contents()) == set(db.pallet_map()), (
+            "the DB's pallet map differs from the twin's"
+        )
     return books, parts
 
 
@@ -378,3 +383,93 @@ def test_random_commands_and_faults_never_lose_a_part(cell_files, tmp_path_facto
     books, parts = check_books(s)
     assert books["pallet"] + books["reject_bin"] == s.controller.stats.parts_done == 6
     assert len(outcomes) == len(plan)
+
+
+def _fail_read_after_release(s, *, kind: str) -> None:
+    """The part-present read that confirms the first release onto the pallet (or into the bin) after the first
+    finished part fails with a Modbus exception: the washer has been let go of, the cell cannot know it."""
+    io, twin = s.sim.devices.io, s.sim.twin
+    where = "pallet" if kind == "place" else "reject_bin"
+    read = io.read_inputs
+    seen = {"n": None, "fired": False}
+
+    async def read_inputs():
+        n = twin.where()[where]
+        if (
+            not seen["fired"]
+            and seen["n"] is not None
+            and n > seen["n"]
+            and s.controller.stats.parts_done >= 1
+        ):
+            seen["fired"] = True
+            raise DeviceFault(io.name, "Modbus exception 4 (device failure)", code="MODBUS_4")
+        seen["n"] = n
+        return await read()
+
+    io.read_inputs = read_inputs
+
+
+@pytest.mark.parametrize("kind", ["place", "reject"])
+def test_fault_after_a_release_asks_where_the_washer_is_and_the_answer_books_it(cell_files, tmp_path, kind):
+    """The washer was let go of, the confirmation failed: the gripper is empty, so only a look tells whether it
+    is in the slot (or the bin). The simulated operator looks at the twin and answers."""
+    n = 8 if kind == "place" else 30  # rejects are rarer: a longer lot holds one
+    s = session(cell_files, tmp_path, n)
+
+    _fail_read_after_release(s, kind=kind)
+
+    async def scenario(c):
+        await until(c, lambda c: c.state == State.ABORTED)
+        await send(c, Command.CLEAR)
+        await until(c, lambda c: c.state == State.STOPPED)
+        await send(c, Command.RESET)
+        await until(c, lambda c: c.state == State.IDLE)
+        await send(c, Command.START)
+
+    assert run(s, scenario) == State.COMPLETE
+    books, parts = check_books(s)
+    assert len(parts) == n and books["floor"] == 0
+    with TraceDB(s.db_path, readonly=True) as db:
+        outcomes = [i.outcome for i in db.intents()]
+        codes = [a.code for a in db.alarms()]
+        answers = [a for a in db.operator_actions() if a["action"] == "confirm_part"]
+    assert "asked" in outcomes
+    assert ("PLACE_UNCONFIRMED" if kind == "place" else "REJECT_UNCONFIRMED") in codes
+    assert answers and answers[0]["detail"]["there"] is True and answers[0]["source"] == "sim-operator"
+
+
+def test_without_an_operator_the_pallet_waits_for_the_answer(cell_files, tmp_path):
+    s = session(cell_files, tmp_path, 6)
+    s.controller.operator = None
+
+    _fail_read_after_release(s, kind="place")
+
+    async def scenario(c):
+        await until(c, lambda c: c.state == State.ABORTED)
+        await send(c, Command.CLEAR)
+        await until(c, lambda c: c.state == State.STOPPED)
+        (q,) = c.questions
+        done_before = c.stats.parts_done
+        await send(c, Command.RESET)
+        await until(c, lambda c: c.state == State.IDLE)
+        await send(c, Command.START)
+        # the next good washer must not go onto the pallet while a slot is unconfirmed
+        await until(c, lambda c: c.state == State.SUSPENDED and c.active_alarm == "PLACE_UNCONFIRMED", 60)
+        assert c.in_flight is not None and c.stats.good == done_before - c.stats.reject
+        truth = (q.pallet_id, *q.slot) in s.sim.twin.pallet_contents()
+        c.answer(q.part_id, truth, source="console")
+
+    assert run(s, scenario) == State.COMPLETE
+    books, parts = check_books(s)
+    assert len(parts) == 6
+
+
+def test_hopper_zero_raises_hopper_empty_and_the_operator_refills(cell_files, tmp_path):
+    cfg, path, recipe = cell_files
+    cfg = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"refill_parts": 30})})
+    s = open_session(cfg, path, recipe, db_path=tmp_path / "c.db", lot_id="LOT-H", parts=5, hopper_parts=0)
+    assert run(s) == State.COMPLETE
+    check_books(s)
+    with TraceDB(s.db_path, readonly=True) as db:
+        assert "HOPPER_EMPTY" in [a.code for a in db.alarms()]
+        assert [a["action"] for a in db.operator_actions()].count("hopper_refilled") >= 1
