@@ -52,6 +52,9 @@ from vision.polar import PolarParams, unwrap_stack
 
 FEATURE_KINDS = ("harmonics", "raw_aligned", "raw")
 ALIGN_MODES = ("optical_centre", "lamp", "none")
+SCALE_MODES = ("hole", "tip")
+#: How each washer's polar image is normalised before the features (recorded in the model metadata).
+NORMALISATION = "per-washer z-score of the polar image (removes lamp fall-off, exposure and part gain)"
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,17 @@ class FeatureParams:
     """Parameters of the orientation features (persisted with every model and compared on load).
 
     ``radius_scale``: polar outer radius as a multiple of the washer's tip radius (a little beyond the tips
-    catches the tooth shadows). ``align``: "optical_centre" (image centre), "lamp" (``lamp_xy_px``), or "none".
+    catches the tooth shadows). ``scale_by``: what the tip radius is taken from: "hole" (the fitted hole
+    radius x ``tip_hole_ratio``; the hole edge is a clean circle, its radius has an sd of ~0.02 px while the
+    fitted tip radius scatters by ~0.24 px and shifts with the orientation, which moves every radial sample
+    by more than the cue is wide) or "tip" (the fitted tip radius; models made before the hole radius). A
+    washer without a hole radius falls back to its tip radius (``feature_radii`` says which).
+    ``tip_hole_ratio``: None until training learns it (median tip / hole radius of the training washers) or
+    a recipe sets it (od_mm / id_mm).
+    ``align``: "optical_centre" (the camera's principal point ``principal_point_xy_px`` from the
+    calibration; models saved before it existed used the image centre), "lamp" (``lamp_xy_px``), or
+    "none". The default assumes no camera: no phase terms (``n_harmonics = n_invariant_harmonics = 0``);
+    :meth:`for_camera` turns them on where a calibration gives the principal point.
     ``n_harmonics``: low angular harmonics kept with their phase; ``tooth_band``: (first, last) harmonic
     whose magnitudes are summed as the rotation-invariant tooth-band feature (set it around the number of
     tooth positions, e.g. 18 for a 20 deg pitch). ``n_invariant_harmonics``: harmonics also given in the
@@ -71,11 +84,14 @@ class FeatureParams:
     n_pixels: int = 12
     l_ignored_frac: float = 0.5
     radius_scale: float = 1.05
-    align: str = "optical_centre"
+    align: str = "none"
     lamp_xy_px: tuple[float, float] | None = None
-    n_harmonics: int = 2
+    n_harmonics: int = 0
     tooth_band: tuple[int, int] = (14, 22)
-    n_invariant_harmonics: int = 2
+    n_invariant_harmonics: int = 0
+    scale_by: str = "hole"
+    tip_hole_ratio: float | None = None
+    principal_point_xy_px: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in FEATURE_KINDS:
@@ -84,8 +100,20 @@ class FeatureParams:
             raise VisionInputError(f"feature align = {self.align!r}: must be one of {', '.join(ALIGN_MODES)}")
         if self.align == "lamp" and self.lamp_xy_px is None:
             raise VisionInputError("feature align = 'lamp' needs lamp_xy_px")
-        if self.lamp_xy_px is not None:
-            object.__setattr__(self, "lamp_xy_px", (float(self.lamp_xy_px[0]), float(self.lamp_xy_px[1])))
+        for name in ("lamp_xy_px", "principal_point_xy_px"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, (float(v[0]), float(v[1])))
+        if self.scale_by not in SCALE_MODES:
+            raise VisionInputError(
+                f"feature scale_by = {self.scale_by!r}: must be one of {', '.join(SCALE_MODES)}"
+            )
+        if self.tip_hole_ratio is not None:
+            object.__setattr__(self, "tip_hole_ratio", float(self.tip_hole_ratio))
+            if not (1.05 <= self.tip_hole_ratio <= 5.0):
+                raise VisionInputError(
+                    f"feature tip_hole_ratio = {self.tip_hole_ratio}: must be in [1.05, 5]"
+                )
         if not (1.0 <= self.radius_scale <= 2.0):
             raise VisionInputError(f"feature radius_scale = {self.radius_scale}: must be in [1, 2]")
         nyq = self.n_angles // 2
@@ -101,6 +129,24 @@ class FeatureParams:
             raise VisionInputError(f"tooth_band = {self.tooth_band}: need 0 < first <= last <= {nyq}")
         self.polar()  # validates n_angles, n_pixels, l_ignored_frac
 
+    @classmethod
+    def for_camera(cls, principal_point_xy_px: tuple[float, float] | None, **kw) -> FeatureParams:
+        """Features for a camera: with a principal point (from the calibration's intrinsics) the phase
+        terms are aligned to it (harmonics 1..2 in the optical-centre frame and in the washer's own light
+        frame, which carry the parallax and shading cues); without one they are off, since any other
+        reference point is a guess that turns them into noise."""
+        if principal_point_xy_px is None:
+            return cls(**{"align": "none", "n_harmonics": 0, "n_invariant_harmonics": 0, **kw})
+        return cls(
+            **{
+                "align": "optical_centre",
+                "principal_point_xy_px": principal_point_xy_px,
+                "n_harmonics": 2,
+                "n_invariant_harmonics": 2,
+                **kw,
+            }
+        )
+
     def polar(self) -> PolarParams:
         return PolarParams(self.n_angles, self.n_pixels, self.l_ignored_frac)
 
@@ -113,18 +159,25 @@ class FeatureParams:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["lamp_xy_px"] = list(self.lamp_xy_px) if self.lamp_xy_px is not None else None
+        pp = self.principal_point_xy_px
+        d["principal_point_xy_px"] = list(pp) if pp is not None else None
         d["tooth_band"] = list(self.tooth_band)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> FeatureParams:
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
-        if known.get("lamp_xy_px") is not None:
-            known["lamp_xy_px"] = tuple(known["lamp_xy_px"])
+        for name in ("lamp_xy_px", "principal_point_xy_px"):
+            if known.get(name) is not None:
+                known[name] = tuple(known[name])
         if "tooth_band" in known:
             known["tooth_band"] = tuple(known["tooth_band"])
-        # Models saved before the lamp-invariant features existed were trained without them.
+        # Models saved before the lamp-invariant features existed were trained without them; those saved
+        # before the hole radius were scaled by the tip radius, and aligned to the image centre by default.
         known.setdefault("n_invariant_harmonics", 0)
+        known.setdefault("scale_by", "tip")
+        known.setdefault("align", "optical_centre")
+        known.setdefault("n_harmonics", 2)
         return cls(**known)
 
 
@@ -137,7 +190,9 @@ def reference_angles_rad(
         return np.zeros(len(c))
     if params.align == "lamp":
         ref = np.asarray(params.lamp_xy_px, np.float64)
-    else:
+    elif params.principal_point_xy_px is not None:
+        ref = np.asarray(params.principal_point_xy_px, np.float64)
+    else:  # models saved before the principal point was recorded: the image centre
         h, w = image_shape[:2]
         ref = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     return np.arctan2(c[:, 1] - ref[1], c[:, 0] - ref[0])
@@ -153,6 +208,25 @@ def _dft_matrices(n_angles: int, ks: tuple[int, ...]) -> tuple[np.ndarray, np.nd
     sn = (np.sin(ang) / n_angles).astype(np.float32)
     c.flags.writeable = sn.flags.writeable = False
     return c, sn
+
+
+def feature_radii(
+    tip_radii_px: np.ndarray, hole_radii_px: np.ndarray, params: FeatureParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """The tip radius each washer's polar grid is scaled by, and whether it came from the hole (n,) bool.
+
+    ``scale_by="hole"``: hole radius x ``tip_hole_ratio`` where the hole was fitted, else the fitted tip
+    radius (the fallback is reported, never silent). ``scale_by="tip"``: the fitted tip radius."""
+    tip = np.asarray(tip_radii_px, np.float64).reshape(-1)
+    hole = np.asarray(hole_radii_px, np.float64).reshape(-1)
+    if params.scale_by == "tip":
+        return tip, np.zeros(len(tip), bool)
+    if params.tip_hole_ratio is None:
+        raise VisionInputError(
+            "feature scale_by = 'hole' needs tip_hole_ratio (learned in training or from a recipe)"
+        )
+    from_hole = np.isfinite(hole) & (hole > 0)
+    return np.where(from_hole, hole * params.tip_hole_ratio, tip), from_hole
 
 
 def polar_features(
@@ -256,8 +330,15 @@ def tooth_band_for_pitch(pitch_deg: float, half_width: int = 4, n_angles: int = 
 def describe(params: FeatureParams) -> str:
     """One line for tables and logs."""
     extra = f", lamp {params.lamp_xy_px}" if params.align == "lamp" else ""
+    if params.align == "optical_centre" and params.principal_point_xy_px is not None:
+        extra = ", principal point ({:.1f}, {:.1f}) px".format(*params.principal_point_xy_px)
+    if params.scale_by == "hole":
+        ratio = f"{params.tip_hole_ratio:.3f}" if params.tip_hole_ratio else "?"
+        r_tip = f"r_hole x {ratio}"
+    else:
+        r_tip = "r_tip"
     return (
         f"{params.kind} features, {params.n_angles} angles x {params.n_pixels} radii from "
-        f"{params.l_ignored_frac:.2f} R to R = {params.radius_scale:.2f} r_tip, align {params.align}{extra}, "
+        f"{params.l_ignored_frac:.2f} R to R = {params.radius_scale:.2f} {r_tip}, align {params.align}{extra}, "
         f"{params.n_features} values"
     )

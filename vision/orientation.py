@@ -42,6 +42,7 @@ only then is the pickle loaded.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime as _dt
 import hashlib
 import json
@@ -57,7 +58,7 @@ import cv2
 import numpy as np
 
 from vision.errors import ModelMismatchError, VisionInputError
-from vision.features import FeatureParams, describe, polar_features
+from vision.features import NORMALISATION, FeatureParams, describe, feature_radii, polar_features
 from vision.identify import Identification, IdentifyParams, identify, match_points
 
 LABELS = ("incorrect", "correct")  # class 0, class 1 (positive: pickable side up)
@@ -84,10 +85,13 @@ MODEL_FORMAT = 1
 @dataclass(frozen=True)
 class OrientationResult:
     """``label``: "correct" | "incorrect" | "unknown"; ``score``: probability of the predicted class
-    (0..1), or 0.0 when the washer could not be measured (e.g. its polar disc leaves the image)."""
+    (0..1), or 0.0 when the washer could not be measured (e.g. its polar disc leaves the image).
+    ``scaled_by``: what the polar grid was scaled by, "hole" or "tip" (the fallback where the hole was not
+    fitted, or a model made before the hole radius); "" when not measured."""
 
     label: str
     score: float
+    scaled_by: str = ""
 
 
 @dataclass(frozen=True)
@@ -203,7 +207,7 @@ def build_training_set(
             f"build_training_set: {len(images)} images but {len(identify_params)} identify params"
         )
     names = tuple(names) if names is not None else tuple(f"image{i}" for i in range(len(images)))
-    xs, ys, gs = [], [], []
+    chosen: list[tuple[int, list, np.ndarray]] = []
     for i, (img, lab) in enumerate(zip(images, labels, strict=True)):
         ident = identify(img, identify_params[i])
         y = _labels_for(ident, lab, names[i])
@@ -212,21 +216,37 @@ def build_training_set(
             if ident.washers
             else np.zeros(0, bool)
         )
-        if not keep.any():
-            continue
-        sel = [w for w, k in zip(ident.washers, keep, strict=True) if k]
-        f, valid = polar_features(
-            img,
-            np.array([(w.x_px, w.y_px) for w in sel]),
-            np.array([w.radius_px for w in sel]),
-            feature_params,
-        )
-        xs.append(f[valid])
-        ys.append(y[keep][valid])
-        gs.append(np.full(int(valid.sum()), i))
-    if not xs:
+        if keep.any():
+            chosen.append((i, [w for w, k in zip(ident.washers, keep, strict=True) if k], y[keep]))
+    if not chosen:
         raise VisionInputError("build_training_set: no labelled pickable washers found in the images")
+    if feature_params.scale_by == "hole" and feature_params.tip_hole_ratio is None:
+        feature_params = dataclasses.replace(
+            feature_params, tip_hole_ratio=learn_tip_hole_ratio([w for _, ws, _ in chosen for w in ws])
+        )
+    xs, ys, gs = [], [], []
+    for i, sel, y in chosen:
+        radii, _ = feature_radii(
+            np.array([w.radius_px for w in sel]), np.array([w.hole_radius_px for w in sel]), feature_params
+        )
+        f, valid = polar_features(images[i], np.array([(w.x_px, w.y_px) for w in sel]), radii, feature_params)
+        xs.append(f[valid])
+        ys.append(y[valid])
+        gs.append(np.full(int(valid.sum()), i))
     return TrainingSet(np.concatenate(xs), np.concatenate(ys), np.concatenate(gs), names, feature_params)
+
+
+def learn_tip_hole_ratio(washers: Sequence) -> float:
+    """Median fitted tip / hole radius of washers (those with a hole radius): scales every later washer's
+    polar grid from its precise hole radius. The median of many washers of both orientations averages the
+    tip radius's orientation bias and noise away, which a single washer's tip radius cannot."""
+    r = np.array([w.radius_px / w.hole_radius_px for w in washers if np.isfinite(w.hole_radius_px)])
+    if len(r) < 3:
+        raise VisionInputError(
+            f"feature scale_by = 'hole': only {len(r)} training washers have a fitted hole radius (need 3): "
+            "set tip_hole_ratio or scale by the tip radius"
+        )
+    return round(float(np.median(r)), 4)
 
 
 # ------------------------------------------------------------------------------------------ classifiers
@@ -274,9 +294,24 @@ def make_classifier(name: str, seed: int = 0):
     )
 
 
+#: The qualification gate a model must pass on its worst held-out fold before it may be saved.
+GATE_MAX_FALSE_PICKS = 0
+GATE_MIN_F = 0.95
+GATE_MAX_UNKNOWN_FRAC = 0.10
+#: A class seen in fewer images than this cannot be told apart from those images' blur, noise and
+#: exposure (one orientation per image lets a classifier learn the image instead).
+MIN_IMAGES_PER_CLASS = 3
+
+
 @dataclass(frozen=True)
 class ComparisonRow:
-    """Table I row on the held-out images, plus grouped cross-validation F and timings."""
+    """One classifier, scored only on images it was not trained on (grouped folds over images).
+
+    ``tp .. f``: the paper's Table I counts of plain predictions, pooled over the folds. ``fp_picked``,
+    ``f_picked``, ``n_unknown``: what the cell does (a washer is picked when predicted correct with
+    probability >= ``min_confidence``; a correct washer left unknown is a miss), pooled. ``worst_*``: the
+    worst fold, which the choice and the qualification gate use. ``cv_f_mean/std``: F of the picks over the
+    folds."""
 
     name: str
     tp: int
@@ -289,12 +324,30 @@ class ComparisonRow:
     cv_f_mean: float
     cv_f_std: float
     fit_s: float
-    predict_ms: float  # for the whole held-out set
-    # What the cell does with it: "correct" below min_confidence is unknown and not picked.
+    predict_ms: float  # for the whole evaluated set, reported only: speed never decides
     min_confidence: float = 0.5
     fp_picked: int = 0
     f_picked: float = 0.0
     n_unknown: int = 0
+    worst_fp_picked: int = 0
+    worst_f_picked: float = 0.0
+    worst_unknown_frac: float = 0.0
+    n_folds: int = 0
+
+    def gate_failures(self) -> list[str]:
+        """Why this classifier may not be deployed (empty: it qualifies)."""
+        out = []
+        if self.n_folds < 1:
+            out.append("no held-out fold could be scored")
+        if self.worst_fp_picked > GATE_MAX_FALSE_PICKS:
+            out.append(f"worst fold has {self.worst_fp_picked} false picks (must be {GATE_MAX_FALSE_PICKS})")
+        if not self.worst_f_picked >= GATE_MIN_F:
+            out.append(f"worst-fold F {self.worst_f_picked:.3f} < {GATE_MIN_F} (unknowns count as misses)")
+        if self.worst_unknown_frac > GATE_MAX_UNKNOWN_FRAC:
+            out.append(
+                f"worst fold leaves {100 * self.worst_unknown_frac:.1f} % unknown (max {100 * GATE_MAX_UNKNOWN_FRAC:.0f} %)"
+            )
+        return out
 
 
 @dataclass(frozen=True)
@@ -307,6 +360,7 @@ class ComparisonTable:
     test_images: int
     features: str
     cv_folds: int
+    warnings: tuple[str, ...] = ()
 
     def row(self, name: str) -> ComparisonRow:
         for r in self.rows:
@@ -314,26 +368,32 @@ class ComparisonTable:
                 return r
         raise KeyError(name)
 
+    def gate_failures(self) -> list[str]:
+        """Why the chosen classifier may not be saved (empty: it qualifies)."""
+        return self.row(self.chosen).gate_failures()
+
     def format_table(self) -> str:
         head = (
-            f"Table I on {self.n_test} washers from {self.test_images} held-out images "
-            f"(trained on {self.n_train} from {self.train_images}); {self.features}\n"
+            f"Table I on {self.n_test} washers of {self.test_images} images, each scored by a model not trained "
+            f"on its image ({self.cv_folds} grouped folds; {self.n_train} washers from {self.train_images} "
+            f"training images); {self.features}\n"
         )
         conf = self.rows[0].min_confidence if self.rows else 0.5
         cols = (
-            f"{'name':<24}{'tp':>5}{'tn':>5}{'fp':>5}{'fn':>5}{'prec':>7}{'rec':>7}{'F':>7}   "
-            f"{'CV F (' + str(self.cv_folds) + ' grouped folds)':<26}{'fit s':>7}{'pred ms':>9}"
-            f"   at p>={conf:.2f}: {'fp':>3}{'unk':>5}{'F':>7}"
+            f"{'name':<24}{'tp':>5}{'tn':>5}{'fp':>5}{'fn':>5}{'prec':>7}{'rec':>7}{'F':>7}"
+            f"   at p>={conf:.2f}: {'fp':>3}{'unk':>5}{'F':>7}   worst fold: {'fp':>3}{'F':>7}{'unk%':>6}"
+            f"{'fit s':>7}{'pred ms':>9}"
         )
         lines = [head + cols]
         for r in self.rows:
             mark = "  <- chosen" if r.name == self.chosen else ""
-            cv = f"{r.cv_f_mean:.3f} +/- {r.cv_f_std:.3f}" if np.isfinite(r.cv_f_mean) else "n/a"
             lines.append(
-                f"{r.name:<24}{r.tp:>5}{r.tn:>5}{r.fp:>5}{r.fn:>5}{r.prec:>7.3f}{r.rec:>7.3f}{r.f:>7.3f}   "
-                f"{cv:<26}{r.fit_s:>7.2f}{r.predict_ms:>9.2f}"
-                f"   {'':>10}{r.fp_picked:>3}{r.n_unknown:>5}{r.f_picked:>7.3f}{mark}"
+                f"{r.name:<24}{r.tp:>5}{r.tn:>5}{r.fp:>5}{r.fn:>5}{r.prec:>7.3f}{r.rec:>7.3f}{r.f:>7.3f}"
+                f"   {'':>10}{r.fp_picked:>3}{r.n_unknown:>5}{r.f_picked:>7.3f}"
+                f"   {'':>11} {r.worst_fp_picked:>3}{r.worst_f_picked:>7.3f}{100 * r.worst_unknown_frac:>6.1f}"
+                f"{r.fit_s:>7.2f}{r.predict_ms:>9.2f}{mark}"
             )
+        lines += [f"warning: {w}" for w in self.warnings]
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -345,46 +405,69 @@ class ComparisonTable:
             "test_images": self.test_images,
             "features": self.features,
             "cv_folds": self.cv_folds,
+            "warnings": list(self.warnings),
+            "gate": {
+                "max_false_picks": GATE_MAX_FALSE_PICKS,
+                "min_f": GATE_MIN_F,
+                "max_unknown_frac": GATE_MAX_UNKNOWN_FRAC,
+                "failures": self.gate_failures(),
+            },
             "rows": [r.__dict__ for r in self.rows],
         }
 
 
 def _counts(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[int, int, int, int, float, float, float]:
+    """Counts with the positive class 1. A prediction of -1 (unknown) is never a pick: for a correct
+    washer it is a miss (fn), for an incorrect one nothing happens (tn)."""
     tp = int(((y_pred == 1) & (y_true == 1)).sum())
-    tn = int(((y_pred == 0) & (y_true == 0)).sum())
+    tn = int(((y_pred != 1) & (y_true == 0)).sum())
     fp = int(((y_pred == 1) & (y_true == 0)).sum())
-    fn = int(((y_pred == 0) & (y_true == 1)).sum())
+    fn = int(((y_pred != 1) & (y_true == 1)).sum())
     prec = tp / (tp + fp) if tp + fp else 0.0
     rec = tp / (tp + fn) if tp + fn else 0.0
     f = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
     return tp, tn, fp, fn, prec, rec, f
 
 
-def split_images(
-    groups: np.ndarray, test_frac: float, seed: int, y: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Boolean (train, test) row masks holding out about ``test_frac`` of the whole images.
+def images_per_class(data: TrainingSet) -> dict[str, int]:
+    """How many images hold washers of each class."""
+    return {LABELS[c]: len(np.unique(data.groups[data.y == c])) for c in (0, 1)}
 
-    With labels ``y``, images are drawn per majority class so that, where a class has two or more images,
-    both sides keep one of that class (one-class-per-image data, as in the paper, needs that)."""
-    g = np.unique(groups)
-    if len(g) < 2:
-        raise VisionInputError(f"need washers from at least 2 images to hold one out, got {len(g)}")
+
+def training_warnings(data: TrainingSet) -> list[str]:
+    """Reasons the training data cannot show that a model generalises (``cell vision train`` refuses
+    them without ``--force``)."""
+    out = []
+    for name, k in images_per_class(data).items():
+        if k < MIN_IMAGES_PER_CLASS:
+            out.append(
+                f"class {name!r} comes from {k} image{'s' if k != 1 else ''} (fewer than {MIN_IMAGES_PER_CLASS}): "
+                "a classifier can learn those images' blur, noise and exposure instead of the orientation"
+            )
+    return out
+
+
+def grouped_folds(data: TrainingSet, n_folds: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(train rows, test rows) per fold; every image is in the test part of exactly one fold and never in
+    the training part of its own fold. Images are dealt to folds per majority class, so each fold's
+    training part keeps both classes where each class has at least ``n_folds`` images."""
+    g = np.unique(data.groups)
     rng = np.random.default_rng(seed)
-    if y is None:
-        strata = {0: g}
-    else:
-        major = np.array([int(round(float(y[groups == gi].mean()))) for gi in g])
-        strata = {c: g[major == c] for c in np.unique(major)}
-    test_g: list = []
-    for members in strata.values():
-        if len(members) >= 2:
-            k = int(np.clip(round(test_frac * len(members)), 1, len(members) - 1))
-            test_g.extend(rng.permutation(members)[:k])
-    if not test_g:
-        test_g = list(rng.permutation(g)[:1])
-    test = np.isin(groups, test_g)
-    return ~test, test
+    major = np.array([int(round(float(data.y[data.groups == gi].mean()))) for gi in g])
+    fold_of = {}
+    offset = 0
+    for c in (1, 0):
+        members = rng.permutation(g[major == c])
+        for i, gi in enumerate(members):
+            fold_of[int(gi)] = (i + offset) % n_folds
+        offset += len(members)
+    fold = np.array([fold_of[int(gi)] for gi in data.groups])
+    out = []
+    for k in range(n_folds):
+        te = fold == k
+        if te.any() and len(np.unique(data.y[~te])) == 2:
+            out.append((np.flatnonzero(~te), np.flatnonzero(te)))
+    return out
 
 
 def compare_classifiers(
@@ -393,55 +476,70 @@ def compare_classifiers(
     *,
     names: Sequence[str] = CLASSIFIERS,
     cv_folds: int = 4,
-    test_frac: float = 0.3,
     seed: int = 0,
     min_confidence: float = 0.5,
 ) -> ComparisonTable:
-    """Fit each classifier on ``train`` and count on ``test`` (or on held-out images of ``train``).
+    """Score each classifier on images it was not trained on and choose one (see :func:`choose`).
 
-    Besides the paper's counts (plain predictions), each row counts what the cell would pick: a washer is
-    picked when predicted correct with probability >= ``min_confidence``; the choice uses those."""
+    Without ``test``: grouped folds over the images of ``train`` (up to ``cv_folds``, at most the number of
+    images of the rarer class). With ``test``: one fold, trained on ``train``, scored on ``test``."""
     from sklearn.base import clone
-    from sklearn.model_selection import StratifiedGroupKFold
 
-    if test is None:
-        tr_mask, te_mask = split_images(train.groups, test_frac, seed, train.y)
-        train, test = train.subset(tr_mask), train.subset(te_mask)
     if len(np.unique(train.y)) < 2:
         raise VisionInputError(
             "training images hold only one orientation: need both correct and incorrect washers"
         )
-    folds = int(min(cv_folds, train.n_images))
+    if test is not None:
+        offset = int(train.groups.max()) + 1
+        data = TrainingSet(
+            np.concatenate([train.X, test.X]),
+            np.concatenate([train.y, test.y]),
+            np.concatenate([train.groups, test.groups + offset]),
+            train.image_names,
+            train.feature_params,
+        )
+        n_tr = len(train.y)
+        folds = [(np.arange(n_tr), np.arange(n_tr, len(data.y)))]
+    else:
+        data = train
+        per_class = min(images_per_class(train).values())
+        folds = (
+            grouped_folds(train, int(min(cv_folds, max(2, per_class))), seed) if data.n_images >= 2 else []
+        )
+    if not folds:
+        raise VisionInputError(
+            "cannot hold out whole images: need at least 2 images and, after holding one out, both "
+            f"orientations left to train on ({images_per_class(train)} images per class)"
+        )
     rows = []
+    test_rows = np.concatenate([te for _, te in folds])
     for name in names:
         proto = make_classifier(name, seed)
-        cv_scores = []
-        if folds >= 2:
-            for tr_i, va_i in StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed).split(
-                train.X, train.y, train.groups
-            ):
-                if len(np.unique(train.y[tr_i])) < 2:
-                    continue
-                m = clone(proto).fit(train.X[tr_i], train.y[tr_i])
-                cv_scores.append(_counts(train.y[va_i], m.predict(train.X[va_i]))[6])
-        t0 = time.perf_counter()
-        model = clone(proto).fit(train.X, train.y)
-        fit_s = time.perf_counter() - t0
-        # Best of three: one timing on a shared machine is noise, and the choice may depend on it.
-        pred_times = []
-        for _ in range(3):
+        plain = np.full(len(data.y), -1)
+        picked = np.full(len(data.y), -1)
+        unknown = np.zeros(len(data.y), bool)
+        fold_fp, fold_f, fold_unk, fold_fit, fold_pred = [], [], [], [], []
+        for tr_i, te_i in folds:
             t0 = time.perf_counter()
-            pred = model.predict(test.X)
-            pred_times.append(time.perf_counter() - t0)
-        pred_ms = min(pred_times) * 1e3
-        tp, tn, fp, fn, prec, rec, f = _counts(test.y, pred)
-        proba = model.predict_proba(test.X)
-        p1 = proba[:, list(model.classes_).index(1)]
-        score = np.maximum(p1, 1 - p1)
-        sure = score >= min_confidence
-        picked = ((p1 >= 0.5) & sure).astype(int)
-        _, _, fp_c, _, _, _, f_c = _counts(test.y, picked)
-        cv = np.array(cv_scores) if cv_scores else np.array([np.nan])
+            model = clone(proto).fit(data.X[tr_i], data.y[tr_i])
+            fold_fit.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            proba = model.predict_proba(data.X[te_i])
+            fold_pred.append(time.perf_counter() - t0)
+            p1 = proba[:, list(model.classes_).index(1)]
+            sure = np.maximum(p1, 1 - p1) >= min_confidence
+            plain[te_i] = (p1 >= 0.5).astype(int)
+            picked[te_i] = np.where(sure, plain[te_i], -1)
+            unknown[te_i] = ~sure
+            _, _, fp_k, _, _, _, f_k = _counts(data.y[te_i], picked[te_i])
+            fold_fp.append(fp_k)
+            if (data.y[te_i] == 1).any():
+                fold_f.append(f_k)
+            fold_unk.append(float((~sure).mean()))
+        yt = data.y[test_rows]
+        tp, tn, fp, fn, prec, rec, f = _counts(yt, plain[test_rows])
+        _, _, fp_c, _, _, _, f_c = _counts(yt, picked[test_rows])
+        cv = np.array(fold_f) if fold_f else np.array([np.nan])
         rows.append(
             ComparisonRow(
                 name,
@@ -454,43 +552,50 @@ def compare_classifiers(
                 f,
                 float(cv.mean()),
                 float(cv.std()),
-                fit_s,
-                pred_ms,
+                float(np.mean(fold_fit)),
+                float(np.mean(fold_pred)) * 1e3,
                 float(min_confidence),
                 fp_c,
                 f_c,
-                int((~sure).sum()),
+                int(unknown[test_rows].sum()),
+                int(max(fold_fp)),
+                float(min(fold_f)) if fold_f else 0.0,
+                float(max(fold_unk)),
+                len(folds),
             )
         )
+    n_test = len(test_rows)
     return ComparisonTable(
         tuple(rows),
         choose(rows),
         int(len(train.y)),
-        int(len(test.y)),
+        int(n_test),
         train.n_images,
-        test.n_images,
+        int(len(np.unique(data.groups[test_rows]))),
         describe(train.feature_params),
-        folds,
+        len(folds),
+        tuple(training_warnings(data)),
     )
 
 
 def choose(rows: Sequence[ComparisonRow]) -> str:
-    """Fewest false positives among the picked washers (zero if any has none), then highest F of the
-    picks (unknowns count as not picked), then fastest prediction.
-
-    F values closer than one washer of the held-out set (``1 / (2 * positives - 1)``: what one fewer
-    correct pick does to a perfect F) are a tie: the held-out images cannot tell such classifiers apart,
-    while their prediction times differ by 10x (a boosted or bagged ensemble against a kernel or linear
-    model).
-    """
+    """Fewest false picks on the worst fold, then the highest worst-fold F (unknowns count as misses),
+    then the fewest unknowns on the worst fold, then the highest pooled F of the picks, then the order of
+    ``rows``. Prediction speed never decides: among ties it favoured single trees, whose held-out
+    scores are the least stable."""
     if not rows:
         raise VisionInputError("choose: no classifiers were compared")
-    best_fp = min(r.fp_picked for r in rows)
-    cand = [r for r in rows if r.fp_picked == best_fp]
-    best_f = max(r.f_picked for r in cand)
-    tol = max(1.0 / max(1, 2 * (r.tp + r.fn) - 1) for r in cand) * (1 + 1e-9)
-    cand = [r for r in cand if r.f_picked >= best_f - tol]
-    return min(cand, key=lambda r: (r.predict_ms, -r.f_picked)).name
+    order = {r.name: i for i, r in enumerate(rows)}
+    return min(
+        rows,
+        key=lambda r: (
+            r.worst_fp_picked,
+            -r.worst_f_picked,
+            r.worst_unknown_frac,
+            -r.f_picked,
+            order[r.name],
+        ),
+    ).name
 
 
 # ------------------------------------------------------------------------------------------------ model
@@ -569,8 +674,10 @@ class OrientationModel:
         """Build the training set, compare ``names`` on held-out images, refit the chosen one on all data."""
         from sklearn.base import clone
 
-        fp = feature_params or FeatureParams()
-        data = build_training_set(images, truths_or_labels, identify_params, fp, names=image_names)
+        data = build_training_set(
+            images, truths_or_labels, identify_params, feature_params or FeatureParams(), names=image_names
+        )
+        fp = data.feature_params  # with the tip/hole ratio learned on the training images
         test = None
         if test_images is not None:
             test = build_training_set(
@@ -631,13 +738,15 @@ class OrientationModel:
                 f"predict: image is {image.shape[1]}x{image.shape[0]} but the identification was made on "
                 f"{identification.image_shape[1]}x{identification.image_shape[0]}"
             )
-        X, _ = polar_features(
-            image,
-            np.array([(w.x_px, w.y_px) for w in ws]),
-            np.array([w.radius_px for w in ws]),
-            self.feature_params,
+        radii, from_hole = feature_radii(
+            np.array([w.radius_px for w in ws]), np.array([w.hole_radius_px for w in ws]), self.feature_params
         )
-        return self.predict_features(X, min_confidence)
+        X, _ = polar_features(image, np.array([(w.x_px, w.y_px) for w in ws]), radii, self.feature_params)
+        res = self.predict_features(X, min_confidence)
+        return tuple(
+            dataclasses.replace(r, scaled_by="hole" if h else "tip") if r.score > 0 else r
+            for r, h in zip(res, from_hole.tolist(), strict=True)
+        )
 
     # -------------------------------------------------------------------------------- persistence
 
@@ -646,6 +755,8 @@ class OrientationModel:
             "format": MODEL_FORMAT,
             "classifier": self.classifier,
             "feature_params": self.feature_params.to_dict(),
+            "feature_set": describe(self.feature_params),
+            "normalisation": NORMALISATION,
             "polar_params": {
                 "n_angles": self.feature_params.n_angles,
                 "n_pixels": self.feature_params.n_pixels,
