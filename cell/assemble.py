@@ -207,7 +207,10 @@ def build_real_devices(cfg: CellConfig) -> Devices:
 
 
 def model_cache_key(recipe: Recipe, calibration: Calibration, n_images: int, seed: int) -> str:
-    blob = json.dumps([recipe.digest, calibration.px_per_mm, list(calibration.image_size), n_images, seed])
+    # "hole-scaled": models cached before the features were scaled by the hole radius are retrained.
+    blob = json.dumps(
+        [recipe.digest, calibration.px_per_mm, list(calibration.image_size), n_images, seed, "hole-scaled"]
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -25,11 +25,14 @@ def model_version(model: OrientationModel, path: Path | None) -> str:
 def train_synthetic(recipe: Recipe, calibration: Calibration, n_images: int, seed: int) -> OrientationModel:
     """Train on ``n_images`` rendered feeder scenes (both orientations in every image, truth labels), holding
     out a quarter of the images for the comparison table."""
-    from cell.assemble import identify_params, washer_geometry
+    from cell.assemble import washer_geometry
+    from cell.recipe_vision import params_from_recipe
     from sim_adapters.render import Lighting, random_feeder_scene
 
     geometry = washer_geometry(recipe)
-    params = identify_params(recipe, calibration.px_per_mm)
+    params, features, _ = params_from_recipe(
+        recipe, calibration.px_per_mm, principal_point_xy_px=calibration.principal_point_xy_px
+    )
     w, h = calibration.image_size
     images, truths = [], []
     for k in range(n_images):
@@ -53,6 +56,7 @@ def train_synthetic(recipe: Recipe, calibration: Calibration, n_images: int, see
         test_images=images[:n_test],
         test_labels=truths[:n_test],
         identify_params=params,
+        feature_params=features,
         min_confidence=recipe.vision.orientation.min_confidence,
         recipe_digest=recipe.digest,
         seed=seed,
@@ -80,6 +84,9 @@ def obtain_model(
             log.warning("model_store.cache_refused", path=str(path), error=str(exc))
     log.info("model_store.training", recipe=recipe.name, images=n, seed=seed)
     model = train_synthetic(recipe, calibration, n, seed)
+    failures = model.comparison.gate_failures() if model.comparison else []
+    if failures:  # simulated cells only: the lot runs, but the log says the model would not qualify
+        log.warning("model_store.not_qualified", classifier=model.classifier, reasons=failures)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
     return model, model_version(model, path)

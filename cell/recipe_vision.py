@@ -13,12 +13,18 @@ from vision.teeth import InspectParams, ToothNominal
 
 
 def params_from_recipe(
-    recipe: Any, px_per_mm: float | None = None, size_px: tuple[float, float] | None = None
+    recipe: Any,
+    px_per_mm: float | None = None,
+    size_px: tuple[float, float] | None = None,
+    *,
+    principal_point_xy_px: tuple[float, float] | None = None,
 ) -> tuple[IdentifyParams, FeatureParams, float]:
     """(IdentifyParams, FeatureParams, min_confidence) of a recipe (``cell.recipe.Recipe``).
 
     The size window is ``size_px`` if given, else the recipe's ``vision.feeder.size_px``, else
-    ``od_mm * px_per_mm * (1 -/+ size_tol_frac)``; clearance needs ``px_per_mm``.
+    ``od_mm * px_per_mm * (1 -/+ size_tol_frac)``; clearance needs ``px_per_mm``. The orientation
+    features' phase terms are aligned to ``principal_point_xy_px`` (the feeder calibration's), and off
+    without one; the polar grid is scaled by the hole radius, the tip/hole ratio learned in training.
     """
     fv = recipe.vision.feeder
     where = str(getattr(recipe, "source", None) or getattr(recipe, "name", "recipe"))
@@ -38,11 +44,11 @@ def params_from_recipe(
     )
     pol = fv.polar
     n_angles = int(pol.n_angles)
-    fp = FeatureParams(
+    fp = FeatureParams.for_camera(
+        principal_point_xy_px,
         n_angles=n_angles,
         n_pixels=int(pol.n_pixels),
         l_ignored_frac=float(pol.l_ignored_frac),
-        n_harmonics=min(2, n_angles // 2 - 1),
         tooth_band=tooth_band_for_pitch(float(recipe.geometry.pitch_deg), n_angles=n_angles),
     )
     return ip, fp, float(recipe.vision.orientation.min_confidence)

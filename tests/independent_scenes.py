@@ -43,6 +43,7 @@ class Pose:
 @dataclass(frozen=True)
 class Washer:
     pose: Pose
+    pickable: bool = True  # placed clear of each other and of the border
 
 
 @dataclass(frozen=True)
@@ -70,18 +71,13 @@ def _washer_patch(
     ring = (r >= R_HOLE) & (r < R_ROOT)
     tooth = (r >= R_ROOT - 0.01) & (r < r_tip) & is_tooth_pos & (off <= TOOTH_HALF_DEG)
     metal = ring | tooth
-    if correct:
-        bevel = metal & (r < R_HOLE + BEVEL_PX)
-    else:
-        bevel = tooth & (r > r_tip - BEVEL_PX)
+    bevel = metal & (r < R_HOLE + BEVEL_PX) if correct else tooth & (r > r_tip - BEVEL_PX)
     cov = metal.reshape(n, ss, n, ss).mean(axis=(1, 3))
     bev = bevel.reshape(n, ss, n, ss).mean(axis=(1, 3))
     return cov, bev
 
 
-def render_scene(
-    seed: int, n_washers: int, orientation: bool | None = None
-) -> tuple[np.ndarray, Truth]:
+def render_scene(seed: int, n_washers: int, orientation: bool | None = None) -> tuple[np.ndarray, Truth]:
     """One 1024x768 Mono8 frame and its truth. ``orientation``: True / False for an image of one class (as
     the paper trains), None for a random orientation per washer."""
     rng = np.random.default_rng(seed)

@@ -135,43 +135,55 @@ def test_train_synthetic_then_identify_with_model(capsys, tmp_path):
     assert all(isinstance(w["score"], float) and 0.0 <= w["score"] <= 1.0 for w in known)
 
 
-def test_train_from_one_class_images(capsys, tmp_path):
-    from sim_adapters.washer_model import WasherGeometry
+def _independent_images(tmp_path, specs):
+    """Write independent-renderer frames: specs = (name, seed, orientation True/False/None)."""
+    from independent_scenes import render_scene
 
-    g = WasherGeometry.kartridge(16.4)
     paths = {}
-    for name, seed, frac in (("c1", 11, 1.0), ("c2", 12, 1.0), ("i1", 13, 0.0), ("i2", 14, 0.0)):
-        img, _ = render.random_feeder_scene(
-            seed, 40, g, lighting=render.Lighting.backlit(), frac_correct=frac
-        )
+    for name, seed, orient in specs:
+        img, truth = render_scene(seed, 45, orient)
         paths[name] = tmp_path / f"{name}.png"
         write_image_atomic(paths[name], img)
-    model = tmp_path / "one_class.joblib"
-    argv = [
-        "vision",
-        "train",
-        "--correct",
-        str(paths["c1"]),
-        str(paths["c2"]),
-        "--incorrect",
-        str(paths["i1"]),
-        str(paths["i2"]),
-        "--size-px",
-        "38",
-        "57",
-        "--out",
-        str(model),
-        "--json",
-    ]
+    return paths
+
+
+def _train_argv(paths, correct, incorrect, out, *extra):
+    return [
+        "vision", "train",
+        "--correct", *[str(paths[n]) for n in correct],
+        "--incorrect", *[str(paths[n]) for n in incorrect],
+        "--size-px", "40", "60", "--out", str(out), "--json", *extra,
+    ]  # fmt: skip
+
+
+def test_train_from_one_class_images_guards_and_gate(capsys, tmp_path):
+    """The paper's way (all-correct and all-incorrect images) on frames of an independent renderer: one
+    image per class is refused without --force; 2 + 2 images qualify with --force; images whose labels
+    the pixels cannot support fail the gate, exit 1, nothing written."""
+    paths = _independent_images(
+        tmp_path, [("c1", 0, True), ("i1", 1, False), ("c2", 2, True), ("i2", 3, False), ("c3", 4, True)]
+    )
+    model = tmp_path / "m.joblib"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        code, out, err = _run(capsys, *argv)
-    assert code == 0, err
-    data = json.loads(out)
-    assert data["table"]["test_images"] == 2 and data["table"]["train_images"] == 2
-    assert len(data["table"]["rows"]) == 7
-    assert model.is_file()
-    # Missing image among the inputs: exit 2 and no model written.
+        code, out, err = _run(capsys, *_train_argv(paths, ["c1"], ["i1"], model))
+        assert code == 2 and "fewer than 3" in err and "--force" in err and not model.exists()
+        code, out, err = _run(capsys, *_train_argv(paths, ["c1", "c2"], ["i1", "i2"], model, "--force"))
+        assert code == 0, err
+        data = json.loads(out)
+        assert data["table"]["test_images"] == 4 and data["table"]["cv_folds"] == 2
+        assert data["table"]["gate"]["failures"] == [] and len(data["table"]["rows"]) == 7
+        assert model.is_file()
+        # Correct washers labelled "incorrect": nothing in the pixels separates the two labels.
+        bad = tmp_path / "bad.joblib"
+        code, out, err = _run(capsys, *_train_argv(paths, ["c1", "c2"], ["c3", "i2"], bad, "--force"))
+    assert code == 1 and "does not qualify, not saved" in err, err
+    assert json.loads(out)["model"] is None and not bad.exists()
+    assert not (tmp_path / "bad.joblib.json").exists()
+
+
+def test_train_missing_image_writes_nothing(capsys, tmp_path):
+    paths = _independent_images(tmp_path, [("i1", 1, False)])
     model2 = tmp_path / "never.joblib"
     code, _, err = _run(
         capsys,

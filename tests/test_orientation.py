@@ -29,6 +29,8 @@ from cell.cli.vision import synthetic_scenes  # noqa: E402
 from sim_adapters.washer_model import WasherGeometry  # noqa: E402
 
 IP = IdentifyParams.from_mm(16.4, 2.9, 0.2)
+#: The project renderer's camera: principal point at the image centre (its phase cues need it).
+FP_RENDER = FeatureParams.for_camera(((1024 - 1) / 2, (768 - 1) / 2))
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +38,9 @@ def trained() -> OrientationModel:
     images, truths, _ = synthetic_scenes(24, seed=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return OrientationModel.train(images, truths, identify_params=IP, min_confidence=0.8, seed=0)
+        return OrientationModel.train(
+            images, truths, identify_params=IP, feature_params=FP_RENDER, min_confidence=0.8, seed=0
+        )
 
 
 def _picked_counts(model, images, truths, ip):
@@ -78,16 +82,19 @@ def test_comparison_table_has_the_seven_classifiers(trained):
     text = table.format_table()
     for name in CLASSIFIERS:
         assert name in text
-    assert "Table I" in text and "held-out" in text
+    assert "Table I" in text and "not trained on its image" in text and "worst fold" in text
     chosen = table.row(table.chosen)
-    assert chosen.fp_picked == min(r.fp_picked for r in table.rows)
+    assert chosen.worst_fp_picked == min(r.worst_fp_picked for r in table.rows)
+    assert chosen.gate_failures() == [], text
+    assert trained.feature_params.tip_hole_ratio == pytest.approx(1.4, abs=0.2)
     assert chosen.min_confidence == pytest.approx(0.8)
     print(text)
     assert trained.classifier == table.chosen
-    # Held-out images are disjoint from the training images and both classes are in both.
-    assert table.test_images >= 1 and table.train_images >= 2
+    # Every washer is scored once, by a fold that did not train on its image; unknowns are counted.
+    assert table.test_images == table.train_images == 24 and table.cv_folds == 4
     for r in table.rows:
         assert r.tp + r.tn + r.fp + r.fn == table.n_test
+        assert 0 <= r.n_unknown <= table.n_test
 
 
 def test_unseen_seeds_same_lighting_mix(trained):
@@ -103,7 +110,9 @@ def test_unseen_washer_size(trained, od_mm, n_washers):
     images, truths, _ = synthetic_scenes(3, seed=78 + int(od_mm), geometry=g, n_washers=n_washers)
     c = _picked_counts(trained, images, truths, IdentifyParams.from_mm(od_mm, 2.9, 0.2))
     assert c["fp"] == 0, c
-    assert c["f"] >= 0.99, c
+    # 0.97, not 0.99: the worst-fold choice deploys the SVC (the forest had a false pick on one fold),
+    # which leaves 2..3 washers of an unseen size unknown, and unknowns count as misses.
+    assert c["f"] >= 0.97, c
 
 
 @pytest.mark.parametrize("preset", ["backlit", "frontlit_grey"])
@@ -116,25 +125,41 @@ def test_unseen_lamp_position(trained, preset):
     assert c["f"] >= 0.99, c
 
 
-def _row(name, fp, f, ms, tp=100, fn=0):
-    return ComparisonRow(name, tp, 100, fp, fn, 1.0, 1.0, f, f, 0.0, 0.1, ms, 0.8, fp, f, 0)
+def _row(name, worst_fp, worst_f, ms, unk=0.0, f=None):
+    f = worst_f if f is None else f
+    return ComparisonRow(
+        name, 100, 100, 0, 0, 1.0, 1.0, f, f, 0.0, 0.1, ms, 0.8, worst_fp, f, 0, worst_fp, worst_f, unk, 4
+    )
 
 
-def test_choice_rule_zero_false_positives_then_f_then_speed():
-    # A false positive loses against any F; a clearly better F wins against speed.
+def test_choice_rule_worst_fold_false_picks_then_f_never_speed():
+    # A false pick on any fold loses against any F; then the worst fold's F decides, then its unknowns.
     assert choose([_row("fast", 1, 1.0, 0.1), _row("slow", 0, 0.9, 9.0)]) == "slow"
     assert choose([_row("fast", 0, 0.95, 0.1), _row("slow", 0, 0.99, 9.0)]) == "slow"
-    # One washer of 100 positives apart (199 / 200 -> F = 198 / 199): a tie, the faster one is chosen.
-    assert choose([_row("slow", 0, 1.0, 9.0), _row("fast", 0, 198 / 199, 0.1)]) == "fast"
-    assert choose([_row("slow", 0, 1.0, 9.0), _row("fast", 0, 196 / 198, 0.1)]) == "slow"
+    assert choose([_row("a", 0, 0.99, 0.1, unk=0.05), _row("b", 0, 0.99, 9.0, unk=0.01)]) == "b"
+    # A full tie is broken by the order of the rows, never by the prediction time.
+    assert choose([_row("slow", 0, 1.0, 9.0), _row("fast", 0, 1.0, 0.1)]) == "slow"
+
+
+def test_gate_names_each_failed_criterion():
+    assert _row("ok", 0, 0.96, 1.0, unk=0.1).gate_failures() == []
+    reasons = " ".join(_row("bad", 2, 0.5, 1.0, unk=0.3).gate_failures())
+    assert "2 false picks" in reasons and "F 0.500 < 0.95" in reasons and "30.0 % unknown" in reasons
 
 
 def test_extra_linear_classifier_can_be_compared():
     images, truths, _ = synthetic_scenes(10, seed=5)
-    train = build_training_set(images, truths, IP, FeatureParams())
-    table = compare_classifiers(train, names=("LogisticRegression", "GaussianNB"), cv_folds=2, test_frac=0.3)
-    lr = table.row("LogisticRegression")
-    assert lr.fp_picked == 0 and lr.f_picked >= 0.95, table.format_table()
+    train = build_training_set(images, truths, IP, FP_RENDER)
+    table = compare_classifiers(
+        train, names=("LogisticRegression", "GaussianNB"), cv_folds=2, min_confidence=0.8
+    )
+    lr, nb = table.row("LogisticRegression"), table.row("GaussianNB")
+    assert lr.n_folds == 2 and lr.tp + lr.tn + lr.fp + lr.fn == table.n_test
+    # The linear model beats naive Bayes on false picks and F; which one is chosen follows from that.
+    assert lr.worst_fp_picked < nb.worst_fp_picked and lr.worst_f_picked > nb.worst_f_picked, (
+        table.format_table()
+    )
+    assert table.chosen == "LogisticRegression"
     with pytest.raises(VisionInputError, match="LogisticRegression"):
         compare_classifiers(train, names=("Perceptron",))
 
@@ -150,7 +175,7 @@ def test_lamp_invariant_features_follow_the_washer_not_the_image():
     img[ring] = 60 + 40 * np.cos(ang[ring] - 0.7) + 15 * np.cos(2 * ang[ring] + 0.3)
     img[(r >= 22) & (r < 24)] = 200 - 50 * (np.cos(ang[(r >= 22) & (r < 24)] + 2.0) > 0.5)  # a shadow
     img = img.astype(np.uint8)
-    fp = FeatureParams(align="none")
+    fp = FeatureParams(align="none", n_harmonics=2, n_invariant_harmonics=2)
     c, rad = np.array([[100.0, 100.0]]), np.array([22.0])
     f0, _ = polar_features(img, c, rad, fp)
     f1, _ = polar_features(np.ascontiguousarray(np.rot90(img)), c, rad, fp)
@@ -163,7 +188,7 @@ def test_lamp_invariant_features_follow_the_washer_not_the_image():
 
 
 def test_models_saved_without_invariant_features_keep_their_layout():
-    d = FeatureParams().to_dict()
+    d = FP_RENDER.to_dict()
     assert d["n_invariant_harmonics"] == 2
     del d["n_invariant_harmonics"]
     old = FeatureParams.from_dict(d)
@@ -176,9 +201,9 @@ def test_aligned_harmonics_beat_the_raw_polar_image():
     images, truths, _ = synthetic_scenes(6, seed=5)
     test_images, test_truths, _ = synthetic_scenes(3, seed=6)
     scores = {}
-    for fp in (FeatureParams(kind="raw", align="none", n_angles=50, n_pixels=25), FeatureParams()):
+    for fp in (FeatureParams(kind="raw", align="none", n_angles=50, n_pixels=25, scale_by="tip"), FP_RENDER):
         train = build_training_set(images, truths, IP, fp)
-        test = build_training_set(test_images, test_truths, IP, fp)
+        test = build_training_set(test_images, test_truths, IP, train.feature_params)
         table = compare_classifiers(train, test, names=("SVC",), cv_folds=1)
         scores[fp.kind] = table.rows[0].f
     assert scores["harmonics"] > scores["raw"] + 0.1, scores
@@ -194,8 +219,12 @@ def test_alignment_rotates_with_the_reference_direction():
     ang = np.arctan2(yy - 100, xx - 100)
     ring = (r > 14) & (r < 22)
     img[ring] = (60 + 40 * np.cos(ang[ring])).astype(np.uint8)  # bright towards +x
-    fp_lamp_right = FeatureParams(align="lamp", lamp_xy_px=(300.0, 100.0))  # lamp -> washer points to -x
-    fp_lamp_left = FeatureParams(align="lamp", lamp_xy_px=(-100.0, 100.0))  # lamp -> washer points to +x
+    fp_lamp_right = FeatureParams(
+        align="lamp", lamp_xy_px=(300.0, 100.0), n_harmonics=2
+    )  # lamp -> washer points to -x
+    fp_lamp_left = FeatureParams(
+        align="lamp", lamp_xy_px=(-100.0, 100.0), n_harmonics=2
+    )  # lamp -> washer points to +x
     f1, v1 = polar_features(img, np.array([[100.0, 100.0]]), np.array([22.0]), fp_lamp_right)
     f2, v2 = polar_features(img, np.array([[100.0, 100.0]]), np.array([22.0]), fp_lamp_left)
     assert v1.all() and v2.all()
@@ -315,3 +344,45 @@ def test_labels_from_flag_and_from_points(tmp_path):
         compare_classifiers(
             build_training_set([img, img], ["correct", "correct"], IP, fp), names=("GaussianNB",)
         )
+
+
+# ------------------------------------------------------------------ a renderer built to break the features
+
+
+def test_independent_renderer_trained_the_papers_way():
+    """2 all-correct + 2 all-incorrect frames of an independent renderer (overhead lamp, principal point
+    off the image centre, per-washer gain, tips scattering 0.25 px, cue in a 0.4 px bevel at the hole
+    edge or the tips). Hole-scaled features qualify and hold on unseen mixed frames; the old features
+    (tip-scaled, aligned to the image centre) do not qualify on the same images."""
+    from independent_scenes import PRINCIPAL_POINT, PX_PER_MM, render_scene
+
+    ip = IdentifyParams.from_mm(20.0, PX_PER_MM, 0.2)
+    train = [render_scene(s, 45, s % 2 == 0) for s in range(4)]
+    unseen = [render_scene(100 + s, 60, None) for s in range(3)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = OrientationModel.train(
+            [i for i, _ in train],
+            [t for _, t in train],
+            identify_params=ip,
+            feature_params=FeatureParams.for_camera(PRINCIPAL_POINT),
+            min_confidence=0.8,
+        )
+        old = OrientationModel.train(
+            [i for i, _ in train],
+            [t for _, t in train],
+            identify_params=ip,
+            feature_params=FeatureParams(
+                align="optical_centre", n_harmonics=2, n_invariant_harmonics=2, scale_by="tip"
+            ),
+            min_confidence=0.8,
+        )
+    assert model.comparison.gate_failures() == [], model.comparison.format_table()
+    assert any("fewer than 3" in w for w in model.comparison.warnings)
+    assert old.comparison.gate_failures(), old.comparison.format_table()
+    c = _picked_counts(model, [i for i, _ in unseen], [t for _, t in unseen], ip)
+    n = c["tp"] + c["fp"] + c["fn"] + c["tn"]
+    assert n >= 150, c
+    assert c["fp"] == 0 and c["f"] >= 0.99 and c["unknown"] <= 0.05 * n, c
+    res = model.predict(unseen[0][0], identify(unseen[0][0], ip))
+    assert {r.scaled_by for r in res if r.score > 0} == {"hole"}

@@ -432,6 +432,11 @@ class Calibration:
         )
         return cls(k, np.zeros(5), (w, h), hom, frame, 0.0, 0.0, None, _now(), "synthetic")
 
+    @property
+    def principal_point_xy_px(self) -> tuple[float, float]:
+        """Where the optical axis meets the image (cx, cy of the intrinsics), px."""
+        return float(self.camera_matrix[0, 2]), float(self.camera_matrix[1, 2])
+
     # -- mappings ------------------------------------------------------------------------------------
 
     def pixel_to_feeder_mm(self, points_xy: np.ndarray) -> np.ndarray:

@@ -77,8 +77,10 @@ def _cmd_identify(args) -> int:
         conf = args.min_confidence
     model = None
     if args.model is not None:
+        # The model carries its own feature parameters (the tip/hole ratio is learned in training); the
+        # recipe digest ties it to the recipe's vision sections.
         model = OrientationModel.load(
-            args.model, expect_recipe_digest=recipe.digest if recipe is not None else None, expect_features=fp
+            args.model, expect_recipe_digest=recipe.digest if recipe is not None else None
         )
     from vision.identify import identify
 
@@ -252,7 +254,8 @@ def _cmd_train(args) -> int:
             ip, fp, conf = params_from_recipe(recipe, ppm, size)
         else:
             ip = IdentifyParams(size_px=size) if size else IdentifyParams.from_mm(DEFAULT_OD_MM, ppm, 0.2)
-            fp, conf = FeatureParams(), 0.9
+            # The rendered camera's principal point is the image centre.
+            fp, conf = FeatureParams.for_camera(((1024 - 1) / 2, (768 - 1) / 2)), 0.9
         images, labels, _ = synthetic_scenes(args.synthetic, args.seed, geometry=geometry, px_per_mm=ppm)
         names = [f"synthetic seed {args.seed} #{k}" for k in range(len(images))]
         description = f"{args.synthetic} rendered feeder scenes (mixed lighting), seed {args.seed}"
@@ -287,6 +290,14 @@ def _cmd_train(args) -> int:
         description = f"{len(images)} labelled images"
     if args.min_confidence is not None:
         conf = args.min_confidence
+    from vision.orientation import build_training_set, training_warnings
+
+    data = build_training_set(images, labels, ip, fp, names=names)
+    warned = training_warnings(data)
+    for w in warned:
+        print(f"cell: warning: {w}", file=sys.stderr)
+    if warned and not args.force:
+        raise InputError("train", "too few images per class to qualify a model; add images or pass --force")
     model = OrientationModel.train(
         images,
         labels,
@@ -298,8 +309,20 @@ def _cmd_train(args) -> int:
         image_names=names,
         description=description,
     )
-    model.save(out)
     table = model.comparison
+    failures = table.gate_failures()
+    if failures:
+        # Nothing is written: a model that does not qualify on images it has not seen must not deploy.
+        if args.json:
+            print(json.dumps({"model": None, "classifier": model.classifier, "table": table.to_dict()}))
+        else:
+            print(table.format_table())
+        print(
+            f"cell: error: {model.classifier} does not qualify, not saved: {'; '.join(failures)}",
+            file=sys.stderr,
+        )
+        return 1
+    model.save(out)
     if args.json:
         print(
             json.dumps(
@@ -357,6 +380,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     pt.add_argument("--synthetic", type=int, metavar="N_IMAGES", help="train on N rendered scenes instead")
     pt.add_argument("--seed", type=int, default=0, help="seed of the scenes, splits and classifiers")
     pt.add_argument("--out", required=True, metavar="MODEL", help="model file to write (plus MODEL.json)")
+    pt.add_argument(
+        "--force",
+        action="store_true",
+        help="train although a class comes from fewer than 3 images (the qualification gate still applies)",
+    )
     _common(pt)
     pt.set_defaults(func=_cmd_train)
 
