@@ -87,6 +87,7 @@ def _versions() -> dict[str, str]:
 def _bench_identify(repeats: int, seed: int) -> dict[str, Any]:
     from sim_adapters.render import random_feeder_scene
     from sim_adapters.washer_model import WasherGeometry
+    from vision.features import FeatureParams
     from vision.identify import IdentifyParams, identify
     from vision.orientation import OrientationModel
 
@@ -99,6 +100,8 @@ def _bench_identify(repeats: int, seed: int) -> dict[str, Any]:
         [im for im, _ in train],
         [truth for _, truth in train],
         identify_params=ip,
+        # The rendered camera's principal point is the image centre, as the model store passes it.
+        feature_params=FeatureParams.for_camera(((1024 - 1) / 2, (768 - 1) / 2)),
         min_confidence=0.8,
         seed=seed,
     )
