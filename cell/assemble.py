@@ -236,4 +236,5 @@ def build_controller(
         model_version=model_version,
         on_progress=on_progress,
         pallet_operator=pallet_operator,
+        interlocks=cfg.interlocks.settings(),
     )

@@ -10,10 +10,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from adapters.protocols import Pose
+from cell.core import interlocks as il
 from cell.errors import ConfigError
+from cell.packml import Command
 from cell.recipe import parse_yaml
 from cell.schema_errors import cross_error, format_validation_error
 
@@ -160,6 +162,96 @@ class SimulationSection(_Section):
     inspection_camera_ip: str = "127.0.0.2"
 
 
+class InterlockRowSection(_Section):
+    """One row of the interlock table (see ``cell packml table``)."""
+
+    name: str = Field(pattern=r"^[a-z][a-z0-9_]*$", max_length=32)
+    input: str = Field(description="the input read: " + ", ".join(il.SOURCES))
+    reaction: Literal["hold", "abort"]
+    alarm: str = Field(pattern=r"^[A-Z][A-Z0-9_]*$", max_length=32)
+    remedy: str = Field(min_length=1, max_length=200)
+    blocks: list[str] = Field(
+        default_factory=lambda: [c.name.lower() for c in il.MOTION_LEADING_COMMANDS],
+        description="operator commands refused while this interlock is open",
+    )
+    fault_codes: list[str] = Field(default_factory=list, description="device fault codes meaning this")
+    implied_by: list[str] = Field(default_factory=list, description="interlocks that explain this one")
+
+    @field_validator("input")
+    @classmethod
+    def _known_input(cls, v: str) -> str:
+        if v not in il.SOURCES:
+            raise ValueError(f"unknown input {v!r}; inputs are {', '.join(il.SOURCES)}")
+        return v
+
+    @field_validator("blocks")
+    @classmethod
+    def _commands(cls, v: list[str]) -> list[str]:
+        allowed = [c.name.lower() for c in Command]
+        for c in v:
+            if c not in allowed:
+                raise ValueError(f"unknown PackML command {c!r}; commands are {', '.join(allowed)}")
+        return v
+
+    def row(self) -> il.InterlockRow:
+        return il.InterlockRow(
+            self.name,
+            self.input,
+            il.Reaction(self.reaction),
+            self.alarm,
+            self.remedy,
+            blocks=tuple(Command[b.upper()] for b in self.blocks),
+            fault_codes=tuple(self.fault_codes),
+            implied_by=tuple(self.implied_by),
+        )
+
+
+def _default_rows() -> list[InterlockRowSection]:
+    return [
+        InterlockRowSection(
+            name=r.name,
+            input=r.input,
+            reaction=r.reaction.value,
+            alarm=r.alarm,
+            remedy=r.remedy,
+            blocks=[c.name.lower() for c in r.blocks],
+            fault_codes=list(r.fault_codes),
+            implied_by=list(r.implied_by),
+        )
+        for r in il.DEFAULT_TABLE
+    ]
+
+
+class InterlocksSection(_Section):
+    """Interlock inputs, how often they are polled, and the PackML reaction to each (``rows`` replaces the
+    default table as a whole)."""
+
+    poll_period_ms: int = Field(
+        default=round(il.DEFAULT_POLL_PERIOD_S * 1000),
+        ge=10,
+        le=250,
+        description="Modbus I/O and robot state poll period; alarms must be raised within 0.5 s",
+    )
+    rows: list[InterlockRowSection] = Field(default_factory=_default_rows)
+
+    @model_validator(mode="after")
+    def _safe_table(self) -> InterlocksSection:
+        names = [r.name for r in self.rows]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                raise cross_error(f"rows.{i}.name", name, "duplicate interlock name")
+        for i, r in enumerate(self.rows):
+            for other in r.implied_by:
+                if other not in names:
+                    raise cross_error(f"rows.{i}.implied_by", other, f"no interlock named {other!r}")
+        if not any(r.input == "io.estop_ok" and r.reaction == "abort" for r in self.rows):
+            raise cross_error("rows", names, "the E-stop chain (io.estop_ok) must have an abort row")
+        return self
+
+    def settings(self) -> il.InterlockSettings:
+        return il.InterlockSettings(tuple(r.row() for r in self.rows), self.poll_period_ms / 1000.0)
+
+
 class CellConfig(_Section):
     schema_version: Literal[1]
     name: str = Field(min_length=1, max_length=64)
@@ -170,6 +262,7 @@ class CellConfig(_Section):
     workspace: Workspace
     model: ModelSection
     simulation: SimulationSection = Field(default_factory=SimulationSection)
+    interlocks: InterlocksSection = Field(default_factory=InterlocksSection)
 
     @model_validator(mode="after")
     def _poses_inside(self) -> CellConfig:

@@ -39,6 +39,8 @@ import structlog
 
 from adapters.errors import DeviceError
 from adapters.protocols import Camera, CellIO, Feeder, Light, Pose, Robot
+from cell.core.interlocks import InterlockSettings
+from cell.interlock_monitor import InterlockSupervisor
 from cell.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
 from cell.strategy import Action, Decision, FeederCounts, FeederStrategy
 from cell.vision_stack import FeederView, InspectionView, Target, VisionStack
@@ -181,9 +183,24 @@ class CellController:
         mode: UnitMode = UnitMode.PRODUCTION,
         on_progress: Callable[[CellController], None] | None = None,
         pallet_operator: Callable[[], bool] | None = None,
+        interlocks: InterlockSettings | None = None,
     ) -> None:
         self.stats = Stats()
-        self.devices = Devices(*(_Timed(d, self.stats) for d in devices.all()))
+        self.machine = PackMLMachine(steps=STEPS, mode=mode, on_enter=None)
+        # Interlocks: monitored while run() runs; every robot/feeder motion is checked before it is sent.
+        self.interlocks = InterlockSupervisor(
+            devices.io,
+            devices.robot,
+            interlocks or InterlockSettings(),
+            machine=self.machine,
+            raise_alarm=self._interlock_alarm,
+            clear_alarm=self._clear_alarm_id,
+            wake=lambda: self._commands.put_nowait((None, None)),
+        )
+        timed = Devices(*(_Timed(d, self.stats) for d in devices.all()))
+        timed.robot = self.interlocks.guard(timed.robot, "robot")
+        timed.feeder = self.interlocks.guard(timed.feeder, "feeder")
+        self.devices = timed
         self.raw_devices = devices
         self.vision = vision
         self.strategy = strategy
@@ -195,7 +212,6 @@ class CellController:
         self.model_version = model_version
         self.on_progress = on_progress
         self.pallet_operator = pallet_operator
-        self.machine = PackMLMachine(steps=STEPS, mode=mode, on_enter=None)
         self.machine.add_listener(self._on_state_change)
         self.pallet = Pallet(settings.pallet_rows, settings.pallet_cols, settings.reject_capacity)
         self.in_flight: PartInFlight | None = None
@@ -249,6 +265,7 @@ class CellController:
                 self.send(cmd).add_done_callback(lambda f: f.cancelled() or f.exception())
         await self._connect()
         try:
+            await self.interlocks.start()
             while not self.finished.is_set():
                 await self._safe_point()
                 st = self.machine.state
@@ -264,6 +281,7 @@ class CellController:
                     await self._wait_command(0.1)  # wake now and then: shutdown() may have been called
         finally:
             await self._cancel_lookahead()
+            await self.interlocks.stop()
         return self.machine.state
 
     async def _connect(self) -> None:
@@ -276,10 +294,16 @@ class CellController:
             await getattr(dev, how)()
 
     async def _safe_point(self) -> None:
+        self.interlocks.react()  # an open interlock holds or aborts the unit before anything else happens
         # One command per acting state: a command queued behind Reset waits until Resetting has finished.
         while not self._commands.empty() and self.machine.state not in ACTING_STATES:
             cmd, fut = self._commands.get_nowait()
+            if cmd is None:
+                continue  # a wake-up (an interlock changed): the reaction above has been applied
             try:
+                reason = await self.interlocks.refusal(cmd)
+                if reason is not None:
+                    raise CommandRefused(self.machine.state, cmd, reason)
                 self.machine.command(cmd)
                 self._log.info("cell.command", command=cmd.label, state=self.machine.state.label)
                 if not fut.done():
@@ -307,6 +331,8 @@ class CellController:
             await coro
         except DeviceError as exc:
             await self._cancel_lookahead()
+            if await self.interlocks.handles(exc):
+                return  # an open interlock: its alarm and reaction (hold/abort) replace the device alarm
             code = exc.kind.upper() if exc.kind != "device_error" else (exc.code or "ERROR")
             self._alarm(f"DEVICE_{code}", "fault", str(exc))
             if self.machine.accepts("abort"):
@@ -833,6 +859,18 @@ class CellController:
         alarm_id = self.trace.raise_alarm(lot, code=code, category=category, message=message, part_id=part)
         self._active_alarm = (code, alarm_id)
         self._log.warning("cell.alarm", code=code, category=category, message=message)
+
+    def _interlock_alarm(self, code: str, category: str, message: str, t_wall_s: float) -> int:
+        self.alarms.append((code, message))
+        part = self.in_flight.part_id if self.in_flight else None
+        lot = self.settings.lot_id if self._lot_started else None
+        self._log.warning("cell.alarm", code=code, category=category, message=message)
+        return self.trace.raise_alarm(
+            lot, code=code, category=category, message=message, part_id=part, t=t_wall_s
+        )
+
+    def _clear_alarm_id(self, alarm_id: int) -> None:
+        self.trace.clear_alarm(alarm_id)
 
     def _clear_alarm(self) -> None:
         if self._active_alarm is not None:

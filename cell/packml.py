@@ -177,6 +177,8 @@ TRANSITIONS: tuple[Row, ...] = (
     Row(S.EXECUTE, "suspend", S.SUSPENDING),
     Row(S.SUSPENDED, "unsuspend", S.UNSUSPENDING),
     Row(S.EXECUTE, "hold", S.HOLDING),
+    # an interlock (guard door) holds a starved or blocked cell as the operator's Hold does
+    *(Row(s, "hold", S.HOLDING) for s in (S.SUSPENDING, S.SUSPENDED, S.UNSUSPENDING)),
     Row(S.EXECUTE, "complete", S.COMPLETING),
     *(Row(s, "abort", S.ABORTING) for s in _ABORT_SOURCES),
 )

@@ -255,9 +255,10 @@ def test_estop_during_a_move_with_a_part_in_the_gripper_is_finished_after_recove
         robot.faults.arm("move_to", DeviceFault(robot.name, "E-stop pressed", code="E_ESTOP"))
         await until(c, lambda c: c.state == State.ABORTED)
         assert c.in_flight is not None, "the washer in the gripper keeps its record"
-        await send(c, Command.CLEAR)
-        await until(c, lambda c: c.state in (State.ABORTED, State.STOPPED))
-        assert c.state == State.ABORTED, "clearing with the E-stop still pressed fails"
+        assert "ESTOP" in [code for code, _ in c.alarms]
+        with pytest.raises(CommandRefused, match="robot_estop open"):
+            await send(c, Command.CLEAR)  # refused while the E-stop is pressed
+        assert c.state == State.ABORTED
         robot.estop = False  # the operator releases the E-stop
         await send(c, Command.CLEAR)
         await until(c, lambda c: c.state == State.STOPPED)
