@@ -84,3 +84,7 @@ simulation:
   # No simulated operator on a real cell: with a simulator twin served on this PC (`cell sim serve`), the
   # default (true) would let that twin "exchange" the real pallet.
   auto_pallet_exchange: false
+interlocks:
+  poll_period_ms: 50       # guard door, E-stop chain and the robot's E-stop/power state
+  # rows: replace the default table as a whole (cell packml table --config FILE prints it), e.g.
+  # - {name: door, input: io.door_closed, reaction: hold, alarm: DOOR_OPEN, remedy: "close the door, then Unhold"}

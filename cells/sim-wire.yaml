@@ -62,3 +62,5 @@ simulation:
   io_port: 5020
   feeder_camera_ip: 127.0.0.1
   inspection_camera_ip: 127.0.0.2
+interlocks:
+  poll_period_ms: 100      # door, E-stop chain and robot state; rows: the default table (cell packml table)

@@ -29,7 +29,9 @@ Fault knobs (methods, or JSON lines on the control port when run as a process):
                                            and the connection is closed instead of replying.
 ``{"cmd": "silence_next", "skill": K}``    the next request ``K`` is executed but never answered.
 ``{"cmd": "reach", "box": [6 numbers]}``   reachable box x/y/z min/max mm; outside -> ``E_UNREACHABLE``.
-``{"cmd": "status"}``                      pose, joints, gripper, power, estop, program, request counts.
+``{"cmd": "status"}``                      pose, joints, gripper, power, estop, program, request counts
+                                           (``executed`` per skill; ``received_skills``: every request
+                                           line per skill, also the refused ones).
 ``{"cmd": "shutdown"}``                    stop the process.
 =========================================  ===============================================================
 
@@ -165,6 +167,8 @@ class VPlusSim:
         self.err_latch = "0"
         self.received: list[str] = []  # every request line received while the program answered
         self.executed: Counter[str] = Counter()  # skills executed (motions started, signals set ...)
+        # skills of every request line received, also those refused (E_ESTOP): what a client *sent*
+        self.received_skills: Counter[str] = Counter()
         self._drop_next: set[str] = set()
         self._silence_next: set[str] = set()
         self._segment: _Segment | None = None
@@ -261,6 +265,7 @@ class VPlusSim:
             "err": self.err_latch,
             "executed": dict(self.executed),
             "received": len(self.received),
+            "received_skills": dict(self.received_skills),
         }
 
     # -- motion model ---------------------------------------------------------------------------------
@@ -511,6 +516,7 @@ class VPlusSim:
                     if not line or self.program != "running":
                         continue
                     self.received.append(line)
+                    self.received_skills[line.split(":", 2)[1] if line.count(":") else ""] += 1
                     reply = await self._execute(line, t_recv)
                     if reply is _DROP:
                         self._log.info("vplus_sim_dropping_connection", line=line)

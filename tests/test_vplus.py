@@ -792,14 +792,26 @@ def test_cli_bad_input_and_device_fault(sim_process, capsys):
         parse_pose("480,20,abc,0,180,0")
     assert control(sim_process, cmd="estop", on=True)["estop"] is True
     try:
-        assert robot_cli([*base, "move-to", "480,20,200,0,180,0"]) == 1
+        # the robot's own state is read first: E-stop pressed -> refused with exit 2, no motion on the wire
+        sent_before = control(sim_process, cmd="status")["received_skills"]
+        assert robot_cli([*base, "move-to", "480,20,200,0,180,0"]) == 2
+        assert robot_cli([*base, "gripper", "open"]) == 2
         from cell.cli import device_robot
 
         parser = argparse.ArgumentParser()
         device_robot.register(parser.add_subparsers())
         args = parser.parse_args([*base, "move-to", "480,20,200,0,180,0"])
-        with pytest.raises(DeviceFault, match="E_ESTOP"):
+        with pytest.raises(InputError, match="E-stop pressed.*high power off"):
             args.func(args)
+        control(sim_process, cmd="estop", on=False)  # released, but high power still off
+        with pytest.raises(InputError, match="refused, nothing sent: .*high power off"):
+            args.func(args)
+        sent = control(sim_process, cmd="status")["received_skills"]
+        for skill in ("move_to", "break", "gripper_open", "set_speed"):
+            assert sent.get(skill, 0) == sent_before.get(skill, 0), skill
+        control(sim_process, cmd="power", on=True)
+        assert robot_cli([*base, "move-to", "480,20,200,0,180,0"]) == 0
+        assert control(sim_process, cmd="status")["received_skills"]["move_to"] == sent.get("move_to", 0) + 1
     finally:
         control(sim_process, cmd="estop", on=False)
         control(sim_process, cmd="power", on=True)

@@ -8,7 +8,8 @@
 
 Exit codes follow ``cell``: 0 done, 1 a device fault (the message names the robot and the code, e.g.
 ``robot: E_ESTOP move_to: emergency stop``), 2 bad input (a malformed pose, a pose outside the envelope,
-a speed outside 1..100). The default envelope is the generous Viper s850 box of
+a speed outside 1..100) or a motion refused because the robot's state reports E-stop or power off (``move-to``
+and ``gripper`` read the state first; nothing is sent). The default envelope is the generous Viper s850 box of
 :data:`adapters.vplus.VIPER_S850_ENVELOPE` (x, y -860..860 mm, z -350..1100 mm, base frame).
 """
 
@@ -24,7 +25,7 @@ from dataclasses import asdict
 
 import structlog
 
-from adapters.protocols import Pose
+from adapters.protocols import Pose, RobotState
 from adapters.vplus import DEFAULT_PORT, VIPER_S850_ENVELOPE, VPlusRobot, VPlusTimeouts, WorkspaceEnvelope
 from cell.errors import InputError
 
@@ -58,6 +59,21 @@ def parse_envelope(text: str) -> WorkspaceEnvelope:
         raise InputError("--envelope", str(exc)) from None
 
 
+#: Sub-commands that move the arm or the gripper: refused while the robot reports E-stop or power off.
+MOVING_COMMANDS = frozenset({"move-to", "gripper"})
+
+
+def refuse_unless_ready(state: RobotState, command: str) -> None:
+    """Raise InputError (exit 2, nothing sent) when the robot's own state forbids motion."""
+    why = []
+    if state.estop:
+        why.append("E-stop pressed (release it at the robot controller)")
+    if not state.power_on:
+        why.append("high power off (enable it on the pendant or controller)")
+    if why:
+        raise InputError(command, f"refused, nothing sent: the robot reports {' and '.join(why)}")
+
+
 def _pose_dict(pose: Pose) -> dict:
     return {k: round(v, 3) for k, v in asdict(pose).items()}
 
@@ -73,6 +89,8 @@ async def _run(args: argparse.Namespace, envelope: WorkspaceEnvelope, target: Po
     }
     try:
         await robot.connect()
+        if args.robot_command in MOVING_COMMANDS:
+            refuse_unless_ready(await robot.state(), args.robot_command)
         if args.speed is not None:
             await robot.set_speed(args.speed)
             out["speed_pct"] = args.speed
