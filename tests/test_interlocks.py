@@ -1,0 +1,436 @@
+"""Interlocks: the table and its pure decisions, the monitor and the motion guard over in-process simulated
+devices, lots with the door opened / the E-stop pressed mid-lot (in-process and over the wire)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sqlite3
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import yaml
+from test_cell_cycle import cell_files, check_books, run, send, session, until  # noqa: F401 - fixture
+
+from cell import assemble
+from cell.cli import main
+from cell.config import load_config
+from cell.core.interlocks import (
+    DEFAULT_TABLE,
+    EVENT_SOURCES,
+    InterlockOpen,
+    InterlockSettings,
+    Reaction,
+    Snapshot,
+    command_refusal,
+    evaluate,
+    format_table,
+    io_values,
+    may_move,
+    motion_refusal,
+    respond,
+    robot_values,
+)
+from cell.errors import ConfigError
+from cell.interlock_monitor import InterlockMonitor, MotionGuard
+from cell.packml import Command, CommandRefused, State
+from adapters.protocols import FeederAction, IOInputs, Pose, RobotState
+
+REPO = Path(__file__).resolve().parents[1]
+SAFE_IO = IOInputs(part_present=False, door_closed=True, estop_ok=True)
+SAFE_ROBOT = RobotState(True, power_on=True, estop=False)
+
+
+def snap(io: IOInputs = SAFE_IO, robot: RobotState = SAFE_ROBOT) -> Snapshot:
+    return Snapshot().with_group("io", io_values(io), 1.0).with_group("robot", robot_values(robot), 1.0)
+
+
+def names(trips) -> list[str]:
+    return [t.name for t in trips]
+
+
+# ------------------------------------------------------------------------------------------ the table, pure
+
+
+def test_safe_inputs_open_nothing_and_each_unsafe_input_opens_its_row():
+    assert evaluate(snap(), DEFAULT_TABLE) == [] and may_move(snap(), DEFAULT_TABLE)
+    door = snap(IOInputs(False, door_closed=False, estop_ok=True))
+    assert names(evaluate(door, DEFAULT_TABLE)) == ["door"]
+    assert "io.door_closed = false" in motion_refusal(door, DEFAULT_TABLE)
+    chain = snap(IOInputs(False, door_closed=True, estop_ok=False))
+    assert names(evaluate(chain, DEFAULT_TABLE)) == ["estop"]
+    robot = snap(robot=RobotState(True, power_on=False, estop=True))
+    assert names(evaluate(robot, DEFAULT_TABLE)) == ["robot_estop", "robot_power"]
+    # a robot that cannot tell its state is not safe to move
+    unknown = snap(robot=RobotState(False))
+    assert [(t.name, t.value) for t in evaluate(unknown, DEFAULT_TABLE)] == [
+        ("robot_estop", None),
+        ("robot_power", None),
+    ]
+    # inputs never read: no motion either
+    only_io = Snapshot().with_group("io", io_values(SAFE_IO), 1.0)
+    assert "not read yet: robot.estop, robot.power_on" in motion_refusal(only_io, DEFAULT_TABLE)
+
+
+def test_commands_that_lead_to_motion_are_refused_while_open():
+    door = evaluate(snap(IOInputs(False, door_closed=False, estop_ok=True)), DEFAULT_TABLE)
+    assert "Unhold refused: interlock door open" in command_refusal(Command.UNHOLD, door)
+    for cmd in (Command.RESET, Command.START, Command.UNSUSPEND, Command.CLEAR):
+        assert command_refusal(cmd, door) is not None
+    for cmd in (Command.STOP, Command.ABORT, Command.HOLD, Command.SUSPEND):
+        assert command_refusal(cmd, door) is None
+    assert command_refusal(Command.UNHOLD, []) is None
+
+
+@pytest.mark.parametrize(
+    "state,event",
+    [
+        (State.EXECUTE, "hold"),
+        (State.SUSPENDED, "hold"),  # a starved cell holds too (the event row of the suspend family)
+        (State.SUSPENDING, "hold"),
+        (State.STOPPING, "abort"),  # cannot hold while finishing the washer: nothing is reported done half-way
+        (State.COMPLETING, "abort"),
+        (State.RESETTING, "abort"),
+        (State.STARTING, None),  # no motion there: the first motion in Execute holds
+        (State.HELD, None),  # at rest the operator may open the door; Unhold is refused instead
+        (State.IDLE, None),
+        (State.ABORTED, None),
+    ],
+)
+def test_door_reaction_by_state(state, event):
+    door = evaluate(snap(IOInputs(False, door_closed=False, estop_ok=True)), DEFAULT_TABLE)
+    r = respond(door, state)
+    assert r.event == event
+    assert [t.alarm for t in r.alarms] == (["DOOR_OPEN"] if event else [])
+
+
+def test_estop_aborts_from_every_state_that_accepts_abort_with_one_alarm():
+    trips = evaluate(
+        snap(IOInputs(False, door_closed=False, estop_ok=False), RobotState(True, power_on=False, estop=True)),
+        DEFAULT_TABLE,
+    )
+    for state in State:
+        r = respond(trips, state)
+        assert r.event == ("abort" if state not in (State.ABORTING, State.ABORTED) else None), state
+        # two E-stop inputs, power dropped by the E-stop, the door: one ESTOP alarm (+ the door when moving)
+        codes = [t.alarm for t in r.alarms]
+        assert codes[0] == "ESTOP" and codes.count("ESTOP") == 1 and "ROBOT_POWER_OFF" not in codes
+    power_only = evaluate(snap(robot=RobotState(True, power_on=False, estop=False)), DEFAULT_TABLE)
+    assert [t.alarm for t in respond(power_only, State.EXECUTE).alarms] == ["ROBOT_POWER_OFF"]
+    assert State.SUSPENDED in EVENT_SOURCES[Reaction.HOLD] and State.HELD not in EVENT_SOURCES[Reaction.HOLD]
+
+
+def test_table_prints_every_row_from_the_config(capsys):
+    text = format_table(InterlockSettings())
+    for row in DEFAULT_TABLE:
+        assert row.name in text and row.alarm in text and row.input in text
+    assert "every 100 ms" in text and "hold (Holding -> Held)" in text
+    assert main(["packml", "table", "--config", str(REPO / "cells" / "lab-example.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert "Held" in out and "every 50 ms" in out and "DOOR_OPEN" in out
+
+
+def _cfg_with(tmp_path: Path, interlocks: dict) -> Path:
+    data = yaml.safe_load((REPO / "cells" / "sim.yaml").read_text())
+    data["interlocks"] = interlocks
+    p = tmp_path / "cell.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def test_config_overrides_rows_and_refuses_an_unsafe_table(tmp_path):
+    rows = [
+        {"name": "estop", "input": "io.estop_ok", "reaction": "abort", "alarm": "ESTOP", "remedy": "release"},
+        {"name": "door", "input": "io.door_closed", "reaction": "abort", "alarm": "GATE", "remedy": "shut"},
+    ]
+    cfg, _ = load_config(_cfg_with(tmp_path, {"poll_period_ms": 40, "rows": rows}))
+    s = cfg.interlocks.settings()
+    assert s.poll_period_s == 0.04 and s.groups() == ("io",)  # no robot row: the robot is not polled
+    assert [(r.name, r.reaction, r.alarm) for r in s.table] == [
+        ("estop", Reaction.ABORT, "ESTOP"),
+        ("door", Reaction.ABORT, "GATE"),
+    ]
+    for bad, where in (
+        ({"rows": rows[1:]}, "io.estop_ok"),
+        ({"rows": [rows[0], {**rows[1], "input": "io.lid"}]}, "interlocks.rows.1.input"),
+        ({"rows": [rows[0], rows[0]]}, "duplicate"),
+        ({"poll_period_ms": 1000}, "interlocks.poll_period_ms"),
+        ({"rows": [{**rows[0], "blocks": ["jump"]}]}, "interlocks.rows.0.blocks"),
+    ):
+        with pytest.raises(ConfigError, match=where):
+            load_config(_cfg_with(tmp_path, bad))
+
+
+# ------------------------------------------------------------------------------- monitor and guard, in-process
+
+
+@pytest.fixture
+def sim_devices(cell_files):
+    cfg, path, recipe = cell_files
+    sim = assemble.build_sim_cell(cfg, recipe, assemble.load_calibration(cfg, path), hopper_parts=20)
+    d = sim.devices
+
+    async def connect():
+        await d.robot.connect()
+        await d.io.connect()
+        await d.feeder.init()
+
+    asyncio.run(connect())
+    return sim
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_monitor_reports_edges_and_the_guard_refuses_before_sending(sim_devices):
+    twin, d = sim_devices.twin, sim_devices.devices
+    events: list[tuple[str, str]] = []
+    clock = FakeClock()
+    mon = InterlockMonitor(
+        d.io,
+        d.robot,
+        InterlockSettings(),
+        on_trip=lambda t: events.append(("open", t.name)),
+        on_close=lambda t: events.append(("close", t.name)),
+        clock=clock,
+    )
+    robot = MotionGuard(d.robot, mon, frozenset({"move_to", "gripper"}))
+    feeder = MotionGuard(d.feeder, mon, frozenset({"run"}))
+
+    async def scenario():
+        await mon.fresh()
+        assert mon.reads == {"io": 1, "robot": 1} and events == []
+        await robot.move_to(Pose(300.0, -200.0, 260.0))
+        assert d.robot.moves == 1 and mon.reads == {"io": 1, "robot": 1}  # snapshot fresh: no extra read
+        twin.door_closed = False
+        # within one poll period the snapshot stands; older than that, the guard reads the inputs itself
+        clock.t += 0.2
+        with pytest.raises(InterlockOpen, match="move_to refused, nothing sent: interlock door open") as exc:
+            await robot.move_to(Pose(300.0, -200.0, 200.0))
+        assert exc.value.trips[0].name == "door" and exc.value.device == "robot"
+        with pytest.raises(InterlockOpen, match="run refused"):
+            await feeder.run(FeederAction.FLIP)
+        with pytest.raises(InterlockOpen):
+            await robot.gripper(True)
+        assert d.robot.moves == 1 and d.robot.gripper_open is None and d.feeder.commands == []
+        assert await robot.pose() == Pose(300.0, -200.0, 260.0)  # queries are no motion
+        assert events == [("open", "door")]
+        twin.door_closed = True
+        d.robot.estop = True  # the robot's own E-stop
+        clock.t += 0.2
+        with pytest.raises(InterlockOpen, match="robot_estop"):
+            await robot.move_to(Pose(300.0, -200.0, 200.0))
+        assert events == [("open", "door"), ("close", "door"), ("open", "robot_estop"), ("open", "robot_power")]
+        d.robot.estop = False
+        clock.t += 0.2
+        await robot.move_to(Pose(300.0, -200.0, 200.0))
+        assert d.robot.moves == 2 and events[-2:] == [("close", "robot_estop"), ("close", "robot_power")]
+
+    asyncio.run(scenario())
+
+
+def test_monitor_polls_at_its_period_and_survives_read_errors(sim_devices):
+    from adapters.errors import DeviceTimeout
+
+    twin, d = sim_devices.twin, sim_devices.devices
+    opened: list[float] = []
+    mon = InterlockMonitor(
+        d.io, d.robot, InterlockSettings(poll_period_s=0.02), on_trip=lambda t: opened.append(time.monotonic())
+    )
+
+    async def scenario():
+        await mon.start()
+        await asyncio.sleep(0.2)
+        polls = dict(mon.reads)
+        assert all(6 <= n <= 13 for n in polls.values()), polls  # ~10 polls in 0.2 s at 20 ms
+        d.io.faults.arm("read_inputs", DeviceTimeout("io", "no answer"))
+        await asyncio.sleep(0.05)  # one failed poll: logged, the monitor goes on
+        t0 = time.monotonic()
+        twin.door_closed = False
+        await asyncio.sleep(0.1)
+        await mon.stop()
+        assert opened and opened[0] - t0 <= 0.05, "the door trip is seen within about one poll period"
+
+    asyncio.run(scenario())
+
+
+# ------------------------------------------------------------------------------------------ lots, in-process
+
+
+def _motions(s) -> tuple[int, int, bool | None]:
+    d = s.sim.devices
+    return d.robot.moves, len(d.feeder.commands), d.robot.gripper_open
+
+
+def _alarm_rows(db_path, code: str) -> list[tuple[float, float | None, str | None]]:
+    with sqlite3.connect(db_path) as db:
+        return db.execute(
+            "SELECT t_raised, t_cleared, part_id FROM alarms WHERE code = ? ORDER BY id", (code,)
+        ).fetchall()
+
+
+def test_door_open_mid_lot_holds_refuses_unhold_and_resumes_after_closing(cell_files, tmp_path):
+    s = session(cell_files, tmp_path, 8)
+    twin = s.sim.twin
+    seen = {}
+
+    async def scenario(c):
+        await until(c, lambda c: c.in_flight is not None and c.stats.parts_done >= 2)
+        seen["t_open"] = time.time()
+        twin.door_closed = False
+        await until(c, lambda c: c.state == State.HELD, timeout_s=5)
+        seen["t_held"] = time.time()
+        assert c.alarms[-1][0] == "DOOR_OPEN"
+        parts, before = c.stats.parts_done, _motions(s)
+        with pytest.raises(CommandRefused, match="Unhold refused: interlock door open"):
+            await send(c, Command.UNHOLD)
+        await asyncio.sleep(0.3)
+        assert c.state == State.HELD and _motions(s) == before and c.stats.parts_done == parts
+        seen["in_hand"] = (c.in_flight.part_id if c.in_flight else None, twin.conservation()["gripper"])
+        twin.door_closed = True
+        await send(c, Command.UNHOLD)
+
+    assert run(s, scenario) == State.COMPLETE
+    books, parts = check_books(s)
+    assert len(parts) == 8 and all(p["status"] == "done" for p in parts)
+    pid, in_gripper = seen["in_hand"]
+    assert (pid is not None) == (in_gripper == 1), "controller and twin agree on the washer in hand"
+    [(t_raised, t_cleared, _)] = _alarm_rows(s.db_path, "DOOR_OPEN")
+    assert t_raised - seen["t_open"] < 0.5 and t_cleared is not None
+    print(f"door alarm latency {1000 * (t_raised - seen['t_open']):.0f} ms (in-process, 100 ms poll)")
+
+
+def test_estop_mid_lot_aborts_refuses_clear_while_pressed_then_recovers(cell_files, tmp_path):
+    s = session(cell_files, tmp_path, 8)
+    twin, robot = s.sim.twin, s.sim.devices.robot
+    seen = {}
+
+    async def scenario(c):
+        await until(c, lambda c: c.in_flight is not None and c.stats.parts_done >= 2)
+        seen["t_press"] = time.time()
+        twin.estop_ok = False  # the E-stop chain opens ...
+        robot.estop = True  # ... and the robot controller sees its own E-stop
+        await until(c, lambda c: c.state == State.ABORTED, timeout_s=5)
+        assert "ESTOP" in [code for code, _ in c.alarms]
+        before = _motions(s)
+        with pytest.raises(CommandRefused, match="Clear refused: interlock estop open"):
+            await send(c, Command.CLEAR)
+        await asyncio.sleep(0.3)
+        assert c.state == State.ABORTED and _motions(s) == before
+        held = c.in_flight.part_id if c.in_flight else None
+        assert (held is not None) == (twin.conservation()["gripper"] == 1)
+        twin.estop_ok, robot.estop = True, False
+        await send(c, Command.CLEAR)
+        await until(c, lambda c: c.state == State.STOPPED)
+        await send(c, Command.RESET)
+        await until(c, lambda c: c.state == State.IDLE)
+        await send(c, Command.START)
+
+    assert run(s, scenario) == State.COMPLETE
+    books, parts = check_books(s)
+    assert len(parts) == 8 and all(p["status"] == "done" for p in parts)
+    rows = _alarm_rows(s.db_path, "ESTOP")
+    assert len(rows) == 1 and rows[0][0] - seen["t_press"] < 0.5 and rows[0][1] is not None
+    with sqlite3.connect(s.db_path) as db:
+        codes = Counter(r[0] for r in db.execute("SELECT code FROM alarms"))
+    assert not any(code.startswith("DEVICE_") for code in codes), codes  # the E-stop is no device fault
+
+
+def test_lot_does_not_start_with_the_door_open(cell_files, tmp_path):
+    s = session(cell_files, tmp_path, 3)
+    s.sim.twin.door_closed = False
+
+    async def scenario(c):
+        await until(c, lambda c: c.state in (State.STOPPED, State.IDLE, State.HELD, State.ABORTED))
+        await asyncio.sleep(0.1)
+        assert s.sim.devices.robot.moves == 0 and c.stats.parts_done == 0
+        assert c.state == State.STOPPED  # Reset was refused: it would move the robot to its safe pose
+        s.sim.twin.door_closed = True
+        await send(c, Command.RESET)
+        await until(c, lambda c: c.state == State.IDLE)
+        await send(c, Command.START)
+
+    assert run(s, scenario) == State.COMPLETE
+    check_books(s)
+
+
+# -------------------------------------------------------------------------------------------- over the wire
+
+
+def _wire_cfg(tmp_path: Path) -> Path:
+    data = yaml.safe_load((REPO / "cells" / "sim-wire.yaml").read_text())
+    data["simulation"]["twin_socket"] = str(tmp_path / "twin.sock")
+    data["simulation"]["time_scale"] = 0.0
+    path = tmp_path / "sim-wire.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def _wire_scenario(kind: str, tmp_path: Path, parts: int = 6) -> dict:
+    from test_sim_wire import _platform_problem
+
+    problem = _platform_problem()
+    if problem:
+        pytest.skip(f"wire-level cell cannot run here: {problem}")
+    setup = 'ip link set lo up && ip addr add 127.0.0.2/8 dev lo && exec "$@"'
+    script = REPO / "tests" / "wire_interlocks_scenario.py"
+    argv = [sys.executable, str(script), kind, str(_wire_cfg(tmp_path)), str(tmp_path / "cell.db")]
+    argv += [str(tmp_path / "logs"), str(parts)]
+    p = subprocess.run(
+        ["unshare", "--net", "--", "sh", "-c", setup, "sh", *argv],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _check_wire(o: dict, db_path: Path, code: str, reaction_state: str, parts: int) -> float:
+    # the reaction within 0.5 s of the knob, the alarm raised at the trip
+    [(t_raised, t_cleared, part)] = _alarm_rows(db_path, code)
+    latency_s = t_raised - o["t_knob"]
+    assert 0 <= latency_s < 0.5 and o["t_reaction"] - o["t_knob"] < 0.5, (latency_s, o)
+    assert t_cleared is not None and part == o["in_flight_at_reaction"]
+    # no motion reached the devices while the interlock was open, not even on a recovery command
+    assert o["counts_after_pause"] == o["counts_at_reaction"] == o["counts_after_refusal"]
+    assert o["recovery_refused"] and o["state_after_refusal"] == reaction_state
+    # the washer in hand: in the twin's gripper and traced (picked, not done) while open; placed at the end
+    open_twin = o["twin_while_open"]
+    assert o["in_flight_at_reaction"] and open_twin["gripper"] == 1 and open_twin["ok"]
+    with sqlite3.connect(db_path) as db:
+        rows = dict(db.execute("SELECT part_id, verdict FROM parts").fetchall())
+        statuses = Counter(r[0] for r in db.execute("SELECT status FROM parts"))
+    assert o["end_state"] == "Complete" and o["parts_done"] == parts and statuses == {"done": parts}
+    twin = o["twin"]
+    verdicts = Counter(rows.values())
+    assert twin["ok"] and twin["gripper"] == 0 and twin["floor"] == 0
+    assert (twin["pallet"], twin["reject_bin"]) == (verdicts["good"], verdicts["reject"])
+    assert open_twin["pallet"] + open_twin["reject_bin"] == o["parts_before"]
+    return latency_s
+
+
+@pytest.mark.gige
+def test_door_open_mid_lot_over_the_wire(tmp_path):
+    o = _wire_scenario("door", tmp_path)
+    assert "Unhold refused: interlock door open" in o["recovery_refused"]
+    latency_s = _check_wire(o, tmp_path / "cell.db", "DOOR_OPEN", "Held", 6)
+    print(f"wire door alarm latency {1000 * latency_s:.0f} ms")
+
+
+@pytest.mark.gige
+def test_estop_mid_lot_over_the_wire(tmp_path):
+    o = _wire_scenario("estop", tmp_path)
+    assert "Clear refused: interlock estop open" in o["recovery_refused"]
+    latency_s = _check_wire(o, tmp_path / "cell.db", "ESTOP", "Aborted", 6)
+    print(f"wire E-stop alarm latency {1000 * latency_s:.0f} ms")
