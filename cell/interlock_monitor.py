@@ -278,7 +278,9 @@ class InterlockSupervisor:
     def _alarm(self, trip: Trip) -> None:
         if trip.alarm not in self.active_alarms:
             category = "fault" if trip.reaction is Reaction.ABORT else "warning"
-            self.active_alarms[trip.alarm] = self._raise_alarm(trip.alarm, category, trip.message, time.time())
+            self.active_alarms[trip.alarm] = self._raise_alarm(
+                trip.alarm, category, trip.message, time.time()
+            )
 
     def _on_trip(self, trip: Trip) -> None:
         self.trip_times.append((trip.name, time.time()))

@@ -14,8 +14,9 @@ from pathlib import Path
 
 import pytest
 import yaml
-from test_cell_cycle import cell_files, check_books, run, send, session, until  # noqa: F401 - fixture
+from test_cell_cycle import check_books, run, send, session, until
 
+from adapters.protocols import FeederAction, IOInputs, Pose, RobotState
 from cell import assemble
 from cell.cli import main
 from cell.config import load_config
@@ -38,9 +39,17 @@ from cell.core.interlocks import (
 from cell.errors import ConfigError
 from cell.interlock_monitor import InterlockMonitor, MotionGuard
 from cell.packml import Command, CommandRefused, State
-from adapters.protocols import FeederAction, IOInputs, Pose, RobotState
+from cell.recipe import load_recipe
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def cell_files():
+    cfg, path = load_config("sim")
+    return cfg, path, load_recipe("ka-real")
+
+
 SAFE_IO = IOInputs(part_present=False, door_closed=True, estop_ok=True)
 SAFE_ROBOT = RobotState(True, power_on=True, estop=False)
 
@@ -92,7 +101,10 @@ def test_commands_that_lead_to_motion_are_refused_while_open():
         (State.EXECUTE, "hold"),
         (State.SUSPENDED, "hold"),  # a starved cell holds too (the event row of the suspend family)
         (State.SUSPENDING, "hold"),
-        (State.STOPPING, "abort"),  # cannot hold while finishing the washer: nothing is reported done half-way
+        (
+            State.STOPPING,
+            "abort",
+        ),  # cannot hold while finishing the washer: nothing is reported done half-way
         (State.COMPLETING, "abort"),
         (State.RESETTING, "abort"),
         (State.STARTING, None),  # no motion there: the first motion in Execute holds
@@ -110,7 +122,9 @@ def test_door_reaction_by_state(state, event):
 
 def test_estop_aborts_from_every_state_that_accepts_abort_with_one_alarm():
     trips = evaluate(
-        snap(IOInputs(False, door_closed=False, estop_ok=False), RobotState(True, power_on=False, estop=True)),
+        snap(
+            IOInputs(False, door_closed=False, estop_ok=False), RobotState(True, power_on=False, estop=True)
+        ),
         DEFAULT_TABLE,
     )
     for state in State:
@@ -229,7 +243,12 @@ def test_monitor_reports_edges_and_the_guard_refuses_before_sending(sim_devices)
         clock.t += 0.2
         with pytest.raises(InterlockOpen, match="robot_estop"):
             await robot.move_to(Pose(300.0, -200.0, 200.0))
-        assert events == [("open", "door"), ("close", "door"), ("open", "robot_estop"), ("open", "robot_power")]
+        assert events == [
+            ("open", "door"),
+            ("close", "door"),
+            ("open", "robot_estop"),
+            ("open", "robot_power"),
+        ]
         d.robot.estop = False
         clock.t += 0.2
         await robot.move_to(Pose(300.0, -200.0, 200.0))
@@ -244,7 +263,10 @@ def test_monitor_polls_at_its_period_and_survives_read_errors(sim_devices):
     twin, d = sim_devices.twin, sim_devices.devices
     opened: list[float] = []
     mon = InterlockMonitor(
-        d.io, d.robot, InterlockSettings(poll_period_s=0.02), on_trip=lambda t: opened.append(time.monotonic())
+        d.io,
+        d.robot,
+        InterlockSettings(poll_period_s=0.02),
+        on_trip=lambda t: opened.append(time.monotonic()),
     )
 
     async def scenario():

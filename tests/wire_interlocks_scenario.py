@@ -24,7 +24,15 @@ from cell.recipe import load_recipe
 from cell.session import open_session
 from cell.wire_sim import WireSim
 
-ROBOT_MOTION_SKILLS = ("move_to", "moves_to", "appro", "depart", "move_rel_tool", "gripper_open", "gripper_close")
+ROBOT_MOTION_SKILLS = (
+    "move_to",
+    "moves_to",
+    "appro",
+    "depart",
+    "move_rel_tool",
+    "gripper_open",
+    "gripper_close",
+)
 
 
 async def _until(predicate, timeout_s: float, what: str) -> None:
@@ -92,7 +100,9 @@ def main(argv: list[str]) -> int:
     configure_logging(Path(log_dir) / "run.jsonl")
     out: dict = {"kind": kind}
     with WireSim(cfg, cfg_path, recipe, log_dir=log_dir) as sim:
-        session = open_session(cfg, cfg_path, recipe, db_path=db, lot_id=f"WIRE-{kind.upper()}", parts=int(parts))
+        session = open_session(
+            cfg, cfg_path, recipe, db_path=db, lot_id=f"WIRE-{kind.upper()}", parts=int(parts)
+        )
         c = session.controller
 
         async def run() -> State:

@@ -324,8 +324,8 @@ def format_table(settings: InterlockSettings) -> str:
     out = ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in rows]
     out.insert(1, "  ".join("-" * w for w in widths))
     period_ms = round(settings.poll_period_s * 1000)
-    return (
-        f"Interlocks (inputs polled every {period_ms} ms and checked before every motion):\n" + "\n".join(out)
+    return f"Interlocks (inputs polled every {period_ms} ms and checked before every motion):\n" + "\n".join(
+        out
     )
 
 
