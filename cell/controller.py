@@ -449,15 +449,8 @@ class CellController:
                 raise ValueError(f"no open question about part {part_id}")
             finding = self.core.answer(q, there)
             self.trace.answer_uncertain(part_id, there, source=source)
-            if there:
-                fields = {"status": "done", "t_done": time.time()}
-                if q.where == "slot":
-                    fields |= {"pallet_id": str(q.pallet_id), "slot_row": q.slot[0], "slot_col": q.slot[1]}
-                else:
-                    fields |= {"reject_bin": "reject"}
-                self.trace.update_part(part_id, **fields)
-            else:
-                self._trace_lost(part_id, finding.message)
+            if not there:
+                self._alarm("PART_LOST", "fault", finding.message)
             self._log.info("cell.answered", part=part_id, there=there, source=source)
             if self._active_alarm and self._active_alarm[0] in ("PLACE_UNCONFIRMED", "REJECT_UNCONFIRMED"):
                 self._clear_alarm()
@@ -977,7 +970,9 @@ class CellController:
         part = self.in_flight.part_id if self.in_flight else None
         lot = self.settings.lot_id if self._lot_started else None
         self._log.warning("cell.alarm", code=code, category=category, message=message)
-        alarm_id = self.trace.raise_alarm(lot, code=code, category=category, message=message, part_id=part, t=t_wall_s)
+        alarm_id = self.trace.raise_alarm(
+            lot, code=code, category=category, message=message, part_id=part, t=t_wall_s
+        )
         if self.on_progress:
             self.on_progress(self)
         return alarm_id

@@ -877,8 +877,9 @@ class TraceDB:
                 "UPDATE intents SET t_done=?, outcome=? WHERE id=?", (t, outcome, it.intent_id)
             )
 
-    def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> None:
-        """The operator's answer for an unconfirmed placement or drop of ``part_id``."""
+    def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> str:
+        """The operator's answer for an unconfirmed placement or drop of ``part_id``: the part's record and
+        the slot (or bin) follow it; ``there=False`` traces the part lost. Returns ``"slot"`` or ``"bin"``."""
         t = self._clock() if t is None else t
         with self.transaction():
             slot = self._conn.execute(
@@ -886,23 +887,38 @@ class TraceDB:
                 (part_id,),
             ).fetchone()
             if slot is not None:
+                where = "slot"
+                key = tuple(slot)
                 if there:
                     self._conn.execute(
                         "UPDATE pallet_slots SET state='occupied', t=? WHERE pallet_id=? AND slot_row=? AND slot_col=?",
-                        (t, *slot),
+                        (t, *key),
+                    )
+                    self.update_part(
+                        part_id,
+                        status="done",
+                        t_done=t,
+                        pallet_id=str(key[0]),
+                        slot_row=key[1],
+                        slot_col=key[2],
+                        t=t,
                     )
                 else:
                     self._conn.execute(
-                        "DELETE FROM pallet_slots WHERE pallet_id=? AND slot_row=? AND slot_col=?",
-                        tuple(slot),
+                        "DELETE FROM pallet_slots WHERE pallet_id=? AND slot_row=? AND slot_col=?", key
                     )
             elif self._state("reject_bin_uncertain") == part_id:
+                where = "bin"
                 self._set_state("reject_bin_uncertain", None)
                 if there:
                     self._bin_add(1)
+                    self.update_part(part_id, status="done", t_done=t, reject_bin="reject", t=t)
             else:
                 raise TraceError(f"part {part_id!r} has no unconfirmed placement")
+            if not there:
+                self.update_part(part_id, status="lost", verdict="lost", t_done=t, t=t)
             self.operator_action("confirm_part", {"part_id": part_id, "there": there}, source=source, t=t)
+        return where
 
     def set_gripper(self, part_id: str | None) -> None:
         with self.transaction():

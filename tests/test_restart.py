@@ -241,3 +241,41 @@ def test_schema_1_trace_is_migrated_in_place(tmp_path):
         assert db.load_pallet(5, 8) == 1
         assert db.physical_state().pallet_id == 1
     assert os.path.getsize(path) > 0
+
+
+def _db_with_an_unconfirmed_placement(path: Path) -> None:
+    with TraceDB(path) as db:
+        db.start_lot("L", recipe_name="ka-real", recipe_digest="d")
+        pallet = db.load_pallet(2, 2)
+        db.new_part("L", part_id="L-00001", status="inspected", verdict="good")
+        db.intend("L", "L-00001", "pick")
+        db.settle_intent("picked")
+        db.intend("L", "L-00001", "place", pallet_id=pallet, slot=(0, 0))
+        db.settle_intent("asked")
+
+
+@pytest.mark.parametrize("there", [True, False])
+def test_cell_lot_status_and_confirm_answer_the_question_offline(tmp_path, capsys, there):
+    from cell.cli import main
+
+    db = tmp_path / "c.db"
+    _db_with_an_unconfirmed_placement(db)
+    capsys.readouterr()
+    assert main(["lot", "status", "--db", str(db), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["questions"] == [{"part": "L-00001", "where": "slot", "slot": "0,0"}] and s["open_lots"] == ["L"]
+    assert main(["lot", "pallet", "--db", str(db)]) == 2  # refused while a slot is unconfirmed
+    assert "unconfirmed" in capsys.readouterr().err
+    assert main(["lot", "confirm", "L-00001", "--there" if there else "--gone", "--db", str(db)]) == 0
+    with TraceDB(db, readonly=True) as trace:
+        part = trace.part("L-00001")
+        assert trace.pallet_map() == ({(1, 0, 0): "L-00001"} if there else {})
+        assert (part.status, part.slot_row) == (("done", 0) if there else ("lost", None))
+        actions = trace.operator_actions()
+    assert actions[-1]["action"] == "confirm_part" and actions[-1]["source"] == "cli"
+    assert main(["lot", "pallet", "--db", str(db)]) == 0
+    assert main(["lot", "bin", "--db", str(db)]) == 0
+    assert main(["lot", "close", "L", "--reason", "shift end", "--db", str(db)]) == 0
+    with TraceDB(db, readonly=True) as trace:
+        assert trace.physical_state().pallet_id == 2 and trace.lots()[0].end_state == "aborted"
+    assert main(["lot", "confirm", "L-00001", "--there", "--db", str(db)]) == 2  # nothing left to answer

@@ -23,18 +23,25 @@ def register(sub: argparse._SubParsersAction) -> None:
         "is needed (attended: type reset; unattended: --reset); 130 / 143 stopped by SIGINT / SIGTERM (the "
         "washer in hand finished, the lot closed).",
     )
+    add_run_options(p, resume=True)
+    p.set_defaults(func=cmd_run)
+
+
+def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
+    """The options of ``cell run`` (also taken by ``cell lot resume``, which names the lot itself)."""
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--sim", action="store_true", help="the in-process simulated cell (cells/sim.yaml)")
     where.add_argument("--config", metavar="FILE", help="a cell config (e.g. cells/sim-wire.yaml)")
     p.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
     p.add_argument("--parts", type=int, default=50, help="parts to palletize or reject (default: 50)")
     p.add_argument("--db", default="out/cell.db", help="traceability database (default: out/cell.db)")
-    p.add_argument("--lot", help="lot id (default: LOT-<date>-<time>)")
-    p.add_argument(
-        "--resume",
-        metavar="LOT",
-        help="continue LOT (interrupted or ended without completing) instead of a new lot",
-    )
+    if resume:
+        p.add_argument("--lot", help="lot id (default: LOT-<date>-<time>)")
+        p.add_argument(
+            "--resume",
+            metavar="LOT",
+            help="continue LOT (interrupted or ended without completing) instead of a new lot",
+        )
     p.add_argument(
         "--reset",
         action="store_true",
@@ -55,7 +62,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log", help="JSON-lines log file (default: out/logs/<lot>.jsonl)")
     p.add_argument("--quiet", action="store_true", help="no live progress line")
     p.add_argument("--json", action="store_true", help="print the final report as one JSON object")
-    p.set_defaults(func=cmd_run)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -1,0 +1,196 @@
+"""`cell lot`: the physical state the cell keeps in its trace DB, and the operator's actions on it while no run
+is going (during a run the same actions are console words of `cell run`).
+
+* ``cell lot status``: open lots, the pallet in place with its slot map, the reject bin, the gripper, the open
+  intent and the questions only the operator can answer.
+* ``cell lot resume LOT ...``: ``cell run --resume LOT ...``.
+* ``cell lot close LOT``: close an interrupted lot as aborted, with the reason.
+* ``cell lot pallet`` / ``bin`` / ``hopper``: a pallet was exchanged, the reject bin emptied, the hopper
+  refilled (recorded with time and source ``cli``).
+* ``cell lot confirm PART --there|--gone``: answer whether a washer whose placement (or drop) was not confirmed
+  is in its slot (or the bin).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from cell.errors import InputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "lot",
+        help="the cell's physical state and lots: status, resume, close, operator actions",
+        description="The physical state kept in the trace DB (pallet map, reject bin, gripper, open intent) and "
+        "the operator's actions on it while no run is going.",
+    )
+    ss = p.add_subparsers(dest="lot_command", metavar="SUBCOMMAND", parser_class=type(p))
+    ss.required = True
+
+    def db_arg(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--db", default="out/cell.db", help="traceability database (default: out/cell.db)")
+
+    st = ss.add_parser("status", help="open lots, pallet map, reject bin, gripper, open intent, questions")
+    db_arg(st)
+    st.add_argument("--json", action="store_true", help="one JSON object")
+    st.set_defaults(func=cmd_status)
+
+    rs = ss.add_parser(
+        "resume",
+        help="continue an interrupted lot (cell run --resume LOT)",
+        description="The same as 'cell run --resume LOT' with the other options of cell run.",
+    )
+    rs.add_argument("lot", metavar="LOT")
+    from cell.cli.run import add_run_options
+
+    add_run_options(rs, resume=False)
+    rs.set_defaults(func=cmd_resume)
+
+    cl = ss.add_parser("close", help="close an interrupted lot as aborted, with the reason")
+    cl.add_argument("lot", metavar="LOT")
+    cl.add_argument("--reason", required=True, help="why (recorded with the alarm LOT_CLOSED)")
+    db_arg(cl)
+    cl.set_defaults(func=cmd_close)
+
+    for name, text in (
+        ("pallet", "an empty pallet was put in place (the full one taken away)"),
+        ("bin", "the reject bin was emptied"),
+        ("hopper", "the hopper was refilled"),
+    ):
+        a = ss.add_parser(name, help=text, description=f"Record that {text}.")
+        db_arg(a)
+        a.set_defaults(func=cmd_action, action=name)
+
+    cf = ss.add_parser(
+        "confirm",
+        help="answer whether an unconfirmed washer is in its slot (or the bin)",
+        description="A placement or drop was intended but not confirmed and the gripper was empty: tell the "
+        "cell whether the washer is there. Until then the pallet (or bin) receives nothing.",
+    )
+    cf.add_argument("part", metavar="PART")
+    g = cf.add_mutually_exclusive_group(required=True)
+    g.add_argument("--there", action="store_true", help="the washer is in its slot / the bin")
+    g.add_argument("--gone", action="store_true", help="it is not: traced as lost")
+    db_arg(cf)
+    cf.set_defaults(func=cmd_confirm)
+
+
+def _db(path: str):
+    from cell.trace import TraceDB
+
+    if not Path(path).is_file():
+        raise InputError("--db", f"{path}: no such trace DB")
+    return TraceDB(path)
+
+
+def status(db) -> dict:
+    ps = db.physical_state()
+    slots = {f"{r},{c}": {"part": pid, "state": st} for (r, c), (pid, st) in sorted(ps.slots.items())}
+    questions = [
+        {"part": pid, "where": "slot", "slot": key}
+        for key, v in slots.items()
+        if v["state"] == "uncertain"
+        for pid in [v["part"]]
+    ]
+    if ps.reject_bin_uncertain:
+        questions.append({"part": ps.reject_bin_uncertain, "where": "bin"})
+    it = ps.open_intent
+    return {
+        "open_lots": [lot.lot_id for lot in db.open_lots()],
+        "pallet": {"id": ps.pallet_id, "rows": ps.pallet_rows, "cols": ps.pallet_cols, "slots": slots},
+        "reject_bin": ps.reject_bin_count,
+        "gripper": ps.gripper_part,
+        "open_intent": None if it is None else {"kind": it.kind, "part": it.part_id, "slot": it.slot},
+        "questions": questions,
+    }
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    with _db(args.db) as db:
+        s = status(db)
+    if args.json:
+        print(json.dumps(s))
+        return 0
+    p = s["pallet"]
+    print(f"open lots   {', '.join(s['open_lots']) or '-'}")
+    if p["id"] is None:
+        print("pallet      none recorded yet")
+    else:
+        print(f"pallet      {p['id']} ({p['rows']} x {p['cols']}), {len(p['slots'])} slots taken")
+        for r in range(p["rows"]):
+            row = "".join(
+                {"occupied": "#", "uncertain": "?"}.get(p["slots"].get(f"{r},{c}", {}).get("state"), ".")
+                for c in range(p["cols"])
+            )
+            print(f"            {row}")
+    print(f"reject bin  {s['reject_bin']}")
+    print(f"gripper     {s['gripper'] or 'empty'}")
+    it = s["open_intent"]
+    intent = "-" if it is None else f"{it['kind']} {it['part']} (not confirmed)"
+    print(f"intent      {intent}")
+    for q in s["questions"]:
+        where = f"slot {q['slot']}" if q["where"] == "slot" else "the reject bin"
+        print(f"question    is {q['part']} in {where}?  cell lot confirm {q['part']} --there|--gone")
+    return 0
+
+
+def cmd_resume(args: argparse.Namespace) -> int:
+    from cell.cli.run import cmd_run
+
+    args.resume = args.lot
+    args.lot = None
+    return cmd_run(args)
+
+
+def cmd_close(args: argparse.Namespace) -> int:
+    with _db(args.db) as db:
+        if args.lot not in [lot.lot_id for lot in db.open_lots()]:
+            raise InputError(args.lot, "no open lot of that name")
+        with db.transaction():
+            db.raise_alarm(args.lot, "LOT_CLOSED", "warning", f"closed by the operator: {args.reason}")
+            db.end_lot(args.lot, "aborted")
+    print(f"lot {args.lot} closed as aborted")
+    return 0
+
+
+def cmd_action(args: argparse.Namespace) -> int:
+    from cell.trace import TraceError
+
+    with _db(args.db) as db:
+        try:
+            if args.action == "pallet":
+                ps = db.physical_state()
+                new = db.load_pallet(ps.pallet_rows or 1, ps.pallet_cols or 1)
+                db.operator_action("pallet_exchanged", {"removed": ps.pallet_id, "loaded": new}, source="cli")
+                print(f"pallet {ps.pallet_id} removed, pallet {new} in place")
+            elif args.action == "bin":
+                db.empty_reject_bin(source="cli")
+                print("reject bin emptied")
+            else:
+                db.operator_action("hopper_refilled", {"t": time.time()}, source="cli")
+                print("hopper refilled")
+        except TraceError as exc:
+            raise InputError(args.action, str(exc)) from None
+    return 0
+
+
+def cmd_confirm(args: argparse.Namespace) -> int:
+    from cell.trace import TraceError
+
+    with _db(args.db) as db:
+        try:
+            with db.transaction():
+                db.answer_uncertain(args.part, args.there, source="cli")
+                if not args.there:
+                    lot = db.part(args.part).lot_id
+                    db.raise_alarm(
+                        lot, "PART_LOST", "fault", f"operator: {args.part} is gone", part_id=args.part
+                    )
+        except TraceError as exc:
+            raise InputError(args.part, str(exc)) from None
+    print(f"{args.part}: {'there' if args.there else 'gone (traced lost)'}")
+    return 0
