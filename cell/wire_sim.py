@@ -609,6 +609,7 @@ class WireSim:
             **self.twin.conservation(),
             "pallets_done": self.twin.pallets_done,
             "pallet_number": self.twin.pallet_number,
+            "pallet_slots": sorted(list(k) for k in self.twin.pallet_contents()),
             # hidden truth the cell cannot see: defective washers that reached a pallet
             "defective_on_pallet": sum(1 for q in parts if q.location == "pallet" and q.defects),
             "defective_in_reject_bin": sum(1 for q in parts if q.location == "reject_bin" and q.defects),

@@ -294,3 +294,25 @@ def test_loopback_setup_refuses_a_namespace_it_did_not_make(monkeypatch):
     monkeypatch.setenv(NETNS_ENV, str(netns_inode()))  # "made by us" but it is this very namespace
     with pytest.raises(WireSimError, match="did not create"):
         setup_private_loopback(["127.0.0.2"])
+
+
+@pytest.mark.gige
+def test_two_lots_in_a_row_against_one_served_cell_keep_the_pallet(netns_ok, wire_cfg, tmp_path):
+    """The second lot continues on the pallet the first one left: no washer on the floor, no slot twice, and
+    the trace DB's pallet map is the twin's."""
+    rc, o, err = _lot(
+        wire_cfg, tmp_path, "--parts", "25", "--lots", "2", "--lot", "TWO", "--timeout-s", "150"
+    )
+    assert rc == 0, f"{[r['run'] for r in o.get('runs', [])]}\n{err[-3000:]}"
+    assert [r["run"]["end_state"] for r in o["runs"]] == ["Complete", "Complete"]
+    twin = o["twin"]
+    assert twin["floor"] == 0 and twin["gripper"] == 0
+    from cell.trace import TraceDB
+
+    with TraceDB(tmp_path / "cell.db", readonly=True) as db:
+        db_slots = sorted(list(k) for k in db.pallet_map())
+        parts = db.parts()
+    assert db_slots == twin["pallet_slots"]
+    assert len(db_slots) == len({tuple(k) for k in db_slots}) == twin["pallet"]
+    assert len(parts) == 50 and twin["pallet"] + twin["reject_bin"] == 50
+    assert {p for p, _r, _c in map(tuple, db_slots)} == {1, 2}  # 50 parts on a 40-slot pallet: one exchange

@@ -69,6 +69,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     lot.add_argument("--lot", help="lot id (default: SIMWIRE-<date>-<time>)")
     lot.add_argument(
+        "--lots",
+        type=int,
+        default=1,
+        help="run this many lots in a row against the same simulators (ids LOT-1, LOT-2, ...; default 1): the "
+        "cell continues on the pallet the previous lot left",
+    )
+    lot.add_argument(
         "--inject",
         action="append",
         default=[],
@@ -280,6 +287,8 @@ def cmd_lot(args: argparse.Namespace) -> int:
     _check_common(args)
     if args.parts < 1:
         raise InputError("--parts", f"{args.parts}: must be >= 1")
+    if not 1 <= args.lots <= 100:
+        raise InputError("--lots", f"{args.lots}: must be within 1..100")
     if args.timeout_s <= 0:
         raise InputError("--timeout-s", f"{args.timeout_s}: must be > 0")
     injections = _parse_injections(args.inject)
@@ -325,6 +334,7 @@ def _lot_argv(args: argparse.Namespace, cfg_path: Path) -> list[str]:
     ]
     for flag, value in (
         ("--lot", args.lot),
+        ("--lots", args.lots),
         ("--seed", args.seed),
         ("--hopper", args.hopper),
         ("--time-scale", args.time_scale),
@@ -456,47 +466,20 @@ def _run_lot(args: argparse.Namespace, cfg_path: Path, injections: list[tuple[st
                     "--inject", f"{device}={payload}: {reply.get('error') if reply else 'no reply'}"
                 )
             outcome.setdefault("injected", []).append({"device": device, "payload": payload})
-        run_argv = [
-            *py,
-            "run",
-            "--config",
-            str(cfg_path),
-            "--recipe",
-            args.recipe,
-            "--parts",
-            str(args.parts),
-            "--db",
-            str(args.db),
-            "--lot",
-            lot,
-            "--quiet",
-            "--json",
-            "--log",
-            str(log_dir / f"{lot}.jsonl"),
-        ]
-        from cell.wire_sim import PARENT_ENV
-
-        run_proc = subprocess.Popen(
-            run_argv, stdout=subprocess.PIPE, text=True, env={**os.environ, PARENT_ENV: str(os.getpid())}
-        )
-        timed_out = False
-        try:
-            out, _ = run_proc.communicate(timeout=args.timeout_s)
-        except subprocess.TimeoutExpired:
-            timed_out = True
-            run_proc.send_signal(signal.SIGINT)
-            try:
-                out, _ = run_proc.communicate(timeout=15)
-            except subprocess.TimeoutExpired:
-                run_proc.kill()
-                out, _ = run_proc.communicate()
-        rc = 1 if timed_out else run_proc.returncode
+        lots = [lot] if args.lots == 1 else [f"{lot}-{k}" for k in range(1, args.lots + 1)]
+        outcome["runs"] = []
+        for lot_id in lots:
+            run_proc, run = _run_one_lot(py, args, cfg_path, lot_id, log_dir)
+            outcome["runs"].append(run)
+            if run["exit_code"] != 0:
+                break
+        last = outcome["runs"][-1]
         outcome.update(
-            exit_code=rc,
-            run_exit_code=run_proc.returncode,
-            run_pid=run_proc.pid,
-            timed_out=timed_out,
-            run=_last_json(out),
+            exit_code=max(r["exit_code"] for r in outcome["runs"]),
+            run_exit_code=last["run_exit_code"],
+            run_pid=last["run_pid"],
+            timed_out=any(r["timed_out"] for r in outcome["runs"]),
+            run=last["run"],
         )
         twin = serve.ask("twin")
         outcome["twin_before_stop"] = twin
@@ -512,6 +495,53 @@ def _run_lot(args: argparse.Namespace, cfg_path: Path, injections: list[tuple[st
     else:
         _print_outcome(outcome)
     return int(outcome["exit_code"])
+
+
+def _run_one_lot(py: list[str], args, cfg_path: Path, lot: str, log_dir: Path):
+    """``cell run`` of one lot against the served simulators; its process and outcome."""
+    from cell.wire_sim import PARENT_ENV
+
+    run_argv = [
+        *py,
+        "run",
+        "--config",
+        str(cfg_path),
+        "--recipe",
+        args.recipe,
+        "--parts",
+        str(args.parts),
+        "--db",
+        str(args.db),
+        "--lot",
+        lot,
+        "--quiet",
+        "--json",
+        "--log",
+        str(log_dir / f"{lot}.jsonl"),
+    ]
+    run_proc = subprocess.Popen(
+        run_argv, stdout=subprocess.PIPE, text=True, env={**os.environ, PARENT_ENV: str(os.getpid())}
+    )
+    timed_out = False
+    try:
+        out, _ = run_proc.communicate(timeout=args.timeout_s)
+    except subprocess.TimeoutExpired:
+        timed_out = True
+        run_proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = run_proc.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            run_proc.kill()
+            out, _ = run_proc.communicate()
+    rc = 1 if timed_out else run_proc.returncode
+    return run_proc, {
+        "lot": lot,
+        "exit_code": rc,
+        "run_exit_code": run_proc.returncode,
+        "run_pid": run_proc.pid,
+        "timed_out": timed_out,
+        "run": _last_json(out),
+    }
 
 
 def _last_json(text: str | None) -> dict | None:
