@@ -87,6 +87,15 @@ async def send(c, cmd):
     return await asyncio.wait_for(c.send(cmd), 30.0)
 
 
+async def clear_reset_start(c):
+    """The operator's recovery after an Abort: Clear, Reset, Start, each once the previous one has ended."""
+    await send(c, Command.CLEAR)
+    await until(c, lambda c: c.state == State.STOPPED)
+    await send(c, Command.RESET)
+    await until(c, lambda c: c.state == State.IDLE)
+    await send(c, Command.START)
+
+
 async def until(controller, predicate, timeout_s=60.0):
     loop = asyncio.get_running_loop()
     end = loop.time() + timeout_s
@@ -235,11 +244,7 @@ def test_abort_on_device_fault_then_clear_reset_and_continue(cell_files, tmp_pat
         assert any(code.startswith("DEVICE_") for code, _ in c.alarms)
         with pytest.raises(CommandRefused):
             await send(c, Command.START)
-        await send(c, Command.CLEAR)
-        await until(c, lambda c: c.state == State.STOPPED)
-        await send(c, Command.RESET)
-        await until(c, lambda c: c.state == State.IDLE)
-        await send(c, Command.START)
+        await clear_reset_start(c)
 
     if device == "feeder":
         s.sim.twin.pour_on_surface(10, correct=False)  # make sure the feeder must flip soon
@@ -265,11 +270,7 @@ def test_estop_during_a_move_with_a_part_in_the_gripper_is_finished_after_recove
             await send(c, Command.CLEAR)  # refused while the E-stop is pressed
         assert c.state == State.ABORTED
         robot.estop = False  # the operator releases the E-stop
-        await send(c, Command.CLEAR)
-        await until(c, lambda c: c.state == State.STOPPED)
-        await send(c, Command.RESET)
-        await until(c, lambda c: c.state == State.IDLE)
-        await send(c, Command.START)
+        await clear_reset_start(c)
 
     assert run(s, scenario) == State.COMPLETE
     books, parts = check_books(s)
@@ -421,11 +422,7 @@ def test_fault_after_a_release_asks_where_the_washer_is_and_the_answer_books_it(
 
     async def scenario(c):
         await until(c, lambda c: c.state == State.ABORTED)
-        await send(c, Command.CLEAR)
-        await until(c, lambda c: c.state == State.STOPPED)
-        await send(c, Command.RESET)
-        await until(c, lambda c: c.state == State.IDLE)
-        await send(c, Command.START)
+        await clear_reset_start(c)
 
     assert run(s, scenario) == State.COMPLETE
     books, parts = check_books(s)

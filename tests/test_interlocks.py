@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from test_cell_cycle import check_books, run, send, session, until
+from test_cell_cycle import check_books, clear_reset_start, run, send, session, until
 
 from adapters.protocols import FeederAction, IOInputs, Pose, RobotState
 from cell import assemble
@@ -351,11 +351,7 @@ def test_estop_mid_lot_aborts_refuses_clear_while_pressed_then_recovers(cell_fil
         held = c.in_flight.part_id if c.in_flight else None
         assert (held is not None) == (twin.conservation()["gripper"] == 1)
         twin.estop_ok, robot.estop = True, False
-        await send(c, Command.CLEAR)
-        await until(c, lambda c: c.state == State.STOPPED)
-        await send(c, Command.RESET)
-        await until(c, lambda c: c.state == State.IDLE)
-        await send(c, Command.START)
+        await clear_reset_start(c)
 
     assert run(s, scenario) == State.COMPLETE
     books, parts = check_books(s)
