@@ -1,21 +1,25 @@
-"""Traceability database: one SQLite file per cell, every part recorded exactly once.
+"""Traceability database: every part recorded exactly once, on SQLite (the cell's file) or PostgreSQL (a plant).
 
-Tables (schema version in ``meta``):
+Tables (the model is :mod:`cell.trace_schema`; every row carries the cell id, the cell config's ``name``):
 
 * ``lots``: one production order: recipe name + digest, classifier model version, target parts, start
   and end times, the PackML state it ended in, the ideal cycle time used for OEE.
-* ``parts``: one row per washer, primary key ``"<lot>-<n>"`` (n from 1); where it was seen and picked
+* ``parts``: one row per washer, key ``"<lot>-<n>"`` (n from 1); where it was seen and picked
   (px, feeder mm, robot pose), its orientation and tooth measurements, the verdict
   (good / reject / lost / unknown), its defects, and where it went (pallet slot or reject bin).
 * ``part_steps``: start/end time and outcome of every workflow step of a part.
 * ``alarms``: raised and cleared alarms (PackML alarm data: code, category, message, times).
 * ``state_changes``: one row per PackML state visit of a lot (state, step it left from, entry time,
   duration); the report's state times and OEE come from here.
+* the physical state (pallets, slots, reject bin, gripper, write-ahead intents, operator actions).
 
-Durability: WAL journal with ``synchronous=FULL`` and one transaction per API call (or per
-:meth:`TraceDB.transaction` block), so the controller commits after each step and a crash loses at
-most the step in progress. After a restart :meth:`TraceDB.reconcile` marks parts that were in flight
-as ``unknown`` for the operator to confirm; nothing is replayed.
+A :class:`TraceDB` is one cell's view: it reads and writes the rows of its ``cell_id`` only, so many cells
+share one server database. Durability: on SQLite a WAL journal with ``synchronous=FULL`` and one transaction per
+API call (or per :meth:`TraceDB.transaction` block), so a crash loses at most the step in progress. After a
+restart :meth:`TraceDB.reconcile` marks parts that were in flight as ``unknown`` for the operator to confirm.
+
+``spool=True`` makes the DB a cell's local spool for a plant server: every row change is also appended, in the
+same transaction, to an ``outbox`` that :mod:`cell.trace_sync` replays on the server in order.
 
 Times are seconds since the epoch (``time.time``) unless the caller passes its own. JSON columns hold
 UTF-8 JSON text. Single-threaded like the controller that owns it: one connection, one thread.
@@ -26,145 +30,35 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import sqlite3
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import sqlalchemy as sa
 import structlog
 
+from cell import trace_schema as ts
 from cell.errors import InputError
+from cell.trace_engine import (
+    create_current,
+    make_engine,
+    newer_message,
+    older_message,
+    parse_target,
+    schema_state,
+    upgrade,
+)
+from cell.trace_legacy import SCHEMA_1 as _SCHEMA  # noqa: F401 - the schema-1 DDL, for tests of old files
+from cell.trace_schema import SCHEMA_VERSION  # noqa: F401 - part of this module's interface
 
 log = structlog.get_logger("cell.trace")
 
-SCHEMA_VERSION = 2
 VERDICTS = ("good", "reject", "lost", "unknown")
 #: Part statuses after which a part is no longer in flight.
 FINAL_STATUSES = frozenset({"done", "placed", "rejected", "lost", "unknown"})
-
-#: Physical state (schema 2): where the washers are, kept across lots and restarts.
-_PHYSICAL = """
-CREATE TABLE pallets (
-    pallet_id INTEGER PRIMARY KEY,
-    rows INTEGER NOT NULL,
-    cols INTEGER NOT NULL,
-    t_loaded REAL NOT NULL,
-    t_removed REAL
-);
-CREATE TABLE pallet_slots (
-    pallet_id INTEGER NOT NULL REFERENCES pallets(pallet_id),
-    slot_row INTEGER NOT NULL,
-    slot_col INTEGER NOT NULL,
-    part_id TEXT NOT NULL,
-    state TEXT NOT NULL CHECK (state IN ('occupied', 'uncertain')),
-    t REAL NOT NULL,
-    PRIMARY KEY (pallet_id, slot_row, slot_col)
-);
-CREATE TABLE cell_state (key TEXT PRIMARY KEY, value TEXT);
-CREATE TABLE intents (
-    id INTEGER PRIMARY KEY,
-    lot_id TEXT NOT NULL REFERENCES lots(lot_id),
-    part_id TEXT NOT NULL,
-    kind TEXT NOT NULL CHECK (kind IN ('pick', 'place', 'reject')),
-    pallet_id INTEGER,
-    slot_row INTEGER,
-    slot_col INTEGER,
-    detail TEXT,
-    t_intent REAL NOT NULL,
-    t_done REAL,
-    outcome TEXT
-);
-CREATE TABLE operator_actions (
-    id INTEGER PRIMARY KEY,
-    action TEXT NOT NULL,
-    detail TEXT,
-    source TEXT NOT NULL,
-    lot_id TEXT,
-    t REAL NOT NULL
-);
-CREATE INDEX intents_open ON intents(t_done);
-"""
-
-_SCHEMA = """
-CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE lots (
-    lot_id TEXT PRIMARY KEY,
-    recipe_name TEXT NOT NULL,
-    recipe_digest TEXT NOT NULL,
-    model_version TEXT,
-    target_parts INTEGER,
-    ideal_cycle_s REAL,
-    t_started REAL NOT NULL,
-    t_ended REAL,
-    end_state TEXT
-);
-CREATE TABLE parts (
-    part_id TEXT PRIMARY KEY,
-    lot_id TEXT NOT NULL REFERENCES lots(lot_id),
-    n INTEGER NOT NULL,
-    recipe_name TEXT NOT NULL,
-    recipe_digest TEXT NOT NULL,
-    model_version TEXT,
-    feeder_image_ref TEXT,
-    inspection_image_ref TEXT,
-    pick_px_x REAL, pick_px_y REAL,
-    pick_feeder_x_mm REAL, pick_feeder_y_mm REAL,
-    pick_robot_x_mm REAL, pick_robot_y_mm REAL, pick_robot_z_mm REAL,
-    pick_robot_yaw_deg REAL, pick_robot_pitch_deg REAL, pick_robot_roll_deg REAL,
-    orientation_label TEXT,
-    orientation_score REAL,
-    flips INTEGER NOT NULL DEFAULT 0,
-    feeder_moves INTEGER NOT NULL DEFAULT 0,
-    pick_attempts INTEGER NOT NULL DEFAULT 0,
-    teeth_json TEXT,
-    verdict TEXT CHECK (verdict IS NULL OR verdict IN ('good', 'reject', 'lost', 'unknown')),
-    defects_json TEXT,
-    tooth_count INTEGER,
-    pallet_id TEXT,
-    slot_row INTEGER,
-    slot_col INTEGER,
-    reject_bin TEXT,
-    status TEXT NOT NULL DEFAULT 'new',
-    t_created REAL NOT NULL,
-    t_updated REAL NOT NULL,
-    t_done REAL,
-    UNIQUE (lot_id, n)
-);
-CREATE TABLE part_steps (
-    id INTEGER PRIMARY KEY,
-    part_id TEXT NOT NULL REFERENCES parts(part_id),
-    step TEXT NOT NULL,
-    t_start REAL NOT NULL,
-    t_end REAL NOT NULL,
-    ok INTEGER NOT NULL,
-    detail TEXT
-);
-CREATE TABLE alarms (
-    id INTEGER PRIMARY KEY,
-    lot_id TEXT REFERENCES lots(lot_id),
-    part_id TEXT REFERENCES parts(part_id),
-    code TEXT NOT NULL,
-    category TEXT NOT NULL,
-    message TEXT NOT NULL,
-    t_raised REAL NOT NULL,
-    t_cleared REAL
-);
-CREATE TABLE state_changes (
-    id INTEGER PRIMARY KEY,
-    lot_id TEXT REFERENCES lots(lot_id),
-    state INTEGER NOT NULL,
-    state_name TEXT NOT NULL,
-    step TEXT,
-    t_enter REAL NOT NULL,
-    duration_s REAL NOT NULL
-);
-CREATE INDEX parts_lot ON parts(lot_id);
-CREATE INDEX steps_part ON part_steps(part_id);
-CREATE INDEX alarms_lot ON alarms(lot_id);
-CREATE INDEX states_lot ON state_changes(lot_id);
-"""
+DEFAULT_CELL_ID = "cell"
 
 
 class TraceError(Exception):
@@ -182,6 +76,7 @@ class Lot:
     t_started: float
     t_ended: float | None
     end_state: str | None
+    cell_id: str = ""
 
 
 @dataclass(frozen=True)
@@ -216,6 +111,7 @@ class Part:
     t_created: float
     t_updated: float
     t_done: float | None
+    cell_id: str = ""
 
 
 @dataclass(frozen=True)
@@ -242,6 +138,7 @@ class Alarm:
     message: str
     t_raised: float
     t_cleared: float | None
+    cell_id: str = ""
 
 
 @dataclass(frozen=True)
@@ -367,9 +264,12 @@ def _columns(fields: Mapping[str, Any]) -> dict[str, Any]:
 
 
 class TraceDB:
-    """The cell's trace DB at ``path`` (created with the current schema if absent).
+    """The trace of cell ``cell_id`` at ``path`` (a SQLite file, created with the current schema if absent, or a
+    ``postgresql://`` URL of a database made by ``cell db upgrade``).
 
-    ``readonly=True`` opens an existing DB for reports without taking write locks.
+    ``readonly=True`` opens an existing DB for reports without taking write locks. An older SQLite file is
+    migrated in place when opened for writing (it is the cell's own); a shared server is migrated only by
+    ``cell db upgrade``.
     """
 
     def __init__(
@@ -379,86 +279,93 @@ class TraceDB:
         readonly: bool = False,
         clock: Callable[[], float] = time.time,
         synchronous: str = "FULL",
+        cell_id: str = DEFAULT_CELL_ID,
+        spool: bool = False,
     ) -> None:
-        if synchronous not in ("FULL", "NORMAL"):
-            raise ValueError(f"synchronous = {synchronous!r}: must be FULL or NORMAL")
-        self.path = Path(path)
+        self.target = parse_target(path)
+        self.path = self.target.path if self.target.path is not None else str(self.target)
+        self.cell_id = cell_id
         self._clock = clock
         self._depth = 0
         self.readonly = readonly
-        if readonly and not self.path.is_file():
+        self._spool = spool
+        if readonly and not self.target.is_server and not self.target.path.is_file():
             raise InputError(str(self.path), "no such trace DB")
+        self._engine = make_engine(self.target, readonly=readonly, synchronous=synchronous)
         try:
-            if readonly:
-                self._conn = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, isolation_level=None)
-            else:
-                self._conn = sqlite3.connect(self.path, isolation_level=None)
-            self._conn.row_factory = sqlite3.Row
-            self._conn.execute("PRAGMA foreign_keys=ON")
-            if not readonly:
-                self._conn.execute("PRAGMA journal_mode=WAL")
-                # FULL: every commit survives a power cut. NORMAL (WAL): never corrupt, but a power cut may
-                # undo the last commits; the cell's step-grouped transactions make that the last part step.
-                self._conn.execute(f"PRAGMA synchronous={synchronous}")
+            self._conn = self._engine.connect()
             self._check_schema()
-        except sqlite3.DatabaseError as exc:
-            raise InputError(str(self.path), f"not a usable trace DB ({exc})") from None
-        self._log = log.bind(db=str(self.path))
+        except sa.exc.OperationalError as exc:
+            self._engine.dispose()
+            reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
+            raise InputError(str(self.path), f"trace DB not reachable ({reason})") from None
+        except sa.exc.DatabaseError as exc:
+            self._engine.dispose()
+            raise InputError(str(self.path), f"not a usable trace DB ({exc.orig})") from None
+        except BaseException:
+            self._engine.dispose()
+            raise
+        self._seq = self._spool_seq() if spool else 0
+        self._log = log.bind(db=str(self.path), cell=cell_id)
 
     def _check_schema(self) -> None:
-        has_meta = self._conn.execute(
-            "SELECT 1 FROM sqlite_master WHERE type='table' AND name='meta'"
-        ).fetchone()
-        if not has_meta:
-            tables = self._conn.execute("SELECT count(*) FROM sqlite_master WHERE type='table'").fetchone()[0]
-            if tables or self.readonly:
-                raise InputError(str(self.path), "not a trace DB (no meta table)")
+        with self._begin(write=False):
+            state, version = schema_state(self._conn)
+        if state == "current":
+            pass
+        elif state == "empty" and not self.readonly:
             with self.transaction():
-                for statement in filter(str.strip, (_SCHEMA + _PHYSICAL).split(";")):
-                    self._conn.execute(statement)
-                self._conn.executemany(
-                    "INSERT INTO meta(key, value) VALUES (?, ?)",
-                    [("schema_version", str(SCHEMA_VERSION)), ("created", repr(self._clock()))],
-                )
-            return
-        row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
-        version = int(row[0]) if row else None
-        if version == 1 and not self.readonly:
-            # schema 1 -> 2 adds the physical state tables; nothing existing changes
+                create_current(self._conn, self._clock())
+        elif state in ("empty", "foreign"):
+            raise InputError(str(self.path), "not a trace DB (no meta table)")
+        elif state == "newer":
+            raise InputError(str(self.path), newer_message(version, None))
+        elif self.readonly or self.target.is_server:
+            raise InputError(str(self.path), older_message(version, self.target))
+        else:
             with self.transaction():
-                for statement in filter(str.strip, _PHYSICAL.split(";")):
-                    self._conn.execute(statement)
-                self._conn.execute(
-                    "UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),)
-                )
-            log.info("trace.migrated", db=str(self.path), from_version=1, to_version=SCHEMA_VERSION)
-            version = SCHEMA_VERSION
-        if version != SCHEMA_VERSION:
-            raise InputError(
-                str(self.path), f"trace DB schema version {version}, this cell reads {SCHEMA_VERSION}"
-            )
+                upgrade(self._conn, cell_id=self.cell_id)
+        if self._spool and not self.readonly:
+            with self.transaction():
+                ts.spool_metadata.create_all(self._conn)
 
     # --- transactions -----------------------------------------------------------------------------------
 
     @contextlib.contextmanager
-    def transaction(self) -> Iterator[None]:
-        """Group writes into one commit; nested blocks join the outer one."""
-        if self._depth == 0:
-            self._conn.execute("BEGIN IMMEDIATE")
-        self._depth += 1
+    def _begin(self, *, write: bool) -> Iterator[None]:
+        if self._depth:
+            self._depth += 1
+            try:
+                yield
+            finally:
+                self._depth -= 1
+            return
+        self._conn.info["immediate"] = write and not self.readonly
+        tx = self._conn.begin()
+        seq = getattr(self, "_seq", 0)
+        self._depth = 1
         try:
             yield
         except BaseException:
-            self._depth -= 1
-            if self._depth == 0:
-                self._conn.execute("ROLLBACK")
+            self._depth = 0
+            self._seq = seq
+            tx.rollback()
             raise
-        self._depth -= 1
-        if self._depth == 0:
-            self._conn.execute("COMMIT")
+        self._depth = 0
+        if self._spool and self._seq != seq:
+            self._upsert_spool_state("last_seq", str(self._seq))
+        tx.commit()
+
+    def transaction(self) -> contextlib.AbstractContextManager[None]:
+        """Group writes into one commit; nested blocks join the outer one."""
+        return self._begin(write=True)
+
+    def _read(self) -> contextlib.AbstractContextManager[None]:
+        return self._begin(write=False)
 
     def close(self) -> None:
         self._conn.close()
+        self._engine.dispose()
 
     def __enter__(self) -> TraceDB:
         return self
@@ -468,7 +375,70 @@ class TraceDB:
 
     @property
     def schema_version(self) -> int:
-        return int(self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0])
+        with self._read():
+            return int(self._scalar(sa.select(ts.meta.c.value).where(ts.meta.c.key == "schema_version")))
+
+    @property
+    def dialect(self) -> str:
+        return self._engine.dialect.name
+
+    # --- row access: every statement is scoped to this cell; every change goes to the outbox of a spool ----
+
+    def _where(self, table: sa.Table, key: Mapping[str, Any]) -> sa.ColumnElement[bool]:
+        return sa.and_(table.c.cell_id == self.cell_id, *(table.c[k] == v for k, v in key.items()))
+
+    def _select(self, table: sa.Table, *conds: Any, order_by: Sequence[Any] = ()) -> list[sa.RowMapping]:
+        stmt = sa.select(table).where(table.c.cell_id == self.cell_id, *conds).order_by(*order_by)
+        with self._read():
+            return list(self._conn.execute(stmt).mappings())
+
+    def _first(self, table: sa.Table, *conds: Any, order_by: Sequence[Any] = ()) -> sa.RowMapping | None:
+        stmt = sa.select(table).where(table.c.cell_id == self.cell_id, *conds).order_by(*order_by).limit(1)
+        with self._read():
+            return self._conn.execute(stmt).mappings().first()
+
+    def _scalar(self, stmt: sa.Executable) -> Any:
+        with self._read():
+            return self._conn.execute(stmt).scalar()
+
+    def _next_id(self, table: sa.Table, column: str = "id", *conds: Any) -> int:
+        col = table.c[column]
+        stmt = sa.select(sa.func.coalesce(sa.func.max(col), 0) + 1).where(
+            table.c.cell_id == self.cell_id, *conds
+        )
+        return int(self._scalar(stmt))
+
+    def _record(self, op: str, table: sa.Table, **change: Any) -> None:
+        if self._spool:
+            self._seq += 1
+            payload = json.dumps({"op": op, "table": table.name, **change}, separators=(",", ":"))
+            self._conn.execute(ts.outbox.insert().values(seq=self._seq, change=payload))
+
+    def _insert(self, table: sa.Table, **row: Any) -> None:
+        row["cell_id"] = self.cell_id
+        self._conn.execute(table.insert().values(**row))
+        self._record("insert", table, row=row)
+
+    def _update(self, table: sa.Table, key: Mapping[str, Any], **values: Any) -> int:
+        n = self._conn.execute(table.update().where(self._where(table, key)).values(**values)).rowcount
+        if n:
+            self._record("update", table, key={"cell_id": self.cell_id, **key}, values=values)
+        return n
+
+    def _delete(self, table: sa.Table, key: Mapping[str, Any]) -> None:
+        if self._conn.execute(table.delete().where(self._where(table, key))).rowcount:
+            self._record("delete", table, key={"cell_id": self.cell_id, **key})
+
+    def _spool_seq(self) -> int:
+        with self._read():
+            value = self._conn.execute(
+                sa.select(ts.spool_state.c.value).where(ts.spool_state.c.key == "last_seq")
+            ).scalar()
+        return int(value or 0)
+
+    def _upsert_spool_state(self, key: str, value: str) -> None:
+        stmt = sqlite_insert(ts.spool_state).values(key=key, value=value)
+        self._conn.execute(stmt.on_conflict_do_update(index_elements=["key"], set_={"value": value}))
 
     # --- lots -------------------------------------------------------------------------------------------
 
@@ -485,19 +455,25 @@ class TraceDB:
     ) -> str:
         """Record a new lot and return its id (``L<yyyymmdd-hhmmss>`` plus a suffix if taken)."""
         t = self._clock() if t is None else t
+        lots = ts.lots
         with self.transaction():
             if lot_id is None:
                 stem = "L" + time.strftime("%Y%m%d-%H%M%S", time.localtime(t))
                 lot_id, k = stem, 1
-                while self._conn.execute("SELECT 1 FROM lots WHERE lot_id=?", (lot_id,)).fetchone():
+                while self._first(lots, lots.c.lot_id == lot_id) is not None:
                     k += 1
                     lot_id = f"{stem}-{k}"
-            elif self._conn.execute("SELECT 1 FROM lots WHERE lot_id=?", (lot_id,)).fetchone():
+            elif self._first(lots, lots.c.lot_id == lot_id) is not None:
                 raise TraceError(f"lot {lot_id!r} already exists")
-            self._conn.execute(
-                "INSERT INTO lots(lot_id, recipe_name, recipe_digest, model_version, target_parts, ideal_cycle_s,"
-                " t_started) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (lot_id, recipe_name, recipe_digest, model_version, target_parts, ideal_cycle_s, t),
+            self._insert(
+                lots,
+                lot_id=lot_id,
+                recipe_name=recipe_name,
+                recipe_digest=recipe_digest,
+                model_version=model_version,
+                target_parts=target_parts,
+                ideal_cycle_s=ideal_cycle_s,
+                t_started=t,
             )
         self._log.info("trace.lot_started", lot=lot_id, recipe=recipe_name)
         return lot_id
@@ -505,21 +481,18 @@ class TraceDB:
     def end_lot(self, lot_id: str, end_state: str, *, t: float | None = None) -> None:
         t = self._clock() if t is None else t
         with self.transaction():
-            cur = self._conn.execute(
-                "UPDATE lots SET t_ended=?, end_state=? WHERE lot_id=?", (t, end_state, lot_id)
-            )
-            if cur.rowcount != 1:
+            if self._update(ts.lots, {"lot_id": lot_id}, t_ended=t, end_state=end_state) != 1:
                 raise TraceError(f"no lot {lot_id!r}")
         self._log.info("trace.lot_ended", lot=lot_id, end_state=end_state)
 
     def lot(self, lot_id: str) -> Lot:
-        row = self._conn.execute("SELECT * FROM lots WHERE lot_id=?", (lot_id,)).fetchone()
+        row = self._first(ts.lots, ts.lots.c.lot_id == lot_id)
         if row is None:
             raise TraceError(f"no lot {lot_id!r}")
-        return Lot(**dict(row))
+        return Lot(**row)
 
     def lots(self) -> list[Lot]:
-        return [Lot(**dict(r)) for r in self._conn.execute("SELECT * FROM lots ORDER BY t_started, lot_id")]
+        return [Lot(**r) for r in self._select(ts.lots, order_by=(ts.lots.c.t_started, ts.lots.c.lot_id))]
 
     # --- parts ------------------------------------------------------------------------------------------
 
@@ -531,33 +504,32 @@ class TraceDB:
         to the lot's. Field names: :data:`PART_FIELDS`. A part id can be recorded only once."""
         t = self._clock() if t is None else t
         cols = _columns(fields)
+        parts = ts.parts
         with self.transaction():
-            lot = self._conn.execute(
-                "SELECT recipe_name, recipe_digest, model_version FROM lots WHERE lot_id=?", (lot_id,)
-            ).fetchone()
+            lot = self._first(ts.lots, ts.lots.c.lot_id == lot_id)
             if lot is None:
                 raise TraceError(f"no lot {lot_id!r}")
             if part_id is None:
-                n = self._conn.execute(
-                    "SELECT coalesce(max(n), 0) + 1 FROM parts WHERE lot_id=?", (lot_id,)
-                ).fetchone()[0]
+                n = self._next_id(parts, "n", parts.c.lot_id == lot_id)
                 part_id = f"{lot_id}-{n}"
             else:
                 suffix = part_id.removeprefix(f"{lot_id}-")
                 if suffix == part_id or not suffix.isdigit():
                     raise TraceError(f"part id {part_id!r} must be '{lot_id}-<n>'")
                 n = int(suffix)
-                taken = self._conn.execute(
-                    "SELECT 1 FROM parts WHERE part_id=? OR (lot_id=? AND n=?)", (part_id, lot_id, n)
-                ).fetchone()
-                if taken:
+                taken = self._first(
+                    parts,
+                    sa.or_(parts.c.part_id == part_id, sa.and_(parts.c.lot_id == lot_id, parts.c.n == n)),
+                )
+                if taken is not None:
                     raise TraceError(f"part {part_id!r} is already recorded")
             for key in ("recipe_name", "recipe_digest", "model_version"):
                 cols.setdefault(key, lot[key])
-            cols.update(part_id=part_id, lot_id=lot_id, n=n, t_created=t, t_updated=t)
-            names = ", ".join(cols)
-            marks = ", ".join("?" for _ in cols)
-            self._conn.execute(f"INSERT INTO parts({names}) VALUES ({marks})", tuple(cols.values()))
+            cols.setdefault("flips", 0)
+            cols.setdefault("feeder_moves", 0)
+            cols.setdefault("pick_attempts", 0)
+            cols.setdefault("status", "new")
+            self._insert(parts, part_id=part_id, lot_id=lot_id, n=n, t_created=t, t_updated=t, **cols)
         return part_id
 
     def update_part(self, part_id: str, *, t: float | None = None, **fields: Any) -> None:
@@ -567,42 +539,35 @@ class TraceDB:
         t = self._clock() if t is None else t
         cols = _columns(fields)
         cols["t_updated"] = t
-        assignments = ", ".join(f"{k}=?" for k in cols)
         with self.transaction():
-            cur = self._conn.execute(
-                f"UPDATE parts SET {assignments} WHERE part_id=?", (*cols.values(), part_id)
-            )
-            if cur.rowcount != 1:
+            if self._update(ts.parts, {"part_id": part_id}, **cols) != 1:
                 raise TraceError(f"no part {part_id!r}")
 
     def part(self, part_id: str) -> Part:
-        row = self._conn.execute("SELECT * FROM parts WHERE part_id=?", (part_id,)).fetchone()
+        row = self._first(ts.parts, ts.parts.c.part_id == part_id)
         if row is None:
             raise TraceError(f"no part {part_id!r}")
         return _part(row)
 
     def parts(self, lot_id: str | None = None) -> list[Part]:
         """Parts of ``lot_id`` (all lots if None) in lot and creation order."""
+        p = ts.parts
         if lot_id is None:
-            rows = self._conn.execute("SELECT * FROM parts ORDER BY lot_id, n")
+            rows = self._select(p, order_by=(p.c.lot_id, p.c.n))
         else:
-            rows = self._conn.execute("SELECT * FROM parts WHERE lot_id=? ORDER BY n", (lot_id,))
+            rows = self._select(p, p.c.lot_id == lot_id, order_by=(p.c.n,))
         return [_part(r) for r in rows]
 
     def reconcile(self, lot_id: str | None = None, *, t: float | None = None) -> list[str]:
         """After a restart: parts still in flight (status not final) become verdict/status ``unknown``,
         to be confirmed by the operator. Returns their ids."""
         t = self._clock() if t is None else t
-        final = tuple(FINAL_STATUSES)
-        marks = ", ".join("?" for _ in final)
-        where = f"status NOT IN ({marks})" + (" AND lot_id=?" if lot_id else "")
-        params: tuple[Any, ...] = (*final, lot_id) if lot_id else final
+        p = ts.parts
+        conds = [p.c.status.not_in(sorted(FINAL_STATUSES))] + ([p.c.lot_id == lot_id] if lot_id else [])
         with self.transaction():
-            ids = [r[0] for r in self._conn.execute(f"SELECT part_id FROM parts WHERE {where}", params)]
-            self._conn.execute(
-                f"UPDATE parts SET status='unknown', verdict='unknown', t_updated=? WHERE {where}",
-                (t, *params),
-            )
+            ids = [r["part_id"] for r in self._select(p, *conds, order_by=(p.c.lot_id, p.c.n))]
+            for pid in ids:
+                self._update(p, {"part_id": pid}, status="unknown", verdict="unknown", t_updated=t)
         if ids:
             self._log.warning("trace.reconciled", parts=ids)
         return ids
@@ -615,34 +580,32 @@ class TraceDB:
         """Record one workflow step of a part (times in s, ``detail`` any JSON-able value)."""
         if t_end < t_start:
             raise TraceError(f"step {step!r} of {part_id}: t_end {t_end} < t_start {t_start}")
+        s = ts.part_steps
         with self.transaction():
-            try:
-                self._conn.execute(
-                    "INSERT INTO part_steps(part_id, step, t_start, t_end, ok, detail) VALUES (?, ?, ?, ?, ?, ?)",
-                    (
-                        part_id,
-                        step,
-                        t_start,
-                        t_end,
-                        int(bool(ok)),
-                        None if detail is None else _dumps(detail),
-                    ),
-                )
-            except sqlite3.IntegrityError:
-                raise TraceError(f"no part {part_id!r}") from None
+            if self._first(ts.parts, ts.parts.c.part_id == part_id) is None:
+                raise TraceError(f"no part {part_id!r}")
+            self._insert(
+                s,
+                id=self._next_id(s),
+                part_id=part_id,
+                step=step,
+                t_start=t_start,
+                t_end=t_end,
+                ok=int(bool(ok)),
+                detail=None if detail is None else _dumps(detail),
+            )
 
     def part_steps(self, lot_id: str | None = None, part_id: str | None = None) -> list[PartStep]:
-        sql = "SELECT s.* FROM part_steps s JOIN parts p ON p.part_id = s.part_id"
-        conds, params = [], []
+        s, p = ts.part_steps, ts.parts
+        stmt = sa.select(s).where(s.c.cell_id == self.cell_id)
         if lot_id is not None:
-            conds.append("p.lot_id=?")
-            params.append(lot_id)
+            stmt = stmt.join(p, sa.and_(p.c.cell_id == s.c.cell_id, p.c.part_id == s.c.part_id)).where(
+                p.c.lot_id == lot_id
+            )
         if part_id is not None:
-            conds.append("s.part_id=?")
-            params.append(part_id)
-        if conds:
-            sql += " WHERE " + " AND ".join(conds)
-        rows = self._conn.execute(sql + " ORDER BY s.id", params)
+            stmt = stmt.where(s.c.part_id == part_id)
+        with self._read():
+            rows = list(self._conn.execute(stmt.order_by(s.c.id)).mappings())
         return [
             PartStep(r["part_id"], r["step"], r["t_start"], r["t_end"], bool(r["ok"]), _loads(r["detail"]))
             for r in rows
@@ -661,35 +624,37 @@ class TraceDB:
         """Record an alarm and return its id. ``category`` e.g. ``fault``, ``starved``, ``quality``."""
         t = self._clock() if t is None else t
         with self.transaction():
-            cur = self._conn.execute(
-                "INSERT INTO alarms(lot_id, part_id, code, category, message, t_raised) VALUES (?, ?, ?, ?, ?, ?)",
-                (lot_id, part_id, code, category, message, t),
+            alarm_id = self._next_id(ts.alarms)
+            self._insert(
+                ts.alarms,
+                id=alarm_id,
+                lot_id=lot_id,
+                part_id=part_id,
+                code=code,
+                category=category,
+                message=message,
+                t_raised=t,
             )
         self._log.warning(
             "trace.alarm", code=code, category=category, lot=lot_id, part=part_id, message=message
         )
-        return int(cur.lastrowid)
+        return alarm_id
 
     def clear_alarm(self, alarm_id: int, *, t: float | None = None) -> None:
         """Mark an alarm cleared; clearing twice keeps the first clear time."""
         t = self._clock() if t is None else t
         with self.transaction():
-            row = self._conn.execute("SELECT t_cleared FROM alarms WHERE id=?", (alarm_id,)).fetchone()
+            row = self._first(ts.alarms, ts.alarms.c.id == alarm_id)
             if row is None:
                 raise TraceError(f"no alarm {alarm_id}")
-            if row[0] is None:
-                self._conn.execute("UPDATE alarms SET t_cleared=? WHERE id=?", (t, alarm_id))
+            if row["t_cleared"] is None:
+                self._update(ts.alarms, {"id": alarm_id}, t_cleared=t)
 
     def alarms(self, lot_id: str | None = None, *, active_only: bool = False) -> list[Alarm]:
-        sql, params = "SELECT * FROM alarms", []
-        conds = []
-        if lot_id is not None:
-            conds.append("lot_id=?")
-            params.append(lot_id)
-        if active_only:
-            conds.append("t_cleared IS NULL")
-        if conds:
-            sql += " WHERE " + " AND ".join(conds)
+        a = ts.alarms
+        conds = ([a.c.lot_id == lot_id] if lot_id is not None else []) + (
+            [a.c.t_cleared.is_(None)] if active_only else []
+        )
         return [
             Alarm(
                 r["id"],
@@ -700,8 +665,9 @@ class TraceDB:
                 r["message"],
                 r["t_raised"],
                 r["t_cleared"],
+                r["cell_id"],
             )
-            for r in self._conn.execute(sql + " ORDER BY id", params)
+            for r in self._select(a, *conds, order_by=(a.c.id,))
         ]
 
     def state_change(
@@ -717,10 +683,15 @@ class TraceDB:
         """Record one visit of PackML ``state`` (number; a ``State`` enum gives its name too)."""
         name = state_name or getattr(state, "label", None) or getattr(state, "name", None) or str(int(state))
         with self.transaction():
-            self._conn.execute(
-                "INSERT INTO state_changes(lot_id, state, state_name, step, t_enter, duration_s)"
-                " VALUES (?, ?, ?, ?, ?, ?)",
-                (lot_id, int(state), name, step, t_enter, duration_s),
+            self._insert(
+                ts.state_changes,
+                id=self._next_id(ts.state_changes),
+                lot_id=lot_id,
+                state=int(state),
+                state_name=name,
+                step=step,
+                t_enter=t_enter,
+                duration_s=duration_s,
             )
 
     def state_listener(
@@ -736,13 +707,11 @@ class TraceDB:
         return on_change
 
     def state_changes(self, lot_id: str | None = None) -> list[StateChange]:
-        if lot_id is None:
-            rows = self._conn.execute("SELECT * FROM state_changes ORDER BY id")
-        else:
-            rows = self._conn.execute("SELECT * FROM state_changes WHERE lot_id=? ORDER BY id", (lot_id,))
+        sc = ts.state_changes
+        conds = [sc.c.lot_id == lot_id] if lot_id is not None else []
         return [
             StateChange(r["lot_id"], r["state"], r["state_name"], r["step"], r["t_enter"], r["duration_s"])
-            for r in rows
+            for r in self._select(sc, *conds, order_by=(sc.c.id,))
         ]
 
     # --- physical state: pallets, reject bin, gripper, intents (schema 2) ----------------------------------
@@ -750,20 +719,16 @@ class TraceDB:
     def physical_state(self) -> PhysicalState:
         """Where the washers are according to the trace: the pallet in place with its slots, the reject bin,
         the part in the gripper and the open intent (at most one)."""
-        cur = self._conn.execute(
-            "SELECT * FROM pallets WHERE t_removed IS NULL ORDER BY pallet_id DESC LIMIT 1"
-        ).fetchone()
-        slots: dict[tuple[int, int], tuple[str, str]] = {}
-        if cur is not None:
-            for r in self._conn.execute(
-                "SELECT slot_row, slot_col, part_id, state FROM pallet_slots WHERE pallet_id=?",
-                (cur["pallet_id"],),
-            ):
-                slots[(r[0], r[1])] = (r[2], r[3])
-        state = dict(self._conn.execute("SELECT key, value FROM cell_state").fetchall())
-        intent = self._conn.execute(
-            "SELECT * FROM intents WHERE t_done IS NULL ORDER BY id DESC LIMIT 1"
-        ).fetchone()
+        with self._read():
+            cur = self._first(
+                ts.pallets, ts.pallets.c.t_removed.is_(None), order_by=(ts.pallets.c.pallet_id.desc(),)
+            )
+            slots: dict[tuple[int, int], tuple[str, str]] = {}
+            if cur is not None:
+                for r in self._select(ts.pallet_slots, ts.pallet_slots.c.pallet_id == cur["pallet_id"]):
+                    slots[(r["slot_row"], r["slot_col"])] = (r["part_id"], r["state"])
+            state = {r["key"]: r["value"] for r in self._select(ts.cell_state)}
+            intent = self._open_intent()
         return PhysicalState(
             pallet_id=cur["pallet_id"] if cur else None,
             pallet_rows=cur["rows"] if cur else None,
@@ -775,36 +740,32 @@ class TraceDB:
             open_intent=_intent(intent) if intent else None,
         )
 
+    def _open_intent(self) -> sa.RowMapping | None:
+        return self._first(ts.intents, ts.intents.c.t_done.is_(None), order_by=(ts.intents.c.id.desc(),))
+
     def pallet_map(self, pallet_id: int | None = None) -> dict[tuple[int, int, int], str]:
         """``(pallet, row, col) -> part id`` of the occupied slots (every pallet, or one)."""
-        sql = "SELECT pallet_id, slot_row, slot_col, part_id FROM pallet_slots WHERE state='occupied'"
-        rows = self._conn.execute(
-            sql + (" AND pallet_id=?" if pallet_id else ""), (pallet_id,) if pallet_id else ()
-        )
-        return {(r[0], r[1], r[2]): r[3] for r in rows}
+        s = ts.pallet_slots
+        conds = [s.c.state == "occupied"] + ([s.c.pallet_id == pallet_id] if pallet_id else [])
+        return {(r["pallet_id"], r["slot_row"], r["slot_col"]): r["part_id"] for r in self._select(s, *conds)}
 
     def load_pallet(
         self, rows: int, cols: int, *, pallet_id: int | None = None, t: float | None = None
     ) -> int:
         """Put a new empty pallet in place (the one in place, if any, is removed) and return its id."""
         t = self._clock() if t is None else t
+        p, s = ts.pallets, ts.pallet_slots
         with self.transaction():
-            if self._conn.execute(
-                "SELECT 1 FROM pallet_slots s JOIN pallets p USING (pallet_id) WHERE p.t_removed IS NULL "
-                "AND s.state='uncertain'"
-            ).fetchone():
+            in_place = [r["pallet_id"] for r in self._select(p, p.c.t_removed.is_(None))]
+            if in_place and self._select(s, s.c.pallet_id.in_(in_place), s.c.state == "uncertain"):
                 raise TraceError(
                     "the pallet in place has unconfirmed slots: answer them before exchanging it"
                 )
-            self._conn.execute("UPDATE pallets SET t_removed=? WHERE t_removed IS NULL", (t,))
+            for old in in_place:
+                self._update(p, {"pallet_id": old}, t_removed=t)
             if pallet_id is None:
-                pallet_id = self._conn.execute(
-                    "SELECT coalesce(max(pallet_id), 0) + 1 FROM pallets"
-                ).fetchone()[0]
-            self._conn.execute(
-                "INSERT INTO pallets(pallet_id, rows, cols, t_loaded) VALUES (?, ?, ?, ?)",
-                (pallet_id, rows, cols, t),
-            )
+                pallet_id = self._next_id(p, "pallet_id")
+            self._insert(p, pallet_id=pallet_id, rows=rows, cols=cols, t_loaded=t)
         return int(pallet_id)
 
     def intend(
@@ -820,24 +781,25 @@ class TraceDB:
     ) -> int:
         """Write-ahead: record a motion that changes where a washer is, before it is sent. Returns its id."""
         t = self._clock() if t is None else t
+        if kind not in ("pick", "place", "reject"):
+            raise TraceError(f"intent kind {kind!r}: must be pick, place or reject")
         with self.transaction():
-            if self._conn.execute("SELECT 1 FROM intents WHERE t_done IS NULL").fetchone():
+            if self._open_intent() is not None:
                 raise TraceError(f"an intent is still open: {kind} {part_id} must wait for its confirmation")
-            cur = self._conn.execute(
-                "INSERT INTO intents(lot_id, part_id, kind, pallet_id, slot_row, slot_col, detail, t_intent)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    lot_id,
-                    part_id,
-                    kind,
-                    pallet_id,
-                    slot[0] if slot else None,
-                    slot[1] if slot else None,
-                    None if detail is None else _dumps(detail),
-                    t,
-                ),
+            intent_id = self._next_id(ts.intents)
+            self._insert(
+                ts.intents,
+                id=intent_id,
+                lot_id=lot_id,
+                part_id=part_id,
+                kind=kind,
+                pallet_id=pallet_id,
+                slot_row=slot[0] if slot else None,
+                slot_col=slot[1] if slot else None,
+                detail=None if detail is None else _dumps(detail),
+                t_intent=t,
             )
-        return int(cur.lastrowid)
+        return intent_id
 
     def settle_intent(self, outcome: str, *, t: float | None = None) -> None:
         """Close the open intent with its outcome; a confirmed place or reject moves the washer in the books
@@ -846,9 +808,7 @@ class TraceDB:
         (the operator must tell), ``lost``."""
         t = self._clock() if t is None else t
         with self.transaction():
-            row = self._conn.execute(
-                "SELECT * FROM intents WHERE t_done IS NULL ORDER BY id DESC LIMIT 1"
-            ).fetchone()
+            row = self._open_intent()
             if row is None:
                 raise TraceError(f"no open intent to settle as {outcome!r}")
             it = _intent(row)
@@ -873,40 +833,31 @@ class TraceDB:
                     f"intent outcome {outcome!r} is not one of picked, missed, placed, rejected, "
                     "not_done, asked, lost"
                 )
-            self._conn.execute(
-                "UPDATE intents SET t_done=?, outcome=? WHERE id=?", (t, outcome, it.intent_id)
-            )
+            self._update(ts.intents, {"id": it.intent_id}, t_done=t, outcome=outcome)
 
     def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> str:
         """The operator's answer for an unconfirmed placement or drop of ``part_id``: the part's record and
         the slot (or bin) follow it; ``there=False`` traces the part lost. Returns ``"slot"`` or ``"bin"``."""
         t = self._clock() if t is None else t
+        s = ts.pallet_slots
         with self.transaction():
-            slot = self._conn.execute(
-                "SELECT pallet_id, slot_row, slot_col FROM pallet_slots WHERE part_id=? AND state='uncertain'",
-                (part_id,),
-            ).fetchone()
+            slot = self._first(s, s.c.part_id == part_id, s.c.state == "uncertain")
             if slot is not None:
                 where = "slot"
-                key = tuple(slot)
+                key = {k: slot[k] for k in ("pallet_id", "slot_row", "slot_col")}
                 if there:
-                    self._conn.execute(
-                        "UPDATE pallet_slots SET state='occupied', t=? WHERE pallet_id=? AND slot_row=? AND slot_col=?",
-                        (t, *key),
-                    )
+                    self._update(s, key, state="occupied", t=t)
                     self.update_part(
                         part_id,
                         status="done",
                         t_done=t,
-                        pallet_id=str(key[0]),
-                        slot_row=key[1],
-                        slot_col=key[2],
+                        pallet_id=str(key["pallet_id"]),
+                        slot_row=key["slot_row"],
+                        slot_col=key["slot_col"],
                         t=t,
                     )
                 else:
-                    self._conn.execute(
-                        "DELETE FROM pallet_slots WHERE pallet_id=? AND slot_row=? AND slot_col=?", key
-                    )
+                    self._delete(s, key)
             elif self._state("reject_bin_uncertain") == part_id:
                 where = "bin"
                 self._set_state("reject_bin_uncertain", None)
@@ -944,81 +895,79 @@ class TraceDB:
         confirmed) with its source (console, cli, hmi, plc, sim-operator)."""
         t = self._clock() if t is None else t
         with self.transaction():
-            self._conn.execute(
-                "INSERT INTO operator_actions(action, detail, source, lot_id, t) VALUES (?, ?, ?, ?, ?)",
-                (action, None if detail is None else _dumps(detail), source, lot_id, t),
+            self._insert(
+                ts.operator_actions,
+                id=self._next_id(ts.operator_actions),
+                action=action,
+                detail=None if detail is None else _dumps(detail),
+                source=source,
+                lot_id=lot_id,
+                t=t,
             )
 
     def operator_actions(self) -> list[dict[str, Any]]:
+        rows = self._select(ts.operator_actions, order_by=(ts.operator_actions.c.id,))
         return [
-            {**dict(r), "detail": _loads(r["detail"])}
-            for r in self._conn.execute("SELECT * FROM operator_actions ORDER BY id")
+            {**{k: v for k, v in r.items() if k != "cell_id"}, "detail": _loads(r["detail"])} for r in rows
         ]
 
     def intents(self, lot_id: str | None = None) -> list[IntentRow]:
-        sql = "SELECT * FROM intents" + (" WHERE lot_id=?" if lot_id else "") + " ORDER BY id"
-        return [_intent(r) for r in self._conn.execute(sql, (lot_id,) if lot_id else ())]
+        i = ts.intents
+        conds = [i.c.lot_id == lot_id] if lot_id else []
+        return [_intent(r) for r in self._select(i, *conds, order_by=(i.c.id,))]
 
     def max_part_number(self, lot_id: str) -> int:
         """The highest part number of ``lot_id`` given out, by a part record or a pick intent."""
-        a = self._conn.execute("SELECT coalesce(max(n), 0) FROM parts WHERE lot_id=?", (lot_id,)).fetchone()[
-            0
-        ]
-        best = int(a)
-        for (pid,) in self._conn.execute(
-            "SELECT part_id FROM intents WHERE lot_id=? AND kind='pick'", (lot_id,)
-        ):
-            suffix = pid.rsplit("-", 1)[-1]
+        best = self._next_id(ts.parts, "n", ts.parts.c.lot_id == lot_id) - 1
+        for r in self._select(ts.intents, ts.intents.c.lot_id == lot_id, ts.intents.c.kind == "pick"):
+            suffix = r["part_id"].rsplit("-", 1)[-1]
             if suffix.isdigit():
                 best = max(best, int(suffix))
         return best
 
     def open_lots(self) -> list[Lot]:
+        lots = ts.lots
         return [
-            Lot(**dict(r))
-            for r in self._conn.execute("SELECT * FROM lots WHERE end_state IS NULL ORDER BY t_started")
+            Lot(**r) for r in self._select(lots, lots.c.end_state.is_(None), order_by=(lots.c.t_started,))
         ]
 
     def reopen_lot(self, lot_id: str) -> None:
         """Resume a lot that ended without completing (its end state is cleared while it runs again)."""
         with self.transaction():
-            row = self._conn.execute("SELECT end_state FROM lots WHERE lot_id=?", (lot_id,)).fetchone()
+            row = self._first(ts.lots, ts.lots.c.lot_id == lot_id)
             if row is None:
                 raise TraceError(f"no lot {lot_id!r}")
-            if row[0] == "complete":
+            if row["end_state"] == "complete":
                 raise TraceError(f"lot {lot_id!r} is complete: nothing to resume")
-            self._conn.execute("UPDATE lots SET end_state=NULL, t_ended=NULL WHERE lot_id=?", (lot_id,))
+            self._update(ts.lots, {"lot_id": lot_id}, end_state=None, t_ended=None)
 
     def _state(self, key: str) -> str | None:
-        row = self._conn.execute("SELECT value FROM cell_state WHERE key=?", (key,)).fetchone()
-        return row[0] if row else None
+        row = self._first(ts.cell_state, ts.cell_state.c.key == key)
+        return row["value"] if row else None
 
     def _set_state(self, key: str, value: str | None) -> None:
-        self._conn.execute(
-            "INSERT INTO cell_state(key, value) VALUES (?, ?) ON CONFLICT(key) DO UPDATE SET value=excluded.value",
-            (key, value),
-        )
+        if not self._update(ts.cell_state, {"key": key}, value=value):
+            self._insert(ts.cell_state, key=key, value=value)
 
     def _bin_add(self, n: int) -> None:
         self._set_state("reject_bin_count", str(int(self._state("reject_bin_count") or 0) + n))
 
     def _occupy(self, pallet_id: int, slot: tuple[int, int], part_id: str, state: str, t: float) -> None:
-        try:
-            self._conn.execute(
-                "INSERT INTO pallet_slots(pallet_id, slot_row, slot_col, part_id, state, t) VALUES (?, ?, ?, ?, ?, ?)",
-                (pallet_id, slot[0], slot[1], part_id, state, t),
-            )
-        except sqlite3.IntegrityError:
-            holder = self._conn.execute(
-                "SELECT part_id FROM pallet_slots WHERE pallet_id=? AND slot_row=? AND slot_col=?",
-                (pallet_id, *slot),
-            ).fetchone()
-            raise TraceError(
-                f"pallet {pallet_id} slot {slot[0]},{slot[1]} already holds {holder[0] if holder else '?'}"
-            ) from None
+        s = ts.pallet_slots
+        key = {"pallet_id": pallet_id, "slot_row": slot[0], "slot_col": slot[1]}
+        holder = self._first(s, *(s.c[k] == v for k, v in key.items()))
+        if holder is not None:
+            raise TraceError(f"pallet {pallet_id} slot {slot[0]},{slot[1]} already holds {holder['part_id']}")
+        self._insert(s, **key, part_id=part_id, state=state, t=t)
 
 
-def _intent(r: sqlite3.Row) -> IntentRow:
+def sqlite_insert(table: sa.Table):
+    from sqlalchemy.dialects.sqlite import insert
+
+    return insert(table)
+
+
+def _intent(r: Mapping[str, Any]) -> IntentRow:
     slot = None if r["slot_row"] is None else (r["slot_row"], r["slot_col"])
     return IntentRow(
         r["id"],
@@ -1034,12 +983,12 @@ def _intent(r: sqlite3.Row) -> IntentRow:
     )
 
 
-def _pair(row: sqlite3.Row, key: str) -> tuple[float, ...] | None:
+def _pair(row: Mapping[str, Any], key: str) -> tuple[float, ...] | None:
     values = tuple(row[c] for c in _PAIR[key])
     return None if all(v is None for v in values) else values
 
 
-def _part(row: sqlite3.Row) -> Part:
+def _part(row: Mapping[str, Any]) -> Part:
     return Part(
         part_id=row["part_id"],
         lot_id=row["lot_id"],
@@ -1069,6 +1018,7 @@ def _part(row: sqlite3.Row) -> Part:
         t_created=row["t_created"],
         t_updated=row["t_updated"],
         t_done=row["t_done"],
+        cell_id=row["cell_id"],
     )
 
 

@@ -1,4 +1,5 @@
-"""Trace DB (parts exactly once, strict fields, transactions, durability) and the report / OEE."""
+"""Trace DB (parts exactly once, strict fields, transactions, durability) and the report / OEE, on both engines
+(``trace_db``: a SQLite file, then a database on the throwaway PostgreSQL server)."""
 
 from __future__ import annotations
 
@@ -10,12 +11,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import sqlalchemy as sa
 
 from adapters.protocols import Pose
 from cell.cli import main
 from cell.errors import InputError
 from cell.packml import Command, PackMLMachine, State
 from cell.report import build_report, format_report, percentile
+from cell import trace_schema as ts
 from cell.trace import SCHEMA_VERSION, TraceDB, TraceError
 
 
@@ -44,7 +47,7 @@ VERDICTS = ["good", "good", "reject", "good", "reject", "lost"]
 DEFECTS = {2: ["tooth_short", "tooth_bent"], 4: [{"kind": "tooth_short", "tooth": 3}]}
 
 
-def fill(db_path: Path) -> tuple[str, list[str]]:
+def fill(db_path: str) -> tuple[str, list[str]]:
     """One lot run through the PackML machine: 6 parts, a hold in the middle, two alarms."""
     clock = FakeClock()
     db = TraceDB(db_path, clock=clock)
@@ -111,8 +114,8 @@ def fill(db_path: Path) -> tuple[str, list[str]]:
 
 
 @pytest.fixture
-def filled(tmp_path: Path) -> tuple[Path, str, list[str]]:
-    path = tmp_path / "cell.db"
+def filled(trace_db: str) -> tuple[str, str, list[str]]:
+    path = trace_db
     lot, ids = fill(path)
     return path, lot, ids
 
@@ -136,12 +139,13 @@ def test_parts_recorded_exactly_once(filled):
         assert (parts[2].reject_bin, parts[2].tooth_count) == ("reject", 15)
         assert parts[2].t_done == pytest.approx(1034.0)
         # the primary key refuses a second record of the same part
-        with pytest.raises(sqlite3.IntegrityError):
+        with pytest.raises(sa.exc.IntegrityError), db.transaction():
             db._conn.execute(
-                "INSERT INTO parts(part_id, lot_id, n, recipe_name, recipe_digest, t_created, t_updated)"
-                " VALUES (?, ?, 99, 'x', 'y', 0, 0)",
-                (ids[0], lot),
-            )
+                sa.insert(ts.parts).values(
+                    cell_id=db.cell_id, part_id=ids[0], lot_id=lot, n=99, recipe_name="x", recipe_digest="y",
+                    t_created=0, t_updated=0,
+                )
+            )  # fmt: skip
         # numbering is per lot
         lot2 = db.start_lot(recipe_name="ka-15", recipe_digest="e" * 64)
         assert db.new_part(lot2) == f"{lot2}-1"
@@ -230,16 +234,16 @@ def test_report_cli_bad_input(filled, tmp_path: Path, capsys):
     assert main(["report", "--db", str(path), "--ideal-cycle-s", "0"]) == 2
 
 
-def test_empty_db_report(tmp_path: Path):
-    path = tmp_path / "empty.db"
+def test_empty_db_report(trace_db: str):
+    path = trace_db
     TraceDB(path).close()
     r = build_report(path)
     assert (r.parts, r.good, r.yield_frac, r.oee.oee, r.parts_per_min) == (0, 0, None, None, None)
     assert "parts      0" in format_report(r)
 
 
-def test_caller_chosen_part_ids(tmp_path: Path):
-    with TraceDB(tmp_path / "t.db") as db:
+def test_caller_chosen_part_ids(trace_db: str):
+    with TraceDB(trace_db) as db:
         lot = db.start_lot("L7", recipe_name="ka-20", recipe_digest="x")
         assert db.new_part(lot, part_id="L7-00001", status="picked") == "L7-00001"
         assert db.part("L7-00001").n == 1
@@ -253,8 +257,8 @@ def test_caller_chosen_part_ids(tmp_path: Path):
         assert db.reconcile() == ["L7-00001", "L7-2"]
 
 
-def test_strict_fields_and_values(tmp_path: Path):
-    with TraceDB(tmp_path / "t.db") as db:
+def test_strict_fields_and_values(trace_db: str):
+    with TraceDB(trace_db) as db:
         lot = db.start_lot("L", recipe_name="ka-20", recipe_digest="x")
         with pytest.raises(TraceError, match="unknown part field"):
             db.new_part(lot, colour="red")
@@ -282,8 +286,8 @@ def test_strict_fields_and_values(tmp_path: Path):
         assert [p.part_id for p in db.parts(lot)] == ["L-1"]  # the refused new_part left nothing
 
 
-def test_transaction_rolls_back_as_a_whole(tmp_path: Path):
-    with TraceDB(tmp_path / "t.db") as db:
+def test_transaction_rolls_back_as_a_whole(trace_db: str):
+    with TraceDB(trace_db) as db:
         lot = db.start_lot("L", recipe_name="ka-20", recipe_digest="x")
         with pytest.raises(RuntimeError), db.transaction():
             pid = db.new_part(lot)
@@ -293,17 +297,22 @@ def test_transaction_rolls_back_as_a_whole(tmp_path: Path):
         assert db.new_part(lot) == "L-1"
 
 
-def test_wal_schema_version_and_refused_files(tmp_path: Path):
+def test_a_db_newer_than_the_program_is_refused(trace_db: str):
+    with TraceDB(trace_db) as db:
+        assert db.schema_version == SCHEMA_VERSION
+        with db.transaction():
+            db._conn.execute(sa.update(ts.meta).where(ts.meta.c.key == "schema_version").values(value="99"))
+    with pytest.raises(
+        InputError, match=f"schema version 99, this cell reads {SCHEMA_VERSION}: a newer program"
+    ):
+        TraceDB(trace_db)
+    assert main(["report", "--db", trace_db]) == 2
+
+
+def test_wal_and_refused_files(tmp_path: Path):
     path = tmp_path / "t.db"
     with TraceDB(path) as db:
-        assert db.schema_version == SCHEMA_VERSION
-        assert db._conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
-    conn = sqlite3.connect(path)
-    conn.execute("UPDATE meta SET value='99' WHERE key='schema_version'")
-    conn.commit()
-    conn.close()
-    with pytest.raises(InputError, match=f"schema version 99, this cell reads {SCHEMA_VERSION}"):
-        TraceDB(path)
+        assert db._conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
     junk = tmp_path / "junk.db"
     junk.write_bytes(b"this is not sqlite" * 100)
     with pytest.raises(InputError, match="not a usable trace DB"):
@@ -317,12 +326,12 @@ def test_wal_schema_version_and_refused_files(tmp_path: Path):
         TraceDB(other)
 
 
-def test_committed_steps_survive_a_crash_and_reconcile(tmp_path: Path):
-    path = tmp_path / "crash.db"
+def test_committed_steps_survive_a_crash_and_reconcile(trace_db: str):
+    path = trace_db
     script = f"""
 import os
 from cell.trace import TraceDB
-db = TraceDB({str(path)!r})
+db = TraceDB({path!r})
 lot = db.start_lot("L", recipe_name="ka-20", recipe_digest="x")
 done = db.new_part(lot)
 db.update_part(done, verdict="good", status="placed")

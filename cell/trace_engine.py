@@ -1,0 +1,180 @@
+"""Where a trace lives and how it is opened: a SQLite file or a PostgreSQL URL, the engine for it, the schema check.
+
+``--db`` and the cell config's ``trace.url`` take either a path (SQLite, the cell's embedded default) or a
+``postgresql://user@host/db`` URL (psycopg 3 is the driver; ``postgresql+psycopg://`` works too). The schema
+version is Alembic's revision; a DB from an older program is upgraded by :func:`upgrade` (``cell db upgrade``),
+a DB from a newer one is refused.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import sqlalchemy as sa
+import structlog
+
+from cell.errors import InputError
+from cell.trace_schema import HEAD, REVISIONS, SCHEMA_VERSION
+
+log = structlog.get_logger("cell.trace")
+
+MIGRATIONS_DIR = Path(__file__).parent / "migrations"
+#: Alembic's own version table, created as Alembic creates it (a new DB is stamped without loading the scripts).
+_alembic = sa.MetaData()
+alembic_version = sa.Table(
+    "alembic_version",
+    _alembic,
+    sa.Column("version_num", sa.String(32), nullable=False),
+    sa.PrimaryKeyConstraint("version_num", name="alembic_version_pkc"),
+)
+#: A PostgreSQL server that does not answer gives up after this long (the cell then spools locally).
+CONNECT_TIMEOUT_S = 2
+
+
+@dataclass(frozen=True)
+class TraceTarget:
+    """A parsed ``--db`` value: ``url`` for SQLAlchemy, ``path`` for a SQLite file (None for a server)."""
+
+    url: str
+    path: Path | None
+
+    @property
+    def is_server(self) -> bool:
+        return self.path is None
+
+    def __str__(self) -> str:  # for messages: never the password
+        return str(self.path) if self.path is not None else sa.engine.make_url(self.url).render_as_string()
+
+
+def parse_target(db: str | Path) -> TraceTarget:
+    text = str(db)
+    if text.startswith(("postgresql://", "postgresql+psycopg://", "postgres://")):
+        url = sa.engine.make_url(text.replace("postgres://", "postgresql://", 1))
+        return TraceTarget(
+            url.set(drivername="postgresql+psycopg").render_as_string(hide_password=False), None
+        )
+    if "://" in text:
+        raise InputError(
+            text.split("://")[0] + "://...", "trace DB must be a file path or a postgresql:// URL"
+        )
+    path = Path(db)
+    return TraceTarget(f"sqlite:///{path}", path)
+
+
+def make_engine(target: TraceTarget, *, readonly: bool = False, synchronous: str = "FULL") -> sa.Engine:
+    if target.is_server:
+        return sa.create_engine(
+            target.url,
+            pool_pre_ping=True,
+            connect_args={"connect_timeout": CONNECT_TIMEOUT_S, "application_name": "washer-cell"},
+        )
+    if synchronous not in ("FULL", "NORMAL"):
+        raise ValueError(f"synchronous = {synchronous!r}: must be FULL or NORMAL")
+    url = f"sqlite:///file:{target.path}?mode=ro&uri=true" if readonly else target.url
+    # the cell's own file: one connection, kept; pysqlite's implicit transactions are off, BEGIN is ours
+    engine = sa.create_engine(url, poolclass=sa.pool.StaticPool, connect_args={"check_same_thread": False})
+
+    @sa.event.listens_for(engine, "connect")
+    def _pragmas(dbapi_conn, _record) -> None:
+        dbapi_conn.isolation_level = None
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.execute("PRAGMA busy_timeout=30000")  # the forwarder of a spool deletes sent changes alongside
+        if not readonly:
+            cur.execute("PRAGMA journal_mode=WAL")
+            # FULL: every commit survives a power cut. NORMAL (WAL): never corrupt, but a power cut may undo the
+            # last commits; the cell's step-grouped transactions make that the last part step.
+            cur.execute(f"PRAGMA synchronous={synchronous}")
+        cur.close()
+
+    @sa.event.listens_for(engine, "begin")
+    def _begin(conn) -> None:
+        # a writer takes the write lock up front, so a transaction never fails half-way on a busy file
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.info.get("immediate") else "BEGIN")
+
+    return engine
+
+
+def db_version(conn: sa.Connection) -> tuple[int | None, str | None, set[str]]:
+    """(meta schema version, Alembic revision, table names) of an open DB."""
+    tables = set(sa.inspect(conn).get_table_names())
+    version = revision = None
+    if "meta" in tables:
+        row = conn.execute(sa.text("SELECT value FROM meta WHERE key='schema_version'")).first()
+        version = int(row[0]) if row else None
+    if "alembic_version" in tables:
+        row = conn.execute(sa.select(alembic_version.c.version_num)).first()
+        revision = row[0] if row else None
+    return version, revision, tables
+
+
+def newer_message(version: int | None, revision: str | None) -> str:
+    return (
+        f"trace DB schema version {version if version is not None else revision}, this cell reads "
+        f"{SCHEMA_VERSION}: a newer program made it; upgrade the cell software"
+    )
+
+
+def older_message(version: int, target: TraceTarget) -> str:
+    return (
+        f"trace DB schema version {version}, this cell reads {SCHEMA_VERSION}: "
+        f"run `cell db upgrade --db {target}` first"
+    )
+
+
+def schema_state(conn: sa.Connection) -> tuple[str, int | None]:
+    """``("empty"|"current"|"older"|"newer"|"foreign", version)`` of an open DB."""
+    version, revision, tables = db_version(conn)
+    if not tables:
+        return "empty", None
+    if "meta" not in tables:
+        return "foreign", None
+    if revision is not None and revision not in REVISIONS.values():
+        return "newer", version
+    if version is None:
+        return "foreign", None
+    if version > SCHEMA_VERSION:
+        return "newer", version
+    return ("current" if version == SCHEMA_VERSION else "older"), version
+
+
+def create_current(conn: sa.Connection, t_created: float) -> None:
+    """A new, empty DB at the head revision (the model's tables, stamped, without running the history)."""
+    from cell.trace_schema import meta, metadata
+
+    metadata.create_all(conn)
+    _alembic.create_all(conn)
+    conn.execute(alembic_version.insert().values(version_num=HEAD))
+    conn.execute(
+        meta.insert(),
+        [
+            {"key": "schema_version", "value": str(SCHEMA_VERSION)},
+            {"key": "created", "value": repr(t_created)},
+        ],
+    )
+
+
+def upgrade(conn: sa.Connection, *, cell_id: str, target: str = "head") -> tuple[int | None, int]:
+    """Migrate the DB on ``conn`` in place to ``target``; rows that have no cell id get ``cell_id``. A DB from
+    before the migrations (schema 1 or 2 without Alembic's table) is stamped with its revision first. Returns
+    (version before, version after). The caller commits."""
+    from alembic import command
+    from alembic.config import Config
+
+    state, version = schema_state(conn)
+    if state == "newer":
+        raise InputError("trace DB", newer_message(version, None))
+    if state == "foreign":
+        raise InputError("trace DB", "not a trace DB (no meta table)")
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    cfg.attributes["connection"] = conn
+    cfg.attributes["cell_id"] = cell_id
+    _, revision, _ = db_version(conn)
+    if state != "empty" and revision is None:
+        command.stamp(cfg, REVISIONS[version])
+    command.upgrade(cfg, target)
+    after, _, _ = db_version(conn)
+    log.info("trace.migrated", from_version=version, to_version=after, cell=cell_id)
+    return version, after or 0

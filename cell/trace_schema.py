@@ -1,0 +1,271 @@
+"""The trace schema: one SQLAlchemy Core model for both engines (SQLite on the cell, PostgreSQL on a plant server).
+
+Schema 3 (Alembic revision :data:`HEAD`). Every row carries ``cell_id``, the cell config's ``name``, and every
+key starts with it: lot, part, alarm, intent and pallet numbers are the cell's own, so many cells write into one
+database without coordinating. Integer ids (steps, alarms, intents, ...) are given out by the writing cell as
+``max + 1`` within its cell, which is what lets a cell's local spool and the server agree on them.
+
+``sync_marks`` holds, per cell, the sequence number of the last spooled change the server has applied (the
+idempotent key of the catch-up after an outage, see :mod:`cell.trace_sync`). ``meta`` keeps the schema version
+as a number for old programs and for a clear refusal of a DB newer than this program.
+
+History (migrations in ``cell/migrations``): 1 lots, parts, steps, alarms, states; 2 the physical state (pallets,
+slots, cell state, intents, operator actions); 3 cell ids in every key, sync marks, report indexes.
+"""
+
+from __future__ import annotations
+
+import sqlalchemy as sa
+
+SCHEMA_VERSION = 3
+#: Alembic revision of each schema version (the migrations' revision ids).
+REVISIONS = {1: "0001", 2: "0002", 3: "0003"}
+HEAD = REVISIONS[SCHEMA_VERSION]
+
+metadata = sa.MetaData(
+    naming_convention={
+        "pk": "pk_%(table_name)s",
+        "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+        "uq": "uq_%(table_name)s_%(column_0_name)s",
+        "ck": "ck_%(table_name)s_%(constraint_name)s",
+        "ix": "ix_%(table_name)s_%(column_0_name)s",
+    }
+)
+
+Real = sa.Double  # epoch seconds need 53 bits: REAL on SQLite, DOUBLE PRECISION on PostgreSQL
+
+
+def _cell() -> sa.Column:
+    return sa.Column("cell_id", sa.Text, nullable=False)
+
+
+meta = sa.Table(
+    "meta",
+    metadata,
+    sa.Column("key", sa.Text, primary_key=True),
+    sa.Column("value", sa.Text, nullable=False),
+)
+
+lots = sa.Table(
+    "lots",
+    metadata,
+    _cell(),
+    sa.Column("lot_id", sa.Text, nullable=False),
+    sa.Column("recipe_name", sa.Text, nullable=False),
+    sa.Column("recipe_digest", sa.Text, nullable=False),
+    sa.Column("model_version", sa.Text),
+    sa.Column("target_parts", sa.Integer),
+    sa.Column("ideal_cycle_s", Real),
+    sa.Column("t_started", Real, nullable=False),
+    sa.Column("t_ended", Real),
+    sa.Column("end_state", sa.Text),
+    sa.PrimaryKeyConstraint("cell_id", "lot_id"),
+)
+
+_PART_REALS = (
+    "pick_px_x",
+    "pick_px_y",
+    "pick_feeder_x_mm",
+    "pick_feeder_y_mm",
+    "pick_robot_x_mm",
+    "pick_robot_y_mm",
+    "pick_robot_z_mm",
+    "pick_robot_yaw_deg",
+    "pick_robot_pitch_deg",
+    "pick_robot_roll_deg",
+)
+
+parts = sa.Table(
+    "parts",
+    metadata,
+    _cell(),
+    sa.Column("part_id", sa.Text, nullable=False),
+    sa.Column("lot_id", sa.Text, nullable=False),
+    sa.Column("n", sa.Integer, nullable=False),
+    sa.Column("recipe_name", sa.Text, nullable=False),
+    sa.Column("recipe_digest", sa.Text, nullable=False),
+    sa.Column("model_version", sa.Text),
+    sa.Column("feeder_image_ref", sa.Text),
+    sa.Column("inspection_image_ref", sa.Text),
+    *(sa.Column(name, Real) for name in _PART_REALS),
+    sa.Column("orientation_label", sa.Text),
+    sa.Column("orientation_score", Real),
+    sa.Column("flips", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("feeder_moves", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("pick_attempts", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("teeth_json", sa.Text),
+    sa.Column("verdict", sa.Text),
+    sa.Column("defects_json", sa.Text),
+    sa.Column("tooth_count", sa.Integer),
+    sa.Column("pallet_id", sa.Text),
+    sa.Column("slot_row", sa.Integer),
+    sa.Column("slot_col", sa.Integer),
+    sa.Column("reject_bin", sa.Text),
+    sa.Column("status", sa.Text, nullable=False, server_default="new"),
+    sa.Column("t_created", Real, nullable=False),
+    sa.Column("t_updated", Real, nullable=False),
+    sa.Column("t_done", Real),
+    sa.PrimaryKeyConstraint("cell_id", "part_id"),
+    sa.UniqueConstraint("cell_id", "lot_id", "n", name="uq_parts_lot_n"),
+    sa.ForeignKeyConstraint(["cell_id", "lot_id"], ["lots.cell_id", "lots.lot_id"]),
+    sa.CheckConstraint("verdict IS NULL OR verdict IN ('good', 'reject', 'lost', 'unknown')", name="verdict"),
+)
+# the time-bucketed reports (--since/--until, --group-by shift|day) select parts by creation time
+sa.Index("ix_parts_cell_time", parts.c.cell_id, parts.c.t_created)
+sa.Index("ix_parts_recipe", parts.c.recipe_name)
+
+part_steps = sa.Table(
+    "part_steps",
+    metadata,
+    _cell(),
+    sa.Column("id", sa.Integer, nullable=False),
+    sa.Column("part_id", sa.Text, nullable=False),
+    sa.Column("step", sa.Text, nullable=False),
+    sa.Column("t_start", Real, nullable=False),
+    sa.Column("t_end", Real, nullable=False),
+    sa.Column("ok", sa.Integer, nullable=False),
+    sa.Column("detail", sa.Text),
+    sa.PrimaryKeyConstraint("cell_id", "id"),
+    sa.ForeignKeyConstraint(["cell_id", "part_id"], ["parts.cell_id", "parts.part_id"]),
+)
+sa.Index("ix_part_steps_part", part_steps.c.cell_id, part_steps.c.part_id)
+
+alarms = sa.Table(
+    "alarms",
+    metadata,
+    _cell(),
+    sa.Column("id", sa.Integer, nullable=False),
+    sa.Column("lot_id", sa.Text),
+    sa.Column("part_id", sa.Text),
+    sa.Column("code", sa.Text, nullable=False),
+    sa.Column("category", sa.Text, nullable=False),
+    sa.Column("message", sa.Text, nullable=False),
+    sa.Column("t_raised", Real, nullable=False),
+    sa.Column("t_cleared", Real),
+    sa.PrimaryKeyConstraint("cell_id", "id"),
+    sa.ForeignKeyConstraint(["cell_id", "lot_id"], ["lots.cell_id", "lots.lot_id"]),
+)
+sa.Index("ix_alarms_lot", alarms.c.cell_id, alarms.c.lot_id)
+
+state_changes = sa.Table(
+    "state_changes",
+    metadata,
+    _cell(),
+    sa.Column("id", sa.Integer, nullable=False),
+    sa.Column("lot_id", sa.Text),
+    sa.Column("state", sa.Integer, nullable=False),
+    sa.Column("state_name", sa.Text, nullable=False),
+    sa.Column("step", sa.Text),
+    sa.Column("t_enter", Real, nullable=False),
+    sa.Column("duration_s", Real, nullable=False),
+    sa.PrimaryKeyConstraint("cell_id", "id"),
+    sa.ForeignKeyConstraint(["cell_id", "lot_id"], ["lots.cell_id", "lots.lot_id"]),
+)
+sa.Index("ix_state_changes_lot", state_changes.c.cell_id, state_changes.c.lot_id)
+
+pallets = sa.Table(
+    "pallets",
+    metadata,
+    _cell(),
+    sa.Column("pallet_id", sa.Integer, nullable=False),
+    sa.Column("rows", sa.Integer, nullable=False),
+    sa.Column("cols", sa.Integer, nullable=False),
+    sa.Column("t_loaded", Real, nullable=False),
+    sa.Column("t_removed", Real),
+    sa.PrimaryKeyConstraint("cell_id", "pallet_id"),
+)
+
+pallet_slots = sa.Table(
+    "pallet_slots",
+    metadata,
+    _cell(),
+    sa.Column("pallet_id", sa.Integer, nullable=False),
+    sa.Column("slot_row", sa.Integer, nullable=False),
+    sa.Column("slot_col", sa.Integer, nullable=False),
+    sa.Column("part_id", sa.Text, nullable=False),
+    sa.Column("state", sa.Text, nullable=False),
+    sa.Column("t", Real, nullable=False),
+    sa.PrimaryKeyConstraint("cell_id", "pallet_id", "slot_row", "slot_col"),
+    sa.ForeignKeyConstraint(["cell_id", "pallet_id"], ["pallets.cell_id", "pallets.pallet_id"]),
+    sa.CheckConstraint("state IN ('occupied', 'uncertain')", name="state"),
+)
+
+cell_state = sa.Table(
+    "cell_state",
+    metadata,
+    _cell(),
+    sa.Column("key", sa.Text, nullable=False),
+    sa.Column("value", sa.Text),
+    sa.PrimaryKeyConstraint("cell_id", "key"),
+)
+
+intents = sa.Table(
+    "intents",
+    metadata,
+    _cell(),
+    sa.Column("id", sa.Integer, nullable=False),
+    sa.Column("lot_id", sa.Text, nullable=False),
+    sa.Column("part_id", sa.Text, nullable=False),
+    sa.Column("kind", sa.Text, nullable=False),
+    sa.Column("pallet_id", sa.Integer),
+    sa.Column("slot_row", sa.Integer),
+    sa.Column("slot_col", sa.Integer),
+    sa.Column("detail", sa.Text),
+    sa.Column("t_intent", Real, nullable=False),
+    sa.Column("t_done", Real),
+    sa.Column("outcome", sa.Text),
+    sa.PrimaryKeyConstraint("cell_id", "id"),
+    sa.ForeignKeyConstraint(["cell_id", "lot_id"], ["lots.cell_id", "lots.lot_id"]),
+    sa.CheckConstraint("kind IN ('pick', 'place', 'reject')", name="kind"),
+)
+sa.Index("ix_intents_open", intents.c.cell_id, intents.c.t_done)
+
+operator_actions = sa.Table(
+    "operator_actions",
+    metadata,
+    _cell(),
+    sa.Column("id", sa.Integer, nullable=False),
+    sa.Column("action", sa.Text, nullable=False),
+    sa.Column("detail", sa.Text),
+    sa.Column("source", sa.Text, nullable=False),
+    sa.Column("lot_id", sa.Text),
+    sa.Column("t", Real, nullable=False),
+    sa.PrimaryKeyConstraint("cell_id", "id"),
+)
+
+sync_marks = sa.Table(
+    "sync_marks",
+    metadata,
+    sa.Column("cell_id", sa.Text, primary_key=True),
+    sa.Column("last_seq", sa.BigInteger, nullable=False),
+    sa.Column("t", Real, nullable=False),
+)
+
+#: Tables that hold a cell's trace, parents before children (copy and delete orders follow it).
+CELL_TABLES: tuple[sa.Table, ...] = (
+    lots,
+    parts,
+    part_steps,
+    alarms,
+    state_changes,
+    pallets,
+    pallet_slots,
+    cell_state,
+    intents,
+    operator_actions,
+)
+
+#: The local spool's outbox (SQLite only, never on the server): one row per change not yet on the server.
+spool_metadata = sa.MetaData()
+outbox = sa.Table(
+    "outbox",
+    spool_metadata,
+    sa.Column("seq", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("change", sa.Text, nullable=False),
+)
+spool_state = sa.Table(
+    "spool_state",
+    spool_metadata,
+    sa.Column("key", sa.Text, primary_key=True),
+    sa.Column("value", sa.Text, nullable=False),
+)
