@@ -1,4 +1,5 @@
-"""Production report from the trace DB: counts, yield, defect Pareto, step cycle times, OEE.
+"""Production reports from the trace DB: per lot (or recipe, cell, shift, day) counts, yield, OEE; the detail of a
+selection (defect Pareto, step cycle times, state times).
 
 Definitions (all times in s, from the ``state_changes`` and ``part_steps`` tables):
 
@@ -12,10 +13,17 @@ Definitions (all times in s, from the ``state_changes`` and ``part_steps`` table
   Idle and Complete (the unit is not asked to produce there); so Holding/Held, the suspend family,
   Starting/Completing, Stopping and the abort path all count as lost availability.
 * OEE = availability x performance x quality with availability = run time / planned time,
-  performance = ideal cycle time x parts / run time, quality = good / parts. The ideal cycle time is
-  the ``ideal_cycle_s`` argument, else the lot's stored value; without one, performance and OEE are
-  None. Performance is not capped, so a value above 1 says the ideal cycle time is too slow.
+  performance = sum over the parts of their lot's ideal cycle time / run time, quality = good / parts. The
+  ideal cycle time is the ``ideal_cycle_s`` argument, else each lot's stored value; without one for every part,
+  performance and OEE are None. A performance above 100 % is impossible: the ideal cycle time is wrong
+  (slower than the cell really is); it is flagged in ``OEE.warnings`` and OEE is then not given.
 * ``parts_per_min`` = parts / run time in minutes (None without run time).
+
+Grouping and selection: parts count where they were created (``t_created``), state visits where they began
+(``t_enter``), alarms where they were raised. ``shift`` and ``day`` use the local time zone's current offset
+(a DST change is not split). Records of no lot (a fault before Start) count for cell, shift and day only.
+The grouped summary is aggregated in the database (indexes in :mod:`cell.trace_schema`), so it stays
+interactive on a plant's history; the detail loads the selected rows.
 """
 
 from __future__ import annotations
@@ -23,16 +31,46 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 from collections import Counter, defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import sqlalchemy as sa
+
+from cell import trace_schema as ts
 from cell.errors import InputError
-from cell.trace import TraceDB, summarize_parts
+from cell.trace import VERDICTS, TraceDB
 
 NOT_PLANNED = frozenset({"Stopped", "Idle", "Complete"})
+GROUP_BY = ("lot", "recipe", "cell", "shift", "day")
+#: Shift start hours (local time) of ``--group-by shift`` unless ``--shifts`` says otherwise.
+DEFAULT_SHIFTS_H = (6, 14, 22)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which records a report covers (None: no restriction). Times are epoch seconds."""
+
+    lot: str | None = None
+    cell: str | None = None
+    recipe: str | None = None
+    since: float | None = None
+    until: float | None = None
+
+    def describe(self) -> str:
+        parts = [
+            f"{k} {v}"
+            for k, v in dataclasses.asdict(self).items()
+            if v is not None and k in ("lot", "cell", "recipe")
+        ]
+        if self.since is not None:
+            parts.append("since " + time.strftime("%Y-%m-%d %H:%M", time.localtime(self.since)))
+        if self.until is not None:
+            parts.append("until " + time.strftime("%Y-%m-%d %H:%M", time.localtime(self.until)))
+        return ", ".join(parts) or "everything"
 
 
 @dataclass(frozen=True)
@@ -52,6 +90,26 @@ class OEE:
     run_time_s: float
     planned_time_s: float
     ideal_cycle_s: float | None
+    warnings: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class GroupRow:
+    """One row of a grouped report: ``key`` is the lot id, recipe, cell, shift or day."""
+
+    key: str
+    cells: tuple[str, ...]
+    lots: int
+    parts: int
+    good: int
+    reject: int
+    lost: int
+    unknown: int
+    yield_frac: float | None
+    parts_per_min: float | None
+    oee: OEE
+    alarms: int
+    t_first: float | None
 
 
 @dataclass(frozen=True)
@@ -73,6 +131,7 @@ class Report:
     alarms: int
     alarms_active: int
     alarm_codes: list[tuple[str, int]] = field(default_factory=list)
+    cells: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -97,7 +156,7 @@ def _stats(durations: Sequence[float], oks: Sequence[bool]) -> StepStats:
     )
 
 
-def _defect_kind(defect: Any) -> str:
+def defect_kind(defect: Any) -> str:
     if isinstance(defect, str):
         return defect
     if isinstance(defect, dict) and "kind" in defect:
@@ -109,75 +168,381 @@ def _ratio(a: float, b: float) -> float | None:
     return a / b if b > 0 else None
 
 
-def build_report(
-    db_path: str | Path, lot_id: str | None = None, *, ideal_cycle_s: float | None = None
-) -> Report:
-    """Report over one lot (``lot_id``) or every lot in the DB."""
+def check_ideal_cycle(ideal_cycle_s: float | None) -> None:
     if ideal_cycle_s is not None and not ideal_cycle_s > 0:
         raise InputError("--ideal-cycle-s", f"{ideal_cycle_s}: must be > 0 s")
-    with TraceDB(db_path, readonly=True) as db:
-        lots = db.lots()
-        if lot_id is not None:
-            lots = [lot for lot in lots if lot.lot_id == lot_id]
-            if not lots:
-                known = ", ".join(lot.lot_id for lot in db.lots()) or "none"
-                raise InputError(str(db_path), f"no lot {lot_id!r} (lots: {known})")
-        parts = db.parts(lot_id)
-        steps = db.part_steps(lot_id)
-        states = db.state_changes(lot_id)
-        alarms = db.alarms(lot_id)
 
-    counts = summarize_parts(parts)
-    n = len(parts)
-    pareto = Counter(_defect_kind(d) for p in parts for d in (p.defects or []))
+
+def oee_of(
+    *,
+    run_s: float,
+    planned_s: float,
+    parts: int,
+    good: int,
+    ideal_total_s: float | None,
+    ideal_label: float | None,
+) -> OEE:
+    """OEE components from the totals of a group. ``ideal_total_s`` = sum of the parts' ideal cycle times (None
+    when some part has none). A performance above 1 is flagged and no OEE is given (see the module doc)."""
+    availability = _ratio(run_s, planned_s)
+    performance = _ratio(ideal_total_s, run_s) if ideal_total_s is not None else None
+    quality = _ratio(good, parts)
+    warnings: list[str] = []
+    oee_value = None
+    if performance is not None and performance > 1.0 + 1e-9:
+        actual = run_s / parts if parts else float("nan")
+        ideal = f"{ideal_label:g} s" if ideal_label is not None else "the lots' ideal cycle times"
+        warnings.append(
+            f"performance {100 * performance:.0f} % is above 100 %: the ideal cycle time ({ideal}) is wrong, the "
+            f"cell ran {actual:.2f} s per part of run time; OEE not computed"
+        )
+    elif None not in (availability, performance, quality):
+        oee_value = availability * performance * quality
+    return OEE(availability, performance, quality, oee_value, run_s, planned_s, ideal_label, tuple(warnings))
+
+
+# --- queries --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Bucketing:
+    """How ``shift`` / ``day`` keys are computed in SQL and named in Python."""
+
+    group_by: str
+    utc_offset_s: int
+    shifts_h: tuple[int, ...]
+
+    def expr(self, col: sa.ColumnElement, dialect: str) -> sa.ColumnElement:
+        if self.group_by == "day":
+            return _floor_div(col + self.utc_offset_s, 86400, dialect)
+        start0 = self.shifts_h[0] * 3600
+        shifted = col + (self.utc_offset_s - start0)
+        day = _floor_div(shifted, 86400, dialect)
+        into = shifted - day * 86400
+        idx = sa.case(
+            *((into < (h - self.shifts_h[0]) * 3600, i) for i, h in enumerate(self.shifts_h[1:])),
+            else_=len(self.shifts_h) - 1,
+        )
+        return day * len(self.shifts_h) + idx
+
+    def label(self, bucket: int) -> str:
+        if self.group_by == "day":
+            return time.strftime("%Y-%m-%d", time.gmtime(bucket * 86400))
+        day, idx = divmod(bucket, len(self.shifts_h))
+        start = day * 86400 + self.shifts_h[0] * 3600 + (self.shifts_h[idx] - self.shifts_h[0]) * 3600
+        return time.strftime("%Y-%m-%d ", time.gmtime(start)) + f"S{idx + 1} {self.shifts_h[idx]:02d}:00"
+
+
+def _floor_div(expr: sa.ColumnElement, divisor: int, dialect: str) -> sa.ColumnElement:
+    if dialect == "postgresql":
+        return sa.cast(sa.func.floor(expr / divisor), sa.BigInteger)
+    # SQLite has no floor() in every build; epoch times are positive, where truncation is floor
+    return sa.cast(expr / divisor, sa.Integer)
+
+
+def _time_conds(col: sa.ColumnElement, sel: Selection) -> list[sa.ColumnElement[bool]]:
+    conds = []
+    if sel.since is not None:
+        conds.append(col >= sel.since)
+    if sel.until is not None:
+        conds.append(col < sel.until)
+    return conds
+
+
+def _cell_lot_conds(table: sa.Table, sel: Selection) -> list[sa.ColumnElement[bool]]:
+    conds = []
+    if sel.cell is not None:
+        conds.append(table.c.cell_id == sel.cell)
+    if sel.lot is not None:
+        conds.append(table.c.lot_id == sel.lot)
+    return conds
+
+
+def _open(db: str | Path) -> TraceDB:
+    return TraceDB(db, readonly=True)
+
+
+def _lots(conn: sa.Connection, sel: Selection) -> dict[tuple[str, str], sa.RowMapping]:
+    lt = ts.lots
+    conds = _cell_lot_conds(lt, sel) + ([lt.c.recipe_name == sel.recipe] if sel.recipe is not None else [])
+    rows = conn.execute(sa.select(lt).where(*conds).order_by(lt.c.t_started, lt.c.cell_id, lt.c.lot_id))
+    return {(r["cell_id"], r["lot_id"]): r for r in rows.mappings()}
+
+
+def _no_lot_error(conn: sa.Connection, db: str | Path, sel: Selection) -> InputError:
+    known = sorted({r[0] for r in conn.execute(sa.select(ts.lots.c.lot_id).limit(50))})
+    what = f"no lot {sel.lot!r}" + (f" ({sel.describe()})" if sel != Selection(lot=sel.lot) else "")
+    return InputError(str(db), f"{what} (lots: {', '.join(known) or 'none'})")
+
+
+class _Acc:
+    """Totals of one group while the aggregated rows are folded in."""
+
+    def __init__(self) -> None:
+        self.cells: set[str] = set()
+        self.lots: set[tuple[str, str]] = set()
+        self.counts = dict.fromkeys(VERDICTS, 0)
+        self.parts = 0
+        self.ideal_total: float | None = 0.0
+        self.ideals: set[float | None] = set()
+        self.state_s: dict[str, float] = defaultdict(float)
+        self.alarms = 0
+        self.t_first: float | None = None
+
+    def first(self, t: float | None) -> None:
+        if t is not None and (self.t_first is None or t < self.t_first):
+            self.t_first = t
+
+    def row(self, key: str, ideal_override: float | None) -> GroupRow:
+        run_s = self.state_s.get("Execute", 0.0)
+        planned_s = sum(v for k, v in self.state_s.items() if k not in NOT_PLANNED)
+        label = (
+            ideal_override
+            if ideal_override is not None
+            else (next(iter(self.ideals)) if len(self.ideals) == 1 else None)
+        )
+        good = self.counts["good"]
+        return GroupRow(
+            key=key,
+            cells=tuple(sorted(self.cells)),
+            lots=len(self.lots),
+            parts=self.parts,
+            good=good,
+            reject=self.counts["reject"],
+            lost=self.counts["lost"],
+            unknown=self.parts - good - self.counts["reject"] - self.counts["lost"],
+            yield_frac=_ratio(good, self.parts),
+            parts_per_min=_ratio(self.parts * 60.0, run_s),
+            oee=oee_of(
+                run_s=run_s,
+                planned_s=planned_s,
+                parts=self.parts,
+                good=good,
+                ideal_total_s=self.ideal_total,
+                ideal_label=label,
+            ),
+            alarms=self.alarms,
+            t_first=self.t_first,
+        )
+
+
+def group_report(
+    db: str | Path,
+    group_by: str = "lot",
+    selection: Selection | None = None,
+    *,
+    ideal_cycle_s: float | None = None,
+    shifts_h: Sequence[int] = DEFAULT_SHIFTS_H,
+) -> list[GroupRow]:
+    """One row per lot, recipe, cell, shift or day of the selected records, aggregated in the database."""
+    if group_by not in GROUP_BY:
+        raise InputError("--group-by", f"{group_by!r}: must be one of {', '.join(GROUP_BY)}")
+    check_ideal_cycle(ideal_cycle_s)
+    sel = selection or Selection()
+    shifts = tuple(sorted(int(h) for h in shifts_h))
+    if not shifts or any(not 0 <= h < 24 for h in shifts) or len(set(shifts)) != len(shifts):
+        raise InputError("--shifts", f"{','.join(map(str, shifts_h))}: distinct start hours 0..23")
+    bucketing = (
+        _Bucketing(group_by, time.localtime().tm_gmtoff, shifts) if group_by in ("shift", "day") else None
+    )
+    with _open(db) as tdb, tdb.reading() as conn:
+        dialect = conn.dialect.name
+        lots = _lots(conn, sel)
+        if sel.lot is not None and not lots:
+            raise _no_lot_error(conn, db, sel)
+        by_lot_only = sel.lot is not None or sel.recipe is not None or group_by in ("lot", "recipe")
+        accs: dict[Any, _Acc] = defaultdict(_Acc)
+
+        def grouped(table: sa.Table, tcol: str, *aggs: sa.ColumnElement, where=()) -> Iterator[tuple]:
+            keys = [table.c.cell_id, table.c.lot_id]
+            if bucketing is not None:
+                keys.append(bucketing.expr(table.c[tcol], dialect).label("bucket"))
+            conds = _cell_lot_conds(table, sel) + _time_conds(table.c[tcol], sel) + list(where)
+            stmt = sa.select(*keys, *aggs).where(*conds).group_by(*keys)
+            for r in conn.execute(stmt):
+                cell, lot = r[0], r[1]
+                info = lots.get((cell, lot))
+                if info is None and (lot is not None or by_lot_only):
+                    continue  # a lot outside the selection (or, grouping by lot, a record of no lot)
+                b = r[2] if bucketing is not None else None
+                key = {
+                    "lot": (cell, lot),
+                    "recipe": info["recipe_name"] if info is not None else None,
+                    "cell": cell,
+                }.get(group_by, b)
+                acc = accs[key]
+                acc.cells.add(cell)
+                if lot is not None:
+                    acc.lots.add((cell, lot))
+                yield acc, info, r[3 if bucketing is not None else 2 :]
+
+        p = ts.parts
+        verdict_sums = [
+            sa.func.sum(sa.case((p.c.verdict == v, 1), else_=0)) for v in ("good", "reject", "lost")
+        ]
+        for acc, info, (n, good, reject, lost, t_first) in grouped(
+            p, "t_created", sa.func.count(), *verdict_sums, sa.func.min(p.c.t_created)
+        ):
+            acc.parts += n
+            acc.counts["good"] += good or 0
+            acc.counts["reject"] += reject or 0
+            acc.counts["lost"] += lost or 0
+            acc.first(t_first)
+            ideal = ideal_cycle_s if ideal_cycle_s is not None else (info["ideal_cycle_s"] if info else None)
+            acc.ideals.add(ideal)
+            acc.ideal_total = (
+                None if ideal is None or acc.ideal_total is None else acc.ideal_total + ideal * n
+            )
+        sc = ts.state_changes
+        for state_name in _state_names(conn, sel):
+            for acc, _info, (dur, t_first) in grouped(
+                sc, "t_enter", sa.func.sum(sc.c.duration_s), sa.func.min(sc.c.t_enter),
+                where=[sc.c.state_name == state_name],
+            ):  # fmt: skip
+                acc.state_s[state_name] += dur or 0.0
+                acc.first(t_first)
+        al = ts.alarms
+        for acc, _info, (n,) in grouped(al, "t_raised", sa.func.count()):
+            acc.alarms += n
+    rows = []
+    for key, acc in accs.items():
+        if group_by == "lot":
+            label = key[1]
+        elif group_by in ("shift", "day"):
+            label = bucketing.label(int(key))
+        else:
+            label = str(key)
+        rows.append(acc.row(label, ideal_cycle_s))
+    if group_by == "lot":
+        order = {k: i for i, k in enumerate(lots)}
+        rows.sort(key=lambda r: min(order.get((c, r.key), 0) for c in r.cells))
+    else:
+        rows.sort(key=lambda r: r.key)
+    return rows
+
+
+def _state_names(conn: sa.Connection, sel: Selection) -> list[str]:
+    sc = ts.state_changes
+    conds = _cell_lot_conds(sc, sel)
+    return [r[0] for r in conn.execute(sa.select(sc.c.state_name).where(*conds).distinct())]
+
+
+@dataclass(frozen=True)
+class Detail:
+    """The selected records themselves, for the detailed report, the charts and the CSV export."""
+
+    lots: list[sa.RowMapping]
+    parts: list[sa.RowMapping]
+    steps: list[sa.RowMapping]
+    states: list[sa.RowMapping]
+    alarms: list[sa.RowMapping]
+
+
+def load_detail(db: str | Path, selection: Selection | None = None) -> Detail:
+    sel = selection or Selection()
+    with _open(db) as tdb, tdb.reading() as conn:
+        lots = _lots(conn, sel)
+        if sel.lot is not None and not lots:
+            raise _no_lot_error(conn, db, sel)
+        keep_no_lot = sel.lot is None and sel.recipe is None
+
+        def rows(table: sa.Table, tcol: str, *, order: Sequence[str]) -> list[sa.RowMapping]:
+            conds = _cell_lot_conds(table, sel) + _time_conds(table.c[tcol], sel)
+            stmt = sa.select(table).where(*conds).order_by(*(table.c[c] for c in order))
+            return [
+                r
+                for r in conn.execute(stmt).mappings()
+                if (r["cell_id"], r["lot_id"]) in lots or (r["lot_id"] is None and keep_no_lot)
+            ]
+
+        parts = rows(ts.parts, "t_created", order=("cell_id", "lot_id", "n"))
+        s, p = ts.part_steps, ts.parts
+        stmt = (
+            sa.select(s, p.c.lot_id)
+            .join(p, sa.and_(p.c.cell_id == s.c.cell_id, p.c.part_id == s.c.part_id))
+            .where(*_cell_lot_conds(p, sel), *_time_conds(p.c.t_created, sel))
+            .order_by(s.c.cell_id, s.c.id)
+        )
+        steps = [r for r in conn.execute(stmt).mappings() if (r["cell_id"], r["lot_id"]) in lots]
+        states = rows(ts.state_changes, "t_enter", order=("cell_id", "id"))
+        alarms = rows(ts.alarms, "t_raised", order=("cell_id", "id"))
+    return Detail(list(lots.values()), parts, steps, states, alarms)
+
+
+def build_report(
+    db_path: str | Path,
+    lot_id: str | None = None,
+    *,
+    ideal_cycle_s: float | None = None,
+    selection: Selection | None = None,
+    cell: str | None = None,
+) -> Report:
+    """The detailed report over one lot (``lot_id``, of ``cell`` if given), a selection, or every lot."""
+    check_ideal_cycle(ideal_cycle_s)
+    sel = selection or Selection(lot=lot_id, cell=cell)
+    return summarize(load_detail(db_path, sel), ideal_cycle_s=ideal_cycle_s)
+
+
+def summarize(d: Detail, *, ideal_cycle_s: float | None = None) -> Report:
+    counts = Counter(p["verdict"] or "unknown" for p in d.parts)
+    n = len(d.parts)
+    pareto = Counter(defect_kind(x) for p in d.parts for x in (json.loads(p["defects_json"] or "[]")))
     defect_pareto = sorted(pareto.items(), key=lambda kv: (-kv[1], kv[0]))
 
     by_step: dict[str, list[tuple[float, bool]]] = defaultdict(list)
-    spans: dict[str, list[float]] = {}
-    part_ok: dict[str, bool] = {}
-    for s in steps:
-        by_step[s.step].append((s.duration_s, s.ok))
-        lo_hi = spans.setdefault(s.part_id, [s.t_start, s.t_end])
-        lo_hi[0], lo_hi[1] = min(lo_hi[0], s.t_start), max(lo_hi[1], s.t_end)
-        part_ok[s.part_id] = part_ok.get(s.part_id, True) and s.ok
-    step_times = {k: _stats([d for d, _ in v], [ok for _, ok in v]) for k, v in by_step.items()}
+    spans: dict[tuple[str, str], list[float]] = {}
+    part_ok: dict[tuple[str, str], bool] = {}
+    for s in d.steps:
+        key = (s["cell_id"], s["part_id"])
+        by_step[s["step"]].append((s["t_end"] - s["t_start"], bool(s["ok"])))
+        lo_hi = spans.setdefault(key, [s["t_start"], s["t_end"]])
+        lo_hi[0], lo_hi[1] = min(lo_hi[0], s["t_start"]), max(lo_hi[1], s["t_end"])
+        part_ok[key] = part_ok.get(key, True) and bool(s["ok"])
+    step_times = {k: _stats([x for x, _ in v], [ok for _, ok in v]) for k, v in by_step.items()}
     part_cycle = (
-        _stats([hi - lo for lo, hi in spans.values()], [part_ok[p] for p in spans]) if spans else None
+        _stats([hi - lo for lo, hi in spans.values()], [part_ok[k] for k in spans]) if spans else None
     )
 
     state_times: dict[str, float] = defaultdict(float)
-    for sc in states:
-        state_times[sc.state_name] += sc.duration_s
+    for sc in d.states:
+        state_times[sc["state_name"]] += sc["duration_s"]
     run_s = state_times.get("Execute", 0.0)
     planned_s = sum(v for k, v in state_times.items() if k not in NOT_PLANNED)
 
-    if ideal_cycle_s is None:
-        stored = {lot.ideal_cycle_s for lot in lots if lot.ideal_cycle_s is not None}
-        ideal_cycle_s = stored.pop() if len(stored) == 1 else None
-    availability = _ratio(run_s, planned_s)
-    performance = _ratio(ideal_cycle_s * n, run_s) if ideal_cycle_s is not None else None
-    quality = _ratio(counts["good"], n)
-    oee_value = (
-        availability * performance * quality if None not in (availability, performance, quality) else None
-    )
+    ideal_of = {(lot["cell_id"], lot["lot_id"]): lot["ideal_cycle_s"] for lot in d.lots}
+    ideals = [
+        ideal_cycle_s if ideal_cycle_s is not None else ideal_of.get((p["cell_id"], p["lot_id"]))
+        for p in d.parts
+    ]
+    ideal_total = None if None in ideals else float(sum(ideals))
+    stored = {v for v in ideal_of.values() if v is not None}
+    label = ideal_cycle_s if ideal_cycle_s is not None else (stored.pop() if len(stored) == 1 else None)
     return Report(
-        lot_ids=[lot.lot_id for lot in lots],
-        recipes=sorted({f"{lot.recipe_name}@{lot.recipe_digest[:12]}" for lot in lots}),
+        lot_ids=[lot["lot_id"] for lot in d.lots],
+        recipes=sorted({f"{lot['recipe_name']}@{lot['recipe_digest'][:12]}" for lot in d.lots}),
         parts=n,
         good=counts["good"],
         reject=counts["reject"],
         lost=counts["lost"],
         unknown=counts["unknown"],
-        yield_frac=quality,
+        yield_frac=_ratio(counts["good"], n),
         defect_pareto=defect_pareto,
         step_times=dict(sorted(step_times.items())),
         part_cycle=part_cycle,
         parts_per_min=_ratio(n * 60.0, run_s),
         state_times_s=dict(sorted(state_times.items())),
-        oee=OEE(availability, performance, quality, oee_value, run_s, planned_s, ideal_cycle_s),
-        alarms=len(alarms),
-        alarms_active=sum(1 for a in alarms if a.t_cleared is None),
-        alarm_codes=sorted(Counter(a.code for a in alarms).items(), key=lambda kv: (-kv[1], kv[0])),
+        oee=oee_of(
+            run_s=run_s,
+            planned_s=planned_s,
+            parts=n,
+            good=counts["good"],
+            ideal_total_s=ideal_total,
+            ideal_label=label,
+        ),
+        alarms=len(d.alarms),
+        alarms_active=sum(1 for a in d.alarms if a["t_cleared"] is None),
+        alarm_codes=sorted(Counter(a["code"] for a in d.alarms).items(), key=lambda kv: (-kv[1], kv[0])),
+        cells=sorted({lot["cell_id"] for lot in d.lots}),
     )
 
 
@@ -185,20 +550,29 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
 
 
+def _oee_line(o: OEE) -> str:
+    return (
+        f"{_pct(o.oee)}  (availability {_pct(o.availability)}, performance {_pct(o.performance)}"
+        f"{' (WRONG ideal cycle time)' if o.warnings else ''}, quality {_pct(o.quality)}; run {o.run_time_s:.1f} s "
+        f"of planned {o.planned_time_s:.1f} s, ideal cycle {'-' if o.ideal_cycle_s is None else f'{o.ideal_cycle_s:g} s'})"
+    )
+
+
 def format_report(r: Report) -> str:
-    """Plain-text report for the terminal."""
+    """Plain-text detailed report for the terminal."""
     lines = [
         f"lots       {', '.join(r.lot_ids) or '-'}",
         f"recipes    {', '.join(r.recipes) or '-'}",
         f"parts      {r.parts}   good {r.good}   reject {r.reject}   lost {r.lost}   unknown {r.unknown}",
         f"yield      {_pct(r.yield_frac)}",
         f"rate       {'-' if r.parts_per_min is None else f'{r.parts_per_min:.2f}'} parts/min of run time",
-        f"OEE        {_pct(r.oee.oee)}  (availability {_pct(r.oee.availability)}, performance "
-        f"{_pct(r.oee.performance)}, quality {_pct(r.oee.quality)}; run {r.oee.run_time_s:.1f} s of planned "
-        f"{r.oee.planned_time_s:.1f} s, ideal cycle {'-' if r.oee.ideal_cycle_s is None else f'{r.oee.ideal_cycle_s:g} s'})",
+        f"OEE        {_oee_line(r.oee)}",
+        *(f"warning    {w}" for w in r.oee.warnings),
         f"alarms     {r.alarms} ({r.alarms_active} active)"
         + ("" if not r.alarm_codes else "  " + ", ".join(f"{c} x{n}" for c, n in r.alarm_codes)),
     ]
+    if len(r.cells) > 1:
+        lines.insert(0, f"cells      {', '.join(r.cells)}")
     if r.defect_pareto:
         lines.append("defects    " + ", ".join(f"{k} {c}" for k, c in r.defect_pareto))
     if r.step_times or r.part_cycle:
@@ -211,3 +585,35 @@ def format_report(r: Report) -> str:
         lines.append("")
         lines.append("state times  " + ", ".join(f"{k} {v:.1f} s" for k, v in r.state_times_s.items()))
     return "\n".join(lines)
+
+
+GROUP_COLUMNS = ("cells", "lots", "parts", "good", "reject", "lost", "unknown", "yield", "parts/min", "avail",
+                 "perf", "quality", "OEE", "alarms")  # fmt: skip
+
+
+def group_cells(g: GroupRow) -> list[str]:
+    """The printed cells of one grouped row, in :data:`GROUP_COLUMNS` order (after the key)."""
+    perf = _pct(g.oee.performance) + ("!" if g.oee.warnings else "")
+    return [
+        ",".join(g.cells), str(g.lots), str(g.parts), str(g.good), str(g.reject), str(g.lost), str(g.unknown),
+        _pct(g.yield_frac), "-" if g.parts_per_min is None else f"{g.parts_per_min:.2f}", _pct(g.oee.availability),
+        perf, _pct(g.oee.quality), _pct(g.oee.oee), str(g.alarms),
+    ]  # fmt: skip
+
+
+def format_groups(rows: Sequence[GroupRow], group_by: str) -> str:
+    """The grouped report as an aligned table; a flagged performance is marked ``!`` and explained below."""
+    header = [group_by, *GROUP_COLUMNS]
+    body = [[g.key, *group_cells(g)] for g in rows]
+    widths = (
+        [max(len(x) for x in col) for col in zip(header, *body, strict=True)]
+        if body
+        else [len(h) for h in header]
+    )
+    out = ["  ".join(x.ljust(w) if i == 0 else x.rjust(w) for i, (x, w) in enumerate(zip(line, widths, strict=True)))
+           for line in [header, *body]]  # fmt: skip
+    if not body:
+        out.append("(no records)")
+    for g in rows:
+        out.extend(f"! {group_by} {g.key}: {w}" for w in g.oee.warnings)
+    return "\n".join(out)

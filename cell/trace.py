@@ -382,6 +382,12 @@ class TraceDB:
     def dialect(self) -> str:
         return self._engine.dialect.name
 
+    @contextlib.contextmanager
+    def reading(self) -> Iterator[sa.Connection]:
+        """One read transaction over the whole DB (every cell's rows), for reports and exports."""
+        with self._read():
+            yield self._conn
+
     # --- row access: every statement is scoped to this cell; every change goes to the outbox of a spool ----
 
     def _where(self, table: sa.Table, key: Mapping[str, Any]) -> sa.ColumnElement[bool]:
