@@ -289,6 +289,7 @@ class TraceDB:
         self._depth = 0
         self.readonly = readonly
         self._spool = spool
+        self._seq = 0  # the spool's last sequence number, read once its tables exist
         if readonly and not self.target.is_server and not self.target.path.is_file():
             raise InputError(str(self.path), "no such trace DB")
         self._engine = make_engine(self.target, readonly=readonly, synchronous=synchronous)
@@ -342,7 +343,7 @@ class TraceDB:
             return
         self._conn.info["immediate"] = write and not self.readonly
         tx = self._conn.begin()
-        seq = getattr(self, "_seq", 0)
+        seq = self._seq
         self._depth = 1
         try:
             yield

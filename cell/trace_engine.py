@@ -62,7 +62,11 @@ def parse_target(db: str | Path) -> TraceTarget:
     return TraceTarget(f"sqlite:///{path}", path)
 
 
-def make_engine(target: TraceTarget, *, readonly: bool = False, synchronous: str = "FULL") -> sa.Engine:
+def make_engine(
+    target: TraceTarget, *, readonly: bool = False, synchronous: str = "FULL", one_connection: bool = True
+) -> sa.Engine:
+    """The engine of ``target``. A SQLite file gets one kept connection (``one_connection``, the owner's thread
+    only) or a pool of them (each used by one thread at a time)."""
     if target.is_server:
         return sa.create_engine(
             target.url,
@@ -73,7 +77,8 @@ def make_engine(target: TraceTarget, *, readonly: bool = False, synchronous: str
         raise ValueError(f"synchronous = {synchronous!r}: must be FULL or NORMAL")
     url = f"sqlite:///file:{target.path}?mode=ro&uri=true" if readonly else target.url
     # the cell's own file: one connection, kept; pysqlite's implicit transactions are off, BEGIN is ours
-    engine = sa.create_engine(url, poolclass=sa.pool.StaticPool, connect_args={"check_same_thread": False})
+    pool = {"poolclass": sa.pool.StaticPool} if one_connection else {}
+    engine = sa.create_engine(url, **pool, connect_args={"check_same_thread": False})
 
     @sa.event.listens_for(engine, "connect")
     def _pragmas(dbapi_conn, _record) -> None:
