@@ -177,6 +177,21 @@ class SimulationSection(_Section):
     inspection_camera_ip: str = "127.0.0.2"
 
 
+class TraceSection(_Section):
+    """Where the cell's trace goes: its own SQLite file (default) or a plant's PostgreSQL server."""
+
+    url: str | None = Field(
+        default=None,
+        description="trace DB: a SQLite path or postgresql://user@host/db (--db wins; default out/cell.db)",
+    )
+    spool: str | None = Field(
+        default=None, description="local spool of a server's trace (default out/<cell name>-spool.db)"
+    )
+    behind_alarm_s: float = Field(
+        default=5.0, gt=0, le=3600, description="alarm TRACE_BEHIND after the server has been away this long"
+    )
+
+
 class InterlockRowSection(_Section):
     """One row of the interlock table (see ``cell packml table``)."""
 
@@ -278,6 +293,7 @@ class CellConfig(_Section):
     model: ModelSection
     simulation: SimulationSection = Field(default_factory=SimulationSection)
     interlocks: InterlocksSection = Field(default_factory=InterlocksSection)
+    trace: TraceSection = Field(default_factory=TraceSection)
 
     @model_validator(mode="after")
     def _poses_inside(self) -> CellConfig:

@@ -56,7 +56,9 @@ class ThrowawayPostgres:
 
                 pw = pwd.getpwnam("postgres")
             except KeyError:
-                raise PostgresUnavailable("running as root and there is no postgres user to run the server") from None
+                raise PostgresUnavailable(
+                    "running as root and there is no postgres user to run the server"
+                ) from None
             os.chown(self.root, pw.pw_uid, pw.pw_gid)
             self._as = ["runuser", "-u", "postgres", "--"]
 
@@ -79,7 +81,11 @@ class ThrowawayPostgres:
             "-t", "60", "start", check=False,
         )  # fmt: skip
         if proc.returncode != 0:
-            log = (self.root / "log").read_text(errors="replace")[-2000:] if (self.root / "log").exists() else ""
+            log = (
+                (self.root / "log").read_text(errors="replace")[-2000:]
+                if (self.root / "log").exists()
+                else ""
+            )
             raise PostgresUnavailable(f"pg_ctl start failed: {proc.stderr.strip()} {log}")
         return self
 
@@ -95,7 +101,9 @@ class ThrowawayPostgres:
     def create_database(self, name: str) -> str:
         import psycopg
 
-        with psycopg.connect(f"host=127.0.0.1 port={self.port} user=cell dbname=postgres", autocommit=True) as c:
+        with psycopg.connect(
+            f"host=127.0.0.1 port={self.port} user=cell dbname=postgres", autocommit=True
+        ) as c:
             c.execute(f'CREATE DATABASE "{name}"')
         return self.url(name)
 

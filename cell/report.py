@@ -42,7 +42,7 @@ import sqlalchemy as sa
 
 from cell import trace_schema as ts
 from cell.errors import InputError
-from cell.trace import VERDICTS, TraceDB
+from cell.trace import DEFAULT_CELL_ID, VERDICTS, TraceDB
 
 NOT_PLANNED = frozenset({"Stopped", "Idle", "Complete"})
 GROUP_BY = ("lot", "recipe", "cell", "shift", "day")
@@ -259,7 +259,8 @@ def _cell_lot_conds(table: sa.Table, sel: Selection) -> list[sa.ColumnElement[bo
 
 
 def _open(db: str | Path) -> TraceDB:
-    return TraceDB(db, readonly=True)
+    # the report reads every cell's rows through TraceDB.reading(): the cell id it is opened for does not matter
+    return TraceDB(db, readonly=True, cell_id=DEFAULT_CELL_ID)
 
 
 def _lots(conn: sa.Connection, sel: Selection) -> dict[tuple[str, str], sa.RowMapping]:

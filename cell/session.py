@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cell import assemble
+from cell.cell_trace import resolve
 from cell.config import CellConfig
 from cell.controller import CellController
 from cell.model_store import obtain_model
@@ -52,7 +53,8 @@ class Session:
         self.trace.close()
 
     def report(self):
-        return build_report(self.db_path, self.lot_id)
+        """The lot's report from the cell's own file (its spool on a server: complete even while it is away)."""
+        return build_report(self.db_path, self.lot_id, cell=self.cfg.name)
 
 
 def open_session(
@@ -60,7 +62,7 @@ def open_session(
     cfg_path: Path,
     recipe: Recipe,
     *,
-    db_path: str | Path,
+    db_path: str | Path | None,
     lot_id: str,
     parts: int,
     seed: int | None = None,
@@ -95,11 +97,12 @@ def open_session(
 
         devices = assemble.build_real_devices(cfg)
         operator = served_twin_operator(cfg)  # None unless a simulated twin is served for this cell
-    db_path = Path(db_path)
-    db_path.parent.mkdir(parents=True, exist_ok=True)
+    where = resolve(db_path, cell_id=cfg.name, trace_cfg=cfg.trace)
     # Written by a writer thread, WAL + synchronous=NORMAL: a crash or power cut can lose the last queued
-    # writes of a part, which the restart reconciles (a washer in the gripper is found and re-traced).
-    trace = TraceWriter(db_path, synchronous=trace_sync)
+    # writes of a part, which the restart reconciles (a washer in the gripper is found and re-traced). On a
+    # plant server the file is the cell's spool, forwarded to the server.
+    trace = where.writer(synchronous=trace_sync)
+    db_path = where.local_path
     controller = assemble.build_controller(
         devices,
         vision,

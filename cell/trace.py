@@ -265,7 +265,8 @@ def _columns(fields: Mapping[str, Any]) -> dict[str, Any]:
 
 class TraceDB:
     """The trace of cell ``cell_id`` at ``path`` (a SQLite file, created with the current schema if absent, or a
-    ``postgresql://`` URL of a database made by ``cell db upgrade``).
+    ``postgresql://`` URL of a database made by ``cell db upgrade``). Without ``cell_id``: the one cell the DB
+    holds (``cell`` for an empty one); a DB of several cells must be given one.
 
     ``readonly=True`` opens an existing DB for reports without taking write locks. An older SQLite file is
     migrated in place when opened for writing (it is the cell's own); a shared server is migrated only by
@@ -279,12 +280,12 @@ class TraceDB:
         readonly: bool = False,
         clock: Callable[[], float] = time.time,
         synchronous: str = "FULL",
-        cell_id: str = DEFAULT_CELL_ID,
+        cell_id: str | None = None,
         spool: bool = False,
     ) -> None:
         self.target = parse_target(path)
         self.path = self.target.path if self.target.path is not None else str(self.target)
-        self.cell_id = cell_id
+        self.cell_id = cell_id or DEFAULT_CELL_ID
         self._clock = clock
         self._depth = 0
         self.readonly = readonly
@@ -306,8 +307,20 @@ class TraceDB:
         except BaseException:
             self._engine.dispose()
             raise
+        if cell_id is None:
+            self.cell_id = self._only_cell()
         self._seq = self._spool_seq() if spool else 0
-        self._log = log.bind(db=str(self.path), cell=cell_id)
+        self._log = log.bind(db=str(self.path), cell=self.cell_id)
+
+    def _only_cell(self) -> str:
+        """The cell of a DB opened without a cell id: the one cell whose trace it holds (a cell's own file)."""
+        q = sa.union(*(sa.select(t.c.cell_id).distinct() for t in (ts.lots, ts.pallets, ts.cell_state)))
+        with self._read():
+            cells = sorted(r[0] for r in self._conn.execute(q))
+        if len(cells) > 1:
+            self.close()
+            raise InputError(str(self.path), f"holds the traces of cells {', '.join(cells)}: name the cell")
+        return cells[0] if cells else DEFAULT_CELL_ID
 
     def _check_schema(self) -> None:
         with self._begin(write=False):

@@ -59,7 +59,7 @@ class TraceWriter:
         self,
         path: str | Path,
         *,
-        cell_id: str = DEFAULT_CELL_ID,
+        cell_id: str | None = None,
         spool: str | Path | None = None,
         behind_alarm_s: float = 5.0,
         drain_timeout_s: float = 5.0,
@@ -71,6 +71,7 @@ class TraceWriter:
         if self.target.is_server:
             from cell.trace_sync import Forwarder
 
+            cell_id = cell_id or DEFAULT_CELL_ID
             self.path = Path(spool) if spool is not None else default_spool(cell_id)
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.forwarder = Forwarder(

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 from cell.errors import InputError
 
@@ -32,7 +31,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     ss.required = True
 
     def db_arg(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--db", default="out/cell.db", help="traceability database (default: out/cell.db)")
+        q.add_argument(
+            "--db",
+            default="out/cell.db",
+            metavar="PATH|URL",
+            help="trace DB (default: out/cell.db) or postgresql:// URL",
+        )
+        q.add_argument(
+            "--cell", default=None, metavar="NAME", help="the cell (needed on a server of many cells)"
+        )
+        q.add_argument("--spool", default=None, metavar="PATH", help="the cell's spool of a server's trace")
 
     st = ss.add_parser("status", help="open lots, pallet map, reject bin, gripper, open intent, questions")
     db_arg(st)
@@ -79,12 +87,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     cf.set_defaults(func=cmd_confirm)
 
 
-def _db(path: str):
-    from cell.trace import TraceDB
+def _db(args: argparse.Namespace):
+    from types import SimpleNamespace
 
-    if not Path(path).is_file():
-        raise InputError("--db", f"{path}: no such trace DB")
-    return TraceDB(path)
+    from cell.cell_trace import resolve
+
+    where = resolve(args.db, cell_id=args.cell, trace_cfg=SimpleNamespace(spool=args.spool))
+    if where.target.is_server and args.cell is None:
+        raise InputError("--cell", "a server holds many cells: name the cell")
+    if not where.exists():
+        raise InputError("--db", f"{args.db}: no such trace DB")
+    return where.open()
 
 
 def status(db) -> dict:
@@ -110,7 +123,7 @@ def status(db) -> dict:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    with _db(args.db) as db:
+    with _db(args) as db:
         s = status(db)
     if args.json:
         print(json.dumps(s))
@@ -147,7 +160,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
 
 
 def cmd_close(args: argparse.Namespace) -> int:
-    with _db(args.db) as db:
+    with _db(args) as db:
         if args.lot not in [lot.lot_id for lot in db.open_lots()]:
             raise InputError(args.lot, "no open lot of that name")
         with db.transaction():
@@ -160,7 +173,7 @@ def cmd_close(args: argparse.Namespace) -> int:
 def cmd_action(args: argparse.Namespace) -> int:
     from cell.trace import TraceError
 
-    with _db(args.db) as db:
+    with _db(args) as db:
         try:
             if args.action == "pallet":
                 ps = db.physical_state()
@@ -181,7 +194,7 @@ def cmd_action(args: argparse.Namespace) -> int:
 def cmd_confirm(args: argparse.Namespace) -> int:
     from cell.trace import TraceError
 
-    with _db(args.db) as db:
+    with _db(args) as db:
         try:
             with db.transaction():
                 db.answer_uncertain(args.part, args.there, source="cli")

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+from cell.cell_trace import resolve
 from cell.errors import InputError
 
 
@@ -34,7 +35,12 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
     where.add_argument("--config", metavar="FILE", help="a cell config (e.g. cells/sim-wire.yaml)")
     p.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
     p.add_argument("--parts", type=int, default=50, help="parts to palletize or reject (default: 50)")
-    p.add_argument("--db", default="out/cell.db", help="traceability database (default: out/cell.db)")
+    p.add_argument(
+        "--db",
+        default=None,
+        metavar="PATH|URL",
+        help="trace DB: SQLite file or postgresql:// URL (default: the config's trace.url, else out/cell.db)",
+    )
     if resume:
         p.add_argument("--lot", help="lot id (default: LOT-<date>-<time>)")
         p.add_argument(
@@ -78,7 +84,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg, cfg_path = load_config(args.config or "sim")
     recipe = load_recipe(args.recipe)
     lot = args.resume or args.lot or time.strftime("LOT-%Y%m%d-%H%M%S")
-    interrupted = check_restart(Path(args.db), lot, resume=bool(args.resume))
+    where = resolve(args.db, cell_id=cfg.name, trace_cfg=cfg.trace)
+    interrupted = check_restart(where, lot, resume=bool(args.resume))
     log_path = Path(args.log or f"out/logs/{lot}.jsonl")
     configure_logging(log_path)
     time_scale = 1.0 if args.realtime else args.time_scale
@@ -87,7 +94,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         cfg,
         cfg_path,
         recipe,
-        db_path=args.db,
+        db_path=where.db,
         lot_id=lot,
         parts=args.parts,
         seed=args.seed,
@@ -118,7 +125,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(json.dumps(report.to_dict() | {"end_state": final.label, "log": str(log_path)}))
     else:
         print(format_report(report))
-        print(f"end state: {final.label}   log: {log_path}   db: {args.db}")
+        print(f"end state: {final.label}   log: {log_path}   db: {where.target}")
+        status = session.trace.sync_status()
+        if status is not None and status.pending:
+            print(
+                f"trace: {status.pending} changes wait in {where.spool} for the server ({status.last_error})"
+            )
         for code, message in session.controller.alarms:
             print(f"alarm {code}: {message}")
     if stopper.signum is not None:
@@ -129,18 +141,17 @@ def cmd_run(args: argparse.Namespace) -> int:
 EXIT_NEEDS_RESET = 3
 
 
-def check_restart(db_path: Path, lot: str, *, resume: bool) -> bool:
+def check_restart(where, lot: str, *, resume: bool) -> bool:
     """Before anything connects: close the lots a previous run left open (other than a resumed ``lot``), each
     with an alarm naming why. Returns True when ``lot`` itself was interrupted (its run ended without closing
-    it: a kill or a crash), which makes this run a restart."""
-    from cell.trace import TraceDB
-
-    if not db_path.exists():
+    it: a kill or a crash), which makes this run a restart. ``where``: the cell's :class:`CellTrace`."""
+    db_path = where.target
+    if not where.exists():
         if resume:
             raise InputError("--resume", f"{lot}: no trace DB at {db_path}")
         return False
     interrupted = False
-    with TraceDB(db_path) as db:
+    with where.open() as db:
         known = {x.lot_id: x for x in db.lots()}
         if resume:
             if lot not in known:

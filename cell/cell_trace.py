@@ -1,0 +1,83 @@
+"""Where one cell's trace lives, from its config and the command line, and how a command opens it.
+
+``--db`` (a path or a ``postgresql://`` URL) wins over the config's ``trace.url``; without either the trace is
+``out/cell.db``. On a server the cell reads and writes its local spool (``trace.spool``, default
+``out/<cell>-spool.db``), made the freshest of spool and server when it is opened (:mod:`cell.trace_sync`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from cell.trace import TraceDB
+from cell.trace_engine import TraceTarget, parse_target
+from cell.trace_writer import TraceWriter, default_spool
+
+DEFAULT_DB = "out/cell.db"
+
+
+@dataclass(frozen=True)
+class CellTrace:
+    target: TraceTarget
+    cell_id: str | None
+    spool: Path | None
+    behind_alarm_s: float = 5.0
+
+    @property
+    def local_path(self) -> Path:
+        """The file the cell itself reads: its SQLite trace, or its spool of the server's."""
+        return self.spool if self.target.is_server else self.target.path
+
+    @property
+    def db(self) -> str:
+        return self.target.url if self.target.is_server else str(self.target.path)
+
+    def writer(self, **db_kwargs) -> TraceWriter:
+        if not self.target.is_server:
+            self.target.path.parent.mkdir(parents=True, exist_ok=True)
+        return TraceWriter(
+            self.db, cell_id=self.cell_id, spool=self.spool, behind_alarm_s=self.behind_alarm_s, **db_kwargs
+        )
+
+    def exists(self) -> bool:
+        return self.target.is_server or self.target.path.exists()
+
+    @contextlib.contextmanager
+    def open(self) -> Iterator[TraceDB]:
+        """The cell's trace for a command that runs no lot (restart checks, ``cell lot``): on a server, the
+        spool after syncing it, and what the command wrote is sent before it returns (or at the next start)."""
+        if not self.target.is_server:
+            with TraceDB(self.target.path, cell_id=self.cell_id) as db:
+                yield db
+            return
+        from cell.trace_sync import Forwarder
+
+        self.spool.parent.mkdir(parents=True, exist_ok=True)
+        db = TraceDB(self.spool, cell_id=self.cell_id, spool=True)
+        fwd = Forwarder(self.spool, self.target.url, db.cell_id)
+        try:
+            fwd.sync_at_start()
+            yield db
+        finally:
+            db.close()
+            try:
+                while fwd.send_once():
+                    pass
+            except Exception:  # noqa: BLE001 - the server is away: the spool keeps it for the next start
+                pass
+            fwd.stop(0)
+
+
+def resolve(db: str | Path | None, *, cell_id: str | None, trace_cfg=None) -> CellTrace:
+    """``db`` from the command line (None: the config's, else :data:`DEFAULT_DB`); ``trace_cfg`` the cell config's
+    ``trace`` section (None: defaults)."""
+    url = db if db is not None else (getattr(trace_cfg, "url", None) or DEFAULT_DB)
+    target = parse_target(url)
+    spool = None
+    if target.is_server:
+        configured = getattr(trace_cfg, "spool", None)
+        spool = Path(configured) if configured else default_spool(cell_id or "cell")
+    return CellTrace(target, cell_id, spool, getattr(trace_cfg, "behind_alarm_s", 5.0))
