@@ -9,7 +9,7 @@ import json
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench",
-        help="benchmarks: vision, cell orchestration, adapter round trips",
+        help="benchmarks: vision, cell orchestration, trace at plant scale, adapter round trips",
         description="Measure speed targets and print the numbers (one JSON object with --json).",
     )
     bsub = p.add_subparsers(dest="bench", metavar="WHAT", required=True)
@@ -33,6 +33,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     c.add_argument("--json", action="store_true", help="print one JSON object")
     c.set_defaults(func=_cell)
+
+    t = bsub.add_parser(
+        "trace",
+        help="fill a PostgreSQL trace with a plant's history; time the grouped report and the write rate",
+    )
+    t.add_argument(
+        "--url", default=None, help="an empty PostgreSQL DB (default: a throwaway server is started)"
+    )
+    t.add_argument("--parts", type=int, default=1_000_000, help="parts to fill (default 1000000)")
+    t.add_argument(
+        "--cells", type=int, default=10, help="cells to spread them over and to write at once (default 10)"
+    )
+    t.add_argument(
+        "--write-parts", type=int, default=200, help="parts each writing cell writes (default 200)"
+    )
+    t.add_argument("--json", action="store_true", help="print one JSON object")
+    t.set_defaults(func=_trace)
 
     a = bsub.add_parser(
         "adapters", help="feeder command, robot command, camera trigger-to-frame, I/O round trips"
@@ -60,6 +77,18 @@ def _cell(args: argparse.Namespace) -> int:
     from cell.bench_cell import run_cell_bench
 
     _print(run_cell_bench(parts=args.parts, time_scale=args.time_scale), args.json)
+    return 0
+
+
+def _trace(args: argparse.Namespace) -> int:
+    from cell.bench_trace import run_trace_bench
+    from cell.errors import InputError
+
+    if args.parts < args.cells or args.cells < 1 or args.write_parts < 1:
+        raise InputError("--parts/--cells/--write-parts", "need cells >= 1, parts >= cells, write-parts >= 1")
+    _print(
+        run_trace_bench(args.url, parts=args.parts, cells=args.cells, write_parts=args.write_parts), args.json
+    )
     return 0
 
 
