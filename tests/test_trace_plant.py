@@ -394,3 +394,22 @@ def test_server_stopped_mid_lot_the_lot_completes_and_the_rows_arrive(pg_server,
         behind = [a for a in db.alarms() if a.code == BEHIND_ALARM]
         assert behind and all(a.t_cleared is not None for a in behind)
         assert db.lot("LOT-OUT").end_state == "complete"
+
+
+@pytest.mark.slow
+def test_html_report_of_a_simulated_lot_renders_in_headless_chromium(tmp_path):
+    import shutil
+
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed (apt-get install chromium)")
+    shot = tmp_path / "shot.png"
+    subprocess.run(
+        ["sh", str(REPO / "scripts" / "report-screenshot.sh"), str(shot)], cwd=REPO, check=True, timeout=600
+    )
+    from PIL import Image
+
+    img = Image.open(shot).convert("L")
+    assert img.size == (1150, 2900)
+    dark = sum(1 for v in img.getdata() if v < 128)
+    assert dark > 0.02 * img.size[0] * img.size[1], "the page has text and charts, not a blank screen"

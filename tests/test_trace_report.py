@@ -14,11 +14,11 @@ import pytest
 import sqlalchemy as sa
 
 from adapters.protocols import Pose
+from cell import trace_schema as ts
 from cell.cli import main
 from cell.errors import InputError
 from cell.packml import Command, PackMLMachine, State
 from cell.report import build_report, format_report, percentile
-from cell import trace_schema as ts
 from cell.trace import SCHEMA_VERSION, TraceDB, TraceError
 
 
