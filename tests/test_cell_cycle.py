@@ -105,6 +105,7 @@ async def until(controller, predicate, timeout_s=60.0):
         await asyncio.sleep(0.002)
 
 
+@pytest.mark.slow  # a long lot: the whole suite (CI) runs it, the quick loop does not
 def test_lot_of_200_parts_every_part_traced_once_and_sorted_right(cell_files, tmp_path):
     s = session(cell_files, tmp_path, 200)
     assert run(s) == State.COMPLETE

@@ -112,6 +112,7 @@ def assert_twin_equals_db(twin, db_path: Path) -> dict:
     return books
 
 
+@pytest.mark.slow  # a long lot: the whole suite (CI) runs it, the quick loop does not
 def test_two_lots_in_a_row_continue_on_the_same_pallet(served, tmp_path):
     cfg, twin = served
     db = tmp_path / "cell.db"

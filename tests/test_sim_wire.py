@@ -108,6 +108,7 @@ def _pids(outcome: dict) -> list[int]:
 
 
 @pytest.mark.gige
+@pytest.mark.slow  # a long lot: the whole suite (CI) runs it, the quick loop does not
 def test_full_lot_of_100_parts_through_the_real_adapters(netns_ok, wire_cfg, tmp_path):
     rc, o, err = _lot(wire_cfg, tmp_path, "--parts", "100", "--lot", "WIRE-100", "--timeout-s", "150")
     # a run that times out while Suspended on PALLET_FULL means nobody exchanged the pallet: the session must
@@ -297,6 +298,7 @@ def test_loopback_setup_refuses_a_namespace_it_did_not_make(monkeypatch):
 
 
 @pytest.mark.gige
+@pytest.mark.slow  # a long lot: the whole suite (CI) runs it, the quick loop does not
 def test_two_lots_in_a_row_against_one_served_cell_keep_the_pallet(netns_ok, wire_cfg, tmp_path):
     """The second lot continues on the pallet the first one left: no washer on the floor, no slot twice, and
     the trace DB's pallet map is the twin's."""
