@@ -178,18 +178,7 @@ class StateChange:
 
 
 #: Keyword fields of :meth:`TraceDB.new_part` / :meth:`TraceDB.update_part` -> columns.
-_PAIR = {
-    "pick_px": ("pick_px_x", "pick_px_y"),
-    "pick_feeder_mm": ("pick_feeder_x_mm", "pick_feeder_y_mm"),
-    "pick_robot": (
-        "pick_robot_x_mm",
-        "pick_robot_y_mm",
-        "pick_robot_z_mm",
-        "pick_robot_yaw_deg",
-        "pick_robot_pitch_deg",
-        "pick_robot_roll_deg",
-    ),
-}
+_PAIR = ts.PICK_COLUMNS
 _JSON = {"teeth": "teeth_json", "defects": "defects_json"}
 _PLAIN = (
     "recipe_name",

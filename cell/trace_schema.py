@@ -62,18 +62,19 @@ lots = sa.Table(
     sa.PrimaryKeyConstraint("cell_id", "lot_id"),
 )
 
-_PART_REALS = (
-    "pick_px_x",
-    "pick_px_y",
-    "pick_feeder_x_mm",
-    "pick_feeder_y_mm",
-    "pick_robot_x_mm",
-    "pick_robot_y_mm",
-    "pick_robot_z_mm",
-    "pick_robot_yaw_deg",
-    "pick_robot_pitch_deg",
-    "pick_robot_roll_deg",
-)
+#: The part's pick position columns, per keyword of ``TraceDB.new_part`` / ``update_part``.
+PICK_COLUMNS: dict[str, tuple[str, ...]] = {
+    "pick_px": ("pick_px_x", "pick_px_y"),
+    "pick_feeder_mm": ("pick_feeder_x_mm", "pick_feeder_y_mm"),
+    "pick_robot": (
+        "pick_robot_x_mm",
+        "pick_robot_y_mm",
+        "pick_robot_z_mm",
+        "pick_robot_yaw_deg",
+        "pick_robot_pitch_deg",
+        "pick_robot_roll_deg",
+    ),
+}
 
 parts = sa.Table(
     "parts",
@@ -87,7 +88,7 @@ parts = sa.Table(
     sa.Column("model_version", sa.Text),
     sa.Column("feeder_image_ref", sa.Text),
     sa.Column("inspection_image_ref", sa.Text),
-    *(sa.Column(name, Real) for name in _PART_REALS),
+    *(sa.Column(name, Real) for names in PICK_COLUMNS.values() for name in names),
     sa.Column("orientation_label", sa.Text),
     sa.Column("orientation_score", Real),
     sa.Column("flips", sa.Integer, nullable=False, server_default="0"),

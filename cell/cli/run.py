@@ -9,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-from cell.cell_trace import resolve
 from cell.errors import InputError
 
 
@@ -71,6 +70,7 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from cell.cell_trace import resolve
     from cell.config import load_config
     from cell.logs import configure_logging
     from cell.recipe import load_recipe
