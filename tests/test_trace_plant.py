@@ -407,9 +407,9 @@ def test_html_report_of_a_simulated_lot_renders_in_headless_chromium(tmp_path):
     subprocess.run(
         ["sh", str(REPO / "scripts" / "report-screenshot.sh"), str(shot)], cwd=REPO, check=True, timeout=600
     )
+    import numpy as np
     from PIL import Image
 
-    img = Image.open(shot).convert("L")
-    assert img.size == (1150, 2900)
-    dark = sum(1 for v in img.getdata() if v < 128)
-    assert dark > 0.02 * img.size[0] * img.size[1], "the page has text and charts, not a blank screen"
+    img = np.asarray(Image.open(shot).convert("L"))
+    assert img.shape == (2900, 1150)
+    assert (img < 128).mean() > 0.02, "the page has text and charts, not a blank screen"
