@@ -513,6 +513,7 @@ class WireSim:
     def start(self) -> dict[str, Any]:
         from cell import assemble
         from sim_adapters.twin import Twin, serve_twin
+        from sim_adapters.twin_link import remove_twin_files
 
         missing = missing_camera_addresses(self.cfg)
         if missing:
@@ -533,7 +534,7 @@ class WireSim:
                     f"{self.cfg_path}: simulation.twin_socket",
                     f"{self.twin_socket} is served by another process (another 'cell sim serve'?)",
                 )
-            os.unlink(self.twin_socket)  # left behind by a process that was killed
+            remove_twin_files(self.twin_socket)  # left behind by a process that was killed
         calibration = assemble.load_calibration(self.cfg, self.cfg_path)
         self.twin = Twin(
             assemble.twin_config(
@@ -641,8 +642,9 @@ class WireSim:
             with contextlib.suppress(FileNotFoundError):
                 if callable(unlink):
                     unlink()
-                elif os.path.exists(self.twin_socket):
-                    os.unlink(self.twin_socket)
+            from sim_adapters.twin_link import remove_twin_files
+
+            remove_twin_files(self.twin_socket)  # the socket, if still there, and the run's key
             self._server = None
         if self._tmp is not None:
             self._tmp.cleanup()

@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_adapters.twin_link import TWIN_AUTHKEY, connect_twin  # noqa: F401 - re-exported
+from sim_adapters.twin_link import connect_twin
 
 FrameSource = Callable[[int, int], np.ndarray]
 

@@ -8,11 +8,9 @@ be imported; the error-mapping and frame-source tests run everywhere.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import statistics
 import sys
-import threading
 
 import cv2
 import numpy as np
@@ -174,28 +172,9 @@ class _RecordingTwin:
         return len(self.calls)
 
 
-def serve_twin(twin, address: str):
-    """A twin manager like the cell's (``get_twin`` registered, the shared authkey) on a Unix socket."""
-    from multiprocessing.managers import BaseManager
-
-    from sim_adapters.gige_sim import TWIN_AUTHKEY
-
-    class _Manager(BaseManager):
-        pass
-
-    _Manager.register("get_twin", callable=lambda: twin)
-    server = _Manager(address=address, authkey=TWIN_AUTHKEY).get_server()
-
-    def serve() -> None:
-        with contextlib.suppress(SystemExit):  # serve_forever ends with sys.exit(0) once stopped
-            server.serve_forever()
-
-    threading.Thread(target=serve, daemon=True).start()
-    return server
-
-
 def test_twin_source_fetches_frames_over_the_manager_socket(tmp_path):
     from sim_adapters.gige_sim import twin_source
+    from sim_adapters.twin_link import serve_twin
 
     twin = _RecordingTwin()
     address = str(tmp_path / "twin.sock")

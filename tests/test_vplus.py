@@ -13,7 +13,6 @@ import json
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -833,21 +832,11 @@ def test_cli_through_cell_main_when_wired(sim_process, capsys):
 
 
 def test_process_with_twin_address(tmp_path):
-    from multiprocessing.managers import BaseManager
-
-    class TwinManager(BaseManager):
-        pass
+    from sim_adapters.twin_link import serve_twin
 
     twin = TwinRecorder()
     address = str(tmp_path / "twin.sock")
-    TwinManager.register("get_twin", callable=lambda: twin)  # as sim_adapters.twin.serve_twin does
-    server = TwinManager(address=address, authkey=b"washer-cell").get_server()
-
-    def serve():
-        with contextlib.suppress(SystemExit):  # serve_forever exits its thread with sys.exit when stopped
-            server.serve_forever()
-
-    threading.Thread(target=serve, daemon=True).start()
+    server = serve_twin(twin, address)
     proc = subprocess.Popen(
         [
             sys.executable,

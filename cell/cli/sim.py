@@ -173,6 +173,7 @@ def cmd_twin(args: argparse.Namespace) -> int:
     from cell.recipe import load_recipe
     from cell.wire_sim import socket_alive
     from sim_adapters.twin import Twin, serve_twin
+    from sim_adapters.twin_link import TwinLinkError, remove_twin_files
 
     _check_common(args)
     cfg, cfg_path = load_config(args.config)
@@ -186,10 +187,13 @@ def cmd_twin(args: argparse.Namespace) -> int:
             )
         if socket_alive(path):
             raise InputError("simulation.twin_socket", f"{path} is served by another process")
-        os.unlink(path)  # a socket left behind by a killed twin server
+    remove_twin_files(path)  # a socket and key left behind by a killed twin server of this user
     calibration = assemble.load_calibration(cfg, cfg_path)
     twin = Twin(assemble.twin_config(cfg, recipe, calibration, seed=args.seed, hopper_parts=args.hopper))
-    server = serve_twin(twin, path)
+    try:
+        server = serve_twin(twin, path)
+    except TwinLinkError as exc:
+        raise InputError("simulation.twin_socket", str(exc)) from None
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -218,8 +222,7 @@ def cmd_twin(args: argparse.Namespace) -> int:
     finally:
         print(json.dumps({"stopped": True, **status()}), flush=True)
         server.stop_event.set()
-        with contextlib.suppress(OSError):
-            os.unlink(path)
+        remove_twin_files(path)
     return 0
 
 
