@@ -630,21 +630,9 @@ class WireSim:
         for name, child in reversed(list(self.children.items())):
             children[name] = {"pid": child.proc.pid, "exit_code": child.stop()}
         if self._server is not None:
-            # The manager's accept loop spins on a closed listener, so the socket stays open until this process
-            # exits; removing its path is what makes it unreachable.
-            stop_event = getattr(self._server, "stop_event", None)
-            if stop_event is not None:
-                stop_event.set()
-            # the listener's own finalizer removes the path once (and then not again at interpreter exit)
-            unlink = getattr(
-                getattr(getattr(self._server, "listener", None), "_listener", None), "_unlink", None
-            )
-            with contextlib.suppress(FileNotFoundError):
-                if callable(unlink):
-                    unlink()
-            from sim_adapters.twin_link import remove_twin_files
+            from sim_adapters.twin_link import stop_twin
 
-            remove_twin_files(self.twin_socket)  # the socket, if still there, and the run's key
+            stop_twin(self._server, self.twin_socket)
             self._server = None
         if self._tmp is not None:
             self._tmp.cleanup()

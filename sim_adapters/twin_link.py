@@ -74,9 +74,24 @@ def remove_twin_files(address: str) -> None:
                 path.unlink()
 
 
+def stop_twin(server, address: str) -> None:
+    """Stop serving: end the accept loop, remove the socket (through the listener's own finalizer, which then
+    does not run again at exit) and the key."""
+    stop_event = getattr(server, "stop_event", None)
+    if stop_event is not None:
+        stop_event.set()
+    # The manager's accept loop spins on a closed listener, so the socket stays open until this process exits;
+    # removing its path is what makes it unreachable.
+    unlink = getattr(getattr(getattr(server, "listener", None), "_listener", None), "_unlink", None)
+    with contextlib.suppress(FileNotFoundError):
+        if callable(unlink):
+            unlink()
+    remove_twin_files(address)
+
+
 def serve_twin(twin: Any, address: str):
     """Serve ``twin`` on the Unix socket ``address`` from a daemon thread, with a fresh key; returns the server
-    (``stop_event`` ends it; :func:`remove_twin_files` cleans up)."""
+    (:func:`stop_twin` ends it and cleans up)."""
 
     class _Serving(BaseManager):
         pass

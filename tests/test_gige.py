@@ -174,7 +174,7 @@ class _RecordingTwin:
 
 def test_twin_source_fetches_frames_over_the_manager_socket(tmp_path):
     from sim_adapters.gige_sim import twin_source
-    from sim_adapters.twin_link import serve_twin
+    from sim_adapters.twin_link import serve_twin, stop_twin
 
     twin = _RecordingTwin()
     address = str(tmp_path / "twin.sock")
@@ -186,7 +186,7 @@ def test_twin_source_fetches_frames_over_the_manager_socket(tmp_path):
         assert resized.shape == (24, 32) and (resized == 10).all()
         assert twin.calls == ["inspection", "feeder"]
     finally:
-        server.stop_event.set()
+        stop_twin(server, address)
         server.listener.close()
 
 

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import os
 import stat
-from pathlib import Path
 from multiprocessing import AuthenticationError
 from multiprocessing.managers import BaseManager
+from pathlib import Path
 
 import pytest
 
-from sim_adapters.twin_link import TwinLinkError, connect_twin, key_path, remove_twin_files, serve_twin
+from sim_adapters.twin_link import TwinLinkError, connect_twin, key_path, serve_twin, stop_twin
 
 
 class _Twin:
@@ -23,8 +23,7 @@ def served(tmp_path):
     address = str(tmp_path / "twin.sock")
     server = serve_twin(_Twin(), address)
     yield address
-    server.stop_event.set()
-    remove_twin_files(address)
+    stop_twin(server, address)
 
 
 def test_socket_and_key_are_private_to_the_user_and_the_key_is_fresh(served, tmp_path):
@@ -36,8 +35,7 @@ def test_socket_and_key_are_private_to_the_user_and_the_key_is_fresh(served, tmp
     try:
         assert key_path(other).read_text() != key_path(served).read_text()  # no fixed key in the program
     finally:
-        server.stop_event.set()
-        remove_twin_files(other)
+        stop_twin(server, other)
 
 
 def test_the_old_fixed_key_no_longer_opens_the_twin(served):

@@ -832,7 +832,7 @@ def test_cli_through_cell_main_when_wired(sim_process, capsys):
 
 
 def test_process_with_twin_address(tmp_path):
-    from sim_adapters.twin_link import serve_twin
+    from sim_adapters.twin_link import serve_twin, stop_twin
 
     twin = TwinRecorder()
     address = str(tmp_path / "twin.sock")
@@ -872,7 +872,7 @@ def test_process_with_twin_address(tmp_path):
     finally:
         proc.terminate()
         proc.wait(5)
-        server.stop_event.set()
+        stop_twin(server, address)
 
 
 def test_bench_roundtrip_reports_numbers():

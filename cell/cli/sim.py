@@ -173,7 +173,7 @@ def cmd_twin(args: argparse.Namespace) -> int:
     from cell.recipe import load_recipe
     from cell.wire_sim import socket_alive
     from sim_adapters.twin import Twin, serve_twin
-    from sim_adapters.twin_link import TwinLinkError, remove_twin_files
+    from sim_adapters.twin_link import TwinLinkError, remove_twin_files, stop_twin
 
     _check_common(args)
     cfg, cfg_path = load_config(args.config)
@@ -221,8 +221,7 @@ def cmd_twin(args: argparse.Namespace) -> int:
             pass
     finally:
         print(json.dumps({"stopped": True, **status()}), flush=True)
-        server.stop_event.set()
-        remove_twin_files(path)
+        stop_twin(server, path)
     return 0
 
 
