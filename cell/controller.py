@@ -266,6 +266,7 @@ class CellController:
         self._lot_started = resume
         self._active_alarm: tuple[str, int] | None = None
         self._announce_motion = self.restart_pending
+        self._reconcile_pending = False
         self.alarms: list[tuple[str, str]] = []
         self.finished = asyncio.Event()
         self._state_entered_wall = time.time()
@@ -522,6 +523,8 @@ class CellController:
         self.core.stopping = True
         try:
             # A held washer is finished, never abandoned: inspect it if needed, then pallet or reject bin.
+            if self._reconcile_pending:
+                await self._reconcile()
             while self.in_flight is not None:
                 action = self.core.next_action()
                 if isinstance(action, Inspect | Place | Reject):
@@ -550,6 +553,7 @@ class CellController:
     async def _reconcile(self) -> None:
         """Where is the washer in flight? Ask the part-present sensor; trace what the core concludes."""
         inputs = await self.devices.io.read_inputs()
+        self._reconcile_pending = False
         if self.core.in_flight is None and inputs.part_present:
             self._ensure_lot()  # a found washer belongs to this lot
         for finding in self.core.reconcile(inputs.part_present):
@@ -677,6 +681,9 @@ class CellController:
 
     # ------------------------------------------------------------------ Execute
     async def _execute(self) -> None:
+        if self._reconcile_pending:
+            await self._reconcile()
+            return
         action = self.core.next_action()
         if self.machine.step != self.core.step:
             self.machine.goto_step(self.core.step)
@@ -728,6 +735,10 @@ class CellController:
                 await self._release(action)
         except DeviceError:
             self.core.failed(action)
+            if isinstance(action, Pick | Place | Reject):
+                # what the washer did is unknown (an interlock or a fault between two motions): the next step
+                # begins by asking the part-present sensor, whatever path (Unhold, Clear) leads back
+                self._reconcile_pending = True
             raise
 
     def _log_decision(self, view: FeederView) -> None:

@@ -472,3 +472,42 @@ def test_hopper_zero_raises_hopper_empty_and_the_operator_refills(cell_files, tm
     with TraceDB(s.db_path, readonly=True) as db:
         assert "HOPPER_EMPTY" in [a.code for a in db.alarms()]
         assert [a["action"] for a in db.operator_actions()].count("hopper_refilled") >= 1
+
+
+def test_door_opened_between_release_and_depart_is_reconciled_on_unhold(cell_files, tmp_path):
+    """The guard door opens right after the fingers let go over a slot: the depart is refused (no motion with
+    the door open), the unit holds, and on Unhold the cell first asks where the washer is, since the placement
+    was never confirmed; the simulated operator looks and the lot goes on. Nothing is placed twice."""
+    s = session(cell_files, tmp_path, 6)
+    robot, twin = s.sim.devices.robot, s.sim.twin
+    grip = robot.gripper
+    state = {"opened": False}
+
+    async def gripper(open_):
+        await grip(open_)
+        released = open_ != s.controller.settings.grip_with_open
+        if (
+            released
+            and not state["opened"]
+            and twin.last_release() == "pallet"
+            and s.controller.stats.good >= 1
+        ):
+            state["opened"] = True
+            twin.door_closed = False
+            await asyncio.sleep(0.3)  # longer than the poll period: the monitor sees the door open
+
+    robot.gripper = gripper
+
+    async def scenario(c):
+        await until(c, lambda c: c.state == State.HELD)
+        assert c.active_alarm == "DOOR_OPEN" or "DOOR_OPEN" in [code for code, _ in c.alarms]
+        twin.door_closed = True
+        await asyncio.sleep(0.3)
+        await send(c, Command.UNHOLD)
+
+    assert run(s, scenario) == State.COMPLETE
+    books, parts = check_books(s)
+    assert state["opened"] and len(parts) == 6 and books["floor"] == 0
+    with TraceDB(s.db_path, readonly=True) as db:
+        outcomes = [i.outcome for i in db.intents()]
+    assert "asked" in outcomes and None not in outcomes
