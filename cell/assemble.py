@@ -218,9 +218,17 @@ def build_real_devices(cfg: CellConfig) -> Devices:
 
 
 def model_cache_key(recipe: Recipe, calibration: Calibration, n_images: int, seed: int) -> str:
-    # "hole-scaled": models cached before the features were scaled by the hole radius are retrained.
+    # The vision digest: a change of robot speed or feeder motions reuses the model. "hole-scaled": models
+    # cached before the features were scaled by the hole radius are retrained.
     blob = json.dumps(
-        [recipe.digest, calibration.px_per_mm, list(calibration.image_size), n_images, seed, "hole-scaled"]
+        [
+            recipe.vision_digest,
+            calibration.px_per_mm,
+            list(calibration.image_size),
+            n_images,
+            seed,
+            "hole-scaled",
+        ]
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

@@ -130,6 +130,12 @@ class Workspace(_Section):
 
 class ModelSection(_Section):
     file: str | None = Field(default=None, description="orientation model (cell vision train ... --out)")
+    sha256: str | None = Field(
+        default=None,
+        pattern=r"^[0-9a-f]{64}$",
+        description="sha256 of the model file (printed by cell vision train, or sha256sum); a model file is "
+        "loaded only when it matches",
+    )
     train_synthetic_images: int | None = Field(
         default=None, ge=2, le=200, description="train one at start-up from rendered scenes"
     )
@@ -139,6 +145,8 @@ class ModelSection(_Section):
     def _one(self) -> ModelSection:
         if (self.file is None) == (self.train_synthetic_images is None):
             raise cross_error("file", self.file, "give exactly one of 'file' or 'train_synthetic_images'")
+        if self.sha256 is not None and self.file is None:
+            raise cross_error("sha256", self.sha256, "pins a model file: give 'file' too")
         return self
 
 

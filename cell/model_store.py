@@ -8,6 +8,7 @@ from pathlib import Path
 import structlog
 
 from cell.config import CellConfig, resolve_path
+from cell.errors import ConfigError
 from cell.recipe import Recipe
 from vision.calibration import Calibration
 from vision.orientation import OrientationModel
@@ -58,7 +59,7 @@ def train_synthetic(recipe: Recipe, calibration: Calibration, n_images: int, see
         identify_params=params,
         feature_params=features,
         min_confidence=recipe.vision.orientation.min_confidence,
-        recipe_digest=recipe.digest,
+        recipe_digest=recipe.vision_digest,
         seed=seed,
         description=f"{n_images} rendered feeder scenes, seed {seed}",
     )
@@ -70,15 +71,22 @@ def obtain_model(
     """The orientation model of this cell and recipe, and its version string for the trace."""
     if cfg.model.file is not None:
         path = resolve_path(cfg_path, cfg.model.file)
-        model = OrientationModel.load(path, expect_recipe_digest=recipe.digest)
+        if cfg.model.sha256 is None:
+            raise ConfigError(
+                f"{cfg_path}: model.sha256",
+                f"not set: pin the model file {path} with its sha256 (printed by `cell vision train`)",
+            )
+        model = OrientationModel.load(
+            path, expect_recipe_digest=recipe.vision_digest, expect_sha256=cfg.model.sha256
+        )
         return model, model_version(model, path)
     from cell.assemble import model_cache_key
 
     n, seed = cfg.model.train_synthetic_images, cfg.model.seed
-    path = CACHE_DIR / f"{recipe.name}-{model_cache_key(recipe, calibration, n, seed)}.joblib"
+    path = CACHE_DIR / f"{recipe.name}-{model_cache_key(recipe, calibration, n, seed)}.model"
     if path.exists():
         try:
-            model = OrientationModel.load(path, expect_recipe_digest=recipe.digest)
+            model = OrientationModel.load(path, expect_recipe_digest=recipe.vision_digest)
             return model, model_version(model, path)
         except Exception as exc:  # noqa: BLE001 - a stale cache entry is retrained, never trusted
             log.warning("model_store.cache_refused", path=str(path), error=str(exc))

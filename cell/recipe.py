@@ -339,8 +339,21 @@ class Recipe(_Section):
     @property
     def digest(self) -> str:
         """sha256 hex of the canonical JSON (sorted keys, no whitespace)."""
-        text = json.dumps(self.canonical(), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-        return hashlib.sha256(text.encode()).hexdigest()
+        return _sha256_json(self.canonical())
+
+    def vision_canonical(self) -> dict[str, Any]:
+        """The part of :meth:`canonical` the vision reads: ``geometry`` and ``vision`` (finding, orientation,
+        inspection), without ``vision.orientation.model``, the pointer to the model that carries this digest.
+        The feeder motions, the robot and the pallet are left out: changing them needs no retraining."""
+        c = self.canonical()
+        vision = dict(c["vision"])
+        vision["orientation"] = {k: v for k, v in vision["orientation"].items() if k != "model"}
+        return {"geometry": c["geometry"], "vision": vision}
+
+    @property
+    def vision_digest(self) -> str:
+        """sha256 hex of :meth:`vision_canonical`: the recipe digest an orientation model records and checks."""
+        return _sha256_json(self.vision_canonical())
 
     def to_yaml(self) -> str:
         """YAML of the validated recipe (comments of the source file are not kept)."""
@@ -355,6 +368,12 @@ class Recipe(_Section):
         if not p.is_absolute() and self._source is not None:
             p = self._source.parent / p
         return p
+
+
+def _sha256_json(data: Any) -> str:
+    """sha256 hex of the canonical JSON of ``data`` (sorted keys, no whitespace)."""
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 # --- loading -----------------------------------------------------------------------------------------

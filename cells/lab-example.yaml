@@ -14,7 +14,7 @@
 #       --board 19x9 --square-mm 10 --feeder-frame=10.546,-695.157,64.996,-73.294,179.571,-73.027 \
 #       -o cells/calib/feeder.yaml
 #   cell vision train --labels labels.csv --recipe ka-real --px-per-mm <px/mm of the calibration> \
-#       --out cells/models/ka-real.joblib
+#       --out cells/models/ka-real.model
 #   cell run --config cells/lab-example.yaml --recipe ka-real --parts 20
 schema_version: 1
 name: lab-example
@@ -78,8 +78,11 @@ workspace:
   z_mm: [0.0, 700.0]
 model:
   # The orientation classifier for this cell's feeder camera and the recipe it runs (the file records the
-  # recipe digest; a model trained for another recipe or feature set is refused at start-up).
-  file: models/ka-real.joblib
+  # recipe's vision digest; a model trained for other vision settings or features is refused at start-up).
+  # sha256 pins the file: `cell vision train` prints it (or `sha256sum cells/models/ka-real.model`); the cell
+  # refuses a model file without a pin or with another digest.
+  file: models/ka-real.model
+  # sha256: REPLACE with the digest printed by cell vision train
 simulation:
   # No simulated operator on a real cell (the default): the operator exchanges pallets and answers the
   # cell's questions at the console.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import warnings
 from pathlib import Path
@@ -91,8 +92,8 @@ def test_identify_missing_image_and_bad_arguments(capsys, tmp_path):
         main(["vision", "identify", str(img), "--size-px", "abc", "40"])
     assert exc.value.code == 2
     capsys.readouterr()
-    code, _, err = _run(capsys, "vision", "identify", str(img), "--model", str(tmp_path / "nomodel.joblib"))
-    assert code == 2 and "nomodel.joblib" in err
+    code, _, err = _run(capsys, "vision", "identify", str(img), "--model", str(tmp_path / "nomodel.model"))
+    assert code == 2 and "nomodel.model" in err
 
 
 def test_help_at_every_level(capsys):
@@ -107,7 +108,7 @@ render = pytest.importorskip("sim_adapters.render", reason="renderer not availab
 
 
 def test_train_synthetic_then_identify_with_model(capsys, tmp_path):
-    model = tmp_path / "m.joblib"
+    model = tmp_path / "m.model"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         code, out, err = _run(
@@ -115,7 +116,9 @@ def test_train_synthetic_then_identify_with_model(capsys, tmp_path):
         )
     assert code == 0, err
     assert "Table I" in out and "RandomForestClassifier" in out and "<- chosen" in out
-    assert model.is_file() and (tmp_path / "m.joblib.json").is_file()
+    sha = hashlib.sha256(model.read_bytes()).hexdigest()
+    assert f"sha256: {sha}" in out  # what the cell config pins
+    assert [p.name for p in tmp_path.iterdir()] == ["m.model"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp files left
 
     from sim_adapters.washer_model import WasherGeometry
@@ -125,7 +128,13 @@ def test_train_synthetic_then_identify_with_model(capsys, tmp_path):
     )
     path = tmp_path / "scene.png"
     write_image_atomic(path, img)
-    code, out, err = _run(capsys, "vision", "identify", str(path), "--model", str(model), "--json")
+    code, _, err = _run(
+        capsys, "vision", "identify", str(path), "--model", str(model), "--model-sha256", "0" * 64
+    )
+    assert code == 2 and "pinned" in err
+    code, out, err = _run(
+        capsys, "vision", "identify", str(path), "--model", str(model), "--model-sha256", sha, "--json"
+    )
     assert code == 0, err
     data = json.loads(out)
     assert data["classifier"]
@@ -163,7 +172,7 @@ def test_train_from_one_class_images_guards_and_gate(capsys, tmp_path):
     paths = _independent_images(
         tmp_path, [("c1", 0, True), ("i1", 1, False), ("c2", 2, True), ("i2", 3, False), ("c3", 4, True)]
     )
-    model = tmp_path / "m.joblib"
+    model = tmp_path / "m.model"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         code, out, err = _run(capsys, *_train_argv(paths, ["c1"], ["i1"], model))
@@ -175,16 +184,15 @@ def test_train_from_one_class_images_guards_and_gate(capsys, tmp_path):
         assert data["table"]["gate"]["failures"] == [] and len(data["table"]["rows"]) == 7
         assert model.is_file()
         # Correct washers labelled "incorrect": nothing in the pixels separates the two labels.
-        bad = tmp_path / "bad.joblib"
+        bad = tmp_path / "bad.model"
         code, out, err = _run(capsys, *_train_argv(paths, ["c1", "c2"], ["c3", "i2"], bad, "--force"))
     assert code == 1 and "does not qualify, not saved" in err, err
     assert json.loads(out)["model"] is None and not bad.exists()
-    assert not (tmp_path / "bad.joblib.json").exists()
 
 
 def test_train_missing_image_writes_nothing(capsys, tmp_path):
     paths = _independent_images(tmp_path, [("i1", 1, False)])
-    model2 = tmp_path / "never.joblib"
+    model2 = tmp_path / "never.model"
     code, _, err = _run(
         capsys,
         "vision",

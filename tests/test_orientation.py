@@ -4,7 +4,9 @@ comparison, persistence with metadata checks, and the "unknown" answer."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import os
 import warnings
 
 import numpy as np
@@ -21,7 +23,9 @@ from vision.orientation import (
     build_training_set,
     choose,
     compare_classifiers,
+    file_sha256,
     read_labels_csv,
+    read_metadata,
 )
 
 render = pytest.importorskip("sim_adapters.render", reason="renderer not available")
@@ -271,11 +275,22 @@ def test_unknown_below_min_confidence(trained):
 # ------------------------------------------------------------------------------------ persistence
 
 
+def _rewrite(path, meta=None, pipeline=None):
+    """Rewrite a model file's members (what a tampered or hand-edited file looks like)."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf:
+        old_meta, old_pipe = json.loads(zf.read("metadata.json")), zf.read("pipeline.skops")
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("metadata.json", json.dumps(old_meta if meta is None else meta))
+        zf.writestr("pipeline.skops", old_pipe if pipeline is None else pipeline)
+    return old_meta
+
+
 def test_save_load_roundtrip_and_mismatches(trained, tmp_path):
-    path = tmp_path / "model.joblib"
+    path = tmp_path / "model.model"
     trained.save(path)
-    meta_path = tmp_path / "model.joblib.json"
-    meta = json.loads(meta_path.read_text())
+    meta = read_metadata(path)
     for key in (
         "feature_params",
         "polar_params",
@@ -284,39 +299,70 @@ def test_save_load_roundtrip_and_mismatches(trained, tmp_path):
         "classifier",
         "versions",
         "created",
+        "pipeline_sha256",
     ):
         assert key in meta
     assert set(meta["versions"]) == {"sklearn", "numpy", "opencv"}
+    assert [p.name for p in tmp_path.iterdir()] == ["model.model"]  # one file, no side files or temp files
 
-    loaded = OrientationModel.load(path, expect_features=trained.feature_params)
+    sha = file_sha256(path)
+    loaded = OrientationModel.load(path, expect_features=trained.feature_params, expect_sha256=sha)
     images, _, _ = synthetic_scenes(1, seed=91)
     ident = identify(images[0], IP)
     assert loaded.predict(images[0], ident) == trained.predict(images[0], ident)
 
+    with pytest.raises(ModelMismatchError, match="pinned"):
+        OrientationModel.load(path, expect_sha256="0" * 64)
     with pytest.raises(ModelMismatchError, match=r"feature_params\.n_angles"):
         OrientationModel.load(path, expect_features=dataclasses.replace(trained.feature_params, n_angles=50))
     with pytest.raises(ModelMismatchError, match="recipe_digest"):
         OrientationModel.load(path, expect_recipe_digest="0" * 64)
 
-    bad = dict(meta, versions=dict(meta["versions"], sklearn="0.1.0"))
-    meta_path.write_text(json.dumps(bad))
+    _rewrite(path, meta=dict(meta, versions=dict(meta["versions"], sklearn="0.1.0")))
     with pytest.raises(ModelMismatchError, match=r"versions\.sklearn"):
         OrientationModel.load(path)
+    with pytest.raises(ModelMismatchError, match="pinned"):  # any change to the file breaks the pin
+        OrientationModel.load(path, expect_sha256=sha)
 
-    meta_path.write_text(json.dumps(dict(meta, model_sha256="0" * 64)))
-    with pytest.raises(ModelMismatchError, match="model_sha256"):
-        OrientationModel.load(path)
-
-    meta_path.unlink()
-    with pytest.raises(ModelMismatchError, match="metadata"):
+    _rewrite(path, meta=dict(meta, pipeline_sha256="0" * 64))
+    with pytest.raises(ModelMismatchError, match="pipeline_sha256"):
         OrientationModel.load(path)
     with pytest.raises(VisionInputError, match="no such model"):
-        OrientationModel.load(tmp_path / "absent.joblib")
+        OrientationModel.load(tmp_path / "absent.model")
+
+
+def test_nothing_is_unpickled(trained, tmp_path):
+    """A pickle (the old joblib format) is refused without being opened as one; a skops pipeline naming a
+    type outside the trusted list (here a function that runs shell commands) is refused before it is built."""
+    import pickle
+
+    import skops.io as sio
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import FunctionTransformer
+
+    marker = tmp_path / "ran"
+
+    class Boom:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    pickled = tmp_path / "old.joblib"
+    pickled.write_bytes(pickle.dumps(Boom()))
+    with pytest.raises(ModelMismatchError, match="pickled models are not loaded"):
+        OrientationModel.load(pickled)
+
+    path = trained.save(tmp_path / "m.model")
+    evil = sio.dumps(make_pipeline(FunctionTransformer(os.system)))
+    meta = _rewrite(path, pipeline=evil)
+    _rewrite(path, meta=dict(meta, pipeline_sha256=hashlib.sha256(evil).hexdigest()))
+    with pytest.raises(ModelMismatchError, match=r"untrusted types: posix\.system"):
+        OrientationModel.load(path)
+    assert not marker.exists()
 
 
 def test_recipe_digest_roundtrip(trained, tmp_path):
     model = dataclasses.replace(trained, recipe_digest="ab" * 32)
-    path = model.save(tmp_path / "m.joblib")
+    path = model.save(tmp_path / "m.model")
     assert OrientationModel.load(path, expect_recipe_digest="ab" * 32).recipe_digest == "ab" * 32
 
 

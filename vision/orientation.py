@@ -31,12 +31,14 @@ pipeline is refitted on all images before it is saved.
 
 Persistence
 -----------
-``save`` writes the pipeline with joblib and a metadata JSON next to it (``MODEL.json``): feature and polar
-parameters, recipe digest, training set description, classifier name, library versions, creation time and
-the SHA-256 of the model file. ``load`` reads the JSON first and refuses (``ModelMismatchError`` naming the
-field) a model whose feature parameters or recipe digest differ from what the caller expects, or that was
-made with another major.minor of scikit-learn, numpy or OpenCV, or whose file does not match its digest;
-only then is the pickle loaded.
+``save`` writes one file, a zip of ``metadata.json`` (feature and polar parameters, recipe digest, training
+set description, classifier name, library versions, creation time, the SHA-256 of the pipeline member) and
+``pipeline.skops``, the pipeline in skops format. Nothing is ever unpickled: skops rebuilds the pipeline
+only from types it trusts (scikit-learn estimators, numpy, scipy) and the few named in
+:data:`TRUSTED_TYPES`. ``load`` checks the pinned file digest when given, then the metadata, and refuses
+(``ModelMismatchError`` naming the field) a model whose feature parameters or recipe digest differ from what
+the caller expects, or that was made with another major.minor of scikit-learn, numpy or OpenCV, or whose
+pipeline does not match its digest; only then is the pipeline rebuilt.
 """
 
 from __future__ import annotations
@@ -45,10 +47,12 @@ import csv
 import dataclasses
 import datetime as _dt
 import hashlib
+import io
 import json
 import os
 import tempfile
 import time
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,7 +83,7 @@ CLASSIFIERS = PAPER_CLASSIFIERS
 #: harmonic features has no false positives on unseen sets either and predicts a frame in a fraction of a
 #: millisecond, but misses or leaves unknown 2..3x more correct washers than the forest or the SVC.
 EXTRA_CLASSIFIERS = ("LogisticRegression",)
-MODEL_FORMAT = 1
+MODEL_FORMAT = 2  # 2: one zip (metadata.json + pipeline.skops); 1 was a joblib pickle
 
 
 @dataclass(frozen=True)
@@ -619,11 +623,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def metadata_path(model_path: str | os.PathLike) -> Path:
-    p = Path(model_path)
-    return p.with_name(p.name + ".json")
-
-
 def _write_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=str(path.parent))
@@ -772,19 +771,24 @@ class OrientationModel:
         }
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write ``path`` (joblib) and ``path + '.json'`` (metadata), each atomically (temp + rename)."""
-        import io
-
-        import joblib
+        """Write the model file atomically (temp + rename): a zip of ``metadata.json`` and the pipeline in
+        skops format (``pipeline.skops``). Returns the path; :func:`file_sha256` of it is the digest a cell
+        config pins (``model.sha256``)."""
+        import skops.io as sio
 
         p = Path(path)
-        buf = io.BytesIO()
-        joblib.dump(self.pipeline, buf)
-        data = buf.getvalue()
+        pipeline = sio.dumps(self.pipeline)
         meta = self.metadata()
-        meta["model_sha256"] = hashlib.sha256(data).hexdigest()
-        _write_atomic(p, data)
-        _write_atomic(metadata_path(p), (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode())
+        meta["pipeline_sha256"] = hashlib.sha256(pipeline).hexdigest()
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            # Fixed member timestamps: the same model gives the same bytes, so the same digest.
+            for name, data in (
+                (_META_MEMBER, (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()),
+                (_PIPELINE_MEMBER, pipeline),
+            ):
+                zf.writestr(zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), data)
+        _write_atomic(p, buf.getvalue())
         return p
 
     @classmethod
@@ -793,30 +797,32 @@ class OrientationModel:
         path: str | os.PathLike,
         expect_recipe_digest: str | None = None,
         expect_features: FeatureParams | None = None,
+        expect_sha256: str | None = None,
     ) -> OrientationModel:
-        """Load a saved model; refuse (``ModelMismatchError`` naming the field) one that does not match."""
-        import joblib
+        """Load a saved model; refuse (``ModelMismatchError`` naming the field) one that does not match.
 
+        Nothing is unpickled: the pipeline is rebuilt by skops from the scikit-learn, numpy and scipy types
+        it trusts by default plus :data:`TRUSTED_TYPES`; a file naming any other type is refused. With
+        ``expect_sha256`` (the digest pinned in the cell config) the file's digest is checked first."""
         p = Path(path)
-        mp = metadata_path(p)
         if not p.is_file():
             raise VisionInputError(f"{p}: no such model file")
-        if not mp.is_file():
-            raise ModelMismatchError(
-                f"{p}: metadata file {mp.name} is missing; refusing a model of unknown origin"
-            )
-        try:
-            meta = json.loads(mp.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ModelMismatchError(f"{mp}: unreadable model metadata ({exc})") from None
+        raw = p.read_bytes()
+        if expect_sha256 is not None:
+            got = hashlib.sha256(raw).hexdigest()
+            if got != expect_sha256.lower():
+                raise ModelMismatchError(
+                    f"{p}: sha256 {got} does not match the pinned {expect_sha256} (another or a changed file)"
+                )
+        meta, pipeline_bytes = read_model_file(raw, str(p))
         check_metadata(
             meta, where=str(p), expect_recipe_digest=expect_recipe_digest, expect_features=expect_features
         )
-        if _sha256(p) != meta.get("model_sha256"):
+        if hashlib.sha256(pipeline_bytes).hexdigest() != meta.get("pipeline_sha256"):
             raise ModelMismatchError(
-                f"{p}: model_sha256 does not match its metadata (file changed or truncated)"
+                f"{p}: pipeline_sha256 does not match its metadata (file changed or truncated)"
             )
-        pipeline = joblib.load(p)
+        pipeline = _load_pipeline(pipeline_bytes, str(p))
         ident = meta.get("identify_params")
         return cls(
             pipeline,
@@ -831,6 +837,73 @@ class OrientationModel:
         )
 
 
+#: Types a model file may name beyond skops' defaults (scikit-learn estimators, numpy, scipy, builtins):
+#: the private helpers of the calibrated classifiers and the fitted tree structure. A fixed list in code, never
+#: taken from the file.
+TRUSTED_TYPES = (
+    "sklearn.calibration._CalibratedClassifier",
+    "sklearn.calibration._SigmoidCalibration",
+    "sklearn.tree._tree.Tree",
+)
+_META_MEMBER = "metadata.json"
+_PIPELINE_MEMBER = "pipeline.skops"
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 hex of a model file: what ``model.sha256`` in a cell config pins (same as ``sha256sum``)."""
+    return _sha256(Path(path))
+
+
+def read_model_file(raw: bytes, where: str) -> tuple[dict, bytes]:
+    """(metadata, pipeline bytes) of a model file's content; ``ModelMismatchError`` for anything else
+    (a joblib pickle of an older version included: those are never loaded)."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(raw)) as zf:
+            names = set(zf.namelist())
+            if not {_META_MEMBER, _PIPELINE_MEMBER} <= names:
+                raise ModelMismatchError(
+                    f"{where}: not an orientation model file (needs {_META_MEMBER} and {_PIPELINE_MEMBER})"
+                )
+            meta_text = zf.read(_META_MEMBER)
+            pipeline = zf.read(_PIPELINE_MEMBER)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError):
+        raise ModelMismatchError(
+            f"{where}: not an orientation model file (pickled models are not loaded: retrain with "
+            "`cell vision train`)"
+        ) from None
+    try:
+        meta = json.loads(meta_text)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelMismatchError(f"{where}: unreadable model metadata ({exc})") from None
+    if not isinstance(meta, dict):
+        raise ModelMismatchError(f"{where}: model metadata is not a JSON object")
+    return meta, pipeline
+
+
+def read_metadata(path: str | os.PathLike) -> dict:
+    """The metadata of a saved model (nothing else is read)."""
+    p = Path(path)
+    if not p.is_file():
+        raise VisionInputError(f"{p}: no such model file")
+    return read_model_file(p.read_bytes(), str(p))[0]
+
+
+def _load_pipeline(data: bytes, where: str):
+    import skops.io as sio
+
+    try:
+        untrusted = sio.get_untrusted_types(data=data)
+    except Exception as exc:  # noqa: BLE001 - any parse failure is a bad file, named as such
+        raise ModelMismatchError(f"{where}: pipeline unreadable ({exc})") from None
+    refused = sorted(set(untrusted) - set(TRUSTED_TYPES))
+    if refused:
+        raise ModelMismatchError(f"{where}: pipeline names untrusted types: {', '.join(refused)}")
+    try:
+        return sio.loads(data, trusted=list(untrusted))
+    except Exception as exc:  # noqa: BLE001
+        raise ModelMismatchError(f"{where}: pipeline unreadable ({exc})") from None
+
+
 def check_metadata(
     meta: dict,
     *,
@@ -841,7 +914,7 @@ def check_metadata(
     """Raise ``ModelMismatchError`` naming the first field that does not match."""
     if meta.get("format") != MODEL_FORMAT:
         raise ModelMismatchError(f"{where}: format = {meta.get('format')!r}, expected {MODEL_FORMAT}")
-    for key in ("classifier", "feature_params", "versions", "model_sha256"):
+    for key in ("classifier", "feature_params", "versions", "pipeline_sha256"):
         if key not in meta:
             raise ModelMismatchError(f"{where}: metadata has no {key!r}")
     try:

@@ -80,7 +80,9 @@ def _cmd_identify(args) -> int:
         # The model carries its own feature parameters (the tip/hole ratio is learned in training); the
         # recipe digest ties it to the recipe's vision sections.
         model = OrientationModel.load(
-            args.model, expect_recipe_digest=recipe.digest if recipe is not None else None
+            args.model,
+            expect_recipe_digest=recipe.vision_digest if recipe is not None else None,
+            expect_sha256=args.model_sha256,
         )
     from vision.identify import identify
 
@@ -233,7 +235,7 @@ def _read_labels_table(path: str) -> dict[Path, list[tuple[float, float, int]]]:
 
 
 def _cmd_train(args) -> int:
-    from vision.orientation import OrientationModel
+    from vision.orientation import OrientationModel, file_sha256
 
     out = Path(args.out)
     if out.exists() and out.is_dir():
@@ -304,7 +306,7 @@ def _cmd_train(args) -> int:
         identify_params=ip,
         feature_params=fp,
         min_confidence=conf,
-        recipe_digest=recipe.digest if recipe is not None else None,
+        recipe_digest=recipe.vision_digest if recipe is not None else None,
         seed=args.seed,
         image_names=names,
         description=description,
@@ -323,11 +325,13 @@ def _cmd_train(args) -> int:
         )
         return 1
     model.save(out)
+    sha = file_sha256(out)
     if args.json:
         print(
             json.dumps(
                 {
                     "model": str(out),
+                    "sha256": sha,
                     "classifier": model.classifier,
                     "table": table.to_dict(),
                     "training": model.training,
@@ -336,7 +340,8 @@ def _cmd_train(args) -> int:
         )
     else:
         print(table.format_table())
-        print(f"saved {model.classifier} to {out} (metadata {out.name}.json)")
+        print(f"saved {model.classifier} to {out}")
+        print(f"pin it in the cell config:  model: {{file: {out.name}, sha256: {sha}}}")
     return 0
 
 
@@ -365,6 +370,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     pi.add_argument("image", metavar="IMAGE", help="feeder image (PNG, TIFF, ...)")
     pi.add_argument("--model", metavar="M", help="orientation model saved by 'cell vision train'")
+    pi.add_argument("--model-sha256", metavar="HEX", help="refuse the model unless its file has this sha256")
     pi.add_argument("--overlay", metavar="OUT.png", help="write the image with the detections drawn on it")
     _common(pi)
     pi.set_defaults(func=_cmd_identify)
