@@ -38,6 +38,7 @@ import structlog
 
 from adapters.errors import DeviceError
 from adapters.protocols import Camera, CellIO, Feeder, Light, Pose, Robot
+from cell.core.interlocks import InterlockSettings
 from cell.core.workflow import (
     STEPS,
     CellMemory,
@@ -61,6 +62,7 @@ from cell.core.workflow import (
     Workflow,
     WorkflowSettings,
 )
+from cell.interlock_monitor import InterlockSupervisor
 from cell.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
 from cell.strategy import Decision, FeederStrategy
 from cell.vision_stack import FeederView, InspectionView, Target, VisionStack
@@ -221,6 +223,7 @@ class CellController:
         on_progress: Callable[[CellController], None] | None = None,
         operator=None,
         resume: bool = False,
+        interlocks: InterlockSettings | None = None,
     ) -> None:
         self.settings = settings
         self.trace = trace
@@ -228,7 +231,22 @@ class CellController:
         if not resume:
             counts = Counts()
         self.core = Workflow(settings.workflow(), strategy, memory, counts)
-        self.devices = Devices(*(_Timed(d, self.core.counts, self._on_motion) for d in devices.all()))
+        self.machine = PackMLMachine(steps=STEPS, mode=mode, on_enter=None)
+        self._commands: asyncio.Queue[tuple[Command | None, asyncio.Future | None]] = asyncio.Queue()
+        # Interlocks: monitored while run() runs; every robot/feeder motion is checked before it is sent.
+        self.interlocks = InterlockSupervisor(
+            devices.io,
+            devices.robot,
+            interlocks or InterlockSettings(),
+            machine=self.machine,
+            raise_alarm=self._interlock_alarm,
+            clear_alarm=self._clear_alarm_id,
+            wake=lambda: self._commands.put_nowait((None, None)),
+        )
+        timed = Devices(*(_Timed(d, self.core.counts, self._on_motion) for d in devices.all()))
+        timed.robot = self.interlocks.guard(timed.robot, "robot")
+        timed.feeder = self.interlocks.guard(timed.feeder, "feeder")
+        self.devices = timed
         self.raw_devices = devices
         self.vision = vision
         self.strategy = strategy
@@ -240,9 +258,7 @@ class CellController:
         # the simulated operator (configs that ask for one): exchanges pallets, empties the bin, refills the
         # hopper, answers questions from the twin's truth (cell.sim_operator)
         self.operator = operator
-        self.machine = PackMLMachine(steps=STEPS, mode=mode, on_enter=None)
         self.machine.add_listener(self._on_state_change)
-        self._commands: asyncio.Queue[tuple[Command, asyncio.Future]] = asyncio.Queue()
         self._operator_events: list[tuple[str, tuple, str]] = []
         self._view_waiting: FeederView | None = None
         self._lookahead: asyncio.Task | None = None
@@ -317,6 +333,7 @@ class CellController:
                 self.send(cmd).add_done_callback(lambda f: f.cancelled() or f.exception())
         await self._connect()
         try:
+            await self.interlocks.start()
             while not self.finished.is_set():
                 await self._safe_point()
                 st = self.machine.state
@@ -332,6 +349,7 @@ class CellController:
                     await self._wait_command(0.1)  # wake now and then: shutdown() may have been called
         finally:
             await self._cancel_lookahead()
+            await self.interlocks.stop()
         return self.machine.state
 
     async def _connect(self) -> None:
@@ -344,11 +362,17 @@ class CellController:
             await getattr(dev, how)()
 
     async def _safe_point(self) -> None:
+        self.interlocks.react()  # an open interlock holds or aborts the unit before anything else happens
         self._operator_actions()
         # One command per acting state: a command queued behind Reset waits until Resetting has finished.
         while not self._commands.empty() and self.machine.state not in ACTING_STATES:
             cmd, fut = self._commands.get_nowait()
+            if cmd is None:
+                continue  # a wake-up (an interlock changed): the reaction above has been applied
             try:
+                reason = await self.interlocks.refusal(cmd)
+                if reason is not None:
+                    raise CommandRefused(self.machine.state, cmd, reason)
                 self.machine.command(cmd)
                 self._log.info("cell.command", command=cmd.label, state=self.machine.state.label)
                 if not fut.done():
@@ -376,6 +400,8 @@ class CellController:
             await coro
         except DeviceError as exc:
             await self._cancel_lookahead()
+            if await self.interlocks.handles(exc):
+                return  # an open interlock: its alarm and reaction (hold/abort) replace the device alarm
             code = exc.kind.upper() if exc.kind != "device_error" else (exc.code or "ERROR")
             self._alarm(f"DEVICE_{code}", "fault", str(exc))
             if self.machine.accepts("abort"):
@@ -945,6 +971,19 @@ class CellController:
         self._log.warning("cell.alarm", code=code, category=category, message=message)
         if self.on_progress:
             self.on_progress(self)
+
+    def _interlock_alarm(self, code: str, category: str, message: str, t_wall_s: float) -> int:
+        self.alarms.append((code, message))
+        part = self.in_flight.part_id if self.in_flight else None
+        lot = self.settings.lot_id if self._lot_started else None
+        self._log.warning("cell.alarm", code=code, category=category, message=message)
+        alarm_id = self.trace.raise_alarm(lot, code=code, category=category, message=message, part_id=part, t=t_wall_s)
+        if self.on_progress:
+            self.on_progress(self)
+        return alarm_id
+
+    def _clear_alarm_id(self, alarm_id: int) -> None:
+        self.trace.clear_alarm(alarm_id)
 
     def _clear_alarm(self) -> None:
         if self._active_alarm is not None:
