@@ -14,33 +14,17 @@ from pathlib import Path
 from cell.config import CellConfig, resolve_path
 from cell.controller import CellController, CellPoses, Devices, RunSettings
 from cell.errors import ConfigError
-from cell.recipe import Recipe
-from cell.recipe_vision import inspect_params_from_recipe, params_from_recipe
-from cell.strategy import FeederStrategy
+from cell.plan import RecipePlan
+from cell.recipe import Geometry
 from cell.vision_stack import VisionStack
 from vision.calibration import Calibration
-from vision.identify import IdentifyParams
-from vision.teeth import InspectParams, ToothNominal
 
 
-def identify_params(recipe: Recipe, px_per_mm: float | None) -> IdentifyParams:
-    """The feeder-vision parameters of ``recipe`` at a camera scale of ``px_per_mm``."""
-    return params_from_recipe(recipe, px_per_mm)[0]
-
-
-def inspect_params(recipe: Recipe, px_per_mm: float | None = None) -> InspectParams:
-    return inspect_params_from_recipe(recipe, px_per_mm)[0]
-
-
-def tooth_nominal(recipe: Recipe, px_per_mm: float | None = None) -> ToothNominal:
-    return inspect_params_from_recipe(recipe, px_per_mm)[1]
-
-
-def washer_geometry(recipe: Recipe):
-    """The recipe's nominal part as the renderer's geometry (simulation only)."""
+def washer_geometry(g: Geometry):
+    """A recipe's nominal part (``recipe.geometry`` or ``plan.geometry``) as the renderer's geometry
+    (simulation only)."""
     from sim_adapters.render import WasherGeometry
 
-    g = recipe.geometry
     return WasherGeometry(
         od_mm=g.od_mm,
         id_mm=g.id_mm,
@@ -69,24 +53,24 @@ def load_calibration(cfg: CellConfig, cfg_path: Path) -> Calibration:
     return Calibration.load(path)
 
 
-def run_settings(recipe: Recipe, lot_id: str, target_parts: int) -> RunSettings:
-    f, r, p = recipe.feeder, recipe.robot, recipe.pallet
+def run_settings(plan: RecipePlan, lot_id: str, target_parts: int) -> RunSettings:
     return RunSettings(
         lot_id=lot_id,
         target_parts=target_parts,
-        pallet_rows=p.rows,
-        pallet_cols=p.cols,
-        pallet_pitch_x_mm=p.pitch_x_mm,
-        pallet_pitch_y_mm=p.pitch_y_mm,
-        reject_capacity=p.reject_capacity,
-        speed_pct=r.speed_pct,
-        approach_dz_mm=r.approach_dz_mm,
-        pick_dz_mm=r.pick_dz_mm + recipe.geometry.thickness_mm / 2,
-        grip_with_open=r.grip_with == "open",
-        max_flips_without_pick=f.max_flips_without_pick,
-        max_failed_picks=f.max_failed_picks,
-        max_vision_retries=f.max_vision_retries,
-        max_empty_dispenses=f.max_empty_dispenses,
+        pallet_rows=plan.pallet_rows,
+        pallet_cols=plan.pallet_cols,
+        pallet_pitch_x_mm=plan.pallet_pitch_x_mm,
+        pallet_pitch_y_mm=plan.pallet_pitch_y_mm,
+        reject_capacity=plan.reject_capacity,
+        speed_pct=plan.speed_pct,
+        approach_dz_mm=plan.approach_dz_mm,
+        pick_dz_mm=plan.pick_dz_mm,
+        grip_with_open=plan.grip_with_open,
+        gripper_settle_s=plan.settle_s,
+        max_flips_without_pick=plan.max_flips_without_pick,
+        max_failed_picks=plan.max_failed_picks,
+        max_vision_retries=plan.max_vision_retries,
+        max_empty_dispenses=plan.max_empty_dispenses,
     )
 
 
@@ -110,7 +94,7 @@ class SimCell:
 
 def build_sim_cell(
     cfg: CellConfig,
-    recipe: Recipe,
+    plan: RecipePlan,
     calibration: Calibration,
     *,
     seed: int | None = None,
@@ -131,7 +115,7 @@ def build_sim_cell(
                 f"no twin served at {cfg.simulation.twin_socket} ({exc}): start `cell sim twin --config ...` first",
             ) from None
     else:
-        twin = Twin(twin_config(cfg, recipe, calibration, seed=seed, hopper_parts=hopper_parts))
+        twin = Twin(twin_config(cfg, plan, calibration, seed=seed, hopper_parts=hopper_parts))
     clock = SimClock(cfg.simulation.time_scale if time_scale is None else time_scale)
     devices = Devices(
         feeder=SimFeeder(twin, clock),
@@ -145,7 +129,7 @@ def build_sim_cell(
 
 def twin_config(
     cfg: CellConfig,
-    recipe: Recipe,
+    plan: RecipePlan,
     calibration: Calibration,
     *,
     seed: int | None = None,
@@ -153,17 +137,21 @@ def twin_config(
 ):
     from sim_adapters.twin import TwinConfig
 
-    sim, p = cfg.simulation, recipe.pallet
-    rd = cfg.poses.reject_drop
+    if plan.inspection_px_per_mm is None:
+        raise ConfigError(
+            f"{cfg.name}: calibration.inspection_px_per_mm",
+            "not set: the simulated inspection camera renders the close-up at this scale",
+        )
+    sim, rd = cfg.simulation, cfg.poses.reject_drop
     return TwinConfig(
-        geometry=washer_geometry(recipe),
+        geometry=washer_geometry(plan.geometry),
         calibration=calibration,
         feeder_frame=calibration.feeder_frame.as_tuple(),
         pallet_origin=tuple(cfg.poses.pallet_origin),
-        pallet_rows=p.rows,
-        pallet_cols=p.cols,
-        pallet_pitch_x_mm=p.pitch_x_mm,
-        pallet_pitch_y_mm=p.pitch_y_mm,
+        pallet_rows=plan.pallet_rows,
+        pallet_cols=plan.pallet_cols,
+        pallet_pitch_x_mm=plan.pallet_pitch_x_mm,
+        pallet_pitch_y_mm=plan.pallet_pitch_y_mm,
         reject_bin=(rd[0], rd[1], 60.0),
         inspection_pose=tuple(cfg.poses.inspection),
         hopper_parts=sim.hopper_parts if hopper_parts is None else hopper_parts,
@@ -171,8 +159,9 @@ def twin_config(
         seed=sim.seed if seed is None else seed,
         miss_rate=sim.miss_rate,
         drop_rate=sim.drop_rate,
-        closeup_px_per_mm=cfg.calibration.inspection_px_per_mm or 29.5,
-        grip_with_open=recipe.robot.grip_with == "open",
+        # The simulated rig is the one the config describes: the twin renders at the plan's scale.
+        closeup_px_per_mm=plan.inspection_px_per_mm,
+        grip_with_open=plan.grip_with_open,
     )
 
 
@@ -217,12 +206,12 @@ def build_real_devices(cfg: CellConfig) -> Devices:
     )
 
 
-def model_cache_key(recipe: Recipe, calibration: Calibration, n_images: int, seed: int) -> str:
+def model_cache_key(plan: RecipePlan, calibration: Calibration, n_images: int, seed: int) -> str:
     # The vision digest: a change of robot speed or feeder motions reuses the model. "hole-scaled": models
     # cached before the features were scaled by the hole radius are retrained.
     blob = json.dumps(
         [
-            recipe.vision_digest,
+            plan.vision_digest,
             calibration.px_per_mm,
             list(calibration.image_size),
             n_images,
@@ -236,7 +225,7 @@ def model_cache_key(recipe: Recipe, calibration: Calibration, n_images: int, see
 def build_controller(
     devices: Devices,
     vision: VisionStack,
-    recipe: Recipe,
+    plan: RecipePlan,
     cfg: CellConfig,
     trace,
     *,
@@ -250,12 +239,12 @@ def build_controller(
     return CellController(
         devices,
         vision,
-        FeederStrategy.from_recipe(recipe),
+        plan.feeder_strategy(),
         cell_poses(cfg),
-        run_settings(recipe, lot_id, parts),
+        run_settings(plan, lot_id, parts),
         trace,
-        recipe_name=recipe.name,
-        recipe_digest=recipe.digest,
+        recipe_name=plan.recipe_name,
+        recipe_digest=plan.recipe_digest,
         model_version=model_version,
         on_progress=on_progress,
         operator=operator,

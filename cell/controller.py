@@ -114,6 +114,7 @@ class RunSettings:
     max_failed_picks: int
     max_vision_retries: int
     max_empty_dispenses: int
+    gripper_settle_s: float = 0.0  # wait after gripping a part before lifting it (scaled with sim time)
     starved_retry_s: float = 2.0
     camera_timeout_s: float = 2.0
     lookahead: bool = True

@@ -9,7 +9,7 @@ import structlog
 
 from cell.config import CellConfig, resolve_path
 from cell.errors import ConfigError
-from cell.recipe import Recipe
+from cell.plan import RecipePlan
 from vision.calibration import Calibration
 from vision.orientation import OrientationModel
 
@@ -23,17 +23,14 @@ def model_version(model: OrientationModel, path: Path | None) -> str:
     return f"{stem}:{model.classifier}:{model.created}"
 
 
-def train_synthetic(recipe: Recipe, calibration: Calibration, n_images: int, seed: int) -> OrientationModel:
+def train_synthetic(plan: RecipePlan, calibration: Calibration, n_images: int, seed: int) -> OrientationModel:
     """Train on ``n_images`` rendered feeder scenes (both orientations in every image, truth labels), holding
-    out a quarter of the images for the comparison table."""
+    out a quarter of the images for the comparison table. The scenes are rendered with the calibration's
+    camera; the identification and the features are the plan's."""
     from cell.assemble import washer_geometry
-    from cell.recipe_vision import params_from_recipe
     from sim_adapters.render import Lighting, random_feeder_scene
 
-    geometry = washer_geometry(recipe)
-    params, features, _ = params_from_recipe(
-        recipe, calibration.px_per_mm, principal_point_xy_px=calibration.principal_point_xy_px
-    )
+    geometry = washer_geometry(plan.geometry)
     w, h = calibration.image_size
     images, truths = [], []
     for k in range(n_images):
@@ -56,19 +53,19 @@ def train_synthetic(recipe: Recipe, calibration: Calibration, n_images: int, see
         truths[n_test:],
         test_images=images[:n_test],
         test_labels=truths[:n_test],
-        identify_params=params,
-        feature_params=features,
-        min_confidence=recipe.vision.orientation.min_confidence,
-        recipe_digest=recipe.vision_digest,
+        identify_params=plan.identify,
+        feature_params=plan.features,
+        min_confidence=plan.min_confidence,
+        recipe_digest=plan.vision_digest,
         seed=seed,
         description=f"{n_images} rendered feeder scenes, seed {seed}",
     )
 
 
 def obtain_model(
-    cfg: CellConfig, cfg_path: Path, recipe: Recipe, calibration: Calibration
+    cfg: CellConfig, cfg_path: Path, plan: RecipePlan, calibration: Calibration
 ) -> tuple[OrientationModel, str]:
-    """The orientation model of this cell and recipe, and its version string for the trace."""
+    """The orientation model of this cell and recipe plan, and its version string for the trace."""
     if cfg.model.file is not None:
         path = resolve_path(cfg_path, cfg.model.file)
         if cfg.model.sha256 is None:
@@ -77,21 +74,21 @@ def obtain_model(
                 f"not set: pin the model file {path} with its sha256 (printed by `cell vision train`)",
             )
         model = OrientationModel.load(
-            path, expect_recipe_digest=recipe.vision_digest, expect_sha256=cfg.model.sha256
+            path, expect_recipe_digest=plan.vision_digest, expect_sha256=cfg.model.sha256
         )
         return model, model_version(model, path)
     from cell.assemble import model_cache_key
 
     n, seed = cfg.model.train_synthetic_images, cfg.model.seed
-    path = CACHE_DIR / f"{recipe.name}-{model_cache_key(recipe, calibration, n, seed)}.model"
+    path = CACHE_DIR / f"{plan.recipe_name}-{model_cache_key(plan, calibration, n, seed)}.model"
     if path.exists():
         try:
-            model = OrientationModel.load(path, expect_recipe_digest=recipe.vision_digest)
+            model = OrientationModel.load(path, expect_recipe_digest=plan.vision_digest)
             return model, model_version(model, path)
         except Exception as exc:  # noqa: BLE001 - a stale cache entry is retrained, never trusted
             log.warning("model_store.cache_refused", path=str(path), error=str(exc))
-    log.info("model_store.training", recipe=recipe.name, images=n, seed=seed)
-    model = train_synthetic(recipe, calibration, n, seed)
+    log.info("model_store.training", recipe=plan.recipe_name, images=n, seed=seed)
+    model = train_synthetic(plan, calibration, n, seed)
     failures = model.comparison.gate_failures() if model.comparison else []
     if failures:  # simulated cells only: the lot runs, but the log says the model would not qualify
         log.warning("model_store.not_qualified", classifier=model.classifier, reasons=failures)

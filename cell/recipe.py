@@ -202,18 +202,28 @@ class InspectionVision(_Section):
     size_px: tuple[Num, Num] | None = Field(default=None, description="[min, max] bounding-box side in px")
     size_tol_frac: Num = Field(default=0.15, gt=0, lt=0.5, description="size window tolerance around od")
     polar: Polar = Field(default=Polar(n_angles=360, n_pixels=60, l_ignored_frac=0.667))
-    px_per_mm: Num | None = Field(default=None, gt=0, le=1000, description="inspection camera scale, px/mm")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_scale(cls, data: Any) -> Any:
+        # The camera scale is the rig's (cell config), not the part's: one source, so a recipe cannot set it.
+        if isinstance(data, dict) and "px_per_mm" in data:
+            raise cross_error(
+                "px_per_mm",
+                data["px_per_mm"],
+                "is the inspection rig's scale: set calibration.inspection_px_per_mm in the cell config "
+                "(offline: --px-per-mm)",
+            )
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> InspectionVision:
         _check_window(self.size_px, "size_px")
         return self
 
-    def size_window_px(self, od_mm: float, px_per_mm: float | None = None) -> tuple[float, float]:
-        scale = px_per_mm if px_per_mm is not None else self.px_per_mm
-        if self.size_px is None and scale is None:
-            raise ValueError("inspection size window needs size_px or px_per_mm")
-        return _window(self.size_px, self.size_tol_frac, od_mm, scale or 0.0)
+    def size_window_px(self, od_mm: float, px_per_mm: float) -> tuple[float, float]:
+        """[min, max] blob side in px: ``size_px`` if given, else from the inspection camera's px/mm."""
+        return _window(self.size_px, self.size_tol_frac, od_mm, px_per_mm)
 
 
 class Vision(_Section):

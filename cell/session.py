@@ -11,6 +11,7 @@ from cell.config import CellConfig
 from cell.controller import CellController
 from cell.model_store import obtain_model
 from cell.packml import State
+from cell.plan import RecipePlan, plan_for_cell
 from cell.recipe import Recipe
 from cell.report import build_report
 from cell.sim_operator import TwinOperator
@@ -22,6 +23,7 @@ from cell.vision_stack import VisionStack
 class Session:
     cfg: CellConfig
     recipe: Recipe
+    plan: RecipePlan
     db_path: Path
     lot_id: str
     controller: CellController
@@ -72,20 +74,14 @@ def open_session(
     resume: bool = False,
 ) -> Session:
     calibration = assemble.load_calibration(cfg, cfg_path)
-    model, model_version = obtain_model(cfg, cfg_path, recipe, calibration)
-    vision = VisionStack(
-        assemble.identify_params(recipe, calibration.px_per_mm),
-        model,
-        calibration,
-        assemble.inspect_params(recipe, cfg.calibration.inspection_px_per_mm),
-        assemble.tooth_nominal(recipe, cfg.calibration.inspection_px_per_mm),
-        tool_ypr_deg=tuple(cfg.poses.tool_ypr_deg),
-    )
+    plan = plan_for_cell(recipe, cfg, calibration)  # compiled once: everything below reads it
+    model, model_version = obtain_model(cfg, cfg_path, plan, calibration)
+    vision = VisionStack(plan, model, calibration)
     sim = None
     operator = None
     if cfg.all_simulated:
         sim = assemble.build_sim_cell(
-            cfg, recipe, calibration, seed=seed, hopper_parts=hopper_parts, time_scale=time_scale
+            cfg, plan, calibration, seed=seed, hopper_parts=hopper_parts, time_scale=time_scale
         )
         devices = sim.devices
         if cfg.simulation.operator:
@@ -103,7 +99,7 @@ def open_session(
     controller = assemble.build_controller(
         devices,
         vision,
-        recipe,
+        plan,
         cfg,
         trace,
         lot_id=lot_id,
@@ -117,4 +113,4 @@ def open_session(
         controller.settings = type(controller.settings)(
             **{**controller.settings.__dict__, "lookahead": False}
         )
-    return Session(cfg, recipe, db_path, lot_id, controller, trace, sim)
+    return Session(cfg, recipe, plan, db_path, lot_id, controller, trace, sim)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from adapters.protocols import Pose
+from cell.plan import RecipePlan
 from cell.strategy import FeederCounts
 from vision.calibration import Calibration
 from vision.errors import VisionInputError
@@ -71,29 +72,25 @@ class InspectionView:
 
 class VisionStack:
     def __init__(
-        self,
-        identify_params: IdentifyParams,
-        orientation_model,
-        calibration: Calibration,
-        inspect_params: InspectParams,
-        nominal: ToothNominal,
-        *,
-        tool_ypr_deg: tuple[float, float, float] = (0.0, 180.0, 0.0),
-        camera_name: str = "feeder",
+        self, plan: RecipePlan, orientation_model, calibration: Calibration, *, camera_name: str = "feeder"
     ) -> None:
-        self.identify_params = identify_params
+        self.plan = plan
+        self.identify_params: IdentifyParams = plan.feeder_identify()
         self.model = orientation_model
+        self.min_confidence = plan.min_confidence
         self.calibration = calibration
-        self.inspect_params = inspect_params
-        self.nominal = nominal
-        self.tool_ypr_deg = tool_ypr_deg
+        self.inspect_params: InspectParams = plan.inspect
+        self.nominal: ToothNominal = plan.nominal
+        self.tool_ypr_deg = plan.tool_ypr_deg
         self.camera_name = camera_name
 
     def see_feeder(self, image: np.ndarray, frame_id: int = 0) -> FeederView:
         t_seen = time.time()
         ident = identify(image, self.identify_params)
         orientations = (
-            tuple(self.model.predict(image, ident)) if self.model is not None and ident.washers else ()
+            tuple(self.model.predict(image, ident, self.min_confidence))
+            if self.model is not None and ident.washers
+            else ()
         )
         labels = [o.label for o in orientations] if orientations else ["unknown"] * len(ident.washers)
         scores = [o.score for o in orientations] if orientations else [None] * len(ident.washers)

@@ -512,6 +512,7 @@ class WireSim:
 
     def start(self) -> dict[str, Any]:
         from cell import assemble
+        from cell.plan import plan_for_cell
         from sim_adapters.twin import Twin, serve_twin
 
         missing = missing_camera_addresses(self.cfg)
@@ -537,7 +538,11 @@ class WireSim:
         calibration = assemble.load_calibration(self.cfg, self.cfg_path)
         self.twin = Twin(
             assemble.twin_config(
-                self.cfg, self.recipe, calibration, seed=self.seed, hopper_parts=self.hopper_parts
+                self.cfg,
+                plan_for_cell(self.recipe, self.cfg, calibration),
+                calibration,
+                seed=self.seed,
+                hopper_parts=self.hopper_parts,
             )
         )
         self._server = serve_twin(self.twin, self.twin_socket)

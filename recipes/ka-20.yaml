@@ -28,7 +28,6 @@ vision:
   orientation:
     min_confidence: 0.8
   inspection:
-    px_per_mm: 29.0        # assumed: the washer fills ~580 px like the lab close-up
     polar: {n_angles: 360, n_pixels: 60, l_ignored_frac: 0.667}   # l_ignored = r / 1.5 as in the paper
 feeder:
   dispense: {reps: 3, speed: 5}

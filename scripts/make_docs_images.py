@@ -40,6 +40,7 @@ import numpy as np
 from cell import assemble
 from cell.config import load_config
 from cell.model_store import train_synthetic
+from cell.plan import compile_plan, plan_for_cell
 from cell.recipe import load_recipe
 from sim_adapters.render import Lighting, ToothDefect, random_feeder_scene, render_closeup
 from vision.identify import identify
@@ -111,20 +112,19 @@ def _orientation_vs_truth(ident, orient, truth) -> tuple[int, int]:
     return right, classified
 
 
-def feeder_picture(recipe, calibration, *, seed: int, n_washers: int, train_images: int):
+def feeder_picture(plan, calibration, *, seed: int, n_washers: int, train_images: int):
     """(raw frame, annotated BGR picture, summary dict) of one rendered feeder scene."""
-    geometry = assemble.washer_geometry(recipe)
+    geometry = assemble.washer_geometry(plan.geometry)
     w, h = calibration.image_size
     # The training scenes use seeds seed*1000 + k (k < train_images); the pictured scene uses another seed, so
     # the classifier has never seen it.
-    model = train_synthetic(recipe, calibration, train_images, seed)
+    model = train_synthetic(plan, calibration, train_images, seed)
     image, truth = random_feeder_scene(
         seed * 1000 + 999, n_washers, geometry, px_per_mm=calibration.px_per_mm, lighting=Lighting.backlit(),
         size_rc=(h, w), n_touching_pairs=1, n_border_cut=2, debris=4,
     )  # fmt: skip
-    params = assemble.identify_params(recipe, calibration.px_per_mm)
-    ident = identify(image, params)
-    orient = model.predict(image, ident, min_confidence=recipe.vision.orientation.min_confidence)
+    ident = identify(image, plan.feeder_identify())
+    orient = model.predict(image, ident, min_confidence=plan.min_confidence)
     labels = [o.label for o in orient]
     right, classified = _orientation_vs_truth(ident, orient, truth)
     summary = {
@@ -142,7 +142,10 @@ def feeder_picture(recipe, calibration, *, seed: int, n_washers: int, train_imag
 
 def closeup_picture(recipe, px_per_mm: float, *, seed: int):
     """(raw close-up, annotated BGR picture, summary dict) of one rendered washer with three tooth defects."""
-    geometry = assemble.washer_geometry(recipe)
+    plan = compile_plan(
+        recipe, feeder_px_per_mm=None, principal_point_xy_px=None, inspection_px_per_mm=px_per_mm
+    )
+    geometry = assemble.washer_geometry(plan.geometry)
     notches = geometry.notch_positions_deg
     toothed = [a for a in geometry.positions_deg() if not any(abs(a - n) < 1e-6 for n in notches)]
     # default amounts of the renderer: clearly outside the recipe's tolerances
@@ -159,8 +162,7 @@ def closeup_picture(recipe, px_per_mm: float, *, seed: int):
         rng=np.random.default_rng(seed),
         size_rc=CLOSEUP_SIZE_RC,
     )
-    params = assemble.inspect_params(recipe, px_per_mm)
-    result = inspect_closeup(image, params, assemble.tooth_nominal(recipe, px_per_mm))
+    result = inspect_closeup(image, plan.inspect, plan.nominal)
     summary = {
         "rendered_defects": [d.kind for d in defects],
         "teeth": result.tooth_count,
@@ -176,12 +178,14 @@ def main(argv: list[str] | None = None) -> int:
     recipe = load_recipe(args.recipe)
     cfg, cfg_path = load_config(args.config)
     calibration = assemble.load_calibration(cfg, cfg_path)
-    closeup_px_per_mm = cfg.calibration.inspection_px_per_mm or 29.5
+    plan = plan_for_cell(recipe, cfg, calibration)
+    if plan.inspection_px_per_mm is None:
+        raise SystemExit(f"{args.config}: calibration.inspection_px_per_mm is not set (the close-up's scale)")
 
     raw_feeder, feeder, feeder_summary = feeder_picture(
-        recipe, calibration, seed=args.seed, n_washers=args.washers, train_images=args.train_images
+        plan, calibration, seed=args.seed, n_washers=args.washers, train_images=args.train_images
     )
-    raw_closeup, closeup, closeup_summary = closeup_picture(recipe, closeup_px_per_mm, seed=args.seed)
+    raw_closeup, closeup, closeup_summary = closeup_picture(recipe, plan.inspection_px_per_mm, seed=args.seed)
 
     written = [
         write_png(args.out_dir / "feeder-identify.png", feeder),

@@ -71,6 +71,7 @@ class TwinConfig:
     pallet_pitch_y_mm: float
     reject_bin: tuple[float, float, float]  # centre x, y (robot mm) and radius mm
     inspection_pose: tuple[float, float, float, float, float, float]
+    closeup_px_per_mm: float  # the inspection rig's scale: the cell's (cell config), never a default here
     hopper_parts: int = 300
     defect_rate: float = 0.1
     seed: int = 1
@@ -84,7 +85,6 @@ class TwinConfig:
     miss_rate: float = 0.0  # picks that fail although aligned (slip, bounce)
     drop_rate: float = 0.0  # held parts that fall off during a move
     feeder_lighting: Lighting | None = None
-    closeup_px_per_mm: float = 36.0
     inspection_tolerance_mm: float = 3.0
     grip_with_open: bool = True  # inner-hole gripper: opening the fingers holds the part
 

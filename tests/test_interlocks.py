@@ -39,6 +39,7 @@ from cell.core.interlocks import (
 from cell.errors import ConfigError
 from cell.interlock_monitor import InterlockMonitor, MotionGuard
 from cell.packml import Command, CommandRefused, State
+from cell.plan import plan_for_cell
 from cell.recipe import load_recipe
 
 REPO = Path(__file__).resolve().parents[1]
@@ -185,7 +186,8 @@ def test_config_overrides_rows_and_refuses_an_unsafe_table(tmp_path):
 @pytest.fixture
 def sim_devices(cell_files):
     cfg, path, recipe = cell_files
-    sim = assemble.build_sim_cell(cfg, recipe, assemble.load_calibration(cfg, path), hopper_parts=20)
+    cal = assemble.load_calibration(cfg, path)
+    sim = assemble.build_sim_cell(cfg, plan_for_cell(recipe, cfg, cal), cal, hopper_parts=20)
     d = sim.devices
 
     async def connect():

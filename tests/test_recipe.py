@@ -237,9 +237,9 @@ def test_size_windows():
     r = load_recipe("ka-real")
     lo, hi = r.vision.feeder.size_window_px(r.geometry.od_mm, px_per_mm=2.2)
     assert (lo, hi) == pytest.approx((44 * 0.8, 44 * 1.2))
-    assert r.vision.inspection.size_window_px(r.geometry.od_mm) == (500.0, 650.0)
-    r15 = load_recipe("ka-15")
-    assert r15.vision.inspection.size_window_px(15.0) == pytest.approx((15 * 38 * 0.85, 15 * 38 * 1.15))
+    assert r.vision.inspection.size_window_px(r.geometry.od_mm, 29.5) == (500.0, 650.0)  # a fixed window
+    r15 = load_recipe("ka-15")  # the window from the rig's scale
+    assert r15.vision.inspection.size_window_px(15.0, 38.0) == pytest.approx((15 * 38 * 0.85, 15 * 38 * 1.15))
 
 
 def test_list_and_show(capsys):

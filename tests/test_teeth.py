@@ -326,7 +326,8 @@ def test_cli_inspect_json_overlay_recipe_and_missing_image(tmp_path, capsys):
         import cell.recipe  # noqa: F401
     except ImportError:
         pytest.skip("cell.recipe not available")
-    assert main(["vision", "inspect", str(path), "--recipe", "ka-20", "--json"]) == 0
+    # the scale is the rig's (a cell config's calibration.inspection_px_per_mm), given here on the command line
+    assert main(["vision", "inspect", str(path), "--recipe", "ka-20", "--px-per-mm", "29", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["verdict"] == "defect"
     assert [d["kind"] for d in out["defects"]] == ["short"]

@@ -34,6 +34,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("name", metavar="NAME", help="shipped recipe name or a YAML file")
     s.add_argument("--json", action="store_true", help="print one JSON object: name, digest, source, recipe")
     s.add_argument("--strategy", action="store_true", help="print the feeder decision table instead")
+    s.add_argument(
+        "--plan",
+        action="store_true",
+        help="print the compiled plan instead: every parameter vision, feeder strategy, inspection and runner read",
+    )
+    s.add_argument(
+        "--config",
+        default="sim",
+        metavar="CELL",
+        help="with --plan: the cell config (and its calibration) the plan is compiled for (default sim)",
+    )
     s.set_defaults(func=_show)
 
     ls = rsub.add_parser("list", help="list the shipped recipes")
@@ -82,6 +93,8 @@ def _validate(args: argparse.Namespace) -> int:
 
 def _show(args: argparse.Namespace) -> int:
     r = load_recipe(args.name, recipes_dir=args.recipes_dir)
+    if args.plan:
+        return _show_plan(r, args)
     if args.json:
         out = {"name": r.name, "digest": r.digest, "source": str(r.source) if r.source else None}
         if args.strategy:
@@ -94,6 +107,23 @@ def _show(args: argparse.Namespace) -> int:
     else:
         print(f"# {r.name}  sha256:{r.digest}  (validated; source {r.source})")
         print(r.to_yaml(), end="")
+    return 0
+
+
+def _show_plan(r, args: argparse.Namespace) -> int:
+    from cell.assemble import load_calibration
+    from cell.config import load_config
+    from cell.plan import plan_for_cell
+
+    if args.strategy:
+        raise InputError("--plan", "give --plan or --strategy, not both")
+    cfg, cfg_path = load_config(args.config)
+    plan = plan_for_cell(r, cfg, load_calibration(cfg, cfg_path))
+    if args.json:
+        print(json.dumps({"name": r.name, "config": str(cfg_path), "plan": plan.to_dict()}))
+    else:
+        print(f"# plan of {r.name} on cell {cfg.name} ({cfg_path})")
+        print(plan.format())
     return 0
 
 

@@ -163,6 +163,7 @@ def cmd_twin(args: argparse.Namespace) -> int:
     from cell import assemble
     from cell.config import load_config
     from cell.logs import configure_logging
+    from cell.plan import plan_for_cell
     from cell.recipe import load_recipe
     from cell.wire_sim import socket_alive
     from sim_adapters.twin import Twin, serve_twin
@@ -181,7 +182,8 @@ def cmd_twin(args: argparse.Namespace) -> int:
             raise InputError("simulation.twin_socket", f"{path} is served by another process")
         os.unlink(path)  # a socket left behind by a killed twin server
     calibration = assemble.load_calibration(cfg, cfg_path)
-    twin = Twin(assemble.twin_config(cfg, recipe, calibration, seed=args.seed, hopper_parts=args.hopper))
+    plan = plan_for_cell(recipe, cfg, calibration)
+    twin = Twin(assemble.twin_config(cfg, plan, calibration, seed=args.seed, hopper_parts=args.hopper))
     server = serve_twin(twin, path)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from cell.errors import InputError
-from cell.recipe_vision import params_from_recipe
+from cell.plan import compile_plan
 from vision.features import FeatureParams
 from vision.identify import IdentifyParams
 from vision.imageio import read_gray, write_image_atomic
@@ -48,14 +48,26 @@ def _size_arg(values: list[float] | None) -> tuple[float, float] | None:
     return (lo, hi)
 
 
+def _offline_plan(recipe, px_per_mm: float | None, size_px: tuple[float, float] | None):
+    """The plan of ``recipe`` for a command run without a cell: the feeder scale from the command line, no
+    calibration (phase features off), no inspection scale."""
+    return compile_plan(
+        recipe,
+        feeder_px_per_mm=px_per_mm,
+        principal_point_xy_px=None,
+        inspection_px_per_mm=None,
+        feeder_size_px=size_px,
+    )
+
+
 def _resolve_params(args) -> tuple[Any, IdentifyParams, FeatureParams | None, float | None]:
     recipe = _load_recipe(args.recipe)
     size = _size_arg(args.size_px)
     if args.px_per_mm is not None and not args.px_per_mm > 0:
         raise InputError("--px-per-mm", f"{args.px_per_mm}: must be > 0")
     if recipe is not None:
-        ip, fp, conf = params_from_recipe(recipe, args.px_per_mm, size)
-        return recipe, ip, fp, conf
+        plan = _offline_plan(recipe, args.px_per_mm, size)
+        return recipe, plan.feeder_identify(), plan.features, plan.min_confidence
     if size is not None:
         return None, IdentifyParams(size_px=size), None, None
     ppm = args.px_per_mm or DEFAULT_PX_PER_MM
@@ -252,8 +264,9 @@ def _cmd_train(args) -> int:
         if recipe is not None:
             from cell.assemble import washer_geometry
 
-            geometry = washer_geometry(recipe)
-            ip, fp, conf = params_from_recipe(recipe, ppm, size)
+            geometry = washer_geometry(recipe.geometry)
+            plan = _offline_plan(recipe, ppm, size)
+            ip, fp, conf = plan.feeder_identify(), plan.features, plan.min_confidence
         else:
             ip = IdentifyParams(size_px=size) if size else IdentifyParams.from_mm(DEFAULT_OD_MM, ppm, 0.2)
             # The rendered camera's principal point is the image centre.
@@ -266,7 +279,8 @@ def _cmd_train(args) -> int:
             raise InputError("train", "give --correct/--incorrect images, --labels CSV, or --synthetic N")
         recipe_ip = None
         if recipe is not None:
-            recipe_ip, fp, conf = params_from_recipe(recipe, args.px_per_mm, size)
+            plan = _offline_plan(recipe, args.px_per_mm, size)
+            recipe_ip, fp, conf = plan.feeder_identify(), plan.features, plan.min_confidence
         else:
             fp, conf = FeatureParams(), 0.9
         if recipe_ip is not None:

@@ -16,7 +16,6 @@ import sys
 from pathlib import Path
 
 from cell.errors import InputError
-from cell.recipe_vision import inspect_params_from_recipe
 from vision.calibration import (
     DEFAULT_MAX_PLANE_RMS_MM,
     DEFAULT_MAX_RMS_PX,
@@ -41,9 +40,16 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     nominal = None
     unchecked: list[str] = []
     if args.recipe:
+        from cell.plan import compile_plan
         from cell.recipe import load_recipe
 
-        params, nominal, unchecked = inspect_params_from_recipe(load_recipe(args.recipe), args.px_per_mm)
+        plan = compile_plan(
+            load_recipe(args.recipe),
+            feeder_px_per_mm=None,
+            principal_point_xy_px=None,
+            inspection_px_per_mm=args.px_per_mm,
+        )
+        params, nominal, unchecked = plan.inspect, plan.nominal, list(plan.unchecked)
     else:
         params = InspectParams(px_per_mm=args.px_per_mm)
     result = inspect_closeup(image, params, nominal)
@@ -205,7 +211,10 @@ def register(vsub: argparse._SubParsersAction) -> None:
         "--recipe", help="recipe file or shipped recipe name: gives the nominal part and the verdict"
     )
     pi.add_argument(
-        "--px-per-mm", type=_positive, default=None, help="close-up scale (overrides the recipe's)"
+        "--px-per-mm",
+        type=_positive,
+        default=None,
+        help="close-up scale (the cell's calibration.inspection_px_per_mm); without it widths and lengths are not checked",
     )
     pi.add_argument("--overlay", type=Path, help="write the annotated close-up (PNG) here")
     pi.add_argument("--polar-overlay", type=Path, help="write the annotated polar image P_B (PNG) here")
