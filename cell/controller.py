@@ -978,7 +978,9 @@ class CellController:
         part = self.in_flight.part_id if self.in_flight else None
         lot = self.settings.lot_id if self._lot_started else None
         self._log.warning("cell.alarm", code=code, category=category, message=message)
-        alarm_id = self.trace.raise_alarm(lot, code=code, category=category, message=message, part_id=part, t=t_wall_s)
+        alarm_id = self.trace.raise_alarm(
+            lot, code=code, category=category, message=message, part_id=part, t=t_wall_s
+        )
         if self.on_progress:
             self.on_progress(self)
         return alarm_id

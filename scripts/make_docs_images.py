@@ -8,7 +8,10 @@ What it draws, with the same code the cell runs:
   rendered scenes (``cell.model_store.train_synthetic``, as the simulated cell does at start-up);
 * ``docs/closeup-inspect.png``: a rendered close-up of one washer with three tooth defects, inspected by
   ``vision.teeth.inspect_closeup`` against the recipe and annotated by
-  ``vision.overlay_inspection.draw_inspection``.
+  ``vision.overlay_inspection.draw_inspection``;
+* with ``--qualify-screenshot``: ``docs/recipe-qualify.png``, headless Chromium's screenshot of the
+  ``cell recipe qualify --html`` page of recipe ``ka-real`` on the real images in ``../shared/data/real``
+  with the labels in ``tests/fixtures/real`` (the only picture made from camera images; needs both).
 
 Usage (from the repository root)::
 
@@ -60,6 +63,11 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--washers", type=int, default=40, help="washers on the feeder scene (default: 40)")
     p.add_argument("--train-images", type=int, default=8, help="rendered scenes to train on (default: 8)")
     p.add_argument("--raw-dir", type=Path, help="also write the un-annotated rendered images here")
+    p.add_argument(
+        "--qualify-screenshot",
+        action="store_true",
+        help="only make docs/recipe-qualify.png (real images and chromium needed)",
+    )
     args = p.parse_args(argv)
     if not 2 <= args.train_images <= 200:
         p.error(f"--train-images {args.train_images}: must be 2..200")
@@ -172,9 +180,49 @@ def closeup_picture(recipe, px_per_mm: float, *, seed: int):
     return image, draw_inspection(for_display(image), result), summary
 
 
+REAL = REPO.parent / "shared" / "data" / "real"
+CHROMIUM_FLAGS = (
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+)  # fmt: skip
+
+
+def qualify_screenshot(out: Path, window: tuple[int, int] = (1000, 820)) -> Path:
+    """The qualification page of ka-real on the real images, as headless Chromium shows it."""
+    import shutil
+    import subprocess
+
+    from cell.cli import main as cell_main
+
+    chromium = shutil.which("chromium")
+    if chromium is None or not REAL.is_dir():
+        raise SystemExit(f"needs chromium on PATH and the real images in {REAL}")
+    labels = REPO / "tests" / "fixtures" / "real"
+    with tempfile.TemporaryDirectory() as tmp:
+        page = Path(tmp) / "qualify.html"
+        argv = [
+            "recipe", "qualify", "ka-real", "--feeder", str(REAL / "feeder"),
+            "--labels", str(labels / "feeder_labels.csv"), "--closeup", str(REAL / "closeup"),
+            "--closeup-labels", str(labels / "closeup_labels.csv"), "--html", str(page),
+        ]  # fmt: skip
+        if cell_main(argv) != 0:
+            raise SystemExit("the real images did not qualify: no screenshot")
+        shot = Path(tmp) / "shot.png"
+        subprocess.run(
+            [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={Path(tmp) / 'profile'}",
+             f"--window-size={window[0]},{window[1]}", f"--screenshot={shot}", page.as_uri()],
+            check=True, capture_output=True, timeout=120,
+        )  # fmt: skip
+        return write_png(out, cv2.imread(str(shot)))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
     t0 = time.perf_counter()
+    if args.qualify_screenshot:
+        path = qualify_screenshot(args.out_dir / "recipe-qualify.png")
+        print(f"wrote {path}  ({path.stat().st_size / 1024:.0f} KB)")
+        return 0
     recipe = load_recipe(args.recipe)
     cfg, cfg_path = load_config(args.config)
     calibration = assemble.load_calibration(cfg, cfg_path)

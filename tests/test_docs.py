@@ -212,7 +212,11 @@ def test_lab_example_mentions_the_papers_feeder_frame_and_how_to_calibrate():
 
 def test_readme_pictures_exist_are_small_pngs_and_made_by_the_script():
     pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", _readme())
-    assert set(pictures) == {"docs/feeder-identify.png", "docs/closeup-inspect.png"}
+    assert set(pictures) == {
+        "docs/feeder-identify.png",
+        "docs/closeup-inspect.png",
+        "docs/recipe-qualify.png",
+    }
     script = (REPO / "scripts" / "make_docs_images.py").read_text(encoding="utf-8")
     for rel in pictures:
         p = REPO / rel

@@ -47,6 +47,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     s.set_defaults(func=_show)
 
+    q = rsub.add_parser(
+        "qualify",
+        help="run a recipe over sample images and judge each against its labels; exit 1 if any image fails",
+        description="The step before a new washer size goes to production: the recipe's vision on folders of "
+        "sample feeder images and close-ups, a pass/fail table per image (washers found, pickable, orientation, "
+        "tooth count, verdict, each measurement's margin to its tolerance) and an HTML page with the overlays.",
+    )
+    q.add_argument("recipe", metavar="RECIPE", help="shipped recipe name or a YAML file")
+    q.add_argument("--feeder", required=True, type=Path, metavar="DIR", help="folder of feeder images")
+    q.add_argument(
+        "--labels",
+        type=Path,
+        metavar="CSV",
+        help="feeder labels: image,washers[,pickable,correct,incorrect,px_per_mm]",
+    )
+    q.add_argument("--closeup", type=Path, metavar="DIR", help="folder of close-up images")
+    q.add_argument(
+        "--closeup-labels",
+        type=Path,
+        metavar="CSV",
+        help="close-up labels: image,teeth[,notches,verdict,px_per_mm]",
+    )
+    q.add_argument(
+        "--model", type=Path, metavar="M", help="orientation model (cell vision train) for the counts"
+    )
+    q.add_argument(
+        "--px-per-mm", type=float, metavar="S", help="feeder camera scale where the labels give none"
+    )
+    q.add_argument(
+        "--inspection-px-per-mm", type=float, metavar="S", help="close-up scale where the labels give none"
+    )
+    q.add_argument(
+        "--html", type=Path, metavar="OUT.html", help="write the table and the overlays as one HTML page"
+    )
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=_qualify)
+
     ls = rsub.add_parser("list", help="list the shipped recipes")
     ls.add_argument("--json", action="store_true", help="print one JSON object with the recipes")
     ls.set_defaults(func=_list)
@@ -125,6 +162,46 @@ def _show_plan(r, args: argparse.Namespace) -> int:
         print(f"# plan of {r.name} on cell {cfg.name} ({cfg_path})")
         print(plan.format())
     return 0
+
+
+def _qualify(args: argparse.Namespace) -> int:
+    from cell.qualify import qualify
+
+    for opt, v in (("--px-per-mm", args.px_per_mm), ("--inspection-px-per-mm", args.inspection_px_per_mm)):
+        if v is not None and not v > 0:
+            raise InputError(opt, f"{v}: must be > 0")
+    if args.html is not None and not (args.html.parent if str(args.html.parent) else Path(".")).is_dir():
+        raise InputError("--html", f"{args.html}: directory {args.html.parent} does not exist")
+    recipe = load_recipe(args.recipe, recipes_dir=args.recipes_dir)
+    model = None
+    if args.model is not None:
+        from vision.orientation import OrientationModel
+
+        model = OrientationModel.load(args.model, expect_recipe_digest=recipe.vision_digest)
+    result = qualify(
+        recipe,
+        feeder_dir=args.feeder,
+        feeder_labels=args.labels,
+        closeup_dir=args.closeup,
+        closeup_labels=args.closeup_labels,
+        model=model,
+        model_name=str(args.model) if args.model else None,
+        px_per_mm=args.px_per_mm,
+        inspection_px_per_mm=args.inspection_px_per_mm,
+    )
+    if args.html is not None:
+        from cell.qualify_report import render_html
+
+        write_atomic(args.html, render_html(result))
+    if args.json:
+        print(json.dumps({**result.to_dict(), "html": str(args.html) if args.html else None}))
+    else:
+        print(result.format_table())
+        if args.html is not None:
+            print(f"wrote {args.html}")
+    for r in result.failed:
+        print(f"cell: error: {r.kind} image {r.image} fails: {'; '.join(r.failures)}", file=sys.stderr)
+    return 0 if result.passed else 1
 
 
 def _list(args: argparse.Namespace) -> int:
