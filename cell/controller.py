@@ -450,15 +450,8 @@ class CellController:
                 raise ValueError(f"no open question about part {part_id}")
             finding = self.core.answer(q, there)
             self.trace.answer_uncertain(part_id, there, source=source)
-            if there:
-                fields = {"status": "done", "t_done": time.time()}
-                if q.where == "slot":
-                    fields |= {"pallet_id": str(q.pallet_id), "slot_row": q.slot[0], "slot_col": q.slot[1]}
-                else:
-                    fields |= {"reject_bin": "reject"}
-                self.trace.update_part(part_id, **fields)
-            else:
-                self._trace_lost(part_id, finding.message)
+            if not there:
+                self._alarm("PART_LOST", "fault", finding.message)
             self._log.info("cell.answered", part=part_id, there=there, source=source)
             if self._active_alarm and self._active_alarm[0] in ("PLACE_UNCONFIRMED", "REJECT_UNCONFIRMED"):
                 self._clear_alarm()
