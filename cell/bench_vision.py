@@ -3,8 +3,8 @@
 * ``identify_classify_ms``: ``vision.identify`` + ``OrientationModel.predict`` on a 1024x768 synthetic feeder
   frame with about 120 washers (model trained on a few synthetic frames first with the full classifier
   comparison, not timed; the classifier it chose is reported).
-  Target <= 15 ms median.
-* ``inspect_ms``: ``vision.teeth.inspect_closeup`` on a 1360x1024 synthetic close-up. Target <= 10 ms.
+  Target <= 6 ms median.
+* ``inspect_ms``: ``vision.teeth.inspect_closeup`` on a 1360x1024 synthetic close-up. Target <= 5 ms.
 * ``polar_ms`` vs ``polar_reference_ms``: one ``vision.polar.unwrap`` (``cv2.remap``) against the per-ray
   Python loop the prototype used (0.91 s per washer there), same 720 x 128 grid. Target speed-up >= 100.
 
@@ -27,9 +27,14 @@ from typing import Any
 import cv2
 import numpy as np
 
+from vision.stages import Stages
+
 # Feeder camera of the lab cell: 1024x768 at about 2.9 px/mm; the close-up camera at about 36 px/mm.
 FEEDER_PX_PER_MM = 2.9
 CLOSEUP_PX_PER_MM = 36.0
+#: Targets of issue 9 (one core): a 1024x768 frame with 120 washers, and one close-up.
+TARGET_IDENTIFY_CLASSIFY_MS = 6.0
+TARGET_INSPECT_MS = 5.0
 
 
 def _timings_ms(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> dict[str, float]:
@@ -112,10 +117,14 @@ def _bench_identify(repeats: int, seed: int) -> dict[str, Any]:
         found = identify(frame, ip)
         model.predict(frame, found)
 
+    stages_i, stages_c = Stages(), Stages()
+    for _ in range(repeats):
+        model.predict(frame, identify(frame, ip, stages=stages_i), stages=stages_c)
     return {
         "timing": _timings_ms(run, repeats),
         "identify": _timings_ms(lambda: identify(frame, ip), repeats),
         "classify": _timings_ms(lambda: model.predict(frame, ident), repeats),
+        "stages_ms": {**stages_i.mean_ms(), **stages_c.mean_ms()},
         "n_washers": len(ident.washers),
         "classifier": model.classifier,
     }
@@ -132,8 +141,12 @@ def _bench_inspect(repeats: int, seed: int) -> dict[str, Any]:
     )
     params = InspectParams(px_per_mm=CLOSEUP_PX_PER_MM)
     result = inspect_closeup(image, params)
+    stages = Stages()
+    for _ in range(repeats):
+        inspect_closeup(image, params, stages=stages)
     return {
         "timing": _timings_ms(lambda: inspect_closeup(image, params), repeats),
+        "stages_ms": stages.mean_ms(),
         "image": f"{image.shape[1]}x{image.shape[0]}",
         "tooth_count": result.tooth_count,
         "center_xy_px": result.center_xy_px,
@@ -174,10 +187,16 @@ def run_vision_bench(repeats: int = 50, json_out: bool = False, seed: int = 0) -
         "polar_ms": polar["fast"],
         "polar_reference_ms": polar["reference"],
         "polar_speedup": round(speedup, 1),
+        "identify_classify_stages_ms": ident["stages_ms"],
+        "inspect_stages_ms": insp["stages_ms"],
         "n_washers": ident["n_washers"],
         "classifier": ident["classifier"],
         "closeup": {"image": insp["image"], "tooth_count": insp["tooth_count"], "polar_grid": polar["grid"]},
-        "targets": {"identify_classify_ms": 15.0, "inspect_ms": 10.0, "polar_speedup": 100.0},
+        "targets": {
+            "identify_classify_ms": TARGET_IDENTIFY_CLASSIFY_MS,
+            "inspect_ms": TARGET_INSPECT_MS,
+            "polar_speedup": 100.0,
+        },
         "cpu": _cpu(),
         "threads": {"opencv": 1, "blas": "1 (threadpoolctl)" if _has_threadpoolctl() else "not limited"},
         "versions": _versions(),
@@ -186,7 +205,11 @@ def run_vision_bench(repeats: int = 50, json_out: bool = False, seed: int = 0) -
         print(json.dumps(result))
     else:
         print(f"vision bench on one core ({result['cpu']})")
-        for key, target in (("identify_classify_ms", 15.0), ("inspect_ms", 10.0), ("polar_ms", None)):
+        for key, target in (
+            ("identify_classify_ms", TARGET_IDENTIFY_CLASSIFY_MS),
+            ("inspect_ms", TARGET_INSPECT_MS),
+            ("polar_ms", None),
+        ):
             t = result[key]
             tgt = f"  (target <= {target:g} ms)" if target else ""
             print(f"  {key:22s} median {t['median']:8.3f}  p95 {t['p95']:8.3f}{tgt}")
@@ -194,6 +217,13 @@ def run_vision_bench(repeats: int = 50, json_out: bool = False, seed: int = 0) -
         print(
             f"  {'  of which classify':22s} median {ident['classify']['median']:8.3f}  ({ident['classifier']})"
         )
+        for title, key in (
+            ("identify+classify", "identify_classify_stages_ms"),
+            ("inspect", "inspect_stages_ms"),
+        ):
+            st = result[key]
+            print(f"  stage profile, {title} (mean ms per frame, sum {sum(st.values()):.2f}):")
+            print("    " + "  ".join(f"{k} {v:.2f}" for k, v in st.items()))
         print(f"  {'polar_reference_ms':22s} median {polar['reference']['median']:8.1f}")
         print(
             f"  polar speed-up {speedup:.0f}x (target >= 100), {ident['n_washers']} washers in the feeder frame"

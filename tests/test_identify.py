@@ -318,3 +318,19 @@ def test_border_and_touching_flags_follow_truth():
     assert any("border" in w.reasons for w in res.washers)
     assert any("touching" in w.reasons for w in res.washers)
     assert len(tc) == len(truth.washers)
+
+
+def test_stage_profile_does_not_change_the_result():
+    from sim_adapters.render import random_feeder_scene
+    from sim_adapters.washer_model import WasherGeometry
+    from vision.stages import Stages
+
+    img, _ = random_feeder_scene(5, 30, WasherGeometry.kartridge(16.4), px_per_mm=2.9)
+    params = IdentifyParams.from_mm(16.4, 2.9, 0.2)
+    stages = Stages()
+    plain, timed = identify(img, params), identify(img, params, stages=stages)
+    assert plain.washers == timed.washers and plain.threshold == timed.threshold
+    assert list(stages.mean_ms()) == [
+        "blur", "background", "threshold", "labelling", "filter", "centre_fit", "touching", "clearance", "result",
+    ]  # fmt: skip
+    assert stages.calls == 1 and all(v >= 0 for v in stages.mean_ms().values())

@@ -48,6 +48,7 @@ import numpy as np
 
 from vision.errors import VisionInputError
 from vision.polar import PolarParams, unwrap_stack
+from vision.stages import Stages
 
 #: Why a detected washer is not pickable. Several reasons may apply; they are listed in this order.
 REASONS = {
@@ -484,15 +485,23 @@ def _clearance_blocked(
     return blocked
 
 
-def identify(image: np.ndarray, params: IdentifyParams | None = None) -> Identification:
-    """Find the washers in a Mono8 feeder image. See the module docstring for the method."""
+def identify(
+    image: np.ndarray, params: IdentifyParams | None = None, *, stages: Stages | None = None
+) -> Identification:
+    """Find the washers in a Mono8 feeder image. See the module docstring for the method. ``stages``
+    collects the time of each stage (``cell bench vision``)."""
     params = params or IdentifyParams()
+    lap = stages.lap if stages is not None else _no_lap
+    if stages is not None:
+        stages.start()
     gray = check_gray(image)
     h, w = gray.shape
     k = params.blur_ksize
     src = cv2.GaussianBlur(gray, (k, k), 0) if k > 1 else gray
+    lap("blur")
     if params.flatten:
         src = flatten_background(src, params.size_px[1])
+    lap("background")
     if params.threshold is None:
         thr, mask = cv2.threshold(src, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
         # The clearance check keeps the Otsu mask: what stops a finger is the dark, solid stuff.
@@ -508,11 +517,13 @@ def identify(image: np.ndarray, params: IdentifyParams | None = None) -> Identif
     if close_px > 1:
         ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_px, close_px))
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, ker)
+    lap("threshold")
     # BBDT (block-based decision tree) labels the same components as the default in about half the time.
     n_labels, _, stats, centroids = cv2.connectedComponentsWithStatsWithAlgorithm(
         mask, 8, cv2.CV_32S, cv2.CCL_BBDT
     )
     table = _component_table(stats, centroids)
+    lap("labelling")
     if len(table) == 0:
         return Identification(float(thr), (), 0, table, (h, w))
 
@@ -562,7 +573,9 @@ def identify(image: np.ndarray, params: IdentifyParams | None = None) -> Identif
     i_single = np.flatnonzero(single)
     centers0 = np.stack([table["x_center"][i_single], table["y_center"][i_single]], 1)
     radii0 = (cw[i_single] + ch[i_single]) / 4.0
+    lap("filter")
     centers, radii, holes, fit_ok = _fit_circles(src, float(thr), centers0, radii0)
+    lap("centre_fit")
     hole_of = dict(zip(i_single.tolist(), holes.tolist(), strict=True))
 
     reasons: list[list[str]] = [[] for _ in range(len(i_single))]
@@ -576,7 +589,9 @@ def identify(image: np.ndarray, params: IdentifyParams | None = None) -> Identif
         | (at_border[i_single] & ~fit_ok)  # no circle to judge by: the box says it reaches the edge
     )
     touch = _touching(centers, radii, params.touch_margin_px)
+    lap("touching")
     blocked = _clearance_blocked(raw_mask, centers, radii, params.clearance_px, params.clearance_min_area_px)
+    lap("clearance")
     for j in range(len(i_single)):
         if out[j]:
             reasons[j].append("border")
@@ -627,7 +642,12 @@ def identify(image: np.ndarray, params: IdentifyParams | None = None) -> Identif
         )
         for i, (c, x, y, r, why) in enumerate(rows)
     )
+    lap("result")
     return Identification(float(thr), washers, int(n_labels - 1), table, (h, w))
+
+
+def _no_lap(name: str) -> None:
+    return None
 
 
 def match_points(

@@ -64,6 +64,7 @@ import numpy as np
 from vision.errors import ModelMismatchError, VisionInputError
 from vision.features import NORMALISATION, FeatureParams, describe, feature_radii, polar_features
 from vision.identify import Identification, IdentifyParams, identify, match_points
+from vision.stages import Stages
 
 LABELS = ("incorrect", "correct")  # class 0, class 1 (positive: pickable side up)
 UNKNOWN = "unknown"
@@ -725,11 +726,18 @@ class OrientationModel:
         return tuple(out)
 
     def predict(
-        self, image: np.ndarray, identification: Identification, min_confidence: float | None = None
+        self,
+        image: np.ndarray,
+        identification: Identification,
+        min_confidence: float | None = None,
+        *,
+        stages: Stages | None = None,
     ) -> tuple[OrientationResult, ...]:
         """One result per washer of ``identification`` (same order). Washers that cannot be measured are
-        "unknown" with score 0."""
+        "unknown" with score 0. ``stages`` collects the time of the polar features and of the prediction."""
         ws = identification.washers
+        if stages is not None:
+            stages.start()
         if not ws:
             return ()
         if tuple(image.shape[:2]) != tuple(identification.image_shape):
@@ -741,7 +749,11 @@ class OrientationModel:
             np.array([w.radius_px for w in ws]), np.array([w.hole_radius_px for w in ws]), self.feature_params
         )
         X, _ = polar_features(image, np.array([(w.x_px, w.y_px) for w in ws]), radii, self.feature_params)
+        if stages is not None:
+            stages.lap("polar")
         res = self.predict_features(X, min_confidence)
+        if stages is not None:
+            stages.lap("predict")
         return tuple(
             dataclasses.replace(r, scaled_by="hole" if h else "tip") if r.score > 0 else r
             for r, h in zip(res, from_hole.tolist(), strict=True)

@@ -52,6 +52,7 @@ import numpy as np
 
 from vision.errors import VisionInputError
 from vision.polar import PolarImage, PolarParams, RayOutsideImage, unwrap
+from vision.stages import Stages
 
 
 class NoWasherFound(VisionInputError):
@@ -771,14 +772,21 @@ def _estimate_pitch(centers_deg: np.ndarray) -> float:
 
 
 def inspect_closeup(
-    image: np.ndarray, params: InspectParams | None = None, nominal: ToothNominal | None = None
+    image: np.ndarray,
+    params: InspectParams | None = None,
+    nominal: ToothNominal | None = None,
+    *,
+    stages: Stages | None = None,
 ) -> Inspection:
     """Find and measure the teeth of the washer in a close-up (see the module docstring for the method).
 
     ``image``: 2-D uint8 grey image (washer darker than the fixture). Raises ``VisionInputError`` (or
-    ``NoWasherFound``) on bad input, with the reason.
+    ``NoWasherFound``) on bad input, with the reason. ``stages`` collects the time of each stage.
     """
     params = params or InspectParams()
+    lap = stages.lap if stages is not None else (lambda name: None)
+    if stages is not None:
+        stages.start()
     img = np.asarray(image)
     if img.ndim != 2 or img.dtype != np.uint8:
         raise VisionInputError(f"close-up: expected a 2-D uint8 grey image, got {img.dtype} {img.shape}")
@@ -786,12 +794,15 @@ def inspect_closeup(
         raise VisionInputError(f"close-up: image {img.shape[1]}x{img.shape[0]} is too small")
 
     cx0, cy0, half, thr0 = _segment(img, params)
+    lap("segment")
     cx, cy, hole_r, tip_upper = _refine_centre(img, cx0, cy0, half, thr0)
+    lap("centre")
     radius = tip_upper * (1.0 + params.tip_margin_frac)
     try:
         pol = unwrap(img, (cx, cy), radius, params.polar)
     except RayOutsideImage as exc:
         raise VisionInputError(f"close-up: washer too close to the image border ({exc})") from exc
+    lap("polar")
 
     thr = _otsu(pol.values)
     n_ang = params.polar.n_angles
@@ -827,6 +838,7 @@ def inspect_closeup(
     # The paper's algorithm on its own terms: polar image ending at the tip radius.
     tip_col = int(np.searchsorted(radii, tip_upper))
     j_right_paper = algorithm1_j_right_vectorised(binary[:, :tip_col], j_last)
+    lap("threshold")
 
     norm_vals = pol.values * gain
     # Teeth of the valley cut; a component of the Otsu cut that is mostly not in the valley cut is a tooth
@@ -922,6 +934,7 @@ def inspect_closeup(
         )
     teeth_t = tuple(teeth)
     tip_r = float(np.median([t.tip_radius_px for t in teeth_t])) if teeth_t else 0.0
+    lap("teeth")
 
     notches: tuple[float, ...] = ()
     verdict: str | None = None
@@ -939,7 +952,7 @@ def inspect_closeup(
         notches = tuple(float(wrap360(phase + k * pitch)) for k in empty)
         if nominal is not None:
             verdict, defects, rotation, notches = _verdict(teeth_t, k_of, phase, nominal, params, step)
-
+    lap("judge")
     return Inspection(
         tooth_count=len(teeth_t),
         teeth=teeth_t,
