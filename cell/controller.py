@@ -837,6 +837,8 @@ class CellController:
         await d.robot.approach(pose, s.approach_dz_mm)
         await d.robot.move_to(pose, straight=True)
         await d.robot.gripper(open_=s.grip_with_open)
+        if s.gripper_settle_s > 0:  # the fingers settle in the hole before the lift (recipe robot.settle_s)
+            await asyncio.sleep(s.gripper_settle_s * max(self._time_scale(), 0.0))
         await d.robot.depart(s.approach_dz_mm)
         inputs = await d.io.read_inputs()
         outcome = self.core.picked(inputs.part_present)
