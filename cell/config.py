@@ -267,6 +267,81 @@ class InterlocksSection(_Section):
         return il.InterlockSettings(tuple(r.row() for r in self.rows), self.poll_period_ms / 1000.0)
 
 
+def parse_listen(text: str, default_host: str = "127.0.0.1") -> tuple[str, int]:
+    """``"[HOST:]PORT"`` -> (host, port); a bare port binds ``default_host`` (loopback)."""
+    host, _, port = str(text).rpartition(":")
+    host = host.strip("[]") or default_host
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"{text!r}: expected [HOST:]PORT with PORT 0..65535")
+    return host, int(port)
+
+
+class _Server(_Section):
+    """A server section: ``listen`` is [HOST:]PORT, loopback unless an address is named."""
+
+    enabled: bool = False
+    listen: str = "127.0.0.1:0"
+
+    @field_validator("listen")
+    @classmethod
+    def _listen(cls, v: str) -> str:
+        parse_listen(v)
+        return v
+
+    @property
+    def host_port(self) -> tuple[str, int]:
+        return parse_listen(self.listen)
+
+
+class UserSection(_Section):
+    """Someone who may log in to the HMI or the OPC UA server. ``operator`` commands, ``viewer`` only reads."""
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,32}$")
+    role: Literal["operator", "viewer"]
+    password_hash: str = Field(
+        pattern=r"^scrypt:\d+:\d+:\d+:[0-9a-f]+:[0-9a-f]+$",
+        description="scrypt:N:r:p:salt:hash, as printed by `cell hmi hash-password`",
+    )
+
+
+class HmiSection(_Server):
+    """The web HMI served by `cell run` (also `cell run --hmi [HOST:]PORT`)."""
+
+    listen: str = "127.0.0.1:8080"
+    ideal_cycle_s: float | None = Field(
+        default=None,
+        gt=0,
+        le=600,
+        description="the cell's nameplate cycle time, for the live OEE performance",
+    )
+    session_timeout_s: float = Field(default=8 * 3600, gt=0, le=7 * 24 * 3600)
+
+
+class OpcuaSection(_Server):
+    """PackTags over OPC UA (OPC 30050), served by `cell run` (also `cell run --opcua [HOST:]PORT`)."""
+
+    listen: str = "127.0.0.1:4840"
+    security_policies: list[Literal["Basic256Sha256_SignAndEncrypt", "Basic256Sha256_Sign", "None"]] = Field(
+        default_factory=lambda: ["Basic256Sha256_SignAndEncrypt"],
+        description="endpoints offered; 'None' (no signing, no encryption) only for a trusted network",
+    )
+    certificate_dir: str = Field(
+        default="out/opcua-pki",
+        description="server certificate and key, made self-signed on first start (relative to the working directory)",
+    )
+
+
+class PacktagsModbusSection(_Server):
+    """PackTags over Modbus TCP (`cell packtags map`), served by `cell run` (also `--packtags-modbus`)."""
+
+    listen: str = "127.0.0.1:5021"
+    device_id: int = Field(default=1, ge=0, le=247)
+    writes_enabled: bool = Field(default=False, description="accept the command registers at all")
+    allowed_writers: list[str] = Field(
+        default_factory=lambda: ["127.0.0.1"], description="client addresses whose writes are accepted"
+    )
+
+
 class CellConfig(_Section):
     schema_version: Literal[1]
     name: str = Field(min_length=1, max_length=64)
@@ -278,6 +353,10 @@ class CellConfig(_Section):
     model: ModelSection
     simulation: SimulationSection = Field(default_factory=SimulationSection)
     interlocks: InterlocksSection = Field(default_factory=InterlocksSection)
+    hmi: HmiSection = Field(default_factory=HmiSection)
+    opcua: OpcuaSection = Field(default_factory=OpcuaSection)
+    packtags_modbus: PacktagsModbusSection = Field(default_factory=PacktagsModbusSection)
+    users: list[UserSection] = Field(default_factory=list, description="HMI and OPC UA logins")
 
     @model_validator(mode="after")
     def _poses_inside(self) -> CellConfig:

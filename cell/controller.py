@@ -232,7 +232,10 @@ class CellController:
             counts = Counts()
         self.core = Workflow(settings.workflow(), strategy, memory, counts)
         self.machine = PackMLMachine(steps=STEPS, mode=mode, on_enter=None)
-        self._commands: asyncio.Queue[tuple[Command | None, asyncio.Future | None]] = asyncio.Queue()
+        # (command or unit mode, its future, who sent it); (None, None, None) only wakes the runner
+        self._commands: asyncio.Queue[tuple[Command | UnitMode | None, asyncio.Future | None, str | None]] = (
+            asyncio.Queue()
+        )
         # Interlocks: monitored while run() runs; every robot/feeder motion is checked before it is sent.
         self.interlocks = InterlockSupervisor(
             devices.io,
@@ -241,7 +244,7 @@ class CellController:
             machine=self.machine,
             raise_alarm=self._interlock_alarm,
             clear_alarm=self._clear_alarm_id,
-            wake=lambda: self._commands.put_nowait((None, None)),
+            wake=lambda: self._commands.put_nowait((None, None, None)),
         )
         timed = Devices(*(_Timed(d, self.core.counts, self._on_motion) for d in devices.all()))
         timed.robot = self.interlocks.guard(timed.robot, "robot")
@@ -267,6 +270,11 @@ class CellController:
         self._active_alarm: tuple[str, int] | None = None
         self._announce_motion = self.restart_pending
         self.alarms: list[tuple[str, str]] = []
+        self.acknowledged: dict[int, str] = {}  # alarm id -> who acknowledged it
+        # the last images and what vision made of them (feeder: image, FeederView; close-up: image,
+        # InspectionView, part id), for the operator's screens
+        self.last_feeder: tuple[np.ndarray, FeederView] | None = None
+        self.last_inspection: tuple[np.ndarray, InspectionView, str] | None = None
         self.finished = asyncio.Event()
         self._state_entered_wall = time.time()
         self._log = log.bind(lot=settings.lot_id)
@@ -295,15 +303,30 @@ class CellController:
         return self.machine.state
 
     @property
+    def suspend_reason(self) -> str | None:
+        """Why the unit is suspended: "blocked" (pallet, bin, a question) or "starved" (no washers)."""
+        return self._suspend_reason
+
+    @property
     def active_alarm(self) -> str | None:
         return self._active_alarm[0] if self._active_alarm else None
 
+    @property
+    def active_alarm_id(self) -> tuple[str, int] | None:
+        """(code, trace alarm id) of the runner's own active alarm (interlock alarms: ``interlocks``)."""
+        return self._active_alarm
+
     # ------------------------------------------------------------------ operator interface
-    def send(self, cmd: Command) -> asyncio.Future:
-        """Queue an operator command; the future resolves to None when performed or raises CommandRefused."""
+    def send(self, cmd: Command | UnitMode, source: str = "console") -> asyncio.Future:
+        """Queue an operator command (or a unit-mode change) from ``source`` (console, hmi:USER, opcua:USER,
+        modbus:ADDRESS, ...); the future resolves to None when performed or raises CommandRefused."""
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
-        self._commands.put_nowait((cmd, fut))
+        self._commands.put_nowait((cmd, fut, source))
         return fut
+
+    def acknowledge(self, alarm_id: int, source: str = "console") -> None:
+        """The operator has seen alarm ``alarm_id`` (recorded at the next safe point)."""
+        self._operator_events.append(("ack", (alarm_id,), source))
 
     def pallet_exchanged(self, source: str = "console") -> None:
         """The operator has put an empty pallet in place (acted on at the next safe point)."""
@@ -366,19 +389,23 @@ class CellController:
         self._operator_actions()
         # One command per acting state: a command queued behind Reset waits until Resetting has finished.
         while not self._commands.empty() and self.machine.state not in ACTING_STATES:
-            cmd, fut = self._commands.get_nowait()
+            cmd, fut, source = self._commands.get_nowait()
             if cmd is None:
                 continue  # a wake-up (an interlock changed): the reaction above has been applied
+            label = f"mode {cmd.label}" if isinstance(cmd, UnitMode) else cmd.label
             try:
-                reason = await self.interlocks.refusal(cmd)
-                if reason is not None:
-                    raise CommandRefused(self.machine.state, cmd, reason)
-                self.machine.command(cmd)
-                self._log.info("cell.command", command=cmd.label, state=self.machine.state.label)
+                if isinstance(cmd, UnitMode):
+                    self.machine.set_mode(cmd)  # refused unless the unit is at rest
+                else:
+                    reason = await self.interlocks.refusal(cmd)
+                    if reason is not None:
+                        raise CommandRefused(self.machine.state, cmd, reason)
+                    self.machine.command(cmd)
+                self._log.info("cell.command", command=label, source=source, state=self.machine.state.label)
                 if not fut.done():
                     fut.set_result(None)
             except CommandRefused as exc:
-                self._log.warning("cell.command_refused", command=cmd.label, reason=exc.reason)
+                self._log.warning("cell.command_refused", command=label, source=source, reason=exc.reason)
                 if not fut.done():
                     fut.set_exception(exc)
 
@@ -423,6 +450,8 @@ class CellController:
             except ValueError as exc:
                 self._log.warning("cell.operator_refused", action=kind, source=source, reason=str(exc))
                 print(f"refused: {exc}")
+        if events and self.on_progress:
+            self.on_progress(self)  # the pallet, bin or an answer changed what the screens show
 
     def _operator_action(self, kind: str, args: tuple, source: str) -> None:
         lot = self.settings.lot_id if self._lot_started else None
@@ -442,6 +471,12 @@ class CellController:
         elif kind == "hopper":
             self.core.refilled()
             self.trace.operator_action("hopper_refilled", None, source=source, lot_id=lot)
+        elif kind == "ack":
+            (alarm_id,) = args
+            self.acknowledged[alarm_id] = source
+            self.trace.operator_action(
+                "alarm_acknowledged", {"alarm_id": alarm_id}, source=source, lot_id=lot
+            )
         elif kind == "answer":
             part_id, there = args
             q = next((q for q in self.core.questions if q.part_id == part_id), None)
@@ -780,6 +815,7 @@ class CellController:
         t0 = time.perf_counter()
         view = await asyncio.to_thread(self.vision.see_feeder, frame.image, frame.frame_id)
         self.core.counts.vision_s += time.perf_counter() - t0
+        self.last_feeder = (frame.image, view)  # what the operator's camera page shows
         return view
 
     def _start_lookahead(self) -> None:
@@ -882,6 +918,7 @@ class CellController:
             last_error = view.error or last_error
             self._log.warning("cell.inspect_retry", attempt=attempt + 1, error=last_error)
         assert view is not None
+        self.last_inspection = (frame.image, view, action.part_id)
         if not view.ok_image:
             verdict, defects = "reject", ("not_inspectable",)
             self._alarm("INSPECTION_FAILED", "warning", f"part {action.part_id}: {last_error}")

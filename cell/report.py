@@ -24,13 +24,13 @@ import dataclasses
 import json
 import math
 from collections import Counter, defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from cell.errors import InputError
-from cell.trace import TraceDB, summarize_parts
+from cell.trace import PartStep, TraceDB, summarize_parts
 
 NOT_PLANNED = frozenset({"Stopped", "Idle", "Complete"})
 
@@ -109,6 +109,28 @@ def _ratio(a: float, b: float) -> float | None:
     return a / b if b > 0 else None
 
 
+def oee(state_times_s: Mapping[str, float], parts: int, good: int, ideal_cycle_s: float | None) -> OEE:
+    """OEE from the time spent in each PackML state (by label) and the parts made: availability = Execute
+    over planned time (every state but Stopped, Idle, Complete), performance = ideal over actual run time,
+    quality = good over parts. The lot report and the live HMI both use this."""
+    run_s = state_times_s.get("Execute", 0.0)
+    planned_s = sum(v for k, v in state_times_s.items() if k not in NOT_PLANNED)
+    availability = _ratio(run_s, planned_s)
+    performance = _ratio(ideal_cycle_s * parts, run_s) if ideal_cycle_s is not None else None
+    quality = _ratio(good, parts)
+    value = availability * performance * quality if None not in (availability, performance, quality) else None
+    return OEE(availability, performance, quality, value, run_s, planned_s, ideal_cycle_s)
+
+
+def part_cycle_times_s(steps: Sequence[PartStep]) -> dict[str, tuple[float, bool]]:
+    """Each part's cycle (first step start to last step end, s) and whether every step went well."""
+    spans: dict[str, list] = {}
+    for s in steps:
+        span = spans.setdefault(s.part_id, [s.t_start, s.t_end, True])
+        span[0], span[1], span[2] = min(span[0], s.t_start), max(span[1], s.t_end), span[2] and s.ok
+    return {p: (hi - lo, ok) for p, (lo, hi, ok) in spans.items()}
+
+
 def build_report(
     db_path: str | Path, lot_id: str | None = None, *, ideal_cycle_s: float | None = None
 ) -> Report:
@@ -133,33 +155,22 @@ def build_report(
     defect_pareto = sorted(pareto.items(), key=lambda kv: (-kv[1], kv[0]))
 
     by_step: dict[str, list[tuple[float, bool]]] = defaultdict(list)
-    spans: dict[str, list[float]] = {}
-    part_ok: dict[str, bool] = {}
     for s in steps:
         by_step[s.step].append((s.duration_s, s.ok))
-        lo_hi = spans.setdefault(s.part_id, [s.t_start, s.t_end])
-        lo_hi[0], lo_hi[1] = min(lo_hi[0], s.t_start), max(lo_hi[1], s.t_end)
-        part_ok[s.part_id] = part_ok.get(s.part_id, True) and s.ok
     step_times = {k: _stats([d for d, _ in v], [ok for _, ok in v]) for k, v in by_step.items()}
+    cycles = part_cycle_times_s(steps)
     part_cycle = (
-        _stats([hi - lo for lo, hi in spans.values()], [part_ok[p] for p in spans]) if spans else None
+        _stats([d for d, _ in cycles.values()], [ok for _, ok in cycles.values()]) if cycles else None
     )
 
     state_times: dict[str, float] = defaultdict(float)
     for sc in states:
         state_times[sc.state_name] += sc.duration_s
-    run_s = state_times.get("Execute", 0.0)
-    planned_s = sum(v for k, v in state_times.items() if k not in NOT_PLANNED)
-
     if ideal_cycle_s is None:
         stored = {lot.ideal_cycle_s for lot in lots if lot.ideal_cycle_s is not None}
         ideal_cycle_s = stored.pop() if len(stored) == 1 else None
-    availability = _ratio(run_s, planned_s)
-    performance = _ratio(ideal_cycle_s * n, run_s) if ideal_cycle_s is not None else None
-    quality = _ratio(counts["good"], n)
-    oee_value = (
-        availability * performance * quality if None not in (availability, performance, quality) else None
-    )
+    oee_ = oee(state_times, n, counts["good"], ideal_cycle_s)
+    run_s = oee_.run_time_s
     return Report(
         lot_ids=[lot.lot_id for lot in lots],
         recipes=sorted({f"{lot.recipe_name}@{lot.recipe_digest[:12]}" for lot in lots}),
@@ -168,13 +179,13 @@ def build_report(
         reject=counts["reject"],
         lost=counts["lost"],
         unknown=counts["unknown"],
-        yield_frac=quality,
+        yield_frac=oee_.quality,
         defect_pareto=defect_pareto,
         step_times=dict(sorted(step_times.items())),
         part_cycle=part_cycle,
         parts_per_min=_ratio(n * 60.0, run_s),
         state_times_s=dict(sorted(state_times.items())),
-        oee=OEE(availability, performance, quality, oee_value, run_s, planned_s, ideal_cycle_s),
+        oee=oee_,
         alarms=len(alarms),
         alarms_active=sum(1 for a in alarms if a.t_cleared is None),
         alarm_codes=sorted(Counter(a.code for a in alarms).items(), key=lambda kv: (-kv[1], kv[0])),

@@ -17,7 +17,7 @@ from cell.strategy import FeederCounts
 from vision.calibration import Calibration
 from vision.errors import VisionInputError
 from vision.identify import Identification, IdentifyParams, identify
-from vision.teeth import InspectParams, ToothNominal, inspect_closeup
+from vision.teeth import Inspection, InspectParams, ToothNominal, inspect_closeup
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,7 @@ class InspectionView:
     defects_json: list
     teeth_json: list
     tooth_count: int | None
+    inspection: Inspection | None = None  # the full result, for drawing the overlay
 
 
 class VisionStack:
@@ -137,4 +138,6 @@ class VisionStack:
             return InspectionView(False, str(exc), None, (), [], [], None)
         d = result.to_dict()
         kinds = tuple(sorted({x.kind for x in result.defects}))
-        return InspectionView(True, None, result.verdict, kinds, d["defects"], d["teeth"], result.tooth_count)
+        return InspectionView(
+            True, None, result.verdict, kinds, d["defects"], d["teeth"], result.tooth_count, result
+        )

@@ -39,3 +39,27 @@ simulation:
   time_scale: 0.0
   miss_rate: 0.01
   operator: true           # a simulated operator exchanges pallets, empties the bin, answers questions
+# The operator's screens and the line PLC (off unless enabled here or by `cell run --hmi/--opcua/--packtags-modbus`).
+# Every server binds loopback unless `listen` names an address.
+hmi:
+  enabled: false
+  listen: 127.0.0.1:8080
+  ideal_cycle_s: 2.0         # nameplate cycle of the simulated cell, for the live OEE performance
+opcua:
+  enabled: false
+  listen: 127.0.0.1:4840
+  security_policies: [Basic256Sha256_SignAndEncrypt]
+packtags_modbus:
+  enabled: false
+  listen: 127.0.0.1:5021
+  writes_enabled: true       # the simulated cell accepts PLC commands from this machine only
+  allowed_writers: [127.0.0.1]
+# Demo logins of the SIMULATED cell only (operator/operator, viewer/viewer); a real cell's config names its own,
+# hashed with `cell hmi hash-password`.
+users:
+  - name: operator
+    role: operator
+    password_hash: scrypt:16384:8:1:d85809c4c1eb827e093d8e54b40bc519:028b4c0e506e673e2acd42b755e0f93ac897a942a249529f694bf6bae9524f54
+  - name: viewer
+    role: viewer
+    password_hash: scrypt:16384:8:1:a2acbbd0b130dee65ffd45502d3b2fab:4c343c8af67d2a5b52d456fabec563255908e5aef36afabfe39e8cfb38032b17

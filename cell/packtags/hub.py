@@ -1,0 +1,107 @@
+"""The one place the operator's screens and the line PLC meet the runner.
+
+:class:`Hub` is told by the runner whenever something it shows changes (it chains the controller's
+``on_progress`` callback, which the runner calls on every state change, alarm, finished part and operator
+action) and wakes whoever waits in :meth:`Hub.wait`: the HMI's server-sent events, the OPC UA and the Modbus
+servers. Nothing polls the trace DB.
+
+Every command from any of them goes through :meth:`Hub.command`, i.e. the runner's own safe-point queue
+(``CellController.send``) with the source named, so the PackML state table and the interlocks decide alike
+for the console, the HMI and the PLC.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+
+import structlog
+
+from cell.packml import Command, CommandRefused, UnitMode
+from cell.packtags.snapshot import PackTags, snapshot
+
+log = structlog.get_logger("cell.packtags")
+
+
+class Hub:
+    def __init__(self, controller, *, ideal_cycle_s: float | None = None) -> None:
+        self.controller = controller
+        self.ideal_cycle_s = ideal_cycle_s
+        self.version = 0
+        self.mach_speed_ppm = 0.0  # the PLC's speed setpoint, echoed in Status.MachSpeed
+        self.requested_parameters: dict[str, str] = {}  # Command.Parameter[] last written (for the next lot)
+        self._changed = asyncio.Event()
+        self._mode = controller.machine.mode
+        self._mode_since = time.monotonic()
+        previous = controller.on_progress
+
+        def on_progress(c) -> None:
+            if previous is not None:
+                previous(c)
+            self.changed()
+
+        controller.on_progress = on_progress
+
+    def changed(self) -> None:
+        """Something shown has changed: wake the waiters."""
+        self.version += 1
+        self._changed.set()
+
+    async def wait(self, version: int, timeout_s: float | None = None) -> int:
+        """Wait until the version differs from ``version`` (or ``timeout_s`` passed); returns the current one."""
+        if self.version == version:
+            self._changed.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._changed.wait(), timeout_s)
+        return self.version
+
+    def snapshot(self) -> PackTags:
+        mode = self.controller.machine.mode
+        if mode != self._mode:
+            self._mode, self._mode_since = mode, time.monotonic()
+        return snapshot(
+            self.controller,
+            mode_since_s=self._mode_since,
+            mach_speed_ppm=self.mach_speed_ppm,
+            ideal_cycle_s=self.ideal_cycle_s,
+        )
+
+    # ------------------------------------------------------------------ from the HMI and the PLC
+    async def command(self, cmd: Command | UnitMode, source: str) -> str | None:
+        """Queue ``cmd`` on the runner and wait until it is performed; returns None, or why it was refused."""
+        try:
+            await self.controller.send(cmd, source=source)
+        except CommandRefused as exc:
+            return exc.reason
+        finally:
+            self.changed()
+        return None
+
+    def set_mach_speed(self, ppm: float, source: str) -> None:
+        self.mach_speed_ppm = max(0.0, float(ppm))
+        log.info("packtags.mach_speed", ppm=self.mach_speed_ppm, source=source)
+        self.changed()
+
+    def set_parameter(self, name: str, value: str, source: str) -> None:
+        """A Command.Parameter[] write (recipe, lot ...): recorded and shown; a running lot keeps its own."""
+        self.requested_parameters[name] = value
+        log.info("packtags.parameter", name=name, value=value, source=source)
+        self.changed()
+
+    def physical(self, action: str, source: str, *args) -> None:
+        """An operator's physical action (pallet, bin, hopper, answer, ack), as the console's words do."""
+        c = self.controller
+        if action == "pallet":
+            c.pallet_exchanged(source=source)
+        elif action == "bin":
+            c.bin_emptied(source=source)
+        elif action == "hopper":
+            c.hopper_refilled(source=source)
+        elif action == "answer":
+            c.answer(args[0], args[1], source=source)
+        elif action == "ack":
+            c.acknowledge(args[0], source=source)
+        else:
+            raise ValueError(f"unknown operator action {action!r}")
+        # the runner performs it at its next safe point (it passes one at least every 0.1 s), then notifies

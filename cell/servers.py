@@ -1,0 +1,87 @@
+"""The servers a running cell offers the operator and the line: the web HMI, PackTags over OPC UA and over
+Modbus TCP. All run in the runner's event loop and read and command it through one :class:`~cell.packtags.hub.Hub`.
+
+Which ones run is the cell config's (``hmi:``, ``opcua:``, ``packtags_modbus:``; each ``enabled`` and its
+``listen`` address), or ``cell run --hmi / --opcua / --packtags-modbus [HOST:]PORT``, which enable one and
+override its address. A bare port binds 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+
+import structlog
+
+from cell.auth import Users
+from cell.config import parse_listen
+from cell.packtags.hub import Hub
+
+log = structlog.get_logger("cell.servers")
+
+
+@dataclass(frozen=True)
+class Listen:
+    """Overrides from the command line: None = as the config says."""
+
+    hmi: str | None = None
+    opcua: str | None = None
+    packtags_modbus: str | None = None
+
+
+@dataclass
+class Served:
+    hub: Hub
+    urls: dict[str, str] = field(default_factory=dict)  # server name -> where it listens
+
+
+def _where(section, override: str | None) -> tuple[str, int] | None:
+    if override is not None:
+        return parse_listen(override)
+    return section.host_port if section.enabled else None
+
+
+@contextlib.asynccontextmanager
+async def operator_servers(session, listen: Listen = Listen()) -> AsyncIterator[Served]:
+    """Start the enabled servers for ``session`` (a :class:`cell.session.Session`), stop them on exit."""
+    cfg = session.cfg
+    hub = Hub(session.controller, ideal_cycle_s=cfg.hmi.ideal_cycle_s)
+    served = Served(hub)
+    users = Users(cfg.users)
+    async with contextlib.AsyncExitStack() as stack:
+        where = _where(cfg.hmi, listen.hmi)
+        if where is not None:
+            from cell.hmi.app import HmiApp
+            from cell.hmi.server import AsgiServer
+
+            app = HmiApp(hub, users, db_path=session.db_path, session_timeout_s=cfg.hmi.session_timeout_s)
+            server = AsgiServer(app.app, *where)
+            await server.start()
+            stack.push_async_callback(server.stop)
+            served.urls["hmi"] = f"http://{server.host}:{server.port}/"
+        where = _where(cfg.opcua, listen.opcua)
+        if where is not None:
+            from cell.packtags.opcua_server import PackTagsOpcUa
+
+            opc = PackTagsOpcUa(
+                hub,
+                users,
+                *where,
+                policies=cfg.opcua.security_policies,
+                certificate_dir=cfg.opcua.certificate_dir,
+            )
+            await opc.start()
+            stack.push_async_callback(opc.stop)
+            served.urls["opcua"] = opc.endpoint
+        where = _where(cfg.packtags_modbus, listen.packtags_modbus)
+        if where is not None:
+            from cell.packtags.modbus_server import PackTagsModbus
+
+            mb = PackTagsModbus(hub, *where, section=cfg.packtags_modbus)
+            await mb.start()
+            stack.push_async_callback(mb.stop)
+            served.urls["packtags_modbus"] = f"modbus-tcp://{mb.host}:{mb.port}"
+        for name, url in served.urls.items():
+            log.info("cell.serving", server=name, url=url)
+        yield served
