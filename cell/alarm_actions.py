@@ -104,6 +104,9 @@ def action_text(code: str, *, pallet: int | None = None, remedies: Mapping[str, 
 def format_table() -> str:
     """The table as text (``cell packtags map`` prints it with the register map)."""
     rows = [("id", "alarm", "category", "operator action")]
-    rows += [(str(a.number), a.code, a.category, a.action) for a in (*TABLE, OTHER_DEVICE, UNKNOWN)]
+    rows += [
+        (str(a.number), a.code, a.category, a.action.replace("{pallet}", "N"))
+        for a in (*TABLE, OTHER_DEVICE, UNKNOWN)
+    ]
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     return "\n".join(f"{r[0]:>{w[0]}}  {r[1]:<{w[1]}}  {r[2]:<{w[2]}}  {r[3]}".rstrip() for r in rows)

@@ -61,6 +61,17 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
     p.add_argument("--hopper", type=int, help="washers in the simulated hopper (default from the config)")
     p.add_argument("--log", help="JSON-lines log file (default: out/logs/<lot>.jsonl)")
     p.add_argument("--quiet", action="store_true", help="no live progress line")
+    p.add_argument(
+        "--hmi",
+        metavar="[HOST:]PORT",
+        help="serve the web HMI there (default: as the config's hmi section says; a bare port binds 127.0.0.1)",
+    )
+    p.add_argument("--opcua", metavar="[HOST:]PORT", help="serve PackTags over OPC UA there (config: opcua)")
+    p.add_argument(
+        "--packtags-modbus",
+        metavar="[HOST:]PORT",
+        help="serve PackTags over Modbus TCP there (config: packtags_modbus; map: cell packtags map)",
+    )
     p.add_argument("--json", action="store_true", help="print the final report as one JSON object")
 
 
@@ -75,6 +86,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise InputError("--parts", f"{args.parts}: must be >= 1")
     if args.resume and args.lot and args.lot != args.resume:
         raise InputError("--lot", f"{args.lot}: --resume {args.resume} continues that lot")
+    listen = server_overrides(args)
     cfg, cfg_path = load_config(args.config or "sim")
     recipe = load_recipe(args.recipe)
     lot = args.resume or args.lot or time.strftime("LOT-%Y%m%d-%H%M%S")
@@ -110,7 +122,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             return EXIT_NEEDS_RESET
     stopper = _SignalStop(controller, args.stop_timeout_s)
     autostart = args.reset or not needs_reset
-    final = asyncio.run(_run(session, attended, stopper, autostart=autostart))
+    final = asyncio.run(_run(session, attended, stopper, autostart=autostart, listen=listen))
     if progress:
         progress.finish()
     report = session.report()
@@ -127,6 +139,23 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 EXIT_NEEDS_RESET = 3
+
+
+def server_overrides(args: argparse.Namespace):
+    """The --hmi / --opcua / --packtags-modbus addresses, checked before anything starts."""
+    from cell.config import parse_listen
+    from cell.servers import Listen
+
+    given = {}
+    for opt in ("hmi", "opcua", "packtags_modbus"):
+        value = getattr(args, opt, None)
+        if value is not None:
+            try:
+                parse_listen(value)
+            except ValueError as exc:
+                raise InputError("--" + opt.replace("_", "-"), str(exc)) from None
+            given[opt] = value
+    return Listen(**given)
 
 
 def check_restart(db_path: Path, lot: str, *, resume: bool) -> bool:
@@ -227,7 +256,17 @@ class _SignalStop:
             self.controller.shutdown()
 
 
-async def _run(session, attended: bool, stopper: _SignalStop, *, autostart: bool = True):
+async def _run(session, attended: bool, stopper: _SignalStop, *, autostart: bool = True, listen=None):
+    from cell.servers import Listen, operator_servers
+
+    async with operator_servers(session, listen or Listen()) as served:
+        for name, url in served.urls.items():
+            print(f"serving {name}: {url}", file=sys.stderr)
+        # an operator at the HMI or a line PLC can clear what stops the unit: the run then waits for them
+        return await _run_lot(session, attended or bool(served.urls), stopper, autostart=autostart)
+
+
+async def _run_lot(session, attended: bool, stopper: _SignalStop, *, autostart: bool = True):
     """Run the lot. Attended (a terminal on stdin): the operator types PackML commands (hold, unhold, stop, abort,
     clear, reset, start, suspend, unsuspend) and the physical actions (``pallet`` after exchanging a full pallet,
     ``bin`` after emptying the reject bin, ``hopper`` after a refill, ``slot occupied|empty`` or ``part ID
@@ -309,15 +348,19 @@ def console_word(controller, line: str) -> str | None:
 
 
 class _Progress:
-    """One live line on stderr: state, parts done, good/reject, parts/min."""
+    """One live line on stderr: state, parts done, good/reject, parts/min, and the first active alarm with what
+    the operator does about it (``PALLET_FULL: exchange pallet 1, then type `pallet` ...``)."""
 
     def __init__(self, target: int) -> None:
         self.target = target
         self.t0 = time.perf_counter()
         self.tty = sys.stderr.isatty()
         self._last_print = 0.0
+        self._news: tuple | None = None
 
     def __call__(self, controller) -> None:
+        from cell.packtags.snapshot import active_alarms
+
         s = controller.stats
         dt = time.perf_counter() - self.t0
         ppm = s.parts_done / dt * 60 if dt > 0 else 0.0
@@ -325,15 +368,18 @@ class _Progress:
             f"{controller.state.label:<12} parts {s.parts_done:>4}/{self.target}  good {s.good:>4}  "
             f"reject {s.reject:>3}  {ppm:7.1f} parts/min"
         )
-        if controller.active_alarm:  # what the cell waits for, and what to do about it
-            line += f"  {controller.active_alarm}: {controller.alarms[-1][1]}"
+        alarms = active_alarms(controller)
+        if alarms:  # what the cell waits for, and what the operator does about it
+            line += f"  {alarms[0].code}: {alarms[0].action}"
         now = time.perf_counter()
+        news = (controller.state, alarms[0].code if alarms else None)  # printed at once, even when not a tty
         if self.tty:
-            sys.stderr.write("\r" + line)
+            sys.stderr.write("\r" + line + "\x1b[K")  # clear what a longer previous line left
             sys.stderr.flush()
-        elif now - self._last_print > 2.0 or s.parts_done == self.target:
+        elif now - self._last_print > 2.0 or s.parts_done == self.target or news != self._news:
             sys.stderr.write(line + "\n")
             self._last_print = now
+        self._news = news
 
     def finish(self) -> None:
         if self.tty:

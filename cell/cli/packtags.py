@@ -1,0 +1,52 @@
+"""`cell packtags map`: the PackTags register map of the Modbus TCP server and the alarm numbers, as served."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "packtags",
+        help="PackTags served to the line PLC (Modbus TCP map, alarm numbers)",
+        description="PackTags (OPC 30050 / ISA-TR88.00.02) the running cell serves over OPC UA and Modbus TCP "
+        "(cell run --opcua / --packtags-modbus, or the config's opcua / packtags_modbus sections).",
+    )
+    psub = p.add_subparsers(dest="packtags", metavar="WHAT", required=True)
+    m = psub.add_parser("map", help="print the Modbus TCP register map and the alarm table")
+    m.add_argument("--json", action="store_true", help="the map as one JSON object")
+    m.set_defaults(func=_map)
+
+
+def _map(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import asdict
+
+    from cell import alarm_actions
+    from cell.packtags import modbus_map
+
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "registers": [asdict(r) for r in modbus_map.REGISTERS],
+                    "cmd_results": modbus_map.CMD_RESULTS,
+                    "alarms": [asdict(a) for a in alarm_actions.TABLE],
+                }
+            )
+        )
+        return 0
+    print("PackTags over Modbus TCP: holding registers (read: function 3; write: 6 or 16).")
+    print("ref = 1-based reference (mbpoll -r, most PLCs); address = 0-based PDU address;")
+    print("uint32 = two registers, high word first; speeds are parts/min x 10.")
+    print()
+    print(modbus_map.format_map())
+    print()
+    print(
+        "Command handshake: write CntrlCmd and CmdChangeRequest = 1 (e.g. mbpoll -t 4 -r 101 HOST 4 1 for Hold);"
+    )
+    print("the cell sets CmdChangeRequest back to 0, counts CmdAck up and writes CmdResult.")
+    print()
+    print("Alarm numbers (StopReason, FirstAlarm, OPC UA Admin.Alarm[].ID):")
+    print(alarm_actions.format_table())
+    return 0
