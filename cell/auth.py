@@ -54,6 +54,10 @@ class Users:
     def __bool__(self) -> bool:
         return bool(self._entries)
 
+    def may_command(self, name: str | None) -> bool:
+        entry = self._entries.get(name or "")
+        return entry is not None and User(entry.name, entry.role).may_command
+
     def check(self, name: str | None, password: str | None) -> User | None:
         """The user if ``name`` / ``password`` match, else None (same work for an unknown name)."""
         entry = self._entries.get(name or "")

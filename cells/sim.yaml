@@ -44,7 +44,8 @@ simulation:
 hmi:
   enabled: false
   listen: 127.0.0.1:8080
-  ideal_cycle_s: 2.0         # nameplate cycle of the simulated cell, for the live OEE performance
+  # ideal_cycle_s: the nameplate cycle (s) for the live OEE performance; none for the simulated cell, whose
+  # speed is its time_scale
 opcua:
   enabled: false
   listen: 127.0.0.1:4840

@@ -212,14 +212,17 @@ def test_lab_example_mentions_the_papers_feeder_frame_and_how_to_calibrate():
 
 def test_readme_pictures_exist_are_small_pngs_and_made_by_the_script():
     pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", _readme())
-    assert set(pictures) == {"docs/feeder-identify.png", "docs/closeup-inspect.png"}
+    hmi = {f"docs/hmi-{page}.png" for page in ("overview", "cameras", "pallet", "lot")}
+    assert set(pictures) == {"docs/feeder-identify.png", "docs/closeup-inspect.png"} | hmi
     script = (REPO / "scripts" / "make_docs_images.py").read_text(encoding="utf-8")
+    browser_test = (REPO / "tests" / "test_hmi_browser.py").read_text(encoding="utf-8")
     for rel in pictures:
         p = REPO / rel
-        assert p.is_file(), f"{rel} missing: run scripts/make_docs_images.py"
+        assert p.is_file(), f"{rel} missing: run scripts/make_docs_images.py or the browser test"
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert p.stat().st_size <= 300 * 1024, f"{rel} is {p.stat().st_size} bytes"
-        assert Path(rel).name in script
+        # the screenshots come from the browser test (CELL_DOCS_SCREENSHOTS=1), the rest from the script
+        assert Path(rel).name in (browser_test if rel in hmi else script)
 
 
 def test_docs_script_closeup_finds_the_rendered_defects():

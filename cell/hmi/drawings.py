@@ -70,7 +70,8 @@ def state_diagram(current: State) -> str:
     ]
     for (a, b), names in sorted(edges.items()):
         x1, y1, x2, y2 = _edge_point(a, b)
-        label = "/".join(dict.fromkeys(n for n in names if n != "SC")) or ""
+        # a command and the event of the same name (Hold / hold) are one arrow, one label
+        label = "/".join({n.lower(): n for n in reversed(names) if n != "SC"}.values())
         out.append(
             f'<line x1="{x1:.0f}" y1="{y1:.0f}" x2="{x2:.0f}" y2="{y2:.0f}" class="edge" marker-end="url(#arr)"/>'
         )

@@ -17,7 +17,7 @@ then ``CmdChangeRequest = true`` (or both in one Write). The server queues the c
 same state table and interlocks as every other source decide), writes ``Status.CommandResult`` and resets
 ``CmdChangeRequest`` to false: the handshake. ``UnitMode`` + ``UnitModeChangeRequest`` change the mode alike.
 
-Security: only user-name logins (no anonymous session); endpoints per ``opcua.security_policies`` (by default
+Security: only user-name logins of the config's users (no anonymous session); endpoints per ``opcua.security_policies`` (by default
 Basic256Sha256 Sign&Encrypt only, with a self-signed server certificate made on first start). Viewers may
 browse, read and subscribe; only operators may write, and only the Command nodes are writable at all.
 """
@@ -56,16 +56,20 @@ _SECONDS_REFRESH = 1.0  # StateCurrentTime and ModeCurrentTime tick even when no
 
 
 class _Rules(PermissionRuleset):
-    """Operators (asyncua's Admin role) may write; viewers (User role) read, browse and subscribe."""
+    """Operators may write (the Command nodes: nothing else is writable); viewers read, browse, subscribe.
+    Both log in with asyncua's User role (its Admin role would bypass the nodes' access levels)."""
 
     _read = frozenset(map(ua.NodeId, USER_TYPES)) - {_WRITE}
 
+    def __init__(self, users: Users) -> None:
+        self.users = users
+
     def check_validity(self, user, action_type_id, body):
-        if user is None:
+        if user is None or user.role != UserRole.User:
             return False
         if action_type_id == _WRITE:
-            return user.role == UserRole.Admin
-        return user.role in (UserRole.Admin, UserRole.User) and action_type_id in self._read
+            return self.users.may_command(user.name)
+        return action_type_id in self._read
 
 
 class _Logins(UserManager):
@@ -77,7 +81,7 @@ class _Logins(UserManager):
         if user is None:
             log.warning("opcua.login_refused", user=username)
             return None
-        return User(role=UserRole.Admin if user.may_command else UserRole.User, name=user.name)
+        return User(role=UserRole.User, name=user.name)
 
 
 class PackTagsOpcUa:
@@ -118,7 +122,7 @@ class PackTagsOpcUa:
         srv.set_server_name("washer-cell PackTags")
         await srv.set_application_uri(APP_URI)
         srv.set_identity_tokens([ua.UserNameIdentityToken])
-        srv.set_security_policy([_POLICIES[p] for p in self.policies], permission_ruleset=_Rules())
+        srv.set_security_policy([_POLICIES[p] for p in self.policies], permission_ruleset=_Rules(self.users))
         if any(p != "None" for p in self.policies):
             key, cert = await self._certificate()
             await srv.load_certificate(str(cert))

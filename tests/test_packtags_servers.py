@@ -1,0 +1,281 @@
+"""PackTags served to the line: the OPC UA server with an asyncua client, the Modbus TCP server with the outside
+client mbpoll (Debian package) and pymodbus, and the HMI's HTTP security (logins, roles, CSRF, same origin),
+each against a running simulated lot."""
+
+from __future__ import annotations
+
+import asyncio
+import http.cookiejar
+import re
+import shutil
+import subprocess
+import urllib.error
+import urllib.request
+
+import pytest
+from served_cell import served_cell
+
+from cell.packml import Command, State
+from cell.packtags import modbus_map as mm
+from cell.servers import Listen
+
+NS = "urn:washer-cell:packml"
+
+
+# ------------------------------------------------------------------------------------------------ OPC UA
+async def _client_cert(tmp_path):
+    from asyncua.crypto.cert_gen import setup_self_signed_certificate
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    key, cert = tmp_path / "client-key.pem", tmp_path / "client-cert.der"
+    await setup_self_signed_certificate(
+        key,
+        cert,
+        "urn:washer-cell:test-client",
+        "localhost",
+        [ExtendedKeyUsageOID.CLIENT_AUTH],
+        {"commonName": "t"},
+    )
+    return f"Basic256Sha256,SignAndEncrypt,{cert},{key}"
+
+
+async def _connect(url, security, user=None, password=None):
+    from asyncua import Client
+
+    c = Client(url, timeout=10)
+    if user:
+        c.set_user(user)
+        c.set_password(password)
+    await c.set_security_string(security)
+    await c.connect()
+    return c
+
+
+def test_opcua_client_browses_reads_subscribes_and_commands(tmp_path):
+    from asyncua import ua
+
+    sections = {"opcua": {"certificate_dir": str(tmp_path / "pki")}}
+    with served_cell(tmp_path, Listen(opcua="127.0.0.1:0"), sections=sections) as cell:
+        url = cell.urls["opcua"]
+        cell.wait_for(lambda: cell.controller.stats.parts_done >= 2, what="2 parts")
+
+        async def scenario():
+            security = await _client_cert(tmp_path)
+            # no credentials: the server offers no anonymous login
+            with pytest.raises(ua.UaError):
+                await _connect(url, security)
+            with pytest.raises(ua.UaError):
+                await _connect(url, security, "operator", "wrong-password")
+            c = await _connect(url, security, "operator", "operator")
+            try:
+                ns = await c.get_namespace_index(NS)
+                unit = await c.nodes.objects.get_child(f"{ns}:WasherCell")
+                names = {(await n.read_browse_name()).Name for n in await unit.get_children()}
+                assert names == {"Status", "Command", "Admin"}
+
+                async def node(*path):
+                    return await unit.get_child([f"{ns}:{p}" for p in path])
+
+                state = await node("Status", "StateCurrent")
+                assert await state.read_value() == int(State.EXECUTE)
+                processed = await (await node("Admin", "ProdProcessedCount")).read_value()
+                consumed = await (await node("Admin", "ProdConsumedCount")).read_value()
+                assert processed >= 2 and consumed >= processed
+                assert (
+                    await (await node("Status", "Parameter", "Parameter_1", "Value")).read_value()
+                    == "ka-real"
+                )
+
+                seen: list[int] = []
+
+                class Handler:
+                    def datachange_notification(self, node, val, data):
+                        seen.append(val)
+
+                sub = await c.create_subscription(50, Handler())
+                await sub.subscribe_data_change(state)
+                cntrl, request = await node("Command", "CntrlCmd"), await node("Command", "CmdChangeRequest")
+                for cmd, want in ((Command.HOLD, State.HELD), (Command.UNHOLD, State.EXECUTE)):
+                    await cntrl.write_value(ua.Variant(int(cmd), ua.VariantType.Int32))
+                    await request.write_value(ua.Variant(True, ua.VariantType.Boolean))
+                    for _ in range(200):
+                        if int(want) in seen and not await request.read_value():
+                            break
+                        await asyncio.sleep(0.05)
+                    assert int(want) in seen, f"{cmd.label}: StateCurrent changes seen {seen}"
+                    assert await request.read_value() is False  # the handshake reset it
+                    result = await (await node("Status", "CommandResult")).read_value()
+                    assert result == f"{cmd.label}: done"
+                # a command the state table refuses is refused for the PLC too
+                await cntrl.write_value(ua.Variant(int(Command.RESET), ua.VariantType.Int32))
+                await request.write_value(ua.Variant(True, ua.VariantType.Boolean))
+                for _ in range(100):
+                    if not await request.read_value():
+                        break
+                    await asyncio.sleep(0.05)
+                result = await (await node("Status", "CommandResult")).read_value()
+                assert result.startswith("refused: Reset is not accepted in Execute")
+                # status nodes are not writable, not even by an operator
+                with pytest.raises(ua.UaError):
+                    await state.write_value(ua.Variant(2, ua.VariantType.Int32))
+                await sub.delete()
+            finally:
+                await c.disconnect()
+            # a viewer reads but cannot command
+            v = await _connect(url, security, "viewer", "viewer")
+            try:
+                ns = await v.get_namespace_index(NS)
+                cntrl = await v.nodes.objects.get_child(
+                    [f"{ns}:WasherCell", f"{ns}:Command", f"{ns}:CntrlCmd"]
+                )
+                assert await cntrl.read_value() == int(Command.RESET)
+                with pytest.raises(ua.UaError):
+                    await cntrl.write_value(ua.Variant(int(Command.STOP), ua.VariantType.Int32))
+            finally:
+                await v.disconnect()
+
+        asyncio.run(scenario())
+        assert cell.controller.state == State.EXECUTE
+
+
+# ------------------------------------------------------------------------------------------------ Modbus
+def _mbpoll(port: int, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        ["mbpoll", "-m", "tcp", "-a", "1", "-p", str(port), "-1", "-t", "4", *args],
+        capture_output=True,
+        text=True,
+        timeout=20,
+    )
+
+
+def _registers(out: str) -> dict[int, int]:
+    return {int(r): int(v) for r, v in re.findall(r"^\[(\d+)\]:\s+(-?\d+)", out, flags=re.M)}
+
+
+def _ref(name: str) -> int:
+    return mm.BY_NAME[name].address + 1
+
+
+@pytest.mark.skipif(shutil.which("mbpoll") is None, reason="needs mbpoll (sh scripts/install-system-deps.sh)")
+def test_mbpoll_reads_state_and_counters_and_commands_the_cell(tmp_path):
+    with served_cell(tmp_path, Listen(packtags_modbus="127.0.0.1:0")) as cell:
+        port = int(cell.urls["packtags_modbus"].rsplit(":", 1)[1])
+        cell.wait_for(lambda: cell.controller.stats.parts_done >= 2, what="2 parts")
+        r = _mbpoll(port, "-r", "1", "-c", str(mm.BY_NAME["TargetParts"].address + 2), "127.0.0.1")
+        assert r.returncode == 0, r.stderr
+        regs = _registers(r.stdout)
+        assert regs[_ref("StateCurrent")] == int(State.EXECUTE)
+        processed = mm.decode(
+            mm.BY_NAME["ProdProcessedCount"],
+            [regs[_ref("ProdProcessedCount")], regs[_ref("ProdProcessedCount") + 1]],
+        )
+        assert processed >= 2
+        assert regs[_ref("TargetParts") + 1] == 400
+
+        # Hold: CntrlCmd and CmdChangeRequest in one write-multiple, as the map says
+        r = _mbpoll(port, "-r", str(_ref("CntrlCmd")), "127.0.0.1", str(int(Command.HOLD)), "1")
+        assert r.returncode == 0, r.stderr
+        cell.wait_state(State.HELD)
+        cell.wait_for(lambda: True)
+        r = _mbpoll(port, "-r", str(_ref("CntrlCmd")), "-c", "12", "127.0.0.1")
+        regs = _registers(r.stdout)
+        assert (
+            regs[_ref("CmdChangeRequest")] == 0 and regs[_ref("CmdAck")] == 1 and regs[_ref("CmdResult")] == 1
+        )
+        r = _mbpoll(port, "-r", "1", "-c", "1", "127.0.0.1")
+        assert _registers(r.stdout)[1] == int(State.HELD)
+        # a status register is not writable
+        r = _mbpoll(port, "-r", "1", "127.0.0.1", "6")
+        assert r.returncode != 0 and "Illegal data address" in (r.stdout + r.stderr)
+        assert cell.controller.state == State.HELD
+
+
+def _pymodbus_write(port: int, address: int, values: list[int]):
+    from pymodbus.client import AsyncModbusTcpClient
+
+    async def go():
+        client = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=5)
+        await client.connect()
+        try:
+            return await client.write_registers(address, values, device_id=1)
+        finally:
+            client.close()
+
+    return asyncio.run(go())
+
+
+@pytest.mark.parametrize(
+    "changes", [{"writes_enabled": False}, {"writes_enabled": True, "allowed_writers": ["127.0.0.2"]}]
+)
+def test_modbus_writes_refused_unless_enabled_for_the_client(tmp_path, changes):
+    with served_cell(
+        tmp_path,
+        Listen(packtags_modbus="127.0.0.1:0"),
+        sections={"packtags_modbus": changes},
+        autostart=False,
+    ) as cell:
+        port = int(cell.urls["packtags_modbus"].rsplit(":", 1)[1])
+        reply = _pymodbus_write(port, mm.BY_NAME["CntrlCmd"].address, [int(Command.RESET), 1])
+        assert reply.isError() and reply.exception_code == 1  # illegal function: writes not accepted
+        assert cell.controller.state == State.STOPPED
+
+
+# ------------------------------------------------------------------------------------------------ HMI HTTP
+class _Browser:
+    def __init__(self, base: str) -> None:
+        self.base = base
+        self.opener = urllib.request.build_opener(
+            urllib.request.HTTPCookieProcessor(http.cookiejar.CookieJar())
+        )
+
+    def get(self, path: str) -> str:
+        return self.opener.open(self.base + path, timeout=10).read().decode()
+
+    def post(self, path: str, body: str, headers: dict | None = None) -> tuple[int, str]:
+        req = urllib.request.Request(
+            self.base + path, data=body.encode(), headers={"X-Requested-With": "hmi", **(headers or {})}
+        )
+        try:
+            r = self.opener.open(req, timeout=10)
+            return r.status, r.read().decode()
+        except urllib.error.HTTPError as exc:
+            return exc.code, exc.read().decode()
+
+    def login(self, user: str, password: str) -> str:
+        self.opener.open(self.base + "login", data=f"user={user}&password={password}".encode(), timeout=10)
+        page = self.get("")
+        return re.search(r'name="csrf" value="([^"]+)"', page).group(1)
+
+
+def test_hmi_needs_a_login_a_token_the_same_origin_and_the_operator_role(tmp_path):
+    with served_cell(tmp_path, Listen(hmi="127.0.0.1:0"), autostart=False) as cell:
+        base = cell.urls["hmi"]
+        anon = _Browser(base)
+        assert "Log in" in anon.get("")  # redirected to the login page
+        assert anon.post("command", "cmd=Reset")[0] == 401
+        with pytest.raises(urllib.error.HTTPError) as exc:
+            anon.opener.open(base + "login", data=b"user=operator&password=nope", timeout=10)
+        assert exc.value.code == 401
+
+        viewer = _Browser(base)
+        token = viewer.login("viewer", "viewer")
+        status, body = viewer.post("command", f"csrf={token}&cmd=Reset")
+        assert status == 403 and "viewer" in body
+
+        op = _Browser(base)
+        token = op.login("operator", "operator")
+        assert op.post("command", "cmd=Reset")[0] == 403  # no CSRF token
+        assert op.post("command", "csrf=forged&cmd=Reset")[0] == 403
+        assert op.post("command", f"csrf={token}&cmd=Reset", {"Origin": "http://evil.example"})[0] == 403
+        assert cell.controller.state == State.STOPPED
+        status, body = op.post(
+            "command", f"csrf={token}&cmd=Start"
+        )  # the state table refuses Start in Stopped
+        assert status == 409 and "Start is not accepted in Stopped" in body
+        status, body = op.post("command", f"csrf={token}&cmd=Reset")
+        assert status == 200, body
+        cell.wait_state(State.IDLE)
+        # the mode changes at rest, through the same queue
+        assert op.post("mode", f"csrf={token}&mode=Maintenance")[0] == 200
+        assert cell.controller.machine.mode.label == "Maintenance"
+        assert '"unit_mode":"Maintenance"' in op.get("api/packtags")
