@@ -36,8 +36,14 @@ def _lot(cfg, path, recipe, db: Path, parts: int, time_scale: float, lookahead: 
     return s, wall
 
 
-def run_cell_bench(parts: int = 40, time_scale: float = 0.2, recipe_name: str = "ka-real") -> dict:
+def run_cell_bench(
+    parts: int = 40, time_scale: float = 0.2, recipe_name: str = "ka-real", progress=None
+) -> dict:
+    """``progress(text)``, when given, is told before each of the five lots and after the last (a benchmark
+    takes minutes: the operator sees which lot runs)."""
     configure_logging(os.devnull, level="warning")
+    say = progress or (lambda text: None)
+    t_start = time.perf_counter()
     cfg, path = load_config("sim")
     recipe = load_recipe(recipe_name)
     with tempfile.TemporaryDirectory() as tmp:
@@ -45,6 +51,9 @@ def run_cell_bench(parts: int = 40, time_scale: float = 0.2, recipe_name: str = 
         # the machine is shared and noisy: the median of three sequential lots
         runs = []
         for k in range(3):
+            say(
+                f"lot {k + 1}/5: overhead, {parts} parts as fast as possible ({time.perf_counter() - t_start:.0f} s)"
+            )
             s, wall = _lot(cfg, path, recipe, d / f"overhead-{k}.db", parts, 0.0, lookahead=False)
             st = s.controller.stats
             runs.append(((wall - st.device_s - st.vision_s) / parts * 1e3, st, wall))
@@ -59,7 +68,11 @@ def run_cell_bench(parts: int = 40, time_scale: float = 0.2, recipe_name: str = 
             "wall_s_fastest": round(wall, 2),
             "parts_per_min_fastest": round(parts / wall * 60, 1),
         }
-        for lookahead in (True, False):
+        for n, lookahead in enumerate((True, False), start=4):
+            say(
+                f"lot {n}/5: throughput {'with' if lookahead else 'without'} look-ahead at time scale {time_scale} "
+                f"({time.perf_counter() - t_start:.0f} s)"
+            )
             s, wall = _lot(
                 cfg, path, recipe, d / f"tp-{lookahead}.db", parts, time_scale, lookahead=lookahead
             )
@@ -73,4 +86,5 @@ def run_cell_bench(parts: int = 40, time_scale: float = 0.2, recipe_name: str = 
                 "background_feeder_actions": s.controller.stats.background_feeder_actions,
             }
         result["time_scale"] = time_scale
+    say(f"done in {time.perf_counter() - t_start:.0f} s")
     return result

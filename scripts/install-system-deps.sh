@@ -4,11 +4,13 @@
 #   aravis-tools-cli                    arv-tool-0.8, for commissioning cameras by hand
 #   libgirepository1.0-dev, libcairo2-dev, gcc, pkg-config
 #                                       to build PyGObject (and pycairo) from source in the venv
+#   chromium, chromium-driver           the browser tests of the web HMI (selenium drives the system Chromium)
+#   mbpoll                              an outside Modbus TCP client: the PackTags register map test
 # Idempotent: installs only what is missing, runs `apt-get update` only then, exits 0 when all is present.
 # Runs as root, or through sudo when that is available.
 set -eu
 
-PACKAGES="gir1.2-aravis-0.8 libaravis-0.8-0 aravis-tools-cli libcairo2-dev libgirepository1.0-dev gcc pkg-config"
+PACKAGES="gir1.2-aravis-0.8 libaravis-0.8-0 aravis-tools-cli libcairo2-dev libgirepository1.0-dev gcc pkg-config chromium chromium-driver mbpoll"
 
 if ! command -v dpkg-query >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1; then
     echo "install-system-deps: this script needs a Debian-based system (dpkg-query and apt-get)." >&2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -59,7 +60,10 @@ def _vision(args: argparse.Namespace) -> int:
 def _cell(args: argparse.Namespace) -> int:
     from cell.bench_cell import run_cell_bench
 
-    _print(run_cell_bench(parts=args.parts, time_scale=args.time_scale), args.json)
+    def progress(text: str) -> None:  # stderr: stdout carries the result (one JSON object with --json)
+        print(f"bench cell: {text}", file=sys.stderr, flush=True)
+
+    _print(run_cell_bench(parts=args.parts, time_scale=args.time_scale, progress=progress), args.json)
     return 0
 
 

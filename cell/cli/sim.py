@@ -87,6 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--timeout-s", type=float, default=900.0, help="stop the run after this long (default 900)"
     )
     lot.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
+    lot.add_argument(
+        "--quiet", action="store_true", help="no progress on stderr (the run's progress line, lot by lot)"
+    )
     lot.set_defaults(func=cmd_lot)
 
     tw = ss.add_parser(
@@ -468,7 +471,13 @@ def _run_lot(args: argparse.Namespace, cfg_path: Path, injections: list[tuple[st
             outcome.setdefault("injected", []).append({"device": device, "payload": payload})
         lots = [lot] if args.lots == 1 else [f"{lot}-{k}" for k in range(1, args.lots + 1)]
         outcome["runs"] = []
-        for lot_id in lots:
+        for k, lot_id in enumerate(lots, start=1):
+            if not getattr(args, "quiet", False):
+                print(
+                    f"sim lot: lot {lot_id} ({k}/{len(lots)}), {args.parts} parts",
+                    file=sys.stderr,
+                    flush=True,
+                )
             run_proc, run = _run_one_lot(py, args, cfg_path, lot_id, log_dir)
             outcome["runs"].append(run)
             if run["exit_code"] != 0:
@@ -514,7 +523,7 @@ def _run_one_lot(py: list[str], args, cfg_path: Path, lot: str, log_dir: Path):
         str(args.db),
         "--lot",
         lot,
-        "--quiet",
+        *(["--quiet"] if getattr(args, "quiet", False) else []),  # else its progress line goes to our stderr
         "--json",
         "--log",
         str(log_dir / f"{lot}.jsonl"),
