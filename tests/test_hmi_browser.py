@@ -98,6 +98,7 @@ def _screenshot(driver, name: str) -> None:
         (DOCS / name).write_bytes(png)
 
 
+@pytest.mark.slow  # ~15 s of a running lot; the viewer test below keeps the browser in the quick loop
 def test_operator_runs_the_lot_from_the_browser(tmp_path, browser):
     from selenium.webdriver.common.by import By
 
