@@ -359,6 +359,7 @@ async def recover_and_finish(c, twin, timeout_s=60.0):
     plan=st.lists(st.tuples(st.integers(0, 40), st.sampled_from(list(Command))), min_size=1, max_size=6),
     fault=st.sampled_from(FAULTS),
 )
+@pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not
 def test_random_commands_and_faults_never_lose_a_part(cell_files, tmp_path_factory, plan, fault):
     tmp = tmp_path_factory.mktemp("rnd")
     s = session(cell_files, tmp, 6, hopper_parts=60)

@@ -107,6 +107,7 @@ def test_help_at_every_level(capsys):
 render = pytest.importorskip("sim_adapters.render", reason="renderer not available")
 
 
+@pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not
 def test_train_synthetic_then_identify_with_model(capsys, tmp_path):
     model = tmp_path / "m.model"
     with warnings.catch_warnings():

@@ -431,6 +431,7 @@ def test_cli_grab_bad_input_and_faults(fake_camera, tmp_path, capsys, cli_main, 
 
 @needs_aravis
 @pytest.mark.gige
+@pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not
 def test_killed_camera_times_out_then_reconnects_after_restart(fake_camera, source_image):
     """Runs last: kills the module's camera process and starts a new one in its place."""
     src, _ = source_image

@@ -441,6 +441,7 @@ def _check_wire(o: dict, db_path: Path, code: str, reaction_state: str, parts: i
 
 
 @pytest.mark.gige
+@pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not
 def test_door_open_mid_lot_over_the_wire(tmp_path):
     o = _wire_scenario("door", tmp_path)
     assert "Unhold refused: interlock door open" in o["recovery_refused"]
@@ -449,6 +450,7 @@ def test_door_open_mid_lot_over_the_wire(tmp_path):
 
 
 @pytest.mark.gige
+@pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not
 def test_estop_mid_lot_over_the_wire(tmp_path):
     o = _wire_scenario("estop", tmp_path)
     assert "Clear refused: interlock estop open" in o["recovery_refused"]

@@ -148,6 +148,7 @@ def test_full_lot_of_100_parts_through_the_real_adapters(netns_ok, wire_cfg, tmp
 
 
 @pytest.mark.gige
+@pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not
 def test_feeder_servo_error_injected_on_the_wire_aborts_the_run(netns_ok, wire_cfg, tmp_path):
     rc, o, err = _lot(
         wire_cfg,
