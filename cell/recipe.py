@@ -202,18 +202,28 @@ class InspectionVision(_Section):
     size_px: tuple[Num, Num] | None = Field(default=None, description="[min, max] bounding-box side in px")
     size_tol_frac: Num = Field(default=0.15, gt=0, lt=0.5, description="size window tolerance around od")
     polar: Polar = Field(default=Polar(n_angles=360, n_pixels=60, l_ignored_frac=0.667))
-    px_per_mm: Num | None = Field(default=None, gt=0, le=1000, description="inspection camera scale, px/mm")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_scale(cls, data: Any) -> Any:
+        # The camera scale is the rig's (cell config), not the part's: one source, so a recipe cannot set it.
+        if isinstance(data, dict) and "px_per_mm" in data:
+            raise cross_error(
+                "px_per_mm",
+                data["px_per_mm"],
+                "is the inspection rig's scale: set calibration.inspection_px_per_mm in the cell config "
+                "(offline: --px-per-mm)",
+            )
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> InspectionVision:
         _check_window(self.size_px, "size_px")
         return self
 
-    def size_window_px(self, od_mm: float, px_per_mm: float | None = None) -> tuple[float, float]:
-        scale = px_per_mm if px_per_mm is not None else self.px_per_mm
-        if self.size_px is None and scale is None:
-            raise ValueError("inspection size window needs size_px or px_per_mm")
-        return _window(self.size_px, self.size_tol_frac, od_mm, scale or 0.0)
+    def size_window_px(self, od_mm: float, px_per_mm: float) -> tuple[float, float]:
+        """[min, max] blob side in px: ``size_px`` if given, else from the inspection camera's px/mm."""
+        return _window(self.size_px, self.size_tol_frac, od_mm, px_per_mm)
 
 
 class Vision(_Section):
@@ -339,8 +349,21 @@ class Recipe(_Section):
     @property
     def digest(self) -> str:
         """sha256 hex of the canonical JSON (sorted keys, no whitespace)."""
-        text = json.dumps(self.canonical(), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-        return hashlib.sha256(text.encode()).hexdigest()
+        return _sha256_json(self.canonical())
+
+    def vision_canonical(self) -> dict[str, Any]:
+        """The part of :meth:`canonical` the vision reads: ``geometry`` and ``vision`` (finding, orientation,
+        inspection), without ``vision.orientation.model``, the pointer to the model that carries this digest.
+        The feeder motions, the robot and the pallet are left out: changing them needs no retraining."""
+        c = self.canonical()
+        vision = dict(c["vision"])
+        vision["orientation"] = {k: v for k, v in vision["orientation"].items() if k != "model"}
+        return {"geometry": c["geometry"], "vision": vision}
+
+    @property
+    def vision_digest(self) -> str:
+        """sha256 hex of :meth:`vision_canonical`: the recipe digest an orientation model records and checks."""
+        return _sha256_json(self.vision_canonical())
 
     def to_yaml(self) -> str:
         """YAML of the validated recipe (comments of the source file are not kept)."""
@@ -355,6 +378,12 @@ class Recipe(_Section):
         if not p.is_absolute() and self._source is not None:
             p = self._source.parent / p
         return p
+
+
+def _sha256_json(data: Any) -> str:
+    """sha256 hex of the canonical JSON of ``data`` (sorted keys, no whitespace)."""
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 # --- loading -----------------------------------------------------------------------------------------

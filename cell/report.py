@@ -33,7 +33,7 @@ import json
 import math
 import time
 from collections import Counter, defaultdict
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,7 +42,7 @@ import sqlalchemy as sa
 
 from cell import trace_schema as ts
 from cell.errors import InputError
-from cell.trace import DEFAULT_CELL_ID, VERDICTS, TraceDB
+from cell.trace import DEFAULT_CELL_ID, VERDICTS, PartStep, TraceDB
 
 NOT_PLANNED = frozenset({"Stopped", "Idle", "Complete"})
 GROUP_BY = ("lot", "recipe", "cell", "shift", "day")
@@ -199,6 +199,39 @@ def oee_of(
     elif None not in (availability, performance, quality):
         oee_value = availability * performance * quality
     return OEE(availability, performance, quality, oee_value, run_s, planned_s, ideal_label, tuple(warnings))
+
+
+def oee(state_times_s: Mapping[str, float], parts: int, good: int, ideal_cycle_s: float | None) -> OEE:
+    """OEE from the time spent in each PackML state (by label) and the parts made, with one ideal cycle time
+    for every part (see the module doc). The lot report and the live HMI both use it."""
+    return oee_of(
+        run_s=state_times_s.get("Execute", 0.0),
+        planned_s=sum(v for k, v in state_times_s.items() if k not in NOT_PLANNED),
+        parts=parts,
+        good=good,
+        ideal_total_s=None if ideal_cycle_s is None else ideal_cycle_s * parts,
+        ideal_label=ideal_cycle_s,
+    )
+
+
+def cycle_times_s(steps: Iterable[tuple[Any, float, float, bool]]) -> dict[Any, tuple[float, bool]]:
+    """Each part's cycle (first step start to last step end, s) and whether every step went well, from
+    ``(part key, t_start, t_end, ok)`` of its steps."""
+    spans: dict[Any, list] = {}
+    for key, t_start, t_end, ok in steps:
+        span = spans.setdefault(key, [t_start, t_end, True])
+        span[0], span[1], span[2] = min(span[0], t_start), max(span[1], t_end), span[2] and ok
+    return {k: (hi - lo, ok) for k, (lo, hi, ok) in spans.items()}
+
+
+def part_cycle_times_s(steps: Sequence[PartStep]) -> dict[str, tuple[float, bool]]:
+    """:func:`cycle_times_s` of one cell's :class:`PartStep` records, by part id."""
+    return cycle_times_s((s.part_id, s.t_start, s.t_end, s.ok) for s in steps)
+
+
+def detail_cycle_times_s(d: Detail) -> dict[tuple[str, str], tuple[float, bool]]:
+    """:func:`cycle_times_s` of a report's selected steps, by (cell, part)."""
+    return cycle_times_s(((s["cell_id"], s["part_id"]), s["t_start"], s["t_end"], bool(s["ok"])) for s in d.steps)
 
 
 # --- queries --------------------------------------------------------------------------------------------------
@@ -491,18 +524,11 @@ def summarize(d: Detail, *, ideal_cycle_s: float | None = None) -> Report:
     defect_pareto = sorted(pareto.items(), key=lambda kv: (-kv[1], kv[0]))
 
     by_step: dict[str, list[tuple[float, bool]]] = defaultdict(list)
-    spans: dict[tuple[str, str], list[float]] = {}
-    part_ok: dict[tuple[str, str], bool] = {}
     for s in d.steps:
-        key = (s["cell_id"], s["part_id"])
         by_step[s["step"]].append((s["t_end"] - s["t_start"], bool(s["ok"])))
-        lo_hi = spans.setdefault(key, [s["t_start"], s["t_end"]])
-        lo_hi[0], lo_hi[1] = min(lo_hi[0], s["t_start"]), max(lo_hi[1], s["t_end"])
-        part_ok[key] = part_ok.get(key, True) and bool(s["ok"])
     step_times = {k: _stats([x for x, _ in v], [ok for _, ok in v]) for k, v in by_step.items()}
-    part_cycle = (
-        _stats([hi - lo for lo, hi in spans.values()], [part_ok[k] for k in spans]) if spans else None
-    )
+    cycles = detail_cycle_times_s(d)
+    part_cycle = _stats([c for c, _ in cycles.values()], [ok for _, ok in cycles.values()]) if cycles else None
 
     state_times: dict[str, float] = defaultdict(float)
     for sc in d.states:

@@ -19,7 +19,15 @@ import matplotlib
 matplotlib.use("Agg")  # no display: the report is written to a file
 import matplotlib.pyplot as plt  # noqa: E402
 
-from cell.report import GROUP_COLUMNS, Detail, GroupRow, Selection, group_cells, summarize  # noqa: E402
+from cell.report import (  # noqa: E402
+    GROUP_COLUMNS,
+    Detail,
+    GroupRow,
+    Selection,
+    detail_cycle_times_s,
+    group_cells,
+    summarize,
+)
 
 #: PackML state colours of the timeline (others grey): producing green, held/suspended amber, faults red.
 STATE_COLOURS = {
@@ -231,11 +239,8 @@ def render_html(
 ) -> str:
     r = summarize(detail, ideal_cycle_s=ideal_cycle_s)
     by_step: dict[str, list[float]] = defaultdict(list)
-    spans: dict[tuple[str, str], list[float]] = {}
     for s in detail.steps:
         by_step[s["step"]].append(s["t_end"] - s["t_start"])
-        lo_hi = spans.setdefault((s["cell_id"], s["part_id"]), [s["t_start"], s["t_end"]])
-        lo_hi[0], lo_hi[1] = min(lo_hi[0], s["t_start"]), max(lo_hi[1], s["t_end"])
     warnings = [f"{group_by} {g.key}: {w}" for g in groups for w in g.oee.warnings]
     warnings += [f"selection: {w}" for w in r.oee.warnings if not warnings]
     kpis = (
@@ -256,7 +261,7 @@ def render_html(
         "<h2>OEE components</h2>", chart_oee(groups, group_by),
         "<h2>Defects</h2>", chart_pareto(r.defect_pareto),
         "<h2>Cycle times</h2><div class='grid'>",
-        chart_cycle_histogram([hi - lo for lo, hi in spans.values()]), chart_step_boxes(dict(sorted(by_step.items()))),
+        chart_cycle_histogram([c for c, _ in detail_cycle_times_s(detail).values()]), chart_step_boxes(dict(sorted(by_step.items()))),
         "</div>",
         _table(
             ["step", "n", "median s", "p95 s", "ok"],

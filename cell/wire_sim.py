@@ -512,7 +512,9 @@ class WireSim:
 
     def start(self) -> dict[str, Any]:
         from cell import assemble
+        from cell.plan import plan_for_cell
         from sim_adapters.twin import Twin, serve_twin
+        from sim_adapters.twin_link import remove_twin_files
 
         missing = missing_camera_addresses(self.cfg)
         if missing:
@@ -533,11 +535,15 @@ class WireSim:
                     f"{self.cfg_path}: simulation.twin_socket",
                     f"{self.twin_socket} is served by another process (another 'cell sim serve'?)",
                 )
-            os.unlink(self.twin_socket)  # left behind by a process that was killed
+            remove_twin_files(self.twin_socket)  # left behind by a process that was killed
         calibration = assemble.load_calibration(self.cfg, self.cfg_path)
         self.twin = Twin(
             assemble.twin_config(
-                self.cfg, self.recipe, calibration, seed=self.seed, hopper_parts=self.hopper_parts
+                self.cfg,
+                plan_for_cell(self.recipe, self.cfg, calibration),
+                calibration,
+                seed=self.seed,
+                hopper_parts=self.hopper_parts,
             )
         )
         self._server = serve_twin(self.twin, self.twin_socket)
@@ -629,20 +635,9 @@ class WireSim:
         for name, child in reversed(list(self.children.items())):
             children[name] = {"pid": child.proc.pid, "exit_code": child.stop()}
         if self._server is not None:
-            # The manager's accept loop spins on a closed listener, so the socket stays open until this process
-            # exits; removing its path is what makes it unreachable.
-            stop_event = getattr(self._server, "stop_event", None)
-            if stop_event is not None:
-                stop_event.set()
-            # the listener's own finalizer removes the path once (and then not again at interpreter exit)
-            unlink = getattr(
-                getattr(getattr(self._server, "listener", None), "_listener", None), "_unlink", None
-            )
-            with contextlib.suppress(FileNotFoundError):
-                if callable(unlink):
-                    unlink()
-                elif os.path.exists(self.twin_socket):
-                    os.unlink(self.twin_socket)
+            from sim_adapters.twin_link import stop_twin
+
+            stop_twin(self._server, self.twin_socket)
             self._server = None
         if self._tmp is not None:
             self._tmp.cleanup()

@@ -8,11 +8,9 @@ be imported; the error-mapping and frame-source tests run everywhere.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import statistics
 import sys
-import threading
 
 import cv2
 import numpy as np
@@ -174,28 +172,9 @@ class _RecordingTwin:
         return len(self.calls)
 
 
-def serve_twin(twin, address: str):
-    """A twin manager like the cell's (``get_twin`` registered, the shared authkey) on a Unix socket."""
-    from multiprocessing.managers import BaseManager
-
-    from sim_adapters.gige_sim import TWIN_AUTHKEY
-
-    class _Manager(BaseManager):
-        pass
-
-    _Manager.register("get_twin", callable=lambda: twin)
-    server = _Manager(address=address, authkey=TWIN_AUTHKEY).get_server()
-
-    def serve() -> None:
-        with contextlib.suppress(SystemExit):  # serve_forever ends with sys.exit(0) once stopped
-            server.serve_forever()
-
-    threading.Thread(target=serve, daemon=True).start()
-    return server
-
-
 def test_twin_source_fetches_frames_over_the_manager_socket(tmp_path):
     from sim_adapters.gige_sim import twin_source
+    from sim_adapters.twin_link import serve_twin, stop_twin
 
     twin = _RecordingTwin()
     address = str(tmp_path / "twin.sock")
@@ -207,7 +186,7 @@ def test_twin_source_fetches_frames_over_the_manager_socket(tmp_path):
         assert resized.shape == (24, 32) and (resized == 10).all()
         assert twin.calls == ["inspection", "feeder"]
     finally:
-        server.stop_event.set()
+        stop_twin(server, address)
         server.listener.close()
 
 
@@ -452,6 +431,7 @@ def test_cli_grab_bad_input_and_faults(fake_camera, tmp_path, capsys, cli_main, 
 
 @needs_aravis
 @pytest.mark.gige
+@pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not
 def test_killed_camera_times_out_then_reconnects_after_restart(fake_camera, source_image):
     """Runs last: kills the module's camera process and starts a new one in its place."""
     src, _ = source_image

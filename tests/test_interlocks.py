@@ -39,6 +39,7 @@ from cell.core.interlocks import (
 from cell.errors import ConfigError
 from cell.interlock_monitor import InterlockMonitor, MotionGuard
 from cell.packml import Command, CommandRefused, State
+from cell.plan import plan_for_cell
 from cell.recipe import load_recipe
 
 REPO = Path(__file__).resolve().parents[1]
@@ -185,7 +186,8 @@ def test_config_overrides_rows_and_refuses_an_unsafe_table(tmp_path):
 @pytest.fixture
 def sim_devices(cell_files):
     cfg, path, recipe = cell_files
-    sim = assemble.build_sim_cell(cfg, recipe, assemble.load_calibration(cfg, path), hopper_parts=20)
+    cal = assemble.load_calibration(cfg, path)
+    sim = assemble.build_sim_cell(cfg, plan_for_cell(recipe, cfg, cal), cal, hopper_parts=20)
     d = sim.devices
 
     async def connect():
@@ -439,6 +441,7 @@ def _check_wire(o: dict, db_path: Path, code: str, reaction_state: str, parts: i
 
 
 @pytest.mark.gige
+@pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not
 def test_door_open_mid_lot_over_the_wire(tmp_path):
     o = _wire_scenario("door", tmp_path)
     assert "Unhold refused: interlock door open" in o["recovery_refused"]
@@ -447,6 +450,7 @@ def test_door_open_mid_lot_over_the_wire(tmp_path):
 
 
 @pytest.mark.gige
+@pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not
 def test_estop_mid_lot_over_the_wire(tmp_path):
     o = _wire_scenario("estop", tmp_path)
     assert "Clear refused: interlock estop open" in o["recovery_refused"]

@@ -87,6 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--timeout-s", type=float, default=900.0, help="stop the run after this long (default 900)"
     )
     lot.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
+    lot.add_argument(
+        "--quiet", action="store_true", help="no progress on stderr (the run's progress line, lot by lot)"
+    )
     lot.set_defaults(func=cmd_lot)
 
     tw = ss.add_parser(
@@ -170,9 +173,11 @@ def cmd_twin(args: argparse.Namespace) -> int:
     from cell import assemble
     from cell.config import load_config
     from cell.logs import configure_logging
+    from cell.plan import plan_for_cell
     from cell.recipe import load_recipe
     from cell.wire_sim import socket_alive
     from sim_adapters.twin import Twin, serve_twin
+    from sim_adapters.twin_link import TwinLinkError, remove_twin_files, stop_twin
 
     _check_common(args)
     cfg, cfg_path = load_config(args.config)
@@ -186,10 +191,14 @@ def cmd_twin(args: argparse.Namespace) -> int:
             )
         if socket_alive(path):
             raise InputError("simulation.twin_socket", f"{path} is served by another process")
-        os.unlink(path)  # a socket left behind by a killed twin server
+    remove_twin_files(path)  # a socket and key left behind by a killed twin server of this user
     calibration = assemble.load_calibration(cfg, cfg_path)
-    twin = Twin(assemble.twin_config(cfg, recipe, calibration, seed=args.seed, hopper_parts=args.hopper))
-    server = serve_twin(twin, path)
+    plan = plan_for_cell(recipe, cfg, calibration)
+    twin = Twin(assemble.twin_config(cfg, plan, calibration, seed=args.seed, hopper_parts=args.hopper))
+    try:
+        server = serve_twin(twin, path)
+    except TwinLinkError as exc:
+        raise InputError("simulation.twin_socket", str(exc)) from None
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -217,9 +226,7 @@ def cmd_twin(args: argparse.Namespace) -> int:
             pass
     finally:
         print(json.dumps({"stopped": True, **status()}), flush=True)
-        server.stop_event.set()
-        with contextlib.suppress(OSError):
-            os.unlink(path)
+        stop_twin(server, path)
     return 0
 
 
@@ -468,7 +475,13 @@ def _run_lot(args: argparse.Namespace, cfg_path: Path, injections: list[tuple[st
             outcome.setdefault("injected", []).append({"device": device, "payload": payload})
         lots = [lot] if args.lots == 1 else [f"{lot}-{k}" for k in range(1, args.lots + 1)]
         outcome["runs"] = []
-        for lot_id in lots:
+        for k, lot_id in enumerate(lots, start=1):
+            if not getattr(args, "quiet", False):
+                print(
+                    f"sim lot: lot {lot_id} ({k}/{len(lots)}), {args.parts} parts",
+                    file=sys.stderr,
+                    flush=True,
+                )
             run_proc, run = _run_one_lot(py, args, cfg_path, lot_id, log_dir)
             outcome["runs"].append(run)
             if run["exit_code"] != 0:
@@ -514,7 +527,7 @@ def _run_one_lot(py: list[str], args, cfg_path: Path, lot: str, log_dir: Path):
         str(args.db),
         "--lot",
         lot,
-        "--quiet",
+        *(["--quiet"] if getattr(args, "quiet", False) else []),  # else its progress line goes to our stderr
         "--json",
         "--log",
         str(log_dir / f"{lot}.jsonl"),

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from cell.errors import InputError
-from cell.recipe_vision import params_from_recipe
+from cell.plan import compile_plan
 from vision.features import FeatureParams
 from vision.identify import IdentifyParams
 from vision.imageio import read_gray, write_image_atomic
@@ -48,14 +48,26 @@ def _size_arg(values: list[float] | None) -> tuple[float, float] | None:
     return (lo, hi)
 
 
+def _offline_plan(recipe, px_per_mm: float | None, size_px: tuple[float, float] | None):
+    """The plan of ``recipe`` for a command run without a cell: the feeder scale from the command line, no
+    calibration (phase features off), no inspection scale."""
+    return compile_plan(
+        recipe,
+        feeder_px_per_mm=px_per_mm,
+        principal_point_xy_px=None,
+        inspection_px_per_mm=None,
+        feeder_size_px=size_px,
+    )
+
+
 def _resolve_params(args) -> tuple[Any, IdentifyParams, FeatureParams | None, float | None]:
     recipe = _load_recipe(args.recipe)
     size = _size_arg(args.size_px)
     if args.px_per_mm is not None and not args.px_per_mm > 0:
         raise InputError("--px-per-mm", f"{args.px_per_mm}: must be > 0")
     if recipe is not None:
-        ip, fp, conf = params_from_recipe(recipe, args.px_per_mm, size)
-        return recipe, ip, fp, conf
+        plan = _offline_plan(recipe, args.px_per_mm, size)
+        return recipe, plan.feeder_identify(), plan.features, plan.min_confidence
     if size is not None:
         return None, IdentifyParams(size_px=size), None, None
     ppm = args.px_per_mm or DEFAULT_PX_PER_MM
@@ -80,7 +92,9 @@ def _cmd_identify(args) -> int:
         # The model carries its own feature parameters (the tip/hole ratio is learned in training); the
         # recipe digest ties it to the recipe's vision sections.
         model = OrientationModel.load(
-            args.model, expect_recipe_digest=recipe.digest if recipe is not None else None
+            args.model,
+            expect_recipe_digest=recipe.vision_digest if recipe is not None else None,
+            expect_sha256=args.model_sha256,
         )
     from vision.identify import identify
 
@@ -233,7 +247,7 @@ def _read_labels_table(path: str) -> dict[Path, list[tuple[float, float, int]]]:
 
 
 def _cmd_train(args) -> int:
-    from vision.orientation import OrientationModel
+    from vision.orientation import OrientationModel, file_sha256
 
     out = Path(args.out)
     if out.exists() and out.is_dir():
@@ -250,8 +264,9 @@ def _cmd_train(args) -> int:
         if recipe is not None:
             from cell.assemble import washer_geometry
 
-            geometry = washer_geometry(recipe)
-            ip, fp, conf = params_from_recipe(recipe, ppm, size)
+            geometry = washer_geometry(recipe.geometry)
+            plan = _offline_plan(recipe, ppm, size)
+            ip, fp, conf = plan.feeder_identify(), plan.features, plan.min_confidence
         else:
             ip = IdentifyParams(size_px=size) if size else IdentifyParams.from_mm(DEFAULT_OD_MM, ppm, 0.2)
             # The rendered camera's principal point is the image centre.
@@ -264,7 +279,8 @@ def _cmd_train(args) -> int:
             raise InputError("train", "give --correct/--incorrect images, --labels CSV, or --synthetic N")
         recipe_ip = None
         if recipe is not None:
-            recipe_ip, fp, conf = params_from_recipe(recipe, args.px_per_mm, size)
+            plan = _offline_plan(recipe, args.px_per_mm, size)
+            recipe_ip, fp, conf = plan.feeder_identify(), plan.features, plan.min_confidence
         else:
             fp, conf = FeatureParams(), 0.9
         if recipe_ip is not None:
@@ -304,7 +320,7 @@ def _cmd_train(args) -> int:
         identify_params=ip,
         feature_params=fp,
         min_confidence=conf,
-        recipe_digest=recipe.digest if recipe is not None else None,
+        recipe_digest=recipe.vision_digest if recipe is not None else None,
         seed=args.seed,
         image_names=names,
         description=description,
@@ -323,11 +339,13 @@ def _cmd_train(args) -> int:
         )
         return 1
     model.save(out)
+    sha = file_sha256(out)
     if args.json:
         print(
             json.dumps(
                 {
                     "model": str(out),
+                    "sha256": sha,
                     "classifier": model.classifier,
                     "table": table.to_dict(),
                     "training": model.training,
@@ -336,7 +354,8 @@ def _cmd_train(args) -> int:
         )
     else:
         print(table.format_table())
-        print(f"saved {model.classifier} to {out} (metadata {out.name}.json)")
+        print(f"saved {model.classifier} to {out}")
+        print(f"pin it in the cell config:  model: {{file: {out.name}, sha256: {sha}}}")
     return 0
 
 
@@ -365,6 +384,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     pi.add_argument("image", metavar="IMAGE", help="feeder image (PNG, TIFF, ...)")
     pi.add_argument("--model", metavar="M", help="orientation model saved by 'cell vision train'")
+    pi.add_argument("--model-sha256", metavar="HEX", help="refuse the model unless its file has this sha256")
     pi.add_argument("--overlay", metavar="OUT.png", help="write the image with the detections drawn on it")
     _common(pi)
     pi.set_defaults(func=_cmd_identify)
