@@ -231,7 +231,9 @@ def part_cycle_times_s(steps: Sequence[PartStep]) -> dict[str, tuple[float, bool
 
 def detail_cycle_times_s(d: Detail) -> dict[tuple[str, str], tuple[float, bool]]:
     """:func:`cycle_times_s` of a report's selected steps, by (cell, part)."""
-    return cycle_times_s(((s["cell_id"], s["part_id"]), s["t_start"], s["t_end"], bool(s["ok"])) for s in d.steps)
+    return cycle_times_s(
+        ((s["cell_id"], s["part_id"]), s["t_start"], s["t_end"], bool(s["ok"])) for s in d.steps
+    )
 
 
 # --- queries --------------------------------------------------------------------------------------------------
@@ -528,7 +530,9 @@ def summarize(d: Detail, *, ideal_cycle_s: float | None = None) -> Report:
         by_step[s["step"]].append((s["t_end"] - s["t_start"], bool(s["ok"])))
     step_times = {k: _stats([x for x, _ in v], [ok for _, ok in v]) for k, v in by_step.items()}
     cycles = detail_cycle_times_s(d)
-    part_cycle = _stats([c for c, _ in cycles.values()], [ok for _, ok in cycles.values()]) if cycles else None
+    part_cycle = (
+        _stats([c for c, _ in cycles.values()], [ok for _, ok in cycles.values()]) if cycles else None
+    )
 
     state_times: dict[str, float] = defaultdict(float)
     for sc in d.states:

@@ -213,7 +213,16 @@ def test_lab_example_mentions_the_papers_feeder_frame_and_how_to_calibrate():
 def test_readme_pictures_exist_are_small_pngs_and_made_by_the_script():
     pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", _readme())
     hmi = {f"docs/hmi-{page}.png" for page in ("overview", "cameras", "pallet", "lot")}
-    assert set(pictures) == {"docs/feeder-identify.png", "docs/closeup-inspect.png", "docs/recipe-qualify.png", "docs/report-screenshot.png"} | hmi
+    assert (
+        set(pictures)
+        == {
+            "docs/feeder-identify.png",
+            "docs/closeup-inspect.png",
+            "docs/recipe-qualify.png",
+            "docs/report-screenshot.png",
+        }
+        | hmi
+    )
     script = (REPO / "scripts" / "make_docs_images.py").read_text(encoding="utf-8")
     script += (REPO / "scripts" / "report-screenshot.sh").read_text(encoding="utf-8")  # the HTML report's
     browser_test = (REPO / "tests" / "test_hmi_browser.py").read_text(encoding="utf-8")

@@ -20,7 +20,20 @@ from adapters.errors import DeviceError
 from cell.errors import InputError
 
 # Order is the order in ``cell --help``.
-GROUPS = ("run", "lot", "report", "db", "recipe", "vision", "device", "sim", "bench", "packml", "packtags", "hmi")
+GROUPS = (
+    "run",
+    "lot",
+    "report",
+    "db",
+    "recipe",
+    "vision",
+    "device",
+    "sim",
+    "bench",
+    "packml",
+    "packtags",
+    "hmi",
+)
 
 
 class _Parser(argparse.ArgumentParser):
