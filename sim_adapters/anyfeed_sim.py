@@ -5,9 +5,10 @@ The simulator speaks the bytes of ``reference/protocols.md`` §1, so the real dr
 
 * ASCII lines terminated by CR; the command line is echoed by default;
 * a motion in the ready state answers ``m11``/``m21`` (random order) after ~50 ms and ``m10``/``m20``
-  (random order) after the modelled duration ``reps * t_rep(speed)``, ``t_rep`` falling linearly from
-  0.6 s at speed 1 to 0.15 s at speed 10; homing ``x=16`` takes 1 s and reset ``x=30`` 0.5 s;
-  every duration is multiplied by ``time_scale`` (1.0 real time, 0.01 fast tests, 0 no waiting);
+  (random order) after the modelled duration of ``sim_adapters.timing`` (``feeder_motion_s``: ``reps *
+  t_rep(speed)``, longer for dispense and purge; the same model as the in-process feeder); homing ``x=16``
+  and reset ``x=30`` take ``FEEDER_INIT_S`` and ``FEEDER_RESET_S``; every duration is multiplied by
+  ``time_scale`` (1.0 real time, 0.01 fast tests, 0 no waiting);
 * states: not initialised (motion answers ``m16``/``m26``), ready, and a latched fault per motor
   (servo error ``m13``/``m23``, error state ``m17``/``m27``) that answers every motion and homing until
   ``x=30``; ``x=31`` restores the ``ab[]`` defaults and leaves the feeder not initialised; ``S RUN``
@@ -61,6 +62,7 @@ from typing import Any, Protocol
 import structlog
 
 from adapters.protocols import FeederAction
+from sim_adapters import timing
 
 log = structlog.get_logger("sim_adapters.anyfeed_sim")
 
@@ -101,14 +103,6 @@ AB_RANGES: dict[int, tuple[int, int]] = {
     27: (0, 5),
 }
 
-#: Durations of the timing model in seconds (before ``time_scale``).
-BUSY_AFTER_S = 0.05
-T_REP_SLOW_S = 0.6  # one repetition at speed 1
-T_REP_FAST_S = 0.15  # at speed 10
-INIT_S = 1.0
-RESET_S = 0.5
-DONE_GAP_S = 0.01  # the two motors finish different motions: a little time between their reports
-
 #: Commands that only acknowledge (standard response, no motion): stop, the speeds (17..23), trigger
 #: interval and delay (25, 26), debug outputs (27).
 ACK_ONLY = frozenset({15, *range(17, 24), 25, 26, 27})
@@ -138,11 +132,6 @@ def parse_command(line: str) -> Command | None:
     if len(parts) == 2 and (a := _AB_RE.fullmatch(parts[0])) and (b := _X_RE.fullmatch(parts[1])):
         return Command(int(a[1]), int(a[2]), int(b[1]))
     return None
-
-
-def t_rep_s(speed: int) -> float:
-    frac = (min(max(speed, 1), 10) - 1) / 9
-    return T_REP_SLOW_S + frac * (T_REP_FAST_S - T_REP_SLOW_S)
 
 
 class Twin(Protocol):
@@ -507,11 +496,11 @@ class AnyfeedSim:
         if is_motion:
             await self._motion(x, conn, pending)
         elif x == 16:
-            await self._home(conn, INIT_S)
+            await self._home(conn, timing.FEEDER_INIT_S)
         elif x == 30:
             with self._knob_lock:
                 self._dev.faults = {1: None, 2: None}
-            await self._standard(conn, RESET_S)
+            await self._standard(conn, timing.FEEDER_RESET_S)
             with self._knob_lock:
                 self._dev.initialized = True
         elif x == 31:
@@ -529,7 +518,7 @@ class AnyfeedSim:
         self._send(conn, b)
 
     async def _standard(self, conn: _Conn, duration_s: float) -> None:
-        await self._sleep(BUSY_AFTER_S)
+        await self._sleep(timing.FEEDER_ACK_S)
         self._pair(conn, "m11", "m21")
         await self._sleep(duration_s)
         self._pair(conn, "m10", "m20")
@@ -567,16 +556,16 @@ class AnyfeedSim:
         if latched:
             self._pair(conn, latched.get(1, "m10"), latched.get(2, "m20"))
             return
-        duration_s = reps * t_rep_s(speed)
-        await self._sleep(BUSY_AFTER_S)
+        duration_s = timing.feeder_motion_s(action.value, reps, speed)
+        await self._sleep(timing.FEEDER_ACK_S)
         self._pair(conn, "m11", "m21")
         if pending.drop:
-            await self._sleep(BUSY_AFTER_S)
+            await self._sleep(timing.FEEDER_ACK_S)
             conn.drop()
             self._log.info("sim.dropped", line=f"x={x}")
             return
         if pending.no_sync:
-            await self._sleep(BUSY_AFTER_S)
+            await self._sleep(timing.FEEDER_ACK_S)
             self._send(conn, "m28")
             await self._sleep(duration_s)
             self._send(conn, "m10")
@@ -597,7 +586,7 @@ class AnyfeedSim:
         await self._sleep(duration_s)
         first = self._rng.choice((1, 2))
         self._send(conn, f"m{first}0")
-        await self._sleep(DONE_GAP_S)
+        await self._sleep(timing.FEEDER_DONE_GAP_S)
         # The parts have moved before the last report leaves, so whoever reacts to it sees the new scene.
         self.completed.append((action.value, reps, speed))
         if self.twin is not None:

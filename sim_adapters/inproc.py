@@ -1,7 +1,8 @@
 """In-process simulated devices over the digital twin, for fast full-cycle tests of the cell logic.
 
-They implement the ``adapters.protocols`` roles directly (no wire), with the same timing models and fault
-knobs as the wire-level simulators, so a lot of hundreds of parts runs in seconds. The wire-level simulators
+They implement the ``adapters.protocols`` roles directly (no wire), with the timing model of
+``sim_adapters.timing`` (shared with the wire-level simulators) and the same fault knobs, so a lot of
+hundreds of parts runs in seconds. The wire-level simulators
 (``anyfeed_sim``, ``vplus_sim``, ``gige_sim``, ``modbus_sim``) are what the real adapters are tested against;
 these exist so that the cell's decisions can be tested quickly and deterministically.
 
@@ -12,12 +13,12 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import math
 import time
 from dataclasses import dataclass, field
 
 from adapters.errors import DeviceFault, DeviceTimeout, Disconnected, InvalidCommand, NotInitialized
 from adapters.protocols import FeederAction, FeederResult, Frame, IOInputs, Light, Pose, RobotState
+from sim_adapters import timing
 from sim_adapters.twin import Twin
 
 
@@ -34,21 +35,6 @@ class SimClock:
         t0 = time.perf_counter()
         await asyncio.sleep(duration_s * self.time_scale if self.time_scale > 0 else 0)
         self.device_wall_s += time.perf_counter() - t0
-
-
-def feeder_duration_s(action: FeederAction, reps: int, speed: int) -> float:
-    """Modelled Anyfeed motion time: ~0.6 s per repetition at speed 1 down to ~0.15 s at speed 10, + 50 ms."""
-    t_rep = 0.6 - (0.45 * (speed - 1) / 9.0)
-    factor = 1.6 if action in (FeederAction.DISPENSE, FeederAction.PURGE) else 1.0
-    return 0.05 + reps * t_rep * factor
-
-
-def robot_duration_s(a: tuple[float, ...], b: tuple[float, ...], speed_pct: float) -> float:
-    """Modelled motion time: the larger of translation at 1000 mm/s and rotation at 360 deg/s, scaled by
-    speed %, plus a 50 ms settle."""
-    lin = math.dist(a[:3], b[:3]) / 1000.0
-    rot = max((abs(x - y) for x, y in zip(a[3:], b[3:], strict=True)), default=0.0) / 360.0
-    return 0.05 + max(lin, rot) * 100.0 / max(speed_pct, 1.0)
 
 
 @dataclass
@@ -84,13 +70,13 @@ class SimFeeder:
         if self.latched:
             raise DeviceFault(self.name, "error state: reset required before init", code=self.latched)
         self.faults.check("init")
-        await self.clock.device_op(1.0)
+        await self.clock.device_op(timing.FEEDER_INIT_S)
         self.initialized = True
 
     async def reset(self) -> None:
         self.faults.check("reset")
         self.latched = None
-        await self.clock.device_op(0.5)
+        await self.clock.device_op(timing.FEEDER_RESET_S)
         await self.init()
 
     async def run(
@@ -117,7 +103,7 @@ class SimFeeder:
         self.reps[action] = reps or self.reps[action]
         self.speed[action] = speed or self.speed[action]
         r, s = self.reps[action], self.speed[action]
-        duration = feeder_duration_s(action, r, s)
+        duration = timing.feeder_command_s(action, r, s)
         await self.clock.device_op(duration)
         self.twin.feeder_action(str(action), r, s)
         self.commands.append((str(action), r, s))
@@ -168,7 +154,7 @@ class SimRobot:
             raise DeviceFault(
                 self.name, "robot state unknown: read the state before moving", code="E_UNKNOWN"
             )
-        duration = robot_duration_s(self._pose.as_tuple(), pose.as_tuple(), self._speed_pct)
+        duration = timing.robot_motion_s(self._pose.as_tuple(), pose.as_tuple(), self._speed_pct)
         await self.clock.device_op(duration)
         self.motion_time_s += duration
         self.busy_s += duration
@@ -187,8 +173,8 @@ class SimRobot:
         self._check("gripper")
         if self.gripper_open is open_:
             return
-        await self.clock.device_op(0.08)
-        self.busy_s += 0.08
+        await self.clock.device_op(timing.GRIPPER_S)
+        self.busy_s += timing.GRIPPER_S
         self.gripper_open = open_
         self.twin.robot_gripper(open_, self._pose.as_tuple())
 

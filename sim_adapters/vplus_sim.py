@@ -5,9 +5,10 @@ It speaks the same bytes as ``adapters/vplus/cellserver.V2`` (superset: error an
 and the client only sees silence.
 
 Model (no kinematics): the tool pose (x, y, z mm, yaw, pitch, roll deg) and the joints are 6-vectors. A
-motion is a linear interpolation of the 6-vector lasting ``max(|dxyz|) / v_mm_s`` or ``max(|dangles|) /
-v_deg_s`` (whichever is longer), with the velocities scaled by ``speed_pct / 100`` and the duration by
-``time_scale`` (1 real time, 0 instant). As on V+, ``done`` of a motion skill is sent when the motion has
+motion is a linear interpolation of the 6-vector lasting what ``sim_adapters.timing`` says (the model the
+in-process robot uses too: ``robot_motion_s`` / ``robot_joint_motion_s``; ``v_mm_s`` and ``v_deg_s``
+override its velocities), scaled by ``time_scale`` (1 real time, 0 instant); a change of the gripper
+takes ``timing.GRIPPER_S``. As on V+, ``done`` of a motion skill is sent when the motion has
 *started*; ``break`` replies when it has finished. A new motion waits for the previous one to finish first.
 Cartesian moves leave the joints unchanged and joint moves leave the pose unchanged.
 
@@ -63,6 +64,7 @@ import numpy as np
 import structlog
 
 from adapters.vplus import LEGACY_SKILLS, MOTION_SKILLS, SKILL_ARGS
+from sim_adapters import timing
 from sim_adapters.twin_link import connect_twin
 from vision.calibration import matrix_to_zyz, zyz_to_matrix
 
@@ -138,8 +140,8 @@ class VPlusSim:
         time_scale: float = 1.0,
         twin: Any = None,
         reach: ReachBox | None = None,
-        v_mm_s: float = 500.0,
-        v_deg_s: float = 180.0,
+        v_mm_s: float = timing.ROBOT_V_MM_S,
+        v_deg_s: float = timing.ROBOT_V_DEG_S,
         speed_pct: int = 50,
         home_pose: Vec6 = DEFAULT_HOME_POSE,
     ) -> None:
@@ -287,10 +289,8 @@ class VPlusSim:
     def _duration_s(self, start: Vec6, target: Vec6) -> float:
         if self.time_scale == 0:
             return 0.0
-        scale = max(1, self.speed_pct) / 100.0
-        d_lin = max(abs(a - b) for a, b in zip(start[:3], target[:3], strict=True))
-        d_ang = max(abs(a - b) for a, b in zip(start[3:], target[3:], strict=True))
-        return max(d_lin / (self.v_mm_s * scale), d_ang / (self.v_deg_s * scale)) * self.time_scale
+        model_s = timing.robot_motion_s(start, target, self.speed_pct, v_mm_s=self.v_mm_s, v_deg_s=self.v_deg_s)
+        return model_s * self.time_scale
 
     async def _wait_motion(self) -> _Segment | None:
         seg = self._segment
@@ -314,8 +314,7 @@ class VPlusSim:
     def _joint_duration_s(self, start: Vec6, target: Vec6) -> float:
         if self.time_scale == 0:
             return 0.0
-        d = max(abs(a - b) for a, b in zip(start, target, strict=True))
-        return d / (self.v_deg_s * max(1, self.speed_pct) / 100.0) * self.time_scale
+        return timing.robot_joint_motion_s(start, target, self.speed_pct, v_deg_s=self.v_deg_s) * self.time_scale
 
     async def _run(self, seg: _Segment) -> None:
         await asyncio.sleep(seg.duration_s)
@@ -440,7 +439,8 @@ class VPlusSim:
             self.speed_pct = int(round(args[0]))
             return self._done(req_id, t_recv)
         if skill in ("gripper_open", "gripper_close", "enable_air", "disable_air"):
-            self._signals(skill)
+            if self._signals(skill) and self.time_scale > 0:
+                await asyncio.sleep(timing.GRIPPER_S * self.time_scale)  # the fingers take time to move
             return self._done(req_id, t_recv)
         if skill in MOTION_SKILLS:
             if not self.power_on:
@@ -448,18 +448,21 @@ class VPlusSim:
             return await self._motion(req_id, skill, args, t_recv)
         raise AssertionError(f"unhandled skill {skill}")  # pragma: no cover - tables above are complete
 
-    def _signals(self, skill: str) -> None:
+    def _signals(self, skill: str) -> bool:
+        """Set the gripper's signals; True when the fingers change."""
         if skill == "disable_air":
             self.signals[SIG_AIR] = False
-            return
+            return False
         self.signals[SIG_AIR] = True
         if skill == "enable_air":
-            return
+            return False
         open_ = skill == "gripper_open"
         self.signals[SIG_GRIP_CLOSE], self.signals[SIG_GRIP_OPEN] = not open_, open_
         if self.gripper_open is not open_:
             self.gripper_open = open_
             self._twin_call("robot_gripper", open_, self.current_pose())
+            return True
+        return False
 
     async def _motion(self, req_id: str, skill: str, args: tuple[float, ...], t_recv: float) -> str | None:
         if skill in ("move_joints", "move_rel_joints", "movehome"):

@@ -477,11 +477,13 @@ def test_timeout_budget_grows_with_reps_and_shrinks_with_speed():
     assert t.motion_timeout_s(5, 10) < t.motion_timeout_s(5, 1)
     assert t.t_rep_s(1) == pytest.approx(0.6) and t.t_rep_s(10) == pytest.approx(0.15)
     # the budget always covers the simulator's real-time model of the motion
-    from sim_adapters.anyfeed_sim import BUSY_AFTER_S, t_rep_s
+    from adapters.protocols import FeederAction
+    from sim_adapters.timing import feeder_command_s
 
-    for reps in (1, 10, 127):
-        for speed in (1, 10):
-            assert t.motion_timeout_s(reps, speed) > BUSY_AFTER_S + reps * t_rep_s(speed)
+    for action in FeederAction:
+        for reps in (1, 10, 127):
+            for speed in (1, 10):
+                assert t.motion_timeout_s(reps, speed) > feeder_command_s(action, reps, speed)
 
 
 def test_garbage_is_a_protocol_error_naming_the_bytes(link):
