@@ -35,6 +35,7 @@ def params_from_recipe(
         fill_min=float(fv.fill_min),
         fill_max=float(fv.fill_max),
         clearance_px=float(fv.clearance_mm) * px_per_mm if px_per_mm else 0.0,
+        px_per_mm=px_per_mm,
     )
     pol = fv.polar
     n_angles = int(pol.n_angles)

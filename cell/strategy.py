@@ -11,8 +11,11 @@ whose every condition holds wins, and the last row must be the unconditional def
 
 Inputs (:class:`FeederCounts`): ``pickable_correct`` (right side up, free of neighbours and border),
 ``correct`` (right side up, pickable or not), ``incorrect`` (upside down), ``unknown`` (classifier not
-confident), ``total`` (every washer-sized blob), and the context counters ``flips_since_pick`` and
-``empty_dispenses`` kept by the controller.
+confident), ``total`` (every washer the image shows: the washer-sized blobs plus the estimated washers in
+clusters, so a pile counts with its size), ``clusters`` (blobs holding several washers: touching groups
+and piles, see ``vision.identify.Cluster``), ``piled`` (estimated washers in those clusters; they are
+never pickable), and the context counters ``flips_since_pick`` and ``empty_dispenses`` kept by the
+controller.
 
 A condition is an integer (equality) or a string ``"<op><n>"`` with op one of ``== != >= <= > <``.
 """
@@ -59,6 +62,8 @@ class FeederCounts:
     incorrect: int = 0
     unknown: int = 0
     total: int = 0
+    clusters: int = 0
+    piled: int = 0
     flips_since_pick: int = 0
     empty_dispenses: int = 0
 
@@ -76,6 +81,13 @@ class FeederCounts:
                 f"FeederCounts.total = {self.total}: must be >= correct + incorrect + unknown "
                 f"({self.correct + self.incorrect + self.unknown})"
             )
+        if self.piled < 2 * self.clusters or (self.piled > 0 and self.clusters == 0):
+            raise ValueError(
+                f"FeederCounts.piled = {self.piled}: must be >= 2 per cluster ({self.clusters} clusters), "
+                "and 0 without clusters"
+            )
+        if self.piled > self.total:
+            raise ValueError(f"FeederCounts.total = {self.total}: must be >= piled ({self.piled})")
 
 
 COUNT_NAMES: tuple[str, ...] = tuple(f.name for f in fields(FeederCounts))
@@ -215,6 +227,8 @@ DEFAULT_TABLE: tuple[dict[str, Any], ...] = (
     {"when": {"total": 0, "empty_dispenses": ">=1"}, "then": "dispense", "reps": 6},
     {"when": {"total": 0}, "then": "dispense"},
     {"when": {"total": ">40"}, "then": "purge", "reps": 5},
+    {"when": {"piled": ">=12"}, "then": "purge", "reps": 3},
+    {"when": {"clusters": ">=1"}, "then": "flip"},
     {"when": {"correct": ">=1", "total": ">20"}, "then": "feed-backward"},
     {"when": {"correct": ">=1"}, "then": "feed-forward"},
     {"when": {"incorrect": ">=1"}, "then": "flip"},

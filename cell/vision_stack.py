@@ -99,12 +99,17 @@ class VisionStack:
         scores = [o.score for o in orientations] if orientations else [None] * len(ident.washers)
         correct = [i for i, lab in enumerate(labels) if lab == "correct"]
         pickable = [i for i in correct if ident.washers[i].pickable]
+        # A touching cluster is one entry of the washer list: it counts with its estimated size instead.
+        in_list = sum(1 for c in ident.clusters if c.kind == "touching")
+        piled = sum(c.est_washers for c in ident.clusters)
         counts = FeederCounts(
             pickable_correct=len(pickable),
             correct=len(correct),
             incorrect=sum(1 for lab in labels if lab == "incorrect"),
             unknown=sum(1 for lab in labels if lab == "unknown"),
-            total=len(ident.washers),
+            total=len(ident.washers) - in_list + piled,
+            clusters=len(ident.clusters),
+            piled=piled,
         )
         ref = f"{self.camera_name}:{frame_id}"
         targets: list[Target] = []

@@ -9,6 +9,20 @@ Every part is in exactly one place at any time: ``hopper``, ``surface``, ``gripp
 ``reject_bin``, ``purged`` (out through the purge gate) or ``floor`` (dropped somewhere else: lost).
 ``conservation()`` checks that nothing appears or disappears.
 
+Feeder physics
+--------------
+Washers are rigid discs of the recipe's outer diameter inside the surface's four walls. A surface part lies
+on ``layer`` 0 (the plate) or on top of others (``layer`` >= 1: a pile). :func:`settle_discs` resolves each
+layer in vectorised form (numpy over all pairs of the layer, a few dozen relaxation sweeps): discs of one
+layer do not overlap (beyond ``OVERLAP_TOL_MM``) and stay inside the walls; a disc that finds no room in a
+jam climbs onto the layer above, and one on a higher layer with nothing beneath it falls down. Conveying
+towards a wall (feed or flip forward / backward) drives the washers into it: a washer driven at least
+``climb_overlap_frac`` of a diameter into one that the wall stops rides up onto it, so washers pushed against
+the front wall pile up as on a real feeder. Every motion shakes the piles down first (their washers are
+driven again, and pile up again only where they are still pushed into a wall): feeding backward, flipping
+and purging away from the front wall clear them; purge runs the surface backwards with the gate open and
+the washers that cross the rear edge leave.
+
 Frames
 ------
 * Feeder plane: mm, origin at the rear-left corner of the usable surface, +x along the feed direction
@@ -55,6 +69,7 @@ class TwinPart:
     y_mm: float = 0.0
     rotation_deg: float = 0.0
     slot: tuple[int, int, int] | None = None  # (pallet number, row, col) when palletized
+    layer: int = 0  # on the surface: 0 on the plate, >= 1 lying on other washers (a pile)
 
 
 @dataclass(frozen=True)
@@ -78,6 +93,7 @@ class TwinConfig:
     dispense_per_rep: float = 2.5  # mean washers dropped per dispense repetition
     feed_step_mm: float = 12.0  # mean travel per feed repetition
     flip_p: float = 0.5  # chance that one flip repetition turns a washer over
+    climb_overlap_frac: float = 0.5  # driven this far (x OD) into a washer stopped by a wall: rides up on it
     pick_tolerance_mm: float = 1.2  # the gripper fingers still enter the hole this far off centre
     pick_height_tolerance_mm: float = 1.5
     place_tolerance_mm: float = 2.5
@@ -87,6 +103,101 @@ class TwinConfig:
     closeup_px_per_mm: float = 36.0
     inspection_tolerance_mm: float = 3.0
     grip_with_open: bool = True  # inner-hole gripper: opening the fingers holds the part
+
+
+#: Discs of one layer may overlap this much (mm) after settling: the relaxation stops there.
+OVERLAP_TOL_MM = 0.05
+#: Piles higher than this are not resolved further (the top layer is left as it falls).
+MAX_LAYERS = 4
+_RELAX_SWEEPS = 80
+
+
+def _clamp(xy: np.ndarray, radius_mm: float, surface_mm: tuple[float, float]) -> np.ndarray:
+    w, h = surface_mm
+    return np.clip(xy, [radius_mm, radius_mm], [w - radius_mm, h - radius_mm])
+
+
+def _overlaps(xy: np.ndarray, radius_mm: float, tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i < j) of discs overlapping by more than ``tol_mm``."""
+    d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+    return np.nonzero(np.triu(d < 2 * radius_mm - tol_mm, 1))
+
+
+def _relax(
+    xy: np.ndarray, radius_mm: float, surface_mm: tuple[float, float], tol_mm: float, sweeps: int
+) -> np.ndarray:
+    """Push overlapping discs of one layer apart, all pairs at once per sweep (Jacobi), inside the walls."""
+    xy = _clamp(xy, radius_mm, surface_mm)
+    n = len(xy)
+    if n < 2:
+        return xy
+    eye = np.eye(n, dtype=bool)
+    for _ in range(sweeps):
+        diff = xy[:, None, :] - xy[None, :, :]  # (n, n, 2): from j to i
+        d = np.hypot(diff[..., 0], diff[..., 1])
+        over = (d < 2 * radius_mm - tol_mm) & ~eye
+        if not over.any():
+            break
+        # coincident centres: separate along a fixed direction, i away from j by index order
+        tiny = d < 1e-6
+        sign = np.where(np.arange(n)[:, None] > np.arange(n)[None, :], 1.0, -1.0)
+        ux = np.where(tiny, sign, diff[..., 0] / np.where(tiny, 1.0, d))
+        uy = np.where(tiny, 0.0, diff[..., 1] / np.where(tiny, 1.0, d))
+        # each disc of a pair moves half the overlap (plus a hair, so touching discs end just apart)
+        push = np.where(over, (2 * radius_mm - d) / 2 + tol_mm / 4, 0.0)
+        xy = xy + np.stack([(push * ux).sum(1), (push * uy).sum(1)], 1)
+        xy = _clamp(xy, radius_mm, surface_mm)
+    return xy
+
+
+def settle_discs(
+    xy: np.ndarray,
+    layer: np.ndarray,
+    radius_mm: float,
+    surface_mm: tuple[float, float],
+    *,
+    tol_mm: float = OVERLAP_TOL_MM,
+    max_layers: int = MAX_LAYERS,
+    sweeps: int = _RELAX_SWEEPS,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Settle discs of ``radius_mm`` at ``xy`` (n, 2; mm) on ``layer`` (n,) inside ``surface_mm``.
+
+    Returns new (xy, layer): every disc inside the walls; discs of one layer (below ``max_layers``) overlap by
+    at most ``tol_mm``; a disc on layer L >= 1 overlaps some disc of layer L - 1 (it lies on it). Discs left
+    overlapping after the relaxation of their layer (a jam: no room) climb one layer up; unsupported ones
+    fall down. Pure function: vectorised over all pairs of a layer, no per-pair Python loop.
+    """
+    xy = _clamp(np.asarray(xy, np.float64).reshape(-1, 2).copy(), radius_mm, surface_mm)
+    layer = np.clip(np.asarray(layer, np.int64).reshape(-1).copy(), 0, max_layers)
+    if len(xy) == 0:
+        return xy, layer
+    for _ in range(max_layers + 2):  # rounds: a disc that fell is settled on its new layer in the next one
+        for lv in range(max_layers):
+            idx = np.flatnonzero(layer == lv)
+            if len(idx) == 0:
+                continue
+            xy[idx] = _relax(xy[idx], radius_mm, surface_mm, tol_mm, sweeps)
+            i, j = _overlaps(xy[idx], radius_mm, tol_mm)
+            if len(j):
+                # the later disc of each jammed pair climbs (which one is arbitrary: both have no room)
+                layer[idx[np.unique(j)]] = lv + 1
+        dropped = False
+        for lv in range(1, max_layers + 1):
+            up, down = np.flatnonzero(layer == lv), np.flatnonzero(layer == lv - 1)
+            if len(up) == 0:
+                continue
+            if len(down) == 0:
+                layer[up] = lv - 1
+                dropped = True
+                continue
+            d = np.hypot(xy[up, None, 0] - xy[None, down, 0], xy[up, None, 1] - xy[None, down, 1])
+            unsupported = up[~(d < 2 * radius_mm - tol_mm).any(1)]
+            if len(unsupported):
+                layer[unsupported] = lv - 1
+                dropped = True
+        if not dropped:
+            break
+    return xy, layer
 
 
 class Twin:
@@ -142,7 +253,7 @@ class Twin:
             w, h = self.config.surface_mm
             r = self.config.geometry.od_mm / 2
             for p in hopper:
-                p.location = "surface"
+                p.location, p.layer = "surface", 0
                 p.x_mm = float(self._rng.uniform(r, w - r))
                 p.y_mm = float(self._rng.uniform(r, h - r))
                 p.rotation_deg = float(self._rng.uniform(0, 360))
@@ -206,6 +317,19 @@ class Twin:
     def _surface(self) -> list[TwinPart]:
         return [p for p in self.parts if p.location == "surface"]
 
+    def surface_layers(self) -> Counter:
+        """Washers on the surface per layer (0: on the plate, >= 1: in piles)."""
+        with self._lock:
+            return Counter(p.layer for p in self._surface())
+
+    def _shake_down(self) -> list[TwinPart]:
+        """A motion starts: the vibration brings every pile down onto the plate (settling stacks it again
+        where there is no room)."""
+        surf = self._surface()
+        for p in surf:
+            p.layer = 0
+        return surf
+
     def _dispense(self, reps: int) -> None:
         n = int(self._rng.poisson(self.config.dispense_per_rep * reps))
         hopper = [p for p in self.parts if p.location == "hopper"]
@@ -213,6 +337,7 @@ class Twin:
         r = self.config.geometry.od_mm / 2
         for p in hopper[:n]:
             p.location = "surface"
+            p.layer = 0
             # the bulk container drops parts onto the rear of the surface
             p.x_mm = float(self._rng.uniform(r, min(w * 0.35, w - r)))
             p.y_mm = float(self._rng.uniform(r, h - r))
@@ -221,56 +346,66 @@ class Twin:
 
     def _flip(self, reps: int, shift: float) -> None:
         p_turn = 1.0 - (1.0 - self.config.flip_p) ** reps  # probability of an odd number of turns, roughly
-        for p in self._surface():
+        surf = self._shake_down()
+        for p in surf:
             if self._rng.random() < p_turn:
                 p.correct = not p.correct
             p.x_mm += float(self._rng.normal(shift * self.config.feed_step_mm * 0.5 * reps, 6.0))
             p.y_mm += float(self._rng.normal(0.0, 6.0))
             p.rotation_deg = float(self._rng.uniform(0, 360))
+        if shift:
+            self._drive_into_wall(surf, shift)
 
     def _feed(self, reps: int, direction: float) -> None:
-        for p in self._surface():
+        surf = self._shake_down()
+        for p in surf:
             p.x_mm += direction * float(self._rng.normal(self.config.feed_step_mm * reps, 2.0))
             p.y_mm += float(self._rng.normal(0.0, 2.5))
             p.rotation_deg = (p.rotation_deg + float(self._rng.normal(0, 20))) % 360
+        self._drive_into_wall(surf, direction)
+
+    def _drive_into_wall(self, surf: list[TwinPart], direction: float) -> None:
+        """Washers conveyed in ``direction`` (+1 towards the front wall, -1 towards the rear) that the wall
+        stops cannot give way: one driven deep into such a washer rides up onto it (a pile)."""
+        if not surf:
+            return
+        w, _h = self.config.surface_mm
+        r = self.config.geometry.od_mm / 2
+        x = np.array([p.x_mm for p in surf])
+        y = np.array([p.y_mm for p in surf])
+        wall_x = w - r if direction > 0 else r
+        stopped = (x >= wall_x) if direction > 0 else (x <= wall_x)
+        x = np.clip(x, r, w - r)
+        if not stopped.any() or stopped.all():
+            for p, xi in zip(surf, x, strict=True):
+                p.x_mm = float(xi)
+            return
+        s_idx, m_idx = np.flatnonzero(stopped), np.flatnonzero(~stopped)
+        d = np.hypot(x[m_idx, None] - x[None, s_idx], y[m_idx, None] - y[None, s_idx])
+        climbs = (d < 2 * r * (1.0 - self.config.climb_overlap_frac)).any(1)
+        for k, p in enumerate(surf):
+            p.x_mm = float(x[k])
+        for k in m_idx[climbs]:
+            surf[k].layer = 1
 
     def _purge(self, reps: int) -> None:
         # Purge runs the surface backwards with the gate open: parts near the rear edge leave the surface.
-        for p in self._surface():
+        for p in self._shake_down():
             p.x_mm -= float(self._rng.normal(self.config.feed_step_mm * 2 * reps, 3.0))
             if p.x_mm < 0:
                 p.location = "purged"
+                p.layer = 0
 
     def _settle(self) -> None:
-        """Keep parts inside the walls and push overlapping ones apart; some stay touching, as on a real feeder."""
+        """Walls and piles (see :func:`settle_discs`); some washers stay touching, as on a real feeder."""
         surf = self._surface()
-        w, h = self.config.surface_mm
-        r = self.config.geometry.od_mm / 2
-        for _ in range(12):
-            moved = False
-            for p in surf:
-                p.x_mm = min(max(p.x_mm, r), w - r)
-                p.y_mm = min(max(p.y_mm, r), h - r)
-            if len(surf) < 2:
-                break
-            xy = np.array([[p.x_mm, p.y_mm] for p in surf])
-            d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
-            np.fill_diagonal(d, np.inf)
-            # washers are rigid discs: they cannot overlap (touching, d = 2r, is allowed)
-            ii, jj = np.nonzero(np.triu(d < 2 * r - 0.05))
-            for i, j in zip(ii, jj, strict=True):
-                a, b = surf[i], surf[j]
-                dx, dy = b.x_mm - a.x_mm, b.y_mm - a.y_mm
-                dist = math.hypot(dx, dy) or 1e-6
-                push = (2 * r - dist) / 2 + 0.02
-                ux, uy = (dx / dist, dy / dist) if dist > 1e-5 else (1.0, 0.0)
-                a.x_mm -= ux * push
-                a.y_mm -= uy * push
-                b.x_mm += ux * push
-                b.y_mm += uy * push
-                moved = True
-            if not moved:
-                break
+        if not surf:
+            return
+        xy = np.array([[p.x_mm, p.y_mm] for p in surf])
+        layer = np.array([p.layer for p in surf])
+        xy, layer = settle_discs(xy, layer, self.config.geometry.od_mm / 2, self.config.surface_mm)
+        for p, (x, y), lv in zip(surf, xy, layer, strict=True):
+            p.x_mm, p.y_mm, p.layer = float(x), float(y), int(lv)
 
     # ------------------------------------------------------------------ robot
     def robot_to_feeder(self, pose: tuple[float, ...]) -> np.ndarray:
@@ -314,8 +449,11 @@ class Twin:
         if not surf:
             self.events.append(("grip_empty", None, "no part on the surface"))
             return
-        d = [math.hypot(p.x_mm - u, p.y_mm - v) for p in surf]
-        k = int(np.argmin(d))
+        d = np.array([math.hypot(p.x_mm - u, p.y_mm - v) for p in surf])
+        # the fingers reach the top washer of a pile first
+        layers = np.array([p.layer for p in surf])
+        near = d <= self.config.pick_tolerance_mm
+        k = int(np.argmin(d)) if not near.any() else int(np.lexsort((d, -layers, ~near))[0])
         if d[k] > self.config.pick_tolerance_mm:
             self.events.append(("grip_empty", None, f"nearest part {d[k]:.2f} mm off centre"))
             return
@@ -355,7 +493,7 @@ class Twin:
         u, v, w = self.robot_to_feeder(pose) if pose is not None else (math.nan,) * 3
         sw, sh = c.surface_mm
         if 0 <= u <= sw and 0 <= v <= sh and w < 50:
-            held.location, held.x_mm, held.y_mm = "surface", float(u), float(v)
+            held.location, held.x_mm, held.y_mm, held.layer = "surface", float(u), float(v), 0
             self._settle()
             self.events.append(("released_on_feeder", held.uid, f"({u:.1f}, {v:.1f}) mm"))
             return

@@ -110,7 +110,7 @@ BAD = [
     (
         "bad-strategy-action",
         _replace("then: feed-backward", "then: shake"),
-        ["feeder.strategy.4.then = 'shake'", "must be 'pick'"],
+        ["feeder.strategy.6.then = 'shake'", "must be 'pick'"],
     ),
     (
         "bad-strategy-condition",
@@ -120,7 +120,7 @@ BAD = [
     (
         "strategy-without-default-row",
         _replace("    - {when: {}, then: flip}\n", ""),
-        ["feeder.strategy.7.when", "last row must be the default"],
+        ["feeder.strategy.9.when", "last row must be the default"],
     ),
     (
         "pallet-pitch-below-od",

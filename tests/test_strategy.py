@@ -28,15 +28,21 @@ def _strategy(rows=DEFAULT_TABLE) -> FeederStrategy:
 DEFAULT_CASES = [
     (FeederCounts(pickable_correct=1, correct=3, incorrect=2, total=5), Action.PICK, 0),
     (FeederCounts(pickable_correct=2, correct=2, total=50), Action.PICK, 0),  # pick even when crowded
+    (FeederCounts(pickable_correct=1, correct=1, total=9, clusters=2, piled=8), Action.PICK, 0),
     (FeederCounts(total=0, empty_dispenses=1), Action.DISPENSE, 1),
     (FeederCounts(total=0), Action.DISPENSE, 2),
     (FeederCounts(correct=5, incorrect=30, unknown=6, total=41), Action.PURGE, 3),
-    (FeederCounts(correct=2, incorrect=19, total=21), Action.FEED_BACKWARD, 4),
-    (FeederCounts(correct=2, incorrect=18, total=20), Action.FEED_FORWARD, 5),
-    (FeederCounts(correct=1, total=1), Action.FEED_FORWARD, 5),
-    (FeederCounts(incorrect=4, unknown=1, total=5, flips_since_pick=3), Action.FLIP, 6),
-    (FeederCounts(unknown=2, total=2), Action.FLIP, 7),
-    (FeederCounts(total=3), Action.FLIP, 8),  # blobs none of which was classified
+    # a pile the washer list cannot count: total holds its estimated washers, so the purge row sees it
+    (FeederCounts(correct=1, incorrect=2, total=43, clusters=1, piled=40), Action.PURGE, 3),
+    (FeederCounts(incorrect=1, total=13, clusters=1, piled=12), Action.PURGE, 4),
+    (FeederCounts(correct=2, incorrect=3, total=9, clusters=2, piled=5), Action.FLIP, 5),
+    (FeederCounts(total=2, clusters=1, piled=2), Action.FLIP, 5),  # nothing but one touching pair
+    (FeederCounts(correct=2, incorrect=19, total=21), Action.FEED_BACKWARD, 6),
+    (FeederCounts(correct=2, incorrect=18, total=20), Action.FEED_FORWARD, 7),
+    (FeederCounts(correct=1, total=1), Action.FEED_FORWARD, 7),
+    (FeederCounts(incorrect=4, unknown=1, total=5, flips_since_pick=3), Action.FLIP, 8),
+    (FeederCounts(unknown=2, total=2), Action.FLIP, 9),
+    (FeederCounts(total=3), Action.FLIP, 10),  # blobs none of which was classified
 ]
 
 
@@ -161,6 +167,11 @@ def test_missing_motion_params_refused():
         ({"pickable_correct": 2, "correct": 1, "total": 2}, "pickable_correct = 2"),
         ({"correct": 3, "incorrect": 3, "total": 5}, "total = 5"),
         ({"total": 1.0}, "integer"),
+        ({"clusters": -1}, "clusters = -1"),
+        ({"piled": True, "clusters": 1, "total": 2}, "piled = True"),
+        ({"clusters": 2, "piled": 3, "total": 3}, "piled = 3: must be >= 2 per cluster"),
+        ({"clusters": 0, "piled": 2, "total": 2}, "and 0 without clusters"),
+        ({"clusters": 1, "piled": 4, "total": 3}, "must be >= piled"),
     ],
 )
 def test_bad_counts_refused(kwargs, message):

@@ -33,6 +33,13 @@ Pipeline
    ``radius_px * border_radius_scale`` leaves the image is marked ``border`` (its polar image would read
    outside the frame).
 
+7. **Clusters** (``Identification.clusters``, see :func:`find_clusters`): what the washer list cannot count
+   one by one. A *touching* cluster is a merged component of the washer list (several washers in one
+   blob, counted there once); a *pile* is any other foreground component, away from the image edge, of at
+   least 1.5 washers' area and at least washer-wide (washers pushed together against a wall, lying on each
+   other): it is not in the washer list at all. Each cluster has its area (px, and mm^2 when
+   ``IdentifyParams.px_per_mm`` is set) and an estimated washer count, area / one washer's area.
+
 Conventions: pixel coordinates ``x`` = column, ``y`` = row, origin at the top-left pixel centre. Washers are
 returned in **raster order of their centres**: by ``y_px``, then ``x_px``, then component label; ``index``
 is the position in that order.
@@ -95,6 +102,7 @@ class IdentifyParams:
     breaks into specks; the raised threshold keeps it whole. 0 is plain Otsu.
     ``border_radius_scale``: the washer disc of ``radius_px * border_radius_scale`` must lie inside the image
     (use the polar feature radius scale, so features never read outside the frame).
+    ``px_per_mm``: camera scale, only used to report cluster areas in mm^2 (None: px only).
     """
 
     size_px: tuple[float, float] = (35.0, 55.0)
@@ -110,6 +118,7 @@ class IdentifyParams:
     flatten: bool = True
     close_px: int | None = None
     grey_ring_frac: float = 0.2
+    px_per_mm: float | None = None
 
     def __post_init__(self) -> None:
         lo, hi = (float(v) for v in self.size_px)
@@ -132,6 +141,8 @@ class IdentifyParams:
             raise VisionInputError(f"grey_ring_frac = {self.grey_ring_frac}: must be in [0, 1)")
         if self.border_radius_scale < 1:
             raise VisionInputError(f"border_radius_scale = {self.border_radius_scale}: must be >= 1")
+        if self.px_per_mm is not None and not (float(self.px_per_mm) > 0):
+            raise VisionInputError(f"px_per_mm = {self.px_per_mm}: must be > 0 or None")
 
     def closing_px(self) -> int:
         """Kernel of the binary closing that joins a washer broken up by reflections (odd, px)."""
@@ -149,6 +160,7 @@ class IdentifyParams:
         if not (0 <= size_tol_frac < 1):
             raise VisionInputError(f"size_tol_frac = {size_tol_frac}: must be in [0, 1)")
         d_px = od_mm * px_per_mm
+        kw.setdefault("px_per_mm", px_per_mm)
         return cls(
             size_px=(d_px * (1 - size_tol_frac), d_px * (1 + size_tol_frac)),
             clearance_px=clearance_mm * px_per_mm,
@@ -175,6 +187,32 @@ class Washer:
     label: int = field(default=0, compare=False)
 
 
+#: Kinds of :class:`Cluster`.
+CLUSTER_KINDS = {
+    "touching": "several washers merged into one blob; counted once in the washer list",
+    "pile": "a blob of washers pushed together or lying on each other; not in the washer list",
+}
+
+
+@dataclass(frozen=True)
+class Cluster:
+    """A blob holding more than one washer (see ``CLUSTER_KINDS``). Box, area and centroid are the
+    connected component's; ``est_washers`` = round(area / one washer's area), at least 2; ``area_mm2`` is
+    None without ``IdentifyParams.px_per_mm``."""
+
+    kind: str
+    left: int
+    top: int
+    width: int
+    height: int
+    area_px: int
+    area_mm2: float | None
+    x_px: float
+    y_px: float
+    est_washers: int
+    label: int = field(default=0, compare=False)
+
+
 @dataclass(frozen=True)
 class Identification:
     """Result of :func:`identify`. ``table`` is the paper's component table (structured array, dtype
@@ -185,6 +223,7 @@ class Identification:
     n_components: int
     table: np.ndarray
     image_shape: tuple[int, int]
+    clusters: tuple[Cluster, ...] = ()
 
     @property
     def pickable(self) -> tuple[Washer, ...]:
@@ -397,6 +436,49 @@ def _clearance_blocked(
     return blocked
 
 
+def find_clusters(
+    table: np.ndarray,
+    params: IdentifyParams,
+    ref_area_px: float,
+    counted: np.ndarray,
+    merged: np.ndarray,
+    at_border: np.ndarray,
+) -> tuple[Cluster, ...]:
+    """Clusters among the components of ``table``: the ``merged`` ones (touching groups already in the
+    washer list) and piles, i.e. components not ``counted`` as a washer or a washer piece, not ``at_border``
+    (a component touching the image edge may be a wall or the dark frame of the plate), with at least 1.5x ``ref_area_px`` (one washer's area) and at least 0.8 of the smallest
+    washer size wide on their short side (a long thin shadow or scratch is no pile). Raster order of the
+    centroids."""
+    if len(table) == 0:
+        return ()
+    cw = table["width"].astype(np.float64)
+    ch = table["height"].astype(np.float64)
+    area = table["area"].astype(np.float64)
+    pile = ~counted & ~merged & ~at_border & (area >= 1.5 * ref_area_px)
+    pile &= np.minimum(cw, ch) >= 0.8 * params.size_px[0]
+    px_per_mm = params.px_per_mm
+    out = []
+    for comp in np.flatnonzero(merged | pile):
+        a = int(table["area"][comp])
+        out.append(
+            Cluster(
+                kind="touching" if merged[comp] else "pile",
+                left=int(table["left"][comp]),
+                top=int(table["top"][comp]),
+                width=int(table["width"][comp]),
+                height=int(table["height"][comp]),
+                area_px=a,
+                area_mm2=a / (px_per_mm * px_per_mm) if px_per_mm else None,
+                x_px=float(table["x_center"][comp]),
+                y_px=float(table["y_center"][comp]),
+                est_washers=max(2, int(round(a / max(ref_area_px, 1.0)))),
+                label=int(comp) + 1,
+            )
+        )
+    out.sort(key=lambda c: (c.y_px, c.x_px, c.label))
+    return tuple(out)
+
+
 def identify(image: np.ndarray, params: IdentifyParams | None = None) -> Identification:
     """Find the washers in a Mono8 feeder image. See the module docstring for the method."""
     params = params or IdentifyParams()
@@ -543,7 +625,8 @@ def identify(image: np.ndarray, params: IdentifyParams | None = None) -> Identif
         )
         for i, (c, x, y, r, why) in enumerate(rows)
     )
-    return Identification(float(thr), washers, int(n_labels - 1), table, (h, w))
+    clusters = find_clusters(table, params, ref_area, single | border_piece, merged, at_border)
+    return Identification(float(thr), washers, int(n_labels - 1), table, (h, w), clusters)
 
 
 def match_points(
