@@ -152,6 +152,13 @@ class SimulationSection(_Section):
     miss_rate: float = Field(default=0.0, ge=0, le=1)
     drop_rate: float = Field(default=0.0, ge=0, le=1)
     auto_pallet_exchange: bool = Field(default=True, description="a simulated operator swaps full pallets")
+    hopper_refill_parts: int = Field(
+        default=0,
+        ge=0,
+        le=100_000,
+        description="a simulated operator pours this many washers into the hopper on HOPPER_EMPTY "
+        "(in-process simulated cell only); 0: there is no simulated operator",
+    )
     twin_socket: str = Field(default="/tmp/washer-cell-twin.sock")
     feeder_port: int = Field(default=4001, ge=1024, le=65535)
     robot_port: int = Field(default=1234, ge=1024, le=65535)

@@ -13,6 +13,7 @@ from cell.model_store import obtain_model
 from cell.packml import State
 from cell.recipe import Recipe
 from cell.report import build_report
+from cell.sim_operator import attach_hopper_refill
 from cell.trace_writer import TraceWriter
 from cell.vision_stack import VisionStack
 
@@ -26,6 +27,7 @@ class Session:
     controller: CellController
     trace: TraceWriter
     sim: assemble.SimCell | None
+    hopper_refill: bool = False  # a simulated operator refills the hopper on HOPPER_EMPTY
 
     async def run(self, exit_states: frozenset[State] = frozenset({State.COMPLETE})) -> State:
         """Run until the unit rests in one of ``exit_states`` (an unattended run also ends in Aborted or
@@ -103,8 +105,11 @@ def open_session(
         on_progress=on_progress,
         pallet_operator=pallet_operator,
     )
+    refill = sim is not None and cfg.simulation.hopper_refill_parts > 0
+    if refill:
+        attach_hopper_refill(controller, sim.twin, cfg.simulation.hopper_refill_parts)
     if not lookahead:
         controller.settings = type(controller.settings)(
             **{**controller.settings.__dict__, "lookahead": False}
         )
-    return Session(cfg, recipe, db_path, lot_id, controller, trace, sim)
+    return Session(cfg, recipe, db_path, lot_id, controller, trace, sim, hopper_refill=refill)

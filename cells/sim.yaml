@@ -34,6 +34,7 @@ model:
   seed: 11
 simulation:
   hopper_parts: 400
+  hopper_refill_parts: 400   # a simulated operator refills the hopper on HOPPER_EMPTY (long lots finish)
   defect_rate: 0.12
   seed: 1
   time_scale: 0.0

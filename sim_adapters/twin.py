@@ -36,6 +36,7 @@ The twin is thread-safe (one lock): simulators running in threads or serving sep
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 from collections import Counter
@@ -209,6 +210,10 @@ class Twin:
         self._feeder_R = zyz_to_matrix(*config.feeder_frame[3:])  # feeder plane axes in the robot frame
         self._feeder_t = np.asarray(config.feeder_frame[:3], float)
         self.parts: list[TwinPart] = []
+        # Indexes of the places parts leave again, so that a long lot (thousands of parts on pallets) costs
+        # the same per part as a short one: every location change goes through _move.
+        self._at: dict[str, dict[int, TwinPart]] = {loc: {} for loc in ("hopper", "surface", "gripper")}
+        self._slots: dict[tuple[int, int, int], int] = {}
         self._next_uid = 1
         self.pallet_number = 1
         self.pallets_done = 0
@@ -232,8 +237,21 @@ class Twin:
                 defects: tuple[ToothDefect, ...] = ()
                 if self._rng.random() < self.config.defect_rate:
                     defects = (self._random_defect(),)
-                self.parts.append(TwinPart(self._next_uid, bool(self._rng.random() < 0.5), defects))
+                part = TwinPart(self._next_uid, bool(self._rng.random() < 0.5), defects)
+                self.parts.append(part)
+                self._at["hopper"][part.uid] = part
                 self._next_uid += 1
+
+    def _move(self, part: TwinPart, location: str, slot: tuple[int, int, int] | None = None) -> None:
+        """Put ``part`` in ``location`` (``slot`` on a pallet), keeping the indexes."""
+        self._at.get(part.location, {}).pop(part.uid, None)
+        part.location = location
+        part.layer = 0
+        if location in self._at:
+            self._at[location][part.uid] = part
+        if location == "pallet" and slot is not None:
+            part.slot = slot
+            self._slots[slot] = part.uid
 
     def _random_defect(self) -> ToothDefect:
         g = self.config.geometry
@@ -249,11 +267,11 @@ class Twin:
         """An operator pours ``n`` washers from the hopper straight onto the surface (all right side up, all
         upside down, or random with ``correct=None``); returns how many there were."""
         with self._lock:
-            hopper = [p for p in self.parts if p.location == "hopper"][: int(n)]
+            hopper = list(self._at["hopper"].values())[: int(n)]
             w, h = self.config.surface_mm
             r = self.config.geometry.od_mm / 2
             for p in hopper:
-                p.location, p.layer = "surface", 0
+                self._move(p, "surface")
                 p.x_mm = float(self._rng.uniform(r, w - r))
                 p.y_mm = float(self._rng.uniform(r, h - r))
                 p.rotation_deg = float(self._rng.uniform(0, 360))
@@ -276,15 +294,15 @@ class Twin:
 
     def held_part(self) -> TwinPart | None:
         with self._lock:
-            return next((p for p in self.parts if p.location == "gripper"), None)
+            return next(iter(self._at["gripper"].values()), None)
 
     def surface_parts(self) -> list[TwinPart]:
         with self._lock:
-            return [replace(p) for p in self.parts if p.location == "surface"]
+            return [replace(p) for p in self._at["surface"].values()]
 
     def pallet_contents(self) -> dict[tuple[int, int, int], int]:
         with self._lock:
-            return {p.slot: p.uid for p in self.parts if p.location == "pallet" and p.slot}
+            return dict(self._slots)
 
     def exchange_pallet(self) -> None:
         """The operator takes the full pallet away and puts an empty one in place."""
@@ -315,7 +333,7 @@ class Twin:
             self.events.append((f"feeder:{action}", None, f"reps={reps} speed={speed}"))
 
     def _surface(self) -> list[TwinPart]:
-        return [p for p in self.parts if p.location == "surface"]
+        return list(self._at["surface"].values())
 
     def surface_layers(self) -> Counter:
         """Washers on the surface per layer (0: on the plate, >= 1: in piles)."""
@@ -332,12 +350,11 @@ class Twin:
 
     def _dispense(self, reps: int) -> None:
         n = int(self._rng.poisson(self.config.dispense_per_rep * reps))
-        hopper = [p for p in self.parts if p.location == "hopper"]
+        hopper = list(itertools.islice(self._at["hopper"].values(), n))
         w, h = self.config.surface_mm
         r = self.config.geometry.od_mm / 2
-        for p in hopper[:n]:
-            p.location = "surface"
-            p.layer = 0
+        for p in hopper:
+            self._move(p, "surface")
             # the bulk container drops parts onto the rear of the surface
             p.x_mm = float(self._rng.uniform(r, min(w * 0.35, w - r)))
             p.y_mm = float(self._rng.uniform(r, h - r))
@@ -393,8 +410,7 @@ class Twin:
         for p in self._shake_down():
             p.x_mm -= float(self._rng.normal(self.config.feed_step_mm * 2 * reps, 3.0))
             if p.x_mm < 0:
-                p.location = "purged"
-                p.layer = 0
+                self._move(p, "purged")
 
     def _settle(self) -> None:
         """Walls and piles (see :func:`settle_discs`); some washers stay touching, as on a real feeder."""
@@ -418,7 +434,7 @@ class Twin:
             self.robot_pose = tuple(float(v) for v in pose)
             held = self.held_part()
             if held is not None and self.config.drop_rate and self._rng.random() < self.config.drop_rate:
-                held.location = "floor"
+                self._move(held, "floor")
                 self.gripping = False
                 self.events.append(("dropped", held.uid, "fell off during a move"))
 
@@ -462,7 +478,7 @@ class Twin:
             surf[k].y_mm += float(self._rng.normal(0, 1.5))
             self.events.append(("grip_missed", surf[k].uid, "slipped"))
             return
-        surf[k].location = "gripper"
+        self._move(surf[k], "gripper")
         self._prepare_closeup(surf[k])
         self.events.append(("gripped", surf[k].uid, f"{d[k]:.2f} mm off centre"))
 
@@ -474,30 +490,31 @@ class Twin:
         x, y, z = (pose or (math.nan, math.nan, math.nan))[:3]
         slot = self._slot_at(x, y, z)
         if slot is not None:
-            taken = self.pallet_contents()
+            taken = self._slots
             key = (self.pallet_number, *slot)
             if key in taken:
-                held.location = "floor"
+                self._move(held, "floor")
                 self.events.append(
                     ("double_placement", held.uid, f"slot {slot} already holds part {taken[key]}")
                 )
                 return
-            held.location, held.slot = "pallet", key
+            self._move(held, "pallet", key)
             self.events.append(("placed", held.uid, f"pallet {self.pallet_number} slot {slot}"))
             return
         bx, by, br = c.reject_bin
         if math.hypot(x - bx, y - by) <= br:
-            held.location = "reject_bin"
+            self._move(held, "reject_bin")
             self.events.append(("rejected", held.uid, "reject bin"))
             return
         u, v, w = self.robot_to_feeder(pose) if pose is not None else (math.nan,) * 3
         sw, sh = c.surface_mm
         if 0 <= u <= sw and 0 <= v <= sh and w < 50:
-            held.location, held.x_mm, held.y_mm, held.layer = "surface", float(u), float(v), 0
+            self._move(held, "surface")
+            held.x_mm, held.y_mm = float(u), float(v)
             self._settle()
             self.events.append(("released_on_feeder", held.uid, f"({u:.1f}, {v:.1f}) mm"))
             return
-        held.location = "floor"
+        self._move(held, "floor")
         self.events.append(("dropped", held.uid, f"released at {pose}"))
 
     def _slot_at(self, x: float, y: float, z: float) -> tuple[int, int] | None:

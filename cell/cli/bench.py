@@ -9,7 +9,7 @@ import json
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench",
-        help="benchmarks: vision, cell orchestration, adapter round trips",
+        help="benchmarks: vision, cell orchestration, long lots, adapter round trips",
         description="Measure speed targets and print the numbers (one JSON object with --json).",
     )
     bsub = p.add_subparsers(dest="bench", metavar="WHAT", required=True)
@@ -33,6 +33,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     c.add_argument("--json", action="store_true", help="print one JSON object")
     c.set_defaults(func=_cell)
+
+    lot = bsub.add_parser(
+        "lot", help="a long simulated lot: seconds per 100 parts, first vs last 500, total time"
+    )
+    lot.add_argument("--parts", type=int, default=5000, help="parts in the lot (default 5000)")
+    lot.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
+    lot.add_argument("--seed", type=int, help="seed of the simulated cell (default from cells/sim.yaml)")
+    lot.add_argument("--json", action="store_true", help="print one JSON object")
+    lot.set_defaults(func=_lot)
 
     a = bsub.add_parser(
         "adapters", help="feeder command, robot command, camera trigger-to-frame, I/O round trips"
@@ -61,6 +70,17 @@ def _cell(args: argparse.Namespace) -> int:
 
     _print(run_cell_bench(parts=args.parts, time_scale=args.time_scale), args.json)
     return 0
+
+
+def _lot(args: argparse.Namespace) -> int:
+    from cell.bench_lot import run_lot_bench
+    from cell.errors import InputError
+
+    if args.parts < 2:
+        raise InputError("--parts", f"{args.parts}: must be >= 2")
+    result = run_lot_bench(parts=args.parts, recipe_name=args.recipe, seed=args.seed)
+    _print(result, args.json)
+    return 0 if result["end_state"] == "Complete" else 1
 
 
 def _adapters(args: argparse.Namespace) -> int:

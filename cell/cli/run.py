@@ -84,10 +84,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 async def _run(session, attended: bool):
     """Run the lot. Attended (a terminal on stdin): the operator types PackML commands (hold, unhold, stop, abort,
     clear, reset, start, suspend, unsuspend), ``pallet`` after exchanging a full pallet, ``quit`` to leave.
-    Unattended: the run also ends when the cell needs an operator (Held, Aborted, Stopped)."""
+    Unattended: the run also ends when the cell needs an operator (Held, Aborted, Stopped, or Suspended with
+    HOPPER_EMPTY when no simulated operator refills the hopper)."""
     from cell.packml import Command, State
+    from cell.sim_operator import end_when_starved
 
     if not attended:
+        if not session.hopper_refill:
+            end_when_starved(session.controller)
         return await session.run(
             exit_states=frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD})
         )

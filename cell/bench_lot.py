@@ -1,0 +1,99 @@
+"""Benchmark of a long lot on the in-process simulated cell: is the cost per part flat?
+
+One lot of ``parts`` washers on the simulated cell (``cells/sim.yaml``) at time scale 0, look-ahead on, as
+``cell run --sim`` runs it; the hopper is refilled by the config's simulated operator on HOPPER_EMPTY. The
+wall time at every finished part gives the seconds per 100 parts over the first and the last ``window``
+parts (500, or half the lot when it is shorter) and their ratio: 1.0 is a flat cost per part, the target is
+within 1.5. The twin's surface population is sampled at every part too (it stays small when the decision
+table purges piles; a growing pile is what made long lots slow).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from cell.config import load_config
+from cell.logs import configure_logging
+from cell.packml import State
+from cell.recipe import load_recipe
+from cell.session import open_session
+from cell.sim_operator import end_when_starved
+
+#: Unattended: the lot also ends when the cell needs an operator the simulation does not provide.
+_EXIT_STATES = frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD})
+
+
+def _per_100(times_s: list[float], lo: int, hi: int) -> float:
+    """Seconds per 100 parts between part ``lo`` (0 = lot start) and part ``hi``."""
+    start = 0.0 if lo == 0 else times_s[lo - 1]
+    return (times_s[hi - 1] - start) / (hi - lo) * 100.0
+
+
+def run_lot_bench(
+    parts: int = 5000, recipe_name: str = "ka-real", seed: int | None = None, window: int = 500
+) -> dict:
+    if parts < 2:
+        raise ValueError(f"parts = {parts}: the benchmark needs at least 2")
+    configure_logging(os.devnull, level="warning")
+    cfg, path = load_config("sim")
+    recipe = load_recipe(recipe_name)
+    times_s: list[float] = []
+    surface_max = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        s = open_session(
+            cfg,
+            path,
+            recipe,
+            db_path=Path(tmp) / "lot.db",
+            lot_id="BENCH-LOT",
+            parts=parts,
+            seed=seed,
+            time_scale=0.0,
+        )
+        twin = s.sim.twin
+        if not s.hopper_refill:
+            end_when_starved(s.controller)
+        t0 = time.perf_counter()
+
+        def progress(controller) -> None:
+            nonlocal surface_max
+            done = controller.stats.parts_done
+            while len(times_s) < done:
+                times_s.append(time.perf_counter() - t0)
+                surface_max = max(surface_max, len(twin.surface_parts()))
+
+        s.controller.on_progress = progress
+        final = asyncio.run(s.run(exit_states=_EXIT_STATES))
+        total_s = time.perf_counter() - t0
+        where = twin.where()
+        stats = s.controller.stats
+        refills = sum(1 for code, _ in s.controller.alarms if code == "HOPPER_EMPTY")
+    done = len(times_s)
+    w = min(window, done // 2)
+    result: dict = {
+        "parts": parts,
+        "parts_done": done,
+        "end_state": final.label,
+        "total_s": round(total_s, 1),
+        "window_parts": w,
+    }
+    if w >= 1:
+        first, last = _per_100(times_s, 0, w), _per_100(times_s, done - w, done)
+        result |= {
+            "first_s_per_100": round(first, 2),
+            "last_s_per_100": round(last, 2),
+            "ratio_last_first": round(last / first, 3) if first > 0 else None,
+        }
+    result |= {
+        "surface_max_washers": surface_max,
+        "surface_at_end": where.get("surface", 0),
+        "purged": where.get("purged", 0),
+        "hopper_refills": refills,
+        "feeder_actions": dict(sorted(stats.feeder_actions.items())),
+        "alarms": sorted({code for code, _ in s.controller.alarms}),
+    }
+    return result
