@@ -12,10 +12,10 @@ Every part is in exactly one place at any time: ``hopper``, ``surface``, ``gripp
 Feeder physics
 --------------
 Washers are rigid discs of the recipe's outer diameter inside the surface's four walls. A surface part lies
-on ``layer`` 0 (the plate) or on top of others (``layer`` >= 1: a pile). :func:`settle_discs` resolves each
-layer in vectorised form (numpy over all pairs of the layer, a few dozen relaxation sweeps): discs of one
-layer do not overlap (beyond ``OVERLAP_TOL_MM``) and stay inside the walls; a disc that finds no room in a
-jam climbs onto the layer above, and one on a higher layer with nothing beneath it falls down. Conveying
+on ``layer`` 0 (the plate) or on top of others (``PILED``: in a pile). :func:`settle_discs` resolves them in
+vectorised form (numpy over all pairs, a few dozen relaxation sweeps): discs on the plate do not overlap
+(beyond ``OVERLAP_TOL_MM``) and everything stays inside the walls; a disc that finds no room in a jam
+climbs onto the others, and a piled one with nothing beneath it falls onto the plate. Conveying
 towards a wall (feed or flip forward / backward) drives the washers into it: a washer driven at least
 ``climb_overlap_frac`` of a diameter into one that the wall stops rides up onto it, so washers pushed against
 the front wall pile up as on a real feeder. Every motion shakes the piles down first (their washers are
@@ -70,7 +70,7 @@ class TwinPart:
     y_mm: float = 0.0
     rotation_deg: float = 0.0
     slot: tuple[int, int, int] | None = None  # (pallet number, row, col) when palletized
-    layer: int = 0  # on the surface: 0 on the plate, >= 1 lying on other washers (a pile)
+    layer: int = 0  # on the surface: 0 on the plate, PILED lying on other washers
 
 
 @dataclass(frozen=True)
@@ -106,16 +106,30 @@ class TwinConfig:
     grip_with_open: bool = True  # inner-hole gripper: opening the fingers holds the part
 
 
-#: Discs of one layer may overlap this much (mm) after settling: the relaxation stops there.
+#: Discs on the plate may overlap this much (mm) after settling: the relaxation stops there.
 OVERLAP_TOL_MM = 0.05
-#: Piles higher than this are not resolved further (the top layer is left as it falls).
-MAX_LAYERS = 4
-_RELAX_SWEEPS = 80
+#: ``TwinPart.layer`` of a washer lying on others (in a pile); 0 is on the plate.
+PILED = 1
+_RELAX_SWEEPS = 200
+_CLIMB_ROUNDS = 4
+_SETTLE_ROUNDS = 6
 
 
 def _clamp(xy: np.ndarray, radius_mm: float, surface_mm: tuple[float, float]) -> np.ndarray:
     w, h = surface_mm
     return np.clip(xy, [radius_mm, radius_mm], [w - radius_mm, h - radius_mm])
+
+
+def _reflect(xy: np.ndarray, radius_mm: float, surface_mm: tuple[float, float]) -> np.ndarray:
+    """Back inside the walls, a disc pushed through one by as much as it was pushed. Clamping instead would
+    line discs pressed into a wall up on one line, where their pushes have no component away from it and a
+    row longer than the wall never resolves."""
+    w, h = surface_mm
+    lo = np.array([radius_mm, radius_mm])
+    hi = np.array([w - radius_mm, h - radius_mm])
+    xy = np.where(xy < lo, 2 * lo - xy, xy)
+    xy = np.where(xy > hi, 2 * hi - xy, xy)
+    return np.clip(xy, lo, hi)
 
 
 def _overlaps(xy: np.ndarray, radius_mm: float, tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -147,7 +161,7 @@ def _relax(
         # each disc of a pair moves half the overlap (plus a hair, so touching discs end just apart)
         push = np.where(over, (2 * radius_mm - d) / 2 + tol_mm / 4, 0.0)
         xy = xy + np.stack([(push * ux).sum(1), (push * uy).sum(1)], 1)
-        xy = _clamp(xy, radius_mm, surface_mm)
+        xy = _reflect(xy, radius_mm, surface_mm)
     return xy
 
 
@@ -158,46 +172,63 @@ def settle_discs(
     surface_mm: tuple[float, float],
     *,
     tol_mm: float = OVERLAP_TOL_MM,
-    max_layers: int = MAX_LAYERS,
     sweeps: int = _RELAX_SWEEPS,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Settle discs of ``radius_mm`` at ``xy`` (n, 2; mm) on ``layer`` (n,) inside ``surface_mm``.
+    """Settle discs of ``radius_mm`` at ``xy`` (n, 2; mm) on ``layer`` (n,: 0 plate, ``PILED``) inside
+    ``surface_mm``.
 
-    Returns new (xy, layer): every disc inside the walls; discs of one layer (below ``max_layers``) overlap by
-    at most ``tol_mm``; a disc on layer L >= 1 overlaps some disc of layer L - 1 (it lies on it). Discs left
-    overlapping after the relaxation of their layer (a jam: no room) climb one layer up; unsupported ones
-    fall down. Pure function: vectorised over all pairs of a layer, no per-pair Python loop.
+    Returns new (xy, layer): every disc inside the walls; discs on the plate overlap by at most ``tol_mm``;
+    a piled disc overlaps some disc on the plate (it lies on it) and is kept apart from the other piled ones
+    as far as there is room (a heap may hold several on one). Discs left overlapping on the plate after the
+    relaxation (a jam: no room) climb, those pressed hardest first; a piled disc with nothing beneath falls
+    onto the plate. Pure function: vectorised over all pairs of a layer, no per-pair Python loop.
     """
     xy = _clamp(np.asarray(xy, np.float64).reshape(-1, 2).copy(), radius_mm, surface_mm)
-    layer = np.clip(np.asarray(layer, np.int64).reshape(-1).copy(), 0, max_layers)
+    layer = np.minimum(np.asarray(layer, np.int64).reshape(-1), PILED).clip(0)
     if len(xy) == 0:
         return xy, layer
-    for _ in range(max_layers + 2):  # rounds: a disc that fell is settled on its new layer in the next one
-        for lv in range(max_layers):
-            idx = np.flatnonzero(layer == lv)
+    for rnd in range(_SETTLE_ROUNDS):
+        idx = np.flatnonzero(layer == 0)
+        for climb_rnd in range(_CLIMB_ROUNDS):
             if len(idx) == 0:
-                continue
+                break
             xy[idx] = _relax(xy[idx], radius_mm, surface_mm, tol_mm, sweeps)
             i, j = _overlaps(xy[idx], radius_mm, tol_mm)
-            if len(j):
-                # the later disc of each jammed pair climbs (which one is arbitrary: both have no room)
-                layer[idx[np.unique(j)]] = lv + 1
-        dropped = False
-        for lv in range(1, max_layers + 1):
-            up, down = np.flatnonzero(layer == lv), np.flatnonzero(layer == lv - 1)
-            if len(up) == 0:
-                continue
-            if len(down) == 0:
-                layer[up] = lv - 1
-                dropped = True
-                continue
-            d = np.hypot(xy[up, None, 0] - xy[None, down, 0], xy[up, None, 1] - xy[None, down, 1])
-            unsupported = up[~(d < 2 * radius_mm - tol_mm).any(1)]
-            if len(unsupported):
-                layer[unsupported] = lv - 1
-                dropped = True
-        if not dropped:
+            if len(i) == 0:
+                break
+            # A jam: the discs pressed hardest climb first, the rest get another relaxation with the room
+            # they leave; in the last round one disc of every pair still overlapping climbs.
+            ov = 2 * radius_mm - np.hypot(*(xy[idx[i]] - xy[idx[j]]).T)
+            press = np.bincount(i, ov, len(idx)) + np.bincount(j, ov, len(idx))
+            if climb_rnd < _CLIMB_ROUNDS - 1:
+                climb = press >= 0.5 * press.max()
+            else:
+                climb = np.zeros(len(idx), bool)
+                climb[j] = True
+            layer[idx[climb]] = PILED
+            idx = idx[~climb]
+        up, plate = np.flatnonzero(layer == PILED), np.flatnonzero(layer == 0)
+        if len(up) == 0:
             break
+        xy[up] = _relax(xy[up], radius_mm, surface_mm, tol_mm, sweeps // 4)
+        if len(plate) == 0:
+            layer[up] = 0
+            continue
+        diff = xy[up, None, :] - xy[None, plate, :]
+        d = np.hypot(diff[..., 0], diff[..., 1])
+        lying = (d < 2 * radius_mm - tol_mm).any(1)
+        if lying.all():
+            break
+        falls = up[~lying]
+        if rnd < _SETTLE_ROUNDS - 1:
+            layer[falls] = 0  # onto the plate: settled there in the next round
+            continue
+        # Out of rounds: the last ones slide onto the nearest washer beneath (half a diameter off its centre).
+        k = d[~lying].argmin(1)
+        base = xy[plate[k]]
+        off = xy[falls] - base
+        norm = np.maximum(np.hypot(off[:, 0], off[:, 1]), 1e-9)[:, None]
+        xy[falls] = _clamp(base + off / norm * radius_mm, radius_mm, surface_mm)
     return xy, layer
 
 
@@ -403,7 +434,7 @@ class Twin:
         for k, p in enumerate(surf):
             p.x_mm = float(x[k])
         for k in m_idx[climbs]:
-            surf[k].layer = 1
+            surf[k].layer = PILED
 
     def _purge(self, reps: int) -> None:
         # Purge runs the surface backwards with the gate open: parts near the rear edge leave the surface.
