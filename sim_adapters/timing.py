@@ -78,7 +78,9 @@ def robot_motion_s(
     """Cartesian motion between two 6-vectors (x, y, z mm, yaw, pitch, roll deg), settle included."""
     scale = _speed_scale(speed_pct)
     lin = math.dist(start[:3], target[:3]) / (v_mm_s * scale)
-    rot = max((abs(a - b) for a, b in zip(start[3:], target[3:], strict=True)), default=0.0) / (v_deg_s * scale)
+    rot = max((abs(a - b) for a, b in zip(start[3:], target[3:], strict=True)), default=0.0) / (
+        v_deg_s * scale
+    )
     return ROBOT_SETTLE_S + max(lin, rot)
 
 

@@ -289,7 +289,9 @@ class VPlusSim:
     def _duration_s(self, start: Vec6, target: Vec6) -> float:
         if self.time_scale == 0:
             return 0.0
-        model_s = timing.robot_motion_s(start, target, self.speed_pct, v_mm_s=self.v_mm_s, v_deg_s=self.v_deg_s)
+        model_s = timing.robot_motion_s(
+            start, target, self.speed_pct, v_mm_s=self.v_mm_s, v_deg_s=self.v_deg_s
+        )
         return model_s * self.time_scale
 
     async def _wait_motion(self) -> _Segment | None:
@@ -314,7 +316,9 @@ class VPlusSim:
     def _joint_duration_s(self, start: Vec6, target: Vec6) -> float:
         if self.time_scale == 0:
             return 0.0
-        return timing.robot_joint_motion_s(start, target, self.speed_pct, v_deg_s=self.v_deg_s) * self.time_scale
+        return (
+            timing.robot_joint_motion_s(start, target, self.speed_pct, v_deg_s=self.v_deg_s) * self.time_scale
+        )
 
     async def _run(self, seg: _Segment) -> None:
         await asyncio.sleep(seg.duration_s)
