@@ -16,12 +16,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from cell.cli.run import end_when_starved, refills_hopper
 from cell.config import load_config
 from cell.logs import configure_logging
 from cell.packml import State
 from cell.recipe import load_recipe
 from cell.session import open_session
-from cell.sim_operator import end_when_starved
 
 #: Unattended: the lot also ends when the cell needs an operator the simulation does not provide.
 _EXIT_STATES = frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD})
@@ -55,7 +55,7 @@ def run_lot_bench(
             time_scale=0.0,
         )
         twin = s.sim.twin
-        if not s.hopper_refill:
+        if not refills_hopper(s.controller):
             end_when_starved(s.controller)
         t0 = time.perf_counter()
 
@@ -71,7 +71,8 @@ def run_lot_bench(
         total_s = time.perf_counter() - t0
         where = twin.where()
         stats = s.controller.stats
-        refills = sum(1 for code, _ in s.controller.alarms if code == "HOPPER_EMPTY")
+        operator = s.controller.operator
+        refills = operator.actions.count("refill_hopper") if operator is not None else 0
     done = len(times_s)
     w = min(window, done // 2)
     result: dict = {

@@ -151,13 +151,21 @@ class SimulationSection(_Section):
     time_scale: float = Field(default=0.0, ge=0, le=10, description="1 = real time, 0 = as fast as possible")
     miss_rate: float = Field(default=0.0, ge=0, le=1)
     drop_rate: float = Field(default=0.0, ge=0, le=1)
-    auto_pallet_exchange: bool = Field(default=True, description="a simulated operator swaps full pallets")
-    hopper_refill_parts: int = Field(
+    operator: bool = Field(
+        default=False,
+        description="a simulated operator exchanges full pallets, empties the reject bin, refills the hopper "
+        "and answers the cell's questions from the twin's truth (off: nobody does, as on a real cell)",
+    )
+    refill_parts: int = Field(
         default=0,
         ge=0,
         le=100_000,
-        description="a simulated operator pours this many washers into the hopper on HOPPER_EMPTY "
-        "(in-process simulated cell only); 0: there is no simulated operator",
+        description="washers the simulated operator pours into an empty hopper (0: never refills)",
+    )
+    served_twin: bool = Field(
+        default=False,
+        description="in-process devices act on a twin served by `cell sim twin` at twin_socket, so the physical "
+        "state outlives the cell process (restart and kill tests)",
     )
     twin_socket: str = Field(default="/tmp/washer-cell-twin.sock")
     feeder_port: int = Field(default=4001, ge=1024, le=65535)

@@ -13,7 +13,7 @@ from cell.model_store import obtain_model
 from cell.packml import State
 from cell.recipe import Recipe
 from cell.report import build_report
-from cell.sim_operator import attach_hopper_refill
+from cell.sim_operator import TwinOperator
 from cell.trace_writer import TraceWriter
 from cell.vision_stack import VisionStack
 
@@ -27,20 +27,29 @@ class Session:
     controller: CellController
     trace: TraceWriter
     sim: assemble.SimCell | None
-    hopper_refill: bool = False  # a simulated operator refills the hopper on HOPPER_EMPTY
 
-    async def run(self, exit_states: frozenset[State] = frozenset({State.COMPLETE})) -> State:
+    async def run(
+        self, exit_states: frozenset[State] = frozenset({State.COMPLETE}), *, autostart: bool = True
+    ) -> State:
         """Run until the unit rests in one of ``exit_states`` (an unattended run also ends in Aborted or
-        Stopped: nobody is there to clear it)."""
+        Stopped: nobody is there to clear it). The lot is closed with the state the unit ended in."""
+        final = None
         try:
-            return await self.controller.run(exit_states=exit_states)
+            final = await self.controller.run(exit_states=exit_states, autostart=autostart)
+            return final
         finally:
+            with contextlib.suppress(Exception):  # closing the lot must not hide the run's outcome
+                self.controller.end_lot((final or self.controller.state).label.lower())
             for dev in self.controller.raw_devices.all():
                 close = getattr(dev, "close", None)
                 if close is not None:
                     with contextlib.suppress(Exception):  # closing must not hide the run's outcome
                         await close()
             self.trace.close()  # every queued write committed (a failed one is raised here)
+
+    def close(self) -> None:
+        """Release what the session holds without running (the trace's queued writes are committed)."""
+        self.trace.close()
 
     def report(self):
         return build_report(self.db_path, self.lot_id)
@@ -60,6 +69,7 @@ def open_session(
     on_progress=None,
     lookahead: bool = True,
     trace_sync: str = "NORMAL",
+    resume: bool = False,
 ) -> Session:
     calibration = assemble.load_calibration(cfg, cfg_path)
     model, model_version = obtain_model(cfg, cfg_path, recipe, calibration)
@@ -72,22 +82,19 @@ def open_session(
         tool_ypr_deg=tuple(cfg.poses.tool_ypr_deg),
     )
     sim = None
-    pallet_operator = None
+    operator = None
     if cfg.all_simulated:
         sim = assemble.build_sim_cell(
             cfg, recipe, calibration, seed=seed, hopper_parts=hopper_parts, time_scale=time_scale
         )
         devices = sim.devices
-        if cfg.simulation.auto_pallet_exchange:
-
-            def pallet_operator(twin=sim.twin) -> bool:
-                twin.exchange_pallet()
-                return True
+        if cfg.simulation.operator:
+            operator = TwinOperator(sim.twin, refill_parts=cfg.simulation.refill_parts)
     else:
-        from cell.wire_sim import twin_pallet_operator
+        from cell.wire_sim import served_twin_operator
 
         devices = assemble.build_real_devices(cfg)
-        pallet_operator = twin_pallet_operator(cfg)  # None unless a simulated twin is served for this cell
+        operator = served_twin_operator(cfg)  # None unless a simulated twin is served for this cell
     db_path = Path(db_path)
     db_path.parent.mkdir(parents=True, exist_ok=True)
     # Written by a writer thread, WAL + synchronous=NORMAL: a crash or power cut can lose the last queued
@@ -103,13 +110,11 @@ def open_session(
         parts=parts,
         model_version=model_version,
         on_progress=on_progress,
-        pallet_operator=pallet_operator,
+        operator=operator,
+        resume=resume,
     )
-    refill = sim is not None and cfg.simulation.hopper_refill_parts > 0
-    if refill:
-        attach_hopper_refill(controller, sim.twin, cfg.simulation.hopper_refill_parts)
     if not lookahead:
         controller.settings = type(controller.settings)(
             **{**controller.settings.__dict__, "lookahead": False}
         )
-    return Session(cfg, recipe, db_path, lot_id, controller, trace, sim, hopper_refill=refill)
+    return Session(cfg, recipe, db_path, lot_id, controller, trace, sim)

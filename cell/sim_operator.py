@@ -1,51 +1,64 @@
-"""Simulated operators and the unattended end of a starved run, attached to a controller from outside.
+"""The simulated operator: what a person at a simulated cell would do, done on the digital twin.
 
-They watch the unit's PackML state (``PackMLMachine.add_listener``) and the controller's alarms, as a person
-at the cell would watch the light tower and the HMI; the controller does not know they exist.
-
-* :func:`attach_hopper_refill`: on ``HOPPER_EMPTY`` (the unit Suspended, starved) pour washers into the
-  digital twin's hopper; the controller's starved probe then finds them and unsuspends. Only for configs
-  that ask for it (``simulation.hopper_refill_parts`` > 0).
-* :func:`end_when_starved`: an unattended run with nobody to refill the hopper ends as soon as the unit is
-  Suspended with ``HOPPER_EMPTY`` instead of probing an empty hopper forever.
+Only configs that ask for one have it (``simulation.operator: true``); a real cell's operator acts through the
+console, the HMI or the ``cell`` commands. It exchanges full pallets, empties the reject bin, refills the hopper
+and answers the cell's questions (is this slot occupied? is that part in the bin?) by looking at the twin, the
+physical truth of a simulated cell. Every action it takes is recorded by the cell with source ``sim-operator``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import structlog
 
-from cell.packml import State
-
 log = structlog.get_logger("cell.sim_operator")
 
-HOPPER_EMPTY = "HOPPER_EMPTY"
 
+class TwinOperator:
+    """``twin``: the twin itself, or a callable returning it (a proxy of a served twin, reconnected on demand);
+    while the twin is unreachable every action returns False / None and the cell keeps waiting."""
 
-def _starved(controller: Any, new: State) -> bool:
-    return new == State.SUSPENDED and bool(controller.alarms) and controller.alarms[-1][0] == HOPPER_EMPTY
+    def __init__(self, twin: Any | Callable[[], Any], *, refill_parts: int = 0) -> None:
+        self._get = twin if callable(twin) and not hasattr(twin, "exchange_pallet") else (lambda: twin)
+        self.refill_parts = refill_parts
+        self.actions: list[str] = []
 
+    def _twin(self):
+        try:
+            return self._get()
+        except (OSError, EOFError) as exc:
+            log.warning("sim_operator.twin_unreachable", error=str(exc))
+            return None
 
-def attach_hopper_refill(controller: Any, twin: Any, parts: int) -> None:
-    """Refill ``twin``'s hopper with ``parts`` washers whenever ``controller`` is starved."""
-    if parts <= 0:
-        raise ValueError(f"hopper refill of {parts} washers: must be > 0")
+    def _do(self, name: str, fn: Callable[[Any], Any]) -> Any:
+        twin = self._twin()
+        if twin is None:
+            return None
+        try:
+            result = fn(twin)
+        except (OSError, EOFError) as exc:
+            log.warning("sim_operator.twin_unreachable", action=name, error=str(exc))
+            return None
+        self.actions.append(name)
+        return result
 
-    def on_state(_old: State, new: State, _t: float, _duration_s: float) -> None:
-        if _starved(controller, new):
-            twin.add_to_hopper(parts)
-            log.info("sim_operator.hopper_refilled", parts=parts, lot=controller.settings.lot_id)
+    def exchange_pallet(self) -> bool:
+        return bool(self._do("exchange_pallet", lambda t: t.exchange_pallet() or True))
 
-    controller.machine.add_listener(on_state)
+    def empty_bin(self) -> bool:
+        # the twin's washers stay "reject_bin": the bin's contents are counted, not its capacity
+        return bool(self._do("empty_bin", lambda t: True))
 
+    def refill_hopper(self) -> bool:
+        if self.refill_parts <= 0:
+            return False
+        return bool(self._do("refill_hopper", lambda t: t.add_to_hopper(self.refill_parts) or True))
 
-def end_when_starved(controller: Any) -> None:
-    """End ``controller``'s run (``shutdown``) when it is Suspended with ``HOPPER_EMPTY``."""
-
-    def on_state(_old: State, new: State, _t: float, _duration_s: float) -> None:
-        if _starved(controller, new):
-            log.warning("cell.starved_unattended", lot=controller.settings.lot_id)
-            controller.shutdown()
-
-    controller.machine.add_listener(on_state)
+    def answer(self, question) -> bool | None:
+        """Is the part where it was meant to go? Looked up on the twin."""
+        if question.where == "slot":
+            key = (question.pallet_id, *question.slot)
+            return self._do("answer", lambda t: key in t.pallet_contents())
+        return self._do("answer", lambda t: t.last_release() == "reject_bin")

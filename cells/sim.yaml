@@ -34,8 +34,9 @@ model:
   seed: 11
 simulation:
   hopper_parts: 400
-  hopper_refill_parts: 400   # a simulated operator refills the hopper on HOPPER_EMPTY (long lots finish)
+  refill_parts: 400          # the simulated operator refills an empty hopper (long lots finish)
   defect_rate: 0.12
   seed: 1
   time_scale: 0.0
   miss_rate: 0.01
+  operator: true           # a simulated operator exchanges pallets, empties the bin, answers questions

@@ -250,6 +250,8 @@ class Twin:
         self.pallets_done = 0
         self.robot_pose: tuple[float, ...] | None = None
         self.gripping = False
+        self._last_release: str | None = None
+        self._motions = 0
         self.door_closed = True
         self.estop_ok = True
         self.events: list[
@@ -334,6 +336,12 @@ class Twin:
     def pallet_contents(self) -> dict[tuple[int, int, int], int]:
         with self._lock:
             return dict(self._slots)
+
+    def last_release(self) -> str | None:
+        """Where the last washer the gripper let go of ended up (``pallet``, ``reject_bin``, ``surface``,
+        ``floor``), or None if none was released yet: what an operator sees by looking."""
+        with self._lock:
+            return self._last_release
 
     def exchange_pallet(self) -> None:
         """The operator takes the full pallet away and puts an empty one in place."""
@@ -460,8 +468,14 @@ class Twin:
         p = np.asarray(pose[:3], float)
         return self._feeder_R.T @ (p - self._feeder_t)
 
+    def motions(self) -> int:
+        """Robot motions and gripper actuations applied so far (what a test watches for 'nothing moved')."""
+        with self._lock:
+            return self._motions
+
     def robot_at(self, pose: tuple[float, ...]) -> None:
         with self._lock:
+            self._motions += 1
             self.robot_pose = tuple(float(v) for v in pose)
             held = self.held_part()
             if held is not None and self.config.drop_rate and self._rng.random() < self.config.drop_rate:
@@ -474,6 +488,7 @@ class Twin:
         or lets go of a part depends on the gripper (``grip_with_open``)."""
         grip = open_ == self.config.grip_with_open
         with self._lock:
+            self._motions += 1
             if pose is not None:
                 self.robot_pose = tuple(float(v) for v in pose)
             if grip == self.gripping:
@@ -517,6 +532,10 @@ class Twin:
         held = self.held_part()
         if held is None:
             return
+        self._place(held, pose)
+        self._last_release = held.location
+
+    def _place(self, held: TwinPart, pose) -> None:
         c = self.config
         x, y, z = (pose or (math.nan, math.nan, math.nan))[:3]
         slot = self._slot_at(x, y, z)

@@ -19,20 +19,20 @@ SIM_YAML = Path(__file__).resolve().parents[1] / "cells" / "sim.yaml"
 
 def _config_without_operator(tmp_path: Path) -> Path:
     text = SIM_YAML.read_text(encoding="utf-8")
-    assert "hopper_refill_parts: 400" in text
-    p = tmp_path / "sim-no-operator.yaml"
-    p.write_text(text.replace("hopper_refill_parts: 400", "hopper_refill_parts: 0"), encoding="utf-8")
+    assert "refill_parts: 400" in text
+    p = tmp_path / "sim-no-refill.yaml"
+    p.write_text(text.replace("refill_parts: 400", "refill_parts: 0"), encoding="utf-8")
     return p
 
 
-def test_simulated_operator_is_off_unless_the_config_asks(tmp_path):
+def test_hopper_refills_are_off_unless_the_config_asks(tmp_path):
     from cell.config import SimulationSection
 
-    assert SimulationSection().hopper_refill_parts == 0
+    assert SimulationSection().refill_parts == 0 and not SimulationSection().operator
     cfg, _ = load_config("sim")
-    assert cfg.simulation.hopper_refill_parts == 400
+    assert cfg.simulation.operator and cfg.simulation.refill_parts == 400
     cfg2, _ = load_config(str(_config_without_operator(tmp_path)))
-    assert cfg2.simulation.hopper_refill_parts == 0
+    assert cfg2.simulation.refill_parts == 0
 
 
 def test_hopper_zero_without_an_operator_raises_hopper_empty_and_ends(tmp_path, capsys):
@@ -50,7 +50,7 @@ def test_hopper_zero_with_the_simulated_operator_is_refilled_and_completes(tmp_p
     s = open_session(
         cfg, path, load_recipe("ka-real"), db_path=tmp_path / "c.db", lot_id="LOT-R", parts=3, hopper_parts=0
     )
-    assert s.hopper_refill
+    assert s.controller.operator.refill_parts == 400
     final = asyncio.run(s.run())
     assert final == State.COMPLETE
     assert [code for code, _ in s.controller.alarms if code != "PALLET_FULL"][0] == "HOPPER_EMPTY"
