@@ -252,4 +252,5 @@ def build_controller(
         on_progress=on_progress,
         operator=operator,
         resume=resume,
+        interlocks=cfg.interlocks.settings(),
     )
