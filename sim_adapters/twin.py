@@ -13,15 +13,15 @@ Feeder physics
 --------------
 Washers are rigid discs of the recipe's outer diameter inside the surface's four walls. A surface part lies
 on ``layer`` 0 (the plate) or on top of others (``PILED``: in a pile). :func:`settle_discs` resolves them in
-vectorised form (numpy over all pairs, a few dozen relaxation sweeps): discs on the plate do not overlap
-(beyond ``OVERLAP_TOL_MM``) and everything stays inside the walls; a disc that finds no room in a jam
-climbs onto the others, and a piled one with nothing beneath it falls onto the plate. Conveying
-towards a wall (feed or flip forward / backward) drives the washers into it: a washer driven at least
-``climb_overlap_frac`` of a diameter into one that the wall stops rides up onto it, so washers pushed against
-the front wall pile up as on a real feeder. Every motion shakes the piles down first (their washers are
-driven again, and pile up again only where they are still pushed into a wall): feeding backward, flipping
-and purging away from the front wall clear them; purge runs the surface backwards with the gate open and
-the washers that cross the rear edge leave.
+vectorised form (numpy over all pairs, relaxation sweeps until nothing overlaps, at most 200): discs on the
+plate do not overlap (beyond ``OVERLAP_TOL_MM``) and everything stays inside the walls; a disc that finds no
+room in a jam climbs onto the others, and a piled one with nothing beneath it falls onto the plate.
+Conveying towards a wall (feed or flip forward / backward) drives the washers into it: a washer driven at
+least ``climb_overlap_frac`` of a diameter into one that the wall stops rides up onto it, so washers pushed
+against the front wall pile up as on a real feeder. Every motion shakes the piles down first (their washers
+are driven again, and pile up again only where they are still pushed into a wall): feeding backward,
+flipping and purging away from the front wall clear them; purge runs the surface backwards with the gate
+open and the washers that cross the rear edge leave.
 
 Frames
 ------
@@ -375,7 +375,7 @@ class Twin:
         return list(self._at["surface"].values())
 
     def surface_layers(self) -> Counter:
-        """Washers on the surface per layer (0: on the plate, >= 1: in piles)."""
+        """Washers on the surface per layer (0: on the plate, ``PILED``: in piles)."""
         with self._lock:
             return Counter(p.layer for p in self._surface())
 
