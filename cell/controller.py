@@ -114,6 +114,7 @@ class RunSettings:
     max_failed_picks: int
     max_vision_retries: int
     max_empty_dispenses: int
+    gripper_settle_s: float = 0.0  # wait after gripping a part before lifting it (scaled with sim time)
     starved_retry_s: float = 2.0
     camera_timeout_s: float = 2.0
     lookahead: bool = True
@@ -232,7 +233,10 @@ class CellController:
             counts = Counts()
         self.core = Workflow(settings.workflow(), strategy, memory, counts)
         self.machine = PackMLMachine(steps=STEPS, mode=mode, on_enter=None)
-        self._commands: asyncio.Queue[tuple[Command | None, asyncio.Future | None]] = asyncio.Queue()
+        # (command or unit mode, its future, who sent it); (None, None, None) only wakes the runner
+        self._commands: asyncio.Queue[tuple[Command | UnitMode | None, asyncio.Future | None, str | None]] = (
+            asyncio.Queue()
+        )
         # Interlocks: monitored while run() runs; every robot/feeder motion is checked before it is sent.
         self.interlocks = InterlockSupervisor(
             devices.io,
@@ -241,7 +245,7 @@ class CellController:
             machine=self.machine,
             raise_alarm=self._interlock_alarm,
             clear_alarm=self._clear_alarm_id,
-            wake=lambda: self._commands.put_nowait((None, None)),
+            wake=lambda: self._commands.put_nowait((None, None, None)),
         )
         timed = Devices(*(_Timed(d, self.core.counts, self._on_motion) for d in devices.all()))
         timed.robot = self.interlocks.guard(timed.robot, "robot")
@@ -266,7 +270,13 @@ class CellController:
         self._lot_started = resume
         self._active_alarm: tuple[str, int] | None = None
         self._announce_motion = self.restart_pending
+        self._reconcile_pending = False
         self.alarms: list[tuple[str, str]] = []
+        self.acknowledged: dict[int, str] = {}  # alarm id -> who acknowledged it
+        # the last images and what vision made of them (feeder: image, FeederView; close-up: image,
+        # InspectionView, part id), for the operator's screens
+        self.last_feeder: tuple[np.ndarray, FeederView] | None = None
+        self.last_inspection: tuple[np.ndarray, InspectionView, str] | None = None
         self.finished = asyncio.Event()
         self._state_entered_wall = time.time()
         self._log = log.bind(lot=settings.lot_id)
@@ -295,15 +305,30 @@ class CellController:
         return self.machine.state
 
     @property
+    def suspend_reason(self) -> str | None:
+        """Why the unit is suspended: "blocked" (pallet, bin, a question) or "starved" (no washers)."""
+        return self._suspend_reason
+
+    @property
     def active_alarm(self) -> str | None:
         return self._active_alarm[0] if self._active_alarm else None
 
+    @property
+    def active_alarm_id(self) -> tuple[str, int] | None:
+        """(code, trace alarm id) of the runner's own active alarm (interlock alarms: ``interlocks``)."""
+        return self._active_alarm
+
     # ------------------------------------------------------------------ operator interface
-    def send(self, cmd: Command) -> asyncio.Future:
-        """Queue an operator command; the future resolves to None when performed or raises CommandRefused."""
+    def send(self, cmd: Command | UnitMode, source: str = "console") -> asyncio.Future:
+        """Queue an operator command (or a unit-mode change) from ``source`` (console, hmi:USER, opcua:USER,
+        modbus:ADDRESS, ...); the future resolves to None when performed or raises CommandRefused."""
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
-        self._commands.put_nowait((cmd, fut))
+        self._commands.put_nowait((cmd, fut, source))
         return fut
+
+    def acknowledge(self, alarm_id: int, source: str = "console") -> None:
+        """The operator has seen alarm ``alarm_id`` (recorded at the next safe point)."""
+        self._operator_events.append(("ack", (alarm_id,), source))
 
     def pallet_exchanged(self, source: str = "console") -> None:
         """The operator has put an empty pallet in place (acted on at the next safe point)."""
@@ -366,19 +391,23 @@ class CellController:
         self._operator_actions()
         # One command per acting state: a command queued behind Reset waits until Resetting has finished.
         while not self._commands.empty() and self.machine.state not in ACTING_STATES:
-            cmd, fut = self._commands.get_nowait()
+            cmd, fut, source = self._commands.get_nowait()
             if cmd is None:
                 continue  # a wake-up (an interlock changed): the reaction above has been applied
+            label = f"mode {cmd.label}" if isinstance(cmd, UnitMode) else cmd.label
             try:
-                reason = await self.interlocks.refusal(cmd)
-                if reason is not None:
-                    raise CommandRefused(self.machine.state, cmd, reason)
-                self.machine.command(cmd)
-                self._log.info("cell.command", command=cmd.label, state=self.machine.state.label)
+                if isinstance(cmd, UnitMode):
+                    self.machine.set_mode(cmd)  # refused unless the unit is at rest
+                else:
+                    reason = await self.interlocks.refusal(cmd)
+                    if reason is not None:
+                        raise CommandRefused(self.machine.state, cmd, reason)
+                    self.machine.command(cmd)
+                self._log.info("cell.command", command=label, source=source, state=self.machine.state.label)
                 if not fut.done():
                     fut.set_result(None)
             except CommandRefused as exc:
-                self._log.warning("cell.command_refused", command=cmd.label, reason=exc.reason)
+                self._log.warning("cell.command_refused", command=label, source=source, reason=exc.reason)
                 if not fut.done():
                     fut.set_exception(exc)
 
@@ -423,6 +452,8 @@ class CellController:
             except ValueError as exc:
                 self._log.warning("cell.operator_refused", action=kind, source=source, reason=str(exc))
                 print(f"refused: {exc}")
+        if events and self.on_progress:
+            self.on_progress(self)  # the pallet, bin or an answer changed what the screens show
 
     def _operator_action(self, kind: str, args: tuple, source: str) -> None:
         lot = self.settings.lot_id if self._lot_started else None
@@ -442,6 +473,12 @@ class CellController:
         elif kind == "hopper":
             self.core.refilled()
             self.trace.operator_action("hopper_refilled", None, source=source, lot_id=lot)
+        elif kind == "ack":
+            (alarm_id,) = args
+            self.acknowledged[alarm_id] = source
+            self.trace.operator_action(
+                "alarm_acknowledged", {"alarm_id": alarm_id}, source=source, lot_id=lot
+            )
         elif kind == "answer":
             part_id, there = args
             q = next((q for q in self.core.questions if q.part_id == part_id), None)
@@ -449,15 +486,8 @@ class CellController:
                 raise ValueError(f"no open question about part {part_id}")
             finding = self.core.answer(q, there)
             self.trace.answer_uncertain(part_id, there, source=source)
-            if there:
-                fields = {"status": "done", "t_done": time.time()}
-                if q.where == "slot":
-                    fields |= {"pallet_id": str(q.pallet_id), "slot_row": q.slot[0], "slot_col": q.slot[1]}
-                else:
-                    fields |= {"reject_bin": "reject"}
-                self.trace.update_part(part_id, **fields)
-            else:
-                self._trace_lost(part_id, finding.message)
+            if not there:
+                self._alarm("PART_LOST", "fault", finding.message)
             self._log.info("cell.answered", part=part_id, there=there, source=source)
             if self._active_alarm and self._active_alarm[0] in ("PLACE_UNCONFIRMED", "REJECT_UNCONFIRMED"):
                 self._clear_alarm()
@@ -529,6 +559,8 @@ class CellController:
         self.core.stopping = True
         try:
             # A held washer is finished, never abandoned: inspect it if needed, then pallet or reject bin.
+            if self._reconcile_pending:
+                await self._reconcile()
             while self.in_flight is not None:
                 action = self.core.next_action()
                 if isinstance(action, Inspect | Place | Reject):
@@ -557,6 +589,7 @@ class CellController:
     async def _reconcile(self) -> None:
         """Where is the washer in flight? Ask the part-present sensor; trace what the core concludes."""
         inputs = await self.devices.io.read_inputs()
+        self._reconcile_pending = False
         if self.core.in_flight is None and inputs.part_present:
             self._ensure_lot()  # a found washer belongs to this lot
         for finding in self.core.reconcile(inputs.part_present):
@@ -684,6 +717,9 @@ class CellController:
 
     # ------------------------------------------------------------------ Execute
     async def _execute(self) -> None:
+        if self._reconcile_pending:
+            await self._reconcile()
+            return
         action = self.core.next_action()
         if self.machine.step != self.core.step:
             self.machine.goto_step(self.core.step)
@@ -735,6 +771,10 @@ class CellController:
                 await self._release(action)
         except DeviceError:
             self.core.failed(action)
+            if isinstance(action, Pick | Place | Reject):
+                # what the washer did is unknown (an interlock or a fault between two motions): the next step
+                # begins by asking the part-present sensor, whatever path (Unhold, Clear) leads back
+                self._reconcile_pending = True
             raise
 
     def _log_decision(self, view: FeederView) -> None:
@@ -787,6 +827,7 @@ class CellController:
         t0 = time.perf_counter()
         view = await asyncio.to_thread(self.vision.see_feeder, frame.image, frame.frame_id)
         self.core.counts.vision_s += time.perf_counter() - t0
+        self.last_feeder = (frame.image, view)  # what the operator's camera page shows
         return view
 
     def _start_lookahead(self) -> None:
@@ -832,6 +873,8 @@ class CellController:
         await d.robot.approach(pose, s.approach_dz_mm)
         await d.robot.move_to(pose, straight=True)
         await d.robot.gripper(open_=s.grip_with_open)
+        if s.gripper_settle_s > 0:  # the fingers settle in the hole before the lift (recipe robot.settle_s)
+            await asyncio.sleep(s.gripper_settle_s * max(self._time_scale(), 0.0))
         await d.robot.depart(s.approach_dz_mm)
         inputs = await d.io.read_inputs()
         outcome = self.core.picked(inputs.part_present)
@@ -889,6 +932,7 @@ class CellController:
             last_error = view.error or last_error
             self._log.warning("cell.inspect_retry", attempt=attempt + 1, error=last_error)
         assert view is not None
+        self.last_inspection = (frame.image, view, action.part_id)
         if not view.ok_image:
             verdict, defects = "reject", ("not_inspectable",)
             self._alarm("INSPECTION_FAILED", "warning", f"part {action.part_id}: {last_error}")
@@ -977,7 +1021,9 @@ class CellController:
         part = self.in_flight.part_id if self.in_flight else None
         lot = self.settings.lot_id if self._lot_started else None
         self._log.warning("cell.alarm", code=code, category=category, message=message)
-        alarm_id = self.trace.raise_alarm(lot, code=code, category=category, message=message, part_id=part, t=t_wall_s)
+        alarm_id = self.trace.raise_alarm(
+            lot, code=code, category=category, message=message, part_id=part, t=t_wall_s
+        )
         if self.on_progress:
             self.on_progress(self)
         return alarm_id

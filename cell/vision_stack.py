@@ -13,11 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from adapters.protocols import Pose
+from cell.plan import RecipePlan
 from cell.strategy import FeederCounts
 from vision.calibration import Calibration
 from vision.errors import VisionInputError
 from vision.identify import Identification, IdentifyParams, identify
-from vision.teeth import InspectParams, ToothNominal, inspect_closeup
+from vision.teeth import Inspection, InspectParams, ToothNominal, inspect_closeup
 
 
 @dataclass(frozen=True)
@@ -67,33 +68,30 @@ class InspectionView:
     defects_json: list
     teeth_json: list
     tooth_count: int | None
+    inspection: Inspection | None = None  # the full result, for drawing the overlay
 
 
 class VisionStack:
     def __init__(
-        self,
-        identify_params: IdentifyParams,
-        orientation_model,
-        calibration: Calibration,
-        inspect_params: InspectParams,
-        nominal: ToothNominal,
-        *,
-        tool_ypr_deg: tuple[float, float, float] = (0.0, 180.0, 0.0),
-        camera_name: str = "feeder",
+        self, plan: RecipePlan, orientation_model, calibration: Calibration, *, camera_name: str = "feeder"
     ) -> None:
-        self.identify_params = identify_params
+        self.plan = plan
+        self.identify_params: IdentifyParams = plan.feeder_identify()
         self.model = orientation_model
+        self.min_confidence = plan.min_confidence
         self.calibration = calibration
-        self.inspect_params = inspect_params
-        self.nominal = nominal
-        self.tool_ypr_deg = tool_ypr_deg
+        self.inspect_params: InspectParams = plan.inspect
+        self.nominal: ToothNominal = plan.nominal
+        self.tool_ypr_deg = plan.tool_ypr_deg
         self.camera_name = camera_name
 
     def see_feeder(self, image: np.ndarray, frame_id: int = 0) -> FeederView:
         t_seen = time.time()
         ident = identify(image, self.identify_params)
         orientations = (
-            tuple(self.model.predict(image, ident)) if self.model is not None and ident.washers else ()
+            tuple(self.model.predict(image, ident, self.min_confidence))
+            if self.model is not None and ident.washers
+            else ()
         )
         labels = [o.label for o in orientations] if orientations else ["unknown"] * len(ident.washers)
         scores = [o.score for o in orientations] if orientations else [None] * len(ident.washers)
@@ -142,4 +140,6 @@ class VisionStack:
             return InspectionView(False, str(exc), None, (), [], [], None)
         d = result.to_dict()
         kinds = tuple(sorted({x.kind for x in result.defects}))
-        return InspectionView(True, None, result.verdict, kinds, d["defects"], d["teeth"], result.tooth_count)
+        return InspectionView(
+            True, None, result.verdict, kinds, d["defects"], d["teeth"], result.tooth_count, result
+        )

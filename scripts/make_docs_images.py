@@ -8,7 +8,10 @@ What it draws, with the same code the cell runs:
   rendered scenes (``cell.model_store.train_synthetic``, as the simulated cell does at start-up);
 * ``docs/closeup-inspect.png``: a rendered close-up of one washer with three tooth defects, inspected by
   ``vision.teeth.inspect_closeup`` against the recipe and annotated by
-  ``vision.overlay_inspection.draw_inspection``.
+  ``vision.overlay_inspection.draw_inspection``;
+* with ``--qualify-screenshot``: ``docs/recipe-qualify.png``, headless Chromium's screenshot of the
+  ``cell recipe qualify --html`` page of recipe ``ka-real`` on the real images in ``../shared/data/real``
+  with the labels in ``tests/fixtures/real`` (the only picture made from camera images; needs both).
 
 Usage (from the repository root)::
 
@@ -40,6 +43,7 @@ import numpy as np
 from cell import assemble
 from cell.config import load_config
 from cell.model_store import train_synthetic
+from cell.plan import compile_plan, plan_for_cell
 from cell.recipe import load_recipe
 from sim_adapters.render import Lighting, ToothDefect, random_feeder_scene, render_closeup
 from vision.identify import identify
@@ -59,6 +63,11 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--washers", type=int, default=40, help="washers on the feeder scene (default: 40)")
     p.add_argument("--train-images", type=int, default=8, help="rendered scenes to train on (default: 8)")
     p.add_argument("--raw-dir", type=Path, help="also write the un-annotated rendered images here")
+    p.add_argument(
+        "--qualify-screenshot",
+        action="store_true",
+        help="only make docs/recipe-qualify.png (real images and chromium needed)",
+    )
     args = p.parse_args(argv)
     if not 2 <= args.train_images <= 200:
         p.error(f"--train-images {args.train_images}: must be 2..200")
@@ -111,20 +120,19 @@ def _orientation_vs_truth(ident, orient, truth) -> tuple[int, int]:
     return right, classified
 
 
-def feeder_picture(recipe, calibration, *, seed: int, n_washers: int, train_images: int):
+def feeder_picture(plan, calibration, *, seed: int, n_washers: int, train_images: int):
     """(raw frame, annotated BGR picture, summary dict) of one rendered feeder scene."""
-    geometry = assemble.washer_geometry(recipe)
+    geometry = assemble.washer_geometry(plan.geometry)
     w, h = calibration.image_size
     # The training scenes use seeds seed*1000 + k (k < train_images); the pictured scene uses another seed, so
     # the classifier has never seen it.
-    model = train_synthetic(recipe, calibration, train_images, seed)
+    model = train_synthetic(plan, calibration, train_images, seed)
     image, truth = random_feeder_scene(
         seed * 1000 + 999, n_washers, geometry, px_per_mm=calibration.px_per_mm, lighting=Lighting.backlit(),
         size_rc=(h, w), n_touching_pairs=1, n_border_cut=2, debris=4,
     )  # fmt: skip
-    params = assemble.identify_params(recipe, calibration.px_per_mm)
-    ident = identify(image, params)
-    orient = model.predict(image, ident, min_confidence=recipe.vision.orientation.min_confidence)
+    ident = identify(image, plan.feeder_identify())
+    orient = model.predict(image, ident, min_confidence=plan.min_confidence)
     labels = [o.label for o in orient]
     right, classified = _orientation_vs_truth(ident, orient, truth)
     summary = {
@@ -142,7 +150,10 @@ def feeder_picture(recipe, calibration, *, seed: int, n_washers: int, train_imag
 
 def closeup_picture(recipe, px_per_mm: float, *, seed: int):
     """(raw close-up, annotated BGR picture, summary dict) of one rendered washer with three tooth defects."""
-    geometry = assemble.washer_geometry(recipe)
+    plan = compile_plan(
+        recipe, feeder_px_per_mm=None, principal_point_xy_px=None, inspection_px_per_mm=px_per_mm
+    )
+    geometry = assemble.washer_geometry(plan.geometry)
     notches = geometry.notch_positions_deg
     toothed = [a for a in geometry.positions_deg() if not any(abs(a - n) < 1e-6 for n in notches)]
     # default amounts of the renderer: clearly outside the recipe's tolerances
@@ -159,8 +170,7 @@ def closeup_picture(recipe, px_per_mm: float, *, seed: int):
         rng=np.random.default_rng(seed),
         size_rc=CLOSEUP_SIZE_RC,
     )
-    params = assemble.inspect_params(recipe, px_per_mm)
-    result = inspect_closeup(image, params, assemble.tooth_nominal(recipe, px_per_mm))
+    result = inspect_closeup(image, plan.inspect, plan.nominal)
     summary = {
         "rendered_defects": [d.kind for d in defects],
         "teeth": result.tooth_count,
@@ -170,18 +180,60 @@ def closeup_picture(recipe, px_per_mm: float, *, seed: int):
     return image, draw_inspection(for_display(image), result), summary
 
 
+REAL = REPO.parent / "shared" / "data" / "real"
+CHROMIUM_FLAGS = (
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+)  # fmt: skip
+
+
+def qualify_screenshot(out: Path, window: tuple[int, int] = (1000, 820)) -> Path:
+    """The qualification page of ka-real on the real images, as headless Chromium shows it."""
+    import shutil
+    import subprocess
+
+    from cell.cli import main as cell_main
+
+    chromium = shutil.which("chromium")
+    if chromium is None or not REAL.is_dir():
+        raise SystemExit(f"needs chromium on PATH and the real images in {REAL}")
+    labels = REPO / "tests" / "fixtures" / "real"
+    with tempfile.TemporaryDirectory() as tmp:
+        page = Path(tmp) / "qualify.html"
+        argv = [
+            "recipe", "qualify", "ka-real", "--feeder", str(REAL / "feeder"),
+            "--labels", str(labels / "feeder_labels.csv"), "--closeup", str(REAL / "closeup"),
+            "--closeup-labels", str(labels / "closeup_labels.csv"), "--html", str(page),
+        ]  # fmt: skip
+        if cell_main(argv) != 0:
+            raise SystemExit("the real images did not qualify: no screenshot")
+        shot = Path(tmp) / "shot.png"
+        subprocess.run(
+            [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={Path(tmp) / 'profile'}",
+             f"--window-size={window[0]},{window[1]}", f"--screenshot={shot}", page.as_uri()],
+            check=True, capture_output=True, timeout=120,
+        )  # fmt: skip
+        return write_png(out, cv2.imread(str(shot)))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
     t0 = time.perf_counter()
+    if args.qualify_screenshot:
+        path = qualify_screenshot(args.out_dir / "recipe-qualify.png")
+        print(f"wrote {path}  ({path.stat().st_size / 1024:.0f} KB)")
+        return 0
     recipe = load_recipe(args.recipe)
     cfg, cfg_path = load_config(args.config)
     calibration = assemble.load_calibration(cfg, cfg_path)
-    closeup_px_per_mm = cfg.calibration.inspection_px_per_mm or 29.5
+    plan = plan_for_cell(recipe, cfg, calibration)
+    if plan.inspection_px_per_mm is None:
+        raise SystemExit(f"{args.config}: calibration.inspection_px_per_mm is not set (the close-up's scale)")
 
     raw_feeder, feeder, feeder_summary = feeder_picture(
-        recipe, calibration, seed=args.seed, n_washers=args.washers, train_images=args.train_images
+        plan, calibration, seed=args.seed, n_washers=args.washers, train_images=args.train_images
     )
-    raw_closeup, closeup, closeup_summary = closeup_picture(recipe, closeup_px_per_mm, seed=args.seed)
+    raw_closeup, closeup, closeup_summary = closeup_picture(recipe, plan.inspection_px_per_mm, seed=args.seed)
 
     written = [
         write_png(args.out_dir / "feeder-identify.png", feeder),

@@ -87,6 +87,15 @@ async def send(c, cmd):
     return await asyncio.wait_for(c.send(cmd), 30.0)
 
 
+async def clear_reset_start(c):
+    """The operator's recovery after an Abort: Clear, Reset, Start, each once the previous one has ended."""
+    await send(c, Command.CLEAR)
+    await until(c, lambda c: c.state == State.STOPPED)
+    await send(c, Command.RESET)
+    await until(c, lambda c: c.state == State.IDLE)
+    await send(c, Command.START)
+
+
 async def until(controller, predicate, timeout_s=60.0):
     loop = asyncio.get_running_loop()
     end = loop.time() + timeout_s
@@ -96,6 +105,7 @@ async def until(controller, predicate, timeout_s=60.0):
         await asyncio.sleep(0.002)
 
 
+@pytest.mark.slow  # a long lot: the whole suite (CI) runs it, the quick loop does not
 def test_lot_of_200_parts_every_part_traced_once_and_sorted_right(cell_files, tmp_path):
     s = session(cell_files, tmp_path, 200)
     assert run(s) == State.COMPLETE
@@ -235,11 +245,7 @@ def test_abort_on_device_fault_then_clear_reset_and_continue(cell_files, tmp_pat
         assert any(code.startswith("DEVICE_") for code, _ in c.alarms)
         with pytest.raises(CommandRefused):
             await send(c, Command.START)
-        await send(c, Command.CLEAR)
-        await until(c, lambda c: c.state == State.STOPPED)
-        await send(c, Command.RESET)
-        await until(c, lambda c: c.state == State.IDLE)
-        await send(c, Command.START)
+        await clear_reset_start(c)
 
     if device == "feeder":
         s.sim.twin.pour_on_surface(10, correct=False)  # make sure the feeder must flip soon
@@ -265,11 +271,7 @@ def test_estop_during_a_move_with_a_part_in_the_gripper_is_finished_after_recove
             await send(c, Command.CLEAR)  # refused while the E-stop is pressed
         assert c.state == State.ABORTED
         robot.estop = False  # the operator releases the E-stop
-        await send(c, Command.CLEAR)
-        await until(c, lambda c: c.state == State.STOPPED)
-        await send(c, Command.RESET)
-        await until(c, lambda c: c.state == State.IDLE)
-        await send(c, Command.START)
+        await clear_reset_start(c)
 
     assert run(s, scenario) == State.COMPLETE
     books, parts = check_books(s)
@@ -421,11 +423,7 @@ def test_fault_after_a_release_asks_where_the_washer_is_and_the_answer_books_it(
 
     async def scenario(c):
         await until(c, lambda c: c.state == State.ABORTED)
-        await send(c, Command.CLEAR)
-        await until(c, lambda c: c.state == State.STOPPED)
-        await send(c, Command.RESET)
-        await until(c, lambda c: c.state == State.IDLE)
-        await send(c, Command.START)
+        await clear_reset_start(c)
 
     assert run(s, scenario) == State.COMPLETE
     books, parts = check_books(s)
@@ -474,3 +472,42 @@ def test_hopper_zero_raises_hopper_empty_and_the_operator_refills(cell_files, tm
     with TraceDB(s.db_path, readonly=True) as db:
         assert "HOPPER_EMPTY" in [a.code for a in db.alarms()]
         assert [a["action"] for a in db.operator_actions()].count("hopper_refilled") >= 1
+
+
+def test_door_opened_between_release_and_depart_is_reconciled_on_unhold(cell_files, tmp_path):
+    """The guard door opens right after the fingers let go over a slot: the depart is refused (no motion with
+    the door open), the unit holds, and on Unhold the cell first asks where the washer is, since the placement
+    was never confirmed; the simulated operator looks and the lot goes on. Nothing is placed twice."""
+    s = session(cell_files, tmp_path, 6)
+    robot, twin = s.sim.devices.robot, s.sim.twin
+    grip = robot.gripper
+    state = {"opened": False}
+
+    async def gripper(open_):
+        await grip(open_)
+        released = open_ != s.controller.settings.grip_with_open
+        if (
+            released
+            and not state["opened"]
+            and twin.last_release() == "pallet"
+            and s.controller.stats.good >= 1
+        ):
+            state["opened"] = True
+            twin.door_closed = False
+            await asyncio.sleep(0.3)  # longer than the poll period: the monitor sees the door open
+
+    robot.gripper = gripper
+
+    async def scenario(c):
+        await until(c, lambda c: c.state == State.HELD)
+        assert c.active_alarm == "DOOR_OPEN" or "DOOR_OPEN" in [code for code, _ in c.alarms]
+        twin.door_closed = True
+        await asyncio.sleep(0.3)
+        await send(c, Command.UNHOLD)
+
+    assert run(s, scenario) == State.COMPLETE
+    books, parts = check_books(s)
+    assert state["opened"] and len(parts) == 6 and books["floor"] == 0
+    with TraceDB(s.db_path, readonly=True) as db:
+        outcomes = [i.outcome for i in db.intents()]
+    assert "asked" in outcomes and None not in outcomes

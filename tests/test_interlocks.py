@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from test_cell_cycle import check_books, run, send, session, until
+from test_cell_cycle import check_books, clear_reset_start, run, send, session, until
 
 from adapters.protocols import FeederAction, IOInputs, Pose, RobotState
 from cell import assemble
@@ -39,6 +39,7 @@ from cell.core.interlocks import (
 from cell.errors import ConfigError
 from cell.interlock_monitor import InterlockMonitor, MotionGuard
 from cell.packml import Command, CommandRefused, State
+from cell.plan import plan_for_cell
 from cell.recipe import load_recipe
 
 REPO = Path(__file__).resolve().parents[1]
@@ -185,7 +186,8 @@ def test_config_overrides_rows_and_refuses_an_unsafe_table(tmp_path):
 @pytest.fixture
 def sim_devices(cell_files):
     cfg, path, recipe = cell_files
-    sim = assemble.build_sim_cell(cfg, recipe, assemble.load_calibration(cfg, path), hopper_parts=20)
+    cal = assemble.load_calibration(cfg, path)
+    sim = assemble.build_sim_cell(cfg, plan_for_cell(recipe, cfg, cal), cal, hopper_parts=20)
     d = sim.devices
 
     async def connect():
@@ -351,11 +353,7 @@ def test_estop_mid_lot_aborts_refuses_clear_while_pressed_then_recovers(cell_fil
         held = c.in_flight.part_id if c.in_flight else None
         assert (held is not None) == (twin.conservation()["gripper"] == 1)
         twin.estop_ok, robot.estop = True, False
-        await send(c, Command.CLEAR)
-        await until(c, lambda c: c.state == State.STOPPED)
-        await send(c, Command.RESET)
-        await until(c, lambda c: c.state == State.IDLE)
-        await send(c, Command.START)
+        await clear_reset_start(c)
 
     assert run(s, scenario) == State.COMPLETE
     books, parts = check_books(s)
