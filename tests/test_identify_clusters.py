@@ -134,11 +134,21 @@ def test_bad_scale_refused():
 
 
 def test_vision_stack_counts_piled_washers_in_total(scene):
+    from cell.plan import compile_plan
+    from cell.recipe import load_recipe
     from cell.vision_stack import VisionStack
     from vision.calibration import Calibration
 
     cal = Calibration.synthetic((SIZE_RC[1], SIZE_RC[0]), PX_PER_MM)
-    stack = VisionStack(_params(), None, cal, None, None)
+    plan = compile_plan(
+        load_recipe("ka-real"),
+        feeder_px_per_mm=PX_PER_MM,
+        principal_point_xy_px=None,
+        inspection_px_per_mm=None,
+        feeder_size_px=_params().size_px,  # the rendered washer's window (the renderer's default OD)
+    )
+    stack = VisionStack(plan, None, cal)
+    assert stack.identify_params.px_per_mm == PX_PER_MM
     view = stack.see_feeder(scene)
     c = view.counts
     res = view.identification

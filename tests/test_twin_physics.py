@@ -68,11 +68,13 @@ def test_unsupported_pile_washers_fall_down():
 def twin():
     from cell.assemble import load_calibration, twin_config
     from cell.config import load_config
+    from cell.plan import plan_for_cell
     from cell.recipe import load_recipe
 
     cfg, path = load_config("sim")
-    recipe = load_recipe("ka-real")
-    t = Twin(twin_config(cfg, recipe, load_calibration(cfg, path), seed=3, hopper_parts=200))
+    calibration = load_calibration(cfg, path)
+    plan = plan_for_cell(load_recipe("ka-real"), cfg, calibration)
+    t = Twin(twin_config(cfg, plan, calibration, seed=3, hopper_parts=200))
     t.prerender_closeups = False
     return t
 
