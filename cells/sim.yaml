@@ -34,6 +34,7 @@ model:
   seed: 11
 simulation:
   hopper_parts: 400
+  refill_parts: 400          # the simulated operator refills an empty hopper (long lots finish)
   defect_rate: 0.12
   seed: 1
   time_scale: 0.0

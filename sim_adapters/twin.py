@@ -9,6 +9,20 @@ Every part is in exactly one place at any time: ``hopper``, ``surface``, ``gripp
 ``reject_bin``, ``purged`` (out through the purge gate) or ``floor`` (dropped somewhere else: lost).
 ``conservation()`` checks that nothing appears or disappears.
 
+Feeder physics
+--------------
+Washers are rigid discs of the recipe's outer diameter inside the surface's four walls. A surface part lies
+on ``layer`` 0 (the plate) or on top of others (``PILED``: in a pile). :func:`settle_discs` resolves them in
+vectorised form (numpy over all pairs, relaxation sweeps until nothing overlaps, at most 200): discs on the
+plate do not overlap (beyond ``OVERLAP_TOL_MM``) and everything stays inside the walls; a disc that finds no
+room in a jam climbs onto the others, and a piled one with nothing beneath it falls onto the plate.
+Conveying towards a wall (feed or flip forward / backward) drives the washers into it: a washer driven at
+least ``climb_overlap_frac`` of a diameter into one that the wall stops rides up onto it, so washers pushed
+against the front wall pile up as on a real feeder. Every motion shakes the piles down first (their washers
+are driven again, and pile up again only where they are still pushed into a wall): feeding backward,
+flipping and purging away from the front wall clear them; purge runs the surface backwards with the gate
+open and the washers that cross the rear edge leave.
+
 Frames
 ------
 * Feeder plane: mm, origin at the rear-left corner of the usable surface, +x along the feed direction
@@ -22,6 +36,7 @@ The twin is thread-safe (one lock): simulators running in threads or serving sep
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 from collections import Counter
@@ -55,6 +70,7 @@ class TwinPart:
     y_mm: float = 0.0
     rotation_deg: float = 0.0
     slot: tuple[int, int, int] | None = None  # (pallet number, row, col) when palletized
+    layer: int = 0  # on the surface: 0 on the plate, PILED lying on other washers
 
 
 @dataclass(frozen=True)
@@ -79,6 +95,7 @@ class TwinConfig:
     dispense_per_rep: float = 2.5  # mean washers dropped per dispense repetition
     feed_step_mm: float = 12.0  # mean travel per feed repetition
     flip_p: float = 0.5  # chance that one flip repetition turns a washer over
+    climb_overlap_frac: float = 0.5  # driven this far (x OD) into a washer stopped by a wall: rides up on it
     pick_tolerance_mm: float = 1.2  # the gripper fingers still enter the hole this far off centre
     pick_height_tolerance_mm: float = 1.5
     place_tolerance_mm: float = 2.5
@@ -87,6 +104,132 @@ class TwinConfig:
     feeder_lighting: Lighting | None = None
     inspection_tolerance_mm: float = 3.0
     grip_with_open: bool = True  # inner-hole gripper: opening the fingers holds the part
+
+
+#: Discs on the plate may overlap this much (mm) after settling: the relaxation stops there.
+OVERLAP_TOL_MM = 0.05
+#: ``TwinPart.layer`` of a washer lying on others (in a pile); 0 is on the plate.
+PILED = 1
+_RELAX_SWEEPS = 200
+_CLIMB_ROUNDS = 4
+_SETTLE_ROUNDS = 6
+
+
+def _clamp(xy: np.ndarray, radius_mm: float, surface_mm: tuple[float, float]) -> np.ndarray:
+    w, h = surface_mm
+    return np.clip(xy, [radius_mm, radius_mm], [w - radius_mm, h - radius_mm])
+
+
+def _reflect(xy: np.ndarray, radius_mm: float, surface_mm: tuple[float, float]) -> np.ndarray:
+    """Back inside the walls, a disc pushed through one by as much as it was pushed. Clamping instead would
+    line discs pressed into a wall up on one line, where their pushes have no component away from it and a
+    row longer than the wall never resolves."""
+    w, h = surface_mm
+    lo = np.array([radius_mm, radius_mm])
+    hi = np.array([w - radius_mm, h - radius_mm])
+    xy = np.where(xy < lo, 2 * lo - xy, xy)
+    xy = np.where(xy > hi, 2 * hi - xy, xy)
+    return np.clip(xy, lo, hi)
+
+
+def _overlaps(xy: np.ndarray, radius_mm: float, tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i < j) of discs overlapping by more than ``tol_mm``."""
+    d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+    return np.nonzero(np.triu(d < 2 * radius_mm - tol_mm, 1))
+
+
+def _relax(
+    xy: np.ndarray, radius_mm: float, surface_mm: tuple[float, float], tol_mm: float, sweeps: int
+) -> np.ndarray:
+    """Push overlapping discs of one layer apart, all pairs at once per sweep (Jacobi), inside the walls."""
+    xy = _clamp(xy, radius_mm, surface_mm)
+    n = len(xy)
+    if n < 2:
+        return xy
+    eye = np.eye(n, dtype=bool)
+    for _ in range(sweeps):
+        diff = xy[:, None, :] - xy[None, :, :]  # (n, n, 2): from j to i
+        d = np.hypot(diff[..., 0], diff[..., 1])
+        over = (d < 2 * radius_mm - tol_mm) & ~eye
+        if not over.any():
+            break
+        # coincident centres: separate along a fixed direction, i away from j by index order
+        tiny = d < 1e-6
+        sign = np.where(np.arange(n)[:, None] > np.arange(n)[None, :], 1.0, -1.0)
+        ux = np.where(tiny, sign, diff[..., 0] / np.where(tiny, 1.0, d))
+        uy = np.where(tiny, 0.0, diff[..., 1] / np.where(tiny, 1.0, d))
+        # each disc of a pair moves half the overlap (plus a hair, so touching discs end just apart)
+        push = np.where(over, (2 * radius_mm - d) / 2 + tol_mm / 4, 0.0)
+        xy = xy + np.stack([(push * ux).sum(1), (push * uy).sum(1)], 1)
+        xy = _reflect(xy, radius_mm, surface_mm)
+    return xy
+
+
+def settle_discs(
+    xy: np.ndarray,
+    layer: np.ndarray,
+    radius_mm: float,
+    surface_mm: tuple[float, float],
+    *,
+    tol_mm: float = OVERLAP_TOL_MM,
+    sweeps: int = _RELAX_SWEEPS,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Settle discs of ``radius_mm`` at ``xy`` (n, 2; mm) on ``layer`` (n,: 0 plate, ``PILED``) inside
+    ``surface_mm``.
+
+    Returns new (xy, layer): every disc inside the walls; discs on the plate overlap by at most ``tol_mm``;
+    a piled disc overlaps some disc on the plate (it lies on it) and is kept apart from the other piled ones
+    as far as there is room (a heap may hold several on one). Discs left overlapping on the plate after the
+    relaxation (a jam: no room) climb, those pressed hardest first; a piled disc with nothing beneath falls
+    onto the plate. Pure function: vectorised over all pairs of a layer, no per-pair Python loop.
+    """
+    xy = _clamp(np.asarray(xy, np.float64).reshape(-1, 2).copy(), radius_mm, surface_mm)
+    layer = np.minimum(np.asarray(layer, np.int64).reshape(-1), PILED).clip(0)
+    if len(xy) == 0:
+        return xy, layer
+    for rnd in range(_SETTLE_ROUNDS):
+        idx = np.flatnonzero(layer == 0)
+        for climb_rnd in range(_CLIMB_ROUNDS):
+            if len(idx) == 0:
+                break
+            xy[idx] = _relax(xy[idx], radius_mm, surface_mm, tol_mm, sweeps)
+            i, j = _overlaps(xy[idx], radius_mm, tol_mm)
+            if len(i) == 0:
+                break
+            # A jam: the discs pressed hardest climb first, the rest get another relaxation with the room
+            # they leave; in the last round one disc of every pair still overlapping climbs.
+            ov = 2 * radius_mm - np.hypot(*(xy[idx[i]] - xy[idx[j]]).T)
+            press = np.bincount(i, ov, len(idx)) + np.bincount(j, ov, len(idx))
+            if climb_rnd < _CLIMB_ROUNDS - 1:
+                climb = press >= 0.5 * press.max()
+            else:
+                climb = np.zeros(len(idx), bool)
+                climb[j] = True
+            layer[idx[climb]] = PILED
+            idx = idx[~climb]
+        up, plate = np.flatnonzero(layer == PILED), np.flatnonzero(layer == 0)
+        if len(up) == 0:
+            break
+        xy[up] = _relax(xy[up], radius_mm, surface_mm, tol_mm, sweeps // 4)
+        if len(plate) == 0:
+            layer[up] = 0
+            continue
+        diff = xy[up, None, :] - xy[None, plate, :]
+        d = np.hypot(diff[..., 0], diff[..., 1])
+        lying = (d < 2 * radius_mm - tol_mm).any(1)
+        if lying.all():
+            break
+        falls = up[~lying]
+        if rnd < _SETTLE_ROUNDS - 1:
+            layer[falls] = 0  # onto the plate: settled there in the next round
+            continue
+        # Out of rounds: the last ones slide onto the nearest washer beneath (half a diameter off its centre).
+        k = d[~lying].argmin(1)
+        base = xy[plate[k]]
+        off = xy[falls] - base
+        norm = np.maximum(np.hypot(off[:, 0], off[:, 1]), 1e-9)[:, None]
+        xy[falls] = _clamp(base + off / norm * radius_mm, radius_mm, surface_mm)
+    return xy, layer
 
 
 class Twin:
@@ -98,6 +241,10 @@ class Twin:
         self._feeder_R = zyz_to_matrix(*config.feeder_frame[3:])  # feeder plane axes in the robot frame
         self._feeder_t = np.asarray(config.feeder_frame[:3], float)
         self.parts: list[TwinPart] = []
+        # Indexes of the places parts leave again, so that a long lot (thousands of parts on pallets) costs
+        # the same per part as a short one: every location change goes through _move.
+        self._at: dict[str, dict[int, TwinPart]] = {loc: {} for loc in ("hopper", "surface", "gripper")}
+        self._slots: dict[tuple[int, int, int], int] = {}
         self._next_uid = 1
         self.pallet_number = 1
         self.pallets_done = 0
@@ -123,8 +270,21 @@ class Twin:
                 defects: tuple[ToothDefect, ...] = ()
                 if self._rng.random() < self.config.defect_rate:
                     defects = (self._random_defect(),)
-                self.parts.append(TwinPart(self._next_uid, bool(self._rng.random() < 0.5), defects))
+                part = TwinPart(self._next_uid, bool(self._rng.random() < 0.5), defects)
+                self.parts.append(part)
+                self._at["hopper"][part.uid] = part
                 self._next_uid += 1
+
+    def _move(self, part: TwinPart, location: str, slot: tuple[int, int, int] | None = None) -> None:
+        """Put ``part`` in ``location`` (``slot`` on a pallet), keeping the indexes."""
+        self._at.get(part.location, {}).pop(part.uid, None)
+        part.location = location
+        part.layer = 0
+        if location in self._at:
+            self._at[location][part.uid] = part
+        if location == "pallet" and slot is not None:
+            part.slot = slot
+            self._slots[slot] = part.uid
 
     def _random_defect(self) -> ToothDefect:
         g = self.config.geometry
@@ -140,11 +300,11 @@ class Twin:
         """An operator pours ``n`` washers from the hopper straight onto the surface (all right side up, all
         upside down, or random with ``correct=None``); returns how many there were."""
         with self._lock:
-            hopper = [p for p in self.parts if p.location == "hopper"][: int(n)]
+            hopper = list(self._at["hopper"].values())[: int(n)]
             w, h = self.config.surface_mm
             r = self.config.geometry.od_mm / 2
             for p in hopper:
-                p.location = "surface"
+                self._move(p, "surface")
                 p.x_mm = float(self._rng.uniform(r, w - r))
                 p.y_mm = float(self._rng.uniform(r, h - r))
                 p.rotation_deg = float(self._rng.uniform(0, 360))
@@ -167,15 +327,15 @@ class Twin:
 
     def held_part(self) -> TwinPart | None:
         with self._lock:
-            return next((p for p in self.parts if p.location == "gripper"), None)
+            return next(iter(self._at["gripper"].values()), None)
 
     def surface_parts(self) -> list[TwinPart]:
         with self._lock:
-            return [replace(p) for p in self.parts if p.location == "surface"]
+            return [replace(p) for p in self._at["surface"].values()]
 
     def pallet_contents(self) -> dict[tuple[int, int, int], int]:
         with self._lock:
-            return {p.slot: p.uid for p in self.parts if p.location == "pallet" and p.slot}
+            return dict(self._slots)
 
     def last_release(self) -> str | None:
         """Where the last washer the gripper let go of ended up (``pallet``, ``reject_bin``, ``surface``,
@@ -212,15 +372,28 @@ class Twin:
             self.events.append((f"feeder:{action}", None, f"reps={reps} speed={speed}"))
 
     def _surface(self) -> list[TwinPart]:
-        return [p for p in self.parts if p.location == "surface"]
+        return list(self._at["surface"].values())
+
+    def surface_layers(self) -> Counter:
+        """Washers on the surface per layer (0: on the plate, ``PILED``: in piles)."""
+        with self._lock:
+            return Counter(p.layer for p in self._surface())
+
+    def _shake_down(self) -> list[TwinPart]:
+        """A motion starts: the vibration brings every pile down onto the plate (settling stacks it again
+        where there is no room)."""
+        surf = self._surface()
+        for p in surf:
+            p.layer = 0
+        return surf
 
     def _dispense(self, reps: int) -> None:
         n = int(self._rng.poisson(self.config.dispense_per_rep * reps))
-        hopper = [p for p in self.parts if p.location == "hopper"]
+        hopper = list(itertools.islice(self._at["hopper"].values(), n))
         w, h = self.config.surface_mm
         r = self.config.geometry.od_mm / 2
-        for p in hopper[:n]:
-            p.location = "surface"
+        for p in hopper:
+            self._move(p, "surface")
             # the bulk container drops parts onto the rear of the surface
             p.x_mm = float(self._rng.uniform(r, min(w * 0.35, w - r)))
             p.y_mm = float(self._rng.uniform(r, h - r))
@@ -229,56 +402,65 @@ class Twin:
 
     def _flip(self, reps: int, shift: float) -> None:
         p_turn = 1.0 - (1.0 - self.config.flip_p) ** reps  # probability of an odd number of turns, roughly
-        for p in self._surface():
+        surf = self._shake_down()
+        for p in surf:
             if self._rng.random() < p_turn:
                 p.correct = not p.correct
             p.x_mm += float(self._rng.normal(shift * self.config.feed_step_mm * 0.5 * reps, 6.0))
             p.y_mm += float(self._rng.normal(0.0, 6.0))
             p.rotation_deg = float(self._rng.uniform(0, 360))
+        if shift:
+            self._drive_into_wall(surf, shift)
 
     def _feed(self, reps: int, direction: float) -> None:
-        for p in self._surface():
+        surf = self._shake_down()
+        for p in surf:
             p.x_mm += direction * float(self._rng.normal(self.config.feed_step_mm * reps, 2.0))
             p.y_mm += float(self._rng.normal(0.0, 2.5))
             p.rotation_deg = (p.rotation_deg + float(self._rng.normal(0, 20))) % 360
+        self._drive_into_wall(surf, direction)
+
+    def _drive_into_wall(self, surf: list[TwinPart], direction: float) -> None:
+        """Washers conveyed in ``direction`` (+1 towards the front wall, -1 towards the rear) that the wall
+        stops cannot give way: one driven deep into such a washer rides up onto it (a pile)."""
+        if not surf:
+            return
+        w, _h = self.config.surface_mm
+        r = self.config.geometry.od_mm / 2
+        x = np.array([p.x_mm for p in surf])
+        y = np.array([p.y_mm for p in surf])
+        wall_x = w - r if direction > 0 else r
+        stopped = (x >= wall_x) if direction > 0 else (x <= wall_x)
+        x = np.clip(x, r, w - r)
+        if not stopped.any() or stopped.all():
+            for p, xi in zip(surf, x, strict=True):
+                p.x_mm = float(xi)
+            return
+        s_idx, m_idx = np.flatnonzero(stopped), np.flatnonzero(~stopped)
+        d = np.hypot(x[m_idx, None] - x[None, s_idx], y[m_idx, None] - y[None, s_idx])
+        climbs = (d < 2 * r * (1.0 - self.config.climb_overlap_frac)).any(1)
+        for k, p in enumerate(surf):
+            p.x_mm = float(x[k])
+        for k in m_idx[climbs]:
+            surf[k].layer = PILED
 
     def _purge(self, reps: int) -> None:
         # Purge runs the surface backwards with the gate open: parts near the rear edge leave the surface.
-        for p in self._surface():
+        for p in self._shake_down():
             p.x_mm -= float(self._rng.normal(self.config.feed_step_mm * 2 * reps, 3.0))
             if p.x_mm < 0:
-                p.location = "purged"
+                self._move(p, "purged")
 
     def _settle(self) -> None:
-        """Keep parts inside the walls and push overlapping ones apart; some stay touching, as on a real feeder."""
+        """Walls and piles (see :func:`settle_discs`); some washers stay touching, as on a real feeder."""
         surf = self._surface()
-        w, h = self.config.surface_mm
-        r = self.config.geometry.od_mm / 2
-        for _ in range(12):
-            moved = False
-            for p in surf:
-                p.x_mm = min(max(p.x_mm, r), w - r)
-                p.y_mm = min(max(p.y_mm, r), h - r)
-            if len(surf) < 2:
-                break
-            xy = np.array([[p.x_mm, p.y_mm] for p in surf])
-            d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
-            np.fill_diagonal(d, np.inf)
-            # washers are rigid discs: they cannot overlap (touching, d = 2r, is allowed)
-            ii, jj = np.nonzero(np.triu(d < 2 * r - 0.05))
-            for i, j in zip(ii, jj, strict=True):
-                a, b = surf[i], surf[j]
-                dx, dy = b.x_mm - a.x_mm, b.y_mm - a.y_mm
-                dist = math.hypot(dx, dy) or 1e-6
-                push = (2 * r - dist) / 2 + 0.02
-                ux, uy = (dx / dist, dy / dist) if dist > 1e-5 else (1.0, 0.0)
-                a.x_mm -= ux * push
-                a.y_mm -= uy * push
-                b.x_mm += ux * push
-                b.y_mm += uy * push
-                moved = True
-            if not moved:
-                break
+        if not surf:
+            return
+        xy = np.array([[p.x_mm, p.y_mm] for p in surf])
+        layer = np.array([p.layer for p in surf])
+        xy, layer = settle_discs(xy, layer, self.config.geometry.od_mm / 2, self.config.surface_mm)
+        for p, (x, y), lv in zip(surf, xy, layer, strict=True):
+            p.x_mm, p.y_mm, p.layer = float(x), float(y), int(lv)
 
     # ------------------------------------------------------------------ robot
     def robot_to_feeder(self, pose: tuple[float, ...]) -> np.ndarray:
@@ -297,7 +479,7 @@ class Twin:
             self.robot_pose = tuple(float(v) for v in pose)
             held = self.held_part()
             if held is not None and self.config.drop_rate and self._rng.random() < self.config.drop_rate:
-                held.location = "floor"
+                self._move(held, "floor")
                 self.gripping = False
                 self.events.append(("dropped", held.uid, "fell off during a move"))
 
@@ -329,8 +511,11 @@ class Twin:
         if not surf:
             self.events.append(("grip_empty", None, "no part on the surface"))
             return
-        d = [math.hypot(p.x_mm - u, p.y_mm - v) for p in surf]
-        k = int(np.argmin(d))
+        d = np.array([math.hypot(p.x_mm - u, p.y_mm - v) for p in surf])
+        # the fingers reach the top washer of a pile first
+        layers = np.array([p.layer for p in surf])
+        near = d <= self.config.pick_tolerance_mm
+        k = int(np.argmin(d)) if not near.any() else int(np.lexsort((d, -layers, ~near))[0])
         if d[k] > self.config.pick_tolerance_mm:
             self.events.append(("grip_empty", None, f"nearest part {d[k]:.2f} mm off centre"))
             return
@@ -339,7 +524,7 @@ class Twin:
             surf[k].y_mm += float(self._rng.normal(0, 1.5))
             self.events.append(("grip_missed", surf[k].uid, "slipped"))
             return
-        surf[k].location = "gripper"
+        self._move(surf[k], "gripper")
         self._prepare_closeup(surf[k])
         self.events.append(("gripped", surf[k].uid, f"{d[k]:.2f} mm off centre"))
 
@@ -355,30 +540,31 @@ class Twin:
         x, y, z = (pose or (math.nan, math.nan, math.nan))[:3]
         slot = self._slot_at(x, y, z)
         if slot is not None:
-            taken = self.pallet_contents()
+            taken = self._slots
             key = (self.pallet_number, *slot)
             if key in taken:
-                held.location = "floor"
+                self._move(held, "floor")
                 self.events.append(
                     ("double_placement", held.uid, f"slot {slot} already holds part {taken[key]}")
                 )
                 return
-            held.location, held.slot = "pallet", key
+            self._move(held, "pallet", key)
             self.events.append(("placed", held.uid, f"pallet {self.pallet_number} slot {slot}"))
             return
         bx, by, br = c.reject_bin
         if math.hypot(x - bx, y - by) <= br:
-            held.location = "reject_bin"
+            self._move(held, "reject_bin")
             self.events.append(("rejected", held.uid, "reject bin"))
             return
         u, v, w = self.robot_to_feeder(pose) if pose is not None else (math.nan,) * 3
         sw, sh = c.surface_mm
         if 0 <= u <= sw and 0 <= v <= sh and w < 50:
-            held.location, held.x_mm, held.y_mm = "surface", float(u), float(v)
+            self._move(held, "surface")
+            held.x_mm, held.y_mm = float(u), float(v)
             self._settle()
             self.events.append(("released_on_feeder", held.uid, f"({u:.1f}, {v:.1f}) mm"))
             return
-        held.location = "floor"
+        self._move(held, "floor")
         self.events.append(("dropped", held.uid, f"released at {pose}"))
 
     def _slot_at(self, x: float, y: float, z: float) -> tuple[int, int] | None:
