@@ -69,6 +69,7 @@ class InterlockMonitor:
         self.reads = dict.fromkeys(settings.groups(), 0)
         self._open: dict[str, Trip] = {}
         self._tasks: list[asyncio.Task] = []
+        self._stopping = False
         self._failing: set[str] = set()
 
     @property
@@ -119,6 +120,7 @@ class InterlockMonitor:
         then poll each group in its own task."""
         if self._tasks:
             return
+        self._stopping = False
         for group in self.settings.groups():
             await self.read(group)
         self._tasks = [
@@ -127,16 +129,22 @@ class InterlockMonitor:
         ]
 
     async def stop(self) -> None:
+        # The flag ends each poll loop at its next turn even when a cancellation is lost inside a device call
+        # (asyncio.wait_for before Python 3.12 can swallow one when its inner call completes at that moment):
+        # a run must never hang in its shutdown waiting for a poller that did not notice.
+        self._stopping = True
         tasks, self._tasks = self._tasks, []
         for t in tasks:
             t.cancel()
+        if tasks:
+            await asyncio.wait(tasks)
         for t in tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await t
+            if not t.cancelled() and t.exception() is not None:
+                log.warning("interlock.poll_ended", task=t.get_name(), error=str(t.exception()))
 
     async def _poll(self, group: str) -> None:
         next_t = self.clock()
-        while True:
+        while not self._stopping:
             next_t += self.period_s
             await asyncio.sleep(max(0.0, next_t - self.clock()))
             try:
