@@ -42,12 +42,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
 
 from vision.errors import VisionInputError
-from vision.polar import PolarParams, unwrap_stack
+from vision.polar import PolarParams, unwrap_rays, unwrap_stack
 from vision.stages import Stages
 
 #: Why a detected washer is not pickable. Several reasons may apply; they are listed in this order.
@@ -287,6 +288,11 @@ def _fit_circles(
     the ring's. A global threshold puts the crossing wherever the frame's histogram says, which moves the
     edge with the part's own gain (0.8..1.25 between parts); the half-level crossing of a blurred step does
     not move with the contrast, so the hole radius comes out to a few hundredths of a pixel.
+
+    Speed (issue 9): the ray samples stay uint8 (``cv2.remap`` of a uint8 image gives whole grey levels) so
+    every pass over them moves a quarter of the bytes; only the few samples next to an edge become floats.
+    The edge search and the normal equations are written with as few array passes as the same arithmetic
+    allows: the results are bit-identical to the straightforward version (``tests/vision_reference.py``).
     """
     n = len(centers)
     out_c, out_r, out_h, ok = centers.copy(), radii0.copy(), np.full(n, np.nan), np.zeros(n, bool)
@@ -297,10 +303,10 @@ def _fit_circles(
     # Rays start at 0.3 r0: debris lying in the hole (closer to the centre than any star washer's hole
     # edge, id/od >= 0.4) would otherwise be taken for the hole edge on every ray.
     start_frac = 0.3
-    n_samp = int(np.clip(np.ceil(r_scan.max() * (1 - start_frac) / step_px), 8, 400))
+    n_samp = min(max(math.ceil(float(r_scan.max()) * (1 - start_frac) / step_px), 8), 400)
     params = PolarParams(n_angles=_N_RAYS, n_pixels=n_samp, l_ignored_frac=start_frac)
-    s, _ = unwrap_stack(gray, centers, r_scan, params)  # (A, n, K), contiguous: every pass below is too
-    frac = params.l_ignored_frac + np.arange(n_samp) * ((1.0 - params.l_ignored_frac) / n_samp)
+    s = unwrap_rays(gray, centers, r_scan, params)  # (K, A, n) uint8: sample k of ray a of washer i
+    frac = _fit_fracs(n_samp, start_frac)
     # Rays of a washer near the edge leave the image: only the samples inside (a prefix of each ray,
     # since the centre is inside) may give an edge, so the fit uses the rays that stay on the image.
     k_inside = np.full((_N_RAYS, n), n_samp, np.int64)  # (A, n)
@@ -314,61 +320,53 @@ def _fit_circles(
     if near.any():
         k_inside[:, near] = _samples_inside(centers[near], r_scan[near], params, gray.shape).T
     # Local levels: the hole (first samples, inside any star washer's hole) and the ring (darkest sample
-    # of each ray); medians over the rays shrug off a speck or a tooth on a few of them. (A running
-    # minimum over the short radial axis is several times faster than a reduction along it.)
-    ray_min = s[:, :, 0].copy()
-    for k in range(1, n_samp):
-        np.minimum(ray_min, s[:, :, k], out=ray_min)
+    # of each ray); medians over the rays shrug off a speck or a tooth on a few of them.
     mid = _N_RAYS // 2
-    ring = np.partition(ray_min, mid, axis=0)[mid]
-    hole = np.partition(s[:, :, 0], mid, axis=0)[mid]
+    ring = np.partition(s.min(axis=0), mid, axis=0)[mid].astype(np.float32)
+    hole = np.partition(s[0], mid, axis=0)[mid].astype(np.float32)
     # Too little contrast for a half level (a grey, very reflective washer): the frame's threshold.
     t_half = np.where(hole - ring > 20, 0.5 * (hole + ring), threshold).astype(np.float32)
     # The centre fit keeps the frame's threshold (on the flattened image the plate is at FLAT_LEVEL
-    # everywhere, so it is already local to the plate); the half level gives the hole radius.
-    t_in = np.full(n, threshold, np.float32)
-    # The outer edge runs over the teeth, whose grey level is the orientation cue: the frame's threshold.
-    t_out = t_in
-    kk = np.arange(n_samp, dtype=np.int16)
-    flat = s.reshape(-1, n_samp)  # one row per ray
-    rows = np.arange(flat.shape[0])
-    dark_in = s <= t_in[None, :, None]
-    # argmax of a boolean row is its first True, or 0 when there is none: the sample itself tells which.
-    first_dark = dark_in.argmax(axis=2)  # (A, n)
-    any_in = dark_in.reshape(-1, n_samp)[rows, first_dark.ravel()].reshape(first_dark.shape)
-    after = (s > t_out[None, :, None]) & (kk[None, None, :] > first_dark.astype(np.int16)[:, :, None])
-    first_bright_after = after.argmax(axis=2)
-    any_after = after.reshape(-1, n_samp)[rows, first_bright_after.ravel()].reshape(first_dark.shape)
+    # everywhere, so it is already local to the plate); the half level gives the hole radius. The outer
+    # edge runs over the teeth, whose grey level is the orientation cue: the frame's threshold too.
+    # Samples are whole grey levels, so "s <= t" is "s <= floor(t)", compared in uint8.
+    t_frame = np.float32(threshold)
+    flat = s.reshape(n_samp, -1)  # column j = a * n + i is one ray
+    cols = np.arange(flat.shape[1])
+    dark = s <= min(max(math.floor(float(t_frame)), 0), 255)
+    first_dark, any_in = _first_true(dark)  # (A, n)
+    # The first bright sample after the first dark one is the first bright sample whose predecessor is
+    # dark (dark[k-1] > dark[k] for booleans): one pass instead of masking everything before first_dark.
+    first_bright_after, any_after = _first_true(np.greater(dark[:-1], dark[1:]))
+    first_bright_after += 1
     first_dark = np.where(any_in & (first_dark < k_inside), first_dark, -1)
     first_bright_after = np.where(
         any_in & any_after & (first_bright_after < k_inside), first_bright_after, -1
     )
+    dstep = frac[1] - frac[0]
 
     def crossing(k_hi: np.ndarray, thr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Sub-pixel radius (in units of r_scan) where a ray crosses ``thr`` between samples k_hi-1, k_hi."""
         good = k_hi >= 1
         k1 = np.clip(k_hi, 1, n_samp - 1).ravel()
-        v1 = flat[rows, k1].reshape(k_hi.shape)
-        v0 = flat[rows, k1 - 1].reshape(k_hi.shape)
+        v1 = flat[k1, cols].reshape(k_hi.shape).astype(np.float32)
+        v0 = flat[k1 - 1, cols].reshape(k_hi.shape).astype(np.float32)
         denom = v1 - v0
-        t = np.where(np.abs(denom) > 1e-6, (thr[None, :] - v0) / np.where(denom == 0, 1, denom), 0.5)
+        t = np.where(np.abs(denom) > 1e-6, (thr - v0) / np.where(denom == 0, 1, denom), 0.5)
         t = np.clip(t, 0.0, 1.0)
-        return (frac[k1.reshape(k_hi.shape) - 1] + t * (frac[1] - frac[0])) * r_scan[None, :], good
+        return (frac[k1.reshape(k_hi.shape) - 1] + t * dstep) * r_scan[None, :], good
 
-    r_in, g_in = crossing(first_dark, t_in)  # bright hole -> dark ring, (A, n) px
-    dark_half = s <= t_half[None, :, None]
-    k_half = dark_half.argmax(axis=2)
-    ok_half = dark_half.reshape(-1, n_samp)[rows, k_half.ravel()].reshape(k_half.shape) & (k_half < k_inside)
-    r_half, g_half = crossing(np.where(ok_half, k_half, -1), t_half)
-    r_out, g_out = crossing(first_bright_after, t_out)  # dark ring -> bright surface
-    theta = np.arange(_N_RAYS) * (2 * np.pi / _N_RAYS)
-    cos_t, sin_t = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    r_in, g_in = crossing(first_dark, t_frame)  # bright hole -> dark ring, (A, n) px
+    # t_half is a whole or half grey level: s <= floor(t_half).
+    k_half, ok_half = _first_true(s <= np.floor(t_half).astype(np.uint8))
+    r_half, g_half = crossing(np.where(ok_half & (k_half < k_inside), k_half, -1), t_half[None, :])
+    r_out, g_out = crossing(first_bright_after, t_frame)  # dark ring -> bright surface
+    cos_t, sin_t = _fit_rays()
     # Points relative to the initial centre keep the normal equations well conditioned. Rows: rays of
     # the hole edge, then of the outer edge; columns: washers.
-    x = np.concatenate([r_in * cos_t, r_out * cos_t], 0)  # (2A, n)
-    y = np.concatenate([r_in * sin_t, r_out * sin_t], 0)
-    is_in = np.zeros((2 * _N_RAYS, 1))
-    is_in[:_N_RAYS] = 1.0
+    rr = np.concatenate([r_in, r_out], 0)  # (2A, n)
+    x = rr * cos_t
+    y = rr * sin_t
     # The hole edge is a clean circle, the outer edge zig-zags over the teeth: trust the hole more.
     base = np.concatenate([g_in * 1.0, g_out * 0.3], 0)
     w = base
@@ -376,57 +374,91 @@ def _fit_circles(
     sol = np.zeros((n, 4))
     rad = np.zeros((n, 2))
     resid = np.zeros_like(x)
+    A = _N_RAYS
+    eye = np.eye(4)[None] * 1e-6
     for _ in range(2):
         # Normal equations of  2x cx + 2y cy + c_in [hole] + c_out [outer] = x^2 + y^2, built from sums.
-        wx, wy, wi, wo = w * x, w * y, w * is_in, w * (1 - is_in)
+        # Each sum runs over the rows in order, as (a * b).sum(0) does; the hole and outer sums over their
+        # halves (the other half would only add zeros).
+        wx, wy, wb = w * x, w * y, w * b
+        full = np.stack([wx * x, wx * y, wy * y, wb * x, wb * y]).sum(1)  # (5, n)
+        part = np.stack([wx, wy, w, wb])
+        p_in, p_out = part[:, :A].sum(1), part[:, A:].sum(1)  # (4, n) each
         ata = np.empty((n, 4, 4))
-        ata[:, 0, 0] = 4 * (wx * x).sum(0)
-        ata[:, 0, 1] = ata[:, 1, 0] = 4 * (wx * y).sum(0)
-        ata[:, 1, 1] = 4 * (wy * y).sum(0)
-        ata[:, 0, 2] = ata[:, 2, 0] = 2 * (wi * x).sum(0)
-        ata[:, 0, 3] = ata[:, 3, 0] = 2 * (wo * x).sum(0)
-        ata[:, 1, 2] = ata[:, 2, 1] = 2 * (wi * y).sum(0)
-        ata[:, 1, 3] = ata[:, 3, 1] = 2 * (wo * y).sum(0)
-        ata[:, 2, 2] = wi.sum(0)
-        ata[:, 3, 3] = wo.sum(0)
+        ata[:, 0, 0] = 4 * full[0]
+        ata[:, 0, 1] = ata[:, 1, 0] = 4 * full[1]
+        ata[:, 1, 1] = 4 * full[2]
+        ata[:, 0, 2] = ata[:, 2, 0] = 2 * p_in[0]
+        ata[:, 0, 3] = ata[:, 3, 0] = 2 * p_out[0]
+        ata[:, 1, 2] = ata[:, 2, 1] = 2 * p_in[1]
+        ata[:, 1, 3] = ata[:, 3, 1] = 2 * p_out[1]
+        ata[:, 2, 2] = p_in[2]
+        ata[:, 3, 3] = p_out[2]
         ata[:, 2, 3] = ata[:, 3, 2] = 0.0
-        ata += np.eye(4)[None] * 1e-6
-        wb = w * b
-        atb = np.stack(
-            [2 * (wb * x).sum(0), 2 * (wb * y).sum(0), (wb * is_in).sum(0), (wb * (1 - is_in)).sum(0)], 1
-        )
+        ata += eye
+        atb = np.stack([2 * full[3], 2 * full[4], p_in[3], p_out[3]], 1)
         sol = np.linalg.solve(ata, atb[:, :, None])[:, :, 0]
         cx, cy = sol[:, 0], sol[:, 1]
         rad = np.sqrt(np.maximum(sol[:, 2:4] + (cx * cx + cy * cy)[:, None], 0))  # (n, 2) inner, outer
         dist = np.hypot(x - cx[None, :], y - cy[None, :])
-        expect = np.where(is_in > 0, rad[None, :, 0], rad[None, :, 1])
-        resid = np.abs(dist - expect)
+        resid = np.abs(dist - np.repeat(rad.T, A, axis=0))
         # Outliers: debris on a ray, a tooth tip that did not threshold, a neighbour's edge.
         scale = np.maximum(1.0, 3.0 * _row_quantile(np.where(base > 0, resid, np.nan).T, 0.5))[None, :]
         w = base * (resid <= scale)
-    n_in = (w[:_N_RAYS] > 0).sum(0)
-    n_out = (w[_N_RAYS:] > 0).sum(0)
+    n_in = (w[:A] > 0).sum(0)
+    n_out = (w[A:] > 0).sum(0)
     good = (n_in + n_out >= 8) & np.isfinite(sol).all(1)
     cx, cy = sol[:, 0], sol[:, 1]
     good &= np.hypot(cx, cy) < 0.5 * radii0
-    d_out = np.where(g_out, np.hypot(x[_N_RAYS:] - cx[None, :], y[_N_RAYS:] - cy[None, :]), np.nan)
+    d_out = np.where(g_out, dist[A:], np.nan)
     r_tip = _row_quantile(d_out.T, 0.9)
     good &= np.isfinite(r_tip) & (r_tip > 0.5 * radii0) & (r_tip < 1.25 * radii0)
     # Hole radius: median distance of the half-level hole points from the fitted centre, on the rays whose
     # hole point was an inlier of the fit; trusted when half the rays give one and they lie on a circle.
-    use = (w[:_N_RAYS] > 0) & g_half
-    d_half = np.where(use, np.hypot(r_half * cos_t - cx[None, :], r_half * sin_t - cy[None, :]), np.nan)
+    use = (w[:A] > 0) & g_half
+    d_half = np.where(
+        use, np.hypot(r_half * cos_t[:A] - cx[None, :], r_half * sin_t[:A] - cy[None, :]), np.nan
+    )
     r_hole = _row_quantile(d_half.T, 0.5)
     spread = _row_quantile(np.abs(d_half - r_hole[None, :]).T, 0.5)
-    hole_ok = (
-        good & (use.sum(0) >= _N_RAYS // 2) & (spread < 0.5) & (r_hole > 0.3 * radii0) & (r_hole < r_tip)
-    )
+    hole_ok = good & (use.sum(0) >= A // 2) & (spread < 0.5) & (r_hole > 0.3 * radii0) & (r_hole < r_tip)
     out_c[good, 0] = centers[good, 0] + cx[good]
     out_c[good, 1] = centers[good, 1] + cy[good]
     out_r[good] = r_tip[good]
     out_h[hole_ok] = r_hole[hole_ok]
     ok[good] = True
     return out_c, out_r, out_h, ok
+
+
+def _first_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the first True along axis 0 and whether there is one (index 0 where there is none).
+
+    The largest of ``mask[k] * (K - k)`` is ``K - first``: a multiply and a max over the contiguous inner
+    axes, several times faster than ``argmax(axis=0)``, which copies the array to a transposed layout."""
+    n_k = mask.shape[0]
+    wt = np.arange(n_k, 0, -1, dtype=np.uint8 if n_k < 256 else np.uint16).reshape(
+        (-1,) + (1,) * (mask.ndim - 1)
+    )
+    top = (mask * wt).max(axis=0)
+    found = top > 0
+    return np.where(found, n_k - top.astype(np.int64), 0), found
+
+
+@lru_cache(maxsize=8)
+def _fit_fracs(n_samp: int, start_frac: float) -> np.ndarray:
+    """Sample radii of the fit's rays as fractions of the scan radius (float64, read-only)."""
+    frac = start_frac + np.arange(n_samp) * ((1.0 - start_frac) / n_samp)
+    frac.flags.writeable = False
+    return frac
+
+
+@lru_cache(maxsize=1)
+def _fit_rays() -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of the fit's ray angles, (2A, 1) float64 (hole rows, then outer rows; read-only)."""
+    theta = np.arange(_N_RAYS) * (2 * np.pi / _N_RAYS)
+    cos_t, sin_t = np.tile(np.cos(theta), 2)[:, None], np.tile(np.sin(theta), 2)[:, None]
+    cos_t.flags.writeable = sin_t.flags.writeable = False
+    return cos_t, sin_t
 
 
 def _touching(centers: np.ndarray, radii: np.ndarray, margin_px: float) -> np.ndarray:
