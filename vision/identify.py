@@ -222,7 +222,10 @@ def flatten_background(src: np.ndarray, washer_px: float, *, level: int = FLAT_L
     """
     h, w = src.shape
     f = 4 if min(h, w) >= 64 else 1
-    small = cv2.resize(src, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+    if f == 4 and h % 4 == 0 and w % 4 == 0:
+        small = _block_mean4(src)
+    else:
+        small = cv2.resize(src, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
     k = max(3, int(round(washer_px * 0.9 / f)) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
     bg = cv2.morphologyEx(small, cv2.MORPH_CLOSE, kernel)
@@ -231,6 +234,24 @@ def flatten_background(src: np.ndarray, washer_px: float, *, level: int = FLAT_L
     bg = np.maximum(cv2.blur(bg, (k, k)), 1)
     bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
     return cv2.divide(src, bg, scale=float(level))
+
+
+def _block_mean4(src: np.ndarray) -> np.ndarray:
+    """Mean of each 4x4 block, rounded half to even: what ``cv2.resize(..., INTER_AREA)`` gives for an
+    exact 4x downscale of a uint8 image (same bytes, tested), in about half its time, because OpenCV's
+    integer-factor area path is vectorised only for a factor of 2. Needs both sides divisible by 4."""
+    h, w = src.shape
+    rows = src.reshape(h // 4, 4, w)
+    t = rows[:, 0].astype(np.uint16)
+    t += rows[:, 1]
+    t += rows[:, 2]
+    t += rows[:, 3]
+    blocks = t.reshape(h // 4, w // 4, 4)
+    s = blocks[..., 0] + blocks[..., 1]
+    s += blocks[..., 2]
+    s += blocks[..., 3]
+    # s / 16 rounded half to even: add 7, plus 1 when the quotient is odd, then shift.
+    return ((s + 7 + ((s >> 4) & 1)) >> 4).astype(np.uint8)
 
 
 def _component_table(stats: np.ndarray, centroids: np.ndarray) -> np.ndarray:
@@ -331,8 +352,9 @@ def _fit_circles(
     # edge runs over the teeth, whose grey level is the orientation cue: the frame's threshold too.
     # Samples are whole grey levels, so "s <= t" is "s <= floor(t)", compared in uint8.
     t_frame = np.float32(threshold)
-    flat = s.reshape(n_samp, -1)  # column j = a * n + i is one ray
-    cols = np.arange(flat.shape[1])
+    n_rays = _N_RAYS * n
+    flat = s.reshape(-1)  # sample k of ray j = a * n + i at k * n_rays + j
+    cols = np.arange(n_rays)
     dark = s <= min(max(math.floor(float(t_frame)), 0), 255)
     first_dark, any_in = _first_true(dark)  # (A, n)
     # The first bright sample after the first dark one is the first bright sample whose predecessor is
@@ -349,8 +371,9 @@ def _fit_circles(
         """Sub-pixel radius (in units of r_scan) where a ray crosses ``thr`` between samples k_hi-1, k_hi."""
         good = k_hi >= 1
         k1 = np.clip(k_hi, 1, n_samp - 1).ravel()
-        v1 = flat[k1, cols].reshape(k_hi.shape).astype(np.float32)
-        v0 = flat[k1 - 1, cols].reshape(k_hi.shape).astype(np.float32)
+        at = k1 * n_rays + cols
+        v1 = flat.take(at).reshape(k_hi.shape).astype(np.float32)
+        v0 = flat.take(at - n_rays).reshape(k_hi.shape).astype(np.float32)
         denom = v1 - v0
         t = np.where(np.abs(denom) > 1e-6, (thr - v0) / np.where(denom == 0, 1, denom), 0.5)
         t = np.clip(t, 0.0, 1.0)
@@ -376,13 +399,23 @@ def _fit_circles(
     resid = np.zeros_like(x)
     A = _N_RAYS
     eye = np.eye(4)[None] * 1e-6
+    part = np.empty((4, 2 * A, n))  # w x, w y, w, w b
+    prod = np.empty((5, 2 * A, n))  # w x x, w x y, w y y, w b x, w b y
     for _ in range(2):
         # Normal equations of  2x cx + 2y cy + c_in [hole] + c_out [outer] = x^2 + y^2, built from sums.
         # Each sum runs over the rows in order, as (a * b).sum(0) does; the hole and outer sums over their
         # halves (the other half would only add zeros).
-        wx, wy, wb = w * x, w * y, w * b
-        full = np.stack([wx * x, wx * y, wy * y, wb * x, wb * y]).sum(1)  # (5, n)
-        part = np.stack([wx, wy, w, wb])
+        np.multiply(w, x, out=part[0])
+        np.multiply(w, y, out=part[1])
+        part[2] = w
+        np.multiply(w, b, out=part[3])
+        wx, wy, wb = part[0], part[1], part[3]
+        np.multiply(wx, x, out=prod[0])
+        np.multiply(wx, y, out=prod[1])
+        np.multiply(wy, y, out=prod[2])
+        np.multiply(wb, x, out=prod[3])
+        np.multiply(wb, y, out=prod[4])
+        full = prod.sum(1)  # (5, n)
         p_in, p_out = part[:, :A].sum(1), part[:, A:].sum(1)  # (4, n) each
         ata = np.empty((n, 4, 4))
         ata[:, 0, 0] = 4 * full[0]
@@ -632,45 +665,41 @@ def identify(
         if blocked[j]:
             reasons[j].append("clearance")
 
-    rows: list[tuple] = []
-    for j, comp in enumerate(i_single):
-        rows.append((comp, float(centers[j, 0]), float(centers[j, 1]), float(radii[j]), tuple(reasons[j])))
-    for comp in np.flatnonzero(merged):
-        rows.append(
-            (
-                comp,
-                float(table["x_center"][comp]),
-                float(table["y_center"][comp]),
-                float(long_side[comp] / 2),
-                ("touching",),
-            )
+    # Python lists, not numpy scalars, for the per-washer records (indexing a structured array per field and
+    # washer cost more than the rest of this stage).
+    cols = {name: table[name].tolist() for name in ("left", "top", "width", "height", "area")}
+    x_c, y_c, half_long = table["x_center"].tolist(), table["y_center"].tolist(), (long_side / 2).tolist()
+    rows: list[tuple] = [
+        (comp, x, y, r, tuple(why))
+        for comp, (x, y), r, why in zip(
+            i_single.tolist(), centers.tolist(), radii.tolist(), reasons, strict=True
         )
-    for comp in np.flatnonzero(border_piece):
-        rows.append(
-            (
-                comp,
-                float(table["x_center"][comp]),
-                float(table["y_center"][comp]),
-                float(long_side[comp] / 2),
-                ("border",),
-            )
-        )
+    ]
+    rows += [
+        (comp, x_c[comp], y_c[comp], half_long[comp], ("touching",))
+        for comp in np.flatnonzero(merged).tolist()
+    ]
+    rows += [
+        (comp, x_c[comp], y_c[comp], half_long[comp], ("border",))
+        for comp in np.flatnonzero(border_piece).tolist()
+    ]
     rows.sort(key=lambda r: (r[2], r[1], r[0]))
+    left, top, width, height, area_px = (cols[k] for k in ("left", "top", "width", "height", "area"))
     washers = tuple(
         Washer(
             index=i,
-            left=int(table["left"][c]),
-            top=int(table["top"][c]),
-            width=int(table["width"][c]),
-            height=int(table["height"][c]),
-            area=int(table["area"][c]),
+            left=left[c],
+            top=top[c],
+            width=width[c],
+            height=height[c],
+            area=area_px[c],
             x_px=x,
             y_px=y,
             radius_px=r,
             pickable=not why,
             reasons=why,
-            label=int(c) + 1,
-            hole_radius_px=hole_of.get(int(c), math.nan),
+            label=c + 1,
+            hole_radius_px=hole_of.get(c, math.nan),
         )
         for i, (c, x, y, r, why) in enumerate(rows)
     )

@@ -203,7 +203,8 @@ def unwrap_rays(
     radii = np.asarray(radii_px, dtype=np.float64).reshape(-1)
     n, n_a, n_p = len(centers), params.n_angles, params.n_pixels
     cos_t, sin_t = _unit_rays(n_a)
-    r = radii.astype(np.float32)[:, None] * _radial_fracs(n_p, params.l_ignored_frac)[None, :]  # (n, P)
+    # (P, n), C-ordered so that every product below is written in the remap map's own order
+    r = _radial_fracs(n_p, params.l_ignored_frac)[:, None] * radii.astype(np.float32)[None, :]
     cx, cy = centers[:, 0].astype(np.float32), centers[:, 1].astype(np.float32)
     # OpenCV needs each side of the map < 32767: discs in chunks (one call up to 1023 discs of 32 rays).
     per_call = max(1, 32766 // n_a)
@@ -211,7 +212,7 @@ def unwrap_rays(
     for start in range(0, n, per_call):
         sl = slice(start, min(n, start + per_call))
         k = sl.stop - sl.start
-        rt = r[sl].T[:, None, :]  # (P, 1, k)
+        rt = r[:, None, sl]  # (P, 1, k)
         mx = (cos_t[None, :, None] * rt + cx[sl]).reshape(n_p, n_a * k)
         my = (sin_t[None, :, None] * rt + cy[sl]).reshape(n_p, n_a * k)
         res = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
