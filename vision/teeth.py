@@ -282,6 +282,23 @@ def _otsu(values: np.ndarray) -> float:
     return float(t)
 
 
+def _median(values) -> float:
+    """``np.median`` of a 1-D sequence (the same value, as a float) without its per-call overhead, which
+    dominated the per-tooth measurements: sort, then the middle value or the mean of the two middle values
+    in the array's own precision (integers in float64, as numpy does)."""
+    a = np.asarray(values).ravel()
+    if a.dtype.kind in "iub":
+        a = a.astype(np.float64)
+    n = a.size
+    if n == 0:
+        return math.nan
+    srt = np.sort(a)
+    if srt[-1] != srt[-1]:  # NaN sorts last; np.median is NaN then
+        return math.nan
+    m = n // 2
+    return float(srt[m]) if n % 2 else float((srt[m - 1] + srt[m]) / 2)
+
+
 def fit_circle(xy: np.ndarray, *, iterations: int = 3) -> tuple[float, float, float, np.ndarray]:
     """Least-squares (Kasa) circle fit with outlier rejection at 3 robust sigmas.
 
@@ -300,7 +317,7 @@ def fit_circle(xy: np.ndarray, *, iterations: int = 3) -> tuple[float, float, fl
         cx, cy = float(sol[0]), float(sol[1])
         r = float(math.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0)))
         res = np.hypot(pts[:, 0] - cx, pts[:, 1] - cy) - r
-        mad = float(np.median(np.abs(res[keep] - np.median(res[keep])))) * 1.4826
+        mad = _median(np.abs(res[keep] - _median(res[keep]))) * 1.4826
         new_keep = np.abs(res) <= max(3.0 * mad, 0.5)
         if np.array_equal(new_keep, keep):
             break
@@ -308,11 +325,20 @@ def fit_circle(xy: np.ndarray, *, iterations: int = 3) -> tuple[float, float, fl
     return cx, cy, r, keep
 
 
-def otsu_eta(values: np.ndarray) -> tuple[float, float]:
-    """Otsu threshold of ``values`` (grey levels, 256 bins) and its separability
-    ``eta = between-class variance / total variance`` (1 = two spikes, 0.75 = a flat histogram)."""
-    v = np.clip(np.asarray(values, dtype=np.float64).ravel(), 0, 255)
-    hist = np.bincount(v.astype(np.int64), minlength=256).astype(np.float64)
+def grey_histogram(values: np.ndarray) -> np.ndarray:
+    """Counts of ``values`` clipped to 0..255 and truncated to whole levels, float64 (256,)."""
+    v = np.clip(np.asarray(values, dtype=np.float64), 0, 255).astype(np.uint8)
+    v = v.reshape(len(v), -1) if v.ndim else v.reshape(1, 1)
+    # calcHist counts exactly (float32 holds counts up to 2^24) and needs no int64 copy of the values
+    return cv2.calcHist([v], [0], None, [256], [0, 256]).ravel().astype(np.float64)
+
+
+def otsu_eta(values: np.ndarray | None = None, *, hist: np.ndarray | None = None) -> tuple[float, float]:
+    """Otsu threshold of ``values`` (grey levels, 256 bins; or their ``grey_histogram``) and its
+    separability ``eta = between-class variance / total variance`` (1 = two spikes, 0.75 = a flat
+    histogram)."""
+    if hist is None:
+        hist = grey_histogram(values)
     total = hist.sum()
     if total == 0:
         return 128.0, 0.0
@@ -329,7 +355,7 @@ def otsu_eta(values: np.ndarray) -> tuple[float, float]:
     return float(k) + 0.5, float(between[k] / var_t) if var_t > 0 else 0.0
 
 
-def teeth_threshold(band: np.ndarray) -> float:
+def teeth_threshold(band: np.ndarray, hist: np.ndarray | None = None) -> float:
     """Threshold between the metal and everything else in the (lighting-normalised) teeth band.
 
     The histogram valley just above the dark (metal) mode, searched below the Otsu threshold: the fixture is
@@ -337,11 +363,12 @@ def teeth_threshold(band: np.ndarray) -> float:
     the real fixture's darkening towards the washer) plus the open fixture further out. Otsu puts the cut
     between "metal + shadow" and "open fixture" and makes teeth fat on their shadow side; the first valley
     separates the sharp-edged metal from the soft shadows. Teeth whose faces are lit brighter than that are
-    still found from their dark rims (see ``_fill_enclosed``).
+    still found from their dark rims (see ``_fill_enclosed``). ``hist``: the band's ``grey_histogram``,
+    when the caller has it.
     """
-    t_otsu, _ = otsu_eta(band)
-    v = np.clip(band, 0, 255).astype(np.int64).ravel()
-    hist = np.bincount(v, minlength=256).astype(np.float64)
+    if hist is None:
+        hist = grey_histogram(band)
+    t_otsu, _ = otsu_eta(hist=hist)
     hist = cv2.GaussianBlur(hist.reshape(1, -1), (0, 0), 3.0).ravel()
     hi = int(t_otsu)
     if hi < 3:
@@ -369,11 +396,29 @@ def _morph_angle(binary: np.ndarray, k_rows: int) -> np.ndarray:
     if k_rows < 2:
         return binary
     pad = k_rows
-    u8 = np.concatenate([binary[-pad:], binary, binary[:pad]]).astype(np.uint8)
-    kernel = np.ones((k_rows, 1), np.uint8)
-    u8 = cv2.morphologyEx(u8, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_REPLICATE)
-    u8 = cv2.morphologyEx(u8, cv2.MORPH_OPEN, kernel, borderType=cv2.BORDER_REPLICATE)
-    return u8[pad:-pad].astype(bool)
+    b = np.concatenate([binary[-pad:], binary, binary[:pad]])
+    b = _window(_window(b, k_rows, 0, np.maximum), k_rows, 0, np.minimum)  # closing
+    b = _window(_window(b, k_rows, 0, np.minimum), k_rows, 0, np.maximum)  # opening
+    return b[pad:-pad]
+
+
+def _window(b: np.ndarray, k: int, axis: int, extreme) -> np.ndarray:
+    """Dilation (``np.maximum``) or erosion (``np.minimum``) of a boolean image by a line of ``k`` pixels
+    (odd, centred) along ``axis``; the window is clipped at the image edges.
+
+    The same pixels as ``cv2.dilate``/``cv2.erode`` with a ``k`` x 1 kernel and a replicated or the default
+    border (an edge pixel already lies in the clipped window, so repeating it changes no maximum or
+    minimum), in a few shifted array operations: OpenCV's filter set-up cost more than the filtering on
+    these small polar images."""
+    out = b.copy()
+    n = b.shape[axis]
+    for d in range(1, min(k // 2, n - 1) + 1):
+        lo = [slice(None)] * b.ndim
+        hi = [slice(None)] * b.ndim
+        lo[axis], hi[axis] = slice(d, None), slice(None, -d)
+        extreme(out[tuple(lo)], b[tuple(hi)], out=out[tuple(lo)])
+        extreme(out[tuple(hi)], b[tuple(lo)], out=out[tuple(hi)])
+    return out
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -438,8 +483,10 @@ def _fill_enclosed(band: np.ndarray, k_rows: int = 3, k_cols: int = 5) -> np.nda
     ``k_cols``) so a rim broken by a pixel or two still encloses."""
     n = band.shape[0]
     pad = k_rows  # rows wrap around (0 deg follows 360 deg); image borders would bias the closing
-    wrapped = np.concatenate([band[-pad:], band, band[:pad]]).astype(np.uint8)
-    closed = cv2.morphologyEx(wrapped, cv2.MORPH_CLOSE, np.ones((k_rows, k_cols), np.uint8))
+    wrapped = np.concatenate([band[-pad:], band, band[:pad]])
+    # closing by the k_rows x k_cols rectangle: a rectangle's dilation (erosion) is its rows' then columns'
+    dilated = _window(_window(wrapped, k_rows, 0, np.maximum), k_cols, 1, np.maximum)
+    closed = _window(_window(dilated, k_rows, 0, np.minimum), k_cols, 1, np.minimum).astype(np.uint8)
     # One extra zero column outside the band joins every outside region; flood it from there.
     padded = np.zeros((closed.shape[0], closed.shape[1] + 1), np.uint8)
     padded[:, :-1] = closed
@@ -475,9 +522,9 @@ def robust_j_right(binary: np.ndarray, j_last: int) -> tuple[int, float]:
     teeth = first[first > split]
     if len(gap) == 0 or len(teeth) == 0:
         raise VisionInputError("teeth: cannot tell teeth from the ring edge in the polar image")
-    root = float(np.median(gap))
+    root = _median(gap)
     edge = float(np.percentile(gap, 90))
-    tip = float(np.median(teeth))
+    tip = _median(teeth)
     margin = max(2.0, 0.15 * (tip - root))
     j_right = int(round(start + edge + margin))
     return min(j_right, binary.shape[1] - 2), start + root - 0.5
@@ -494,7 +541,7 @@ def _components_wrapped(p_r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     contiguous range (they may be negative).
     """
     n_rows = p_r.shape[0]
-    n, labels = cv2.connectedComponents(p_r.astype(np.uint8), connectivity=8)
+    n, labels = cv2.connectedComponentsWithAlgorithm(p_r.astype(np.uint8), 8, cv2.CV_32S, cv2.CCL_BBDT)
     parent = list(range(n))
 
     def find(a: int) -> int:
@@ -592,7 +639,7 @@ def _measure_tooth(
         left_row = win[0] + left
         right_row = win[0] + right
         w_rows = np.maximum(right_row - left_row, 0.0)
-        width_px = float(np.median(w_rows * r_sel)) * math.radians(deg_per_row)
+        width_px = _median(w_rows * r_sel) * math.radians(deg_per_row)
         # Centre line at mid-length: the tooth's angle (row i samples i * deg_per_row).
         center_deg = float(np.mean(0.5 * (left_row + right_row))) * deg_per_row
         r_mid = float(np.mean(r_sel))
@@ -622,7 +669,8 @@ def _segment(img: np.ndarray, params: InspectParams) -> tuple[float, float, floa
     # Plain subsampling: ten times cheaper than INTER_AREA and the coarse washer needs no more.
     small = np.ascontiguousarray(img[s // 2 :: s, s // 2 :: s]) if s > 1 else img
     t, binary = cv2.threshold(small, 0, 255, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
-    n, _, stats, cents = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    # BBDT: the same labels as the default algorithm, in less time
+    n, _, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(binary, 8, cv2.CV_32S, cv2.CCL_BBDT)
     lo, hi = params.size_px[0] / s, params.size_px[1] / s
     w, h = stats[1:, cv2.CC_STAT_WIDTH], stats[1:, cv2.CC_STAT_HEIGHT]
     cand = np.flatnonzero((w >= lo) & (w <= hi) & (h >= lo) & (h <= hi)) + 1
@@ -690,7 +738,7 @@ def _refine_centre(
             if inl.mean() > 0.5 and 0 < fr < half:
                 cx, cy, hole_r = fx, fy, fr
             else:
-                hole_r = float(np.median(r_edge[ok]))
+                hole_r = _median(r_edge[ok])
     # Tip radius from texture, not from a threshold: through the teeth band the grey level changes from
     # ray to ray (tooth, gap, tooth), beyond the tips only slowly (lighting) or by noise. The tip is where
     # that angular activity falls to a quarter of its peak above the outermost columns' level. This holds
@@ -698,7 +746,7 @@ def _refine_centre(
     d_rows = max(1, round(coarse.n_angles * 4.0 / 360.0))
     activity = np.abs(np.roll(vals, d_rows, axis=0) - vals).mean(axis=0)
     n_out = max(3, len(activity) // 10)
-    quiet = float(np.median(activity[-n_out:]))
+    quiet = _median(activity[-n_out:])
     peak = float(activity.max())
     above = np.flatnonzero(activity > quiet + 0.25 * (peak - quiet))
     tip_from_centre = radii[above[-1]] if len(above) else r_max / 1.25
@@ -716,7 +764,7 @@ def _grid_phase(centers_deg: np.ndarray, pitch_deg: float) -> float:
         inl = np.abs(dev) < pitch_deg / 6
         if inl.sum() == 0:
             break
-        phase = phase + float(np.median(dev[inl]))
+        phase = phase + _median(dev[inl])
     return float(wrap360(phase)) % pitch_deg
 
 
@@ -748,13 +796,13 @@ def _centre_from_grid(
     for _ in range(3):
         sol, *_ = np.linalg.lstsq(a[keep], resid[keep], rcond=None)
         res = resid - a @ sol
-        mad = 1.4826 * float(np.median(np.abs(res[keep]))) + 1e-3
+        mad = 1.4826 * _median(np.abs(res[keep])) + 1e-3
         new_keep = np.abs(res) <= 3.0 * mad
         if new_keep.sum() < 6 or np.array_equal(new_keep, keep):
             break
         keep = new_keep
     dx, dy = float(sol[1]), float(sol[2])
-    if math.hypot(dx, dy) > max_shift_frac * float(np.median(r_px)):
+    if math.hypot(dx, dy) > max_shift_frac * _median(r_px):
         return None
     return dx, dy, a[:, 1] * dx + a[:, 2] * dy
 
@@ -763,7 +811,7 @@ def _estimate_pitch(centers_deg: np.ndarray) -> float:
     """Pitch from the spacing of neighbouring teeth, snapped to a divisor of 360."""
     c = np.sort(centers_deg)
     d = np.diff(np.concatenate([c, c[:1] + 360.0]))
-    base = float(np.median(d))
+    base = _median(d)
     return 360.0 / max(1, round(360.0 / base))
 
 
@@ -813,14 +861,15 @@ def inspect_closeup(
     # The teeth band is re-thresholded on its own (teeth vs fixture, without the hole and the dark ring
     # pulling Otsu down; see teeth_threshold), cleaned the same way, and its enclosed highlights filled.
     bg_rows = _row_background(pol.values)
-    gain = (float(np.median(bg_rows)) / bg_rows)[:, None]  # flattens lighting that varies around the part
+    gain = _median(bg_rows) / bg_rows[:, None]  # flattens lighting that varies around the part
     band_vals = pol.values[:, j_last + 1 :] * gain
     n_ang = params.polar.n_angles
     # Two cuts of the teeth band (see teeth_threshold): at the valley above the metal, which keeps the soft
     # shadows out, and at Otsu, which also takes teeth whose lit faces are brighter than that valley. Each
     # tooth is measured on the first where it is solid there, else on the second.
-    thr_valley = teeth_threshold(band_vals)
-    thr_otsu = max(otsu_eta(band_vals)[0], thr_valley)
+    band_hist = grey_histogram(band_vals)
+    thr_valley = teeth_threshold(band_vals, band_hist)
+    thr_otsu = max(otsu_eta(hist=band_hist)[0], thr_valley)
     k_fill = max(3, k_rows | 1)
     # Fill first: the angular opening would erase the thin dark rims that outline a brightly lit tooth.
     band_v = _morph_angle(_fill_enclosed(band_vals < thr_valley, k_rows=k_fill), k_rows)
@@ -859,7 +908,7 @@ def inspect_closeup(
         # Its tip is the outermost dark rim the valley cut saw, where there is one: the Otsu cut also takes
         # the shadow beyond the tip.
         rim_cols = c_[under > 0]
-        if len(rim_cols) and rim_cols.max() > np.median(c_):
+        if len(rim_cols) and rim_cols.max() > _median(c_):
             keep = c_ <= rim_cols.max() + 1
             r_, c_ = r_[keep], c_[keep]
         extra += 1
@@ -882,7 +931,7 @@ def inspect_closeup(
         for r_, c_, bin_t, thr_t in pieces.values()
     ]
     if measured:
-        med_area = float(np.median([m["area"] for m in measured]))
+        med_area = _median([m["area"] for m in measured])
         measured = [m for m in measured if m["area"] >= params.min_tooth_area_frac * med_area]
     ppm = params.px_per_mm
     measured.sort(key=lambda m: m["center_deg"] % 360.0)
@@ -906,7 +955,7 @@ def inspect_closeup(
         phase = float(centers[0] % pitch) if len(measured) == 1 and pitch else 0.0
     # Lever arm of a lean: at least 0.4 of the typical tooth length, so a short tooth's few columns do not
     # turn a small offset into a large lean.
-    min_lever = 0.4 * float(np.median([m["length_px"] for m in measured])) if measured else 1.0
+    min_lever = 0.4 * _median([m["length_px"] for m in measured]) if measured else 1.0
     teeth = []
     for m in measured:
         start = m["start_deg"] % 360.0
@@ -933,7 +982,7 @@ def inspect_closeup(
             )
         )
     teeth_t = tuple(teeth)
-    tip_r = float(np.median([t.tip_radius_px for t in teeth_t])) if teeth_t else 0.0
+    tip_r = _median([t.tip_radius_px for t in teeth_t]) if teeth_t else 0.0
     lap("teeth")
 
     notches: tuple[float, ...] = ()
