@@ -14,6 +14,7 @@ from pathlib import Path
 from cell.config import CellConfig, resolve_path
 from cell.controller import CellController, CellPoses, Devices, RunSettings
 from cell.errors import ConfigError
+from cell.image_ring import ImageRing
 from cell.plan import RecipePlan
 from cell.recipe import Geometry
 from cell.vision_stack import VisionStack
@@ -235,6 +236,7 @@ def build_controller(
     on_progress=None,
     operator=None,
     resume: bool = False,
+    images: ImageRing | None = None,
 ) -> CellController:
     return CellController(
         devices,
@@ -250,4 +252,5 @@ def build_controller(
         operator=operator,
         resume=resume,
         interlocks=cfg.interlocks.settings(),
+        images=images,
     )

@@ -152,6 +152,16 @@ class ModelSection(_Section):
         return self
 
 
+class ImagesSection(_Section):
+    """Production images kept during a lot (cell.image_ring): reject close-ups and sampled feeder frames."""
+
+    dir: str = Field(min_length=1, description="folder of the image ring (relative to this file's folder)")
+    max_mb: float = Field(gt=0, le=1_000_000, description="size of the ring; the oldest images go first")
+    feeder_every_n: int = Field(
+        default=50, ge=0, le=1_000_000, description="keep every n-th feeder frame (0: none)"
+    )
+
+
 class SimulationSection(_Section):
     """The digital twin behind simulated devices (and behind the wire-level simulators of `cell sim serve`)."""
 
@@ -286,6 +296,7 @@ class CellConfig(_Section):
     model: ModelSection
     simulation: SimulationSection = Field(default_factory=SimulationSection)
     interlocks: InterlocksSection = Field(default_factory=InterlocksSection)
+    images: ImagesSection | None = None
 
     @model_validator(mode="after")
     def _poses_inside(self) -> CellConfig:

@@ -62,6 +62,7 @@ from cell.core.workflow import (
     Workflow,
     WorkflowSettings,
 )
+from cell.image_ring import ImageRing
 from cell.interlock_monitor import InterlockSupervisor
 from cell.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
 from cell.strategy import Decision, FeederStrategy
@@ -225,6 +226,7 @@ class CellController:
         operator=None,
         resume: bool = False,
         interlocks: InterlockSettings | None = None,
+        images: ImageRing | None = None,
     ) -> None:
         self.settings = settings
         self.trace = trace
@@ -250,6 +252,7 @@ class CellController:
         self.devices = timed
         self.raw_devices = devices
         self.vision = vision
+        self.images = images or ImageRing.off()  # reject close-ups, sampled feeder frames
         self.strategy = strategy
         self.poses = poses
         self.recipe_name = recipe_name
@@ -792,6 +795,7 @@ class CellController:
         t0 = time.perf_counter()
         view = await asyncio.to_thread(self.vision.see_feeder, frame.image, frame.frame_id)
         self.core.counts.vision_s += time.perf_counter() - t0
+        self.images.feeder_frame(frame.image, view)
         return view
 
     def _start_lookahead(self) -> None:
@@ -913,6 +917,7 @@ class CellController:
                 status="inspected",
             )
             self.trace.step(action.part_id, "inspect", t0, time.time())
+        self.images.closeup(action.part_id, frame.image, view, verdict)
 
     async def _release(self, action: Place | Reject) -> None:
         d, s = self.devices, self.settings

@@ -9,6 +9,7 @@ from pathlib import Path
 from cell import assemble
 from cell.config import CellConfig
 from cell.controller import CellController
+from cell.image_ring import ImageRing
 from cell.model_store import obtain_model
 from cell.packml import State
 from cell.plan import RecipePlan, plan_for_cell
@@ -47,10 +48,12 @@ class Session:
                 if close is not None:
                     with contextlib.suppress(Exception):  # closing must not hide the run's outcome
                         await close()
+            self.controller.images.close()  # the images still queued are written and traced
             self.trace.close()  # every queued write committed (a failed one is raised here)
 
     def close(self) -> None:
         """Release what the session holds without running (the trace's queued writes are committed)."""
+        self.controller.images.close()
         self.trace.close()
 
     def report(self):
@@ -108,6 +111,7 @@ def open_session(
         on_progress=on_progress,
         operator=operator,
         resume=resume,
+        images=ImageRing.from_config(cfg.images, cfg_path, trace, lot_id),
     )
     if not lookahead:
         controller.settings = type(controller.settings)(

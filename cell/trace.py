@@ -39,7 +39,7 @@ from cell.errors import InputError
 
 log = structlog.get_logger("cell.trace")
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 VERDICTS = ("good", "reject", "lost", "unknown")
 #: Part statuses after which a part is no longer in flight.
 FINAL_STATUSES = frozenset({"done", "placed", "rejected", "lost", "unknown"})
@@ -85,6 +85,27 @@ CREATE TABLE operator_actions (
     t REAL NOT NULL
 );
 CREATE INDEX intents_open ON intents(t_done);
+"""
+
+#: Production images (schema 3): reject close-ups and sampled feeder frames kept in the cell's image ring
+#: (``cell.image_ring``). ``path``/``overlay_path`` are relative to the ring's folder; ``t_evicted`` is set
+#: when the ring deleted the files to stay within its size. A reject's row is also its part's
+#: ``inspection_image_ref`` (the path); a feeder frame's ``frame_ref`` is the ``feeder_image_ref`` of the
+#: parts picked from it.
+_IMAGES = """
+CREATE TABLE images (
+    id INTEGER PRIMARY KEY,
+    lot_id TEXT REFERENCES lots(lot_id),
+    part_id TEXT,
+    kind TEXT NOT NULL CHECK (kind IN ('reject_closeup', 'feeder')),
+    frame_ref TEXT,
+    path TEXT NOT NULL UNIQUE,
+    overlay_path TEXT,
+    bytes INTEGER NOT NULL,
+    t REAL NOT NULL,
+    t_evicted REAL
+);
+CREATE INDEX images_lot ON images(lot_id);
 """
 
 _SCHEMA = """
@@ -280,6 +301,22 @@ class StateChange:
     duration_s: float
 
 
+@dataclass(frozen=True)
+class ImageRow:
+    """One kept production image (schema 3): files relative to the image ring's folder."""
+
+    id: int
+    lot_id: str | None
+    part_id: str | None
+    kind: str  # "reject_closeup" | "feeder"
+    frame_ref: str | None
+    path: str
+    overlay_path: str | None
+    bytes: int
+    t: float
+    t_evicted: float | None
+
+
 #: Keyword fields of :meth:`TraceDB.new_part` / :meth:`TraceDB.update_part` -> columns.
 _PAIR = {
     "pick_px": ("pick_px_x", "pick_px_y"),
@@ -414,7 +451,7 @@ class TraceDB:
             if tables or self.readonly:
                 raise InputError(str(self.path), "not a trace DB (no meta table)")
             with self.transaction():
-                for statement in filter(str.strip, (_SCHEMA + _PHYSICAL).split(";")):
+                for statement in filter(str.strip, (_SCHEMA + _PHYSICAL + _IMAGES).split(";")):
                     self._conn.execute(statement)
                 self._conn.executemany(
                     "INSERT INTO meta(key, value) VALUES (?, ?)",
@@ -423,16 +460,18 @@ class TraceDB:
             return
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         version = int(row[0]) if row else None
-        if version == 1 and not self.readonly:
-            # schema 1 -> 2 adds the physical state tables; nothing existing changes
+        # Each step only adds tables (1 -> 2: the physical state, 2 -> 3: the production images); nothing
+        # existing changes, so an older DB is migrated in place in one transaction.
+        added = {1: _PHYSICAL, 2: _IMAGES}
+        if version in added and not self.readonly:
+            old = version
             with self.transaction():
-                for statement in filter(str.strip, _PHYSICAL.split(";")):
-                    self._conn.execute(statement)
-                self._conn.execute(
-                    "UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),)
-                )
-            log.info("trace.migrated", db=str(self.path), from_version=1, to_version=SCHEMA_VERSION)
-            version = SCHEMA_VERSION
+                while version in added:
+                    for statement in filter(str.strip, added[version].split(";")):
+                        self._conn.execute(statement)
+                    version += 1
+                self._conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(version),))
+            log.info("trace.migrated", db=str(self.path), from_version=old, to_version=version)
         if version != SCHEMA_VERSION:
             raise InputError(
                 str(self.path), f"trace DB schema version {version}, this cell reads {SCHEMA_VERSION}"
@@ -743,6 +782,63 @@ class TraceDB:
         return [
             StateChange(r["lot_id"], r["state"], r["state_name"], r["step"], r["t_enter"], r["duration_s"])
             for r in rows
+        ]
+
+    # --- production images (schema 3) -------------------------------------------------------------------
+
+    def add_image(
+        self,
+        lot_id: str | None,
+        kind: str,
+        path: str,
+        *,
+        nbytes: int,
+        overlay_path: str | None = None,
+        part_id: str | None = None,
+        frame_ref: str | None = None,
+        t: float | None = None,
+    ) -> None:
+        """Record a kept image; a reject close-up also becomes its part's ``inspection_image_ref``."""
+        t = self._clock() if t is None else t
+        with self.transaction():
+            self._conn.execute(
+                "INSERT INTO images(lot_id, part_id, kind, frame_ref, path, overlay_path, bytes, t)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (lot_id, part_id, kind, frame_ref, path, overlay_path, int(nbytes), t),
+            )
+            if part_id is not None and kind == "reject_closeup":
+                self._conn.execute(
+                    "UPDATE parts SET inspection_image_ref=?, t_updated=? WHERE part_id=?",
+                    (path, t, part_id),
+                )
+
+    def evict_images(self, paths: Sequence[str], *, t: float | None = None) -> None:
+        """Mark images whose files the ring deleted (their rows stay: the part's history says it was kept)."""
+        t = self._clock() if t is None else t
+        with self.transaction():
+            self._conn.executemany(
+                "UPDATE images SET t_evicted=? WHERE path=? AND t_evicted IS NULL",
+                [(t, p) for p in paths],
+            )
+
+    def images(self, lot_id: str | None = None) -> list[ImageRow]:
+        sql, params = "SELECT * FROM images", ()
+        if lot_id is not None:
+            sql, params = sql + " WHERE lot_id=?", (lot_id,)
+        return [
+            ImageRow(
+                r["id"],
+                r["lot_id"],
+                r["part_id"],
+                r["kind"],
+                r["frame_ref"],
+                r["path"],
+                r["overlay_path"],
+                r["bytes"],
+                r["t"],
+                r["t_evicted"],
+            )
+            for r in self._conn.execute(sql + " ORDER BY id", params)
         ]
 
     # --- physical state: pallets, reject bin, gripper, intents (schema 2) ----------------------------------

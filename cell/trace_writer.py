@@ -37,6 +37,8 @@ class TraceWriter:
             "settle_intent",
             "set_gripper",
             "operator_action",
+            "add_image",
+            "evict_images",
         }
     )
 

@@ -18,7 +18,7 @@ from cell.strategy import FeederCounts
 from vision.calibration import Calibration
 from vision.errors import VisionInputError
 from vision.identify import Identification, IdentifyParams, identify
-from vision.teeth import InspectParams, ToothNominal, inspect_closeup
+from vision.teeth import Inspection, InspectParams, ToothNominal, inspect_closeup
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,7 @@ class InspectionView:
     defects_json: list
     teeth_json: list
     tooth_count: int | None
+    inspection: Inspection | None = None  # the full result, for the reject's overlay (cell.image_ring)
 
 
 class VisionStack:
@@ -134,4 +135,6 @@ class VisionStack:
             return InspectionView(False, str(exc), None, (), [], [], None)
         d = result.to_dict()
         kinds = tuple(sorted({x.kind for x in result.defects}))
-        return InspectionView(True, None, result.verdict, kinds, d["defects"], d["teeth"], result.tooth_count)
+        return InspectionView(
+            True, None, result.verdict, kinds, d["defects"], d["teeth"], result.tooth_count, result
+        )

@@ -61,21 +61,35 @@ def as_gray(img: np.ndarray, *, where: str = "image") -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def write_image_atomic(path: str | os.PathLike, image: np.ndarray) -> Path:
-    """Encode ``image`` by the file's extension and write it atomically (temp file + rename)."""
-    p = Path(path)
-    ext = p.suffix.lower() or ".png"
+def encode_image(image: np.ndarray, ext: str = ".png") -> bytes:
+    """The bytes of ``image`` encoded as ``ext`` (".png", ".jpg", ...)."""
     ok, buf = cv2.imencode(ext, image)
     if not ok:
-        raise VisionInputError(f"{p}: cannot encode an image as {ext}")
+        raise VisionInputError(f"cannot encode a {image.dtype} {image.shape} image as {ext}")
+    return buf.tobytes()
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (temp file in the same folder + rename), mode 0644."""
+    p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=ext, dir=str(p.parent))
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=p.suffix, dir=str(p.parent))
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(buf.tobytes())
+            fh.write(data)
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; an image is for everyone who may read the folder
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return p
+
+
+def write_image_atomic(path: str | os.PathLike, image: np.ndarray) -> Path:
+    """Encode ``image`` by the file's extension and write it atomically (temp file + rename)."""
+    p = Path(path)
+    try:
+        data = encode_image(image, p.suffix.lower() or ".png")
+    except VisionInputError as exc:
+        raise VisionInputError(f"{p}: {exc}") from None
+    return write_bytes_atomic(p, data)
