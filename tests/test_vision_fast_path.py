@@ -1,0 +1,151 @@
+"""The faster vision code paths (issue 9, speed) give the same outputs, bit for bit, as the versions they
+replaced (tests/vision_reference.py) on rendered feeder frames and close-ups."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import vision_reference as ref
+
+import vision.identify as vi
+import vision.teeth as vt
+from sim_adapters.render import random_feeder_scene, render_closeup
+from sim_adapters.washer_model import WasherGeometry
+from vision.polar import PolarParams, unwrap_rays, unwrap_stack
+
+FRAMES = [  # (od mm, px/mm, washers, seed, clearance mm): dense, sparse, other sizes, a gripper annulus
+    (16.4, 2.9, 120, 0, 0.0),
+    (16.4, 2.9, 150, 3, 2.0),
+    (20.0, 3.5, 40, 2, 2.0),
+    (26.0, 2.5, 30, 4, 0.0),
+]
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    return a == b
+
+
+def _identify_both(frame, params, monkeypatch):
+    fast = vi.identify(frame, params)
+    with monkeypatch.context() as m:
+        m.setattr(vi, "_fit_circles", ref.fit_circles_reference)
+        m.setattr(vi, "_block_mean4", ref.flatten_downscale_reference)
+        slow = vi.identify(frame, params)
+    return fast, slow
+
+
+@pytest.mark.parametrize("od_mm, px_per_mm, n, seed, clearance_mm", FRAMES)
+def test_identify_equals_the_reference_on_rendered_frames(
+    monkeypatch, od_mm, px_per_mm, n, seed, clearance_mm
+):
+    geometry = WasherGeometry.kartridge(od_mm)
+    params = vi.IdentifyParams.from_mm(geometry.od_mm, px_per_mm, 0.2, clearance_mm=clearance_mm)
+    frame, _ = random_feeder_scene(seed, n, geometry, px_per_mm=px_per_mm)
+    fast, slow = _identify_both(frame, params, monkeypatch)
+    assert len(fast.washers) >= n // 2
+    assert fast.threshold == slow.threshold and fast.n_components == slow.n_components
+    assert np.array_equal(fast.table, slow.table)
+    for a, b in zip(fast.washers, slow.washers, strict=True):
+        assert _same(dataclasses.astuple(a) + (a.label,), dataclasses.astuple(b) + (b.label,)), (a, b)
+    # the hole radius is found for most washers: the comparison covers it, not only NaNs
+    assert np.isfinite([w.hole_radius_px for w in fast.washers]).mean() > 0.5
+
+
+def test_the_centre_fit_equals_the_reference_also_at_the_image_border():
+    geometry = WasherGeometry.kartridge(16.4)
+    frame, _ = random_feeder_scene(7, 80, geometry, px_per_mm=2.9)
+    rng = np.random.default_rng(7)
+    # centres near and on the border, some rays leaving the image
+    centres = np.column_stack(
+        [rng.uniform(-5, frame.shape[1] + 5, 200), rng.uniform(-5, frame.shape[0] + 5, 200)]
+    )
+    radii = rng.uniform(15, 30, 200)
+    fast = vi._fit_circles(frame, 120.0, centres, radii)
+    slow = ref.fit_circles_reference(frame, 120.0, centres, radii)
+    for a, b in zip(fast, slow, strict=True):
+        assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+
+
+def test_radius_major_rays_are_the_samples_of_unwrap_stack():
+    img = np.random.default_rng(0).integers(0, 256, (300, 400), dtype=np.uint8)
+    centres = np.random.default_rng(1).uniform(20, 280, (50, 2))
+    radii = np.random.default_rng(2).uniform(5, 25, 50)
+    params = PolarParams(n_angles=32, n_pixels=17, l_ignored_frac=0.3)
+    stack, _ = unwrap_stack(img, centres, radii, params, as_float=False)  # (A, n, K)
+    rays = unwrap_rays(img, centres, radii, params)  # (K, A, n)
+    assert np.array_equal(rays, stack.transpose(2, 0, 1))
+    assert np.array_equal(unwrap_stack(img, centres, radii, params)[0], stack.astype(np.float32))
+    # more discs than one remap row holds: chunked, same samples
+    many = np.tile(centres, (25, 1))
+    assert np.array_equal(unwrap_rays(img, many, np.tile(radii, 25), params), np.tile(rays, (1, 1, 25)))
+
+
+@pytest.mark.parametrize("shape", [(768, 1024), (96, 128), (64, 64)])
+def test_block_means_equal_opencv_area_downscale(shape):
+    rng = np.random.default_rng(shape[0])
+    for img in (
+        rng.integers(0, 256, shape, dtype=np.uint8),
+        np.full(shape, 255, np.uint8),
+        np.zeros(shape, np.uint8),
+    ):
+        assert np.array_equal(vi._block_mean4(img), ref.flatten_downscale_reference(img))
+
+
+def test_first_true_is_argmax_along_the_first_axis():
+    rng = np.random.default_rng(3)
+    for n_k in (1, 7, 300):
+        mask = rng.random((n_k, 5, 9)) < 0.1
+        idx, found = vi._first_true(mask)
+        assert np.array_equal(found, mask.any(axis=0))
+        assert np.array_equal(idx, np.where(found, mask.argmax(axis=0), 0))
+
+
+def test_median_and_histogram_equal_numpy():
+    rng = np.random.default_rng(4)
+    for n in (1, 2, 5, 6, 101):
+        for a in (rng.normal(size=n), rng.normal(size=n).astype(np.float32), rng.integers(-50, 50, n)):
+            assert vt._median(a) == ref.median_reference(a)
+        ints = rng.integers(0, 9, n).tolist()
+        assert vt._median(ints) == ref.median_reference(ints)
+    band = rng.normal(120, 60, (720, 57))
+    assert np.array_equal(vt.grey_histogram(band), ref.grey_histogram_reference(band))
+    assert math.isnan(vt._median([1.0, float("nan")]))
+
+
+@pytest.mark.parametrize("od_mm, rotation_deg, seed", [(16.4, 13.0, 0), (20.0, 47.0, 1), (16.4, 100.0, 2)])
+def test_inspect_equals_the_reference_on_rendered_closeups(monkeypatch, od_mm, rotation_deg, seed):
+    geometry = WasherGeometry.kartridge(od_mm)
+    img, _ = render_closeup(
+        geometry, px_per_mm=36.0, rotation_deg=rotation_deg, rng=np.random.default_rng(seed)
+    )
+    params = vt.InspectParams(px_per_mm=36.0)
+    fast = vt.inspect_closeup(img, params)
+    with monkeypatch.context() as m:
+        m.setattr(vt, "_morph_angle", ref.morph_angle_reference)
+        m.setattr(vt, "_fill_enclosed", ref.fill_enclosed_reference)
+        m.setattr(vt, "_median", ref.median_reference)
+        m.setattr(vt, "grey_histogram", ref.grey_histogram_reference)
+        slow = vt.inspect_closeup(img, params)
+    assert fast.tooth_count >= 10
+    assert _same(fast.to_dict(), slow.to_dict())
+    assert [dataclasses.astuple(t) for t in fast.teeth] == [dataclasses.astuple(t) for t in slow.teeth]
+    for name in ("center_xy_px", "radius_px", "hole_radius_px", "root_radius_px", "tip_radius_px"):
+        assert getattr(fast, name) == getattr(slow, name), name
+    assert np.array_equal(fast.view.binary, slow.view.binary) and fast.view.threshold == slow.view.threshold
+
+
+def test_angle_morphology_equals_opencv_on_random_masks():
+    rng = np.random.default_rng(5)
+    for k in (3, 5):
+        mask = rng.random((360, 40)) < 0.5
+        assert np.array_equal(vt._morph_angle(mask, k), ref.morph_angle_reference(mask, k))
+        assert np.array_equal(vt._fill_enclosed(mask, k_rows=k), ref.fill_enclosed_reference(mask, k_rows=k))
