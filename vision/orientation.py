@@ -707,8 +707,9 @@ class OrientationModel:
     # --------------------------------------------------------------------------------- prediction
 
     def predict_features(
-        self, X: np.ndarray, min_confidence: float | None = None
+        self, X: np.ndarray, min_confidence: float | None = None, *, scaled_by: Sequence[str] | None = None
     ) -> tuple[OrientationResult, ...]:
+        """One result per row of ``X``; ``scaled_by`` (per row) is recorded on the measured ones."""
         thr = self.min_confidence if min_confidence is None else float(min_confidence)
         X = np.asarray(X, np.float32)
         out: list[OrientationResult] = [OrientationResult(UNKNOWN, 0.0)] * len(X)
@@ -722,7 +723,9 @@ class OrientationModel:
             score = np.where(lab == 1, p1, 1.0 - p1)
             names = np.where(score >= thr, np.where(lab == 1, LABELS[1], LABELS[0]), UNKNOWN)
             for i, name, sc in zip(np.flatnonzero(ok).tolist(), names.tolist(), score.tolist(), strict=True):
-                out[i] = OrientationResult(name, sc)
+                # a score of 0 reads as "not measured" (scaled_by ""), as before the grid scale was recorded
+                by = scaled_by[i] if scaled_by is not None and sc > 0 else ""
+                out[i] = OrientationResult(name, sc, by)
         return tuple(out)
 
     def predict(
@@ -751,13 +754,12 @@ class OrientationModel:
         X, _ = polar_features(image, np.array([(w.x_px, w.y_px) for w in ws]), radii, self.feature_params)
         if stages is not None:
             stages.lap("polar")
-        res = self.predict_features(X, min_confidence)
+        res = self.predict_features(
+            X, min_confidence, scaled_by=["hole" if h else "tip" for h in from_hole.tolist()]
+        )
         if stages is not None:
             stages.lap("predict")
-        return tuple(
-            dataclasses.replace(r, scaled_by="hole" if h else "tip") if r.score > 0 else r
-            for r, h in zip(res, from_hole.tolist(), strict=True)
-        )
+        return res
 
     # -------------------------------------------------------------------------------- persistence
 
