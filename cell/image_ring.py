@@ -1,5 +1,5 @@
 """Production images: reject close-ups and a sample of feeder frames, each with its overlay, kept in a
-bounded ring on disk and referenced from the trace DB (schema 3, table ``images``).
+bounded ring on disk and referenced from the trace DB (schema 4, table ``images``).
 
 Files
 -----

@@ -39,6 +39,7 @@ def identify_params(
         fill_min=float(fv.fill_min),
         fill_max=float(fv.fill_max),
         clearance_px=float(fv.clearance_mm) * px_per_mm if px_per_mm else 0.0,
+        px_per_mm=px_per_mm,
     )
 
 

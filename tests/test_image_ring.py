@@ -1,12 +1,11 @@
 """Production images (cell.image_ring): reject close-ups and sampled feeder frames kept in a bounded ring on
-disk, referenced from the trace DB (schema 3), written off the control loop."""
+disk, referenced from the trace DB (schema 4), written off the control loop."""
 
 from __future__ import annotations
 
 import asyncio
 import errno
 import math
-import sqlite3
 import threading
 import time
 from pathlib import Path
@@ -14,6 +13,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import sqlalchemy as sa
 
 import cell.image_ring as image_ring
 from cell.config import ImagesSection, load_config
@@ -21,7 +21,8 @@ from cell.image_ring import ALARM_CODE, OVERLAY_SUFFIX, ImageRing
 from cell.packml import State
 from cell.recipe import load_recipe
 from cell.session import open_session
-from cell.trace import _PHYSICAL, _SCHEMA, SCHEMA_VERSION, TraceDB
+from cell.trace import SCHEMA_VERSION, TraceDB
+from cell.trace_engine import make_engine, parse_target, upgrade
 
 
 def _noise(seed: int, side: int = 120) -> np.ndarray:
@@ -145,18 +146,20 @@ def test_a_full_disk_raises_one_alarm_writes_nothing_and_goes_on(tmp_path, monke
     db.close()
 
 
-def test_schema_2_trace_gains_the_images_table_in_place(tmp_path):
-    path = tmp_path / "v2.db"
-    conn = sqlite3.connect(path)
-    conn.executescript(_SCHEMA + _PHYSICAL)
-    conn.execute("INSERT INTO meta VALUES ('schema_version', '2')")
-    conn.execute(
-        "INSERT INTO lots(lot_id, recipe_name, recipe_digest, t_started) VALUES ('OLD', 'ka-real', 'd', 1.0)"
-    )
-    conn.commit()
-    conn.close()
+def test_a_schema_3_trace_gains_the_images_table_in_place(tmp_path):
+    path = tmp_path / "v3.db"
+    engine = make_engine(parse_target(path))
+    with engine.connect() as conn, conn.begin():
+        upgrade(conn, cell_id="c", target="0003")
+        conn.execute(
+            sa.text(
+                "INSERT INTO lots(cell_id, lot_id, recipe_name, recipe_digest, t_started)"
+                " VALUES ('c', 'OLD', 'ka-real', 'd', 1.0)"
+            )
+        )
+    engine.dispose()
     with TraceDB(path) as db:
-        assert db.schema_version == SCHEMA_VERSION == 3
+        assert db.schema_version == SCHEMA_VERSION == 4
         assert [lot.lot_id for lot in db.lots()] == ["OLD"]
         db.add_image("OLD", "feeder", "a.png", nbytes=3, frame_ref="feeder:1")
         assert [(r.path, r.frame_ref) for r in db.images("OLD")] == [("a.png", "feeder:1")]

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench",
-        help="benchmarks: vision, cell orchestration, adapter round trips",
+        help="benchmarks: vision, cell orchestration, long lots, trace at plant scale, adapter round trips",
         description="Measure speed targets and print the numbers (one JSON object with --json).",
     )
     bsub = p.add_subparsers(dest="bench", metavar="WHAT", required=True)
@@ -33,6 +34,32 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     c.add_argument("--json", action="store_true", help="print one JSON object")
     c.set_defaults(func=_cell)
+
+    t = bsub.add_parser(
+        "trace",
+        help="fill a PostgreSQL trace with a plant's history; time the grouped report and the write rate",
+    )
+    t.add_argument(
+        "--url", default=None, help="an empty PostgreSQL DB (default: a throwaway server is started)"
+    )
+    t.add_argument("--parts", type=int, default=1_000_000, help="parts to fill (default 1000000)")
+    t.add_argument(
+        "--cells", type=int, default=10, help="cells to spread them over and to write at once (default 10)"
+    )
+    t.add_argument(
+        "--write-parts", type=int, default=200, help="parts each writing cell writes (default 200)"
+    )
+    t.add_argument("--json", action="store_true", help="print one JSON object")
+    t.set_defaults(func=_trace)
+
+    lot = bsub.add_parser(
+        "lot", help="a long simulated lot: seconds per 100 parts, first vs last 500, total time"
+    )
+    lot.add_argument("--parts", type=int, default=5000, help="parts in the lot (default 5000)")
+    lot.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
+    lot.add_argument("--seed", type=int, help="seed of the simulated cell (default from cells/sim.yaml)")
+    lot.add_argument("--json", action="store_true", help="print one JSON object")
+    lot.set_defaults(func=_lot)
 
     a = bsub.add_parser(
         "adapters", help="feeder command, robot command, camera trigger-to-frame, I/O round trips"
@@ -59,8 +86,34 @@ def _vision(args: argparse.Namespace) -> int:
 def _cell(args: argparse.Namespace) -> int:
     from cell.bench_cell import run_cell_bench
 
-    _print(run_cell_bench(parts=args.parts, time_scale=args.time_scale), args.json)
+    def progress(text: str) -> None:  # stderr: stdout carries the result (one JSON object with --json)
+        print(f"bench cell: {text}", file=sys.stderr, flush=True)
+
+    _print(run_cell_bench(parts=args.parts, time_scale=args.time_scale, progress=progress), args.json)
     return 0
+
+
+def _trace(args: argparse.Namespace) -> int:
+    from cell.bench_trace import run_trace_bench
+    from cell.errors import InputError
+
+    if args.parts < args.cells or args.cells < 1 or args.write_parts < 1:
+        raise InputError("--parts/--cells/--write-parts", "need cells >= 1, parts >= cells, write-parts >= 1")
+    _print(
+        run_trace_bench(args.url, parts=args.parts, cells=args.cells, write_parts=args.write_parts), args.json
+    )
+    return 0
+
+
+def _lot(args: argparse.Namespace) -> int:
+    from cell.bench_lot import run_lot_bench
+    from cell.errors import InputError
+
+    if args.parts < 2:
+        raise InputError("--parts", f"{args.parts}: must be >= 2")
+    result = run_lot_bench(parts=args.parts, recipe_name=args.recipe, seed=args.seed)
+    _print(result, args.json)
+    return 0 if result["end_state"] == "Complete" else 1
 
 
 def _adapters(args: argparse.Namespace) -> int:

@@ -34,7 +34,12 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
     where.add_argument("--config", metavar="FILE", help="a cell config (e.g. cells/sim-wire.yaml)")
     p.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
     p.add_argument("--parts", type=int, default=50, help="parts to palletize or reject (default: 50)")
-    p.add_argument("--db", default="out/cell.db", help="traceability database (default: out/cell.db)")
+    p.add_argument(
+        "--db",
+        default=None,
+        metavar="PATH|URL",
+        help="trace DB: SQLite file or postgresql:// URL (default: the config's trace.url, else out/cell.db)",
+    )
     if resume:
         p.add_argument("--lot", help="lot id (default: LOT-<date>-<time>)")
         p.add_argument(
@@ -61,10 +66,22 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
     p.add_argument("--hopper", type=int, help="washers in the simulated hopper (default from the config)")
     p.add_argument("--log", help="JSON-lines log file (default: out/logs/<lot>.jsonl)")
     p.add_argument("--quiet", action="store_true", help="no live progress line")
+    p.add_argument(
+        "--hmi",
+        metavar="[HOST:]PORT",
+        help="serve the web HMI there (default: as the config's hmi section says; a bare port binds 127.0.0.1)",
+    )
+    p.add_argument("--opcua", metavar="[HOST:]PORT", help="serve PackTags over OPC UA there (config: opcua)")
+    p.add_argument(
+        "--packtags-modbus",
+        metavar="[HOST:]PORT",
+        help="serve PackTags over Modbus TCP there (config: packtags_modbus; map: cell packtags map)",
+    )
     p.add_argument("--json", action="store_true", help="print the final report as one JSON object")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from cell.cell_trace import resolve
     from cell.config import load_config
     from cell.logs import configure_logging
     from cell.recipe import load_recipe
@@ -75,10 +92,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise InputError("--parts", f"{args.parts}: must be >= 1")
     if args.resume and args.lot and args.lot != args.resume:
         raise InputError("--lot", f"{args.lot}: --resume {args.resume} continues that lot")
+    listen = server_overrides(args)
     cfg, cfg_path = load_config(args.config or "sim")
     recipe = load_recipe(args.recipe)
     lot = args.resume or args.lot or time.strftime("LOT-%Y%m%d-%H%M%S")
-    interrupted = check_restart(Path(args.db), lot, resume=bool(args.resume))
+    where = resolve(args.db, cell_id=cfg.name, trace_cfg=cfg.trace)
+    interrupted = check_restart(where, lot, resume=bool(args.resume))
     log_path = Path(args.log or f"out/logs/{lot}.jsonl")
     configure_logging(log_path)
     time_scale = 1.0 if args.realtime else args.time_scale
@@ -87,7 +106,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         cfg,
         cfg_path,
         recipe,
-        db_path=args.db,
+        db_path=where.db,
         lot_id=lot,
         parts=args.parts,
         seed=args.seed,
@@ -110,7 +129,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             return EXIT_NEEDS_RESET
     stopper = _SignalStop(controller, args.stop_timeout_s)
     autostart = args.reset or not needs_reset
-    final = asyncio.run(_run(session, attended, stopper, autostart=autostart))
+    final = asyncio.run(_run(session, attended, stopper, autostart=autostart, listen=listen))
     if progress:
         progress.finish()
     report = session.report()
@@ -118,7 +137,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(json.dumps(report.to_dict() | {"end_state": final.label, "log": str(log_path)}))
     else:
         print(format_report(report))
-        print(f"end state: {final.label}   log: {log_path}   db: {args.db}")
+        print(f"end state: {final.label}   log: {log_path}   db: {where.target}")
+        status = session.trace.sync_status()
+        if status is not None and status.pending:
+            print(
+                f"trace: {status.pending} changes wait in {where.spool} for the server ({status.last_error})"
+            )
         for code, message in session.controller.alarms:
             print(f"alarm {code}: {message}")
     if stopper.signum is not None:
@@ -129,18 +153,34 @@ def cmd_run(args: argparse.Namespace) -> int:
 EXIT_NEEDS_RESET = 3
 
 
-def check_restart(db_path: Path, lot: str, *, resume: bool) -> bool:
+def server_overrides(args: argparse.Namespace):
+    """The --hmi / --opcua / --packtags-modbus addresses, checked before anything starts."""
+    from cell.config import parse_listen
+    from cell.servers import Listen
+
+    given = {}
+    for opt in ("hmi", "opcua", "packtags_modbus"):
+        value = getattr(args, opt, None)
+        if value is not None:
+            try:
+                parse_listen(value)
+            except ValueError as exc:
+                raise InputError("--" + opt.replace("_", "-"), str(exc)) from None
+            given[opt] = value
+    return Listen(**given)
+
+
+def check_restart(where, lot: str, *, resume: bool) -> bool:
     """Before anything connects: close the lots a previous run left open (other than a resumed ``lot``), each
     with an alarm naming why. Returns True when ``lot`` itself was interrupted (its run ended without closing
-    it: a kill or a crash), which makes this run a restart."""
-    from cell.trace import TraceDB
-
-    if not db_path.exists():
+    it: a kill or a crash), which makes this run a restart. ``where``: the cell's :class:`CellTrace`."""
+    db_path = where.target
+    if not where.exists():
         if resume:
             raise InputError("--resume", f"{lot}: no trace DB at {db_path}")
         return False
     interrupted = False
-    with TraceDB(db_path) as db:
+    with where.open() as db:
         known = {x.lot_id: x for x in db.lots()}
         if resume:
             if lot not in known:
@@ -227,12 +267,39 @@ class _SignalStop:
             self.controller.shutdown()
 
 
-async def _run(session, attended: bool, stopper: _SignalStop, *, autostart: bool = True):
+def refills_hopper(controller) -> bool:
+    """Whether a simulated operator refills the hopper of ``controller``'s cell."""
+    return getattr(controller.operator, "refill_parts", 0) > 0
+
+
+def end_when_starved(controller) -> None:
+    """End ``controller``'s run when the unit is Suspended with HOPPER_EMPTY: unattended, with nobody to refill
+    the hopper, it would otherwise probe an empty hopper forever. The lot closes as suspended."""
+    from cell.packml import State
+
+    def on_state(_old, new, _t, _duration_s) -> None:
+        if new == State.SUSPENDED and controller.active_alarm == "HOPPER_EMPTY":
+            controller.shutdown()
+
+    controller.machine.add_listener(on_state)
+
+
+async def _run(session, attended: bool, stopper: _SignalStop, *, autostart: bool = True, listen=None):
+    from cell.servers import Listen, operator_servers
+
+    async with operator_servers(session, listen or Listen()) as served:
+        for name, url in served.urls.items():
+            print(f"serving {name}: {url}", file=sys.stderr)
+        # an operator at the HMI or a line PLC can clear what stops the unit: the run then waits for them
+        return await _run_lot(session, attended or bool(served.urls), stopper, autostart=autostart)
+
+
+async def _run_lot(session, attended: bool, stopper: _SignalStop, *, autostart: bool = True):
     """Run the lot. Attended (a terminal on stdin): the operator types PackML commands (hold, unhold, stop, abort,
     clear, reset, start, suspend, unsuspend) and the physical actions (``pallet`` after exchanging a full pallet,
     ``bin`` after emptying the reject bin, ``hopper`` after a refill, ``slot occupied|empty`` or ``part ID
     there|gone`` to answer a question), ``quit`` to leave. Unattended: the run also ends when the cell needs an
-    operator (Held, Aborted, Stopped)."""
+    operator (Held, Aborted, Stopped, or Suspended with HOPPER_EMPTY when no simulated operator refills)."""
     from cell.packml import State
 
     loop = asyncio.get_running_loop()
@@ -247,6 +314,8 @@ async def _run(session, attended: bool, stopper: _SignalStop, *, autostart: bool
 
     controller.on_progress = tick
     if not attended:
+        if not refills_hopper(controller):
+            end_when_starved(controller)
         return await session.run(
             exit_states=frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD}),
             autostart=autostart,
@@ -309,15 +378,19 @@ def console_word(controller, line: str) -> str | None:
 
 
 class _Progress:
-    """One live line on stderr: state, parts done, good/reject, parts/min."""
+    """One live line on stderr: state, parts done, good/reject, parts/min, and the first active alarm with what
+    the operator does about it (``PALLET_FULL: exchange pallet 1, then type `pallet` ...``)."""
 
     def __init__(self, target: int) -> None:
         self.target = target
         self.t0 = time.perf_counter()
         self.tty = sys.stderr.isatty()
         self._last_print = 0.0
+        self._news: tuple | None = None
 
     def __call__(self, controller) -> None:
+        from cell.packtags.snapshot import active_alarms
+
         s = controller.stats
         dt = time.perf_counter() - self.t0
         ppm = s.parts_done / dt * 60 if dt > 0 else 0.0
@@ -325,15 +398,18 @@ class _Progress:
             f"{controller.state.label:<12} parts {s.parts_done:>4}/{self.target}  good {s.good:>4}  "
             f"reject {s.reject:>3}  {ppm:7.1f} parts/min"
         )
-        if controller.active_alarm:  # what the cell waits for, and what to do about it
-            line += f"  {controller.active_alarm}: {controller.alarms[-1][1]}"
+        alarms = active_alarms(controller)
+        if alarms:  # what the cell waits for, and what the operator does about it
+            line += f"  {alarms[0].code}: {alarms[0].action}"
         now = time.perf_counter()
+        news = (controller.state, alarms[0].code if alarms else None)  # printed at once, even when not a tty
         if self.tty:
-            sys.stderr.write("\r" + line)
+            sys.stderr.write("\r" + line + "\x1b[K")  # clear what a longer previous line left
             sys.stderr.flush()
-        elif now - self._last_print > 2.0 or s.parts_done == self.target:
+        elif now - self._last_print > 2.0 or s.parts_done == self.target or news != self._news:
             sys.stderr.write(line + "\n")
             self._last_print = now
+        self._news = news
 
     def finish(self) -> None:
         if self.tty:
