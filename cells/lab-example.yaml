@@ -91,3 +91,9 @@ interlocks:
   poll_period_ms: 50       # guard door, E-stop chain and the robot's E-stop/power state
   # rows: replace the default table as a whole (cell packml table --config FILE prints it), e.g.
   # - {name: door, input: io.door_closed, reaction: hold, alarm: DOOR_OPEN, remedy: "close the door, then Unhold"}
+images:
+  # Production images: every reject close-up and every 50th feeder frame with what vision saw drawn over it,
+  # in a ring of at most 2 GB (the oldest go first); referenced from the trace (table images).
+  dir: images              # relative to this file's folder: cells/images
+  max_mb: 2000
+  feeder_every_n: 50

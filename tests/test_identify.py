@@ -334,3 +334,15 @@ def test_stage_profile_does_not_change_the_result():
         "blur", "background", "threshold", "labelling", "filter", "centre_fit", "touching", "clearance", "result",
     ]  # fmt: skip
     assert stages.calls == 1 and all(v >= 0 for v in stages.mean_ms().values())
+
+
+def test_a_gripper_annulus_under_a_pixel_wide_is_checked_not_refused():
+    # clearance 2.9 px leaves 0.9 px beyond the 2 px gap: the annulus grid still needs two radii
+    from sim_adapters.render import random_feeder_scene
+    from sim_adapters.washer_model import WasherGeometry
+
+    geometry = WasherGeometry.kartridge(16.4)
+    frame, _ = random_feeder_scene(1, 40, geometry, px_per_mm=2.9)
+    params = IdentifyParams.from_mm(geometry.od_mm, 2.9, 0.2, clearance_mm=1.0)
+    found = identify(frame, params)
+    assert len(found.washers) >= 30 and any(w.pickable for w in found.washers)

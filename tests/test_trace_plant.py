@@ -74,7 +74,9 @@ def _make_schema_2(db: str) -> None:
 def test_db_upgrade_migrates_a_schema_2_db_in_place(trace_db, capsys):
     _make_schema_2(trace_db)
     assert main(["report", "--db", trace_db]) == 2
-    assert f"schema version 2, this cell reads {SCHEMA_VERSION}: run `cell db upgrade" in capsys.readouterr().err
+    assert (
+        f"schema version 2, this cell reads {SCHEMA_VERSION}: run `cell db upgrade" in capsys.readouterr().err
+    )
     assert main(["db", "upgrade", "--db", trace_db, "--cell", "press-7"]) == 0
     assert f"schema 2 -> {SCHEMA_VERSION}" in capsys.readouterr().out
     assert main(["db", "upgrade", "--db", trace_db]) == 0

@@ -80,10 +80,9 @@ def test_radius_major_rays_are_the_samples_of_unwrap_stack():
     centres = np.random.default_rng(1).uniform(20, 280, (50, 2))
     radii = np.random.default_rng(2).uniform(5, 25, 50)
     params = PolarParams(n_angles=32, n_pixels=17, l_ignored_frac=0.3)
-    stack, _ = unwrap_stack(img, centres, radii, params, as_float=False)  # (A, n, K)
-    rays = unwrap_rays(img, centres, radii, params)  # (K, A, n)
-    assert np.array_equal(rays, stack.transpose(2, 0, 1))
-    assert np.array_equal(unwrap_stack(img, centres, radii, params)[0], stack.astype(np.float32))
+    stack, _ = unwrap_stack(img, centres, radii, params)  # (A, n, K) float32 of whole grey levels
+    rays = unwrap_rays(img, centres, radii, params)  # (K, A, n) uint8
+    assert rays.dtype == np.uint8 and np.array_equal(rays, stack.transpose(2, 0, 1))
     # more discs than one remap row holds: chunked, same samples
     many = np.tile(centres, (25, 1))
     assert np.array_equal(unwrap_rays(img, many, np.tile(radii, 25), params), np.tile(rays, (1, 1, 25)))

@@ -349,8 +349,9 @@ def _fit_circles(
     edge with the part's own gain (0.8..1.25 between parts); the half-level crossing of a blurred step does
     not move with the contrast, so the hole radius comes out to a few hundredths of a pixel.
 
-    Speed (issue 9): the ray samples stay uint8 (``cv2.remap`` of a uint8 image gives whole grey levels) so
-    every pass over them moves a quarter of the bytes; only the few samples next to an edge become floats.
+    Speed (issue 9): the rays are sampled radius-major (``unwrap_rays``: a reduction along a ray runs over
+    the first axis) and stay uint8 (``cv2.remap`` of a uint8 image gives whole grey levels), so every pass
+    over them moves a quarter of the bytes; only the few samples next to an edge become floats.
     The edge search and the normal equations are written with as few array passes as the same arithmetic
     allows: the results are bit-identical to the straightforward version (``tests/vision_reference.py``).
     """
@@ -572,7 +573,7 @@ def _clearance_blocked(
     r_outer = radii + clearance_px
     # One sample per ~1.5 px of arc: a speck that could stop a finger (a few px^2) is not missed.
     n_angles = int(np.clip(np.ceil(2 * np.pi * r_outer.max() / 1.5), 16, 4096))
-    n_rad = int(np.clip(np.ceil(clearance_px - inner_gap), 1, 400))
+    n_rad = int(np.clip(np.ceil(clearance_px - inner_gap), 2, 400))  # a polar grid needs 2 radii
     # One common fraction per washer: samples from r_inner to r_outer.
     frac = float(np.min((radii + inner_gap) / r_outer))
     params = PolarParams(n_angles=n_angles, n_pixels=n_rad, l_ignored_frac=min(frac, 0.999))

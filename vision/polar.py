@@ -144,8 +144,6 @@ def unwrap_stack(
     centers_xy: np.ndarray,
     radii_px: np.ndarray,
     params: PolarParams,
-    *,
-    as_float: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unwrap many discs, angle-major: ``(values, valid)`` with values float32 (n_angles, n, n_pixels),
     i.e. ``values[:, i]`` is the polar image of disc ``i``, and valid (n,) bool telling which discs lay
@@ -153,15 +151,14 @@ def unwrap_stack(
 
     This is the layout ``cv2.remap`` produces when the discs are laid side by side along the columns, so
     it costs one float32 map per frame and no transpose; the ray-wise reductions of the feature and
-    edge code work on it directly. ``as_float=False`` returns the samples in the image's dtype (what
-    ``cv2.remap`` produced, no conversion pass), for code that only compares them with grey levels.
+    edge code work on it directly.
     """
     centers = np.asarray(centers_xy, dtype=np.float64).reshape(-1, 2)
     radii = np.asarray(radii_px, dtype=np.float64).reshape(-1)
     n, n_a, n_p = len(centers), params.n_angles, params.n_pixels
-    dtype = np.float32 if as_float else image.dtype
+    out = np.empty((n_a, n, n_p), np.float32)
     if n == 0:
-        return np.empty((n_a, 0, n_p), dtype), np.zeros(0, bool)
+        return out, np.zeros(0, bool)
     cos_t, sin_t = _unit_rays(n_a)
     r = radii.astype(np.float32)[:, None] * _radial_fracs(n_p, params.l_ignored_frac)[None, :]  # (n, P)
     cx = centers[:, 0].astype(np.float32)
@@ -174,17 +171,13 @@ def unwrap_stack(
     valid = ((ex >= 0) & (ey >= 0) & (ex <= w - 1) & (ey <= h - 1)).reshape(n, -1).all(axis=1)
     # OpenCV needs each side of the map < 32767: discs go side by side in chunks.
     per_call = max(1, 32766 // n_p)
-    chunks = [slice(i, min(n, i + per_call)) for i in range(0, n, per_call)]
-    # One call (up to 900 washers at the fit's 36 samples): remap's own output is the stack, no copy.
-    out = np.empty((n_a, n, n_p), dtype) if len(chunks) > 1 else None
-    for sl in chunks:
+    for start in range(0, n, per_call):
+        sl = slice(start, min(n, start + per_call))
         k = sl.stop - sl.start
         rf = r[sl].reshape(1, k * n_p)
         mx = np.repeat(cx[sl], n_p)[None, :] + cos_t[:, None] * rf
         my = np.repeat(cy[sl], n_p)[None, :] + sin_t[:, None] * rf
         res = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        if out is None:
-            return res.reshape(n_a, k, n_p).astype(dtype, copy=False), valid
         out[:, sl, :] = res.reshape(n_a, k, n_p)
     return out, valid
 
