@@ -177,6 +177,22 @@ class StateChange:
     duration_s: float
 
 
+@dataclass(frozen=True)
+class ImageRow:
+    """One kept production image (schema 4): files relative to the image ring's folder."""
+
+    id: int
+    lot_id: str | None
+    part_id: str | None
+    kind: str  # "reject_closeup" | "feeder"
+    frame_ref: str | None
+    path: str
+    overlay_path: str | None
+    bytes: int
+    t: float
+    t_evicted: float | None
+
+
 #: Keyword fields of :meth:`TraceDB.new_part` / :meth:`TraceDB.update_part` -> columns.
 _PAIR = ts.PICK_COLUMNS
 _JSON = {"teeth": "teeth_json", "defects": "defects_json"}
@@ -702,6 +718,64 @@ class TraceDB:
                 t_enter=t_enter,
                 duration_s=duration_s,
             )
+
+    # --- production images (schema 4) -------------------------------------------------------------------
+
+    def add_image(
+        self,
+        lot_id: str | None,
+        kind: str,
+        path: str,
+        *,
+        nbytes: int,
+        overlay_path: str | None = None,
+        part_id: str | None = None,
+        frame_ref: str | None = None,
+        t: float | None = None,
+    ) -> None:
+        """Record a kept image; a reject close-up also becomes its part's ``inspection_image_ref``."""
+        t = self._clock() if t is None else t
+        with self.transaction():
+            self._insert(
+                ts.images,
+                id=self._next_id(ts.images),
+                lot_id=lot_id,
+                part_id=part_id,
+                kind=kind,
+                frame_ref=frame_ref,
+                path=path,
+                overlay_path=overlay_path,
+                bytes=int(nbytes),
+                t=t,
+            )
+            if part_id is not None and kind == "reject_closeup":
+                self._update(ts.parts, {"part_id": part_id}, inspection_image_ref=path, t_updated=t)
+
+    def evict_images(self, paths: Sequence[str], *, t: float | None = None) -> None:
+        """Mark images whose files the ring deleted (their rows stay: the part's history says it was kept)."""
+        t = self._clock() if t is None else t
+        with self.transaction():
+            for p in paths:
+                self._update(ts.images, {"path": p}, t_evicted=t)
+
+    def images(self, lot_id: str | None = None) -> list[ImageRow]:
+        im = ts.images
+        conds = [im.c.lot_id == lot_id] if lot_id is not None else []
+        return [
+            ImageRow(
+                r["id"],
+                r["lot_id"],
+                r["part_id"],
+                r["kind"],
+                r["frame_ref"],
+                r["path"],
+                r["overlay_path"],
+                r["bytes"],
+                r["t"],
+                r["t_evicted"],
+            )
+            for r in self._select(im, *conds, order_by=(im.c.id,))
+        ]
 
     def state_listener(
         self, lot_id: str | None, machine: Any = None

@@ -1,6 +1,6 @@
 """The trace schema: one SQLAlchemy Core model for both engines (SQLite on the cell, PostgreSQL on a plant server).
 
-Schema 3 (Alembic revision :data:`HEAD`). Every row carries ``cell_id``, the cell config's ``name``, and every
+Schema 4 (Alembic revision :data:`HEAD`). Every row carries ``cell_id``, the cell config's ``name``, and every
 key starts with it: lot, part, alarm, intent and pallet numbers are the cell's own, so many cells write into one
 database without coordinating. Integer ids (steps, alarms, intents, ...) are given out by the writing cell as
 ``max + 1`` within its cell, which is what lets a cell's local spool and the server agree on them.
@@ -10,16 +10,17 @@ idempotent key of the catch-up after an outage, see :mod:`cell.trace_sync`). ``m
 as a number for old programs and for a clear refusal of a DB newer than this program.
 
 History (migrations in ``cell/migrations``): 1 lots, parts, steps, alarms, states; 2 the physical state (pallets,
-slots, cell state, intents, operator actions); 3 cell ids in every key, sync marks, report indexes.
+slots, cell state, intents, operator actions); 3 cell ids in every key, sync marks, report indexes; 4 the
+production images kept by the cell's image ring (``images``, :mod:`cell.image_ring`).
 """
 
 from __future__ import annotations
 
 import sqlalchemy as sa
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 #: Alembic revision of each schema version (the migrations' revision ids).
-REVISIONS = {1: "0001", 2: "0002", 3: "0003"}
+REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004"}
 HEAD = REVISIONS[SCHEMA_VERSION]
 
 metadata = sa.MetaData(
@@ -234,6 +235,31 @@ operator_actions = sa.Table(
     sa.PrimaryKeyConstraint("cell_id", "id"),
 )
 
+#: Production images (schema 4): reject close-ups and sampled feeder frames in the cell's image ring. ``path``
+#: and ``overlay_path`` are relative to the ring's folder; ``t_evicted`` is set when the ring deleted the files
+#: to stay within its size. A reject's ``path`` is also its part's ``inspection_image_ref``; a feeder frame's
+#: ``frame_ref`` is the ``feeder_image_ref`` of the parts picked from it.
+images = sa.Table(
+    "images",
+    metadata,
+    _cell(),
+    sa.Column("id", sa.Integer, nullable=False),
+    sa.Column("lot_id", sa.Text),
+    sa.Column("part_id", sa.Text),
+    sa.Column("kind", sa.Text, nullable=False),
+    sa.Column("frame_ref", sa.Text),
+    sa.Column("path", sa.Text, nullable=False),
+    sa.Column("overlay_path", sa.Text),
+    sa.Column("bytes", sa.Integer, nullable=False),
+    sa.Column("t", Real, nullable=False),
+    sa.Column("t_evicted", Real),
+    sa.PrimaryKeyConstraint("cell_id", "id"),
+    sa.UniqueConstraint("cell_id", "path", name="uq_images_path"),
+    sa.ForeignKeyConstraint(["cell_id", "lot_id"], ["lots.cell_id", "lots.lot_id"]),
+    sa.CheckConstraint("kind IN ('reject_closeup', 'feeder')", name="kind"),
+)
+sa.Index("ix_images_lot", images.c.cell_id, images.c.lot_id)
+
 sync_marks = sa.Table(
     "sync_marks",
     metadata,
@@ -242,8 +268,8 @@ sync_marks = sa.Table(
     sa.Column("t", Real, nullable=False),
 )
 
-#: Tables that hold a cell's trace, parents before children (copy and delete orders follow it).
-CELL_TABLES: tuple[sa.Table, ...] = (
+#: The tables of schema 3, as migration 0003 rebuilds them (schema 4 only adds ``images``).
+SCHEMA_3_CELL_TABLES: tuple[sa.Table, ...] = (
     lots,
     parts,
     part_steps,
@@ -255,6 +281,8 @@ CELL_TABLES: tuple[sa.Table, ...] = (
     intents,
     operator_actions,
 )
+#: Tables that hold a cell's trace, parents before children (copy and delete orders follow it).
+CELL_TABLES: tuple[sa.Table, ...] = (*SCHEMA_3_CELL_TABLES, images)
 
 #: The local spool's outbox (SQLite only, never on the server): one row per change not yet on the server.
 spool_metadata = sa.MetaData()

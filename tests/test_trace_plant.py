@@ -24,7 +24,7 @@ from cell import trace_schema as ts
 from cell.cli import main
 from cell.errors import InputError
 from cell.report import Selection, build_report, group_report
-from cell.trace import TraceDB
+from cell.trace import SCHEMA_VERSION, TraceDB
 from cell.trace_engine import make_engine, parse_target, upgrade
 from cell.trace_legacy import SCHEMA_1, SCHEMA_2_ADDED
 from cell.trace_sync import Forwarder
@@ -74,13 +74,15 @@ def _make_schema_2(db: str) -> None:
 def test_db_upgrade_migrates_a_schema_2_db_in_place(trace_db, capsys):
     _make_schema_2(trace_db)
     assert main(["report", "--db", trace_db]) == 2
-    assert "schema version 2, this cell reads 3: run `cell db upgrade" in capsys.readouterr().err
+    assert (
+        f"schema version 2, this cell reads {SCHEMA_VERSION}: run `cell db upgrade" in capsys.readouterr().err
+    )
     assert main(["db", "upgrade", "--db", trace_db, "--cell", "press-7"]) == 0
-    assert "schema 2 -> 3" in capsys.readouterr().out
+    assert f"schema 2 -> {SCHEMA_VERSION}" in capsys.readouterr().out
     assert main(["db", "upgrade", "--db", trace_db]) == 0
     assert "already current" in capsys.readouterr().out
     with TraceDB(trace_db) as db:
-        assert db.cell_id == "press-7" and db.schema_version == 3
+        assert db.cell_id == "press-7" and db.schema_version == SCHEMA_VERSION
         assert [(p.part_id, p.verdict, p.cell_id) for p in db.parts()] == [("OLD-1", "good", "press-7")]
         assert db.part_steps(part_id="OLD-1")[0].duration_s == pytest.approx(0.5)
         assert db.pallet_map() == {(1, 0, 0): "OLD-1"}

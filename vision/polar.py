@@ -182,6 +182,39 @@ def unwrap_stack(
     return out, valid
 
 
+def unwrap_rays(
+    image: np.ndarray, centers_xy: np.ndarray, radii_px: np.ndarray, params: PolarParams
+) -> np.ndarray:
+    """Unwrap many discs, radius-major: samples in the image's dtype, shape (n_pixels, n_angles, n), i.e.
+    ``values[k, a, i]`` is sample ``k`` of ray ``a`` of disc ``i`` (0 outside the image; no validity).
+
+    The same samples as :func:`unwrap_stack` (same float32 map arithmetic), laid out so that a reduction
+    along a ray (its darkest sample, its first sample below a level) runs over the first axis with the
+    rays and discs contiguous: several times faster than along a short last axis.
+    """
+    centers = np.asarray(centers_xy, dtype=np.float64).reshape(-1, 2)
+    radii = np.asarray(radii_px, dtype=np.float64).reshape(-1)
+    n, n_a, n_p = len(centers), params.n_angles, params.n_pixels
+    cos_t, sin_t = _unit_rays(n_a)
+    # (P, n), C-ordered so that every product below is written in the remap map's own order
+    r = _radial_fracs(n_p, params.l_ignored_frac)[:, None] * radii.astype(np.float32)[None, :]
+    cx, cy = centers[:, 0].astype(np.float32), centers[:, 1].astype(np.float32)
+    # OpenCV needs each side of the map < 32767: discs in chunks (one call up to 1023 discs of 32 rays).
+    per_call = max(1, 32766 // n_a)
+    out = np.empty((n_p, n_a, n), image.dtype) if n > per_call or n == 0 else None
+    for start in range(0, n, per_call):
+        sl = slice(start, min(n, start + per_call))
+        k = sl.stop - sl.start
+        rt = r[:, None, sl]  # (P, 1, k)
+        mx = (cos_t[None, :, None] * rt + cx[sl]).reshape(n_p, n_a * k)
+        my = (sin_t[None, :, None] * rt + cy[sl]).reshape(n_p, n_a * k)
+        res = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        if out is None:
+            return res.reshape(n_p, n_a, k)
+        out[:, :, sl] = res.reshape(n_p, n_a, k)
+    return out
+
+
 def unwrap_many(
     image: np.ndarray,
     centers_xy: np.ndarray,

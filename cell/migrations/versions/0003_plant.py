@@ -10,7 +10,8 @@ Revision ID: 0003
 import sqlalchemy as sa
 from alembic import context, op
 
-from cell.trace_schema import CELL_TABLES, sync_marks
+from cell.trace_schema import SCHEMA_3_CELL_TABLES as CELL_TABLES
+from cell.trace_schema import sync_marks
 
 revision = "0003"
 down_revision = "0002"
@@ -23,7 +24,7 @@ def upgrade() -> None:
     bind = op.get_bind()
     for table in CELL_TABLES:
         op.rename_table(table.name, f"{table.name}_v2")
-    # Schema 3 is the current model; when a schema 4 lands, freeze a copy of these tables here first.
+    # Schema 4 left these tables as they were (it only adds images): the model's tables are schema 3's.
     for table in (*CELL_TABLES, sync_marks):
         table.create(bind)
     for table in CELL_TABLES:
