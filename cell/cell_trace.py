@@ -12,11 +12,16 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import structlog
+
 from cell.trace import TraceDB
 from cell.trace_engine import TraceTarget, parse_target
 from cell.trace_writer import TraceWriter, default_spool
 
 DEFAULT_DB = "out/cell.db"
+
+
+log = structlog.get_logger("cell.cell_trace")
 
 
 @dataclass(frozen=True)
@@ -65,9 +70,9 @@ class CellTrace:
             db.close()
             try:
                 while fwd.send_once():
-                    pass
-            except Exception:  # noqa: BLE001 - the server is away: the spool keeps it for the next start
-                pass
+                    continue  # one batch of the outbox per call, until it is empty
+            except Exception as exc:  # noqa: BLE001 - the server is away: the spool keeps it for the next start
+                log.warning("cell_trace.forward_deferred", error=str(exc))
             fwd.stop(0)
 
 

@@ -331,8 +331,8 @@ class TraceDB:
         with self._begin(write=False):
             state, version = schema_state(self._conn)
         if state == "current":
-            pass
-        elif state == "empty" and not self.readonly:
+            return
+        if state == "empty" and not self.readonly:
             with self.transaction():
                 create_current(self._conn, self._clock())
         elif state in ("empty", "foreign"):

@@ -196,7 +196,7 @@ class Forwarder:
                 )
             if pending:
                 while self.send_once():
-                    pass
+                    continue  # one batch of the outbox per call, until it is empty
                 self._connected = True
                 return "local"
             if mark > local_seq or (server_rows and not local_rows):

@@ -222,8 +222,7 @@ def cmd_twin(args: argparse.Namespace) -> int:
     print(json.dumps({"twin_socket": path, "ready": True}), flush=True)
     threading.Thread(target=console, name="twin-console", daemon=True).start()
     try:
-        while not stop.wait(0.2):
-            pass
+        stop.wait()  # set by SIGTERM/SIGINT or 'quit' on the console
     finally:
         print(json.dumps({"stopped": True, **status()}), flush=True)
         stop_twin(server, path)

@@ -243,7 +243,7 @@ class Fault:
 
 @dataclass(frozen=True)
 class Complete:
-    pass
+    """The lot has its parts and no washer is in flight."""
 
 
 DeviceAction = Look | Feed | Pick | Inspect | Place | Reject

@@ -24,6 +24,17 @@ from cell.packtags.snapshot import PackTags, snapshot
 log = structlog.get_logger("cell.packtags")
 
 
+async def cancel_tasks(follower: asyncio.Task | None, pending: set[asyncio.Task]) -> None:
+    """Stop a server's snapshot follower and the command tasks it still has in flight (every PackTags server
+    stops the same way)."""
+    if follower is not None:
+        follower.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await follower
+    for t in list(pending):
+        t.cancel()
+
+
 class Hub:
     def __init__(self, controller, *, ideal_cycle_s: float | None = None) -> None:
         self.controller = controller

@@ -10,7 +10,6 @@ for the state and mode times).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import contextvars
 import logging
 
@@ -18,7 +17,7 @@ import structlog
 
 from cell.packml import Command, UnitMode
 from cell.packtags import modbus_map as mm
-from cell.packtags.hub import Hub
+from cell.packtags.hub import Hub, cancel_tasks
 from cell.packtags.snapshot import PackTags
 
 log = structlog.get_logger("cell.packtags_modbus")
@@ -83,12 +82,8 @@ class PackTagsModbus:
         self._task = asyncio.create_task(self._follow(), name="packtags-modbus")
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-        for t in list(self._pending):
-            t.cancel()
+        await cancel_tasks(self._task, self._pending)
+        self._task = None
         if self._server is not None:
             await self._server.shutdown()
             self._server = None

@@ -39,7 +39,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from cell.auth import Users
 from cell.packml import Command, UnitMode
-from cell.packtags.hub import Hub
+from cell.packtags.hub import Hub, cancel_tasks
 from cell.packtags.snapshot import PackTags
 
 log = structlog.get_logger("cell.opcua")
@@ -134,12 +134,8 @@ class PackTagsOpcUa:
         self._task = asyncio.create_task(self._follow(), name="opcua-packtags")
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-        for t in list(self._pending):
-            t.cancel()
+        await cancel_tasks(self._task, self._pending)
+        self._task = None
         with contextlib.suppress(Exception):
             await self.server.stop()
 
