@@ -4,7 +4,7 @@ the real adapters (``adapters.anyfeed``, ``adapters.vplus``, ``adapters.gige``, 
 
 Process layout (``cell sim serve``)::
 
-    serve process ── twin (sim_adapters.twin.Twin) on simulation.twin_socket (multiprocessing manager)
+    serve process ── twin (sim_adapters.twin.Twin) on simulation.twin_socket (JSON lines, twin_link)
       ├─ sim_adapters.anyfeed_sim  --tcp feeder_port      --twin SOCK   feeder_action() per completed motion
       ├─ sim_adapters.vplus_sim    --port robot_port      --twin SOCK   robot_at() / robot_gripper()
       ├─ sim_adapters.modbus_sim   --port io_port         --twin SOCK   io_inputs() on every input read
@@ -453,16 +453,6 @@ class Child:
 # --------------------------------------------------------------------------------------------- the cell
 
 
-def socket_alive(path: str) -> bool:
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(1.0)
-        try:
-            s.connect(path)
-        except OSError:
-            return False
-        return True
-
-
 def _write_atomic(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
@@ -514,7 +504,7 @@ class WireSim:
         from cell import assemble
         from cell.plan import plan_for_cell
         from sim_adapters.twin import Twin, serve_twin
-        from sim_adapters.twin_link import remove_twin_files
+        from sim_adapters.twin_link import TwinLinkError, refuse_existing
 
         missing = missing_camera_addresses(self.cfg)
         if missing:
@@ -529,13 +519,10 @@ class WireSim:
                 f"(run 'cell sim lot' as root, which makes a private network namespace, or see "
                 f"sim_adapters/gige_sim.py)",
             )
-        if os.path.exists(self.twin_socket):
-            if socket_alive(self.twin_socket):
-                raise ConfigError(
-                    f"{self.cfg_path}: simulation.twin_socket",
-                    f"{self.twin_socket} is served by another process (another 'cell sim serve'?)",
-                )
-            remove_twin_files(self.twin_socket)  # left behind by a process that was killed
+        try:
+            refuse_existing(self.twin_socket)  # never replace or remove what this run did not create
+        except TwinLinkError as exc:
+            raise ConfigError(f"{self.cfg_path}: simulation.twin_socket", str(exc)) from None
         calibration = assemble.load_calibration(self.cfg, self.cfg_path)
         self.twin = Twin(
             assemble.twin_config(
@@ -546,7 +533,10 @@ class WireSim:
                 hopper_parts=self.hopper_parts,
             )
         )
-        self._server = serve_twin(self.twin, self.twin_socket)
+        try:
+            self._server = serve_twin(self.twin, self.twin_socket)
+        except TwinLinkError as exc:
+            raise ConfigError(f"{self.cfg_path}: simulation.twin_socket", str(exc)) from None
         self._tmp = tempfile.TemporaryDirectory(prefix="wire-sim-")
         io_map_path = Path(self._tmp.name) / "io-map.yaml"
         io = self.cfg.devices.io

@@ -168,30 +168,24 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_twin(args: argparse.Namespace) -> int:
-    import stat
 
     from cell import assemble
     from cell.config import load_config
     from cell.logs import configure_logging
     from cell.plan import plan_for_cell
     from cell.recipe import load_recipe
-    from cell.wire_sim import socket_alive
     from sim_adapters.twin import Twin, serve_twin
-    from sim_adapters.twin_link import TwinLinkError, remove_twin_files, stop_twin
+    from sim_adapters.twin_link import TwinLinkError, refuse_existing, stop_twin
 
     _check_common(args)
     cfg, cfg_path = load_config(args.config)
     recipe = load_recipe(args.recipe)
     configure_logging()
     path = cfg.simulation.twin_socket
-    if os.path.lexists(path):
-        if not stat.S_ISSOCK(os.lstat(path).st_mode):
-            raise InputError(
-                "simulation.twin_socket", f"{path} exists and is not a socket: refusing to replace it"
-            )
-        if socket_alive(path):
-            raise InputError("simulation.twin_socket", f"{path} is served by another process")
-    remove_twin_files(path)  # a socket and key left behind by a killed twin server of this user
+    try:
+        refuse_existing(path)  # before the twin is built: nothing this run did not create is touched
+    except TwinLinkError as exc:
+        raise InputError("simulation.twin_socket", str(exc)) from None
     calibration = assemble.load_calibration(cfg, cfg_path)
     plan = plan_for_cell(recipe, cfg, calibration)
     twin = Twin(assemble.twin_config(cfg, plan, calibration, seed=args.seed, hopper_parts=args.hopper))
