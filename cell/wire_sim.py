@@ -33,7 +33,6 @@ import os
 import queue
 import shutil
 import signal
-import socket
 import stat
 import subprocess
 import sys
@@ -48,6 +47,7 @@ from typing import TYPE_CHECKING, Any
 import structlog
 
 from cell.errors import ConfigError
+from sim_adapters.control_channel import TOKEN_FIELD, send_control
 
 if TYPE_CHECKING:  # the simulator processes start through this module: keep their imports light
     from cell.config import CellConfig
@@ -408,16 +408,15 @@ class Child:
         return self.proc.poll() is None
 
     def control(self, payload: str | dict, timeout_s: float = 5.0) -> dict[str, Any]:
-        """Send one knob command; returns the simulator's JSON reply."""
+        """Send one knob command; returns the simulator's JSON reply. A TCP control channel gets the token the
+        child printed in its ready line (:mod:`sim_adapters.control_channel`)."""
         if not self.alive:
             raise WireSimError(f"{self.spec.name}: not running (exit code {self.proc.returncode})")
         with self._lock:
             if self.spec.knobs == "tcp":
-                line = payload if isinstance(payload, str) else json.dumps(payload)
                 port = int(self.ready[self.spec.control_key])
-                with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as s:
-                    s.sendall(line.strip().encode() + b"\n")
-                    reply = s.makefile("r", encoding="utf-8").readline()
+                token = str(self.ready.get(TOKEN_FIELD, ""))
+                return send_control(port, token, payload, timeout_s=timeout_s)
             else:
                 if not isinstance(payload, str):
                     raise WireSimError(f"{self.spec.name}: knobs are text lines (e.g. 'door open'), not JSON")

@@ -32,10 +32,12 @@ As a process::
     python -m sim_adapters.anyfeed_sim --pty /tmp/anyfeed [--time-scale 0.01] [--no-echo] [--seed 1]
     python -m sim_adapters.anyfeed_sim --tcp 4001 [--twin /tmp/washer-cell-twin.sock]
 
-prints one JSON line when ready, e.g. ``{"ready": true, "pty": "/tmp/anyfeed", "control": 40123}``,
-and runs until SIGINT/SIGTERM. The control channel is a TCP port on 127.0.0.1 that takes one JSON object
-per line, ``{"cmd": "servo_error", "motor": 2}``, and answers one JSON line ``{"ok": true, ...}``;
-``{"cmd": "status"}`` returns the simulator state. The commands are the knob names in :data:`KNOBS`.
+prints one JSON line when ready, e.g. ``{"ready": true, "pty": "/tmp/anyfeed", "control": 40123,
+"control_token": "..."}``, and runs until SIGINT/SIGTERM. The control channel
+(:mod:`sim_adapters.control_channel`) is a TCP port on 127.0.0.1 that takes one JSON object per line with the
+run's token, ``{"token": T, "cmd": "servo_error", "motor": 2}``, and answers one JSON line
+``{"ok": true, ...}``; ``{"cmd": "status"}`` returns the simulator state. The commands are the knob names in
+:data:`KNOBS`.
 """
 
 from __future__ import annotations
@@ -63,6 +65,14 @@ import structlog
 
 from adapters.protocols import FeederAction
 from sim_adapters import timing
+from sim_adapters.control_channel import (
+    TOKEN_FIELD,
+    add_token_file_argument,
+    new_token,
+    remove_token_file,
+    start_control_server,
+    write_token_file,
+)
 
 log = structlog.get_logger("sim_adapters.anyfeed_sim")
 
@@ -172,7 +182,8 @@ class _DeviceState:
 class AnyfeedSim:
     """The feeder's side of the wire. Serve on ``pty_path`` (a stable symlink to the pty slave) and/or
     ``tcp_port`` (127.0.0.1; 0 picks a free port). ``seed`` fixes the order in which motors report.
-    ``control_port`` (0 = any free) opens the JSON control channel; ``logger`` replaces the module's
+    ``control_port`` (0 = any free) opens the JSON control channel, which takes ``control_token`` (default: a
+    fresh random one, :attr:`control_token`) on every line; ``logger`` replaces the module's
     structlog logger (e.g. a silent one when the simulator shares a process with a CLI under test).
 
     Use in-process with ``with AnyfeedSim(...).start() as sim:`` (own thread and event loop), or
@@ -189,6 +200,7 @@ class AnyfeedSim:
         seed: int = 0,
         twin: Twin | None = None,
         control_port: int | None = None,
+        control_token: str | None = None,
         logger: Any = None,
     ) -> None:
         if pty_path is None and tcp_port is None:
@@ -198,6 +210,7 @@ class AnyfeedSim:
         self.pty_path = str(pty_path) if pty_path is not None else None
         self.tcp_port = tcp_port
         self.control_port = control_port
+        self.control_token = control_token or new_token()
         self.time_scale = time_scale
         self.echo = echo
         self.twin = twin
@@ -321,8 +334,8 @@ class AnyfeedSim:
             self._tcp_server = await asyncio.start_server(self._on_tcp, "127.0.0.1", self.tcp_port)
             self.tcp_port = self._tcp_server.sockets[0].getsockname()[1]
         if self.control_port is not None:
-            self._control_server = await asyncio.start_server(
-                self._on_control, "127.0.0.1", self.control_port
+            self._control_server = await start_control_server(
+                self.control_message, self.control_token, self.control_port, name="anyfeed-sim"
             )
             self.control_port = self._control_server.sockets[0].getsockname()[1]
         self._log.info("sim.ready", pty=self.pty_path, tcp=self.tcp_port, control=self.control_port)
@@ -410,20 +423,18 @@ class AnyfeedSim:
         finally:
             conn.drop()
 
-    async def _on_control(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        try:
-            while line := await reader.readline():
-                writer.write((json.dumps(self.control(line.decode("utf-8", "replace"))) + "\n").encode())
-                await writer.drain()
-        except (ConnectionError, OSError):
-            pass
-        finally:
-            writer.close()
-
     def control(self, text: str) -> dict[str, Any]:
-        """Execute one control-channel line (a JSON object with ``cmd`` and the knob's arguments)."""
+        """Execute one control line given in-process (a JSON object with ``cmd`` and the knob's arguments;
+        no token: the caller holds the simulator object)."""
         try:
             msg = json.loads(text)
+        except ValueError as exc:
+            return {"ok": False, "error": str(exc)}
+        return self.control_message(msg)
+
+    def control_message(self, msg: Any) -> dict[str, Any]:
+        """Execute one control message (what an authenticated control-channel line carries)."""
+        try:
             if not isinstance(msg, dict) or "cmd" not in msg:
                 raise ValueError('expected a JSON object with "cmd"')
             cmd = msg.pop("cmd")
@@ -812,6 +823,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--tcp", metavar="PORT", type=int, help="serve TCP on 127.0.0.1:PORT (0 = any free port)"
     )
     p.add_argument("--control", metavar="PORT", type=int, default=0, help="control port (default: any free)")
+    add_token_file_argument(p)
     p.add_argument("--time-scale", type=float, default=1.0, help="1.0 real time, 0.01 fast, 0 no waiting")
     p.add_argument("--no-echo", action="store_true", help="do not echo command lines")
     p.add_argument("--seed", type=int, default=0, help="seed of the motor reporting order")
@@ -845,19 +857,25 @@ async def _serve(args: argparse.Namespace) -> None:
         twin=twin,
     )
     await sim.start_async()
+    token_file = (
+        write_token_file(args.control_token_file, sim.control_token) if args.control_token_file else None
+    )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-    ready: dict[str, Any] = {"ready": True, "control": sim.control_port}
+    ready: dict[str, Any] = {"ready": True, "control": sim.control_port, TOKEN_FIELD: sim.control_token}
     if sim.pty_path is not None:
         ready["pty"] = sim.pty_path
     if sim.tcp_port is not None:
         ready["tcp"] = sim.tcp_port
         ready["url"] = sim.tcp_url
     print(json.dumps(ready), flush=True)
-    await stop.wait()
-    await sim.stop_async()
+    try:
+        await stop.wait()
+    finally:
+        remove_token_file(token_file, sim.control_token)
+        await sim.stop_async()
 
 
 def main(argv: list[str] | None = None) -> int:

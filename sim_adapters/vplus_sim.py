@@ -36,13 +36,17 @@ Fault knobs (methods, or JSON lines on the control port when run as a process):
 ``{"cmd": "shutdown"}``                    stop the process.
 =========================================  ===============================================================
 
-Each control line gets one JSON reply line (``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``).
+Every control line also carries the run's token (``"token"``; :mod:`sim_adapters.control_channel`): the
+process prints it in its ready line (``control_token``) and, with ``--control-token-file``, writes it to a
+new 0600 file. A line without it is refused and its connection closed. Each control line gets one JSON reply
+line (``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``).
 
 Run as a process::
 
     python -m sim_adapters.vplus_sim --port 1234 [--legacy] [--time-scale 1] [--control-port 0] [--twin ADDRESS]
 
-prints one ready line, e.g. ``{"ready": true, "host": "127.0.0.1", "port": 1234, "control_port": 40111, ...}``.
+prints one ready line, e.g. ``{"ready": true, "host": "127.0.0.1", "port": 1234, "control_port": 40111,
+"control_token": "...", ...}``.
 Everything binds to 127.0.0.1.
 """
 
@@ -67,6 +71,14 @@ import structlog
 
 from adapters.vplus import LEGACY_SKILLS, MOTION_SKILLS, SKILL_ARGS
 from sim_adapters import timing
+from sim_adapters.control_channel import (
+    TOKEN_FIELD,
+    add_token_file_argument,
+    new_token,
+    remove_token_file,
+    start_control_server,
+    write_token_file,
+)
 from sim_adapters.twin_link import connect_twin
 from vision.calibration import matrix_to_zyz, zyz_to_matrix
 
@@ -563,29 +575,14 @@ class VPlusSim:
         return {"ok": True, **self.status()}
 
 
-async def _control_server(sim: VPlusSim, port: int, stop: asyncio.Event) -> asyncio.base_events.Server:
-    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        try:
-            while line := await reader.readline():
-                try:
-                    command = json.loads(line)
-                    if not isinstance(command, dict):
-                        raise ValueError("a control line must be a JSON object")
-                    if command.get("cmd") == "shutdown":
-                        reply: dict = {"ok": True}
-                        stop.set()
-                    else:
-                        reply = await sim.control(command)
-                except (ValueError, KeyError, TypeError) as exc:
-                    reply = {"ok": False, "error": str(exc)}
-                writer.write((json.dumps(reply) + "\n").encode())
-                await writer.drain()
-        except (ConnectionError, OSError):
-            pass
-        finally:
-            writer.close()
+def _control_handler(sim: VPlusSim, stop: asyncio.Event):
+    async def handle(command: dict) -> dict:
+        if command.get("cmd") == "shutdown":
+            stop.set()
+            return {"ok": True}
+        return await sim.control(command)
 
-    return await asyncio.start_server(handle, HOST, port, reuse_address=True)
+    return handle
 
 
 async def _serve(args: argparse.Namespace) -> None:
@@ -593,7 +590,11 @@ async def _serve(args: argparse.Namespace) -> None:
     sim = VPlusSim(port=args.port, legacy=args.legacy, time_scale=args.time_scale, twin=twin)
     await sim.start()
     stop = asyncio.Event()
-    control = await _control_server(sim, args.control_port, stop)
+    token = new_token()
+    control = await start_control_server(
+        _control_handler(sim, stop), token, args.control_port, name="vplus-sim"
+    )
+    token_file = write_token_file(args.control_token_file, token) if args.control_token_file else None
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError):
@@ -603,13 +604,17 @@ async def _serve(args: argparse.Namespace) -> None:
         "host": HOST,
         "port": sim.port,
         "control_port": control.sockets[0].getsockname()[1],
+        TOKEN_FIELD: token,
         "legacy": sim.legacy,
         "time_scale": sim.time_scale,
     }
     print(json.dumps(ready), flush=True)
-    await stop.wait()
-    control.close()
-    await sim.stop()
+    try:
+        await stop.wait()
+    finally:
+        remove_token_file(token_file, token)
+        control.close()
+        await sim.stop()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -620,6 +625,7 @@ def main(argv: list[str] | None = None) -> int:
         "--port", type=int, default=1234, help="robot protocol port (0 = pick a free one; default 1234)"
     )
     parser.add_argument("--control-port", type=int, default=0, help="JSON control port (default: a free one)")
+    add_token_file_argument(parser)
     parser.add_argument(
         "--legacy", action="store_true", help="behave like the original AdeptServer (no error replies)"
     )

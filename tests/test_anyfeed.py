@@ -663,7 +663,7 @@ def test_simulator_process_with_control_channel():
             f = ctl.makefile("rw")
 
             def control(msg: dict) -> dict:
-                f.write(json.dumps(msg) + "\n")
+                f.write(json.dumps({**msg, "token": ready["control_token"]}) + "\n")
                 f.flush()
                 return json.loads(f.readline())
 

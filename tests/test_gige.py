@@ -168,11 +168,9 @@ class _RecordingTwin:
         value = {"feeder": 10, "inspection": 200}[camera]
         return np.full((48, 64), value, np.uint8)
 
-    def n_calls(self) -> int:
-        return len(self.calls)
 
 
-def test_twin_source_fetches_frames_over_the_manager_socket(tmp_path):
+def test_twin_source_fetches_frames_over_the_twin_link(tmp_path):
     from sim_adapters.gige_sim import twin_source
     from sim_adapters.twin_link import serve_twin, stop_twin
 
@@ -187,7 +185,6 @@ def test_twin_source_fetches_frames_over_the_manager_socket(tmp_path):
         assert twin.calls == ["inspection", "feeder"]
     finally:
         stop_twin(server, address)
-        server.listener.close()
 
 
 # ------------------------------------------------------------------------------------ against the fake camera

@@ -10,7 +10,6 @@ import argparse
 import asyncio
 import contextlib
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -41,6 +40,7 @@ from adapters.vplus import (
     sequential_ids,
 )
 from cell.errors import InputError
+from sim_adapters.control_channel import send_control
 from sim_adapters.vplus_sim import ReachBox, VPlusSim, bench_roundtrip, compose_tool
 
 REPO = Path(__file__).resolve().parents[1]
@@ -729,9 +729,7 @@ def sim_process():
 
 
 def control(ready: dict, **command) -> dict:
-    with socket.create_connection(("127.0.0.1", ready["control_port"]), timeout=2) as s:
-        s.sendall((json.dumps(command) + "\n").encode())
-        return json.loads(s.makefile().readline())
+    return send_control(ready["control_port"], ready["control_token"], command, timeout_s=2)
 
 
 def robot_cli(argv: list[str]) -> int:
