@@ -95,7 +95,9 @@ def test_vplus_shutdown_with_the_token_stops_and_removes_its_token_file(tmp_path
         finally:
             other.terminate()
             other.wait(10)
-        assert send_control(ready["control_port"], ready["control_token"], {"cmd": "shutdown"}) == {"ok": True}
+        assert send_control(ready["control_port"], ready["control_token"], {"cmd": "shutdown"}) == {
+            "ok": True
+        }
         assert proc.wait(10) == 0
         assert not token_file.exists()
     finally:

@@ -169,7 +169,6 @@ class _RecordingTwin:
         return np.full((48, 64), value, np.uint8)
 
 
-
 def test_twin_source_fetches_frames_over_the_twin_link(tmp_path):
     from sim_adapters.gige_sim import twin_source
     from sim_adapters.twin_link import serve_twin, stop_twin

@@ -83,7 +83,10 @@ def test_the_served_methods_round_trip_with_their_types(served, twin):
     assert image.dtype == np.uint8 and image.shape == (3, 4) and image[0, 0] == 100
     client.robot_at((400, 0, 300, 0, 180, 0))
     client.feeder_action("flip", 2, 50)
-    assert twin.calls == [("robot_at", (400.0, 0.0, 300.0, 0.0, 180.0, 0.0)), ("feeder_action", "flip", 2, 50)]
+    assert twin.calls == [
+        ("robot_at", (400.0, 0.0, 300.0, 0.0, 180.0, 0.0)),
+        ("feeder_action", "flip", 2, 50),
+    ]
 
 
 def test_the_socket_is_private_to_the_user(served):
