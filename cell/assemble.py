@@ -166,6 +166,14 @@ def twin_config(
     )
 
 
+def workspace_envelope(cfg: CellConfig):
+    """The robot adapter's envelope: the cell's workspace box."""
+    from adapters.vplus import WorkspaceEnvelope
+
+    w = cfg.workspace
+    return WorkspaceEnvelope(*w.x_mm, *w.y_mm, *w.z_mm)
+
+
 def build_real_devices(cfg: CellConfig) -> Devices:
     """Real adapters for every device of ``cfg`` (the config must not contain simulated devices)."""
     d = cfg.devices
@@ -176,10 +184,9 @@ def build_real_devices(cfg: CellConfig) -> Devices:
     from adapters.anyfeed import FeederTiming, open_feeder
     from adapters.gige import GigECamera
     from adapters.modbus_io import IOMap, ModbusCellIO
-    from adapters.vplus import VPlusRobot, WorkspaceEnvelope
+    from adapters.vplus import VPlusRobot
 
-    w = cfg.workspace
-    envelope = WorkspaceEnvelope(*w.x_mm, *w.y_mm, *w.z_mm)
+    envelope = workspace_envelope(cfg)
     try:
         io_map = IOMap.from_dict({**d.io.map, "device_id": d.io.device_id}, where="devices.io.map")
     except ValueError as exc:

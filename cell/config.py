@@ -411,12 +411,16 @@ class CellConfig(_Section):
         return Pose(*getattr(self.poses, name))
 
 
+def config_path(path_or_name: str | Path) -> Path:
+    """A config's file: a bare name (no suffix, no such file) is ``cells/<name>.yaml``."""
+    p = Path(path_or_name)
+    return CELLS_DIR / f"{p}.yaml" if not p.suffix and not p.exists() else p
+
+
 def load_config(path_or_name: str | Path) -> tuple[CellConfig, Path]:
     """Load and validate a cell config; a bare name resolves to ``cells/<name>.yaml``. Returns the model and
     the file's path (relative paths inside are relative to its folder)."""
-    p = Path(path_or_name)
-    if not p.suffix and not p.exists():
-        p = CELLS_DIR / f"{p}.yaml"
+    p = config_path(path_or_name)
     where = str(p)
     try:
         text = p.read_text(encoding="utf-8")

@@ -139,7 +139,22 @@ def test_two_cameras_on_one_address_are_refused(tmp_path, capsys):
     assert "simulation.inspection_camera_ip" in line and "127.0.0.1" in line
 
 
-@pytest.mark.parametrize("path", sorted(CELLS_DIR.glob("*.yaml")), ids=lambda p: p.name)
+def _local_configs() -> set[str]:
+    """Configs a user makes in cells/ during bring-up (git-ignored there, e.g. the README's cells/lab.yaml):
+    theirs to check with `cell config validate`, not part of what ships."""
+    ignore = CELLS_DIR.parent / ".gitignore"
+    lines = ignore.read_text().splitlines() if ignore.exists() else []
+    return {x.removeprefix("/cells/") for x in lines if x.startswith("/cells/")}
+
+
+SHIPPED = sorted(p for p in CELLS_DIR.glob("*.yaml") if p.name not in _local_configs())
+
+
+def test_a_local_copy_is_not_taken_for_a_shipped_config():
+    assert "lab.yaml" in _local_configs() and "lab-example.yaml" in {p.name for p in SHIPPED}
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
 def test_shipped_configs_validate(path):
     cfg, where = load_config(path)
     assert where == path and cfg.name == path.stem

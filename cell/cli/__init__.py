@@ -26,6 +26,7 @@ GROUPS = (
     "report",
     "db",
     "recipe",
+    "config",
     "vision",
     "device",
     "sim",

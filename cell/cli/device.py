@@ -19,6 +19,7 @@ from adapters.anyfeed import ACTIONS, SPEED_MAX, SPEED_MIN, AnyfeedFeeder, forma
 from adapters.errors import DeviceError, InvalidCommand
 from adapters.protocols import FeederAction
 from adapters.transport import SerialLineTransport
+from cell.cli.device_config import add_config_argument, device_section, pick
 from cell.errors import InputError
 from cell.logs import configure_logging
 
@@ -70,9 +71,10 @@ def _register_feeder(device_sub: argparse._SubParsersAction) -> None:
     )
     f.add_argument(
         "--port",
-        required=True,
-        help="serial device path (/dev/ttyUSB0, a simulator pty) or socket://HOST:PORT of a device server",
+        help="serial device path (/dev/ttyUSB0, a simulator pty) or socket://HOST:PORT of a device server "
+        "(default: devices.feeder.port of --config)",
     )
+    add_config_argument(f)
     f.add_argument("command", choices=FEEDER_COMMANDS, metavar="COMMAND", help=" | ".join(FEEDER_COMMANDS))
     f.add_argument("--reps", type=int, help="repetitions of the motion (1..10, purge 1..127)")
     f.add_argument("--speed", type=int, help=f"speed of the motion ({SPEED_MIN}..{SPEED_MAX})")
@@ -123,6 +125,8 @@ async def _feeder(args: argparse.Namespace) -> dict:
 
 
 def _feeder_handler(args: argparse.Namespace) -> int:
+    found = device_section(args, "feeder", "anyfeed")
+    args.port = pick("--port", args.port, found and found[0].port)
     _check_args(args)
     _quiet_logs()
     report: dict = {"device": "feeder", "port": args.port, "command": args.command}

@@ -20,6 +20,7 @@ from pathlib import Path
 import structlog
 
 from adapters.errors import DeviceError, InvalidCommand
+from cell.cli.device_config import add_config_argument, device_section, pick
 from cell.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".pgm")  # lossless and able to hold 16-bit frames
@@ -51,13 +52,22 @@ def register(device_sub: argparse._SubParsersAction) -> None:
     )
     g.add_argument(
         "--id",
-        required=True,
         dest="camera_id",
-        help="camera IP address, device id (Aravis-Fake-SIM01) or serial",
+        help="camera IP address, device id (Aravis-Fake-SIM01) or serial (default: --camera's id in --config)",
     )
+    g.add_argument(
+        "--camera",
+        choices=("feeder", "inspection"),
+        help="with --config: which camera of the cell (its id, exposure, gain and timeout)",
+    )
+    add_config_argument(g)
     g.add_argument("-o", "--output", required=True, help=f"image file to write ({', '.join(IMAGE_SUFFIXES)})")
-    g.add_argument("--exposure-us", type=float, default=5000.0, help="exposure time in µs (default 5000)")
-    g.add_argument("--gain", type=float, default=0.0, help="gain in the camera's unit (default 0)")
+    g.add_argument(
+        "--exposure-us", type=float, default=None, help="exposure time in µs (default: --config's, else 5000)"
+    )
+    g.add_argument(
+        "--gain", type=float, default=None, help="gain in the camera's unit (default: --config's, else 0)"
+    )
     g.add_argument(
         "--pixel-format",
         default="Mono8",
@@ -65,7 +75,10 @@ def register(device_sub: argparse._SubParsersAction) -> None:
         help="default Mono8",
     )
     g.add_argument(
-        "--timeout-s", type=float, default=2.0, help="wait for the frame after the trigger, s (default 2)"
+        "--timeout-s",
+        type=float,
+        default=None,
+        help="wait for the frame after the trigger, s (default: --config's, else 2)",
     )
     g.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     g.set_defaults(func=_grab_handler)
@@ -98,7 +111,23 @@ def _list_handler(args: argparse.Namespace) -> int:
     return 0
 
 
+def resolve_camera_args(args: argparse.Namespace) -> None:
+    """Fill the camera's id, exposure, gain and timeout from ``--config`` (``--camera`` picks which)."""
+    dev = None
+    if args.config:
+        if args.camera is None:
+            raise InputError("--camera", "required with --config: feeder or inspection")
+        dev = device_section(args, f"{args.camera}_camera", "gige")[0]
+    elif args.camera is not None:
+        raise InputError("--camera", "needs --config FILE (the cell whose camera it names)")
+    args.camera_id = pick("--id", args.camera_id, dev and dev.id)
+    args.exposure_us = pick("--exposure-us", args.exposure_us, dev and dev.exposure_us, 5000.0)
+    args.gain = pick("--gain", args.gain, dev and dev.gain, 0.0)
+    args.timeout_s = pick("--timeout-s", args.timeout_s, dev and dev.timeout_s, 2.0)
+
+
 def _check_grab_args(args: argparse.Namespace) -> Path:
+    resolve_camera_args(args)
     if not args.exposure_us > 0:
         raise InputError("--exposure-us", f"must be > 0, got {args.exposure_us:g}")
     if args.gain < 0:

@@ -18,6 +18,7 @@ import structlog
 
 from adapters.errors import DeviceError, InvalidCommand
 from adapters.modbus_io import INPUT_NAMES, OUTPUT_NAMES, IOMap, IOMapError, ModbusCellIO
+from cell.cli.device_config import add_config_argument, device_section, pick
 from cell.errors import InputError
 
 
@@ -30,10 +31,13 @@ def register(device_sub: argparse._SubParsersAction) -> None:
         epilog=f"inputs: {', '.join(INPUT_NAMES)}\noutputs: {', '.join(OUTPUT_NAMES)}\n\n"
         "exit status: 0 done, 1 I/O fault (connection, Modbus exception), 2 bad argument.",
     )
-    p.add_argument("--host", required=True, help="coupler IP or host name")
-    p.add_argument("--port", type=int, default=502, help="Modbus TCP port (default 502)")
-    p.add_argument("--device-id", type=int, default=None, help="Modbus unit id (default: from --map, else 1)")
+    p.add_argument("--host", help="coupler IP or host name (default: devices.io.host of --config)")
+    p.add_argument("--port", type=int, default=None, help="Modbus TCP port (default: --config's, else 502)")
+    p.add_argument(
+        "--device-id", type=int, default=None, help="Modbus unit id (default: from --map or --config, else 1)"
+    )
     p.add_argument("--map", help="YAML/JSON file with the I/O map (an 'io:' section or the map itself)")
+    add_config_argument(p)
     p.add_argument("--timeout-s", type=float, default=1.0, help="time budget per request, s (default 1)")
     io_sub = p.add_subparsers(dest="io_command", metavar="COMMAND")
     io_sub.required = True
@@ -63,9 +67,10 @@ def _quiet_logs() -> None:
         )
 
 
-def load_io_map(path: str | None, device_id: int | None) -> IOMap:
-    """The I/O map from ``path`` (YAML or JSON), with ``device_id`` overriding the file's unit id."""
-    data: dict = {}
+def load_io_map(path: str | None, device_id: int | None, config_map: dict | None = None) -> IOMap:
+    """The I/O map from ``path`` (YAML or JSON), else ``config_map`` (a cell config's ``devices.io.map``),
+    else the built-in default, with ``device_id`` overriding the unit id."""
+    data: dict = dict(config_map or {})
     if path:
         import yaml
 
@@ -85,7 +90,24 @@ def load_io_map(path: str | None, device_id: int | None) -> IOMap:
         raise InputError(path or "--device-id", str(exc)) from None
 
 
+def resolve_io_args(args: argparse.Namespace) -> dict | None:
+    """Fill ``--host``, ``--port`` and ``--device-id`` from ``--config`` where not given; returns the config's
+    I/O map (None without ``--config``). Without a map from anywhere the adapter's default map is used,
+    which is the lab example's and may not be the coupler's wiring: the output says which map was read."""
+    found = device_section(args, "io", "modbus")
+    dev = found[0] if found else None
+    args.host = pick("--host", args.host, dev and dev.host)
+    args.port = pick("--port", args.port, dev and dev.port, 502)
+    if dev is not None and args.map is None:
+        args.device_id = pick("--device-id", args.device_id, dev.device_id)
+        args.map_source = f"{args.config}: devices.io.map"
+        return dict(dev.map)
+    args.map_source = args.map or "built-in default (cells/lab-example.yaml's wiring)"
+    return None
+
+
 def _make_io(args: argparse.Namespace) -> ModbusCellIO:
+    config_map = resolve_io_args(args)
     if not 1 <= args.port <= 65535:
         raise InputError("--port", f"must be 1..65535, got {args.port}")
     if not args.timeout_s > 0:
@@ -93,7 +115,7 @@ def _make_io(args: argparse.Namespace) -> ModbusCellIO:
     return ModbusCellIO(
         args.host,
         args.port,
-        io_map=load_io_map(args.map, args.device_id),
+        io_map=load_io_map(args.map, args.device_id, config_map),
         name="io",
         timeout_s=args.timeout_s,
     )
@@ -105,8 +127,8 @@ async def _snapshot(io: ModbusCellIO) -> dict:
     return {"inputs": dict(inputs.__dict__), "outputs": outputs}
 
 
-def _print_snapshot(snap: dict, endpoint: str) -> None:
-    print(f"io {endpoint}")
+def _print_snapshot(snap: dict, endpoint: str, map_source: str) -> None:
+    print(f"io {endpoint}   map: {map_source}")
     for section in ("inputs", "outputs"):
         print(f"  {section}:")
         for name, on in snap[section].items():
@@ -139,9 +161,9 @@ def _read_handler(args: argparse.Namespace) -> int:
     snap = _run(args, _snapshot)
     endpoint = f"{args.host}:{args.port}"
     if args.json:
-        print(json.dumps({"ok": True, "endpoint": endpoint, **snap}))
+        print(json.dumps({"ok": True, "endpoint": endpoint, "map": args.map_source, **snap}))
     else:
-        _print_snapshot(snap, endpoint)
+        _print_snapshot(snap, endpoint, args.map_source)
     return 0
 
 
@@ -155,8 +177,12 @@ def _write_handler(args: argparse.Namespace) -> int:
     snap = _run(args, work)
     endpoint = f"{args.host}:{args.port}"
     if args.json:
-        print(json.dumps({"ok": True, "endpoint": endpoint, "wrote": {args.name: on}, **snap}))
+        print(
+            json.dumps(
+                {"ok": True, "endpoint": endpoint, "map": args.map_source, "wrote": {args.name: on}, **snap}
+            )
+        )
     else:
         print(f"io {endpoint}: {args.name} -> {args.state}")
-        _print_snapshot(snap, endpoint)
+        _print_snapshot(snap, endpoint, args.map_source)
     return 0

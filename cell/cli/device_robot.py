@@ -27,6 +27,7 @@ import structlog
 
 from adapters.protocols import Pose, RobotState
 from adapters.vplus import DEFAULT_PORT, VIPER_S850_ENVELOPE, VPlusRobot, VPlusTimeouts, WorkspaceEnvelope
+from cell.cli.device_config import add_config_argument, device_section, pick
 from cell.errors import InputError
 
 _ENV = VIPER_S850_ENVELOPE
@@ -140,9 +141,26 @@ def _logs_to_stderr() -> None:
         )
 
 
+def resolve_robot_args(args: argparse.Namespace) -> WorkspaceEnvelope:
+    """Fill ``--host``, ``--port`` and ``--legacy`` from ``--config`` where not given; the envelope is
+    ``--envelope``, else the config's workspace box, else the generous Viper s850 box."""
+    found = device_section(args, "robot", "vplus")
+    dev, cfg = found if found else (None, None)
+    args.host = pick("--host", args.host, dev and dev.host)
+    args.port = pick("--port", args.port, dev and dev.port, DEFAULT_PORT)
+    args.legacy = bool(pick("--legacy", args.legacy, dev and dev.legacy, False))
+    if args.envelope is not None:
+        return parse_envelope(args.envelope)
+    if cfg is not None:
+        from cell.assemble import workspace_envelope
+
+        return workspace_envelope(cfg)
+    return VIPER_S850_ENVELOPE
+
+
 def _handler(args: argparse.Namespace) -> int:
     _logs_to_stderr()
-    envelope = parse_envelope(args.envelope)
+    envelope = resolve_robot_args(args)
     if args.speed is not None and not 1 <= args.speed <= 100:
         raise InputError("--speed", f"{args.speed} must be 1..100 (percent of monitor speed)")
     if not (math.isfinite(args.timeout_s) and args.timeout_s > 0):
@@ -177,17 +195,26 @@ def register(device_sub: argparse._SubParsersAction) -> None:
         description="Commission the V+ robot over the AdeptServer text protocol. "
         f"Default envelope (mm, base frame): {_DEFAULT_ENVELOPE}.",
     )
-    p.add_argument("--host", required=True, help="controller (or simulator) address")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"server port (default {DEFAULT_PORT})")
     p.add_argument(
-        "--legacy", action="store_true", help="the original AdeptServer program (no error/state replies)"
+        "--host", help="controller (or simulator) address (default: devices.robot.host of --config)"
+    )
+    p.add_argument(
+        "--port", type=int, default=None, help=f"server port (default: --config's, else {DEFAULT_PORT})"
+    )
+    p.add_argument(
+        "--legacy",
+        action="store_true",
+        default=None,
+        help="the original AdeptServer program (no error/state replies; default: --config's)",
     )
     p.add_argument(
         "--envelope",
-        default=_DEFAULT_ENVELOPE,
+        default=None,
         metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
-        help=f"workspace box in mm every target must lie in (default {_DEFAULT_ENVELOPE}: a generous Viper s850 box)",
+        help="workspace box in mm every target must lie in (default: the workspace of --config, else "
+        f"{_DEFAULT_ENVELOPE}: a generous Viper s850 box)",
     )
+    add_config_argument(p)
     p.add_argument(
         "--timeout-s", type=float, default=2.0, help="reply timeout of non-motion commands (default 2)"
     )
