@@ -112,7 +112,17 @@ def child_specs(
         ChildSpec(
             "robot",
             "sim_adapters.vplus_sim",
-            ("--port", str(sim.robot_port), "--time-scale", ts, "--twin", twin_socket),
+            (
+                "--port",
+                str(sim.robot_port),
+                "--time-scale",
+                ts,
+                "--twin",
+                twin_socket,
+                # one word: a box starting with a negative number would read as an option
+                "--workspace="
+                + ",".join(f"{v:g}" for v in (*cfg.workspace.x_mm, *cfg.workspace.y_mm, *cfg.workspace.z_mm)),
+            ),
             "tcp",
             "control_port",
         ),

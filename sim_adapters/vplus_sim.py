@@ -29,7 +29,9 @@ Fault knobs (methods, or JSON lines on the control port when run as a process):
 ``{"cmd": "drop_next", "skill": K}``       the next request ``K`` is executed (``break``: not waited for)
                                            and the connection is closed instead of replying.
 ``{"cmd": "silence_next", "skill": K}``    the next request ``K`` is executed but never answered.
-``{"cmd": "reach", "box": [6 numbers]}``   reachable box x/y/z min/max mm; outside -> ``E_UNREACHABLE``.
+``{"cmd": "reach", "box": [6 numbers]}``   the workspace box x/y/z min/max mm (cellserver.V2's
+                                           ``cs.ws.*``); outside -> ``E_UNREACHABLE``.
+``{"cmd": "joint_moves", "on": true}``     allow joint-space motions (``cs.joint.ok``; off by default).
 ``{"cmd": "status"}``                      pose, joints, gripper, power, estop, program, request counts
                                            (``executed`` per skill; ``received_skills``: every request
                                            line per skill, also the refused ones).
@@ -69,7 +71,6 @@ from typing import Any
 import numpy as np
 import structlog
 
-from adapters.vplus import LEGACY_SKILLS, MOTION_SKILLS, SKILL_ARGS
 from sim_adapters import timing
 from sim_adapters.control_channel import (
     TOKEN_FIELD,
@@ -90,7 +91,41 @@ HOST = "127.0.0.1"
 HOME_JOINTS_DEG: Vec6 = (0.0, -90.0, 180.0, 0.0, 90.0, 0.0)  # AdeptServer movehome precision point
 DEFAULT_HOME_POSE: Vec6 = (400.0, 0.0, 300.0, 0.0, 180.0, 0.0)
 
-# The grammar tables are the adapter's: simulator and client must accept exactly the same skills.
+# The skill tables, written from the protocol reference (shared/reference/protocols.md, sections 2.3 and
+# 2.7) and not imported from the adapter under test, so a wrong table on either side fails a test
+# (tests/test_vplus_server.py holds this table, the adapter's and cellserver.V2's to each other).
+#: skill -> number of numeric arguments (the superset server, cellserver.V2).
+SKILL_ARGS: dict[str, int] = {
+    # motions: done = the motion has started; break answers when it has finished
+    "move_to": 6,  # x,y,z,yaw,pitch,roll: MOVE TRANS(...)
+    "moves_to": 6,  # straight line: MOVES
+    "move_rel_tool": 6,  # MOVE HERE:TRANS(...)
+    "move_rel_world": 6,  # DECOMPOSE(HERE) + deltas
+    "move_joints": 6,  # j1..j6 deg
+    "move_rel_joints": 6,  # dj1..dj6
+    "appro": 7,  # x,y,z,yaw,pitch,roll,dz: dz mm back along tool Z of the pose
+    "depart": 1,  # dz along tool Z from here
+    "movehome": 0,  # #PPOINT(0,-90,180,0,90,0)
+    "break": 0,  # wait until the motion completes
+    "set_speed": 1,  # 1..100
+    "gripper_open": 0,
+    "gripper_close": 0,
+    "enable_air": 0,
+    "disable_air": 0,
+    "get_pose": 0,
+    "get_joints": 0,
+    "get_state": 0,
+    "reset": 0,  # clear the error latch
+}
+#: The original AdeptServer's skills (protocols.md 2.3; anything else is CALLS-ed and kills its task).
+LEGACY_SKILLS = frozenset(
+    {"move_to", "move_rel_world", "move_rel_tool", "move_joints", "move_rel_joints", "set_speed", "break"}
+    | {"gripper_open", "gripper_close", "enable_air", "disable_air", "movehome"}
+)
+MOTION_SKILLS = frozenset(
+    {"move_to", "moves_to", "move_rel_tool", "move_rel_world", "move_joints", "move_rel_joints"}
+    | {"appro", "depart", "movehome"}
+)
 QUERY_SKILLS = frozenset({"get_state", "get_pose", "get_joints"})
 # Site I/O numbers of the gripper, as parameters at the top of cellserver.V2.
 SIG_AIR, SIG_GRIP_CLOSE, SIG_GRIP_OPEN = 8, 99, 100
@@ -158,6 +193,8 @@ class VPlusSim:
         v_deg_s: float = timing.ROBOT_V_DEG_S,
         speed_pct: int = 50,
         home_pose: Vec6 = DEFAULT_HOME_POSE,
+        allowed_clients: tuple[str, ...] = ("127.0.0.1",),
+        joint_moves: bool = False,
     ) -> None:
         if host not in ("127.0.0.1", "localhost"):
             raise ValueError("the simulator binds to 127.0.0.1 only")
@@ -179,6 +216,14 @@ class VPlusSim:
         self.estop = False
         self.program = "running"  # running | silent | refused
         self.err_latch = "0"
+        # An error trapped while no request was being executed (an E-stop stopping a motion between its
+        # done and the break): answered to the next request, as cellserver.V2's cs.pend.err does.
+        self.pending_error: str | None = None
+        # cellserver.V2's cs.client: connections from other addresses are closed unanswered
+        self.allowed_clients = frozenset(allowed_clients)
+        self.refused_clients = 0
+        # cellserver.V2's cs.joint.ok: joint-space targets cannot be checked against the workspace box
+        self.joint_moves = joint_moves
         self.received: list[str] = []  # every request line received while the program answered
         self.executed: Counter[str] = Counter()  # skills executed (motions started, signals set ...)
         # skills of every request line received, also those refused (E_ESTOP): what a client *sent*
@@ -277,6 +322,7 @@ class VPlusSim:
             "program": self.program,
             "speed_pct": self.speed_pct,
             "err": self.err_latch,
+            "pending_error": self.pending_error,
             "executed": dict(self.executed),
             "received": len(self.received),
             "received_skills": dict(self.received_skills),
@@ -361,6 +407,7 @@ class VPlusSim:
         else:
             self.joints = stopped
         seg.interrupted = code
+        self.pending_error = code  # a break in flight answers it (and clears it); else the next request
         self._segment = None
         if self._motion_task is not None:
             self._motion_task.cancel()
@@ -436,6 +483,9 @@ class VPlusSim:
         return None if silent else reply
 
     async def _run_skill(self, req_id: str, skill: str, args: tuple[float, ...], t_recv: float) -> str | None:
+        if self.pending_error and skill not in ("get_state", "reset") and not self.legacy:
+            code, self.pending_error = self.pending_error, None
+            return self._fail(req_id, code, f"trapped while idle {code}; not executed")
         if skill in QUERY_SKILLS:
             self.executed[skill] += 1
             if skill == "get_state":
@@ -443,15 +493,17 @@ class VPlusSim:
             if skill == "get_joints":
                 return self._done(req_id, t_recv, self.current_joints())
             return self._done(req_id, t_recv)
-        if self.estop:
+        if self.estop:  # reported only while it holds (cellserver.V2 gates on SWITCH(POWER), STATE(1))
             return self._fail(req_id, "E_ESTOP", "emergency stop is active")
         self.executed[skill] += 1
         if skill == "reset":
             self.err_latch = "0"
+            self.pending_error = None
             return self._done(req_id, t_recv)
         if skill == "break":
             seg = await self._wait_motion()
             if seg is not None and seg.interrupted:
+                self.pending_error = None
                 return self._fail(req_id, seg.interrupted, f"motion stopped by {seg.interrupted}")
             return self._done(req_id, t_recv)
         if skill == "set_speed":
@@ -487,6 +539,8 @@ class VPlusSim:
 
     async def _motion(self, req_id: str, skill: str, args: tuple[float, ...], t_recv: float) -> str | None:
         if skill in ("move_joints", "move_rel_joints", "movehome"):
+            if not self.joint_moves:
+                return self._fail(req_id, "E_UNREACHABLE", "joint moves are off (cs.joint.ok)")
             await self._wait_motion()
             if skill == "movehome":
                 target = HOME_JOINTS_DEG
@@ -511,14 +565,22 @@ class VPlusSim:
             target = compose_tool(args[:6], (0.0, 0.0, -args[6], 0.0, 0.0, 0.0))  # type: ignore[arg-type]
         else:  # depart
             target = compose_tool(here, (0.0, 0.0, -args[0], 0.0, 0.0, 0.0))
-        if not self.reach.contains(target):
+        if not self.reach.contains(target):  # cellserver.V2: the workspace box (cs.ws.*), then INRANGE
             return self._fail(
-                req_id, "E_UNREACHABLE", "location out of range " + ",".join(self._f(v) for v in target[:3])
+                req_id,
+                "E_UNREACHABLE",
+                "outside the cell workspace box " + ",".join(self._f(v) for v in target[:3]),
             )
         await self._start_motion("pose", target)
         return self._done(req_id, t_recv)
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        peer = (writer.get_extra_info("peername") or ("?",))[0]
+        if peer not in self.allowed_clients:  # cellserver.V2: a client not at cs.client is closed at once
+            self.refused_clients += 1
+            self._log.warning("vplus_sim_client_refused", peer=peer)
+            writer.close()
+            return
         self._clients.add(writer)
         buf = b""
         try:
@@ -565,6 +627,8 @@ class VPlusSim:
             self.drop_next(str(command["skill"]))
         elif cmd == "silence_next":
             self.silence_next(str(command["skill"]))
+        elif cmd == "joint_moves":
+            self.joint_moves = bool(command.get("on", True))
         elif cmd == "reach":
             box = [float(v) for v in command["box"]]
             if len(box) != 6:
@@ -587,7 +651,8 @@ def _control_handler(sim: VPlusSim, stop: asyncio.Event):
 
 async def _serve(args: argparse.Namespace) -> None:
     twin = connect_twin(args.twin) if args.twin else None
-    sim = VPlusSim(port=args.port, legacy=args.legacy, time_scale=args.time_scale, twin=twin)
+    reach = ReachBox(*args.workspace) if args.workspace else None
+    sim = VPlusSim(port=args.port, legacy=args.legacy, time_scale=args.time_scale, twin=twin, reach=reach)
     await sim.start()
     stop = asyncio.Event()
     token = new_token()
@@ -627,6 +692,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--control-port", type=int, default=0, help="JSON control port (default: a free one)")
     add_token_file_argument(parser)
     parser.add_argument(
+        "--workspace",
+        type=lambda t: [float(v) for v in t.split(",")],
+        metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
+        help="the cell's workspace box in mm (cellserver.V2's cs.ws.*; default a generous Viper s850 box)",
+    )
+    parser.add_argument(
         "--legacy", action="store_true", help="behave like the original AdeptServer (no error replies)"
     )
     parser.add_argument(
@@ -640,6 +711,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.time_scale < 0:
         parser.error(f"--time-scale {args.time_scale} must be >= 0")
+    if args.workspace is not None and (
+        len(args.workspace) != 6 or not all(map(math.isfinite, args.workspace))
+    ):
+        parser.error("--workspace needs 6 finite numbers XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX")
     # stdout carries the ready line (read by whoever started the process); logs go to stderr.
     structlog.configure(logger_factory=structlog.PrintLoggerFactory(sys.stderr))
     asyncio.run(_serve(args))
