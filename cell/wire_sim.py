@@ -4,7 +4,7 @@ the real adapters (``adapters.anyfeed``, ``adapters.vplus``, ``adapters.gige``, 
 
 Process layout (``cell sim serve``)::
 
-    serve process ── twin (sim_adapters.twin.Twin) on simulation.twin_socket (multiprocessing manager)
+    serve process ── twin (sim_adapters.twin.Twin) on simulation.twin_socket (JSON lines, twin_link)
       ├─ sim_adapters.anyfeed_sim  --tcp feeder_port      --twin SOCK   feeder_action() per completed motion
       ├─ sim_adapters.vplus_sim    --port robot_port      --twin SOCK   robot_at() / robot_gripper()
       ├─ sim_adapters.modbus_sim   --port io_port         --twin SOCK   io_inputs() on every input read
@@ -33,7 +33,6 @@ import os
 import queue
 import shutil
 import signal
-import socket
 import stat
 import subprocess
 import sys
@@ -48,6 +47,7 @@ from typing import TYPE_CHECKING, Any
 import structlog
 
 from cell.errors import ConfigError
+from sim_adapters.control_channel import TOKEN_FIELD, send_control
 
 if TYPE_CHECKING:  # the simulator processes start through this module: keep their imports light
     from cell.config import CellConfig
@@ -112,7 +112,17 @@ def child_specs(
         ChildSpec(
             "robot",
             "sim_adapters.vplus_sim",
-            ("--port", str(sim.robot_port), "--time-scale", ts, "--twin", twin_socket),
+            (
+                "--port",
+                str(sim.robot_port),
+                "--time-scale",
+                ts,
+                "--twin",
+                twin_socket,
+                # one word: a box starting with a negative number would read as an option
+                "--workspace="
+                + ",".join(f"{v:g}" for v in (*cfg.workspace.x_mm, *cfg.workspace.y_mm, *cfg.workspace.z_mm)),
+            ),
             "tcp",
             "control_port",
         ),
@@ -408,16 +418,15 @@ class Child:
         return self.proc.poll() is None
 
     def control(self, payload: str | dict, timeout_s: float = 5.0) -> dict[str, Any]:
-        """Send one knob command; returns the simulator's JSON reply."""
+        """Send one knob command; returns the simulator's JSON reply. A TCP control channel gets the token the
+        child printed in its ready line (:mod:`sim_adapters.control_channel`)."""
         if not self.alive:
             raise WireSimError(f"{self.spec.name}: not running (exit code {self.proc.returncode})")
         with self._lock:
             if self.spec.knobs == "tcp":
-                line = payload if isinstance(payload, str) else json.dumps(payload)
                 port = int(self.ready[self.spec.control_key])
-                with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as s:
-                    s.sendall(line.strip().encode() + b"\n")
-                    reply = s.makefile("r", encoding="utf-8").readline()
+                token = str(self.ready.get(TOKEN_FIELD, ""))
+                return send_control(port, token, payload, timeout_s=timeout_s)
             else:
                 if not isinstance(payload, str):
                     raise WireSimError(f"{self.spec.name}: knobs are text lines (e.g. 'door open'), not JSON")
@@ -451,16 +460,6 @@ class Child:
 
 
 # --------------------------------------------------------------------------------------------- the cell
-
-
-def socket_alive(path: str) -> bool:
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(1.0)
-        try:
-            s.connect(path)
-        except OSError:
-            return False
-        return True
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -514,7 +513,7 @@ class WireSim:
         from cell import assemble
         from cell.plan import plan_for_cell
         from sim_adapters.twin import Twin, serve_twin
-        from sim_adapters.twin_link import remove_twin_files
+        from sim_adapters.twin_link import TwinLinkError, refuse_existing
 
         missing = missing_camera_addresses(self.cfg)
         if missing:
@@ -529,13 +528,10 @@ class WireSim:
                 f"(run 'cell sim lot' as root, which makes a private network namespace, or see "
                 f"sim_adapters/gige_sim.py)",
             )
-        if os.path.exists(self.twin_socket):
-            if socket_alive(self.twin_socket):
-                raise ConfigError(
-                    f"{self.cfg_path}: simulation.twin_socket",
-                    f"{self.twin_socket} is served by another process (another 'cell sim serve'?)",
-                )
-            remove_twin_files(self.twin_socket)  # left behind by a process that was killed
+        try:
+            refuse_existing(self.twin_socket)  # never replace or remove what this run did not create
+        except TwinLinkError as exc:
+            raise ConfigError(f"{self.cfg_path}: simulation.twin_socket", str(exc)) from None
         calibration = assemble.load_calibration(self.cfg, self.cfg_path)
         self.twin = Twin(
             assemble.twin_config(
@@ -546,7 +542,10 @@ class WireSim:
                 hopper_parts=self.hopper_parts,
             )
         )
-        self._server = serve_twin(self.twin, self.twin_socket)
+        try:
+            self._server = serve_twin(self.twin, self.twin_socket)
+        except TwinLinkError as exc:
+            raise ConfigError(f"{self.cfg_path}: simulation.twin_socket", str(exc)) from None
         self._tmp = tempfile.TemporaryDirectory(prefix="wire-sim-")
         io_map_path = Path(self._tmp.name) / "io-map.yaml"
         io = self.cfg.devices.io
