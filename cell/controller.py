@@ -227,8 +227,11 @@ class CellController:
         resume: bool = False,
         interlocks: InterlockSettings | None = None,
         images: ImageRing | None = None,
+        on_step: Callable[[str, int], None] | None = None,
     ) -> None:
         self.settings = settings
+        # told (step, part number) before every step's action: a simulated cell's fault plan listens
+        self.on_step = on_step
         self.trace = trace
         memory, counts, self.restart_pending = load_memory(trace, settings)
         if not resume:
@@ -726,6 +729,8 @@ class CellController:
         action = self.core.next_action()
         if self.machine.step != self.core.step:
             self.machine.goto_step(self.core.step)
+        if self.on_step is not None:
+            self.on_step(self.core.step, self.core.counts.parts_done + 1)
         part = self.core.in_flight
         with structlog.contextvars.bound_contextvars(
             lot=self.settings.lot_id,

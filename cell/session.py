@@ -31,6 +31,7 @@ class Session:
     controller: CellController
     trace: TraceWriter
     sim: assemble.SimCell | None
+    injector: object | None = None  # sim_adapters.inproc.PlanInjector of a fault plan (simulated cells)
 
     async def run(
         self, exit_states: frozenset[State] = frozenset({State.COMPLETE}), *, autostart: bool = True
@@ -77,18 +78,29 @@ def open_session(
     lookahead: bool = True,
     trace_sync: str = "NORMAL",
     resume: bool = False,
+    faults=None,
 ) -> Session:
+    """``faults``: a ``sim_adapters.fault_plan.FaultPlan`` applied to the in-process simulated devices."""
     calibration = assemble.load_calibration(cfg, cfg_path)
     plan = plan_for_cell(recipe, cfg, calibration)  # compiled once: everything below reads it
     model, model_version = obtain_model(cfg, cfg_path, plan, calibration)
     vision = VisionStack(plan, model, calibration)
     sim = None
     operator = None
+    injector = None
+    if faults is not None and not cfg.all_simulated:
+        from cell.errors import InputError
+
+        raise InputError("--faults", "a fault plan runs on a simulated cell (cell run --sim, cell sim lot|serve)")
     if cfg.all_simulated:
         sim = assemble.build_sim_cell(
             cfg, plan, calibration, seed=seed, hopper_parts=hopper_parts, time_scale=time_scale
         )
         devices = sim.devices
+        if faults is not None:
+            from sim_adapters.inproc import PlanInjector
+
+            injector = PlanInjector(faults, devices, sim.twin)
         if cfg.simulation.operator:
             operator = TwinOperator(sim.twin, refill_parts=cfg.simulation.refill_parts)
     else:
@@ -116,8 +128,10 @@ def open_session(
         resume=resume,
         images=ImageRing.from_config(cfg.images, cfg_path, trace, lot_id),
     )
+    if injector is not None:
+        controller.on_step = injector.step_entered
     if not lookahead:
         controller.settings = type(controller.settings)(
             **{**controller.settings.__dict__, "lookahead": False}
         )
-    return Session(cfg, recipe, plan, db_path, lot_id, controller, trace, sim)
+    return Session(cfg, recipe, plan, db_path, lot_id, controller, trace, sim, injector)

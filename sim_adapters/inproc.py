@@ -16,9 +16,20 @@ import itertools
 import time
 from dataclasses import dataclass, field
 
-from adapters.errors import DeviceFault, DeviceTimeout, Disconnected, InvalidCommand, NotInitialized
+from collections.abc import Callable
+
+from adapters.errors import (
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    Disconnected,
+    IncompleteFrame,
+    InvalidCommand,
+    NotInitialized,
+    ProtocolError,
+)
 from adapters.protocols import FeederAction, FeederResult, Frame, IOInputs, Light, Pose, RobotState
-from sim_adapters import timing
+from sim_adapters import fault_plan, timing
 from sim_adapters.twin import Twin
 
 
@@ -42,6 +53,8 @@ class FaultPlan:
     """One-shot faults armed by tests: the next matching call raises, then the plan entry is consumed."""
 
     pending: dict[str, Exception] = field(default_factory=dict)
+    #: the declarative plan's dispatch point (``PlanInjector.hook``): called with every operation
+    hook: Callable[[str], None] | None = None
 
     def arm(self, op: str, exc: Exception) -> None:
         self.pending[op] = exc
@@ -50,6 +63,8 @@ class FaultPlan:
         exc = self.pending.pop(op, None) or self.pending.pop("*", None)
         if exc is not None:
             raise exc
+        if self.hook is not None:
+            self.hook(op)
 
 
 class SimFeeder:
@@ -124,6 +139,7 @@ class SimRobot:
         self.connected = False
         self.known = False
         self.estop = False
+        self.power_on = True
         self.gripper_open: bool | None = None
         self.moves = 0
         self.motion_time_s = 0.0
@@ -140,6 +156,8 @@ class SimRobot:
             raise DeviceFault(self.name, "E-stop pressed", code="E_ESTOP")
         try:
             self.faults.check(op)
+            if not self.power_on and op in ("move_to", "gripper"):
+                raise DeviceFault(self.name, "high power is off", code="E_POWER_OFF")
         except (DeviceTimeout, Disconnected):
             self.known = False
             raise
@@ -195,12 +213,12 @@ class SimRobot:
         self.known = True
         return RobotState(
             True,
-            power_on=not self.estop,
+            power_on=self.power_on and not self.estop,
             estop=self.estop,
             moving=False,
             program_running=True,
             speed_pct=self._speed_pct,
-            error_code="E_ESTOP" if self.estop else None,
+            error_code="E_ESTOP" if self.estop else (None if self.power_on else "E_POWER_OFF"),
         )
 
     async def close(self) -> None:
@@ -251,6 +269,7 @@ class SimIO:
         self.light = Light.OFF
         self.buzzer = False
         self.connected = False
+        self.part_forced: bool | None = None  # a lying part-present sensor (fault plans)
 
     async def connect(self) -> None:
         self.faults.check("connect")
@@ -261,7 +280,8 @@ class SimIO:
             raise Disconnected(self.name, "not connected")
         self.faults.check("read_inputs")
         d = self.twin.io_inputs()
-        return IOInputs(part_present=d["part_present"], door_closed=d["door_closed"], estop_ok=d["estop_ok"])
+        part = d["part_present"] if self.part_forced is None else self.part_forced
+        return IOInputs(part_present=part, door_closed=d["door_closed"], estop_ok=d["estop_ok"])
 
     async def set_gripper_valve(self, open_: bool) -> None:
         self.faults.check("set_gripper_valve")
@@ -271,3 +291,145 @@ class SimIO:
 
     async def close(self) -> None:
         self.connected = False
+
+
+# ----------------------------------------------------------------------------------- declarative fault plans
+
+#: device role -> the in-process operation names, as the plan's command vocabulary (``fault_plan.COMMANDS``)
+_OPS = {
+    "robot": {"move_to": "move", "gripper": "gripper", "state": "state", "set_speed": "set_speed",
+              "connect": "connect", "pose": "state"},
+    "feeder_camera": {"grab": "grab", "open": "open"},
+    "inspection_camera": {"grab": "grab", "open": "open"},
+    "io": {"read_inputs": "read_inputs", "connect": "connect", "set_gripper_valve": "write"},
+}
+
+
+class PlanInjector:
+    """Applies a :class:`~sim_adapters.fault_plan.FaultPlan` to the in-process devices: each device's
+    dispatch point (``FaultPlan.check``) reports its command to the plan's :class:`TriggerEngine`, and what
+    fires is applied here, through the devices' own fault state (latched feeder codes, E-stop, power, the
+    part sensor) or as the exception the real adapter would raise. Lasting faults (a killed or frozen
+    process, an open door, a stuck sensor) end ``duration_s`` of wall time after they fired."""
+
+    def __init__(self, plan: fault_plan.FaultPlan, devices, twin: Twin, clock=time.monotonic) -> None:
+        self.engine = fault_plan.TriggerEngine(plan)
+        self.devices = devices  # the in-process Devices (feeder, robot, feeder_camera, inspection_camera, io)
+        self.twin = twin
+        self.clock = clock
+        self.t0 = clock()
+        self._lasting: list[tuple[float, fault_plan.Fault]] = []  # (end time, fault)
+        for role in fault_plan.DEVICES:
+            getattr(devices, role).faults.hook = lambda op, role=role: self.command(role, op)
+
+    def step_entered(self, step: str, part: int) -> None:
+        self.engine.step_entered(step, part)
+
+    def command(self, role: str, op: str) -> None:
+        now = self.clock()
+        self._expire(now)
+        command = op if role == "feeder" else _OPS[role].get(op, op)
+        for fault in self.engine.command(role, command, now - self.t0):
+            if fault.row.lasting:
+                self._lasting.append((now + fault.duration_s, fault))
+                self._begin(fault)
+            else:
+                self._once(fault)
+        for _, fault in self._lasting:
+            if fault.device == role:
+                self._during(fault, command)
+
+    # -- what each kind does --------------------------------------------------------------------------
+
+    def _dev(self, fault: fault_plan.Fault):
+        return getattr(self.devices, fault.device)
+
+    def _once(self, f: fault_plan.Fault) -> None:
+        dev, name, k = self._dev(f), self._dev(f).name, f.kind
+        row = f.row
+        code = f.param("code", row.device_code)
+        if f.device == "feeder" and k in ("servo_error", "error_state", "no_sync"):
+            if k == "servo_error":
+                code = f"m{f.param('motor', 2)}3"
+            elif k == "error_state":
+                code = f"m{f.param('motor', 1)}7"
+            dev.latched = code
+            raise DeviceFault(name, f"{row.effect} (fault plan)", code=code)
+        if k == "not_initialized":
+            dev.initialized = False
+            raise NotInitialized(name, "not initialized (fault plan)", code=code)
+        if k == "dropped_washer":
+            self.twin.drop_held("fell off the gripper (fault plan)")
+            return
+        exc = {
+            "timeout": DeviceTimeout,
+            "garbage": ProtocolError,
+            "invalid_reply": ProtocolError,
+            "unreachable": DeviceFault,
+            "disconnect": Disconnected,
+            "lost_packets": IncompleteFrame,
+        }[k]
+        if f.device == "robot" and k in ("timeout", "disconnect"):
+            self.devices.robot.known = False  # executed, never answered: where the arm stopped is unknown
+        if f.device == "feeder" and k in ("timeout", "disconnect"):
+            dev.initialized = False
+        raise exc(name, f"{row.effect} (fault plan)", code=code)
+
+    def _begin(self, f: fault_plan.Fault) -> None:
+        k = f.kind
+        if k == "power_off":
+            self.devices.robot.power_on = False
+        elif k == "door_open":
+            self.twin.door_closed = False
+        elif k == "estop":
+            self.twin.estop_ok = False
+            self.devices.robot.estop = True
+        elif k in ("part_stuck_on", "part_stuck_off"):
+            self.devices.io.part_forced = k == "part_stuck_on"
+
+    def _end(self, f: fault_plan.Fault) -> None:
+        k, dev = f.kind, self._dev(f)
+        if k == "power_off":
+            dev.power_on = True
+        elif k == "door_open":
+            self.twin.door_closed = True
+        elif k == "estop":
+            self.twin.estop_ok = True
+            self.devices.robot.estop = False
+        elif k in ("part_stuck_on", "part_stuck_off"):
+            dev.part_forced = None
+        elif k == "killed":  # the process was restarted: power-on state
+            if f.device == "feeder":
+                dev.initialized, dev.latched = False, None
+            elif f.device == "robot":
+                dev.known = False
+
+    def _during(self, f: fault_plan.Fault, command: str) -> None:
+        dev, k = self._dev(f), f.kind
+        if k in ("killed", "disconnect"):
+            raise Disconnected(dev.name, f"{f.row.effect} (fault plan)", code=f.param("code"))
+        if k in ("frozen", "no_frames", "timeout"):
+            if f.device == "robot":
+                dev.known = False
+            raise DeviceTimeout(dev.name, f"{f.row.effect} (fault plan)", code=f.param("code"))
+        if k == "incomplete_frames":
+            raise IncompleteFrame(dev.name, f"{f.row.effect} (fault plan)")
+        if k in ("modbus_exception", "gateway_exception") and command == "read_inputs":
+            raise DeviceFault(dev.name, f"{f.row.effect} (fault plan)", code=f.param("code", f.row.device_code))
+
+    def _expire(self, now: float) -> None:
+        ended = [f for t, f in self._lasting if t <= now]
+        self._lasting = [(t, f) for t, f in self._lasting if t > now]
+        for f in ended:
+            self._end(f)
+
+    def tick(self) -> None:
+        """Let lasting faults whose time is up end (the matrix's operator calls it while it waits)."""
+        self._expire(self.clock())
+
+    @property
+    def active(self) -> bool:
+        return bool(self._lasting)
+
+
+__all__ = ["DeviceError", "PlanInjector", "SimCamera", "SimClock", "SimFeeder", "SimIO", "SimRobot"]

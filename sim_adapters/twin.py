@@ -483,6 +483,17 @@ class Twin:
                 self.gripping = False
                 self.events.append(("dropped", held.uid, "fell off during a move"))
 
+    def drop_held(self, why: str) -> bool:
+        """The washer in the gripper falls to the floor now (a fault plan's dropped washer); False if none."""
+        with self._lock:
+            held = self.held_part()
+            if held is None:
+                return False
+            self._move(held, "floor")
+            self.gripping = False
+            self.events.append(("dropped", held.uid, why))
+            return True
+
     def robot_gripper(self, open_: bool, pose: tuple[float, ...] | None = None) -> None:
         """The gripper fingers opened (``open_``) or closed at ``pose`` (robot frame, mm); whether that takes
         or lets go of a part depends on the gripper (``grip_with_open``)."""
