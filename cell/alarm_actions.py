@@ -70,6 +70,12 @@ TABLE: tuple[AlarmAction, ...] = (
     AlarmAction(
         "DEVICE_PART_STUCK", 305, "fault", "remove the washer from the gripper, then Clear, Reset and Start"
     ),
+    AlarmAction(
+        "DEVICE_PART_MISSING",
+        306,
+        "fault",
+        "look for the washer (gripper, floor); Clear asks the part-present sensor and traces it",
+    ),
     AlarmAction("ESTOP", 401, "fault", "release the E-stop, then Clear, Reset and Start"),
     AlarmAction("ROBOT_POWER_OFF", 402, "fault", "enable robot high power, then Clear, Reset and Start"),
     AlarmAction("DOOR_OPEN", 403, "warning", "close the guard door, then Unhold"),
@@ -85,6 +91,13 @@ OTHER_DEVICE = AlarmAction(
     "DEVICE_*", 399, "fault", "see the message, fix the device, then Clear, Reset, Start"
 )
 UNKNOWN = AlarmAction("*", 999, "warning", "see the message")
+
+
+def device_alarm_code(kind: str, code: str | None) -> str:
+    """The alarm code of a device failure (``adapters.errors.DeviceError`` ``kind`` and device ``code``):
+    ``DEVICE_<KIND>``, or ``DEVICE_<CODE>`` for the cell's own checks raised as plain device errors
+    (``PART_STUCK``, ``PART_MISSING``). The message, not the code, carries the device and its own code."""
+    return f"DEVICE_{kind.upper() if kind != 'device_error' else (code or 'ERROR')}"
 
 
 def lookup(code: str, remedies: Mapping[str, str] | None = None) -> AlarmAction:

@@ -38,6 +38,7 @@ import structlog
 
 from adapters.errors import DeviceError
 from adapters.protocols import Camera, CellIO, Feeder, Light, Pose, Robot
+from cell.alarm_actions import device_alarm_code
 from cell.core.interlocks import InterlockSettings
 from cell.core.workflow import (
     STEPS,
@@ -307,6 +308,11 @@ class CellController:
         return list(self.core.questions)
 
     @property
+    def lot_started(self) -> bool:
+        """Whether Start (or a found washer) opened the lot in the trace."""
+        return self._lot_started
+
+    @property
     def state(self) -> State:
         return self.machine.state
 
@@ -437,8 +443,7 @@ class CellController:
             await self._cancel_lookahead()
             if await self.interlocks.handles(exc):
                 return  # an open interlock: its alarm and reaction (hold/abort) replace the device alarm
-            code = exc.kind.upper() if exc.kind != "device_error" else (exc.code or "ERROR")
-            self._alarm(f"DEVICE_{code}", "fault", str(exc))
+            self._alarm(device_alarm_code(exc.kind, exc.code), "fault", str(exc))
             if self.machine.accepts("abort"):
                 self.machine.event("abort")
 
@@ -820,6 +825,7 @@ class CellController:
                 if exc.device != self.devices.feeder_camera.name:
                     raise  # a feeder fault during background feeding is a fault of the cell
                 self._log.warning("cell.lookahead_failed", error=str(exc))
+                self._recovered(exc)
         retries = self.settings.max_vision_retries
         for attempt in range(retries + 1):
             try:
@@ -828,6 +834,7 @@ class CellController:
                 if attempt == retries or exc.kind in ("disconnected",):
                     raise
                 self._log.warning("cell.feeder_image_retry", attempt=attempt + 1, error=str(exc))
+                self._recovered(exc)
         return None
 
     async def _grab_and_see(self) -> FeederView:
@@ -860,8 +867,10 @@ class CellController:
         """Let a running look-ahead finish (a feeder motion is never cut short); its image is dropped."""
         task, self._lookahead = self._lookahead, None
         if task is not None:
-            with contextlib.suppress(DeviceError):
+            try:
                 await task
+            except DeviceError as exc:  # its image is dropped anyway; the failure is not hidden
+                self._recovered(exc)
 
     async def _cancel_lookahead(self) -> None:
         task, self._lookahead = self._lookahead, None
@@ -928,6 +937,7 @@ class CellController:
         d = self.devices
         t0 = time.time()
         await d.robot.move_to(self.poses.inspection)
+        await self._check_held()
         self._start_lookahead()  # the arm is away from the feeder: image it while we inspect and place
         view: InspectionView | None = None
         last_error = "no washer found in the close-up"
@@ -973,10 +983,12 @@ class CellController:
             pose = self._slot_pose(*action.slot)
             await d.robot.approach(pose, s.approach_dz_mm)
             await d.robot.move_to(pose, straight=True)
+            await self._check_held()
             await d.robot.gripper(open_=not s.grip_with_open)
             await d.robot.depart(s.approach_dz_mm)
         else:
             await d.robot.move_to(self.poses.reject_drop)
+            await self._check_held()
             await d.robot.gripper(open_=not s.grip_with_open)
         inputs = await d.io.read_inputs()
         verdict = part.verdict
@@ -1007,6 +1019,15 @@ class CellController:
         if self.on_progress:
             self.on_progress(self)
 
+    async def _check_held(self) -> None:
+        """Before the washer in hand is imaged or let go of: is it still there? (The core decides.)"""
+        inputs = await self.devices.io.read_inputs()
+        fault = self.core.held_check(inputs.part_present)
+        if fault is not None:
+            if self.trace.physical_state().open_intent is not None:
+                self.trace.settle_intent("not_done")  # the fingers never opened over the destination
+            await self._machine_action(fault)
+
     def _slot_pose(self, row: int, col: int) -> Pose:
         o = self.poses.pallet_origin
         R = zyz_to_matrix(o.yaw_deg, o.pitch_deg, o.roll_deg)
@@ -1025,6 +1046,12 @@ class CellController:
         self._log.warning("cell.alarm", code=code, category=category, message=message)
         if self.on_progress:
             self.on_progress(self)
+
+    def _recovered(self, exc: DeviceError) -> None:
+        """A device error the step got past by trying again: traced as a warning alarm (raised and cleared),
+        so a device that fails now and then is seen, not hidden by the retry."""
+        self._alarm(device_alarm_code(exc.kind, exc.code), "warning", f"{exc} (recovered by a retry)")
+        self._clear_alarm()
 
     def _interlock_alarm(self, code: str, category: str, message: str, t_wall_s: float) -> int:
         self.alarms.append((code, message))

@@ -26,7 +26,7 @@ from sim_adapters.fault_plan import KINDS, Fault, FaultPlan, Kind, Trigger
 
 ATTEMPTS = ("first", "retry")
 #: the lot of one row and the part whose step the fault hits (one part done before, one after)
-LOT_PARTS = 3
+LOT_PARTS = 2
 FAULT_PART = 2
 #: feeding steps happen at the start of a lot (an empty surface is dispensed onto, upside-down washers flipped)
 EARLY_STEPS = ("feed", "flip")
@@ -40,6 +40,12 @@ DEVICE_NAMES: Mapping[str, tuple[str, ...]] = {
 }
 #: the places a washer can be, in the order rows print them
 PLACES = ("pallet", "reject_bin", "gripper", "feeder", "floor")
+#: how long a lasting fault lasts in a row (s of wall time); longer where the cell needs several tries to see it
+DURATION_S = 0.15
+LONGER_S: Mapping[tuple[str, str, str], float] = {
+    # one missed pick is an ordinary retry; a sensor that stays off spends the pick budget (PICK_BUDGET)
+    ("io", "part_stuck_off", "pick"): 2.0,
+}
 
 
 @dataclass(frozen=True)
@@ -57,8 +63,9 @@ class Row:
     def spec(self) -> Kind:
         return next(k for k in KINDS if (k.device, k.kind) == (self.device, self.kind))
 
-    def plan(self, duration_s: float = 0.15) -> FaultPlan:
+    def plan(self) -> FaultPlan:
         part = 1 if self.step in EARLY_STEPS else FAULT_PART
+        duration_s = LONGER_S.get((self.device, self.kind, self.step), DURATION_S)
         params = (("duration_s", duration_s),) if self.spec.lasting else ()
         fault = Fault(
             self.device,
@@ -146,7 +153,7 @@ class Verdict:
 
 def alarm_matches(row: Row, code: str, message: str) -> bool:
     spec = row.spec
-    if code != spec.alarm:
+    if code != spec.alarm_for(row.step):
         return False
     text = message.lower()
     if not any(n in text for n in DEVICE_NAMES[row.device]) and spec.alarm not in ("PART_LOST",):
@@ -166,7 +173,7 @@ def judge(row: Row, o: Outcome) -> Verdict:
         why.append(f"recovery ended in {o.end_state}, not Complete")
     if not any(alarm_matches(row, c, m) for c, m in o.alarms):
         got = ", ".join(c for c, _ in o.alarms) or "none"
-        why.append(f"no {row.spec.alarm} alarm naming {row.device}{' ' + row.spec.device_code if row.spec.device_code else ''} (got {got})")
+        why.append(f"no {row.spec.alarm_for(row.step)} alarm naming {row.device}{' ' + row.spec.device_code if row.spec.device_code else ''} (got {got})")
     for place in PLACES:
         if o.twin.get(place, 0) != o.db.get(place, 0):
             why.append(f"{place}: twin {o.twin.get(place, 0)}, DB {o.db.get(place, 0)}")

@@ -66,11 +66,27 @@ async def recover(controller, *, settled: Callable[[], bool], timeout_s: float, 
         await asyncio.sleep(0.005)
 
 
-def run_row_inproc(row: Row, cell_files, *, seed: int = 7, timeout_s: float = 30.0) -> Outcome:
+def cell_files(config: str = "sim", recipe: str = "ka-real"):
+    """(config, its path, recipe, (model, version)): what every in-process row runs with, loaded once."""
+    from cell import assemble
+    from cell.config import load_config
+    from cell.model_store import obtain_model
+    from cell.plan import plan_for_cell
+    from cell.recipe import load_recipe
+
+    cfg, cfg_path = load_config(config)
+    rec = load_recipe(recipe)
+    calibration = assemble.load_calibration(cfg, cfg_path)
+    model = obtain_model(cfg, cfg_path, plan_for_cell(rec, cfg, calibration), calibration)
+    return cfg, cfg_path, rec, model
+
+
+def run_row_inproc(row: Row, files, *, seed: int = 7, timeout_s: float = 30.0) -> Outcome:
+    """One row on the in-process cell; ``files`` from :func:`cell_files`."""
     from cell.session import open_session
     from cell.trace import TraceDB
 
-    cfg, cfg_path, recipe = cell_files
+    cfg, cfg_path, recipe, model = files
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="fault-matrix-") as tmp:
         db_path = Path(tmp) / "cell.db"
@@ -85,6 +101,7 @@ def run_row_inproc(row: Row, cell_files, *, seed: int = 7, timeout_s: float = 30
             hopper_parts=40,
             time_scale=0.0,
             faults=row.plan(),
+            model=model,
         )
         twin, injector, c = s.sim.twin, s.injector, s.controller
         if row.step == "flip":

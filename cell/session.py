@@ -79,11 +79,14 @@ def open_session(
     trace_sync: str = "NORMAL",
     resume: bool = False,
     faults=None,
+    model=None,
 ) -> Session:
-    """``faults``: a ``sim_adapters.fault_plan.FaultPlan`` applied to the in-process simulated devices."""
+    """``faults``: a ``sim_adapters.fault_plan.FaultPlan`` applied to the in-process simulated devices;
+    ``model``: the ``(model, version)`` :func:`obtain_model` gave for this cell and recipe (many short
+    sessions, e.g. the fault matrix's rows, load it once)."""
     calibration = assemble.load_calibration(cfg, cfg_path)
     plan = plan_for_cell(recipe, cfg, calibration)  # compiled once: everything below reads it
-    model, model_version = obtain_model(cfg, cfg_path, plan, calibration)
+    model, model_version = model or obtain_model(cfg, cfg_path, plan, calibration)
     vision = VisionStack(plan, model, calibration)
     sim = None
     operator = None

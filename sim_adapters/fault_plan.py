@@ -60,6 +60,10 @@ class Kind:
     steps: tuple[str, ...]
     device_code: str | None = None
     lasting: bool = False
+    alarm_at: tuple[tuple[str, str], ...] = ()  # (step, alarm) where a step's alarm differs from ``alarm``
+
+    def alarm_for(self, step: str) -> str:
+        return dict(self.alarm_at).get(step, self.alarm)
 
 
 _CAM = ("grab",)
@@ -83,7 +87,7 @@ KINDS: tuple[Kind, ...] = (
     Kind("robot", "timeout", "the next motion is executed but never answered", "DEVICE_TIMEOUT", ("move",), _ROBOT_STEPS),
     Kind("robot", "garbage", "the motion's reply is a line that does not parse", "DEVICE_PROTOCOL", ("move",), _ROBOT_STEPS),
     Kind("robot", "unreachable", "the motion is refused with E_UNREACHABLE", "DEVICE_FAULT", ("move",), _ROBOT_STEPS, "E_UNREACHABLE"),
-    Kind("robot", "power_off", "high power drops; the motion gets E_POWER_OFF until power is back (duration_s)", "ROBOT_POWER_OFF", ("move",), _ROBOT_STEPS, "E_POWER_OFF", lasting=True),
+    Kind("robot", "power_off", "high power drops; motions get E_POWER_OFF until power is back (duration_s)", "ROBOT_POWER_OFF", ("move",), _ROBOT_STEPS, "E_POWER_OFF", lasting=True),
     Kind("robot", "disconnect", "the motion is executed and the connection closed instead of the reply", "DEVICE_DISCONNECTED", ("move",), _ROBOT_STEPS),
     Kind("robot", "killed", "the V+ task dies: nothing answers for duration_s, then the state is unknown", "DEVICE_DISCONNECTED", ("move",), _ROBOT_STEPS, lasting=True),
     Kind("robot", "frozen", "the V+ task accepts requests and answers none for duration_s", "DEVICE_TIMEOUT", ("move",), _ROBOT_STEPS, lasting=True),
@@ -111,7 +115,7 @@ KINDS: tuple[Kind, ...] = (
     Kind("io", "door_open", "the guard door opens for duration_s", "DOOR_OPEN", ("read_inputs",), STEPS, lasting=True),
     Kind("io", "estop", "the E-stop is pressed (chain and robot) for duration_s", "ESTOP", ("read_inputs",), STEPS, lasting=True),
     Kind("io", "part_stuck_on", "part-present reads on for duration_s", "DEVICE_PART_STUCK", ("read_inputs",), ("palletize",), lasting=True),
-    Kind("io", "part_stuck_off", "part-present reads off for duration_s", "PART_LOST", ("read_inputs",), ("pick", "inspect"), lasting=True),
+    Kind("io", "part_stuck_off", "part-present reads off for duration_s", "DEVICE_PART_MISSING", ("read_inputs",), ("pick", "inspect", "palletize"), lasting=True, alarm_at=(("pick", "PICK_BUDGET"),)),
 )
 KIND_BY_KEY: Mapping[tuple[str, str], Kind] = {(k.device, k.kind): k for k in KINDS}
 PARAMS: Mapping[str, type] = {"motor": int, "code": str, "duration_s": float}
@@ -121,7 +125,10 @@ DEFAULT_DURATION_S = 0.3
 def kinds_table() -> str:
     """The kinds table as text."""
     rows = [("device", "kind", "alarm", "steps", "what the simulator does")]
-    rows += [(k.device, k.kind, k.alarm, ",".join(k.steps), k.effect) for k in KINDS]
+    rows += [
+        (k.device, k.kind, k.alarm + "".join(f" ({s}: {a})" for s, a in k.alarm_at), ",".join(k.steps), k.effect)
+        for k in KINDS
+    ]
     w = [max(len(r[i]) for r in rows) for i in range(4)]
     return "\n".join("  ".join(f"{r[i]:<{w[i]}}" for i in range(4)) + "  " + r[4] for r in rows)
 

@@ -29,6 +29,7 @@ GROUPS = (
     "vision",
     "device",
     "sim",
+    "faults",
     "bench",
     "packml",
     "packtags",

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+from adapters.errors import DeviceError
 from cell.errors import InputError
 
 
@@ -77,6 +78,11 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
         metavar="[HOST:]PORT",
         help="serve PackTags over Modbus TCP there (config: packtags_modbus; map: cell packtags map)",
     )
+    p.add_argument(
+        "--faults",
+        metavar="PLAN",
+        help="a fault plan (YAML; cell faults kinds) applied to the in-process simulated devices (--sim)",
+    )
     p.add_argument("--json", action="store_true", help="print the final report as one JSON object")
 
 
@@ -93,6 +99,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.resume and args.lot and args.lot != args.resume:
         raise InputError("--lot", f"{args.lot}: --resume {args.resume} continues that lot")
     listen = server_overrides(args)
+    faults = load_fault_plan(args.faults) if getattr(args, "faults", None) else None
     cfg, cfg_path = load_config(args.config or "sim")
     recipe = load_recipe(args.recipe)
     lot = args.resume or args.lot or time.strftime("LOT-%Y%m%d-%H%M%S")
@@ -114,6 +121,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         time_scale=time_scale,
         on_progress=progress,
         resume=bool(args.resume),
+        faults=faults,
     )
     attended = sys.stdin is not None and sys.stdin.isatty()
     controller = session.controller
@@ -132,6 +140,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     final = asyncio.run(_run(session, attended, stopper, autostart=autostart, listen=listen))
     if progress:
         progress.finish()
+    if not controller.lot_started:
+        # the unit never got to Start (a device failed in Resetting, e.g. a killed simulator): there is no lot
+        # to report; the alarm names the device
+        for code, message in controller.alarms:
+            print(f"alarm {code}: {message}", file=sys.stderr)
+        raise DeviceError(
+            "cell",
+            f"lot {lot} never started (end state {final.label})"
+            + (f": {controller.alarms[-1][0]} {controller.alarms[-1][1]}" if controller.alarms else ""),
+        )
     report = session.report()
     if args.json:
         print(json.dumps(report.to_dict() | {"end_state": final.label, "log": str(log_path)}))
@@ -151,6 +169,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 EXIT_NEEDS_RESET = 3
+
+
+def load_fault_plan(path: str):
+    """The fault plan of ``--faults``; a bad one is bad input (one line naming the file and field, exit 2)."""
+    from sim_adapters.fault_plan import FaultPlanError, load_plan
+
+    try:
+        return load_plan(path)
+    except FaultPlanError as exc:
+        raise InputError(exc.where, exc.message) from None
 
 
 def server_overrides(args: argparse.Namespace):

@@ -190,7 +190,8 @@ class Trip:
     @property
     def message(self) -> str:
         read = "unknown" if self.value is None else str(self.value).lower()
-        return f"interlock {self.row.name} open ({self.row.input} = {read}): {self.row.remedy}"
+        codes = "".join(f", {c}" for c in self.row.fault_codes)  # the device's own code for this interlock
+        return f"interlock {self.row.name} open ({self.row.input} = {read}{codes}): {self.row.remedy}"
 
 
 def evaluate(snapshot: Snapshot, table: Sequence[InterlockRow]) -> list[Trip]:

@@ -51,11 +51,12 @@ STEP_TABLE: tuple[tuple[str, str, tuple[tuple[str, str], ...]], ...] = (
         "Pick",
         (("part present", "inspect"), ("no part", "identify"), ("pick budget spent", "Held (PICK_BUDGET)")),
     ),
-    ("inspect", "Inspect", (("verdict", "palletize"),)),
+    ("inspect", "Inspect", (("verdict", "palletize"), ("part not in the gripper", "fault PART_MISSING"))),
     (
         "palletize",
         "Place | Reject",
         (
+            ("not in the gripper before release", "fault PART_MISSING"),
             ("released", "identify | Complete"),
             ("still held", "fault PART_STUCK"),
             ("pallet full / unconfirmed", "Suspended (PALLET_FULL)"),
@@ -477,7 +478,7 @@ class Workflow:
             self.failed_picks += 1
             self.step = "identify"
             if self.failed_picks >= self.settings.max_failed_picks:
-                msg = f"{self.failed_picks} picks in a row found no part in the gripper"
+                msg = f"{self.failed_picks} picks in a row found no part in the gripper (io part_present off)"
                 self.flips_since_pick = 0
                 self.failed_picks = 0
                 return Hold("PICK_BUDGET", msg)
@@ -511,6 +512,21 @@ class Workflow:
         self._deliver(part, part.intent)
         self.step = "identify"
         return None
+
+    def held_check(self, part_present: bool) -> Fault | None:
+        """Before the washer in hand is inspected or let go of, the sensor must still see it. Gone: the fingers
+        do not open (nothing is placed or counted, the destination's intent is dropped) and the unit faults;
+        Clear reconciles (still gone: lost; back, as after a sensor glitch: it continues)."""
+        part = self.in_flight
+        if part is None or not part.held or part_present:
+            return None
+        part.intent = None
+        return Fault(
+            "io",
+            "PART_MISSING",
+            f"part {part.part_id} is not in the gripper before {self.step} (io part_present off: dropped, or "
+            "the sensor fails)",
+        )
 
     def _deliver(self, part: InFlight, intent: Intent) -> None:
         if intent.kind == "place":

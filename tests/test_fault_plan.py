@@ -1,0 +1,196 @@
+"""Fault plans as data: the schema's one-line errors, the trigger engine, and the matrix's decisions (no
+simulator runs here; tests/test_fault_matrix.py runs rows)."""
+
+from __future__ import annotations
+
+import pytest
+
+from cell.cli import main
+from cell.core.workflow import STEPS as CELL_STEPS
+from cell.fault_matrix import DEFINED_REST_STATES, Outcome, Row, judge, rows, sample
+from sim_adapters.fault_plan import (
+    KINDS,
+    STEPS,
+    FaultPlanError,
+    TriggerEngine,
+    kinds_table,
+    load_plan,
+    plan_from_dict,
+)
+
+
+def test_plan_steps_are_the_cells_steps():
+    assert STEPS == CELL_STEPS
+
+
+def test_a_plan_loads_into_frozen_dataclasses(tmp_path):
+    f = tmp_path / "p.yaml"
+    f.write_text(
+        "name: two\nfaults:\n"
+        "  - {device: feeder, kind: servo_error, trigger: {at_step: flip, part: 3}, times: 2, params: {motor: 1}}\n"
+        "  - {device: io, kind: door_open, trigger: {after_s: 1.5}, params: {duration_s: 0.5}}\n"
+    )
+    plan = load_plan(f)
+    assert plan.name == "two" and len(plan.faults) == 2
+    a, b = plan.faults
+    assert (a.device, a.kind, a.trigger.at_step, a.trigger.part, a.times, a.param("motor")) == (
+        "feeder", "servo_error", "flip", 3, 2, 1,
+    )
+    assert b.trigger.form == "after_s" and b.duration_s == 0.5 and b.row.lasting
+    with pytest.raises(AttributeError):
+        a.kind = "timeout"  # frozen
+    assert plan_from_dict(plan.to_dict(), "round-trip") == plan
+
+
+BAD = [
+    ("faults: 3", "p.yaml: faults: required: a list"),
+    ("faults: [{device: arm, kind: timeout, trigger: {after_s: 1}}]", "faults[0].device: 'arm': must be one of"),
+    ("faults: [{device: robot, kind: servo_error, trigger: {after_s: 1}}]", "faults[0].kind: 'servo_error': robot kinds are"),
+    ("faults: [{device: robot, kind: timeout}]", "faults[0].trigger: required field is missing"),
+    ("faults: [{device: robot, kind: timeout, trigger: {after_s: 1, at_step: pick}}]", "exactly one of"),
+    ("faults: [{device: robot, kind: timeout, trigger: {at_step: pik}}]", "faults[0].trigger.at_step: 'pik'"),
+    ("faults: [{device: robot, kind: timeout, trigger: {probability: 1.5}}]", "trigger.probability: 1.5: must be within 0..1"),
+    ("faults: [{device: robot, kind: timeout, trigger: {after_s: .nan}}]", "trigger.after_s: nan: must be within"),
+    ("faults: [{device: robot, kind: timeout, trigger: {on_command: flip}}]", "trigger.on_command: 'flip': robot commands are"),
+    ("faults: [{device: robot, kind: timeout, trigger: {after_s: 1}, times: 0}]", "faults[0].times: 0: must be within"),
+    ("faults: [{device: robot, kind: timeout, trigger: {after_s: 1}, params: {volts: 3}}]", "params.volts: unknown key"),
+    ("faults: [{device: feeder, kind: servo_error, trigger: {after_s: 1}, params: {motor: 3}}]", "params.motor: 3: must be 1 or 2"),
+    ("faults: []\nextra: 1", "p.yaml: extra: unknown key"),
+    ("faults: [\n", "p.yaml:2: YAML syntax error"),
+]
+
+
+@pytest.mark.parametrize("text,expected", BAD, ids=[b[1][:40] for b in BAD])
+def test_bad_plans_name_the_file_and_the_field(tmp_path, text, expected):
+    f = tmp_path / "p.yaml"
+    f.write_text(text)
+    with pytest.raises(FaultPlanError) as exc:
+        load_plan(f)
+    assert expected in str(exc.value) and str(exc.value).startswith(str(f))
+    assert "\n" not in str(exc.value)
+
+
+def test_binary_and_missing_plans_are_one_line_errors(tmp_path):
+    f = tmp_path / "b.yaml"
+    f.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(FaultPlanError, match="not UTF-8"):
+        load_plan(f)
+    with pytest.raises(FaultPlanError, match="cannot read"):
+        load_plan(tmp_path / "none.yaml")
+
+
+def test_cell_run_with_a_bad_plan_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys):
+    f = tmp_path / "p.yaml"
+    f.write_text("faults: [{device: robot, kind: nope, trigger: {after_s: 1}}]")
+    db = tmp_path / "cell.db"
+    assert main(["run", "--sim", "--parts", "1", "--faults", str(f), "--db", str(db)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "faults[0].kind: 'nope'" in err[0]
+    assert not db.exists()
+
+
+def test_faults_kinds_prints_every_row(capsys):
+    assert main(["faults", "kinds"]) == 0
+    out = capsys.readouterr().out
+    assert out == kinds_table() + "\n"
+    for k in KINDS:
+        assert any(line.split()[:2] == [k.device, k.kind] for line in out.splitlines())
+
+
+# --------------------------------------------------------------------------------------------- the engine
+
+
+def _engine(**fault):
+    return TriggerEngine(plan_from_dict({"faults": [fault]}, "t"))
+
+
+def test_a_step_trigger_fires_on_the_next_hit_command_after_the_step_of_that_part():
+    e = _engine(device="feeder", kind="servo_error", trigger={"at_step": "flip", "part": 2})
+    e.step_entered("flip", 1)
+    assert e.command("feeder", "flip", 0.0) == ()  # part 1: not yet
+    e.step_entered("identify", 2)
+    assert e.command("feeder", "flip", 0.0) == ()  # not armed: another step
+    e.step_entered("flip", 2)
+    assert e.command("feeder", "init", 0.0) == ()  # a command the kind cannot hit
+    assert e.command("robot", "move", 0.0) == ()  # another device
+    (f,) = e.command("feeder", "flip", 1.0)
+    assert f.kind == "servo_error" and e.fired[0].step == "flip" and e.fired[0].part == 2
+    e.step_entered("flip", 2)
+    assert e.command("feeder", "flip", 2.0) == () and e.pending == 0  # times: 1
+
+
+def test_times_two_fires_again_when_the_step_is_retried():
+    e = _engine(device="robot", kind="timeout", trigger={"at_step": "pick"}, times=2)
+    e.step_entered("pick", 1)
+    assert len(e.command("robot", "move", 0)) == 1
+    assert e.command("robot", "move", 0) == ()  # same entry: fired once
+    e.step_entered("pick", 1)  # the retry
+    assert len(e.command("robot", "move", 0)) == 1 and e.pending == 0
+
+
+def test_on_command_counts_only_that_command():
+    e = _engine(device="feeder", kind="timeout", trigger={"on_command": "dispense", "nth": 3})
+    hits = [bool(e.command("feeder", c, 0)) for c in ("dispense", "flip", "dispense", "flip", "dispense")]
+    assert hits == [False, False, False, False, True]
+
+
+def test_after_s_waits_for_the_time():
+    e = _engine(device="io", kind="door_open", trigger={"after_s": 2.0})
+    assert e.command("io", "read_inputs", 1.99) == ()
+    assert len(e.command("io", "read_inputs", 2.0)) == 1
+
+
+def test_probability_is_reproducible_under_its_seed():
+    def firing(seed):
+        e = _engine(device="robot", kind="timeout", trigger={"probability": 0.3, "seed": seed}, times=1000)
+        return [bool(e.command("robot", "move", 0)) for _ in range(200)]
+
+    a, b, c = firing(4), firing(4), firing(5)
+    assert a == b and a != c and 30 < sum(a) < 90
+
+
+# ------------------------------------------------------------------------------------- matrix decisions
+
+
+def test_matrix_rows_cover_every_kind_and_explain_what_is_left_out():
+    todo, na = rows()
+    kinds = {(k.device, k.kind) for k in KINDS}
+    assert {(r.device, r.kind) for r in todo} == kinds
+    assert {r.attempt for r in todo} == {"first", "retry"}
+    assert len(todo) == 2 * sum(len(k.steps) for k in KINDS)
+    assert len(todo) // 2 + len(na) == len(KINDS) * len(STEPS)
+    feeder_pick = next(n for n in na if (n.device, n.kind, n.step) == ("feeder", "servo_error", "pick"))
+    assert "feeder" in feeder_pick.reason and "pick" in feeder_pick.reason
+    assert all(r.key.startswith("robot/") for r in rows(["robot/*"])[0])
+    picked = sample(todo, 12)
+    assert len(picked) == 12 and len({(r.device, r.kind) for r in picked}) == 12
+
+
+def _outcome(**kw):
+    base = dict(
+        fault_state="Aborted",
+        end_state="Complete",
+        alarms=(("DEVICE_FAULT", "feeder: m23 motor 2 servo error"),),
+        twin={"pallet": 2, "feeder": 38},
+        db={"pallet": 2, "feeder": 38},
+        pallet_equal=True,
+        fired=1,
+    )
+    return Outcome(**{**base, **kw})
+
+
+def test_judge_passes_a_good_row_and_names_each_failure():
+    row = Row("feeder", "servo_error", "flip", "first")
+    assert judge(row, _outcome()).passed
+    cases = {
+        "never fired": _outcome(fired=0),
+        "not Complete": _outcome(end_state="Aborted"),
+        "no DEVICE_FAULT alarm": _outcome(alarms=(("DEVICE_FAULT", "feeder: servo error"),)),  # no m23
+        "pallet: twin 2, DB 1": _outcome(db={"pallet": 1, "feeder": 38}),
+        "pallet slots differ": _outcome(pallet_equal=False),
+        "unit was in Execute": _outcome(fault_state="Execute"),
+    }
+    for why, o in cases.items():
+        v = judge(row, o)
+        assert not v.passed and any(why in r for r in v.reasons), (why, v.reasons)
+    assert "Execute" not in DEFINED_REST_STATES
