@@ -64,7 +64,7 @@ from cell.core.workflow import (
     WorkflowSettings,
 )
 from cell.image_ring import ImageRing
-from cell.interlock_monitor import InterlockSupervisor
+from cell.interlock_monitor import InterlockOpen, InterlockSupervisor
 from cell.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
 from cell.strategy import Decision, FeederStrategy
 from cell.vision_stack import FeederView, InspectionView, Target, VisionStack
@@ -1049,7 +1049,10 @@ class CellController:
 
     def _recovered(self, exc: DeviceError) -> None:
         """A device error the step got past by trying again: traced as a warning alarm (raised and cleared),
-        so a device that fails now and then is seen, not hidden by the retry."""
+        so a device that fails now and then is seen, not hidden by the retry. A motion an open interlock
+        refused is not a device error: the interlock raised its own alarm."""
+        if isinstance(exc, InterlockOpen):
+            return
         self._alarm(device_alarm_code(exc.kind, exc.code), "warning", f"{exc} (recovered by a retry)")
         self._clear_alarm()
 

@@ -45,6 +45,8 @@ DURATION_S = 0.15
 LONGER_S: Mapping[tuple[str, str, str], float] = {
     # one missed pick is an ordinary retry; a sensor that stays off spends the pick budget (PICK_BUDGET)
     ("io", "part_stuck_off", "pick"): 2.0,
+    # the interlock monitor polls every 100 ms: an opening must outlast a poll on a loaded machine
+    **{("io", k, s): 0.5 for k in ("door_open", "estop") for s in STEPS},
 }
 
 

@@ -1,0 +1,49 @@
+"""The fault matrix on the in-process simulated cell: each row's fault ends in a defined state with a named
+alarm, Clear/Reset/Start finishes the lot, and the twin and the trace agree on every washer."""
+
+from __future__ import annotations
+
+import pytest
+
+from cell.fault_matrix import judge, rows, sample
+from cell.fault_matrix_run import cell_files, run_row_inproc
+
+
+@pytest.fixture(scope="module")
+def files():
+    return cell_files()
+
+
+def _run(todo, files):
+    failed = []
+    for row in todo:
+        o = run_row_inproc(row, files)
+        v = judge(row, o)
+        if not v.passed:
+            failed.append((row.key, v.reasons, o.alarms))
+    return failed
+
+
+def test_a_sample_of_the_matrix_passes(files):
+    todo = sample(rows()[0], 10)
+    assert _run(todo, files) == []
+
+
+@pytest.mark.slow  # ~90 s: the whole matrix, every row (CI runs it)
+def test_the_whole_in_process_matrix_passes(files):
+    todo, _ = rows()
+    assert len(todo) >= 150
+    assert _run(todo, files) == []
+
+
+def test_a_killed_feeder_before_start_is_named_not_no_lot(tmp_path, capsys):
+    """The issue's finding: a restart with the feeder gone exited 2 with 'no lot'. Now: exit 1 naming it."""
+    from cell.cli import main
+
+    plan = tmp_path / "p.yaml"
+    plan.write_text("faults: [{device: feeder, kind: killed, trigger: {on_command: init}, params: {duration_s: 60}}]")
+    rc = main(["run", "--sim", "--parts", "1", "--faults", str(plan), "--db", str(tmp_path / "c.db"), "--quiet",
+               "--log", str(tmp_path / "l.jsonl")])
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    assert "never started" in err and "feeder" in err and "DEVICE_DISCONNECTED" in err and "no lot" not in err
