@@ -30,6 +30,7 @@ GROUPS = (
     "vision",
     "device",
     "sim",
+    "faults",
     "bench",
     "packml",
     "packtags",
