@@ -261,6 +261,11 @@ ERROR_REPLIES = [
     (["m3"], DeviceFault, "m3", "motor 1 not responding", Readiness.FAULTED),
     (["m4"], DeviceFault, "m4", "motor 2 not responding", Readiness.FAULTED),
     (["m5"], DeviceFault, "m5", "motors 1 and 2 not responding", Readiness.FAULTED),
+    # Several errors in one reply: the most severe is raised, whatever order the motors report in.
+    (["m12", "m23"], DeviceFault, "m23", "motor 2 servo error", Readiness.FAULTED),
+    (["m23", "m12"], DeviceFault, "m23", "motor 2 servo error", Readiness.FAULTED),
+    (["m16", "m27"], DeviceFault, "m27", "motor 2 error state", Readiness.FAULTED),
+    (["m12", "m26"], NotInitialized, "m26", "motor 2 not initialized", Readiness.UNKNOWN),  # init either way
 ]
 
 

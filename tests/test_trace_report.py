@@ -257,6 +257,51 @@ def test_caller_chosen_part_ids(trace_db: str):
         assert db.reconcile() == ["L7-00001", "L7-2"]
 
 
+def test_part_numbers_are_never_given_out_twice(trace_db: str):
+    """A part number is above every number the lot gave out, whatever happened to the parts in between: a
+    reserved number whose pick was aborted leaves a gap, and the next part must not land on a taken one."""
+    with TraceDB(trace_db) as db:
+        lot = db.start_lot("L8", recipe_name="ka-20", recipe_digest="x")
+        for pid in ("L8-1", "L8-2", "L8-4"):  # 3 was reserved for a pick that never took a washer
+            db.new_part(lot, part_id=pid)
+        assert db.max_part_number(lot) == 4
+        assert db.new_part(lot) == "L8-5"
+        other = db.start_lot("L9", recipe_name="ka-20", recipe_digest="x")
+        assert db.max_part_number(other) == 0  # numbering is per lot
+        db.new_part(other, part_id="L9-00007")
+        assert db.new_part(other) == "L9-8"
+        assert db.max_part_number(other) == 8
+    with TraceDB(trace_db) as db:  # a restart continues above the highest number, not after a count
+        assert db.new_part("L8") == "L8-6"
+        assert [p.n for p in db.parts("L8")] == [1, 2, 4, 5, 6]
+
+
+def test_concurrent_writers_of_one_lot_get_distinct_part_numbers(tmp_path: Path):
+    import threading
+
+    path = str(tmp_path / "cell.db")
+    with TraceDB(path) as db:
+        db.start_lot("LC", recipe_name="ka-20", recipe_digest="x")
+    got: list[str] = []
+    errors: list[BaseException] = []
+
+    def writer() -> None:
+        try:
+            with TraceDB(path) as db:
+                for _ in range(20):
+                    got.append(db.new_part("LC"))
+        except BaseException as exc:  # reported below: a thread's failure must fail the test
+            errors.append(exc)
+
+    threads = [threading.Thread(target=writer) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert sorted(got, key=lambda p: int(p.rsplit("-", 1)[1])) == [f"LC-{n}" for n in range(1, 41)]
+
+
 def test_strict_fields_and_values(trace_db: str):
     with TraceDB(trace_db) as db:
         lot = db.start_lot("L", recipe_name="ka-20", recipe_digest="x")

@@ -430,6 +430,104 @@ def test_garbage_and_mismatched_ids_are_protocol_errors():
     run(scenario())
 
 
+STATE_OK = "s0000001:state:power=1,estop=0,moving=0,prog=1,speed=20,err=0"
+MOVE_500 = "s0000002:move_to:500.000,0.000,300.000,0.000,180.000,0.000"
+
+
+@pytest.mark.parametrize("n", [5, 7, 12])
+def test_done_reply_with_other_than_six_values_is_refused(n):
+    values = ",".join(["1.000"] * n)
+    with pytest.raises(ValueError, match=f"carries {n} values, expected 6"):
+        parse_reply(f"id1:done:0.1,0.2:{values}")
+    transport = ScriptedTransport(
+        [
+            (">", "s0000001:get_state"),
+            ("<", STATE_OK),
+            (">", "s0000002:get_pose"),
+            ("<", f"s0000002:done:0.1,0.2:{values}"),
+        ]
+    )
+
+    async def scenario():
+        robot = VPlusRobot(transport=transport, ids=sequential_ids("s"))
+        await robot.connect()
+        with pytest.raises(ProtocolError, match="values, expected 6"):
+            await robot.pose()
+        assert not robot.known and robot.last_pose is None
+
+    run(scenario())
+
+
+@pytest.mark.parametrize(
+    ("err", "code"),
+    [
+        ("err=0", None),
+        ("err=", None),
+        ("err= ", None),
+        ("err=E_ESTOP", "E_ESTOP"),
+        ("err=E_VPLUS:-1002", "E_VPLUS:-1002"),  # a ':' inside the last field stays in the field
+    ],
+)
+def test_state_error_field_empty_or_zero_means_no_error(err, code):
+    state = parse_reply(f"i:state:power=1,estop=0,moving=0,prog=1,speed=20,{err}").to_state()
+    assert state.error_code == code
+    assert (state.power_on, state.estop, state.moving, state.program_running, state.speed_pct) == (
+        True,
+        False,
+        False,
+        True,
+        20,
+    )
+
+
+def test_state_flags_empty_or_zero_are_off_and_anything_else_is_on():
+    state = parse_reply("i:state:power=,estop=1,moving=0,prog=2,speed=35.6").to_state()
+    assert (state.power_on, state.estop, state.moving, state.program_running) == (False, True, False, True)
+    assert state.speed_pct == 36 and state.error_code is None
+    assert parse_reply("i:state:power=1,speed=fast").to_state().speed_pct == 0
+
+
+@pytest.mark.parametrize(
+    ("reply", "code", "unknown"),
+    [
+        ("E_ESTOP:emergency stop", "E_ESTOP", True),
+        ("E_POWER_OFF:high power is off", "E_POWER_OFF", True),
+        ("E_VPLUS:-603:Robot power off", "E_VPLUS:-603", True),
+        ("E_BUSY:busy", "E_BUSY", False),
+    ],
+)
+def test_fault_reply_to_break_marks_the_state_unknown_and_refuses_the_next_motion(reply, code, unknown):
+    """The motion started (its done reply came) and the arm stopped somewhere: the pose is not known."""
+    script = [
+        (">", "s0000001:get_state"),
+        ("<", STATE_OK),
+        (">", MOVE_500),
+        ("<", "s0000002:done:0.1,0.1:400.000,0.000,300.000,0.000,180.000,0.000"),
+        (">", "s0000003:break"),
+        ("<", f"s0000003:error:{reply}"),
+    ]
+    if not unknown:
+        script += [(">", MOVE_500.replace("s0000002", "s0000004"))]
+    transport = ScriptedTransport(script)
+
+    async def scenario():
+        robot = VPlusRobot(transport=transport, ids=sequential_ids("s"))
+        await robot.connect()
+        with pytest.raises(DeviceFault) as info:
+            await robot.move_to(Pose(500.0, 0.0, 300.0))
+        assert info.value.code == code
+        assert robot.known is (not unknown)
+        if unknown:
+            with pytest.raises(RobotStateUnknown, match=f"{code} during break"):
+                await robot.move_to(Pose(500.0, 0.0, 300.0))
+            assert transport.done  # nothing more went on the wire
+        else:
+            with pytest.raises(DeviceTimeout):  # sent: the script ends without a reply
+                await robot.move_to(Pose(500.0, 0.0, 300.0))
+
+    run(scenario())
+
+
 # --------------------------------------------------------------------------------------------------------
 # Timeouts, disconnects, reconnects: UNKNOWN state, never a resent motion
 
