@@ -1,8 +1,14 @@
-"""Shared fixtures: a throwaway PostgreSQL server for the trace tests on both engines.
+"""Shared fixtures: a throwaway PostgreSQL server for the trace tests on both engines; and, in CI, no quiet
+skips of the tests that need the real images, the wire-level cell or GigE.
 
 The server (cell/pgserver.py) starts once per test session, on first use; each test gets its own database.
 Where PostgreSQL is not installed the PostgreSQL variants are skipped with the reason, except in CI
 (``CI=true``), where a missing server fails them.
+
+A developer's machine may lack ``../shared/data/real``, a network namespace or Aravis, and such tests skip
+there with the reason. In CI (``CI=true``) the same skip fails the test: a test is one of those when it
+carries a marker of :data:`CI_REQUIRED_MARKERS` or its skip reason starts with one of
+:data:`CI_REQUIRED_REASONS`.
 """
 
 from __future__ import annotations
@@ -14,6 +20,40 @@ import pytest
 
 _counter = itertools.count(1)
 
+#: Markers of tests that CI must run, never skip.
+CI_REQUIRED_MARKERS: tuple[str, ...] = ("real_data", "gige")
+#: Skip reasons (prefixes) of tests that CI must run: the real images, the wire-level cell, Aravis.
+CI_REQUIRED_REASONS: tuple[str, ...] = (
+    "real data not available",
+    "real images not found",
+    "wire-level cell cannot run here",
+    "Aravis/GI not importable",
+)
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
+
+
+def _skip_reason(report: pytest.TestReport) -> str:
+    longrepr = report.longrepr
+    text = longrepr[2] if isinstance(longrepr, tuple) else str(longrepr)
+    return text.removeprefix("Skipped: ")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    outcome = yield
+    report = outcome.get_result()
+    if not report.skipped or hasattr(report, "wasxfail") or not in_ci():
+        return
+    reason = _skip_reason(report)
+    markers = [m for m in CI_REQUIRED_MARKERS if item.get_closest_marker(m) is not None]
+    if markers or reason.startswith(CI_REQUIRED_REASONS):
+        why = f"marked {', '.join(markers)}" if markers else "needs what CI provides"
+        report.outcome = "failed"
+        report.longrepr = f"skipped in CI (CI=true), where this test must run ({why}): {reason}"
+
 
 @pytest.fixture(scope="session")
 def pg_server():
@@ -22,7 +62,7 @@ def pg_server():
     try:
         server = ThrowawayPostgres().start()
     except PostgresUnavailable as exc:
-        if os.environ.get("CI") == "true":
+        if in_ci():
             pytest.fail(f"PostgreSQL is required in CI: {exc}")
         pytest.skip(f"PostgreSQL not available: {exc}")
     yield server

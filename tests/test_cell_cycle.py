@@ -16,10 +16,10 @@ import pytest
 
 from adapters.errors import DeviceFault
 from cell.config import load_config
-from cell.packml import Command, CommandRefused, State
+from cell.packml import TRANSITIONS, Command, CommandRefused, State
 from cell.recipe import load_recipe
 from cell.session import open_session
-from cell.strategy import Action
+from cell.strategy import Action, FeederCounts
 from cell.trace import TraceDB
 
 
@@ -135,7 +135,7 @@ def test_lot_of_200_parts_every_part_traced_once_and_sorted_right(cell_files, tm
     assert good_rejected <= 4, f"{good_rejected} good washers rejected"
     # every good part has its own pallet slot
     slots = Counter((q.slot) for q in twin.parts if q.location == "pallet")
-    assert all(n == 1 for n in slots.values())
+    assert sum(slots.values()) == books["pallet"] > 0 and max(slots.values()) == 1
     report = s.report()
     assert report.parts == 200 and report.good + report.reject == 200
 
@@ -310,14 +310,70 @@ def test_failed_picks_spend_the_budget_and_raise_a_named_alarm(cell_files, tmp_p
     check_books(s)
 
 
-def test_decisions_follow_the_recipe_table(cell_files, tmp_path):
-    s = session(cell_files, tmp_path, 1, hopper_parts=30)
-    twin = s.sim.twin
-    twin.pour_on_surface(6, correct=False)
+def expected_decision(c: FeederCounts, params) -> tuple[str, int | None, int | None]:
+    """The ka-real table (recipes/ka-real.yaml) written out by hand: an oracle that shares no code with
+    ``cell.strategy``, so a wrong row order, operator or override there disagrees with it."""
+
+    def motion(action: str, reps: int | None = None) -> tuple[str, int, int]:
+        r, sp = params[Action(action)]
+        return action, reps if reps is not None else r, sp
+
+    if c.pickable_correct >= 1:
+        return "pick", None, None
+    if c.total == 0:
+        return motion("dispense", 6 if c.empty_dispenses >= 1 else None)
+    if c.total > 40:
+        return motion("purge", 5)
+    if c.piled >= 12:
+        return motion("purge", 3)
+    if c.clusters >= 1:
+        return motion("flip")
+    if c.correct >= 1:
+        return motion("feed-backward" if c.total > 20 else "feed-forward")
+    return motion("flip")
+
+
+def is_subsequence(short, long) -> bool:
+    it = iter(long)
+    return all(any(x == y for y in it) for x in short)
+
+
+@pytest.mark.parametrize(
+    ("pour", "parts", "first"),
+    [
+        ((6, False), 2, "flip"),  # only upside-down washers: flip until one lands right side up
+        ((0, True), 2, "dispense"),  # an empty surface: dispense
+        ((45, False), 1, "purge"),  # more than 40 and none to pick: purge (the pile would not separate)
+    ],
+    ids=["upside-down", "empty", "crowded"],
+)
+def test_every_decision_of_a_lot_follows_the_recipe_table(cell_files, tmp_path, pour, parts, first):
+    s = session(cell_files, tmp_path, parts, hopper_parts=80)
+    n, correct = pour
+    if n:
+        assert s.sim.twin.pour_on_surface(n, correct=correct) == n
+    strategy = s.controller.core.strategy
+    decide = strategy.decide
+    decisions: list[tuple[FeederCounts, tuple]] = []
+
+    def recording(counts):
+        d = decide(counts)
+        decisions.append((counts, (d.action.value, d.reps, d.speed)))
+        return d
+
+    strategy.decide = recording
     assert run(s) == State.COMPLETE
-    actions = [a for a, _, _ in s.sim.devices.feeder.commands]
-    assert actions and set(actions) <= {a.value for a in Action if a is not Action.PICK}
-    assert actions[0] == "flip"
+    params = cell_files[2].feeder.motion_params()
+    wrong = [(c, got) for c, got in decisions if got != expected_decision(c, params)]
+    assert decisions and wrong == []
+    # what reached the feeder is what the table decided, in order (a decision may be dropped by a budget or a
+    # look-ahead that finds nothing to do, never changed or invented)
+    sent = list(s.sim.devices.feeder.commands)
+    motions = [got for _, got in decisions if got[0] != "pick"]
+    assert sent and is_subsequence(sent, motions), (sent, motions)
+    assert sent[0][0] == first
+    assert [got[0] for _, got in decisions].count("pick") >= parts
+    check_books(s)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -377,9 +433,11 @@ def test_random_commands_and_faults_never_lose_a_part(cell_files, tmp_path_facto
                 await send(c, cmd)
                 outcomes.append((before, cmd, "done"))
             except CommandRefused as exc:
-                assert exc.state == c.state or c.state in State  # refusal leaves a defined state
+                # refused only where the state table has no such transition, or by the unit mode
+                assert exc.command == cmd and exc.reason
+                in_table = any(r.source == exc.state and r.trigger == cmd for r in TRANSITIONS)
+                assert not in_table or "mode" in exc.reason, (exc.state, cmd, exc.reason)
                 outcomes.append((before, cmd, "refused"))
-            assert isinstance(c.state, State)
             assert (c.machine.step is not None) == (c.state == State.EXECUTE)
         await recover_and_finish(c, twin)
 

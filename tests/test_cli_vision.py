@@ -56,7 +56,6 @@ def test_identify_json_contract_on_real_image(capsys, tmp_path):
 
 @pytest.mark.real_data
 def test_identify_with_recipe(capsys):
-    pytest.importorskip("cell.recipe", reason="recipes not available")
     img = _real("feeder/pyadept_test.png")
     code, out, err = _run(
         capsys, "vision", "identify", str(img), "--recipe", "ka-real", "--size-px", "35", "55", "--json"
@@ -104,7 +103,7 @@ def test_help_at_every_level(capsys):
         assert "usage" in capsys.readouterr().out
 
 
-render = pytest.importorskip("sim_adapters.render", reason="renderer not available")
+from sim_adapters import render  # noqa: E402
 
 
 @pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not

@@ -150,7 +150,7 @@ def test_clearance_annulus_blocks_a_pick():
     assert by_x[1].pickable
     # A finger annulus narrower than the gap lets it pass again.
     narrow = identify(img, IdentifyParams(size_px=(35, 55), clearance_px=3.5, clearance_min_area_px=4))
-    assert all(w.pickable for w in narrow.washers)
+    assert [w.pickable for w in narrow.washers] == [True, True]
 
 
 def test_from_mm_and_parameter_errors():
@@ -172,7 +172,7 @@ def test_from_mm_and_parameter_errors():
 # ------------------------------------------------------------------------------- synthetic, rendered
 
 
-render = pytest.importorskip("sim_adapters.render", reason="renderer not available")
+from sim_adapters import render  # noqa: E402
 
 
 def _scene(seed, lighting, od_mm=16.4, px_per_mm=2.9, n=70):
@@ -307,14 +307,17 @@ def test_border_and_touching_flags_follow_truth():
     img, truth = _scene(521, render.Lighting.backlit())
     res = identify(img, IdentifyParams.from_mm(16.4, 2.9, 0.2))
     tc = np.array([(w.pose.x_px, w.pose.y_px) for w in truth.washers])
-    for t in truth.washers:
-        if t.pickable:
-            continue
-        near = [
-            w for w in res.washers if np.hypot(w.x_px - t.pose.x_px, w.y_px - t.pose.y_px) < 0.5 * t.radius_px
-        ]
+    blocked = [t for t in truth.washers if not t.pickable]
+    accounted = []
+    for t in blocked:
+        # detections centred on the washer's visible part (a cut washer's centroid, a merged pair's middle)
+        left, top, width, height = t.bbox
+        near = [w for w in res.washers if left <= w.x_px < left + width and top <= w.y_px < top + height]
         # Every border-cut / touching washer seen by the vision is reported as not pickable.
         assert all(not w.pickable for w in near), (t, near)
+        accounted.append(bool(near))
+    # ... and each one was seen, so the check above did not run on nothing
+    assert blocked and all(accounted), f"{sum(accounted)} of {len(blocked)} blocked washers seen"
     assert any("border" in w.reasons for w in res.washers)
     assert any("touching" in w.reasons for w in res.washers)
     assert len(tc) == len(truth.washers)
@@ -334,6 +337,7 @@ def test_stage_profile_does_not_change_the_result():
         "blur", "background", "threshold", "labelling", "filter", "centre_fit", "touching", "clearance", "result",
     ]  # fmt: skip
     assert stages.calls == 1 and all(v >= 0 for v in stages.mean_ms().values())
+    assert sum(stages.mean_ms().values()) > 0  # the stages were timed, not left at zero
 
 
 def test_a_gripper_annulus_under_a_pixel_wide_is_checked_not_refused():

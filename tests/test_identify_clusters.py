@@ -6,9 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sim_adapters import render
 from vision.identify import CLUSTER_KINDS, Cluster, IdentifyParams, identify
-
-render = pytest.importorskip("sim_adapters.render", reason="renderer not available")
 
 PX_PER_MM = 3.2
 SIZE_RC = (768, 1024)

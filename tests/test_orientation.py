@@ -12,6 +12,9 @@ import warnings
 import numpy as np
 import pytest
 
+from cell.cli.vision import synthetic_scenes
+from sim_adapters import render
+from sim_adapters.washer_model import WasherGeometry
 from vision.errors import ModelMismatchError, VisionInputError
 from vision.features import FeatureParams, polar_features
 from vision.identify import IdentifyParams, identify, match_points
@@ -27,10 +30,6 @@ from vision.orientation import (
     read_labels_csv,
     read_metadata,
 )
-
-render = pytest.importorskip("sim_adapters.render", reason="renderer not available")
-from cell.cli.vision import synthetic_scenes  # noqa: E402
-from sim_adapters.washer_model import WasherGeometry  # noqa: E402
 
 IP = IdentifyParams.from_mm(16.4, 2.9, 0.2)
 #: The project renderer's camera: principal point at the image centre (its phase cues need it).

@@ -322,10 +322,6 @@ def test_cli_inspect_json_overlay_recipe_and_missing_image(tmp_path, capsys):
     }
     assert len(out["notches"]) == 3 and overlay.exists()
 
-    try:
-        import cell.recipe  # noqa: F401
-    except ImportError:
-        pytest.skip("cell.recipe not available")
     # the scale is the rig's (a cell config's calibration.inspection_px_per_mm), given here on the command line
     assert main(["vision", "inspect", str(path), "--recipe", "ka-20", "--px-per-mm", "29", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)

@@ -915,15 +915,13 @@ def test_cli_bad_input_and_device_fault(sim_process, capsys):
     assert control(sim_process, cmd="bogus")["ok"] is False
 
 
-def test_cli_through_cell_main_when_wired(sim_process, capsys):
+def test_cli_through_cell_main(sim_process, capsys):
     from cell.cli import main
 
-    try:
-        code = main(
-            ["device", "robot", "--host", "127.0.0.1", "--port", str(sim_process["port"]), "pose", "--json"]
-        )
-    except SystemExit:
-        pytest.skip("the device group does not register the robot sub-command yet")
+    # a parse failure (SystemExit) fails the test: the robot sub-command is part of the shipped CLI
+    code = main(
+        ["device", "robot", "--host", "127.0.0.1", "--port", str(sim_process["port"]), "pose", "--json"]
+    )
     assert code == 0 and "pose" in json.loads(capsys.readouterr().out)
     assert main(["device", "robot", "--host", "127.0.0.1", "--port", "1", "state"]) == 1
     assert "robot" in capsys.readouterr().err
