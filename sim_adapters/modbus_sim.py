@@ -15,8 +15,11 @@ state as one JSON line: ``door open|closed``, ``estop pressed|released``, ``part
 stops it only with ``--quit-on-eof``; otherwise it serves until SIGTERM/SIGINT.
 
 The simulator holds *logical* input states (door closed, e-stop chain OK, part present) and writes them to
-the discrete inputs through the same ``IOMap`` the adapter uses, so active-low wiring is simulated at the
-wire. Inputs are refreshed in the device's ``action`` callback on every discrete-input read, so a twin's
+the discrete inputs through its own wiring table (:class:`CouplerWiring`), so active-low wiring is simulated
+at the wire. That table is written here from the wiring the cell documents (coils = outputs, FC 1/5/15;
+discrete inputs = inputs, FC 2; protocol addresses from 0; ``cells/*.yaml`` ``io.map``) and read from the
+same YAML by its own parser, never from ``adapters.modbus_io``: a wrong address, inversion or signal name in
+the adapter's table then shows as a wrong signal on the wire instead of being mirrored by the simulator. Inputs are refreshed in the device's ``action`` callback on every discrete-input read, so a twin's
 ``part_present`` is current when the client reads it.
 
 pymodbus 3.16 pitfalls handled here: coils and discrete inputs are separate blocks (the 4-tuple form of
@@ -38,11 +41,83 @@ import statistics
 import sys
 import threading
 import time
-from dataclasses import dataclass
-
-from adapters.modbus_io import IOMap
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
 
 FC_READ_COILS, FC_READ_DISCRETE, FC_WRITE_COIL, FC_WRITE_COILS = 1, 2, 5, 15
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One terminal of the coupler: protocol address (from 0) and whether the wire is the inverse of the
+    signal (a normally closed contact, an inverting driver)."""
+
+    address: int
+    active_low: bool = False
+
+    def wire(self, signal: bool) -> bool:
+        return signal != self.active_low
+
+    def signal(self, wire: bool) -> bool:
+        return bool(wire) != self.active_low
+
+
+#: The coupler's wiring as the cell documents it (cells/lab-example.yaml, io.map): coil terminals ...
+COILS: dict[str, Channel] = {
+    "gripper_open": Channel(0),
+    "gripper_close": Channel(1),
+    "light_green": Channel(2),
+    "light_amber": Channel(3),
+    "light_red": Channel(4),
+    "buzzer": Channel(5),
+}
+#: ... and discrete-input terminals: the part sensor at the gripper, the guard door switch, the safety relay.
+DISCRETE_INPUTS: dict[str, Channel] = {
+    "part_present": Channel(0),
+    "door_closed": Channel(1),
+    "estop_ok": Channel(2),
+}
+
+
+@dataclass(frozen=True)
+class CouplerWiring:
+    """Which terminal carries which signal on the simulated coupler, and its Modbus unit id."""
+
+    device_id: int = 1
+    coils: Mapping[str, Channel] = field(default_factory=lambda: dict(COILS))
+    discrete_inputs: Mapping[str, Channel] = field(default_factory=lambda: dict(DISCRETE_INPUTS))
+
+    @classmethod
+    def from_map(cls, d: Mapping[str, Any] | None, *, where: str = "io") -> CouplerWiring:
+        """From the ``io.map`` mapping of a cell config (``outputs``/``inputs`` of ``name: address`` or
+        ``name: {address, active_low}``, ``device_id``; other keys are the cell's, not the coupler's)."""
+        d = d or {}
+        if not isinstance(d, Mapping):
+            raise ValueError(f"{where}: must be a mapping, got {type(d).__name__}")
+
+        def channels(section: str, defaults: dict[str, Channel]) -> dict[str, Channel]:
+            out = dict(defaults)
+            for name, spec in (d.get(section) or {}).items():
+                if name not in defaults:
+                    raise ValueError(f"{where}.{section}.{name}: the coupler has no such signal")
+                spec = spec if isinstance(spec, Mapping) else {"address": spec}
+                address, active_low = spec.get("address"), spec.get("active_low", False)
+                if isinstance(address, bool) or not isinstance(address, int) or address < 0:
+                    raise ValueError(
+                        f"{where}.{section}.{name}.address = {address!r}: must be an integer >= 0"
+                    )
+                if not isinstance(active_low, bool):
+                    raise ValueError(
+                        f"{where}.{section}.{name}.active_low = {active_low!r}: must be true or false"
+                    )
+                out[name] = Channel(address, active_low)
+            return out
+
+        device_id = d.get("device_id", 1)
+        if isinstance(device_id, bool) or not isinstance(device_id, int) or not 0 <= device_id <= 255:
+            raise ValueError(f"{where}.device_id = {device_id!r}: must be an integer 0..255")
+        return cls(device_id, channels("outputs", COILS), channels("inputs", DISCRETE_INPUTS))
 
 
 @dataclass
@@ -71,7 +146,7 @@ class ModbusIOSim:
         host: str = "127.0.0.1",
         port: int = 5020,
         *,
-        io_map: IOMap | None = None,
+        wiring: CouplerWiring | None = None,
         twin=None,
         forward_gripper: bool = False,
         n_bits: int = 64,
@@ -80,7 +155,7 @@ class ModbusIOSim:
             raise ValueError(f"host {host!r}: the simulator binds to loopback only")
         self.host = host
         self.port = port
-        self.io_map = io_map or IOMap()
+        self.wiring = wiring or CouplerWiring()
         self.twin = twin
         self.forward_gripper = forward_gripper
         self.n_bits = n_bits
@@ -90,7 +165,7 @@ class ModbusIOSim:
         self.gripper_events: list[bool] = []
         self._server = None
         self._refreshing = False
-        for kind, points in (("outputs", self.io_map.outputs), ("inputs", self.io_map.inputs)):
+        for kind, points in (("coils", self.wiring.coils), ("discrete_inputs", self.wiring.discrete_inputs)):
             for name, p in points.items():
                 if p.address >= n_bits:
                     raise ValueError(f"{kind}.{name}.address {p.address}: simulator has only {n_bits} bits")
@@ -136,10 +211,10 @@ class ModbusIOSim:
             return [SimData(0, count=1, values=0, datatype=DataType.REGISTERS)]
 
         device = SimDevice(
-            id=self.io_map.device_id, simdata=(bits(), bits(), regs(), regs()), action=self._action
+            id=self.wiring.device_id, simdata=(bits(), bits(), regs(), regs()), action=self._action
         )
         others = SimDevice(id=0, simdata=(bits(), bits(), regs(), regs()), action=self._no_such_unit)
-        devices = [device] if self.io_map.device_id == 0 else [device, others]
+        devices = [device] if self.wiring.device_id == 0 else [device, others]
         self._server = ModbusTcpServer(devices, address=(self.host, self.port))
         await self._server.serve_forever(background=True)
         await self._refresh_inputs()
@@ -158,8 +233,8 @@ class ModbusIOSim:
 
     async def coils(self) -> dict[str, bool]:
         """Logical output states as written by the client (simulator-side view)."""
-        raw = await self._server.async_getValues(self.io_map.device_id, FC_READ_COILS, 0, self.n_bits)
-        return {n: p.from_wire(raw[p.address]) for n, p in self.io_map.outputs.items()}
+        raw = await self._server.async_getValues(self.wiring.device_id, FC_READ_COILS, 0, self.n_bits)
+        return {n: c.signal(raw[c.address]) for n, c in self.wiring.coils.items()}
 
     async def _refresh_inputs(self) -> None:
         if self.twin is not None and self.inputs.part_forced is None:
@@ -175,9 +250,9 @@ class ModbusIOSim:
         }
         self._refreshing = True
         try:
-            for name, p in self.io_map.inputs.items():
+            for name, c in self.wiring.discrete_inputs.items():
                 await self._server.async_setValues(
-                    self.io_map.device_id, FC_READ_DISCRETE, p.address, [p.to_wire(logical[name])]
+                    self.wiring.device_id, FC_READ_DISCRETE, c.address, [c.wire(logical[name])]
                 )
         finally:
             self._refreshing = False
@@ -199,8 +274,8 @@ class ModbusIOSim:
     async def _on_coil_write(self, address: int, values: list) -> None:
         written = {address + i: bool(v) for i, v in enumerate(values)}
         for name, open_ in (("gripper_open", True), ("gripper_close", False)):
-            p = self.io_map.outputs[name]
-            if p.address in written and p.from_wire(written[p.address]):
+            c = self.wiring.coils[name]
+            if c.address in written and c.signal(written[c.address]):
                 self.gripper_events.append(open_)
                 if self.forward_gripper and self.twin is not None:
                     await asyncio.to_thread(self.twin.robot_gripper, open_, None)
@@ -214,14 +289,14 @@ class ModbusIOSim:
 # ------------------------------------------------------------------------------------------------ process CLI
 
 
-def _load_map(path: str | None) -> IOMap:
+def _load_wiring(path: str | None) -> CouplerWiring:
     if not path:
-        return IOMap()
+        return CouplerWiring()
     import yaml
 
     with open(path, encoding="utf-8") as fh:
         data = yaml.safe_load(fh) or {}
-    return IOMap.from_dict(data.get("io", data), where=f"{path}: io")
+    return CouplerWiring.from_map(data.get("io", data), where=f"{path}: io")
 
 
 async def _serve(args) -> int:
@@ -231,11 +306,11 @@ async def _serve(args) -> int:
 
         twin = connect_twin(args.twin)
     sim = ModbusIOSim(
-        args.host, args.port, io_map=_load_map(args.map), twin=twin, forward_gripper=args.forward_gripper
+        args.host, args.port, wiring=_load_wiring(args.map), twin=twin, forward_gripper=args.forward_gripper
     )
     await sim.start()
     print(
-        json.dumps({"ready": True, "host": sim.host, "port": sim.port, "device_id": sim.io_map.device_id}),
+        json.dumps({"ready": True, "host": sim.host, "port": sim.port, "device_id": sim.wiring.device_id}),
         flush=True,
     )
     loop = asyncio.get_running_loop()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import subprocess
 import sys
 import threading
@@ -23,7 +24,7 @@ from adapters.modbus_io import (
     ModbusCellIO,
 )
 from adapters.protocols import CellIO, IOInputs, Light
-from sim_adapters.modbus_sim import ModbusIOSim, free_port
+from sim_adapters.modbus_sim import CouplerWiring, ModbusIOSim, free_port
 
 ACTIVE_LOW_MAP = {
     "device_id": 3,
@@ -47,11 +48,13 @@ def run(coro):
     return asyncio.run(coro)
 
 
-async def _with_sim(body, *, io_map: IOMap | None = None, **sim_kw):
+async def _with_sim(body, *, map_data: dict | None = None, **sim_kw):
+    """The adapter and the simulator each read ``map_data`` (a cell config's ``io.map``) with their own
+    parser and table: the simulator's wiring never comes from the adapter under test."""
     port = free_port()
-    sim = ModbusIOSim(port=port, io_map=io_map, **sim_kw)
+    sim = ModbusIOSim(port=port, wiring=CouplerWiring.from_map(map_data), **sim_kw)
     await sim.start()
-    io = ModbusCellIO("127.0.0.1", port, io_map=io_map, name="io.test", timeout_s=0.5)
+    io = ModbusCellIO("127.0.0.1", port, io_map=IOMap.from_dict(map_data), name="io.test", timeout_s=0.5)
     try:
         await io.connect()
         return await body(sim, io)
@@ -125,8 +128,6 @@ def test_reads_inputs_and_follows_the_knobs():
 
 
 def test_active_low_inputs_and_outputs_are_inverted_on_the_wire():
-    io_map = IOMap.from_dict(ACTIVE_LOW_MAP)
-
     async def body(sim: ModbusIOSim, io: ModbusCellIO):
         inputs = await io.read_inputs()
         raw_in = await sim._server.async_getValues(3, 2, 0, 8)
@@ -135,12 +136,71 @@ def test_active_low_inputs_and_outputs_are_inverted_on_the_wire():
         outputs = await io.read_outputs()
         return inputs, raw_in, raw_out, outputs
 
-    inputs, raw_in, raw_out, outputs = run(_with_sim(body, io_map=io_map))
+    inputs, raw_in, raw_out, outputs = run(_with_sim(body, map_data=ACTIVE_LOW_MAP))
     assert inputs == IOInputs(part_present=False, door_closed=True, estop_ok=True)
     # door closed and e-stop OK are logical True, so their active-low wires read 0; part (active high) 0.
     assert (raw_in[4], raw_in[6], raw_in[7]) == (False, False, False)
     assert raw_out[0] is True and raw_out[5] is True  # green on; buzzer off = active-low wire high
     assert outputs["light_green"] and not outputs["buzzer"] and not outputs["light_red"]
+
+
+def test_simulator_wiring_is_its_own_table_read_from_the_config():
+    import sim_adapters.modbus_sim as modbus_sim
+
+    probe = "import sys, sim_adapters.modbus_sim; print('adapters.modbus_io' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"  # the simulator serves without the adapter's table loaded
+    w = CouplerWiring.from_map(ACTIVE_LOW_MAP)
+    assert w.device_id == 3 and w.coils["buzzer"] == modbus_sim.Channel(5, True)
+    assert (
+        w.discrete_inputs["door_closed"] == modbus_sim.Channel(6, True)
+        and w.coils["light_green"].address == 0
+    )
+    assert CouplerWiring.from_map({"device_id": 2, "gripper_on_io": True}).coils == modbus_sim.COILS
+    for bad, words in (
+        ({"outputs": {"lamp": 1}}, "io.outputs.lamp: the coupler has no such signal"),
+        ({"inputs": {"estop_ok": -1}}, "io.inputs.estop_ok.address = -1"),
+        ({"inputs": {"estop_ok": {"address": 2, "active_low": "yes"}}}, "active_low = 'yes'"),
+        ({"device_id": 300}, "io.device_id = 300"),
+        ([1, 2], "io: must be a mapping"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(words)):
+            CouplerWiring.from_map(bad)
+
+
+@pytest.mark.parametrize("signal", ["part_present", "door_closed", "estop_ok"])
+def test_each_input_signal_reaches_its_own_field_through_the_default_wiring(signal):
+    """The adapter's default table against the coupler's documented terminals: one signal changed at a time."""
+    changes = {
+        "part_present": lambda sim: sim.force_part(True),
+        "door_closed": lambda sim: sim.set_door(closed=False),
+        "estop_ok": lambda sim: sim.set_estop(pressed=True),
+    }
+
+    async def body(sim: ModbusIOSim, io: ModbusCellIO):
+        sim.force_part(False)
+        before = await io.read_inputs()
+        changes[signal](sim)
+        return before, await io.read_inputs()
+
+    before, after = run(_with_sim(body))
+    assert before == IOInputs(part_present=False, door_closed=True, estop_ok=True)
+    flipped = {
+        f: getattr(after, f) != getattr(before, f) for f in ("part_present", "door_closed", "estop_ok")
+    }
+    assert flipped == {f: f == signal for f in flipped}
+
+
+@pytest.mark.parametrize(
+    ("light", "lit"), [(Light.GREEN, "light_green"), (Light.AMBER, "light_amber"), (Light.RED, "light_red")]
+)
+def test_each_light_lights_its_own_terminal_through_the_default_wiring(light, lit):
+    async def body(sim: ModbusIOSim, io: ModbusCellIO):
+        await io.set_light_tower(light, buzzer=True)
+        return await sim.coils()
+
+    coils = run(_with_sim(body))
+    assert {n for n, on in coils.items() if on} == {lit, "buzzer"}
 
 
 def test_light_tower_and_valves_write_coils_and_read_back():
@@ -221,9 +281,7 @@ def test_twin_part_present_and_gripper_forwarding():
 
 
 def test_exception_responses_are_typed_and_name_the_address():
-    far = IOMap.from_dict(
-        {"inputs": {"part_present": 0, "door_closed": 1, "estop_ok": 2}, "outputs": {"buzzer": 60}}
-    )
+    far = {"inputs": {"part_present": 0, "door_closed": 1, "estop_ok": 2}, "outputs": {"buzzer": 60}}
 
     async def body(sim: ModbusIOSim, io: ModbusCellIO):
         errors = []
@@ -262,7 +320,7 @@ def test_exception_responses_are_typed_and_name_the_address():
         ok = await io.read_inputs()
         return errors, ok
 
-    errors, ok = run(_with_sim(body, io_map=far))
+    errors, ok = run(_with_sim(body, map_data=far))
     assert [e.code for e in errors] == ["modbus:4", "modbus:6", "modbus:2", "modbus:11"]
     assert "read discrete inputs at address 0..2" in str(errors[0]) and "server device failure" in str(
         errors[0]
