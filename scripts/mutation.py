@@ -1,0 +1,220 @@
+"""Mutation testing of the modules whose wrong behaviour must not pass the suite, one module at a time.
+
+For a module the script copies the repository (without .venv, .git and outputs) to ``out/mutation/<name>/``,
+writes a ``[tool.mutmut]`` section there that mutates only that module's file and runs only the test files
+that cover it, runs ``mutmut run`` with one worker, and prints the score over the functions named for it:
+killed / (all - equivalent). Equivalent mutants (a change no behaviour can tell apart) are listed per module
+in ``EQUIVALENT`` with the reason; they are left out of the score, every other survivor counts against it.
+
+Usage (from the repository, with the test extra installed):
+    .venv/bin/python scripts/mutation.py                 # every module, one after the other
+    .venv/bin/python scripts/mutation.py strategy teeth  # chosen modules
+    .venv/bin/python scripts/mutation.py --list          # the module -> tests mapping
+Exit 0 when every chosen module reaches ``TARGET``, 1 otherwise. The survivors are printed by name; show one
+with ``cd out/mutation/<name> && ../../../.venv/bin/mutmut show <mutant>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "out" / "mutation"
+SKIP_DIRS = {".venv", ".git", "out", "mutants", "__pycache__", ".pytest_cache", ".hypothesis", ".ruff_cache"}
+PACKAGES = ("adapters", "cell", "vision", "sim_adapters", "recipes", "cells")
+TARGET = 0.90
+
+
+@dataclass(frozen=True)
+class Module:
+    path: str  # the file mutated
+    tests: tuple[str, ...]  # pytest arguments selecting the tests that cover it
+    functions: tuple[str, ...] = ()  # scored functions (mutmut's "x_<name>" / "xǁClassǁmethod"); () = all
+
+
+MODULES: dict[str, Module] = {
+    "strategy": Module(
+        "cell/strategy.py",
+        (
+            "tests/test_strategy.py",
+            "tests/test_strategy_messages.py",
+            "tests/test_recipe.py",
+            "-m",
+            "not slow",
+        ),
+    ),
+    "teeth": Module(
+        "vision/teeth.py",
+        ("tests/test_teeth_verdict.py",),
+        functions=("_verdict",),  # the verdict part; the measuring algorithms are the vision suite's
+    ),
+    "anyfeed": Module("adapters/anyfeed.py", ("tests/test_anyfeed.py", "-m", "not slow")),
+    "vplus": Module("adapters/vplus.py", ("tests/test_vplus.py", "-m", "not slow")),
+    "modbus_io": Module("adapters/modbus_io.py", ("tests/test_modbus_io.py", "-m", "not slow")),
+    "workflow": Module("cell/core/workflow.py", ("tests/test_workflow_core.py",)),
+    "trace": Module(
+        "cell/trace.py",
+        ("tests/test_trace_report.py", "tests/test_trace_plant.py", "-m", "not slow", "-k", "not postgresql"),
+    ),
+}
+
+#: Mutants excluded from the score because no behaviour can tell them apart, with the reason.
+EQUIVALENT: dict[str, dict[str, str]] = {
+    "strategy": {
+        "x_condition_holds__mutmut_4": "the raise is unreachable: conditions are canonical after validation",
+        "x_condition_holds__mutmut_12": "canonical conditions always carry their operator: the '==' fallback is dead",
+        "x__spaced__mutmut_7": "the same dead '==' fallback, in the table's text",
+        "xǁFeederStrategyǁdecide__mutmut_29": "after the loop: the default row matches everything (unreachable)",
+        "xǁFeederStrategyǁdecide__mutmut_30": "the same unreachable assertion's text",
+        "xǁFeederStrategyǁdecide__mutmut_31": "the same unreachable assertion's text",
+    },
+    "teeth": {},
+    "anyfeed": {},
+    "vplus": {},
+    "modbus_io": {},
+    "workflow": {},
+    "trace": {},
+}
+
+
+@dataclass
+class Score:
+    name: str
+    killed: int = 0
+    survived: list[str] = field(default_factory=list)
+    equivalent: list[str] = field(default_factory=list)
+    other: dict[str, int] = field(default_factory=dict)  # timeout, no tests, suspicious, ...
+    seconds: float = 0.0
+
+    @property
+    def total(self) -> int:
+        return self.killed + len(self.survived)
+
+    @property
+    def ratio(self) -> float:
+        return self.killed / self.total if self.total else 1.0
+
+    def line(self) -> str:
+        extra = ", ".join(f"{k} {v}" for k, v in sorted(self.other.items()))
+        return (
+            f"{self.name:10s} killed {self.killed}/{self.total} non-equivalent = {100 * self.ratio:5.1f} %"
+            f"  ({len(self.equivalent)} equivalent excluded{', ' + extra if extra else ''})  {self.seconds:.0f} s"
+        )
+
+
+def _copy(dst: Path) -> None:
+    if dst.exists():
+        shutil.rmtree(dst)
+
+    def ignore(_dir: str, names: list[str]) -> set[str]:
+        return {n for n in names if n in SKIP_DIRS or n.endswith(".pyc")}
+
+    dst.mkdir(parents=True)
+    for name in (*PACKAGES, "tests", "pyproject.toml", "README.md"):
+        src = REPO / name
+        if src.is_dir():
+            shutil.copytree(src, dst / name, ignore=ignore)
+        elif src.exists():
+            shutil.copy2(src, dst / name)
+
+
+def _toml_list(values: tuple[str, ...] | list[str]) -> str:
+    return "[" + ", ".join('"' + v.replace('"', '\\"') + '"' for v in values) + "]"
+
+
+def _configure(root: Path, module: Module) -> None:
+    text = (root / "pyproject.toml").read_text()
+    text += (
+        "\n[tool.mutmut]\n"
+        f"source_paths = {_toml_list(list(PACKAGES[:4]))}\n"
+        f"only_mutate = {_toml_list([module.path])}\n"
+        f"pytest_add_cli_args_test_selection = {_toml_list(module.tests)}\n"
+        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-x", "-q"]\n'
+        "also_copy = ['recipes', 'cells']\n"
+    )
+    (root / "pyproject.toml").write_text(text)
+
+
+def _mutmut(root: Path, *args: str, log=None) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).with_name("mutmut")
+    env = {k: v for k, v in os.environ.items() if k != "CI"}
+    env["PYTHONDONTWRITEBYTECODE"] = "1"
+    return subprocess.run(
+        [str(exe), *args],
+        cwd=root,
+        env=env,
+        text=True,
+        stdout=log or subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+
+
+_RESULT_RE = re.compile(r"^\s*(\S+): (\w[\w ]*)$")
+
+
+def run_module(name: str) -> Score:
+    module = MODULES[name]
+    root = OUT / name
+    _copy(root)
+    _configure(root, module)
+    t0 = time.monotonic()
+    with (root / "mutmut.log").open("w") as log:
+        _mutmut(root, "run", "--max-children", "1", log=log)
+    score = Score(name, seconds=time.monotonic() - t0)
+    listing = _mutmut(root, "results", "--all", "true").stdout
+    stem = module.path.removesuffix(".py").replace("/", ".")
+    equivalent = EQUIVALENT.get(name, {})
+    for line in listing.splitlines():
+        m = _RESULT_RE.match(line)
+        if m is None or not m.group(1).startswith(stem + "."):
+            continue
+        mutant, status = m.group(1), m.group(2).strip()
+        func = mutant[len(stem) + 1 :].split("__mutmut_")[0]
+        if module.functions and not any(func == f"x_{f}" or func.endswith(f"ǁ{f}") for f in module.functions):
+            continue
+        short = mutant[len(stem) + 1 :]
+        if short in equivalent:
+            score.equivalent.append(short)
+        elif status == "killed":
+            score.killed += 1
+        elif status == "survived":
+            score.survived.append(short)
+        else:
+            score.other[status] = score.other.get(status, 0) + 1
+    return score
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="scripts/mutation.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("modules", nargs="*", help=f"modules to run (default: all of {', '.join(MODULES)})")
+    p.add_argument("--list", action="store_true", help="print the module -> tests mapping and exit")
+    args = p.parse_args(argv)
+    unknown = [m for m in args.modules if m not in MODULES]
+    if unknown:
+        print(f"mutation: unknown module {unknown[0]!r} (known: {', '.join(MODULES)})", file=sys.stderr)
+        return 2
+    if args.list:
+        for name, m in MODULES.items():
+            only = f" [{', '.join(m.functions)}]" if m.functions else ""
+            print(f"{name:10s} {m.path}{only}  <-  {' '.join(m.tests)}")
+        return 0
+    ok = True
+    for name in args.modules or list(MODULES):
+        score = run_module(name)
+        print(score.line(), flush=True)
+        for mutant in score.survived:
+            print(f"    survived  {mutant}")
+        ok &= score.ratio >= TARGET
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
