@@ -166,11 +166,14 @@ def run_module(name: str) -> Score:
     _copy(root)
     _configure(root, module)
     t0 = time.monotonic()
+    stem = module.path.removesuffix(".py").replace("/", ".")
+    # only the scored functions' mutants are run (mutmut takes name patterns); the rest are not generated
+    # into the run at all, which keeps a large file's run to its scored part
+    patterns = [f"{stem}.{p}__mutmut_*" for f in module.functions for p in (f"x_{f}", f"xǁ*ǁ{f}")]
     with (root / "mutmut.log").open("w") as log:
-        _mutmut(root, "run", "--max-children", "1", log=log)
+        _mutmut(root, "run", "--max-children", "1", *patterns, log=log)
     score = Score(name, seconds=time.monotonic() - t0)
     listing = _mutmut(root, "results", "--all", "true").stdout
-    stem = module.path.removesuffix(".py").replace("/", ".")
     equivalent = EQUIVALENT.get(name, {})
     for line in listing.splitlines():
         m = _RESULT_RE.match(line)
