@@ -76,7 +76,18 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "xǁFeederStrategyǁdecide__mutmut_30": "the same unreachable assertion's text",
         "xǁFeederStrategyǁdecide__mutmut_31": "the same unreachable assertion's text",
     },
-    "teeth": {},
+    "teeth": {
+        **{
+            f"x__verdict__mutmut_{n}": "d == 0 never reaches the naming (abs(d) > tol >= 0): '<' and '<=' agree"
+            for n in (151, 172, 201, 221)
+        },
+        "x__verdict__mutmut_30": "the first shift (s = 0) always replaces the initial best_s",
+        **{
+            f"x__verdict__mutmut_{n}": "the count defect is unreachable: a validated nominal has tooth_count = "
+            "positions - notches, so without missing or extra teeth the count always matches"
+            for n in range(234, 244)
+        },
+    },
     "anyfeed": {},
     "vplus": {},
     "modbus_io": {},

@@ -210,3 +210,58 @@ def test_mm_nominal_without_a_scale_is_refused():
     length_only = dataclasses.replace(NOMINAL_PX, tooth_length_mm=1.0)
     with pytest.raises(VisionInputError, match="px_per_mm"):
         verdict(good_teeth(), nominal=length_only, params=InspectParams())
+
+
+def test_exactly_at_a_tolerance_is_still_ok():
+    # values exact in binary floating point: the limit itself passes, only beyond it is a defect
+    nominal = dataclasses.replace(NOMINAL_MM, tooth_width_tol_mm=0.25, tooth_length_tol_mm=0.5)
+    for field, value in (("center_deg", 92.0), ("lean_deg", 10.0), ("lean_deg", -10.0)):
+        assert verdict(replaced(good_teeth(), 90.0, **{field: value}), nominal=nominal)[:2] == ("ok", ()), (
+            field
+        )
+    for field, value in (("width_mm", 1.25), ("width_mm", 0.75), ("length_mm", 2.5), ("length_mm", 1.5)):
+        assert verdict(replaced(good_teeth(), 90.0, **{field: value}), nominal=nominal)[:2] == ("ok", ()), (
+            field
+        )
+    for field, value in (("width_deg", 11.5), ("width_deg", 8.5), ("length_px", 46.0), ("length_px", 34.0)):
+        teeth = replaced(good_teeth(), 90.0, **{field: value})
+        assert verdict(teeth, nominal=NOMINAL_PX, params=InspectParams())[:2] == ("ok", ()), field
+
+
+def test_a_small_excess_in_deg_is_named_by_its_sign():
+    nominal = dataclasses.replace(NOMINAL_PX, tooth_width_tol_deg=0.5)
+    teeth = replaced(good_teeth(), 90.0, width_deg=10.75)
+    assert [d.kind for d in verdict(teeth, nominal=nominal, params=InspectParams())[1]] == ["wide"]
+
+
+def test_a_missing_tooth_at_the_last_grid_position_is_found():
+    teeth = [t for t in good_teeth() if t.center_deg != 330.0]
+    assert [(d.kind, d.position_deg) for d in verdict(teeth)[1]] == [("missing", 330.0)]
+
+
+def test_notch_positions_beyond_one_turn_are_taken_modulo_360():
+    nominal = dataclasses.replace(NOMINAL_MM, notch_positions_deg=(480.0,))  # = 120 deg
+    teeth = [tooth(k * PITCH) for k in range(12) if k != 4]
+    result, defects, rotation, notches = verdict(teeth, nominal=nominal)
+    assert (result, defects, rotation, notches) == ("ok", (), 0.0, (120.0,))
+
+
+def test_two_teeth_in_a_notch_are_each_extra_once():
+    teeth = [*good_teeth(), tooth(-1.0 % 360.0), tooth(1.5)]
+    defects = verdict(teeth)[1]
+    assert [(d.kind, d.detail.split(" sits")[0]) for d in defects] == [
+        ("extra", "tooth at 1.5 deg"),
+        ("extra", "tooth at 359.0 deg"),
+    ]
+
+
+def test_a_tooth_in_the_notch_listed_first_does_not_stop_the_checks_of_the_others():
+    teeth = [tooth(0.0), *replaced(good_teeth(), 270.0, center_deg=274.0)]
+    kinds = sorted(d.kind for d in verdict(teeth)[1])
+    assert kinds == ["bent", "extra"]
+
+
+def test_the_missing_scale_message_is_exact():
+    with pytest.raises(VisionInputError) as info:
+        verdict(good_teeth(), params=InspectParams())
+    assert str(info.value) == "teeth: the nominal gives mm but InspectParams.px_per_mm is not set"
