@@ -82,6 +82,8 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             for n in (151, 172, 201, 221)
         },
         "x__verdict__mutmut_30": "the first shift (s = 0) always replaces the initial best_s",
+        "x__verdict__mutmut_28": "n % 361 instead of n % 360 moves a notch by 1 deg per turn: it lands on "
+        "another grid position only for notches given more than 15 turns (5400 deg) away",
         **{
             f"x__verdict__mutmut_{n}": "the count defect is unreachable: a validated nominal has tooth_count = "
             "positions - notches, so without missing or extra teeth the count always matches"

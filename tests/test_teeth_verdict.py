@@ -232,6 +232,9 @@ def test_a_small_excess_in_deg_is_named_by_its_sign():
     nominal = dataclasses.replace(NOMINAL_PX, tooth_width_tol_deg=0.5)
     teeth = replaced(good_teeth(), 90.0, width_deg=10.75)
     assert [d.kind for d in verdict(teeth, nominal=nominal, params=InspectParams())[1]] == ["wide"]
+    nominal = dataclasses.replace(NOMINAL_PX, tooth_length_tol_px=0.5)
+    teeth = replaced(good_teeth(), 90.0, length_px=40.75)
+    assert [d.kind for d in verdict(teeth, nominal=nominal, params=InspectParams())[1]] == ["long"]
 
 
 def test_a_missing_tooth_at_the_last_grid_position_is_found():
