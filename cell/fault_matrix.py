@@ -175,7 +175,9 @@ def judge(row: Row, o: Outcome) -> Verdict:
         why.append(f"recovery ended in {o.end_state}, not Complete")
     if not any(alarm_matches(row, c, m) for c, m in o.alarms):
         got = ", ".join(c for c, _ in o.alarms) or "none"
-        why.append(f"no {row.spec.alarm_for(row.step)} alarm naming {row.device}{' ' + row.spec.device_code if row.spec.device_code else ''} (got {got})")
+        why.append(
+            f"no {row.spec.alarm_for(row.step)} alarm naming {row.device}{' ' + row.spec.device_code if row.spec.device_code else ''} (got {got})"
+        )
     for place in PLACES:
         if o.twin.get(place, 0) != o.db.get(place, 0):
             why.append(f"{place}: twin {o.twin.get(place, 0)}, DB {o.db.get(place, 0)}")

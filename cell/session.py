@@ -94,7 +94,9 @@ def open_session(
     if faults is not None and not cfg.all_simulated:
         from cell.errors import InputError
 
-        raise InputError("--faults", "a fault plan runs on a simulated cell (cell run --sim, cell sim lot|serve)")
+        raise InputError(
+            "--faults", "a fault plan runs on a simulated cell (cell run --sim, cell sim lot|serve)"
+        )
     if cfg.all_simulated:
         sim = assemble.build_sim_cell(
             cfg, plan, calibration, seed=seed, hopper_parts=hopper_parts, time_scale=time_scale

@@ -32,7 +32,15 @@ DEVICES = ("feeder", "robot", "feeder_camera", "inspection_camera", "io")
 STEPS = ("feed", "flip", "identify", "pick", "inspect", "palletize")
 
 #: the commands each device's simulator reports to the engine (wire simulators map their protocol onto these)
-FEEDER_MOTIONS = ("dispense", "flip", "flip-forward", "flip-backward", "feed-forward", "feed-backward", "purge")
+FEEDER_MOTIONS = (
+    "dispense",
+    "flip",
+    "flip-forward",
+    "flip-backward",
+    "feed-forward",
+    "feed-backward",
+    "purge",
+)
 COMMANDS: Mapping[str, tuple[str, ...]] = {
     "feeder": (*FEEDER_MOTIONS, "init", "reset"),
     "robot": ("move", "gripper", "state", "set_speed", "connect"),
@@ -73,49 +81,300 @@ _IO_STEPS = ("pick", "palletize")
 #: The kinds table (printed by ``cell faults kinds``).
 KINDS: tuple[Kind, ...] = (
     # --- feeder (Anyfeed SX240, RS-232): the m-code families of protocols.md §1
-    Kind("feeder", "timeout", "the next motion gets no answer at all (no echo)", "DEVICE_TIMEOUT", MOTION, ("feed", "flip")),
-    Kind("feeder", "garbage", "a line of non-ASCII bytes instead of the motion's answer", "DEVICE_PROTOCOL", MOTION, ("feed", "flip")),
-    Kind("feeder", "servo_error", "motor 2 reports a servo error (m23) mid-motion, latched until x=30", "DEVICE_FAULT", MOTION, ("feed", "flip"), "m23"),
-    Kind("feeder", "error_state", "motor 1 in its error state (m17) to every motion until x=30", "DEVICE_FAULT", MOTION, ("feed", "flip"), "m17"),
-    Kind("feeder", "not_initialized", "the feeder lost its home: motion answers m16/m26 until x=16", "DEVICE_NOT_INITIALIZED", MOTION, ("feed", "flip"), "m16"),
-    Kind("feeder", "no_sync", "motor 2 gets no sync signal (m28) while motor 1 completes", "DEVICE_FAULT", MOTION, ("feed", "flip"), "m28"),
-    Kind("feeder", "invalid_reply", "the motion is answered m12/m22 (invalid command)", "DEVICE_PROTOCOL", MOTION, ("feed", "flip"), "m12"),
-    Kind("feeder", "disconnect", "the connection closes after the busy tokens; the motion does not complete", "DEVICE_DISCONNECTED", MOTION, ("feed", "flip")),
-    Kind("feeder", "killed", "the simulator process dies; back (power-on, not homed) after duration_s", "DEVICE_DISCONNECTED", MOTION, ("feed", "flip"), lasting=True),
-    Kind("feeder", "frozen", "the simulator process hangs (no answer) for duration_s", "DEVICE_TIMEOUT", MOTION, ("feed", "flip"), lasting=True),
+    Kind(
+        "feeder",
+        "timeout",
+        "the next motion gets no answer at all (no echo)",
+        "DEVICE_TIMEOUT",
+        MOTION,
+        ("feed", "flip"),
+    ),
+    Kind(
+        "feeder",
+        "garbage",
+        "a line of non-ASCII bytes instead of the motion's answer",
+        "DEVICE_PROTOCOL",
+        MOTION,
+        ("feed", "flip"),
+    ),
+    Kind(
+        "feeder",
+        "servo_error",
+        "motor 2 reports a servo error (m23) mid-motion, latched until x=30",
+        "DEVICE_FAULT",
+        MOTION,
+        ("feed", "flip"),
+        "m23",
+    ),
+    Kind(
+        "feeder",
+        "error_state",
+        "motor 1 in its error state (m17) to every motion until x=30",
+        "DEVICE_FAULT",
+        MOTION,
+        ("feed", "flip"),
+        "m17",
+    ),
+    Kind(
+        "feeder",
+        "not_initialized",
+        "the feeder lost its home: motion answers m16/m26 until x=16",
+        "DEVICE_NOT_INITIALIZED",
+        MOTION,
+        ("feed", "flip"),
+        "m16",
+    ),
+    Kind(
+        "feeder",
+        "no_sync",
+        "motor 2 gets no sync signal (m28) while motor 1 completes",
+        "DEVICE_FAULT",
+        MOTION,
+        ("feed", "flip"),
+        "m28",
+    ),
+    Kind(
+        "feeder",
+        "invalid_reply",
+        "the motion is answered m12/m22 (invalid command)",
+        "DEVICE_PROTOCOL",
+        MOTION,
+        ("feed", "flip"),
+        "m12",
+    ),
+    Kind(
+        "feeder",
+        "disconnect",
+        "the connection closes after the busy tokens; the motion does not complete",
+        "DEVICE_DISCONNECTED",
+        MOTION,
+        ("feed", "flip"),
+    ),
+    Kind(
+        "feeder",
+        "killed",
+        "the simulator process dies; back (power-on, not homed) after duration_s",
+        "DEVICE_DISCONNECTED",
+        MOTION,
+        ("feed", "flip"),
+        lasting=True,
+    ),
+    Kind(
+        "feeder",
+        "frozen",
+        "the simulator process hangs (no answer) for duration_s",
+        "DEVICE_TIMEOUT",
+        MOTION,
+        ("feed", "flip"),
+        lasting=True,
+    ),
     # --- robot (Adept V+ over TCP)
-    Kind("robot", "timeout", "the next motion is executed but never answered", "DEVICE_TIMEOUT", ("move",), _ROBOT_STEPS),
-    Kind("robot", "garbage", "the motion's reply is a line that does not parse", "DEVICE_PROTOCOL", ("move",), _ROBOT_STEPS),
-    Kind("robot", "unreachable", "the motion is refused with E_UNREACHABLE", "DEVICE_FAULT", ("move",), _ROBOT_STEPS, "E_UNREACHABLE"),
-    Kind("robot", "power_off", "high power drops; motions get E_POWER_OFF until power is back (duration_s)", "ROBOT_POWER_OFF", ("move",), _ROBOT_STEPS, "E_POWER_OFF", lasting=True),
-    Kind("robot", "disconnect", "the motion is executed and the connection closed instead of the reply", "DEVICE_DISCONNECTED", ("move",), _ROBOT_STEPS),
-    Kind("robot", "killed", "the V+ task dies: nothing answers for duration_s, then the state is unknown", "DEVICE_DISCONNECTED", ("move",), _ROBOT_STEPS, lasting=True),
-    Kind("robot", "frozen", "the V+ task accepts requests and answers none for duration_s", "DEVICE_TIMEOUT", ("move",), _ROBOT_STEPS, lasting=True),
-    Kind("robot", "dropped_washer", "the washer in the gripper falls to the floor during the move", "PART_LOST", ("move",), ("inspect", "palletize")),
+    Kind(
+        "robot",
+        "timeout",
+        "the next motion is executed but never answered",
+        "DEVICE_TIMEOUT",
+        ("move",),
+        _ROBOT_STEPS,
+    ),
+    Kind(
+        "robot",
+        "garbage",
+        "the motion's reply is a line that does not parse",
+        "DEVICE_PROTOCOL",
+        ("move",),
+        _ROBOT_STEPS,
+    ),
+    Kind(
+        "robot",
+        "unreachable",
+        "the motion is refused with E_UNREACHABLE",
+        "DEVICE_FAULT",
+        ("move",),
+        _ROBOT_STEPS,
+        "E_UNREACHABLE",
+    ),
+    Kind(
+        "robot",
+        "power_off",
+        "high power drops; motions get E_POWER_OFF until power is back (duration_s)",
+        "ROBOT_POWER_OFF",
+        ("move",),
+        _ROBOT_STEPS,
+        "E_POWER_OFF",
+        lasting=True,
+    ),
+    Kind(
+        "robot",
+        "disconnect",
+        "the motion is executed and the connection closed instead of the reply",
+        "DEVICE_DISCONNECTED",
+        ("move",),
+        _ROBOT_STEPS,
+    ),
+    Kind(
+        "robot",
+        "killed",
+        "the V+ task dies: nothing answers for duration_s, then the state is unknown",
+        "DEVICE_DISCONNECTED",
+        ("move",),
+        _ROBOT_STEPS,
+        lasting=True,
+    ),
+    Kind(
+        "robot",
+        "frozen",
+        "the V+ task accepts requests and answers none for duration_s",
+        "DEVICE_TIMEOUT",
+        ("move",),
+        _ROBOT_STEPS,
+        lasting=True,
+    ),
+    Kind(
+        "robot",
+        "dropped_washer",
+        "the washer in the gripper falls to the floor during the move",
+        "PART_LOST",
+        ("move",),
+        ("inspect", "palletize"),
+    ),
     # --- cameras (GigE Vision)
     *(
         row
         for cam, step in (("feeder_camera", ("identify",)), ("inspection_camera", ("inspect",)))
         for row in (
-            Kind(cam, "no_frames", "triggers give no frame: every grab times out for duration_s", "DEVICE_TIMEOUT", _CAM, step, lasting=True),
-            Kind(cam, "lost_packets", "one frame arrives with stream packets missing", "DEVICE_INCOMPLETE_FRAME", _CAM, step),
-            Kind(cam, "incomplete_frames", "every frame is incomplete for duration_s", "DEVICE_INCOMPLETE_FRAME", _CAM, step, lasting=True),
-            Kind(cam, "disconnect", "the camera's control channel is lost on the next grab", "DEVICE_DISCONNECTED", _CAM, step),
-            Kind(cam, "killed", "the camera process dies; back after duration_s", "DEVICE_DISCONNECTED", _CAM, step, lasting=True),
+            Kind(
+                cam,
+                "no_frames",
+                "triggers give no frame: every grab times out for duration_s",
+                "DEVICE_TIMEOUT",
+                _CAM,
+                step,
+                lasting=True,
+            ),
+            Kind(
+                cam,
+                "lost_packets",
+                "one frame arrives with stream packets missing",
+                "DEVICE_INCOMPLETE_FRAME",
+                _CAM,
+                step,
+            ),
+            Kind(
+                cam,
+                "incomplete_frames",
+                "every frame is incomplete for duration_s",
+                "DEVICE_INCOMPLETE_FRAME",
+                _CAM,
+                step,
+                lasting=True,
+            ),
+            Kind(
+                cam,
+                "disconnect",
+                "the camera's control channel is lost on the next grab",
+                "DEVICE_DISCONNECTED",
+                _CAM,
+                step,
+            ),
+            Kind(
+                cam,
+                "killed",
+                "the camera process dies; back after duration_s",
+                "DEVICE_DISCONNECTED",
+                _CAM,
+                step,
+                lasting=True,
+            ),
         )
     ),
     # --- I/O coupler (Modbus TCP)
     # the interlock monitor polls the same inputs every 100 ms: a read fault lasts duration_s, so whichever
     # read comes first (the cell's part-present check or the monitor's) cannot hide it
-    Kind("io", "timeout", "input reads get no answer for duration_s", "DEVICE_TIMEOUT", ("read_inputs",), _IO_STEPS, lasting=True),
-    Kind("io", "modbus_exception", "input reads answered with Modbus exception 4 (device failure) for duration_s", "DEVICE_FAULT", ("read_inputs",), _IO_STEPS, "MODBUS_4", lasting=True),
-    Kind("io", "gateway_exception", "input reads answered with Modbus exception 11 (gateway target) for duration_s", "DEVICE_FAULT", ("read_inputs",), _IO_STEPS, "MODBUS_11", lasting=True),
-    Kind("io", "disconnect", "the coupler closes every connection for duration_s", "DEVICE_DISCONNECTED", ("read_inputs",), _IO_STEPS, lasting=True),
-    Kind("io", "killed", "the coupler process dies; back after duration_s", "DEVICE_DISCONNECTED", ("read_inputs",), _IO_STEPS, lasting=True),
-    Kind("io", "door_open", "the guard door opens for duration_s", "DOOR_OPEN", ("read_inputs",), STEPS, lasting=True),
-    Kind("io", "estop", "the E-stop is pressed (chain and robot) for duration_s", "ESTOP", ("read_inputs",), STEPS, lasting=True),
-    Kind("io", "part_stuck_on", "part-present reads on for duration_s", "DEVICE_PART_STUCK", ("read_inputs",), ("palletize",), lasting=True),
-    Kind("io", "part_stuck_off", "part-present reads off for duration_s", "DEVICE_PART_MISSING", ("read_inputs",), ("pick", "inspect", "palletize"), lasting=True, alarm_at=(("pick", "PICK_BUDGET"),)),
+    Kind(
+        "io",
+        "timeout",
+        "input reads get no answer for duration_s",
+        "DEVICE_TIMEOUT",
+        ("read_inputs",),
+        _IO_STEPS,
+        lasting=True,
+    ),
+    Kind(
+        "io",
+        "modbus_exception",
+        "input reads answered with Modbus exception 4 (device failure) for duration_s",
+        "DEVICE_FAULT",
+        ("read_inputs",),
+        _IO_STEPS,
+        "MODBUS_4",
+        lasting=True,
+    ),
+    Kind(
+        "io",
+        "gateway_exception",
+        "input reads answered with Modbus exception 11 (gateway target) for duration_s",
+        "DEVICE_FAULT",
+        ("read_inputs",),
+        _IO_STEPS,
+        "MODBUS_11",
+        lasting=True,
+    ),
+    Kind(
+        "io",
+        "disconnect",
+        "the coupler closes every connection for duration_s",
+        "DEVICE_DISCONNECTED",
+        ("read_inputs",),
+        _IO_STEPS,
+        lasting=True,
+    ),
+    Kind(
+        "io",
+        "killed",
+        "the coupler process dies; back after duration_s",
+        "DEVICE_DISCONNECTED",
+        ("read_inputs",),
+        _IO_STEPS,
+        lasting=True,
+    ),
+    Kind(
+        "io",
+        "door_open",
+        "the guard door opens for duration_s",
+        "DOOR_OPEN",
+        ("read_inputs",),
+        STEPS,
+        lasting=True,
+    ),
+    Kind(
+        "io",
+        "estop",
+        "the E-stop is pressed (chain and robot) for duration_s",
+        "ESTOP",
+        ("read_inputs",),
+        STEPS,
+        lasting=True,
+    ),
+    Kind(
+        "io",
+        "part_stuck_on",
+        "part-present reads on for duration_s",
+        "DEVICE_PART_STUCK",
+        ("read_inputs",),
+        ("palletize",),
+        lasting=True,
+    ),
+    Kind(
+        "io",
+        "part_stuck_off",
+        "part-present reads off for duration_s",
+        "DEVICE_PART_MISSING",
+        ("read_inputs",),
+        ("pick", "inspect", "palletize"),
+        lasting=True,
+        alarm_at=(("pick", "PICK_BUDGET"),),
+    ),
 )
 KIND_BY_KEY: Mapping[tuple[str, str], Kind] = {(k.device, k.kind): k for k in KINDS}
 PARAMS: Mapping[str, type] = {"motor": int, "code": str, "duration_s": float}
@@ -126,7 +385,13 @@ def kinds_table() -> str:
     """The kinds table as text."""
     rows = [("device", "kind", "alarm", "steps", "what the simulator does")]
     rows += [
-        (k.device, k.kind, k.alarm + "".join(f" ({s}: {a})" for s, a in k.alarm_at), ",".join(k.steps), k.effect)
+        (
+            k.device,
+            k.kind,
+            k.alarm + "".join(f" ({s}: {a})" for s, a in k.alarm_at),
+            ",".join(k.steps),
+            k.effect,
+        )
         for k in KINDS
     ]
     w = [max(len(r[i]) for r in rows) for i in range(4)]
@@ -194,7 +459,13 @@ class Fault:
             "after_s": {"after_s": t.after_s},
             "probability": {"probability": t.probability, "seed": t.seed},
         }[t.form]
-        return {"device": self.device, "kind": self.kind, "trigger": trig, "times": self.times, "params": dict(self.params)}
+        return {
+            "device": self.device,
+            "kind": self.kind,
+            "trigger": trig,
+            "times": self.times,
+            "params": dict(self.params),
+        }
 
 
 @dataclass(frozen=True)
@@ -237,7 +508,9 @@ def load_plan(path: str | Path) -> FaultPlan:
         raise FaultPlanError(str(p), f"not UTF-8 text (byte {exc.start})") from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
-        raise FaultPlanError(f"{p}:{mark.line + 1 if mark else '?'}", f"YAML syntax error: {exc.problem}") from None
+        raise FaultPlanError(
+            f"{p}:{mark.line + 1 if mark else '?'}", f"YAML syntax error: {exc.problem}"
+        ) from None
     except (yaml.YAMLError, RecursionError) as exc:
         raise FaultPlanError(str(p), f"YAML error: {type(exc).__name__}") from None
     return plan_from_dict(data, str(p), default_name=p.stem)
@@ -264,7 +537,9 @@ def plan_from_dict(data: Any, where: str, *, default_name: str = "plan") -> Faul
 def _no_extra(d: dict, allowed: set[str], path: str, bad) -> None:
     for key in d:
         if key not in allowed:
-            raise bad(f"{path}.{key}" if path else str(key), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            raise bad(
+                f"{path}.{key}" if path else str(key), f"unknown key (allowed: {', '.join(sorted(allowed))})"
+            )
 
 
 def _number(v: Any, path: str, bad, *, lo: float, hi: float, integer: bool = False) -> Any:
@@ -300,15 +575,30 @@ def _fault(d: Any, path: str, bad) -> Fault:
                 raise bad(f"{path}.params.{k}", f"{v!r}: must be a string")
         else:
             hi = 3600.0 if k == "duration_s" else 1000
-            _number(v, f"{path}.params.{k}", bad, lo=0 if k == "duration_s" else 1, hi=hi, integer=PARAMS[k] is int)
+            _number(
+                v,
+                f"{path}.params.{k}",
+                bad,
+                lo=0 if k == "duration_s" else 1,
+                hi=hi,
+                integer=PARAMS[k] is int,
+            )
     if device == "feeder" and "motor" in params and params["motor"] not in (1, 2):
         raise bad(f"{path}.params.motor", f"{params['motor']!r}: must be 1 or 2")
-    return Fault(device, d["kind"], _trigger(d["trigger"], f"{path}.trigger", device, bad), times, tuple(sorted(params.items())))
+    return Fault(
+        device,
+        d["kind"],
+        _trigger(d["trigger"], f"{path}.trigger", device, bad),
+        times,
+        tuple(sorted(params.items())),
+    )
 
 
 def _trigger(d: Any, path: str, device: str, bad) -> Trigger:
     if not isinstance(d, dict):
-        raise bad(path, "must be a mapping: {at_step, part} | {on_command, nth} | {after_s} | {probability, seed}")
+        raise bad(
+            path, "must be a mapping: {at_step, part} | {on_command, nth} | {after_s} | {probability, seed}"
+        )
     forms = [k for k in ("at_step", "on_command", "after_s", "probability") if k in d]
     if len(forms) != 1:
         raise bad(path, "exactly one of at_step, on_command, after_s, probability")
@@ -322,7 +612,10 @@ def _trigger(d: Any, path: str, device: str, bad) -> Trigger:
         return Trigger(at_step=d["at_step"], part=part)
     if form == "on_command":
         if d["on_command"] not in (*COMMANDS[device], "*"):
-            raise bad(f"{path}.on_command", f"{d['on_command']!r}: {device} commands are {', '.join(COMMANDS[device])}, *")
+            raise bad(
+                f"{path}.on_command",
+                f"{d['on_command']!r}: {device} commands are {', '.join(COMMANDS[device])}, *",
+            )
         nth = _number(d.get("nth", 1), f"{path}.nth", bad, lo=1, hi=1_000_000, integer=True)
         return Trigger(on_command=d["on_command"], nth=nth)
     if form == "after_s":

@@ -14,9 +14,8 @@ from __future__ import annotations
 import asyncio
 import itertools
 import time
-from dataclasses import dataclass, field
-
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 from adapters.errors import (
     DeviceError,
@@ -297,8 +296,14 @@ class SimIO:
 
 #: device role -> the in-process operation names, as the plan's command vocabulary (``fault_plan.COMMANDS``)
 _OPS = {
-    "robot": {"move_to": "move", "gripper": "gripper", "state": "state", "set_speed": "set_speed",
-              "connect": "connect", "pose": "state"},
+    "robot": {
+        "move_to": "move",
+        "gripper": "gripper",
+        "state": "state",
+        "set_speed": "set_speed",
+        "connect": "connect",
+        "pose": "state",
+    },
     "feeder_camera": {"grab": "grab", "open": "open"},
     "inspection_camera": {"grab": "grab", "open": "open"},
     "io": {"read_inputs": "read_inputs", "connect": "connect", "set_gripper_valve": "write"},
@@ -415,7 +420,9 @@ class PlanInjector:
         if k == "incomplete_frames":
             raise IncompleteFrame(dev.name, f"{f.row.effect} (fault plan)")
         if k in ("modbus_exception", "gateway_exception") and command == "read_inputs":
-            raise DeviceFault(dev.name, f"{f.row.effect} (fault plan)", code=f.param("code", f.row.device_code))
+            raise DeviceFault(
+                dev.name, f"{f.row.effect} (fault plan)", code=f.param("code", f.row.device_code)
+            )
 
     def _expire(self, now: float) -> None:
         ended = [f for t, f in self._lasting if t <= now]

@@ -8,7 +8,9 @@ Where PostgreSQL is not installed the PostgreSQL variants are skipped with the r
 A developer's machine may lack ``../shared/data/real``, a network namespace or Aravis, and such tests skip
 there with the reason. In CI (``CI=true``) the same skip fails the test: a test is one of those when it
 carries a marker of :data:`CI_REQUIRED_MARKERS` or its skip reason starts with one of
-:data:`CI_REQUIRED_REASONS`.
+:data:`CI_REQUIRED_REASONS`. One exception: the real images are not part of the repository, so where the
+folder itself is absent (``tests/real_data.py`` says where it is looked for) their tests skip in CI too, and
+the run ends with a warning that counts them. Where the folder is there, a skipped real-data test fails.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import itertools
 import os
 
 import pytest
+from real_data import REAL
 
 _counter = itertools.count(1)
 
@@ -29,6 +32,11 @@ CI_REQUIRED_REASONS: tuple[str, ...] = (
     "wire-level cell cannot run here",
     "Aravis/GI not importable",
 )
+#: The markers and reasons of the real-image tests (excused in CI only while the folder is absent).
+REAL_DATA_MARKER = "real_data"
+REAL_DATA_REASONS: tuple[str, ...] = CI_REQUIRED_REASONS[:2]
+#: Real-image tests that skipped in CI because the folder is absent (for the warning at the end).
+_excused: list[str] = []
 
 
 def in_ci() -> bool:
@@ -49,6 +57,10 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
         return
     reason = _skip_reason(report)
     markers = [m for m in CI_REQUIRED_MARKERS if item.get_closest_marker(m) is not None]
+    real_data = REAL_DATA_MARKER in markers or reason.startswith(REAL_DATA_REASONS)
+    if real_data and not REAL.is_dir():
+        _excused.append(item.nodeid)
+        return
     if markers or reason.startswith(CI_REQUIRED_REASONS):
         why = f"marked {', '.join(markers)}" if markers else "needs what CI provides"
         report.outcome = "failed"
@@ -81,3 +93,13 @@ def trace_db(request, tmp_path) -> str:
     if request.param == "sqlite":
         return str(tmp_path / "cell.db")
     return request.getfixturevalue("pg_url")
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if _excused:
+        terminalreporter.write_line(
+            f"WARNING: {len(_excused)} real-image tests did not run in CI: {REAL} is absent "
+            "(set CELL_REAL_DATA_DIR or put the data beside the repository)",
+            yellow=True,
+            bold=True,
+        )

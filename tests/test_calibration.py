@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import yaml
+from real_data import REAL
 
 from cell.cli import main
 from vision.calibration import (
@@ -29,7 +29,6 @@ from vision.calibration import (
 )
 from vision.imageio import read_gray, write_image_atomic
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 LEFT04 = REAL / "calibration" / "FxIS_opencv_cb_left04.jpg"
 
 K_TRUE = np.array([[820.0, 0.0, 515.0], [0.0, 818.0, 380.0], [0.0, 0.0, 1.0]])

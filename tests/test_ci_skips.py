@@ -59,11 +59,19 @@ REQUIRED = (
 )
 
 
-def run_tiny(tmp_path: Path, ci: str | None) -> tuple[int, dict[str, str], str]:
-    """Exit code, outcome per test (passed, failed, skipped, xfail) and the text pytest printed."""
+def run_tiny(
+    tmp_path: Path, ci: str | None, *, real_data_present: bool = True
+) -> tuple[int, dict[str, str], str]:
+    """Exit code, outcome per test (passed, failed, skipped, xfail) and the text pytest printed. The real-image
+    folder the conftest looks for is a scratch one, there or not."""
     shutil.copy(TESTS / "conftest.py", tmp_path / "conftest.py")
+    shutil.copy(TESTS / "real_data.py", tmp_path / "real_data.py")
     (tmp_path / "test_tiny.py").write_text(TINY)
+    real = tmp_path / "real"
+    if real_data_present:
+        real.mkdir()
     env = {k: v for k, v in os.environ.items() if k != "CI"}
+    env["CELL_REAL_DATA_DIR"] = str(real)
     if ci is not None:
         env["CI"] = ci
     junit = tmp_path / "junit.xml"
@@ -116,3 +124,14 @@ def test_outside_ci_the_same_tests_skip_with_their_reason(tmp_path, ci):
     assert {name: got.get(name) for name in REQUIRED} == dict.fromkeys(REQUIRED, "skipped"), out
     assert (got["test_other_skip"], got["test_passes"], got["test_xfail"]) == ("skipped", "passed", "xfail")
     assert "real data not available: ../shared/data/real/x.png" in out
+
+
+def test_in_ci_without_the_real_image_folder_its_tests_skip_with_a_warning(tmp_path):
+    # the images are not part of the repository: their absence is said, the other required skips still fail
+    code, got, out = run_tiny(tmp_path, "true", real_data_present=False)
+    assert code == 1, out
+    real_image_tests = ("test_marked_real_data", "test_real_data_by_reason")
+    assert {name: got[name] for name in real_image_tests} == dict.fromkeys(real_image_tests, "skipped"), out
+    others = [name for name in REQUIRED if name not in real_image_tests]
+    assert {name: got[name] for name in others} == dict.fromkeys(others, "failed"), out
+    assert f"WARNING: 2 real-image tests did not run in CI: {tmp_path / 'real'} is absent" in out

@@ -9,13 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from real_data import REAL
 
 from cell.cli import main
 from vision.identify import IdentifyParams, identify
 from vision.imageio import read_gray, write_image_atomic
 from vision.overlay import COLOURS_BGR, draw_identification
-
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
 def _run(capsys, *argv: str) -> tuple[int, str, str]:

@@ -41,9 +41,24 @@ def test_a_killed_feeder_before_start_is_named_not_no_lot(tmp_path, capsys):
     from cell.cli import main
 
     plan = tmp_path / "p.yaml"
-    plan.write_text("faults: [{device: feeder, kind: killed, trigger: {on_command: init}, params: {duration_s: 60}}]")
-    rc = main(["run", "--sim", "--parts", "1", "--faults", str(plan), "--db", str(tmp_path / "c.db"), "--quiet",
-               "--log", str(tmp_path / "l.jsonl")])
+    plan.write_text(
+        "faults: [{device: feeder, kind: killed, trigger: {on_command: init}, params: {duration_s: 60}}]"
+    )
+    rc = main(
+        [
+            "run",
+            "--sim",
+            "--parts",
+            "1",
+            "--faults",
+            str(plan),
+            "--db",
+            str(tmp_path / "c.db"),
+            "--quiet",
+            "--log",
+            str(tmp_path / "l.jsonl"),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1, err
     assert "never started" in err and "feeder" in err and "DEVICE_DISCONNECTED" in err and "no lot" not in err

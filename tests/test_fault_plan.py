@@ -34,7 +34,12 @@ def test_a_plan_loads_into_frozen_dataclasses(tmp_path):
     assert plan.name == "two" and len(plan.faults) == 2
     a, b = plan.faults
     assert (a.device, a.kind, a.trigger.at_step, a.trigger.part, a.times, a.param("motor")) == (
-        "feeder", "servo_error", "flip", 3, 2, 1,
+        "feeder",
+        "servo_error",
+        "flip",
+        3,
+        2,
+        1,
     )
     assert b.trigger.form == "after_s" and b.duration_s == 0.5 and b.row.lasting
     with pytest.raises(AttributeError):
@@ -44,17 +49,41 @@ def test_a_plan_loads_into_frozen_dataclasses(tmp_path):
 
 BAD = [
     ("faults: 3", "p.yaml: faults: required: a list"),
-    ("faults: [{device: arm, kind: timeout, trigger: {after_s: 1}}]", "faults[0].device: 'arm': must be one of"),
-    ("faults: [{device: robot, kind: servo_error, trigger: {after_s: 1}}]", "faults[0].kind: 'servo_error': robot kinds are"),
+    (
+        "faults: [{device: arm, kind: timeout, trigger: {after_s: 1}}]",
+        "faults[0].device: 'arm': must be one of",
+    ),
+    (
+        "faults: [{device: robot, kind: servo_error, trigger: {after_s: 1}}]",
+        "faults[0].kind: 'servo_error': robot kinds are",
+    ),
     ("faults: [{device: robot, kind: timeout}]", "faults[0].trigger: required field is missing"),
     ("faults: [{device: robot, kind: timeout, trigger: {after_s: 1, at_step: pick}}]", "exactly one of"),
     ("faults: [{device: robot, kind: timeout, trigger: {at_step: pik}}]", "faults[0].trigger.at_step: 'pik'"),
-    ("faults: [{device: robot, kind: timeout, trigger: {probability: 1.5}}]", "trigger.probability: 1.5: must be within 0..1"),
-    ("faults: [{device: robot, kind: timeout, trigger: {after_s: .nan}}]", "trigger.after_s: nan: must be within"),
-    ("faults: [{device: robot, kind: timeout, trigger: {on_command: flip}}]", "trigger.on_command: 'flip': robot commands are"),
-    ("faults: [{device: robot, kind: timeout, trigger: {after_s: 1}, times: 0}]", "faults[0].times: 0: must be within"),
-    ("faults: [{device: robot, kind: timeout, trigger: {after_s: 1}, params: {volts: 3}}]", "params.volts: unknown key"),
-    ("faults: [{device: feeder, kind: servo_error, trigger: {after_s: 1}, params: {motor: 3}}]", "params.motor: 3: must be 1 or 2"),
+    (
+        "faults: [{device: robot, kind: timeout, trigger: {probability: 1.5}}]",
+        "trigger.probability: 1.5: must be within 0..1",
+    ),
+    (
+        "faults: [{device: robot, kind: timeout, trigger: {after_s: .nan}}]",
+        "trigger.after_s: nan: must be within",
+    ),
+    (
+        "faults: [{device: robot, kind: timeout, trigger: {on_command: flip}}]",
+        "trigger.on_command: 'flip': robot commands are",
+    ),
+    (
+        "faults: [{device: robot, kind: timeout, trigger: {after_s: 1}, times: 0}]",
+        "faults[0].times: 0: must be within",
+    ),
+    (
+        "faults: [{device: robot, kind: timeout, trigger: {after_s: 1}, params: {volts: 3}}]",
+        "params.volts: unknown key",
+    ),
+    (
+        "faults: [{device: feeder, kind: servo_error, trigger: {after_s: 1}, params: {motor: 3}}]",
+        "params.motor: 3: must be 1 or 2",
+    ),
     ("faults: []\nextra: 1", "p.yaml: extra: unknown key"),
     ("faults: [\n", "p.yaml:2: YAML syntax error"),
 ]

@@ -8,11 +8,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from real_data import REAL
 
 from vision.errors import VisionInputError
 from vision.identify import TABLE_DTYPE, IdentifyParams, identify, match_points
-
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
 def _real(name: str) -> Path:

@@ -9,11 +9,12 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from real_data import REAL
 
 from cell.cli import main
 
 HERE = Path(__file__).resolve().parent
-REAL = HERE.parents[0].parent / "shared" / "data" / "real"
+
 LABELS = HERE / "fixtures" / "real"
 
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from real_data import REAL
 
 from sim_adapters import render
 from sim_adapters.render import (
@@ -21,7 +21,6 @@ from sim_adapters.render import (
     render_feeder,
 )
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 G = WasherGeometry.kartridge()
 
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from real_data import REAL
 
 from cell.cli import main
 from sim_adapters.render import Lighting, render_closeup
@@ -28,7 +28,6 @@ from vision.teeth import (
     j_last_index,
 )
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 CLOSEUP = REAL / "closeup" / "VisionDemo_sw_closeup.png"
 
 

@@ -328,7 +328,9 @@ def test_power_off_and_unreachable_faults():
         async with sim_and_robot(reach=ReachBox(0, 600, -300, 300, 0, 600)) as (sim, robot, tr):
             with pytest.raises(DeviceFault) as info:
                 await robot.move_to(Pose(700.0, 0.0, 300.0))  # inside the cell envelope, outside reach
-            assert info.value.code == "E_UNREACHABLE" and "outside the cell workspace box" in info.value.detail
+            assert (
+                info.value.code == "E_UNREACHABLE" and "outside the cell workspace box" in info.value.detail
+            )
             assert not robot.known
             await robot.state()
             sim.set_power(False)

@@ -4,6 +4,7 @@ semantics and to the adapter's skill table; the simulator models the same semant
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import re
 import socket
 import struct
@@ -194,10 +195,9 @@ def test_a_client_from_another_address_is_closed_unanswered():
             reader, writer = await asyncio.open_connection("127.0.0.1", sim.port)
             writer.write(b"r1:move_to:400,0,300,0,180,0\r\n")
             await writer.drain()
-            try:
+            # closed while our request was unread: a reset, no reply either way
+            with contextlib.suppress(ConnectionResetError):
                 assert await asyncio.wait_for(reader.read(), 5) == b""
-            except ConnectionResetError:
-                pass  # closed while our request was unread: a reset, no reply either way
             assert sim.refused_clients == 1 and sim.received == []
         finally:
             await sim.stop()

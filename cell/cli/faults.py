@@ -28,7 +28,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(Unhold after a hold) once the fault's cause is gone. Each row: end state, alarm, where every washer "
         "is per twin and per DB, recovery, pass/fail. Exit 1 if any row fails.",
     )
-    m.add_argument("--filter", action="append", default=[], metavar="GLOB", help="rows whose device/kind/step/attempt match (repeatable)")
+    m.add_argument(
+        "--filter",
+        action="append",
+        default=[],
+        metavar="GLOB",
+        help="rows whose device/kind/step/attempt match (repeatable)",
+    )
     m.add_argument("--sample", type=int, help="only N rows spread over the kinds")
     m.add_argument("--json", action="store_true", help="one JSON object with every row")
     m.set_defaults(func=cmd_matrix)
@@ -84,11 +90,20 @@ def cmd_matrix(args: argparse.Namespace) -> int:
             )
     wall = time.perf_counter() - t0
     passed = sum(r["pass"] for r in out)
-    summary = {"rows": len(out), "passed": passed, "pass_pct": round(100 * passed / len(out), 1), "wall_s": round(wall, 1)}
+    summary = {
+        "rows": len(out),
+        "passed": passed,
+        "pass_pct": round(100 * passed / len(out), 1),
+        "wall_s": round(wall, 1),
+    }
     if args.json:
-        na = [{"device": n.device, "kind": n.kind, "step": n.step, "reason": n.reason} for n in not_applicable]
+        na = [
+            {"device": n.device, "kind": n.kind, "step": n.step, "reason": n.reason} for n in not_applicable
+        ]
         print(json.dumps({**summary, "results": out, "not_applicable": na}))
     else:
-        print(f"not applicable: {len(not_applicable)} device x kind x step combinations (--json lists them with the reason)")
+        print(
+            f"not applicable: {len(not_applicable)} device x kind x step combinations (--json lists them with the reason)"
+        )
         print(f"{passed}/{len(out)} rows pass ({summary['pass_pct']} %), {wall:.1f} s", file=sys.stderr)
     return 0 if passed == len(out) else 1
