@@ -41,7 +41,7 @@ from adapters.errors import (
     ProtocolError,
 )
 from adapters.protocols import FeederAction, FeederResult
-from adapters.transport import LineTransport
+from adapters.transport import CR, LineTransport, RecordingTransport, TranscriptRecorder
 
 # --- protocol data ----------------------------------------------------------------------------------------
 
@@ -80,6 +80,8 @@ ACTIONS: dict[FeederAction, ActionSpec] = {
 }
 ACTION_BY_NUMBER: dict[int, FeederAction] = {spec.number: a for a, spec in ACTIONS.items()}
 
+#: Line terminator both ways (protocols.md §1.1).
+EOL = CR
 CMD_INIT = "x=16"
 CMD_RESET = "x=30"
 
@@ -252,9 +254,8 @@ def validate_run(action: FeederAction | str, reps: int | None, speed: int | None
 class AnyfeedFeeder:
     """``adapters.protocols.Feeder`` for the anyfeed SX240 over a :class:`LineTransport`.
 
-    ``transcript``, when given a list, receives every wire event as ``(direction, line, t_s)`` with
-    direction ``"tx"`` (sent), ``"rx"`` (received while waiting for a reply) or ``"drop"`` (stale input
-    discarded before a command) and ``t_s`` seconds since the driver was created.
+    ``transcript``, when given, records every wire event (the transport is wrapped in a
+    :class:`adapters.transport.RecordingTransport`).
     """
 
     def __init__(
@@ -263,14 +264,15 @@ class AnyfeedFeeder:
         *,
         name: str = "feeder",
         timing: FeederTiming | None = None,
-        transcript: list[tuple[str, str, float]] | None = None,
+        transcript: TranscriptRecorder | None = None,
     ) -> None:
         self.name = name
-        self.transport = transport
+        self.transport: LineTransport = (
+            transport if transcript is None else RecordingTransport(transport, transcript)
+        )
         self.timing = timing or FeederTiming()
         self.transcript = transcript
         self._lock = asyncio.Lock()
-        self._t0 = time.monotonic()
         self._readiness = Readiness.UNINITIALIZED
         self._fault: str | None = None  # the message of a latched fault, while FAULTED
         # Per action: the value asked for last (what ``None`` means) and the value the feeder confirmed.
@@ -411,10 +413,6 @@ class AnyfeedFeeder:
 
     # -- internals -----------------------------------------------------------------------------------------
 
-    def _record(self, direction: str, line: str) -> None:
-        if self.transcript is not None:
-            self.transcript.append((direction, line, round(time.monotonic() - self._t0, 6)))
-
     def _forget(self, readiness: Readiness, fault: str | None = None) -> None:
         self._readiness, self._fault = readiness, fault
         if readiness in (Readiness.UNINITIALIZED, Readiness.UNKNOWN):
@@ -453,11 +451,12 @@ class AnyfeedFeeder:
         while time.monotonic() < give_up:
             try:
                 line = await self.transport.read_line(self.timing.settle_s)
-            except TimeoutError:
+            except DeviceTimeout:
                 return
+            except ProtocolError:
+                continue  # an over-long line is noise like any other here: keep waiting for quiet
             except Disconnected as exc:
                 raise await self._lost(exc, "waiting for a quiet line") from exc
-            self._record("drop", line)
             self._log.debug("feeder.drop", line=line if line.isprintable() else ascii(line))
 
     async def _exchange(self, cmd: WireCommand) -> Exchange:
@@ -480,10 +479,8 @@ class AnyfeedFeeder:
             self._forget(Readiness.UNKNOWN)
             raise Disconnected(self.name, "transport is not open; call init() to reconnect")
         for stale in await tr.drain_input():
-            self._record("drop", stale)
-            self._log.debug("feeder.drop", line=stale)
+            self._log.debug("feeder.drop", line=stale if stale.isprintable() else ascii(stale))
         self._log.debug("feeder.tx", line=cmd.line, purpose=cmd.purpose, timeout_s=cmd.timeout_s)
-        self._record("tx", cmd.line)
         t_sent = time.monotonic()
         await tr.write_line(cmd.line)
         deadline = t_sent + cmd.timeout_s
@@ -504,7 +501,10 @@ class AnyfeedFeeder:
             limit = deadline if settle_until is None else min(deadline, settle_until)
             try:
                 line = await tr.read_line(max(0.0, limit - time.monotonic()))
-            except TimeoutError:
+            except ProtocolError as exc:  # a line the transport refused (too long): garbage like any other
+                fail(ProtocolError(self.name, exc.detail), Needs.INIT)
+                continue
+            except DeviceTimeout:
                 if failures:
                     complete = False  # the other motor never finished its report
                     break
@@ -516,7 +516,6 @@ class AnyfeedFeeder:
                     f"no complete reply to {cmd.line!r} within {cmd.timeout_s:.2f} s (got {got}); "
                     "feeder state unknown, init required",
                 ) from None
-            self._record("rx", line)
             self._log.debug("feeder.rx", line=line if line.isprintable() else ascii(line))
             text = line.strip()
             if not text:

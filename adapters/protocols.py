@@ -88,14 +88,18 @@ class Pose:
 @dataclass(frozen=True)
 class RobotState:
     """What the robot reports about itself. ``known`` is False after a timeout or reconnect until the
-    controller has answered a state query: motion must not be resent blindly."""
+    controller has answered a state query: motion must not be resent blindly.
+
+    ``None`` in a field means the robot did not say (a reply without that field, or a server that cannot
+    report it): unknown, never a default. ``error_code`` None means no error was reported.
+    """
 
     known: bool
-    power_on: bool = False
-    estop: bool = False
-    moving: bool = False
-    program_running: bool = False
-    speed_pct: int = 0
+    power_on: bool | None = None
+    estop: bool | None = None
+    moving: bool | None = None
+    program_running: bool | None = None
+    speed_pct: int | None = None
     error_code: str | None = None
 
 

@@ -28,26 +28,23 @@ Safety rules (the reason this module is more than a socket wrapper):
   the controller (superset) or the operator called :meth:`VPlusRobot.confirm_state` (legacy). No motion is
   ever resent by the adapter.
 
-Layers: :class:`TcpLineTransport` (connection + CR LF framing) below :class:`VPlusRobot` (ids, grammar,
-timeouts, state). Any object with the :class:`LineTransport` methods can replace the TCP transport (tests use a
-scripted one to replay recorded transcripts).
+Layers: :class:`adapters.transport.TcpLineTransport` (connection + CR LF framing, the transport layer
+shared with the feeder) below :class:`VPlusRobot` (ids, grammar, timeouts, state). Any
+:class:`adapters.transport.LineTransport` can replace the TCP one (tests replay recorded transcripts with
+``ScriptedTransport(..., eol=EOL)``).
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import itertools
 import math
-import os
 import random
 import re
 import string
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Protocol
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import structlog
 
@@ -60,6 +57,7 @@ from adapters.errors import (
     ProtocolError,
 )
 from adapters.protocols import Pose, RobotState
+from adapters.transport import CRLF, LineTransport, RecordingTransport, TcpLineTransport, TranscriptRecorder
 
 __all__ = [
     "DEFAULT_PORT",
@@ -69,25 +67,24 @@ __all__ = [
     "SKILL_ARGS",
     "SUPERSET_SKILLS",
     "VIPER_S850_ENVELOPE",
+    "EOL",
     "DoneReply",
     "ErrorReply",
-    "LineTransport",
     "RobotStateUnknown",
     "StateReply",
-    "TcpLineTransport",
-    "TranscriptRecorder",
     "VPlusRobot",
     "VPlusTimeouts",
     "WorkspaceEnvelope",
     "approach_pose",
     "format_request",
-    "iter_transcript",
     "parse_reply",
     "sequential_ids",
     "tool_z_axis",
 ]
 
 DEFAULT_PORT = 1234
+#: Line terminator both ways (the server accepts a bare LF too; the transport strips the CR).
+EOL = CRLF
 #: V+ strings hold at most 128 characters; keep a margin for the CR LF and the server's own prefixing.
 MAX_LINE_BYTES = 120
 _ID_RE = re.compile(r"^[A-Za-z0-9]{1,8}$")
@@ -326,14 +323,24 @@ class StateReply:
     fields: dict[str, str]
 
     def to_state(self) -> RobotState:
-        def flag(key: str) -> bool:
-            return self.fields.get(key, "0").strip() not in ("0", "")
+        """The state this reply reports. A field the reply lacks is ``None`` (unknown), never a default;
+        a field with a value outside its grammar raises ValueError naming it."""
 
-        err = self.fields.get("err", "0").strip()
-        try:
-            speed = int(round(float(self.fields.get("speed", "0"))))
-        except ValueError:
-            speed = 0
+        def flag(key: str) -> bool | None:
+            value = self.fields.get(key)
+            if value is None:
+                return None
+            if value not in ("0", "1"):
+                raise ValueError(f"state field {key}={value!a} is not 0 or 1")
+            return value == "1"
+
+        speed: int | None = None
+        if "speed" in self.fields:
+            text = self.fields["speed"]
+            if not _INT_RE.match(text) or not 0 <= int(text) <= 100:
+                raise ValueError(f"state field speed={text!a} is not an integer 0..100")
+            speed = int(text)
+        err = self.fields.get("err", "")
         return RobotState(
             known=True,
             power_on=flag("power"),
@@ -347,25 +354,42 @@ class StateReply:
 
 Reply = DoneReply | ErrorReply | StateReply
 
+#: Numbers as the server writes them (``$ENCODE`` decimals; an exponent is tolerated). Python's float()
+#: alone would also take ``nan``, ``inf``, ``1_0`` and surrounding blanks, none of which a controller sends.
+_NUMBER_RE = re.compile(r"^[+-]?[0-9]+(\.[0-9]*)?([eE][+-]?[0-9]+)?$")
+_INT_RE = re.compile(r"^[0-9]{1,3}$")
+_CODE_RE = re.compile(r"^[A-Z][A-Z0-9_]*(:-?[0-9]+)?$")
+POSE_FIELDS = ("x_mm", "y_mm", "z_mm", "yaw_deg", "pitch_deg", "roll_deg")
+
+
+def _number(field_name: str, text: str, line: str) -> float:
+    if not _NUMBER_RE.match(text):
+        raise ValueError(f"field {field_name} = {text!a} is not a number: {line!a}")
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"field {field_name} = {text!a} is not a finite number: {line!a}")
+    return value
+
 
 def parse_reply(line: str) -> Reply:
-    """Parse one reply line (without CR LF). Raises ValueError with the reason when it does not parse."""
+    """Parse one reply line (without CR LF). Raises ValueError with the reason (naming the field where one
+    is wrong) when it does not parse."""
+    if not line.isascii() or not line.isprintable():
+        raise ValueError(f"reply holds non-ASCII or control characters: {line!a}")
     parts = line.split(":", 2)
     if len(parts) < 3 or not _ID_RE.match(parts[0]):
-        raise ValueError(f"not '<id>:<status>:...': {line!r}")
+        raise ValueError(f"not '<id>:<status>:...': {line!a}")
     req_id, status, rest = parts
     if status == "done":
         times, sep, values = rest.partition(":")
         t = times.split(",")
         if not sep or len(t) != 2:
-            raise ValueError(f"done reply without '<t_recv>,<t_done>:<pose>': {line!r}")
-        try:
-            nums = tuple(float(v) for v in values.split(","))
-            t_recv, t_done = float(t[0]), float(t[1])
-        except ValueError:
-            raise ValueError(f"non-numeric field in done reply: {line!r}") from None
-        if len(nums) != 6:
-            raise ValueError(f"done reply carries {len(nums)} values, expected 6: {line!r}")
+            raise ValueError(f"done reply without '<t_recv>,<t_done>:<pose>': {line!a}")
+        texts = values.split(",")
+        if len(texts) != 6:
+            raise ValueError(f"done reply carries {len(texts)} values, expected 6: {line!a}")
+        t_recv, t_done = _number("t_recv", t[0], line), _number("t_done", t[1], line)
+        nums = tuple(_number(name, v, line) for name, v in zip(POSE_FIELDS, texts, strict=True))
         return DoneReply(req_id, t_recv, t_done, nums)
     if status == "error":
         code, _, text = rest.partition(":")
@@ -373,17 +397,21 @@ def parse_reply(line: str) -> Reply:
             number, _, text = text.partition(":")
             code = f"E_VPLUS:{number}"
         if not code:
-            raise ValueError(f"error reply without a code: {line!r}")
+            raise ValueError(f"error reply without a code: {line!a}")
+        if not _CODE_RE.match(code):
+            raise ValueError(f"error reply code {code!a} is not a code: {line!a}")
         return ErrorReply(req_id, code, text)
     if status == "state":
         fields: dict[str, str] = {}
         for item in rest.split(","):
             key, eq, value = item.partition("=")
             if not eq:
-                raise ValueError(f"state field {item!r} is not key=value: {line!r}")
+                raise ValueError(f"state field {item!a} is not key=value: {line!a}")
             fields[key.strip()] = value.strip()
-        return StateReply(req_id, fields)
-    raise ValueError(f"unknown reply status {status!r}: {line!r}")
+        state = StateReply(req_id, fields)
+        state.to_state()  # a value outside its grammar is a bad reply, found here and not later
+        return state
+    raise ValueError(f"unknown reply status {status!a}: {line!a}")
 
 
 def sequential_ids(prefix: str = "") -> Callable[[], str]:
@@ -404,137 +432,6 @@ def _random_ids() -> Callable[[], str]:
     # in the controller's log; within one instance the counter makes them unique.
     prefix = "".join(random.choice(string.ascii_letters) for _ in range(3))
     return sequential_ids(prefix)
-
-
-# --------------------------------------------------------------------------------------------------------
-# Transcript recording
-
-
-@dataclass
-class TranscriptRecorder:
-    """Records every line on the wire: ``(">", line)`` sent by the host, ``("<", line)`` from the robot.
-
-    ``write(path, header)`` stores them as a transcript file (``# `` header lines, then ``> ``/``< `` lines),
-    written to a temporary name and renamed.
-    """
-
-    lines: list[tuple[str, str]] = field(default_factory=list)
-
-    def record(self, direction: str, line: str) -> None:
-        self.lines.append((direction, line))
-
-    def mark(self, note: str) -> None:
-        """A comment line in the transcript (e.g. the adapter call that produced the following lines)."""
-        self.lines.append(("#", note))
-
-    def text(self, header: str = "") -> str:
-        out = [f"# {h}" if h else "#" for h in header.splitlines()]
-        out += [f"{d} {line}" for d, line in self.lines]
-        return "\n".join(out) + "\n"
-
-    def write(self, path: str | Path, header: str = "") -> None:
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(self.text(header), encoding="ascii")
-        os.replace(tmp, path)
-
-
-# --------------------------------------------------------------------------------------------------------
-# Transport
-
-
-class LineTransport(Protocol):
-    """A connection carrying CR LF terminated ASCII lines."""
-
-    @property
-    def is_open(self) -> bool: ...
-
-    async def open(self) -> None: ...
-
-    async def write_line(self, line: str) -> None:
-        """Send ``line`` plus CR LF in one write."""
-
-    async def read_line(self, timeout_s: float) -> str:
-        """Next line without its terminator; raises DeviceTimeout or Disconnected."""
-
-    async def close(self) -> None: ...
-
-
-class TcpLineTransport:
-    """asyncio TCP client with CR LF framing; a bare LF is accepted too (the terminator is stripped)."""
-
-    def __init__(
-        self, host: str, port: int, *, device: str = "robot", connect_timeout_s: float = 2.0
-    ) -> None:
-        self.host, self.port, self.device = host, port, device
-        self.connect_timeout_s = connect_timeout_s
-        self._reader: asyncio.StreamReader | None = None
-        self._writer: asyncio.StreamWriter | None = None
-
-    @property
-    def is_open(self) -> bool:
-        return self._writer is not None and not self._writer.is_closing()
-
-    async def open(self) -> None:
-        await self.close()
-        where = f"{self.host}:{self.port}"
-        try:
-            self._reader, self._writer = await asyncio.wait_for(
-                asyncio.open_connection(self.host, self.port), self.connect_timeout_s
-            )
-        except TimeoutError:
-            raise DeviceTimeout(
-                self.device, f"no TCP connection to {where} within {self.connect_timeout_s:g} s"
-            ) from None
-        except ConnectionRefusedError:
-            raise Disconnected(
-                self.device,
-                f"connection to {where} refused: is the V+ server program running?",
-                code="ECONNREFUSED",
-            ) from None
-        except OSError as exc:
-            raise Disconnected(self.device, f"cannot connect to {where}: {exc}") from None
-
-    async def write_line(self, line: str) -> None:
-        if self._writer is None or self._writer.is_closing():
-            raise Disconnected(self.device, "not connected")
-        try:
-            self._writer.write(line.encode("ascii") + b"\r\n")
-            await self._writer.drain()
-        except (ConnectionError, OSError) as exc:
-            await self.close()
-            raise Disconnected(self.device, f"write failed: {exc}") from None
-
-    async def read_line(self, timeout_s: float) -> str:
-        if self._reader is None:
-            raise Disconnected(self.device, "not connected")
-        try:
-            raw = await asyncio.wait_for(self._reader.readuntil(b"\n"), timeout_s)
-        except TimeoutError:
-            raise DeviceTimeout(self.device, f"no reply within {timeout_s:.1f} s") from None
-        except asyncio.IncompleteReadError as exc:
-            await self.close()
-            tail = f" (partial line {exc.partial!r})" if exc.partial else ""
-            raise Disconnected(
-                self.device, f"connection closed by the controller{tail}", code="EOF"
-            ) from None
-        except asyncio.LimitOverrunError:
-            await self.close()
-            raise ProtocolError(self.device, "reply line longer than the stream limit") from None
-        except (ConnectionError, OSError) as exc:
-            await self.close()
-            raise Disconnected(self.device, f"read failed: {exc}") from None
-        try:
-            return raw.decode("ascii").rstrip("\r\n")
-        except UnicodeDecodeError:
-            raise ProtocolError(self.device, f"non-ASCII reply {raw!r}") from None
-
-    async def close(self) -> None:
-        writer, self._writer, self._reader = self._writer, None, None
-        if writer is not None:
-            writer.close()
-            with contextlib.suppress(TimeoutError, ConnectionError, OSError):
-                await asyncio.wait_for(writer.wait_closed(), 1.0)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -581,8 +478,15 @@ class VPlusRobot:
         self.envelope = envelope
         self.timeouts = timeouts or VPlusTimeouts()
         self._transport: LineTransport = transport or TcpLineTransport(
-            host, port, device=name, connect_timeout_s=self.timeouts.connect_s
+            host,
+            port,
+            name=name,
+            eol=EOL,
+            connect_timeout_s=self.timeouts.connect_s,
+            refused_hint="is the V+ server program running?",
         )
+        if transcript is not None:
+            self._transport = RecordingTransport(self._transport, transcript)
         self._ids = ids or _random_ids()
         self.transcript = transcript
         self._lock = asyncio.Lock()
@@ -594,6 +498,7 @@ class VPlusRobot:
         self._last_pose: Pose | None = None
         # The speed used for break estimates until the controller or set_speed tells us: low = long budget.
         self._speed_pct = assumed_speed_pct
+        self._speed_set = False
         self._log = structlog.get_logger("adapters.vplus").bind(
             device=name, host=host, port=port, mode="legacy" if legacy else "superset"
         )
@@ -661,8 +566,6 @@ class VPlusRobot:
             if not self._transport.is_open:
                 self._mark_unknown("not connected")
                 raise Disconnected(self.name, f"{skill} not sent: not connected (call connect() or state())")
-            if self.transcript is not None:
-                self.transcript.record(">", line)
             self._log.debug("vplus_send", line=line)
             try:
                 await self._transport.write_line(line)
@@ -682,13 +585,15 @@ class VPlusRobot:
                     raise DeviceTimeout(
                         self.name, f"{skill} (id {req_id}): {exc.detail}; robot state unknown"
                     ) from None
+                except ProtocolError as exc:
+                    self._abandoned.add(req_id)
+                    self._mark_unknown(f"garbled reply to {skill}")
+                    raise ProtocolError(self.name, f"{skill} (id {req_id}): {exc.detail}") from None
                 except Disconnected as exc:
                     self._mark_unknown(f"connection lost during {skill}")
                     raise Disconnected(
                         self.name, f"{skill} (id {req_id}): {exc.detail}; robot state unknown", code=exc.code
                     ) from None
-                if self.transcript is not None:
-                    self.transcript.record("<", raw)
                 self._log.debug("vplus_recv", line=raw)
                 try:
                     reply = parse_reply(raw)
@@ -709,6 +614,14 @@ class VPlusRobot:
                     self.name, f"{skill}: reply id {reply.req_id!r} does not match request id {req_id!r}"
                 )
         if isinstance(reply, DoneReply) and skill != "get_joints":
+            reason = self.envelope.violation(reply.pose)
+            if reason is not None:
+                # A controller does not report the arm outside the cell: the reply is wrong, or the arm is
+                # somewhere nothing planned for. Either way nothing may trust it or the pose it carries.
+                self._mark_unknown(f"reply pose to {skill} outside the workspace")
+                raise ProtocolError(
+                    self.name, f"{skill} (id {req_id}): reply pose {reason}", code="E_REPLY_POSE"
+                )
             self._last_pose = reply.pose
         return reply
 
@@ -775,14 +688,12 @@ class VPlusRobot:
             await self._read_state()
 
     def _legacy_state(self) -> RobotState:
-        # The legacy server cannot report power or E-stop: a live server with a known state implies both OK.
+        # The legacy server cannot report power, E-stop or motion: they are unknown, not assumed OK. What is
+        # known: its program answered, and the speed this adapter set (if it set one).
         return RobotState(
             known=self._known,
-            power_on=self._known,
-            estop=False,
-            moving=False,
             program_running=True,
-            speed_pct=self._speed_pct,
+            speed_pct=self._speed_pct if self._speed_set else None,
         )
 
     async def _read_state(self) -> RobotState:
@@ -792,7 +703,7 @@ class VPlusRobot:
         if not isinstance(reply, StateReply):
             raise ProtocolError(self.name, f"get_state: expected a state reply, got {type(reply).__name__}")
         state = reply.to_state()
-        if state.speed_pct > 0:
+        if state.speed_pct:
             self._speed_pct = state.speed_pct
         self._known = True
         self._unknown_reason = ""
@@ -892,6 +803,7 @@ class VPlusRobot:
         await self._ensure_open()
         await self._call_done("set_speed", (float(speed_pct),))
         self._speed_pct = speed_pct
+        self._speed_set = True
 
     async def reset(self) -> RobotState:
         """Clear the server's error latch (superset) and re-read the state. A reset makes the state unknown
@@ -911,10 +823,3 @@ class VPlusRobot:
         self._unknown_reason = "connection closed"
         self._last_state = RobotState(known=False)
         self._log.info("vplus_closed")
-
-
-def iter_transcript(text: str) -> Iterator[tuple[str, str]]:
-    """``(direction, line)`` pairs of a transcript file's ``> ``/``< `` lines (comments skipped)."""
-    for raw in text.splitlines():
-        if raw.startswith(("> ", "< ")):
-            yield raw[0], raw[2:]

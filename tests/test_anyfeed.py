@@ -38,7 +38,15 @@ from adapters.errors import (
     ProtocolError,
 )
 from adapters.protocols import Feeder, FeederAction
-from adapters.transport import ScriptedTransport, ScriptLine, ScriptMismatch, SerialLineTransport
+from adapters.transport import (
+    Mark,
+    ScriptedTransport,
+    ScriptMismatch,
+    SerialLineTransport,
+    TranscriptRecorder,
+    WireEvent,
+    parse_transcript,
+)
 from sim_adapters.anyfeed_sim import AnyfeedSim, parse_command
 
 TRANSCRIPTS = Path(__file__).resolve().parent / "transcripts"
@@ -124,8 +132,8 @@ def _close_feeders_and_restore_logging():
     root.setLevel(level)
 
 
-def make_feeder(port: str, **kwargs) -> tuple[AnyfeedFeeder, list]:
-    transcript: list = []
+def make_feeder(port: str, **kwargs) -> tuple[AnyfeedFeeder, TranscriptRecorder]:
+    transcript = TranscriptRecorder()
     feeder = AnyfeedFeeder(
         SerialLineTransport(port, name="feeder"),
         timing=kwargs.pop("timing", FAST),
@@ -136,12 +144,12 @@ def make_feeder(port: str, **kwargs) -> tuple[AnyfeedFeeder, list]:
     return feeder, transcript
 
 
-def sent(transcript) -> list[str]:
-    return [line for d, line, _ in transcript if d == "tx"]
+def sent(transcript: TranscriptRecorder) -> list[str]:
+    return transcript.lines("tx")
 
 
-def received(transcript) -> list[str]:
-    return [line for d, line, _ in transcript if d == "rx"]
+def received(transcript: TranscriptRecorder) -> list[str]:
+    return transcript.lines("rx")
 
 
 # --- success ----------------------------------------------------------------------------------------------
@@ -400,7 +408,7 @@ def test_motion_refused_until_initialised_on_this_connection(link):
     feeder, tr = make_feeder(port)
     with pytest.raises(NotInitialized, match="not initialised since the port was opened; call init"):
         run(feeder.dispense())
-    assert tr == [] and sim.received == []
+    assert tr.events == [] and sim.received == []
 
 
 def test_defaults_are_established_when_nothing_was_set(pty_link):
@@ -466,8 +474,15 @@ def test_late_tokens_after_a_timeout_are_not_taken_for_the_homing_reply(pty_link
         await feeder.flip(reps=1, speed=10)
 
     run(go())
-    after_timeout = tr[[line for _, line, _ in tr].index("ab[5]=10 x=5") :]
-    assert sorted(line for d, line, _ in after_timeout if d == "drop") == ["m10", "m20"]
+    events = [(e.direction, e.line) for e in tr.events]
+    start = events.index(("tx", "ab[5]=10 x=5"))
+    homing = events.index(("tx", "x=16"), start)
+    # the late m10/m20 of the timed-out motion arrive before x=16 is sent (read and discarded while
+    # waiting for a quiet line); the homing command then gets its own two final tokens
+    late = [line for d, line in events[start + 1 : homing] if d != "tx"]
+    assert late.count("m10") == 1 and late.count("m20") == 1
+    after = [line for d, line in events[homing + 1 :] if d == "rx"]
+    assert {"m10", "m20"} <= set(after)
     assert twin.calls == [("flip", 1, 1), ("flip", 10, 1), ("flip", 1, 10)]
 
 
@@ -577,7 +592,7 @@ def test_stale_input_is_drained_before_the_next_command(pty_link):
         await feeder.flip()
 
     run(go())
-    assert [line for d, line, _ in tr if d == "drop"] == ["m10", "m20"]
+    assert tr.lines("drop") == ["m10", "m20"]
 
 
 def test_one_command_at_a_time(pty_link):
@@ -590,7 +605,11 @@ def test_one_command_at_a_time(pty_link):
 
     run(go())
     # every command's four motor tokens arrive before the next command is sent
-    events = [(d, line) for d, line, _ in tr if d == "tx" or (d == "rx" and line.startswith("m"))]
+    events = [
+        (e.direction, e.line)
+        for e in tr.events
+        if e.direction == "tx" or (e.direction == "rx" and e.line.startswith("m"))
+    ]
     pending = 0
     for d, _line in events:
         if d == "tx":
@@ -620,7 +639,7 @@ def test_simulator_answers_raw_lines_per_the_protocol(pty_link):
         await link.open()
         try:
             assert await ask("ab[1]=7", 1) == ["ab[1]=7"]  # parameter only: the echo alone
-            with pytest.raises(TimeoutError):
+            with pytest.raises(DeviceTimeout):
                 await link.read_line(0.05)
             assert sim.status()["ab"]["1"] == 7
             assert await ask("hello", 2) == ["hello", "m2"]
@@ -766,14 +785,6 @@ SCENARIOS = {
 }
 
 
-def _escape(line: str) -> str:
-    return line.encode("unicode_escape").decode("ascii")
-
-
-def _unescape(text: str) -> str:
-    return text.encode("ascii").decode("unicode_escape")
-
-
 async def _call(feeder: AnyfeedFeeder, step: tuple) -> str:
     """Run one scenario step on the driver; the outcome as a transcript ``=`` line."""
     try:
@@ -797,62 +808,52 @@ def _step_text(step: tuple) -> str:
 def record_transcript(name: str, directory: Path) -> Path:
     """Run scenario ``name`` against the simulator on a pty and write its transcript to ``directory``."""
     scenario = SCENARIOS[name]
+    recorder = TranscriptRecorder()
     with tempfile.TemporaryDirectory(prefix="anyfeed-rec-") as tmp:
         sim = AnyfeedSim(
             pty_path=Path(tmp) / "anyfeed", time_scale=0.01, seed=7, echo=scenario["echo"]
         ).start()
         try:
-            feeder = AnyfeedFeeder(SerialLineTransport(sim.port, name="feeder"), timing=FAST, transcript=[])
-            body: list[str] = []
+            feeder = AnyfeedFeeder(
+                SerialLineTransport(sim.port, name="feeder"), timing=FAST, transcript=recorder
+            )
 
             async def go():
                 for step in scenario["steps"]:
                     if step[0] == "fault":
                         getattr(sim, step[1])(*step[2:])
                         continue
-                    start = len(feeder.transcript)
-                    outcome = await _call(feeder, step)
-                    body.append(f"@ {_step_text(step)}")
-                    body.extend(f"{d} {t:.4f} {_escape(line)}" for d, line, t in feeder.transcript[start:])
-                    body.append(f"= {outcome}")
+                    recorder.mark(_step_text(step))
+                    recorder.outcome(await _call(feeder, step))
                 await feeder.close()
 
             asyncio.run(go())
         finally:
             sim.stop()
-    header = [
-        f"# anyfeed SX240 wire transcript: {scenario['about']}.",
-        "# Produced by `.venv/bin/python tests/test_anyfeed.py --record`: sim_adapters.anyfeed_sim.AnyfeedSim on a",
-        f"# pty (time_scale=0.01, seed=7, echo={'on' if scenario['echo'] else 'off'}), driven by",
-        "# adapters.anyfeed.AnyfeedFeeder; faults are injected with the simulator's knobs between calls.",
-        "# '@ <call> [action reps speed]' one driver call ('-' = not given); 'tx'/'rx'/'drop' <t_s> <line>",
-        "# the bytes sent, received and discarded (CR stripped, Python unicode escapes); '= <outcome>'.",
-    ]
+    header = (
+        f"anyfeed SX240 wire transcript: {scenario['about']}.\n"
+        "Produced by `.venv/bin/python tests/test_anyfeed.py --record`: sim_adapters.anyfeed_sim.AnyfeedSim on a\n"
+        f"pty (time_scale=0.01, seed=7, echo={'on' if scenario['echo'] else 'off'}), driven by\n"
+        "adapters.anyfeed.AnyfeedFeeder; faults are injected with the simulator's knobs between calls.\n"
+        "adapters.transport transcript format; '@ <call> [action reps speed]' ('-' = not given)."
+    )
     path = directory / name
-    tmp_path = path.with_suffix(".tmp")
-    tmp_path.write_text("\n".join(header + body) + "\n", encoding="ascii")
-    tmp_path.replace(path)
+    recorder.write(path, header)
     return path
 
 
-def load_transcript(path: Path) -> list[tuple[tuple, list[ScriptLine], str]]:
-    """Parse a transcript into (call, wire events, outcome) per call."""
-    calls: list[tuple[tuple, list[ScriptLine], str]] = []
-    for raw in path.read_text(encoding="ascii").splitlines():
-        if not raw or raw.startswith("#"):
-            continue
-        kind, _, rest = raw.partition(" ")
-        if kind == "@":
-            words = rest.split(" ")
+def load_transcript(path: Path) -> list[tuple[tuple, list[WireEvent], str]]:
+    """Parse a transcript into (call, wire events, outcome) per call; times are left out (they vary)."""
+    calls: list[tuple[tuple, list[WireEvent], str]] = []
+    for entry in parse_transcript(path.read_text(encoding="ascii"), source=path.name):
+        if isinstance(entry, Mark) and not entry.outcome:
+            words = entry.text.split(" ")
             step = (words[0], *(None if w == "-" else (int(w) if w.isdigit() else w) for w in words[1:]))
             calls.append((step, [], ""))
-        elif kind in ("tx", "rx", "drop"):
-            _, _, line = rest.partition(" ")
-            calls[-1][1].append(ScriptLine(kind, _unescape(line)))
-        elif kind == "=":
-            calls[-1] = (calls[-1][0], calls[-1][1], rest)
+        elif isinstance(entry, Mark):
+            calls[-1] = (calls[-1][0], calls[-1][1], entry.text)
         else:
-            raise ValueError(f"{path.name}: unknown line {raw!r}")
+            calls[-1][1].append(WireEvent(entry.direction, entry.line))
     return calls
 
 
@@ -861,8 +862,7 @@ def test_recorded_transcript_replays_exactly(name):
     path = TRANSCRIPTS / name
     calls = load_transcript(path)
     assert len(calls) == sum(1 for s in SCENARIOS[name]["steps"] if s[0] != "fault")
-    # stale input is a property of timing, not of the protocol: a replay has none
-    script = [e for _, events, _ in calls for e in events if e.direction != "drop"]
+    script = [e for _, events, _ in calls for e in events]
     tr = ScriptedTransport(script)
     feeder = AnyfeedFeeder(tr, timing=FAST)
 
@@ -879,7 +879,11 @@ def test_recorded_transcript_replays_exactly(name):
 def test_recording_again_gives_the_stored_transcript(name, tmp_path):
     fresh = load_transcript(record_transcript(name, tmp_path))
     stored = load_transcript(TRANSCRIPTS / name)
-    assert fresh == stored
+    # stale input is a property of timing, not of the protocol
+    def no_drops(calls):
+        return [(c, [e for e in ev if e.direction != "drop"], o) for c, ev, o in calls]
+
+    assert no_drops(fresh) == no_drops(stored)
 
 
 if __name__ == "__main__":

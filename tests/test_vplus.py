@@ -28,15 +28,21 @@ from adapters.errors import (
     ProtocolError,
 )
 from adapters.protocols import Pose, Robot
-from adapters.vplus import (
-    RobotStateUnknown,
+from adapters.transport import (
+    ScriptedTransport,
     TranscriptRecorder,
+    WireEvent,
+    parse_transcript,
+    wire_events,
+)
+from adapters.vplus import (
+    EOL,
+    RobotStateUnknown,
     VPlusRobot,
     VPlusTimeouts,
     WorkspaceEnvelope,
     approach_pose,
     format_request,
-    iter_transcript,
     parse_reply,
     sequential_ids,
 )
@@ -86,7 +92,7 @@ async def sim_and_robot(*, legacy=False, time_scale=0.0, timeouts=FAST, connect=
 
 def sent(tr: TranscriptRecorder) -> list[str]:
     """Skills the adapter put on the wire, in order."""
-    return [line.split(":")[1] for d, line in tr.lines if d == ">"]
+    return [line.split(":")[1] for line in tr.lines("tx")]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -169,7 +175,7 @@ def test_move_and_break_round_trip(legacy):
             assert reached == target
             assert sim.current_pose() == target.as_tuple()
             assert sent(tr)[-2:] == ["move_to", "break"]
-            replies = [parse_reply(line) for d, line in tr.lines if d == "<"]
+            replies = [parse_reply(line) for line in tr.lines("rx")]
             # done of move_to = motion started (pose still near home); done of break = arrival.
             assert replies[-2].pose != target and replies[-1].pose == target
             assert twin.calls == [("robot_at", target.as_tuple())]
@@ -191,7 +197,7 @@ def test_approach_depart_and_straight_superset():
             assert sent(tr)[1:] == ["appro", "break", "moves_to", "break", "depart", "break"]
             assert any(
                 line.endswith(":appro:450.000,-60.000,150.000,15.000,180.000,0.000,40.000")
-                for _, line in tr.lines
+                for line in tr.lines("tx")
             )
 
     run(scenario())
@@ -203,13 +209,13 @@ def test_approach_depart_legacy_use_original_skills():
             pick = Pose(450.0, -60.0, 150.0)
             assert await robot.approach(pick, 40.0) == Pose(450.0, -60.0, 190.0)
             assert await robot.depart(30.0) == Pose(450.0, -60.0, 220.0)
-            host = [line for d, line in tr.lines if d == ">"]
+            host = tr.lines("tx")
             assert host[1].endswith(":move_to:450.000,-60.000,190.000,0.000,180.000,0.000")
             assert host[3].endswith(":move_rel_tool:0.000,0.000,-30.000,0.000,0.000,0.000")
-            n = len(tr.lines)
+            n = len(tr.events)
             with pytest.raises(InvalidCommand, match="straight-line"):
                 await robot.move_to(pick, straight=True)
-            assert len(tr.lines) == n  # nothing sent
+            assert len(tr.events) == n  # nothing sent
 
     run(scenario())
 
@@ -340,39 +346,11 @@ def test_power_off_and_unreachable_faults():
     run(scenario())
 
 
-class ScriptedTransport:
-    """Plays the device side of a transcript; every host line must match the next ``>`` line exactly."""
-
-    def __init__(self, lines: list[tuple[str, str]]) -> None:
-        self.script = [(d, t) for d, t in lines if d in "<>"]
-        self.pos = 0
-        self._open = False
-
-    @property
-    def is_open(self) -> bool:
-        return self._open
-
-    async def open(self) -> None:
-        self._open = True
-
-    async def write_line(self, line: str) -> None:
-        assert self.pos < len(self.script), f"adapter sent {line!r} after the end of the transcript"
-        expected = self.script[self.pos]
-        assert expected == (">", line), f"line {self.pos}: adapter sent {line!r}, transcript has {expected}"
-        self.pos += 1
-
-    async def read_line(self, timeout_s: float) -> str:
-        if self.pos < len(self.script) and self.script[self.pos][0] == "<":
-            self.pos += 1
-            return self.script[self.pos - 1][1]
-        raise DeviceTimeout("robot", f"no reply within {timeout_s:.1f} s")
-
-    async def close(self) -> None:
-        self._open = False
-
-    @property
-    def done(self) -> bool:
-        return self.pos == len(self.script)
+def scripted(lines: list[tuple[str, str]]) -> ScriptedTransport:
+    """The shared scripted transport with V+ framing, from ``(">"|"<", line)`` pairs."""
+    return ScriptedTransport(
+        [WireEvent("tx" if d == ">" else "rx", t) for d, t in lines], name="robot", eol=EOL
+    )
 
 
 @pytest.mark.parametrize(
@@ -396,7 +374,7 @@ def test_every_error_reply_maps_to_typed_error(reply, exc, code, unknown):
         (">", "s0000002:move_to:500.000,0.000,300.000,0.000,180.000,0.000"),
         ("<", f"s0000002:error:{reply}"),
     ]
-    transport = ScriptedTransport(script)
+    transport = scripted(script)
 
     async def scenario():
         robot = VPlusRobot(transport=transport, ids=sequential_ids("s"))
@@ -413,7 +391,7 @@ def test_every_error_reply_maps_to_typed_error(reply, exc, code, unknown):
 def test_garbage_and_mismatched_ids_are_protocol_errors():
     async def scenario():
         for bad in ("s0000002:done:0.1,0.2", "zzz9:done:0.1,0.2:1,2,3,4,5,6", "\x00\x01 noise"):
-            transport = ScriptedTransport(
+            transport = scripted(
                 [
                     (">", "s0000001:get_state"),
                     ("<", "s0000001:state:power=1,estop=0,moving=0,prog=1,speed=20,err=0"),
@@ -469,10 +447,10 @@ def test_late_reply_after_break_timeout_is_dropped():
             state = await robot.state()  # the late break reply arrives first and is dropped
             assert state.known
             break_id = next(
-                line for d, line in reversed(tr.lines) if d == ">" and line.endswith(":break")
+                line for line in reversed(tr.lines("tx")) if line.endswith(":break")
             ).split(":")[0]
-            (d1, l1), (d2, l2), (d3, l3) = tr.lines[-3:]
-            assert (d1, d2, d3) == (">", "<", "<") and l1.endswith(":get_state")
+            (d1, l1), (d2, l2), (d3, l3) = [(e.direction, e.line) for e in tr.events[-3:]]
+            assert (d1, d2, d3) == ("tx", "rx", "rx") and l1.endswith(":get_state")
             assert l2.startswith(f"{break_id}:done:") and ":state:" in l3
             assert sim.count("move_to") == 1 and sim.current_pose()[2] == pytest.approx(700.0)
 
@@ -672,7 +650,7 @@ async def _record(name: str) -> None:
         f"{name}: AdeptServer wire transcript ({'legacy' if legacy else 'superset'} dialect)\n"
         "produced by: .venv/bin/python tests/test_vplus.py --record-transcripts\n"
         f"(VPlusRobot with sequential_ids('r') against sim_adapters.vplus_sim.VPlusSim(legacy={legacy}, time_scale=0);\n"
-        f"scenario function {scenario.__name__} in tests/test_vplus.py). '>' host line, '<' robot line, CR LF stripped."
+        f"scenario function {scenario.__name__} in tests/test_vplus.py). adapters.transport transcript format."
     )
     tr.write(TRANSCRIPTS / f"{name}.txt", header)
 
@@ -682,14 +660,15 @@ def test_transcript_replay(name):
     path = TRANSCRIPTS / f"{name}.txt"
     text = path.read_text(encoding="ascii")
     assert text.startswith(f"# {name}") and "produced by" in text
-    lines = list(iter_transcript(text))
+    events = wire_events(parse_transcript(text, source=path.name))
     legacy, scenario = TRANSCRIPT_SCENARIOS[name]
-    transport = ScriptedTransport(lines)
+    transport = ScriptedTransport(events, name="robot", eol=EOL)
     robot = VPlusRobot(legacy=legacy, transport=transport, ids=sequential_ids("r"))
     results = run(scenario(robot, None))
-    assert transport.done, f"adapter stopped at line {transport.pos} of {len(transport.script)}"
+    assert transport.done, f"adapter stopped with {len(transport.remaining)} events left"
+    assert transport.sent == [e.line for e in events if e.direction == "tx"]
     # Each returned pose is the one in the recorded reply that ended its call.
-    replies = [parse_reply(t) for d, t in lines if d == "<"]
+    replies = [parse_reply(e.line) for e in events if e.direction == "rx"]
     poses = [r for r in results if isinstance(r, Pose)]
     done_poses = [r.pose for r in replies if hasattr(r, "pose")]
     for pose in poses:

@@ -66,9 +66,11 @@ MOVING_COMMANDS = frozenset({"move-to", "gripper"})
 def refuse_unless_ready(state: RobotState, command: str) -> None:
     """Raise InputError (exit 2, nothing sent) when the robot's own state forbids motion."""
     why = []
+    if state.estop is None or state.power_on is None:
+        why.append("no E-stop or power state (the legacy server cannot report them; check the pendant)")
     if state.estop:
         why.append("E-stop pressed (release it at the robot controller)")
-    if not state.power_on:
+    if state.power_on is False:
         why.append("high power off (enable it on the pendant or controller)")
     if why:
         raise InputError(command, f"refused, nothing sent: the robot reports {' and '.join(why)}")
@@ -111,14 +113,21 @@ async def _run(args: argparse.Namespace, envelope: WorkspaceEnvelope, target: Po
     return out
 
 
+def _word(value: bool | None, yes: str, no: str) -> str:
+    """A reported flag as a word; ``unknown`` where the robot did not report it (never a default)."""
+    return "unknown" if value is None else (yes if value else no)
+
+
 def _text(out: dict) -> str:
     cmd = out["command"]
     if cmd == "state":
         s = out["state"]
         return (
-            f"{out['device']} ({out['mode']}): power={'on' if s['power_on'] else 'off'} estop={'PRESSED' if s['estop'] else 'ok'} "
-            f"moving={'yes' if s['moving'] else 'no'} program={'running' if s['program_running'] else 'stopped'} "
-            f"speed={s['speed_pct']}% err={s['error_code'] or 'none'}"
+            f"{out['device']} ({out['mode']}): power={_word(s['power_on'], 'on', 'off')} "
+            f"estop={_word(s['estop'], 'PRESSED', 'ok')} moving={_word(s['moving'], 'yes', 'no')} "
+            f"program={_word(s['program_running'], 'running', 'stopped')} "
+            f"speed={'unknown' if s['speed_pct'] is None else str(s['speed_pct']) + '%'} "
+            f"err={s['error_code'] or 'none'}"
         )
     if cmd in ("pose", "move-to"):
         p = out["pose"]

@@ -159,13 +159,15 @@ def io_values(inputs) -> dict[str, bool | None]:
 
 
 def robot_values(state) -> dict[str, bool | None]:
-    """Source values of a ``RobotState``; a state the robot could not tell (``known`` False) is unknown."""
+    """Source values of a ``RobotState``; a state the robot could not tell (``known`` False, or a field it
+    did not report, ``None``) is unknown."""
     known = bool(getattr(state, "known", False))
-    return {
-        n: (bool(getattr(state, s.field)) if known else None)
-        for n, s in SOURCES.items()
-        if s.group == "robot"
-    }
+
+    def value(field: str) -> bool | None:
+        v = getattr(state, field, None)
+        return None if not known or v is None else bool(v)
+
+    return {n: value(s.field) for n, s in SOURCES.items() if s.group == "robot"}
 
 
 @dataclass(frozen=True)
