@@ -879,6 +879,7 @@ def test_recorded_transcript_replays_exactly(name):
 def test_recording_again_gives_the_stored_transcript(name, tmp_path):
     fresh = load_transcript(record_transcript(name, tmp_path))
     stored = load_transcript(TRANSCRIPTS / name)
+
     # stale input is a property of timing, not of the protocol
     def no_drops(calls):
         return [(c, [e for e in ev if e.direction != "drop"], o) for c, ev, o in calls]

@@ -446,9 +446,9 @@ def test_late_reply_after_break_timeout_is_dropped():
                 await robot.move_to(Pose(400.0, 0.0, 700.0))  # 0.4 s motion, 0.15 s budget
             state = await robot.state()  # the late break reply arrives first and is dropped
             assert state.known
-            break_id = next(
-                line for line in reversed(tr.lines("tx")) if line.endswith(":break")
-            ).split(":")[0]
+            break_id = next(line for line in reversed(tr.lines("tx")) if line.endswith(":break")).split(":")[
+                0
+            ]
             (d1, l1), (d2, l2), (d3, l3) = [(e.direction, e.line) for e in tr.events[-3:]]
             assert (d1, d2, d3) == ("tx", "rx", "rx") and l1.endswith(":get_state")
             assert l2.startswith(f"{break_id}:done:") and ":state:" in l3
