@@ -4,6 +4,7 @@ asks for), and a 300-part lot on the default recipe and seed completes."""
 from __future__ import annotations
 
 import asyncio
+import re
 from pathlib import Path
 
 import pytest
@@ -36,8 +37,13 @@ def test_hopper_refills_are_off_unless_the_config_asks(tmp_path):
 
 
 def test_hopper_zero_without_an_operator_raises_hopper_empty_and_ends(tmp_path, capsys):
+    # An empty hopper is a config's choice (simulation.hopper_parts: 0); the --hopper option asks for >= 1
+    # washers (tests/test_bad_input.py).
     cfg = _config_without_operator(tmp_path)
-    args = ["run", "--config", str(cfg), "--parts", "5", "--hopper", "0", "--quiet"]
+    text = cfg.read_text(encoding="utf-8")
+    cfg.write_text(re.sub(r"hopper_parts: \d+", "hopper_parts: 0", text, count=1), encoding="utf-8")
+    assert "hopper_parts: 0" in cfg.read_text(encoding="utf-8")
+    args = ["run", "--config", str(cfg), "--parts", "5", "--quiet"]
     args += ["--db", str(tmp_path / "c.db"), "--log", str(tmp_path / "c.jsonl"), "--lot", "LOT-H0"]
     assert main(args) == 1
     out = capsys.readouterr().out

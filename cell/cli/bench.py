@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from cell.cli import argtypes as num
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -18,17 +20,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     v = bsub.add_parser(
         "vision", help="identify+classify, inspect, polar unwrap vs the per-ray loop (one core)"
     )
-    v.add_argument("--repeats", type=int, default=50, help="timed repetitions per measurement (default 50)")
+    v.add_argument(
+        "--repeats",
+        type=num.positive_int(),
+        default=50,
+        help="timed repetitions per measurement (default 50)",
+    )
     v.add_argument("--json", action="store_true", help="print one JSON object")
     v.set_defaults(func=_vision)
 
     c = bsub.add_parser(
         "cell", help="orchestration overhead per part and throughput vs the motion-bound limit"
     )
-    c.add_argument("--parts", type=int, default=40, help="parts per measured lot (default 40)")
+    c.add_argument("--parts", type=num.positive_int(), default=40, help="parts per measured lot (default 40)")
     c.add_argument(
         "--time-scale",
-        type=float,
+        type=num.time_scale(),
         default=0.2,
         help="simulated device time scale of the throughput run (default 0.2)",
     )
@@ -42,12 +49,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument(
         "--url", default=None, help="an empty PostgreSQL DB (default: a throwaway server is started)"
     )
-    t.add_argument("--parts", type=int, default=1_000_000, help="parts to fill (default 1000000)")
     t.add_argument(
-        "--cells", type=int, default=10, help="cells to spread them over and to write at once (default 10)"
+        "--parts", type=num.positive_int(), default=1_000_000, help="parts to fill (default 1000000)"
     )
     t.add_argument(
-        "--write-parts", type=int, default=200, help="parts each writing cell writes (default 200)"
+        "--cells",
+        type=num.positive_int(),
+        default=10,
+        help="cells to spread them over and to write at once (default 10)",
+    )
+    t.add_argument(
+        "--write-parts",
+        type=num.positive_int(),
+        default=200,
+        help="parts each writing cell writes (default 200)",
     )
     t.add_argument("--json", action="store_true", help="print one JSON object")
     t.set_defaults(func=_trace)
@@ -55,9 +70,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     lot = bsub.add_parser(
         "lot", help="a long simulated lot: seconds per 100 parts, first vs last 500, total time"
     )
-    lot.add_argument("--parts", type=int, default=5000, help="parts in the lot (default 5000)")
+    lot.add_argument("--parts", type=num.positive_int(), default=5000, help="parts in the lot (default 5000)")
     lot.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
-    lot.add_argument("--seed", type=int, help="seed of the simulated cell (default from cells/sim.yaml)")
+    lot.add_argument(
+        "--seed", type=num.seed(), help="seed of the simulated cell (default from cells/sim.yaml)"
+    )
     lot.add_argument("--json", action="store_true", help="print one JSON object")
     lot.set_defaults(func=_lot)
 

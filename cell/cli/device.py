@@ -19,6 +19,7 @@ from adapters.anyfeed import ACTIONS, SPEED_MAX, SPEED_MIN, AnyfeedFeeder, forma
 from adapters.errors import DeviceError, InvalidCommand
 from adapters.protocols import FeederAction
 from adapters.transport import SerialLineTransport
+from cell.cli import argtypes as num
 from cell.errors import InputError
 from cell.logs import configure_logging
 
@@ -74,11 +75,11 @@ def _register_feeder(device_sub: argparse._SubParsersAction) -> None:
         help="serial device path (/dev/ttyUSB0, a simulator pty) or socket://HOST:PORT of a device server",
     )
     f.add_argument("command", choices=FEEDER_COMMANDS, metavar="COMMAND", help=" | ".join(FEEDER_COMMANDS))
-    f.add_argument("--reps", type=int, help="repetitions of the motion (1..10, purge 1..127)")
-    f.add_argument("--speed", type=int, help=f"speed of the motion ({SPEED_MIN}..{SPEED_MAX})")
+    f.add_argument("--reps", type=num.positive_int(), help="repetitions of the motion (1..10, purge 1..127)")
+    f.add_argument("--speed", type=num.positive_int(), help=f"speed of the motion ({SPEED_MIN}..{SPEED_MAX})")
     f.add_argument(
         "--timeout-s",
-        type=float,
+        type=num.timeout_s(),
         help="time budget of each command in s (default: sized from reps and speed)",
     )
     f.add_argument("--json", action="store_true", help="print one JSON object on stdout")

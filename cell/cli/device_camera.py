@@ -20,6 +20,7 @@ from pathlib import Path
 import structlog
 
 from adapters.errors import DeviceError, InvalidCommand
+from cell.cli import argtypes as num
 from cell.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".pgm")  # lossless and able to hold 16-bit frames
@@ -56,8 +57,15 @@ def register(device_sub: argparse._SubParsersAction) -> None:
         help="camera IP address, device id (Aravis-Fake-SIM01) or serial",
     )
     g.add_argument("-o", "--output", required=True, help=f"image file to write ({', '.join(IMAGE_SUFFIXES)})")
-    g.add_argument("--exposure-us", type=float, default=5000.0, help="exposure time in µs (default 5000)")
-    g.add_argument("--gain", type=float, default=0.0, help="gain in the camera's unit (default 0)")
+    g.add_argument(
+        "--exposure-us",
+        type=num.number(float, min=0.0, min_exclusive=True),
+        default=5000.0,
+        help="exposure time in µs (default 5000)",
+    )
+    g.add_argument(
+        "--gain", type=num.number(float, min=0.0), default=0.0, help="gain in the camera's unit (default 0)"
+    )
     g.add_argument(
         "--pixel-format",
         default="Mono8",
@@ -65,7 +73,10 @@ def register(device_sub: argparse._SubParsersAction) -> None:
         help="default Mono8",
     )
     g.add_argument(
-        "--timeout-s", type=float, default=2.0, help="wait for the frame after the trigger, s (default 2)"
+        "--timeout-s",
+        type=num.timeout_s(),
+        default=2.0,
+        help="wait for the frame after the trigger, s (default 2)",
     )
     g.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     g.set_defaults(func=_grab_handler)

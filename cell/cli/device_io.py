@@ -18,6 +18,7 @@ import structlog
 
 from adapters.errors import DeviceError, InvalidCommand
 from adapters.modbus_io import INPUT_NAMES, OUTPUT_NAMES, IOMap, IOMapError, ModbusCellIO
+from cell.cli import argtypes as num
 from cell.errors import InputError
 
 
@@ -31,10 +32,17 @@ def register(device_sub: argparse._SubParsersAction) -> None:
         "exit status: 0 done, 1 I/O fault (connection, Modbus exception), 2 bad argument.",
     )
     p.add_argument("--host", required=True, help="coupler IP or host name")
-    p.add_argument("--port", type=int, default=502, help="Modbus TCP port (default 502)")
-    p.add_argument("--device-id", type=int, default=None, help="Modbus unit id (default: from --map, else 1)")
+    p.add_argument("--port", type=num.port(), default=502, help="Modbus TCP port (default 502)")
+    p.add_argument(
+        "--device-id",
+        type=num.number(int, min=0, max=255),
+        default=None,
+        help="Modbus unit id (default: from --map, else 1)",
+    )
     p.add_argument("--map", help="YAML/JSON file with the I/O map (an 'io:' section or the map itself)")
-    p.add_argument("--timeout-s", type=float, default=1.0, help="time budget per request, s (default 1)")
+    p.add_argument(
+        "--timeout-s", type=num.timeout_s(), default=1.0, help="time budget per request, s (default 1)"
+    )
     io_sub = p.add_subparsers(dest="io_command", metavar="COMMAND")
     io_sub.required = True
 

@@ -27,6 +27,7 @@ import structlog
 
 from adapters.protocols import Pose, RobotState
 from adapters.vplus import DEFAULT_PORT, VIPER_S850_ENVELOPE, VPlusRobot, VPlusTimeouts, WorkspaceEnvelope
+from cell.cli import argtypes as num
 from cell.errors import InputError
 
 _ENV = VIPER_S850_ENVELOPE
@@ -175,7 +176,11 @@ def _common(p: argparse.ArgumentParser, *, suppress: bool) -> None:
     d = {"default": argparse.SUPPRESS} if suppress else {}
     p.add_argument("--json", action="store_true", help="print one JSON object", **({"default": False} | d))
     p.add_argument(
-        "--speed", type=int, metavar="PCT", help="SPEED in percent (1..100) set before the command", **d
+        "--speed",
+        type=num.number(int, min=1, max=100),
+        metavar="PCT",
+        help="SPEED in percent (1..100) set before the command",
+        **d,
     )
 
 
@@ -187,7 +192,9 @@ def register(device_sub: argparse._SubParsersAction) -> None:
         f"Default envelope (mm, base frame): {_DEFAULT_ENVELOPE}.",
     )
     p.add_argument("--host", required=True, help="controller (or simulator) address")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"server port (default {DEFAULT_PORT})")
+    p.add_argument(
+        "--port", type=num.port(), default=DEFAULT_PORT, help=f"server port (default {DEFAULT_PORT})"
+    )
     p.add_argument(
         "--legacy", action="store_true", help="the original AdeptServer program (no error/state replies)"
     )
@@ -198,7 +205,10 @@ def register(device_sub: argparse._SubParsersAction) -> None:
         help=f"workspace box in mm every target must lie in (default {_DEFAULT_ENVELOPE}: a generous Viper s850 box)",
     )
     p.add_argument(
-        "--timeout-s", type=float, default=2.0, help="reply timeout of non-motion commands (default 2)"
+        "--timeout-s",
+        type=num.timeout_s(),
+        default=2.0,
+        help="reply timeout of non-motion commands (default 2)",
     )
     _common(p, suppress=False)
     p.set_defaults(speed=None)

@@ -9,6 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from cell.cli import argtypes as num
 from cell.errors import InputError, RecipeError
 from cell.recipe import RECIPES_DIR, derive_recipe, list_recipes, load_recipe
 from cell.strategy import FeederStrategy
@@ -73,10 +74,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--model", type=Path, metavar="M", help="orientation model (cell vision train) for the counts"
     )
     q.add_argument(
-        "--px-per-mm", type=float, metavar="S", help="feeder camera scale where the labels give none"
+        "--px-per-mm",
+        type=num.number(float, min=0.0, min_exclusive=True),
+        metavar="S",
+        help="feeder camera scale where the labels give none",
     )
     q.add_argument(
-        "--inspection-px-per-mm", type=float, metavar="S", help="close-up scale where the labels give none"
+        "--inspection-px-per-mm",
+        type=num.number(float, min=0.0, min_exclusive=True),
+        metavar="S",
+        help="close-up scale where the labels give none",
     )
     q.add_argument(
         "--html", type=Path, metavar="OUT.html", help="write the table and the overlays as one HTML page"

@@ -10,6 +10,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from cell.cli import argtypes as num
 from cell.errors import InputError
 from cell.report import (
     DEFAULT_SHIFTS_H,
@@ -48,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--ideal-cycle-s",
-        type=float,
+        type=num.number(float, min=0.0, min_exclusive=True),
         default=None,
         metavar="S",
         help="ideal cycle time per part for OEE performance (default: each lot's stored value)",

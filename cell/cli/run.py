@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+from cell.cli import argtypes as num
 from cell.errors import InputError
 
 
@@ -33,7 +34,9 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
     where.add_argument("--sim", action="store_true", help="the in-process simulated cell (cells/sim.yaml)")
     where.add_argument("--config", metavar="FILE", help="a cell config (e.g. cells/sim-wire.yaml)")
     p.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
-    p.add_argument("--parts", type=int, default=50, help="parts to palletize or reject (default: 50)")
+    p.add_argument(
+        "--parts", type=num.positive_int(), default=50, help="parts to palletize or reject (default: 50)"
+    )
     p.add_argument(
         "--db",
         default=None,
@@ -54,16 +57,18 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
     )
     p.add_argument(
         "--stop-timeout-s",
-        type=float,
+        type=num.timeout_s(),
         default=30.0,
         help="after SIGTERM/SIGINT, abort if the Stop path has not ended after this long (default 30)",
     )
     p.add_argument("--realtime", action="store_true", help="simulated devices move in real time")
     p.add_argument(
-        "--time-scale", type=float, help="simulated device time scale (1 = real time, 0 = fastest)"
+        "--time-scale", type=num.time_scale(), help="simulated device time scale (1 = real time, 0 = fastest)"
     )
-    p.add_argument("--seed", type=int, help="seed of the simulated cell (default from the config)")
-    p.add_argument("--hopper", type=int, help="washers in the simulated hopper (default from the config)")
+    p.add_argument("--seed", type=num.seed(), help="seed of the simulated cell (default from the config)")
+    p.add_argument(
+        "--hopper", type=num.positive_int(), help="washers in the simulated hopper (default from the config)"
+    )
     p.add_argument("--log", help="JSON-lines log file (default: out/logs/<lot>.jsonl)")
     p.add_argument("--quiet", action="store_true", help="no live progress line")
     p.add_argument(
@@ -88,8 +93,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     from cell.report import format_report
     from cell.session import open_session
 
-    if args.parts < 1:
-        raise InputError("--parts", f"{args.parts}: must be >= 1")
     if args.resume and args.lot and args.lot != args.resume:
         raise InputError("--lot", f"{args.lot}: --resume {args.resume} continues that lot")
     listen = server_overrides(args)

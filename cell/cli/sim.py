@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from cell.cli import argtypes as num
 from cell.errors import InputError
 
 DEVICES = ("feeder", "robot", "io", "feeder_camera", "inspection_camera")
@@ -63,14 +64,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "that namespace's lo.",
     )
     _common(lot)
-    lot.add_argument("--parts", type=int, default=100, help="parts to palletize or reject (default: 100)")
+    lot.add_argument(
+        "--parts", type=num.positive_int(), default=100, help="parts to palletize or reject (default: 100)"
+    )
     lot.add_argument(
         "--db", default="out/sim-wire.db", help="traceability database (default: out/sim-wire.db)"
     )
     lot.add_argument("--lot", help="lot id (default: SIMWIRE-<date>-<time>)")
     lot.add_argument(
         "--lots",
-        type=int,
+        type=num.positive_int(),
         default=1,
         help="run this many lots in a row against the same simulators (ids LOT-1, LOT-2, ...; default 1): the "
         "cell continues on the pallet the previous lot left",
@@ -84,7 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         '\'feeder={"cmd": "servo_error", "motor": 2}\' or \'io=door open\' (repeatable)',
     )
     lot.add_argument(
-        "--timeout-s", type=float, default=900.0, help="stop the run after this long (default 900)"
+        "--timeout-s", type=num.timeout_s(), default=900.0, help="stop the run after this long (default 900)"
     )
     lot.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
     lot.add_argument(
@@ -117,21 +120,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="FILE", help="cell config (e.g. cells/sim-wire.yaml)")
     p.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
-    p.add_argument("--seed", type=int, help="twin seed (default from the config)")
-    p.add_argument("--hopper", type=int, help="washers in the hopper (default from the config)")
+    p.add_argument("--seed", type=num.seed(), help="twin seed (default from the config)")
     p.add_argument(
-        "--time-scale", type=float, help="simulator time scale: 1 real time, 0 fastest (default: config)"
+        "--hopper", type=num.positive_int(), help="washers in the hopper (default from the config)"
+    )
+    p.add_argument(
+        "--time-scale",
+        type=num.time_scale(),
+        help="simulator time scale: 1 real time, 0 fastest (default: config)",
     )
     p.add_argument(
         "--log-dir", default="out/logs/sim-wire", help="one log per simulator (default: out/logs/sim-wire)"
     )
-
-
-def _check_common(args: argparse.Namespace) -> None:
-    if args.time_scale is not None and not 0 <= args.time_scale <= 10:
-        raise InputError("--time-scale", f"{args.time_scale}: must be within 0..10")
-    if args.hopper is not None and args.hopper < 0:
-        raise InputError("--hopper", f"{args.hopper}: must be >= 0")
 
 
 # ------------------------------------------------------------------------------------------------- serve
@@ -144,7 +144,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from cell.recipe import load_recipe
     from cell.wire_sim import WireSim, WireSimError, serve_forever
 
-    _check_common(args)
     cfg, cfg_path = load_config(args.config)
     recipe = load_recipe(args.recipe)
     configure_logging()  # to stderr: stdout carries the JSON lines only
@@ -179,7 +178,6 @@ def cmd_twin(args: argparse.Namespace) -> int:
     from sim_adapters.twin import Twin, serve_twin
     from sim_adapters.twin_link import TwinLinkError, remove_twin_files, stop_twin
 
-    _check_common(args)
     cfg, cfg_path = load_config(args.config)
     recipe = load_recipe(args.recipe)
     configure_logging()
@@ -290,9 +288,6 @@ def cmd_lot(args: argparse.Namespace) -> int:
         setup_private_loopback,
     )
 
-    _check_common(args)
-    if args.parts < 1:
-        raise InputError("--parts", f"{args.parts}: must be >= 1")
     if not 1 <= args.lots <= 100:
         raise InputError("--lots", f"{args.lots}: must be within 1..100")
     if args.timeout_s <= 0:

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from cell.cli import argtypes as num
 from cell.errors import InputError
 from cell.plan import compile_plan
 from vision.features import FeatureParams
@@ -367,10 +368,22 @@ def _common(p: argparse.ArgumentParser) -> None:
         "--recipe", metavar="R", help="recipe file or name (size window, polar features, confidence)"
     )
     p.add_argument(
-        "--size-px", nargs=2, type=float, metavar=("MIN", "MAX"), help="washer box side window in px"
+        "--size-px",
+        nargs=2,
+        type=num.number(float, min=0.0),
+        metavar=("MIN", "MAX"),
+        help="washer box side window in px",
     )
-    p.add_argument("--px-per-mm", type=float, help="feeder camera scale (size window and clearance from mm)")
-    p.add_argument("--min-confidence", type=float, help="below this probability the orientation is unknown")
+    p.add_argument(
+        "--px-per-mm",
+        type=num.number(float, min=0.0, min_exclusive=True),
+        help="feeder camera scale (size window and clearance from mm)",
+    )
+    p.add_argument(
+        "--min-confidence",
+        type=num.number(float, min=0.0, max=1.0),
+        help="below this probability the orientation is unknown",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -397,8 +410,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     pt.add_argument("--incorrect", nargs="+", metavar="IMG", help="images where every washer is upside down")
     pt.add_argument("--labels", nargs="+", metavar="CSV", help="CSV files with columns image,x,y,label")
-    pt.add_argument("--synthetic", type=int, metavar="N_IMAGES", help="train on N rendered scenes instead")
-    pt.add_argument("--seed", type=int, default=0, help="seed of the scenes, splits and classifiers")
+    pt.add_argument(
+        "--synthetic", type=num.positive_int(), metavar="N_IMAGES", help="train on N rendered scenes instead"
+    )
+    pt.add_argument("--seed", type=num.seed(), default=0, help="seed of the scenes, splits and classifiers")
     pt.add_argument("--out", required=True, metavar="MODEL", help="model file to write (plus MODEL.json)")
     pt.add_argument(
         "--force",

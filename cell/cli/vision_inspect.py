@@ -15,6 +15,7 @@ import json
 import sys
 from pathlib import Path
 
+from cell.cli import argtypes as num
 from cell.errors import InputError
 from vision.calibration import (
     DEFAULT_MAX_PLANE_RMS_MM,
@@ -285,10 +286,13 @@ def register(vsub: argparse._SubParsersAction) -> None:
         description="Map an image point to the feeder plane and the robot.",
     )
     p4.add_argument("calibration", type=Path)
-    p4.add_argument("x", type=float, help="pixel column")
-    p4.add_argument("y", type=float, help="pixel row")
+    p4.add_argument("x", type=num.number(float), help="pixel column")
+    p4.add_argument("y", type=num.number(float), help="pixel row")
     p4.add_argument(
-        "--z-mm", type=float, default=0.0, help="height above the feeder plane along the frame's z (mm)"
+        "--z-mm",
+        type=num.number(float),
+        default=0.0,
+        help="height above the feeder plane along the frame's z (mm)",
     )
     p4.add_argument("--json", action="store_true", help="print one JSON object")
     p4.set_defaults(func=_cmd_map)
