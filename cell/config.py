@@ -16,8 +16,8 @@ from adapters.protocols import Pose
 from cell.core import interlocks as il
 from cell.errors import ConfigError
 from cell.packml import Command
-from cell.recipe import parse_yaml
 from cell.schema_errors import cross_error, format_validation_error
+from cell.yaml_input import MAX_CONFIG_BYTES, load_yaml_text, read_text_limited
 
 SCHEMA_VERSION = 1
 CELLS_DIR = Path(__file__).resolve().parents[1] / "cells"
@@ -418,16 +418,10 @@ def load_config(path_or_name: str | Path) -> tuple[CellConfig, Path]:
     if not p.suffix and not p.exists():
         p = CELLS_DIR / f"{p}.yaml"
     where = str(p)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(where, "file not found") from None
-    except IsADirectoryError:
-        raise ConfigError(where, "is a directory, not a cell config file") from None
-    try:
-        data = parse_yaml(text, where)
-    except Exception as exc:  # parse_yaml raises RecipeError; a config error is reported as such
-        raise ConfigError(where, getattr(exc, "message", str(exc))) from None
+    text = read_text_limited(p, MAX_CONFIG_BYTES, ConfigError, "cell config")
+    data = load_yaml_text(text, where, ConfigError)
+    if not isinstance(data, dict):
+        raise ConfigError(where, f"top level must be a mapping of sections, got {type(data).__name__}")
     try:
         return CellConfig.model_validate(data), p
     except ValidationError as exc:

@@ -7,6 +7,7 @@ same renderer, so one file holds everything a lot did.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import TextIO
@@ -28,6 +29,25 @@ class _CurrentStderr:
 
     def flush(self) -> None:
         sys.stderr.flush()
+
+
+def check_log_path(path: Path, option: str) -> None:
+    """Refuse (InputError, exit 2) a log file that cannot be one, before the run starts and without
+    creating anything: an existing path must be a writable regular file (not /dev/full, a FIFO or a
+    folder), a new one needs its nearest existing parent folder to be writable."""
+    from cell.errors import InputError
+
+    if path.exists() or path.is_symlink():
+        if not path.is_file():
+            raise InputError(option, f"{path}: not a regular file; a log is written to a file")
+        if not os.access(path, os.W_OK):
+            raise InputError(option, f"{path}: not writable")
+        return
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(option, f"{path}: cannot create it ({parent} is not a writable folder)")
 
 
 def configure_logging(

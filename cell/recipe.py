@@ -36,6 +36,7 @@ from pydantic import (
 from cell.errors import RecipeError
 from cell.schema_errors import cross_error, format_validation_error, no_bool
 from cell.strategy import DEFAULT_TABLE, REPS_MAX, Action, StrategyRow, check_table
+from cell.yaml_input import MAX_RECIPE_BYTES, load_yaml_text, read_text_limited
 
 SCHEMA_VERSION = 1
 Num = Annotated[float, BeforeValidator(no_bool)]
@@ -389,36 +390,10 @@ def _sha256_json(data: Any) -> str:
 # --- loading -----------------------------------------------------------------------------------------
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that refuses duplicate keys (PyYAML silently keeps the last one)."""
-
-
-def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
-    seen: dict[Any, int] = {}
-    for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=True)
-        if key in seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r} (first at line {seen[key] + 1})", key_node.start_mark
-            )
-        seen[key] = key_node.start_mark.line
-    return loader.construct_mapping(node, deep=deep)
-
-
-_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
-
-
 def parse_yaml(text: str, where: str) -> dict[str, Any]:
-    """YAML text -> mapping, or RecipeError with ``where`` = ``file:line:col`` for syntax errors."""
-    try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        loc = f"{where}:{mark.line + 1}:{mark.column + 1}" if mark else where
-        problem = exc.problem or exc.context or "invalid YAML"
-        raise RecipeError(loc, f"YAML syntax error: {problem}") from None
-    except yaml.YAMLError as exc:
-        raise RecipeError(where, f"YAML error: {exc}") from None
+    """YAML text -> mapping, or RecipeError with ``where`` = ``file:line:col`` for syntax errors and the
+    limits of :mod:`cell.yaml_input` (depth, aliases, duplicate keys)."""
+    data = load_yaml_text(text, where, RecipeError)
     if data is None:
         raise RecipeError(where, "empty file: a recipe is a mapping with schema_version, name, geometry, ...")
     if not isinstance(data, dict):
@@ -456,14 +431,7 @@ def load_recipe(path_or_name: str | Path, *, recipes_dir: Path | None = None) ->
     """Load and validate a recipe file or a shipped recipe by name."""
     path = resolve(path_or_name, recipes_dir)
     where = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise RecipeError(where, "file not found") from None
-    except IsADirectoryError:
-        raise RecipeError(where, "is a directory, not a recipe file") from None
-    except UnicodeDecodeError as exc:
-        raise RecipeError(where, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    text = read_text_limited(path, MAX_RECIPE_BYTES, RecipeError, "recipe")
     recipe = validate_recipe(parse_yaml(text, where), where)
     recipe._source = path
     return recipe

@@ -7,14 +7,17 @@ device connected or anything written; argparse turns the refusal into one line a
 
     cell run: error: argument --time-scale: -1: must be within 0..10
 
-Ranges shared by several commands are the constants below (one place per fact).
+Ranges shared by several commands are the constants below (one place per fact). ``output_image`` does the
+same for the name of an image file to write.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import re
 from collections.abc import Callable
+from pathlib import Path
 
 #: Simulated device time scale: 0 = as fast as possible, 1 = real time, 10 = ten times slower.
 TIME_SCALE_RANGE = (0.0, 10.0)
@@ -22,6 +25,8 @@ TIME_SCALE_RANGE = (0.0, 10.0)
 PORT_RANGE = (1, 65535)
 #: Longest time budget an option may give (a day): beyond that a typo, not a plan.
 MAX_TIMEOUT_S = 86400.0
+#: A lot id: it names files (out/logs/<lot>.jsonl) and DB rows, so it is a plain name, never a path.
+LOT_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 #: Seeds of the simulators and of numpy generators are non-negative 32-bit integers.
 SEED_RANGE = (0, 2**32 - 1)
 
@@ -86,3 +91,26 @@ def seed() -> Callable[[str], int | float]:
 
 def port() -> Callable[[str], int | float]:
     return number(int, min=PORT_RANGE[0], max=PORT_RANGE[1])
+
+
+def output_image(text: str) -> Path:
+    """An argparse ``type=`` for an image file to write: its extension must be one images are written as,
+    so a wrong name fails before any work is done rather than after it."""
+    from vision.imageio import IMAGE_WRITE_SUFFIXES
+
+    path = Path(text)
+    if path.suffix.lower() not in IMAGE_WRITE_SUFFIXES:
+        raise argparse.ArgumentTypeError(
+            f"{text}: an image file name must end in one of {', '.join(IMAGE_WRITE_SUFFIXES)}"
+        )
+    return path
+
+
+def lot_id(text: str) -> str:
+    """An argparse ``type=`` for a lot id: LOT_ID_PATTERN (letters, digits, ``.``, ``_``, ``-``; 64 at most,
+    starting with a letter or digit), so ``--lot ../../x`` cannot put a log outside ``out/``."""
+    if not LOT_ID_PATTERN.fullmatch(text) or ".." in text:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: a lot id is 1-64 letters, digits, '.', '_' or '-', starting with a letter or digit"
+        )
+    return text

@@ -75,16 +75,15 @@ def load_io_map(path: str | None, device_id: int | None) -> IOMap:
     """The I/O map from ``path`` (YAML or JSON), with ``device_id`` overriding the file's unit id."""
     data: dict = {}
     if path:
-        import yaml
+        from cell.yaml_input import MAX_CONFIG_BYTES, load_yaml_text, read_text_limited
 
-        text = Path(path).read_text(encoding="utf-8")  # FileNotFoundError -> exit 2 in cell.cli.main
-        try:
-            loaded = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise InputError(path, f"not valid YAML: {exc}") from None
+        text = read_text_limited(Path(path), MAX_CONFIG_BYTES, InputError, "I/O map")
+        loaded = load_yaml_text(text, path, InputError)  # JSON is YAML too
+        if isinstance(loaded, dict) and "io" in loaded:
+            loaded = loaded["io"]
         if loaded is not None and not isinstance(loaded, dict):
             raise InputError(path, "must hold a mapping (the I/O map or an 'io:' section)")
-        data = dict((loaded or {}).get("io", loaded or {}))
+        data = dict(loaded or {})
     if device_id is not None:
         data["device_id"] = device_id
     try:
@@ -94,10 +93,6 @@ def load_io_map(path: str | None, device_id: int | None) -> IOMap:
 
 
 def _make_io(args: argparse.Namespace) -> ModbusCellIO:
-    if not 1 <= args.port <= 65535:
-        raise InputError("--port", f"must be 1..65535, got {args.port}")
-    if not args.timeout_s > 0:
-        raise InputError("--timeout-s", f"must be > 0, got {args.timeout_s:g}")
     return ModbusCellIO(
         args.host,
         args.port,

@@ -17,6 +17,7 @@ import argparse
 import json
 import time
 
+from cell.cli import argtypes as num
 from cell.errors import InputError
 
 
@@ -52,14 +53,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="continue an interrupted lot (cell run --resume LOT)",
         description="The same as 'cell run --resume LOT' with the other options of cell run.",
     )
-    rs.add_argument("lot", metavar="LOT")
+    rs.add_argument("lot", metavar="LOT", type=num.lot_id)
     from cell.cli.run import add_run_options
 
     add_run_options(rs, resume=False)
     rs.set_defaults(func=cmd_resume)
 
     cl = ss.add_parser("close", help="close an interrupted lot as aborted, with the reason")
-    cl.add_argument("lot", metavar="LOT")
+    cl.add_argument("lot", metavar="LOT", type=num.lot_id)
     cl.add_argument("--reason", required=True, help="why (recorded with the alarm LOT_CLOSED)")
     db_arg(cl)
     cl.set_defaults(func=cmd_close)

@@ -44,10 +44,11 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
         help="trace DB: SQLite file or postgresql:// URL (default: the config's trace.url, else out/cell.db)",
     )
     if resume:
-        p.add_argument("--lot", help="lot id (default: LOT-<date>-<time>)")
+        p.add_argument("--lot", type=num.lot_id, help="lot id (default: LOT-<date>-<time>)")
         p.add_argument(
             "--resume",
             metavar="LOT",
+            type=num.lot_id,
             help="continue LOT (interrupted or ended without completing) instead of a new lot",
         )
     p.add_argument(
@@ -88,7 +89,7 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from cell.cell_trace import resolve
     from cell.config import load_config
-    from cell.logs import configure_logging
+    from cell.logs import check_log_path, configure_logging
     from cell.recipe import load_recipe
     from cell.report import format_report
     from cell.session import open_session
@@ -100,8 +101,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     recipe = load_recipe(args.recipe)
     lot = args.resume or args.lot or time.strftime("LOT-%Y%m%d-%H%M%S")
     where = resolve(args.db, cell_id=cfg.name, trace_cfg=cfg.trace)
-    interrupted = check_restart(where, lot, resume=bool(args.resume))
     log_path = Path(args.log or f"out/logs/{lot}.jsonl")
+    check_log_path(log_path, "--log")
+    interrupted = check_restart(where, lot, resume=bool(args.resume))
     configure_logging(log_path)
     time_scale = 1.0 if args.realtime else args.time_scale
     progress = None if args.quiet else _Progress(args.parts)

@@ -70,7 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     lot.add_argument(
         "--db", default="out/sim-wire.db", help="traceability database (default: out/sim-wire.db)"
     )
-    lot.add_argument("--lot", help="lot id (default: SIMWIRE-<date>-<time>)")
+    lot.add_argument("--lot", type=num.lot_id, help="lot id (default: SIMWIRE-<date>-<time>)")
     lot.add_argument(
         "--lots",
         type=num.positive_int(),

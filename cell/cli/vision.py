@@ -398,7 +398,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     pi.add_argument("image", metavar="IMAGE", help="feeder image (PNG, TIFF, ...)")
     pi.add_argument("--model", metavar="M", help="orientation model saved by 'cell vision train'")
     pi.add_argument("--model-sha256", metavar="HEX", help="refuse the model unless its file has this sha256")
-    pi.add_argument("--overlay", metavar="OUT.png", help="write the image with the detections drawn on it")
+    pi.add_argument(
+        "--overlay",
+        metavar="OUT.png",
+        type=num.output_image,
+        help="write the image with the detections drawn on it",
+    )
     _common(pi)
     pi.set_defaults(func=_cmd_identify)
 

@@ -217,8 +217,10 @@ def register(vsub: argparse._SubParsersAction) -> None:
         default=None,
         help="close-up scale (the cell's calibration.inspection_px_per_mm); without it widths and lengths are not checked",
     )
-    pi.add_argument("--overlay", type=Path, help="write the annotated close-up (PNG) here")
-    pi.add_argument("--polar-overlay", type=Path, help="write the annotated polar image P_B (PNG) here")
+    pi.add_argument("--overlay", type=num.output_image, help="write the annotated close-up (PNG) here")
+    pi.add_argument(
+        "--polar-overlay", type=num.output_image, help="write the annotated polar image P_B (PNG) here"
+    )
     pi.add_argument("--json", action="store_true", help="print one JSON object")
     pi.set_defaults(func=_cmd_inspect)
 

@@ -1,0 +1,120 @@
+"""Reading the user's YAML files (recipes, cell configs, I/O maps) within limits, with one-line errors.
+
+A file is refused before it is parsed when it is larger than its limit, and while it is parsed when it
+nests deeper than :data:`MAX_YAML_DEPTH` (PyYAML composes recursively: 20,000 levels end in a
+RecursionError) or uses aliases (``*name``: a few nested aliases expand to billions of nodes for the
+validation that walks them; no shipped file needs one). Duplicate keys are refused too (PyYAML would keep
+the last one silently). Every refusal is the caller's :class:`cell.errors.InputError` subclass naming the
+file and, where there is one, ``file:line:column``.
+
+The limits are far above any real file (the shipped recipes and configs are 3-6 kB) and far below what
+would take the cell seconds or hundreds of MB to load.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from cell.errors import InputError
+
+#: Largest recipe file read (bytes).
+MAX_RECIPE_BYTES = 256 * 1024
+#: Largest cell config or I/O map file read (bytes).
+MAX_CONFIG_BYTES = 256 * 1024
+#: Deepest nesting of mappings and lists in any YAML input.
+MAX_YAML_DEPTH = 32
+
+
+class _LimitedLoader(yaml.SafeLoader):
+    """SafeLoader with the limits above: depth, no aliases, unique keys."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent, index):  # noqa: ANN001 - PyYAML's signature
+        if self.check_event(yaml.AliasEvent):
+            mark = self.peek_event().start_mark
+            raise yaml.composer.ComposerError(
+                None, None, "YAML aliases (*name) are not accepted; write the value out", mark
+            )
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise yaml.composer.ComposerError(
+                    None, None, f"nested deeper than {MAX_YAML_DEPTH} levels", self.peek_event().start_mark
+                )
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def _construct_mapping(loader: _LimitedLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            hash(key)
+        except TypeError:
+            raise yaml.constructor.ConstructorError(
+                None, None, "a mapping key must be a plain value", key_node.start_mark
+            ) from None
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r} (first at line {seen[key] + 1})", key_node.start_mark
+            )
+        seen[key] = key_node.start_mark.line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_LimitedLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def load_yaml_text(text: str, where: str, error: type[InputError]) -> Any:
+    """Parse YAML ``text`` within the limits; ``error(where or file:line:col, message)`` when it cannot."""
+    try:
+        return yaml.load(text, Loader=_LimitedLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        loc = f"{where}:{mark.line + 1}:{mark.column + 1}" if mark else where
+        problem = exc.problem or exc.context or "invalid YAML"
+        raise error(loc, f"YAML syntax error: {_one_line(problem)}") from None
+    except yaml.reader.ReaderError as exc:
+        char = exc.character if isinstance(exc.character, int) else ord(exc.character)
+        raise error(
+            where, f"not a text file: character #x{char:04x} ({exc.reason}) at position {exc.position}"
+        ) from None
+    except yaml.YAMLError as exc:
+        raise error(where, f"YAML error: {_one_line(exc)}") from None
+    except RecursionError:  # cannot happen within MAX_YAML_DEPTH; kept so no input ever gives a traceback
+        raise error(where, f"nested deeper than {MAX_YAML_DEPTH} levels") from None
+
+
+def read_text_limited(path: Path, max_bytes: int, error: type[InputError], what: str) -> str:
+    """The UTF-8 text of ``path``, refused (``error``) when missing, not a file, over ``max_bytes`` or not
+    UTF-8. Reads at most ``max_bytes + 1`` bytes, so a huge file or a device costs nothing."""
+    where = str(path)
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(max_bytes + 1)
+    except FileNotFoundError:
+        raise error(where, "file not found") from None
+    except IsADirectoryError:
+        raise error(where, f"is a directory, not a {what} file") from None
+    except PermissionError:
+        raise error(where, "permission denied") from None
+    except OSError as exc:
+        raise error(where, f"cannot read: {exc.strerror or exc}") from None
+    if len(data) > max_bytes:
+        raise error(where, f"larger than {max_bytes // 1024} KiB: not a {what} file")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(where, f"not UTF-8 text ({exc.reason} at byte {exc.start}): not a {what} file") from None
