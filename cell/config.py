@@ -28,7 +28,8 @@ PoseList = Annotated[
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan=False: a pose, frame or limit of nan/inf is never meant (YAML spells them .nan, .inf)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class SimDevice(_Section):
@@ -62,6 +63,26 @@ class ModbusDevice(_Section):
     port: int = Field(default=502, ge=1, le=65535)
     device_id: int = Field(default=1, ge=0, le=247)
     map: dict[str, Any] = Field(default_factory=dict, description="I/O map: see adapters.modbus_io.IOMap")
+
+    @model_validator(mode="after")
+    def _map_valid(self) -> ModbusDevice:
+        # The map is checked where the config is loaded, not first when the cell connects to the coupler.
+        from adapters.modbus_io import IOMap, IOMapError
+
+        try:
+            IOMap.from_dict(self.map, where="map")
+        except IOMapError as exc:
+            value = _get_path(self.map, exc.key)
+            raise cross_error(exc.key, value, exc.message.removeprefix(f"{value!r}: ")) from None
+        return self
+
+
+def _get_path(data: Any, dotted: str) -> Any:
+    """The value at ``map.outputs.x`` style path in ``{"map": data}`` (None where it is absent)."""
+    node: Any = {"map": data}
+    for key in dotted.split("."):
+        node = node.get(key) if isinstance(node, dict) else None
+    return node
 
 
 class DevicesSection(_Section):

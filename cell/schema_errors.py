@@ -68,6 +68,42 @@ def _walk(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[str | None, Any
     return description, current
 
 
+def _tag_member(annotation: Any, key: Any) -> Any:
+    """The member of a tagged union whose ``kind`` literal is ``key`` (pydantic puts the tag in ``loc``)."""
+    if typing.get_origin(annotation) not in (typing.Union, types.UnionType):
+        return None
+    for member in typing.get_args(annotation):
+        found = _field_of(member, "kind")
+        if (
+            found is not None
+            and typing.get_origin(found[1]) is typing.Literal
+            and key in typing.get_args(found[1])
+        ):
+            return member
+    return None
+
+
+def _clean_loc(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    """``loc`` without the union tags pydantic inserts (``devices.io.modbus.map`` -> ``devices.io.map``), so
+    the path is the one written in the file."""
+    out: list[Any] = []
+    current: Any = model
+    for key in loc:
+        member = _tag_member(current, key)
+        if member is not None:
+            current = member
+            continue
+        out.append(key)
+        origin = typing.get_origin(current)
+        if origin in (list, tuple, dict):
+            args = typing.get_args(current)
+            current = _model_in(args[1] if origin is dict else args[0]) if args else None
+            continue
+        found = _field_of(current, str(key))
+        current = found[1] if found is not None else None
+    return tuple(out)
+
+
 def no_bool(value: Any) -> Any:
     """Before-validator for numbers: YAML ``true``/``yes`` must not pass as 1."""
     if isinstance(value, bool):
@@ -121,6 +157,10 @@ def _text(err: dict[str, Any], model: type[BaseModel], loc: tuple[Any, ...]) -> 
         return simple[kind]
     if kind in ("literal_error", "enum"):
         return f"must be {ctx.get('expected', '')}".rstrip()
+    if kind == "union_tag_invalid":
+        return f"must be one of {ctx.get('expected_tags', '')}"
+    if kind == "union_tag_not_found":
+        return "required field is missing"
     if kind == "too_short":
         return f"must have at least {ctx.get('min_length')} items"
     if kind == "too_long":
@@ -133,13 +173,20 @@ def _text(err: dict[str, Any], model: type[BaseModel], loc: tuple[Any, ...]) -> 
 
 def describe(err: dict[str, Any], model: type[BaseModel]) -> str:
     """One pydantic error dict -> ``path = value: message (description)``."""
-    loc = tuple(err.get("loc", ()))
+    loc = _clean_loc(model, tuple(err.get("loc", ())))
     ctx = err.get("ctx") or {}
     value_known = err["type"] != "missing"
     value = err.get("input")
     if err["type"] == CROSS_FIELD:
         loc = loc + tuple(int(p) if p.isdigit() else p for p in str(ctx["field"]).split("."))
         value = ctx.get("value")
+    elif err["type"] in ("union_tag_invalid", "union_tag_not_found"):
+        # the error sits on the section; the field at fault is its discriminator (``kind``)
+        key = str(ctx.get("discriminator", "")).strip("'\"")
+        inp = err.get("input")
+        loc = (*loc, key)
+        value = inp.get(key) if isinstance(inp, dict) else None
+        value_known = err["type"] == "union_tag_invalid"
     path = ".".join(str(p) for p in loc) or "(top level)"
     description, _ = _walk(model, loc)
     head = f"{path} = {_value(value)}" if value_known else path

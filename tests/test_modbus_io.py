@@ -422,10 +422,13 @@ def test_cli_read_and_write_against_the_simulator_process(sim_process, cli_main,
 def test_cli_bad_arguments_and_no_server(cli_main, capsys, tmp_path):
     port = free_port()
     base = ["device", "io", "--host", "127.0.0.1"]
-    assert cli_main([*base, "--port", "70000", "read"]) == 2
-    assert "--port" in capsys.readouterr().err
-    assert cli_main([*base, "--port", str(port), "--timeout-s", "0", "read"]) == 2
-    assert "--timeout-s" in capsys.readouterr().err
+    for bad, option in (
+        (["--port", "70000"], "--port"),
+        (["--port", str(port), "--timeout-s", "0"], "--timeout-s"),
+    ):
+        with pytest.raises(SystemExit) as info:  # refused by the argument parser itself
+            cli_main([*base, *bad, "read"])
+        assert info.value.code == 2 and option in capsys.readouterr().err
     assert cli_main([*base, "--port", str(port), "--map", str(tmp_path / "none.yaml"), "read"]) == 2
     capsys.readouterr()
     with pytest.raises(SystemExit) as info:
