@@ -49,25 +49,6 @@ def _field_of(model: Any, key: str) -> tuple[Any, Any] | None:
     return None
 
 
-def _walk(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[str | None, Any]:
-    """Description of the field at ``loc`` and the annotation found there."""
-    current: Any = model
-    description = None
-    for key in loc:
-        origin = typing.get_origin(current)
-        if origin in (list, tuple, dict):
-            # the key (index or mapping key) selects an item: descend to the item type
-            args = typing.get_args(current)
-            current = _model_in(args[1] if origin is dict else args[0]) if args else None
-            continue
-        found = _field_of(current, str(key))
-        if found is None:
-            return description, None
-        info, current = found
-        description = info.description
-    return description, current
-
-
 def _tag_member(annotation: Any, key: Any) -> Any:
     """The member of a tagged union whose ``kind`` literal is ``key`` (pydantic puts the tag in ``loc``)."""
     if typing.get_origin(annotation) not in (typing.Union, types.UnionType):
@@ -83,25 +64,43 @@ def _tag_member(annotation: Any, key: Any) -> Any:
     return None
 
 
-def _clean_loc(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[Any, ...]:
-    """``loc`` without the union tags pydantic inserts (``devices.io.modbus.map`` -> ``devices.io.map``), so
-    the path is the one written in the file."""
-    out: list[Any] = []
+def _steps(model: type[BaseModel], loc: tuple[Any, ...]):
+    """Walk ``loc`` through the model: per key ``(key, FieldInfo | None, is_tag, annotation there)``; the
+    annotation is None once the path leaves the model. A tag is the union member pydantic inserts in
+    ``loc`` (``devices.io.modbus.map``)."""
     current: Any = model
     for key in loc:
         member = _tag_member(current, key)
         if member is not None:
             current = member
+            yield key, None, True, current
             continue
-        out.append(key)
         origin = typing.get_origin(current)
         if origin in (list, tuple, dict):
+            # the key (index or mapping key) selects an item: descend to the item type
             args = typing.get_args(current)
             current = _model_in(args[1] if origin is dict else args[0]) if args else None
+            yield key, None, False, current
             continue
         found = _field_of(current, str(key))
-        current = found[1] if found is not None else None
-    return tuple(out)
+        info, current = found if found is not None else (None, None)
+        yield key, info, False, current
+
+
+def _walk(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[str | None, Any]:
+    """Description of the field at ``loc`` and the annotation found there."""
+    description, current = None, model
+    for _, info, _, current in _steps(model, loc):
+        if info is not None:
+            description = info.description
+        if current is None:
+            break
+    return description, current
+
+
+def _clean_loc(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    """``loc`` without the union tags, so the path is the one written in the file."""
+    return tuple(key for key, _, is_tag, _ in _steps(model, loc) if not is_tag)
 
 
 def no_bool(value: Any) -> Any:
@@ -173,7 +172,7 @@ def _text(err: dict[str, Any], model: type[BaseModel], loc: tuple[Any, ...]) -> 
 
 def describe(err: dict[str, Any], model: type[BaseModel]) -> str:
     """One pydantic error dict -> ``path = value: message (description)``."""
-    loc = _clean_loc(model, tuple(err.get("loc", ())))
+    loc = tuple(err.get("loc", ()))  # as pydantic has it, union tags included: what the model walks take
     ctx = err.get("ctx") or {}
     value_known = err["type"] != "missing"
     value = err.get("input")
@@ -187,7 +186,7 @@ def describe(err: dict[str, Any], model: type[BaseModel]) -> str:
         loc = (*loc, key)
         value = inp.get(key) if isinstance(inp, dict) else None
         value_known = err["type"] == "union_tag_invalid"
-    path = ".".join(str(p) for p in loc) or "(top level)"
+    path = ".".join(str(p) for p in _clean_loc(model, loc)) or "(top level)"
     description, _ = _walk(model, loc)
     head = f"{path} = {_value(value)}" if value_known else path
     # cross-field messages already say what is allowed in terms of the other fields

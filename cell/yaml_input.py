@@ -2,9 +2,9 @@
 
 A file is refused before it is parsed when it is larger than its limit, and while it is parsed when it
 nests deeper than :data:`MAX_YAML_DEPTH` (PyYAML composes recursively: 20,000 levels end in a
-RecursionError) or uses aliases (``*name``: a few nested aliases expand to billions of nodes for the
-validation that walks them; no shipped file needs one). Duplicate keys are refused too (PyYAML would keep
-the last one silently). Every refusal is the caller's :class:`cell.errors.InputError` subclass naming the
+RecursionError) or when its aliases (``*name``) expand it beyond :data:`MAX_YAML_NODES` nodes or that depth
+(a few nested aliases expand to billions of nodes for the validation that walks them) or refer to
+themselves. Duplicate keys are refused too (PyYAML would keep the last one silently). Every refusal is the caller's :class:`cell.errors.InputError` subclass naming the
 file and, where there is one, ``file:line:column``.
 
 The limits are far above any real file (the shipped recipes and configs are 3-6 kB) and far below what
@@ -24,23 +24,20 @@ from cell.errors import InputError
 MAX_RECIPE_BYTES = 256 * 1024
 #: Largest cell config or I/O map file read (bytes).
 MAX_CONFIG_BYTES = 256 * 1024
-#: Deepest nesting of mappings and lists in any YAML input.
+#: Deepest nesting of mappings and lists in any YAML input (aliases expanded).
 MAX_YAML_DEPTH = 32
+#: Most nodes (values, lists, mappings) of a YAML input with its aliases expanded.
+MAX_YAML_NODES = 100_000
 
 
 class _LimitedLoader(yaml.SafeLoader):
-    """SafeLoader with the limits above: depth, no aliases, unique keys."""
+    """SafeLoader with the limits above: depth, expanded size, unique keys."""
 
     def __init__(self, stream: str) -> None:
         super().__init__(stream)
         self._depth = 0
 
     def compose_node(self, parent, index):  # noqa: ANN001 - PyYAML's signature
-        if self.check_event(yaml.AliasEvent):
-            mark = self.peek_event().start_mark
-            raise yaml.composer.ComposerError(
-                None, None, "YAML aliases (*name) are not accepted; write the value out", mark
-            )
         self._depth += 1
         try:
             if self._depth > MAX_YAML_DEPTH:
@@ -50,6 +47,61 @@ class _LimitedLoader(yaml.SafeLoader):
             return super().compose_node(parent, index)
         finally:
             self._depth -= 1
+
+    def compose_document(self):  # noqa: ANN201 - PyYAML's signature
+        node = super().compose_document()
+        if node is not None:
+            _check_expansion(node)
+        return node
+
+
+def _check_expansion(root: yaml.Node) -> None:
+    """Refuse a document whose aliases expand it past MAX_YAML_NODES or MAX_YAML_DEPTH, or make a cycle.
+    Each shared node is measured once (memoised), so the check costs the size of the file, not of the
+    expansion."""
+    memo: dict[int, tuple[int, int]] = {}  # id(node) -> (expanded nodes, expanded depth)
+    open_: set[int] = set()
+    # iterative post-order walk: a recursive one could itself hit Python's recursion limit
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        if key in memo and not done:
+            continue
+        children = _children(node)
+        if not done:
+            if key in open_:
+                raise yaml.composer.ComposerError(None, None, "an alias refers to itself", node.start_mark)
+            open_.add(key)
+            stack.append((node, True))
+            for child in children:
+                if id(child) in open_:
+                    raise yaml.composer.ComposerError(
+                        None, None, "an alias refers to a value that contains it", child.start_mark
+                    )
+                if id(child) not in memo:
+                    stack.append((child, False))
+            continue
+        open_.discard(key)
+        size = 1 + sum(memo[id(c)][0] for c in children)
+        depth = 1 + max((memo[id(c)][1] for c in children), default=0)
+        if size > MAX_YAML_NODES:
+            raise yaml.composer.ComposerError(
+                None, None, f"aliases expand it to more than {MAX_YAML_NODES} values", node.start_mark
+            )
+        if depth > MAX_YAML_DEPTH + 1:
+            raise yaml.composer.ComposerError(
+                None, None, f"aliases nest it deeper than {MAX_YAML_DEPTH} levels", node.start_mark
+            )
+        memo[key] = (size, depth)
+
+
+def _children(node: yaml.Node) -> list[yaml.Node]:
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    if isinstance(node, yaml.MappingNode):
+        return [n for pair in node.value for n in pair]
+    return []
 
 
 def _construct_mapping(loader: _LimitedLoader, node: yaml.MappingNode, deep: bool = False) -> dict:

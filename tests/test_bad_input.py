@@ -61,6 +61,13 @@ def _deep_block(depth: int) -> str:
     return "".join("  " * i + f"k{i}:\n" for i in range(depth)) + "  " * depth + "v\n"
 
 
+def _laughs(levels: int) -> str:
+    """The "billion laughs": each level a list of nine aliases of the one before (9**levels values)."""
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
+    lines += [f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]" for i in range(1, levels)]
+    return "\n".join(lines) + "\n"
+
+
 @dataclass(frozen=True)
 class Case:
     name: str
@@ -118,10 +125,16 @@ CASES = [
         {"cell.yaml": lambda p: _sparse(p, MAX_CONFIG_BYTES + 1, b"name: lab\n#")},
     ),
     Case(
-        "cell config with an alias",
+        "cell config whose aliases expand to a billion values",
         ["run", "--config", "cell.yaml", "--parts", "2", "--db", "trace.db"],
-        ("cell.yaml:2:", "aliases"),
-        {"cell.yaml": _text("a: &x [1, 2]\nb: *x\n")},
+        ("cell.yaml:", "aliases expand it to more than"),
+        {"cell.yaml": _text(_laughs(10))},
+    ),
+    Case(
+        "recipe with an alias to itself",
+        ["recipe", "validate", "cyc.yaml"],
+        ("cyc.yaml:1:", "alias refers to"),
+        {"cyc.yaml": _text("a: &a [1, *a]\n")},
     ),
     Case(
         "--overlay x.txt",

@@ -134,22 +134,30 @@ def _robot(reply: bytes, skill_line: str) -> tuple[VPlusRobot, ScriptedTransport
     return VPlusRobot(transport=tr, ids=sequential_ids("s"), envelope=CELL_BOX), tr
 
 
+def _connect_and(robot: VPlusRobot, call: str):
+    """Connect, then ``robot.<call>()``: its result, or the DeviceError it raised (any other exception
+    propagates and fails the property)."""
+
+    async def go():
+        await robot.connect()
+        return await getattr(robot, call)()
+
+    try:
+        result = asyncio.run(go())
+    except DeviceError as exc:
+        event(type(exc).__name__)
+        assert exc.device == "robot" and str(exc)
+        return exc
+    event("ok")
+    return result
+
+
 @FUZZ
 @given(data=_mixed(_VPLUS_PIECES, VPLUS_VALID_POSE))
 def test_vplus_any_reply_bytes_to_get_pose_give_a_typed_error_or_a_valid_pose(data):
     robot, _ = _robot(data, "s0000002:get_pose")
-
-    async def go():
-        await robot.connect()
-        return await robot.pose()
-
-    try:
-        pose = asyncio.run(go())
-    except DeviceError as exc:
-        event(type(exc).__name__)
-        assert exc.device == "robot" and str(exc)
-    else:
-        event("ok")
+    pose = _connect_and(robot, "pose")
+    if not isinstance(pose, DeviceError):
         assert isinstance(pose, Pose)
         assert all(math.isfinite(v) for v in pose.as_tuple())
         assert CELL_BOX.violation(pose) is None
@@ -159,19 +167,10 @@ def test_vplus_any_reply_bytes_to_get_pose_give_a_typed_error_or_a_valid_pose(da
 @given(data=_mixed(_VPLUS_PIECES, VPLUS_VALID_STATE))
 def test_vplus_any_reply_bytes_to_get_state_give_a_typed_error_or_a_state(data):
     robot, _ = _robot(data, "s0000002:get_state")
-
-    async def go():
-        await robot.connect()
-        return await robot.state()
-
-    try:
-        state = asyncio.run(go())
-    except DeviceError as exc:
-        event(type(exc).__name__)
-        assert exc.device == "robot"
+    state = _connect_and(robot, "state")
+    if isinstance(state, DeviceError):
         assert not robot.known
     else:
-        event("ok")
         assert isinstance(state, RobotState) and state.known
         for flag in (state.power_on, state.estop, state.moving, state.program_running):
             assert flag is None or isinstance(flag, bool)

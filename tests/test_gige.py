@@ -423,7 +423,11 @@ def test_cli_grab_bad_input_and_faults(fake_camera, tmp_path, capsys, cli_main, 
     for flag in ("--id", "-o"):
         if flag not in argv:
             argv = [flag, base[flag], *argv]
-    assert cli_main(["device", "camera", "grab", *argv]) == rc
+    try:
+        code = cli_main(["device", "camera", "grab", *argv])
+    except SystemExit as exc:  # an option refused by its argparse type
+        code = exc.code
+    assert code == rc
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not (tmp_path / "out.png").exists()

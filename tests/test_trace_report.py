@@ -231,7 +231,9 @@ def test_report_cli_bad_input(filled, tmp_path: Path, capsys):
     assert main(["report", "--db", str(tmp_path / "missing.db")]) == 2
     assert "no such trace DB" in capsys.readouterr().err
     assert not (tmp_path / "missing.db").exists()
-    assert main(["report", "--db", str(path), "--ideal-cycle-s", "0"]) == 2
+    with pytest.raises(SystemExit) as info:  # refused by the option's argparse type
+        main(["report", "--db", str(path), "--ideal-cycle-s", "0"])
+    assert info.value.code == 2 and "--ideal-cycle-s" in capsys.readouterr().err
 
 
 def test_empty_db_report(trace_db: str):

@@ -719,7 +719,10 @@ def robot_cli(argv: list[str]) -> int:
 
     parser = argparse.ArgumentParser(prog="cell device")
     device_robot.register(parser.add_subparsers(dest="device"))
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # an option refused by its argparse type (cell.cli.argtypes)
+        return exc.code
     try:
         return args.func(args)
     except InputError:
