@@ -439,7 +439,7 @@ def load_config(path_or_name: str | Path) -> tuple[CellConfig, Path]:
     if not p.suffix and not p.exists():
         p = CELLS_DIR / f"{p}.yaml"
     where = str(p)
-    text = read_text_limited(p, MAX_CONFIG_BYTES, ConfigError, "cell config")
+    text = read_text_limited(p, MAX_CONFIG_BYTES, ConfigError, "a cell config")
     data = load_yaml_text(text, where, ConfigError)
     if not isinstance(data, dict):
         raise ConfigError(where, f"top level must be a mapping of sections, got {type(data).__name__}")

@@ -431,7 +431,7 @@ def load_recipe(path_or_name: str | Path, *, recipes_dir: Path | None = None) ->
     """Load and validate a recipe file or a shipped recipe by name."""
     path = resolve(path_or_name, recipes_dir)
     where = str(path)
-    text = read_text_limited(path, MAX_RECIPE_BYTES, RecipeError, "recipe")
+    text = read_text_limited(path, MAX_RECIPE_BYTES, RecipeError, "a recipe")
     recipe = validate_recipe(parse_yaml(text, where), where)
     recipe._source = path
     return recipe

@@ -151,7 +151,8 @@ def load_yaml_text(text: str, where: str, error: type[InputError]) -> Any:
 
 def read_text_limited(path: Path, max_bytes: int, error: type[InputError], what: str) -> str:
     """The UTF-8 text of ``path``, refused (``error``) when missing, not a file, over ``max_bytes`` or not
-    UTF-8. Reads at most ``max_bytes + 1`` bytes, so a huge file or a device costs nothing."""
+    UTF-8 (``what``: "a recipe", "an I/O map"). Reads at most ``max_bytes + 1`` bytes, so a huge file or a
+    device costs nothing."""
     where = str(path)
     try:
         with open(path, "rb") as fh:
@@ -159,14 +160,14 @@ def read_text_limited(path: Path, max_bytes: int, error: type[InputError], what:
     except FileNotFoundError:
         raise error(where, "file not found") from None
     except IsADirectoryError:
-        raise error(where, f"is a directory, not a {what} file") from None
+        raise error(where, f"is a directory, not {what} file") from None
     except PermissionError:
         raise error(where, "permission denied") from None
     except OSError as exc:
         raise error(where, f"cannot read: {exc.strerror or exc}") from None
     if len(data) > max_bytes:
-        raise error(where, f"larger than {max_bytes // 1024} KiB: not a {what} file")
+        raise error(where, f"larger than {max_bytes // 1024} KiB: not {what} file")
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise error(where, f"not UTF-8 text ({exc.reason} at byte {exc.start}): not a {what} file") from None
+        raise error(where, f"not UTF-8 text ({exc.reason} at byte {exc.start}): not {what} file") from None

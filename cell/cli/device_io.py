@@ -77,7 +77,7 @@ def load_io_map(path: str | None, device_id: int | None) -> IOMap:
     if path:
         from cell.yaml_input import MAX_CONFIG_BYTES, load_yaml_text, read_text_limited
 
-        text = read_text_limited(Path(path), MAX_CONFIG_BYTES, InputError, "I/O map")
+        text = read_text_limited(Path(path), MAX_CONFIG_BYTES, InputError, "an I/O map")
         loaded = load_yaml_text(text, path, InputError)  # JSON is YAML too
         if isinstance(loaded, dict) and "io" in loaded:
             loaded = loaded["io"]
