@@ -594,6 +594,8 @@ def _read_yaml(path: str | os.PathLike) -> dict[str, Any]:
         data = yaml.safe_load(p.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise CalibrationFileError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    except RecursionError:  # PyYAML composes recursively: a file nested thousands deep
+        raise CalibrationFileError(f"{p}: not a calibration file (nested too deep)") from None
     if not isinstance(data, dict):
         raise CalibrationFileError(f"{p}: expected a mapping at the top level")
     return data
