@@ -49,23 +49,58 @@ def _field_of(model: Any, key: str) -> tuple[Any, Any] | None:
     return None
 
 
-def _walk(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[str | None, Any]:
-    """Description of the field at ``loc`` and the annotation found there."""
+def _tag_member(annotation: Any, key: Any) -> Any:
+    """The member of a tagged union whose ``kind`` literal is ``key`` (pydantic puts the tag in ``loc``)."""
+    if typing.get_origin(annotation) not in (typing.Union, types.UnionType):
+        return None
+    for member in typing.get_args(annotation):
+        found = _field_of(member, "kind")
+        if (
+            found is not None
+            and typing.get_origin(found[1]) is typing.Literal
+            and key in typing.get_args(found[1])
+        ):
+            return member
+    return None
+
+
+def _steps(model: type[BaseModel], loc: tuple[Any, ...]):
+    """Walk ``loc`` through the model: per key ``(key, FieldInfo | None, is_tag, annotation there)``; the
+    annotation is None once the path leaves the model. A tag is the union member pydantic inserts in
+    ``loc`` (``devices.io.modbus.map``)."""
     current: Any = model
-    description = None
     for key in loc:
+        member = _tag_member(current, key)
+        if member is not None:
+            current = member
+            yield key, None, True, current
+            continue
         origin = typing.get_origin(current)
         if origin in (list, tuple, dict):
             # the key (index or mapping key) selects an item: descend to the item type
             args = typing.get_args(current)
             current = _model_in(args[1] if origin is dict else args[0]) if args else None
+            yield key, None, False, current
             continue
         found = _field_of(current, str(key))
-        if found is None:
-            return description, None
-        info, current = found
-        description = info.description
+        info, current = found if found is not None else (None, None)
+        yield key, info, False, current
+
+
+def _walk(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[str | None, Any]:
+    """Description of the field at ``loc`` and the annotation found there."""
+    description, current = None, model
+    for _, info, _, current in _steps(model, loc):
+        if info is not None:
+            description = info.description
+        if current is None:
+            break
     return description, current
+
+
+def _clean_loc(model: type[BaseModel], loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    """``loc`` without the union tags, so the path is the one written in the file."""
+    return tuple(key for key, _, is_tag, _ in _steps(model, loc) if not is_tag)
 
 
 def no_bool(value: Any) -> Any:
@@ -121,6 +156,10 @@ def _text(err: dict[str, Any], model: type[BaseModel], loc: tuple[Any, ...]) -> 
         return simple[kind]
     if kind in ("literal_error", "enum"):
         return f"must be {ctx.get('expected', '')}".rstrip()
+    if kind == "union_tag_invalid":
+        return f"must be one of {ctx.get('expected_tags', '')}"
+    if kind == "union_tag_not_found":
+        return "required field is missing"
     if kind == "too_short":
         return f"must have at least {ctx.get('min_length')} items"
     if kind == "too_long":
@@ -133,14 +172,21 @@ def _text(err: dict[str, Any], model: type[BaseModel], loc: tuple[Any, ...]) -> 
 
 def describe(err: dict[str, Any], model: type[BaseModel]) -> str:
     """One pydantic error dict -> ``path = value: message (description)``."""
-    loc = tuple(err.get("loc", ()))
+    loc = tuple(err.get("loc", ()))  # as pydantic has it, union tags included: what the model walks take
     ctx = err.get("ctx") or {}
     value_known = err["type"] != "missing"
     value = err.get("input")
     if err["type"] == CROSS_FIELD:
         loc = loc + tuple(int(p) if p.isdigit() else p for p in str(ctx["field"]).split("."))
         value = ctx.get("value")
-    path = ".".join(str(p) for p in loc) or "(top level)"
+    elif err["type"] in ("union_tag_invalid", "union_tag_not_found"):
+        # the error sits on the section; the field at fault is its discriminator (``kind``)
+        key = str(ctx.get("discriminator", "")).strip("'\"")
+        inp = err.get("input")
+        loc = (*loc, key)
+        value = inp.get(key) if isinstance(inp, dict) else None
+        value_known = err["type"] == "union_tag_invalid"
+    path = ".".join(str(p) for p in _clean_loc(model, loc)) or "(top level)"
     description, _ = _walk(model, loc)
     head = f"{path} = {_value(value)}" if value_known else path
     # cross-field messages already say what is allowed in terms of the other fields

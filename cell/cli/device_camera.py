@@ -20,6 +20,7 @@ from pathlib import Path
 import structlog
 
 from adapters.errors import DeviceError, InvalidCommand
+from cell.cli import argtypes as num
 from cell.cli.device_config import add_config_argument, device_section, pick
 from cell.errors import InputError
 
@@ -63,10 +64,16 @@ def register(device_sub: argparse._SubParsersAction) -> None:
     add_config_argument(g)
     g.add_argument("-o", "--output", required=True, help=f"image file to write ({', '.join(IMAGE_SUFFIXES)})")
     g.add_argument(
-        "--exposure-us", type=float, default=None, help="exposure time in µs (default: --config's, else 5000)"
+        "--exposure-us",
+        type=num.number(float, min=0.0, min_exclusive=True),
+        default=None,
+        help="exposure time in µs (default: --config's, else 5000)",
     )
     g.add_argument(
-        "--gain", type=float, default=None, help="gain in the camera's unit (default: --config's, else 0)"
+        "--gain",
+        type=num.number(float, min=0.0),
+        default=None,
+        help="gain in the camera's unit (default: --config's, else 0)",
     )
     g.add_argument(
         "--pixel-format",
@@ -76,7 +83,7 @@ def register(device_sub: argparse._SubParsersAction) -> None:
     )
     g.add_argument(
         "--timeout-s",
-        type=float,
+        type=num.timeout_s(),
         default=None,
         help="wait for the frame after the trigger, s (default: --config's, else 2)",
     )

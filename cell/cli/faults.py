@@ -7,6 +7,8 @@ import json
 import sys
 import time
 
+from cell.cli import argtypes as num
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -35,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="GLOB",
         help="rows whose device/kind/step/attempt match (repeatable)",
     )
-    m.add_argument("--sample", type=int, help="only N rows spread over the kinds")
+    m.add_argument("--sample", type=num.positive_int(), help="only N rows spread over the kinds")
     m.add_argument("--json", action="store_true", help="one JSON object with every row")
     m.set_defaults(func=cmd_matrix)
 

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from adapters.errors import DeviceError
+from cell.cli import argtypes as num
 from cell.errors import InputError
 
 
@@ -34,7 +35,9 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
     where.add_argument("--sim", action="store_true", help="the in-process simulated cell (cells/sim.yaml)")
     where.add_argument("--config", metavar="FILE", help="a cell config (e.g. cells/sim-wire.yaml)")
     p.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
-    p.add_argument("--parts", type=int, default=50, help="parts to palletize or reject (default: 50)")
+    p.add_argument(
+        "--parts", type=num.positive_int(), default=50, help="parts to palletize or reject (default: 50)"
+    )
     p.add_argument(
         "--db",
         default=None,
@@ -42,10 +45,11 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
         help="trace DB: SQLite file or postgresql:// URL (default: the config's trace.url, else out/cell.db)",
     )
     if resume:
-        p.add_argument("--lot", help="lot id (default: LOT-<date>-<time>)")
+        p.add_argument("--lot", type=num.lot_id, help="lot id (default: LOT-<date>-<time>)")
         p.add_argument(
             "--resume",
             metavar="LOT",
+            type=num.lot_id,
             help="continue LOT (interrupted or ended without completing) instead of a new lot",
         )
     p.add_argument(
@@ -55,16 +59,18 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
     )
     p.add_argument(
         "--stop-timeout-s",
-        type=float,
+        type=num.timeout_s(),
         default=30.0,
         help="after SIGTERM/SIGINT, abort if the Stop path has not ended after this long (default 30)",
     )
     p.add_argument("--realtime", action="store_true", help="simulated devices move in real time")
     p.add_argument(
-        "--time-scale", type=float, help="simulated device time scale (1 = real time, 0 = fastest)"
+        "--time-scale", type=num.time_scale(), help="simulated device time scale (1 = real time, 0 = fastest)"
     )
-    p.add_argument("--seed", type=int, help="seed of the simulated cell (default from the config)")
-    p.add_argument("--hopper", type=int, help="washers in the simulated hopper (default from the config)")
+    p.add_argument("--seed", type=num.seed(), help="seed of the simulated cell (default from the config)")
+    p.add_argument(
+        "--hopper", type=num.positive_int(), help="washers in the simulated hopper (default from the config)"
+    )
     p.add_argument("--log", help="JSON-lines log file (default: out/logs/<lot>.jsonl)")
     p.add_argument("--quiet", action="store_true", help="no live progress line")
     p.add_argument(
@@ -89,13 +95,11 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from cell.cell_trace import resolve
     from cell.config import load_config
-    from cell.logs import configure_logging
+    from cell.logs import check_log_path, configure_logging
     from cell.recipe import load_recipe
     from cell.report import format_report
     from cell.session import open_session
 
-    if args.parts < 1:
-        raise InputError("--parts", f"{args.parts}: must be >= 1")
     if args.resume and args.lot and args.lot != args.resume:
         raise InputError("--lot", f"{args.lot}: --resume {args.resume} continues that lot")
     listen = server_overrides(args)
@@ -104,8 +108,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     recipe = load_recipe(args.recipe)
     lot = args.resume or args.lot or time.strftime("LOT-%Y%m%d-%H%M%S")
     where = resolve(args.db, cell_id=cfg.name, trace_cfg=cfg.trace)
-    interrupted = check_restart(where, lot, resume=bool(args.resume))
     log_path = Path(args.log or f"out/logs/{lot}.jsonl")
+    check_log_path(log_path, "--log")
+    interrupted = check_restart(where, lot, resume=bool(args.resume))
     configure_logging(log_path)
     time_scale = 1.0 if args.realtime else args.time_scale
     progress = None if args.quiet else _Progress(args.parts)
