@@ -419,7 +419,7 @@ def test_done_reply_with_other_than_six_values_is_refused(n):
     values = ",".join(["1.000"] * n)
     with pytest.raises(ValueError, match=f"carries {n} values, expected 6"):
         parse_reply(f"id1:done:0.1,0.2:{values}")
-    transport = ScriptedTransport(
+    transport = scripted(
         [
             (">", "s0000001:get_state"),
             ("<", STATE_OK),
@@ -460,11 +460,21 @@ def test_state_error_field_empty_or_zero_means_no_error(err, code):
     )
 
 
-def test_state_flags_empty_or_zero_are_off_and_anything_else_is_on():
-    state = parse_reply("i:state:power=,estop=1,moving=0,prog=2,speed=35.6").to_state()
-    assert (state.power_on, state.estop, state.moving, state.program_running) == (False, True, False, True)
-    assert state.speed_pct == 36 and state.error_code is None
-    assert parse_reply("i:state:power=1,speed=fast").to_state().speed_pct == 0
+def test_state_flags_are_0_or_1_a_missing_one_is_unknown_and_anything_else_is_refused():
+    state = parse_reply("i:state:power=1,estop=0,moving=1,prog=0,speed=35").to_state()
+    assert (state.power_on, state.estop, state.moving, state.program_running) == (True, False, True, False)
+    assert state.speed_pct == 35 and state.error_code is None
+    sparse = parse_reply("i:state:estop=1").to_state()
+    assert (sparse.power_on, sparse.estop, sparse.moving, sparse.program_running, sparse.speed_pct) == (
+        None,
+        True,
+        None,
+        None,
+        None,
+    )
+    for field in ("power=", "power=2", "estop=yes", "prog=-1", "speed=35.6", "speed=fast", "speed=101"):
+        with pytest.raises(ValueError, match=f"state field {field.split('=')[0]}="):
+            parse_reply(f"i:state:{field}").to_state()
 
 
 @pytest.mark.parametrize(
@@ -488,7 +498,7 @@ def test_fault_reply_to_break_marks_the_state_unknown_and_refuses_the_next_motio
     ]
     if not unknown:
         script += [(">", MOVE_500.replace("s0000002", "s0000004"))]
-    transport = ScriptedTransport(script)
+    transport = scripted(script)
 
     async def scenario():
         robot = VPlusRobot(transport=transport, ids=sequential_ids("s"))
