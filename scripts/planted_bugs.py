@@ -60,8 +60,8 @@ PLANTED: tuple[Planted, ...] = (
     Planted(
         "vplus-done-more-than-6",
         "adapters/vplus.py",
-        "if len(nums) != 6:",
-        "if len(nums) < 6:",
+        "if len(texts) != 6:",
+        "if len(texts) < 6:",
         ("tests/test_vplus.py", "-k", "six_values"),
     ),
     Planted(
