@@ -56,6 +56,7 @@ import numpy as np
 
 from vision.errors import VisionInputError
 from vision.polar import PolarParams, unwrap_rays, unwrap_stack
+from vision.records import frozen_records
 from vision.stages import Stages
 
 #: Why a detected washer is not pickable. Several reasons may apply; they are listed in this order.
@@ -191,6 +192,23 @@ class Washer:
     #: the hole edge was not found on enough rays (then the orientation features fall back to the tips).
     hole_radius_px: float = math.nan
 
+
+#: The fields of :class:`Washer` in the order ``identify`` builds its records (``frozen_records``).
+_WASHER_FIELDS = (
+    "index",
+    "left",
+    "top",
+    "width",
+    "height",
+    "area",
+    "x_px",
+    "y_px",
+    "radius_px",
+    "pickable",
+    "reasons",
+    "label",
+    "hole_radius_px",
+)
 
 #: Kinds of :class:`Cluster`.
 CLUSTER_KINDS = {
@@ -512,7 +530,8 @@ def _first_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     wt = np.arange(n_k, 0, -1, dtype=np.uint8 if n_k < 256 else np.uint16).reshape(
         (-1,) + (1,) * (mask.ndim - 1)
     )
-    top = (mask * wt).max(axis=0)
+    # A bool array viewed as uint8 multiplies without a buffered cast (a third of the time).
+    top = (mask.view(np.uint8) * wt).max(axis=0)
     found = top > 0
     return np.where(found, n_k - top.astype(np.int64), 0), found
 
@@ -769,22 +788,28 @@ def identify(
     rows.sort(key=lambda r: (r[2], r[1], r[0]))
     left, top, width, height, area_px = (cols[k] for k in ("left", "top", "width", "height", "area"))
     washers = tuple(
-        Washer(
-            index=i,
-            left=left[c],
-            top=top[c],
-            width=width[c],
-            height=height[c],
-            area=area_px[c],
-            x_px=x,
-            y_px=y,
-            radius_px=r,
-            pickable=not why,
-            reasons=why,
-            label=c + 1,
-            hole_radius_px=hole_of.get(c, math.nan),
+        frozen_records(
+            Washer,
+            _WASHER_FIELDS,
+            (
+                (
+                    i,
+                    left[c],
+                    top[c],
+                    width[c],
+                    height[c],
+                    area_px[c],
+                    x,
+                    y,
+                    r,
+                    not why,
+                    why,
+                    c + 1,
+                    hole_of.get(c, math.nan),
+                )
+                for i, (c, x, y, r, why) in enumerate(rows)
+            ),
         )
-        for i, (c, x, y, r, why) in enumerate(rows)
     )
     clusters = find_clusters(table, params, ref_area, single | border_piece, merged, at_border)
     lap("result")

@@ -64,6 +64,7 @@ import numpy as np
 from vision.errors import ModelMismatchError, VisionInputError
 from vision.features import NORMALISATION, FeatureParams, describe, feature_radii, polar_features
 from vision.identify import Identification, IdentifyParams, identify, match_points
+from vision.records import frozen_records
 from vision.stages import Stages
 
 LABELS = ("incorrect", "correct")  # class 0, class 1 (positive: pickable side up)
@@ -97,6 +98,10 @@ class OrientationResult:
     label: str
     score: float
     scaled_by: str = ""
+
+
+#: The fields of :class:`OrientationResult` in the order ``predict_features`` builds them.
+_RESULT_FIELDS = ("label", "score", "scaled_by")
 
 
 @dataclass(frozen=True)
@@ -716,16 +721,24 @@ class OrientationModel:
         ok = np.isfinite(X).all(axis=1) if len(X) else np.zeros(0, bool)
         if ok.any():
             # One predict_proba call for the whole frame; the per-washer part is only building results.
-            proba = self.pipeline.predict_proba(X[ok])
+            import sklearn
+
+            # The rows are all finite (``ok``): scikit-learn's own finiteness scan of X is skipped.
+            with sklearn.config_context(assume_finite=True):
+                proba = self.pipeline.predict_proba(X[ok])
             classes = list(self.pipeline.classes_)
             p1 = proba[:, classes.index(1)] if 1 in classes else np.zeros(len(proba))
             lab = (p1 >= 0.5).astype(int)
             score = np.where(lab == 1, p1, 1.0 - p1)
             names = np.where(score >= thr, np.where(lab == 1, LABELS[1], LABELS[0]), UNKNOWN)
-            for i, name, sc in zip(np.flatnonzero(ok).tolist(), names.tolist(), score.tolist(), strict=True):
-                # a score of 0 reads as "not measured" (scaled_by ""), as before the grid scale was recorded
-                by = scaled_by[i] if scaled_by is not None and sc > 0 else ""
-                out[i] = OrientationResult(name, sc, by)
+            idx = np.flatnonzero(ok).tolist()
+            # a score of 0 reads as "not measured" (scaled_by ""), as before the grid scale was recorded
+            rows = (
+                (name, sc, scaled_by[i] if scaled_by is not None and sc > 0 else "")
+                for i, name, sc in zip(idx, names.tolist(), score.tolist(), strict=True)
+            )
+            for i, res in zip(idx, frozen_records(OrientationResult, _RESULT_FIELDS, rows), strict=True):
+                out[i] = res
         return tuple(out)
 
     def predict(
