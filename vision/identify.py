@@ -425,27 +425,30 @@ def _fit_circles(
     )
     dstep = frac[1] - frac[0]
 
-    def crossing(k_hi: np.ndarray, thr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Sub-pixel radius (in units of r_scan) where a ray crosses ``thr`` between samples k_hi-1, k_hi."""
-        good = k_hi >= 1
-        k1 = np.clip(k_hi, 1, n_samp - 1).ravel()
-        at = k1 * n_rays + cols
-        v1 = flat.take(at).reshape(k_hi.shape).astype(np.float32)
-        v0 = flat.take(at - n_rays).reshape(k_hi.shape).astype(np.float32)
-        denom = v1 - v0
-        t = np.where(np.abs(denom) > 1e-6, (thr - v0) / np.where(denom == 0, 1, denom), 0.5)
-        t = np.clip(t, 0.0, 1.0)
-        return (frac[k1.reshape(k_hi.shape) - 1] + t * dstep) * r_scan[None, :], good
-
-    r_in, g_in = crossing(first_dark, t_frame)  # bright hole -> dark ring, (A, n) px
     # t_half is a whole or half grey level: s <= floor(t_half).
     k_half, ok_half = _first_true(s <= np.floor(t_half).astype(np.uint8))
-    r_half, g_half = crossing(np.where(ok_half & (k_half < k_inside), k_half, -1), t_half[None, :])
-    r_out, g_out = crossing(first_bright_after, t_frame)  # dark ring -> bright surface
+    # The three edges of every ray at once (the same arithmetic per element as one call per edge):
+    # hole edge (bright hole -> dark ring), outer edge (dark ring -> bright surface), half-level hole edge.
+    k_hi = np.stack([first_dark, first_bright_after, np.where(ok_half & (k_half < k_inside), k_half, -1)])
+    thr3 = np.empty((3, 1, n), np.float32)
+    thr3[:2] = t_frame
+    thr3[2, 0] = t_half
+    # Sub-pixel radius where each ray crosses its level between samples k_hi - 1 and k_hi, (3, A, n) px.
+    good3 = k_hi >= 1
+    k1 = np.clip(k_hi, 1, n_samp - 1)
+    at = (k1 * n_rays).reshape(3, n_rays) + cols
+    v1 = flat.take(at).reshape(k_hi.shape).astype(np.float32)
+    v0 = flat.take(at - n_rays).reshape(k_hi.shape).astype(np.float32)
+    denom = v1 - v0
+    t = np.where(np.abs(denom) > 1e-6, (thr3 - v0) / np.where(denom == 0, 1, denom), 0.5)
+    t = np.clip(t, 0.0, 1.0)
+    r3 = (frac[k1 - 1] + t * dstep) * r_scan[None, :]
+    g_in, g_out, g_half = good3
+    r_half = r3[2]
     cos_t, sin_t = _fit_rays()
     # Points relative to the initial centre keep the normal equations well conditioned. Rows: rays of
     # the hole edge, then of the outer edge; columns: washers.
-    rr = np.concatenate([r_in, r_out], 0)  # (2A, n)
+    rr = r3[:2].reshape(2 * _N_RAYS, n)  # (2A, n)
     x = rr * cos_t
     y = rr * sin_t
     # The hole edge is a clean circle, the outer edge zig-zags over the teeth: trust the hole more.

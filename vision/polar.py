@@ -139,6 +139,17 @@ def unwrap(
     )
 
 
+def _map_pair(cos_t: np.ndarray, sin_t: np.ndarray, r: np.ndarray, centre_xy: np.ndarray) -> np.ndarray:
+    """``[cx + cos_t * r, cy + sin_t * r]`` (float32, broadcast) as one array with a leading axis of 2.
+
+    One product over a stacked (cos, sin) and one in-place add: the same float32 operations per element as
+    two separate expressions, in about half the time (one iteration over both maps, one fewer temporary).
+    ``centre_xy`` has the leading axis 2 and broadcasts against the product."""
+    m = np.multiply(np.stack([cos_t, sin_t]), r[None])
+    m += centre_xy
+    return m
+
+
 def unwrap_stack(
     image: np.ndarray,
     centers_xy: np.ndarray,
@@ -161,8 +172,8 @@ def unwrap_stack(
         return out, np.zeros(0, bool)
     cos_t, sin_t = _unit_rays(n_a)
     r = radii.astype(np.float32)[:, None] * _radial_fracs(n_p, params.l_ignored_frac)[None, :]  # (n, P)
-    cx = centers[:, 0].astype(np.float32)
-    cy = centers[:, 1].astype(np.float32)
+    centre_xy = centers.T.astype(np.float32)  # (2, n)
+    cx, cy = centre_xy
     h, w = image.shape[:2]
     # The disc region is convex: a ray is inside when its first and last samples are.
     ends = r[:, [0, -1]]  # (n, 2)
@@ -174,10 +185,16 @@ def unwrap_stack(
     for start in range(0, n, per_call):
         sl = slice(start, min(n, start + per_call))
         k = sl.stop - sl.start
-        rf = r[sl].reshape(1, k * n_p)
-        mx = np.repeat(cx[sl], n_p)[None, :] + cos_t[:, None] * rf
-        my = np.repeat(cy[sl], n_p)[None, :] + sin_t[:, None] * rf
-        res = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        # (2, A, k * P): x and y of the samples of disc i side by side along the columns
+        mxy = _map_pair(
+            cos_t[:, None],
+            sin_t[:, None],
+            r[sl].reshape(1, k * n_p),
+            np.repeat(centre_xy[:, None, sl], n_p, axis=2),
+        )
+        res = cv2.remap(
+            image, mxy[0], mxy[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
         out[:, sl, :] = res.reshape(n_a, k, n_p)
     return out, valid
 
@@ -198,16 +215,18 @@ def unwrap_rays(
     cos_t, sin_t = _unit_rays(n_a)
     # (P, n), C-ordered so that every product below is written in the remap map's own order
     r = _radial_fracs(n_p, params.l_ignored_frac)[:, None] * radii.astype(np.float32)[None, :]
-    cx, cy = centers[:, 0].astype(np.float32), centers[:, 1].astype(np.float32)
+    centre_xy = centers.T.astype(np.float32)  # (2, n)
     # OpenCV needs each side of the map < 32767: discs in chunks (one call up to 1023 discs of 32 rays).
     per_call = max(1, 32766 // n_a)
     out = np.empty((n_p, n_a, n), image.dtype) if n > per_call or n == 0 else None
     for start in range(0, n, per_call):
         sl = slice(start, min(n, start + per_call))
         k = sl.stop - sl.start
-        rt = r[:, None, sl]  # (P, 1, k)
-        mx = (cos_t[None, :, None] * rt + cx[sl]).reshape(n_p, n_a * k)
-        my = (sin_t[None, :, None] * rt + cy[sl]).reshape(n_p, n_a * k)
+        # (2, P, A, k): x and y of sample p of ray a of disc i
+        mxy = _map_pair(
+            cos_t[None, :, None], sin_t[None, :, None], r[:, None, sl], centre_xy[:, None, None, sl]
+        )
+        mx, my = mxy.reshape(2, n_p, n_a * k)
         res = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         if out is None:
             return res.reshape(n_p, n_a, k)
