@@ -541,7 +541,8 @@ def _components_wrapped(p_r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     contiguous range (they may be negative).
     """
     n_rows = p_r.shape[0]
-    n, labels = cv2.connectedComponentsWithAlgorithm(p_r.astype(np.uint8), 8, cv2.CV_32S, cv2.CCL_BBDT)
+    mask = p_r.astype(np.uint8)
+    n, labels = cv2.connectedComponentsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_BBDT)
     parent = list(range(n))
 
     def find(a: int) -> int:
@@ -563,10 +564,16 @@ def _components_wrapped(p_r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
             ra, rb = find(la), find(lb)
             if ra != rb:
                 parent[max(ra, rb)] = min(ra, rb)
-    rows, cols = np.nonzero(labels)
-    roots = np.array([find(i) for i in range(n)])[labels[rows, cols]]
+    # The labelled pixels in raster order (those of the uint8 mask: a pixel is labelled where it is set),
+    # as flat indices: one pass over a quarter of the bytes of the labels, and one take instead of a 2-D
+    # fancy index; rows and columns come from the flat index of each pixel once it is in component order.
+    at = np.flatnonzero(mask)
+    roots = np.array([find(i) for i in range(n)])[labels.ravel().take(at)]
     order = np.argsort(roots, kind="stable")
-    rows, cols, roots = rows[order], cols[order], roots[order]
+    at = at.take(order)
+    rows = at // labels.shape[1]  # a division by one number (numpy's fast path), not np.divmod
+    cols = at - rows * labels.shape[1]
+    roots = roots.take(order)
     bounds = np.flatnonzero(np.diff(roots)) + 1
     out = []
     for r_, c_ in zip(np.split(rows, bounds), np.split(cols, bounds), strict=True):
