@@ -148,3 +148,15 @@ def test_angle_morphology_equals_opencv_on_random_masks():
         mask = rng.random((360, 40)) < 0.5
         assert np.array_equal(vt._morph_angle(mask, k), ref.morph_angle_reference(mask, k))
         assert np.array_equal(vt._fill_enclosed(mask, k_rows=k), ref.fill_enclosed_reference(mask, k_rows=k))
+
+
+def test_hypot32_is_numpy_hypot_bit_for_bit():
+    from vision.features import hypot32
+
+    rng = np.random.default_rng(6)
+    for scale in (1e-30, 1e-3, 1.0, 255.0, 1e30):
+        x = (rng.normal(size=200_000) * scale).astype(np.float32)
+        y = (rng.normal(size=200_000) * scale).astype(np.float32)
+        assert np.array_equal(hypot32(x, y).view(np.int32), np.hypot(x, y).view(np.int32)), scale
+    edge = np.array([0.0, -0.0, 3.0, 1e-45, 3.4e38], np.float32)
+    assert np.array_equal(hypot32(edge, edge[::-1]).view(np.int32), np.hypot(edge, edge[::-1]).view(np.int32))

@@ -297,9 +297,22 @@ def _harmonics(
         for m in range(1, n_inv + 1):
             cm = c_low[:, :, m - 1] * (u**m)[:, None]
             parts += [cm.real, cm.imag]
-    band = np.hypot(re[:, :, n_low + 1 :], im[:, :, n_low + 1 :]).sum(axis=2) * inv_std[:, None]
+    band = hypot32(re[:, :, n_low + 1 :], im[:, :, n_low + 1 :]).sum(axis=2) * inv_std[:, None]
     parts.append(band)  # rotation invariant
     return np.concatenate(parts, axis=1)
+
+
+def hypot32(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``np.hypot`` of finite float32 arrays, as glibc computes it (since 2.35): the square root of
+    ``x^2 + y^2`` in double, rounded to float. Both squares are exact in double, so this is the same float
+    bits as ``np.hypot`` there, vectorised instead of one libm call per element (12 times fewer
+    instructions on the tooth band; ``tests/test_vision_fast_path.py`` compares them)."""
+    x64 = x.astype(np.float64)
+    y64 = y.astype(np.float64)
+    x64 *= x64
+    y64 *= y64
+    x64 += y64
+    return np.sqrt(x64, out=x64).astype(np.float32)
 
 
 def _raw_aligned(

@@ -762,13 +762,16 @@ def identify(
     lap("touching")
     blocked = _clearance_blocked(raw_mask, centers, radii, params.clearance_px, params.clearance_min_area_px)
     lap("clearance")
-    for j in range(len(i_single)):
-        if out[j]:
-            reasons[j].append("border")
-        if touch[j]:
-            reasons[j].append("touching")
-        if blocked[j]:
-            reasons[j].append("clearance")
+    # Python bools, not numpy scalars, in the per-washer loop.
+    for why, is_out, is_touch, is_blocked in zip(
+        reasons, out.tolist(), touch.tolist(), blocked.tolist(), strict=True
+    ):
+        if is_out:
+            why.append("border")
+        if is_touch:
+            why.append("touching")
+        if is_blocked:
+            why.append("clearance")
 
     # Python lists, not numpy scalars, for the per-washer records (indexing a structured array per field and
     # washer cost more than the rest of this stage).
