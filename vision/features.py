@@ -304,9 +304,10 @@ def _harmonics(
 
 def hypot32(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """``np.hypot`` of finite float32 arrays, as glibc computes it (since 2.35): the square root of
-    ``x^2 + y^2`` in double, rounded to float. Both squares are exact in double, so this is the same float
-    bits as ``np.hypot`` there, vectorised instead of one libm call per element (12 times fewer
-    instructions on the tooth band; ``tests/test_vision_fast_path.py`` compares them)."""
+    ``x^2 + y^2`` in double, rounded to float. Both squares are exact in double, so these are the same float
+    bits as ``np.hypot`` there, vectorised instead of one libm call per element: the tooth-band line of a
+    120-washer frame went from 1.12 to 0.70 M instructions (``tests/test_vision_fast_path.py`` compares
+    the two; another libm may round differently, that test would say so)."""
     x64 = x.astype(np.float64)
     y64 = y.astype(np.float64)
     x64 *= x64

@@ -533,7 +533,7 @@ def _first_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     wt = np.arange(n_k, 0, -1, dtype=np.uint8 if n_k < 256 else np.uint16).reshape(
         (-1,) + (1,) * (mask.ndim - 1)
     )
-    # A bool array viewed as uint8 multiplies without a buffered cast (a third of the time).
+    # A bool array viewed as uint8 multiplies by the uint8 weights without a buffered cast.
     top = (mask.view(np.uint8) * wt).max(axis=0)
     found = top > 0
     return np.where(found, n_k - top.astype(np.int64), 0), found
