@@ -1,5 +1,7 @@
-"""The faster vision code paths (issue 9, speed) give the same outputs, bit for bit, as the versions they
-replaced (tests/vision_reference.py) on rendered feeder frames and close-ups."""
+"""The faster vision code paths (issue 9, speed) against the versions they replaced (tests/vision_reference.py)
+on rendered feeder frames and close-ups and on the real images: the same bits where a path computes the same
+arithmetic in another way; the same decisions and numbers within tests/vision_tolerance.py where it sums in
+another order or fits in another precision."""
 
 from __future__ import annotations
 
@@ -9,12 +11,18 @@ import math
 import numpy as np
 import pytest
 import vision_reference as ref
+from real_data import REAL
+from test_teeth import nominal_for
+from vision_tolerance import inspection_differences
 
 import vision.identify as vi
 import vision.teeth as vt
 from sim_adapters.render import random_feeder_scene, render_closeup
-from sim_adapters.washer_model import WasherGeometry
+from sim_adapters.washer_model import ToothDefect, WasherGeometry
+from vision.imageio import read_gray
 from vision.polar import PolarParams, unwrap_rays, unwrap_stack
+
+CLOSEUP = REAL / "closeup" / "VisionDemo_sw_closeup.png"
 
 FRAMES = [  # (od mm, px/mm, washers, seed, clearance mm): dense, sparse, other sizes, a gripper annulus
     (16.4, 2.9, 120, 0, 0.0),
@@ -120,26 +128,47 @@ def test_median_and_histogram_equal_numpy():
     assert math.isnan(vt._median([1.0, float("nan")]))
 
 
-@pytest.mark.parametrize("od_mm, rotation_deg, seed", [(16.4, 13.0, 0), (20.0, 47.0, 1), (16.4, 100.0, 2)])
-def test_inspect_equals_the_reference_on_rendered_closeups(monkeypatch, od_mm, rotation_deg, seed):
-    geometry = WasherGeometry.kartridge(od_mm)
-    img, _ = render_closeup(
-        geometry, px_per_mm=36.0, rotation_deg=rotation_deg, rng=np.random.default_rng(seed)
-    )
-    params = vt.InspectParams(px_per_mm=36.0)
-    fast = vt.inspect_closeup(img, params)
+def _inspect_both(img, params, nominal, monkeypatch):
+    fast = vt.inspect_closeup(img, params, nominal)
     with monkeypatch.context() as m:
         m.setattr(vt, "_morph_angle", ref.morph_angle_reference)
         m.setattr(vt, "_fill_enclosed", ref.fill_enclosed_reference)
         m.setattr(vt, "_median", ref.median_reference)
         m.setattr(vt, "grey_histogram", ref.grey_histogram_reference)
-        slow = vt.inspect_closeup(img, params)
-    assert fast.tooth_count >= 10
-    assert _same(fast.to_dict(), slow.to_dict())
-    assert [dataclasses.astuple(t) for t in fast.teeth] == [dataclasses.astuple(t) for t in slow.teeth]
-    for name in ("center_xy_px", "radius_px", "hole_radius_px", "root_radius_px", "tip_radius_px"):
-        assert getattr(fast, name) == getattr(slow, name), name
+        m.setattr(vt, "_measure_teeth", ref.measure_teeth_reference)
+        slow = vt.inspect_closeup(img, params, nominal)
+    return fast, slow
+
+
+CLOSEUPS = [  # (od mm, rotation deg, seed, defects): plain, another size, a missing and a short tooth
+    (16.4, 13.0, 0, ()),
+    (20.0, 47.0, 1, ()),
+    (16.4, 100.0, 2, ()),
+    (16.4, 71.0, 3, (ToothDefect(100.0, "missing"), ToothDefect(220.0, "short"))),
+]
+
+
+@pytest.mark.parametrize("od_mm, rotation_deg, seed, defects", CLOSEUPS)
+def test_inspect_is_close_to_the_reference_on_rendered_closeups(monkeypatch, od_mm, rotation_deg, seed, defects):
+    """All teeth measured in one array pass (``_measure_teeth``) instead of one tooth at a time: sums in
+    another order, so not the same bits; the same decisions and numbers within vision_tolerance's limits."""
+    geometry = WasherGeometry.kartridge(od_mm)
+    img, _ = render_closeup(
+        geometry, defects=defects, px_per_mm=36.0, rotation_deg=rotation_deg, rng=np.random.default_rng(seed)
+    )
+    params = vt.InspectParams(px_per_mm=36.0)
+    fast, slow = _inspect_both(img, params, nominal_for(geometry), monkeypatch)
+    assert fast.tooth_count >= 10 and fast.verdict == ("defect" if defects else "ok")
+    assert inspection_differences(fast, slow) == []
     assert np.array_equal(fast.view.binary, slow.view.binary) and fast.view.threshold == slow.view.threshold
+
+
+def test_inspect_is_close_to_the_reference_on_the_real_closeup(monkeypatch):
+    if not CLOSEUP.exists():
+        pytest.skip(f"real data not available at {CLOSEUP}")
+    fast, slow = _inspect_both(read_gray(CLOSEUP), vt.InspectParams(), None, monkeypatch)
+    assert fast.tooth_count == 15 and len(fast.notches_deg) == 3
+    assert inspection_differences(fast, slow) == []
 
 
 def test_angle_morphology_equals_opencv_on_random_masks():

@@ -4,6 +4,8 @@ kept here verbatim apart from imports, and are not used by the product."""
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -209,3 +211,83 @@ def fill_enclosed_reference(band: np.ndarray, k_rows: int = 3, k_cols: int = 5) 
     cv2.floodFill(padded, mask, (padded.shape[1] - 1, 0), 2, flags=4)
     # Everything the outside does not reach is washer (this keeps the closing only where it seals).
     return band | (padded[pad : pad + n, :-1] != 2)
+
+
+def _measure_tooth(
+    rows: np.ndarray,
+    cols: np.ndarray,
+    *,
+    j_right: int,
+    radii: np.ndarray,
+    step_px: float,
+    deg_per_row: float,
+    root_r: float,
+    values: np.ndarray,
+    binary: np.ndarray,
+    thr: float,
+) -> dict:
+    """Geometry of one tooth from its pixels in ``P_R`` (``cols`` relative to ``j_right``).
+
+    ``values``: the (lighting-normalised) polar image, ``thr`` its teeth threshold, ``binary`` P_B.
+    """
+    n_ang = values.shape[0]
+    c_lo, c_hi = j_right + int(cols.min()), j_right + int(cols.max())  # a component's columns are contiguous
+    tip_r = float(radii[c_hi] + 0.5 * step_px)
+    length = tip_r - root_r
+    r_lo, r_hi = int(rows.min()), int(rows.max())
+    # Row i samples the ray at i * deg_per_row: the extent runs half a row beyond the outer rows.
+    start_deg = (r_lo - 0.5) * deg_per_row
+    stop_deg = (r_hi + 0.5) * deg_per_row
+    # Middle of the tooth's radial extent (clear of the root cut and of the rounded tip).
+    col_r = radii[c_lo : c_hi + 1]
+    keep = (col_r >= root_r + 0.2 * length) & (col_r <= root_r + 0.8 * length)
+    if not keep.any():
+        keep = np.ones(len(col_r), bool)
+    # Per column (radius), the tooth's two side edges at sub-row precision: where the grey level crosses
+    # the threshold between the outermost washer row and its outside neighbour (linear interpolation).
+    # One row is 0.5 deg at 720 angles (about 2 px at the root): too coarse for widths and offsets alone.
+    win = np.arange(r_lo - 1, r_hi + 2)
+    idx = np.mod(win, n_ang)
+    patch = values.take(idx, axis=0)[:, c_lo : c_hi + 1][:, keep]
+    inside = binary.take(idx, axis=0)[:, c_lo : c_hi + 1][:, keep]
+    inside[0] = inside[-1] = False  # rows just outside the component's extent
+    has = inside.any(axis=0)
+    r_sel = col_r[keep][has]
+    patch, inside = patch[:, has], inside[:, has]
+    if len(r_sel):
+        cols_i = np.arange(inside.shape[1])
+        first = np.argmax(inside, axis=0)
+        last = inside.shape[0] - 1 - np.argmax(inside[::-1], axis=0)
+        p_in_l, p_out_l = patch[first, cols_i], patch[first - 1, cols_i]
+        p_in_r, p_out_r = patch[last, cols_i], patch[np.minimum(last + 1, inside.shape[0] - 1), cols_i]
+        f_l = np.clip((p_out_l - thr) / np.maximum(p_out_l - p_in_l, 1e-6), 0.0, 1.0)
+        f_r = np.clip((p_out_r - thr) / np.maximum(p_out_r - p_in_r, 1e-6), 0.0, 1.0)
+        # Edge positions in rows (row centres at integers): the crossing lies between the two samples.
+        left = first - 0.5 - (f_l - 0.5)
+        right = last + 0.5 + (f_r - 0.5)
+        left_row = win[0] + left
+        right_row = win[0] + right
+        w_rows = np.maximum(right_row - left_row, 0.0)
+        width_px = float(np.median(w_rows * r_sel)) * math.radians(deg_per_row)
+        # Centre line at mid-length: the tooth's angle (row i samples i * deg_per_row).
+        center_deg = float(np.mean(0.5 * (left_row + right_row))) * deg_per_row
+        r_mid = float(np.mean(r_sel))
+    else:
+        width_px = 0.0
+        center_deg = float(rows.mean()) * deg_per_row
+        r_mid = 0.5 * (root_r + tip_r)
+    return {
+        "start_deg": start_deg,
+        "stop_deg": stop_deg,
+        "center_deg": center_deg,
+        "length_px": length,
+        "width_px": width_px,
+        "r_mid": r_mid,
+        "tip_r": tip_r,
+        "area": len(rows),
+    }
+
+
+def measure_teeth_reference(pieces, *, binaries, **kw) -> list[dict]:
+    """``teeth._measure_teeth`` as it was: one ``_measure_tooth`` call per tooth."""
+    return [_measure_tooth(r, c, binary=binaries[b], thr=thr, **kw) for r, c, b, thr in pieces]

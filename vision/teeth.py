@@ -591,9 +591,8 @@ def _components_wrapped(p_r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def _measure_tooth(
-    rows: np.ndarray,
-    cols: np.ndarray,
+def _measure_teeth(
+    pieces: list[tuple[np.ndarray, np.ndarray, int, float]],
     *,
     j_right: int,
     radii: np.ndarray,
@@ -601,69 +600,90 @@ def _measure_tooth(
     deg_per_row: float,
     root_r: float,
     values: np.ndarray,
-    binary: np.ndarray,
-    thr: float,
-) -> dict:
-    """Geometry of one tooth from its pixels in ``P_R`` (``cols`` relative to ``j_right``).
+    binaries: tuple[np.ndarray, ...],
+) -> list[dict]:
+    """Geometry of each tooth from its pixels in ``P_R``, all teeth at once.
 
-    ``values``: the (lighting-normalised) polar image, ``thr`` its teeth threshold, ``binary`` P_B.
+    ``pieces``: per tooth ``(rows, cols, b, thr)``: its pixels (``cols`` relative to ``j_right``), which of
+    ``binaries`` (P_B cuts) it was found on and that cut's threshold. ``values``: the (lighting-normalised)
+    polar image.
+
+    Per tooth: its angular extent, tip radius and length from its pixels; per column (radius) in the middle
+    of its radial extent (clear of the root cut and of the rounded tip), the two side edges at sub-row
+    precision, where the grey level crosses the threshold between the outermost washer row and its outside
+    neighbour (linear interpolation): one row is 0.5 deg at 720 angles (about 2 px at the root), too coarse
+    for widths and offsets alone. Width is the median over those columns of the edge distance (arc length),
+    the angle the mean of the edge midpoints.
+
+    Speed (issue 9): the teeth are padded to one (tooth, row, column) block so every step is one array
+    operation for all of them; about 40 small numpy calls per tooth were the largest cost of inspect. The
+    results equal the one-tooth-at-a-time version up to summation order (tests/test_vision_fast_path.py).
     """
+    n_t = len(pieces)
+    if n_t == 0:
+        return []
     n_ang = values.shape[0]
-    c_lo, c_hi = j_right + int(cols.min()), j_right + int(cols.max())  # a component's columns are contiguous
-    tip_r = float(radii[c_hi] + 0.5 * step_px)
+    sizes = np.array([len(p[0]) for p in pieces])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    all_r = np.concatenate([p[0] for p in pieces])
+    all_c = np.concatenate([p[1] for p in pieces])
+    r_lo, r_hi = np.minimum.reduceat(all_r, starts), np.maximum.reduceat(all_r, starts)
+    c_lo = j_right + np.minimum.reduceat(all_c, starts)
+    c_hi = j_right + np.maximum.reduceat(all_c, starts)  # a component's columns are contiguous
+    row_mean = np.add.reduceat(all_r, starts) / sizes
+    which = np.array([p[2] for p in pieces])
+    thr = np.array([p[3] for p in pieces], np.float64)[:, None]
+    tip_r = radii[c_hi] + 0.5 * step_px
     length = tip_r - root_r
-    r_lo, r_hi = int(rows.min()), int(rows.max())
     # Row i samples the ray at i * deg_per_row: the extent runs half a row beyond the outer rows.
     start_deg = (r_lo - 0.5) * deg_per_row
     stop_deg = (r_hi + 0.5) * deg_per_row
-    # Middle of the tooth's radial extent (clear of the root cut and of the rounded tip).
-    col_r = radii[c_lo : c_hi + 1]
-    keep = (col_r >= root_r + 0.2 * length) & (col_r <= root_r + 0.8 * length)
-    if not keep.any():
-        keep = np.ones(len(col_r), bool)
-    # Per column (radius), the tooth's two side edges at sub-row precision: where the grey level crosses
-    # the threshold between the outermost washer row and its outside neighbour (linear interpolation).
-    # One row is 0.5 deg at 720 angles (about 2 px at the root): too coarse for widths and offsets alone.
-    win = np.arange(r_lo - 1, r_hi + 2)
-    idx = np.mod(win, n_ang)
-    patch = values.take(idx, axis=0)[:, c_lo : c_hi + 1][:, keep]
-    inside = binary.take(idx, axis=0)[:, c_lo : c_hi + 1][:, keep]
-    inside[0] = inside[-1] = False  # rows just outside the component's extent
-    has = inside.any(axis=0)
-    r_sel = col_r[keep][has]
-    patch, inside = patch[:, has], inside[:, has]
-    if len(r_sel):
-        cols_i = np.arange(inside.shape[1])
-        first = np.argmax(inside, axis=0)
-        last = inside.shape[0] - 1 - np.argmax(inside[::-1], axis=0)
-        p_in_l, p_out_l = patch[first, cols_i], patch[first - 1, cols_i]
-        p_in_r, p_out_r = patch[last, cols_i], patch[np.minimum(last + 1, inside.shape[0] - 1), cols_i]
-        f_l = np.clip((p_out_l - thr) / np.maximum(p_out_l - p_in_l, 1e-6), 0.0, 1.0)
-        f_r = np.clip((p_out_r - thr) / np.maximum(p_out_r - p_in_r, 1e-6), 0.0, 1.0)
-        # Edge positions in rows (row centres at integers): the crossing lies between the two samples.
-        left = first - 0.5 - (f_l - 0.5)
-        right = last + 0.5 + (f_r - 0.5)
-        left_row = win[0] + left
-        right_row = win[0] + right
-        w_rows = np.maximum(right_row - left_row, 0.0)
-        width_px = _median(w_rows * r_sel) * math.radians(deg_per_row)
-        # Centre line at mid-length: the tooth's angle (row i samples i * deg_per_row).
-        center_deg = float(np.mean(0.5 * (left_row + right_row))) * deg_per_row
-        r_mid = float(np.mean(r_sel))
-    else:
-        width_px = 0.0
-        center_deg = float(rows.mean()) * deg_per_row
-        r_mid = 0.5 * (root_r + tip_r)
-    return {
-        "start_deg": start_deg,
-        "stop_deg": stop_deg,
-        "center_deg": center_deg,
-        "length_px": length,
-        "width_px": width_px,
-        "r_mid": r_mid,
-        "tip_r": tip_r,
-        "area": len(rows),
-    }
+
+    n_c = int((c_hi - c_lo).max()) + 1
+    cc = c_lo[:, None] + np.arange(n_c)  # (T, C) absolute columns
+    valid_c = cc <= c_hi[:, None]
+    cc = np.minimum(cc, len(radii) - 1)
+    col_r = radii[cc]
+    keep = valid_c & (col_r >= (root_r + 0.2 * length)[:, None]) & (col_r <= (root_r + 0.8 * length)[:, None])
+    keep |= valid_c & ~keep.any(axis=1)[:, None]
+    # Rows of the window: one outside the tooth's extent on each side.
+    n_r = int((r_hi - r_lo).max()) + 3
+    k = np.arange(n_r)
+    win0 = r_lo - 1
+    idx = np.mod(win0[:, None] + k, n_ang)  # (T, R)
+    interior = (k >= 1) & (k[None, :] <= (r_hi - r_lo + 1)[:, None])  # (T, R)
+    stack = np.stack(binaries) if len(binaries) > 1 else binaries[0][None]
+    patch = values[idx[:, :, None], cc[:, None, :]]  # (T, R, C)
+    inside = stack[which[:, None, None], idx[:, :, None], cc[:, None, :]]
+    inside &= interior[:, :, None]
+    inside &= keep[:, None, :]
+    sel = inside.any(axis=1)  # (T, C): columns measured
+    first = np.argmax(inside, axis=1)
+    last = n_r - 1 - np.argmax(inside[:, ::-1], axis=1)
+    t_i, c_i = np.arange(n_t)[:, None], np.arange(n_c)[None, :]
+    p_in_l, p_out_l = patch[t_i, first, c_i], patch[t_i, first - 1, c_i]
+    p_in_r, p_out_r = patch[t_i, last, c_i], patch[t_i, np.minimum(last + 1, n_r - 1), c_i]
+    f_l = np.clip((p_out_l - thr) / np.maximum(p_out_l - p_in_l, 1e-6), 0.0, 1.0)
+    f_r = np.clip((p_out_r - thr) / np.maximum(p_out_r - p_in_r, 1e-6), 0.0, 1.0)
+    # Edge positions in rows (row centres at integers): the crossing lies between the two samples.
+    left_row = win0[:, None] + (first - 0.5 - (f_l - 0.5))
+    right_row = win0[:, None] + (last + 0.5 + (f_r - 0.5))
+    w_arc = np.where(sel, np.maximum(right_row - left_row, 0.0) * col_r, np.inf)
+    n_sel = sel.sum(axis=1)
+    has = n_sel > 0
+    srt = np.sort(w_arc, axis=1)
+    m = n_sel // 2
+    hi_mid = srt[np.arange(n_t), m.clip(0, n_c - 1)]
+    lo_mid = srt[np.arange(n_t), (m - 1).clip(0, n_c - 1)]
+    med = np.where(n_sel % 2 == 1, hi_mid, (lo_mid + hi_mid) / 2)
+    width_px = np.where(has, med * math.radians(deg_per_row), 0.0)
+    denom = np.maximum(n_sel, 1)
+    mid_rows = (np.where(sel, 0.5 * (left_row + right_row), 0.0).sum(axis=1) / denom) * deg_per_row
+    center_deg = np.where(has, mid_rows, row_mean * deg_per_row)
+    r_mid = np.where(has, np.where(sel, col_r, 0.0).sum(axis=1) / denom, 0.5 * (root_r + tip_r))
+    keys = ("start_deg", "stop_deg", "center_deg", "length_px", "width_px", "r_mid", "tip_r", "area")
+    cols = (start_deg, stop_deg, center_deg, length, width_px, r_mid, tip_r, sizes)
+    return [dict(zip(keys, vals, strict=True)) for vals in zip(*(c.tolist() for c in cols), strict=True)]
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -899,11 +919,11 @@ def inspect_closeup(
     norm_vals = pol.values * gain
     # Teeth of the valley cut; a component of the Otsu cut that is mostly not in the valley cut is a tooth
     # with a bright face, and replaces the rim fragments of it that the valley cut found.
-    pieces: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
+    pieces: dict[int, tuple[np.ndarray, np.ndarray, int, float]] = {}  # rows, cols, cut, threshold
     lab_v = np.zeros(binary.shape, np.int32)
     for i, (r_, c_) in enumerate(_components_wrapped(binary[:, j_right:]), start=1):
         lab_v[np.mod(r_, n_ang), c_ + j_right] = i
-        pieces[i] = (r_, c_, binary, thr_valley)
+        pieces[i] = (r_, c_, 0, thr_valley)
     chosen = binary.copy()
     extra = 0
     for r_, c_ in _components_wrapped(binary_o[:, j_right:]):
@@ -919,24 +939,19 @@ def inspect_closeup(
             keep = c_ <= rim_cols.max() + 1
             r_, c_ = r_[keep], c_[keep]
         extra += 1
-        pieces[-extra] = (r_, c_, binary_o, thr_otsu)
+        pieces[-extra] = (r_, c_, 1, thr_otsu)
         chosen[np.mod(r_, n_ang), c_ + j_right] = True
-    binary = chosen
-    measured = [
-        _measure_tooth(
-            r_,
-            c_,
-            j_right=j_right,
-            radii=radii,
-            step_px=step,
-            deg_per_row=deg_per_row,
-            root_r=root_r,
-            values=norm_vals,
-            binary=bin_t,
-            thr=thr_t,
-        )
-        for r_, c_, bin_t, thr_t in pieces.values()
-    ]
+    binary_v, binary = binary, chosen
+    measured = _measure_teeth(
+        list(pieces.values()),
+        j_right=j_right,
+        radii=radii,
+        step_px=step,
+        deg_per_row=deg_per_row,
+        root_r=root_r,
+        values=norm_vals,
+        binaries=(binary_v, binary_o),
+    )
     if measured:
         med_area = _median([m["area"] for m in measured])
         measured = [m for m in measured if m["area"] >= params.min_tooth_area_frac * med_area]
