@@ -13,7 +13,7 @@ import pytest
 import vision_reference as ref
 from real_data import REAL
 from test_teeth import nominal_for
-from vision_tolerance import inspection_differences
+from vision_tolerance import TOL_PX, identification_differences, inspection_differences
 
 import vision.identify as vi
 import vision.teeth as vt
@@ -52,9 +52,12 @@ def _identify_both(frame, params, monkeypatch):
 
 
 @pytest.mark.parametrize("od_mm, px_per_mm, n, seed, clearance_mm", FRAMES)
-def test_identify_equals_the_reference_on_rendered_frames(
+def test_identify_is_close_to_the_reference_on_rendered_frames(
     monkeypatch, od_mm, px_per_mm, n, seed, clearance_mm
 ):
+    """The centre fit is not the same bits as the reference (distances as the square root of the sum of
+    squares, not hypot): the same components, washers and decisions, centres and radii within
+    vision_tolerance's limits."""
     geometry = WasherGeometry.kartridge(od_mm)
     params = vi.IdentifyParams.from_mm(geometry.od_mm, px_per_mm, 0.2, clearance_mm=clearance_mm)
     frame, _ = random_feeder_scene(seed, n, geometry, px_per_mm=px_per_mm)
@@ -62,13 +65,23 @@ def test_identify_equals_the_reference_on_rendered_frames(
     assert len(fast.washers) >= n // 2
     assert fast.threshold == slow.threshold and fast.n_components == slow.n_components
     assert np.array_equal(fast.table, slow.table)
-    for a, b in zip(fast.washers, slow.washers, strict=True):
-        assert _same(dataclasses.astuple(a) + (a.label,), dataclasses.astuple(b) + (b.label,)), (a, b)
+    assert identification_differences(fast, slow) == []
     # the hole radius is found for most washers: the comparison covers it, not only NaNs
     assert np.isfinite([w.hole_radius_px for w in fast.washers]).mean() > 0.5
 
 
-def test_the_centre_fit_equals_the_reference_also_at_the_image_border():
+@pytest.mark.parametrize("name", ["VisionDemo_sw_on_feeder.png", "pyadept_test.png"])
+def test_identify_is_close_to_the_reference_on_the_real_feeder_images(monkeypatch, name):
+    path = REAL / "feeder" / name
+    if not path.exists():
+        pytest.skip(f"real data not available at {path}")
+    fast, slow = _identify_both(read_gray(path), vi.IdentifyParams(size_px=(35, 55)), monkeypatch)
+    assert len(fast.washers) > 0
+    assert np.array_equal(fast.table, slow.table)
+    assert identification_differences(fast, slow) == []
+
+
+def test_the_centre_fit_is_close_to_the_reference_also_at_the_image_border():
     geometry = WasherGeometry.kartridge(16.4)
     frame, _ = random_feeder_scene(7, 80, geometry, px_per_mm=2.9)
     rng = np.random.default_rng(7)
@@ -77,10 +90,11 @@ def test_the_centre_fit_equals_the_reference_also_at_the_image_border():
         [rng.uniform(-5, frame.shape[1] + 5, 200), rng.uniform(-5, frame.shape[0] + 5, 200)]
     )
     radii = rng.uniform(15, 30, 200)
-    fast = vi._fit_circles(frame, 120.0, centres, radii)
-    slow = ref.fit_circles_reference(frame, 120.0, centres, radii)
-    for a, b in zip(fast, slow, strict=True):
-        assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    c_f, r_f, h_f, ok_f = vi._fit_circles(frame, 120.0, centres, radii)
+    c_s, r_s, h_s, ok_s = ref.fit_circles_reference(frame, 120.0, centres, radii)
+    assert np.array_equal(ok_f, ok_s) and np.array_equal(np.isnan(h_f), np.isnan(h_s))
+    assert np.abs(c_f - c_s).max() <= TOL_PX and np.abs(r_f - r_s).max() <= TOL_PX
+    assert np.nanmax(np.abs(h_f - h_s)) <= TOL_PX
 
 
 def test_radius_major_rays_are_the_samples_of_unwrap_stack():

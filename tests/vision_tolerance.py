@@ -64,3 +64,21 @@ def inspection_differences(fast, slow) -> list[str]:
         if ta.area_px != tb.area_px:
             out.append(f"tooth {i} area_px: {ta.area_px} != {tb.area_px}")
     return out
+
+
+def identification_differences(fast, slow) -> list[str]:
+    """What differs beyond tolerance between two ``vision.identify.Identification`` results (empty: close):
+    the same washers in the same order with the same pickable flags and reasons, centres and radii (tip
+    and hole) within ``TOL_PX``, the same clusters."""
+    out = []
+    if len(fast.washers) != len(slow.washers):
+        return [f"{len(fast.washers)} washers != {len(slow.washers)}"]
+    for i, (a, b) in enumerate(zip(fast.washers, slow.washers, strict=True)):
+        if (a.pickable, a.reasons) != (b.pickable, b.reasons):
+            out.append(f"washer {i}: pickable {a.pickable} {a.reasons} != {b.pickable} {b.reasons}")
+        for name in ("x_px", "y_px", "radius_px", "hole_radius_px"):
+            if not _near(getattr(a, name), getattr(b, name), TOL_PX):
+                out.append(f"washer {i} {name}: {getattr(a, name)} != {getattr(b, name)}")
+    if [(c.kind, c.est_washers) for c in fast.clusters] != [(c.kind, c.est_washers) for c in slow.clusters]:
+        out.append(f"clusters: {fast.clusters} != {slow.clusters}")
+    return out

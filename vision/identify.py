@@ -494,7 +494,10 @@ def _fit_circles(
         sol = np.linalg.solve(ata, atb[:, :, None])[:, :, 0]
         cx, cy = sol[:, 0], sol[:, 1]
         rad = np.sqrt(np.maximum(sol[:, 2:4] + (cx * cx + cy * cy)[:, None], 0))  # (n, 2) inner, outer
-        dist = np.hypot(x - cx[None, :], y - cy[None, :])
+        # sqrt of the sum of squares: a few times faster than hypot, and the points are a few dozen px from
+        # the centre (no overflow or underflow to guard against)
+        dx, dy = x - cx[None, :], y - cy[None, :]
+        dist = np.sqrt(dx * dx + dy * dy)
         resid = np.abs(dist - np.repeat(rad.T, A, axis=0))
         # Outliers: debris on a ray, a tooth tip that did not threshold, a neighbour's edge.
         scale = np.maximum(1.0, 3.0 * _row_quantile(np.where(base > 0, resid, np.nan).T, 0.5))[None, :]
@@ -510,9 +513,8 @@ def _fit_circles(
     # Hole radius: median distance of the half-level hole points from the fitted centre, on the rays whose
     # hole point was an inlier of the fit; trusted when half the rays give one and they lie on a circle.
     use = (w[:A] > 0) & g_half
-    d_half = np.where(
-        use, np.hypot(r_half * cos_t[:A] - cx[None, :], r_half * sin_t[:A] - cy[None, :]), np.nan
-    )
+    hx, hy = r_half * cos_t[:A] - cx[None, :], r_half * sin_t[:A] - cy[None, :]
+    d_half = np.where(use, np.sqrt(hx * hx + hy * hy), np.nan)
     r_hole = _row_quantile(d_half.T, 0.5)
     spread = _row_quantile(np.abs(d_half - r_hole[None, :]).T, 0.5)
     hole_ok = good & (use.sum(0) >= A // 2) & (spread < 0.5) & (r_hole > 0.3 * radii0) & (r_hole < r_tip)
