@@ -150,6 +150,7 @@ def _inspect_both(img, params, nominal, monkeypatch):
         m.setattr(vt, "_median", ref.median_reference)
         m.setattr(vt, "grey_histogram", ref.grey_histogram_reference)
         m.setattr(vt, "_measure_teeth", ref.measure_teeth_reference)
+        m.setattr(vt, "_components_wrapped", ref.components_wrapped_reference)
         slow = vt.inspect_closeup(img, params, nominal)
     return fast, slow
 
@@ -183,6 +184,17 @@ def test_inspect_is_close_to_the_reference_on_the_real_closeup(monkeypatch):
     fast, slow = _inspect_both(read_gray(CLOSEUP), vt.InspectParams(), None, monkeypatch)
     assert fast.tooth_count == 15 and len(fast.notches_deg) == 3
     assert inspection_differences(fast, slow) == []
+
+
+def test_wrapped_components_equal_the_reference_on_random_masks():
+    rng = np.random.default_rng(8)
+    for frac in (0.05, 0.3, 0.55):
+        mask = rng.random((360, 40)) < frac
+        mask[:3, 5:9] = mask[-3:, 6:10] = True  # a component across the seam, one column off
+        fast, slow = vt._components_wrapped(mask), ref.components_wrapped_reference(mask)
+        assert len(fast) == len(slow) > 0
+        for (rf, cf), (rs, cs) in zip(fast, slow, strict=True):
+            assert np.array_equal(rf, rs) and np.array_equal(cf, cs)
 
 
 def test_angle_morphology_equals_opencv_on_random_masks():

@@ -291,3 +291,60 @@ def _measure_tooth(
 def measure_teeth_reference(pieces, *, binaries, **kw) -> list[dict]:
     """``teeth._measure_teeth`` as it was: one ``_measure_tooth`` call per tooth."""
     return [_measure_tooth(r, c, binary=binaries[b], thr=thr, **kw) for r, c, b, thr in pieces]
+
+
+def components_wrapped_reference(p_r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Connected components (8-connected) of ``p_r`` with rows wrapping around.
+
+    Returns, per component, ``(rows, cols)`` where rows of a component straddling row 0 are unwrapped into a
+    contiguous range (they may be negative).
+    """
+    n_rows = p_r.shape[0]
+    mask = p_r.astype(np.uint8)
+    n, labels = cv2.connectedComponentsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    parent = list(range(n))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    top, bottom = labels[0], labels[-1]
+    for dj in (-1, 0, 1):
+        b = np.roll(bottom, dj)
+        if dj == -1:
+            b[-1] = 0
+        elif dj == 1:
+            b[0] = 0
+        for la, lb in set(
+            zip(top[(top > 0) & (b > 0)].tolist(), b[(top > 0) & (b > 0)].tolist(), strict=True)
+        ):
+            ra, rb = find(la), find(lb)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    # The labelled pixels in raster order (those of the uint8 mask: a pixel is labelled where it is set),
+    # as flat indices: one pass over a quarter of the bytes of the labels, and one take instead of a 2-D
+    # fancy index; rows and columns come from the flat index of each pixel once it is in component order.
+    at = np.flatnonzero(mask)
+    roots = np.array([find(i) for i in range(n)])[labels.ravel().take(at)]
+    order = np.argsort(roots, kind="stable")
+    at = at.take(order)
+    rows = at // labels.shape[1]  # a division by one number (numpy's fast path), not np.divmod
+    cols = at - rows * labels.shape[1]
+    roots = roots.take(order)
+    bounds = np.flatnonzero(np.diff(roots)) + 1
+    out = []
+    for r_, c_ in zip(np.split(rows, bounds), np.split(cols, bounds), strict=True):
+        if len(r_) == 0:
+            continue
+        if r_.min() == 0 and r_.max() == n_rows - 1:
+            # Straddles the seam: place the rows of the lower half before row 0.
+            present = np.zeros(n_rows, bool)
+            present[r_] = True
+            empty = np.flatnonzero(~present)
+            if len(empty):
+                cut = empty[-1]  # rows after the last empty row belong before row 0
+                r_ = np.where(r_ > cut, r_ - n_rows, r_)
+        out.append((r_, c_))
+    return out

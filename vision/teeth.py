@@ -538,7 +538,8 @@ def _components_wrapped(p_r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """Connected components (8-connected) of ``p_r`` with rows wrapping around.
 
     Returns, per component, ``(rows, cols)`` where rows of a component straddling row 0 are unwrapped into a
-    contiguous range (they may be negative).
+    contiguous range (they may be negative). Components in order of their smallest label, each component's
+    pixels in raster order.
     """
     n_rows = p_r.shape[0]
     mask = p_r.astype(np.uint8)
@@ -551,19 +552,18 @@ def _components_wrapped(p_r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
             a = parent[a]
         return a
 
+    # Across the seam, the last row touches the first one at the same column and one column either side
+    # (slices, not np.roll: no copies of the whole row with a wrapped end cleared afterwards).
     top, bottom = labels[0], labels[-1]
-    for dj in (-1, 0, 1):
-        b = np.roll(bottom, dj)
-        if dj == -1:
-            b[-1] = 0
-        elif dj == 1:
-            b[0] = 0
-        for la, lb in set(
-            zip(top[(top > 0) & (b > 0)].tolist(), b[(top > 0) & (b > 0)].tolist(), strict=True)
-        ):
-            ra, rb = find(la), find(lb)
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
+    pairs: set[tuple[int, int]] = set()
+    for t, b in ((top, bottom), (top[1:], bottom[:-1]), (top[:-1], bottom[1:])):
+        both = (t > 0) & (b > 0)
+        if both.any():
+            pairs.update(zip(t[both].tolist(), b[both].tolist(), strict=True))
+    for la, lb in pairs:
+        ra, rb = find(la), find(lb)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
     # The labelled pixels in raster order (those of the uint8 mask: a pixel is labelled where it is set),
     # as flat indices: one pass over a quarter of the bytes of the labels, and one take instead of a 2-D
     # fancy index; rows and columns come from the flat index of each pixel once it is in component order.
@@ -574,12 +574,15 @@ def _components_wrapped(p_r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     rows = at // labels.shape[1]  # a division by one number (numpy's fast path), not np.divmod
     cols = at - rows * labels.shape[1]
     roots = roots.take(order)
-    bounds = np.flatnonzero(np.diff(roots)) + 1
+    # Component boundaries as Python ints: slicing is cheaper than np.split's per-piece bookkeeping.
+    bounds = [0, *(np.flatnonzero(roots[1:] != roots[:-1]) + 1).tolist(), len(roots)]
     out = []
-    for r_, c_ in zip(np.split(rows, bounds), np.split(cols, bounds), strict=True):
-        if len(r_) == 0:
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        if hi <= lo:
             continue
-        if r_.min() == 0 and r_.max() == n_rows - 1:
+        r_, c_ = rows[lo:hi], cols[lo:hi]
+        # The stable sort keeps raster order within a component: its rows are non-decreasing.
+        if r_[0] == 0 and r_[-1] == n_rows - 1:
             # Straddles the seam: place the rows of the lower half before row 0.
             present = np.zeros(n_rows, bool)
             present[r_] = True
@@ -921,15 +924,30 @@ def inspect_closeup(
     # with a bright face, and replaces the rim fragments of it that the valley cut found.
     pieces: dict[int, tuple[np.ndarray, np.ndarray, int, float]] = {}  # rows, cols, cut, threshold
     lab_v = np.zeros(binary.shape, np.int32)
-    for i, (r_, c_) in enumerate(_components_wrapped(binary[:, j_right:]), start=1):
-        lab_v[np.mod(r_, n_ang), c_ + j_right] = i
+    comps_v = _components_wrapped(binary[:, j_right:])
+    if comps_v:
+        # All components painted at once (they do not overlap): label i on the pixels of the i-th.
+        sizes_v = [len(r_) for r_, _ in comps_v]
+        ids = np.repeat(np.arange(1, len(comps_v) + 1, dtype=np.int32), sizes_v)
+        rr = np.concatenate([r_ for r_, _ in comps_v])
+        lab_v[np.mod(rr, n_ang), np.concatenate([c_ for _, c_ in comps_v]) + j_right] = ids
+    for i, (r_, c_) in enumerate(comps_v, start=1):
         pieces[i] = (r_, c_, 0, thr_valley)
     chosen = binary.copy()
     extra = 0
-    for r_, c_ in _components_wrapped(binary_o[:, j_right:]):
+    comps_o = _components_wrapped(binary_o[:, j_right:])
+    if comps_o:
+        # The share of each Otsu component under the valley cut, all components in one gather.
+        sizes_o = np.array([len(r_) for r_, _ in comps_o])
+        under_all = lab_v[
+            np.mod(np.concatenate([r_ for r_, _ in comps_o]), n_ang),
+            np.concatenate([c_ for _, c_ in comps_o]) + j_right,
+        ]
+        starts_o = np.concatenate([[0], np.cumsum(sizes_o)[:-1]])
+        share = np.add.reduceat(under_all > 0, starts_o) / sizes_o
+        comps_o = [comp for comp, sh in zip(comps_o, share.tolist(), strict=True) if sh < 0.5]
+    for r_, c_ in comps_o:
         under = lab_v[np.mod(r_, n_ang), c_ + j_right]
-        if (under > 0).mean() >= 0.5:
-            continue
         for i in np.unique(under[under > 0]).tolist():
             pieces.pop(i, None)
         # Its tip is the outermost dark rim the valley cut saw, where there is one: the Otsu cut also takes
