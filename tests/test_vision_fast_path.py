@@ -151,6 +151,7 @@ def _inspect_both(img, params, nominal, monkeypatch):
         m.setattr(vt, "grey_histogram", ref.grey_histogram_reference)
         m.setattr(vt, "_measure_teeth", ref.measure_teeth_reference)
         m.setattr(vt, "_components_wrapped", ref.components_wrapped_reference)
+        m.setattr(vt, "fit_circle", ref.fit_circle_reference)
         slow = vt.inspect_closeup(img, params, nominal)
     return fast, slow
 

@@ -348,3 +348,29 @@ def components_wrapped_reference(p_r: np.ndarray) -> list[tuple[np.ndarray, np.n
                 r_ = np.where(r_ > cut, r_ - n_rows, r_)
         out.append((r_, c_))
     return out
+
+
+def fit_circle_reference(xy: np.ndarray, *, iterations: int = 3) -> tuple[float, float, float, np.ndarray]:
+    """Least-squares (Kasa) circle fit with outlier rejection at 3 robust sigmas.
+
+    Returns ``(cx, cy, r, inliers)``. Needs at least 3 non-collinear points.
+    """
+    pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    keep = np.ones(len(pts), bool)
+    cx = cy = r = float("nan")
+    for _ in range(iterations):
+        p = pts[keep]
+        if len(p) < 3:
+            raise ValueError(f"circle fit: {len(p)} edge points, need >= 3")
+        a = np.column_stack([2 * p[:, 0], 2 * p[:, 1], np.ones(len(p))])
+        b = (p**2).sum(axis=1)
+        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+        cx, cy = float(sol[0]), float(sol[1])
+        r = float(math.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0)))
+        res = np.hypot(pts[:, 0] - cx, pts[:, 1] - cy) - r
+        mad = float(np.median(np.abs(res[keep] - np.median(res[keep])))) * 1.4826
+        new_keep = np.abs(res) <= max(3.0 * mad, 0.5)
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    return cx, cy, r, keep

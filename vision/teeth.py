@@ -311,11 +311,16 @@ def fit_circle(xy: np.ndarray, *, iterations: int = 3) -> tuple[float, float, fl
         p = pts[keep]
         if len(p) < 3:
             raise VisionInputError(f"circle fit: {len(p)} edge points, need >= 3")
-        a = np.column_stack([2 * p[:, 0], 2 * p[:, 1], np.ones(len(p))])
-        b = (p**2).sum(axis=1)
-        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-        cx, cy = float(sol[0]), float(sol[1])
-        r = float(math.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0)))
+        # Normal equations on points relative to their mean (well conditioned): a 3x3 solve instead of
+        # lstsq's SVD, which cost more than the rest of the fit.
+        m = p.mean(axis=0)
+        q = p - m
+        a = np.column_stack([2 * q[:, 0], 2 * q[:, 1], np.ones(len(q))])
+        b = (q * q).sum(axis=1)
+        sol = np.linalg.solve(a.T @ a, a.T @ b)
+        ux, uy = float(sol[0]), float(sol[1])
+        r = float(math.sqrt(max(sol[2] + ux * ux + uy * uy, 0.0)))
+        cx, cy = ux + float(m[0]), uy + float(m[1])
         res = np.hypot(pts[:, 0] - cx, pts[:, 1] - cy) - r
         mad = _median(np.abs(res[keep] - _median(res[keep]))) * 1.4826
         new_keep = np.abs(res) <= max(3.0 * mad, 0.5)
