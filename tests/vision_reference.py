@@ -1,6 +1,7 @@
 """Reference versions of vision algorithms that have a faster implementation in the product: the oracle of
-tests/test_vision_fast_path.py (same outputs, bit for bit). They are the versions the fast ones replaced,
-kept here verbatim apart from imports, and are not used by the product."""
+tests/test_vision_fast_path.py (the same bits, or within tests/vision_tolerance.py where the fast version sums
+in another order). They are the versions the fast ones replaced, kept here verbatim apart from imports and
+``np.median`` for the product's private median, and are not used by the product."""
 
 from __future__ import annotations
 

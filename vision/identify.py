@@ -371,7 +371,8 @@ def _fit_circles(
     the first axis) and stay uint8 (``cv2.remap`` of a uint8 image gives whole grey levels), so every pass
     over them moves a quarter of the bytes; only the few samples next to an edge become floats.
     The edge search and the normal equations are written with as few array passes as the same arithmetic
-    allows: the results are bit-identical to the straightforward version (``tests/vision_reference.py``).
+    allows; the residual distances are square roots of sums of squares (not hypot), so the results equal the
+    straightforward version (``tests/vision_reference.py``) within ``tests/vision_tolerance.py``.
     """
     n = len(centers)
     out_c, out_r, out_h, ok = centers.copy(), radii0.copy(), np.full(n, np.nan), np.zeros(n, bool)
