@@ -95,8 +95,17 @@ def child_specs(
     seed: int,
     io_map_path: str,
     feeder_size_px: tuple[int, int],
+    faults: str | None = None,
 ) -> tuple[ChildSpec, ...]:
-    """The simulator processes of a wire-level cell, in start order (the twin must already be served)."""
+    """The simulator processes of a wire-level cell, in start order (the twin must already be served).
+    ``faults``: a fault plan file every simulator gets as ``--faults`` (each fires its own rows)."""
+    specs = _child_specs(cfg, twin_socket, time_scale, seed, io_map_path, feeder_size_px)
+    if faults is None:
+        return specs
+    return tuple(ChildSpec(s.name, s.module, (*s.args, "--faults", faults), s.knobs, s.control_key) for s in specs)
+
+
+def _child_specs(cfg, twin_socket, time_scale, seed, io_map_path, feeder_size_px) -> tuple[ChildSpec, ...]:
     sim = cfg.simulation
     ts = repr(float(time_scale))
     fw, fh = feeder_size_px
@@ -491,8 +500,11 @@ class WireSim:
         time_scale: float | None = None,
         log_dir: str | Path | None = None,
         ready_timeout_s: float = 90.0,
+        faults: str | Path | None = None,
     ) -> None:
         check_wire_config(cfg, cfg_path)
+        #: a fault plan file (already checked: ``sim_adapters.wire_faults.load_wire_plan``) for every simulator
+        self.faults = str(Path(faults).resolve()) if faults is not None else None
         self.cfg, self.cfg_path, self.recipe = cfg, cfg_path, recipe
         self.seed = cfg.simulation.seed if seed is None else seed
         self.hopper_parts = hopper_parts
@@ -557,6 +569,7 @@ class WireSim:
             seed=self.seed,
             io_map_path=str(io_map_path),
             feeder_size_px=tuple(calibration.image_size),
+            faults=self.faults,
         )
         self.log_dir.mkdir(parents=True, exist_ok=True)
         try:
@@ -601,6 +614,7 @@ class WireSim:
                 "device_id": c["inspection_camera"].ready.get("device_id"),
             },
             "pids": {name: ch.proc.pid for name, ch in c.items()},
+            "faults": self.faults,
             "logs": str(self.log_dir),
         }
 

@@ -65,6 +65,8 @@ import structlog
 
 from adapters.protocols import FeederAction
 from sim_adapters import timing
+from sim_adapters.fault_plan import FaultPlanError
+from sim_adapters.wire_faults import add_faults_argument, feeder_steps, wire_faults_from_args
 from sim_adapters.control_channel import (
     TOKEN_FIELD,
     add_token_file_argument,
@@ -202,6 +204,7 @@ class AnyfeedSim:
         control_port: int | None = None,
         control_token: str | None = None,
         logger: Any = None,
+        faults: Any = None,
     ) -> None:
         if pty_path is None and tcp_port is None:
             raise ValueError("AnyfeedSim needs pty_path and/or tcp_port")
@@ -214,6 +217,8 @@ class AnyfeedSim:
         self.time_scale = time_scale
         self.echo = echo
         self.twin = twin
+        #: this feeder's rows of a fault plan (``sim_adapters.wire_faults.WireFaults``), fed at dispatch
+        self.faults = faults
         self._rng = random.Random(seed)
         self._knob_lock = threading.Lock()
         self._pending = _Pending()
@@ -318,6 +323,7 @@ class AnyfeedSim:
                 "echo": self.echo,
                 "received": len(self.received),
                 "completed": len(self.completed),
+                **({"fault_plan": self.faults.status()} if self.faults is not None else {}),
             }
 
     # -- lifecycle ---------------------------------------------------------------------------------------
@@ -482,6 +488,8 @@ class AnyfeedSim:
         cmd = parse_command(line)
         x = cmd.x if cmd is not None else None
         is_motion = x in MOTION_ACTIONS
+        if self.faults is not None and self._fault_plan(x, conn):
+            return
         pending = self._take_pending(is_motion)
         if pending.silent_commands:
             return
@@ -522,6 +530,42 @@ class AnyfeedSim:
             await self._standard(conn, 0.0)
         else:
             self._pair(conn, "m12", "m22")
+
+    def _fault_plan(self, x: int | None, conn: _Conn) -> bool:
+        """Feed the plan's trigger engine with this command and arm what fires through the knobs above;
+        True when the command is swallowed (a killed or frozen feeder answers nothing)."""
+        command = MOTION_ACTIONS[x].value if x in MOTION_ACTIONS else {16: "init", 30: "reset"}.get(x)
+        if command is None:
+            return False
+        hits = self.faults.command(command, feeder_steps(command))
+        for f in hits.once:
+            self._log.warning("sim.fault_plan", kind=f.kind, command=command)
+            once = {
+                "timeout": lambda: self.silence(1),
+                "garbage": self.garbage,
+                "servo_error": lambda: self.servo_error(int(f.param("motor", 2))),
+                "error_state": lambda: self.error_state(int(f.param("motor", 1))),
+                "not_initialized": self.not_initialized,
+                "no_sync": self.no_sync,
+                "invalid_reply": lambda: self.force_reply(["m12", "m22"]),
+                "disconnect": self.drop_after_busy,
+            }
+            once[f.kind]()
+        for f in hits.begun:
+            key = self.faults.started(f)
+            self._log.warning("sim.fault_plan", kind=f.kind, command=command, duration_s=f.duration_s)
+            assert self._loop is not None
+            self._loop.call_later(f.duration_s, self._fault_ended, key)
+        for f in hits.active:
+            if f.kind == "killed":
+                conn.drop()  # the process is gone: the line is lost and the connection with it
+            return True  # killed or frozen: nothing answers
+        return False
+
+    def _fault_ended(self, key: int) -> None:
+        f = self.faults.ended(key)
+        if f is not None and f.kind == "killed":
+            self.power_cycle()  # back from the dead: power-on state, not homed
 
     def _pair(self, conn: _Conn, first: str, second: str) -> None:
         a, b = (first, second) if self._rng.random() < 0.5 else (second, first)
@@ -832,6 +876,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
         metavar="ADDRESS",
         help="Unix socket of a digital twin served by sim_adapters.twin.serve_twin (feeder_action calls)",
     )
+    add_faults_argument(p)
     args = p.parse_args(argv)
     if args.pty is None and args.tcp is None:
         p.error("give --pty PATH and/or --tcp PORT")
@@ -855,6 +900,7 @@ async def _serve(args: argparse.Namespace) -> None:
         seed=args.seed,
         control_port=args.control,
         twin=twin,
+        faults=wire_faults_from_args(args.faults, "feeder", twin),
     )
     await sim.start_async()
     token_file = (
@@ -883,6 +929,9 @@ def main(argv: list[str] | None = None) -> int:
     quiet_logs_if_unconfigured()
     try:
         asyncio.run(_serve(args))
+    except FaultPlanError as exc:
+        print(f"anyfeed_sim: error: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
         print(f"anyfeed_sim: error: {exc}", file=sys.stderr)
         return 1

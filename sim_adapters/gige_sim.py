@@ -183,6 +183,8 @@ class FakeGigECamera:
         *,
         trigger_hz: float = 1000.0,
         frame_counter: bool = False,
+        faults=None,
+        steps: tuple[str, ...] = (),
     ) -> None:
         self.ip = ip
         self.serial = serial
@@ -192,6 +194,10 @@ class FakeGigECamera:
         self.trigger_hz = trigger_hz
         self.frame_counter = frame_counter
         self.stats = SimStats()
+        #: this camera's rows of a fault plan (``sim_adapters.wire_faults.WireFaults``), fed on every frame;
+        #: ``steps``: the workflow step its frames belong to (identify or inspect)
+        self.faults, self.steps = faults, steps
+        self._lost_once = False
         self._gv = None
         self._fake_ptr = None
         self._lib = None
@@ -235,6 +241,30 @@ class FakeGigECamera:
         lib.arv_fake_camera_set_fill_pattern(self._fake_ptr, ctypes.cast(self._cb, ctypes.c_void_p), None)
         self._gv = gv
 
+    #: lost-packet ratio of each camera kind of the plan (1.0: no frame gets through)
+    PLAN_LOST_RATIO = {"no_frames": 1.0, "lost_packets": 0.5, "incomplete_frames": 0.5}
+
+    def _fault_plan(self) -> None:
+        """Feed the plan's trigger engine with this frame and set the stream's packet loss for it: a lost-
+        packets fault for this frame only, no frames / incomplete frames for ``duration_s``."""
+        if self._lost_once:
+            self._lost_once = False
+            self.set_lost_ratio(0.0)
+        hits = self.faults.command("grab", self.steps)
+        for f in hits.once:  # lost_packets
+            self._lost_once = True
+            self.set_lost_ratio(self.PLAN_LOST_RATIO[f.kind])
+        for f in hits.begun:
+            key = self.faults.started(f)
+            self.set_lost_ratio(self.PLAN_LOST_RATIO[f.kind])
+            timer = threading.Timer(f.duration_s, self._fault_ended, (key,))
+            timer.daemon = True
+            timer.start()
+
+    def _fault_ended(self, key: int) -> None:
+        if self.faults.ended(key) is not None and self._gv is not None:
+            self.set_lost_ratio(0.0)
+
     def set_lost_ratio(self, ratio: float) -> None:
         if not 0.0 <= ratio <= 1.0:
             raise ValueError(f"lost-ratio {ratio}: must be within 0..1")
@@ -255,6 +285,8 @@ class FakeGigECamera:
             dst = lib.arv_buffer_get_data(buf, None)
             if not dst or width <= 0 or height <= 0:
                 return
+            if self.faults is not None:
+                self._fault_plan()
             image = self.source(width, height)
             if image.shape != (height, width) or image.dtype != np.uint8:
                 raise ValueError(f"source returned {image.dtype}{image.shape}, need uint8({height}, {width})")
@@ -318,6 +350,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quit-on-eof", action="store_true", help="exit when stdin closes (a supervising parent died)"
     )
+    from sim_adapters.wire_faults import add_faults_argument
+
+    add_faults_argument(p)
     return p
 
 
@@ -360,7 +395,9 @@ def _serve_commands(cam: FakeGigECamera, stop: threading.Event, quit_on_eof: boo
             elif words[0] == "frame-counter" and len(words) == 2 and words[1] in ("on", "off"):
                 cam.frame_counter = words[1] == "on"
             elif words[0] == "stats":
-                pass
+                if cam.faults is not None:
+                    _reply(ok=True, cmd="stats", frames=cam.stats.frames, fault_plan=cam.faults.status())
+                    continue
             else:
                 raise ValueError(f"unknown command {line.strip()!r}")
             _reply(
@@ -385,6 +422,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, ImportError, AttributeError, OSError) as exc:
         print(f"gige_sim: error: {exc}", file=sys.stderr)
         return 2
+    from sim_adapters.fault_plan import FaultPlanError
+    from sim_adapters.wire_faults import wire_faults_from_args
+
+    device = f"{args.camera_name}_camera"
+    try:
+        faults = wire_faults_from_args(args.faults, device, connect_twin(args.twin) if args.twin else None)
+    except FaultPlanError as exc:
+        print(f"gige_sim: error: {exc}", file=sys.stderr)
+        return 2
     cam = FakeGigECamera(
         args.ip,
         args.serial,
@@ -393,6 +439,8 @@ def main(argv: list[str] | None = None) -> int:
         source,
         trigger_hz=args.trigger_hz,
         frame_counter=args.frame_counter,
+        faults=faults,
+        steps=("identify",) if args.camera_name == "feeder" else ("inspect",),
     )
     try:
         cam.start()

@@ -75,6 +75,7 @@ class ModbusIOSim:
         twin=None,
         forward_gripper: bool = False,
         n_bits: int = 64,
+        faults=None,
     ) -> None:
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise ValueError(f"host {host!r}: the simulator binds to loopback only")
@@ -86,6 +87,8 @@ class ModbusIOSim:
         self.n_bits = n_bits
         self.inputs = SimInputs()
         self.fault_code: int | None = None
+        #: this coupler's rows of a fault plan (``sim_adapters.wire_faults.WireFaults``), fed on input reads
+        self.faults = faults
         self.requests: list[tuple[int, int, list | None]] = []  # (function code, address, values) seen
         self.gripper_events: list[bool] = []
         self._server = None
@@ -117,6 +120,7 @@ class ModbusIOSim:
             "part_present": self._part_present(),
             "part_forced": self.inputs.part_forced,
             "fault": self.fault_code,
+            **({"fault_plan": self.faults.status()} if self.faults is not None else {}),
         }
 
     def _part_present(self) -> bool:
@@ -188,6 +192,8 @@ class ModbusIOSim:
         if self._refreshing:  # our own input refresh passes through the same callback
             return None
         self.requests.append((function_code, address, list(set_values) if set_values is not None else None))
+        if self.faults is not None and function_code == FC_READ_DISCRETE and set_values is None:
+            await self._fault_plan()
         if self.fault_code is not None:
             return ExcCodes(self.fault_code)
         if function_code == FC_READ_DISCRETE and set_values is None:
@@ -195,6 +201,39 @@ class ModbusIOSim:
         elif function_code in (FC_WRITE_COIL, FC_WRITE_COILS) and set_values is not None:
             await self._on_coil_write(address, list(set_values))
         return None
+
+    #: lasting kinds -> (begin, end) through the knobs above
+    _PLAN_KNOBS = {
+        "modbus_exception": (lambda s: s.set_fault(4), lambda s: s.set_fault(None)),
+        "gateway_exception": (lambda s: s.set_fault(11), lambda s: s.set_fault(None)),
+        "door_open": (lambda s: s.set_door(closed=False), lambda s: s.set_door(closed=True)),
+        "estop": (lambda s: s.set_estop(pressed=True), lambda s: s.set_estop(pressed=False)),
+        "part_stuck_on": (lambda s: s.force_part(True), lambda s: s.force_part(None)),
+        "part_stuck_off": (lambda s: s.force_part(False), lambda s: s.force_part(None)),
+        "timeout": (lambda s: None, lambda s: None),
+    }
+
+    async def _fault_plan(self) -> None:
+        """Feed the plan's trigger engine with this input read (the step from the twin's part sensor, see
+        ``sim_adapters.wire_faults``) and apply what fires; a timeout holds the reply back."""
+        from sim_adapters.wire_faults import io_steps
+
+        hits = self.faults.command("read_inputs", io_steps(self.inputs.part_from_twin))
+        loop = asyncio.get_running_loop()
+        for f in hits.begun:
+            key = self.faults.started(f)
+            logging.getLogger("sim_adapters.modbus_sim").warning("fault plan: %s for %g s", f.kind, f.duration_s)
+            self._PLAN_KNOBS[f.kind][0](self)
+            loop.call_later(f.duration_s, self._fault_ended, key)
+        for f in hits.active:
+            if f.kind == "timeout":
+                await asyncio.sleep(f.duration_s)  # longer than the client waits: the read gets no answer
+                return
+
+    def _fault_ended(self, key: int) -> None:
+        f = self.faults.ended(key)
+        if f is not None:
+            self._PLAN_KNOBS[f.kind][1](self)
 
     async def _on_coil_write(self, address: int, values: list) -> None:
         written = {address + i: bool(v) for i, v in enumerate(values)}
@@ -230,8 +269,15 @@ async def _serve(args) -> int:
         from sim_adapters.twin_link import connect_twin
 
         twin = connect_twin(args.twin)
+    from sim_adapters.wire_faults import wire_faults_from_args
+
     sim = ModbusIOSim(
-        args.host, args.port, io_map=_load_map(args.map), twin=twin, forward_gripper=args.forward_gripper
+        args.host,
+        args.port,
+        io_map=_load_map(args.map),
+        twin=twin,
+        forward_gripper=args.forward_gripper,
+        faults=wire_faults_from_args(args.faults, "io", twin),
     )
     await sim.start()
     print(
@@ -312,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--quit-on-eof", action="store_true", help="exit when stdin closes (a supervising parent died)"
     )
+    from sim_adapters.wire_faults import add_faults_argument
+
+    add_faults_argument(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     try:

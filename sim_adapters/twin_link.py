@@ -117,6 +117,7 @@ SERVED: dict[str, Served] = {
     "exchange_pallet": Served(),
     "add_to_hopper": Served((_count,)),
     "last_release": Served(),
+    "drop_held": Served((_text,)),  # a fault plan's dropped washer (the robot simulator)
 }
 
 
@@ -358,6 +359,9 @@ class TwinClient:
 
     def last_release(self) -> str | None:
         return self.call("last_release")
+
+    def drop_held(self, why: str) -> bool:
+        return bool(self.call("drop_held", str(why)[:64]))
 
 
 def _reply_header(line: bytes, address: str) -> dict:

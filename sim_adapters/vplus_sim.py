@@ -80,7 +80,9 @@ from sim_adapters.control_channel import (
     start_control_server,
     write_token_file,
 )
+from sim_adapters.fault_plan import FaultPlanError
 from sim_adapters.twin_link import connect_twin
+from sim_adapters.wire_faults import RobotSteps, add_faults_argument, wire_faults_from_args
 from vision.calibration import matrix_to_zyz, zyz_to_matrix
 
 __all__ = ["ReachBox", "VPlusSim", "bench_roundtrip", "connect_twin", "main"]
@@ -131,6 +133,7 @@ QUERY_SKILLS = frozenset({"get_state", "get_pose", "get_joints"})
 SIG_AIR, SIG_GRIP_CLOSE, SIG_GRIP_OPEN = 8, 99, 100
 
 _DROP = object()  # reply sentinel: close the connection instead of replying
+_GO_ON = object()  # fault-plan sentinel: nothing replaces the request, execute it
 
 
 @dataclass(frozen=True)
@@ -195,6 +198,7 @@ class VPlusSim:
         home_pose: Vec6 = DEFAULT_HOME_POSE,
         allowed_clients: tuple[str, ...] = ("127.0.0.1",),
         joint_moves: bool = False,
+        faults: Any = None,
     ) -> None:
         if host not in ("127.0.0.1", "localhost"):
             raise ValueError("the simulator binds to 127.0.0.1 only")
@@ -228,6 +232,9 @@ class VPlusSim:
         self.executed: Counter[str] = Counter()  # skills executed (motions started, signals set ...)
         # skills of every request line received, also those refused (E_ESTOP): what a client *sent*
         self.received_skills: Counter[str] = Counter()
+        #: this robot's rows of a fault plan (``sim_adapters.wire_faults.WireFaults``), fed at dispatch
+        self.faults = faults
+        self._steps = RobotSteps()
         self._drop_next: set[str] = set()
         self._silence_next: set[str] = set()
         self._segment: _Segment | None = None
@@ -326,6 +333,7 @@ class VPlusSim:
             "executed": dict(self.executed),
             "received": len(self.received),
             "received_skills": dict(self.received_skills),
+            **({"fault_plan": self.faults.status()} if self.faults is not None else {}),
         }
 
     # -- motion model ---------------------------------------------------------------------------------
@@ -471,6 +479,10 @@ class VPlusSim:
                 req_id, "E_BAD_ARGS", f"{skill} takes {SKILL_ARGS[skill]} numbers got {len(args)}"
             )
 
+        if self.faults is not None:
+            replaced = await self._fault_plan(req_id, skill)
+            if replaced is not _GO_ON:
+                return replaced
         if skill in self._drop_next:
             self._drop_next.discard(skill)
             self.executed[skill] += 1
@@ -481,6 +493,64 @@ class VPlusSim:
         self._silence_next.discard(skill)
         reply = await self._run_skill(req_id, skill, args, t_recv)
         return None if silent else reply
+
+    async def _fault_plan(self, req_id: str, skill: str) -> str | object | None:
+        """Feed the plan's trigger engine with this request and apply what fires through the knobs above;
+        ``_GO_ON`` to execute the request as usual, else the reply that replaces it (None: silence)."""
+        if skill in MOTION_SKILLS:
+            command = "move"
+            holding = bool(self._twin_query("io_inputs", {}).get("part_present", False))
+            steps: tuple[str, ...] = (self._steps.motion(holding),)
+        else:
+            command = {"get_state": "state", "set_speed": "set_speed"}.get(skill, "")
+            command = "gripper" if skill.startswith("gripper_") else command
+            steps = ()
+        if not command:
+            return _GO_ON
+        hits = self.faults.command(command, steps)
+        for f in hits.once:
+            self._log.warning("vplus_sim_fault_plan", kind=f.kind, skill=skill, step=steps)
+            if f.kind == "timeout":
+                self.silence_next(skill)
+            elif f.kind == "disconnect":
+                self.drop_next(skill)
+            elif f.kind == "garbage":
+                return f"{req_id}~\x7f?{skill}"  # not a reply line of the protocol
+            elif f.kind == "unreachable":
+                return self._fail(req_id, "E_UNREACHABLE", "target not reachable (fault plan)")
+            elif f.kind == "dropped_washer":
+                self._twin_call("drop_held", "fell off the gripper (fault plan)")
+        for f in hits.begun:
+            key = self.faults.started(f)
+            self._log.warning("vplus_sim_fault_plan", kind=f.kind, skill=skill, duration_s=f.duration_s)
+            if f.kind == "power_off":
+                self.set_power(False)
+            else:  # killed: nothing listens; frozen: the task accepts and never answers
+                await self.set_program("refused" if f.kind == "killed" else "silent")
+            asyncio.get_running_loop().call_later(
+                f.duration_s, lambda key=key: asyncio.ensure_future(self._fault_ended(key))
+            )
+        if any(f.kind == "power_off" for f in hits.begun):
+            return self._fail(req_id, "E_POWER_OFF", "high power is off (fault plan)")
+        return None if any(f.kind in ("killed", "frozen") for f in hits.begun) else _GO_ON
+
+    async def _fault_ended(self, key: int) -> None:
+        f = self.faults.ended(key)
+        if f is None:
+            return
+        if f.kind == "power_off" and not self.estop:
+            self.set_power(True)
+        elif f.kind in ("killed", "frozen"):
+            await self.set_program("running")
+
+    def _twin_query(self, method: str, default: Any) -> Any:
+        if self.twin is None:
+            return default
+        try:
+            return getattr(self.twin, method)()
+        except Exception as exc:  # the twin must never take the robot server down
+            self._log.error("vplus_sim_twin_failed", method=method, error=repr(exc))
+            return default
 
     async def _run_skill(self, req_id: str, skill: str, args: tuple[float, ...], t_recv: float) -> str | None:
         if self.pending_error and skill not in ("get_state", "reset") and not self.legacy:
@@ -652,7 +722,14 @@ def _control_handler(sim: VPlusSim, stop: asyncio.Event):
 async def _serve(args: argparse.Namespace) -> None:
     twin = connect_twin(args.twin) if args.twin else None
     reach = ReachBox(*args.workspace) if args.workspace else None
-    sim = VPlusSim(port=args.port, legacy=args.legacy, time_scale=args.time_scale, twin=twin, reach=reach)
+    sim = VPlusSim(
+        port=args.port,
+        legacy=args.legacy,
+        time_scale=args.time_scale,
+        twin=twin,
+        reach=reach,
+        faults=wire_faults_from_args(args.faults, "robot", twin),
+    )
     await sim.start()
     stop = asyncio.Event()
     token = new_token()
@@ -708,6 +785,7 @@ def main(argv: list[str] | None = None) -> int:
         metavar="ADDRESS",
         help="Unix socket of a digital twin served by sim_adapters.twin.serve_twin (robot_at / robot_gripper calls)",
     )
+    add_faults_argument(parser)
     args = parser.parse_args(argv)
     if args.time_scale < 0:
         parser.error(f"--time-scale {args.time_scale} must be >= 0")
@@ -717,7 +795,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--workspace needs 6 finite numbers XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX")
     # stdout carries the ready line (read by whoever started the process); logs go to stderr.
     structlog.configure(logger_factory=structlog.PrintLoggerFactory(sys.stderr))
-    asyncio.run(_serve(args))
+    try:
+        asyncio.run(_serve(args))
+    except FaultPlanError as exc:
+        print(f"vplus_sim: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

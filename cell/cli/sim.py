@@ -117,6 +117,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="FILE", help="cell config (e.g. cells/sim-wire.yaml)")
     p.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
+    p.add_argument(
+        "--faults",
+        metavar="PLAN",
+        help="a fault plan (YAML; cell faults kinds): each simulator fires its own rows (sim serve, sim lot)",
+    )
     p.add_argument("--seed", type=int, help="twin seed (default from the config)")
     p.add_argument("--hopper", type=int, help="washers in the hopper (default from the config)")
     p.add_argument(
@@ -128,6 +133,14 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _check_common(args: argparse.Namespace) -> None:
+    if getattr(args, "faults", None):
+        from sim_adapters.fault_plan import FaultPlanError
+        from sim_adapters.wire_faults import load_wire_plan
+
+        try:  # a bad plan is one line and exit 2 before any simulator starts
+            load_wire_plan(args.faults)
+        except FaultPlanError as exc:
+            raise InputError(exc.where, exc.message) from None
     if args.time_scale is not None and not 0 <= args.time_scale <= 10:
         raise InputError("--time-scale", f"{args.time_scale}: must be within 0..10")
     if args.hopper is not None and args.hopper < 0:
@@ -156,6 +169,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         hopper_parts=args.hopper,
         time_scale=args.time_scale,
         log_dir=args.log_dir,
+        faults=args.faults,
     )
     try:
         serve_forever(sim, status_out=Path(args.status_out) if args.status_out else None)
@@ -177,6 +191,8 @@ def cmd_twin(args: argparse.Namespace) -> int:
     from sim_adapters.twin import Twin, serve_twin
     from sim_adapters.twin_link import TwinLinkError, refuse_existing, stop_twin
 
+    if args.faults:
+        raise InputError("--faults", "sim twin starts no device simulator: give the plan to sim serve or sim lot")
     _check_common(args)
     cfg, cfg_path = load_config(args.config)
     recipe = load_recipe(args.recipe)
@@ -338,6 +354,7 @@ def _lot_argv(args: argparse.Namespace, cfg_path: Path) -> list[str]:
         ("--seed", args.seed),
         ("--hopper", args.hopper),
         ("--time-scale", args.time_scale),
+        ("--faults", str(Path(args.faults).resolve()) if args.faults else None),
     ):
         if value is not None:
             argv += [flag, str(value)]
@@ -445,7 +462,12 @@ def _run_lot(args: argparse.Namespace, cfg_path: Path, injections: list[tuple[st
         "--log-dir",
         str(log_dir),
     ]
-    for flag, value in (("--seed", args.seed), ("--hopper", args.hopper), ("--time-scale", args.time_scale)):
+    for flag, value in (
+        ("--seed", args.seed),
+        ("--hopper", args.hopper),
+        ("--time-scale", args.time_scale),
+        ("--faults", args.faults),
+    ):
         if value is not None:
             serve_argv += [flag, str(value)]
     serve = _ServeProcess(serve_argv)
