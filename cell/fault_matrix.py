@@ -48,6 +48,8 @@ LONGER_S: Mapping[tuple[str, str, str], float] = {
     # the interlock monitor polls every 100 ms: an opening must outlast a poll on a loaded machine
     **{("io", k, s): 0.5 for k in ("door_open", "estop") for s in STEPS},
 }
+#: on the wire: an unanswered input read must outlast the Modbus adapter's timeout (1 s) to be one
+WIRE_DURATION_S: Mapping[tuple[str, str], float] = {("io", "timeout"): 1.5}
 
 
 @dataclass(frozen=True)
@@ -65,9 +67,12 @@ class Row:
     def spec(self) -> Kind:
         return next(k for k in KINDS if (k.device, k.kind) == (self.device, self.kind))
 
-    def plan(self) -> FaultPlan:
+    def plan(self, *, wire: bool = False) -> FaultPlan:
+        """``wire``: durations for the wire simulators, where a fault must outlast the adapter's timeout."""
         part = 1 if self.step in EARLY_STEPS else FAULT_PART
         duration_s = LONGER_S.get((self.device, self.kind, self.step), DURATION_S)
+        if wire:
+            duration_s = WIRE_DURATION_S.get((self.device, self.kind), duration_s)
         params = (("duration_s", duration_s),) if self.spec.lasting else ()
         fault = Fault(
             self.device,
@@ -112,12 +117,18 @@ def rows(filters: Iterable[str] = ()) -> tuple[list[Row], list[NotApplicable]]:
 
 
 def sample(all_rows: list[Row], n: int) -> list[Row]:
-    """``n`` rows spread over the kinds (first attempts first), deterministic: the wire subset and the fast
-    test pick these."""
+    """``n`` rows spread over the devices and their kinds (first attempts first; the devices take turns, so
+    any ``n`` >= 5 covers every device), deterministic: the wire subset and the fast test pick these."""
     firsts = [r for r in all_rows if r.attempt == "first"]
-    by_kind: dict[tuple[str, str], list[Row]] = {}
+    per_device: dict[str, dict[str, list[Row]]] = {}
     for r in firsts:
-        by_kind.setdefault((r.device, r.kind), []).append(r)
+        per_device.setdefault(r.device, {}).setdefault(r.kind, []).append(r)
+    turns = [list(kinds.values()) for kinds in per_device.values()]
+    by_kind: dict[int, list[Row]] = {}  # kinds in the order the devices take turns
+    for i in range(max((len(t) for t in turns), default=0)):
+        for t in turns:
+            if i < len(t):
+                by_kind[len(by_kind)] = t[i]
     picked: list[Row] = []
     depth = 0
     while len(picked) < n and any(len(v) > depth for v in by_kind.values()):
@@ -182,6 +193,13 @@ def judge(row: Row, o: Outcome) -> Verdict:
     if not o.pallet_equal:
         why.append("pallet slots differ between twin and DB")
     return Verdict(not why, tuple(why))
+
+
+def wire_rows(all_rows: list[Row]) -> list[Row]:
+    """The rows the wire simulators can produce (``sim_adapters.wire_faults.WIRE_KINDS``)."""
+    from sim_adapters.wire_faults import WIRE_KINDS
+
+    return [r for r in all_rows if r.kind in WIRE_KINDS[r.device]]
 
 
 def places_text(p: Mapping[str, int]) -> str:

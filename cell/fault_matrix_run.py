@@ -10,8 +10,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import tempfile
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from cell.fault_matrix import LOT_PARTS, Outcome, Row
@@ -66,8 +69,24 @@ async def recover(controller, *, settled: Callable[[], bool], timeout_s: float, 
         await asyncio.sleep(0.005)
 
 
-def cell_files(config: str = "sim", recipe: str = "ka-real"):
-    """(config, its path, recipe, (model, version)): what every in-process row runs with, loaded once."""
+@dataclass(frozen=True)
+class CellFiles:
+    """What every row runs with, loaded once per process: the config, its path, the recipe, the
+    ``(model, version)`` and the close-ups the rows' twins rendered (each row is a fresh twin over the same
+    washers: a close-up renders once per process, not once per row)."""
+
+    cfg: object
+    cfg_path: Path
+    recipe: object
+    model: tuple
+    closeups: dict = field(default_factory=dict, compare=False)
+
+    def __iter__(self):  # (cfg, cfg_path, recipe, model), as the callers unpack it
+        return iter((self.cfg, self.cfg_path, self.recipe, self.model))
+
+
+def cell_files(config: str = "sim", recipe: str = "ka-real") -> CellFiles:
+    """What every in-process row runs with, loaded once."""
     from cell import assemble
     from cell.config import load_config
     from cell.model_store import obtain_model
@@ -78,13 +97,12 @@ def cell_files(config: str = "sim", recipe: str = "ka-real"):
     rec = load_recipe(recipe)
     calibration = assemble.load_calibration(cfg, cfg_path)
     model = obtain_model(cfg, cfg_path, plan_for_cell(rec, cfg, calibration), calibration)
-    return cfg, cfg_path, rec, model
+    return CellFiles(cfg, cfg_path, rec, model)
 
 
 def run_row_inproc(row: Row, files, *, seed: int = 7, timeout_s: float = 30.0) -> Outcome:
     """One row on the in-process cell; ``files`` from :func:`cell_files`."""
     from cell.session import open_session
-    from cell.trace import TraceDB
 
     cfg, cfg_path, recipe, model = files
     t0 = time.perf_counter()
@@ -103,62 +121,139 @@ def run_row_inproc(row: Row, files, *, seed: int = 7, timeout_s: float = 30.0) -
             faults=row.plan(),
             model=model,
         )
-        twin, injector, c = s.sim.twin, s.injector, s.controller
-        if row.step == "flip":
-            twin.pour_on_surface(8, correct=False)  # the first decision is a flip
-        state = {"fault": None}
-        given: list[str] = []
+        twin, injector = s.sim.twin, s.injector
+        prepare_twin(twin, row, files)
+
+        def fired() -> bool:
+            injector.tick()
+            return bool(injector.engine.fired)
 
         def settled() -> bool:
             injector.tick()
             return not injector.active
 
-        async def operator(c) -> None:
-            loop = asyncio.get_running_loop()
-            end = loop.time() + timeout_s
-            while state["fault"] is None:
-                injector.tick()
-                if loop.time() > end:
-                    raise TimeoutError("the fault never took effect")
-                if injector.engine.fired and c.state in REST_STATES:
-                    state["fault"] = c.state.label
-                elif c.state == State.COMPLETE:
-                    state["fault"] = "Complete"
-                await asyncio.sleep(0.002)
-            await recover(c, settled=settled, timeout_s=timeout_s, given=given)
+        drive = drive_row(s, fired=fired, settled=settled, timeout_s=timeout_s)
+        return outcome_of(drive, twin, db_path, fired=len(injector.engine.fired), t0=t0)
 
-        async def main() -> State:
-            run = asyncio.create_task(s.run())
-            op = asyncio.create_task(operator(c))
-            try:
-                await asyncio.wait_for(op, timeout_s * 2)
-            finally:
-                if not op.done():
-                    op.cancel()
-            return await asyncio.wait_for(run, timeout_s)
 
-        error = None
+def prepare_twin(twin, row: Row, files: CellFiles) -> None:
+    """The row's starting scene: a flip row starts with upside-down washers only; close-ups are shared."""
+    twin.closeup_cache = files.closeups
+    if row.step == "flip":
+        twin.pour_on_surface(8, correct=False)  # the first decision is a flip
+
+
+@dataclass(frozen=True)
+class Drive:
+    fault_state: str | None
+    final: State
+    given: tuple[str, ...]
+    error: str | None
+
+
+def drive_row(s, *, fired: Callable[[], bool], settled: Callable[[], bool], timeout_s: float) -> Drive:
+    """Run the session's lot with the matrix operator: once the fault fired (``fired()``) and the unit rests,
+    note that state; once ``settled()`` (the fault's cause is gone), Clear, Reset, Start until Complete."""
+    c = s.controller
+    state: dict[str, str | None] = {"fault": None}
+    given: list[str] = []
+
+    async def operator() -> None:
+        loop = asyncio.get_running_loop()
+        end = loop.time() + timeout_s
+        while state["fault"] is None:
+            if loop.time() > end:
+                raise TimeoutError("the fault never took effect")
+            took_effect = fired()  # asked every turn: the wire's watches the unit leave Execute
+            if c.state == State.COMPLETE:
+                state["fault"] = "Complete"
+            elif c.state in REST_STATES and took_effect:
+                state["fault"] = c.state.label
+            await asyncio.sleep(0.002)
+        await recover(c, settled=settled, timeout_s=timeout_s, given=given)
+
+    async def main() -> State:
+        run = asyncio.create_task(s.run())
+        op = asyncio.create_task(operator())
         try:
-            final = asyncio.run(main())
-        except Exception as exc:  # noqa: BLE001 - a row that blows up is a failed row, the matrix goes on
-            error = f"{type(exc).__name__}: {exc}"
-            final = c.state
-            with contextlib.suppress(Exception):
-                s.close()
-        tw = twin_places(twin)
-        with TraceDB(db_path, readonly=True) as db:
-            dbp = db_places(db, tw["feeder"])
-            pallet_equal = set(twin.pallet_contents()) == set(db.pallet_map())
-            alarms = tuple((a.code, a.message) for a in db.alarms())
+            await asyncio.wait_for(op, timeout_s * 2)
+        finally:
+            if not op.done():
+                op.cancel()
+        return await asyncio.wait_for(run, timeout_s)
+
+    error = None
+    try:
+        final = asyncio.run(main())
+    except Exception as exc:  # noqa: BLE001 - a row that blows up is a failed row, the matrix goes on
+        error = f"{type(exc).__name__}: {exc}"
+        final = c.state
+        with contextlib.suppress(Exception):
+            s.close()
+    return Drive(state["fault"], final, tuple(given), error)
+
+
+def outcome_of(d: Drive, twin, db_path: Path, *, fired: int, t0: float) -> Outcome:
+    """Where every washer is per the twin and per the trace, and the alarms raised: the row's Outcome."""
+    from cell.trace import TraceDB
+
+    tw = twin_places(twin)
+    with TraceDB(db_path, readonly=True) as db:
+        dbp = db_places(db, tw["feeder"])
+        pallet_equal = set(twin.pallet_contents()) == set(db.pallet_map())
+        alarms = tuple((a.code, a.message) for a in db.alarms())
     return Outcome(
-        fault_state=state["fault"] or final.label,
-        end_state=final.label,
+        fault_state=d.fault_state or d.final.label,
+        end_state=d.final.label,
         alarms=alarms,
         twin=tw,
         db=dbp,
         pallet_equal=pallet_equal,
-        fired=len(injector.engine.fired),
-        recovery=tuple(given),
+        fired=fired,
+        recovery=d.given,
         wall_s=time.perf_counter() - t0,
-        error=error,
+        error=d.error,
     )
+
+
+# ------------------------------------------------------------------------------ many rows, in a process pool
+
+_WORKER: dict[str, CellFiles] = {}  # the pool worker's files, loaded once by its initializer
+
+
+def _worker_init(config: str, recipe: str) -> None:
+    import logging
+
+    import structlog
+
+    # a worker's logs would interleave on the terminal; its rows report through their Outcome
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL))
+    _WORKER["files"] = cell_files(config, recipe)
+
+
+def _worker_row(row: Row) -> Outcome:
+    return run_row_inproc(row, _WORKER["files"])
+
+
+def default_workers() -> int:
+    """One row per core, at most 2 (a row is one process's event loop; the CI machine has 2 cores)."""
+    return max(1, min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+
+def run_rows_inproc(
+    rows: Iterable[Row], *, workers: int = 1, files: CellFiles | None = None, config: str = "sim", recipe: str = "ka-real"
+) -> Iterator[tuple[Row, Outcome]]:
+    """Every row's outcome, in the rows' order. ``workers`` > 1: a pool of processes, each with its own files
+    (rows share nothing: each has its own twin, devices and database)."""
+    rows = list(rows)
+    if workers <= 1 or len(rows) <= 1:
+        files = files or cell_files(config, recipe)
+        for row in rows:
+            yield row, run_row_inproc(row, files)
+        return
+    import multiprocessing
+
+    # spawn: a forked child would inherit this process's threads (trace writers, the twin's renderer) mid-state
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(config, recipe)) as pool:
+        yield from zip(rows, pool.map(_worker_row, rows))

@@ -344,6 +344,25 @@ def setup_private_loopback(addresses: list[str]) -> None:
             raise WireSimError(f"{' '.join(cmd)}: {r.stderr.strip()}")
 
 
+def serve_cameras_here(cfg: CellConfig, argv: list[str]) -> int | None:
+    """Make the camera IPs of ``cfg`` exist for this command: None when they do here (already, or inside the
+    private namespace this command re-executed itself in, whose ``lo`` gets them now); else, as root, the exit
+    code of ``argv`` (this same command) re-executed in a private network namespace."""
+    from cell.errors import InputError
+
+    if in_private_netns():
+        die_with_parent()  # the re-executing parent outside the namespace is the one the user controls
+        setup_private_loopback(missing_camera_addresses(cfg))
+        return None
+    missing = missing_camera_addresses(cfg)
+    if not missing:
+        return None
+    problem = private_netns_problem()
+    if problem is not None:
+        raise InputError("simulation.inspection_camera_ip", f"{', '.join(missing)} is on no interface and {problem}")
+    return reexec_in_private_netns(argv)
+
+
 # ------------------------------------------------------------------------------------------ child processes
 
 

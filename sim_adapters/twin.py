@@ -260,6 +260,9 @@ class Twin:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="twin-closeup")
         self._closeup_jobs: dict[int, Future] = {}
         self.prerender_closeups = True  # off when a benchmark must not share the CPU with the renderer
+        #: close-ups rendered before, shared by twins of the same recipe and seed (the fault matrix gives its
+        #: rows one dict: each row is a fresh twin over the same washers, so each close-up renders once)
+        self.closeup_cache: dict | None = None
         self.add_to_hopper(config.hopper_parts)
 
     # ------------------------------------------------------------------ parts bookkeeping
@@ -666,6 +669,10 @@ class Twin:
         self._closeup_jobs[uid] = self._pool.submit(lambda: self._closeup_of_uncached(uid, defects, rot))
 
     def _closeup_of_uncached(self, uid: int, defects, rot: float) -> np.ndarray:
+        cache = self.closeup_cache
+        key = (self.config.seed, self.config.geometry, self.config.closeup_px_per_mm, uid, tuple(defects), rot)
+        if cache is not None and key in cache:
+            return cache[key]
         rng = np.random.default_rng((self.config.seed, uid))
         img, _truth = render_closeup(
             self.config.geometry,
@@ -674,4 +681,7 @@ class Twin:
             rotation_deg=rot,
             rng=rng,
         )
+        if cache is not None:
+            img.flags.writeable = False  # shared between rows: a consumer that writes would fail loudly
+            cache[key] = img
         return img

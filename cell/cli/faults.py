@@ -31,6 +31,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--filter", action="append", default=[], metavar="GLOB", help="rows whose device/kind/step/attempt match (repeatable)")
     m.add_argument("--sample", type=int, help="only N rows spread over the kinds")
     m.add_argument("--json", action="store_true", help="one JSON object with every row")
+    m.add_argument(
+        "--wire",
+        action="store_true",
+        help="the rows the wire simulators can produce, over the real adapters (cells/sim-wire.yaml; fresh "
+        "simulator processes per row; as root, in a private network namespace); give --sample N for a subset",
+    )
+    m.add_argument(
+        "--workers", type=int, help="in-process rows in this many processes at once (default: cores, at most 2)"
+    )
     m.set_defaults(func=cmd_matrix)
 
 
@@ -45,21 +54,34 @@ def cmd_kinds(args: argparse.Namespace) -> int:
 
 def cmd_matrix(args: argparse.Namespace) -> int:
     from cell.errors import InputError
-    from cell.fault_matrix import judge, places_text, rows, sample
-    from cell.fault_matrix_run import cell_files, run_row_inproc
+    from cell.fault_matrix import judge, places_text, rows, sample, wire_rows
 
     if args.sample is not None and args.sample < 1:
         raise InputError("--sample", f"{args.sample}: must be >= 1")
+    if args.workers is not None and not 1 <= args.workers <= 16:
+        raise InputError("--workers", f"{args.workers}: must be within 1..16")
     todo, not_applicable = rows(args.filter)
+    if args.wire:
+        todo = wire_rows(todo)
     if args.sample:
         todo = sample(todo, args.sample)
     if not todo:
         raise InputError("--filter", f"{' '.join(args.filter)}: matches no row")
-    files = cell_files()
+    if args.wire:
+        from cell.config import load_config
+        from cell.fault_matrix_wire import WIRE_CONFIG
+        from cell.wire_sim import check_wire_config, serve_cameras_here
+
+        cfg, cfg_path = load_config(WIRE_CONFIG)
+        check_wire_config(cfg, cfg_path)
+        again = [sys.executable, "-m", "cell", "faults", "matrix", "--wire", *(["--json"] if args.json else [])]
+        again += [a for f in args.filter for a in ("--filter", f)] + (["--sample", str(args.sample)] if args.sample else [])
+        code = serve_cameras_here(cfg, again)
+        if code is not None:
+            return code
     t0 = time.perf_counter()
     out = []
-    for row in todo:
-        o = run_row_inproc(row, files)
+    for row, o in _outcomes(todo, args):
         v = judge(row, o)
         rec = {
             "row": row.key,
@@ -84,7 +106,7 @@ def cmd_matrix(args: argparse.Namespace) -> int:
             )
     wall = time.perf_counter() - t0
     passed = sum(r["pass"] for r in out)
-    summary = {"rows": len(out), "passed": passed, "pass_pct": round(100 * passed / len(out), 1), "wall_s": round(wall, 1)}
+    summary = {"wire": bool(args.wire), "rows": len(out), "passed": passed, "pass_pct": round(100 * passed / len(out), 1), "wall_s": round(wall, 1)}
     if args.json:
         na = [{"device": n.device, "kind": n.kind, "step": n.step, "reason": n.reason} for n in not_applicable]
         print(json.dumps({**summary, "results": out, "not_applicable": na}))
@@ -92,3 +114,16 @@ def cmd_matrix(args: argparse.Namespace) -> int:
         print(f"not applicable: {len(not_applicable)} device x kind x step combinations (--json lists them with the reason)")
         print(f"{passed}/{len(out)} rows pass ({summary['pass_pct']} %), {wall:.1f} s", file=sys.stderr)
     return 0 if passed == len(out) else 1
+
+
+def _outcomes(todo, args):
+    if args.wire:
+        from cell.fault_matrix_wire import run_row_wire, wire_files
+
+        files = wire_files()
+        for row in todo:
+            yield row, run_row_wire(row, files)
+        return
+    from cell.fault_matrix_run import default_workers, run_rows_inproc
+
+    yield from run_rows_inproc(todo, workers=args.workers or default_workers())

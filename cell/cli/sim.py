@@ -290,15 +290,7 @@ def _parse_injections(specs: list[str]) -> list[tuple[str, str]]:
 def cmd_lot(args: argparse.Namespace) -> int:
     from cell.config import load_config
     from cell.recipe import load_recipe
-    from cell.wire_sim import (
-        check_wire_config,
-        die_with_parent,
-        in_private_netns,
-        missing_camera_addresses,
-        private_netns_problem,
-        reexec_in_private_netns,
-        setup_private_loopback,
-    )
+    from cell.wire_sim import check_wire_config, serve_cameras_here
 
     _check_common(args)
     if args.parts < 1:
@@ -311,19 +303,9 @@ def cmd_lot(args: argparse.Namespace) -> int:
     cfg, cfg_path = load_config(args.config)
     load_recipe(args.recipe)  # a bad recipe is reported here, not by a child process
     check_wire_config(cfg, cfg_path)
-    if in_private_netns():
-        die_with_parent()  # the re-executing parent outside the namespace is the one the user controls
-        setup_private_loopback(missing_camera_addresses(cfg))
-    else:
-        missing = missing_camera_addresses(cfg)
-        if missing:
-            problem = private_netns_problem()
-            if problem is not None:
-                raise InputError(
-                    "simulation.inspection_camera_ip",
-                    f"{', '.join(missing)} is on no interface and {problem}",
-                )
-            return reexec_in_private_netns(_lot_argv(args, cfg_path))
+    code = serve_cameras_here(cfg, _lot_argv(args, cfg_path))
+    if code is not None:
+        return code
     return _run_lot(args, cfg_path, injections)
 
 
