@@ -48,8 +48,14 @@ LONGER_S: Mapping[tuple[str, str, str], float] = {
     # the interlock monitor polls every 100 ms: an opening must outlast a poll on a loaded machine
     **{("io", k, s): 0.5 for k in ("door_open", "estop") for s in STEPS},
 }
-#: on the wire: an unanswered input read must outlast the Modbus adapter's timeout (1 s) to be one
-WIRE_DURATION_S: Mapping[tuple[str, str], float] = {("io", "timeout"): 1.5}
+#: on the wire an I/O fault must outlast what the cell's reads see of it: the interlock monitor swallows a failed
+#: poll and the guard reads itself once the snapshot is a poll period stale. A coupler answers one request
+#: after the other: the reads queued behind the unanswered one time out too only while it outlasts two
+#: Modbus adapter timeouts (1 s each)
+WIRE_DURATION_S: Mapping[tuple[str, str], float] = {
+    **{("io", k.kind): 1.0 for k in KINDS if k.device == "io"},
+    ("io", "timeout"): 2.5,
+}
 
 
 @dataclass(frozen=True)

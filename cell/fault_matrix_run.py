@@ -128,8 +128,8 @@ def run_row_inproc(row: Row, files, *, seed: int = 7, timeout_s: float = 30.0) -
             injector.tick()
             return bool(injector.engine.fired)
 
-        def settled() -> bool:
-            injector.tick()
+        def settled() -> bool:  # asked once the unit rests: the rest of a lasting fault costs no wall time
+            injector.skip_lasting()
             return not injector.active
 
         drive = drive_row(s, fired=fired, settled=settled, timeout_s=timeout_s)
@@ -236,8 +236,10 @@ def _worker_row(row: Row) -> Outcome:
 
 
 def default_workers() -> int:
-    """One row per core, at most 2 (a row is one process's event loop; the CI machine has 2 cores)."""
-    return max(1, min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+    """Two rows per core, at most 4: a row mostly waits (its fault's duration, the vision and trace threads),
+    ~0.4 s of CPU in ~1 s of wall time, so two per core keep the cores busy."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(4, 2 * cores))
 
 
 def run_rows_inproc(

@@ -108,8 +108,8 @@ KINDS: tuple[Kind, ...] = (
     # the interlock monitor polls the same inputs every 100 ms: a read fault lasts duration_s, so whichever
     # read comes first (the cell's part-present check or the monitor's) cannot hide it
     Kind("io", "timeout", "input reads get no answer for duration_s", "DEVICE_TIMEOUT", ("read_inputs",), _IO_STEPS, lasting=True),
-    Kind("io", "modbus_exception", "input reads answered with Modbus exception 4 (device failure) for duration_s", "DEVICE_FAULT", ("read_inputs",), _IO_STEPS, "MODBUS_4", lasting=True),
-    Kind("io", "gateway_exception", "input reads answered with Modbus exception 11 (gateway target) for duration_s", "DEVICE_FAULT", ("read_inputs",), _IO_STEPS, "MODBUS_11", lasting=True),
+    Kind("io", "modbus_exception", "input reads answered with Modbus exception 4 (device failure) for duration_s", "DEVICE_FAULT", ("read_inputs",), _IO_STEPS, "modbus:4", lasting=True),
+    Kind("io", "gateway_exception", "input reads answered with Modbus exception 11 (gateway target) for duration_s", "DEVICE_FAULT", ("read_inputs",), _IO_STEPS, "modbus:11", lasting=True),
     Kind("io", "disconnect", "the coupler closes every connection for duration_s", "DEVICE_DISCONNECTED", ("read_inputs",), _IO_STEPS, lasting=True),
     Kind("io", "killed", "the coupler process dies; back after duration_s", "DEVICE_DISCONNECTED", ("read_inputs",), _IO_STEPS, lasting=True),
     Kind("io", "door_open", "the guard door opens for duration_s", "DOOR_OPEN", ("read_inputs",), STEPS, lasting=True),

@@ -197,7 +197,7 @@ class FakeGigECamera:
         #: this camera's rows of a fault plan (``sim_adapters.wire_faults.WireFaults``), fed on every frame;
         #: ``steps``: the workflow step its frames belong to (identify or inspect)
         self.faults, self.steps = faults, steps
-        self._lost_once = False
+        self._lost_frames = 0  # frames a lost-packets fault still spoils
         self._gv = None
         self._fake_ptr = None
         self._lib = None
@@ -241,18 +241,23 @@ class FakeGigECamera:
         lib.arv_fake_camera_set_fill_pattern(self._fake_ptr, ctypes.cast(self._cb, ctypes.c_void_p), None)
         self._gv = gv
 
-    #: lost-packet ratio of each camera kind of the plan (1.0: no frame gets through)
-    PLAN_LOST_RATIO = {"no_frames": 1.0, "lost_packets": 0.5, "incomplete_frames": 0.5}
+    #: lost-packet ratio of each camera kind of the plan (1.0: no frame gets through; 0.05: every frame of
+    #: ~470 packets loses some, as tests/test_gige.py finds)
+    PLAN_LOST_RATIO = {"no_frames": 1.0, "lost_packets": 0.05, "incomplete_frames": 0.05}
+    #: frames a lost-packets fault spoils: the one triggered and the adapter's one retry of an incomplete
+    #: frame (else the adapter hides it, as it should, and the wire shows nothing the in-process row shows)
+    LOST_PACKETS_FRAMES = 2
 
     def _fault_plan(self) -> None:
         """Feed the plan's trigger engine with this frame and set the stream's packet loss for it: a lost-
         packets fault for this frame only, no frames / incomplete frames for ``duration_s``."""
-        if self._lost_once:
-            self._lost_once = False
-            self.set_lost_ratio(0.0)
+        if self._lost_frames:
+            self._lost_frames -= 1
+            if not self._lost_frames:
+                self.set_lost_ratio(0.0)
         hits = self.faults.command("grab", self.steps)
         for f in hits.once:  # lost_packets
-            self._lost_once = True
+            self._lost_frames = self.LOST_PACKETS_FRAMES
             self.set_lost_ratio(self.PLAN_LOST_RATIO[f.kind])
         for f in hits.begun:
             key = self.faults.started(f)

@@ -318,6 +318,7 @@ class PlanInjector:
         self.twin = twin
         self.clock = clock
         self.t0 = clock()
+        self._skipped_s = 0.0  # time jumped over by skip_lasting (the injector's time = clock() + this)
         self._lasting: list[tuple[float, fault_plan.Fault]] = []  # (end time, fault)
         for role in fault_plan.DEVICES:
             getattr(devices, role).faults.hook = lambda op, role=role: self.command(role, op)
@@ -325,8 +326,11 @@ class PlanInjector:
     def step_entered(self, step: str, part: int) -> None:
         self.engine.step_entered(step, part)
 
+    def now(self) -> float:
+        return self.clock() + self._skipped_s
+
     def command(self, role: str, op: str) -> None:
-        now = self.clock()
+        now = self.now()
         self._expire(now)
         command = op if role == "feeder" else _OPS[role].get(op, op)
         for fault in self.engine.command(role, command, now - self.t0):
@@ -425,7 +429,14 @@ class PlanInjector:
 
     def tick(self) -> None:
         """Let lasting faults whose time is up end (the matrix's operator calls it while it waits)."""
-        self._expire(self.clock())
+        self._expire(self.now())
+
+    def skip_lasting(self) -> None:
+        """Wait until every lasting fault is over without spending the wall time: the injector's time jumps to
+        the last one's end (the matrix's operator, once the unit rests, would only sit and wait)."""
+        if self._lasting:
+            self._skipped_s += max(0.0, max(t for t, _ in self._lasting) - self.now())
+            self._expire(self.now())
 
     @property
     def active(self) -> bool:
