@@ -53,6 +53,10 @@ def run_row_wire(row: Row, files: CellFiles, *, seed: int = 7, timeout_s: float 
         plan_path = Path(tmp) / "plan.json"  # JSON is YAML
         plan_path.write_text(json.dumps(plan.to_dict()))
         db_path = Path(tmp) / "cell.db"
+        # the row's own twin socket: nothing another run left at the config's path is in the way
+        cfg = cfg.model_copy(
+            update={"simulation": cfg.simulation.model_copy(update={"twin_socket": str(Path(tmp) / "twin.sock")})}
+        )
         sim = WireSim(
             cfg, cfg_path, recipe, seed=seed, hopper_parts=40, time_scale=0.0, log_dir=Path(tmp) / "logs",
             faults=plan_path,

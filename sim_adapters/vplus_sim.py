@@ -500,7 +500,7 @@ class VPlusSim:
         if skill in MOTION_SKILLS:
             command = "move"
             holding = bool(self._twin_query("io_inputs", {}).get("part_present", False))
-            steps: tuple[str, ...] = (self._steps.motion(holding),)
+            steps: tuple[str, ...] = (self._steps.motion(holding, skill),)
         else:
             command = {"get_state": "state", "set_speed": "set_speed"}.get(skill, "")
             command = "gripper" if skill.startswith("gripper_") else command

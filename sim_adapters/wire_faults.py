@@ -115,11 +115,12 @@ class RobotSteps:
     holding_moves: int = 0  # motions since the gripper took a washer (-1: just released)
     holding: bool = False
 
-    def motion(self, holding: bool) -> str:
+    def motion(self, holding: bool, skill: str = "move_to") -> str:
         if holding != self.holding:  # the twin saw a grip or a release since the last motion
             self.holding, self.holding_moves = holding, 0 if holding else -1
         if not holding:
-            step = "palletize" if self.holding_moves == -1 else "pick"
+            # the depart from the pallet slot still palletizes; after the reject bin's drop none follows
+            step = "palletize" if self.holding_moves == -1 and skill == "depart" else "pick"
             self.holding_moves = 0
             return step
         self.holding_moves += 1

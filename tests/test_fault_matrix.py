@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from cell.fault_matrix import judge, rows, sample
-from cell.fault_matrix_run import cell_files, run_row_inproc
+from cell.fault_matrix_run import cell_files, default_workers, run_rows_inproc
 
 
 @pytest.fixture(scope="module")
@@ -14,10 +14,9 @@ def files():
     return cell_files()
 
 
-def _run(todo, files):
+def _run(todo, files=None, workers=1):
     failed = []
-    for row in todo:
-        o = run_row_inproc(row, files)
+    for row, o in run_rows_inproc(todo, workers=workers, files=files):
         v = judge(row, o)
         if not v.passed:
             failed.append((row.key, v.reasons, o.alarms))
@@ -29,11 +28,11 @@ def test_a_sample_of_the_matrix_passes(files):
     assert _run(todo, files) == []
 
 
-@pytest.mark.slow  # ~90 s: the whole matrix, every row (CI runs it)
-def test_the_whole_in_process_matrix_passes(files):
+@pytest.mark.slow  # ~40-70 s on 2 cores (a pool of processes; `cell faults matrix` prints the time): CI runs it
+def test_the_whole_in_process_matrix_passes():
     todo, _ = rows()
     assert len(todo) >= 150
-    assert _run(todo, files) == []
+    assert _run(todo, workers=default_workers()) == []
 
 
 def test_a_killed_feeder_before_start_is_named_not_no_lot(tmp_path, capsys):
