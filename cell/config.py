@@ -16,8 +16,8 @@ from adapters.protocols import Pose
 from cell.core import interlocks as il
 from cell.errors import ConfigError
 from cell.packml import Command
-from cell.recipe import parse_yaml
 from cell.schema_errors import cross_error, format_validation_error
+from cell.yaml_input import MAX_CONFIG_BYTES, load_yaml_text, read_text_limited
 
 SCHEMA_VERSION = 1
 CELLS_DIR = Path(__file__).resolve().parents[1] / "cells"
@@ -28,7 +28,8 @@ PoseList = Annotated[
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan=False: a pose, frame or limit of nan/inf is never meant (YAML spells them .nan, .inf)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class SimDevice(_Section):
@@ -62,6 +63,26 @@ class ModbusDevice(_Section):
     port: int = Field(default=502, ge=1, le=65535)
     device_id: int = Field(default=1, ge=0, le=247)
     map: dict[str, Any] = Field(default_factory=dict, description="I/O map: see adapters.modbus_io.IOMap")
+
+    @model_validator(mode="after")
+    def _map_valid(self) -> ModbusDevice:
+        # The map is checked where the config is loaded, not first when the cell connects to the coupler.
+        from adapters.modbus_io import IOMap, IOMapError
+
+        try:
+            IOMap.from_dict(self.map, where="map")
+        except IOMapError as exc:
+            value = _get_path(self.map, exc.key)
+            raise cross_error(exc.key, value, exc.message.removeprefix(f"{value!r}: ")) from None
+        return self
+
+
+def _get_path(data: Any, dotted: str) -> Any:
+    """The value at ``map.outputs.x`` style path in ``{"map": data}`` (None where it is absent)."""
+    node: Any = {"map": data}
+    for key in dotted.split("."):
+        node = node.get(key) if isinstance(node, dict) else None
+    return node
 
 
 class DevicesSection(_Section):
@@ -422,16 +443,10 @@ def load_config(path_or_name: str | Path) -> tuple[CellConfig, Path]:
     the file's path (relative paths inside are relative to its folder)."""
     p = config_path(path_or_name)
     where = str(p)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(where, "file not found") from None
-    except IsADirectoryError:
-        raise ConfigError(where, "is a directory, not a cell config file") from None
-    try:
-        data = parse_yaml(text, where)
-    except Exception as exc:  # parse_yaml raises RecipeError; a config error is reported as such
-        raise ConfigError(where, getattr(exc, "message", str(exc))) from None
+    text = read_text_limited(p, MAX_CONFIG_BYTES, ConfigError, "a cell config")
+    data = load_yaml_text(text, where, ConfigError)
+    if not isinstance(data, dict):
+        raise ConfigError(where, f"top level must be a mapping of sections, got {type(data).__name__}")
     try:
         return CellConfig.model_validate(data), p
     except ValidationError as exc:

@@ -9,13 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from real_data import REAL
 
 from cell.cli import main
 from vision.identify import IdentifyParams, identify
 from vision.imageio import read_gray, write_image_atomic
 from vision.overlay import COLOURS_BGR, draw_identification
-
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
 def _run(capsys, *argv: str) -> tuple[int, str, str]:
@@ -56,7 +55,6 @@ def test_identify_json_contract_on_real_image(capsys, tmp_path):
 
 @pytest.mark.real_data
 def test_identify_with_recipe(capsys):
-    pytest.importorskip("cell.recipe", reason="recipes not available")
     img = _real("feeder/pyadept_test.png")
     code, out, err = _run(
         capsys, "vision", "identify", str(img), "--recipe", "ka-real", "--size-px", "35", "55", "--json"
@@ -104,7 +102,7 @@ def test_help_at_every_level(capsys):
         assert "usage" in capsys.readouterr().out
 
 
-render = pytest.importorskip("sim_adapters.render", reason="renderer not available")
+from sim_adapters import render  # noqa: E402
 
 
 @pytest.mark.slow  # the whole suite (CI) runs it; the quick loop does not

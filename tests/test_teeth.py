@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from real_data import REAL
 
 from cell.cli import main
 from sim_adapters.render import Lighting, render_closeup
@@ -28,7 +28,6 @@ from vision.teeth import (
     j_last_index,
 )
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 CLOSEUP = REAL / "closeup" / "VisionDemo_sw_closeup.png"
 
 
@@ -322,10 +321,6 @@ def test_cli_inspect_json_overlay_recipe_and_missing_image(tmp_path, capsys):
     }
     assert len(out["notches"]) == 3 and overlay.exists()
 
-    try:
-        import cell.recipe  # noqa: F401
-    except ImportError:
-        pytest.skip("cell.recipe not available")
     # the scale is the rig's (a cell config's calibration.inspection_px_per_mm), given here on the command line
     assert main(["vision", "inspect", str(path), "--recipe", "ka-20", "--px-per-mm", "29", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)

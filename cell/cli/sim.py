@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from cell.cli import argtypes as num
 from cell.errors import InputError
 
 DEVICES = ("feeder", "robot", "io", "feeder_camera", "inspection_camera")
@@ -63,14 +64,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "that namespace's lo.",
     )
     _common(lot)
-    lot.add_argument("--parts", type=int, default=100, help="parts to palletize or reject (default: 100)")
+    lot.add_argument(
+        "--parts", type=num.positive_int(), default=100, help="parts to palletize or reject (default: 100)"
+    )
     lot.add_argument(
         "--db", default="out/sim-wire.db", help="traceability database (default: out/sim-wire.db)"
     )
-    lot.add_argument("--lot", help="lot id (default: SIMWIRE-<date>-<time>)")
+    lot.add_argument("--lot", type=num.lot_id, help="lot id (default: SIMWIRE-<date>-<time>)")
     lot.add_argument(
         "--lots",
-        type=int,
+        type=num.positive_int(),
         default=1,
         help="run this many lots in a row against the same simulators (ids LOT-1, LOT-2, ...; default 1): the "
         "cell continues on the pallet the previous lot left",
@@ -84,7 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         '\'feeder={"cmd": "servo_error", "motor": 2}\' or \'io=door open\' (repeatable)',
     )
     lot.add_argument(
-        "--timeout-s", type=float, default=900.0, help="stop the run after this long (default 900)"
+        "--timeout-s", type=num.timeout_s(), default=900.0, help="stop the run after this long (default 900)"
     )
     lot.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
     lot.add_argument(
@@ -122,18 +125,22 @@ def _common(p: argparse.ArgumentParser) -> None:
         metavar="PLAN",
         help="a fault plan (YAML; cell faults kinds): each simulator fires its own rows (sim serve, sim lot)",
     )
-    p.add_argument("--seed", type=int, help="twin seed (default from the config)")
-    p.add_argument("--hopper", type=int, help="washers in the hopper (default from the config)")
+    p.add_argument("--seed", type=num.seed(), help="twin seed (default from the config)")
     p.add_argument(
-        "--time-scale", type=float, help="simulator time scale: 1 real time, 0 fastest (default: config)"
+        "--hopper", type=num.positive_int(), help="washers in the hopper (default from the config)"
+    )
+    p.add_argument(
+        "--time-scale",
+        type=num.time_scale(),
+        help="simulator time scale: 1 real time, 0 fastest (default: config)",
     )
     p.add_argument(
         "--log-dir", default="out/logs/sim-wire", help="one log per simulator (default: out/logs/sim-wire)"
     )
 
 
-def _check_common(args: argparse.Namespace) -> None:
-    if getattr(args, "faults", None):
+def _check_faults(args: argparse.Namespace) -> None:
+    if args.faults:
         from sim_adapters.fault_plan import FaultPlanError
         from sim_adapters.wire_faults import load_wire_plan
 
@@ -141,10 +148,6 @@ def _check_common(args: argparse.Namespace) -> None:
             load_wire_plan(args.faults)
         except FaultPlanError as exc:
             raise InputError(exc.where, exc.message) from None
-    if args.time_scale is not None and not 0 <= args.time_scale <= 10:
-        raise InputError("--time-scale", f"{args.time_scale}: must be within 0..10")
-    if args.hopper is not None and args.hopper < 0:
-        raise InputError("--hopper", f"{args.hopper}: must be >= 0")
 
 
 # ------------------------------------------------------------------------------------------------- serve
@@ -157,7 +160,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from cell.recipe import load_recipe
     from cell.wire_sim import WireSim, WireSimError, serve_forever
 
-    _check_common(args)
+    _check_faults(args)
     cfg, cfg_path = load_config(args.config)
     recipe = load_recipe(args.recipe)
     configure_logging()  # to stderr: stdout carries the JSON lines only
@@ -193,7 +196,6 @@ def cmd_twin(args: argparse.Namespace) -> int:
 
     if args.faults:
         raise InputError("--faults", "sim twin starts no device simulator: give the plan to sim serve or sim lot")
-    _check_common(args)
     cfg, cfg_path = load_config(args.config)
     recipe = load_recipe(args.recipe)
     configure_logging()
@@ -292,14 +294,12 @@ def cmd_lot(args: argparse.Namespace) -> int:
     from cell.recipe import load_recipe
     from cell.wire_sim import check_wire_config, serve_cameras_here
 
-    _check_common(args)
-    if args.parts < 1:
-        raise InputError("--parts", f"{args.parts}: must be >= 1")
     if not 1 <= args.lots <= 100:
         raise InputError("--lots", f"{args.lots}: must be within 1..100")
     if args.timeout_s <= 0:
         raise InputError("--timeout-s", f"{args.timeout_s}: must be > 0")
     injections = _parse_injections(args.inject)
+    _check_faults(args)
     cfg, cfg_path = load_config(args.config)
     load_recipe(args.recipe)  # a bad recipe is reported here, not by a child process
     check_wire_config(cfg, cfg_path)
