@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import tempfile
 import os
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -243,7 +243,12 @@ def default_workers() -> int:
 
 
 def run_rows_inproc(
-    rows: Iterable[Row], *, workers: int = 1, files: CellFiles | None = None, config: str = "sim", recipe: str = "ka-real"
+    rows: Iterable[Row],
+    *,
+    workers: int = 1,
+    files: CellFiles | None = None,
+    config: str = "sim",
+    recipe: str = "ka-real",
 ) -> Iterator[tuple[Row, Outcome]]:
     """Every row's outcome, in the rows' order. ``workers`` > 1: a pool of processes, each with its own files
     (rows share nothing: each has its own twin, devices and database)."""
@@ -257,5 +262,7 @@ def run_rows_inproc(
 
     # spawn: a forked child would inherit this process's threads (trace writers, the twin's renderer) mid-state
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(config, recipe)) as pool:
-        yield from zip(rows, pool.map(_worker_row, rows))
+    with ProcessPoolExecutor(
+        workers, mp_context=ctx, initializer=_worker_init, initargs=(config, recipe)
+    ) as pool:
+        yield from zip(rows, pool.map(_worker_row, rows), strict=True)

@@ -55,17 +55,32 @@ def run_row_wire(row: Row, files: CellFiles, *, seed: int = 7, timeout_s: float 
         db_path = Path(tmp) / "cell.db"
         # the row's own twin socket: nothing another run left at the config's path is in the way
         cfg = cfg.model_copy(
-            update={"simulation": cfg.simulation.model_copy(update={"twin_socket": str(Path(tmp) / "twin.sock")})}
+            update={
+                "simulation": cfg.simulation.model_copy(update={"twin_socket": str(Path(tmp) / "twin.sock")})
+            }
         )
         sim = WireSim(
-            cfg, cfg_path, recipe, seed=seed, hopper_parts=40, time_scale=0.0, log_dir=Path(tmp) / "logs",
+            cfg,
+            cfg_path,
+            recipe,
+            seed=seed,
+            hopper_parts=40,
+            time_scale=0.0,
+            log_dir=Path(tmp) / "logs",
             faults=plan_path,
         )
         sim.start()
         try:
             prepare_twin(sim.twin, row, files)
             s = open_session(
-                cfg, cfg_path, recipe, db_path=db_path, lot_id="MATRIX", parts=LOT_PARTS, seed=seed, model=model
+                cfg,
+                cfg_path,
+                recipe,
+                db_path=db_path,
+                lot_id="MATRIX",
+                parts=LOT_PARTS,
+                seed=seed,
+                model=model,
             )
             seen: dict[str, float] = {}
 

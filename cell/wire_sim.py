@@ -102,7 +102,9 @@ def child_specs(
     specs = _child_specs(cfg, twin_socket, time_scale, seed, io_map_path, feeder_size_px)
     if faults is None:
         return specs
-    return tuple(ChildSpec(s.name, s.module, (*s.args, "--faults", faults), s.knobs, s.control_key) for s in specs)
+    return tuple(
+        ChildSpec(s.name, s.module, (*s.args, "--faults", faults), s.knobs, s.control_key) for s in specs
+    )
 
 
 def _child_specs(cfg, twin_socket, time_scale, seed, io_map_path, feeder_size_px) -> tuple[ChildSpec, ...]:
@@ -359,7 +361,9 @@ def serve_cameras_here(cfg: CellConfig, argv: list[str]) -> int | None:
         return None
     problem = private_netns_problem()
     if problem is not None:
-        raise InputError("simulation.inspection_camera_ip", f"{', '.join(missing)} is on no interface and {problem}")
+        raise InputError(
+            "simulation.inspection_camera_ip", f"{', '.join(missing)} is on no interface and {problem}"
+        )
     return reexec_in_private_netns(argv)
 
 

@@ -65,8 +65,6 @@ import structlog
 
 from adapters.protocols import FeederAction
 from sim_adapters import timing
-from sim_adapters.fault_plan import FaultPlanError
-from sim_adapters.wire_faults import add_faults_argument, feeder_steps, wire_faults_from_args
 from sim_adapters.control_channel import (
     TOKEN_FIELD,
     add_token_file_argument,
@@ -75,6 +73,8 @@ from sim_adapters.control_channel import (
     start_control_server,
     write_token_file,
 )
+from sim_adapters.fault_plan import FaultPlanError
+from sim_adapters.wire_faults import add_faults_argument, feeder_steps, wire_faults_from_args
 
 log = structlog.get_logger("sim_adapters.anyfeed_sim")
 
@@ -540,17 +540,7 @@ class AnyfeedSim:
         hits = self.faults.command(command, feeder_steps(command))
         for f in hits.once:
             self._log.warning("sim.fault_plan", kind=f.kind, command=command)
-            once = {
-                "timeout": lambda: self.silence(1),
-                "garbage": self.garbage,
-                "servo_error": lambda: self.servo_error(int(f.param("motor", 2))),
-                "error_state": lambda: self.error_state(int(f.param("motor", 1))),
-                "not_initialized": self.not_initialized,
-                "no_sync": self.no_sync,
-                "invalid_reply": lambda: self.force_reply(["m12", "m22"]),
-                "disconnect": self.drop_after_busy,
-            }
-            once[f.kind]()
+            PLAN_ONCE[f.kind](self, f)
         for f in hits.begun:
             key = self.faults.started(f)
             self._log.warning("sim.fault_plan", kind=f.kind, command=command, duration_s=f.duration_s)
@@ -651,6 +641,18 @@ class AnyfeedSim:
                 self._log.exception("sim.twin_failed", action=action.value)
         self._send(conn, f"m{3 - first}0")
 
+
+#: A fault plan's one-shot kinds -> the knob that arms them for the command at hand (``_fault_plan``)
+PLAN_ONCE = {
+    "timeout": lambda sim, f: sim.silence(1),
+    "garbage": lambda sim, f: sim.garbage(),
+    "servo_error": lambda sim, f: sim.servo_error(int(f.param("motor", 2))),
+    "error_state": lambda sim, f: sim.error_state(int(f.param("motor", 1))),
+    "not_initialized": lambda sim, f: sim.not_initialized(),
+    "no_sync": lambda sim, f: sim.no_sync(),
+    "invalid_reply": lambda sim, f: sim.force_reply(["m12", "m22"]),
+    "disconnect": lambda sim, f: sim.drop_after_busy(),
+}
 
 #: Knob names accepted by the control channel (method names of AnyfeedSim).
 KNOBS = (

@@ -297,7 +297,9 @@ class ModbusIOSim:
         loop = asyncio.get_running_loop()
         for f in hits.begun:
             key = self.faults.started(f)
-            logging.getLogger("sim_adapters.modbus_sim").warning("fault plan: %s for %g s", f.kind, f.duration_s)
+            logging.getLogger("sim_adapters.modbus_sim").warning(
+                "fault plan: %s for %g s", f.kind, f.duration_s
+            )
             self._PLAN_KNOBS[f.kind][0](self)
             loop.call_later(f.duration_s, self._fault_ended, key)
         for f in hits.active:

@@ -670,7 +670,14 @@ class Twin:
 
     def _closeup_of_uncached(self, uid: int, defects, rot: float) -> np.ndarray:
         cache = self.closeup_cache
-        key = (self.config.seed, self.config.geometry, self.config.closeup_px_per_mm, uid, tuple(defects), rot)
+        key = (
+            self.config.seed,
+            self.config.geometry,
+            self.config.closeup_px_per_mm,
+            uid,
+            tuple(defects),
+            rot,
+        )
         if cache is not None and key in cache:
             return cache[key]
         rng = np.random.default_rng((self.config.seed, uid))

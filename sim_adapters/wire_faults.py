@@ -53,8 +53,18 @@ from sim_adapters.fault_plan import (
 #: the kinds each wire simulator produces (the rest of KINDS run in-process only)
 WIRE_KINDS: Mapping[str, frozenset[str]] = {
     "feeder": frozenset(
-        {"timeout", "garbage", "servo_error", "error_state", "not_initialized", "no_sync", "invalid_reply",
-         "disconnect", "killed", "frozen"}
+        {
+            "timeout",
+            "garbage",
+            "servo_error",
+            "error_state",
+            "not_initialized",
+            "no_sync",
+            "invalid_reply",
+            "disconnect",
+            "killed",
+            "frozen",
+        }
     ),
     "robot": frozenset(
         {"timeout", "garbage", "unreachable", "power_off", "disconnect", "killed", "frozen", "dropped_washer"}
@@ -62,8 +72,15 @@ WIRE_KINDS: Mapping[str, frozenset[str]] = {
     "feeder_camera": frozenset({"no_frames", "lost_packets", "incomplete_frames"}),
     "inspection_camera": frozenset({"no_frames", "lost_packets", "incomplete_frames"}),
     "io": frozenset(
-        {"timeout", "modbus_exception", "gateway_exception", "door_open", "estop", "part_stuck_on",
-         "part_stuck_off"}
+        {
+            "timeout",
+            "modbus_exception",
+            "gateway_exception",
+            "door_open",
+            "estop",
+            "part_stuck_on",
+            "part_stuck_off",
+        }
     ),
 }
 
@@ -94,7 +111,9 @@ def load_wire_plan(path: str | Path) -> FaultPlan:
 
 def add_faults_argument(parser) -> None:
     parser.add_argument(
-        "--faults", metavar="FILE", help="a fault plan (YAML, sim_adapters.fault_plan): this device's rows fire here"
+        "--faults",
+        metavar="FILE",
+        help="a fault plan (YAML, sim_adapters.fault_plan): this device's rows fire here",
     )
 
 

@@ -62,14 +62,20 @@ def test_the_robot_step_follows_the_grip_and_the_motion_sequence():
     seen += [s.motion(True), s.motion(True), s.motion(True)]  # the next washer: depart, rig, reject bin drop
     seen += [s.motion(False, "appro")]  # no depart after the bin: the next pick
     assert seen == ["pick", "pick", "pick", "inspect", "palletize", "palletize", "palletize", "pick"] + [
-        "pick", "inspect", "palletize", "pick"
+        "pick",
+        "inspect",
+        "palletize",
+        "pick",
     ]
 
 
 def test_feeder_and_io_steps():
     assert feeder_steps("flip-forward") == ("flip",) and feeder_steps("dispense") == ("feed",)
     assert feeder_steps("init") == ()
-    assert io_steps(False) == ("feed", "flip", "identify", "pick") and io_steps(True) == ("inspect", "palletize")
+    assert io_steps(False) == ("feed", "flip", "identify", "pick") and io_steps(True) == (
+        "inspect",
+        "palletize",
+    )
 
 
 def test_a_step_trigger_waits_for_its_part_from_the_twin():
@@ -92,7 +98,10 @@ def test_a_plan_the_wire_cannot_run_is_refused_naming_the_fault():
     )
     with pytest.raises(FaultPlanError) as info:
         check_wire_plan(plan, "p.yaml")
-    assert info.value.where == "p.yaml: faults[1].kind" and "io wire simulator cannot produce it" in info.value.message
+    assert (
+        info.value.where == "p.yaml: faults[1].kind"
+        and "io wire simulator cannot produce it" in info.value.message
+    )
 
 
 # ------------------------------------------------------------------------------ simulators and adapters
@@ -160,10 +169,18 @@ def test_the_coupler_opens_the_door_for_the_plans_duration():
     from sim_adapters.modbus_sim import ModbusIOSim, free_port
 
     plan = _plan(
-        {"device": "io", "kind": "door_open", "trigger": {"on_command": "read_inputs", "nth": 2},
-         "params": {"duration_s": 0.3}},
-        {"device": "io", "kind": "modbus_exception", "trigger": {"on_command": "read_inputs", "nth": 5},
-         "params": {"duration_s": 0.2}},
+        {
+            "device": "io",
+            "kind": "door_open",
+            "trigger": {"on_command": "read_inputs", "nth": 2},
+            "params": {"duration_s": 0.3},
+        },
+        {
+            "device": "io",
+            "kind": "modbus_exception",
+            "trigger": {"on_command": "read_inputs", "nth": 5},
+            "params": {"duration_s": 0.2},
+        },
     )
 
     async def go():
@@ -192,8 +209,14 @@ def test_a_timeout_on_the_coupler_is_an_unanswered_read():
     from adapters.modbus_io import ModbusCellIO
     from sim_adapters.modbus_sim import ModbusIOSim, free_port
 
-    plan = _plan({"device": "io", "kind": "timeout", "trigger": {"on_command": "read_inputs"},
-                  "params": {"duration_s": 0.6}})
+    plan = _plan(
+        {
+            "device": "io",
+            "kind": "timeout",
+            "trigger": {"on_command": "read_inputs"},
+            "params": {"duration_s": 0.6},
+        }
+    )
 
     async def go():
         port = free_port()
@@ -235,41 +258,44 @@ def test_each_simulator_process_gets_the_plan():
     from cell.wire_sim import child_specs
 
     cfg, _ = load_config("sim-wire")
-    specs = child_specs(cfg, twin_socket="/x.sock", time_scale=0.0, seed=1, io_map_path="m.yaml",
-                        feeder_size_px=(1024, 768), faults="/plans/p.yaml")
+    specs = child_specs(
+        cfg,
+        twin_socket="/x.sock",
+        time_scale=0.0,
+        seed=1,
+        io_map_path="m.yaml",
+        feeder_size_px=(1024, 768),
+        faults="/plans/p.yaml",
+    )
     assert [s.args[-2:] for s in specs] == [("--faults", "/plans/p.yaml")] * 5
 
 
 # ------------------------------------------------------------------------------------- the wire subset
 
 
-def _wire_problem() -> str | None:
-    try:
-        import gi
-
-        gi.require_version("Aravis", "0.8")
-        from gi.repository import Aravis  # noqa: F401
-    except (ImportError, ValueError) as exc:
-        return f"Aravis is not available ({exc})"
-    from cell.wire_sim import private_netns_problem
-
-    return private_netns_problem()
-
-
-@pytest.mark.slow  # ~2 min: 10 rows, fresh simulator processes each
+@pytest.mark.slow  # ~70 s: 10 rows, fresh simulator processes each
 def test_a_sampled_wire_subset_of_the_matrix_passes():
-    problem = _wire_problem()
+    from test_sim_wire import _platform_problem  # Aravis and a private network namespace
+
+    problem = _platform_problem()
     if problem:
         pytest.skip(f"wire-level cell cannot run here: {problem}")
     t0 = time.perf_counter()
     out = subprocess.run(
         [sys.executable, "-m", "cell", "faults", "matrix", "--wire", "--sample", "10", "--json"],
-        cwd=REPO, capture_output=True, text=True, timeout=900,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=900,
     )
     d = json.loads(out.stdout.strip().splitlines()[-1])
     failed = [(r["row"], r["reasons"]) for r in d["results"] if not r["pass"]]
     print(f"wire subset: {d['rows']} rows, {d['pass_pct']} % pass, {time.perf_counter() - t0:.1f} s")
     assert d["wire"] and d["rows"] == 10 and failed == [], failed
     assert {r["row"].split("/")[0] for r in d["results"]} == {
-        "feeder", "robot", "feeder_camera", "inspection_camera", "io"
+        "feeder",
+        "robot",
+        "feeder_camera",
+        "inspection_camera",
+        "io",
     }

@@ -46,7 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "simulator processes per row; as root, in a private network namespace); give --sample N for a subset",
     )
     m.add_argument(
-        "--workers", type=int, help="in-process rows in this many processes at once (default: cores, at most 2)"
+        "--workers",
+        type=int,
+        help="in-process rows in this many processes at once (default: cores, at most 2)",
     )
     m.set_defaults(func=cmd_matrix)
 
@@ -82,8 +84,18 @@ def cmd_matrix(args: argparse.Namespace) -> int:
 
         cfg, cfg_path = load_config(WIRE_CONFIG)
         check_wire_config(cfg, cfg_path)
-        again = [sys.executable, "-m", "cell", "faults", "matrix", "--wire", *(["--json"] if args.json else [])]
-        again += [a for f in args.filter for a in ("--filter", f)] + (["--sample", str(args.sample)] if args.sample else [])
+        again = [
+            sys.executable,
+            "-m",
+            "cell",
+            "faults",
+            "matrix",
+            "--wire",
+            *(["--json"] if args.json else []),
+        ]
+        again += [a for f in args.filter for a in ("--filter", f)] + (
+            ["--sample", str(args.sample)] if args.sample else []
+        )
         code = serve_cameras_here(cfg, again)
         if code is not None:
             return code

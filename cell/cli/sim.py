@@ -195,7 +195,9 @@ def cmd_twin(args: argparse.Namespace) -> int:
     from sim_adapters.twin_link import TwinLinkError, refuse_existing, stop_twin
 
     if args.faults:
-        raise InputError("--faults", "sim twin starts no device simulator: give the plan to sim serve or sim lot")
+        raise InputError(
+            "--faults", "sim twin starts no device simulator: give the plan to sim serve or sim lot"
+        )
     cfg, cfg_path = load_config(args.config)
     recipe = load_recipe(args.recipe)
     configure_logging()
