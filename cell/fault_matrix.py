@@ -55,6 +55,8 @@ LONGER_S: Mapping[tuple[str, str, str], float] = {
 WIRE_DURATION_S: Mapping[tuple[str, str], float] = {
     **{("io", k.kind): 1.0 for k in KINDS if k.device == "io"},
     ("io", "timeout"): 2.5,
+    # the camera adapter retries an incomplete frame once: spoil frames for longer than a grab and its retry
+    **{(cam, "incomplete_frames"): 1.0 for cam in ("feeder_camera", "inspection_camera")},
 }
 
 
@@ -204,10 +206,15 @@ def judge(row: Row, o: Outcome) -> Verdict:
 
 
 def wire_rows(all_rows: list[Row]) -> list[Row]:
-    """The rows the wire simulators can produce (``sim_adapters.wire_faults.WIRE_KINDS``)."""
-    from sim_adapters.wire_faults import WIRE_KINDS
+    """The rows the wire simulators can produce (``sim_adapters.wire_faults``: ``WIRE_KINDS``, less the
+    ``WIRE_UNPLACEABLE`` steps)."""
+    from sim_adapters.wire_faults import WIRE_KINDS, WIRE_UNPLACEABLE
 
-    return [r for r in all_rows if r.kind in WIRE_KINDS[r.device]]
+    return [
+        r
+        for r in all_rows
+        if r.kind in WIRE_KINDS[r.device] and (r.device, r.kind, r.step) not in WIRE_UNPLACEABLE
+    ]
 
 
 def places_text(p: Mapping[str, int]) -> str:

@@ -7,8 +7,8 @@ the in-process rows (:func:`cell.fault_matrix_run.drive_row`), and everything is
 The twin lives in this process, so twin == DB is checked exactly as in-process.
 
 The wire knows less than the in-process devices about when its fault fired: the operator notes the state the
-unit rested in after it left Execute, and takes the fault's cause as gone ``duration_s`` (the plan's) after
-that. The rows' ``fired`` count is what the simulators report on their control channels at the end.
+unit rested in after it left Execute (or, before it ever ran, once a simulator reports a fired fault), and
+takes the fault's cause as gone ``duration_s`` (the plan's) after that. The rows' ``fired`` count is what the simulators report on their control channels at the end.
 
 The fake GigE cameras need their own IP addresses: run as root, ``cell faults matrix --wire`` re-executes
 itself in a private network namespace (as ``cell sim lot`` does).
@@ -82,16 +82,23 @@ def run_row_wire(row: Row, files: CellFiles, *, seed: int = 7, timeout_s: float 
                 seed=seed,
                 model=model,
             )
-            seen: dict[str, float] = {}
+            seen: dict[str, float] = {"asked": 0.0}
 
-            def fired() -> bool:  # the unit left Execute and rests: the fault took effect
+            def fired() -> bool:
+                """The fault took effect: the unit left Execute and rests, or it rests before it ever ran
+                and a simulator says its fault fired (a door open at the start keeps the lot from starting)."""
+                now = time.monotonic()
                 if s.controller.state == State.EXECUTE:
-                    seen["executing"] = 1.0
+                    seen["executing"] = now
                     return False
-                if "executing" in seen:
-                    seen.setdefault("at", time.monotonic())
-                    return True
-                return False
+                if "at" not in seen and "executing" not in seen:
+                    if now - seen["asked"] < 0.2:  # the control channels are asked a few times a second
+                        return False
+                    seen["asked"] = now
+                    if not fired_count(sim):
+                        return False
+                seen.setdefault("at", now)
+                return True
 
             def settled() -> bool:
                 return time.monotonic() - seen.get("at", time.monotonic()) >= duration_s + 0.05

@@ -313,8 +313,9 @@ KINDS: tuple[Kind, ...] = (
     Kind(
         "io",
         "gateway_exception",
+        # exception 11 is "gateway target device failed to respond": a timeout behind the gateway
         "input reads answered with Modbus exception 11 (gateway target) for duration_s",
-        "DEVICE_FAULT",
+        "DEVICE_TIMEOUT",
         ("read_inputs",),
         _IO_STEPS,
         "modbus:11",

@@ -424,7 +424,7 @@ class PlanInjector:
         if k == "incomplete_frames":
             raise IncompleteFrame(dev.name, f"{f.row.effect} (fault plan)")
         if k in ("modbus_exception", "gateway_exception") and command == "read_inputs":
-            raise DeviceFault(
+            raise (DeviceFault if k == "modbus_exception" else DeviceTimeout)(
                 dev.name, f"{f.row.effect} (fault plan)", code=f.param("code", f.row.device_code)
             )
 

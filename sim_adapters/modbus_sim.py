@@ -289,11 +289,13 @@ class ModbusIOSim:
     }
 
     async def _fault_plan(self) -> None:
-        """Feed the plan's trigger engine with this input read (the step from the twin's part sensor, see
-        ``sim_adapters.wire_faults``) and apply what fires; a timeout holds the reply back."""
+        """Feed the plan's trigger engine with this input read (the step from the light tower and the twin's
+        part sensor, see ``sim_adapters.wire_faults``) and apply what fires; a timeout holds the reply back."""
         from sim_adapters.wire_faults import io_steps
 
-        hits = self.faults.command("read_inputs", io_steps(self.inputs.part_from_twin))
+        # the cell lights the tower green in Execute only: reads before the lot runs belong to no step
+        executing = (await self.coils()).get("light_green", True)
+        hits = self.faults.command("read_inputs", io_steps(self.inputs.part_from_twin) if executing else ())
         loop = asyncio.get_running_loop()
         for f in hits.begun:
             key = self.faults.started(f)

@@ -525,14 +525,16 @@ class VPlusSim:
             self._log.warning("vplus_sim_fault_plan", kind=f.kind, skill=skill, duration_s=f.duration_s)
             if f.kind == "power_off":
                 self.set_power(False)
-            else:  # killed: nothing listens; frozen: the task accepts and never answers
-                await self.set_program("refused" if f.kind == "killed" else "silent")
+            elif f.kind == "killed":  # nothing listens (frozen: the task accepts and answers nothing, below)
+                await self.set_program("refused")
             asyncio.get_running_loop().call_later(
                 f.duration_s, lambda key=key: asyncio.ensure_future(self._fault_ended(key))
             )
         if any(f.kind == "power_off" for f in hits.begun):
             return self._fail(req_id, "E_POWER_OFF", "high power is off (fault plan)")
-        return None if any(f.kind in ("killed", "frozen") for f in hits.begun) else _GO_ON
+        if any(f.kind == "killed" for f in hits.begun) or any(f.kind == "frozen" for f in hits.active):
+            return None  # no answer (a frozen task keeps its clients connected: they time out)
+        return _GO_ON
 
     async def _fault_ended(self, key: int) -> None:
         f = self.faults.ended(key)
@@ -540,7 +542,7 @@ class VPlusSim:
             return
         if f.kind == "power_off" and not self.estop:
             self.set_power(True)
-        elif f.kind in ("killed", "frozen"):
+        elif f.kind == "killed":
             await self.set_program("running")
 
     def _twin_query(self, method: str, default: Any) -> Any:

@@ -15,9 +15,11 @@ to every simulator as ``--faults FILE``. What the wire cannot know, it infers fr
                           ``palletize``; the depart after a release ``palletize``
   feeder_camera           every trigger is ``identify``
   inspection_camera       every trigger is ``inspect``
-  io                      the coupler sees only input reads (the cell's and the interlock monitor's): with an
-                          empty gripper they belong to feed, flip, identify and pick, with a washer in it to
-                          inspect and palletize (a trigger at any of a group fires on the group's first read)
+  io                      the coupler sees only input reads (the cell's and the interlock monitor's) and its
+                          outputs: while the light tower is green (the cell's Execute), reads with an empty
+                          gripper belong to feed, flip, identify and pick, with a washer in it to inspect and
+                          palletize (a trigger at any of a group fires on the group's first read); reads while
+                          it is not green belong to no step
   ======================  =====================================================================================
 
   "Holding a washer" is the twin's ``part_present`` (what the gripper's sensor would read).
@@ -82,6 +84,17 @@ WIRE_KINDS: Mapping[str, frozenset[str]] = {
             "part_stuck_off",
         }
     ),
+}
+
+#: (device, kind, step) rows a wire simulator cannot place where the in-process one does, and why
+WIRE_UNPLACEABLE: Mapping[tuple[str, str, str], str] = {
+    (
+        "io",
+        "part_stuck_off",
+        step,
+    ): "the first read with a washer in the gripper is the pick's own part check: "
+    "the coupler cannot hold a lying sensor back for the inspection or the release"
+    for step in ("inspect", "palletize")
 }
 
 FLIP_MOTIONS = frozenset(m for m in FEEDER_MOTIONS if m.startswith("flip"))
