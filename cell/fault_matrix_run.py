@@ -72,14 +72,14 @@ async def recover(controller, *, settled: Callable[[], bool], timeout_s: float, 
 @dataclass(frozen=True)
 class CellFiles:
     """What every row runs with, loaded once per process: the config, its path, the recipe, the
-    ``(model, version)`` and the close-ups the rows' twins rendered (each row is a fresh twin over the same
-    washers: a close-up renders once per process, not once per row)."""
+    ``(model, version)`` and the images the rows' twins rendered (each row is a fresh twin over the same
+    washers and, until its fault, the same scenes: ``Twin.render_cache``)."""
 
     cfg: object
     cfg_path: Path
     recipe: object
     model: tuple
-    closeups: dict = field(default_factory=dict, compare=False)
+    renders: dict = field(default_factory=dict, compare=False)
 
     def __iter__(self):  # (cfg, cfg_path, recipe, model), as the callers unpack it
         return iter((self.cfg, self.cfg_path, self.recipe, self.model))
@@ -137,8 +137,8 @@ def run_row_inproc(row: Row, files, *, seed: int = 7, timeout_s: float = 30.0) -
 
 
 def prepare_twin(twin, row: Row, files: CellFiles) -> None:
-    """The row's starting scene: a flip row starts with upside-down washers only; close-ups are shared."""
-    twin.closeup_cache = files.closeups
+    """The row's starting scene: a flip row starts with upside-down washers only; rendered images are shared."""
+    twin.render_cache = files.renders
     if row.step == "flip":
         twin.pour_on_surface(8, correct=False)  # the first decision is a flip
 

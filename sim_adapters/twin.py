@@ -232,6 +232,10 @@ def settle_discs(
     return xy, layer
 
 
+#: images a shared render cache keeps at most (~1 MB each): the scenes every row shares come first
+RENDER_CACHE_MAX = 96
+
+
 class Twin:
     def __init__(self, config: TwinConfig) -> None:
         self.config = config
@@ -260,9 +264,11 @@ class Twin:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="twin-closeup")
         self._closeup_jobs: dict[int, Future] = {}
         self.prerender_closeups = True  # off when a benchmark must not share the CPU with the renderer
-        #: close-ups rendered before, shared by twins of the same recipe and seed (the fault matrix gives its
-        #: rows one dict: each row is a fresh twin over the same washers, so each close-up renders once)
-        self.closeup_cache: dict | None = None
+        #: images rendered before, shared by twins of the same recipe and seed (the fault matrix gives its rows
+        #: one dict: each row is a fresh twin over the same washers and, until its fault, the same scenes).
+        #: A key holds everything the image depends on, the render noise generator's state included, so a hit
+        #: returns the very image a render would (and leaves the generator where the render would have).
+        self.render_cache: dict | None = None
         self.add_to_hopper(config.hopper_parts)
 
     # ------------------------------------------------------------------ parts bookkeeping
@@ -625,6 +631,21 @@ class Twin:
         ]
         w, h = c.calibration.image_size
         lighting = c.feeder_lighting or Lighting.backlit()
+        cache = self.render_cache
+        if cache is not None:
+            key = (
+                "feeder",
+                tuple(poses),
+                c.geometry,
+                lighting,
+                c.calibration.px_per_mm,
+                (h, w),
+                repr(self._render_rng.bit_generator.state),
+            )
+            if key in cache:
+                img, rng_after = cache[key]
+                self._render_rng.bit_generator.state = rng_after
+                return img
         img, _truth = render_feeder(
             poses,
             c.geometry,
@@ -633,6 +654,9 @@ class Twin:
             size_rc=(h, w),
             rng=self._render_rng,
         )
+        if cache is not None and len(cache) < RENDER_CACHE_MAX:
+            img.flags.writeable = False  # shared between rows: a consumer that writes would fail loudly
+            cache[key] = (img, self._render_rng.bit_generator.state)
         return img
 
     def _render_inspection(self) -> np.ndarray:
@@ -669,8 +693,9 @@ class Twin:
         self._closeup_jobs[uid] = self._pool.submit(lambda: self._closeup_of_uncached(uid, defects, rot))
 
     def _closeup_of_uncached(self, uid: int, defects, rot: float) -> np.ndarray:
-        cache = self.closeup_cache
+        cache = self.render_cache
         key = (
+            "closeup",
             self.config.seed,
             self.config.geometry,
             self.config.closeup_px_per_mm,
@@ -688,7 +713,7 @@ class Twin:
             rotation_deg=rot,
             rng=rng,
         )
-        if cache is not None:
+        if cache is not None and len(cache) < RENDER_CACHE_MAX:
             img.flags.writeable = False  # shared between rows: a consumer that writes would fail loudly
             cache[key] = img
         return img
