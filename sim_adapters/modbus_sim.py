@@ -293,8 +293,13 @@ class ModbusIOSim:
         part sensor, see ``sim_adapters.wire_faults``) and apply what fires; a timeout holds the reply back."""
         from sim_adapters.wire_faults import io_steps
 
-        # the cell lights the tower green in Execute only: reads before the lot runs belong to no step
-        executing = (await self.coils()).get("light_green", True)
+        # the cell lights the tower green in Execute only: reads before the lot runs belong to no step. The
+        # coil read passes through this same callback: flagged as our own, like the input refresh
+        before, self._refreshing = self._refreshing, True
+        try:
+            executing = (await self.coils()).get("light_green", True)
+        finally:
+            self._refreshing = before
         hits = self.faults.command("read_inputs", io_steps(self.inputs.part_from_twin) if executing else ())
         loop = asyncio.get_running_loop()
         for f in hits.begun:

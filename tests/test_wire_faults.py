@@ -164,7 +164,7 @@ def test_the_robot_simulator_refuses_the_inspection_move_and_drops_a_washer_on_t
     assert twin.dropped == ["fell off the gripper (fault plan)"]
 
 
-def test_the_coupler_opens_the_door_for_the_plans_duration():
+def test_the_coupler_opens_the_door_for_the_plans_duration_and_answers_exception_11():
     from adapters.modbus_io import ModbusCellIO
     from sim_adapters.modbus_sim import ModbusIOSim, free_port
 
@@ -177,7 +177,7 @@ def test_the_coupler_opens_the_door_for_the_plans_duration():
         },
         {
             "device": "io",
-            "kind": "modbus_exception",
+            "kind": "gateway_exception",
             "trigger": {"on_command": "read_inputs", "nth": 5},
             "params": {"duration_s": 0.2},
         },
@@ -193,16 +193,21 @@ def test_the_coupler_opens_the_door_for_the_plans_duration():
             doors = [(await io.read_inputs()).door_closed for _ in range(3)]
             await asyncio.sleep(0.4)
             doors.append((await io.read_inputs()).door_closed)
-            with pytest.raises(DeviceFault) as info:
-                await io.read_inputs()
-            return doors, info.value
+            errors = []
+            for _ in range(2):  # the read it fired on and one while it lasts
+                with pytest.raises(
+                    DeviceTimeout
+                ) as info:  # exception 11: the target behind the gateway is silent
+                    await io.read_inputs()
+                errors.append(info.value.code)
+            return doors, errors
         finally:
             await io.close()
             await sim.stop()
 
-    doors, err = asyncio.run(go())
+    doors, errors = asyncio.run(go())
     assert doors == [True, False, False, True]
-    assert err.code == "modbus:4"
+    assert errors == ["modbus:11", "modbus:11"]
 
 
 def test_a_timeout_on_the_coupler_is_an_unanswered_read():
