@@ -250,7 +250,8 @@ class FakeGigECamera:
 
     def _fault_plan(self) -> None:
         """Feed the plan's trigger engine with this frame and set the stream's packet loss for it: a lost-
-        packets fault for this frame only, no frames / incomplete frames for ``duration_s``."""
+        packets fault for this frame and the adapter's retry of it, no frames / incomplete frames for
+        ``duration_s``."""
         if self._lost_frames:
             self._lost_frames -= 1
             if not self._lost_frames:

@@ -267,7 +267,12 @@ class ModbusIOSim:
         if self._refreshing:  # our own input refresh passes through the same callback
             return None
         self.requests.append((function_code, address, list(set_values) if set_values is not None else None))
-        if self.faults is not None and function_code == FC_READ_DISCRETE and set_values is None:
+        if (
+            self.faults is not None
+            and not self.faults.empty
+            and function_code == FC_READ_DISCRETE
+            and set_values is None
+        ):
             await self._fault_plan()
         if self.fault_code is not None:
             return ExcCodes(self.fault_code)

@@ -497,6 +497,8 @@ class VPlusSim:
     async def _fault_plan(self, req_id: str, skill: str) -> str | object | None:
         """Feed the plan's trigger engine with this request and apply what fires through the knobs above;
         ``_GO_ON`` to execute the request as usual, else the reply that replaces it (None: silence)."""
+        if self.faults.empty:  # the plan has no robot rows: no twin query per motion
+            return _GO_ON
         if skill in MOTION_SKILLS:
             command = "move"
             holding = bool(self._twin_query("io_inputs", {}).get("part_present", False))
