@@ -102,25 +102,10 @@ def cell_files(config: str = "sim", recipe: str = "ka-real") -> CellFiles:
 
 def run_row_inproc(row: Row, files, *, seed: int = 7, timeout_s: float = 30.0) -> Outcome:
     """One row on the in-process cell; ``files`` from :func:`cell_files`."""
-    from cell.session import open_session
-
-    cfg, cfg_path, recipe, model = files
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="fault-matrix-") as tmp:
         db_path = Path(tmp) / "cell.db"
-        s = open_session(
-            cfg,
-            cfg_path,
-            recipe,
-            db_path=db_path,
-            lot_id="MATRIX",
-            parts=LOT_PARTS,
-            seed=seed,
-            hopper_parts=40,
-            time_scale=0.0,
-            faults=row.plan(),
-            model=model,
-        )
+        s = open_row_session(files, db_path, seed=seed, hopper_parts=40, time_scale=0.0, faults=row.plan())
         twin, injector = s.sim.twin, s.injector
         prepare_twin(twin, row, files)
 
@@ -134,6 +119,23 @@ def run_row_inproc(row: Row, files, *, seed: int = 7, timeout_s: float = 30.0) -
 
         drive = drive_row(s, fired=fired, settled=settled, timeout_s=timeout_s)
         return outcome_of(drive, twin, db_path, fired=len(injector.engine.fired), t0=t0)
+
+
+def open_row_session(files: CellFiles, db_path: Path, *, seed: int, **options):
+    """The session of one row: the row's small lot, its own database, the files' model."""
+    from cell.session import open_session
+
+    return open_session(
+        files.cfg,
+        files.cfg_path,
+        files.recipe,
+        db_path=db_path,
+        lot_id="MATRIX",
+        parts=LOT_PARTS,
+        seed=seed,
+        model=files.model,
+        **options,
+    )
 
 
 def prepare_twin(twin, row: Row, files: CellFiles) -> None:

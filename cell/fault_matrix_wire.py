@@ -19,10 +19,11 @@ from __future__ import annotations
 import json
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
-from cell.fault_matrix import LOT_PARTS, Outcome, Row
-from cell.fault_matrix_run import CellFiles, cell_files, drive_row, outcome_of, prepare_twin
+from cell.fault_matrix import Outcome, Row
+from cell.fault_matrix_run import CellFiles, cell_files, drive_row, open_row_session, outcome_of, prepare_twin
 from cell.packml import State
 
 WIRE_CONFIG = "sim-wire"
@@ -42,10 +43,9 @@ def wire_files(recipe: str = "ka-real") -> CellFiles:
 
 def run_row_wire(row: Row, files: CellFiles, *, seed: int = 7, timeout_s: float = 60.0) -> Outcome:
     """One row over the real adapters against fresh wire simulators; ``files`` from :func:`wire_files`."""
-    from cell.session import open_session
     from cell.wire_sim import WireSim
 
-    cfg, cfg_path, recipe, model = files
+    cfg, cfg_path, recipe, _model = files
     t0 = time.perf_counter()
     plan = row.plan(wire=True)
     duration_s = max((f.duration_s for f in plan.faults if f.row.lasting), default=0.0)
@@ -72,16 +72,7 @@ def run_row_wire(row: Row, files: CellFiles, *, seed: int = 7, timeout_s: float 
         sim.start()
         try:
             prepare_twin(sim.twin, row, files)
-            s = open_session(
-                cfg,
-                cfg_path,
-                recipe,
-                db_path=db_path,
-                lot_id="MATRIX",
-                parts=LOT_PARTS,
-                seed=seed,
-                model=model,
-            )
+            s = open_row_session(replace(files, cfg=cfg), db_path, seed=seed)
             seen: dict[str, float] = {"asked": 0.0}
 
             def fired() -> bool:
