@@ -307,17 +307,18 @@ KINDS: tuple[Kind, ...] = (
         "DEVICE_FAULT",
         ("read_inputs",),
         _IO_STEPS,
-        "MODBUS_4",
+        "modbus:4",
         lasting=True,
     ),
     Kind(
         "io",
         "gateway_exception",
+        # exception 11 is "gateway target device failed to respond": a timeout behind the gateway
         "input reads answered with Modbus exception 11 (gateway target) for duration_s",
-        "DEVICE_FAULT",
+        "DEVICE_TIMEOUT",
         ("read_inputs",),
         _IO_STEPS,
-        "MODBUS_11",
+        "modbus:11",
         lasting=True,
     ),
     Kind(

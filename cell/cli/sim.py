@@ -120,6 +120,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="FILE", help="cell config (e.g. cells/sim-wire.yaml)")
     p.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
+    p.add_argument(
+        "--faults",
+        metavar="PLAN",
+        help="a fault plan (YAML; cell faults kinds): each simulator fires its own rows (sim serve, sim lot)",
+    )
     p.add_argument("--seed", type=num.seed(), help="twin seed (default from the config)")
     p.add_argument(
         "--hopper", type=num.positive_int(), help="washers in the hopper (default from the config)"
@@ -134,6 +139,17 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _check_faults(args: argparse.Namespace) -> None:
+    if args.faults:
+        from sim_adapters.fault_plan import FaultPlanError
+        from sim_adapters.wire_faults import load_wire_plan
+
+        try:  # a bad plan is one line and exit 2 before any simulator starts
+            load_wire_plan(args.faults)
+        except FaultPlanError as exc:
+            raise InputError(exc.where, exc.message) from None
+
+
 # ------------------------------------------------------------------------------------------------- serve
 
 
@@ -144,6 +160,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from cell.recipe import load_recipe
     from cell.wire_sim import WireSim, WireSimError, serve_forever
 
+    _check_faults(args)
     cfg, cfg_path = load_config(args.config)
     recipe = load_recipe(args.recipe)
     configure_logging()  # to stderr: stdout carries the JSON lines only
@@ -155,6 +172,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         hopper_parts=args.hopper,
         time_scale=args.time_scale,
         log_dir=args.log_dir,
+        faults=args.faults,
     )
     try:
         serve_forever(sim, status_out=Path(args.status_out) if args.status_out else None)
@@ -176,6 +194,10 @@ def cmd_twin(args: argparse.Namespace) -> int:
     from sim_adapters.twin import Twin, serve_twin
     from sim_adapters.twin_link import TwinLinkError, refuse_existing, stop_twin
 
+    if args.faults:
+        raise InputError(
+            "--faults", "sim twin starts no device simulator: give the plan to sim serve or sim lot"
+        )
     cfg, cfg_path = load_config(args.config)
     recipe = load_recipe(args.recipe)
     configure_logging()
@@ -272,37 +294,20 @@ def _parse_injections(specs: list[str]) -> list[tuple[str, str]]:
 def cmd_lot(args: argparse.Namespace) -> int:
     from cell.config import load_config
     from cell.recipe import load_recipe
-    from cell.wire_sim import (
-        check_wire_config,
-        die_with_parent,
-        in_private_netns,
-        missing_camera_addresses,
-        private_netns_problem,
-        reexec_in_private_netns,
-        setup_private_loopback,
-    )
+    from cell.wire_sim import check_wire_config, serve_cameras_here
 
     if not 1 <= args.lots <= 100:
         raise InputError("--lots", f"{args.lots}: must be within 1..100")
     if args.timeout_s <= 0:
         raise InputError("--timeout-s", f"{args.timeout_s}: must be > 0")
     injections = _parse_injections(args.inject)
+    _check_faults(args)
     cfg, cfg_path = load_config(args.config)
     load_recipe(args.recipe)  # a bad recipe is reported here, not by a child process
     check_wire_config(cfg, cfg_path)
-    if in_private_netns():
-        die_with_parent()  # the re-executing parent outside the namespace is the one the user controls
-        setup_private_loopback(missing_camera_addresses(cfg))
-    else:
-        missing = missing_camera_addresses(cfg)
-        if missing:
-            problem = private_netns_problem()
-            if problem is not None:
-                raise InputError(
-                    "simulation.inspection_camera_ip",
-                    f"{', '.join(missing)} is on no interface and {problem}",
-                )
-            return reexec_in_private_netns(_lot_argv(args, cfg_path))
+    code = serve_cameras_here(cfg, _lot_argv(args, cfg_path))
+    if code is not None:
+        return code
     return _run_lot(args, cfg_path, injections)
 
 
@@ -333,6 +338,7 @@ def _lot_argv(args: argparse.Namespace, cfg_path: Path) -> list[str]:
         ("--seed", args.seed),
         ("--hopper", args.hopper),
         ("--time-scale", args.time_scale),
+        ("--faults", str(Path(args.faults).resolve()) if args.faults else None),
     ):
         if value is not None:
             argv += [flag, str(value)]
@@ -440,7 +446,12 @@ def _run_lot(args: argparse.Namespace, cfg_path: Path, injections: list[tuple[st
         "--log-dir",
         str(log_dir),
     ]
-    for flag, value in (("--seed", args.seed), ("--hopper", args.hopper), ("--time-scale", args.time_scale)):
+    for flag, value in (
+        ("--seed", args.seed),
+        ("--hopper", args.hopper),
+        ("--time-scale", args.time_scale),
+        ("--faults", args.faults),
+    ):
         if value is not None:
             serve_argv += [flag, str(value)]
     serve = _ServeProcess(serve_argv)
