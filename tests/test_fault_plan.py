@@ -3,6 +3,8 @@ simulator runs here; tests/test_fault_matrix.py runs rows)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from cell.cli import main
@@ -223,3 +225,16 @@ def test_judge_passes_a_good_row_and_names_each_failure():
         v = judge(row, o)
         assert not v.passed and any(why in r for r in v.reasons), (why, v.reasons)
     assert "Execute" not in DEFINED_REST_STATES
+
+
+def test_the_shipped_example_plan_loads_and_names_every_device_kind_it_uses():
+    example = Path(__file__).resolve().parents[1] / "cells" / "faults" / "example.yaml"
+    plan = load_plan(example)
+    assert plan.name == "example"
+    assert {(f.device, f.kind) for f in plan.faults} == {
+        ("feeder", "servo_error"),
+        ("robot", "timeout"),
+        ("feeder_camera", "lost_packets"),
+        ("io", "door_open"),
+    }
+    assert [f.trigger.form for f in plan.faults] == ["at_step", "at_step", "at_step", "after_s"]
