@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
-import threading
 from pathlib import Path
 
 import pytest
 import structlog
 import yaml
+from sim_process import start_simulator
 
 import cell.cli
 from cell.config import CELLS_DIR
@@ -121,23 +120,9 @@ def io_sim(tmp_path):
     io = WIRE["devices"]["io"]
     map_file = tmp_path / "map.json"
     map_file.write_text(json.dumps({**io["map"], "device_id": io["device_id"]}))
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_adapters.modbus_sim", "--quit-on-eof", "--port", str(port)]
-        + ["--map", str(map_file)],
-        cwd=REPO,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        bufsize=1,
+    proc, _ = start_simulator(
+        "modbus_sim", "--quit-on-eof", "--port", str(port), "--map", str(map_file), stdin=True
     )
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.append(proc.stdout.readline()), daemon=True)
-    reader.start()
-    reader.join(15)
-    if not lines or not lines[0]:
-        proc.kill()
-        pytest.fail("modbus_sim did not start")
     data = json.loads(json.dumps(WIRE))
     data["devices"]["io"]["port"] = port
     try:

@@ -6,11 +6,10 @@ import json
 import os
 import socket
 import stat
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from sim_process import start_simulator
 
 from sim_adapters.anyfeed_sim import AnyfeedSim, _Pending
 from sim_adapters.control_channel import REFUSED, send_control, write_token_file
@@ -28,16 +27,10 @@ def _raw(port: int, line: bytes) -> list[str]:
 @pytest.fixture(scope="module")
 def vplus(tmp_path_factory):
     token_file = tmp_path_factory.mktemp("ctl") / "vplus.token"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_adapters.vplus_sim", "--port", "0", "--time-scale", "0"]
-        + ["--control-token-file", str(token_file)],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
+    proc, ready = start_simulator(
+        "vplus_sim", "--port", "0", "--time-scale", "0", "--control-token-file", str(token_file)
     )
     try:
-        ready = json.loads(proc.stdout.readline())
         yield proc, ready, token_file
     finally:
         proc.terminate()
@@ -73,25 +66,13 @@ def test_vplus_token_is_per_run_in_the_ready_line_and_a_private_file(vplus):
 
 def test_vplus_shutdown_with_the_token_stops_and_removes_its_token_file(tmp_path):
     token_file = tmp_path / "t"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_adapters.vplus_sim", "--port", "0", "--time-scale", "0"]
-        + ["--control-token-file", str(token_file)],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
+    proc, ready = start_simulator(
+        "vplus_sim", "--port", "0", "--time-scale", "0", "--control-token-file", str(token_file)
     )
     try:
-        ready = json.loads(proc.stdout.readline())
-        other = subprocess.Popen(  # a second run gets another token
-            [sys.executable, "-m", "sim_adapters.vplus_sim", "--port", "0"],
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-        )
+        other, other_ready = start_simulator("vplus_sim", "--port", "0")  # a second run gets another token
         try:
-            assert json.loads(other.stdout.readline())["control_token"] != ready["control_token"]
+            assert other_ready["control_token"] != ready["control_token"]
         finally:
             other.terminate()
             other.wait(10)

@@ -7,10 +7,10 @@ import json
 import re
 import subprocess
 import sys
-import threading
 
 import pytest
 import structlog
+from sim_process import start_simulator
 
 import cell.cli
 from adapters.errors import DeviceFault, DeviceTimeout, Disconnected, InvalidCommand, ProtocolError
@@ -405,22 +405,7 @@ def cli_main(monkeypatch):
 @pytest.fixture
 def sim_process():
     port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_adapters.modbus_sim", "--quit-on-eof", "--port", str(port)],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        bufsize=1,
-    )
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.append(proc.stdout.readline()), daemon=True)
-    reader.start()
-    reader.join(15)
-    if not lines or not lines[0]:
-        proc.kill()
-        pytest.fail(f"modbus_sim did not start: {proc.stderr.read()[-500:]}")
-    ready = json.loads(lines[0])
+    proc, ready = start_simulator("modbus_sim", "--quit-on-eof", "--port", str(port), stdin=True)
 
     def command(line: str) -> dict:
         proc.stdin.write(line + "\n")
@@ -436,7 +421,7 @@ def sim_process():
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
-    for stream in (proc.stdin, proc.stdout, proc.stderr):
+    for stream in (proc.stdin, proc.stdout):
         stream.close()
 
 
