@@ -5,7 +5,6 @@ another order or fits in another precision."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -165,7 +164,9 @@ CLOSEUPS = [  # (od mm, rotation deg, seed, defects): plain, another size, a mis
 
 
 @pytest.mark.parametrize("od_mm, rotation_deg, seed, defects", CLOSEUPS)
-def test_inspect_is_close_to_the_reference_on_rendered_closeups(monkeypatch, od_mm, rotation_deg, seed, defects):
+def test_inspect_is_close_to_the_reference_on_rendered_closeups(
+    monkeypatch, od_mm, rotation_deg, seed, defects
+):
     """All teeth measured in one array pass (``_measure_teeth``) instead of one tooth at a time: sums in
     another order, so not the same bits; the same decisions and numbers within vision_tolerance's limits."""
     geometry = WasherGeometry.kartridge(od_mm)

@@ -939,7 +939,6 @@ def inspect_closeup(
     for i, (r_, c_) in enumerate(comps_v, start=1):
         pieces[i] = (r_, c_, 0, thr_valley)
     chosen = binary.copy()
-    extra = 0
     comps_o = _components_wrapped(binary_o[:, j_right:])
     if comps_o:
         # The share of each Otsu component under the valley cut, all components in one gather.
@@ -951,7 +950,7 @@ def inspect_closeup(
         starts_o = np.concatenate([[0], np.cumsum(sizes_o)[:-1]])
         share = np.add.reduceat(under_all > 0, starts_o) / sizes_o
         comps_o = [comp for comp, sh in zip(comps_o, share.tolist(), strict=True) if sh < 0.5]
-    for r_, c_ in comps_o:
+    for extra, (r_, c_) in enumerate(comps_o, start=1):
         under = lab_v[np.mod(r_, n_ang), c_ + j_right]
         for i in np.unique(under[under > 0]).tolist():
             pieces.pop(i, None)
@@ -961,7 +960,6 @@ def inspect_closeup(
         if len(rim_cols) and rim_cols.max() > _median(c_):
             keep = c_ <= rim_cols.max() + 1
             r_, c_ = r_[keep], c_[keep]
-        extra += 1
         pieces[-extra] = (r_, c_, 1, thr_otsu)
         chosen[np.mod(r_, n_ang), c_ + j_right] = True
     binary_v, binary = binary, chosen
