@@ -4,7 +4,8 @@ For a module the script copies the repository (without .venv, .git and outputs) 
 writes a ``[tool.mutmut]`` section there that mutates only that module's file and runs only the test files
 that cover it, runs ``mutmut run`` with one worker, and prints the score over the functions named for it:
 killed / (all - equivalent). Equivalent mutants (a change no behaviour can tell apart) are listed per module
-in ``EQUIVALENT`` with the reason; they are left out of the score, every other survivor counts against it.
+in ``EQUIVALENT`` with the reason; they are left out of the score, every other survivor counts against it
+(a mutant that no selected test runs counts as a survivor).
 
 Usage (from the repository, with the test extra installed):
     .venv/bin/python scripts/mutation.py                 # every module, one after the other
@@ -93,7 +94,36 @@ EQUIVALENT: dict[str, dict[str, str]] = {
     "anyfeed": {},
     "vplus": {},
     "modbus_io": {},
-    "workflow": {},
+    "workflow": {
+        **{
+            f"xǁWorkflowǁ__init____mutmut_{n}": "decision, target and last_feeder_action start as '' instead of "
+            "None: each is written before it is read (seen() sets decision and target, and Starting resets "
+            "them; last_feeder_action is only compared with `is Action.DISPENSE`)"
+            for n in (9, 11, 20)
+        },
+        "xǁWorkflowǁ__init____mutmut_21": "stopping starts as None instead of False: only its truth is read",
+        **{
+            f"xǁWorkflowǁ{name}": "decision or target left as '' instead of None after the washer is picked, "
+            "fed or faulted: the step is identify/inspect then, and seen() writes both before a feed or pick "
+            "step reads them"
+            for name in ("picked__mutmut_9", "picked__mutmut_10", "fed__mutmut_19", "failed__mutmut_1")
+        },
+        "xǁWorkflowǁseen__mutmut_13": "last_feeder_action '' instead of None: only compared with "
+        "`is Action.DISPENSE`",
+        "xǁWorkflowǁnext_action__mutmut_55": "the InFlight's target is never read (the Pick action carries it; "
+        "a restored washer has None)",
+        "xǁWorkflowǁ_deliver__mutmut_14": "the delivered washer's intent '' instead of None: the washer leaves "
+        "the memory on the next line and nothing reads its intent",
+        **{
+            f"xǁWorkflowǁreconcile__mutmut_{n}": "the found washer's held flag: _confirm_pick sets held = True on "
+            "the next line"
+            for n in (8, 11, 12)
+        },
+        "xǁWorkflowǁstarved_probe__mutmut_4": "FeederCounts(total=0) is its default",
+        "xǁWorkflowǁanswer__mutmut_8": "pop(slot) without a default: a question's slot is always uncertain until "
+        "it is answered, and answering removes the question",
+        "xǁWorkflowǁanswer__mutmut_10": "the bin's uncertain part '' instead of None: only its truth is read",
+    },
     "trace": {},
 }
 
@@ -201,7 +231,7 @@ def run_module(name: str) -> Score:
             score.equivalent.append(short)
         elif status == "killed":
             score.killed += 1
-        elif status == "survived":
+        elif status in ("survived", "no tests"):  # a mutant no test runs is not killed either
             score.survived.append(short)
         else:
             score.other[status] = score.other.get(status, 0) + 1

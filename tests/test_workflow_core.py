@@ -21,12 +21,14 @@ from cell.core.workflow import (
     Complete,
     Fault,
     Feed,
+    Finding,
     Hold,
     InFlight,
     Inspect,
     Intent,
     Look,
     PalletMap,
+    Question,
     Pick,
     Place,
     Reject,
@@ -478,3 +480,387 @@ def test_random_outcomes_and_faults_never_lose_or_duplicate_a_washer(script):
         s: p for s, p in world["slots"].items() if s not in c.memory.pallet.uncertain
     }
     assert c.memory.reject_bin.count + (1 if c.memory.reject_bin.uncertain else 0) == len(world["bin"])
+
+
+# ------------------------------------------------------------- exact outcomes (what the runner reads back)
+
+
+def restart(c: Workflow) -> None:
+    """What the controller's Starting does to the core: the last decision and target are stale."""
+    c.decision = c.target = None
+
+
+def test_pick_record_counts_attempts_flips_and_all_feeder_motions_since_the_last_pick():
+    c = core(flips=5, picks=3)
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    assert c.picked(True) == (1, 0, 0)  # a fresh core: first try, no motion
+    deliver(c)
+    for counts in (ONLY_WRONG_SIDE, ONLY_WRONG_SIDE, FeederCounts(correct=2, total=3)):
+        c.seen(counts, ())
+        c.fed(c.next_action().decision)
+    assert c.counts.feeder_actions == {"flip": 2, "feed-forward": 1}
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    assert c.picked(False) is None
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    assert c.picked(True) == (2, 2, 3)  # second attempt, 2 flips among 3 motions
+    deliver(c)
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    assert c.picked(True) == (1, 0, 0)  # the counters start again after a held washer
+
+
+def test_feeder_counts_carry_the_cores_counters_to_the_table():
+    c = core(flips=5, dispenses=5)
+    c.seen(ONLY_WRONG_SIDE, ())
+    c.fed(c.next_action().decision)
+    c.seen(EMPTY, ())
+    c.fed(c.next_action().decision)
+    c.seen(EMPTY, ())  # an empty image after a dispense
+    assert c.feeder_counts(PICKABLE) == FeederCounts(
+        pickable_correct=1, correct=1, total=3, flips_since_pick=1, empty_dispenses=1
+    )
+
+
+def test_the_decision_for_the_log_is_the_tables_answer():
+    c = core()
+    assert c.last_decision is None  # nothing to log before the first image (the controller skips None)
+    c.seen(ONLY_WRONG_SIDE, ())
+    assert c.last_decision == c.strategy.decide(c.feeder_counts(ONLY_WRONG_SIDE))
+    assert c.last_decision.action is Action.FLIP
+
+
+def test_parts_are_placed_and_rejected_with_their_own_id_and_intent_and_counted_each():
+    c = core(target=4, rows=1, cols=2, bin_capacity=3)
+    books_at = []
+    for verdict in ("good", "good", "reject", "reject"):
+        pid = pick_one(c)
+        a = c.next_action()
+        assert a == Inspect(pid) and c.step == "inspect"
+        c.inspected(verdict, () if verdict == "good" else ("short",))
+        a = c.next_action()
+        assert c.step == "palletize"
+        part = c.in_flight
+        if verdict == "good":
+            slot = (0, len(c.memory.pallet.occupied))
+            assert a == Place(pid, 1, slot, Intent("place", pid, 1, slot))
+        else:
+            assert a == Reject(pid, Intent("reject", pid))
+        assert c.released(False) is None and c.step == "identify"
+        books_at.append(part.destination)
+    assert books_at == ["pallet 1 slot 0,0", "pallet 1 slot 0,1", "reject bin", "reject bin"]
+    assert c.memory.reject_bin.count == 2
+    assert (c.counts.parts_done, c.counts.good, c.counts.reject) == (4, 2, 2)
+
+
+def test_part_numbers_of_a_lot_id_with_dashes_continue():
+    s = WorkflowSettings("2026-12-A", 3, 2, 2, 2, 4, 3, 2)
+    c = Workflow(s, strategy(), CellMemory(PalletMap(1, 2, 2), RejectBin(0, 2)))
+    for n in (1, 2):
+        c.seen(PICKABLE, (TARGET,))
+        a = c.next_action()
+        assert a.part_id == f"2026-12-A-{n:05d}"
+        c.picked(True)
+        assert c.memory.part_seq == n
+        deliver(c)
+
+
+@pytest.mark.parametrize("inspected", [False, True])
+@pytest.mark.parametrize(
+    ("counts", "look_failed"),
+    [(EMPTY, False), (ONLY_WRONG_SIDE, False), (PICKABLE, False), (PICKABLE, True)],
+    ids=["feed", "flip", "pick", "identify"],
+)
+def test_the_washer_in_hand_comes_before_any_feeder_step(counts, look_failed, inspected):
+    """A look-ahead image analysed (or a Look failed) while a washer is held moves the step to feed, flip,
+    pick or identify: the next action is still that washer's inspection or palletizing."""
+    c = core()
+    pid = pick_one(c)
+    if inspected:
+        c.next_action()
+        c.inspected("good", ())
+    c.seen(counts, (TARGET,))
+    if look_failed:
+        c.failed(Look())
+        assert c.step == "identify"
+    a = c.next_action()
+    if inspected:
+        assert isinstance(a, Place) and a.part_id == pid and c.step == "palletize"
+    else:
+        assert a == Inspect(pid) and c.step == "inspect"
+
+
+@pytest.mark.parametrize("counts", [EMPTY, ONLY_WRONG_SIDE])
+def test_a_feeder_step_without_its_decision_after_a_restart_looks_first(counts):
+    c = core()
+    c.seen(counts, ())
+    assert c.step in ("feed", "flip")
+    restart(c)
+    assert isinstance(c.next_action(), Look) and c.step == "identify"
+
+
+def test_a_pick_step_without_its_target_after_a_restart_looks_first():
+    c = core()
+    c.seen(PICKABLE, (TARGET,))
+    restart(c)
+    assert isinstance(c.next_action(), Look) and c.step == "identify" and c.in_flight is None
+
+
+def test_a_washer_seen_resets_the_empty_dispense_count_and_a_second_look_does_not():
+    c = core(dispenses=2)
+    c.seen(EMPTY, ())
+    c.fed(c.next_action().decision)  # dispense
+    c.seen(EMPTY, ())
+    assert c.empty_dispenses == 1
+    c.failed(Look())
+    assert c.seen(EMPTY, ()) is None and c.empty_dispenses == 1  # the same surface again: no dispense between
+    c.seen(FeederCounts(incorrect=1, total=1), ())  # one washer: the hopper is not empty
+    assert c.empty_dispenses == 0
+    c.fed(c.next_action().decision)  # flip
+    c.seen(EMPTY, ())
+    c.fed(c.next_action().decision)  # dispense
+    assert c.seen(EMPTY, ()) is None and c.empty_dispenses == 1
+    c.fed(c.next_action().decision)
+    out = c.seen(EMPTY, ())
+    assert out == Suspend("starved", "HOPPER_EMPTY", "no washers after 2 dispenses: refill the hopper")
+
+
+def test_the_starved_probe_asks_the_table_with_the_dispense_count():
+    c = core(dispenses=2)
+    for _ in range(2):
+        c.seen(EMPTY, ())
+        c.fed(c.next_action().decision)
+    c.seen(EMPTY, ())
+    probe = c.starved_probe()
+    assert probe == c.strategy.decide(FeederCounts(total=0, empty_dispenses=2))
+    assert probe.rule_index == 1  # the "after an empty dispense" row, not the plain empty-surface one
+
+
+def test_look_ahead_leaves_an_empty_dispense_to_the_main_path_but_answers_other_empty_images():
+    c = core(flips=5)
+    c.seen(EMPTY, ())
+    c.fed(c.next_action().decision)  # the main path's dispense
+    assert c.background_decision(EMPTY) is None
+    c2 = core(flips=5)
+    c2.seen(ONLY_WRONG_SIDE, ())
+    c2.fed(c2.next_action().decision)  # a flip emptied nothing: an empty image is the table's question
+    d = c2.background_decision(EMPTY)
+    assert d is not None and d.action is Action.DISPENSE
+
+
+def test_budget_holds_name_the_count_and_start_both_budgets_afresh():
+    c = core(flips=2, picks=2)
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    c.picked(False)  # one failed pick
+    for _ in range(2):
+        c.seen(ONLY_WRONG_SIDE, ())
+        c.fed(c.next_action().decision)
+    assert c.seen(ONLY_WRONG_SIDE, ()) == Hold("FLIP_BUDGET", "2 feeder motions without a pickable washer")
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    assert c.picked(False) is None  # the failed pick before the hold is not counted again
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    out = c.picked(False)
+    assert out == Hold("PICK_BUDGET", "2 picks in a row found no part in the gripper (io part_present off)")
+    c.seen(ONLY_WRONG_SIDE, ())
+    c.fed(c.next_action().decision)
+    assert c.seen(ONLY_WRONG_SIDE, ()) is None  # one flip after the hold: within the budget of 2
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    assert c.picked(False) is None
+
+
+def test_results_reported_for_the_wrong_washer_state_are_refused():
+    c = core()
+    with pytest.raises(AssertionError):
+        c.released(False)  # nothing to release
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    with pytest.raises(AssertionError):
+        c.inspected("good", ())  # only intended, not held
+    c.picked(True)
+    c.next_action()
+    c.inspected("good", ())
+    c.next_action()  # a place intent
+    with pytest.raises(AssertionError):
+        c.picked(True)
+
+
+def test_blocked_suspends_name_the_pallet_slot_or_bin_and_the_operator_command():
+    c = core(rows=1, cols=1, bin_capacity=1)
+    pid = pick_one(c)
+    c.next_action()
+    c.inspected("good", ())
+    c.failed(c.next_action())
+    c.reconcile(part_present=False)  # the slot is now unconfirmed
+    pick_one(c)
+    c.next_action()
+    c.inspected("good", ())
+    assert c.next_action() == Suspend(
+        "blocked",
+        "PLACE_UNCONFIRMED",
+        f"pallet 1 slot 0,0 (part {pid}) unconfirmed: tell whether it is occupied (slot occupied|empty)",
+    )
+    c.answer(c.questions[0], True)
+    assert c.next_action() == Suspend("blocked", "PALLET_FULL", "pallet 1 is full: exchange it, then type `pallet`")
+
+
+def test_reject_bin_suspends_name_the_unconfirmed_part_or_the_full_bin():
+    c = core(bin_capacity=1)
+    pid = pick_one(c)
+    c.next_action()
+    c.inspected("reject", ("bent",))
+    c.failed(c.next_action())
+    c.reconcile(part_present=False)
+    pick_one(c)
+    c.next_action()
+    c.inspected("reject", ("bent",))
+    assert c.next_action() == Suspend("blocked", "REJECT_UNCONFIRMED", f"reject bin: part {pid} unconfirmed")
+    with pytest.raises(ValueError, match="^the reject bin has an unconfirmed drop: answer it before emptying$"):
+        c.bin_emptied()
+    c.answer(c.questions[0], True)
+    assert c.next_action() == Suspend("blocked", "REJECT_BIN_FULL", "reject bin is full: empty it, then type `bin`")
+    c.bin_emptied()
+    assert c.memory.reject_bin.count == 0 and isinstance(c.next_action(), Reject)
+
+
+def test_a_good_washer_rejected_at_stop_is_traced_as_a_reject():
+    c = core(rows=1, cols=1)
+    pick_one(c)
+    deliver(c)
+    pick_one(c)
+    c.next_action()
+    c.inspected("good", ())
+    c.stopping = True
+    c.next_action()
+    assert c.in_flight.verdict == "reject" and c.in_flight.defects == ("pallet_full_at_stop",)
+    c.released(False)
+    assert (c.counts.good, c.counts.reject) == (1, 1)
+
+
+def test_stuck_washer_fault_names_the_io_device_and_the_part():
+    c = core()
+    pid = pick_one(c)
+    c.next_action()
+    c.inspected("good", ())
+    c.next_action()
+    assert c.released(True) == Fault("io", "PART_STUCK", f"part {pid} still in the gripper after release")
+
+
+def test_held_check_faults_only_when_a_held_washer_is_gone_and_drops_its_intent():
+    c = core()
+    assert c.held_check(False) is None  # nothing in flight
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    assert c.held_check(False) is None  # only intended: the pick result decides
+    pid = c.in_flight.part_id
+    c.picked(True)
+    assert c.held_check(True) is None
+    c.next_action()
+    c.inspected("good", ())
+    c.next_action()  # the place intent
+    assert c.held_check(True) is None and c.in_flight.intent is not None
+    out = c.held_check(False)
+    assert out == Fault(
+        "io",
+        "PART_MISSING",
+        f"part {pid} is not in the gripper before palletize (io part_present off: dropped, or the sensor fails)",
+    )
+    assert c.in_flight.intent is None and c.memory.pallet.occupied == {}
+    (f,) = c.reconcile(part_present=False)
+    assert f.kind == "lost" and c.counts.lost == 1 and not c.memory.pallet.uncertain
+
+
+def test_reconcile_findings_name_the_part():
+    c = core()
+    c.seen(PICKABLE, (TARGET,))
+    a = c.next_action()
+    c.failed(a)
+    assert c.reconcile(part_present=False) == [
+        Finding("pick_missed", a.part_id, f"pick of {a.part_id} did not take a washer")
+    ]
+    c.seen(PICKABLE, (TARGET,))
+    a = c.next_action()
+    c.failed(a)
+    assert c.reconcile(part_present=True) == [
+        Finding("pick_confirmed", a.part_id, f"part {a.part_id} is in the gripper")
+    ]
+    # a fault during the inspection: the washer is still held and not inspected yet
+    assert c.reconcile(part_present=True) == [
+        Finding("continues", a.part_id, f"part {a.part_id} is still in the gripper")
+    ]
+    assert c.next_action() == Inspect(a.part_id) and c.step == "inspect"
+    c.inspected("good", ())
+    assert c.reconcile(part_present=True)[0].kind == "continues"
+    assert isinstance(c.next_action(), Place) and c.step == "palletize"
+    c.released(False)
+    first, second = pick_one(c), None
+    assert c.reconcile(part_present=False) == [
+        Finding("lost", first, f"part {first} is no longer in the gripper")
+    ]
+    assert isinstance(c.next_action(), Look) and c.step == "identify"
+    second = pick_one(c)
+    c.reconcile(part_present=False)
+    assert c.counts.lost == 2 and second != first
+
+
+def test_a_washer_with_no_record_is_announced_under_its_new_id():
+    c = core()
+    (f,) = c.reconcile(part_present=True)
+    assert f == Finding("found", "L1-00001", "a washer was in the gripper with no record: traced as L1-00001")
+    assert c.memory.part_seq == 1 and c.step == "inspect"
+
+
+def test_ask_finding_carries_the_question_and_the_answers_are_counted():
+    c = core(target=10, rows=2, cols=2, bin_capacity=3)
+    asked = []
+    for verdict in ("good", "reject", "good", "reject"):
+        pid = pick_one(c)
+        c.next_action()
+        c.inspected(verdict, ())
+        a = c.next_action()
+        c.failed(a)
+        (f,) = c.reconcile(part_present=False)
+        q = Question(pid, "slot", 1, a.slot) if verdict == "good" else Question(pid, "bin")
+        assert f == Finding("ask", pid, q.text, q) and c.questions == [q]
+        assert c.next_action() == Look() and c.step == "identify"
+        there = len(asked) < 2
+        expected = (
+            Finding("delivered", pid, f"operator: part {pid} is there")
+            if there
+            else Finding("lost", pid, f"operator: part {pid} is not there")
+        )
+        assert c.answer(q, there) == expected and c.questions == []
+        asked.append(q)
+    assert "pallet 1 slot" in asked[0].text
+    assert c.memory.pallet.occupied == {asked[0].slot: asked[0].part_id}
+    assert c.memory.reject_bin.count == 1
+    assert (c.counts.good, c.counts.reject, c.counts.lost) == (1, 1, 2)
+    # a second drop confirmed into a bin that already holds one
+    pid = pick_one(c)
+    c.next_action()
+    c.inspected("reject", ())
+    c.failed(c.next_action())
+    c.reconcile(part_present=False)
+    c.answer(c.questions[0], True)
+    assert c.memory.reject_bin.count == 2 and c.counts.reject == 2
+
+
+def test_restored_memory_rebuilds_each_question_with_its_pallet_and_slot():
+    pallet = PalletMap(4, 2, 2, uncertain={(1, 0): "L1-00003"})
+    c = core(memory=CellMemory(pallet, RejectBin(0, 2)))
+    assert c.questions == [Question("L1-00003", "slot", 4, (1, 0))]
+
+
+@pytest.mark.parametrize(("inspected", "step"), [(False, "inspect"), (True, "palletize")])
+def test_restored_memory_with_a_held_washer_resumes_at_its_step(inspected, step):
+    held = InFlight("L1-00007", None, held=True, inspected=inspected, verdict="good" if inspected else None)
+    c = core(memory=CellMemory(PalletMap(1, 2, 2), RejectBin(0, 2), held, 7))
+    assert c.step == step
+    a = c.next_action()
+    assert c.step == step
+    assert (a == Inspect("L1-00007")) if not inspected else isinstance(a, Place)
