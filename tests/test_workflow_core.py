@@ -28,9 +28,9 @@ from cell.core.workflow import (
     Intent,
     Look,
     PalletMap,
-    Question,
     Pick,
     Place,
+    Question,
     Reject,
     RejectBin,
     Suspend,
@@ -706,7 +706,9 @@ def test_blocked_suspends_name_the_pallet_slot_or_bin_and_the_operator_command()
         f"pallet 1 slot 0,0 (part {pid}) unconfirmed: tell whether it is occupied (slot occupied|empty)",
     )
     c.answer(c.questions[0], True)
-    assert c.next_action() == Suspend("blocked", "PALLET_FULL", "pallet 1 is full: exchange it, then type `pallet`")
+    assert c.next_action() == Suspend(
+        "blocked", "PALLET_FULL", "pallet 1 is full: exchange it, then type `pallet`"
+    )
 
 
 def test_reject_bin_suspends_name_the_unconfirmed_part_or_the_full_bin():
@@ -720,10 +722,14 @@ def test_reject_bin_suspends_name_the_unconfirmed_part_or_the_full_bin():
     c.next_action()
     c.inspected("reject", ("bent",))
     assert c.next_action() == Suspend("blocked", "REJECT_UNCONFIRMED", f"reject bin: part {pid} unconfirmed")
-    with pytest.raises(ValueError, match="^the reject bin has an unconfirmed drop: answer it before emptying$"):
+    with pytest.raises(
+        ValueError, match="^the reject bin has an unconfirmed drop: answer it before emptying$"
+    ):
         c.bin_emptied()
     c.answer(c.questions[0], True)
-    assert c.next_action() == Suspend("blocked", "REJECT_BIN_FULL", "reject bin is full: empty it, then type `bin`")
+    assert c.next_action() == Suspend(
+        "blocked", "REJECT_BIN_FULL", "reject bin is full: empty it, then type `bin`"
+    )
     c.bin_emptied()
     assert c.memory.reject_bin.count == 0 and isinstance(c.next_action(), Reject)
 
