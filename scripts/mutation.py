@@ -63,7 +63,33 @@ MODULES: dict[str, Module] = {
     "workflow": Module("cell/core/workflow.py", ("tests/test_workflow_core.py",)),
     "trace": Module(
         "cell/trace.py",
-        ("tests/test_trace_report.py", "tests/test_trace_plant.py", "-m", "not slow", "-k", "not postgresql"),
+        (
+            "tests/test_trace_report.py",
+            "tests/test_trace_plant.py",
+            "tests/test_trace_physical.py",
+            "-m",
+            "not slow",
+            "-k",
+            "not postgresql",
+        ),
+        # what decides where a washer is and which number it gets; the engine, schema, spool and field
+        # plumbing are exercised by every test of the file, their mutants mostly crash it
+        functions=(
+            "new_part",
+            "reconcile",
+            "physical_state",
+            "load_pallet",
+            "intend",
+            "settle_intent",
+            "answer_uncertain",
+            "empty_reject_bin",
+            "max_part_number",
+            "reopen_lot",
+            "_bin_add",
+            "_occupy",
+            "clear_alarm",
+            "summarize_parts",
+        ),
     ),
 }
 
