@@ -150,7 +150,25 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "it is answered, and answering removes the question",
         "xǁWorkflowǁanswer__mutmut_10": "the bin's uncertain part '' instead of None: only its truth is read",
     },
-    "trace": {},
+    "trace": {
+        **{
+            f"xǁTraceDBǁnew_part__mutmut_{n}": "the taken check without `part_id == part_id`: a part id is "
+            "'<lot>-<digits>' split at its last '-', so an equal id has the same lot and number, which the "
+            "(lot, n) clause finds"
+            for n in (42, 44)
+        },
+        "xǁTraceDBǁphysical_state__mutmut_7": "the pallet in place without ordering: load_pallet removes every "
+        "pallet in place before it inserts one, so at most one row has no t_removed",
+        "xǁTraceDBǁintend__mutmut_43": "detail None stored as JSON 'null' instead of NULL: both read back as None",
+        "xǁTraceDBǁempty_reject_bin__mutmut_8": "the emptied bin's count NULL instead of '0': every reader takes "
+        "`int(value or 0)`",
+        "xǁTraceDBǁempty_reject_bin__mutmut_18": "operator_action's detail defaults to None",
+        **{
+            f"xǁTraceDBǁmax_part_number__mutmut_{n}": "rsplit without a limit, or with limit 2, still ends with "
+            "the text after the last '-'"
+            for n in (27, 32)
+        },
+    },
 }
 
 

@@ -4,7 +4,10 @@ operator's answers, on both engines."""
 from __future__ import annotations
 
 import pytest
+import sqlalchemy as sa
+import structlog
 
+from cell import trace_schema as ts
 from cell.trace import IntentRow, PhysicalState, TraceDB, TraceError, summarize_parts
 
 
@@ -43,6 +46,47 @@ def test_loading_a_pallet_removes_the_one_in_place(db):
     assert db.load_pallet(1, 1, pallet_id=9) == 9
     assert db.physical_state().pallet_id == 9
     assert db.load_pallet(2, 2) == 10  # above every pallet id given out
+    assert db.load_pallet(3, 3, pallet_id=5) == 5  # in place, though a removed pallet has a higher id
+    assert db.physical_state().pallet_id == 5
+
+
+def rows(db: TraceDB, table: sa.Table, *cols: str) -> list[tuple]:
+    """The trace's own record of a table (what a plant reads with SQL), in key order."""
+    with db.reading() as conn:
+        stmt = sa.select(*(table.c[c] for c in cols)).where(table.c.cell_id == db.cell_id)
+        return [tuple(r) for r in conn.execute(stmt.order_by(table.c[cols[0]]))]
+
+
+def test_the_pallet_record_keeps_when_each_pallet_was_loaded_and_removed(db):
+    db.load_pallet(2, 2, t=10.0)
+    db.load_pallet(2, 2, t=20.0)
+    db.load_pallet(2, 2, t=30.0)
+    assert rows(db, ts.pallets, "pallet_id", "t_loaded", "t_removed") == [
+        (1, 10.0, 20.0),
+        (2, 20.0, 30.0),
+        (3, 30.0, None),
+    ]
+
+
+def test_slots_are_those_of_the_pallet_in_place(db):
+    db.load_pallet(2, 2)
+    held(db, "L-1")
+    db.intend("L", "L-1", "place", pallet_id=1, slot=(0, 0))
+    db.settle_intent("placed")
+    db.load_pallet(2, 2)
+    assert db.physical_state().slots == {} and db.pallet_map() == {(1, 0, 0): "L-1"}
+
+
+def test_only_the_pallet_in_place_blocks_an_exchange_with_its_unconfirmed_slots(db):
+    """A placement on pallet 1 left open while the operator exchanged the pallet: its question concerns the
+    removed pallet and does not stop the next exchange."""
+    db.load_pallet(2, 2)
+    held(db, "L-1")
+    db.intend("L", "L-1", "place", pallet_id=1, slot=(0, 0))
+    db.load_pallet(2, 2)
+    db.settle_intent("asked")
+    assert db.physical_state().slots == {}
+    assert db.load_pallet(2, 2) == 3
 
 
 def test_a_pick_intent_is_open_until_settled_and_blocks_a_second_one(db):
@@ -80,7 +124,10 @@ def test_a_missed_or_not_done_motion_leaves_the_books_as_they_were(db, outcome):
 def test_an_unknown_outcome_is_refused_and_the_intent_stays_open(db):
     held(db, "L-1")
     db.intend("L", "L-1", "reject")
-    with pytest.raises(TraceError, match="^intent outcome 'dropped' is not one of picked, missed, placed"):
+    with pytest.raises(
+        TraceError,
+        match="^intent outcome 'dropped' is not one of picked, missed, placed, rejected, not_done, asked, lost$",
+    ):
         db.settle_intent("dropped")
     assert db.physical_state().open_intent.kind == "reject"
 
@@ -90,6 +137,7 @@ def test_placed_and_rejected_washers_move_in_the_books(db):
     held(db, "L-1")
     db.intend("L", "L-1", "place", pallet_id=1, slot=(0, 1))
     db.settle_intent("placed")
+    assert db.physical_state().gripper_part is None
     for pid in ("L-2", "L-3"):
         held(db, pid)
         db.intend("L", pid, "reject")
@@ -132,6 +180,8 @@ def test_an_unconfirmed_placement_waits_for_the_operator(db, there):
         db.load_pallet(2, 2)
     assert db.answer_uncertain("L-1", there, source="cli", t=500.0) == "slot"
     part = db.part("L-1")
+    assert part.t_updated == 500.0
+    assert rows(db, ts.pallet_slots, "pallet_id", "state", "t") == ([(1, "occupied", 500.0)] if there else [])
     if there:
         assert db.physical_state().slots == {(1, 1): ("L-1", "occupied")}
         assert (part.status, part.pallet_id, part.slot_row, part.slot_col, part.t_done) == (
@@ -145,10 +195,11 @@ def test_an_unconfirmed_placement_waits_for_the_operator(db, there):
         assert db.physical_state().slots == {}
         assert (part.status, part.verdict, part.t_done) == ("lost", "lost", 500.0)
     (action,) = db.operator_actions()
-    assert (action["action"], action["detail"], action["source"]) == (
+    assert (action["action"], action["detail"], action["source"], action["t"]) == (
         "confirm_part",
         {"part_id": "L-1", "there": there},
         "cli",
+        500.0,
     )
     assert db.load_pallet(2, 2) == 2  # answered: the pallet may be exchanged
 
@@ -171,15 +222,35 @@ def test_an_unconfirmed_drop_waits_for_the_operator(db, there):
     ps = db.physical_state()
     assert ps.reject_bin_uncertain is None and ps.reject_bin_count == (2 if there else 1)
     part = db.part("L-2")
+    assert part.t_updated == 600.0 and db.operator_actions()[-1]["t"] == 600.0
     if there:
         assert (part.status, part.reject_bin, part.t_done) == ("done", "reject", 600.0)
     else:
         assert (part.status, part.verdict) == ("lost", "lost")
-    db.empty_reject_bin(source="console")
+    db.empty_reject_bin(source="console", t=700.0)
     assert db.physical_state().reject_bin_count == 0
-    assert [a["action"] for a in db.operator_actions()] == ["confirm_part", "bin_emptied"]
+    assert [(a["action"], a["detail"], a["t"]) for a in db.operator_actions()] == [
+        ("confirm_part", {"part_id": "L-2", "there": there}, 600.0),
+        ("bin_emptied", None, 700.0),
+    ]
     with pytest.raises(TraceError, match=r"^part 'L-2' has no unconfirmed placement$"):
         db.answer_uncertain("L-2", True, source="hmi")
+
+
+def test_an_answer_concerns_the_named_part_only(db):
+    db.load_pallet(2, 2)
+    for pid, kind, slot in (("L-1", "place", (0, 0)), ("L-2", "place", (0, 1)), ("L-3", "reject", None)):
+        held(db, pid)
+        db.intend("L", pid, kind, pallet_id=1 if slot else None, slot=slot)
+        db.settle_intent("asked" if pid != "L-2" else "placed")
+    with pytest.raises(TraceError, match="^part 'L-2' has no unconfirmed placement$"):
+        db.answer_uncertain("L-2", True, source="hmi")  # placed and confirmed: nothing to answer
+    assert db.answer_uncertain("L-3", True, source="hmi") == "bin"
+    ps = db.physical_state()
+    assert (
+        ps.slots == {(0, 0): ("L-1", "uncertain"), (0, 1): ("L-2", "occupied")} and ps.reject_bin_count == 1
+    )
+    assert db.part("L-3").t_done is not None  # the DB's clock when the caller gives no time
 
 
 def test_a_washer_lost_from_the_gripper_leaves_it_empty(db):
@@ -199,22 +270,47 @@ def test_highest_part_number_counts_pick_intents_of_the_lot_only(db):
     db.settle_intent("missed")
     db.intend("L", "L-00007", "reject")  # not a pick: its part has a record
     db.settle_intent("missed")
-    db.intend("L", "L-x", "pick")  # not a number
-    db.settle_intent("missed")
+    for odd in ("L-x", "junk"):  # not a part number
+        db.intend("L", odd, "pick")
+        db.settle_intent("missed")
     assert db.max_part_number("L") == 5
     assert db.max_part_number("M") == 9
+    db.start_lot("2026-12-A", recipe_name="ka-20", recipe_digest="x")  # a lot id with dashes
+    db.intend("2026-12-A", "2026-12-A-00003", "pick")
+    db.settle_intent("missed")
+    assert db.max_part_number("2026-12-A") == 3
 
 
-def test_reconcile_marks_only_parts_in_flight_unknown(db):
-    db.start_lot("M", recipe_name="ka-20", recipe_digest="x")
-    for pid, status in (("L-1", "placed"), ("L-2", "picked"), ("L-3", "rejected"), ("L-4", "new")):
-        db.new_part("L", part_id=pid, status=status, verdict="good" if status == "placed" else None)
-    db.new_part("M", part_id="M-1", status="inspected")
-    assert db.reconcile("L", t=700.0) == ["L-2", "L-4"]
-    p = db.part("L-2")
-    assert (p.status, p.verdict, p.t_updated) == ("unknown", "unknown", 700.0)
-    assert db.part("L-1").verdict == "good" and db.part("M-1").status == "inspected"
-    assert db.reconcile() == ["M-1"]
+def test_reconcile_marks_only_parts_in_flight_unknown_in_lot_and_part_order(trace_db):
+    with structlog.testing.capture_logs() as logs, TraceDB(trace_db) as db:
+        db.start_lot("M", recipe_name="ka-20", recipe_digest="x")
+        db.start_lot("L", recipe_name="ka-20", recipe_digest="x")
+        db.new_part("M", part_id="M-1", status="inspected")  # recorded first, reported after lot L
+        for pid, status in (("L-4", "new"), ("L-1", "placed"), ("L-2", "picked"), ("L-3", "rejected")):
+            db.new_part("L", part_id=pid, status=status, verdict="good" if status == "placed" else None)
+        assert db.reconcile("L", t=700.0) == ["L-2", "L-4"]
+        p = db.part("L-2")
+        assert (p.status, p.verdict, p.t_updated) == ("unknown", "unknown", 700.0)
+        assert db.part("L-1").verdict == "good" and db.part("M-1").status == "inspected"
+        db.new_part("M", part_id="M-2", status="picked")
+        assert db.reconcile() == ["M-1", "M-2"]
+        db.update_part("L-3", status="picked")
+        db.update_part("M-1", status="picked")
+        assert db.reconcile() == ["L-3", "M-1"]
+        assert db.reconcile() == []
+    warned = [(e["event"], e.get("parts")) for e in logs if e["log_level"] == "warning"]
+    assert warned == [
+        ("trace.reconciled", ["L-2", "L-4"]),
+        ("trace.reconciled", ["M-1", "M-2"]),
+        ("trace.reconciled", ["L-3", "M-1"]),
+    ]
+
+
+def test_a_new_part_starts_with_no_motions_and_status_new(db):
+    p = db.part(db.new_part("L"))
+    assert (p.flips, p.feeder_moves, p.pick_attempts, p.status) == (0, 0, 0, "new")
+    with pytest.raises(TraceError, match=r"^part id 'L-x' must be 'L-<n>'$"):
+        db.new_part("L", part_id="L-x")
 
 
 def test_only_an_unfinished_lot_is_resumed(db):
