@@ -13,7 +13,14 @@ import pytest
 import structlog
 
 import cell.cli
-from adapters.errors import DeviceFault, DeviceTimeout, Disconnected, InvalidCommand, ProtocolError
+from adapters.errors import (
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    Disconnected,
+    InvalidCommand,
+    ProtocolError,
+)
 from adapters.modbus_io import (
     EXCEPTION_ERRORS,
     INPUT_NAMES,
@@ -493,3 +500,327 @@ def test_cli_bad_arguments_and_no_server(cli_main, capsys, tmp_path):
     assert cli_main([*base, "--port", str(port), "--timeout-s", "0.3", "read", "--json"]) == 1
     out = capsys.readouterr()
     assert json.loads(out.out)["error"]["kind"] == "disconnected" and "cannot connect" in out.err
+
+
+# ------------------------------------------------------------------ exact messages, limits and logs
+
+
+@pytest.mark.parametrize(
+    ("data", "text"),
+    [
+        ([1, 2], "io: must be a mapping, got list"),
+        ({"devce_id": 1}, "io.devce_id: unknown key (allowed: device_id, gripper_on_io, inputs, outputs)"),
+        ({"device_id": 256}, "io.device_id: 256: must be an integer 0..255"),
+        ({"device_id": -1}, "io.device_id: -1: must be an integer 0..255"),
+        ({"device_id": True}, "io.device_id: True: must be an integer 0..255"),
+        ({"device_id": "1"}, "io.device_id: '1': must be an integer 0..255"),
+        ({"gripper_on_io": "yes"}, "io.gripper_on_io: 'yes': must be true or false"),
+        ({"outputs": (1, 2)}, "io.outputs: must be a mapping of signal -> address, got tuple"),
+        (
+            {"inputs": {"lamp": 1}},
+            "io.inputs.lamp: unknown signal (allowed: part_present, door_closed, estop_ok)",
+        ),
+        (
+            {"inputs": {"estop_ok": {"adress": 2}}},
+            "io.inputs.estop_ok.adress: unknown key (allowed: active_low, address)",
+        ),
+        ({"inputs": {"estop_ok": {"active_low": True}}}, "io.inputs.estop_ok.address: missing"),
+        ({"outputs": {"buzzer": 65536}}, "io.outputs.buzzer.address: 65536: must be an integer 0..65535"),
+        ({"outputs": {"buzzer": True}}, "io.outputs.buzzer.address: True: must be an integer 0..65535"),
+    ],
+)
+def test_io_map_error_lines_are_exact(data, text):
+    with pytest.raises(IOMapError) as info:
+        IOMap.from_dict(data)
+    assert str(info.value) == text
+
+
+def test_io_map_limits_and_flags_from_the_config():
+    assert IOMap.from_dict({"device_id": 0}).device_id == 0
+    assert IOMap.from_dict({"device_id": 255}).device_id == 255
+    top = IOMap.from_dict({"outputs": {"buzzer": 65535}, "inputs": {"estop_ok": {"address": 0xFFFF}}})
+    assert top.outputs["buzzer"] == IOPoint(65535) and top.inputs["estop_ok"] == IOPoint(65535)
+    assert IOMap.from_dict({}).gripper_on_io is False
+    assert IOMap.from_dict({"gripper_on_io": True}).gripper_on_io is True
+    with pytest.raises(IOMapError, match=r"^cell\.io\.device_id: "):
+        IOMap.from_dict({"device_id": 300}, where="cell.io")
+
+
+def test_an_io_map_built_in_code_is_checked_too():
+    def points(names, **override):
+        return {n: override.get(n, IOPoint(i)) for i, n in enumerate(names)}
+
+    cases = [
+        (dict(inputs={"part_present": IOPoint(0)}), "inputs.door_closed: missing"),
+        (
+            dict(outputs={**points(OUTPUT_NAMES), "lamp": IOPoint(9)}),
+            "outputs.lamp: unknown signal (allowed: " + ", ".join(OUTPUT_NAMES) + ")",
+        ),
+        (
+            dict(inputs=points(INPUT_NAMES, estop_ok=IOPoint(65536))),
+            "inputs.estop_ok.address: 65536: must be 0..65535",
+        ),
+        (
+            dict(inputs=points(INPUT_NAMES, estop_ok=IOPoint(-1))),
+            "inputs.estop_ok.address: -1: must be 0..65535",
+        ),
+        (dict(device_id=256), "device_id: 256: must be 0..255"),
+        (dict(device_id=-1), "device_id: -1: must be 0..255"),
+    ]
+    for kwargs, text in cases:
+        with pytest.raises(IOMapError) as info:
+            IOMap(**kwargs)
+        assert str(info.value) == text
+    assert IOMap(device_id=0).device_id == 0 and IOMap(device_id=255).device_id == 255
+    assert IOMap(inputs=points(INPUT_NAMES, estop_ok=IOPoint(65535))).inputs["estop_ok"].address == 65535
+
+
+def test_io_map_table_lists_every_signal_with_its_kind_address_and_wiring():
+    lines = IOMap.from_dict(ACTIVE_LOW_MAP).describe().split("\n")
+    assert lines[0].split() == ["signal", "kind", "address", "active_low"]
+    rows = {line[:14].strip(): (line[15:29].strip(), *line[30:].split()) for line in lines[1:]}
+    assert rows == {
+        "gripper_open": ("coil", "8", "no"),
+        "gripper_close": ("coil", "10", "no"),
+        "light_green": ("coil", "0", "no"),
+        "light_amber": ("coil", "1", "no"),
+        "light_red": ("coil", "2", "no"),
+        "buzzer": ("coil", "5", "yes"),
+        "part_present": ("discrete input", "4", "no"),
+        "door_closed": ("discrete input", "6", "yes"),
+        "estop_ok": ("discrete input", "7", "yes"),
+    }
+
+
+def test_adapter_defaults_and_a_non_positive_timeout():
+    io = ModbusCellIO("10.0.0.7")
+    assert (io.name, io.endpoint, io.timeout_s, io.connected) == ("io", "10.0.0.7:502 unit 1", 1.0, False)
+    for bad in (0, -1):
+        with pytest.raises(InvalidCommand) as info:
+            ModbusCellIO("h", timeout_s=bad, name="io.x")
+        assert info.value.device == "io.x" and f"timeout_s={bad}: must be > 0" in str(info.value)
+
+
+def test_logs_carry_the_device_context_and_what_was_switched():
+    structlog.reset_defaults()  # a CLI test before may have left its level filter configured
+    with structlog.testing.capture_logs() as logs:
+
+        async def body(sim: ModbusIOSim, io: ModbusCellIO):
+            await io.set_gripper_valve(open_=True)
+            await io.set_light_tower(Light.AMBER)
+            return sim.port
+
+        port = run(_with_sim(body))
+    events = [(e["event"], {k: e.get(k) for k in ("open", "light", "buzzer") if k in e}) for e in logs]
+    assert events == [
+        ("io_connected", {}),
+        ("gripper_valve", {"open": True}),
+        ("light_tower", {"light": "amber", "buzzer": False}),
+        ("io_closed", {}),
+    ]
+    assert all(
+        (e["io"], e["host"], e["port"], e["device_id"]) == ("io.test", "127.0.0.1", port, 1) for e in logs
+    )
+
+
+def test_light_tower_without_buzzer_argument_is_silent_and_close_disconnects():
+    async def body(sim: ModbusIOSim, io: ModbusCellIO):
+        assert io.connected
+        await io.set_light_tower(Light.RED)
+        coils = await sim.coils()
+        await io.close()
+        return coils, io.connected
+
+    coils, connected = run(_with_sim(body))
+    assert {n for n, on in coils.items() if on} == {"light_red"} and connected is False
+
+
+VALVE_MAPS = {
+    "adjacent": {"outputs": {"gripper_open": 6, "gripper_close": 7, "buzzer": 8}},
+    "apart": ACTIVE_LOW_MAP,
+}
+
+
+@pytest.mark.parametrize("wiring", list(VALVE_MAPS))
+def test_the_released_valve_is_written_first_or_both_in_one_request(wiring):
+    """Adjacent valve coils switch in one FC15 request; apart, the valve released goes first, so both
+    solenoids are never energised together."""
+
+    async def body(sim: ModbusIOSim, io: ModbusCellIO):
+        def writes():  # the requests that set coils (the simulator also lists its own read-backs)
+            out = [r for r in sim.requests if r[2] is not None]
+            sim.requests.clear()
+            return out
+
+        await io.set_gripper_valve(open_=True)
+        opened = writes()
+        await io.write_output("gripper_close", True)  # through the pair rule as well
+        return opened, writes(), await io.read_outputs()
+
+    opened, closed, outputs = run(_with_sim(body, map_data=VALVE_MAPS[wiring]))
+    if wiring == "adjacent":
+        assert opened == [(15, 6, [True, False])] and closed == [(15, 6, [False, True])]
+    else:
+        assert opened == [(5, 10, [False]), (5, 8, [True])] and closed == [(5, 8, [False]), (5, 10, [True])]
+    assert outputs["gripper_close"] and not outputs["gripper_open"]
+
+
+def test_exception_messages_name_the_request_and_its_address_range():
+    async def body(sim: ModbusIOSim, io: ModbusCellIO):
+        sim.set_fault(4)
+        errors = []
+        for call in (
+            io.read_outputs(),
+            io.read_inputs(),
+            io.write_output("buzzer", True),
+            io.set_gripper_valve(open_=True),  # 8 and 10 apart: single coils, the released one first
+            io.set_light_tower(Light.GREEN),  # 0..2 and 5
+        ):
+            with pytest.raises(DeviceFault) as info:
+                await call
+            errors.append(str(info.value))
+        with pytest.raises(InvalidCommand) as info:
+            await io.write_output("lamp", True)
+        errors.append(str(info.value))
+        return errors
+
+    errors = run(_with_sim(body, map_data=ACTIVE_LOW_MAP))
+    endpoint = "unit 3): exception 4 (server device failure)"
+    assert [e.split(" (127.0.0.1:")[0] for e in errors[:5]] == [
+        "io.test: modbus:4 read coils at address 0..2",
+        "io.test: modbus:4 read discrete inputs at address 4",
+        "io.test: modbus:4 write coil at address 5",
+        "io.test: modbus:4 write coil at address 10",
+        "io.test: modbus:4 write coils at address 0..2",
+    ]
+    assert all(e.endswith(endpoint) for e in errors[:5]), errors
+    assert errors[5] == (
+        "io.test: unknown output 'lamp' (outputs: gripper_open, gripper_close, light_green, light_amber, "
+        "light_red, buzzer)"
+    )
+
+
+class _Reply:
+    """A pymodbus response as the client hands it over (what a misbehaving coupler can produce)."""
+
+    def __init__(self, *, error: bool = False, bits=(), **attrs) -> None:
+        self._error, self.bits = error, list(bits)
+        self.__dict__.update(attrs)
+
+    def isError(self) -> bool:  # noqa: N802 - pymodbus' name
+        return self._error
+
+
+def _failing_read(monkeypatch, io: ModbusCellIO, outcome):
+    async def read(*_args, **_kw):
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
+
+    monkeypatch.setattr(io._client, "read_discrete_inputs", read)
+
+
+@pytest.mark.parametrize(
+    ("outcome", "cls", "text"),
+    [
+        (
+            "conn",
+            Disconnected,
+            "read discrete inputs at address 0..2 ({ep}): connection lost: Modbus Error: [Connection] boom",
+        ),
+        ("modbus", Disconnected, "read discrete inputs at address 0..2 ({ep}): Modbus Error: boom"),
+        ("os", Disconnected, "read discrete inputs at address 0..2 ({ep}): boom"),
+        (
+            "no_code",
+            DeviceFault,
+            "modbus:0 read discrete inputs at address 0..2 ({ep}): exception 0 (exception)",
+        ),
+        (
+            "code_12",
+            DeviceFault,
+            "modbus:12 read discrete inputs at address 0..2 ({ep}): exception 12 (exception)",
+        ),
+        ("short", ProtocolError, "discrete inputs 0: 1 bits returned, 3 asked"),
+    ],
+)
+def test_transport_failures_and_odd_replies_become_typed_errors_naming_the_request(
+    monkeypatch, outcome, cls, text
+):
+    from pymodbus.exceptions import ConnectionException, ModbusException
+
+    outcomes = {
+        "conn": ConnectionException("boom"),
+        "modbus": ModbusException("boom"),
+        "os": OSError("boom"),
+        "no_code": _Reply(error=True),
+        "code_12": _Reply(error=True, exception_code=12),
+        "short": _Reply(bits=[True]),
+    }
+
+    async def body(sim: ModbusIOSim, io: ModbusCellIO):
+        client = io._client
+        _failing_read(monkeypatch, io, outcomes[outcome])
+        with pytest.raises(DeviceError) as info:
+            await io.read_inputs()
+        dropped = io._client is None and not client.connected
+        monkeypatch.undo()
+        return info.value, dropped, await io.read_inputs(), io.endpoint
+
+    err, dropped, after, endpoint = run(_with_sim(body))
+    assert type(err) is cls and err.device == "io.test"
+    assert str(err) == "io.test: " + text.format(ep=endpoint)
+    # a lost transport is closed and reopened by the next call; an answer, however odd, keeps the connection
+    assert dropped is (cls is Disconnected)
+    assert after.door_closed
+
+
+@pytest.mark.parametrize(
+    ("exc", "reason"), [(OSError("no route"), "no route"), (TimeoutError(), "TimeoutError")]
+)
+def test_a_connect_that_raises_is_disconnected_with_its_reason(monkeypatch, exc, reason):
+    from pymodbus.client import AsyncModbusTcpClient
+
+    async def connect(self):
+        raise exc
+
+    monkeypatch.setattr(AsyncModbusTcpClient, "connect", connect)
+    io = ModbusCellIO("127.0.0.1", free_port(), name="io.none", timeout_s=0.3)
+    with pytest.raises(Disconnected) as info:
+        run(io.connect())
+    assert str(info.value).endswith(f"cannot connect to Modbus TCP 127.0.0.1:{io.port}: {reason}")
+    assert not io.connected
+
+
+def test_a_refused_connect_says_so():
+    io = ModbusCellIO("127.0.0.1", free_port(), name="io.none", timeout_s=0.3)
+    with pytest.raises(Disconnected) as info:
+        run(io.connect())
+    assert (
+        str(info.value)
+        == f"io.none: cannot connect to Modbus TCP 127.0.0.1:{io.port}: connection refused or unreachable"
+    )
+
+
+def test_a_request_that_times_out_is_sent_once():
+    """pymodbus' own retries are off: the cell decides whether to ask again."""
+
+    async def body():
+        received: list[bytes] = []
+
+        async def swallow(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            while data := await reader.read(1024):
+                received.append(data)
+
+        server = await asyncio.start_server(swallow, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        io = ModbusCellIO("127.0.0.1", port, name="io.silent", timeout_s=0.2)
+        try:
+            with pytest.raises(DeviceTimeout):
+                await io.read_inputs()
+            await asyncio.sleep(0.5)  # a retry would arrive within this
+            return received
+        finally:
+            await io.close()
+            server.close()
+
+    assert len(run(body())) == 1
