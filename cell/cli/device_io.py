@@ -18,6 +18,7 @@ import structlog
 
 from adapters.errors import DeviceError, InvalidCommand
 from adapters.modbus_io import INPUT_NAMES, OUTPUT_NAMES, IOMap, IOMapError, ModbusCellIO
+from cell.cli import argtypes as num
 from cell.cli.device_config import add_config_argument, device_section, pick
 from cell.errors import InputError
 
@@ -32,13 +33,20 @@ def register(device_sub: argparse._SubParsersAction) -> None:
         "exit status: 0 done, 1 I/O fault (connection, Modbus exception), 2 bad argument.",
     )
     p.add_argument("--host", help="coupler IP or host name (default: devices.io.host of --config)")
-    p.add_argument("--port", type=int, default=None, help="Modbus TCP port (default: --config's, else 502)")
     p.add_argument(
-        "--device-id", type=int, default=None, help="Modbus unit id (default: from --map or --config, else 1)"
+        "--port", type=num.port(), default=None, help="Modbus TCP port (default: --config's, else 502)"
+    )
+    p.add_argument(
+        "--device-id",
+        type=num.number(int, min=0, max=255),
+        default=None,
+        help="Modbus unit id (default: from --map or --config, else 1)",
     )
     p.add_argument("--map", help="YAML/JSON file with the I/O map (an 'io:' section or the map itself)")
     add_config_argument(p)
-    p.add_argument("--timeout-s", type=float, default=1.0, help="time budget per request, s (default 1)")
+    p.add_argument(
+        "--timeout-s", type=num.timeout_s(), default=1.0, help="time budget per request, s (default 1)"
+    )
     io_sub = p.add_subparsers(dest="io_command", metavar="COMMAND")
     io_sub.required = True
 
@@ -72,16 +80,15 @@ def load_io_map(path: str | None, device_id: int | None, config_map: dict | None
     else the built-in default, with ``device_id`` overriding the unit id."""
     data: dict = dict(config_map or {})
     if path:
-        import yaml
+        from cell.yaml_input import MAX_CONFIG_BYTES, load_yaml_text, read_text_limited
 
-        text = Path(path).read_text(encoding="utf-8")  # FileNotFoundError -> exit 2 in cell.cli.main
-        try:
-            loaded = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise InputError(path, f"not valid YAML: {exc}") from None
+        text = read_text_limited(Path(path), MAX_CONFIG_BYTES, InputError, "an I/O map")
+        loaded = load_yaml_text(text, path, InputError)  # JSON is YAML too
+        if isinstance(loaded, dict) and "io" in loaded:
+            loaded = loaded["io"]
         if loaded is not None and not isinstance(loaded, dict):
             raise InputError(path, "must hold a mapping (the I/O map or an 'io:' section)")
-        data = dict((loaded or {}).get("io", loaded or {}))
+        data = dict(loaded or {})
     if device_id is not None:
         data["device_id"] = device_id
     try:
@@ -108,10 +115,6 @@ def resolve_io_args(args: argparse.Namespace) -> dict | None:
 
 def _make_io(args: argparse.Namespace) -> ModbusCellIO:
     config_map = resolve_io_args(args)
-    if not 1 <= args.port <= 65535:
-        raise InputError("--port", f"must be 1..65535, got {args.port}")
-    if not args.timeout_s > 0:
-        raise InputError("--timeout-s", f"must be > 0, got {args.timeout_s:g}")
     return ModbusCellIO(
         args.host,
         args.port,
