@@ -57,7 +57,13 @@ MODULES: dict[str, Module] = {
         ("tests/test_teeth_verdict.py",),
         functions=("_verdict",),  # the verdict part; the measuring algorithms are the vision suite's
     ),
-    "anyfeed": Module("adapters/anyfeed.py", ("tests/test_anyfeed.py", "-m", "not slow")),
+    "anyfeed": Module(
+        "adapters/anyfeed.py",
+        ("tests/test_anyfeed.py", "-m", "not slow"),
+        # reply parsing, error ranking and the readiness state; the commands' wrappers, timing constants and
+        # the port plumbing are left to the suite
+        functions=("_exchange_raw", "_failed", "_require_ready", "_forget", "validate_run", "run"),
+    ),
     "vplus": Module("adapters/vplus.py", ("tests/test_vplus.py", "-m", "not slow")),
     "modbus_io": Module("adapters/modbus_io.py", ("tests/test_modbus_io.py", "-m", "not slow")),
     "workflow": Module("cell/core/workflow.py", ("tests/test_workflow_core.py",)),
@@ -119,7 +125,13 @@ EQUIVALENT: dict[str, dict[str, str]] = {
     },
     "anyfeed": {},
     "vplus": {},
-    "modbus_io": {},
+    "modbus_io": {
+        "xǁModbusCellIOǁ_ensure_connected__mutmut_22": "ok = None instead of False after a failed connect: "
+        "only `not ok` is read",
+        "xǁModbusCellIOǁ_request__mutmut_36": "getattr default None instead of 0: `None or 0` is 0",
+        "xǁModbusCellIOǁ_read_bits__mutmut_45": "`<=` instead of `<`: pymodbus returns whole bytes of bits and a "
+        "run holds at most 6 signals, so a full reply always has more bits than asked",
+    },
     "workflow": {
         **{
             f"xǁWorkflowǁ__init____mutmut_{n}": "decision, target and last_feeder_action start as '' instead of "

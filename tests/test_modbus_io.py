@@ -662,6 +662,15 @@ def test_the_released_valve_is_written_first_or_both_in_one_request(wiring):
 
     opened, closed, outputs = run(_with_sim(body, map_data=VALVE_MAPS[wiring]))
     if wiring == "adjacent":
+
+        async def faulted(sim: ModbusIOSim, io: ModbusCellIO):
+            sim.set_fault(6)
+            with pytest.raises(DeviceFault) as info:
+                await io.set_gripper_valve(open_=False)
+            return str(info.value)
+
+        assert "write coils at address 6..7 (" in run(_with_sim(faulted, map_data=VALVE_MAPS[wiring]))
+    if wiring == "adjacent":
         assert opened == [(15, 6, [True, False])] and closed == [(15, 6, [False, True])]
     else:
         assert opened == [(5, 10, [False]), (5, 8, [True])] and closed == [(5, 8, [False]), (5, 10, [True])]
