@@ -60,9 +60,10 @@ MODULES: dict[str, Module] = {
     "anyfeed": Module(
         "adapters/anyfeed.py",
         ("tests/test_anyfeed.py", "-m", "not slow"),
-        # reply parsing, error ranking and the readiness state; the commands' wrappers, timing constants and
-        # the port plumbing are left to the suite
-        functions=("_exchange_raw", "_failed", "_require_ready", "_forget", "validate_run", "run"),
+        # error ranking, the readiness state and the motion request check. The reply loop (_exchange_raw,
+        # 195 mutants) and run() (89) take ~6 s a mutant with this file's simulator fixtures: too long for a
+        # shared machine in one sitting; add them here for a longer run
+        functions=("_failed", "_require_ready", "_forget", "validate_run"),
     ),
     "vplus": Module("adapters/vplus.py", ("tests/test_vplus.py", "-m", "not slow")),
     "modbus_io": Module("adapters/modbus_io.py", ("tests/test_modbus_io.py", "-m", "not slow")),

@@ -266,7 +266,10 @@ def test_stop_with_a_full_pallet_rejects_the_good_washer_rather_than_keep_it():
     c.inspected("good", ())
     c.stopping = True
     a = c.next_action()
-    assert isinstance(a, Reject) and "pallet_full_at_stop" in c.in_flight.defects
+    assert isinstance(a, Reject) and c.in_flight.defects == ("pallet_full_at_stop",)
+    assert c.in_flight.verdict == "reject"  # traced as what it became
+    c.released(False)
+    assert (c.counts.good, c.counts.reject) == (1, 1)
 
 
 def test_a_washer_still_held_after_release_is_a_fault_and_stays_in_flight():
@@ -732,20 +735,6 @@ def test_reject_bin_suspends_name_the_unconfirmed_part_or_the_full_bin():
     )
     c.bin_emptied()
     assert c.memory.reject_bin.count == 0 and isinstance(c.next_action(), Reject)
-
-
-def test_a_good_washer_rejected_at_stop_is_traced_as_a_reject():
-    c = core(rows=1, cols=1)
-    pick_one(c)
-    deliver(c)
-    pick_one(c)
-    c.next_action()
-    c.inspected("good", ())
-    c.stopping = True
-    c.next_action()
-    assert c.in_flight.verdict == "reject" and c.in_flight.defects == ("pallet_full_at_stop",)
-    c.released(False)
-    assert (c.counts.good, c.counts.reject) == (1, 1)
 
 
 def test_stuck_washer_fault_names_the_io_device_and_the_part():
