@@ -901,3 +901,89 @@ if __name__ == "__main__":
     TRANSCRIPTS.mkdir(exist_ok=True)
     for transcript in SCENARIOS:
         print(record_transcript(transcript, TRANSCRIPTS))
+
+
+# --- the error raised for a reply with several failures, and what the feeder then refuses -----------------
+
+
+def _motion_reply(reply: list[str]) -> tuple[AnyfeedFeeder, ScriptedTransport]:
+    ok = [("rx", "m10"), ("rx", "m20")]
+    script = [
+        ("tx", "x=16"),
+        *ok,
+        ("tx", "ab[17]=1 x=17"),
+        *ok,
+        ("tx", "ab[1]=3 x=1"),
+        *[("rx", t) for t in reply],
+    ]
+    tr = ScriptedTransport(script)
+    return AnyfeedFeeder(tr, timing=FAST), tr
+
+
+SERVO_1 = "motor 1 servo error (overloaded or obstructed; reset required)"
+INVALID_1 = "motor 1 invalid command (command or syntax incorrect)"
+
+
+@pytest.mark.parametrize(
+    ("reply", "text"),
+    [
+        (["m13", "m20"], f"feeder: m13 {SERVO_1} (command 'ab[1]=3 x=1')"),
+        (
+            ["m12", "m23"],
+            "feeder: m23 motor 2 servo error (overloaded or obstructed; reset required); "
+            f"also m12 {INVALID_1} (command 'ab[1]=3 x=1')",
+        ),
+        # a line without a code is named by its text, and the same text is mentioned once
+        (
+            ["zz", "zz", "m13", "m20"],
+            f"feeder: m13 {SERVO_1}; also unexpected reply 'zz' (command 'ab[1]=3 x=1')",
+        ),
+    ],
+)
+def test_the_raised_error_names_the_worst_failure_and_mentions_the_others_once(reply, text):
+    async def go(feeder: AnyfeedFeeder):
+        await feeder.init()
+        with pytest.raises(DeviceError) as err:
+            await feeder.feed_forward(reps=3, speed=1)
+        with pytest.raises(NotInitialized) as refused:
+            await feeder.feed_forward()
+        return err.value, refused.value
+
+    structlog.reset_defaults()  # a CLI test before may have left its level filter configured
+    with structlog.testing.capture_logs() as logs:
+        feeder, _tr = _motion_reply(reply)  # the driver binds its logger when it is made
+        exc, refused = run(go(feeder))
+    assert str(exc) == text
+    latched = f"{exc.code} {REPLY_CODES[exc.code].meaning}"  # the worst failure alone
+    assert str(refused) == f"feeder: refusing feed-forward: latched fault ({latched}); call reset() first"
+    (fault,) = [e for e in logs if e["event"] == "feeder.fault"]
+    assert fault["log_level"] == "warning"
+    assert {k: fault[k] for k in ("line", "error", "code", "needs")} == {
+        "line": "ab[1]=3 x=1",
+        "error": text,
+        "code": exc.code,
+        "needs": "RESET",
+    }
+
+
+@pytest.mark.parametrize(
+    ("reply", "why"),
+    [
+        (None, "not initialised since the port was opened; call init() first"),
+        (["m16", "m26"], "the feeder reported it is not initialised; call init() first"),
+        (["zz", "m10", "m20"], "feeder state unknown after a failed exchange; call init() first"),
+    ],
+)
+def test_a_refused_motion_says_what_the_feeder_needs_first(reply, why):
+    feeder, _tr = _motion_reply(reply or [])
+
+    async def go():
+        if reply is not None:
+            await feeder.init()
+            with pytest.raises(DeviceError):
+                await feeder.feed_forward(reps=3, speed=1)
+        with pytest.raises(NotInitialized) as refused:
+            await feeder.flip()
+        return refused.value
+
+    assert str(run(go())) == f"feeder: refusing flip: {why}"
