@@ -987,3 +987,12 @@ def test_a_refused_motion_says_what_the_feeder_needs_first(reply, why):
         return refused.value
 
     assert str(run(go())) == f"feeder: refusing flip: {why}"
+
+
+def test_an_unknown_action_is_refused_with_the_list_of_actions():
+    from adapters.anyfeed import validate_run
+
+    with pytest.raises(InvalidCommand) as err:
+        validate_run("spin", None, None)
+    names = "feed-forward, feed-backward, flip-forward, flip-backward, flip, dispense, purge"
+    assert str(err.value) == f"feeder: unknown action 'spin' (expected one of {names})"
