@@ -124,7 +124,10 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             for n in range(234, 244)
         },
     },
-    "anyfeed": {},
+    "anyfeed": {
+        "xǁAnyfeedFeederǁ_failed__mutmut_45": "the latched fault's text without the `if main.code` choice: every "
+        "failure that needs a reset comes from a reply token, so main.code is always set there",
+    },
     "vplus": {},
     "modbus_io": {
         "xǁModbusCellIOǁ_ensure_connected__mutmut_22": "ok = None instead of False after a failed connect: "

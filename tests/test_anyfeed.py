@@ -938,6 +938,11 @@ INVALID_1 = "motor 1 invalid command (command or syntax incorrect)"
             ["zz", "zz", "m13", "m20"],
             f"feeder: m13 {SERVO_1}; also unexpected reply 'zz' (command 'ab[1]=3 x=1')",
         ),
+        (
+            ["m12", "zz", "m23"],
+            "feeder: m23 motor 2 servo error (overloaded or obstructed; reset required); "
+            f"also unexpected reply 'zz'; m12 {INVALID_1} (command 'ab[1]=3 x=1')",  # by what each needs
+        ),
     ],
 )
 def test_the_raised_error_names_the_worst_failure_and_mentions_the_others_once(reply, text):
@@ -996,3 +1001,11 @@ def test_an_unknown_action_is_refused_with_the_list_of_actions():
         validate_run("spin", None, None)
     names = "feed-forward, feed-backward, flip-forward, flip-backward, flip, dispense, purge"
     assert str(err.value) == f"feeder: unknown action 'spin' (expected one of {names})"
+    for reps, speed, text in (
+        (0, None, "flip: reps must be 1..10, got 0"),
+        (True, None, "flip: reps must be an integer 1..10, got True"),
+        (None, 11, "flip: speed must be 1..10, got 11"),
+    ):
+        with pytest.raises(InvalidCommand) as err:
+            validate_run("flip", reps, speed)
+        assert (err.value.device, err.value.detail) == ("feeder", text)
