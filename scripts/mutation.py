@@ -65,7 +65,12 @@ MODULES: dict[str, Module] = {
         # shared machine in one sitting; add them here for a longer run
         functions=("_failed", "_require_ready", "_forget", "validate_run"),
     ),
-    "vplus": Module("adapters/vplus.py", ("tests/test_vplus.py", "-m", "not slow")),
+    "vplus": Module(
+        "adapters/vplus.py",
+        ("tests/test_vplus.py", "-m", "not slow"),
+        # reply parsing, the state a reply reports, the workspace check, error replies and the unknown state
+        functions=("parse_reply", "_number", "to_state", "violation", "_raise_error", "_mark_unknown"),
+    ),
     "modbus_io": Module("adapters/modbus_io.py", ("tests/test_modbus_io.py", "-m", "not slow")),
     "workflow": Module("cell/core/workflow.py", ("tests/test_workflow_core.py",)),
     "trace": Module(
