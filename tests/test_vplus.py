@@ -10,6 +10,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import math
 import subprocess
 import sys
 import time
@@ -17,6 +18,7 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 import pytest
+import structlog
 
 from adapters.errors import (
     DeviceError,
@@ -26,7 +28,7 @@ from adapters.errors import (
     InvalidCommand,
     ProtocolError,
 )
-from adapters.protocols import Pose, Robot
+from adapters.protocols import Pose, Robot, RobotState
 from adapters.transport import (
     ScriptedTransport,
     TranscriptRecorder,
@@ -979,3 +981,78 @@ if __name__ == "__main__":
             print(f"wrote {TRANSCRIPTS / (scenario_name + '.txt')}")
     else:
         print("usage: python tests/test_vplus.py --record-transcripts")
+
+
+# --- exact error texts, the unknown state and the logs --------------------------------------------------------
+
+STATE_OK = "state:power=1,estop=0,moving=0,prog=1,speed=20,err=0"
+
+
+@pytest.mark.parametrize(
+    ("reply", "text", "state_unknown"),
+    [
+        ("E_ESTOP:", "robot: E_ESTOP move_to: emergency stop", True),  # no text: the table's meaning
+        ("E_BUSY:another client", "robot: E_BUSY move_to: another client", False),
+        ("E_VPLUS:-1002:", "robot: E_VPLUS:-1002 move_to: V+ system error", True),
+        ("E_STRANGE:", "robot: E_STRANGE move_to: unknown error", True),
+        ("E_STRANGE:something new", "robot: E_STRANGE move_to: something new", True),
+    ],
+)
+def test_error_replies_give_the_device_text_or_the_meaning_and_are_logged(reply, text, state_unknown):
+    transport = scripted(
+        [
+            (">", "s0000001:get_state"),
+            ("<", f"s0000001:{STATE_OK}"),
+            (">", "s0000002:move_to:500.000,0.000,300.000,0.000,180.000,0.000"),
+            ("<", f"s0000002:error:{reply}"),
+        ]
+    )
+
+    async def scenario():
+        robot = VPlusRobot(transport=transport, ids=sequential_ids("s"))
+        await robot.connect()
+        with pytest.raises(DeviceError) as info:
+            await robot.move_to(Pose(500.0, 0.0, 300.0))
+        return robot, info.value
+
+    structlog.reset_defaults()  # a CLI test before may have left its level filter configured
+    with structlog.testing.capture_logs() as logs:
+        robot, err = run(scenario())
+    assert str(err) == text and err.device == "robot"
+    code = err.code
+    warnings = [
+        (e["event"], {k: v for k, v in e.items() if k in ("skill", "code", "text", "reason")})
+        for e in logs
+        if e["log_level"] == "warning"
+    ]
+    if code.startswith("E_STRANGE"):
+        assert ("robot_state_unknown", {"reason": f"unknown error code {code} on move_to"}) in warnings
+    else:
+        assert (
+            "vplus_error_reply",
+            {
+                "skill": "move_to",
+                "code": code,
+                "text": reply.split(":", 2 if code.startswith("E_VPLUS") else 1)[-1],
+            },
+        ) in warnings
+        if state_unknown:
+            assert ("robot_state_unknown", {"reason": f"{code} during move_to"}) in warnings
+    assert robot.known is not state_unknown
+    if state_unknown:
+        assert robot.last_pose is None
+        assert robot._last_state == RobotState(known=False)
+
+
+def test_state_fields_at_their_limits():
+    s = parse_reply("id1:state:power=1,speed=0").to_state()
+    assert s.speed_pct == 0 and s.error_code is None  # no err field: no error, and nothing invented
+    assert parse_reply("id1:state:speed=100").to_state().speed_pct == 100
+    with pytest.raises(ValueError, match="speed='101' is not an integer 0..100"):
+        parse_reply("id1:state:speed=101")
+
+
+def test_a_pose_outside_is_named_by_its_first_bad_axis():
+    env = WorkspaceEnvelope(0.0, 800.0, -400.0, 400.0, 0.0, 600.0)
+    assert env.violation(Pose(math.nan, 0.0, 100.0)) == "x_mm = nan is not a finite number"
+    assert env.violation(Pose(100.0, 0.0, 100.0, math.inf)) == "yaw_deg = inf is not a finite number"
