@@ -133,7 +133,28 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "xǁAnyfeedFeederǁ_failed__mutmut_45": "the latched fault's text without the `if main.code` choice: every "
         "failure that needs a reset comes from a reply token, so main.code is always set there",
     },
-    "vplus": {},
+    "vplus": {
+        **{
+            f"xǁWorkspaceEnvelopeǁviolation__mutmut_{n}": "zip without strict=True: a Pose always has the 6 "
+            "fields named"
+            for n in (3, 6)
+        },
+        **{
+            f"xǁStateReplyǁto_state__mutmut_{n}": "a missing err field read as None instead of '': both give "
+            "error_code None"
+            for n in (31, 33)
+        },
+        **{
+            f"xǁVPlusRobotǁ_raise_error__mutmut_{n}": "split/rsplit variants of the code: a parsed code holds at "
+            "most one ':' (_CODE_RE), so the part before it is the same"
+            for n in (6, 7, 9)
+        },
+        **{
+            f"xǁVPlusRobotǁ_mark_unknown__mutmut_{n}": "_last_state is written here but only read on the legacy "
+            "path right after it is set again"
+            for n in (10, 11, 12)
+        },
+    },
     "modbus_io": {
         "xǁModbusCellIOǁ_ensure_connected__mutmut_22": "ok = None instead of False after a failed connect: "
         "only `not ok` is read",

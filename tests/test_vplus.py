@@ -28,7 +28,7 @@ from adapters.errors import (
     InvalidCommand,
     ProtocolError,
 )
-from adapters.protocols import Pose, Robot, RobotState
+from adapters.protocols import Pose, Robot
 from adapters.transport import (
     ScriptedTransport,
     TranscriptRecorder,
@@ -985,8 +985,6 @@ if __name__ == "__main__":
 
 # --- exact error texts, the unknown state and the logs --------------------------------------------------------
 
-STATE_OK = "state:power=1,estop=0,moving=0,prog=1,speed=20,err=0"
-
 
 @pytest.mark.parametrize(
     ("reply", "text", "state_unknown"),
@@ -1002,7 +1000,7 @@ def test_error_replies_give_the_device_text_or_the_meaning_and_are_logged(reply,
     transport = scripted(
         [
             (">", "s0000001:get_state"),
-            ("<", f"s0000001:{STATE_OK}"),
+            ("<", STATE_OK),
             (">", "s0000002:move_to:500.000,0.000,300.000,0.000,180.000,0.000"),
             ("<", f"s0000002:error:{reply}"),
         ]
@@ -1041,7 +1039,6 @@ def test_error_replies_give_the_device_text_or_the_meaning_and_are_logged(reply,
     assert robot.known is not state_unknown
     if state_unknown:
         assert robot.last_pose is None
-        assert robot._last_state == RobotState(known=False)
 
 
 def test_state_fields_at_their_limits():
