@@ -56,6 +56,7 @@ import numpy as np
 
 from vision.errors import VisionInputError
 from vision.polar import PolarParams, unwrap_rays, unwrap_stack
+from vision.records import frozen_records
 from vision.stages import Stages
 
 #: Why a detected washer is not pickable. Several reasons may apply; they are listed in this order.
@@ -191,6 +192,23 @@ class Washer:
     #: the hole edge was not found on enough rays (then the orientation features fall back to the tips).
     hole_radius_px: float = math.nan
 
+
+#: The fields of :class:`Washer` in the order ``identify`` builds its records (``frozen_records``).
+_WASHER_FIELDS = (
+    "index",
+    "left",
+    "top",
+    "width",
+    "height",
+    "area",
+    "x_px",
+    "y_px",
+    "radius_px",
+    "pickable",
+    "reasons",
+    "label",
+    "hole_radius_px",
+)
 
 #: Kinds of :class:`Cluster`.
 CLUSTER_KINDS = {
@@ -407,27 +425,30 @@ def _fit_circles(
     )
     dstep = frac[1] - frac[0]
 
-    def crossing(k_hi: np.ndarray, thr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Sub-pixel radius (in units of r_scan) where a ray crosses ``thr`` between samples k_hi-1, k_hi."""
-        good = k_hi >= 1
-        k1 = np.clip(k_hi, 1, n_samp - 1).ravel()
-        at = k1 * n_rays + cols
-        v1 = flat.take(at).reshape(k_hi.shape).astype(np.float32)
-        v0 = flat.take(at - n_rays).reshape(k_hi.shape).astype(np.float32)
-        denom = v1 - v0
-        t = np.where(np.abs(denom) > 1e-6, (thr - v0) / np.where(denom == 0, 1, denom), 0.5)
-        t = np.clip(t, 0.0, 1.0)
-        return (frac[k1.reshape(k_hi.shape) - 1] + t * dstep) * r_scan[None, :], good
-
-    r_in, g_in = crossing(first_dark, t_frame)  # bright hole -> dark ring, (A, n) px
     # t_half is a whole or half grey level: s <= floor(t_half).
     k_half, ok_half = _first_true(s <= np.floor(t_half).astype(np.uint8))
-    r_half, g_half = crossing(np.where(ok_half & (k_half < k_inside), k_half, -1), t_half[None, :])
-    r_out, g_out = crossing(first_bright_after, t_frame)  # dark ring -> bright surface
+    # The three edges of every ray at once (the same arithmetic per element as one call per edge):
+    # hole edge (bright hole -> dark ring), outer edge (dark ring -> bright surface), half-level hole edge.
+    k_hi = np.stack([first_dark, first_bright_after, np.where(ok_half & (k_half < k_inside), k_half, -1)])
+    thr3 = np.empty((3, 1, n), np.float32)
+    thr3[:2] = t_frame
+    thr3[2, 0] = t_half
+    # Sub-pixel radius where each ray crosses its level between samples k_hi - 1 and k_hi, (3, A, n) px.
+    good3 = k_hi >= 1
+    k1 = np.clip(k_hi, 1, n_samp - 1)
+    at = (k1 * n_rays).reshape(3, n_rays) + cols
+    v1 = flat.take(at).reshape(k_hi.shape).astype(np.float32)
+    v0 = flat.take(at - n_rays).reshape(k_hi.shape).astype(np.float32)
+    denom = v1 - v0
+    t = np.where(np.abs(denom) > 1e-6, (thr3 - v0) / np.where(denom == 0, 1, denom), 0.5)
+    t = np.clip(t, 0.0, 1.0)
+    r3 = (frac[k1 - 1] + t * dstep) * r_scan[None, :]
+    g_in, g_out, g_half = good3
+    r_half = r3[2]
     cos_t, sin_t = _fit_rays()
     # Points relative to the initial centre keep the normal equations well conditioned. Rows: rays of
     # the hole edge, then of the outer edge; columns: washers.
-    rr = np.concatenate([r_in, r_out], 0)  # (2A, n)
+    rr = r3[:2].reshape(2 * _N_RAYS, n)  # (2A, n)
     x = rr * cos_t
     y = rr * sin_t
     # The hole edge is a clean circle, the outer edge zig-zags over the teeth: trust the hole more.
@@ -512,7 +533,8 @@ def _first_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     wt = np.arange(n_k, 0, -1, dtype=np.uint8 if n_k < 256 else np.uint16).reshape(
         (-1,) + (1,) * (mask.ndim - 1)
     )
-    top = (mask * wt).max(axis=0)
+    # A bool array viewed as uint8 multiplies by the uint8 weights without a buffered cast.
+    top = (mask.view(np.uint8) * wt).max(axis=0)
     found = top > 0
     return np.where(found, n_k - top.astype(np.int64), 0), found
 
@@ -740,13 +762,16 @@ def identify(
     lap("touching")
     blocked = _clearance_blocked(raw_mask, centers, radii, params.clearance_px, params.clearance_min_area_px)
     lap("clearance")
-    for j in range(len(i_single)):
-        if out[j]:
-            reasons[j].append("border")
-        if touch[j]:
-            reasons[j].append("touching")
-        if blocked[j]:
-            reasons[j].append("clearance")
+    # Python bools, not numpy scalars, in the per-washer loop.
+    for why, is_out, is_touch, is_blocked in zip(
+        reasons, out.tolist(), touch.tolist(), blocked.tolist(), strict=True
+    ):
+        if is_out:
+            why.append("border")
+        if is_touch:
+            why.append("touching")
+        if is_blocked:
+            why.append("clearance")
 
     # Python lists, not numpy scalars, for the per-washer records (indexing a structured array per field and
     # washer cost more than the rest of this stage).
@@ -769,22 +794,28 @@ def identify(
     rows.sort(key=lambda r: (r[2], r[1], r[0]))
     left, top, width, height, area_px = (cols[k] for k in ("left", "top", "width", "height", "area"))
     washers = tuple(
-        Washer(
-            index=i,
-            left=left[c],
-            top=top[c],
-            width=width[c],
-            height=height[c],
-            area=area_px[c],
-            x_px=x,
-            y_px=y,
-            radius_px=r,
-            pickable=not why,
-            reasons=why,
-            label=c + 1,
-            hole_radius_px=hole_of.get(c, math.nan),
+        frozen_records(
+            Washer,
+            _WASHER_FIELDS,
+            (
+                (
+                    i,
+                    left[c],
+                    top[c],
+                    width[c],
+                    height[c],
+                    area_px[c],
+                    x,
+                    y,
+                    r,
+                    not why,
+                    why,
+                    c + 1,
+                    hole_of.get(c, math.nan),
+                )
+                for i, (c, x, y, r, why) in enumerate(rows)
+            ),
         )
-        for i, (c, x, y, r, why) in enumerate(rows)
     )
     clusters = find_clusters(table, params, ref_area, single | border_piece, merged, at_border)
     lap("result")
