@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import structlog
+from log_capture import captured_logs
 
 from adapters.anyfeed import (
     ACTIONS,
@@ -954,8 +955,7 @@ def test_the_raised_error_names_the_worst_failure_and_mentions_the_others_once(r
             await feeder.feed_forward()
         return err.value, refused.value
 
-    structlog.reset_defaults()  # a CLI test before may have left its level filter configured
-    with structlog.testing.capture_logs() as logs:
+    with captured_logs() as logs:
         feeder, _tr = _motion_reply(reply)  # the driver binds its logger when it is made
         exc, refused = run(go(feeder))
     assert str(exc) == text

@@ -10,6 +10,7 @@ import sys
 
 import pytest
 import structlog
+from log_capture import captured_logs
 from sim_process import start_simulator
 
 import cell.cli
@@ -590,8 +591,7 @@ def test_adapter_defaults_and_a_non_positive_timeout():
 
 
 def test_logs_carry_the_device_context_and_what_was_switched():
-    structlog.reset_defaults()  # a CLI test before may have left its level filter configured
-    with structlog.testing.capture_logs() as logs:
+    with captured_logs() as logs:
 
         async def body(sim: ModbusIOSim, io: ModbusCellIO):
             await io.set_gripper_valve(open_=True)

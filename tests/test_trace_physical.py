@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import sqlalchemy as sa
-import structlog
+from log_capture import captured_logs
 
 from cell import trace_schema as ts
 from cell.trace import IntentRow, PhysicalState, TraceDB, TraceError, summarize_parts
@@ -282,8 +282,7 @@ def test_highest_part_number_counts_pick_intents_of_the_lot_only(db):
 
 
 def test_reconcile_marks_only_parts_in_flight_unknown_in_lot_and_part_order(trace_db):
-    structlog.reset_defaults()  # a CLI test before may have left its level filter configured
-    with structlog.testing.capture_logs() as logs, TraceDB(trace_db) as db:
+    with captured_logs() as logs, TraceDB(trace_db) as db:
         db.start_lot("M", recipe_name="ka-20", recipe_digest="x")
         db.start_lot("L", recipe_name="ka-20", recipe_digest="x")
         db.new_part("M", part_id="M-1", status="inspected")  # recorded first, reported after lot L

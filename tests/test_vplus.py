@@ -18,7 +18,7 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 import pytest
-import structlog
+from log_capture import captured_logs
 
 from adapters.errors import (
     DeviceError,
@@ -1013,8 +1013,7 @@ def test_error_replies_give_the_device_text_or_the_meaning_and_are_logged(reply,
             await robot.move_to(Pose(500.0, 0.0, 300.0))
         return robot, info.value
 
-    structlog.reset_defaults()  # a CLI test before may have left its level filter configured
-    with structlog.testing.capture_logs() as logs:
+    with captured_logs() as logs:
         robot, err = run(scenario())
     assert str(err) == text and err.device == "robot"
     code = err.code
