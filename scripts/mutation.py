@@ -4,7 +4,8 @@ For a module the script copies the repository (without .venv, .git and outputs) 
 writes a ``[tool.mutmut]`` section there that mutates only that module's file and runs only the test files
 that cover it, runs ``mutmut run`` with one worker, and prints the score over the functions named for it:
 killed / (all - equivalent). Equivalent mutants (a change no behaviour can tell apart) are listed per module
-in ``EQUIVALENT`` with the reason; they are left out of the score, every other survivor counts against it.
+in ``EQUIVALENT`` with the reason; they are left out of the score, every other survivor counts against it
+(a mutant that no selected test runs counts as a survivor).
 
 Usage (from the repository, with the test extra installed):
     .venv/bin/python scripts/mutation.py                 # every module, one after the other
@@ -56,13 +57,51 @@ MODULES: dict[str, Module] = {
         ("tests/test_teeth_verdict.py",),
         functions=("_verdict",),  # the verdict part; the measuring algorithms are the vision suite's
     ),
-    "anyfeed": Module("adapters/anyfeed.py", ("tests/test_anyfeed.py", "-m", "not slow")),
-    "vplus": Module("adapters/vplus.py", ("tests/test_vplus.py", "-m", "not slow")),
+    "anyfeed": Module(
+        "adapters/anyfeed.py",
+        ("tests/test_anyfeed.py", "-m", "not slow"),
+        # error ranking, the readiness state and the motion request check. The reply loop (_exchange_raw,
+        # 195 mutants) and run() (89) take ~6 s a mutant with this file's simulator fixtures: too long for a
+        # shared machine in one sitting; add them here for a longer run
+        functions=("_failed", "_require_ready", "_forget", "validate_run"),
+    ),
+    "vplus": Module(
+        "adapters/vplus.py",
+        ("tests/test_vplus.py", "-m", "not slow"),
+        # reply parsing, the state a reply reports, the workspace check, error replies and the unknown state
+        functions=("parse_reply", "_number", "to_state", "violation", "_raise_error", "_mark_unknown"),
+    ),
     "modbus_io": Module("adapters/modbus_io.py", ("tests/test_modbus_io.py", "-m", "not slow")),
     "workflow": Module("cell/core/workflow.py", ("tests/test_workflow_core.py",)),
     "trace": Module(
         "cell/trace.py",
-        ("tests/test_trace_report.py", "tests/test_trace_plant.py", "-m", "not slow", "-k", "not postgresql"),
+        (
+            "tests/test_trace_report.py",
+            "tests/test_trace_plant.py",
+            "tests/test_trace_physical.py",
+            "-m",
+            "not slow",
+            "-k",
+            "not postgresql",
+        ),
+        # what decides where a washer is and which number it gets; the engine, schema, spool and field
+        # plumbing are exercised by every test of the file, their mutants mostly crash it
+        functions=(
+            "new_part",
+            "reconcile",
+            "physical_state",
+            "load_pallet",
+            "intend",
+            "settle_intent",
+            "answer_uncertain",
+            "empty_reject_bin",
+            "max_part_number",
+            "reopen_lot",
+            "_bin_add",
+            "_occupy",
+            "clear_alarm",
+            "summarize_parts",
+        ),
     ),
 }
 
@@ -90,11 +129,88 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             for n in range(234, 244)
         },
     },
-    "anyfeed": {},
-    "vplus": {},
-    "modbus_io": {},
-    "workflow": {},
-    "trace": {},
+    "anyfeed": {
+        "xǁAnyfeedFeederǁ_failed__mutmut_45": "the latched fault's text without the `if main.code` choice: every "
+        "failure that needs a reset comes from a reply token, so main.code is always set there",
+    },
+    "vplus": {
+        **{
+            f"xǁWorkspaceEnvelopeǁviolation__mutmut_{n}": "zip without strict=True: a Pose always has the 6 "
+            "fields named"
+            for n in (3, 6)
+        },
+        **{
+            f"xǁStateReplyǁto_state__mutmut_{n}": "a missing err field read as None instead of '': both give "
+            "error_code None"
+            for n in (31, 33)
+        },
+        **{
+            f"xǁVPlusRobotǁ_raise_error__mutmut_{n}": "split/rsplit variants of the code: a parsed code holds at "
+            "most one ':' (_CODE_RE), so the part before it is the same"
+            for n in (6, 7, 9)
+        },
+        **{
+            f"xǁVPlusRobotǁ_mark_unknown__mutmut_{n}": "_last_state is written here but only read on the legacy "
+            "path right after it is set again"
+            for n in (10, 11, 12)
+        },
+    },
+    "modbus_io": {
+        "xǁModbusCellIOǁ_ensure_connected__mutmut_22": "ok = None instead of False after a failed connect: "
+        "only `not ok` is read",
+        "xǁModbusCellIOǁ_request__mutmut_36": "getattr default None instead of 0: `None or 0` is 0",
+        "xǁModbusCellIOǁ_read_bits__mutmut_45": "`<=` instead of `<`: pymodbus returns whole bytes of bits and a "
+        "run holds at most 6 signals, so a full reply always has more bits than asked",
+    },
+    "workflow": {
+        **{
+            f"xǁWorkflowǁ__init____mutmut_{n}": "decision, target and last_feeder_action start as '' instead of "
+            "None: each is written before it is read (seen() sets decision and target, and Starting resets "
+            "them; last_feeder_action is only compared with `is Action.DISPENSE`)"
+            for n in (9, 11, 20)
+        },
+        "xǁWorkflowǁ__init____mutmut_21": "stopping starts as None instead of False: only its truth is read",
+        **{
+            f"xǁWorkflowǁ{name}": "decision or target left as '' instead of None after the washer is picked, "
+            "fed or faulted: the step is identify/inspect then, and seen() writes both before a feed or pick "
+            "step reads them"
+            for name in ("picked__mutmut_9", "picked__mutmut_10", "fed__mutmut_19", "failed__mutmut_1")
+        },
+        "xǁWorkflowǁseen__mutmut_13": "last_feeder_action '' instead of None: only compared with "
+        "`is Action.DISPENSE`",
+        "xǁWorkflowǁnext_action__mutmut_55": "the InFlight's target is never read (the Pick action carries it; "
+        "a restored washer has None)",
+        "xǁWorkflowǁ_deliver__mutmut_14": "the delivered washer's intent '' instead of None: the washer leaves "
+        "the memory on the next line and nothing reads its intent",
+        **{
+            f"xǁWorkflowǁreconcile__mutmut_{n}": "the found washer's held flag: _confirm_pick sets held = True on "
+            "the next line"
+            for n in (8, 11, 12)
+        },
+        "xǁWorkflowǁstarved_probe__mutmut_4": "FeederCounts(total=0) is its default",
+        "xǁWorkflowǁanswer__mutmut_8": "pop(slot) without a default: a question's slot is always uncertain until "
+        "it is answered, and answering removes the question",
+        "xǁWorkflowǁanswer__mutmut_10": "the bin's uncertain part '' instead of None: only its truth is read",
+    },
+    "trace": {
+        **{
+            f"xǁTraceDBǁnew_part__mutmut_{n}": "the taken check without `part_id == part_id`: a part id is "
+            "'<lot>-<digits>' split at its last '-', so an equal id has the same lot and number, which the "
+            "(lot, n) clause finds"
+            for n in (42, 44)
+        },
+        "xǁTraceDBǁphysical_state__mutmut_7": "the pallet in place without ordering: load_pallet removes every "
+        "pallet in place before it inserts one, so at most one row has no t_removed",
+        "xǁTraceDBǁintend__mutmut_43": "detail None stored as JSON 'null' instead of NULL: both read back as None",
+        "xǁTraceDBǁempty_reject_bin__mutmut_8": "the emptied bin's count NULL instead of '0': every reader takes "
+        "`int(value or 0)`",
+        "xǁTraceDBǁempty_reject_bin__mutmut_18": "operator_action's detail defaults to None",
+        **{
+            f"xǁTraceDBǁmax_part_number__mutmut_{n}": "rsplit without a limit, or with limit 2, still ends with "
+            "the text after the last '-'"
+            for n in (27, 32)
+        },
+    },
 }
 
 
@@ -201,7 +317,7 @@ def run_module(name: str) -> Score:
             score.equivalent.append(short)
         elif status == "killed":
             score.killed += 1
-        elif status == "survived":
+        elif status in ("survived", "no tests"):  # a mutant no test runs is not killed either
             score.survived.append(short)
         else:
             score.other[status] = score.other.get(status, 0) + 1
