@@ -1,20 +1,27 @@
-"""The faster vision code paths (issue 9, speed) give the same outputs, bit for bit, as the versions they
-replaced (tests/vision_reference.py) on rendered feeder frames and close-ups."""
+"""The faster vision code paths (issue 9, speed) against the versions they replaced (tests/vision_reference.py)
+on rendered feeder frames and close-ups and on the real images: the same bits where a path computes the same
+arithmetic in another way; the same decisions and numbers within tests/vision_tolerance.py where it sums in
+another order or fits in another precision."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 import pytest
 import vision_reference as ref
+from real_data import REAL
+from test_teeth import nominal_for
+from vision_tolerance import TOL_PX, identification_differences, inspection_differences
 
 import vision.identify as vi
 import vision.teeth as vt
 from sim_adapters.render import random_feeder_scene, render_closeup
-from sim_adapters.washer_model import WasherGeometry
+from sim_adapters.washer_model import ToothDefect, WasherGeometry
+from vision.imageio import read_gray
 from vision.polar import PolarParams, unwrap_rays, unwrap_stack
+
+CLOSEUP = REAL / "closeup" / "VisionDemo_sw_closeup.png"
 
 FRAMES = [  # (od mm, px/mm, washers, seed, clearance mm): dense, sparse, other sizes, a gripper annulus
     (16.4, 2.9, 120, 0, 0.0),
@@ -44,9 +51,12 @@ def _identify_both(frame, params, monkeypatch):
 
 
 @pytest.mark.parametrize("od_mm, px_per_mm, n, seed, clearance_mm", FRAMES)
-def test_identify_equals_the_reference_on_rendered_frames(
+def test_identify_is_close_to_the_reference_on_rendered_frames(
     monkeypatch, od_mm, px_per_mm, n, seed, clearance_mm
 ):
+    """The centre fit is not the same bits as the reference (distances as the square root of the sum of
+    squares, not hypot): the same components, washers and decisions, centres and radii within
+    vision_tolerance's limits."""
     geometry = WasherGeometry.kartridge(od_mm)
     params = vi.IdentifyParams.from_mm(geometry.od_mm, px_per_mm, 0.2, clearance_mm=clearance_mm)
     frame, _ = random_feeder_scene(seed, n, geometry, px_per_mm=px_per_mm)
@@ -54,13 +64,23 @@ def test_identify_equals_the_reference_on_rendered_frames(
     assert len(fast.washers) >= n // 2
     assert fast.threshold == slow.threshold and fast.n_components == slow.n_components
     assert np.array_equal(fast.table, slow.table)
-    for a, b in zip(fast.washers, slow.washers, strict=True):
-        assert _same(dataclasses.astuple(a) + (a.label,), dataclasses.astuple(b) + (b.label,)), (a, b)
+    assert identification_differences(fast, slow) == []
     # the hole radius is found for most washers: the comparison covers it, not only NaNs
     assert np.isfinite([w.hole_radius_px for w in fast.washers]).mean() > 0.5
 
 
-def test_the_centre_fit_equals_the_reference_also_at_the_image_border():
+@pytest.mark.parametrize("name", ["VisionDemo_sw_on_feeder.png", "pyadept_test.png"])
+def test_identify_is_close_to_the_reference_on_the_real_feeder_images(monkeypatch, name):
+    path = REAL / "feeder" / name
+    if not path.exists():
+        pytest.skip(f"real data not available at {path}")
+    fast, slow = _identify_both(read_gray(path), vi.IdentifyParams(size_px=(35, 55)), monkeypatch)
+    assert len(fast.washers) > 0
+    assert np.array_equal(fast.table, slow.table)
+    assert identification_differences(fast, slow) == []
+
+
+def test_the_centre_fit_is_close_to_the_reference_also_at_the_image_border():
     geometry = WasherGeometry.kartridge(16.4)
     frame, _ = random_feeder_scene(7, 80, geometry, px_per_mm=2.9)
     rng = np.random.default_rng(7)
@@ -69,10 +89,11 @@ def test_the_centre_fit_equals_the_reference_also_at_the_image_border():
         [rng.uniform(-5, frame.shape[1] + 5, 200), rng.uniform(-5, frame.shape[0] + 5, 200)]
     )
     radii = rng.uniform(15, 30, 200)
-    fast = vi._fit_circles(frame, 120.0, centres, radii)
-    slow = ref.fit_circles_reference(frame, 120.0, centres, radii)
-    for a, b in zip(fast, slow, strict=True):
-        assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    c_f, r_f, h_f, ok_f = vi._fit_circles(frame, 120.0, centres, radii)
+    c_s, r_s, h_s, ok_s = ref.fit_circles_reference(frame, 120.0, centres, radii)
+    assert np.array_equal(ok_f, ok_s) and np.array_equal(np.isnan(h_f), np.isnan(h_s))
+    assert np.abs(c_f - c_s).max() <= TOL_PX and np.abs(r_f - r_s).max() <= TOL_PX
+    assert np.nanmax(np.abs(h_f - h_s)) <= TOL_PX
 
 
 def test_radius_major_rays_are_the_samples_of_unwrap_stack():
@@ -120,26 +141,62 @@ def test_median_and_histogram_equal_numpy():
     assert math.isnan(vt._median([1.0, float("nan")]))
 
 
-@pytest.mark.parametrize("od_mm, rotation_deg, seed", [(16.4, 13.0, 0), (20.0, 47.0, 1), (16.4, 100.0, 2)])
-def test_inspect_equals_the_reference_on_rendered_closeups(monkeypatch, od_mm, rotation_deg, seed):
-    geometry = WasherGeometry.kartridge(od_mm)
-    img, _ = render_closeup(
-        geometry, px_per_mm=36.0, rotation_deg=rotation_deg, rng=np.random.default_rng(seed)
-    )
-    params = vt.InspectParams(px_per_mm=36.0)
-    fast = vt.inspect_closeup(img, params)
+def _inspect_both(img, params, nominal, monkeypatch):
+    fast = vt.inspect_closeup(img, params, nominal)
     with monkeypatch.context() as m:
         m.setattr(vt, "_morph_angle", ref.morph_angle_reference)
         m.setattr(vt, "_fill_enclosed", ref.fill_enclosed_reference)
         m.setattr(vt, "_median", ref.median_reference)
         m.setattr(vt, "grey_histogram", ref.grey_histogram_reference)
-        slow = vt.inspect_closeup(img, params)
-    assert fast.tooth_count >= 10
-    assert _same(fast.to_dict(), slow.to_dict())
-    assert [dataclasses.astuple(t) for t in fast.teeth] == [dataclasses.astuple(t) for t in slow.teeth]
-    for name in ("center_xy_px", "radius_px", "hole_radius_px", "root_radius_px", "tip_radius_px"):
-        assert getattr(fast, name) == getattr(slow, name), name
+        m.setattr(vt, "_measure_teeth", ref.measure_teeth_reference)
+        m.setattr(vt, "_components_wrapped", ref.components_wrapped_reference)
+        m.setattr(vt, "fit_circle", ref.fit_circle_reference)
+        slow = vt.inspect_closeup(img, params, nominal)
+    return fast, slow
+
+
+CLOSEUPS = [  # (od mm, rotation deg, seed, defects): plain, another size, a missing and a short tooth
+    (16.4, 13.0, 0, ()),
+    (20.0, 47.0, 1, ()),
+    (16.4, 100.0, 2, ()),
+    (16.4, 71.0, 3, (ToothDefect(100.0, "missing"), ToothDefect(220.0, "short"))),
+]
+
+
+@pytest.mark.parametrize("od_mm, rotation_deg, seed, defects", CLOSEUPS)
+def test_inspect_is_close_to_the_reference_on_rendered_closeups(
+    monkeypatch, od_mm, rotation_deg, seed, defects
+):
+    """All teeth measured in one array pass (``_measure_teeth``) instead of one tooth at a time: sums in
+    another order, so not the same bits; the same decisions and numbers within vision_tolerance's limits."""
+    geometry = WasherGeometry.kartridge(od_mm)
+    img, _ = render_closeup(
+        geometry, defects=defects, px_per_mm=36.0, rotation_deg=rotation_deg, rng=np.random.default_rng(seed)
+    )
+    params = vt.InspectParams(px_per_mm=36.0)
+    fast, slow = _inspect_both(img, params, nominal_for(geometry), monkeypatch)
+    assert fast.tooth_count >= 10 and fast.verdict == ("defect" if defects else "ok")
+    assert inspection_differences(fast, slow) == []
     assert np.array_equal(fast.view.binary, slow.view.binary) and fast.view.threshold == slow.view.threshold
+
+
+def test_inspect_is_close_to_the_reference_on_the_real_closeup(monkeypatch):
+    if not CLOSEUP.exists():
+        pytest.skip(f"real data not available at {CLOSEUP}")
+    fast, slow = _inspect_both(read_gray(CLOSEUP), vt.InspectParams(), None, monkeypatch)
+    assert fast.tooth_count == 15 and len(fast.notches_deg) == 3
+    assert inspection_differences(fast, slow) == []
+
+
+def test_wrapped_components_equal_the_reference_on_random_masks():
+    rng = np.random.default_rng(8)
+    for frac in (0.05, 0.3, 0.55):
+        mask = rng.random((360, 40)) < frac
+        mask[:3, 5:9] = mask[-3:, 6:10] = True  # a component across the seam, one column off
+        fast, slow = vt._components_wrapped(mask), ref.components_wrapped_reference(mask)
+        assert len(fast) == len(slow) > 0
+        for (rf, cf), (rs, cs) in zip(fast, slow, strict=True):
+            assert np.array_equal(rf, rs) and np.array_equal(cf, cs)
 
 
 def test_angle_morphology_equals_opencv_on_random_masks():
