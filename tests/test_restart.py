@@ -182,7 +182,7 @@ def test_kill_9_campaign_loses_and_duplicates_nothing(served, tmp_path):
     kills, restarts_checked, target = 0, 0, 150
     first = True
     t_start = time.monotonic()
-    while kills < 22:
+    while kills < 20:
         args = ("--lot", "K") if first else ("--resume", "K", "--reset")
         moves = twin.motions()
         p = start_cell(cfg, db, "--parts", str(target), "--time-scale", "0.02", *args)

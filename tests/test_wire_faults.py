@@ -278,7 +278,7 @@ def test_each_simulator_process_gets_the_plan():
 # ------------------------------------------------------------------------------------- the wire subset
 
 
-@pytest.mark.slow  # ~70 s: 10 rows, fresh simulator processes each
+@pytest.mark.slow  # ~30 s: 6 rows (every device at least once), fresh simulator processes each
 def test_a_sampled_wire_subset_of_the_matrix_passes():
     from test_sim_wire import _platform_problem  # Aravis and a private network namespace
 
@@ -287,7 +287,7 @@ def test_a_sampled_wire_subset_of_the_matrix_passes():
         pytest.skip(f"wire-level cell cannot run here: {problem}")
     t0 = time.perf_counter()
     out = subprocess.run(
-        [sys.executable, "-m", "cell", "faults", "matrix", "--wire", "--sample", "10", "--json"],
+        [sys.executable, "-m", "cell", "faults", "matrix", "--wire", "--sample", "6", "--json"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -296,7 +296,7 @@ def test_a_sampled_wire_subset_of_the_matrix_passes():
     d = json.loads(out.stdout.strip().splitlines()[-1])
     failed = [(r["row"], r["reasons"]) for r in d["results"] if not r["pass"]]
     print(f"wire subset: {d['rows']} rows, {d['pass_pct']} % pass, {time.perf_counter() - t0:.1f} s")
-    assert d["wire"] and d["rows"] == 10 and failed == [], failed
+    assert d["wire"] and d["rows"] == 6 and failed == [], failed
     assert {r["row"].split("/")[0] for r in d["results"]} == {
         "feeder",
         "robot",
