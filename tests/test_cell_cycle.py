@@ -158,6 +158,7 @@ def test_dispenses_when_the_surface_is_empty(cell_files, tmp_path):
     check_books(s)
 
 
+@pytest.mark.slow  # a few seconds: the fast suite stays under its budget
 def test_empty_hopper_suspends_and_resumes_after_refill(cell_files, tmp_path):
     s = session(cell_files, tmp_path, 8, hopper_parts=5)
     twin = s.sim.twin
@@ -180,6 +181,7 @@ def test_empty_hopper_suspends_and_resumes_after_refill(cell_files, tmp_path):
     assert len(parts) == 8
 
 
+@pytest.mark.slow  # a few seconds: the fast suite stays under its budget
 def test_full_pallet_suspends_blocked_and_resumes_after_exchange(cell_files, tmp_path):
     cfg, path, recipe = cell_files
     from cell.recipe import derive_recipe
@@ -210,6 +212,7 @@ def test_full_pallet_suspends_blocked_and_resumes_after_exchange(cell_files, tmp
     assert {q.slot[0] for q in twin.parts if q.location == "pallet"} >= {1, 2, 3}  # slot = (pallet, row, col)
 
 
+@pytest.mark.slow  # a few seconds: the fast suite stays under its budget
 def test_hold_and_unhold_mid_lot(cell_files, tmp_path):
     s = session(cell_files, tmp_path, 12)
 
@@ -472,6 +475,7 @@ def _fail_read_after_release(s, *, kind: str) -> None:
 
 
 @pytest.mark.parametrize("kind", ["place", "reject"])
+@pytest.mark.slow  # a few seconds: the fast suite stays under its budget
 def test_fault_after_a_release_asks_where_the_washer_is_and_the_answer_books_it(cell_files, tmp_path, kind):
     """The washer was let go of, the confirmation failed: the gripper is empty, so only a look tells whether it
     is in the slot (or the bin). The simulated operator looks at the twin and answers."""

@@ -179,6 +179,7 @@ def test_operator_runs_the_lot_from_the_browser(tmp_path, browser):
         _screenshot(browser, "hmi-lot.png")
 
 
+@pytest.mark.slow  # a few seconds: the fast suite stays under its budget
 def test_viewer_sees_every_button_disabled(tmp_path, browser):
     from selenium.webdriver.common.by import By
 

@@ -394,6 +394,7 @@ def test_labels_from_flag_and_from_points(tmp_path):
 # ------------------------------------------------------------------ a renderer built to break the features
 
 
+@pytest.mark.slow  # a few seconds: the fast suite stays under its budget
 def test_independent_renderer_trained_the_papers_way():
     """2 all-correct + 2 all-incorrect frames of an independent renderer (overhead lamp, principal point
     off the image centre, per-washer gain, tips scattering 0.25 px, cue in a 0.4 px bevel at the hole

@@ -51,6 +51,7 @@ async def _connect(url, security, user=None, password=None):
     return c
 
 
+@pytest.mark.slow  # a few seconds: the fast suite stays under its budget
 def test_opcua_client_browses_reads_subscribes_and_commands(tmp_path):
     from asyncua import ua
 

@@ -131,6 +131,7 @@ def test_two_lots_in_a_row_continue_on_the_same_pallet(served, tmp_path):
     assert actions[0]["source"] == "sim-operator"
 
 
+@pytest.mark.slow  # a few seconds: the fast suite stays under its budget
 def test_an_existing_lot_is_refused_before_anything_moves(served, tmp_path):
     cfg, twin = served
     db = tmp_path / "cell.db"
@@ -147,6 +148,7 @@ def test_an_existing_lot_is_refused_before_anything_moves(served, tmp_path):
 
 
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+@pytest.mark.slow  # a few seconds: the fast suite stays under its budget
 def test_signal_mid_lot_stops_finishes_the_part_and_closes_the_lot(served, tmp_path, sig, code):
     cfg, twin = served
     db = tmp_path / "cell.db"
