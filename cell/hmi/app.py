@@ -321,9 +321,11 @@ class HmiApp:
         except ValueError as exc:
             return self._reply(request, 400, str(exc))
         reason = await self.hub.command(cmd, f"hmi:{sess.user.name}")
-        return self._reply(
-            request, 409 if reason else 200, f"refused: {reason}" if reason else f"{cmd.label}: done"
-        )
+        return self._outcome(request, reason, f"{cmd.label}: done")
+
+    def _outcome(self, request: Request, reason: str | None, done_text: str) -> Response:
+        """The reply to a command the hub took (200 with ``done_text``) or refused (409 with its reason)."""
+        return self._reply(request, 409 if reason else 200, f"refused: {reason}" if reason else done_text)
 
     async def mode(self, request: Request) -> Response:
         sess, form, refusal = await self._authorised_post(request)
@@ -334,9 +336,7 @@ class HmiApp:
         except KeyError:
             return self._reply(request, 400, f"unknown unit mode {form.get('mode')!r}")
         reason = await self.hub.command(mode, f"hmi:{sess.user.name}")
-        return self._reply(
-            request, 409 if reason else 200, f"refused: {reason}" if reason else f"mode {mode.label}"
-        )
+        return self._outcome(request, reason, f"mode {mode.label}")
 
     async def action(self, request: Request) -> Response:
         sess, form, refusal = await self._authorised_post(request)
