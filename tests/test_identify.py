@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from real_data import REAL
 
+from vision.components import TABLE_DTYPE
 from vision.errors import VisionInputError
-from vision.identify import TABLE_DTYPE, IdentifyParams, identify, match_points
+from vision.identify import IdentifyParams, identify, match_points
 
 
 def _real(name: str) -> Path:

@@ -18,6 +18,8 @@ import vision.identify as vi
 import vision.teeth as vt
 from sim_adapters.render import random_feeder_scene, render_closeup
 from sim_adapters.washer_model import ToothDefect, WasherGeometry
+from vision import kernels
+from vision.components import TABLE_DTYPE, component_table
 from vision.imageio import read_gray
 from vision.polar import PolarParams, unwrap_rays, unwrap_stack
 
@@ -46,6 +48,7 @@ def _identify_both(frame, params, monkeypatch):
     with monkeypatch.context() as m:
         m.setattr(vi, "_fit_circles", ref.fit_circles_reference)
         m.setattr(vi, "_block_mean4", ref.flatten_downscale_reference)
+        m.setattr(vi, "component_table", ref.component_table_reference)
         slow = vi.identify(frame, params)
     return fast, slow
 
@@ -120,13 +123,54 @@ def test_block_means_equal_opencv_area_downscale(shape):
         assert np.array_equal(vi._block_mean4(img), ref.flatten_downscale_reference(img))
 
 
-def test_first_true_is_argmax_along_the_first_axis():
-    rng = np.random.default_rng(3)
-    for n_k in (1, 7, 300):
-        mask = rng.random((n_k, 5, 9)) < 0.1
-        idx, found = vi._first_true(mask)
-        assert np.array_equal(found, mask.any(axis=0))
-        assert np.array_equal(idx, np.where(found, mask.argmax(axis=0), 0))
+@pytest.mark.parametrize("seed", range(4))
+def test_the_component_table_equals_opencvs_statistics(seed):
+    """Random masks of every density and shape (runs touching the edges, single pixels, one big blob,
+    widths around the 8-byte chunks of the run scan) and mask values other than 255."""
+    rng = np.random.default_rng(seed)
+    for _ in range(150):
+        shape = (int(rng.integers(1, 70)), int(rng.integers(1, 100)))
+        mask = (rng.random(shape) < rng.random()).astype(np.uint8) * rng.integers(1, 256, dtype=np.uint8)
+        assert np.array_equal(component_table(mask), ref.component_table_reference(mask))
+    for mask in (np.zeros((5, 9), np.uint8), np.full((7, 17), 255, np.uint8)):
+        assert np.array_equal(component_table(mask), ref.component_table_reference(mask))
+
+
+def test_the_compiled_loops_refuse_buffers_that_do_not_match_their_shape():
+    """The C side reads only what the stated shape allows: a short or mistyped buffer is a ValueError
+    naming it, never a read past its end."""
+    mask = np.zeros((4, 5), np.uint8)
+    with pytest.raises(ValueError, match="20 bytes for a 5 x 5 mask"):
+        kernels.component_table(mask, 5, 5)
+    with pytest.raises(ValueError, match="expected a non-empty 2-D mask"):
+        component_table(np.zeros((0, 3), np.uint8))
+    n_samp, n_rays, n = 8, 32, 2
+    args = [
+        np.zeros((n_samp, n_rays, n), np.uint8),
+        n_samp,
+        n_rays,
+        n,
+        np.full((n_rays, n), n_samp, np.int64),
+        np.ones(n),
+        np.ones(n),
+        np.linspace(0.3, 1, n_samp),
+        np.ones(n_rays),
+        np.zeros(n_rays),
+        100.0,
+        np.empty((n, 4)),
+        np.empty(n, np.uint8),
+    ]
+    kernels.fit_concentric(*args)  # the right sizes pass
+    for i, name in ((4, "k_inside"), (5, "r_scan"), (11, "out")):
+        bad = list(args)
+        bad[i] = np.ones(1) if name != "k_inside" else np.ones((n_rays, n), np.int32)
+        with pytest.raises(ValueError, match=name):
+            kernels.fit_concentric(*bad)
+    bad = list(args)
+    bad[2] = 300
+    with pytest.raises(ValueError, match="bad shape"):
+        kernels.fit_concentric(*bad)
+    assert TABLE_DTYPE.itemsize == 36  # the packed record vision/_kernels.c writes
 
 
 def test_median_and_histogram_equal_numpy():
@@ -151,6 +195,7 @@ def _inspect_both(img, params, nominal, monkeypatch):
         m.setattr(vt, "_measure_teeth", ref.measure_teeth_reference)
         m.setattr(vt, "_components_wrapped", ref.components_wrapped_reference)
         m.setattr(vt, "fit_circle", ref.fit_circle_reference)
+        m.setattr(vt, "component_table", ref.component_table_reference)
         slow = vt.inspect_closeup(img, params, nominal)
     return fast, slow
 

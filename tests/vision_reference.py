@@ -10,7 +10,7 @@ import math
 import cv2
 import numpy as np
 
-from vision.identify import _N_RAYS, _row_quantile, _samples_inside
+from vision.identify import _N_RAYS, _samples_inside
 from vision.polar import PolarParams, unwrap_stack
 
 
@@ -18,6 +18,28 @@ def flatten_downscale_reference(src: np.ndarray) -> np.ndarray:
     """The background's 4x downscale as flatten_background made it before ``_block_mean4``."""
     h, w = src.shape
     return cv2.resize(src, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)
+
+
+def _row_quantile(a: np.ndarray, q: float) -> np.ndarray:
+    """Quantile ``q`` of each row ignoring NaN (NaN where a row has none), without a per-row loop."""
+    srt = np.sort(a, axis=1)  # NaN sort last
+    count = np.isfinite(a).sum(1)
+    k = np.clip(np.floor(q * (count - 1)).astype(int), 0, a.shape[1] - 1)
+    out = np.take_along_axis(srt, k[:, None], 1)[:, 0]
+    return np.where(count > 0, out, np.nan)
+
+
+def component_table_reference(mask: np.ndarray) -> np.ndarray:
+    """The component table as identify made it from OpenCV's own statistics."""
+    from vision.components import TABLE_DTYPE
+
+    _, _, stats, centroids = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    table = np.empty(len(stats) - 1, TABLE_DTYPE)
+    for i, name in enumerate(("left", "top", "width", "height", "area")):
+        table[name] = stats[1:, i]
+    table["x_center"] = centroids[1:, 0]
+    table["y_center"] = centroids[1:, 1]
+    return table
 
 
 def median_reference(values) -> float:

@@ -6,7 +6,8 @@ Pipeline
 2. Flat-field correction (divide by a local background, ``flatten_background``), then
    inverse threshold, Otsu by default: the washers are darker than the feeder surface, both on the backlit
    feeder and on the front-lit grey one of the real images. Foreground = pixels ``<= threshold``.
-3. ``cv2.connectedComponentsWithStats`` (8-connectivity) gives the paper's table
+3. Connected components (8-connectivity, ``vision.components``: the numbers of
+   ``cv2.connectedComponentsWithStats``) give the paper's table
    ``(left, top, width, height, area, x_center, y_center)``; label 0 (background) is excluded.
 4. Decision table per component (vectorised, see ``REASONS``):
 
@@ -54,6 +55,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from vision import kernels
+from vision.components import component_table
 from vision.errors import VisionInputError
 from vision.polar import PolarParams, unwrap_rays, unwrap_stack
 from vision.records import frozen_records
@@ -65,18 +68,6 @@ REASONS = {
     "touching": "touching or merged with another washer",
     "clearance": "other foreground inside the gripper-finger annulus",
 }
-
-TABLE_DTYPE = np.dtype(
-    [
-        ("left", np.int32),
-        ("top", np.int32),
-        ("width", np.int32),
-        ("height", np.int32),
-        ("area", np.int32),
-        ("x_center", np.float64),
-        ("y_center", np.float64),
-    ]
-)
 
 _N_RAYS = 32
 #: Grey level of the plate after ``flatten_background``.
@@ -239,7 +230,7 @@ class Cluster:
 @dataclass(frozen=True)
 class Identification:
     """Result of :func:`identify`. ``table`` is the paper's component table (structured array, dtype
-    ``TABLE_DTYPE``, row ``i`` is label ``i + 1``); ``image_shape`` is (rows, cols)."""
+    ``vision.components.TABLE_DTYPE``, row ``i`` is label ``i + 1``); ``image_shape`` is (rows, cols)."""
 
     threshold: float
     washers: tuple[Washer, ...]
@@ -311,24 +302,6 @@ def _block_mean4(src: np.ndarray) -> np.ndarray:
     return ((s + 7 + ((s >> 4) & 1)) >> 4).astype(np.uint8)
 
 
-def _component_table(stats: np.ndarray, centroids: np.ndarray) -> np.ndarray:
-    table = np.empty(len(stats) - 1, TABLE_DTYPE)
-    for i, name in enumerate(("left", "top", "width", "height", "area")):
-        table[name] = stats[1:, i]
-    table["x_center"] = centroids[1:, 0]
-    table["y_center"] = centroids[1:, 1]
-    return table
-
-
-def _row_quantile(a: np.ndarray, q: float) -> np.ndarray:
-    """Quantile ``q`` of each row ignoring NaN (NaN where a row has none), without a per-row loop."""
-    srt = np.sort(a, axis=1)  # NaN sort last
-    count = np.isfinite(a).sum(1)
-    k = np.clip(np.floor(q * (count - 1)).astype(int), 0, a.shape[1] - 1)
-    out = np.take_along_axis(srt, k[:, None], 1)[:, 0]
-    return np.where(count > 0, out, np.nan)
-
-
 def _samples_inside(
     centers: np.ndarray, r_outer: np.ndarray, params: PolarParams, shape: tuple[int, ...]
 ) -> np.ndarray:
@@ -367,12 +340,11 @@ def _fit_circles(
     edge with the part's own gain (0.8..1.25 between parts); the half-level crossing of a blurred step does
     not move with the contrast, so the hole radius comes out to a few hundredths of a pixel.
 
-    Speed (issue 9): the rays are sampled radius-major (``unwrap_rays``: a reduction along a ray runs over
-    the first axis) and stay uint8 (``cv2.remap`` of a uint8 image gives whole grey levels), so every pass
-    over them moves a quarter of the bytes; only the few samples next to an edge become floats.
-    The edge search and the normal equations are written with as few array passes as the same arithmetic
-    allows; the residual distances are square roots of sums of squares (not hypot), so the results equal the
-    straightforward version (``tests/vision_reference.py``) within ``tests/vision_tolerance.py``.
+    Speed (issue 9): the rays are sampled in one ``cv2.remap`` (``unwrap_rays``, uint8, radius-major); the
+    edge search, the levels and the two rounds of the weighted fit are a loop per washer in
+    ``vision/_kernels.c``, with the arithmetic of the array version it replaced
+    (``tests/vision_reference.py``): the results equal it within ``tests/vision_tolerance.py`` (the 4x4
+    solve is not LAPACK's, so the last bits may differ).
     """
     n = len(centers)
     out_c, out_r, out_h, ok = centers.copy(), radii0.copy(), np.full(n, np.nan), np.zeros(n, bool)
@@ -399,147 +371,32 @@ def _fit_circles(
     )  # only these can have rays leaving the image
     if near.any():
         k_inside[:, near] = _samples_inside(centers[near], r_scan[near], params, gray.shape).T
-    # Local levels: the hole (first samples, inside any star washer's hole) and the ring (darkest sample
-    # of each ray); medians over the rays shrug off a speck or a tooth on a few of them.
-    mid = _N_RAYS // 2
-    ring = np.partition(s.min(axis=0), mid, axis=0)[mid].astype(np.float32)
-    hole = np.partition(s[0], mid, axis=0)[mid].astype(np.float32)
-    # Too little contrast for a half level (a grey, very reflective washer): the frame's threshold.
-    t_half = np.where(hole - ring > 20, 0.5 * (hole + ring), threshold).astype(np.float32)
-    # The centre fit keeps the frame's threshold (on the flattened image the plate is at FLAT_LEVEL
-    # everywhere, so it is already local to the plate); the half level gives the hole radius. The outer
-    # edge runs over the teeth, whose grey level is the orientation cue: the frame's threshold too.
-    # Samples are whole grey levels, so "s <= t" is "s <= floor(t)", compared in uint8.
-    t_frame = np.float32(threshold)
-    n_rays = _N_RAYS * n
-    flat = s.reshape(-1)  # sample k of ray j = a * n + i at k * n_rays + j
-    cols = np.arange(n_rays)
-    dark = s <= min(max(math.floor(float(t_frame)), 0), 255)
-    first_dark, any_in = _first_true(dark)  # (A, n)
-    # The first bright sample after the first dark one is the first bright sample whose predecessor is
-    # dark (dark[k-1] > dark[k] for booleans): one pass instead of masking everything before first_dark.
-    first_bright_after, any_after = _first_true(np.greater(dark[:-1], dark[1:]))
-    first_bright_after += 1
-    first_dark = np.where(any_in & (first_dark < k_inside), first_dark, -1)
-    first_bright_after = np.where(
-        any_in & any_after & (first_bright_after < k_inside), first_bright_after, -1
-    )
-    dstep = frac[1] - frac[0]
-
-    # t_half is a whole or half grey level: s <= floor(t_half).
-    k_half, ok_half = _first_true(s <= np.floor(t_half).astype(np.uint8))
-    # The three edges of every ray at once (the same arithmetic per element as one call per edge):
-    # hole edge (bright hole -> dark ring), outer edge (dark ring -> bright surface), half-level hole edge.
-    k_hi = np.stack([first_dark, first_bright_after, np.where(ok_half & (k_half < k_inside), k_half, -1)])
-    thr3 = np.empty((3, 1, n), np.float32)
-    thr3[:2] = t_frame
-    thr3[2, 0] = t_half
-    # Sub-pixel radius where each ray crosses its level between samples k_hi - 1 and k_hi, (3, A, n) px.
-    good3 = k_hi >= 1
-    k1 = np.clip(k_hi, 1, n_samp - 1)
-    at = (k1 * n_rays).reshape(3, n_rays) + cols
-    v1 = flat.take(at).reshape(k_hi.shape).astype(np.float32)
-    v0 = flat.take(at - n_rays).reshape(k_hi.shape).astype(np.float32)
-    denom = v1 - v0
-    t = np.where(np.abs(denom) > 1e-6, (thr3 - v0) / np.where(denom == 0, 1, denom), 0.5)
-    t = np.clip(t, 0.0, 1.0)
-    r3 = (frac[k1 - 1] + t * dstep) * r_scan[None, :]
-    g_in, g_out, g_half = good3
-    r_half = r3[2]
+    # The edge search and the fit run per washer in vision/_kernels.c (the arithmetic of
+    # tests/vision_reference.py); it writes the centre offset, the tip and the hole radius.
     cos_t, sin_t = _fit_rays()
-    # Points relative to the initial centre keep the normal equations well conditioned. Rows: rays of
-    # the hole edge, then of the outer edge; columns: washers.
-    rr = r3[:2].reshape(2 * _N_RAYS, n)  # (2A, n)
-    x = rr * cos_t
-    y = rr * sin_t
-    # The hole edge is a clean circle, the outer edge zig-zags over the teeth: trust the hole more.
-    base = np.concatenate([g_in * 1.0, g_out * 0.3], 0)
-    w = base
-    b = x * x + y * y
-    sol = np.zeros((n, 4))
-    rad = np.zeros((n, 2))
-    resid = np.zeros_like(x)
-    A = _N_RAYS
-    eye = np.eye(4)[None] * 1e-6
-    part = np.empty((4, 2 * A, n))  # w x, w y, w, w b
-    prod = np.empty((5, 2 * A, n))  # w x x, w x y, w y y, w b x, w b y
-    for _ in range(2):
-        # Normal equations of  2x cx + 2y cy + c_in [hole] + c_out [outer] = x^2 + y^2, built from sums.
-        # Each sum runs over the rows in order, as (a * b).sum(0) does; the hole and outer sums over their
-        # halves (the other half would only add zeros).
-        np.multiply(w, x, out=part[0])
-        np.multiply(w, y, out=part[1])
-        part[2] = w
-        np.multiply(w, b, out=part[3])
-        wx, wy, wb = part[0], part[1], part[3]
-        np.multiply(wx, x, out=prod[0])
-        np.multiply(wx, y, out=prod[1])
-        np.multiply(wy, y, out=prod[2])
-        np.multiply(wb, x, out=prod[3])
-        np.multiply(wb, y, out=prod[4])
-        full = prod.sum(1)  # (5, n)
-        p_in, p_out = part[:, :A].sum(1), part[:, A:].sum(1)  # (4, n) each
-        ata = np.empty((n, 4, 4))
-        ata[:, 0, 0] = 4 * full[0]
-        ata[:, 0, 1] = ata[:, 1, 0] = 4 * full[1]
-        ata[:, 1, 1] = 4 * full[2]
-        ata[:, 0, 2] = ata[:, 2, 0] = 2 * p_in[0]
-        ata[:, 0, 3] = ata[:, 3, 0] = 2 * p_out[0]
-        ata[:, 1, 2] = ata[:, 2, 1] = 2 * p_in[1]
-        ata[:, 1, 3] = ata[:, 3, 1] = 2 * p_out[1]
-        ata[:, 2, 2] = p_in[2]
-        ata[:, 3, 3] = p_out[2]
-        ata[:, 2, 3] = ata[:, 3, 2] = 0.0
-        ata += eye
-        atb = np.stack([2 * full[3], 2 * full[4], p_in[3], p_out[3]], 1)
-        sol = np.linalg.solve(ata, atb[:, :, None])[:, :, 0]
-        cx, cy = sol[:, 0], sol[:, 1]
-        rad = np.sqrt(np.maximum(sol[:, 2:4] + (cx * cx + cy * cy)[:, None], 0))  # (n, 2) inner, outer
-        # sqrt of the sum of squares: a few times faster than hypot, and the points are a few dozen px from
-        # the centre (no overflow or underflow to guard against)
-        dx, dy = x - cx[None, :], y - cy[None, :]
-        dist = np.sqrt(dx * dx + dy * dy)
-        resid = np.abs(dist - np.repeat(rad.T, A, axis=0))
-        # Outliers: debris on a ray, a tooth tip that did not threshold, a neighbour's edge.
-        scale = np.maximum(1.0, 3.0 * _row_quantile(np.where(base > 0, resid, np.nan).T, 0.5))[None, :]
-        w = base * (resid <= scale)
-    n_in = (w[:A] > 0).sum(0)
-    n_out = (w[A:] > 0).sum(0)
-    good = (n_in + n_out >= 8) & np.isfinite(sol).all(1)
-    cx, cy = sol[:, 0], sol[:, 1]
-    good &= np.hypot(cx, cy) < 0.5 * radii0
-    d_out = np.where(g_out, dist[A:], np.nan)
-    r_tip = _row_quantile(d_out.T, 0.9)
-    good &= np.isfinite(r_tip) & (r_tip > 0.5 * radii0) & (r_tip < 1.25 * radii0)
-    # Hole radius: median distance of the half-level hole points from the fitted centre, on the rays whose
-    # hole point was an inlier of the fit; trusted when half the rays give one and they lie on a circle.
-    use = (w[:A] > 0) & g_half
-    hx, hy = r_half * cos_t[:A] - cx[None, :], r_half * sin_t[:A] - cy[None, :]
-    d_half = np.where(use, np.sqrt(hx * hx + hy * hy), np.nan)
-    r_hole = _row_quantile(d_half.T, 0.5)
-    spread = _row_quantile(np.abs(d_half - r_hole[None, :]).T, 0.5)
-    hole_ok = good & (use.sum(0) >= A // 2) & (spread < 0.5) & (r_hole > 0.3 * radii0) & (r_hole < r_tip)
-    out_c[good, 0] = centers[good, 0] + cx[good]
-    out_c[good, 1] = centers[good, 1] + cy[good]
-    out_r[good] = r_tip[good]
-    out_h[hole_ok] = r_hole[hole_ok]
+    fit = np.empty((n, 4))
+    good = np.empty(n, np.uint8)
+    kernels.fit_concentric(
+        s,
+        n_samp,
+        _N_RAYS,
+        n,
+        k_inside,
+        r_scan,
+        np.ascontiguousarray(radii0, np.float64),
+        frac,
+        cos_t,
+        sin_t,
+        float(threshold),
+        fit,
+        good,
+    )
+    good = good.view(bool)
+    out_c[good] = centers[good] + fit[good, :2]
+    out_r[good] = fit[good, 2]
+    out_h[good] = fit[good, 3]
     ok[good] = True
     return out_c, out_r, out_h, ok
-
-
-def _first_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Index of the first True along axis 0 and whether there is one (index 0 where there is none).
-
-    The largest of ``mask[k] * (K - k)`` is ``K - first``: a multiply and a max over the contiguous inner
-    axes, several times faster than ``argmax(axis=0)``, which copies the array to a transposed layout."""
-    n_k = mask.shape[0]
-    wt = np.arange(n_k, 0, -1, dtype=np.uint8 if n_k < 256 else np.uint16).reshape(
-        (-1,) + (1,) * (mask.ndim - 1)
-    )
-    # A bool array viewed as uint8 multiplies by the uint8 weights without a buffered cast.
-    top = (mask.view(np.uint8) * wt).max(axis=0)
-    found = top > 0
-    return np.where(found, n_k - top.astype(np.int64), 0), found
 
 
 @lru_cache(maxsize=8)
@@ -552,9 +409,9 @@ def _fit_fracs(n_samp: int, start_frac: float) -> np.ndarray:
 
 @lru_cache(maxsize=1)
 def _fit_rays() -> tuple[np.ndarray, np.ndarray]:
-    """cos and sin of the fit's ray angles, (2A, 1) float64 (hole rows, then outer rows; read-only)."""
+    """cos and sin of the fit's ray angles, (A,) float64 (read-only)."""
     theta = np.arange(_N_RAYS) * (2 * np.pi / _N_RAYS)
-    cos_t, sin_t = np.tile(np.cos(theta), 2)[:, None], np.tile(np.sin(theta), 2)[:, None]
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
     cos_t.flags.writeable = sin_t.flags.writeable = False
     return cos_t, sin_t
 
@@ -691,11 +548,8 @@ def identify(
         ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_px, close_px))
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, ker)
     lap("threshold")
-    # BBDT (block-based decision tree) labels the same components as the default in about half the time.
-    n_labels, _, stats, centroids = cv2.connectedComponentsWithStatsWithAlgorithm(
-        mask, 8, cv2.CV_32S, cv2.CCL_BBDT
-    )
-    table = _component_table(stats, centroids)
+    table = component_table(mask)
+    n_labels = len(table) + 1
     lap("labelling")
     if len(table) == 0:
         return Identification(float(thr), (), 0, table, (h, w))

@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from vision.components import component_table
 from vision.errors import VisionInputError
 from vision.polar import PolarImage, PolarParams, RayOutsideImage, unwrap
 from vision.stages import Stages
@@ -704,31 +705,30 @@ def _segment(img: np.ndarray, params: InspectParams) -> tuple[float, float, floa
     # Plain subsampling: ten times cheaper than INTER_AREA and the coarse washer needs no more.
     small = np.ascontiguousarray(img[s // 2 :: s, s // 2 :: s]) if s > 1 else img
     t, binary = cv2.threshold(small, 0, 255, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
-    # BBDT: the same labels as the default algorithm, in less time
-    n, _, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(binary, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    table = component_table(binary)
     lo, hi = params.size_px[0] / s, params.size_px[1] / s
-    w, h = stats[1:, cv2.CC_STAT_WIDTH], stats[1:, cv2.CC_STAT_HEIGHT]
-    cand = np.flatnonzero((w >= lo) & (w <= hi) & (h >= lo) & (h <= hi)) + 1
+    w, h = table["width"], table["height"]
+    cand = np.flatnonzero((w >= lo) & (w <= hi) & (h >= lo) & (h <= hi))
     if len(cand) == 0:
-        big = int(np.argmax(np.maximum(w, h))) + 1 if n > 1 else 0
-        seen = f"largest component {max(w[big - 1], h[big - 1]) * s} px" if big else "no dark component"
+        seen = (
+            f"largest component {int(np.maximum(w, h).max()) * s} px" if len(table) else "no dark component"
+        )
         raise NoWasherFound(
             f"close-up: no washer with a bounding box of {params.size_px[0]:g}..{params.size_px[1]:g} px ({seen})"
         )
+    cents = np.stack([table["x_center"], table["y_center"]], 1)
     centre = np.array([small.shape[1] / 2, small.shape[0] / 2])
     dist = np.hypot(*(cents[cand] - centre).T)
-    area = stats[cand, cv2.CC_STAT_AREA].astype(np.float64)
+    area = table["area"][cand].astype(np.float64)
     # A washer is a ring (its centroid falls in the hole) and lies inside the frame; a dark, vignetted
     # corner or a fixture edge is neither. Among those: the largest, then the most central.
     ci = np.clip(np.round(cents[cand]).astype(int), 0, [small.shape[1] - 1, small.shape[0] - 1])
     ring = binary[ci[:, 1], ci[:, 0]] == 0
-    left, top = stats[cand, cv2.CC_STAT_LEFT], stats[cand, cv2.CC_STAT_TOP]
-    inside = (
-        (left > 0) & (top > 0) & (left + w[cand - 1] < small.shape[1]) & (top + h[cand - 1] < small.shape[0])
-    )
+    left, top = table["left"][cand], table["top"][cand]
+    inside = (left > 0) & (top > 0) & (left + w[cand] < small.shape[1]) & (top + h[cand] < small.shape[0])
     best = cand[np.lexsort((dist, -np.round(area / area.max(), 1), ~inside, ~ring))[0]]
     cx, cy = cents[best]
-    half = max(stats[best, cv2.CC_STAT_WIDTH], stats[best, cv2.CC_STAT_HEIGHT]) / 2
+    half = max(w[best], h[best]) / 2
     # Sample (i, j) of the subsampled copy is pixel (s*i + s//2, s*j + s//2).
     return cx * s + s // 2, cy * s + s // 2, half * s, float(t)
 

@@ -1,0 +1,636 @@
+/* Compiled inner loops of the feeder vision. vision/kernels.py imports them; vision/identify.py and
+ * vision/components.py call them.
+ *
+ * Why C: the concentric circle fit and the component statistics are short loops per washer or per pixel
+ * that numpy can only express as a hundred whole-array passes, each over a few kilobytes; their overhead,
+ * not the arithmetic, was most of identify's time (issue 9, speed). The loops here do the same arithmetic
+ * as the array versions they replace (tests/vision_reference.py is the oracle, tests/test_vision_fast_path.py
+ * compares them), in the same order where the order changes the rounding.
+ *
+ * Only the CPython buffer protocol is used (no numpy headers): the wrapper passes C-contiguous arrays of
+ * the stated element types, and every buffer's length is checked against the dimensions before a read.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define MAX_RAYS 256
+
+/* The element of rank k (0-based) of v[0..n), as if sorted ascending (Hoare's selection; reorders v). */
+static double select_k(double *v, int n, int k)
+{
+    int lo = 0, hi = n - 1;
+    while (lo < hi) {
+        double pivot = v[(lo + hi) / 2];
+        int i = lo, j = hi;
+        while (i <= j) {
+            while (v[i] < pivot)
+                i++;
+            while (v[j] > pivot)
+                j--;
+            if (i <= j) {
+                double t = v[i];
+                v[i] = v[j];
+                v[j] = t;
+                i++;
+                j--;
+            }
+        }
+        if (k <= j)
+            hi = j;
+        else if (k >= i)
+            lo = i;
+        else
+            break;
+    }
+    return v[k];
+}
+
+/* Quantile q of the finite values among v[0..n) the way the array version takes it: sorted, the element
+ * at floor(q * (count - 1)); NaN when there is none. Reorders v. */
+static double quantile_finite(double *v, int n, double q)
+{
+    int count = 0;
+    for (int i = 0; i < n; i++)
+        if (isfinite(v[i]))
+            v[count++] = v[i];
+    if (count == 0)
+        return NAN;
+    int k = (int)floor(q * (double)(count - 1));
+    if (k < 0)
+        k = 0;
+    if (k > count - 1)
+        k = count - 1;
+    return select_k(v, count, k);
+}
+
+/* Element of rank `mid` among n uint8 values (what np.partition(x, mid)[mid] gives). */
+static int rank_u8(const uint8_t *v, int n, int mid)
+{
+    int hist[256];
+    memset(hist, 0, sizeof hist);
+    for (int i = 0; i < n; i++)
+        hist[v[i]]++;
+    int seen = 0;
+    for (int g = 0; g < 256; g++) {
+        seen += hist[g];
+        if (seen > mid)
+            return g;
+    }
+    return 255;
+}
+
+/* Solve the 4x4 system m x = b by Gaussian elimination with partial pivoting (m, b overwritten). */
+static void solve4(double m[4][4], double b[4], double x[4])
+{
+    for (int c = 0; c < 4; c++) {
+        int p = c;
+        for (int r = c + 1; r < 4; r++)
+            if (fabs(m[r][c]) > fabs(m[p][c]))
+                p = r;
+        if (p != c) {
+            for (int k = 0; k < 4; k++) {
+                double t = m[c][k];
+                m[c][k] = m[p][k];
+                m[p][k] = t;
+            }
+            double t = b[c];
+            b[c] = b[p];
+            b[p] = t;
+        }
+        for (int r = c + 1; r < 4; r++) {
+            double f = m[r][c] / m[c][c];
+            for (int k = c; k < 4; k++)
+                m[r][k] -= f * m[c][k];
+            b[r] -= f * b[c];
+        }
+    }
+    for (int c = 3; c >= 0; c--) {
+        double s = b[c];
+        for (int k = c + 1; k < 4; k++)
+            s -= m[c][k] * x[k];
+        x[c] = s / m[c][c];
+    }
+}
+
+/* Sub-pixel radius where a ray crosses level `thr` between samples k - 1 and k (k >= 1), as the array
+ * version computes it: the fraction in float32, the radius in double. */
+static double crossing(const uint8_t *ray, Py_ssize_t stride, int k, int n_samp, float thr,
+                       const double *frac, double dstep, double r_scan)
+{
+    int k1 = k < 1 ? 1 : (k > n_samp - 1 ? n_samp - 1 : k);
+    float v1 = (float)ray[(Py_ssize_t)k1 * stride];
+    float v0 = (float)ray[(Py_ssize_t)(k1 - 1) * stride];
+    float denom = v1 - v0;
+    float t = fabsf(denom) > 1e-6f ? (thr - v0) / (denom == 0.0f ? 1.0f : denom) : 0.5f;
+    if (t < 0.0f)
+        t = 0.0f;
+    if (t > 1.0f)
+        t = 1.0f;
+    return (frac[k1 - 1] + (double)t * dstep) * r_scan;
+}
+
+/* One sample index k of the edge search over all rays j: the first k where the ray is dark (<= tf), where
+ * it turns bright after a dark sample (prev, the samples at k - 1; the same row at k = 0, which never
+ * turns), and where it is at or below its half level th[j]; only samples on the image (k < kin[j]) count.
+ * Written with masks of 0 / -1 so that the compiler runs it in SIMD lanes. */
+static void edge_pass(const uint8_t *restrict row, const uint8_t *restrict prev, const int16_t *restrict kin,
+                      const int16_t *restrict th, int16_t *restrict k_dark, int16_t *restrict k_bright,
+                      int16_t *restrict k_half, Py_ssize_t n, int16_t k, int16_t tf)
+{
+    for (Py_ssize_t j = 0; j < n; j++) {
+        const int16_t v = row[j], pv = prev[j];
+        const int16_t in = -(int16_t)(k < kin[j]);
+        const int16_t dark = -(int16_t)(v <= tf), was_dark = -(int16_t)(pv <= tf);
+        const int16_t m_dark = in & dark & -(int16_t)(k_dark[j] < 0);
+        const int16_t m_bright = in & ~dark & was_dark & -(int16_t)(k_bright[j] < 0);
+        const int16_t m_half = in & -(int16_t)(v <= th[j]) & -(int16_t)(k_half[j] < 0);
+        k_dark[j] = (int16_t)((k_dark[j] & ~m_dark) | (k & m_dark));
+        k_bright[j] = (int16_t)((k_bright[j] & ~m_bright) | (k & m_bright));
+        k_half[j] = (int16_t)((k_half[j] & ~m_half) | (k & m_half));
+    }
+}
+
+static int check_len(const Py_buffer *b, Py_ssize_t items, Py_ssize_t itemsize, const char *name)
+{
+    if (b->len != items * itemsize) {
+        PyErr_Format(PyExc_ValueError, "fit_concentric: %s has %zd bytes, expected %zd", name, b->len,
+                     items * itemsize);
+        return -1;
+    }
+    return 0;
+}
+
+/* fit_concentric(samples, n_samp, n_rays, n, k_inside, r_scan, radii0, frac, cos, sin, threshold, out, good)
+ *
+ * samples: uint8 (n_samp, n_rays, n), sample k of ray a of washer i; k_inside: int64 (n_rays, n), how many
+ * samples of each ray lie on the image (a prefix); r_scan, radii0: float64 (n,); frac: float64 (n_samp,),
+ * sample radii as fractions of r_scan; cos, sin: float64 (n_rays,); threshold: the frame's level.
+ * out: float64 (n, 4) written with (dx, dy, r_tip, r_hole) per washer, the centre offset from the initial
+ * centre, the tip radius and the hole radius (NaN where not trusted); good: uint8 (n,), 1 where the fit holds.
+ */
+static PyObject *fit_concentric(PyObject *self, PyObject *args)
+{
+    Py_buffer sb, kb, rsb, r0b, fb, cb, snb, ob, gb;
+    int n_samp, n_rays, n;
+    double threshold;
+    if (!PyArg_ParseTuple(args, "y*iiiy*y*y*y*y*y*dw*w*", &sb, &n_samp, &n_rays, &n, &kb, &rsb, &r0b, &fb,
+                          &cb, &snb, &threshold, &ob, &gb))
+        return NULL;
+    PyObject *result = NULL;
+    if (n_samp < 2 || n_rays < 4 || n_rays > MAX_RAYS || n < 0) {
+        PyErr_Format(PyExc_ValueError, "fit_concentric: bad shape (%d samples, %d rays, %d washers)", n_samp,
+                     n_rays, n);
+        goto done;
+    }
+    const Py_ssize_t n_all = (Py_ssize_t)n_rays * n;
+    if (check_len(&sb, (Py_ssize_t)n_samp * n_all, 1, "samples") || check_len(&kb, n_all, 8, "k_inside") ||
+        check_len(&rsb, n, 8, "r_scan") || check_len(&r0b, n, 8, "radii0") ||
+        check_len(&fb, n_samp, 8, "frac") || check_len(&cb, n_rays, 8, "cos") ||
+        check_len(&snb, n_rays, 8, "sin") || check_len(&ob, (Py_ssize_t)n * 4, 8, "out") ||
+        check_len(&gb, n, 1, "good"))
+        goto done;
+
+    const uint8_t *s = sb.buf;
+    const int64_t *k_inside = kb.buf;
+    const double *r_scan = rsb.buf, *radii0 = r0b.buf, *frac = fb.buf, *cos_t = cb.buf, *sin_t = snb.buf;
+    double *out = ob.buf;
+    uint8_t *good_out = gb.buf;
+    const int A = n_rays, mid = n_rays / 2;
+    const double dstep = frac[1] - frac[0];
+    const float t_frame = (float)threshold;
+    double tf_floor = floor((double)t_frame);
+    const int tf = tf_floor < 0 ? 0 : (tf_floor > 255 ? 255 : (int)tf_floor);
+
+    /* Per ray (j = a * n + i): darkest sample, then as int16 (n_samp <= 32767, so the edge pass below runs
+     * in SIMD lanes): the samples on the image, the half level's whole part and the three edge indices. */
+    if (n_samp > 32767) {
+        PyErr_Format(PyExc_ValueError, "fit_concentric: %d samples per ray, at most 32767", n_samp);
+        goto done;
+    }
+    uint8_t *ray_min = PyMem_RawMalloc((size_t)n_all + 1);
+    int16_t *edges = PyMem_RawMalloc(sizeof(int16_t) * (5 * (size_t)n_all + 1));
+    float *t_half = PyMem_RawMalloc(sizeof(float) * ((size_t)n + 1));
+    if (!ray_min || !edges || !t_half) {
+        PyMem_RawFree(ray_min);
+        PyMem_RawFree(edges);
+        PyMem_RawFree(t_half);
+        PyErr_NoMemory();
+        goto done;
+    }
+    int16_t *k_dark = edges, *k_bright = edges + n_all, *k_half = edges + 2 * n_all, *th = edges + 3 * n_all;
+    int16_t *kin = edges + 4 * n_all;
+
+    Py_BEGIN_ALLOW_THREADS
+    /* The passes over the samples run over all rays at once, k outermost: the rays of a sample index are
+     * contiguous, so these loops read the samples once, in order. */
+    memcpy(ray_min, s, (size_t)n_all);
+    for (int k = 1; k < n_samp; k++) {
+        const uint8_t *row = s + (Py_ssize_t)k * n_all;
+        for (Py_ssize_t j = 0; j < n_all; j++)
+            ray_min[j] = row[j] < ray_min[j] ? row[j] : ray_min[j];
+    }
+    /* Local levels of each washer: the ring (median over the rays of each ray's darkest sample) and the
+     * hole (median of the first samples); too little contrast for a half level (a grey, very reflective
+     * washer): the frame's threshold. */
+    for (int i = 0; i < n; i++) {
+        uint8_t rm[MAX_RAYS], first[MAX_RAYS];
+        for (int a = 0; a < A; a++) {
+            rm[a] = ray_min[(Py_ssize_t)a * n + i];
+            first[a] = s[(Py_ssize_t)a * n + i];
+        }
+        const float ring = (float)rank_u8(rm, A, mid);
+        const float hole = (float)rank_u8(first, A, mid);
+        t_half[i] = hole - ring > 20.0f ? 0.5f * (hole + ring) : t_frame;
+        for (int a = 0; a < A; a++)
+            th[(Py_ssize_t)a * n + i] = (int16_t)floorf(t_half[i]);
+    }
+    /* First dark sample (hole edge), first bright sample after a dark one (outer edge), first sample at
+     * or below the half level (half-level hole edge); -1 where none lies on the image (k_inside). */
+    for (Py_ssize_t j = 0; j < n_all; j++) {
+        k_dark[j] = k_bright[j] = k_half[j] = -1;
+        const int64_t ki = k_inside[j];
+        kin[j] = (int16_t)(ki < 0 ? 0 : (ki > n_samp ? n_samp : ki));
+    }
+    for (int k = 0; k < n_samp; k++) {
+        const uint8_t *row = s + (Py_ssize_t)k * n_all;
+        edge_pass(row, k > 0 ? row - n_all : row, kin, th, k_dark, k_bright, k_half, n_all, (int16_t)k,
+                  (int16_t)tf);
+    }
+    double x[2 * MAX_RAYS], y[2 * MAX_RAYS], b[2 * MAX_RAYS], base[2 * MAX_RAYS], w[2 * MAX_RAYS];
+    double dist[2 * MAX_RAYS], resid[2 * MAX_RAYS], tmp[2 * MAX_RAYS], r_half[MAX_RAYS];
+    int g_half[MAX_RAYS];
+    for (int i = 0; i < n; i++) {
+        for (int a = 0; a < A; a++) {
+            const Py_ssize_t j = (Py_ssize_t)a * n + i;
+            const uint8_t *ray = s + j;
+            int g_in = k_dark[j] >= 1, g_out = k_bright[j] >= 1;
+            g_half[a] = k_half[j] >= 1;
+            double r_in = crossing(ray, n_all, k_dark[j], n_samp, t_frame, frac, dstep, r_scan[i]);
+            double r_out = crossing(ray, n_all, k_bright[j], n_samp, t_frame, frac, dstep, r_scan[i]);
+            r_half[a] = crossing(ray, n_all, k_half[j], n_samp, t_half[i], frac, dstep, r_scan[i]);
+            x[a] = r_in * cos_t[a];
+            y[a] = r_in * sin_t[a];
+            x[A + a] = r_out * cos_t[a];
+            y[A + a] = r_out * sin_t[a];
+            /* The hole edge is a clean circle, the outer edge zig-zags over the teeth: trust it less. */
+            base[a] = g_in ? 1.0 : 0.0;
+            base[A + a] = g_out ? 0.3 : 0.0;
+        }
+        for (int r = 0; r < 2 * A; r++) {
+            b[r] = x[r] * x[r] + y[r] * y[r];
+            w[r] = base[r];
+        }
+        double sol[4] = {0, 0, 0, 0}, rad[2] = {0, 0};
+        for (int it = 0; it < 2; it++) {
+            /* Normal equations of 2x cx + 2y cy + c_in [hole] + c_out [outer] = x^2 + y^2, summed over the
+             * rows in order. */
+            double f0 = 0, f1 = 0, f2 = 0, f3 = 0, f4 = 0, p[2][4] = {{0, 0, 0, 0}, {0, 0, 0, 0}};
+            for (int r = 0; r < 2 * A; r++) {
+                double wx = w[r] * x[r], wy = w[r] * y[r], wb = w[r] * b[r];
+                f0 += wx * x[r];
+                f1 += wx * y[r];
+                f2 += wy * y[r];
+                f3 += wb * x[r];
+                f4 += wb * y[r];
+                double *pp = p[r >= A];
+                pp[0] += wx;
+                pp[1] += wy;
+                pp[2] += w[r];
+                pp[3] += wb;
+            }
+            double m[4][4] = {
+                {4 * f0 + 1e-6, 4 * f1, 2 * p[0][0], 2 * p[1][0]},
+                {4 * f1, 4 * f2 + 1e-6, 2 * p[0][1], 2 * p[1][1]},
+                {2 * p[0][0], 2 * p[0][1], p[0][2] + 1e-6, 0.0},
+                {2 * p[1][0], 2 * p[1][1], 0.0, p[1][2] + 1e-6},
+            };
+            double rhs[4] = {2 * f3, 2 * f4, p[0][3], p[1][3]};
+            solve4(m, rhs, sol);
+            double cc = sol[0] * sol[0] + sol[1] * sol[1];
+            rad[0] = sqrt(fmax(sol[2] + cc, 0.0));
+            rad[1] = sqrt(fmax(sol[3] + cc, 0.0));
+            int nb = 0;
+            for (int r = 0; r < 2 * A; r++) {
+                double dx = x[r] - sol[0], dy = y[r] - sol[1];
+                dist[r] = sqrt(dx * dx + dy * dy);
+                resid[r] = fabs(dist[r] - rad[r >= A]);
+                if (base[r] > 0)
+                    tmp[nb++] = resid[r];
+            }
+            /* Outliers: debris on a ray, a tooth tip that did not threshold, a neighbour's edge. */
+            double med = quantile_finite(tmp, nb, 0.5);
+            double scale = isnan(med) ? NAN : fmax(1.0, 3.0 * med);
+            for (int r = 0; r < 2 * A; r++)
+                w[r] = resid[r] <= scale ? base[r] : 0.0;
+        }
+        int n_in = 0, n_out = 0, n_use = 0;
+        for (int a = 0; a < A; a++) {
+            n_in += w[a] > 0;
+            n_out += w[A + a] > 0;
+        }
+        const double cx = sol[0], cy = sol[1], r0 = radii0[i];
+        int good = n_in + n_out >= 8 && isfinite(sol[0]) && isfinite(sol[1]) && isfinite(sol[2]) &&
+                   isfinite(sol[3]) && hypot(cx, cy) < 0.5 * r0;
+        for (int a = 0; a < A; a++)
+            tmp[a] = base[A + a] > 0 ? dist[A + a] : NAN;
+        const double r_tip = quantile_finite(tmp, A, 0.9);
+        good = good && isfinite(r_tip) && r_tip > 0.5 * r0 && r_tip < 1.25 * r0;
+        /* Hole radius: median distance of the half-level hole points from the fitted centre, on the rays
+         * whose hole point was an inlier of the fit; trusted when half the rays give one and they lie on a
+         * circle. */
+        double d_half[MAX_RAYS];
+        for (int a = 0; a < A; a++) {
+            int use = w[a] > 0 && g_half[a];
+            n_use += use;
+            double hx = r_half[a] * cos_t[a] - cx, hy = r_half[a] * sin_t[a] - cy;
+            d_half[a] = use ? sqrt(hx * hx + hy * hy) : NAN;
+            tmp[a] = d_half[a];
+        }
+        const double r_hole = quantile_finite(tmp, A, 0.5);
+        for (int a = 0; a < A; a++)
+            tmp[a] = fabs(d_half[a] - r_hole);
+        const double spread = quantile_finite(tmp, A, 0.5);
+        int hole_ok = good && n_use >= A / 2 && spread < 0.5 && r_hole > 0.3 * r0 && r_hole < r_tip;
+        out[4 * i + 0] = cx;
+        out[4 * i + 1] = cy;
+        out[4 * i + 2] = r_tip;
+        out[4 * i + 3] = hole_ok ? r_hole : NAN;
+        good_out[i] = (uint8_t)good;
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_RawFree(ray_min);
+    PyMem_RawFree(edges);
+    PyMem_RawFree(t_half);
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&kb);
+    PyBuffer_Release(&rsb);
+    PyBuffer_Release(&r0b);
+    PyBuffer_Release(&fb);
+    PyBuffer_Release(&cb);
+    PyBuffer_Release(&snb);
+    PyBuffer_Release(&ob);
+    PyBuffer_Release(&gb);
+    return result;
+}
+
+/* Union-find over runs: the root of run r, halving the path on the way. */
+static int32_t find_root(int32_t *parent, int32_t r)
+{
+    while (parent[r] != r) {
+        parent[r] = parent[parent[r]];
+        r = parent[r];
+    }
+    return r;
+}
+
+static void unite(int32_t *parent, int32_t a, int32_t b)
+{
+    a = find_root(parent, a);
+    b = find_root(parent, b);
+    if (a < b)
+        parent[b] = a;
+    else if (b < a)
+        parent[a] = b;
+}
+
+/* Index of the first non-zero (set) or zero (clear) byte of row[x..w), or w; 16 bytes at a time where
+ * SSE2 is there (every x86-64), else 8 at a time with the has-zero-byte trick. */
+#if defined(__SSE2__)
+#include <emmintrin.h>
+static int next_byte(const uint8_t *row, int x, int w, int want_set)
+{
+    const __m128i zero = _mm_setzero_si128();
+    while (x + 16 <= w) {
+        __m128i v = _mm_loadu_si128((const __m128i *)(row + x));
+        unsigned is_zero = (unsigned)_mm_movemask_epi8(_mm_cmpeq_epi8(v, zero));
+        unsigned hit = want_set ? (~is_zero & 0xFFFFu) : is_zero;
+        if (hit)
+            return x + __builtin_ctz(hit);
+        x += 16;
+    }
+    while (x < w && (row[x] != 0) != want_set)
+        x++;
+    return x;
+}
+#else
+static int next_byte(const uint8_t *row, int x, int w, int want_set)
+{
+    const uint64_t lo7 = 0x7F7F7F7F7F7F7F7FULL;
+    while (x + 8 <= w) {
+        uint64_t v;
+        memcpy(&v, row + x, 8);
+        /* high bit of each byte set exactly where that byte of v is non-zero */
+        uint64_t nz = (((v & lo7) + lo7) | v) & ~lo7;
+        uint64_t hit = want_set ? nz : (~nz & ~lo7);
+        if (hit) {
+            uint8_t bytes[8];
+            memcpy(bytes, &hit, 8);
+            for (int k = 0; k < 8; k++)
+                if (bytes[k])
+                    return x + k; /* in memory order, whatever the byte order of the machine */
+        }
+        x += 8;
+    }
+    while (x < w && (row[x] != 0) != want_set)
+        x++;
+    return x;
+}
+#endif
+
+typedef struct {
+    int32_t y, x0, x1; /* row, first and last column (inclusive) */
+} Run;
+
+typedef struct {
+    int64_t area, sum_x, sum_y;
+    int32_t left, top, right, bottom;
+    int32_t key_row, key_col; /* first 2x2 block of the component, in block raster order */
+    int32_t root;
+} Comp;
+
+static int comp_order(const void *pa, const void *pb)
+{
+    const Comp *a = pa, *b = pb;
+    if (a->key_row != b->key_row)
+        return a->key_row < b->key_row ? -1 : 1;
+    if (a->key_col != b->key_col)
+        return a->key_col < b->key_col ? -1 : 1;
+    return 0;
+}
+
+/* component_table(mask, h, w) -> bytearray of packed records
+ *
+ * The statistics cv2.connectedComponentsWithStats gives for the 8-connected components of a uint8 mask
+ * (non-zero = foreground), without the background: per component left, top, width, height, area (int32)
+ * and the centroid x, y (float64), in OpenCV's label order.
+ *
+ * How: the mask is cut into horizontal runs of foreground (found 8 bytes at a time), runs of consecutive
+ * rows that touch (8-connectivity: columns overlap by at least a diagonal) are united, and each union's
+ * statistics are summed from its runs; no label image is written. OpenCV's block-based labellers (BBDT,
+ * Spaghetti) number a component by the first 2x2 block, in block raster order, holding one of its pixels,
+ * so the components are sorted by that block. Sums are exact integers; a centroid is sum / area in
+ * double, as OpenCV computes it. tests/test_vision_fast_path.py compares all of it with OpenCV.
+ */
+static PyObject *component_table(PyObject *self, PyObject *args)
+{
+    Py_buffer mb;
+    int h, w;
+    if (!PyArg_ParseTuple(args, "y*ii", &mb, &h, &w))
+        return NULL;
+    PyObject *result = NULL;
+    Run *runs = NULL;
+    int32_t *parent = NULL, *comp_of = NULL;
+    Comp *comps = NULL;
+    if (h < 1 || w < 1 || mb.len != (Py_ssize_t)h * w) {
+        PyErr_Format(PyExc_ValueError, "component_table: %zd bytes for a %d x %d mask", mb.len, h, w);
+        goto done;
+    }
+    const uint8_t *mask = mb.buf;
+    /* a few runs per row is typical; the array grows by doubling beyond that */
+    Py_ssize_t cap = 16 * (Py_ssize_t)h + 1024, n_runs = 0;
+    runs = PyMem_RawMalloc(sizeof(Run) * cap);
+    if (!runs) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    int oom = 0;
+    Py_ssize_t n_comp = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (int y = 0; y < h && !oom; y++) {
+        const uint8_t *row = mask + (Py_ssize_t)y * w;
+        int x = next_byte(row, 0, w, 1);
+        while (x < w) {
+            int end = next_byte(row, x, w, 0);
+            if (n_runs == cap) {
+                Run *grown = PyMem_RawRealloc(runs, sizeof(Run) * cap * 2);
+                if (!grown) {
+                    oom = 1;
+                    break;
+                }
+                runs = grown;
+                cap *= 2;
+            }
+            runs[n_runs].y = y;
+            runs[n_runs].x0 = x;
+            runs[n_runs].x1 = end - 1;
+            n_runs++;
+            x = next_byte(row, end, w, 1);
+        }
+    }
+    if (!oom) {
+        parent = PyMem_RawMalloc(sizeof(int32_t) * ((size_t)n_runs + 1));
+        comp_of = PyMem_RawMalloc(sizeof(int32_t) * ((size_t)n_runs + 1));
+        oom = !parent || !comp_of;
+    }
+    if (!oom) {
+        for (Py_ssize_t r = 0; r < n_runs; r++)
+            parent[r] = (int32_t)r;
+        /* Runs of row y against the runs of row y - 1: both sorted by column, one merge-like sweep. */
+        Py_ssize_t prev_start = 0, prev_end = 0, cur = 0;
+        while (cur < n_runs) {
+            const int y = runs[cur].y;
+            Py_ssize_t row_end = cur;
+            while (row_end < n_runs && runs[row_end].y == y)
+                row_end++;
+            if (prev_end > prev_start && runs[prev_start].y != y - 1)
+                prev_start = prev_end; /* the previous row with runs is not the row above */
+            Py_ssize_t p = prev_start;
+            for (Py_ssize_t r = cur; r < row_end; r++) {
+                /* skip runs above that end left of this run's diagonal neighbour */
+                while (p < prev_end && runs[p].x1 < runs[r].x0 - 1)
+                    p++;
+                Py_ssize_t q = p;
+                if (q < prev_end && runs[q].x0 <= runs[r].x1 + 1) /* the first run it touches: join it */
+                    parent[r] = find_root(parent, (int32_t)q++);
+                for (; q < prev_end && runs[q].x0 <= runs[r].x1 + 1; q++)
+                    unite(parent, (int32_t)r, (int32_t)q);
+            }
+            prev_start = cur;
+            prev_end = row_end;
+            cur = row_end;
+        }
+        /* Roots in run order: the first run of a component is its root (unite keeps the smaller index). */
+        for (Py_ssize_t r = 0; r < n_runs; r++) {
+            int32_t root = find_root(parent, (int32_t)r);
+            comp_of[r] = root == r ? (int32_t)n_comp++ : comp_of[root];
+        }
+        comps = PyMem_RawCalloc((size_t)n_comp + 1, sizeof(Comp));
+        oom = !comps;
+    }
+    if (!oom) {
+        for (Py_ssize_t c = 0; c < n_comp; c++) {
+            comps[c].left = comps[c].top = comps[c].key_row = comps[c].key_col = INT32_MAX;
+            comps[c].right = comps[c].bottom = -1;
+            comps[c].root = (int32_t)c;
+        }
+        for (Py_ssize_t r = 0; r < n_runs; r++) {
+            Comp *c = comps + comp_of[r];
+            const Run *u = runs + r;
+            const int64_t len = u->x1 - u->x0 + 1;
+            c->area += len;
+            c->sum_x += len * (u->x0 + u->x1) / 2; /* x0 + ... + x1; len * (x0 + x1) is even */
+            c->sum_y += len * u->y;
+            if (u->x0 < c->left)
+                c->left = u->x0;
+            if (u->x1 > c->right)
+                c->right = u->x1;
+            if (u->y < c->top)
+                c->top = u->y;
+            if (u->y > c->bottom)
+                c->bottom = u->y;
+            const int32_t kr = u->y / 2, kc = u->x0 / 2;
+            if (kr < c->key_row || (kr == c->key_row && kc < c->key_col)) {
+                c->key_row = kr;
+                c->key_col = kc;
+            }
+        }
+        qsort(comps, (size_t)n_comp, sizeof(Comp), comp_order);
+    }
+    Py_END_ALLOW_THREADS
+    if (oom) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    /* Packed records (left, top, width, height, area: int32; x, y: float64), the layout of
+     * vision.identify.TABLE_DTYPE; a bytearray, so that the table numpy makes of it is writable. */
+    const Py_ssize_t rec = 5 * 4 + 2 * 8;
+    PyObject *table = PyByteArray_FromStringAndSize(NULL, n_comp * rec);
+    if (!table)
+        goto done;
+    char *out = PyByteArray_AS_STRING(table);
+    for (Py_ssize_t c = 0; c < n_comp; c++) {
+        const Comp *k = comps + c;
+        const int32_t st[5] = {k->left, k->top, k->right - k->left + 1, k->bottom - k->top + 1,
+                               (int32_t)k->area};
+        const double ce[2] = {(double)k->sum_x / (double)k->area, (double)k->sum_y / (double)k->area};
+        memcpy(out + c * rec, st, sizeof st);
+        memcpy(out + c * rec + sizeof st, ce, sizeof ce);
+    }
+    result = table;
+done:
+    PyMem_RawFree(runs);
+    PyMem_RawFree(parent);
+    PyMem_RawFree(comp_of);
+    PyMem_RawFree(comps);
+    PyBuffer_Release(&mb);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"fit_concentric", fit_concentric, METH_VARARGS,
+     "Edge search and concentric circle fit of every washer's rays (see vision/identify.py)."},
+    {"component_table", component_table, METH_VARARGS,
+     "Box, area and centroid of the 8-connected components of a mask, from its runs."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "vision._kernels",
+                                    "Compiled inner loops of the feeder vision.", -1, methods};
+
+PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&module); }

@@ -1,0 +1,14 @@
+"""The compiled inner loops of the vision (``vision/_kernels.c``), imported in this one place so that a
+checkout whose extension was never built says how to build it instead of failing deep in an import."""
+
+from __future__ import annotations
+
+try:
+    from vision._kernels import component_table, fit_concentric
+except ImportError as exc:  # pragma: no cover - only without a build
+    raise ImportError(
+        "vision/_kernels.c is not compiled: install the package (sh scripts/setup.sh, or "
+        "pip install -e . with gcc and the Python headers)"
+    ) from exc
+
+__all__ = ["component_table", "fit_concentric"]
