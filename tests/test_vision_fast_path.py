@@ -136,6 +136,23 @@ def test_the_component_table_equals_opencvs_statistics(seed):
         assert np.array_equal(component_table(mask), ref.component_table_reference(mask))
 
 
+@pytest.mark.parametrize("radius_major", [True, False])
+def test_polar_maps_are_the_numpy_float32_arithmetic_bit_for_bit(radius_major):
+    from vision.polar import _polar_maps
+
+    rng = np.random.default_rng(5)
+    for n, params in (
+        (1, PolarParams(720, 128, 0.0)),
+        (37, PolarParams(64, 12, 0.5)),
+        (120, PolarParams(32, 31, 0.3)),
+    ):
+        cx, cy = rng.uniform(-50, 1100, n), rng.uniform(-50, 800, n)
+        radii = rng.uniform(0.5, 300, n)
+        fast = _polar_maps(cx, cy, radii, params, radius_major=radius_major)
+        slow = ref.polar_maps_reference(cx, cy, radii, params, radius_major=radius_major)
+        assert fast.shape == slow.shape and np.array_equal(fast, slow)
+
+
 def test_the_compiled_loops_refuse_buffers_that_do_not_match_their_shape():
     """The C side reads only what the stated shape allows: a short or mistyped buffer is a ValueError
     naming it, never a read past its end."""
@@ -150,7 +167,9 @@ def test_the_compiled_loops_refuse_buffers_that_do_not_match_their_shape():
         n_samp,
         n_rays,
         n,
-        np.full((n_rays, n), n_samp, np.int64),
+        np.full((n, 2), 50.0),
+        100,
+        100,
         np.ones(n),
         np.ones(n),
         np.linspace(0.3, 1, n_samp),
@@ -161,15 +180,22 @@ def test_the_compiled_loops_refuse_buffers_that_do_not_match_their_shape():
         np.empty(n, np.uint8),
     ]
     kernels.fit_concentric(*args)  # the right sizes pass
-    for i, name in ((4, "k_inside"), (5, "r_scan"), (11, "out")):
+    for i, name in ((4, "centres"), (7, "r_scan"), (13, "out")):
         bad = list(args)
-        bad[i] = np.ones(1) if name != "k_inside" else np.ones((n_rays, n), np.int32)
+        bad[i] = np.ones(1)
         with pytest.raises(ValueError, match=name):
             kernels.fit_concentric(*bad)
     bad = list(args)
     bad[2] = 300
     with pytest.raises(ValueError, match="bad shape"):
         kernels.fit_concentric(*bad)
+    f32 = np.ones(3, np.float32)
+    with pytest.raises(ValueError, match="polar_maps"):
+        kernels.polar_maps(f32, f32[:2], f32, f32, f32, f32, True, np.empty(2 * 3 * 3 * 3, np.float32))
+    with pytest.raises(ValueError, match="polar_maps"):
+        kernels.polar_maps(f32, f32, f32, f32, f32, f32, True, np.empty(5, np.float32))
+    with pytest.raises(ValueError, match="need sides divisible by 4"):
+        kernels.block_mean4(np.zeros((6, 8), np.uint8), 6, 8, np.empty(2, np.uint8))
     assert TABLE_DTYPE.itemsize == 36  # the packed record vision/_kernels.c writes
 
 

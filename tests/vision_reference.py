@@ -10,7 +10,7 @@ import math
 import cv2
 import numpy as np
 
-from vision.identify import _N_RAYS, _samples_inside
+from vision.identify import _N_RAYS
 from vision.polar import PolarParams, unwrap_stack
 
 
@@ -18,6 +18,30 @@ def flatten_downscale_reference(src: np.ndarray) -> np.ndarray:
     """The background's 4x downscale as flatten_background made it before ``_block_mean4``."""
     h, w = src.shape
     return cv2.resize(src, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)
+
+
+def samples_inside_reference(
+    centers: np.ndarray, r_outer: np.ndarray, params: PolarParams, shape: tuple[int, ...]
+) -> np.ndarray:
+    """Number of samples of each ray (a prefix, the centre being inside) that lie on the image, (n, A).
+
+    A sample at distance ``t`` along the unit ray ``(c, s)`` is inside while ``0 <= x + t c <= w - 1`` and
+    the same for y; bilinear sampling reads one pixel right/below, hence ``w - 1``."""
+    h, w = shape[:2]
+    theta = np.arange(params.n_angles) * (2 * np.pi / params.n_angles)
+    cos_t, sin_t = np.cos(theta)[None, :], np.sin(theta)[None, :]
+    cx, cy = centers[:, 0:1], centers[:, 1:2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx = np.where(cos_t > 1e-12, (w - 1 - cx) / cos_t, np.where(cos_t < -1e-12, -cx / cos_t, np.inf))
+        ty = np.where(sin_t > 1e-12, (h - 1 - cy) / sin_t, np.where(sin_t < -1e-12, -cy / sin_t, np.inf))
+    t_max = np.minimum(tx, ty)  # (n, A) px
+    inside_centre = (cx >= 0) & (cy >= 0) & (cx <= w - 1) & (cy <= h - 1)
+    l0 = params.l_ignored_frac
+    step = (1.0 - l0) / params.n_pixels
+    # sample k sits at (l0 + k step) r_outer; a hair of margin keeps float32 maps from rounding outside.
+    k = np.floor((t_max / r_outer[:, None] - l0) / step - 1e-4) + 1
+    k = np.clip(np.nan_to_num(k, posinf=params.n_pixels), 0, params.n_pixels).astype(np.int64)
+    return np.where(inside_centre, k, 0)
 
 
 def _row_quantile(a: np.ndarray, q: float) -> np.ndarray:
@@ -40,6 +64,25 @@ def component_table_reference(mask: np.ndarray) -> np.ndarray:
     table["x_center"] = centroids[1:, 0]
     table["y_center"] = centroids[1:, 1]
     return table
+
+
+def polar_maps_reference(cx, cy, radii, params: PolarParams, *, radius_major: bool) -> np.ndarray:
+    """The polar sampling coordinates as the numpy broadcast computed them before vision/_kernels.c."""
+    from vision.polar import _radial_fracs, _unit_rays
+
+    cos_t, sin_t = _unit_rays(params.n_angles)
+    frac = _radial_fracs(params.n_pixels, params.l_ignored_frac)
+    rad = np.asarray(radii, np.float32)
+    c = np.stack([np.asarray(cx, np.float32), np.asarray(cy, np.float32)])  # (2, n)
+    if radius_major:  # (2, P, A, n)
+        r = frac[:, None] * rad[None, :]
+        m = np.multiply(np.stack([cos_t, sin_t])[:, None, :, None], r[None, :, None, :])
+        m += c[:, None, None, :]
+    else:  # (2, A, n, P)
+        r = rad[:, None] * frac[None, :]
+        m = np.multiply(np.stack([cos_t, sin_t])[:, :, None, None], r[None, None, :, :])
+        m += c[:, None, :, None]
+    return m
 
 
 def median_reference(values) -> float:
@@ -89,7 +132,7 @@ def fit_circles_reference(
         | (centers[:, 1] > h - 1 - r_scan)
     )  # only these can have rays leaving the image
     if near.any():
-        k_inside[:, near] = _samples_inside(centers[near], r_scan[near], params, gray.shape).T
+        k_inside[:, near] = samples_inside_reference(centers[near], r_scan[near], params, gray.shape).T
     # Local levels: the hole (first samples, inside any star washer's hole) and the ring (darkest sample
     # of each ray); medians over the rays shrug off a speck or a tooth on a few of them. (A running
     # minimum over the short radial axis is several times faster than a reduction along it.)

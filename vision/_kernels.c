@@ -1,11 +1,11 @@
 /* Compiled inner loops of the feeder vision. vision/kernels.py imports them; vision/identify.py and
  * vision/components.py call them.
  *
- * Why C: the concentric circle fit and the component statistics are short loops per washer or per pixel
- * that numpy can only express as a hundred whole-array passes, each over a few kilobytes; their overhead,
- * not the arithmetic, was most of identify's time (issue 9, speed). The loops here do the same arithmetic
- * as the array versions they replace (tests/vision_reference.py is the oracle, tests/test_vision_fast_path.py
- * compares them), in the same order where the order changes the rounding.
+ * Why C: the concentric circle fit, the component statistics and the background's block means are short
+ * loops per washer or per pixel that numpy can only express as many whole-array passes, each over a few
+ * kilobytes; their overhead, not the arithmetic, was most of identify's time (issue 9, speed). The loops do
+ * the same arithmetic as the array versions they replace (tests/vision_reference.py is the oracle,
+ * tests/test_vision_fast_path.py compares them), in the same order where the order changes the rounding.
  *
  * Only the CPython buffer protocol is used (no numpy headers): the wrapper passes C-contiguous arrays of
  * the stated element types, and every buffer's length is checked against the dimensions before a read.
@@ -163,30 +163,54 @@ static int check_len(const Py_buffer *b, Py_ssize_t items, Py_ssize_t itemsize, 
     return 0;
 }
 
-/* fit_concentric(samples, n_samp, n_rays, n, k_inside, r_scan, radii0, frac, cos, sin, threshold, out, good)
+/* How many samples of ray (cos_t, sin_t) from (cx, cy) lie on an h x w image: a prefix, the centre being
+ * inside; 0 when the centre is outside. Sample k sits at (l0 + k step) r_outer; bilinear sampling reads one
+ * pixel right and below, hence w - 1; a hair of margin keeps float32 maps from rounding outside. The
+ * arithmetic of the array version (tests/vision_reference.py, samples_inside_reference). */
+static int samples_inside(double cx, double cy, double cos_t, double sin_t, double r_outer, double l0,
+                          int n_samp, int h, int w)
+{
+    if (!(cx >= 0 && cy >= 0 && cx <= w - 1 && cy <= h - 1))
+        return 0;
+    const double tx = cos_t > 1e-12 ? (w - 1 - cx) / cos_t : (cos_t < -1e-12 ? -cx / cos_t : INFINITY);
+    const double ty = sin_t > 1e-12 ? (h - 1 - cy) / sin_t : (sin_t < -1e-12 ? -cy / sin_t : INFINITY);
+    const double t_max = tx < ty ? tx : ty;
+    const double step = (1.0 - l0) / n_samp;
+    double k = floor((t_max / r_outer - l0) / step - 1e-4) + 1;
+    if (isnan(k))
+        return 0;
+    if (k > n_samp)
+        return n_samp;
+    return k < 0 ? 0 : (int)k;
+}
+
+/* fit_concentric(samples, n_samp, n_rays, n, centres, h, w, r_scan, radii0, frac, cos, sin, threshold, out,
+ *                good)
  *
- * samples: uint8 (n_samp, n_rays, n), sample k of ray a of washer i; k_inside: int64 (n_rays, n), how many
- * samples of each ray lie on the image (a prefix); r_scan, radii0: float64 (n,); frac: float64 (n_samp,),
- * sample radii as fractions of r_scan; cos, sin: float64 (n_rays,); threshold: the frame's level.
+ * samples: uint8 (n_samp, n_rays, n), sample k of ray a of washer i, sampled on an h x w image around
+ * centres, float64 (n, 2); r_scan, radii0: float64 (n,); frac: float64 (n_samp,), sample radii as
+ * fractions of r_scan (frac[0] is where the rays start); cos, sin: float64 (n_rays,); threshold: the frame's
+ * level. Only the samples that lie on the image (a prefix of each ray) may give an edge.
  * out: float64 (n, 4) written with (dx, dy, r_tip, r_hole) per washer, the centre offset from the initial
  * centre, the tip radius and the hole radius (NaN where not trusted); good: uint8 (n,), 1 where the fit holds.
  */
 static PyObject *fit_concentric(PyObject *self, PyObject *args)
 {
     Py_buffer sb, kb, rsb, r0b, fb, cb, snb, ob, gb;
-    int n_samp, n_rays, n;
+    int n_samp, n_rays, n, h, w;
     double threshold;
-    if (!PyArg_ParseTuple(args, "y*iiiy*y*y*y*y*y*dw*w*", &sb, &n_samp, &n_rays, &n, &kb, &rsb, &r0b, &fb,
-                          &cb, &snb, &threshold, &ob, &gb))
+    if (!PyArg_ParseTuple(args, "y*iiiy*iiy*y*y*y*y*dw*w*", &sb, &n_samp, &n_rays, &n, &kb, &h, &w, &rsb,
+                          &r0b, &fb, &cb, &snb, &threshold, &ob, &gb))
         return NULL;
     PyObject *result = NULL;
-    if (n_samp < 2 || n_rays < 4 || n_rays > MAX_RAYS || n < 0) {
-        PyErr_Format(PyExc_ValueError, "fit_concentric: bad shape (%d samples, %d rays, %d washers)", n_samp,
-                     n_rays, n);
+    if (n_samp < 2 || n_rays < 4 || n_rays > MAX_RAYS || n < 0 || h < 1 || w < 1) {
+        PyErr_Format(PyExc_ValueError, "fit_concentric: bad shape (%d samples, %d rays, %d washers, %d x %d)",
+                     n_samp, n_rays, n, w, h);
         goto done;
     }
     const Py_ssize_t n_all = (Py_ssize_t)n_rays * n;
-    if (check_len(&sb, (Py_ssize_t)n_samp * n_all, 1, "samples") || check_len(&kb, n_all, 8, "k_inside") ||
+    if (check_len(&sb, (Py_ssize_t)n_samp * n_all, 1, "samples") ||
+        check_len(&kb, (Py_ssize_t)n * 2, 8, "centres") ||
         check_len(&rsb, n, 8, "r_scan") || check_len(&r0b, n, 8, "radii0") ||
         check_len(&fb, n_samp, 8, "frac") || check_len(&cb, n_rays, 8, "cos") ||
         check_len(&snb, n_rays, 8, "sin") || check_len(&ob, (Py_ssize_t)n * 4, 8, "out") ||
@@ -194,7 +218,7 @@ static PyObject *fit_concentric(PyObject *self, PyObject *args)
         goto done;
 
     const uint8_t *s = sb.buf;
-    const int64_t *k_inside = kb.buf;
+    const double *centres = kb.buf;
     const double *r_scan = rsb.buf, *radii0 = r0b.buf, *frac = fb.buf, *cos_t = cb.buf, *sin_t = snb.buf;
     double *out = ob.buf;
     uint8_t *good_out = gb.buf;
@@ -247,13 +271,18 @@ static PyObject *fit_concentric(PyObject *self, PyObject *args)
         for (int a = 0; a < A; a++)
             th[(Py_ssize_t)a * n + i] = (int16_t)floorf(t_half[i]);
     }
-    /* First dark sample (hole edge), first bright sample after a dark one (outer edge), first sample at
-     * or below the half level (half-level hole edge); -1 where none lies on the image (k_inside). */
-    for (Py_ssize_t j = 0; j < n_all; j++) {
-        k_dark[j] = k_bright[j] = k_half[j] = -1;
-        const int64_t ki = k_inside[j];
-        kin[j] = (int16_t)(ki < 0 ? 0 : (ki > n_samp ? n_samp : ki));
+    /* Rays of a washer near the edge leave the image: only their samples on it count. */
+    for (int i = 0; i < n; i++) {
+        const double cx = centres[2 * i], cy = centres[2 * i + 1], r = r_scan[i];
+        const int near = cx < r || cy < r || cx > w - 1 - r || cy > h - 1 - r;
+        for (int a = 0; a < A; a++)
+            kin[(Py_ssize_t)a * n + i] =
+                (int16_t)(near ? samples_inside(cx, cy, cos_t[a], sin_t[a], r, frac[0], n_samp, h, w) : n_samp);
     }
+    /* First dark sample (hole edge), first bright sample after a dark one (outer edge), first sample at
+     * or below the half level (half-level hole edge); -1 where none lies on the image. */
+    for (Py_ssize_t j = 0; j < n_all; j++)
+        k_dark[j] = k_bright[j] = k_half[j] = -1;
     for (int k = 0; k < n_samp; k++) {
         const uint8_t *row = s + (Py_ssize_t)k * n_all;
         edge_pass(row, k > 0 ? row - n_all : row, kin, th, k_dark, k_bright, k_half, n_all, (int16_t)k,
@@ -622,9 +651,117 @@ done:
     return result;
 }
 
+/* block_mean4(src, h, w, out): the mean of each 4x4 block of a uint8 image, rounded half to even, into out
+ * (h / 4, w / 4); what cv2.resize(..., INTER_AREA) gives for an exact 4x downscale (same bytes, tested).
+ * Column sums of four rows first (uint16, vectorised), then four columns per output pixel. */
+static PyObject *block_mean4(PyObject *self, PyObject *args)
+{
+    Py_buffer sb, ob;
+    int h, w;
+    if (!PyArg_ParseTuple(args, "y*iiw*", &sb, &h, &w, &ob))
+        return NULL;
+    PyObject *result = NULL;
+    uint16_t *col = NULL;
+    if (h < 4 || w < 4 || h % 4 || w % 4 || sb.len != (Py_ssize_t)h * w ||
+        ob.len != (Py_ssize_t)(h / 4) * (w / 4)) {
+        PyErr_Format(PyExc_ValueError,
+                     "block_mean4: %d x %d (%zd bytes) into %zd bytes: need sides divisible by 4", w, h, sb.len,
+                     ob.len);
+        goto done;
+    }
+    col = PyMem_RawMalloc(sizeof(uint16_t) * (size_t)w);
+    if (!col) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    const uint8_t *src = sb.buf;
+    uint8_t *out = ob.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (int by = 0; by < h / 4; by++) {
+        const uint8_t *r0 = src + (Py_ssize_t)(4 * by) * w, *r1 = r0 + w, *r2 = r1 + w, *r3 = r2 + w;
+        for (int x = 0; x < w; x++)
+            col[x] = (uint16_t)(r0[x] + r1[x] + r2[x] + r3[x]);
+        uint8_t *o = out + (Py_ssize_t)by * (w / 4);
+        for (int bx = 0; bx < w / 4; bx++) {
+            const unsigned t = (unsigned)col[4 * bx] + col[4 * bx + 1] + col[4 * bx + 2] + col[4 * bx + 3];
+            /* t / 16 rounded half to even: add 7, plus 1 when the quotient is odd, then shift */
+            o[bx] = (uint8_t)((t + 7 + ((t >> 4) & 1)) >> 4);
+        }
+    }
+    Py_END_ALLOW_THREADS
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyMem_RawFree(col);
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&ob);
+    return result;
+}
+
+/* polar_maps(cx, cy, radius, frac, cos, sin, radius_major, out): the sampling coordinates of polar rays,
+ * float32, for cv2.remap. Sample p of ray a of disc i lies at (cx + cos[a] * (frac[p] * radius[i]),
+ * cy + sin[a] * (frac[p] * radius[i])), rounded as the float32 numpy expression. out is (2, P, A, n)
+ * (radius_major: the rays of all discs side by side for each sample index) or (2, A, n, P) (angle-major:
+ * each disc's polar image side by side). cx, cy, radius: float32 (n,); frac (P,); cos, sin (A,). */
+static PyObject *polar_maps(PyObject *self, PyObject *args)
+{
+    Py_buffer xb, yb, rb, fb, cb, sb, ob;
+    int radius_major;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*pw*", &xb, &yb, &rb, &fb, &cb, &sb, &radius_major, &ob))
+        return NULL;
+    PyObject *result = NULL;
+    const Py_ssize_t n = rb.len / 4, P = fb.len / 4, A = cb.len / 4;
+    if (xb.len != rb.len || yb.len != rb.len || sb.len != cb.len || rb.len % 4 || fb.len % 4 || cb.len % 4 ||
+        ob.len != 2 * n * P * A * 4) {
+        PyErr_SetString(PyExc_ValueError, "polar_maps: buffer sizes do not match (n,) (P,) (A,) and (2, ...)");
+        goto done;
+    }
+    const float *cx = xb.buf, *cy = yb.buf, *rad = rb.buf, *frac = fb.buf, *cos_t = cb.buf, *sin_t = sb.buf;
+    float *mx = ob.buf, *my = mx + n * P * A;
+    Py_BEGIN_ALLOW_THREADS
+    if (radius_major) {
+        for (Py_ssize_t p = 0; p < P; p++)
+            for (Py_ssize_t a = 0; a < A; a++) {
+                float *ox = mx + (p * A + a) * n, *oy = my + (p * A + a) * n;
+                const float c = cos_t[a], s = sin_t[a], f = frac[p];
+                for (Py_ssize_t i = 0; i < n; i++) {
+                    const float r = f * rad[i];
+                    ox[i] = c * r + cx[i];
+                    oy[i] = s * r + cy[i];
+                }
+            }
+    } else {
+        for (Py_ssize_t a = 0; a < A; a++)
+            for (Py_ssize_t i = 0; i < n; i++) {
+                float *ox = mx + (a * n + i) * P, *oy = my + (a * n + i) * P;
+                const float c = cos_t[a], s = sin_t[a], x = cx[i], y = cy[i], ri = rad[i];
+                for (Py_ssize_t p = 0; p < P; p++) {
+                    const float r = frac[p] * ri;
+                    ox[p] = c * r + x;
+                    oy[p] = s * r + y;
+                }
+            }
+    }
+    Py_END_ALLOW_THREADS
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyBuffer_Release(&xb);
+    PyBuffer_Release(&yb);
+    PyBuffer_Release(&rb);
+    PyBuffer_Release(&fb);
+    PyBuffer_Release(&cb);
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&ob);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"fit_concentric", fit_concentric, METH_VARARGS,
      "Edge search and concentric circle fit of every washer's rays (see vision/identify.py)."},
+    {"polar_maps", polar_maps, METH_VARARGS, "Sampling coordinates of polar rays, float32, for cv2.remap."},
+    {"block_mean4", block_mean4, METH_VARARGS,
+     "Mean of each 4x4 block of a uint8 image, rounded half to even."},
     {"component_table", component_table, METH_VARARGS,
      "Box, area and centroid of the 8-connected components of a mask, from its runs."},
     {NULL, NULL, 0, NULL},

@@ -286,44 +286,13 @@ def flatten_background(src: np.ndarray, washer_px: float, *, level: int = FLAT_L
 
 def _block_mean4(src: np.ndarray) -> np.ndarray:
     """Mean of each 4x4 block, rounded half to even: what ``cv2.resize(..., INTER_AREA)`` gives for an
-    exact 4x downscale of a uint8 image (same bytes, tested), in about half its time, because OpenCV's
-    integer-factor area path is vectorised only for a factor of 2. Needs both sides divisible by 4."""
+    exact 4x downscale of a uint8 image (same bytes, tested), in a few times less time: OpenCV's
+    integer-factor area path is vectorised only for a factor of 2 (``vision/_kernels.c``). Needs both sides
+    divisible by 4."""
     h, w = src.shape
-    rows = src.reshape(h // 4, 4, w)
-    t = rows[:, 0].astype(np.uint16)
-    t += rows[:, 1]
-    t += rows[:, 2]
-    t += rows[:, 3]
-    blocks = t.reshape(h // 4, w // 4, 4)
-    s = blocks[..., 0] + blocks[..., 1]
-    s += blocks[..., 2]
-    s += blocks[..., 3]
-    # s / 16 rounded half to even: add 7, plus 1 when the quotient is odd, then shift.
-    return ((s + 7 + ((s >> 4) & 1)) >> 4).astype(np.uint8)
-
-
-def _samples_inside(
-    centers: np.ndarray, r_outer: np.ndarray, params: PolarParams, shape: tuple[int, ...]
-) -> np.ndarray:
-    """Number of samples of each ray (a prefix, the centre being inside) that lie on the image, (n, A).
-
-    A sample at distance ``t`` along the unit ray ``(c, s)`` is inside while ``0 <= x + t c <= w - 1`` and
-    the same for y; bilinear sampling reads one pixel right/below, hence ``w - 1``."""
-    h, w = shape[:2]
-    theta = np.arange(params.n_angles) * (2 * np.pi / params.n_angles)
-    cos_t, sin_t = np.cos(theta)[None, :], np.sin(theta)[None, :]
-    cx, cy = centers[:, 0:1], centers[:, 1:2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tx = np.where(cos_t > 1e-12, (w - 1 - cx) / cos_t, np.where(cos_t < -1e-12, -cx / cos_t, np.inf))
-        ty = np.where(sin_t > 1e-12, (h - 1 - cy) / sin_t, np.where(sin_t < -1e-12, -cy / sin_t, np.inf))
-    t_max = np.minimum(tx, ty)  # (n, A) px
-    inside_centre = (cx >= 0) & (cy >= 0) & (cx <= w - 1) & (cy <= h - 1)
-    l0 = params.l_ignored_frac
-    step = (1.0 - l0) / params.n_pixels
-    # sample k sits at (l0 + k step) r_outer; a hair of margin keeps float32 maps from rounding outside.
-    k = np.floor((t_max / r_outer[:, None] - l0) / step - 1e-4) + 1
-    k = np.clip(np.nan_to_num(k, posinf=params.n_pixels), 0, params.n_pixels).astype(np.int64)
-    return np.where(inside_centre, k, 0)
+    out = np.empty((h // 4, w // 4), np.uint8)
+    kernels.block_mean4(np.ascontiguousarray(src), h, w, out)
+    return out
 
 
 def _fit_circles(
@@ -359,29 +328,21 @@ def _fit_circles(
     params = PolarParams(n_angles=_N_RAYS, n_pixels=n_samp, l_ignored_frac=start_frac)
     s = unwrap_rays(gray, centers, r_scan, params)  # (K, A, n) uint8: sample k of ray a of washer i
     frac = _fit_fracs(n_samp, start_frac)
-    # Rays of a washer near the edge leave the image: only the samples inside (a prefix of each ray,
-    # since the centre is inside) may give an edge, so the fit uses the rays that stay on the image.
-    k_inside = np.full((_N_RAYS, n), n_samp, np.int64)  # (A, n)
-    h, w = gray.shape[:2]
-    near = (
-        (centers[:, 0] < r_scan)
-        | (centers[:, 1] < r_scan)
-        | (centers[:, 0] > w - 1 - r_scan)
-        | (centers[:, 1] > h - 1 - r_scan)
-    )  # only these can have rays leaving the image
-    if near.any():
-        k_inside[:, near] = _samples_inside(centers[near], r_scan[near], params, gray.shape).T
     # The edge search and the fit run per washer in vision/_kernels.c (the arithmetic of
-    # tests/vision_reference.py); it writes the centre offset, the tip and the hole radius.
+    # tests/vision_reference.py), on the samples of each ray that lie on the image (a washer near the edge
+    # has rays leaving it); it writes the centre offset, the tip and the hole radius.
     cos_t, sin_t = _fit_rays()
     fit = np.empty((n, 4))
     good = np.empty(n, np.uint8)
+    h, w = gray.shape[:2]
     kernels.fit_concentric(
         s,
         n_samp,
         _N_RAYS,
         n,
-        k_inside,
+        np.ascontiguousarray(centers, np.float64),
+        h,
+        w,
         r_scan,
         np.ascontiguousarray(radii0, np.float64),
         frac,

@@ -4,11 +4,11 @@ checkout whose extension was never built says how to build it instead of failing
 from __future__ import annotations
 
 try:
-    from vision._kernels import component_table, fit_concentric
+    from vision._kernels import block_mean4, component_table, fit_concentric, polar_maps
 except ImportError as exc:  # pragma: no cover - only without a build
     raise ImportError(
         "vision/_kernels.c is not compiled: install the package (sh scripts/setup.sh, or "
         "pip install -e . with gcc and the Python headers)"
     ) from exc
 
-__all__ = ["component_table", "fit_concentric"]
+__all__ = ["block_mean4", "component_table", "fit_concentric", "polar_maps"]

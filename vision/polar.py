@@ -24,6 +24,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from vision import kernels
 from vision.errors import VisionInputError
 
 
@@ -92,13 +93,40 @@ def sample_maps(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Absolute sampling coordinates ``(map_x, map_y)``, float32, shape (n_angles, n_pixels).
 
-    Computed in float32 with the same operations as :func:`unwrap_stack`, so single and batched unwraps
-    give identical samples."""
-    cos_t, sin_t = _unit_rays(params.n_angles)
-    r = np.float32(radius_px) * _radial_fracs(params.n_pixels, params.l_ignored_frac)
-    map_x = np.float32(center_xy[0]) + cos_t[:, None] * r[None, :]
-    map_y = np.float32(center_xy[1]) + sin_t[:, None] * r[None, :]
-    return map_x, map_y
+    The one formula of every unwrap (``_polar_maps``), so single and batched unwraps give identical
+    samples."""
+    m = _polar_maps(
+        np.array([center_xy[0]], np.float32),
+        np.array([center_xy[1]], np.float32),
+        np.array([radius_px], np.float32),
+        params,
+        radius_major=False,
+    )
+    return m[0, :, 0], m[1, :, 0]
+
+
+def _polar_maps(
+    cx: np.ndarray, cy: np.ndarray, radii: np.ndarray, params: PolarParams, *, radius_major: bool
+) -> np.ndarray:
+    """Sampling coordinates of the rays of discs (float32 centres and radii, (n,)): sample ``p`` of ray
+    ``a`` of disc ``i`` at ``c + (cos_a, sin_a) * (frac_p * r_i)`` in float32 (module conventions), as
+    (2, n_pixels, n_angles, n) when ``radius_major``, else (2, n_angles, n, n_pixels). Written by
+    ``vision/_kernels.c`` in one pass (the numpy broadcast it replaced cost a third of each unwrap)."""
+    n, n_a, n_p = len(radii), params.n_angles, params.n_pixels
+    cos_t, sin_t = _unit_rays(n_a)
+    shape = (2, n_p, n_a, n) if radius_major else (2, n_a, n, n_p)
+    out = np.empty(shape, np.float32)
+    kernels.polar_maps(
+        np.ascontiguousarray(cx, np.float32),
+        np.ascontiguousarray(cy, np.float32),
+        np.ascontiguousarray(radii, np.float32),
+        _radial_fracs(n_p, params.l_ignored_frac),
+        cos_t,
+        sin_t,
+        radius_major,
+        out,
+    )
+    return out
 
 
 def _inside(map_x: np.ndarray, map_y: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -139,17 +167,6 @@ def unwrap(
     )
 
 
-def _map_pair(cos_t: np.ndarray, sin_t: np.ndarray, r: np.ndarray, centre_xy: np.ndarray) -> np.ndarray:
-    """``[cx + cos_t * r, cy + sin_t * r]`` (float32, broadcast) as one array with a leading axis of 2.
-
-    One product over a stacked (cos, sin) and one in-place add: the same float32 operations per element as
-    two separate expressions, in about half the time (one iteration over both maps, one fewer temporary).
-    ``centre_xy`` has the leading axis 2 and broadcasts against the product."""
-    m = np.multiply(np.stack([cos_t, sin_t]), r[None])
-    m += centre_xy
-    return m
-
-
 def unwrap_stack(
     image: np.ndarray,
     centers_xy: np.ndarray,
@@ -186,12 +203,7 @@ def unwrap_stack(
         sl = slice(start, min(n, start + per_call))
         k = sl.stop - sl.start
         # (2, A, k * P): x and y of the samples of disc i side by side along the columns
-        mxy = _map_pair(
-            cos_t[:, None],
-            sin_t[:, None],
-            r[sl].reshape(1, k * n_p),
-            np.repeat(centre_xy[:, None, sl], n_p, axis=2),
-        )
+        mxy = _polar_maps(cx[sl], cy[sl], radii[sl], params, radius_major=False).reshape(2, n_a, k * n_p)
         res = cv2.remap(
             image, mxy[0], mxy[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
         )
@@ -212,10 +224,7 @@ def unwrap_rays(
     centers = np.asarray(centers_xy, dtype=np.float64).reshape(-1, 2)
     radii = np.asarray(radii_px, dtype=np.float64).reshape(-1)
     n, n_a, n_p = len(centers), params.n_angles, params.n_pixels
-    cos_t, sin_t = _unit_rays(n_a)
-    # (P, n), C-ordered so that every product below is written in the remap map's own order
-    r = _radial_fracs(n_p, params.l_ignored_frac)[:, None] * radii.astype(np.float32)[None, :]
-    centre_xy = centers.T.astype(np.float32)  # (2, n)
+    cx, cy = centers.T.astype(np.float32)
     # OpenCV needs each side of the map < 32767: discs in chunks (one call up to 1023 discs of 32 rays).
     per_call = max(1, 32766 // n_a)
     out = np.empty((n_p, n_a, n), image.dtype) if n > per_call or n == 0 else None
@@ -223,10 +232,7 @@ def unwrap_rays(
         sl = slice(start, min(n, start + per_call))
         k = sl.stop - sl.start
         # (2, P, A, k): x and y of sample p of ray a of disc i
-        mxy = _map_pair(
-            cos_t[None, :, None], sin_t[None, :, None], r[:, None, sl], centre_xy[:, None, None, sl]
-        )
-        mx, my = mxy.reshape(2, n_p, n_a * k)
+        mx, my = _polar_maps(cx[sl], cy[sl], radii[sl], params, radius_major=True).reshape(2, n_p, n_a * k)
         res = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         if out is None:
             return res.reshape(n_p, n_a, k)
