@@ -153,6 +153,18 @@ static void edge_pass(const uint8_t *restrict row, const uint8_t *restrict prev,
     }
 }
 
+/* The grey level a uint8 sample v must not exceed to be at or below the level t (v <= t): t's floor,
+ * clamped to [-1, 255]; -1 (no sample) for a negative or NaN t. The clamp comes before the conversion,
+ * which is undefined for a float outside int16 or NaN. */
+static int16_t at_or_below(float t)
+{
+    if (!(t >= 0.0f))
+        return -1;
+    if (t >= 255.0f)
+        return 255;
+    return (int16_t)floorf(t);
+}
+
 static int check_len(const Py_buffer *b, Py_ssize_t items, Py_ssize_t itemsize, const char *name)
 {
     if (b->len != items * itemsize) {
@@ -203,9 +215,12 @@ static PyObject *fit_concentric(PyObject *self, PyObject *args)
                           &r0b, &fb, &cb, &snb, &threshold, &ob, &gb))
         return NULL;
     PyObject *result = NULL;
-    if (n_samp < 2 || n_rays < 4 || n_rays > MAX_RAYS || n < 0 || h < 1 || w < 1) {
-        PyErr_Format(PyExc_ValueError, "fit_concentric: bad shape (%d samples, %d rays, %d washers, %d x %d)",
-                     n_samp, n_rays, n, w, h);
+    /* n_samp <= 32767: the edge indices are int16 (so that the edge pass below runs in SIMD lanes); checked
+     * first, so that the byte counts below cannot overflow. */
+    if (n_samp < 2 || n_samp > 32767 || n_rays < 4 || n_rays > MAX_RAYS || n < 0 || h < 1 || w < 1) {
+        PyErr_Format(PyExc_ValueError,
+                     "fit_concentric: bad shape (%d samples (2..32767), %d rays (4..%d), %d washers, %d x %d)",
+                     n_samp, n_rays, MAX_RAYS, n, w, h);
         goto done;
     }
     const Py_ssize_t n_all = (Py_ssize_t)n_rays * n;
@@ -225,15 +240,10 @@ static PyObject *fit_concentric(PyObject *self, PyObject *args)
     const int A = n_rays, mid = n_rays / 2;
     const double dstep = frac[1] - frac[0];
     const float t_frame = (float)threshold;
-    double tf_floor = floor((double)t_frame);
-    const int tf = tf_floor < 0 ? 0 : (tf_floor > 255 ? 255 : (int)tf_floor);
+    const int16_t tf = at_or_below(t_frame);
 
-    /* Per ray (j = a * n + i): darkest sample, then as int16 (n_samp <= 32767, so the edge pass below runs
-     * in SIMD lanes): the samples on the image, the half level's whole part and the three edge indices. */
-    if (n_samp > 32767) {
-        PyErr_Format(PyExc_ValueError, "fit_concentric: %d samples per ray, at most 32767", n_samp);
-        goto done;
-    }
+    /* Per ray (j = a * n + i): darkest sample, then as int16: the samples on the image, the half level's
+     * whole part and the three edge indices. */
     uint8_t *ray_min = PyMem_RawMalloc((size_t)n_all + 1);
     int16_t *edges = PyMem_RawMalloc(sizeof(int16_t) * (5 * (size_t)n_all + 1));
     float *t_half = PyMem_RawMalloc(sizeof(float) * ((size_t)n + 1));
@@ -269,7 +279,7 @@ static PyObject *fit_concentric(PyObject *self, PyObject *args)
         const float hole = (float)rank_u8(first, A, mid);
         t_half[i] = hole - ring > 20.0f ? 0.5f * (hole + ring) : t_frame;
         for (int a = 0; a < A; a++)
-            th[(Py_ssize_t)a * n + i] = (int16_t)floorf(t_half[i]);
+            th[(Py_ssize_t)a * n + i] = at_or_below(t_half[i]);
     }
     /* Rays of a washer near the edge leave the image: only their samples on it count. */
     for (int i = 0; i < n; i++) {
@@ -285,8 +295,7 @@ static PyObject *fit_concentric(PyObject *self, PyObject *args)
         k_dark[j] = k_bright[j] = k_half[j] = -1;
     for (int k = 0; k < n_samp; k++) {
         const uint8_t *row = s + (Py_ssize_t)k * n_all;
-        edge_pass(row, k > 0 ? row - n_all : row, kin, th, k_dark, k_bright, k_half, n_all, (int16_t)k,
-                  (int16_t)tf);
+        edge_pass(row, k > 0 ? row - n_all : row, kin, th, k_dark, k_bright, k_half, n_all, (int16_t)k, tf);
     }
     double x[2 * MAX_RAYS], y[2 * MAX_RAYS], b[2 * MAX_RAYS], base[2 * MAX_RAYS], w[2 * MAX_RAYS];
     double dist[2 * MAX_RAYS], resid[2 * MAX_RAYS], tmp[2 * MAX_RAYS], r_half[MAX_RAYS];
@@ -435,7 +444,7 @@ static void unite(int32_t *parent, int32_t a, int32_t b)
 static int next_byte(const uint8_t *row, int x, int w, int want_set)
 {
     const __m128i zero = _mm_setzero_si128();
-    while (x + 16 <= w) {
+    while (w - x >= 16) { /* not x + 16 <= w: that overflows for a row of nearly INT_MAX bytes */
         __m128i v = _mm_loadu_si128((const __m128i *)(row + x));
         unsigned is_zero = (unsigned)_mm_movemask_epi8(_mm_cmpeq_epi8(v, zero));
         unsigned hit = want_set ? (~is_zero & 0xFFFFu) : is_zero;
@@ -451,7 +460,7 @@ static int next_byte(const uint8_t *row, int x, int w, int want_set)
 static int next_byte(const uint8_t *row, int x, int w, int want_set)
 {
     const uint64_t lo7 = 0x7F7F7F7F7F7F7F7FULL;
-    while (x + 8 <= w) {
+    while (w - x >= 8) {
         uint64_t v;
         memcpy(&v, row + x, 8);
         /* high bit of each byte set exactly where that byte of v is non-zero */
@@ -518,6 +527,13 @@ static PyObject *component_table(PyObject *self, PyObject *args)
     Comp *comps = NULL;
     if (h < 1 || w < 1 || mb.len != (Py_ssize_t)h * w) {
         PyErr_Format(PyExc_ValueError, "component_table: %zd bytes for a %d x %d mask", mb.len, h, w);
+        goto done;
+    }
+    /* Areas are int32 in the table (as in OpenCV's CV_32S statistics), and so are the run indices below:
+     * a mask with more pixels could give a component an area, or the mask more runs, than they hold. */
+    if ((Py_ssize_t)h * w > INT32_MAX) {
+        PyErr_Format(PyExc_ValueError, "component_table: a %d x %d mask has more than %d pixels", w, h,
+                     INT32_MAX);
         goto done;
     }
     const uint8_t *mask = mb.buf;
@@ -603,7 +619,7 @@ static PyObject *component_table(PyObject *self, PyObject *args)
             const Run *u = runs + r;
             const int64_t len = u->x1 - u->x0 + 1;
             c->area += len;
-            c->sum_x += len * (u->x0 + u->x1) / 2; /* x0 + ... + x1; len * (x0 + x1) is even */
+            c->sum_x += len * ((int64_t)u->x0 + u->x1) / 2; /* x0 + ... + x1; len * (x0 + x1) is even */
             c->sum_y += len * u->y;
             if (u->x0 < c->left)
                 c->left = u->x0;
@@ -711,8 +727,14 @@ static PyObject *polar_maps(PyObject *self, PyObject *args)
         return NULL;
     PyObject *result = NULL;
     const Py_ssize_t n = rb.len / 4, P = fb.len / 4, A = cb.len / 4;
+    /* The output holds 2 n P A floats: compared by division, since the product can overflow Py_ssize_t
+     * (and then match a short buffer). */
+    const Py_ssize_t pairs = ob.len / 8;
+    const int out_ok = (n == 0 || P == 0 || A == 0)
+                           ? ob.len == 0
+                           : ob.len % 8 == 0 && pairs % n == 0 && pairs / n % P == 0 && pairs / n / P == A;
     if (xb.len != rb.len || yb.len != rb.len || sb.len != cb.len || rb.len % 4 || fb.len % 4 || cb.len % 4 ||
-        ob.len != 2 * n * P * A * 4) {
+        !out_ok) {
         PyErr_SetString(PyExc_ValueError, "polar_maps: buffer sizes do not match (n,) (P,) (A,) and (2, ...)");
         goto done;
     }

@@ -319,12 +319,16 @@ def _fit_circles(
     out_c, out_r, out_h, ok = centers.copy(), radii0.copy(), np.full(n, np.nan), np.zeros(n, bool)
     if n == 0:
         return out_c, out_r, out_h, ok
+    if gray.dtype != np.uint8:  # the compiled loop reads the rays' samples as bytes
+        raise ValueError(f"_fit_circles: expected a uint8 grey image, got {gray.dtype}")
+    # In the estimates' own precision (float32 estimates scan float32 radii), then float64 for the loop.
     r_scan = 1.3 * radii0
     step_px = 0.7
     # Rays start at 0.3 r0: debris lying in the hole (closer to the centre than any star washer's hole
     # edge, id/od >= 0.4) would otherwise be taken for the hole edge on every ray.
     start_frac = 0.3
-    n_samp = min(max(math.ceil(float(r_scan.max()) * (1 - start_frac) / step_px), 8), 400)
+    # Clipped before the conversion: an infinite estimate scans the most samples.
+    n_samp = int(np.clip(np.ceil(r_scan.max() * (1 - start_frac) / step_px), 8, 400))
     params = PolarParams(n_angles=_N_RAYS, n_pixels=n_samp, l_ignored_frac=start_frac)
     s = unwrap_rays(gray, centers, r_scan, params)  # (K, A, n) uint8: sample k of ray a of washer i
     frac = _fit_fracs(n_samp, start_frac)
@@ -343,7 +347,7 @@ def _fit_circles(
         np.ascontiguousarray(centers, np.float64),
         h,
         w,
-        r_scan,
+        np.ascontiguousarray(r_scan, np.float64),
         np.ascontiguousarray(radii0, np.float64),
         frac,
         cos_t,
