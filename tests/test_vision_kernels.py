@@ -74,6 +74,25 @@ def test_the_component_table_of_masks_with_the_most_runs():
     _same_table(dots)
 
 
+def test_a_mask_of_another_dtype_is_foreground_where_it_is_non_zero():
+    """The mask was cast to uint8, which turned 256 and 0.5 into background."""
+    mask = np.array([[256, 0, 1, 0], [0, 0, 0, 0], [-512, 0, 0, 3]], np.int16)
+    expect = ref.component_table_reference((mask != 0).astype(np.uint8))
+    assert len(expect) == 4
+    for m in (mask, mask.astype(np.float64) / 1024, mask.astype(np.int64).T.copy().T):
+        assert np.array_equal(component_table(m), ref.component_table_reference((m != 0).astype(np.uint8)))
+    assert np.array_equal(component_table(mask != 0), expect)
+
+
+def test_block_means_refuse_what_opencvs_area_downscale_refuses():
+    """An int8 image was read as bytes (-1 as 255); cv2.resize has no area path for it."""
+    img = np.full((8, 8), -1, np.int8)
+    with pytest.raises(cv2.error):
+        ref.flatten_downscale_reference(img)
+    with pytest.raises(ValueError, match="uint8"):
+        vi._block_mean4(img)
+
+
 def _run_isolated(code: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=120

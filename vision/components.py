@@ -29,6 +29,9 @@ TABLE_DTYPE = np.dtype(
 
 def component_table(mask: np.ndarray) -> np.ndarray:
     """The component table of a 2-D mask (non-zero = foreground), a structured array of ``TABLE_DTYPE``."""
+    mask = np.asarray(mask)
+    if mask.dtype != np.uint8 and mask.dtype != np.bool_:
+        mask = mask != 0  # a cast to uint8 would drop 256 or 0.5, which are non-zero
     mask = np.ascontiguousarray(mask, dtype=np.uint8)
     if mask.ndim != 2 or mask.size == 0:
         raise ValueError(f"component_table: expected a non-empty 2-D mask, got shape {mask.shape}")

@@ -289,6 +289,8 @@ def _block_mean4(src: np.ndarray) -> np.ndarray:
     exact 4x downscale of a uint8 image (same bytes, tested), in a few times less time: OpenCV's
     integer-factor area path is vectorised only for a factor of 2 (``vision/_kernels.c``). Needs both sides
     divisible by 4."""
+    if src.dtype != np.uint8:  # the compiled loop reads bytes; cv2.resize's area path, its oracle, too
+        raise ValueError(f"_block_mean4: expected a uint8 image, got {src.dtype}")
     h, w = src.shape
     out = np.empty((h // 4, w // 4), np.uint8)
     kernels.block_mean4(np.ascontiguousarray(src), h, w, out)
