@@ -256,6 +256,7 @@ class CellController:
         timed = Devices(*(_Timed(d, self.core.counts, self._on_motion) for d in devices.all()))
         timed.robot = self.interlocks.guard(timed.robot, "robot")
         timed.feeder = self.interlocks.guard(timed.feeder, "feeder")
+        timed.io = self.interlocks.guard(timed.io, "io")
         self.devices = timed
         self.raw_devices = devices
         self.vision = vision

@@ -8,6 +8,7 @@ The decisions are ``cell.core.interlocks`` (pure); this module does the reading 
   ``on_close(trip)`` when it closes (edges).
 * :class:`MotionGuard` wraps a device: every motion method (``MOTION_METHODS``) first checks the snapshot,
   re-reads a source older than one poll period, and raises ``InterlockOpen`` instead of sending.
+  :class:`InputTap` wraps the I/O device: the runner's own input reads (part present) update the snapshot too.
 * :class:`InterlockSupervisor` is what a runner holds: the monitor and guard for its devices, the alarms raised
   at once on a trip, and the PackML reaction applied when the runner calls :meth:`~InterlockSupervisor.react`
   at a safe point.
@@ -84,12 +85,19 @@ class InterlockMonitor:
     async def read(self, group: str) -> Snapshot:
         """Read one group now (raises the device's error) and update the snapshot and the edges."""
         if group == "io":
-            values = io_values(await self.io.read_inputs())
+            self.observe_io(await self.io.read_inputs())
         else:
-            values = robot_values(await self.robot.state())
+            self._observe(group, robot_values(await self.robot.state()))
+        return self.snapshot
+
+    def observe_io(self, inputs) -> None:
+        """An inputs reading, the monitor's own or one the runner made (its part-present checks): the
+        snapshot and the edges follow it at once, so that a door seen open by any read stops the next motion."""
+        self._observe("io", io_values(inputs))
+
+    def _observe(self, group: str, values) -> None:
         self.reads[group] += 1
         self._update(self.snapshot.with_group(group, values, self.clock()))
-        return self.snapshot
 
     async def fresh(self) -> Snapshot:
         """The snapshot with every group read within one poll period (stale groups are read now)."""
@@ -192,6 +200,27 @@ class MotionGuard:
         return guarded
 
 
+class InputTap:
+    """The I/O device of the runner: every ``read_inputs`` result also goes to the monitor
+    (:meth:`InterlockMonitor.observe_io`). Without it, a reading taken for the part-present check that saw the
+    door open would leave the snapshot at its older, closed reading, and the guard would let a motion start
+    within the poll period."""
+
+    def __init__(self, device, monitor: InterlockMonitor) -> None:
+        self._device = device
+        self._monitor = monitor
+        self.name = getattr(device, "name", type(device).__name__)
+
+    def __getattr__(self, item):
+        return getattr(self._device, item)
+
+    async def read_inputs(self):
+        inputs = await self._device.read_inputs()
+        if "io" in self._monitor.settings.groups():
+            self._monitor.observe_io(inputs)
+        return inputs
+
+
 class InterlockSupervisor:
     """The interlocks of one runner.
 
@@ -229,7 +258,10 @@ class InterlockSupervisor:
         machine.add_listener(self._on_state_change)
 
     def guard(self, device, role: str):
-        """``device`` wrapped by the motion guard when ``role`` (``robot``/``feeder``) has motion methods."""
+        """``device`` wrapped by the motion guard when ``role`` (``robot``/``feeder``) has motion methods, and
+        the ``io`` device by the input tap (its readings update the snapshot)."""
+        if role == "io":
+            return InputTap(device, self.monitor)
         motions = MOTION_METHODS.get(role)
         return MotionGuard(device, self.monitor, motions) if motions else device
 

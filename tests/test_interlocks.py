@@ -37,7 +37,7 @@ from cell.core.interlocks import (
     robot_values,
 )
 from cell.errors import ConfigError
-from cell.interlock_monitor import InterlockMonitor, MotionGuard
+from cell.interlock_monitor import InputTap, InterlockMonitor, MotionGuard
 from cell.packml import Command, CommandRefused, State
 from cell.plan import plan_for_cell
 from cell.recipe import load_recipe
@@ -205,6 +205,31 @@ class FakeClock:
 
     def __call__(self) -> float:
         return self.t
+
+
+def test_a_door_seen_open_by_the_part_present_read_stops_the_next_motion_at_once(sim_devices):
+    """The runner's own input reads feed the snapshot (InputTap): a door that opens just before the part
+    check (fault matrix row io/door_open/palletize: it opened at that read) must stop the release motion even
+    though the monitor's last poll, still within its period, saw it closed."""
+    twin, d = sim_devices.twin, sim_devices.devices
+    events: list[tuple[str, str]] = []
+    clock = FakeClock()
+    mon = InterlockMonitor(
+        d.io, d.robot, InterlockSettings(), on_trip=lambda t: events.append(("open", t.name)), clock=clock
+    )
+    robot = MotionGuard(d.robot, mon, frozenset({"move_to"}))
+    io = InputTap(d.io, mon)
+
+    async def scenario():
+        await mon.fresh()
+        twin.door_closed = False
+        inputs = await io.read_inputs()  # the part-present check, at the same instant
+        assert inputs.door_closed is False and events == [("open", "door")]
+        with pytest.raises(InterlockOpen, match="door open"):
+            await robot.move_to(Pose(300.0, -200.0, 200.0))
+        assert d.robot.moves == 0 and mon.reads == {"io": 2, "robot": 1}
+
+    asyncio.run(scenario())
 
 
 def test_monitor_reports_edges_and_the_guard_refuses_before_sending(sim_devices):
