@@ -100,7 +100,7 @@ async def start_control_server(
                 writer.write((json.dumps(reply) + "\n").encode())
                 await writer.drain()
         except (ConnectionError, OSError, ValueError):  # ValueError: a line over the reader's limit
-            pass
+            pass  # the peer went away or overran the line limit: this connection ends, the server goes on
         finally:
             writer.close()
 

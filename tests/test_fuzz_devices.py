@@ -307,7 +307,7 @@ async def _ask_modbus(reply_for) -> IOInputs:
                 await writer.drain()
             await reader.read(1)  # keep the connection open until the client gives up
         except (ConnectionError, OSError):
-            pass
+            pass  # the client under test hung up: this fuzzed connection is over
         finally:
             writer.close()
 

@@ -236,3 +236,19 @@ def test_the_fit_refuses_more_samples_than_its_int16_indices_hold_before_sizing_
     args = [b"", big, 256, big, one, 100, 100, one, one, one, one, one, 100.0, out, np.empty(1, np.uint8)]
     with pytest.raises(ValueError, match="bad shape"):
         kernels.fit_concentric(*args)
+
+
+def test_a_checkout_whose_extension_was_never_built_says_how_to_build_it():
+    """Without the compiled module the vision's import fails with the one line naming what to run, not a
+    bare "cannot import name" from deep inside identify."""
+    code = (
+        "import sys\n"
+        "sys.modules['vision._kernels'] = None  # as if setup.py never compiled vision/_kernels.c\n"
+        "try:\n"
+        "    import vision.identify\n"
+        "except ImportError as exc:\n"
+        "    print(exc)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "vision/_kernels.c is not compiled" in done.stdout and "scripts/setup.sh" in done.stdout

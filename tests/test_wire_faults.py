@@ -44,10 +44,10 @@ class _Twin:
         return True
 
     def robot_at(self, pose) -> None:
-        pass
+        pass  # where the arm is does not matter to the step inference under test
 
     def robot_gripper(self, open_, pose) -> None:
-        pass
+        pass  # nor does the gripper
 
 
 # --------------------------------------------------------------------------------------- inferred steps

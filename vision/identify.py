@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -58,7 +57,7 @@ import numpy as np
 from vision import kernels
 from vision.components import component_table
 from vision.errors import VisionInputError
-from vision.polar import PolarParams, unwrap_rays, unwrap_stack
+from vision.polar import PolarParams, radial_fractions, unit_rays, unwrap_rays, unwrap_stack
 from vision.records import frozen_records
 from vision.stages import Stages
 
@@ -333,11 +332,11 @@ def _fit_circles(
     n_samp = int(np.clip(np.ceil(r_scan.max() * (1 - start_frac) / step_px), 8, 400))
     params = PolarParams(n_angles=_N_RAYS, n_pixels=n_samp, l_ignored_frac=start_frac)
     s = unwrap_rays(gray, centers, r_scan, params)  # (K, A, n) uint8: sample k of ray a of washer i
-    frac = _fit_fracs(n_samp, start_frac)
+    frac = radial_fractions(n_samp, start_frac)
     # The edge search and the fit run per washer in vision/_kernels.c (the arithmetic of
     # tests/vision_reference.py), on the samples of each ray that lie on the image (a washer near the edge
     # has rays leaving it); it writes the centre offset, the tip and the hole radius.
-    cos_t, sin_t = _fit_rays()
+    cos_t, sin_t = unit_rays(_N_RAYS)
     fit = np.empty((n, 4))
     good = np.empty(n, np.uint8)
     h, w = gray.shape[:2]
@@ -364,23 +363,6 @@ def _fit_circles(
     out_h[good] = fit[good, 3]
     ok[good] = True
     return out_c, out_r, out_h, ok
-
-
-@lru_cache(maxsize=8)
-def _fit_fracs(n_samp: int, start_frac: float) -> np.ndarray:
-    """Sample radii of the fit's rays as fractions of the scan radius (float64, read-only)."""
-    frac = start_frac + np.arange(n_samp) * ((1.0 - start_frac) / n_samp)
-    frac.flags.writeable = False
-    return frac
-
-
-@lru_cache(maxsize=1)
-def _fit_rays() -> tuple[np.ndarray, np.ndarray]:
-    """cos and sin of the fit's ray angles, (A,) float64 (read-only)."""
-    theta = np.arange(_N_RAYS) * (2 * np.pi / _N_RAYS)
-    cos_t, sin_t = np.cos(theta), np.sin(theta)
-    cos_t.flags.writeable = sin_t.flags.writeable = False
-    return cos_t, sin_t
 
 
 def _touching(centers: np.ndarray, radii: np.ndarray, margin_px: float) -> np.ndarray:
@@ -516,7 +498,6 @@ def identify(
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, ker)
     lap("threshold")
     table = component_table(mask)
-    n_labels = len(table) + 1
     lap("labelling")
     if len(table) == 0:
         return Identification(float(thr), (), 0, table, (h, w))
@@ -643,7 +624,7 @@ def identify(
     )
     clusters = find_clusters(table, params, ref_area, single | border_piece, merged, at_border)
     lap("result")
-    return Identification(float(thr), washers, int(n_labels - 1), table, (h, w), clusters)
+    return Identification(float(thr), washers, len(table), table, (h, w), clusters)
 
 
 def _no_lap(name: str) -> None:

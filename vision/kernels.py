@@ -5,7 +5,7 @@ from __future__ import annotations
 
 try:
     from vision._kernels import block_mean4, component_table, fit_concentric, polar_maps
-except ImportError as exc:  # pragma: no cover - only without a build
+except ImportError as exc:  # a checkout whose extension was never built (tested)
     raise ImportError(
         "vision/_kernels.c is not compiled: install the package (sh scripts/setup.sh, or "
         "pip install -e . with gcc and the Python headers)"

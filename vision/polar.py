@@ -70,20 +70,37 @@ class PolarImage:
 
 
 @lru_cache(maxsize=64)
-def _unit_rays(n_angles: int) -> tuple[np.ndarray, np.ndarray]:
-    """cos and sin of the ray angles, float32 (n_angles,). Cached: every frame uses the same few grids."""
+def unit_rays(n_angles: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of the ray angles ``theta_i = i * 2 pi / n_angles``, float64 (n_angles,), read-only.
+    Cached: every frame uses the same few grids. The one formula of the ray directions (the unwraps take
+    them as float32, the centre fit of ``vision.identify`` as they are)."""
     theta = np.arange(n_angles, dtype=np.float64) * (2.0 * math.pi / n_angles)
-    cos_t, sin_t = np.cos(theta).astype(np.float32), np.sin(theta).astype(np.float32)
-    cos_t.flags.writeable = False
-    sin_t.flags.writeable = False
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
+    cos_t.flags.writeable = sin_t.flags.writeable = False
+    return cos_t, sin_t
+
+
+@lru_cache(maxsize=64)
+def radial_fractions(n_pixels: int, l_ignored_frac: float) -> np.ndarray:
+    """Sample radii as fractions of the outer radius, ``l + j (1 - l) / n_pixels`` (module conventions),
+    float64 (n_pixels,), read-only: the one formula of the radial grid."""
+    frac = l_ignored_frac + np.arange(n_pixels, dtype=np.float64) * ((1.0 - l_ignored_frac) / n_pixels)
+    frac.flags.writeable = False
+    return frac
+
+
+@lru_cache(maxsize=64)
+def _unit_rays(n_angles: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`unit_rays` as float32, the precision of the sampling maps."""
+    cos_t, sin_t = (v.astype(np.float32) for v in unit_rays(n_angles))
+    cos_t.flags.writeable = sin_t.flags.writeable = False
     return cos_t, sin_t
 
 
 @lru_cache(maxsize=64)
 def _radial_fracs(n_pixels: int, l_ignored_frac: float) -> np.ndarray:
-    """Sample radii as fractions of the outer radius, float32 (n_pixels,) (see the module conventions)."""
-    frac = l_ignored_frac + np.arange(n_pixels, dtype=np.float64) * ((1.0 - l_ignored_frac) / n_pixels)
-    out = frac.astype(np.float32)
+    """:func:`radial_fractions` as float32, the precision of the sampling maps."""
+    out = radial_fractions(n_pixels, l_ignored_frac).astype(np.float32)
     out.flags.writeable = False
     return out
 
@@ -188,12 +205,11 @@ def unwrap_stack(
     if n == 0:
         return out, np.zeros(0, bool)
     cos_t, sin_t = _unit_rays(n_a)
-    r = radii.astype(np.float32)[:, None] * _radial_fracs(n_p, params.l_ignored_frac)[None, :]  # (n, P)
-    centre_xy = centers.T.astype(np.float32)  # (2, n)
-    cx, cy = centre_xy
+    cx, cy = centers.T.astype(np.float32)
     h, w = image.shape[:2]
-    # The disc region is convex: a ray is inside when its first and last samples are.
-    ends = r[:, [0, -1]]  # (n, 2)
+    # The disc region is convex: a ray is inside when its first and last samples are (their radii, (n, 2),
+    # are the float32 products the maps use).
+    ends = radii.astype(np.float32)[:, None] * _radial_fracs(n_p, params.l_ignored_frac)[[0, -1]][None, :]
     ex = cx[:, None, None] + cos_t[None, :, None] * ends[:, None, :]
     ey = cy[:, None, None] + sin_t[None, :, None] * ends[:, None, :]
     valid = ((ex >= 0) & (ey >= 0) & (ex <= w - 1) & (ey <= h - 1)).reshape(n, -1).all(axis=1)
