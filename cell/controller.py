@@ -764,6 +764,13 @@ class CellController:
             if action is None or isinstance(action, Place | Reject):
                 self._unsuspend("cleared by the operator")
                 return
+            if isinstance(action, Suspend) and action.code != self.active_alarm:
+                # what blocks the cell has changed (the slot an answer confirmed occupied was the pallet's
+                # last): the alarm says what is needed now, or nobody would know what to do
+                self._clear_alarm()
+                self._suspend_reason = action.reason
+                self._alarm(action.code, "warning", action.message)
+                return
             await self._wait_command(0.05)
             return
         # starved: try to dispense again now and then; unsuspend as soon as washers show up

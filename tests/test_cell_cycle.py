@@ -17,7 +17,7 @@ import pytest
 from adapters.errors import DeviceFault
 from cell.config import load_config
 from cell.packml import TRANSITIONS, Command, CommandRefused, State
-from cell.recipe import load_recipe
+from cell.recipe import derive_recipe, load_recipe
 from cell.session import open_session
 from cell.strategy import Action, FeederCounts
 from cell.trace import TraceDB
@@ -615,3 +615,39 @@ def test_door_opened_between_release_and_depart_is_reconciled_on_unhold(cell_fil
     with TraceDB(s.db_path, readonly=True) as db:
         outcomes = [i.outcome for i in db.intents()]
     assert "asked" in outcomes and None not in outcomes
+
+
+def test_an_answer_that_fills_the_pallet_asks_for_the_exchange(cell_files, tmp_path):
+    """The slot of an unconfirmed placement was the pallet's last free one: once the operator says it is
+    occupied, the cell stays suspended for a full pallet and says so (PALLET_FULL), not silently."""
+    cfg, path, recipe = cell_files
+    two_slots = derive_recipe(recipe, ["pallet.rows=1", "pallet.cols=2"])
+    s = session((cfg, path, two_slots), tmp_path, 4)
+    s.controller.operator = None
+    io, twin = s.sim.devices.io, s.sim.twin
+    read, fired = io.read_inputs, []
+
+    async def read_inputs():  # the read confirming the second washer on the pallet fails
+        if not fired and len(twin.pallet_contents()) == 2:
+            fired.append(True)
+            raise DeviceFault(io.name, "Modbus exception 4 (device failure)", code="MODBUS_4")
+        return await read()
+
+    io.read_inputs = read_inputs
+
+    async def scenario(c):
+        await until(c, lambda c: c.state == State.ABORTED)
+        await clear_reset_start(c)
+        (q,) = c.questions
+        await until(c, lambda c: c.state == State.SUSPENDED and c.active_alarm == "PLACE_UNCONFIRMED", 60)
+        # the unconfirmed slot is the second of two: the true answer, yes, fills the pallet
+        assert len(c.pallet.occupied) == 1 and (q.pallet_id, *q.slot) in twin.pallet_contents()
+        c.answer(q.part_id, True, source="console")
+        await until(c, lambda c: c.active_alarm == "PALLET_FULL", 10)
+        assert c.state == State.SUSPENDED
+        twin.exchange_pallet()
+        c.pallet_exchanged(source="console")
+
+    assert run(s, scenario) == State.COMPLETE
+    books, parts = check_books(s)
+    assert len(parts) == 4

@@ -50,6 +50,8 @@ if (!f) return '#' + b.id;
 const form = (f.dataset.form || '?' + f.getAttribute('action')) + (f.dataset.where ? '[' + f.dataset.where + ']' : '');
 return form + ' ' + (b.name || '') + '=' + (b.value || '');
 """
+TEXT_JS = "const e = document.getElementById(arguments[0]); return e ? e.innerText.trim() : ''"
+CLEAR_FLASH_JS = "document.getElementById('flash').textContent = ''"
 IMAGES_JS = "return [...document.images].map(i => i.complete && i.naturalWidth > 0)"
 #: Boxes of the controls (buttons, text inputs, links) and of the elements that must be above the fold.
 BOXES_JS = """
@@ -96,42 +98,54 @@ class Operator:
         wait(self.d, lambda: self.d.find_elements("id", "state"), what=f"the {page} page")
         self.look()
 
-    def click(self, what: str) -> None:
-        """Click the button ``what`` (an id, or a CSS selector) once it is shown and enabled; a live update may
-        replace it meanwhile, so it is looked up again until the click went to a live element."""
+    def click(self, what: str, *, unless=None, timeout_s: float = 20.0) -> bool:
+        """Click the button ``what`` (an id, or a CSS selector) once it is shown and enabled; False (no click)
+        if ``unless()`` comes true first."""
         self.look()
+        by = "css selector" if what[0] in "#[" or " " in what else "id"
 
         def find_and_click():
-            by = "css selector" if what[0] in "#[" or " " in what else "id"
+            if unless is not None and unless():
+                return "not clicked"
             el = self.d.find_element(by, what)
             if not (el.is_displayed() and el.is_enabled()):
                 return False
             identity = self.d.execute_script(IDENTITY_JS, el)
             el.click()
             self.clicked.add(identity)
-            return True
+            return "clicked"
 
-        wait(self.d, find_and_click, what=f"{what} enabled")
+        return wait(self.d, find_and_click, timeout_s, what=f"{what} enabled") == "clicked"
+
+    def pallet_full(self) -> bool:
+        c = self.cell.controller
+        return c.state == State.SUSPENDED and c.active_alarm == "PALLET_FULL"
 
     def command(self, cmd: Command, then: State, timeout_s: float = 20.0) -> None:
-        """Click ``cmd`` and wait until the cell has entered ``then`` (a state it may leave at once, as Execute
-        for a Suspend when the pallet is full: the runner's own record says it was entered)."""
+        """Click ``cmd``, read the cell's reply, and wait until the cell has entered ``then`` (a state it may
+        leave at once, as Execute for a Suspend when the pallet is full: the runner's own record says it was
+        entered). A pallet that fills meanwhile is exchanged first, and the command given again, as an
+        operator would; any other refusal fails."""
         n = len(self.states)
         c = self.cell.controller
-        for attempt in (1, 2):
+        for _ in range(3):
+            if self.pallet_full():
+                self.exchange_pallet()
             if not self.d.find_elements("id", f"cmd-{cmd.label.lower()}"):
                 self.open("overview")  # the commands are there (a pallet exchange may have led elsewhere)
-            self.click(f"cmd-{cmd.label.lower()}")
-            try:
-                wait(self.d, lambda: then in self.states[n:], timeout_s / attempt,
-                     what=f"{cmd.label} -> {then.label} (cell in {c.state.label}, alarm {c.active_alarm}, "
-                          f"page says {self.flash()!r})")  # fmt: skip
-                return
-            except AssertionError:
-                # a click that a live update swallowed (the page still shows the last reply) is clicked again,
-                # as an operator would; a command the cell answered is not
-                if attempt == 2 or f"{cmd.label}:" in self.flash():
-                    raise
+            self.d.execute_script(CLEAR_FLASH_JS)
+            if not self.click(f"cmd-{cmd.label.lower()}", unless=self.pallet_full):
+                continue
+            reply = wait(
+                self.d, self.flash, timeout_s, what=f"the reply to {cmd.label} (cell in {c.state.label})"
+            )
+            if reply.startswith("refused") and self.pallet_full():
+                continue
+            assert reply == f"{cmd.label}: done", f"{cmd.label} answered {reply!r} in {c.state.label}"
+            wait(self.d, lambda: then in self.states[n:], timeout_s,
+                 what=f"{cmd.label} -> {then.label} (cell in {c.state.label}, alarm {c.active_alarm})")  # fmt: skip
+            return
+        raise AssertionError(f"{cmd.label}: the pallet filled at each try")
 
     def until(self, predicate, what: str, timeout_s: float = 60.0) -> None:
         """Wait for ``predicate()``, exchanging each pallet that fills meanwhile, as an operator would."""
@@ -158,7 +172,11 @@ class Operator:
         wait(self.d, lambda: state_on_page(self.d) == state.label, timeout_s, what=state.label)
 
     def flash(self) -> str:
-        return self.d.find_element("id", "flash").text
+        return self.text("flash")
+
+    def text(self, element_id: str) -> str:
+        """The text of ``element_id`` as the page holds it now (read in one step: no element to go stale)."""
+        return self.d.execute_script(TEXT_JS, element_id)
 
     def confirm(self, button_id: str, *, yes: bool) -> str:
         """Click a button that asks first; answer the question; the question's text."""
@@ -269,11 +287,6 @@ def _template_forms() -> set[str]:
 
 
 @pytest.mark.slow  # ~25 s of CPU: a shift through every control of the HMI
-@pytest.mark.xfail(
-    strict=False,
-    reason="known to fail in some runs since the HMI serves from its own thread: a click is sometimes not "
-    "taken, or a state is missed; open (the shift passes in other runs)",
-)
 def test_operator_runs_a_shift_from_the_browser_with_every_control(tmp_path, browser):
     small_pallet = derive_recipe(load_recipe("ka-real"), ["pallet.rows=2", "pallet.cols=3"])
     nobody_else = {"simulation": {"operator": False, "defect_rate": 0.5}}  # rejects come often
@@ -299,7 +312,7 @@ def test_operator_runs_a_shift_from_the_browser_with_every_control(tmp_path, bro
 
         for mode in (UnitMode.MAINTENANCE, UnitMode.MANUAL, UnitMode.PRODUCTION):
             op.click(f"mode-{mode.label.lower()}")
-            wait(browser, lambda m=mode: browser.find_element("id", "mode").text == m.label, what=mode.label)
+            wait(browser, lambda m=mode: op.text("mode") == m.label, what=mode.label)
             assert c.machine.mode == mode
 
         op.command(Command.RESET, State.IDLE)
@@ -332,19 +345,19 @@ def test_operator_runs_a_shift_from_the_browser_with_every_control(tmp_path, bro
         op.open("overview")
         wait(
             browser,
-            lambda: "PALLET_FULL" in browser.find_element("id", "alarm-badge").text,
+            lambda: "PALLET_FULL" in op.text("alarm-badge"),
             60,
             "PALLET_FULL",
         )
         op.sees_state(State.SUSPENDED)
-        badge = browser.find_element("id", "alarm-badge").text
+        badge = op.text("alarm-badge")
         assert "Pallet exchanged" in badge and "type" not in badge and "`" not in badge  # HMI words only
         commands = [f"cmd-{cmd.label.lower()}" for cmd in Command]
         _check_touch_layout(op, ["state", "alarm-badge", "active-alarms", *commands])
         op.click("#active-alarms button[value=ack]")
         wait(
             browser,
-            lambda: "acknowledged by hmi:operator" in browser.find_element("id", "active-alarms").text,
+            lambda: "acknowledged by hmi:operator" in op.text("active-alarms"),
         )
 
         # the pallet page: exchanging asks first; Cancel sends nothing
@@ -395,7 +408,7 @@ def test_operator_runs_a_shift_from_the_browser_with_every_control(tmp_path, bro
                     lambda: browser.execute_script(IMAGES_JS) == [True, True],
                     what="the camera images",
                 )
-                assert "Verdict:" in browser.find_element("id", "verdict").text
+                assert "Verdict:" in op.text("verdict")
             elif page == "lot":
                 assert browser.find_elements("css selector", "figure svg.chart")
         op.open("parts")

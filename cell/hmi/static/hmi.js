@@ -1,5 +1,5 @@
 // Live updates and commands of the washer-cell HMI. No framework: the server renders every fragment; this
-// replaces #status and #live with what /events pushes and posts the forms marked data-post without a reload.
+// brings #status and #live to what /events pushes and posts the forms marked data-post without a reload.
 // A button with data-confirm (an irreversible physical action) first asks its question in #confirm.
 "use strict";
 (function () {
@@ -8,13 +8,44 @@
   const dialog = document.getElementById("confirm");
   let pending = null;  // the form and button waiting for the operator's answer in #confirm
 
+  // Make the attributes of element `el` those of `want`.
+  function syncAttributes(el, want) {
+    for (const a of [...el.attributes]) if (!want.hasAttribute(a.name)) el.removeAttribute(a.name);
+    for (const a of [...want.attributes]) if (el.getAttribute(a.name) !== a.value) el.setAttribute(a.name, a.value);
+  }
+
+  // Make the children of `el` those of `want`, changing in place what is the same element at the same place
+  // (same tag and id): a button the operator is tapping stays the same button while a push updates the page,
+  // so no tap falls between an old button and its replacement.
+  function morph(el, want) {
+    const have = [...el.childNodes];
+    const wanted = [...want.childNodes];
+    wanted.forEach(function (w, i) {
+      const h = have[i];
+      if (h === undefined) {
+        el.appendChild(w);
+      } else if (h.nodeType !== w.nodeType || h.nodeName !== w.nodeName || (h.id || "") !== (w.id || "")) {
+        el.replaceChild(w, h);
+      } else if (h.nodeType === Node.ELEMENT_NODE) {
+        syncAttributes(h, w);
+        morph(h, w);
+      } else if (h.nodeValue !== w.nodeValue) {
+        h.nodeValue = w.nodeValue;
+      }
+    });
+    for (const h of have.slice(wanted.length)) el.removeChild(h);
+  }
+
   function connect() {
     const es = new EventSource("/events?page=" + encodeURIComponent(page));
     es.onmessage = function (e) {
       const parts = JSON.parse(e.data);
       for (const id in parts) {
         const el = document.getElementById(id);
-        if (el) el.innerHTML = parts[id];
+        if (!el) continue;
+        const want = document.createElement("template");
+        want.innerHTML = parts[id];
+        morph(el, want.content);
       }
       document.body.classList.remove("stale");
     };
