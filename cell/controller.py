@@ -303,6 +303,7 @@ class CellController:
         self._lot_started = resume
         self._active_alarm: tuple[str, int] | None = None
         self._trace_failed: tuple[TraceWriteFailed, float] | None = None  # a storage fault not yet traced
+        self._trace_retry_at = -1.0  # monotonic time of the last try to trace it (retry_trace_fault)
         self._announce_motion = self.restart_pending
         self._reconcile_pending = False
         self._halting: asyncio.Task | None = None  # a halt sent for a Hold, Stop or Abort
@@ -460,6 +461,9 @@ class CellController:
     async def _safe_point(self) -> None:
         self.interlocks.react()  # an open interlock holds or aborts the unit before anything else happens
         self._operator_actions()
+        if self._trace_failed is not None and self.machine.state not in (State.EXECUTE, State.HELD):
+            # Held waits for Unhold (Execute traces it); a Stop or Abort instead must not lose the alarm
+            self.retry_trace_fault()
         # One command per acting state: a command queued behind Reset waits until Resetting has finished.
         while not self._commands.empty() and self.machine.state not in ACTING_STATES:
             cmd, fut, source = self._commands.get_nowait()
@@ -747,6 +751,8 @@ class CellController:
 
     def end_lot(self, end_state: str) -> None:
         """Close the lot with the state the unit ended in (any but Complete, which Completing records)."""
+        self._trace_retry_at = -1.0
+        self.retry_trace_fault()  # the lot's alarms are complete before it closes
         if self._lot_started and self.machine.state != State.COMPLETE:
             self.trace.end_lot(self.settings.lot_id, end_state=end_state)
 
@@ -1158,6 +1164,22 @@ class CellController:
             self.machine.event("hold")
         if self.on_progress:
             self.on_progress(self)
+
+    def retry_trace_fault(self) -> bool:
+        """A storage fault not traced yet is traced now if the trace takes writes again (True: none left).
+        Tried at most once a second; the lot's end tries once more (:meth:`end_lot`)."""
+        if self._trace_failed is None:
+            return True
+        now = time.monotonic()
+        if now - self._trace_retry_at < 1.0:
+            return False
+        self._trace_retry_at = now
+        try:
+            self._trace_recovered()
+        except TraceWriteFailed as exc:
+            self._trace_fault(exc)  # still refused: kept for the next try (the alarm is not printed again)
+            return False
+        return True
 
     def _trace_recovered(self) -> None:
         """After Unhold: the kept writes are committed (else TraceWriteFailed again, and the unit holds again),

@@ -19,6 +19,7 @@ import os
 import shutil
 import sqlite3
 import subprocess
+import time
 import uuid
 from pathlib import Path
 
@@ -344,3 +345,46 @@ def test_a_storage_fault_mid_lot_holds_before_the_next_motion_and_unhold_complet
     assert len(alarms) == 1 and alarms[0].t_cleared is not None
     assert [p.n for p in parts] == list(range(1, len(parts) + 1)) and all(p.status == "done" for p in parts)
     assert books["pallet"] + books["reject_bin"] == len(parts) and books["floor"] == 0
+
+
+@pytest.mark.slow  # two in-process sessions of one lot: seconds
+def test_a_storage_fault_after_a_resume_is_traced_once_the_storage_is_back_even_if_stopped(
+    tmp_path, full, capsys
+):
+    """The lot is stopped and resumed; the resumed run finds the disk full, holds, and is stopped (not
+    unheld) once space is freed: the alarm still reaches the trace, once, raised at the fault."""
+    cfg, path = load_config("sim")
+    recipe = load_recipe("ka-real")
+    db = tmp_path / "cell.db"
+    rest = frozenset({State.COMPLETE, State.STOPPED})
+
+    async def stop_after(s, parts: int, fault: bool):
+        c = s.controller
+        task = asyncio.create_task(s.run(exit_states=rest))
+        if fault:
+            full.on = True  # from the resumed run's first write on
+            await _until(c, lambda c: c.state == State.HELD)
+            seen["held_alarm"] = c.active_alarm
+            full.on = False  # space freed; the operator stops the lot instead of unholding it
+        else:
+            await _until(c, lambda c: c.stats.parts_done >= parts)
+        await asyncio.wait_for(c.send(Command.STOP), 30)
+        return await asyncio.wait_for(task, 120)
+
+    seen: dict = {}
+    first = open_session(cfg, path, recipe, db_path=db, lot_id="LOT-R", parts=6)
+    assert asyncio.run(stop_after(first, 2, False)) == State.STOPPED
+    t_resumed = time.time()
+    resumed = open_session(cfg, path, recipe, db_path=db, lot_id="LOT-R", parts=6, resume=True)
+    assert asyncio.run(stop_after(resumed, 0, True)) == State.STOPPED
+    assert seen["held_alarm"] == "TRACE_WRITE_FAILED"
+    err = capsys.readouterr().err
+    assert len([line for line in err.splitlines() if line.startswith("alarm TRACE_WRITE_FAILED")]) == 1, err
+    with TraceDB(db, readonly=True) as trace:
+        alarms = [a for a in trace.alarms() if a.code == "TRACE_WRITE_FAILED"]
+        (lot,) = trace.lots()
+        assert trace.physical_state().open_intent is None
+    assert len(alarms) == 1, "the alarm of the resumed run never reached the trace"
+    assert alarms[0].lot_id == "LOT-R" and str(db) in alarms[0].message
+    assert t_resumed <= alarms[0].t_raised <= alarms[0].t_cleared
+    assert lot.end_state == "stopped"
