@@ -33,7 +33,7 @@ import sqlalchemy as sa
 import structlog
 
 from cell.errors import CellBusy, InputError
-from cell.trace_schema import leases
+from cell.trace.schema import leases
 
 log = structlog.get_logger("cell.cell_lock")
 
@@ -180,7 +180,7 @@ class CellHold:
     def _open_lease(self) -> None:
         """Write the lease into the local trace once that file exists (a first run creates it after the lock)."""
         from cell.trace import TraceDB
-        from cell.trace_engine import make_engine, parse_target
+        from cell.trace.engine import make_engine, parse_target
 
         local = Path(self._where.local_path)
         if self._conn is not None or not local.is_file():
@@ -220,7 +220,7 @@ class CellHold:
     def _take_server_lock(self) -> None:
         if not self._where.target.is_server or self._pg is not None:
             return
-        from cell.trace_engine import make_engine
+        from cell.trace.engine import make_engine
 
         if self._pg_engine is None:
             self._pg_engine = make_engine(self._where.target)
@@ -306,7 +306,7 @@ class CellHold:
 
 
 def hold_cell(where, what: str, *, lease: bool = False) -> CellHold:
-    """Hold the cell of ``where`` (a :class:`cell.cell_trace.CellTrace`) for ``what`` (``cell run``, ``cell lot
+    """Hold the cell of ``where`` (a :class:`cell.trace.where.CellTrace`) for ``what`` (``cell run``, ``cell lot
     pallet``), or raise :class:`CellBusy` naming the holder. ``lease``: take the controller's lease at once."""
     hold = CellHold(where, what)
     if lease:
@@ -330,7 +330,7 @@ def offline_action(where, what: str) -> Iterator[None]:
 
 def controller_lease(where) -> tuple[Holder, float] | None:
     """(holder, seconds since its heartbeat) of the lease in the cell's local trace, for readers (None: none)."""
-    from cell.trace_engine import make_engine, parse_target
+    from cell.trace.engine import make_engine, parse_target
 
     local = Path(where.local_path)
     if not local.is_file():

@@ -14,8 +14,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from adapters.protocols import Pose
 from cell.core import interlocks as il
+from cell.core.packml import Command
 from cell.errors import ConfigError
-from cell.packml import Command
 from cell.schema_errors import cross_error, format_validation_error
 from inputs.files import read_text_limited
 from inputs.yaml_text import MAX_CONFIG_BYTES, load_yaml_text

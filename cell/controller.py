@@ -1,6 +1,6 @@
 """The runner: performs what the workflow core (``cell.core.workflow``) decides, through the device protocols.
 
-One asyncio task owns the PackML machine (``cell.packml``), the devices and the core. In Execute it asks the
+One asyncio task owns the PackML machine (``cell.core.packml``), the devices and the core. In Execute it asks the
 core for the next action, performs it and feeds the result back; the core's step is mirrored in Execute's
 substate. While the robot carries a part to the inspection rig and the pallet, the next feeder image is taken
 and analysed in the background (the robot is then clear of the feeder camera), so the robot rarely waits for
@@ -41,8 +41,10 @@ import structlog
 
 from adapters.errors import DeviceError
 from adapters.protocols import Camera, CellIO, Feeder, Light, Pose, Robot
-from cell.alarm_actions import device_alarm_code
+from cell.core.alarm_actions import device_alarm_code
 from cell.core.interlocks import InterlockSettings
+from cell.core.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
+from cell.core.strategy import Decision, FeederStrategy
 from cell.core.workflow import (
     STEPS,
     CellMemory,
@@ -68,9 +70,7 @@ from cell.core.workflow import (
 )
 from cell.image_ring import ImageRing
 from cell.interlock_monitor import InterlockOpen, InterlockSupervisor
-from cell.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
-from cell.strategy import Decision, FeederStrategy
-from cell.trace_writer import TraceWriteFailed
+from cell.trace import TraceWriteFailed
 from cell.vision_stack import FeederView, InspectionView, Target, VisionStack
 from vision.calibration import zyz_to_matrix
 
@@ -293,7 +293,7 @@ class CellController:
         self.model_version = model_version
         self.on_progress = on_progress
         # the simulated operator (configs that ask for one): exchanges pallets, empties the bin, refills the
-        # hopper, answers questions from the twin's truth (cell.sim_operator)
+        # hopper, answers questions from the twin's truth (cell.sim.operator)
         self.operator = operator
         self.machine.add_listener(self._on_state_change)
         self._operator_events: list[tuple[str, tuple, str]] = []

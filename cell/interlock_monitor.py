@@ -44,7 +44,7 @@ from cell.core.interlocks import (
     robot_values,
     trip_for_fault,
 )
-from cell.packml import Command, PackMLMachine, State
+from cell.core.packml import Command, PackMLMachine, State
 
 log = structlog.get_logger("cell.interlocks")
 

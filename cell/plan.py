@@ -21,10 +21,10 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from cell.core.strategy import Action, FeederStrategy, StrategyRow
 from cell.errors import InputError
 from cell.recipe import Geometry, Recipe
 from cell.recipe_vision import feature_params, identify_params, inspect_params, tooth_nominal, where
-from cell.strategy import Action, FeederStrategy, StrategyRow
 from vision.features import FeatureParams
 from vision.identify import IdentifyParams
 from vision.teeth import InspectParams, ToothNominal

@@ -1,5 +1,5 @@
 """Recipe qualification: run a recipe over folders of sample images and judge each image against its labels,
-like a feeder vendor's test mode. ``cell recipe qualify`` prints the table; :mod:`cell.qualify_report`
+like a feeder vendor's test mode. ``cell recipe qualify`` prints the table; :mod:`cell.report.qualify_page`
 writes the HTML with the overlays.
 
 Per feeder image: washers found, pickable, orientation counts (with ``--model``), each compared with its

@@ -2,7 +2,7 @@
 
 A recipe says what the part looks like (``geometry``), how the vision finds, orients and inspects it
 (``vision``), how the feeder moves and decides (``feeder``, with the decision table of
-:mod:`cell.strategy`), how the robot picks (``robot``) and where good parts go (``pallet``).
+:mod:`cell.core.strategy`), how the robot picks (``robot``) and where good parts go (``pallet``).
 
 Conventions: lengths in mm, angles in degrees, times in s, robot speed in percent; units are in the
 field names. Angles on the washer are measured from the washer's reference direction (image +x in the
@@ -33,9 +33,9 @@ from pydantic import (
     model_validator,
 )
 
+from cell.core.strategy import DEFAULT_TABLE, REPS_MAX, Action, StrategyRow, check_table
 from cell.errors import RecipeError
 from cell.schema_errors import cross_error, format_validation_error, number_only
-from cell.strategy import DEFAULT_TABLE, REPS_MAX, Action, StrategyRow, check_table
 from inputs.files import read_text_limited
 from inputs.yaml_text import MAX_RECIPE_BYTES, load_yaml_text
 
@@ -286,7 +286,7 @@ class Feeder(_Section):
         return getattr(self, action.value.replace("-", "_"))
 
     def motion_params(self) -> dict[Action, tuple[int, int]]:
-        """(reps, speed) per feeder motion, for :class:`cell.strategy.FeederStrategy`."""
+        """(reps, speed) per feeder motion, for :class:`cell.core.strategy.FeederStrategy`."""
         return {a: (self.motion(a).reps, self.motion(a).speed) for a in Action if a is not Action.PICK}
 
 

@@ -8,17 +8,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cell import assemble
-from cell.cell_trace import resolve
 from cell.config import CellConfig
 from cell.controller import CellController
+from cell.core.packml import State
 from cell.image_ring import ImageRing
 from cell.model_store import obtain_model
-from cell.packml import State
 from cell.plan import RecipePlan, plan_for_cell
 from cell.recipe import Recipe
-from cell.report import build_report
-from cell.sim_operator import TwinOperator
-from cell.trace_writer import TraceWriteFailed, TraceWriter
+from cell.report.production import build_report
+from cell.sim.operator import TwinOperator
+from cell.trace import TraceWriteFailed, TraceWriter, resolve
 from cell.vision_stack import VisionStack
 
 
@@ -116,7 +115,7 @@ def open_session(
         if cfg.simulation.operator:
             operator = TwinOperator(sim.twin, refill_parts=cfg.simulation.refill_parts)
     else:
-        from cell.wire_sim import served_twin_operator
+        from cell.sim.wire_cell import served_twin_operator
 
         devices = assemble.build_real_devices(cfg)
         operator = served_twin_operator(cfg)  # None unless a simulated twin is served for this cell

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from adapters.protocols import Pose
+from cell.core.strategy import FeederCounts
 from cell.plan import RecipePlan
-from cell.strategy import FeederCounts
 from vision.calibration import Calibration
 from vision.errors import VisionInputError
 from vision.identify import Identification, IdentifyParams, identify

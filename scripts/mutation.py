@@ -43,7 +43,7 @@ class Module:
 
 MODULES: dict[str, Module] = {
     "strategy": Module(
-        "cell/strategy.py",
+        "cell/core/strategy.py",
         (
             "tests/test_strategy.py",
             "tests/test_strategy_messages.py",
@@ -74,7 +74,7 @@ MODULES: dict[str, Module] = {
     "modbus_io": Module("adapters/modbus_io.py", ("tests/test_modbus_io.py", "-m", "not slow")),
     "workflow": Module("cell/core/workflow.py", ("tests/test_workflow_core.py",)),
     "trace": Module(
-        "cell/trace.py",
+        "cell/trace/db.py",
         (
             "tests/test_trace_report.py",
             "tests/test_trace_plant.py",

@@ -1,7 +1,7 @@
 """Shared fixtures: a throwaway PostgreSQL server for the trace tests on both engines; and, in CI, no quiet
 skips of the tests that need the real images, the wire-level cell or GigE.
 
-The server (cell/pgserver.py) starts once per test session, on first use; each test gets its own database.
+The server (cell/trace/pgserver.py) starts once per test session, on first use; each test gets its own database.
 Where PostgreSQL is not installed the PostgreSQL variants are skipped with the reason, except in CI
 (``CI=true``), where a missing server fails them.
 
@@ -71,7 +71,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
 
 @pytest.fixture(scope="session")
 def pg_server():
-    from cell.pgserver import PostgresUnavailable, ThrowawayPostgres
+    from cell.trace.pgserver import PostgresUnavailable, ThrowawayPostgres
 
     try:
         server = ThrowawayPostgres().start()

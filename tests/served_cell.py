@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cell.config import load_config
-from cell.packml import State
+from cell.core.packml import State
 from cell.recipe import load_recipe
 from cell.servers import Listen, operator_servers
 from cell.session import open_session

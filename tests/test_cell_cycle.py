@@ -16,10 +16,10 @@ import pytest
 
 from adapters.errors import DeviceFault
 from cell.config import load_config
-from cell.packml import TRANSITIONS, Command, CommandRefused, State
+from cell.core.packml import TRANSITIONS, Command, CommandRefused, State
+from cell.core.strategy import Action, FeederCounts
 from cell.recipe import load_recipe
 from cell.session import open_session
-from cell.strategy import Action, FeederCounts
 from cell.trace import TraceDB
 
 
@@ -350,7 +350,7 @@ def test_failed_picks_spend_the_budget_and_raise_a_named_alarm(cell_files, tmp_p
 
 def expected_decision(c: FeederCounts, params) -> tuple[str, int | None, int | None]:
     """The ka-real table (recipes/ka-real.yaml) written out by hand: an oracle that shares no code with
-    ``cell.strategy``, so a wrong row order, operator or override there disagrees with it."""
+    ``cell.core.strategy``, so a wrong row order, operator or override there disagrees with it."""
 
     def motion(action: str, reps: int | None = None) -> tuple[str, int, int]:
         r, sp = params[Action(action)]

@@ -12,7 +12,7 @@ import yaml
 from cell.cli import main
 from cell.config import CELLS_DIR, load_config
 from cell.errors import ConfigError
-from cell.wire_sim import endpoint_mismatches
+from cell.sim.wire_cell import endpoint_mismatches
 
 BASE = yaml.safe_load((CELLS_DIR / "sim-wire.yaml").read_text())
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from cell.fault_matrix import judge, rows, sample
-from cell.fault_matrix_run import cell_files, default_workers, run_rows_inproc
+from cell.faults.inproc import cell_files, default_workers, run_rows_inproc
+from cell.faults.matrix import judge, rows, sample
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import pytest
 
 from cell.cli import main
 from cell.core.workflow import STEPS as CELL_STEPS
-from cell.fault_matrix import DEFINED_REST_STATES, Outcome, Row, judge, rows, sample
+from cell.faults.matrix import DEFINED_REST_STATES, Outcome, Row, judge, rows, sample
 from sim_adapters.fault_plan import (
     KINDS,
     STEPS,

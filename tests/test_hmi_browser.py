@@ -18,7 +18,7 @@ from hmi_browser import PANEL_PX, available, chromium, login, state_on_page, wai
 from served_cell import served_cell
 
 from adapters.errors import DeviceFault
-from cell.packml import Command, State, UnitMode
+from cell.core.packml import Command, State, UnitMode
 from cell.recipe import derive_recipe, load_recipe
 from cell.servers import Listen
 

@@ -17,12 +17,12 @@ import sqlalchemy as sa
 
 import cell.image_ring as image_ring
 from cell.config import ImagesSection, load_config
+from cell.core.packml import State
 from cell.image_ring import ALARM_CODE, OVERLAY_SUFFIX, ImageRing
-from cell.packml import State
 from cell.recipe import load_recipe
 from cell.session import open_session
-from cell.trace import SCHEMA_VERSION, TraceDB
-from cell.trace_engine import make_engine, parse_target, upgrade
+from cell.trace.db import SCHEMA_VERSION, TraceDB
+from cell.trace.engine import make_engine, parse_target, upgrade
 
 
 def _noise(seed: int, side: int = 120) -> np.ndarray:

@@ -39,9 +39,9 @@ from cell.core.interlocks import (
     respond,
     robot_values,
 )
+from cell.core.packml import Command, CommandRefused, PackMLMachine, State
 from cell.errors import ConfigError
 from cell.interlock_monitor import InputTap, InterlockMonitor, InterlockSupervisor, MotionGuard
-from cell.packml import Command, CommandRefused, PackMLMachine, State
 from cell.packtags.snapshot import snapshot
 from cell.plan import plan_for_cell
 from cell.recipe import load_recipe

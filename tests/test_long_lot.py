@@ -11,7 +11,7 @@ import pytest
 
 from cell.cli import main
 from cell.config import load_config
-from cell.packml import State
+from cell.core.packml import State
 from cell.recipe import load_recipe
 from cell.session import open_session
 

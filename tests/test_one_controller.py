@@ -15,11 +15,10 @@ from pathlib import Path
 import pytest
 
 from cell.cell_lock import CONTROLLER, controller_lease, hold_cell, lock_path
-from cell.cell_trace import resolve
 from cell.cli import EXIT_CELL_BUSY, main
 from cell.errors import CellBusy
 from cell.logs import lot_log_path
-from cell.trace import TraceDB
+from cell.trace import TraceDB, resolve
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO = REPO / "tests" / "two_controllers_scenario.py"
@@ -68,7 +67,7 @@ def test_a_held_cell_refuses_a_second_holder_and_offline_actions_naming_the_hold
 def test_a_lease_left_by_a_killed_process_is_taken_over(tmp_path, capsys):
     db = _sim_db(tmp_path)
     code = (
-        "import sys, time; from cell.cell_lock import hold_cell; from cell.cell_trace import resolve\n"
+        "import sys, time; from cell.cell_lock import hold_cell; from cell.trace.where import resolve\n"
         f"h = hold_cell(resolve({str(db)!r}, cell_id='sim'), 'cell run', lease=True)\n"
         "print('held', flush=True); time.sleep(60)\n"
     )
@@ -156,8 +155,7 @@ def test_two_cell_runs_on_one_db_over_the_wire(tmp_path):
 
 
 def test_a_server_away_at_start_does_not_stop_the_cell(tmp_path):
-    from cell.cell_trace import CellTrace
-    from cell.trace_engine import parse_target
+    from cell.trace import CellTrace, parse_target
 
     where = CellTrace(parse_target("postgresql://cell@127.0.0.1:1/trace"), "press-7", tmp_path / "spool.db")
     with hold_cell(where, CONTROLLER, lease=True) as held:  # the OS lock beside the spool holds the cell

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from served_cell import served_cell
 
-from cell.packml import State
+from cell.core.packml import State
 from cell.servers import Listen
 from cell.trace import TraceDB
 
@@ -201,7 +201,7 @@ def test_every_packml_state_sits_in_the_nodesets_state_machines_with_its_number(
     """state_path against the specification's nodeset itself (read as XML, no server)."""
     import xml.etree.ElementTree as ET
 
-    from cell.packml import Command
+    from cell.core.packml import Command
     from cell.packtags.opcua_server import _MACHINES, METHOD_COMMANDS, NODESET, SERVED, state_path
 
     ns = {"u": "http://opcfoundation.org/UA/2011/03/UANodeSet.xsd"}

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cell.packml import (
+from cell.core.packml import (
     DEFAULT_STEPS,
     EVENTS,
     Command,
@@ -18,7 +18,7 @@ from cell.packml import (
     to_mermaid,
 )
 
-# Written from the ISA-TR88.00.02-2015 diagram, independently of cell.packml.TRANSITIONS:
+# Written from the ISA-TR88.00.02-2015 diagram, independently of cell.core.packml.TRANSITIONS:
 # state -> {command: dest}; a command missing from a state's dict must be refused.
 EXPECTED_PRODUCTION: dict[str, dict[str, str]] = {
     "Stopped": {"Reset": "Resetting", "Abort": "Aborting"},

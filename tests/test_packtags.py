@@ -8,12 +8,12 @@ import io
 
 import pytest
 
-from cell import alarm_actions
 from cell.auth import Users, hash_password, verify_password
 from cell.config import UserSection, load_config
+from cell.core import alarm_actions
 from cell.core.interlocks import DEFAULT_TABLE
+from cell.core.packml import Command, State
 from cell.hmi.security import same_origin
-from cell.packml import Command, State
 from cell.packtags import modbus_map as mm
 from cell.packtags.hub import Hub
 from cell.recipe import load_recipe

@@ -16,7 +16,7 @@ import urllib.request
 import pytest
 from served_cell import served_cell
 
-from cell.packml import Command, State
+from cell.core.packml import Command, State
 from cell.packtags import modbus_map as mm
 from cell.servers import Listen
 

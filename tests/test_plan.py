@@ -10,10 +10,10 @@ import yaml
 from cell import assemble
 from cell.cli import main
 from cell.config import CELLS_DIR, load_config
+from cell.core.strategy import FeederStrategy
 from cell.errors import ConfigError, RecipeError
 from cell.plan import plan_for_cell
 from cell.recipe import RECIPES_DIR, derive_recipe, load_recipe, parse_yaml, validate_recipe
-from cell.strategy import FeederStrategy
 
 
 @pytest.fixture(scope="module")

@@ -227,7 +227,7 @@ def test_kill_9_campaign_loses_and_duplicates_nothing(served, tmp_path):
 
 
 def test_schema_1_trace_is_migrated_in_place(tmp_path):
-    from cell import trace as trace_mod
+    from cell.trace import db as trace_mod
 
     path = tmp_path / "v1.db"
     conn = sqlite3.connect(path)

@@ -22,7 +22,7 @@ import yaml
 
 from cell.cli import main
 from cell.recipe import load_recipe
-from cell.report import build_report
+from cell.report.production import build_report
 
 REPO = Path(__file__).resolve().parents[1]
 WIRE_CFG = REPO / "cells" / "sim-wire.yaml"
@@ -37,7 +37,7 @@ def _platform_problem() -> str | None:
         from gi.repository import Aravis  # noqa: F401
     except (ImportError, ValueError) as exc:
         return f"Aravis is not available ({exc})"
-    from cell.wire_sim import private_netns_problem
+    from cell.sim.wire_cell import private_netns_problem
 
     return private_netns_problem()
 
@@ -112,7 +112,7 @@ def _pids(outcome: dict) -> list[int]:
 def test_full_lot_of_50_parts_through_the_real_adapters(netns_ok, wire_cfg, tmp_path):
     rc, o, err = _lot(wire_cfg, tmp_path, "--parts", "50", "--lot", "WIRE-50", "--timeout-s", "150")
     # a run that times out while Suspended on PALLET_FULL means nobody exchanged the pallet: the session must
-    # give a wire-level cell the twin's operator (cell.wire_sim.twin_pallet_operator)
+    # give a wire-level cell the twin's operator (cell.sim.wire_cell.twin_pallet_operator)
     assert rc == 0, f"run did not complete (timed out: {o['timed_out']}): {o.get('run')}\n{err[-3000:]}"
     assert not o["timed_out"] and o["run"]["end_state"] == "Complete"
 
@@ -288,7 +288,7 @@ def test_lot_refuses_a_bad_injection(spec, capsys):
 
 
 def test_loopback_setup_refuses_a_namespace_it_did_not_make(monkeypatch):
-    from cell.wire_sim import NETNS_ENV, WireSimError, netns_inode, setup_private_loopback
+    from cell.sim.wire_cell import NETNS_ENV, WireSimError, netns_inode, setup_private_loopback
 
     monkeypatch.delenv(NETNS_ENV, raising=False)
     with pytest.raises(WireSimError, match="did not create"):

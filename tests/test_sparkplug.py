@@ -21,8 +21,8 @@ from pathlib import Path
 import pytest
 
 from cell.config import load_config
+from cell.core.packml import Command
 from cell.errors import ConfigError
-from cell.packml import Command
 from cell.sparkplug import metrics as mt
 from cell.sparkplug import sparkplug_b_pb2 as pb
 from cell.sparkplug.payload import BadCommand, Sample, Sequence, Topics, decode_command, encode

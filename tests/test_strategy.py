@@ -6,8 +6,7 @@ import pytest
 from pydantic import ValidationError
 
 from adapters.protocols import FeederAction
-from cell.recipe import list_recipes, load_recipe
-from cell.strategy import (
+from cell.core.strategy import (
     DEFAULT_TABLE,
     Action,
     Decision,
@@ -16,6 +15,7 @@ from cell.strategy import (
     StrategyRow,
     condition_holds,
 )
+from cell.recipe import list_recipes, load_recipe
 
 PARAMS = {a: (i + 1, 10 - i) for i, a in enumerate(a for a in Action if a is not Action.PICK)}
 

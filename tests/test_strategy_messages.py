@@ -7,7 +7,7 @@ import pytest
 from pydantic import ValidationError
 from pydantic_core import PydanticCustomError
 
-from cell.strategy import Action, FeederCounts, FeederStrategy, StrategyRow, check_table
+from cell.core.strategy import Action, FeederCounts, FeederStrategy, StrategyRow, check_table
 
 PARAMS = {a: (2, 5) for a in Action if a is not Action.PICK}
 

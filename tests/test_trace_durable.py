@@ -25,15 +25,14 @@ from pathlib import Path
 import pytest
 import sqlalchemy as sa
 
-from cell import trace_mark
 from cell.cli import main
 from cell.config import load_config
-from cell.packml import Command, State
+from cell.core.packml import Command, State
 from cell.recipe import load_recipe
 from cell.session import open_session
-from cell.trace import TraceDB
-from cell.trace_mark import TraceLost, mark_path, read_mark
-from cell.trace_writer import TraceWriteFailed, TraceWriter
+from cell.trace import TraceDB, TraceWriteFailed, TraceWriter
+from cell.trace import mark as trace_mark
+from cell.trace.mark import TraceLost, mark_path, read_mark
 
 CELL = "sim"  # the name of cells/sim.yaml: `cell run --sim` checks this cell's rows
 

@@ -7,8 +7,8 @@ import pytest
 import sqlalchemy as sa
 from log_capture import captured_logs
 
-from cell import trace_schema as ts
-from cell.trace import IntentRow, PhysicalState, TraceDB, TraceError, summarize_parts
+from cell.trace import schema as ts
+from cell.trace.db import IntentRow, PhysicalState, TraceDB, TraceError, summarize_parts
 
 
 class Clock:

@@ -20,15 +20,15 @@ import pytest
 import sqlalchemy as sa
 import yaml
 
-from cell import trace_schema as ts
 from cell.cli import main
 from cell.errors import InputError
-from cell.report import Selection, build_report, group_report
-from cell.trace import SCHEMA_VERSION, TraceDB
-from cell.trace_engine import make_engine, parse_target, upgrade
-from cell.trace_legacy import SCHEMA_1, SCHEMA_2_ADDED
-from cell.trace_sync import Forwarder
-from cell.trace_writer import BEHIND_ALARM, TraceWriter
+from cell.report.production import Selection, build_report, group_report
+from cell.trace import schema as ts
+from cell.trace.db import SCHEMA_VERSION, TraceDB
+from cell.trace.engine import make_engine, parse_target, upgrade
+from cell.trace.legacy import SCHEMA_1, SCHEMA_2_ADDED
+from cell.trace.sync import Forwarder
+from cell.trace.writer import BEHIND_ALARM, TraceWriter
 
 REPO = Path(__file__).resolve().parents[1]
 

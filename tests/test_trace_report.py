@@ -14,12 +14,12 @@ import pytest
 import sqlalchemy as sa
 
 from adapters.protocols import Pose
-from cell import trace_schema as ts
 from cell.cli import main
+from cell.core.packml import Command, PackMLMachine, State
 from cell.errors import InputError
-from cell.packml import Command, PackMLMachine, State
-from cell.report import build_report, format_report, percentile
-from cell.trace import SCHEMA_VERSION, TraceDB, TraceError
+from cell.report.production import build_report, format_report, percentile
+from cell.trace import schema as ts
+from cell.trace.db import SCHEMA_VERSION, TraceDB, TraceError
 
 
 class FakeClock:

@@ -6,8 +6,7 @@ import sqlite3
 
 import pytest
 
-from cell.trace import TraceError
-from cell.trace_writer import TraceWriter
+from cell.trace import TraceError, TraceWriter
 
 
 def test_writes_are_committed_in_order_and_visible_after_flush(tmp_path):

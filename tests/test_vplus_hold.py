@@ -13,7 +13,7 @@ from test_cell_cycle import cell_files, check_books, run, session, until  # noqa
 
 from adapters.vplus import VPlusRobot, VPlusTimeouts
 from cell import assemble
-from cell.packml import Command, State
+from cell.core.packml import Command, State
 from cell.packtags.hub import Hub
 from sim_adapters.vplus_vm import VPlusVM
 

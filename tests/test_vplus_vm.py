@@ -405,7 +405,7 @@ def test_replies_parse_with_the_adapter_grammar():
 
 def test_the_wire_cell_can_take_the_interpreter_as_its_robot():
     from cell.config import load_config
-    from cell.wire_sim import child_specs
+    from cell.sim.wire_cell import child_specs
 
     cfg, _ = load_config("sim-wire")
     kw = {

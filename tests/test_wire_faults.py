@@ -260,7 +260,7 @@ def test_a_bad_plan_is_one_line_and_exit_2_before_any_simulator_starts(tmp_path,
 
 def test_each_simulator_process_gets_the_plan():
     from cell.config import load_config
-    from cell.wire_sim import child_specs
+    from cell.sim.wire_cell import child_specs
 
     cfg, _ = load_config("sim-wire")
     specs = child_specs(

@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cell.core.strategy import DEFAULT_TABLE, Action, FeederCounts, FeederStrategy, StrategyRow
 from cell.core.workflow import (
     STEP_TABLE,
     STEPS,
@@ -37,7 +38,6 @@ from cell.core.workflow import (
     Workflow,
     WorkflowSettings,
 )
-from cell.strategy import DEFAULT_TABLE, Action, FeederCounts, FeederStrategy, StrategyRow
 
 LOT = "L1"
 PICKABLE = FeederCounts(pickable_correct=1, correct=1, total=3)

@@ -8,7 +8,7 @@ new lot) and an offline ``cell lot pallet``. Both must be refused (exit 4, one l
 on; A must complete (``stop``: A is stopped by SIGTERM once both were refused, a quick trial for the suite), its
 lot must not be closed by anyone else, and the twin must equal the trace washer by washer
 (``tests.test_restart.assert_twin_equals_db``). ``inproc``: in-process devices over a twin served by ``cell sim
-twin``; ``wire``: cells/sim-wire.yaml, the real adapters against the device simulators (``cell.wire_sim.WireSim``,
+twin``; ``wire``: cells/sim-wire.yaml, the real adapters against the device simulators (``cell.sim.wire_cell.WireSim``,
 what ``cell sim serve`` runs) in a private network namespace (root). Prints one JSON object: the trials, how many
 were refused and how many taken over.
 """
@@ -178,7 +178,7 @@ def main(argv: list[str]) -> int:
     parts = int(argv[3]) if len(argv) > 3 else (25 if mode == "inproc" else 10)
     end = argv[4] if len(argv) > 4 else "complete"
     if mode == "wire":
-        from cell.wire_sim import in_private_netns, reexec_in_private_netns, setup_private_loopback
+        from cell.sim.wire_cell import in_private_netns, reexec_in_private_netns, setup_private_loopback
 
         if not in_private_netns():
             return reexec_in_private_netns([sys.executable, __file__, *argv])
@@ -202,7 +202,7 @@ def main(argv: list[str]) -> int:
         else:
             from cell.config import load_config
             from cell.recipe import load_recipe
-            from cell.wire_sim import WireSim
+            from cell.sim.wire_cell import WireSim
 
             wcfg, wpath = load_config(cfg)
             with WireSim(wcfg, wpath, load_recipe("ka-real"), log_dir=tdir / "logs") as sim:

@@ -28,12 +28,12 @@ import yaml
 from wire_interlocks_scenario import _until  # tests/ is this script's folder
 
 from cell.config import load_config
+from cell.core.packml import Command, State
 from cell.logs import configure_logging
-from cell.packml import Command, State
 from cell.recipe import load_recipe
 from cell.servers import Listen, operator_servers
 from cell.session import open_session
-from cell.wire_sim import WireSim
+from cell.sim.wire_cell import WireSim
 
 MOTION_SKILLS = ("move_to", "moves_to", "appro", "depart", "move_rel_tool", "move_rel_world")
 MOTION_SKILLS += ("move_joints", "move_rel_joints", "movehome", "gripper_open", "gripper_close")

@@ -2,7 +2,7 @@
 
     python tests/wire_interlocks_scenario.py door|estop CONFIG DB LOGDIR PARTS
 
-Serves the wire-level simulated cell (``cell.wire_sim.WireSim``: twin + one simulator process per device), runs
+Serves the wire-level simulated cell (``cell.sim.wire_cell.WireSim``: twin + one simulator process per device), runs
 a lot through the real adapters in this process and, mid-lot with a washer in the gripper, opens the guard door
 (``io door open``) or presses the E-stop (``io estop pressed`` + the V+ simulator's ``estop``). The device-side
 request counters are read when the reaction is seen, again after a pause and after a refused recovery command;
@@ -18,11 +18,11 @@ import time
 from pathlib import Path
 
 from cell.config import load_config
+from cell.core.packml import Command, CommandRefused, State
 from cell.logs import configure_logging
-from cell.packml import Command, CommandRefused, State
 from cell.recipe import load_recipe
 from cell.session import open_session
-from cell.wire_sim import WireSim
+from cell.sim.wire_cell import WireSim
 
 ROBOT_MOTION_SKILLS = (
     "move_to",

@@ -100,14 +100,14 @@ def _print(result: dict, as_json: bool) -> None:
 
 
 def _vision(args: argparse.Namespace) -> int:
-    from cell.bench_vision import run_vision_bench
+    from cell.bench.vision import run_vision_bench
 
     run_vision_bench(repeats=args.repeats, json_out=args.json)
     return 0
 
 
 def _cell(args: argparse.Namespace) -> int:
-    from cell.bench_cell import run_cell_bench
+    from cell.bench.cell import run_cell_bench
 
     def progress(text: str) -> None:  # stderr: stdout carries the result (one JSON object with --json)
         print(f"bench cell: {text}", file=sys.stderr, flush=True)
@@ -122,7 +122,7 @@ def _cell(args: argparse.Namespace) -> int:
 
 
 def _trace(args: argparse.Namespace) -> int:
-    from cell.bench_trace import run_trace_bench
+    from cell.bench.trace import run_trace_bench
     from cell.errors import InputError
 
     if args.parts < args.cells or args.cells < 1 or args.write_parts < 1:
@@ -134,7 +134,7 @@ def _trace(args: argparse.Namespace) -> int:
 
 
 def _lot(args: argparse.Namespace) -> int:
-    from cell.bench_lot import run_lot_bench
+    from cell.bench.lot import run_lot_bench
     from cell.errors import InputError
 
     if args.parts < 2:
@@ -145,7 +145,7 @@ def _lot(args: argparse.Namespace) -> int:
 
 
 def _adapters(args: argparse.Namespace) -> int:
-    from cell.bench_adapters import run_adapter_bench
+    from cell.bench.adapters import run_adapter_bench
 
     _print(run_adapter_bench(json_out=False), args.json)
     return 0

@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _connect(db: str, *, must_exist: bool):
-    from cell.trace_engine import make_engine, parse_target
+    from cell.trace.engine import make_engine, parse_target
 
     target = parse_target(db)
     if must_exist and target.path is not None and not target.path.is_file():
@@ -57,7 +57,7 @@ def _reachable(target, engine) -> Iterator[None]:
 
 
 def _upgrade(args: argparse.Namespace) -> int:
-    from cell.trace_engine import upgrade
+    from cell.trace.engine import upgrade
 
     target, engine = _connect(args.db, must_exist=False)
     with _reachable(target, engine), engine.connect() as conn:
@@ -72,8 +72,8 @@ def _upgrade(args: argparse.Namespace) -> int:
 
 
 def _version(args: argparse.Namespace) -> int:
-    from cell.trace_engine import db_version, schema_state
-    from cell.trace_schema import SCHEMA_VERSION
+    from cell.trace.engine import db_version, schema_state
+    from cell.trace.schema import SCHEMA_VERSION
 
     target, engine = _connect(args.db, must_exist=True)
     with _reachable(target, engine), engine.connect() as conn, conn.begin():

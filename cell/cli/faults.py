@@ -65,7 +65,7 @@ def cmd_kinds(args: argparse.Namespace) -> int:
 
 def cmd_matrix(args: argparse.Namespace) -> int:
     from cell.errors import InputError
-    from cell.fault_matrix import judge, places_text, rows, sample, wire_rows
+    from cell.faults.matrix import judge, places_text, rows, sample, wire_rows
 
     if args.sample is not None and args.sample < 1:
         raise InputError("--sample", f"{args.sample}: must be >= 1")
@@ -80,8 +80,8 @@ def cmd_matrix(args: argparse.Namespace) -> int:
         raise InputError("--filter", f"{' '.join(args.filter)}: matches no row")
     if args.wire:
         from cell.config import load_config
-        from cell.fault_matrix_wire import WIRE_CONFIG
-        from cell.wire_sim import check_wire_config, serve_cameras_here
+        from cell.faults.wire import WIRE_CONFIG
+        from cell.sim.wire_cell import check_wire_config, serve_cameras_here
 
         cfg, cfg_path = load_config(WIRE_CONFIG)
         check_wire_config(cfg, cfg_path)
@@ -149,12 +149,12 @@ def cmd_matrix(args: argparse.Namespace) -> int:
 
 def _outcomes(todo, args):
     if args.wire:
-        from cell.fault_matrix_wire import run_row_wire, wire_files
+        from cell.faults.wire import run_row_wire, wire_files
 
         files = wire_files()
         for row in todo:
             yield row, run_row_wire(row, files)
         return
-    from cell.fault_matrix_run import default_workers, run_rows_inproc
+    from cell.faults.inproc import default_workers, run_rows_inproc
 
     yield from run_rows_inproc(todo, workers=args.workers or default_workers())

@@ -137,7 +137,7 @@ def _slot(text: str) -> tuple[int, int]:
 
 
 def _where(args: argparse.Namespace):
-    from cell.cell_trace import for_command
+    from cell.trace import for_command
 
     return for_command(config=args.config, db=args.db, cell=args.cell, spool=args.spool)
 
@@ -289,7 +289,7 @@ def cmd_confirm(args: argparse.Namespace) -> int:
 def cmd_recover(args: argparse.Namespace) -> int:
     from cell.cell_lock import offline_action
     from cell.trace import TraceDB, TraceError
-    from cell.trace_mark import TraceLost, confirm, damaged, mark_path, read_mark, set_aside
+    from cell.trace.mark import TraceLost, confirm, damaged, mark_path, read_mark, set_aside
 
     where = _where(args)
     with offline_action(where, "cell lot recover"):  # refused while a controller runs the cell

@@ -7,7 +7,7 @@ import argparse
 
 from cell.cli import GROUPS
 from cell.controller import STEPS
-from cell.packml import UnitMode, format_table, to_mermaid
+from cell.core.packml import UnitMode, format_table, to_mermaid
 
 
 def register(sub: argparse._SubParsersAction) -> None:

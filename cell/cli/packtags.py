@@ -43,7 +43,7 @@ def _map(args: argparse.Namespace) -> int:
     import json
     from dataclasses import asdict
 
-    from cell import alarm_actions
+    from cell.core import alarm_actions
     from cell.packtags import modbus_map
 
     if args.opcua:

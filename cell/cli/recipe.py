@@ -11,9 +11,9 @@ from pathlib import Path
 
 from cell.cli import GROUPS
 from cell.cli import argtypes as num
+from cell.core.strategy import FeederStrategy
 from cell.errors import InputError, RecipeError
 from cell.recipe import RECIPES_DIR, derive_recipe, list_recipes, load_recipe
-from cell.strategy import FeederStrategy
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -198,7 +198,7 @@ def _qualify(args: argparse.Namespace) -> int:
         inspection_px_per_mm=args.inspection_px_per_mm,
     )
     if args.html is not None:
-        from cell.qualify_report import render_html
+        from cell.report.qualify_page import render_html
 
         write_atomic(args.html, render_html(result))
     if args.json:

@@ -14,7 +14,7 @@ from pathlib import Path
 from cell.cli import GROUPS
 from cell.cli import argtypes as num
 from cell.errors import InputError
-from cell.report import (
+from cell.report.production import (
     DEFAULT_SHIFTS_H,
     GROUP_BY,
     Selection,
@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "report",
         help=GROUPS["report"],
-        description=__doc__ + " OEE definitions are in cell/report.py.",
+        description=__doc__ + " OEE definitions are in cell/report/production.py.",
     )
     p.add_argument(
         "--db", required=True, metavar="PATH|URL", help="trace DB: SQLite file or postgresql:// URL"
@@ -95,7 +95,7 @@ def parse_time(text: str | None, option: str) -> float | None:
 def _cell(args: argparse.Namespace) -> str | None:
     """The cell reported on (None: every cell): ``--cell`` (``all``: every one), else the ``--config``'s name; a
     report grouped by cell without either compares every cell."""
-    from cell.cell_trace import cell_name
+    from cell.trace.where import cell_name
 
     if args.cell == "all" or (args.cell is None and args.config is None and args.group_by == "cell"):
         return None
@@ -142,7 +142,7 @@ def _report(args: argparse.Namespace) -> int:
         summarize(detail, ideal_cycle_s=args.ideal_cycle_s) if detail is not None and single_lot else None
     )
     if args.html is not None:
-        from cell.report_html import write_html
+        from cell.report.html_page import write_html
 
         lot_rows = (
             groups
@@ -153,7 +153,7 @@ def _report(args: argparse.Namespace) -> int:
             args.html, detail, groups, lot_rows, args.group_by, sel, args.db, ideal_cycle_s=args.ideal_cycle_s
         )
     if args.csv is not None:
-        from cell.report_csv import export_csv
+        from cell.report.csv_export import export_csv
 
         written = export_csv(detail, args.csv)
     if args.json:

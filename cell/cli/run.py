@@ -100,10 +100,10 @@ def add_run_options(p: argparse.ArgumentParser, *, resume: bool) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from cell.cell_lock import CONTROLLER, hold_cell
-    from cell.cell_trace import resolve
     from cell.config import load_config
     from cell.logs import check_log_path, lot_log_path
     from cell.recipe import load_recipe
+    from cell.trace import resolve
 
     if args.resume and args.lot and args.lot != args.resume:
         raise InputError("--lot", f"{args.lot}: --resume {args.resume} continues that lot")
@@ -126,9 +126,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _run_held(args, cfg, cfg_path, recipe, lot, where, log_path, listen, faults, hold) -> int:
     """The rest of ``cell run`` once this process holds the cell (``hold``)."""
     from cell.logs import configure_logging
-    from cell.report import format_report
+    from cell.report.production import format_report
     from cell.session import open_session
-    from cell.trace_mark import refuse_lost
+    from cell.trace.mark import refuse_lost
 
     refusal = refuse_lost(where.local_path, cell_id=cfg.name, db_arg=str(args.db or where.db))
     if refusal is not None:  # checked before the lot is looked up: a lost lot is a finding, not bad input
@@ -137,7 +137,7 @@ def _run_held(args, cfg, cfg_path, recipe, lot, where, log_path, listen, faults,
     try:
         interrupted = check_restart(where, lot, resume=bool(args.resume))
     except Exception as exc:  # a storage fault while closing old lots: an alarm line, not a traceback
-        from cell.trace_writer import storage_reason
+        from cell.trace.writer import storage_reason
 
         if storage_reason(exc) is None:
             raise
@@ -305,7 +305,7 @@ class _SignalStop:
             loop.add_signal_handler(sig, self._on_signal, sig, loop)
 
     def _on_signal(self, sig: int, loop: asyncio.AbstractEventLoop) -> None:
-        from cell.packml import Command
+        from cell.core.packml import Command
 
         c = self.controller
         if self.signum is None:
@@ -317,7 +317,7 @@ class _SignalStop:
             self._abort("second signal")
 
     def _abort(self, why: str) -> None:
-        from cell.packml import Command
+        from cell.core.packml import Command
 
         c = self.controller
         c._log.warning("cell.signal", action="abort", why=why)
@@ -325,7 +325,7 @@ class _SignalStop:
 
     def watch(self) -> None:
         """Called on every progress tick: once stopped after a signal, end the run."""
-        from cell.packml import State
+        from cell.core.packml import State
 
         if self.signum is not None and self.controller.state in (
             State.STOPPED,
@@ -346,7 +346,7 @@ def refills_hopper(controller) -> bool:
 def end_when_starved(controller) -> None:
     """End ``controller``'s run when the unit is Suspended with HOPPER_EMPTY: unattended, with nobody to refill
     the hopper, it would otherwise probe an empty hopper forever. The lot closes as suspended."""
-    from cell.packml import State
+    from cell.core.packml import State
 
     def on_state(_old, new, _t, _duration_s) -> None:
         if new == State.SUSPENDED and controller.active_alarm == "HOPPER_EMPTY":
@@ -373,7 +373,7 @@ async def _run_lot(session, attended: bool, stopper: _SignalStop, *, autostart: 
     ``bin`` after emptying the reject bin, ``hopper`` after a refill, ``slot occupied|empty`` or ``part ID
     there|gone`` to answer a question), ``quit`` to leave. Unattended: the run also ends when the cell needs an
     operator (Held, Aborted, Stopped, or Suspended with HOPPER_EMPTY when no simulated operator refills)."""
-    from cell.packml import State
+    from cell.core.packml import State
 
     loop = asyncio.get_running_loop()
     stopper.install(loop)
@@ -418,7 +418,7 @@ CONSOLE_HELP = (
 
 def console_word(controller, line: str) -> str | None:
     """Perform one console line on ``controller``; returns a message for the operator or None."""
-    from cell.packml import Command
+    from cell.core.packml import Command
 
     words = line.strip().lower().split()
     if not words:

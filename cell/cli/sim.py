@@ -159,7 +159,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from cell.config import load_config
     from cell.logs import configure_logging
     from cell.recipe import load_recipe
-    from cell.wire_sim import WireSim, WireSimError, serve_forever
+    from cell.sim.wire_cell import WireSim, WireSimError, serve_forever
 
     _check_faults(args)
     cfg, cfg_path = load_config(args.config)
@@ -249,7 +249,7 @@ def cmd_twin(args: argparse.Namespace) -> int:
 
 def cmd_endpoints(args: argparse.Namespace) -> int:
     from cell.config import load_config
-    from cell.wire_sim import check_wire_config, describe
+    from cell.sim.wire_cell import check_wire_config, describe
 
     cfg, cfg_path = load_config(args.config)
     check_wire_config(cfg, cfg_path)
@@ -295,7 +295,7 @@ def _parse_injections(specs: list[str]) -> list[tuple[str, str]]:
 def cmd_lot(args: argparse.Namespace) -> int:
     from cell.config import load_config
     from cell.recipe import load_recipe
-    from cell.wire_sim import check_wire_config, serve_cameras_here
+    from cell.sim.wire_cell import check_wire_config, serve_cameras_here
 
     if not 1 <= args.lots <= 100:
         raise InputError("--lots", f"{args.lots}: must be within 1..100")
@@ -354,7 +354,7 @@ class _ServeProcess:
     """``cell sim serve`` as a child: its JSON lines and its console."""
 
     def __init__(self, argv: list[str]) -> None:
-        from cell.wire_sim import PARENT_ENV
+        from cell.sim.wire_cell import PARENT_ENV
 
         self.proc = subprocess.Popen(
             argv,
@@ -435,7 +435,7 @@ def _run_lot(args: argparse.Namespace, cfg_path: Path, injections: list[tuple[st
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     lot = args.lot or time.strftime("SIMWIRE-%Y%m%d-%H%M%S")
-    py = [sys.executable, "-m", "cell.wire_sim", "exec", "cell"]
+    py = [sys.executable, "-m", "cell.sim.wire_cell", "exec", "cell"]
     serve_argv = [
         *py,
         "sim",
@@ -514,7 +514,7 @@ def _run_one_lot(py: list[str], args, cfg_path: Path, lot: str, log_dir: Path):
     """``cell run`` of one lot against the served simulators; its process and outcome."""
     from cell.config import load_config
     from cell.logs import lot_log_path
-    from cell.wire_sim import PARENT_ENV
+    from cell.sim.wire_cell import PARENT_ENV
 
     run_argv = [
         *py,

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from adapters.errors import DeviceError
 from adapters.protocols import MOTION_STOPPED
-from cell.packml import TRANSITIONS, Command, State
+from cell.core.packml import TRANSITIONS, Command, State
 
 
 class Reaction(enum.StrEnum):

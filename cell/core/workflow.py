@@ -27,7 +27,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from cell.strategy import Action, Decision, FeederCounts, FeederStrategy
+from cell.core.strategy import Action, Decision, FeederCounts, FeederStrategy
 
 STEPS = ("feed", "flip", "identify", "pick", "inspect", "palletize")
 

@@ -27,13 +27,13 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from cell.auth import LoginThrottle, Users, clip
+from cell.core.packml import MODE_CHANGE_STATES, Command, UnitMode
 from cell.hmi import drawings, physical
 from cell.hmi.bridge import HubBridge
 from cell.hmi.images import Pictures
 from cell.hmi.limits import SECURITY_HEADERS, Bounded, Bounds
 from cell.hmi.security import COOKIE, Sessions, csrf_ok, own_path, same_origin
-from cell.packml import MODE_CHANGE_STATES, Command, UnitMode
-from cell.report import build_report, part_cycle_times_s
+from cell.report.production import build_report, part_cycle_times_s
 from cell.trace import TraceDB
 
 log = structlog.get_logger("cell.hmi")

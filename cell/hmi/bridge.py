@@ -9,7 +9,7 @@ import contextlib
 import threading
 import time
 
-from cell.packml import Command, UnitMode
+from cell.core.packml import Command, UnitMode
 from cell.packtags.hub import Hub
 from cell.packtags.snapshot import PackTags
 

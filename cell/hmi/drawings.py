@@ -1,4 +1,4 @@
-"""SVG drawings of the HMI: the PackML state diagram (from ``cell.packml``'s table), the pallet map, bar
+"""SVG drawings of the HMI: the PackML state diagram (from ``cell.core.packml``'s table), the pallet map, bar
 charts and a histogram. Plain SVG text, every label escaped; no script, no external resource."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from html import escape
 
-from cell.packml import ACTING_STATES, TRANSITIONS, State
+from cell.core.packml import ACTING_STATES, TRANSITIONS, State
 
 #: Where each state sits in the diagram (column, row), after the usual PackML picture: the production
 #: loop on top, hold and suspend below Execute, the stop and abort paths at the bottom.

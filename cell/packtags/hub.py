@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import structlog
 
-from cell.packml import Command, CommandRefused, UnitMode
+from cell.core.packml import Command, CommandRefused, UnitMode
 from cell.packtags.alarm_history import AlarmHistory
 from cell.packtags.snapshot import PackTags, active_alarms, snapshot
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from cell.packml import Command, State, UnitMode
+from cell.core.packml import Command, State, UnitMode
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from collections import Counter
 
 import structlog
 
-from cell.packml import Command, UnitMode
+from cell.core.packml import Command, UnitMode
 from cell.packtags import modbus_map as mm
 from cell.packtags.hub import Hub, cancel_tasks
 from cell.packtags.snapshot import PackTags

@@ -51,7 +51,7 @@ from asyncua.server.user_managers import UserManager
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from cell.auth import LoginThrottle, Users, clip
-from cell.packml import MODE_STATES, TRANSITIONS, Command, State, UnitMode, settles_in
+from cell.core.packml import MODE_STATES, TRANSITIONS, Command, State, UnitMode, settles_in
 from cell.packtags.alarm_history import HISTORY_SIZE
 from cell.packtags.hub import Hub, cancel_tasks
 from cell.packtags.snapshot import AlarmTag, PackTags

@@ -11,10 +11,10 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass
 
-from cell import alarm_actions
+from cell.core import alarm_actions
 from cell.core.interlocks import command_refusal
-from cell.packml import MODE_CHANGE_STATES, Command, State, UnitMode
-from cell.report import OEE, oee
+from cell.core.packml import MODE_CHANGE_STATES, Command, State, UnitMode
+from cell.report.production import OEE, oee
 
 
 @dataclass(frozen=True)
@@ -22,11 +22,11 @@ class AlarmTag:
     """One active alarm (PackTags ``Admin.Alarm[]`` / ``Admin.Warning[]``)."""
 
     alarm_id: int  # the trace's alarm id (what an acknowledgement names)
-    number: int  # PackTags Alarm[].ID (cell.alarm_actions)
+    number: int  # PackTags Alarm[].ID (cell.core.alarm_actions)
     code: str
     category: str
     message: str
-    action: str  # what the operator does about it, in the words of the HMI (cell.alarm_actions)
+    action: str  # what the operator does about it, in the words of the HMI (cell.core.alarm_actions)
     acknowledged_by: str | None
     console_action: str  # the same in the words typed at the terminal
     raised_t_s: float | None = None  # wall time it became active (cell.packtags.alarm_history)
@@ -162,7 +162,7 @@ def snapshot(
     """The PackTags of ``controller`` (a :class:`cell.controller.CellController`) now. ``mode_since_s``: the
     monotonic time the unit mode changed (default: the machine's). ``history``: an
     :class:`~cell.packtags.alarm_history.AlarmHistory` that dates the alarms; ``acc_base``: the trace's
-    counts of the other lots (:meth:`cell.trace.TraceDB.part_counts`), to which this lot's are added."""
+    counts of the other lots (:meth:`cell.trace.db.TraceDB.part_counts`), to which this lot's are added."""
     m, c, s = controller.machine, controller.stats, controller.settings
     now = time.monotonic()
     times = {st.label: t for st, t in m.state_times_s.items()}

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import structlog
 
+from cell.core.packml import Command, State, UnitMode
 from cell.errors import ConfigError
-from cell.packml import Command, State, UnitMode
 from cell.packtags.hub import Hub, cancel_tasks
 from cell.sparkplug import metrics as mt
 from cell.sparkplug.payload import SEQ_MODULUS, BadCommand, Sample, Sequence, Topics, decode_command, encode

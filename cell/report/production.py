@@ -22,7 +22,7 @@ Definitions (all times in s, from the ``state_changes`` and ``part_steps`` table
 Grouping and selection: parts count where they were created (``t_created``), state visits where they began
 (``t_enter``), alarms where they were raised. ``shift`` and ``day`` use the local time zone's current offset
 (a DST change is not split). Records of no lot (a fault before Start) count for cell, shift and day only.
-The grouped summary is aggregated in the database (indexes in :mod:`cell.trace_schema`), so it stays
+The grouped summary is aggregated in the database (indexes in :mod:`cell.trace.schema`), so it stays
 interactive on a plant's history; the detail loads the selected rows.
 """
 
@@ -40,9 +40,9 @@ from typing import Any
 
 import sqlalchemy as sa
 
-from cell import trace_schema as ts
 from cell.errors import InputError
-from cell.trace import DEFAULT_CELL_ID, VERDICTS, PartStep, TraceDB
+from cell.trace import schema as ts
+from cell.trace.db import DEFAULT_CELL_ID, VERDICTS, PartStep, TraceDB
 
 NOT_PLANNED = frozenset({"Stopped", "Idle", "Complete"})
 GROUP_BY = ("lot", "recipe", "cell", "shift", "day")

@@ -5,7 +5,7 @@ Revision ID: 0002
 
 from alembic import op
 
-from cell.trace_legacy import SCHEMA_2_ADDED
+from cell.trace.legacy import SCHEMA_2_ADDED
 
 revision = "0002"
 down_revision = "0001"

@@ -5,7 +5,7 @@ Revision ID: 0001
 
 from alembic import op
 
-from cell.trace_legacy import SCHEMA_1
+from cell.trace.legacy import SCHEMA_1
 
 revision = "0001"
 down_revision = None

@@ -5,7 +5,7 @@ Revision ID: 0005
 
 from alembic import op
 
-from cell.trace_schema import leases
+from cell.trace.schema import leases
 
 revision = "0005"
 down_revision = "0004"

@@ -13,7 +13,7 @@ Process layout (``cell sim serve``)::
       └─ sim_adapters.gige_sim     --ip inspection_camera_ip ...        render("inspection") per trigger
 
 :func:`child_specs` is that table as data (``cell sim endpoints`` prints it). Every child is started through
-``python -m cell.wire_sim exec MODULE ...``, which asks the kernel to SIGTERM it when its parent dies, so a
+``python -m cell.sim.wire_cell exec MODULE ...``, which asks the kernel to SIGTERM it when its parent dies, so a
 killed serve process leaves no simulator behind.
 
 Ports and addresses come from the config's ``simulation`` section and must agree with what the ``devices``
@@ -23,7 +23,7 @@ listens on UDP 3956); 127.0.0.2 exists on ``lo`` only inside a network namespace
 The host's network configuration is never touched: the set-up refuses to run in a namespace it did not make.
 
 The simulated operator (``simulation.operator``): :func:`served_twin_operator` gives the controller a
-``cell.sim_operator.TwinOperator`` over the served twin, as the in-process simulated cell has one over its own.
+``cell.sim.operator.TwinOperator`` over the served twin, as the in-process simulated cell has one over its own.
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ class ChildSpec:
     control_key: str | None = None
 
     def argv(self) -> list[str]:
-        return [sys.executable, "-m", "cell.wire_sim", "exec", self.module, *self.args]
+        return [sys.executable, "-m", "cell.sim.wire_cell", "exec", self.module, *self.args]
 
 
 def child_specs(
@@ -384,11 +384,11 @@ def die_with_parent() -> None:
 
 
 def exec_module(argv: list[str]) -> None:
-    """``python -m cell.wire_sim exec MODULE [ARGS...]``: run MODULE as ``__main__``, dying with the parent."""
+    """``python -m cell.sim.wire_cell exec MODULE [ARGS...]``: run MODULE as ``__main__``, dying with the parent."""
     import runpy
 
     if not argv:
-        raise SystemExit("usage: python -m cell.wire_sim exec MODULE [ARGS...]")
+        raise SystemExit("usage: python -m cell.sim.wire_cell exec MODULE [ARGS...]")
     die_with_parent()
     parent = os.environ.get(PARENT_ENV, "")
     if parent.isdigit() and os.getppid() != int(parent):
@@ -776,7 +776,7 @@ def served_twin_operator(cfg: CellConfig):
     """The simulated operator for a wire-level simulated cell: when ``simulation.operator`` is set, the devices
     are real adapters and a twin is being served at ``simulation.twin_socket``; else None (a real cell's operator
     acts by hand)."""
-    from cell.sim_operator import TwinOperator
+    from cell.sim.operator import TwinOperator
     from sim_adapters.twin_link import connect_twin
 
     sim = cfg.simulation
@@ -823,4 +823,4 @@ if __name__ == "__main__":
     if len(sys.argv) >= 2 and sys.argv[1] == "exec":
         exec_module(sys.argv[2:])
     else:
-        raise SystemExit("usage: python -m cell.wire_sim exec MODULE [ARGS...]")
+        raise SystemExit("usage: python -m cell.sim.wire_cell exec MODULE [ARGS...]")

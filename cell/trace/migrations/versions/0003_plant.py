@@ -10,8 +10,8 @@ Revision ID: 0003
 import sqlalchemy as sa
 from alembic import context, op
 
-from cell.trace_schema import SCHEMA_3_CELL_TABLES as CELL_TABLES
-from cell.trace_schema import sync_marks
+from cell.trace.schema import SCHEMA_3_CELL_TABLES as CELL_TABLES
+from cell.trace.schema import sync_marks
 
 revision = "0003"
 down_revision = "0002"

@@ -10,15 +10,15 @@ they described is physical state the cell re-reads on restart (a washer found in
 alarm PART_FOUND).
 
 A ``postgresql://`` target (a plant server) is written through the cell's local spool (``spool``, a SQLite file
-next to the cell): the writer commits there, as on a cell of its own, and a :class:`cell.trace_sync.Forwarder`
+next to the cell): the writer commits there, as on a cell of its own, and a :class:`cell.trace.sync.Forwarder`
 replays the changes on the server in order. Calls that wait for their commit (the write-ahead ``intend``) are
 therefore durable on the cell's disk whether the server answers or not; reads come from the spool, which
-:meth:`~cell.trace_sync.Forwarder.sync_at_start` made the freshest of the two. While the forwarder is behind the
+:meth:`~cell.trace.sync.Forwarder.sync_at_start` made the freshest of the two. While the forwarder is behind the
 writer keeps an alarm ``TRACE_BEHIND`` open in the trace (it reaches the server with the rest).
 
 Durable intents: a batch that holds an intent, its settle or a pallet exchange (:data:`TraceWriter.DURABLE`) is
 committed with ``synchronous=FULL`` (the WAL is synced, with every earlier commit in it), the rest stays NORMAL;
-then the intent mark beside the DB is written (:mod:`cell.trace_mark`). A storage fault (disk full,
+then the intent mark beside the DB is written (:mod:`cell.trace.mark`). A storage fault (disk full,
 read-only, an I/O error) is a :class:`TraceWriteFailed`: the calls that wait for their commit (``intend``,
 reads) raise it, the deferred writes are kept in order and tried again with the next call, so once the fault
 clears nothing of what happened is missing.
@@ -36,9 +36,9 @@ from typing import Any
 
 import sqlalchemy as sa
 
-from cell.trace import DEFAULT_CELL_ID, TraceDB
-from cell.trace_engine import parse_target
-from cell.trace_mark import MarkFile, TraceLost, behind, db_mark, mark_path, read_mark
+from cell.trace.db import DEFAULT_CELL_ID, TraceDB
+from cell.trace.engine import parse_target
+from cell.trace.mark import MarkFile, TraceLost, behind, db_mark, mark_path, read_mark
 
 _STOP = object()
 #: Alarm code of a cell whose trace server has not had its changes for a while.
@@ -149,7 +149,7 @@ class TraceWriter:
         self.cell_id = cell_id
         self.forwarder = None
         if self.target.is_server:
-            from cell.trace_sync import Forwarder
+            from cell.trace.sync import Forwarder
 
             cell_id = cell_id or DEFAULT_CELL_ID
             self.path = Path(spool) if spool is not None else default_spool(cell_id)
@@ -310,7 +310,7 @@ class TraceWriter:
         self._queue.put(("_behind", (behind, message), {}, None))
 
     def sync_status(self):
-        """The forwarder's :class:`cell.trace_sync.SyncStatus` (None for a trace that is not on a server)."""
+        """The forwarder's :class:`cell.trace.sync.SyncStatus` (None for a trace that is not on a server)."""
         return self.forwarder.status() if self.forwarder is not None else None
 
     def sync(self, timeout_s: float = 10.0) -> bool:
@@ -346,7 +346,7 @@ class TraceWriter:
         return result
 
     async def intend_async(self, *args: Any, **kwargs: Any) -> int:
-        """:meth:`cell.trace.TraceDB.intend` awaited: the event loop runs on while the writer commits and
+        """:meth:`cell.trace.db.TraceDB.intend` awaited: the event loop runs on while the writer commits and
         syncs it (a few ms on a disk). Raises :class:`TraceWriteFailed` when it could not be made durable."""
         self._raise_pending()
         if self._group is not None:

@@ -5,7 +5,7 @@ Revision ID: 0004
 
 from alembic import op
 
-from cell.trace_schema import images
+from cell.trace.schema import images
 
 revision = "0004"
 down_revision = "0003"

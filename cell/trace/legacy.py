@@ -1,6 +1,6 @@
 """The trace schema as it was before the shared model: schema 1 and 2, SQLite DDL kept as history.
 
-The first two migrations (``cell/migrations/versions/0001_*``, ``0002_*``) run this DDL, which is plain enough
+The first two migrations (``cell/trace/migrations/versions/0001_*``, ``0002_*``) run this DDL, which is plain enough
 for both SQLite and PostgreSQL; files made by the cell before schema 3 hold exactly these tables. Never edit it:
 a change of the schema is a new migration.
 """

@@ -27,8 +27,8 @@ from typing import Any
 
 import sqlalchemy as sa
 
-from cell import trace_schema as ts
 from cell.errors import InputError
+from cell.trace import schema as ts
 
 SLOT_BYTES = 512
 _HEAD = struct.Struct("<II")
@@ -62,7 +62,7 @@ def mark_path(db_path: str | Path) -> Path:
 
 
 def db_mark(db) -> Mark:
-    """The mark of what the open :class:`cell.trace.TraceDB` ``db`` holds now (three small reads)."""
+    """The mark of what the open :class:`cell.trace.db.TraceDB` ``db`` holds now (three small reads)."""
     i, p, s = ts.intents, ts.pallets, ts.pallet_slots
     cell = db.cell_id
     with db.reading() as conn:
@@ -205,7 +205,7 @@ def integrity(db) -> str | None:
 
 def check(path: str | Path, *, cell_id: str | None = None) -> str | None:
     """Why the SQLite trace at ``path`` (the cell's file or spool) must not be built on, or None. Read-only."""
-    from cell.trace import TraceDB
+    from cell.trace.db import TraceDB
 
     path = Path(path)
     try:
@@ -231,7 +231,7 @@ def check(path: str | Path, *, cell_id: str | None = None) -> str | None:
 
 def damaged(path: str | Path, *, cell_id: str | None = None) -> str | None:
     """Why the SQLite trace at ``path`` cannot be read whole (it does not open, or fails ``quick_check``)."""
-    from cell.trace import TraceDB
+    from cell.trace.db import TraceDB
 
     try:
         with TraceDB(path, readonly=True, cell_id=cell_id) as db:
@@ -262,7 +262,7 @@ def refuse_lost(path: str | Path, *, cell_id: str | None, db_arg: str) -> str | 
     why = check(path, cell_id=cell_id)
     if why is None:
         return None
-    from cell.trace import TraceDB
+    from cell.trace.db import TraceDB
 
     # a damaged file may take no writes: the refusal stands regardless
     with contextlib.suppress(Exception), TraceDB(path, cell_id=cell_id) as db:

@@ -12,7 +12,7 @@ A row is device x kind x workflow step x attempt. ``first``: the fault fires onc
   is traced ``lost``);
 * the fault fired (a row whose fault never fired tests nothing).
 
-The runner (``cell.fault_matrix_run``) executes rows and fills :class:`Outcome`; :func:`judge` decides.
+The runner (``cell.faults.inproc``) executes rows and fills :class:`Outcome`; :func:`judge` decides.
 """
 
 from __future__ import annotations

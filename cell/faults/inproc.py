@@ -1,4 +1,4 @@
-"""Runs rows of the fault matrix (``cell.fault_matrix`` decides which and judges them).
+"""Runs rows of the fault matrix (``cell.faults.matrix`` decides which and judges them).
 
 In-process: one small lot per row on the in-process simulated cell with the row's fault plan, an operator
 coroutine that waits for the fault to take effect and then gives Clear, Reset, Start (Unhold after a hold)
@@ -17,8 +17,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cell.fault_matrix import LOT_PARTS, Outcome, Row
-from cell.packml import Command, CommandRefused, State
+from cell.core.packml import Command, CommandRefused, State
+from cell.faults.matrix import LOT_PARTS, Outcome, Row
 
 #: what the operator gives in each state to bring the unit back to a finished lot
 RECOVERY: dict[State, Command] = {
@@ -42,7 +42,7 @@ def twin_places(twin) -> dict[str, int]:
 
 
 def db_places(db, twin_feeder: int) -> dict[str, int]:
-    """Where the trace says the washers are (``db``: a ``cell.trace.TraceDB``); the feeder is not traced."""
+    """Where the trace says the washers are (``db``: a ``cell.trace.db.TraceDB``); the feeder is not traced."""
     parts = db.parts()
     done = [p for p in parts if p.status == "done"]
     return {

@@ -3,7 +3,7 @@ older SQLite file) on a connection it hands over; there is no alembic.ini."""
 
 from alembic import context
 
-from cell.trace_schema import metadata
+from cell.trace.schema import metadata
 
 connection = context.config.attributes["connection"]
 context.configure(connection=connection, target_metadata=metadata, render_as_batch=True)

@@ -18,8 +18,8 @@ from pathlib import Path
 
 from cell.cli.run import end_when_starved, refills_hopper
 from cell.config import load_config
+from cell.core.packml import State
 from cell.logs import configure_logging
-from cell.packml import State
 from cell.recipe import load_recipe
 from cell.session import open_session
 

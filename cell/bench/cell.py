@@ -28,7 +28,7 @@ from cell.config import load_config
 from cell.logs import configure_logging
 from cell.recipe import load_recipe
 from cell.session import open_session
-from cell.trace_writer import TraceWriter
+from cell.trace import TraceWriter
 
 
 def _floors(d: Path, n: int = 40) -> dict:

@@ -2,7 +2,7 @@
 
 ``--db`` (a path or a ``postgresql://`` URL) wins over the config's ``trace.url``; without either the trace is
 ``out/cell.db``. On a server the cell reads and writes its local spool (``trace.spool``, default
-``out/<cell>-spool.db``), made the freshest of spool and server when it is opened (:mod:`cell.trace_sync`).
+``out/<cell>-spool.db``), made the freshest of spool and server when it is opened (:mod:`cell.trace.sync`).
 
 Which cell a command reads is named, never guessed from what the DB holds: ``--cell``, else the ``name`` of the
 config it runs with (``--config``, default :data:`DEFAULT_CONFIG`, the cell of ``cell run --sim``), so a DB that
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import structlog
 
-from cell.trace import TraceDB
-from cell.trace_engine import TraceTarget, parse_target
-from cell.trace_writer import TraceWriter, default_spool
+from cell.trace.db import TraceDB
+from cell.trace.engine import TraceTarget, parse_target
+from cell.trace.writer import TraceWriter, default_spool
 
 DEFAULT_DB = "out/cell.db"
 #: The config of a command given none: the in-process simulated cell (``cell run --sim``).
@@ -64,7 +64,7 @@ class CellTrace:
             with TraceDB(self.target.path, cell_id=self.cell_id) as db:
                 yield db
             return
-        from cell.trace_sync import Forwarder
+        from cell.trace.sync import Forwarder
 
         self.spool.parent.mkdir(parents=True, exist_ok=True)
         db = TraceDB(self.spool, cell_id=self.cell_id, spool=True)

@@ -1,6 +1,6 @@
 """Traceability database: every part recorded exactly once, on SQLite (the cell's file) or PostgreSQL (a plant).
 
-Tables (the model is :mod:`cell.trace_schema`; every row carries the cell id, the cell config's ``name``):
+Tables (the model is :mod:`cell.trace.schema`; every row carries the cell id, the cell config's ``name``):
 
 * ``lots``: one production order: recipe name + digest, classifier model version, target parts, start
   and end times, the PackML state it ended in, the ideal cycle time used for OEE.
@@ -19,7 +19,7 @@ API call (or per :meth:`TraceDB.transaction` block), so a crash loses at most th
 restart :meth:`TraceDB.reconcile` marks parts that were in flight as ``unknown`` for the operator to confirm.
 
 ``spool=True`` makes the DB a cell's local spool for a plant server: every row change is also appended, in the
-same transaction, to an ``outbox`` that :mod:`cell.trace_sync` replays on the server in order.
+same transaction, to an ``outbox`` that :mod:`cell.trace.sync` replays on the server in order.
 
 Times are seconds since the epoch (``time.time``) unless the caller passes its own. JSON columns hold
 UTF-8 JSON text. Single-threaded like the controller that owns it: one connection, one thread.
@@ -39,9 +39,9 @@ from typing import Any
 import sqlalchemy as sa
 import structlog
 
-from cell import trace_schema as ts
 from cell.errors import InputError
-from cell.trace_engine import (
+from cell.trace import schema as ts
+from cell.trace.engine import (
     create_current,
     make_engine,
     newer_message,
@@ -50,8 +50,8 @@ from cell.trace_engine import (
     schema_state,
     upgrade,
 )
-from cell.trace_legacy import SCHEMA_1 as _SCHEMA  # noqa: F401 - the schema-1 DDL, for tests of old files
-from cell.trace_schema import SCHEMA_VERSION  # noqa: F401 - part of this module's interface
+from cell.trace.legacy import SCHEMA_1 as _SCHEMA  # noqa: F401 - the schema-1 DDL, for tests of old files
+from cell.trace.schema import SCHEMA_VERSION  # noqa: F401 - part of this module's interface
 
 log = structlog.get_logger("cell.trace")
 
@@ -812,7 +812,7 @@ class TraceDB:
     def state_listener(
         self, lot_id: str | None, machine: Any = None
     ) -> Callable[[Any, Any, float, float], None]:
-        """A :meth:`cell.packml.PackMLMachine.add_listener` callback that records each state visit when it
+        """A :meth:`cell.core.packml.PackMLMachine.add_listener` callback that records each state visit when it
         ends; for Execute the step it was left from (``machine.last_step``) is stored too."""
 
         def on_change(old: Any, new: Any, t: float, duration_s: float) -> None:
@@ -995,7 +995,7 @@ class TraceDB:
         size: tuple[int, int] | None = None,
         t: float | None = None,
     ) -> int:
-        """After the trace lost commits (:mod:`cell.trace_mark`): the operator's word on the physical state.
+        """After the trace lost commits (:mod:`cell.trace.mark`): the operator's word on the physical state.
         ``occupied=None``: an empty pallet was put in place; else exactly these slots of the pallet in place
         hold a washer (a slot the trace knew keeps its part id, another one gets ``?<pallet>-<row>-<col>``, a
         washer no record names; a part the trace had on a slot now said empty is traced lost). The reject bin

@@ -15,7 +15,7 @@ import sqlalchemy as sa
 import structlog
 
 from cell.errors import InputError
-from cell.trace_schema import HEAD, REVISIONS, SCHEMA_VERSION
+from cell.trace.schema import HEAD, REVISIONS, SCHEMA_VERSION
 
 log = structlog.get_logger("cell.trace")
 
@@ -146,7 +146,7 @@ def schema_state(conn: sa.Connection) -> tuple[str, int | None]:
 
 def create_current(conn: sa.Connection, t_created: float) -> None:
     """A new, empty DB at the head revision (the model's tables, stamped, without running the history)."""
-    from cell.trace_schema import meta, metadata
+    from cell.trace.schema import meta, metadata
 
     metadata.create_all(conn)
     _alembic.create_all(conn)

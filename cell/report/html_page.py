@@ -19,7 +19,7 @@ import matplotlib
 matplotlib.use("Agg")  # no display: the report is written to a file
 import matplotlib.pyplot as plt  # noqa: E402
 
-from cell.report import (  # noqa: E402
+from cell.report.production import (  # noqa: E402
     GROUP_COLUMNS,
     Detail,
     GroupRow,

@@ -1,6 +1,6 @@
 """A cell's trace on a plant server: the local spool and the forwarder that replays it on PostgreSQL in order.
 
-The cell writes its trace into a local SQLite spool (a full :class:`cell.trace.TraceDB` of its own cell, opened
+The cell writes its trace into a local SQLite spool (a full :class:`cell.trace.db.TraceDB` of its own cell, opened
 with ``spool=True``), so every write, the write-ahead intents included, is committed on the cell's disk before
 the runner goes on, whether the server answers or not. Each row change is appended in the same transaction to
 the spool's ``outbox`` with a sequence number. The :class:`Forwarder` thread sends the outbox to the server in
@@ -8,7 +8,7 @@ sequence order, many changes per server transaction, and in that transaction mov
 row to the last sequence number applied: a change is applied once even if the cell dies between the server's
 commit and the local delete (the idempotent key is (cell id, sequence number); rows are upserted by their
 primary keys besides). While the server is unreachable the outbox grows; after ``behind_alarm_s`` the
-forwarder reports the cell behind (an alarm in the trace, see :mod:`cell.trace_writer`) until it has caught up.
+forwarder reports the cell behind (an alarm in the trace, see :mod:`cell.trace.writer`) until it has caught up.
 
 At start, :meth:`Forwarder.sync_at_start` makes the spool the freshest of the two: unsent changes are sent
 first; a server that knows more of this cell than the spool (a new or restored cell PC) is copied into the spool.
@@ -28,9 +28,9 @@ import sqlalchemy as sa
 import structlog
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 
-from cell import trace_schema as ts
-from cell.trace import TraceError
-from cell.trace_engine import make_engine, parse_target
+from cell.trace import schema as ts
+from cell.trace.db import TraceError
+from cell.trace.engine import make_engine, parse_target
 
 log = structlog.get_logger("cell.trace_sync")
 

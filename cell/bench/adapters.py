@@ -86,14 +86,14 @@ def bench_camera(n: int = 100) -> dict[str, Any]:
 
 def bench_camera_isolated(n: int = 100) -> dict[str, Any]:
     """The camera benchmark in a private network namespace when that is possible (root), else here."""
-    from cell.wire_sim import NETNS_ENV, netns_inode, private_netns_problem
+    from cell.sim.wire_cell import NETNS_ENV, netns_inode, private_netns_problem
 
     if private_netns_problem() is not None:
         return {**bench_camera(n), "netns": "host"}
     import os
 
     env = {**os.environ, NETNS_ENV: str(netns_inode())}
-    cmd = ["unshare", "--net", "--", sys.executable, "-m", "cell.bench_adapters", "camera", str(n)]
+    cmd = ["unshare", "--net", "--", sys.executable, "-m", "cell.bench.adapters", "camera", str(n)]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, check=False)
     lines = proc.stdout.strip().splitlines()
     if proc.returncode != 0 or not lines:
@@ -159,10 +159,10 @@ def format_table(result: dict[str, dict[str, Any]]) -> str:
 
 
 def _main(argv: list[str]) -> int:
-    # ``python -m cell.bench_adapters camera N``: the camera benchmark inside the private namespace
+    # ``python -m cell.bench.adapters camera N``: the camera benchmark inside the private namespace
     # bench_camera_isolated made (lo is down in a new namespace: bring it up there, never on the host).
     if len(argv) == 2 and argv[0] == "camera":
-        from cell.wire_sim import setup_private_loopback
+        from cell.sim.wire_cell import setup_private_loopback
 
         setup_private_loopback([])
         print(json.dumps(bench_camera(int(argv[1]))))

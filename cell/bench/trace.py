@@ -24,9 +24,9 @@ from pathlib import Path
 import sqlalchemy as sa
 
 from cell.logs import configure_logging
-from cell.report import group_report
-from cell.trace_engine import make_engine, parse_target, upgrade
-from cell.trace_writer import TraceWriter
+from cell.report.production import group_report
+from cell.trace import TraceWriter
+from cell.trace.engine import make_engine, parse_target, upgrade
 
 LOT_PARTS = 1000
 CYCLE_S = 6.5
@@ -145,7 +145,7 @@ def run_trace_bench(
     configure_logging(os.devnull, level="warning")
     server = None
     if url is None:
-        from cell.pgserver import ThrowawayPostgres
+        from cell.trace.pgserver import ThrowawayPostgres
 
         server = ThrowawayPostgres(durable=True).start()
         url = server.create_database("bench")

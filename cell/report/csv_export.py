@@ -6,8 +6,8 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from cell import trace_schema as ts
-from cell.report import Detail
+from cell.report.production import Detail
+from cell.trace import schema as ts
 
 EXPORTS = (("parts", ts.parts), ("steps", ts.part_steps), ("alarms", ts.alarms))
 

@@ -6,10 +6,10 @@ database without coordinating. Integer ids (steps, alarms, intents, ...) are giv
 ``max + 1`` within its cell, which is what lets a cell's local spool and the server agree on them.
 
 ``sync_marks`` holds, per cell, the sequence number of the last spooled change the server has applied (the
-idempotent key of the catch-up after an outage, see :mod:`cell.trace_sync`). ``meta`` keeps the schema version
+idempotent key of the catch-up after an outage, see :mod:`cell.trace.sync`). ``meta`` keeps the schema version
 as a number for old programs and for a clear refusal of a DB newer than this program.
 
-History (migrations in ``cell/migrations``): 1 lots, parts, steps, alarms, states; 2 the physical state (pallets,
+History (migrations in ``cell/trace/migrations``): 1 lots, parts, steps, alarms, states; 2 the physical state (pallets,
 slots, cell state, intents, operator actions); 3 cell ids in every key, sync marks, report indexes; 4 the
 production images kept by the cell's image ring (``images``, :mod:`cell.image_ring`); 5 the controller's lease
 of its cell (``leases``, :mod:`cell.cell_lock`).

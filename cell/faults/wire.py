@@ -1,9 +1,9 @@
 """Rows of the fault matrix over the real adapters against the wire simulators (``cell faults matrix --wire``).
 
-Each row gets its own simulators: the row's plan is written to a file, :class:`cell.wire_sim.WireSim` serves a
+Each row gets its own simulators: the row's plan is written to a file, :class:`cell.sim.wire_cell.WireSim` serves a
 fresh twin and starts one simulator process per device with ``--faults FILE`` (each fires its own rows, see
 ``sim_adapters.wire_faults``), the cell runs its small lot over the real adapters with the same operator as
-the in-process rows (:func:`cell.fault_matrix_run.drive_row`), and everything is stopped before the next row.
+the in-process rows (:func:`cell.faults.inproc.drive_row`), and everything is stopped before the next row.
 The twin lives in this process, so twin == DB is checked exactly as in-process.
 
 The wire knows less than the in-process devices about when its fault fired: the operator notes the state the
@@ -22,9 +22,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from cell.fault_matrix import Outcome, Row
-from cell.fault_matrix_run import CellFiles, cell_files, drive_row, open_row_session, outcome_of, prepare_twin
-from cell.packml import State
+from cell.core.packml import State
+from cell.faults.inproc import CellFiles, cell_files, drive_row, open_row_session, outcome_of, prepare_twin
+from cell.faults.matrix import Outcome, Row
 
 WIRE_CONFIG = "sim-wire"
 #: the simulators' knob that reports their plan status (``fault_plan`` in the reply)
@@ -43,7 +43,7 @@ def wire_files(recipe: str = "ka-real") -> CellFiles:
 
 def run_row_wire(row: Row, files: CellFiles, *, seed: int = 7, timeout_s: float = 60.0) -> Outcome:
     """One row over the real adapters against fresh wire simulators; ``files`` from :func:`wire_files`."""
-    from cell.wire_sim import WireSim
+    from cell.sim.wire_cell import WireSim
 
     cfg, cfg_path, recipe, _model = files
     t0 = time.perf_counter()

@@ -1,0 +1,2 @@
+"""The benchmarks, one leaf module each (``adapters``, ``cell``, ``lot``, ``trace``, ``vision``), called only by
+``cell.cli.bench``; each prints numbers, none is a timed test."""

@@ -1,0 +1,25 @@
+"""The trace wing: what the cell remembers (parts, steps, alarms, pallets) on SQLite or PostgreSQL.
+
+The face below is what the rest of the cell uses; the rooms behind it are ``db`` (the store, :class:`TraceDB`),
+``schema`` (the one SQLAlchemy model), ``engine`` (where a trace lives and how it is opened), ``writer`` (the
+writer thread off the control loop), ``mark`` (the intent mark), ``sync`` (the plant spool and forwarder),
+``legacy`` (schemas 1 and 2 as history), ``where`` (one cell's trace from its config), ``pgserver`` (a
+throwaway PostgreSQL for tests and benchmarks) and ``migrations/`` (the Alembic revisions).
+"""
+
+from cell.trace.db import TraceDB, TraceError
+from cell.trace.engine import TraceTarget, parse_target
+from cell.trace.where import CellTrace, for_command, resolve
+from cell.trace.writer import TraceWriteFailed, TraceWriter
+
+__all__ = [
+    "CellTrace",
+    "TraceDB",
+    "TraceError",
+    "TraceTarget",
+    "TraceWriteFailed",
+    "TraceWriter",
+    "for_command",
+    "parse_target",
+    "resolve",
+]
