@@ -90,6 +90,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--json", action="store_true", help="print one JSON object")
     a.set_defaults(func=_adapters)
 
+    from cell.bench.soak import register as soak
+
+    soak(bsub)
+
 
 def _print(result: dict, as_json: bool) -> None:
     if as_json:
