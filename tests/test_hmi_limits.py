@@ -93,6 +93,52 @@ def test_an_oversized_body_is_answered_413_before_it_is_sent(hmi):
     assert _login(base, host, "operator", "wrong")[0] == 401
 
 
+def _upload(base: str, host: str, total: int, out: list) -> None:
+    """POST ``total`` bytes to /login as fast as the server takes them, until it answers or closes:
+    (status line, seconds to the answer, bytes the server took before it closed)."""
+    h, port = host.split(":")
+    s = socket.create_connection((h, int(port)), timeout=10)
+    head = f"POST /login HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/x-www-form-urlencoded\r\n"
+    s.sendall(f"{head}Content-Length: {total}\r\n\r\n".encode())
+    s.setblocking(False)
+    chunk, sent, reply, t0, answered = b"a" * (1 << 20), 0, b"", time.monotonic(), None
+    while sent < total and time.monotonic() - t0 < 10:
+        try:
+            reply += s.recv(4096)
+            if b"\r\n" in reply and answered is None:
+                answered = time.monotonic() - t0
+        except BlockingIOError:
+            pass
+        except OSError:
+            break
+        try:
+            sent += s.send(chunk)
+        except BlockingIOError:
+            time.sleep(0.001)
+        except OSError:
+            break  # the server closed the connection: the rest of the body is never read
+    s.close()
+    out.append((reply.split(b"\r\n")[0].decode(), answered, sent))
+
+
+def test_three_parallel_200_mb_uploads_are_answered_413_and_not_read(hmi):
+    """Each is answered 413 at once and the connection closed: the server takes a few socket buffers of
+    each body, never the 200 MB (where the memory of such a flood would go)."""
+    import threading
+
+    _, base, host = hmi
+    out: list = []
+    uploads = [threading.Thread(target=_upload, args=(base, host, 200 * 1024 * 1024, out)) for _ in range(3)]
+    for t in uploads:
+        t.start()
+    for t in uploads:
+        t.join(30)
+    assert len(out) == 3
+    for status, answered_s, sent in out:
+        assert status.startswith("HTTP/1.1 413") and answered_s is not None and answered_s < 1.0, out
+        assert sent < 32 * 1024 * 1024, f"the server took {sent / 2**20:.0f} MiB of a refused body"
+
+
 def test_oversized_headers_and_unknown_hosts_are_refused(hmi):
     _, base, host = hmi
     status, _, _ = _raw(base, _req("GET", "/login", host, "X-Big: " + "a" * 20000))

@@ -4,7 +4,6 @@ subscription, the command methods and the TR88 handshake, and refused without a 
 
 from __future__ import annotations
 
-import asyncio
 import json
 import shutil
 import subprocess
@@ -14,6 +13,7 @@ from pathlib import Path
 import pytest
 from served_cell import served_cell
 
+from cell.bench.soak import client_certificate
 from cell.core.packml import State
 from cell.servers import Listen
 from cell.trace import TraceDB
@@ -26,22 +26,7 @@ needs_node_client = pytest.mark.skipif(
 
 
 def _client_certificate(tmp_path: Path) -> tuple[Path, Path]:
-    """A self-signed client certificate in PEM (made here in ~0.1 s; node-opcua would take seconds)."""
-    from asyncua.crypto.cert_gen import setup_self_signed_certificate
-    from cryptography import x509
-    from cryptography.hazmat.primitives.serialization import Encoding
-    from cryptography.x509.oid import ExtendedKeyUsageOID
-
-    key, der = tmp_path / "client-key.pem", tmp_path / "client-cert.der"
-    asyncio.run(
-        setup_self_signed_certificate(
-            key, der, "urn:washer-cell:node-opcua-check", "localhost", [ExtendedKeyUsageOID.CLIENT_AUTH],
-            {"commonName": "node-opcua-check"},
-        )
-    )  # fmt: skip
-    pem = tmp_path / "client-cert.pem"
-    pem.write_bytes(x509.load_der_x509_certificate(der.read_bytes()).public_bytes(Encoding.PEM))
-    return pem, key
+    return client_certificate(tmp_path, "node-opcua-check")
 
 
 def _earlier_lot(db: Path) -> None:

@@ -11,7 +11,7 @@ motions written more than 20 ms after a confirmed opening (must be 0) and the re
 
 ``posts`` (``posts-control``: the same without the uploads, for the RSS baseline): during a lot with the HMI served, three clients in another process each POST 200 MB to ``/login``;
 meanwhile the door opens. Prints each client's time to its answer and the status, the cell process's RSS
-before and at its peak, and the time from the opening to the DOOR_OPEN alarm and to Held.
+before (once the lot's warm-up is over) and at its peak, and the time from the opening to the DOOR_OPEN alarm and to Held.
 """
 
 from __future__ import annotations
@@ -94,7 +94,17 @@ async def _doors(sim: WireSim, c, n: int, out: dict) -> None:
 
 async def _posts(sim: WireSim, c, url: str, out: dict) -> None:
     ctl = asyncio.to_thread
-    await _until(lambda: c.state == State.EXECUTE and c.stats.parts_done >= 1, 60, "a lot under way")
+    # The lot's own warm-up (caches, buffers, the first images: +100 MB and more over its first parts) is not
+    # the uploads' doing: the baseline is taken after 4 parts, once the RSS has been steady (2 MiB) for 2 s.
+    await _until(lambda: c.state == State.EXECUTE and c.stats.parts_done >= 4, 400, "a lot under way")
+    t_warm, recent = time.monotonic(), []
+    while time.monotonic() - t_warm < 90:
+        recent = [*recent[-3:], _rss_mb()]
+        if len(recent) == 4 and max(recent) - min(recent) < 2.0:
+            break
+        await asyncio.sleep(0.5)
+    out["warmup_s"] = round(time.monotonic() - t_warm, 1)
+    out["parts_before"] = c.stats.parts_done
     out["rss_before_mb"] = _rss_mb()
     role = "client" if out["mode"] == "posts" else "idle"  # idle: the same lot and door, no uploads (control)
     client = subprocess.Popen([sys.executable, __file__, role, url], stdout=subprocess.PIPE, text=True)
@@ -118,6 +128,7 @@ async def _posts(sim: WireSim, c, url: str, out: dict) -> None:
     out["door_alarm_seen_after_s"] = None if alarm_at is None else alarm_at - t_open
     out["held_after_s"] = None if held_at is None else held_at - t_open
     out["rss_peak_mb"] = peak
+    out["rss_rise_mb"] = round(peak - out["rss_before_mb"], 1)
     results = json.loads(client.communicate(timeout=60)[0])
     out["posts"] = len(results)
     out["statuses"] = sorted({r["status_line"] for r in results})

@@ -38,8 +38,9 @@ def rss_mb(pid: int | str = "self") -> float:
     return float("nan")
 
 
-def _client_certificate(folder: Path) -> tuple[Path, Path]:
-    """A self-signed OPC UA client certificate (PEM) and key for the subscriber."""
+def client_certificate(folder: Path, name: str = "washer-cell-soak") -> tuple[Path, Path]:
+    """A self-signed OPC UA client certificate (PEM) and key, URI ``urn:washer-cell:node-opcua-check``, for
+    the node-opcua clients of ``tests/opcua_client`` (made in ~0.1 s; node-opcua would take seconds)."""
     from asyncua.crypto.cert_gen import setup_self_signed_certificate
     from cryptography import x509
     from cryptography.hazmat.primitives.serialization import Encoding
@@ -49,7 +50,7 @@ def _client_certificate(folder: Path) -> tuple[Path, Path]:
     asyncio.run(
         setup_self_signed_certificate(
             key, der, "urn:washer-cell:node-opcua-check", "localhost", [ExtendedKeyUsageOID.CLIENT_AUTH],
-            {"commonName": "washer-cell-soak"},
+            {"commonName": name},
         )
     )  # fmt: skip
     pem = folder / "client-cert.pem"
@@ -109,7 +110,7 @@ def run_soak_bench(
         cfg, path = load_config("sim")
         opcua = cfg.opcua.model_copy(update={"certificate_dir": str(Path(tmp) / "pki")})
         cfg = cfg.model_copy(update={"opcua": opcua})
-        cert, key = _client_certificate(Path(tmp))
+        cert, key = client_certificate(Path(tmp))
         s = open_session(
             cfg,
             path,
