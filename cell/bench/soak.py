@@ -266,7 +266,7 @@ def register(bsub) -> None:
         "--warmup-pct",
         type=float,
         default=10.0,
-        help="the first % of the parts that are warm-up (default 10)",
+        help="the first %% of the parts that are warm-up (default 10)",
     )
     p.add_argument("--seed", type=num.seed(), help="seed of the simulated cell (default from cells/sim.yaml)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
