@@ -1,4 +1,5 @@
-"""A production session: one cell config, one recipe, one lot, one traceability database."""
+"""A production session: one cell config, one recipe, one lot, one traceability database, and its run policy
+(when an unattended run ends)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,25 @@ from cell.report.production import build_report
 from cell.sim.operator import TwinOperator
 from cell.trace import TraceWriteFailed, TraceWriter, resolve
 from cell.vision_stack import VisionStack
+
+#: An unattended run also ends where the cell waits for an operator nobody provides (Held).
+UNATTENDED_EXIT_STATES = frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD})
+
+
+def refills_hopper(controller) -> bool:
+    """Whether a simulated operator refills the hopper of ``controller``'s cell."""
+    return getattr(controller.operator, "refill_parts", 0) > 0
+
+
+def end_when_starved(controller) -> None:
+    """End ``controller``'s run when the unit is Suspended with HOPPER_EMPTY: unattended, with nobody to refill
+    the hopper, it would otherwise probe an empty hopper forever. The lot closes as suspended."""
+
+    def on_state(_old, new, _t, _duration_s) -> None:
+        if new == State.SUSPENDED and controller.active_alarm == "HOPPER_EMPTY":
+            controller.shutdown()
+
+    controller.machine.add_listener(on_state)
 
 
 @dataclass
@@ -58,6 +78,13 @@ class Session:
             ) as exc:  # the storage still refuses: the restart reconciles what is missing
                 if not any(code == "TRACE_WRITE_FAILED" for code, _ in self.controller.alarms):
                     print(f"alarm TRACE_WRITE_FAILED: {exc}", file=sys.stderr)
+
+    async def run_unattended(self, *, autostart: bool = True) -> State:
+        """Run with nobody at the cell: until Complete, Aborted, Stopped or Held, or Suspended on an empty
+        hopper that no simulated operator refills."""
+        if not refills_hopper(self.controller):
+            end_when_starved(self.controller)
+        return await self.run(exit_states=UNATTENDED_EXIT_STATES, autostart=autostart)
 
     def close(self) -> None:
         """Release what the session holds without running (the trace's queued writes are committed)."""

@@ -16,15 +16,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from cell.cli.run import end_when_starved, refills_hopper
 from cell.config import load_config
-from cell.core.packml import State
 from cell.logs import configure_logging
 from cell.recipe import load_recipe
 from cell.session import open_session
-
-#: Unattended: the lot also ends when the cell needs an operator the simulation does not provide.
-_EXIT_STATES = frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD})
 
 
 def _per_100(times_s: list[float], lo: int, hi: int) -> float:
@@ -55,8 +50,6 @@ def run_lot_bench(
             time_scale=0.0,
         )
         twin = s.sim.twin
-        if not refills_hopper(s.controller):
-            end_when_starved(s.controller)
         t0 = time.perf_counter()
 
         def progress(controller) -> None:
@@ -67,7 +60,7 @@ def run_lot_bench(
                 surface_max = max(surface_max, len(twin.surface_parts()))
 
         s.controller.on_progress = progress
-        final = asyncio.run(s.run(exit_states=_EXIT_STATES))
+        final = asyncio.run(s.run_unattended())  # the lot also ends where it needs an operator
         total_s = time.perf_counter() - t0
         where = twin.where()
         stats = s.controller.stats

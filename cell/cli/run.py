@@ -338,23 +338,6 @@ class _SignalStop:
             self.controller.shutdown()
 
 
-def refills_hopper(controller) -> bool:
-    """Whether a simulated operator refills the hopper of ``controller``'s cell."""
-    return getattr(controller.operator, "refill_parts", 0) > 0
-
-
-def end_when_starved(controller) -> None:
-    """End ``controller``'s run when the unit is Suspended with HOPPER_EMPTY: unattended, with nobody to refill
-    the hopper, it would otherwise probe an empty hopper forever. The lot closes as suspended."""
-    from cell.core.packml import State
-
-    def on_state(_old, new, _t, _duration_s) -> None:
-        if new == State.SUSPENDED and controller.active_alarm == "HOPPER_EMPTY":
-            controller.shutdown()
-
-    controller.machine.add_listener(on_state)
-
-
 async def _run(session, attended: bool, stopper: _SignalStop, *, autostart: bool = True, listen=None):
     from cell.servers import Listen, operator_servers
 
@@ -373,7 +356,6 @@ async def _run_lot(session, attended: bool, stopper: _SignalStop, *, autostart: 
     ``bin`` after emptying the reject bin, ``hopper`` after a refill, ``slot occupied|empty`` or ``part ID
     there|gone`` to answer a question), ``quit`` to leave. Unattended: the run also ends when the cell needs an
     operator (Held, Aborted, Stopped, or Suspended with HOPPER_EMPTY when no simulated operator refills)."""
-    from cell.core.packml import State
 
     loop = asyncio.get_running_loop()
     stopper.install(loop)
@@ -387,12 +369,7 @@ async def _run_lot(session, attended: bool, stopper: _SignalStop, *, autostart: 
 
     controller.on_progress = tick
     if not attended:
-        if not refills_hopper(controller):
-            end_when_starved(controller)
-        return await session.run(
-            exit_states=frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD}),
-            autostart=autostart,
-        )
+        return await session.run_unattended(autostart=autostart)
 
     def perform(line: str) -> None:
         reply = console_word(controller, line)
