@@ -70,7 +70,7 @@ from cell.core.workflow import (
 )
 from cell.image_ring import ImageRing
 from cell.interlock_monitor import InterlockOpen, InterlockSupervisor
-from cell.trace import TraceWriteFailed
+from cell.trace import TracePort, TraceWriteFailed
 from cell.vision_stack import FeederView, InspectionView, Target, VisionStack
 from vision.calibration import zyz_to_matrix
 
@@ -177,7 +177,7 @@ class _Timed:
         return timed
 
 
-def load_memory(trace, settings: RunSettings) -> tuple[CellMemory, Counts, bool]:
+def load_memory(trace: TracePort, settings: RunSettings) -> tuple[CellMemory, Counts, bool]:
     """The core's memory from the trace's physical state (and the lot's counts when it is resumed). Returns
     the memory, the counts, and whether a restart left something to reconcile (an open intent or a part in the
     gripper)."""
@@ -242,7 +242,7 @@ class CellController:
         strategy: FeederStrategy,
         poses: CellPoses,
         settings: RunSettings,
-        trace,
+        trace: TracePort,
         *,
         recipe_name: str,
         recipe_digest: str,
@@ -258,7 +258,7 @@ class CellController:
         self.settings = settings
         # told (step, part number) before every step's action: a simulated cell's fault plan listens
         self.on_step = on_step
-        self.trace = trace
+        self.trace: TracePort = trace
         memory, counts, self.restart_pending = load_memory(trace, settings)
         if not resume:
             counts = Counts()

@@ -32,12 +32,15 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import structlog
 
 from vision.imageio import encode_image, write_bytes_atomic
+
+if TYPE_CHECKING:
+    from cell.trace.port import TracePort
 
 log = structlog.get_logger("cell.image_ring")
 
@@ -75,7 +78,7 @@ class ImageRing:
         *,
         max_bytes: int,
         feeder_every_n: int,
-        trace: Any,
+        trace: TracePort,
         lot_id: str | None,
         queue_size: int = 16,
         clock: Callable[[], float] = time.time,
@@ -103,7 +106,7 @@ class ImageRing:
         return cls(None, max_bytes=0, feeder_every_n=0, trace=None, lot_id=None)
 
     @classmethod
-    def from_config(cls, section: Any, cfg_path: Path, trace: Any, lot_id: str) -> ImageRing:
+    def from_config(cls, section: Any, cfg_path: Path, trace: TracePort, lot_id: str) -> ImageRing:
         """The ring of a cell config's ``images`` section (None: off); ``dir`` is relative to the config."""
         if section is None:
             return cls.off()

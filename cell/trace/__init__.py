@@ -1,6 +1,6 @@
 """The trace wing: what the cell remembers (parts, steps, alarms, pallets) on SQLite or PostgreSQL.
 
-The face below is what the rest of the cell uses; the rooms behind it are ``db`` (the store, :class:`TraceDB`),
+The face below is what the rest of the cell uses; the rooms behind it are ``db`` (the store, :class:`TraceDB`), ``port`` (the calls the runner makes, :class:`TracePort`),
 ``schema`` (the one SQLAlchemy model), ``engine`` (where a trace lives and how it is opened), ``writer`` (the
 writer thread off the control loop), ``mark`` (the intent mark), ``sync`` (the plant spool and forwarder),
 ``legacy`` (schemas 1 and 2 as history), ``where`` (one cell's trace from its config), ``pgserver`` (a
@@ -9,6 +9,7 @@ throwaway PostgreSQL for tests and benchmarks) and ``migrations/`` (the Alembic 
 
 from cell.trace.db import TraceDB, TraceError
 from cell.trace.engine import TraceTarget, parse_target
+from cell.trace.port import TracePort
 from cell.trace.where import CellTrace, for_command, resolve
 from cell.trace.writer import TraceWriteFailed, TraceWriter
 
@@ -16,6 +17,7 @@ __all__ = [
     "CellTrace",
     "TraceDB",
     "TraceError",
+    "TracePort",
     "TraceTarget",
     "TraceWriteFailed",
     "TraceWriter",
