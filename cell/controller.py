@@ -41,6 +41,7 @@ import structlog
 
 from adapters.errors import DeviceError
 from adapters.protocols import Camera, CellIO, Feeder, Light, Pose, Robot
+from cell.core import operator_actions
 from cell.core.alarm_actions import device_alarm_code
 from cell.core.interlocks import InterlockSettings
 from cell.core.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
@@ -397,23 +398,26 @@ class CellController:
 
         self._halting = asyncio.get_running_loop().create_task(run())
 
-    def acknowledge(self, alarm_id: int, source: str = "console") -> None:
-        """The operator has seen alarm ``alarm_id`` (recorded at the next safe point)."""
-        self._operator_events.append(("ack", (alarm_id,), source))
+    def operator_action(self, name: str, *args, source: str = "console") -> None:
+        """The operator's action ``name`` with its arguments (:mod:`cell.core.operator_actions`), checked against
+        the table now and performed at the next safe point. Raises ValueError when refused (a channel not
+        allowed it, wrong arguments; ``slot`` with no open slot question)."""
+        action = operator_actions.lookup(name)
+        action.check(source, args, self.machine.state)
+        if name == "slot":  # the console's short form: the first open question about a slot
+            slots = [q for q in self.questions if q.where == "slot"]
+            if not slots:
+                raise ValueError("no slot question is open")
+            name, args = "answer", (slots[0].part_id, args[0])
+        self._operator_events.append((name, args, source))
 
     def pallet_exchanged(self, source: str = "console") -> None:
         """The operator has put an empty pallet in place (acted on at the next safe point)."""
-        self._operator_events.append(("pallet", (), source))
-
-    def bin_emptied(self, source: str = "console") -> None:
-        self._operator_events.append(("bin", (), source))
-
-    def hopper_refilled(self, source: str = "console") -> None:
-        self._operator_events.append(("hopper", (), source))
+        self.operator_action("pallet", source=source)
 
     def answer(self, part_id: str, there: bool, source: str = "console") -> None:
         """The operator's answer to a question about ``part_id`` (is it in the slot / the bin?)."""
-        self._operator_events.append(("answer", (part_id, there), source))
+        self.operator_action("answer", part_id, there, source=source)
 
     def shutdown(self) -> None:
         self.finished.set()
@@ -539,41 +543,50 @@ class CellController:
             self.on_progress(self)  # the pallet, bin or an answer changed what the screens show
 
     def _operator_action(self, kind: str, args: tuple, source: str) -> None:
-        lot = self.settings.lot_id if self._lot_started else None
-        if kind == "pallet":
-            old = self.core.memory.pallet.pallet_id
-            self.core.pallet_exchanged(old + 1)  # refuses while slots are unconfirmed
-            new = self.trace.load_pallet(self.settings.pallet_rows, self.settings.pallet_cols)
-            self.core.memory.pallet.pallet_id = new
-            self.trace.operator_action(
-                "pallet_exchanged", {"removed": old, "loaded": new}, source=source, lot_id=lot
-            )
-            self._log.info("cell.pallet_exchanged", removed=old, loaded=new, source=source)
-        elif kind == "bin":
-            self.core.bin_emptied()
-            self.trace.empty_reject_bin(source=source)
-            self._log.info("cell.bin_emptied", source=source)
-        elif kind == "hopper":
-            self.core.refilled()
-            self.trace.operator_action("hopper_refilled", None, source=source, lot_id=lot)
-        elif kind == "ack":
-            (alarm_id,) = args
-            self.acknowledged[alarm_id] = source
-            self.trace.operator_action(
-                "alarm_acknowledged", {"alarm_id": alarm_id}, source=source, lot_id=lot
-            )
-        elif kind == "answer":
-            part_id, there = args
-            q = next((q for q in self.core.questions if q.part_id == part_id), None)
-            if q is None:
-                raise ValueError(f"no open question about part {part_id}")
-            finding = self.core.answer(q, there)
-            self.trace.answer_uncertain(part_id, there, source=source)
-            if not there:
-                self._alarm("PART_LOST", "fault", finding.message)
-            self._log.info("cell.answered", part=part_id, there=there, source=source)
-            if self._active_alarm and self._active_alarm[0] in ("PLACE_UNCONFIRMED", "REJECT_UNCONFIRMED"):
-                self._clear_alarm()
+        """Perform one queued action of the table (its row says what it changes)."""
+        perform = {
+            "pallet": self._pallet_exchanged,
+            "bin": self._bin_emptied,
+            "hopper": self._hopper_refilled,
+            "ack": self._acknowledged,
+            "answer": self._answered,
+        }[kind]
+        perform(*args, source=source, lot=self.settings.lot_id if self._lot_started else None)
+
+    def _pallet_exchanged(self, *, source: str, lot: str | None) -> None:
+        old = self.core.memory.pallet.pallet_id
+        self.core.pallet_exchanged(old + 1)  # refuses while slots are unconfirmed
+        new = self.trace.load_pallet(self.settings.pallet_rows, self.settings.pallet_cols)
+        self.core.memory.pallet.pallet_id = new
+        record = operator_actions.BY_NAME["pallet"].record
+        self.trace.operator_action(record, {"removed": old, "loaded": new}, source=source, lot_id=lot)
+        self._log.info("cell.pallet_exchanged", removed=old, loaded=new, source=source)
+
+    def _bin_emptied(self, *, source: str, lot: str | None) -> None:
+        self.core.bin_emptied()
+        self.trace.empty_reject_bin(source=source)
+        self._log.info("cell.bin_emptied", source=source)
+
+    def _hopper_refilled(self, *, source: str, lot: str | None) -> None:
+        self.core.refilled()
+        self.trace.operator_action(operator_actions.BY_NAME["hopper"].record, None, source=source, lot_id=lot)
+
+    def _acknowledged(self, alarm_id: int, *, source: str, lot: str | None) -> None:
+        self.acknowledged[alarm_id] = source
+        record = operator_actions.BY_NAME["ack"].record
+        self.trace.operator_action(record, {"alarm_id": alarm_id}, source=source, lot_id=lot)
+
+    def _answered(self, part_id: str, there: bool, *, source: str, lot: str | None) -> None:
+        q = next((q for q in self.core.questions if q.part_id == part_id), None)
+        if q is None:
+            raise ValueError(f"no open question about part {part_id}")
+        finding = self.core.answer(q, there)
+        self.trace.answer_uncertain(part_id, there, source=source)
+        if not there:
+            self._alarm("PART_LOST", "fault", finding.message)
+        self._log.info("cell.answered", part=part_id, there=there, source=source)
+        if self._active_alarm and self._active_alarm[0] in ("PLACE_UNCONFIRMED", "REJECT_UNCONFIRMED"):
+            self._clear_alarm()
 
     # ------------------------------------------------------------------ acting states
     async def _act(self, st: State) -> None:
@@ -736,7 +749,7 @@ class CellController:
         if self.operator is not None:
             there = self.operator.answer(q)
             if there is not None:
-                self.answer(q.part_id, there, source="sim-operator")
+                self.operator_action("answer", q.part_id, there, source="sim-operator")
 
     async def _completing(self) -> None:
         await self._settle_lookahead()
@@ -772,7 +785,7 @@ class CellController:
             and self.operator is not None
             and self.operator.refill_hopper()
         ):
-            self.hopper_refilled(source="sim-operator")
+            self.operator_action("hopper", source="sim-operator")
             self._operator_actions()
         await self._wait_command(self.settings.starved_retry_s * max(self._time_scale(), 0.0))
         if not self._commands.empty() or self.machine.state != State.SUSPENDED:
@@ -793,9 +806,9 @@ class CellController:
         code = self.active_alarm
         if code == "PALLET_FULL":
             if self.operator is not None and self.operator.exchange_pallet():
-                self.pallet_exchanged(source="sim-operator")
+                self.operator_action("pallet", source="sim-operator")
         elif code == "REJECT_BIN_FULL" and self.operator is not None and self.operator.empty_bin():
-            self.bin_emptied(source="sim-operator")
+            self.operator_action("bin", source="sim-operator")
 
     def _time_scale(self) -> float:
         return float(getattr(getattr(self.raw_devices.robot, "clock", None), "time_scale", 1.0))

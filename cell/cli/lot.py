@@ -77,11 +77,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     db_arg(cl)
     cl.set_defaults(func=cmd_close)
 
-    for name, text in (
-        ("pallet", "an empty pallet was put in place (the full one taken away)"),
-        ("bin", "the reject bin was emptied"),
-        ("hopper", "the hopper was refilled"),
-    ):
+    from cell.core.operator_actions import TABLE
+
+    for action in (a for a in TABLE if a.offline is not None and not a.carries):
+        name, text = action.name, action.offline
         a = ss.add_parser(name, help=text, description=f"Record that {text}.")
         db_arg(a)
         a.set_defaults(func=cmd_action, action=name)
@@ -248,20 +247,24 @@ def cmd_close(args: argparse.Namespace) -> int:
 
 
 def cmd_action(args: argparse.Namespace) -> int:
+    """An operator action of :mod:`cell.core.operator_actions` taken offline (``cell lot pallet|bin|hopper``)."""
+    from cell.core.operator_actions import lookup
     from cell.trace import TraceError
 
+    action = lookup(args.action)
+    action.check("cli", ())
     with _db(args, args.action) as db:
         try:
             if args.action == "pallet":
                 ps = db.physical_state()
                 new = db.load_pallet(ps.pallet_rows or 1, ps.pallet_cols or 1)
-                db.operator_action("pallet_exchanged", {"removed": ps.pallet_id, "loaded": new}, source="cli")
+                db.operator_action(action.record, {"removed": ps.pallet_id, "loaded": new}, source="cli")
                 print(f"pallet {ps.pallet_id} removed, pallet {new} in place")
             elif args.action == "bin":
                 db.empty_reject_bin(source="cli")
                 print("reject bin emptied")
             else:
-                db.operator_action("hopper_refilled", {"t": time.time()}, source="cli")
+                db.operator_action(action.record, {"t": time.time()}, source="cli")
                 print("hopper refilled")
         except TraceError as exc:
             raise InputError(args.action, str(exc)) from None
@@ -269,7 +272,11 @@ def cmd_action(args: argparse.Namespace) -> int:
 
 
 def cmd_confirm(args: argparse.Namespace) -> int:
+    """The operator's answer (:mod:`cell.core.operator_actions`) taken offline (``cell lot confirm``)."""
+    from cell.core.operator_actions import lookup
     from cell.trace import TraceError
+
+    lookup("answer").check("cli", (args.part, args.there))
 
     with _db(args, "confirm") as db:
         try:

@@ -395,27 +395,21 @@ CONSOLE_HELP = (
 
 def console_word(controller, line: str) -> str | None:
     """Perform one console line on ``controller``; returns a message for the operator or None."""
+    from cell.core.operator_actions import parse_console
     from cell.core.packml import Command
 
     words = line.strip().lower().split()
     if not words:
         return None
     word = words[0]
+    action = parse_console(line)
     if word == "quit":
         controller.shutdown()
-    elif word == "pallet":
-        controller.pallet_exchanged(source="console")
-    elif word == "bin":
-        controller.bin_emptied(source="console")
-    elif word == "hopper":
-        controller.hopper_refilled(source="console")
-    elif word == "slot" and len(words) == 2 and words[1] in ("occupied", "empty"):
-        slots = [q for q in controller.questions if q.where == "slot"]
-        if not slots:
-            return "no slot question is open"
-        controller.answer(slots[0].part_id, words[1] == "occupied", source="console")
-    elif word == "part" and len(words) == 3 and words[2] in ("there", "gone"):
-        controller.answer(line.split()[1], words[2] == "there", source="console")
+    elif action is not None:
+        try:
+            controller.operator_action(action[0].name, *action[1], source="console")
+        except ValueError as exc:
+            return str(exc)
     else:
         try:
             fut = controller.send(Command.parse(word))

@@ -27,6 +27,7 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from cell.auth import LoginThrottle, Users, clip
+from cell.core import operator_actions
 from cell.core.packml import MODE_CHANGE_STATES, Command, UnitMode
 from cell.hmi import drawings, physical
 from cell.hmi.bridge import HubBridge
@@ -37,6 +38,13 @@ from cell.report.production import build_report, part_cycle_times_s
 from cell.trace import TraceDB
 
 log = structlog.get_logger("cell.hmi")
+
+#: How the HMI's form carries each argument of an operator action (:mod:`cell.core.operator_actions`).
+_FORM_ARGS = {
+    "part_id": lambda form: form["part_id"],
+    "there": lambda form: form.get("there") == "yes",
+    "alarm_id": lambda form: int(form["alarm_id"]),
+}
 HERE = Path(__file__).resolve().parent
 PAGES = ("overview", "cameras", "pallet", "parts", "alarms", "lot")
 LIVE_PAGES = frozenset({"overview", "cameras", "pallet"})  # pages with a part pushed by /events
@@ -363,15 +371,11 @@ class HmiApp:
             return self._reply(
                 request, 400, f"refused: {what} needs the operator's confirmation (confirmed=yes)"
             )
+        action = operator_actions.BY_NAME.get(what)
+        if action is None or "hmi" not in action.who:
+            return self._reply(request, 400, f"unknown action {what!r}")
         try:
-            if what in physical.BY_NAME:
-                self.hub.physical(what, source)
-            elif what == "answer":
-                self.hub.physical("answer", source, form["part_id"], form.get("there") == "yes")
-            elif what == "ack":
-                self.hub.physical("ack", source, int(form["alarm_id"]))
-            else:
-                return self._reply(request, 400, f"unknown action {what!r}")
+            self.hub.physical(what, source, *(_FORM_ARGS[name](form) for name in action.carries))
         except (KeyError, ValueError) as exc:
             return self._reply(request, 400, f"bad {what} request: {exc}")
         return self._reply(request, 202, f"{what}: passed to the cell (acted on at its next safe point)")

@@ -108,18 +108,6 @@ class Hub:
         self.changed()
 
     def physical(self, action: str, source: str, *args) -> None:
-        """An operator's physical action (pallet, bin, hopper, answer, ack), as the console's words do."""
-        c = self.controller
-        if action == "pallet":
-            c.pallet_exchanged(source=source)
-        elif action == "bin":
-            c.bin_emptied(source=source)
-        elif action == "hopper":
-            c.hopper_refilled(source=source)
-        elif action == "answer":
-            c.answer(args[0], args[1], source=source)
-        elif action == "ack":
-            c.acknowledge(args[0], source=source)
-        else:
-            raise ValueError(f"unknown operator action {action!r}")
+        """An operator's action of :mod:`cell.core.operator_actions` (pallet, bin, hopper, answer, ack)."""
+        self.controller.operator_action(action, *args, source=source)  # the table checks it
         # the runner performs it at its next safe point (it passes one at least every 0.1 s), then notifies
