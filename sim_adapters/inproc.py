@@ -48,8 +48,9 @@ class SimClock:
 
 
 @dataclass
-class FaultPlan:
-    """One-shot faults armed by tests: the next matching call raises, then the plan entry is consumed."""
+class ArmedFaults:
+    """One device's one-shot faults armed by tests (the next matching call raises, then the entry is consumed) and
+    its dispatch point for a declarative :class:`sim_adapters.fault_plan.FaultPlan` (``hook``)."""
 
     pending: dict[str, Exception] = field(default_factory=dict)
     #: the declarative plan's dispatch point (``PlanInjector.hook``): called with every operation
@@ -73,7 +74,7 @@ class SimFeeder:
         self.name = name
         self.twin = twin
         self.clock = clock
-        self.faults = FaultPlan()
+        self.faults = ArmedFaults()
         self.initialized = False
         self.latched: str | None = None
         self.reps = {a: 3 for a in FeederAction} | {FeederAction.PURGE: 64}
@@ -132,7 +133,7 @@ class SimRobot:
         self.name = name
         self.twin = twin
         self.clock = clock
-        self.faults = FaultPlan()
+        self.faults = ArmedFaults()
         self._pose = home or Pose(0.0, -400.0, 400.0, 0.0, 180.0, 0.0)
         self._speed_pct = 50
         self.connected = False
@@ -233,7 +234,7 @@ class SimCamera:
         self.clock = clock
         self.camera = camera
         self.exposure_us = exposure_us
-        self.faults = FaultPlan()
+        self.faults = ArmedFaults()
         self._ids = itertools.count(1)
         self.opened = False
 
@@ -264,7 +265,7 @@ class SimIO:
     def __init__(self, twin: Twin, name: str = "io") -> None:
         self.name = name
         self.twin = twin
-        self.faults = FaultPlan()
+        self.faults = ArmedFaults()
         self.light = Light.OFF
         self.buzzer = False
         self.connected = False
@@ -312,7 +313,7 @@ _OPS = {
 
 class PlanInjector:
     """Applies a :class:`~sim_adapters.fault_plan.FaultPlan` to the in-process devices: each device's
-    dispatch point (``FaultPlan.check``) reports its command to the plan's :class:`TriggerEngine`, and what
+    dispatch point (``ArmedFaults.check``) reports its command to the plan's :class:`TriggerEngine`, and what
     fires is applied here, through the devices' own fault state (latched feeder codes, E-stop, power, the
     part sensor) or as the exception the real adapter would raise. Lasting faults (a killed or frozen
     process, an open door, a stuck sensor) end ``duration_s`` of wall time after they fired."""
