@@ -15,7 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 
 import structlog
 
@@ -106,6 +106,19 @@ class Hub:
         self.requested_parameters[name] = value
         log.info("packtags.parameter", name=name, value=value, source=source)
         self.changed()
+
+    async def follow(
+        self, update: Callable[[PackTags], Awaitable[None]], *, refresh_s: float, log, event: str
+    ) -> None:
+        """Await ``update(snapshot)`` at every change (and at least every ``refresh_s``) until cancelled: the
+        PackTags servers' loop. A failed update is logged (``log``, ``event``) and must not stop the next one."""
+        version = -1
+        while True:
+            version = await self.wait(version, timeout_s=refresh_s)
+            try:
+                await update(self.snapshot())
+            except Exception as exc:  # noqa: BLE001 - a failed update must not stop the next one
+                log.warning(event, error=str(exc))
 
     def physical(self, action: str, source: str, *args) -> None:
         """An operator's action of :mod:`cell.core.operator_actions` (pallet, bin, hopper, answer, ack)."""

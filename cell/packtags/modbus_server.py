@@ -115,7 +115,12 @@ class PackTagsModbus:
         await self._set(
             "UnitMode", int(self.hub.controller.machine.mode)
         )  # a request starts from the current mode
-        self._task = asyncio.create_task(self._follow(), name="packtags-modbus")
+        self._task = asyncio.create_task(
+            self.hub.follow(
+                self._update, refresh_s=_REFRESH_S, log=log, event="packtags_modbus.update_failed"
+            ),
+            name="packtags-modbus",
+        )
 
     async def stop(self) -> None:
         await cancel_tasks(self._task, self._pending)
@@ -175,15 +180,6 @@ class PackTagsModbus:
             reg = mm.BY_NAME[name]
             block[reg.address : reg.address + reg.words] = mm.encode(reg, value)
         await self._write(0, block[: mm.BY_NAME["TargetParts"].address + 2])
-
-    async def _follow(self) -> None:
-        version = -1
-        while True:
-            version = await self.hub.wait(version, timeout_s=_REFRESH_S)
-            try:
-                await self._update(self.hub.snapshot())
-            except Exception as exc:  # noqa: BLE001 - a failed update must not stop the next one
-                log.warning("packtags_modbus.update_failed", error=str(exc))
 
     # ------------------------------------------------------------------ requests
     def write_refusal(self, client: str | None, address: int, count: int) -> tuple[int, str] | None:

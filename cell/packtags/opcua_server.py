@@ -295,7 +295,10 @@ class PackTagsOpcUa:
         srv.subscribe_server_callback(CallbackType.PostWrite, self._after_write)
         await self._update(self.hub.snapshot())
         await srv.start()
-        self._task = asyncio.create_task(self._follow(), name="opcua-packtags")
+        self._task = asyncio.create_task(
+            self.hub.follow(self._update, refresh_s=_SECONDS_REFRESH, log=log, event="opcua.update_failed"),
+            name="opcua-packtags",
+        )
 
     async def stop(self) -> None:
         await cancel_tasks(self._task, self._pending)
@@ -572,15 +575,6 @@ class PackTagsOpcUa:
         }
         for key, (value, vtype) in values.items():
             await self._write(key, value, vtype)
-
-    async def _follow(self) -> None:
-        version = -1
-        while True:
-            version = await self.hub.wait(version, timeout_s=_SECONDS_REFRESH)
-            try:
-                await self._update(self.hub.snapshot())
-            except Exception as exc:  # noqa: BLE001 - a failed update must not stop the next one
-                log.warning("opcua.update_failed", error=str(exc))
 
     # ------------------------------------------------------------------ methods in
     @staticmethod

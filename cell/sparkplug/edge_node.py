@@ -36,6 +36,7 @@ import structlog
 from cell.core.packml import Command, State, UnitMode
 from cell.errors import ConfigError
 from cell.packtags.hub import Hub, cancel_tasks
+from cell.packtags.snapshot import PackTags
 from cell.sparkplug import metrics as mt
 from cell.sparkplug.payload import SEQ_MODULUS, BadCommand, Sample, Sequence, Topics, decode_command, encode
 
@@ -142,7 +143,10 @@ class EdgeNode:
         c.part_listeners.append(self._on_part)
         self._thread = threading.Thread(target=self._run, name="mqtt-edge-node", daemon=True)
         self._thread.start()
-        self._task = asyncio.create_task(self._follow(), name="mqtt-edge-node")
+        self._task = asyncio.create_task(
+            self.hub.follow(self._update, refresh_s=_REFRESH_S, log=log, event="mqtt.update_failed"),
+            name="mqtt-edge-node",
+        )
 
     async def stop(self, flush_timeout_s: float = 5.0) -> None:
         await cancel_tasks(self._task, self._pending)
@@ -183,22 +187,16 @@ class EdgeNode:
     def _on_part(self, part) -> None:
         self._enqueue(mt.part_values(part), part.t_done_s)
 
-    def _on_snapshot(self) -> None:
-        t = self.hub.snapshot()
+    def _on_snapshot(self, t: PackTags | None = None) -> None:
+        t = t if t is not None else self.hub.snapshot()
         values = mt.snapshot_values(t)
         changed = {k: v for k, v in values.items() if self._last_snapshot.get(k) != v}
         self._last_snapshot = values
         self._enqueue(changed, t.t_wall_s)
 
-    async def _follow(self) -> None:
-        version = -1
-        while True:
-            version = await self.hub.wait(version, timeout_s=_REFRESH_S)
-            try:
-                self._on_snapshot()
-                self._check_behind()
-            except Exception as exc:  # noqa: BLE001 - a failed update must not stop the next one
-                log.warning("mqtt.update_failed", error=str(exc))
+    async def _update(self, snapshot: PackTags) -> None:
+        self._on_snapshot(snapshot)
+        self._check_behind()
 
     def _check_behind(self) -> None:
         """MQTT_BEHIND while the broker has been away, or the oldest message waited, ``behind_alarm_s``."""
