@@ -35,7 +35,7 @@ from cell.hmi.images import Pictures
 from cell.hmi.limits import SECURITY_HEADERS, Bounded, Bounds
 from cell.hmi.security import COOKIE, Sessions, csrf_ok, own_path, same_origin
 from cell.report.production import build_report, part_cycle_times_s
-from cell.trace import TraceDB
+from cell.trace import TraceDB, open_reader
 
 log = structlog.get_logger("cell.hmi")
 
@@ -239,7 +239,7 @@ class HmiApp:
         return self._html("part.html", **ctx)
 
     def _db(self) -> TraceDB | None:
-        return TraceDB(self.db_path, readonly=True, cell_id=self.cell_id) if self.db_path.is_file() else None
+        return open_reader(self.db_path, self.cell_id) if self.db_path.is_file() else None
 
     def _recent_parts(self, n: int = 50):
         db = self._db()

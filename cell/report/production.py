@@ -42,7 +42,7 @@ import sqlalchemy as sa
 
 from cell.errors import InputError
 from cell.trace import schema as ts
-from cell.trace.db import DEFAULT_CELL_ID, VERDICTS, PartStep, TraceDB
+from cell.trace.db import VERDICTS, PartStep, TraceDB, open_reader
 
 NOT_PLANNED = frozenset({"Stopped", "Idle", "Complete"})
 GROUP_BY = ("lot", "recipe", "cell", "shift", "day")
@@ -294,8 +294,7 @@ def _cell_lot_conds(table: sa.Table, sel: Selection) -> list[sa.ColumnElement[bo
 
 
 def _open(db: str | Path) -> TraceDB:
-    # the report reads every cell's rows through TraceDB.reading(): the cell id it is opened for does not matter
-    return TraceDB(db, readonly=True, cell_id=DEFAULT_CELL_ID)
+    return open_reader(db)  # every cell's rows are read through TraceDB.reading()
 
 
 def cells_of(db: str | Path) -> list[str]:

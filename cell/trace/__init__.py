@@ -7,7 +7,7 @@ writer thread off the control loop), ``mark`` (the intent mark), ``sync`` (the p
 throwaway PostgreSQL for tests and benchmarks) and ``migrations/`` (the Alembic revisions).
 """
 
-from cell.trace.db import TraceDB, TraceError
+from cell.trace.db import TraceDB, TraceError, open_reader
 from cell.trace.engine import TraceTarget, parse_target
 from cell.trace.port import TracePort
 from cell.trace.where import CellTrace, for_command, resolve
@@ -22,6 +22,7 @@ __all__ = [
     "TraceWriteFailed",
     "TraceWriter",
     "for_command",
+    "open_reader",
     "parse_target",
     "resolve",
 ]

@@ -1213,3 +1213,9 @@ def summarize_parts(parts: Sequence[Part]) -> dict[str, int]:
     for p in parts:
         counts[p.verdict or "unknown"] += 1
     return counts
+
+
+def open_reader(path: str | Path, cell_id: str = DEFAULT_CELL_ID) -> TraceDB:
+    """The trace opened read-only, as the reports and the HMI's screens read it (a report reads every cell's
+    rows through :meth:`TraceDB.reading`: the cell id it is opened for does not matter there)."""
+    return TraceDB(path, readonly=True, cell_id=cell_id)
