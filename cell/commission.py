@@ -16,7 +16,9 @@ import yaml
 from pydantic import ValidationError
 
 from cell.config import CellConfig, config_path, resolve_path
+from cell.errors import ConfigError
 from cell.schema_errors import describe
+from inputs.yaml_text import compose_yaml_text
 
 PLACEHOLDER = "REPLACE"
 
@@ -31,7 +33,7 @@ class Problem:
         return f"{self.where}: {self.field + ': ' if self.field else ''}{self.message}"
 
 
-def _key_lines(text: str) -> dict[int, str]:
+def _key_lines(text: str, where: str) -> dict[int, str]:
     """0-based line -> dotted path of the mapping key on that line (scalars and sections alike)."""
     out: dict[int, str] = {}
 
@@ -45,7 +47,7 @@ def _key_lines(text: str) -> dict[int, str]:
             for i, v in enumerate(node.value):
                 walk(v, f"{path}[{i}]")
 
-    root = yaml.compose(text, Loader=yaml.SafeLoader)
+    root = compose_yaml_text(text, where, ConfigError)
     if root is not None:
         walk(root, "")
     return out
@@ -59,7 +61,7 @@ def _placeholders(text: str, where: str) -> list[Problem]:
     """Lines still marked ``REPLACE``: a value holding it, a comment on a key's line, or an indented comment
     block right above a key of the same indentation (a top-level comment is the file's header, not a mark;
     a mark with no such key, e.g. above a commented-out key, names its section)."""
-    keys = _key_lines(text)
+    keys = _key_lines(text, where)
     lines = text.splitlines()
     found: dict[int, Problem] = {}
     for i, raw in enumerate(lines):

@@ -138,8 +138,18 @@ def _one_line(text: str) -> str:
 
 def load_yaml_text(text: str, where: str, error: ErrorType) -> Any:
     """Parse YAML ``text`` within the limits; ``error(where or file:line:col, message)`` when it cannot."""
+    return _parse(yaml.load, text, where, error)
+
+
+def compose_yaml_text(text: str, where: str, error: ErrorType) -> yaml.Node | None:
+    """The node tree of YAML ``text`` (each key with its line and column), within the same limits and refused
+    with the same errors as :func:`load_yaml_text`."""
+    return _parse(yaml.compose, text, where, error)
+
+
+def _parse(parse: Callable[..., Any], text: str, where: str, error: ErrorType) -> Any:
     try:
-        return yaml.load(text, Loader=_LimitedLoader)  # noqa: S506 - a SafeLoader subclass
+        return parse(text, Loader=_LimitedLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         loc = f"{where}:{mark.line + 1}:{mark.column + 1}" if mark else where
