@@ -12,11 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cell.config import CellConfig, resolve_path
-from cell.controller import CellController, CellPoses, Devices, RunSettings
 from cell.errors import ConfigError
 from cell.image_ring import ImageRing
 from cell.plan import RecipePlan
 from cell.recipe import Geometry
+from cell.runner import CellController, CellPoses, Devices, RunSettings
 from cell.vision_stack import VisionStack
 from vision.calibration import Calibration
 

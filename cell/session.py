@@ -10,13 +10,13 @@ from pathlib import Path
 
 from cell import assemble
 from cell.config import CellConfig
-from cell.controller import CellController
 from cell.core.packml import State
 from cell.image_ring import ImageRing
 from cell.model_store import obtain_model
 from cell.plan import RecipePlan, plan_for_cell
 from cell.recipe import Recipe
 from cell.report.production import build_report
+from cell.runner import CellController
 from cell.sim.operator import TwinOperator
 from cell.trace import TraceWriteFailed, TraceWriter, resolve
 from cell.vision_stack import VisionStack

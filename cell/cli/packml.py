@@ -6,8 +6,8 @@ from __future__ import annotations
 import argparse
 
 from cell.cli import GROUPS
-from cell.controller import STEPS
 from cell.core.packml import UnitMode, format_table, to_mermaid
+from cell.runner import STEPS
 
 
 def register(sub: argparse._SubParsersAction) -> None:

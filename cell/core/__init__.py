@@ -1,5 +1,5 @@
 """The deciding core of the cell: plain synchronous objects and tables, no I/O and no asyncio.
 
-The runner (``cell.controller``) performs what the core decides through the device protocols and feeds the
+The runner (``cell.runner``) performs what the core decides through the device protocols and feeds the
 results back; the store (``cell.trace``) persists what the core must remember across restarts.
 """

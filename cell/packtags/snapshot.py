@@ -159,7 +159,7 @@ def snapshot(
     history=None,
     acc_base: dict[str, int] | None = None,
 ) -> PackTags:
-    """The PackTags of ``controller`` (a :class:`cell.controller.CellController`) now. ``mode_since_s``: the
+    """The PackTags of ``controller`` (a :class:`cell.runner.CellController`) now. ``mode_since_s``: the
     monotonic time the unit mode changed (default: the machine's). ``history``: an
     :class:`~cell.packtags.alarm_history.AlarmHistory` that dates the alarms; ``acc_base``: the trace's
     counts of the other lots (:meth:`cell.trace.db.TraceDB.part_counts`), to which this lot's are added."""

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from cell.controller import FinishedPart
     from cell.packtags.snapshot import PackTags
+    from cell.runner import FinishedPart
 
 
 class DataType(enum.IntEnum):

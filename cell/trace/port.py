@@ -1,8 +1,8 @@
 """The trace port: the calls the runner makes on the trace, as a typed protocol (the writer thread is behind it).
 
 :class:`cell.trace.writer.TraceWriter` implements it (each call named, queued or waited for); the runner
-(``cell.controller``), the image ring and the PackTags hub hold a ``TracePort`` and nothing wider, so a reader
-and a type checker follow a washer from ``CellController._pick`` through ``TracePort.new_part`` to
+(``cell.runner``), the image ring and the PackTags hub hold a ``TracePort`` and nothing wider, so a reader
+and a type checker follow a washer from ``WasherMotions.pick`` through ``TracePort.new_part`` to
 ``TraceDB.new_part`` and its row. Writes return None: they are queued, and a failed one is raised on the next
 call. Reads wait for the writes queued before them.
 """

@@ -1,0 +1,116 @@
+"""The feeder's images and motions, and the look-ahead that images the feeder while the robot is away."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from typing import TYPE_CHECKING
+
+from adapters.errors import DeviceError
+from cell.core.strategy import Decision
+from cell.vision_stack import FeederView
+
+if TYPE_CHECKING:
+    from structlog.typing import FilteringBoundLogger
+
+    from cell.runner.runner import CellController
+
+
+class LookAhead:
+    """The feeder view and feeder motions; while the robot carries a part away, the next feeder image is taken
+    (and a feeder motion the table asks for is run) in the background."""
+
+    def __init__(self, runner: CellController, log: FilteringBoundLogger) -> None:
+        self.runner = runner  # the runner whose devices, core and trace this part works with
+        self._log = log
+        self._task: asyncio.Task | None = None
+
+    def log_decision(self, view: FeederView) -> None:
+        counts, decision = self.runner.core.feeder_counts(view.counts), self.runner.core.last_decision
+        if decision is None:
+            return
+        self._log.info(
+            "cell.decision",
+            action=decision.action.value,
+            rule=decision.rule_index,
+            rule_text=decision.rule_text,
+            **{
+                k: getattr(counts, k)
+                for k in ("pickable_correct", "correct", "incorrect", "unknown", "total")
+            },
+        )
+
+    async def feed(self, decision: Decision) -> None:
+        await self.settle()  # the surface is about to change: a look-ahead image would be stale
+        await self._run_feeder(decision)
+
+    async def _run_feeder(self, decision: Decision) -> None:
+        await self.runner.devices.feeder.run(decision.feeder_action, decision.reps, decision.speed)
+        self.runner.core.fed(decision)
+
+    async def see(self, fresh: bool = False) -> FeederView | None:
+        """The current feeder view: the look-ahead result if one is ready, else a new image (with retries)."""
+        if not fresh and self._task is not None:
+            task, self._task = self._task, None
+            try:
+                view = await task
+                self.runner.core.counts.lookahead_used += 1
+                return view
+            except DeviceError as exc:
+                if exc.device != self.runner.devices.feeder_camera.name:
+                    raise  # a feeder fault during background feeding is a fault of the cell
+                self._log.warning("cell.lookahead_failed", error=str(exc))
+                self.runner.alarm_book.recovered(exc)
+        retries = self.runner.settings.max_vision_retries
+        for attempt in range(retries + 1):
+            try:
+                return await self._grab_and_see()
+            except DeviceError as exc:
+                if attempt == retries or exc.kind in ("disconnected",):
+                    raise
+                self._log.warning("cell.feeder_image_retry", attempt=attempt + 1, error=str(exc))
+                self.runner.alarm_book.recovered(exc)
+        return None
+
+    async def _grab_and_see(self) -> FeederView:
+        frame = await self.runner.devices.feeder_camera.grab(self.runner.settings.camera_timeout_s)
+        t0 = time.perf_counter()
+        view = await asyncio.to_thread(self.runner.vision.see_feeder, frame.image, frame.frame_id)
+        self.runner.core.counts.vision_s += time.perf_counter() - t0
+        self.runner.last_feeder = (frame.image, view)  # what the operator's camera page shows
+        self.runner.images.feeder_frame(frame.image, view)
+        return view
+
+    def start(self) -> None:
+        if self.runner.settings.lookahead and self._task is None:
+            self._task = asyncio.create_task(self._prepare_next())
+
+    async def _prepare_next(self) -> FeederView:
+        """Runs while the robot is away from the feeder (inspection, pallet): image the feeder and, when the
+        decision table asks for a feeder motion, perform it now instead of when the robot is back."""
+        for _ in range(self.runner.settings.background_feeder_actions):
+            view = await self._grab_and_see()
+            decision = self.runner.core.background_decision(view.counts)
+            if decision is None:
+                return view
+            self._log.info("cell.background_feeder", action=decision.action.value, rule=decision.rule_index)
+            await self._run_feeder(decision)
+            self.runner.core.counts.background_feeder_actions += 1
+        return await self._grab_and_see()
+
+    async def settle(self) -> None:
+        """Let a running look-ahead finish (a feeder motion is never cut short); its image is dropped."""
+        task, self._task = self._task, None
+        if task is not None:
+            try:
+                await task
+            except DeviceError as exc:  # its image is dropped anyway; the failure is not hidden
+                self.runner.alarm_book.recovered(exc)
+
+    async def cancel(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, DeviceError, Exception):
+                await task
