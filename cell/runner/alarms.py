@@ -47,7 +47,7 @@ class AlarmBook:
 
     def trace_fault(self, exc: TraceWriteFailed) -> None:
         """The trace's storage refused a write: no motion without its intent on disk, so the unit holds. The
-        alarm is shown now and traced once the trace takes writes again (:meth:`_trace_recovered`)."""
+        alarm is shown now and traced once the trace takes writes again (:meth:`trace_recovered`)."""
         first = self._trace_failed is None
         self._trace_failed = (exc, self._trace_failed[1] if self._trace_failed else time.time())
         if first:

@@ -109,7 +109,7 @@ class CommandQueue:
             item = await asyncio.wait_for(self._commands.get(), timeout_s)
         except TimeoutError:
             return
-        # put it back at the front: _safe_point performs it
+        # put it back at the front: safe_point performs it
         rest = [item]
         while not self._commands.empty():
             rest.append(self._commands.get_nowait())

@@ -6,6 +6,11 @@ substate. While the robot carries a part to the inspection rig and the pallet, t
 and analysed in the background (the robot is then clear of the feeder camera), so the robot rarely waits for
 vision.
 
+This module is the loop (safe points, Execute, Suspended) and the face callers hold; its parts, one job each:
+the command queue (``commands``), the operator's actions (``operator``), the feeder view and look-ahead
+(``lookahead``), the alarm book (``alarms``), the washer motions (``motions``) and the acting states' work
+(``acting``).
+
 Write-ahead
 -----------
 Every motion that changes where a washer is (pick, place, reject) is committed to the trace as an intent
