@@ -15,7 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 
 import structlog
 
@@ -107,19 +107,20 @@ class Hub:
         log.info("packtags.parameter", name=name, value=value, source=source)
         self.changed()
 
+    async def follow(
+        self, update: Callable[[PackTags], Awaitable[None]], *, refresh_s: float, log, event: str
+    ) -> None:
+        """Await ``update(snapshot)`` at every change (and at least every ``refresh_s``) until cancelled: the
+        PackTags servers' loop. A failed update is logged (``log``, ``event``) and must not stop the next one."""
+        version = -1
+        while True:
+            version = await self.wait(version, timeout_s=refresh_s)
+            try:
+                await update(self.snapshot())
+            except Exception as exc:  # noqa: BLE001 - a failed update must not stop the next one
+                log.warning(event, error=str(exc))
+
     def physical(self, action: str, source: str, *args) -> None:
-        """An operator's physical action (pallet, bin, hopper, answer, ack), as the console's words do."""
-        c = self.controller
-        if action == "pallet":
-            c.pallet_exchanged(source=source)
-        elif action == "bin":
-            c.bin_emptied(source=source)
-        elif action == "hopper":
-            c.hopper_refilled(source=source)
-        elif action == "answer":
-            c.answer(args[0], args[1], source=source)
-        elif action == "ack":
-            c.acknowledge(args[0], source=source)
-        else:
-            raise ValueError(f"unknown operator action {action!r}")
+        """An operator's action of :mod:`cell.core.operator_actions` (pallet, bin, hopper, answer, ack)."""
+        self.controller.operator_action(action, *args, source=source)  # the table checks it
         # the runner performs it at its next safe point (it passes one at least every 0.1 s), then notifies
