@@ -91,9 +91,7 @@ def run_soak_bench(
     seed: int | None = None,
     progress=None,
 ) -> dict:
-    from cell.cli.run import end_when_starved, refills_hopper
     from cell.config import load_config
-    from cell.core.packml import State
     from cell.logs import configure_logging
     from cell.recipe import load_recipe
     from cell.servers import Listen, operator_servers
@@ -104,7 +102,6 @@ def run_soak_bench(
         raise RuntimeError("needs node and tests/opcua_client/node_modules (sh scripts/setup.sh)")
     say = progress or (lambda text: None)
     configure_logging(os.devnull, level="warning")
-    exits = frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD})
     curve: list[tuple[float, int, float]] = []
     with tempfile.TemporaryDirectory() as tmp:
         cfg, path = load_config("sim")
@@ -122,8 +119,6 @@ def run_soak_bench(
             time_scale=0.0,
         )
         c = s.controller
-        if not refills_hopper(c):
-            end_when_starved(c)
         stop = threading.Event()
         t0 = time.monotonic()
 
@@ -135,7 +130,7 @@ def run_soak_bench(
                 if stop.wait(sample_s):
                     return
 
-        async def lot() -> tuple[State, dict, dict]:
+        async def lot() -> tuple:
             listen = Listen(hmi="127.0.0.1:0", opcua="127.0.0.1:0")
             async with operator_servers(s, listen) as served:
                 sub = subprocess.Popen(
@@ -154,12 +149,14 @@ def run_soak_bench(
                 sampler = threading.Thread(target=sample, name="soak-rss", daemon=True)
                 sampler.start()
                 try:
-                    final = await s.run(exit_states=exits)
+                    final = await s.run_unattended()  # the lot also ends where it needs an operator
                 finally:
                     stop.set()
                     sampler.join()
-                opc = _last_line(sub)
-                hmi_out = _last_line(hmi)
+                # in threads: the servers on this loop answer the clients' goodbyes (closing the session)
+                opc, hmi_out = await asyncio.gather(
+                    asyncio.to_thread(_last_line, sub), asyncio.to_thread(_last_line, hmi)
+                )
                 opc["first_report"] = {k: opc_first.get(k) for k in ("t_s", "session_up", "subscription_up")}
                 return final, opc, hmi_out
 
