@@ -51,6 +51,7 @@ from cell.trace.engine import (
     upgrade,
 )
 from cell.trace.legacy import SCHEMA_1 as _SCHEMA  # noqa: F401 - the schema-1 DDL, for tests of old files
+from cell.trace.prepared import StatementCache, typed
 from cell.trace.schema import SCHEMA_VERSION  # noqa: F401 - part of this module's interface
 
 log = structlog.get_logger("cell.trace")
@@ -299,6 +300,10 @@ class TraceDB:
         if readonly and not self.target.is_server and not self.target.path.is_file():
             raise InputError(str(self.path), "no such trace DB")
         self._engine = make_engine(self.target, readonly=readonly, synchronous=synchronous)
+        self._stmts = StatementCache(self._engine.dialect)
+        # (recipe name, digest, model version) of each lot a part was recorded for: a lot's recipe never changes,
+        # so a part's record reads its lot once per lot, not once per part (forgotten on a rollback)
+        self._lot_defaults: dict[str, tuple[str, str, str | None]] = {}
         self._synchronous = synchronous
         try:
             self._conn = self._engine.connect()
@@ -366,14 +371,15 @@ class TraceDB:
         self._depth = 1
         try:
             yield
+            if self._spool and self._seq != seq:
+                self._upsert_spool_state("last_seq", str(self._seq))
         except BaseException:
             self._depth = 0
             self._seq = seq
+            self._lot_defaults.clear()
             tx.rollback()
             raise
         self._depth = 0
-        if self._spool and self._seq != seq:
-            self._upsert_spool_state("last_seq", str(self._seq))
         tx.commit()
 
     def set_synchronous(self, level: str) -> None:
@@ -446,19 +452,79 @@ class TraceDB:
         )
         return int(self._scalar(stmt))
 
+    # The hot path (a part's writes) runs statements compiled once (:mod:`cell.trace.prepared`), keyed by the
+    # table and the columns they name; the rest of the API reads through SQLAlchemy as built.
+
+    def _cursor(self, key: Any, build: Callable[[], sa.Executable] | None, values: Mapping[str, Any]):
+        if not self._depth:
+            raise TraceError(
+                "a trace statement outside a transaction"
+            )  # a program error: every call opens one
+        return self._stmts.get(key, build).run(self._conn, values)
+
+    def _execute(self, key: Any, build: Callable[[], sa.Executable] | None, /, **values: Any) -> int:
+        """Run a compiled statement; its row count."""
+        cur = self._cursor(key, build, values)
+        n = cur.rowcount
+        cur.close()
+        return n
+
+    def prepared_rows(
+        self, key: Any, build: Callable[[], sa.Executable] | None = None, /, **values: Any
+    ) -> list:
+        """The rows (tuples) of a read compiled once for this DB (``build()`` makes it the first time; without
+        it ``key`` is the statement), inside a read transaction."""
+        with self._read():
+            cur = self._cursor(key, build, values)
+            rows = cur.fetchall()
+            cur.close()
+        return rows
+
     def _record(self, op: str, table: sa.Table, **change: Any) -> None:
         if self._spool:
             self._seq += 1
             payload = json.dumps({"op": op, "table": table.name, **change}, separators=(",", ":"))
-            self._conn.execute(ts.outbox.insert().values(seq=self._seq, change=payload))
+            self._execute(_OUTBOX_INSERT, None, seq=self._seq, change=payload)
 
     def _insert(self, table: sa.Table, **row: Any) -> None:
         row["cell_id"] = self.cell_id
-        self._conn.execute(table.insert().values(**row))
+        cols = tuple(row)
+        self._execute(("insert", table.name, cols), lambda: _insert_stmt(table, cols), **row)
         self._record("insert", table, row=row)
 
+    def _insert_new(self, table: sa.Table, **row: Any) -> bool:
+        """Insert ``row`` unless its key (or another unique constraint) is taken: False then, and nothing
+        written. The database says so in the one statement: no SELECT before."""
+        row["cell_id"] = self.cell_id
+        cols = tuple(row)
+        key = ("insert_new", table.name, cols)
+        if not self._execute(key, lambda: _insert_stmt(table, cols, self.dialect), **row):
+            return False
+        self._record("insert", table, row=row)
+        return True
+
+    def _insert_id(self, table: sa.Table, id_col: str = "id", **row: Any) -> int:
+        """Insert ``row`` with the next id of this cell in ``id_col``, given out by the database within the
+        statement (``max + 1`` of the cell's ids: a cell's spool and the server agree on them). Returns it."""
+        row["cell_id"] = self.cell_id
+        cols = tuple(row)
+        cur = self._cursor(
+            ("insert_id", table.name, id_col, cols), lambda: _insert_id_stmt(table, id_col, cols), row
+        )
+        new_id = int(cur.fetchone()[0])
+        cur.close()
+        row[id_col] = new_id
+        self._record("insert", table, row=row)
+        return new_id
+
     def _update(self, table: sa.Table, key: Mapping[str, Any], **values: Any) -> int:
-        n = self._conn.execute(table.update().where(self._where(table, key)).values(**values)).rowcount
+        names, cols = tuple(key), tuple(values)
+        params = {"k_cell_id": self.cell_id}
+        params.update({"k_" + k: v for k, v in key.items()})
+        params.update({"v_" + c: v for c, v in values.items()})
+        n = self._execute(
+            ("update", table.name, names, cols), lambda: _update_stmt(table, names, cols), **params
+        )
         if n:
             self._record("update", table, key={"cell_id": self.cell_id, **key}, values=values)
         return n
@@ -475,8 +541,7 @@ class TraceDB:
         return int(value or 0)
 
     def _upsert_spool_state(self, key: str, value: str) -> None:
-        stmt = sqlite_insert(ts.spool_state).values(key=key, value=value)
-        self._conn.execute(stmt.on_conflict_do_update(index_elements=["key"], set_={"value": value}))
+        self._execute(_SPOOL_STATE_UPSERT, None, key=key, value=value)
 
     # --- lots -------------------------------------------------------------------------------------------
 
@@ -544,10 +609,17 @@ class TraceDB:
         cols = _columns(fields)
         parts = ts.parts
         with self.transaction():
-            lot = self._first(ts.lots, ts.lots.c.lot_id == lot_id)
+            lot = self._lot_defaults.get(lot_id)
             if lot is None:
-                raise TraceError(f"no lot {lot_id!r}")
-            if part_id is None:
+                row = self._first(ts.lots, ts.lots.c.lot_id == lot_id)
+                if row is None:
+                    raise TraceError(f"no lot {lot_id!r}")
+                lot = self._lot_defaults[lot_id] = (
+                    row["recipe_name"],
+                    row["recipe_digest"],
+                    row["model_version"],
+                )
+            if part_id is None:  # the controller reserves its ids (pick intents): this is for tools and tests
                 n = self._next_id(parts, "n", parts.c.lot_id == lot_id)
                 part_id = f"{lot_id}-{n}"
             else:
@@ -555,19 +627,21 @@ class TraceDB:
                 if suffix == part_id or not suffix.isdigit():
                     raise TraceError(f"part id {part_id!r} must be '{lot_id}-<n>'")
                 n = int(suffix)
-                taken = self._first(
-                    parts,
-                    sa.or_(parts.c.part_id == part_id, sa.and_(parts.c.lot_id == lot_id, parts.c.n == n)),
-                )
-                if taken is not None:
-                    raise TraceError(f"part {part_id!r} is already recorded")
-            for key in ("recipe_name", "recipe_digest", "model_version"):
-                cols.setdefault(key, lot[key])
+            for key, value in zip(("recipe_name", "recipe_digest", "model_version"), lot, strict=True):
+                cols.setdefault(key, value)
             cols.setdefault("flips", 0)
             cols.setdefault("feeder_moves", 0)
             cols.setdefault("pick_attempts", 0)
             cols.setdefault("status", "new")
-            self._insert(parts, part_id=part_id, lot_id=lot_id, n=n, t_created=t, t_updated=t, **cols)
+            try:
+                new = self._insert_new(
+                    parts, part_id=part_id, lot_id=lot_id, n=n, t_created=t, t_updated=t, **cols
+                )
+            except sa.exc.IntegrityError:  # the lot was read in a transaction that did not commit
+                self._lot_defaults.pop(lot_id, None)
+                raise TraceError(f"no lot {lot_id!r}") from None
+            if not new:  # its id, or its number in the lot, is taken: the database said so
+                raise TraceError(f"part {part_id!r} is already recorded")
         return part_id
 
     def update_part(self, part_id: str, *, t: float | None = None, **fields: Any) -> None:
@@ -637,20 +711,19 @@ class TraceDB:
         """Record one workflow step of a part (times in s, ``detail`` any JSON-able value)."""
         if t_end < t_start:
             raise TraceError(f"step {step!r} of {part_id}: t_end {t_end} < t_start {t_start}")
-        s = ts.part_steps
         with self.transaction():
-            if self._first(ts.parts, ts.parts.c.part_id == part_id) is None:
-                raise TraceError(f"no part {part_id!r}")
-            self._insert(
-                s,
-                id=self._next_id(s),
-                part_id=part_id,
-                step=step,
-                t_start=t_start,
-                t_end=t_end,
-                ok=int(bool(ok)),
-                detail=None if detail is None else _dumps(detail),
-            )
+            try:
+                self._insert_id(
+                    ts.part_steps,
+                    part_id=part_id,
+                    step=step,
+                    t_start=t_start,
+                    t_end=t_end,
+                    ok=int(bool(ok)),
+                    detail=None if detail is None else _dumps(detail),
+                )
+            except sa.exc.IntegrityError:  # the foreign key to its part: no SELECT before
+                raise TraceError(f"no part {part_id!r}") from None
 
     def part_steps(self, lot_id: str | None = None, part_id: str | None = None) -> list[PartStep]:
         s, p = ts.part_steps, ts.parts
@@ -681,10 +754,8 @@ class TraceDB:
         """Record an alarm and return its id. ``category`` e.g. ``fault``, ``starved``, ``quality``."""
         t = self._clock() if t is None else t
         with self.transaction():
-            alarm_id = self._next_id(ts.alarms)
-            self._insert(
+            alarm_id = self._insert_id(
                 ts.alarms,
-                id=alarm_id,
                 lot_id=lot_id,
                 part_id=part_id,
                 code=code,
@@ -740,9 +811,8 @@ class TraceDB:
         """Record one visit of PackML ``state`` (number; a ``State`` enum gives its name too)."""
         name = state_name or getattr(state, "label", None) or getattr(state, "name", None) or str(int(state))
         with self.transaction():
-            self._insert(
+            self._insert_id(
                 ts.state_changes,
-                id=self._next_id(ts.state_changes),
                 lot_id=lot_id,
                 state=int(state),
                 state_name=name,
@@ -768,9 +838,8 @@ class TraceDB:
         """Record a kept image; a reject close-up also becomes its part's ``inspection_image_ref``."""
         t = self._clock() if t is None else t
         with self.transaction():
-            self._insert(
+            self._insert_id(
                 ts.images,
-                id=self._next_id(ts.images),
                 lot_id=lot_id,
                 part_id=part_id,
                 kind=kind,
@@ -855,8 +924,13 @@ class TraceDB:
             open_intent=_intent(intent) if intent else None,
         )
 
-    def _open_intent(self) -> sa.RowMapping | None:
-        return self._first(ts.intents, ts.intents.c.t_done.is_(None), order_by=(ts.intents.c.id.desc(),))
+    def _open_intent(self) -> dict[str, Any] | None:
+        with self._read():
+            cur = self._cursor(_OPEN_INTENT, None, {"cell_id": self.cell_id})
+            row = cur.fetchone()
+            names = [d[0] for d in cur.description] if row is not None else ()
+            cur.close()
+        return dict(zip(names, row, strict=True)) if row is not None else None
 
     def pallet_map(self, pallet_id: int | None = None) -> dict[tuple[int, int, int], str]:
         """``(pallet, row, col) -> part id`` of the occupied slots (every pallet, or one)."""
@@ -879,8 +953,9 @@ class TraceDB:
             for old in in_place:
                 self._update(p, {"pallet_id": old}, t_removed=t)
             if pallet_id is None:
-                pallet_id = self._next_id(p, "pallet_id")
-            self._insert(p, pallet_id=pallet_id, rows=rows, cols=cols, t_loaded=t)
+                pallet_id = self._insert_id(p, "pallet_id", rows=rows, cols=cols, t_loaded=t)
+            else:
+                self._insert(p, pallet_id=pallet_id, rows=rows, cols=cols, t_loaded=t)
         return int(pallet_id)
 
     def intend(
@@ -898,22 +973,26 @@ class TraceDB:
         t = self._clock() if t is None else t
         if kind not in ("pick", "place", "reject"):
             raise TraceError(f"intent kind {kind!r}: must be pick, place or reject")
+        row = dict(
+            cell_id=self.cell_id,
+            lot_id=lot_id,
+            part_id=part_id,
+            kind=kind,
+            pallet_id=pallet_id,
+            slot_row=slot[0] if slot else None,
+            slot_col=slot[1] if slot else None,
+            detail=None if detail is None else _dumps(detail),
+            t_intent=t,
+        )
         with self.transaction():
-            if self._open_intent() is not None:
+            # one statement: the database gives the id and refuses a second open intent
+            cur = self._cursor(_INTEND, None, row)
+            got = cur.fetchone()
+            cur.close()
+            if got is None:
                 raise TraceError(f"an intent is still open: {kind} {part_id} must wait for its confirmation")
-            intent_id = self._next_id(ts.intents)
-            self._insert(
-                ts.intents,
-                id=intent_id,
-                lot_id=lot_id,
-                part_id=part_id,
-                kind=kind,
-                pallet_id=pallet_id,
-                slot_row=slot[0] if slot else None,
-                slot_col=slot[1] if slot else None,
-                detail=None if detail is None else _dumps(detail),
-                t_intent=t,
-            )
+            row["id"] = intent_id = int(got[0])
+            self._record("insert", ts.intents, row=row)
         return intent_id
 
     def settle_intent(self, outcome: str, *, t: float | None = None) -> None:
@@ -1080,9 +1159,8 @@ class TraceDB:
         confirmed) with its source (console, cli, hmi, plc, sim-operator)."""
         t = self._clock() if t is None else t
         with self.transaction():
-            self._insert(
+            self._insert_id(
                 ts.operator_actions,
-                id=self._next_id(ts.operator_actions),
                 action=action,
                 detail=None if detail is None else _dumps(detail),
                 source=source,
@@ -1127,8 +1205,11 @@ class TraceDB:
             self._update(ts.lots, {"lot_id": lot_id}, end_state=None, t_ended=None)
 
     def _state(self, key: str) -> str | None:
-        row = self._first(ts.cell_state, ts.cell_state.c.key == key)
-        return row["value"] if row else None
+        with self._read():
+            cur = self._cursor(_STATE, None, {"cell_id": self.cell_id, "key": key})
+            row = cur.fetchone()
+            cur.close()
+        return row[0] if row else None
 
     def _set_state(self, key: str, value: str | None) -> None:
         if not self._update(ts.cell_state, {"key": key}, value=value):
@@ -1140,16 +1221,84 @@ class TraceDB:
     def _occupy(self, pallet_id: int, slot: tuple[int, int], part_id: str, state: str, t: float) -> None:
         s = ts.pallet_slots
         key = {"pallet_id": pallet_id, "slot_row": slot[0], "slot_col": slot[1]}
-        holder = self._first(s, *(s.c[k] == v for k, v in key.items()))
-        if holder is not None:
-            raise TraceError(f"pallet {pallet_id} slot {slot[0]},{slot[1]} already holds {holder['part_id']}")
-        self._insert(s, **key, part_id=part_id, state=state, t=t)
+        if not self._insert_new(s, **key, part_id=part_id, state=state, t=t):  # never onto an occupied slot
+            holder = self._first(s, *(s.c[k] == v for k, v in key.items()))
+            raise TraceError(
+                f"pallet {pallet_id} slot {slot[0]},{slot[1]} already holds {holder['part_id'] if holder else '?'}"
+            )
 
 
 def sqlite_insert(table: sa.Table):
     from sqlalchemy.dialects.sqlite import insert
 
     return insert(table)
+
+
+# --- the hot path's statements (compiled once per DB by :class:`cell.trace.prepared.StatementCache`) ---------
+
+
+def _insert_stmt(table: sa.Table, cols: Sequence[str], skip_taken_on: str | None = None) -> sa.Insert:
+    """``INSERT`` of ``cols``; with a dialect name, one that skips a row whose key is taken (ON CONFLICT DO
+    NOTHING, the same words in SQLite and PostgreSQL)."""
+    values = {c: typed(table.c[c]) for c in cols}
+    if skip_taken_on is None:
+        return table.insert().values(values)
+    if skip_taken_on == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert
+    else:
+        from sqlalchemy.dialects.sqlite import insert
+    return insert(table).values(values).on_conflict_do_nothing()
+
+
+def _next_of_cell(table: sa.Table, id_col: str) -> sa.ScalarSelect:
+    col = table.c[id_col]
+    return (
+        sa.select(sa.func.coalesce(sa.func.max(col), 0) + 1)
+        .where(table.c.cell_id == typed(table.c.cell_id))
+        .scalar_subquery()
+    )
+
+
+def _insert_id_stmt(table: sa.Table, id_col: str, cols: Sequence[str]) -> sa.Insert:
+    values = {c: typed(table.c[c]) for c in cols}
+    values[id_col] = _next_of_cell(table, id_col)
+    return table.insert().values(values).returning(table.c[id_col])
+
+
+def _update_stmt(table: sa.Table, key: Sequence[str], cols: Sequence[str]) -> sa.Update:
+    where = [table.c.cell_id == sa.bindparam("k_cell_id", type_=table.c.cell_id.type)]
+    where += [table.c[k] == sa.bindparam("k_" + k, type_=table.c[k].type) for k in key]
+    return (
+        table.update().where(*where).values({c: sa.bindparam("v_" + c, type_=table.c[c].type) for c in cols})
+    )
+
+
+def _intend_stmt() -> sa.Insert:
+    """A new intent, its id the cell's next, written only while the cell has no open intent (one statement)."""
+    i = ts.intents
+    cols = ("cell_id", "lot_id", "part_id", "kind", "pallet_id", "slot_row", "slot_col", "detail", "t_intent")
+    is_open = sa.select(i.c.id).where(i.c.cell_id == typed(i.c.cell_id), i.c.t_done.is_(None))
+    row = sa.select(*(typed(i.c[c]) for c in cols), _next_of_cell(i, "id")).where(~is_open.exists())
+    return i.insert().from_select([*cols, "id"], row).returning(i.c.id)
+
+
+_INTEND = _intend_stmt()
+_OPEN_INTENT = (
+    sa.select(ts.intents)
+    .where(ts.intents.c.cell_id == typed(ts.intents.c.cell_id), ts.intents.c.t_done.is_(None))
+    .order_by(ts.intents.c.id.desc())
+    .limit(1)
+)
+_STATE = sa.select(ts.cell_state.c.value).where(
+    ts.cell_state.c.cell_id == typed(ts.cell_state.c.cell_id),
+    ts.cell_state.c.key == typed(ts.cell_state.c.key),
+)
+_OUTBOX_INSERT = ts.outbox.insert().values(seq=typed(ts.outbox.c.seq), change=typed(ts.outbox.c.change))
+_SPOOL_STATE_UPSERT = (
+    sqlite_insert(ts.spool_state)
+    .values(key=typed(ts.spool_state.c.key), value=typed(ts.spool_state.c.value))
+    .on_conflict_do_update(index_elements=["key"], set_={"value": sa.literal_column("excluded.value")})
+)
 
 
 def _intent(r: Mapping[str, Any]) -> IntentRow:

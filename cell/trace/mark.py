@@ -61,29 +61,35 @@ def mark_path(db_path: str | Path) -> Path:
     return Path(f"{db_path}.mark")
 
 
+def _mark_reads() -> tuple[sa.Select, sa.Select, sa.Select]:
+    i, p, s = ts.intents, ts.pallets, ts.pallet_slots
+    cell = sa.bindparam("cell_id", type_=sa.Text)
+    last = sa.select(i.c.id, i.c.kind, i.c.part_id, i.c.outcome).where(i.c.cell_id == cell)
+    cur = sa.select(p.c.pallet_id, p.c.rows, p.c.cols).where(p.c.cell_id == cell, p.c.t_removed.is_(None))
+    occupied = sa.select(sa.func.count()).where(
+        s.c.cell_id == cell,
+        s.c.pallet_id == sa.bindparam("pallet_id", type_=sa.Integer),
+        s.c.state == "occupied",
+    )
+    return (
+        last.order_by(i.c.id.desc()).limit(1),
+        cur.order_by(p.c.pallet_id.desc()).limit(1),
+        occupied,
+    )
+
+
+#: The mark's three reads, compiled once per DB (they follow every durable commit of the writer).
+_LAST_INTENT, _PALLET_IN_PLACE, _OCCUPIED = _mark_reads()
+
+
 def db_mark(db) -> Mark:
     """The mark of what the open :class:`cell.trace.db.TraceDB` ``db`` holds now (three small reads)."""
-    i, p, s = ts.intents, ts.pallets, ts.pallet_slots
     cell = db.cell_id
-    with db.reading() as conn:
-        last = conn.execute(
-            sa.select(i.c.id, i.c.kind, i.c.part_id, i.c.outcome)
-            .where(i.c.cell_id == cell)
-            .order_by(i.c.id.desc())
-            .limit(1)
-        ).first()
-        cur = conn.execute(
-            sa.select(p.c.pallet_id, p.c.rows, p.c.cols)
-            .where(p.c.cell_id == cell, p.c.t_removed.is_(None))
-            .order_by(p.c.pallet_id.desc())
-            .limit(1)
-        ).first()
+    with db.reading():
+        last = next(iter(db.prepared_rows(_LAST_INTENT, cell_id=cell)), None)
+        cur = next(iter(db.prepared_rows(_PALLET_IN_PLACE, cell_id=cell)), None)
         pallet = cur[0] if cur else None
-        occupied = conn.execute(
-            sa.select(sa.func.count()).where(
-                s.c.cell_id == cell, s.c.pallet_id == pallet, s.c.state == "occupied"
-            )
-        ).scalar()
+        occupied = db.prepared_rows(_OCCUPIED, cell_id=cell, pallet_id=pallet)[0][0]
     return Mark(
         intent_id=last[0] if last else 0,
         kind=last[1] if last else None,
