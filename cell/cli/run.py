@@ -338,23 +338,6 @@ class _SignalStop:
             self.controller.shutdown()
 
 
-def refills_hopper(controller) -> bool:
-    """Whether a simulated operator refills the hopper of ``controller``'s cell."""
-    return getattr(controller.operator, "refill_parts", 0) > 0
-
-
-def end_when_starved(controller) -> None:
-    """End ``controller``'s run when the unit is Suspended with HOPPER_EMPTY: unattended, with nobody to refill
-    the hopper, it would otherwise probe an empty hopper forever. The lot closes as suspended."""
-    from cell.core.packml import State
-
-    def on_state(_old, new, _t, _duration_s) -> None:
-        if new == State.SUSPENDED and controller.active_alarm == "HOPPER_EMPTY":
-            controller.shutdown()
-
-    controller.machine.add_listener(on_state)
-
-
 async def _run(session, attended: bool, stopper: _SignalStop, *, autostart: bool = True, listen=None):
     from cell.servers import Listen, operator_servers
 
@@ -373,7 +356,6 @@ async def _run_lot(session, attended: bool, stopper: _SignalStop, *, autostart: 
     ``bin`` after emptying the reject bin, ``hopper`` after a refill, ``slot occupied|empty`` or ``part ID
     there|gone`` to answer a question), ``quit`` to leave. Unattended: the run also ends when the cell needs an
     operator (Held, Aborted, Stopped, or Suspended with HOPPER_EMPTY when no simulated operator refills)."""
-    from cell.core.packml import State
 
     loop = asyncio.get_running_loop()
     stopper.install(loop)
@@ -387,12 +369,7 @@ async def _run_lot(session, attended: bool, stopper: _SignalStop, *, autostart: 
 
     controller.on_progress = tick
     if not attended:
-        if not refills_hopper(controller):
-            end_when_starved(controller)
-        return await session.run(
-            exit_states=frozenset({State.COMPLETE, State.ABORTED, State.STOPPED, State.HELD}),
-            autostart=autostart,
-        )
+        return await session.run_unattended(autostart=autostart)
 
     def perform(line: str) -> None:
         reply = console_word(controller, line)
@@ -418,27 +395,21 @@ CONSOLE_HELP = (
 
 def console_word(controller, line: str) -> str | None:
     """Perform one console line on ``controller``; returns a message for the operator or None."""
+    from cell.core.operator_actions import parse_console
     from cell.core.packml import Command
 
     words = line.strip().lower().split()
     if not words:
         return None
     word = words[0]
+    action = parse_console(line)
     if word == "quit":
         controller.shutdown()
-    elif word == "pallet":
-        controller.pallet_exchanged(source="console")
-    elif word == "bin":
-        controller.bin_emptied(source="console")
-    elif word == "hopper":
-        controller.hopper_refilled(source="console")
-    elif word == "slot" and len(words) == 2 and words[1] in ("occupied", "empty"):
-        slots = [q for q in controller.questions if q.where == "slot"]
-        if not slots:
-            return "no slot question is open"
-        controller.answer(slots[0].part_id, words[1] == "occupied", source="console")
-    elif word == "part" and len(words) == 3 and words[2] in ("there", "gone"):
-        controller.answer(line.split()[1], words[2] == "there", source="console")
+    elif action is not None:
+        try:
+            controller.operator_action(action[0].name, *action[1], source="console")
+        except ValueError as exc:
+            return str(exc)
     else:
         try:
             fut = controller.send(Command.parse(word))
