@@ -13,6 +13,10 @@
   power-cut durability); and the disk's floors: one plain sqlite3 WAL commit under NORMAL and under FULL, one
   512-byte ``pwrite`` + ``fdatasync``; and the longest event-loop stall while an intent commits, awaited (as
   the controller does) against a blocking call.
+* Trace CPU (:func:`trace_cpu`): the process's CPU per part for the cell's way (caller and writer thread, both
+  cores' worth), against the floor of the same commits made with plain sqlite3 in the same directory (four
+  FULL commits and one NORMAL commit per part: what durability itself costs); and the per-call breakdown, each
+  call's CPU in one thread on a ``TraceDB`` (the writer's side of the calls, commits apart).
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ from cell.trace import TraceWriter
 
 
 def _floors(d: Path, n: int = 40) -> dict:
-    """The disk's floors in ``d``: ms per plain sqlite3 WAL commit (NORMAL, FULL) and per small synced write."""
+    """The disk's floors in ``d``: ms per plain sqlite3 WAL commit (NORMAL, FULL; wall and CPU) and per small
+    synced write."""
     out = {}
     for level in ("NORMAL", "FULL"):
         path = d / f"floor-{level}.db"
@@ -40,12 +45,13 @@ def _floors(d: Path, n: int = 40) -> dict:
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute(f"PRAGMA synchronous={level}")
         conn.execute("CREATE TABLE t (id INTEGER PRIMARY KEY, v TEXT)")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for k in range(n):
             conn.execute("BEGIN IMMEDIATE")
             conn.execute("INSERT INTO t (v) VALUES (?)", (f"row {k}",))
             conn.execute("COMMIT")
         out[f"sqlite_commit_{level.lower()}_ms"] = round((time.perf_counter() - t0) / n * 1e3, 3)
+        out[f"sqlite_commit_{level.lower()}_cpu_ms"] = round((time.thread_time() - c0) / n * 1e3, 3)
         conn.close()
     fd = os.open(d / "floor.sync", os.O_RDWR | os.O_CREAT, 0o644)
     t0 = time.perf_counter()
@@ -55,6 +61,10 @@ def _floors(d: Path, n: int = 40) -> dict:
     out["fdatasync_512b_ms"] = round((time.perf_counter() - t0) / n * 1e3, 3)
     os.close(fd)
     return out
+
+
+#: A good washer's tooth measurements as inspection records them (15 teeth)
+TEETH = [{"angle_deg": k * 24.0, "length_mm": 1.2, "width_mm": 0.8, "ok": True} for k in range(15)]
 
 
 def _trace_part(w: TraceWriter, lot: str, n: int, pallet: int, slot: tuple[int, int]) -> float:
@@ -71,7 +81,7 @@ def _trace_part(w: TraceWriter, lot: str, n: int, pallet: int, slot: tuple[int, 
         w.step(pid, "pick", 1.0, 2.0)
     w.flush()
     with w.transaction():
-        w.update_part(pid, verdict="good", defects=[], teeth=[], tooth_count=12, status="inspected")
+        w.update_part(pid, verdict="good", defects=[], teeth=TEETH, tooth_count=15, status="inspected")
         w.step(pid, "inspect", 2.0, 3.0)
     w.flush()
     t0 = time.perf_counter()
@@ -178,6 +188,118 @@ def trace_durability(d: Path, parts: int = 40) -> dict:
     return result
 
 
+#: Commits of a part's trace as the controller groups it: the two intents and the two groups with a settle are
+#: FULL, the inspection's group NORMAL.
+FULL_COMMITS_PER_PART, NORMAL_COMMITS_PER_PART = 4, 1
+
+
+def _per_call(d: Path, parts: int) -> dict:
+    """CPU per part of each trace call, in one thread on a ``TraceDB`` as the writer thread applies them (the
+    groups' commits timed apart, FULL where the writer makes them FULL)."""
+    from cell.trace.db import TraceDB
+    from cell.trace.mark import MarkFile, db_mark, mark_path
+
+    db = TraceDB(d / "trace-calls.db", cell_id="bench", synchronous="NORMAL")
+    mark = MarkFile(mark_path(d / "trace-calls.db"), sync=False)
+    db.start_lot("C", recipe_name="r", recipe_digest="d" * 64, target_parts=parts)
+    pallet = db.load_pallet(parts, 1)
+    cpu: dict[str, float] = {}
+
+    def timed(name: str, fn, *args, **kwargs):
+        c0 = time.thread_time()
+        out = fn(*args, **kwargs)
+        cpu[name] = cpu.get(name, 0.0) + time.thread_time() - c0
+        return out
+
+    class group:  # one writer batch: FULL and marked when durable, like TraceWriter._commit
+        def __init__(self, durable: bool) -> None:
+            self.durable = durable
+            self.tx = db.transaction()
+
+        def __enter__(self):
+            timed("synchronous_switch", db.set_synchronous, "FULL" if self.durable else "NORMAL")
+            self.tx.__enter__()
+
+        def __exit__(self, *exc):
+            m = timed("mark", db_mark, db) if self.durable else None  # in the transaction, as the writer
+            timed("commit_full" if self.durable else "commit_normal", self.tx.__exit__, *exc)
+            if m is not None:
+                timed("mark", mark.write, m)
+
+    detail = {"status": "picked", "recipe_name": "r", "pick_px": [1.0, 2.0], "pick_robot": [1.0] * 6}
+    for n in range(1, parts + 1):
+        pid = f"C-{n:05d}"
+        with group(True):
+            timed("intend", db.intend, "C", pid, "pick", detail=detail)
+        with group(True):
+            timed("new_part", db.new_part, "C", part_id=pid, status="picked", pick_px=(1.0, 2.0))
+            timed("settle_intent", db.settle_intent, "picked")
+            timed("step", db.step, pid, "identify", 1.0, 1.0)
+            timed("step", db.step, pid, "pick", 1.0, 2.0)
+        with group(False):
+            timed(
+                "update_part",
+                db.update_part,
+                pid,
+                verdict="good",
+                defects=[],
+                teeth=TEETH,
+                tooth_count=15,
+                status="inspected",
+            )
+            timed("step", db.step, pid, "inspect", 2.0, 3.0)
+        with group(True):
+            timed("intend", db.intend, "C", pid, "place", pallet_id=pallet, slot=(n - 1, 0))
+        with group(True):
+            timed("settle_intent", db.settle_intent, "placed")
+            timed("update_part", db.update_part, pid, status="done", pallet_id=str(pallet), slot_row=n - 1)
+            timed("step", db.step, pid, "palletize", 3.0, 4.0)
+    mark.close()
+    db.close()
+    out = {name: round(v / parts * 1e3, 3) for name, v in sorted(cpu.items())}
+    out["total"] = round(sum(cpu.values()) / parts * 1e3, 3)
+    return out
+
+
+def trace_cpu(d: Path, parts: int = 200, floors: dict | None = None) -> dict:
+    """CPU per part of the cell's trace (all threads of the process: the controller's calls and the writer),
+    the floor of its commits made with plain sqlite3 in the same directory, their difference and ratio; the
+    fastest of three runs (a shared machine only ever adds). And the per-call breakdown."""
+    floors = floors or _floors(d)
+    floor_cpu = (
+        FULL_COMMITS_PER_PART * floors["sqlite_commit_full_cpu_ms"]
+        + NORMAL_COMMITS_PER_PART * floors["sqlite_commit_normal_cpu_ms"]
+    )
+    floor_wall = (
+        FULL_COMMITS_PER_PART * floors["sqlite_commit_full_ms"]
+        + NORMAL_COMMITS_PER_PART * floors["sqlite_commit_normal_ms"]
+    )
+    runs = []
+    for rep in range(3):
+        w = TraceWriter(d / f"trace-cpu-{rep}.db", cell_id="bench", synchronous="NORMAL")
+        w.start_lot("B", recipe_name="r", recipe_digest="d" * 64, target_parts=parts)
+        pallet = w.load_pallet(parts, 1)
+        w.flush()
+        c0, t0 = time.process_time(), time.perf_counter()
+        for n in range(1, parts + 1):
+            _trace_part(w, "B", n, pallet, (n - 1, 0))
+        runs.append(((time.process_time() - c0) / parts * 1e3, (time.perf_counter() - t0) / parts * 1e3))
+        w.close()
+    cpu_ms, wall_ms = min(runs)
+    return {
+        "parts": parts,
+        "trace_cpu_ms_per_part": round(cpu_ms, 3),
+        "trace_cpu_ms_per_part_runs": [round(r[0], 3) for r in runs],
+        "trace_wall_ms_per_part": round(wall_ms, 3),
+        "commit_floor_cpu_ms_per_part": round(floor_cpu, 3),
+        "commit_floor_wall_ms_per_part": round(floor_wall, 3),
+        "commits_per_part": f"{FULL_COMMITS_PER_PART} FULL + {NORMAL_COMMITS_PER_PART} NORMAL",
+        "trace_cpu_over_floor_ms_per_part": round(cpu_ms - floor_cpu, 3),
+        "trace_cpu_vs_floor": round(cpu_ms / floor_cpu, 2) if floor_cpu else None,
+        "per_call_cpu_ms_per_part": _per_call(d, parts),
+    }
+
+
 def _lot(cfg, path, recipe, db: Path, parts: int, time_scale: float, lookahead: bool):
     s = open_session(
         cfg, path, recipe, db_path=db, lot_id=db.stem, parts=parts, time_scale=time_scale, lookahead=lookahead
@@ -211,8 +333,10 @@ def run_cell_bench(
         d = Path(tmp)
         say(f"trace durability: {parts} parts' trace writes three ways, and the disk's floors in {d}")
         durability = trace_durability(d, parts)
+        say(f"trace CPU: {5 * parts} parts' trace writes, per call and against the commit floor")
+        cpu = trace_cpu(d, 5 * parts, durability["floors"])
         if trace_only:
-            return {"trace_durability": durability}
+            return {"trace_cpu": cpu, "trace_durability": durability}
         # the machine is shared and noisy: the median of three sequential lots
         runs = []
         for k in range(3):
@@ -251,6 +375,7 @@ def run_cell_bench(
                 "background_feeder_actions": s.controller.stats.background_feeder_actions,
             }
         result["time_scale"] = time_scale
+        result["trace_cpu"] = cpu
         result["trace_durability"] = durability
     say(f"done in {time.perf_counter() - t_start:.0f} s")
     return result

@@ -96,7 +96,9 @@ def make_engine(
     @sa.event.listens_for(engine, "begin")
     def _begin(conn) -> None:
         # a writer takes the write lock up front, so a transaction never fails half-way on a busy file
-        conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.info.get("immediate") else "BEGIN")
+        # on the driver's connection: a BEGIN needs none of SQLAlchemy's statement handling (a third of a
+        # small transaction's cost through exec_driver_sql)
+        conn.connection.dbapi_connection.execute("BEGIN IMMEDIATE" if conn.info.get("immediate") else "BEGIN")
 
     return engine
 

@@ -21,7 +21,7 @@ import os
 import struct
 import time
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -120,10 +120,11 @@ class MarkFile:
 
     def write(self, mark: Mark) -> None:
         self.seq += 1
-        body = json.dumps(asdict(mark) | {"seq": self.seq, "t": time.time()}, separators=(",", ":")).encode()
+        fields = vars(mark) | {"seq": self.seq, "t": time.time()}  # flat values: no deep copy (asdict) needed
+        body = json.dumps(fields, separators=(",", ":")).encode()
         if len(body) > SLOT_BYTES - _HEAD.size:
             body = json.dumps(  # a very long part id: the id and the counts are what the check needs
-                asdict(mark) | {"part_id": None, "seq": self.seq, "t": time.time()}, separators=(",", ":")
+                fields | {"part_id": None}, separators=(",", ":")
             ).encode()
         data = _HEAD.pack(len(body), zlib.crc32(body)) + body
         os.pwrite(self._fd, data.ljust(SLOT_BYTES, b"\0"), (self.seq % 2) * SLOT_BYTES)

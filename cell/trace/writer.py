@@ -46,6 +46,8 @@ if TYPE_CHECKING:
     from cell.trace.db import Alarm, IntentRow, Lot, Part, PhysicalState
 
 _STOP = object()
+#: A queue entry that writes nothing: its reply comes once what was queued before it is committed.
+_FLUSH = "_flush"
 #: Alarm code of a cell whose trace server has not had its changes for a while.
 BEHIND_ALARM = "TRACE_BEHIND"
 
@@ -227,7 +229,10 @@ class TraceWriter:
                         calls.extend(entry[1])
                     else:
                         calls.append(entry)
-                db, replies = self._commit(db, calls)
+                if all(c[0] == _FLUSH for c in calls):  # nothing to write: the flush's wait is over
+                    replies = [(c[3], None) for c in calls]
+                else:
+                    db, replies = self._commit(db, calls)
                 if self.forwarder is not None:
                     self.forwarder.kick()
                 for reply, result in replies:  # only after the commit: a reader then sees the writes
@@ -252,20 +257,20 @@ class TraceWriter:
         try:
             if db is None:
                 db = self._open()
-            if durable:
-                db.set_synchronous(self._intent_sync)
-            try:
-                with db.transaction():
-                    for name, args, kwargs, reply in calls:
-                        result = self._apply(db, name, args, kwargs)
-                        if reply is not None:
-                            replies.append((reply, result))
-                committed = True
-            finally:
-                if durable:
-                    db.set_synchronous(self._db_kwargs.get("synchronous", "FULL"))
-            if durable and self.mark is not None:
-                self.mark.write(db_mark(db))
+            # the level of this commit; it stays for the next one (a part's commits are mostly durable: two
+            # switches per part, not two per commit)
+            db.set_synchronous(self._intent_sync if durable else self._db_kwargs.get("synchronous", "FULL"))
+            mark = None
+            with db.transaction():
+                for name, args, kwargs, reply in calls:
+                    result = self._apply(db, name, args, kwargs)
+                    if reply is not None:
+                        replies.append((reply, result))
+                if durable and self.mark is not None:
+                    mark = db_mark(db)  # read in the transaction it describes: no transaction of its own
+            committed = True
+            if mark is not None:
+                self.mark.write(mark)
             self.fault = None
             return db, replies
         except BaseException as exc:  # noqa: BLE001 - sorted below: a storage fault, or one bad write
@@ -297,6 +302,8 @@ class TraceWriter:
         return db, replies
 
     def _apply(self, db: TraceDB, name: str, args: tuple, kwargs: dict) -> Any:
+        if name == _FLUSH:
+            return None
         if name != "_behind":
             return getattr(db, name)(*args, **kwargs)
         behind, message = args
@@ -598,7 +605,12 @@ class TraceWriter:
 
     def flush(self) -> None:
         """Wait until every queued write is committed; raise a failed one."""
-        self._call("lots", (), {})
+        self._raise_pending()
+        if self._group is not None:
+            raise RuntimeError("trace.flush waits for its commit: call it outside a transaction() block")
+        reply: queue.Queue = queue.Queue(maxsize=1)
+        self._queue.put((_FLUSH, (), {}, reply))
+        self._result(reply.get())
 
     def close(self) -> None:
         """Commit every queued write; with a server, send the spool for up to ``drain_timeout_s`` (what is left
