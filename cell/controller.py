@@ -45,7 +45,7 @@ from cell.core import operator_actions
 from cell.core.alarm_actions import device_alarm_code
 from cell.core.interlocks import InterlockSettings
 from cell.core.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
-from cell.core.strategy import Decision, FeederStrategy
+from cell.core.strategy import Decision, FeederCounts, FeederStrategy
 from cell.core.workflow import (
     STEPS,
     CellMemory,
@@ -300,6 +300,7 @@ class CellController:
         self._operator_events: list[tuple[str, tuple, str]] = []
         self._view_waiting: FeederView | None = None
         self._lookahead: asyncio.Task | None = None
+        self._arm_clear = asyncio.Event()  # set once the arm is out of the feeder camera's view
         self._suspend_reason: str | None = None
         self._lot_started = resume
         self._active_alarm: tuple[str, int] | None = None
@@ -909,10 +910,13 @@ class CellController:
 
     async def _feeder(self, decision: Decision) -> None:
         await self._settle_lookahead()  # the surface is about to change: a look-ahead image would be stale
-        await self._run_feeder(decision)
+        await self._run_feeder(decision, robot_waits=True)
 
-    async def _run_feeder(self, decision: Decision) -> None:
+    async def _run_feeder(self, decision: Decision, *, robot_waits: bool = False) -> None:
+        t0 = time.perf_counter()
         await self.devices.feeder.run(decision.feeder_action, decision.reps, decision.speed)
+        if robot_waits:
+            self.core.counts.feeder_wait_s += time.perf_counter() - t0
         self.core.fed(decision)
 
     async def _see_feeder(self, fresh: bool = False) -> FeederView | None:
@@ -920,7 +924,9 @@ class CellController:
         if not fresh and self._lookahead is not None:
             task, self._lookahead = self._lookahead, None
             try:
+                t0 = time.perf_counter()
                 view = await task
+                self.core.counts.feeder_wait_s += time.perf_counter() - t0
                 self.core.counts.lookahead_used += 1
                 return view
             except DeviceError as exc:
@@ -948,14 +954,40 @@ class CellController:
         self.images.feeder_frame(frame.image, view)
         return view
 
-    def _start_lookahead(self) -> None:
+    def _start_lookahead(self, after_pick: FeederCounts | None = None) -> None:
         if self.settings.lookahead and self._lookahead is None:
-            self._lookahead = asyncio.create_task(self._prepare_next())
+            self._arm_clear = asyncio.Event()
+            self._lookahead = asyncio.create_task(self._prepare_next(after_pick, self._arm_clear))
 
-    async def _prepare_next(self) -> FeederView:
+    async def _prepare_next(
+        self, after_pick: FeederCounts | None, arm_clear: asyncio.Event
+    ) -> FeederView | None:
         """Runs while the robot is away from the feeder (inspection, pallet): image the feeder and, when the
-        decision table asks for a feeder motion, perform it now instead of when the robot is back."""
-        for _ in range(self.settings.background_feeder_actions):
+        decision table asks for a feeder motion, perform it now instead of when the robot is back.
+
+        Started right after the depart from the feeder (``after_pick``: the counts of the image the washer was
+        picked from, less that washer). The first feeder motion is decided from those counts, so it runs while
+        the arm travels to the inspection rig; the arm hides part of the surface until then, and an image taken
+        now would show it, so no image is taken before ``arm_clear`` (the arm is at the rig). Honest limits: a
+        pick can nudge its neighbours, which those counts do not know; a wrong guess costs one feeder motion,
+        never a wrong pick, because every pick is decided from an image taken after the last feeder motion."""
+        budget = self.settings.background_feeder_actions
+        if after_pick is not None and budget > 0:
+            decision = self.core.background_decision(after_pick)
+            if decision is not None:
+                self._log.info(
+                    "cell.background_feeder",
+                    action=decision.action.value,
+                    rule=decision.rule_index,
+                    early=True,
+                )
+                await self._run_feeder(decision)
+                self.core.counts.background_feeder_actions += 1
+                budget -= 1
+        await arm_clear.wait()
+        if self._lookahead is not asyncio.current_task():
+            return None  # dropped (a hold, a stop) before the arm was clear: no image of an arm, no decision
+        for _ in range(budget):
             view = await self._grab_and_see()
             decision = self.core.background_decision(view.counts)
             if decision is None:
@@ -969,6 +1001,7 @@ class CellController:
         """Let a running look-ahead finish (a feeder motion is never cut short); its image is dropped."""
         task, self._lookahead = self._lookahead, None
         if task is not None:
+            self._arm_clear.set()  # never wait for the arm: the image is dropped (a motion still completes)
             try:
                 await task
             except DeviceError as exc:  # its image is dropped anyway; the failure is not hidden
@@ -1020,6 +1053,10 @@ class CellController:
             self.trace.settle_intent("picked")
             self.trace.step(action.part_id, "identify", target.t_seen, target.t_seen)
             self.trace.step(action.part_id, "pick", t0, time.time())
+        # the arm has left the feeder: its next motion is decided now, so it overlaps the move to the rig
+        seen = self.last_feeder[1] if self.last_feeder is not None else None
+        picked_from = seen.counts if seen is not None and seen.image_ref == target.image_ref else None
+        self._start_lookahead(self.core.counts_after_pick(picked_from) if picked_from is not None else None)
 
     def _pick_record(self, target: Target, pose: Pose) -> dict:
         return dict(
@@ -1040,7 +1077,8 @@ class CellController:
         t0 = time.time()
         await d.robot.move_to(self.poses.inspection)
         await self._check_held()
-        self._start_lookahead()  # the arm is away from the feeder: image it while we inspect and place
+        self._start_lookahead()  # unless started at the depart already
+        self._arm_clear.set()  # the arm is out of the feeder camera's view: the look-ahead may image it
         view: InspectionView | None = None
         last_error = "no washer found in the close-up"
         for attempt in range(self.settings.max_vision_retries + 1):

@@ -855,3 +855,17 @@ def test_restored_memory_with_a_held_washer_resumes_at_its_step(inspected, step)
     a = c.next_action()
     assert c.step == step
     assert (a == Inspect("L1-00007")) if not inspected else isinstance(a, Place)
+
+
+def test_the_surface_after_a_pick_is_the_image_less_the_picked_washer():
+    """The look-ahead decides its first feeder motion from the pick's image less the washer picked: one pickable
+    washer left means no motion; the last one picked means the table's motion for what remains."""
+    c = core()
+    two = FeederCounts(pickable_correct=2, correct=2, incorrect=1, total=3)
+    assert c.counts_after_pick(two) == FeederCounts(pickable_correct=1, correct=1, incorrect=1, total=2)
+    assert c.background_decision(c.counts_after_pick(two)) is None  # one left to pick: keep it
+    last = FeederCounts(pickable_correct=1, correct=1, incorrect=2, total=3)
+    after = c.counts_after_pick(last)
+    assert after == FeederCounts(incorrect=2, total=2)
+    assert c.background_decision(after) == c.strategy.decide(c.feeder_counts(after))
+    assert c.counts_after_pick(FeederCounts(incorrect=1, total=1)) == FeederCounts(incorrect=1, total=1)

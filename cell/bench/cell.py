@@ -314,6 +314,39 @@ def _lot(cfg, path, recipe, db: Path, parts: int, time_scale: float, lookahead: 
     return s, wall
 
 
+def _throughput(s, parts: int, wall_s: float, time_scale: float) -> dict:
+    """A lot's throughput against the robot-bound limit. The elapsed time is the host's wall time divided by
+    the time scale: at time scale 1 that is the cell's own time (the host's work, rendering and vision,
+    counts once, as it would on the cell's computer); below 1 the host's work weighs 1/scale times."""
+    robot = s.sim.devices.robot
+    st = s.controller.stats
+    elapsed_s = wall_s / time_scale
+    feeder = sum(st.feeder_actions.values())
+    wait_s = getattr(st, "feeder_wait_s", None)  # (absent before the robot's waits were counted)
+    return {
+        "time_scale": time_scale,
+        "elapsed_s": round(elapsed_s, 2),
+        "parts_per_min": round(parts / elapsed_s * 60, 2),
+        "robot_bound_parts_per_min": round(parts / robot.busy_s * 60, 2),
+        "ratio": round(robot.busy_s / elapsed_s, 3),
+        "feeder_actions": feeder,
+        "background_feeder_actions": st.background_feeder_actions,
+        "robot_waited_for_feeder_s": None if wait_s is None else round(wait_s / time_scale, 3),
+        "robot_wait_share_of_cycle": None if wait_s is None else round(wait_s / wall_s, 4),
+    }
+
+
+def run_throughput_bench(parts: int = 20, time_scale: float = 1.0, recipe_name: str = "ka-real") -> dict:
+    """One lot with the look-ahead on at ``time_scale`` (1: the cell's own time), against the robot-bound
+    limit, with the robot's waits for the feeder."""
+    configure_logging(os.devnull, level="warning")
+    cfg, path = load_config("sim")
+    recipe = load_recipe(recipe_name)
+    with tempfile.TemporaryDirectory(dir=os.environ.get("CELL_BENCH_DIR")) as tmp:
+        s, wall = _lot(cfg, path, recipe, Path(tmp) / "tp.db", parts, time_scale, lookahead=True)
+        return {"parts": parts} | _throughput(s, parts, wall, time_scale)
+
+
 def run_cell_bench(
     parts: int = 40,
     time_scale: float = 0.2,
@@ -365,15 +398,8 @@ def run_cell_bench(
             s, wall = _lot(
                 cfg, path, recipe, d / f"tp-{lookahead}.db", parts, time_scale, lookahead=lookahead
             )
-            robot = s.sim.devices.robot
-            sim_elapsed_s = wall / time_scale
             key = "lookahead" if lookahead else "sequential"
-            result[f"throughput_{key}"] = {
-                "parts_per_min": round(parts / sim_elapsed_s * 60, 2),
-                "robot_bound_parts_per_min": round(parts / robot.busy_s * 60, 2),
-                "ratio": round(robot.busy_s / sim_elapsed_s, 3),
-                "background_feeder_actions": s.controller.stats.background_feeder_actions,
-            }
+            result[f"throughput_{key}"] = _throughput(s, parts, wall, time_scale)
         result["time_scale"] = time_scale
         result["trace_cpu"] = cpu
         result["trace_durability"] = durability

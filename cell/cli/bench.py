@@ -48,6 +48,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--json", action="store_true", help="print one JSON object")
     c.set_defaults(func=_cell)
 
+    tp = bsub.add_parser(
+        "throughput",
+        help="one lot with the look-ahead at time scale 1 against the motion-bound limit; the robot's waits",
+    )
+    tp.add_argument("--parts", type=num.positive_int(), default=20, help="parts in the lot (default 20)")
+    tp.add_argument(
+        "--time-scale",
+        type=num.time_scale(),
+        default=1.0,
+        help="simulated device time scale (default 1: the cell's own time, host work counted once)",
+    )
+    tp.add_argument("--json", action="store_true", help="print one JSON object")
+    tp.set_defaults(func=_throughput)
+
     t = bsub.add_parser(
         "trace",
         help="fill a PostgreSQL trace with a plant's history; time the grouped report and the write rate",
@@ -118,6 +132,13 @@ def _cell(args: argparse.Namespace) -> int:
         ),
         args.json,
     )
+    return 0
+
+
+def _throughput(args: argparse.Namespace) -> int:
+    from cell.bench.cell import run_throughput_bench
+
+    _print(run_throughput_bench(parts=args.parts, time_scale=args.time_scale), args.json)
     return 0
 
 

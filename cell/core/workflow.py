@@ -169,6 +169,9 @@ class Counts:
     device_s: float = 0.0
     lookahead_used: int = 0
     background_feeder_actions: int = 0
+    # host seconds the robot stood waiting for the feeder: a feeder motion on the main path, or a look-ahead
+    # (feeder motion and image) not finished when the robot came back for the next washer
+    feeder_wait_s: float = 0.0
 
 
 @dataclass
@@ -444,6 +447,18 @@ class Workflow:
         ):
             return None
         return decision
+
+    def counts_after_pick(self, image_counts: FeederCounts) -> FeederCounts:
+        """The counts of the image a washer was just picked from, less that washer (a pickable, correct one):
+        what the look-ahead decides a background feeder motion from while the arm still hides the surface."""
+        if image_counts.pickable_correct == 0:
+            return image_counts
+        return dataclasses.replace(
+            image_counts,
+            pickable_correct=image_counts.pickable_correct - 1,
+            correct=image_counts.correct - 1,
+            total=image_counts.total - 1,
+        )
 
     def fed(self, decision: Decision) -> None:
         """A feeder motion completed (main path or look-ahead)."""
