@@ -983,7 +983,8 @@ class CellController:
                 )
                 await self._run_feeder(decision)
                 self.core.counts.background_feeder_actions += 1
-                budget -= 1
+                # not taken from the budget: that counts the motions decided from images while the robot is
+                # away, and this one used the move to the rig, which had none
         await arm_clear.wait()
         if self._lookahead is not asyncio.current_task():
             return None  # dropped (a hold, a stop) before the arm was clear: no image of an arm, no decision
