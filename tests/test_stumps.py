@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from vision.fast_proba import compile_proba
 from vision.orientation import make_classifier
-from vision.stumps import compile_proba
 
 
 def _data(seed: int, n: int = 160, d: int = 16):
@@ -41,7 +41,7 @@ def test_labels_other_than_0_and_1():
     assert np.array_equal(fast(X[:50]), pipe.predict_proba(X[:50]))
 
 
-@pytest.mark.parametrize("name", ["SVC", "RandomForestClassifier", "KNeighborsClassifier", "GaussianNB"])
+@pytest.mark.parametrize("name", ["SVC", "KNeighborsClassifier", "GaussianNB", "DecisionTreeClassifier"])
 def test_other_models_keep_scikit_learns_path(name):
     X, y = _data(4, n=60)
     assert compile_proba(make_classifier(name, 0).fit(X, y)) is None
@@ -54,6 +54,7 @@ def test_three_classes_keep_scikit_learns_path():
 
 
 def test_a_stump_without_a_split_votes_its_one_leaf():
+    from vision.platt import PlattSigmoid
     from vision.stumps import StumpEnsemble
 
     m = StumpEnsemble(
@@ -63,8 +64,7 @@ def test_a_stump_without_a_split_votes_its_one_leaf():
         right_is_1=np.array([True, True]),
         weight=np.array([1.0, 3.0]),
         weight_sum=4.0,
-        sigmoid_a=-2.0,
-        sigmoid_b=0.0,
+        sigmoid=PlattSigmoid(a=-2.0, b=0.0),
     )
     X = np.array([[0.0], [1.0]], np.float32)
     # row 0: +1 (pure stump) - 3 (goes left, class 0) -> 2 * (1 - 3) / 4 = -1; row 1: 2 * (1 + 3) / 4 = 2

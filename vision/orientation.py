@@ -806,12 +806,12 @@ class OrientationModel:
     training: dict = field(default_factory=dict)
     comparison: ComparisonTable | None = None
     created: str = ""
-    # the pipeline's predict_proba; for the calibrated AdaBoost of stumps, the same bits from arrays
-    # (vision.stumps: well under a millisecond a frame instead of about 18 ms)
+    # the pipeline's predict_proba; for the calibrated AdaBoost of stumps and the calibrated forest, the same
+    # bits from arrays (vision.fast_proba: well under a millisecond a frame instead of 16..18 ms)
     _proba: Any = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
-        from vision.stumps import compile_proba
+        from vision.fast_proba import compile_proba
 
         self._proba = compile_proba(self.pipeline) or self.pipeline.predict_proba
 

@@ -3,20 +3,21 @@
 scikit-learn predicts an ``AdaBoostClassifier`` by calling each of its 100 trees in turn, then the Platt
 calibration on top (``CalibratedClassifierCV(..., method="sigmoid", ensemble=False)``, see
 ``vision.orientation.make_classifier``): about 18 ms for a feeder frame of any size, most of it per-call
-overhead. The same arithmetic on arrays takes well under a millisecond. :func:`compile_proba` reads the fitted
-parameters once and returns a function that gives **the same bits** as the pipeline's ``predict_proba``
-(the sums run in scikit-learn's order: stump by stump, left to right), or ``None`` for any other model, which
-then keeps scikit-learn's own path.
+overhead. The same arithmetic on arrays takes well under a millisecond. :func:`stump_ensemble` reads the fitted
+parameters once (``vision.fast_proba.compile_proba`` wraps it) into arrays that give **the same bits** as the
+pipeline's ``predict_proba`` (the sums run in scikit-learn's order: stump by stump, left to right), or
+``None`` for any other model, which then keeps scikit-learn's own path.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["StumpEnsemble", "compile_proba"]
+from vision.platt import PlattSigmoid
+
+__all__ = ["StumpEnsemble", "stump_ensemble"]
 
 
 @dataclass(frozen=True)
@@ -33,8 +34,7 @@ class StumpEnsemble:
     right_is_1: np.ndarray  # bool
     weight: np.ndarray  # float64, AdaBoost's estimator weights
     weight_sum: float  # estimator_weights_.sum(), as scikit-learn takes it
-    sigmoid_a: float
-    sigmoid_b: float
+    sigmoid: PlattSigmoid
 
     def decision(self, X: np.ndarray) -> np.ndarray:
         """AdaBoost's ``decision_function`` of the rows of ``X`` (float64, one value a row)."""
@@ -55,12 +55,7 @@ class StumpEnsemble:
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """(n, 2) probabilities of classes_[0] and classes_[1], as ``CalibratedClassifierCV`` gives them."""
-        from scipy.special import expit
-
-        proba = np.zeros((len(X), 2))
-        proba[:, 1] = expit(-(self.sigmoid_a * self.decision(X) + self.sigmoid_b))
-        proba[:, 0] = 1.0 - proba[:, 1]
-        return proba
+        return self.sigmoid.proba(self.decision(X))
 
 
 def _stumps(ada, classes) -> tuple[np.ndarray, ...] | None:
@@ -88,45 +83,18 @@ def _stumps(ada, classes) -> tuple[np.ndarray, ...] | None:
     )
 
 
-def compile_proba(pipeline) -> Callable[[np.ndarray], np.ndarray] | None:
-    """A function equal to ``pipeline.predict_proba`` for the calibrated binary AdaBoost of stumps that
-    ``make_classifier("AdaBoostClassifier")`` builds (any transforms before it are applied as fitted); None
-    for every other model."""
-    from sklearn.calibration import CalibratedClassifierCV
+def stump_ensemble(ada, sigmoid: PlattSigmoid) -> StumpEnsemble | None:
+    """The arrays of a fitted binary ``AdaBoostClassifier`` of depth-1 trees (the base of the calibrated
+    pipeline ``make_classifier("AdaBoostClassifier")`` builds, unwrapped by ``vision.fast_proba``); None for
+    any other estimator."""
     from sklearn.ensemble import AdaBoostClassifier
 
-    steps = getattr(pipeline, "steps", None)
-    if not steps:
-        return None
-    final = steps[-1][1]
-    if not isinstance(final, CalibratedClassifierCV) or final.method != "sigmoid":
-        return None
-    fitted = getattr(final, "calibrated_classifiers_", None)
-    if not fitted or len(fitted) != 1 or len(final.classes_) != 2:
-        return None
-    calibrated = fitted[0]
-    ada = calibrated.estimator
-    if type(ada) is not AdaBoostClassifier or len(calibrated.calibrators) != 1:
-        return None
-    if list(ada.classes_) != list(final.classes_):
+    if type(ada) is not AdaBoostClassifier or len(ada.classes_) != 2:
         return None
     arrays = _stumps(ada, ada.classes_)
     if arrays is None:
         return None
     weights = np.asarray(ada.estimator_weights_[: len(ada.estimators_)], np.float64)
-    sig = calibrated.calibrators[0]
-    model = StumpEnsemble(
-        *arrays,
-        weight=weights,
-        weight_sum=float(ada.estimator_weights_.sum()),
-        sigmoid_a=float(sig.a_),
-        sigmoid_b=float(sig.b_),
+    return StumpEnsemble(
+        *arrays, weight=weights, weight_sum=float(ada.estimator_weights_.sum()), sigmoid=sigmoid
     )
-    transforms = [step for _name, step in steps[:-1]]
-
-    def predict_proba(X: np.ndarray) -> np.ndarray:
-        for step in transforms:
-            X = step.transform(X)
-        return model.predict_proba(np.asarray(X))
-
-    return predict_proba

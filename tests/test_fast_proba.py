@@ -1,0 +1,122 @@
+"""The deployed random forest evaluated as arrays (vision.forest, via vision.fast_proba) gives the same bits as
+scikit-learn's ``predict_proba`` of the calibrated pipeline: on random features, on rows that sit exactly on
+a split, on the features of rendered feeder scenes and of the real feeder images; other models keep
+scikit-learn's path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from real_data import REAL
+
+from sim_adapters.render import random_feeder_scene
+from sim_adapters.washer_model import WasherGeometry
+from vision.fast_proba import compile_proba, fast_path_name
+from vision.features import FeatureParams, feature_radii, polar_features
+from vision.identify import IdentifyParams, identify
+from vision.imageio import read_gray
+from vision.orientation import OrientationModel, build_training_set, make_classifier
+
+#: The real feeder images and the size window of their washers (PROVENANCE.md: 43-45 px and 60 px boxes).
+REAL_FEEDER = {"pyadept_test.png": (35, 55), "VisionDemo_sw_on_feeder.png": (50, 70)}
+
+
+def _data(seed: int, n: int = 200, d: int = 24):
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, d)).astype(np.float32)
+    y = (X[:, 3] + 0.5 * X[:, 7] - 0.3 * X[:, 11] + rng.normal(scale=0.7, size=n) > 0).astype(int)
+    return X, y
+
+
+def _forest(X, y, seed: int = 0):
+    return make_classifier("RandomForestClassifier", seed).fit(X, y)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_forest_as_arrays_equals_scikit_learn_bit_for_bit(seed):
+    X, y = _data(seed)
+    pipe = _forest(X[:140], y[:140], seed)
+    fast = compile_proba(pipe)
+    assert fast is not None and fast_path_name(pipe) == "forest as arrays"
+    new = X[140:]
+    # rows exactly on a split go left, as in the trees; a float64 frame is cast to float32 as scikit-learn does
+    tree = pipe.steps[-1][1].calibrated_classifiers_[0].estimator.estimators_[0].tree_
+    on = new[:6].copy()
+    on[:, tree.feature[0]] = np.float32(tree.threshold[0])
+    wide = np.random.default_rng(seed).normal(scale=3.0, size=(120, X.shape[1]))
+    for rows in (new, on, new[:1], X[:140], wide):
+        got, want = fast(rows), pipe.predict_proba(rows)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+    assert len(np.unique(fast(wide)[:, 1])) > 10  # the frames exercise many leaves, not one
+    assert fast(new[:0]).shape == (0, 2)
+
+
+def test_labels_other_than_0_and_1_and_a_model_saved_and_loaded(tmp_path):
+    X, y = _data(3)
+    pipe = _forest(X, np.where(y == 1, 1, 0))
+    model = OrientationModel(pipe, "RandomForestClassifier", FeatureParams())
+    path = model.save(tmp_path / "rf.model")
+    loaded = OrientationModel.load(path)
+    assert loaded._proba is not loaded.pipeline.predict_proba  # the deployed model takes the fast path
+    assert np.array_equal(loaded._proba(X[:120]), pipe.predict_proba(X[:120]))
+    labels = np.where(y == 1, 7, -2)
+    other = _forest(X, labels)
+    assert np.array_equal(compile_proba(other)(X[:50]), other.predict_proba(X[:50]))
+
+
+def test_forests_whose_order_or_shape_differs_keep_scikit_learns_path():
+    from sklearn.calibration import CalibratedClassifierCV
+    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.pipeline import make_pipeline
+
+    X, y = _data(4, n=90)
+    threaded = make_pipeline(
+        CalibratedClassifierCV(RandomForestClassifier(8, n_jobs=2, random_state=0), cv=3, ensemble=False)
+    ).fit(X, y)
+    assert compile_proba(threaded) is None and fast_path_name(threaded) == "scikit-learn"
+    three = y + (X[:, 0] > 1).astype(int)
+    assert compile_proba(_forest(X, three)) is None
+    ensembled = make_pipeline(CalibratedClassifierCV(RandomForestClassifier(8, random_state=0), cv=3)).fit(
+        X, y
+    )
+    assert compile_proba(ensembled) is None  # three calibrated forests, averaged: scikit-learn's path
+
+
+def _scene_features(seed: int, n_images: int = 3, fp: FeatureParams | None = None):
+    geometry = WasherGeometry.kartridge(16.4)
+    ip = IdentifyParams.from_mm(geometry.od_mm, 2.9, 0.2)
+    scenes = [random_feeder_scene(seed + k, 50, geometry, px_per_mm=2.9) for k in range(n_images)]
+    fp = fp or FeatureParams.for_camera(((1024 - 1) / 2, (768 - 1) / 2))
+    return build_training_set([im for im, _ in scenes], [t for _, t in scenes], ip, fp)
+
+
+@pytest.fixture(scope="module")
+def scene_forest():
+    data = _scene_features(40)
+    return data, _forest(data.X, data.y)
+
+
+def test_equal_on_the_features_of_rendered_scenes_never_trained_on(scene_forest):
+    data, pipe = scene_forest
+    unseen = _scene_features(90, n_images=2, fp=data.feature_params)  # with the learned tip/hole ratio
+    assert unseen.feature_params == data.feature_params and len(unseen.y) > 50
+    assert np.array_equal(compile_proba(pipe)(unseen.X), pipe.predict_proba(unseen.X))
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("name", sorted(REAL_FEEDER))
+def test_equal_on_the_features_of_the_real_feeder_images(scene_forest, name):
+    path = REAL / "feeder" / name
+    if not path.exists():
+        pytest.skip(f"real data not available at {path}")
+    data, pipe = scene_forest
+    image = read_gray(path)
+    ws = identify(image, IdentifyParams(size_px=REAL_FEEDER[name])).washers
+    assert ws, f"no washer found in {name}"
+    radii, _ = feature_radii(
+        np.array([w.radius_px for w in ws]), np.array([w.hole_radius_px for w in ws]), data.feature_params
+    )
+    X, valid = polar_features(image, np.array([(w.x_px, w.y_px) for w in ws]), radii, data.feature_params)
+    X = X[valid]
+    assert len(X) >= 3
+    assert np.array_equal(compile_proba(pipe)(X), pipe.predict_proba(X))
