@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vision.choice import CLEARLY_BETTER_F, FASTER_RATIO, RULE, decide
 from vision.features import FeatureParams
 from vision.orientation import (
     ComparisonRow,
@@ -68,11 +69,12 @@ def test_bold_classifier_gets_a_strict_threshold():
     assert thr > 0.92 and fp == 0 and f == 1.0 and unk == 0.05
 
 
-def _row(name, worst_fp, worst_f, unk=0.0, f=None):
+def _row(name, worst_fp, worst_f, unk=0.0, f=None, ms=float("nan")):
     f = worst_f if f is None else f
     return ComparisonRow(
-        name, 100, 100, 0, 0, 1.0, 1.0, f, f, 0.0, 0.1, 1.0, 0.8, worst_fp, f, 0, worst_fp, worst_f, unk, 4
-    )
+        name, 100, 100, 0, 0, 1.0, 1.0, f, f, 0.0, 0.1, 1.0, 0.8, worst_fp, f, 0, worst_fp, worst_f, unk, 4,
+        frame_ms=ms,
+    )  # fmt: skip
 
 
 def _table(rows):
@@ -118,3 +120,54 @@ def test_every_not_chosen_qualifier_says_which_criterion_lost():
     assert "5.0 % unknown > 1.0 % of best" in table.verdict("more_unknown")
     assert "pooled F 0.990 < 0.995 of best" in table.verdict("lower_pooled")
     assert "comes first in the list" in table.verdict("tie")
+
+
+def test_the_faster_of_two_as_good_classifiers_is_chosen():
+    # the forest's worst-fold F is 0.005 below the KNN's (within CLEARLY_BETTER_F): as good, and far faster
+    rows = [_row("RF", 0, 0.990, ms=0.3), _row("KNN", 0, 0.995, ms=80.0)]
+    steps = decide(rows)
+    assert steps.best == "KNN" and steps.as_good == ("KNN", "RF") and steps.fastest == "RF"
+    assert steps.quick == ("RF",) and steps.chosen == "RF" == choose(rows)
+    table = _table(rows)
+    assert (
+        table.verdict("RF")
+        == "chosen: qualifies, as good as KNN and 266.7x (80.000 vs 0.300 ms/frame) faster"
+    )
+    assert table.verdict("KNN") == "not chosen: as good, but 266.7x (80.000 vs 0.300 ms/frame) slower than RF"
+
+
+def test_a_clearly_better_classifier_is_chosen_however_slow():
+    rows = [_row("fast", 0, 0.96, ms=0.1), _row("slow", 0, 0.96 + 2 * CLEARLY_BETTER_F, ms=90.0)]
+    assert choose(rows) == "slow"
+    table = _table(rows)
+    assert (
+        table.verdict("fast")
+        == "not chosen: qualifies, but worst-fold F 0.960 < 0.980 of slow (clearly worse)"
+    )
+    text = table.format_table()
+    assert "warning: slow predicts a 120-washer frame in 90.000 ms, over the 1 ms budget" in text
+
+
+def test_times_within_the_ratio_leave_the_choice_to_the_scores():
+    # 0.5 ms is within FASTER_RATIO of 0.3 ms: a timing's noise does not turn the choice, the scores do
+    assert FASTER_RATIO * 0.3 >= 0.5
+    rows = [_row("quick", 0, 0.985, ms=0.3), _row("better", 0, 0.99, ms=0.5)]
+    assert choose(rows) == "better"
+    assert _table(rows).verdict("quick") == "not chosen: qualifies, but worst-fold F 0.985 < 0.990 of better"
+    # untimed rows: the time never decides
+    assert choose([_row("a", 0, 0.985), _row("b", 0, 0.99)]) == "b"
+    assert choose([_row("a", 0, 0.985, ms=0.1), _row("b", 0, 0.99)]) == "b"
+
+
+def test_speed_never_lets_a_failing_classifier_in():
+    rows = [_row("fast", 1, 0.99, ms=0.01), _row("slow", 0, 0.97, ms=50.0)]
+    assert choose(rows) == "slow"
+    steps = decide([_row("fast", 1, 0.99, ms=0.01), _row("also", 0, 0.5, ms=0.02)])
+    assert not steps.qualified and steps.as_good == () and steps.chosen == "also"  # closest: no false pick
+
+
+def test_the_table_prints_the_rule_and_each_frame_time():
+    text = _table([_row("RF", 0, 0.990, ms=0.3), _row("KNN", 0, 0.995, ms=80.0)]).format_table()
+    lines = text.splitlines()
+    assert "ms/frame" in lines[2] and RULE in lines
+    assert "   0.300  <- chosen" in lines[3] and "  80.000  not chosen: as good" in lines[4]

@@ -135,12 +135,13 @@ def _row(name, worst_fp, worst_f, ms, unk=0.0, f=None):
     )
 
 
-def test_choice_rule_worst_fold_false_picks_then_f_never_speed():
-    # A false pick on any fold loses against any F; then the worst fold's F decides, then its unknowns.
+def test_choice_rule_worst_fold_false_picks_then_f_then_unknowns():
+    # A false pick on any fold loses against any F; then the worst fold's F decides, then its unknowns;
+    # a fold's scikit-learn time (predict_ms) never decides (the frame time does: test_classifier_choice).
     assert choose([_row("fast", 1, 1.0, 0.1), _row("slow", 0, 0.9, 9.0)]) == "slow"
     assert choose([_row("fast", 0, 0.95, 0.1), _row("slow", 0, 0.99, 9.0)]) == "slow"
     assert choose([_row("a", 0, 0.99, 0.1, unk=0.05), _row("b", 0, 0.99, 9.0, unk=0.01)]) == "b"
-    # A full tie is broken by the order of the rows, never by the prediction time.
+    # A full tie of untimed rows is broken by the order of the rows.
     assert choose([_row("slow", 0, 1.0, 9.0), _row("fast", 0, 1.0, 0.1)]) == "slow"
 
 

@@ -5,17 +5,20 @@ scikit-learn; None for every other model, which keeps scikit-learn's own path.
 Both are the ``CalibratedClassifierCV(..., method="sigmoid", ensemble=False)`` that
 ``vision.orientation.make_classifier`` builds: one calibrated classifier, one Platt sigmoid on the base
 model's class-1 score. The pipeline's transforms before it (none for these two) are applied as fitted.
+:func:`frame_ms` times what a model deploys on one feeder frame, for the classifier choice.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import numpy as np
 
+from vision.choice import FRAME_WASHERS
 from vision.platt import PlattSigmoid
 
-__all__ = ["compile_proba", "fast_path_name"]
+__all__ = ["compile_proba", "deployed_proba", "fast_path_name", "frame_ms"]
 
 
 def _calibrated_base(pipeline) -> tuple[list, object, PlattSigmoid] | None:
@@ -78,3 +81,40 @@ def compile_proba(pipeline) -> Callable[[np.ndarray], np.ndarray] | None:
         return model.predict_proba(np.asarray(X))
 
     return predict_proba
+
+
+def deployed_proba(pipeline) -> Callable[[np.ndarray], np.ndarray]:
+    """What a deployed model predicts with: the compiled function where there is one, else the pipeline's own
+    ``predict_proba``."""
+    return compile_proba(pipeline) or pipeline.predict_proba
+
+
+def frame_ms(
+    proba: Callable[[np.ndarray], np.ndarray], rows: np.ndarray, n_washers: int = FRAME_WASHERS
+) -> float:
+    """CPU ms of ``proba`` on one frame of ``n_washers`` feature rows (``rows`` repeated in turn to fill it),
+    as ``OrientationModel.predict_features`` calls it (finite rows, float32): the least of several runs after
+    a warm-up, so that other work on the machine weighs little (CPU time, not wall time)."""
+    import sklearn
+
+    if not len(rows):
+        return float("nan")
+    frame = np.ascontiguousarray(np.asarray(rows, np.float32)[np.arange(n_washers) % len(rows)])
+    best = float("inf")
+    spent = 0.0
+    with sklearn.config_context(assume_finite=True):
+        proba(frame)
+        for k in range(FRAME_MAX_RUNS):
+            t0 = time.process_time()
+            proba(frame)
+            dt = time.process_time() - t0
+            best, spent = min(best, dt), spent + dt
+            if k + 1 >= FRAME_MIN_RUNS and spent >= FRAME_MIN_SPENT_S:
+                break
+    return best * 1e3
+
+
+#: Runs of :func:`frame_ms`: at least this many, more until this much CPU time is spent, at most this many.
+FRAME_MIN_RUNS = 3
+FRAME_MIN_SPENT_S = 0.01
+FRAME_MAX_RUNS = 30

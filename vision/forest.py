@@ -24,25 +24,27 @@ __all__ = ["ForestVote", "forest_vote"]
 
 @dataclass(frozen=True)
 class ForestVote:
-    """A binary forest's trees (their compiled structures) and each tree's class-1 leaf fractions."""
+    """A binary forest's trees (their compiled structures) and the class-1 fractions of all their nodes."""
 
     trees: tuple  # sklearn.tree._tree.Tree, one a tree, in the forest's order
-    leaf_p1: tuple[np.ndarray, ...]  # per tree, per node: the fraction of classes_[1] (used at leaves)
+    node_p1: np.ndarray  # float64: every tree's nodes in turn, the fraction of classes_[1] (read at leaves)
+    offsets: np.ndarray  # intp, one a tree: where its nodes start in node_p1
     sigmoid: PlattSigmoid
 
     def p1_uncalibrated(self, X: np.ndarray) -> np.ndarray:
-        """The forest's ``predict_proba(X)[:, 1]`` (float64, one value a row); ``X`` float32, C order."""
+        """The forest's ``predict_proba(X)[:, 1]`` (float64, one value a row); ``X`` float32."""
         if not len(X):
             return np.zeros(0)
-        votes = np.empty((len(X), len(self.trees)))
-        for k, (tree, p1) in enumerate(zip(self.trees, self.leaf_p1, strict=True)):
-            votes[:, k] = p1[tree.apply(X)]
+        leaves = np.empty((len(X), len(self.trees)), np.intp)
+        for k, tree in enumerate(self.trees):
+            leaves[:, k] = tree.apply(X)
+        votes = self.node_p1[leaves + self.offsets]
         # the forest adds the trees' probabilities into zeros one tree at a time, then divides
         return np.cumsum(votes, axis=1)[:, -1] / len(self.trees)
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """(n, 2) probabilities of classes_[0] and classes_[1], as ``CalibratedClassifierCV`` gives them."""
-        X = np.ascontiguousarray(X, np.float32)  # the forest predicts from float32, as scikit-learn casts
+        X = np.asarray(X, np.float32)  # the forest predicts from float32, as scikit-learn casts
         return self.sigmoid.proba(self.p1_uncalibrated(X))
 
 
@@ -57,13 +59,14 @@ def forest_vote(forest, classes, sigmoid: PlattSigmoid) -> ForestVote | None:
         return None
     if getattr(forest, "n_outputs_", 1) != 1 or list(forest.classes_) != list(classes):
         return None
-    trees, leaf_p1 = [], []
+    trees, node_p1 = [], []
     for est in forest.estimators_:
         if type(est) is not DecisionTreeClassifier or est.n_outputs_ != 1 or est.tree_.n_classes[0] != 2:
             return None
         trees.append(est.tree_)
         # scikit-learn >= 1.4 stores class fractions at the nodes; the tree's predict_proba returns them as is
-        leaf_p1.append(np.ascontiguousarray(est.tree_.value[:, 0, 1], np.float64))
+        node_p1.append(np.asarray(est.tree_.value[:, 0, 1], np.float64))
     if not trees:
         return None
-    return ForestVote(tuple(trees), tuple(leaf_p1), sigmoid)
+    offsets = np.cumsum([0] + [len(v) for v in node_p1[:-1]]).astype(np.intp)
+    return ForestVote(tuple(trees), np.concatenate(node_p1), offsets, sigmoid)

@@ -28,10 +28,11 @@ Threshold and choice (:func:`tune_threshold`, :func:`choose`): a washer is picke
 with probability >= the threshold, and a classifier's threshold is tuned on its out-of-fold probabilities,
 so a classifier that separates the washers but whose probabilities are timid or bold on new images keeps
 its separation. Each fold is scored at the threshold tuned on the *other* folds (never on its own images);
-the model deploys the threshold tuned on all folds. Then the choice: a classifier that passes the
-qualification gate on its worst fold before one that does not, then fewest false picks, highest F of the
-picks (unknowns count as misses), fewest unknowns, the order of the classifiers. The paper's plain counts
-are printed alongside. The chosen pipeline is refitted on all images before it is saved.
+the model deploys the threshold tuned on all folds. Then the choice (``vision.choice``): only a classifier
+that passes the qualification gate on its worst fold, ranked by fewest false picks, highest F of the picks
+(unknowns count as misses), fewest unknowns, the order of the classifiers; of those the first is not
+clearly better than, the faster (its deployed prediction of a 120-washer frame, timed here). The paper's
+plain counts are printed alongside. The chosen pipeline is refitted on all images before it is saved.
 
 Persistence
 -----------
@@ -65,6 +66,7 @@ import cv2
 import numpy as np
 
 from inputs.csv_table import number, read_csv
+from vision.choice import FRAME_BUDGET_MS, FRAME_WASHERS, RULE, decide
 from vision.errors import ModelMismatchError, VisionInputError
 from vision.features import NORMALISATION, FeatureParams, describe, feature_radii, polar_features
 from vision.identify import Identification, IdentifyParams, identify, match_points
@@ -336,7 +338,7 @@ class ComparisonRow:
     cv_f_mean: float
     cv_f_std: float
     fit_s: float
-    predict_ms: float  # for the whole evaluated set, reported only: speed never decides
+    predict_ms: float  # scikit-learn's predict_proba of a whole held-out fold, mean over the folds
     min_confidence: float = 0.5
     fp_picked: int = 0
     f_picked: float = 0.0
@@ -347,6 +349,8 @@ class ComparisonRow:
     n_folds: int = 0
     fold_thresholds: tuple[float, ...] = ()
     threshold_tuned: bool = False
+    # the deployed prediction (vision.fast_proba) of a FRAME_WASHERS-washer frame, CPU ms; NaN: not timed
+    frame_ms: float = float("nan")
 
     def gate_checks(self) -> list[tuple[str, str]]:
         """(short, full) text of each gate criterion this classifier fails (empty: it qualifies)."""
@@ -422,14 +426,24 @@ class ComparisonTable:
         return self.row(self.chosen).qualifies
 
     def verdict(self, name: str) -> str:
-        """Why ``name`` is or is not chosen, in the words of the rule (:func:`choose`)."""
+        """Why ``name`` is or is not chosen, in the words of the rule (``vision.choice``)."""
         r = self.row(name)
+        steps = decide(self.rows)
+        best = self.row(steps.best)
         if r.name == self.chosen:
-            if r.qualifies:
+            if not r.qualifies:
+                return "not saved: ranked first, but " + "; ".join(_short_failures(r))
+            if r.name == steps.best:
                 return "chosen: qualifies, first by the rule"
-            return "not saved: ranked first, but " + "; ".join(_short_failures(r))
+            return f"chosen: qualifies, as good as {best.name} and {_times(best, r)} faster"
         if not r.qualifies:
             return "not chosen: " + "; ".join(_short_failures(r))
+        if r.name not in steps.as_good:
+            return f"not chosen: qualifies, but {_ranked_below(r, best)} (clearly worse)"
+        if r.name not in steps.quick:
+            return (
+                f"not chosen: as good, but {_times(r, self.row(steps.fastest))} slower than {steps.fastest}"
+            )
         return f"not chosen: qualifies, but {_ranked_below(r, self.row(self.chosen))}"
 
     def format_table(self) -> str:
@@ -443,7 +457,7 @@ class ComparisonTable:
         cols = (
             f"{'name':<24}{'tp':>5}{'tn':>5}{'fp':>5}{'fn':>5}{'prec':>7}{'rec':>7}{'F':>7}"
             f"   at thr: {'thr':>5}{'fp':>4}{'unk':>5}{'F':>7}   worst fold: {'fp':>3}{'F':>7}{'unk%':>6}"
-            f"{'fit s':>7}{'pred ms':>9}  verdict"
+            f"{'fit s':>7}{'ms/frame':>9}  verdict"
         )
         lines = [head + cols]
         for r in self.rows:
@@ -453,10 +467,16 @@ class ComparisonTable:
                 f"{r.name:<24}{r.tp:>5}{r.tn:>5}{r.fp:>5}{r.fn:>5}{r.prec:>7.3f}{r.rec:>7.3f}{r.f:>7.3f}"
                 f"   {'':>7} {r.min_confidence:>5.3g}{r.fp_picked:>4}{r.n_unknown:>5}{r.f_picked:>7.3f}"
                 f"   {'':>11} {r.worst_fp_picked:>3}{r.worst_f_picked:>7.3f}{100 * r.worst_unknown_frac:>6.1f}"
-                f"{r.fit_s:>7.2f}{r.predict_ms:>9.2f}  {mark}"
+                f"{r.fit_s:>7.2f}{r.frame_ms:>9.3f}  {mark}"
             )
+        lines.append(RULE)
         if not self.qualified:
             lines.append(f"no classifier qualifies: nothing is chosen ({self.chosen} came closest)")
+        elif self.row(self.chosen).frame_ms > FRAME_BUDGET_MS:
+            lines.append(
+                f"warning: {self.chosen} predicts a {FRAME_WASHERS}-washer frame in "
+                f"{self.row(self.chosen).frame_ms:.3f} ms, over the {FRAME_BUDGET_MS:g} ms budget"
+            )
         lines += [f"warning: {w}" for w in self.warnings]
         return "\n".join(lines)
 
@@ -477,7 +497,12 @@ class ComparisonTable:
                 "max_unknown_frac": GATE_MAX_UNKNOWN_FRAC,
                 "failures": self.gate_failures(),
             },
-            "rows": [{**r.__dict__, "verdict": self.verdict(r.name)} for r in self.rows],
+            "rule": RULE,
+            "rows": [
+                {**r.__dict__, "frame_ms": r.frame_ms if r.frame_ms == r.frame_ms else None}  # NaN: None
+                | {"verdict": self.verdict(r.name)}
+                for r in self.rows
+            ],
             "image_errors": [e.__dict__ for e in self.image_errors],
         }
 
@@ -487,8 +512,13 @@ def _short_failures(r: ComparisonRow) -> list[str]:
     return [short for short, _ in r.gate_checks()]
 
 
+def _times(slow: ComparisonRow, fast: ComparisonRow) -> str:
+    """How many times ``fast``'s frame time ``slow``'s is, in words."""
+    return f"{slow.frame_ms / max(fast.frame_ms, 1e-9):.1f}x ({slow.frame_ms:.3f} vs {fast.frame_ms:.3f} ms/frame)"
+
+
 def _ranked_below(r: ComparisonRow, best: ComparisonRow) -> str:
-    """The first criterion of :func:`choose` on which ``r`` loses to ``best`` (both qualify)."""
+    """The first score of the rule's step 2 on which ``r`` loses to ``best`` (both qualify)."""
     if r.worst_fp_picked != best.worst_fp_picked:
         return f"{r.worst_fp_picked} false picks > {best.worst_fp_picked} of {best.name}"
     if r.worst_f_picked != best.worst_f_picked:
@@ -606,6 +636,8 @@ def compare_classifiers(
     more, else ``min_confidence`` stays); otherwise every classifier is scored at ``min_confidence``."""
     from sklearn.base import clone
 
+    from vision.fast_proba import deployed_proba, frame_ms
+
     if len(np.unique(train.y)) < 2:
         raise VisionInputError(
             "training images hold only one orientation: need both correct and incorrect washers"
@@ -648,6 +680,8 @@ def compare_classifiers(
             proba = model.predict_proba(data.X[te_i])
             fold_pred.append(time.perf_counter() - t0)
             p1[te_i] = proba[:, list(model.classes_).index(1)]
+            if len(fold_fit) == 1:  # the first fold's model, as the cell would deploy it, on a feeder frame
+                frame = frame_ms(deployed_proba(model), data.X[te_i])
         parts = [te for _, te in folds]
         if tuned:
             # A fold's threshold never sees that fold's scores: the reported numbers stay held-out.
@@ -703,6 +737,7 @@ def compare_classifiers(
                 len(folds),
                 tuple(float(t) for t in thresholds),
                 tuned,
+                round(frame, 4),
             )
         )
     chosen = choose(rows)
@@ -736,25 +771,11 @@ def image_errors(data: TrainingSet, plain: np.ndarray, rows: np.ndarray) -> tupl
 
 
 def choose(rows: Sequence[ComparisonRow]) -> str:
-    """A classifier that passes the gate before one that does not; then the fewest false picks on the worst
-    fold, the highest worst-fold F (unknowns count as misses), the fewest unknowns on the worst fold, the
-    highest pooled F of the picks, the order of ``rows``. Prediction speed never decides: among ties it
-    favoured single trees, whose held-out scores are the least stable. When none qualifies, the first is
-    the one that came closest (nothing is saved then)."""
+    """The classifier the rule of ``vision.choice`` deploys: a qualifier, by its held-out scores, the faster
+    of those as good as the first. When none qualifies, the one that came closest (nothing is saved then)."""
     if not rows:
         raise VisionInputError("choose: no classifiers were compared")
-    order = {r.name: i for i, r in enumerate(rows)}
-    return min(
-        rows,
-        key=lambda r: (
-            not r.qualifies,
-            r.worst_fp_picked,
-            -r.worst_f_picked,
-            r.worst_unknown_frac,
-            -r.f_picked,
-            order[r.name],
-        ),
-    ).name
+    return decide(rows).chosen
 
 
 # ------------------------------------------------------------------------------------------------ model
@@ -811,9 +832,9 @@ class OrientationModel:
     _proba: Any = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
-        from vision.fast_proba import compile_proba
+        from vision.fast_proba import deployed_proba
 
-        self._proba = compile_proba(self.pipeline) or self.pipeline.predict_proba
+        self._proba = deployed_proba(self.pipeline)
 
     @classmethod
     def train(
