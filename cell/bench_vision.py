@@ -1,9 +1,10 @@
 """Vision benchmark (``cell bench vision``): timings of the three hot paths on one core.
 
-* ``identify_classify_ms``: ``vision.identify`` + ``OrientationModel.predict`` on a 1024x768 synthetic feeder
-  frame with about 120 washers (model trained on a few synthetic frames first with the full classifier
-  comparison, not timed; the classifier it chose is reported).
-  Target <= 6 ms median.
+* ``model``: the orientation model the cell deploys (``cell.bench_model``: obtained as ``cell run`` obtains
+  it, trained through ``cell.training`` for a simulated cell, or the ``--model`` file): its prediction of a
+  120-washer frame per frame and per washer, against scikit-learn's own ``predict_proba``. Target <= 1 ms.
+* ``identify_classify_ms``: ``vision.identify`` + that model's ``OrientationModel.predict`` on a rendered
+  frame of the cell's feeder camera (as many of the recipe's washers as fit, up to 120). Target <= 6 ms median.
 * ``inspect_ms``: ``vision.teeth.inspect_closeup`` on a 1360x1024 synthetic close-up. Target <= 5 ms.
 * ``polar_ms`` vs ``polar_reference_ms``: one ``vision.polar.unwrap`` (``cv2.remap``) against the per-ray
   Python loop the prototype used (0.91 s per washer there), same 720 x 128 grid. Target speed-up >= 100.
@@ -29,8 +30,7 @@ import numpy as np
 
 from vision.stages import Stages
 
-# Feeder camera of the lab cell: 1024x768 at about 2.9 px/mm; the close-up camera at about 36 px/mm.
-FEEDER_PX_PER_MM = 2.9
+# The close-up camera of the lab cell: about 36 px/mm (the feeder frame is the cell's own: cell.bench_model).
 CLOSEUP_PX_PER_MM = 36.0
 #: Targets of issue 9 (one core): a 1024x768 frame with 120 washers, and one close-up.
 TARGET_IDENTIFY_CLASSIFY_MS = 6.0
@@ -89,29 +89,13 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _bench_identify(repeats: int, seed: int) -> dict[str, Any]:
-    from sim_adapters.render import random_feeder_scene
-    from sim_adapters.washer_model import WasherGeometry
-    from vision.features import FeatureParams
-    from vision.identify import IdentifyParams, identify
-    from vision.orientation import OrientationModel
+def _bench_identify(repeats: int, deployed, cell_frame) -> dict[str, Any]:
+    from vision.identify import identify
 
-    geometry = WasherGeometry.kartridge(16.4)
-    ip = IdentifyParams.from_mm(geometry.od_mm, FEEDER_PX_PER_MM, 0.2)
-    train = [random_feeder_scene(seed + 100 + i, 60, geometry, px_per_mm=FEEDER_PX_PER_MM) for i in range(3)]
-    # The full comparison, as ``cell vision train`` and the cell's model store run it: the timing is of the
-    # classifier the choice rule would actually deploy, not of one picked for the benchmark.
-    model = OrientationModel.train(
-        [im for im, _ in train],
-        [truth for _, truth in train],
-        identify_params=ip,
-        # The rendered camera's principal point is the image centre, as the model store passes it.
-        feature_params=FeatureParams.for_camera(((1024 - 1) / 2, (768 - 1) / 2)),
-        min_confidence=0.8,
-        seed=seed,
-    )
-    frame, _ = random_feeder_scene(seed, 120, geometry, px_per_mm=FEEDER_PX_PER_MM)
-    ident = identify(frame, ip)
+    # the deployed model on the cell's own frame: what the cell runs per feeder image
+    model, frame = deployed.model, cell_frame.image
+    ip = model.identify_params or deployed.plan.feeder_identify()
+    ident = cell_frame.identification
 
     def run() -> None:
         found = identify(frame, ip)
@@ -172,14 +156,29 @@ def _bench_polar(repeats: int, seed: int, center_xy: tuple[float, float], radius
     return {"fast": fast, "reference": slow, "grid": f"{params.n_angles}x{params.n_pixels}"}
 
 
-def run_vision_bench(repeats: int = 50, json_out: bool = False, seed: int = 0) -> dict:
-    """Run the three benchmarks on one core and print the result (one JSON object with ``json_out``)."""
+def run_vision_bench(
+    repeats: int = 50,
+    json_out: bool = False,
+    seed: int = 0,
+    *,
+    config: str = "sim",
+    recipe: str = "ka-real",
+    model_path: str | None = None,
+) -> dict:
+    """Run the benchmarks on one core and print the result (one JSON object with ``json_out``): the model cell
+    ``config`` deploys for ``recipe``, or the file ``model_path``."""
+    from cell.bench_model import bench_model, cell_frame, deployed_model, format_model_bench
+
+    deployed = deployed_model(config, recipe, model_path)  # trained (not timed) or loaded as the cell does
+    frame = cell_frame(deployed, seed)
     with _one_core():
-        ident = _bench_identify(repeats, seed)
+        model = bench_model(deployed, frame, repeats)
+        ident = _bench_identify(repeats, deployed, frame)
         insp = _bench_inspect(repeats, seed)
         polar = _bench_polar(repeats, seed, insp["center_xy_px"], insp["radius_px"])
     speedup = polar["reference"]["median"] / max(polar["fast"]["median"], 1e-6)
     result = {
+        "model": model,
         "identify_classify_ms": ident["timing"],
         "identify_ms": ident["identify"],
         "classify_ms": ident["classify"],
@@ -193,6 +192,7 @@ def run_vision_bench(repeats: int = 50, json_out: bool = False, seed: int = 0) -
         "classifier": ident["classifier"],
         "closeup": {"image": insp["image"], "tooth_count": insp["tooth_count"], "polar_grid": polar["grid"]},
         "targets": {
+            "model_predict_ms": model["budget_ms"],
             "identify_classify_ms": TARGET_IDENTIFY_CLASSIFY_MS,
             "inspect_ms": TARGET_INSPECT_MS,
             "polar_speedup": 100.0,
@@ -205,6 +205,7 @@ def run_vision_bench(repeats: int = 50, json_out: bool = False, seed: int = 0) -
         print(json.dumps(result))
     else:
         print(f"vision bench on one core ({result['cpu']})")
+        print("\n".join(format_model_bench(model)))
         for key, target in (
             ("identify_classify_ms", TARGET_IDENTIFY_CLASSIFY_MS),
             ("inspect_ms", TARGET_INSPECT_MS),
@@ -228,6 +229,9 @@ def run_vision_bench(repeats: int = 50, json_out: bool = False, seed: int = 0) -
         print(
             f"  polar speed-up {speedup:.0f}x (target >= 100), {ident['n_washers']} washers in the feeder frame"
         )
+        if model["comparison"]:
+            print("  the deployed model's classifier comparison (from its training):")
+            print("\n".join("    " + line for line in model["comparison"].splitlines()))
     return result
 
 

@@ -120,3 +120,32 @@ def test_equal_on_the_features_of_the_real_feeder_images(scene_forest, name):
     X = X[valid]
     assert len(X) >= 3
     assert np.array_equal(compile_proba(pipe)(X), pipe.predict_proba(X))
+
+
+def test_a_missing_value_goes_where_the_tree_sends_it():
+    # the cell predicts only finite rows; the walk still routes a NaN as scikit-learn's trees do
+    X, y = _data(6)
+    pipe = _forest(X, y)
+    rows = X[:40].copy()
+    rows[::3, 3] = np.nan
+    rows[1::3, :] = np.nan
+    assert np.array_equal(compile_proba(pipe)(rows), pipe.predict_proba(rows))
+
+
+def test_the_walk_refuses_arrays_that_do_not_describe_a_forest():
+    from vision.kernels import forest_leaves
+
+    X = np.zeros((2, 3), np.float32)
+    feature, threshold = np.array([0, 0, 0], np.int64), np.zeros(3)
+    left, right = np.array([1, -1, -1], np.int64), np.array([2, -1, -1], np.int64)
+    miss, roots, out = np.zeros(3, np.uint8), np.array([0], np.int64), np.empty((2, 1), np.int64)
+    forest_leaves(X, 3, feature, threshold, left, right, miss, roots, out)
+    assert out.tolist() == [[1], [1]]  # 0 <= 0 goes left
+    with pytest.raises(ValueError, match="do not match"):
+        forest_leaves(X, 3, feature, threshold, left, right, miss, roots, np.empty((3, 1), np.int64))
+    with pytest.raises(ValueError, match="node 0 has children"):  # a child before its parent: a loop
+        forest_leaves(X, 3, feature, threshold, np.array([0, -1, -1], np.int64), right, miss, roots, out)
+    with pytest.raises(ValueError, match="feature 7"):
+        forest_leaves(X, 3, np.array([7, 0, 0], np.int64), threshold, left, right, miss, roots, out)
+    with pytest.raises(ValueError, match="root 0 is node 5"):
+        forest_leaves(X, 3, feature, threshold, left, right, miss, np.array([5], np.int64), out)

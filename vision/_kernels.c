@@ -1,5 +1,5 @@
-/* Compiled inner loops of the feeder vision. vision/kernels.py imports them; vision/identify.py and
- * vision/components.py call them.
+/* Compiled inner loops of the feeder vision. vision/kernels.py imports them; vision/identify.py,
+ * vision/components.py and vision/forest.py call them.
  *
  * Why C: the concentric circle fit, the component statistics and the background's block means are short
  * loops per washer or per pixel that numpy can only express as many whole-array passes, each over a few
@@ -17,6 +17,7 @@
 #include <string.h>
 
 #define MAX_RAYS 256
+#define FOREST_LANES 8
 
 /* The element of rank k (0-based) of v[0..n), as if sorted ascending (Hoare's selection; reorders v). */
 static double select_k(double *v, int n, int k)
@@ -778,6 +779,95 @@ done:
     return result;
 }
 
+/* forest_leaves(X, n_features, feature, threshold, left, right, missing_left, roots, out): the leaf each row
+ * reaches in each tree of a forest whose nodes are stored one tree after another (vision/forest.py). At an
+ * inner node a row goes left when its value is <= the threshold (the float32 value compared as a double, as
+ * scikit-learn's tree compares it), a NaN where missing_left says, as scikit-learn's _apply_dense; a node
+ * whose left child is -1 is a leaf. X: float32 (n, F) C order; feature, left, right: int64 (nodes,), node
+ * indices into the whole forest; threshold: float64 (nodes,); missing_left: uint8 (nodes,); roots: int64
+ * (T,); out: int64 (n, T). Every child must come after its parent (scikit-learn stores trees depth first),
+ * which is checked: every walk ends. */
+static PyObject *forest_leaves(PyObject *self, PyObject *args)
+{
+    Py_buffer xb, fb, tb, lb, rb, mb, rootb, ob;
+    int n_features;
+    if (!PyArg_ParseTuple(args, "y*iy*y*y*y*y*y*w*", &xb, &n_features, &fb, &tb, &lb, &rb, &mb, &rootb, &ob))
+        return NULL;
+    PyObject *result = NULL;
+    const Py_ssize_t nodes = fb.len / 8, T = rootb.len / 8;
+    const Py_ssize_t n = n_features > 0 ? xb.len / (4 * (Py_ssize_t)n_features) : 0;
+    if (n_features <= 0 || xb.len != n * n_features * 4 || fb.len != nodes * 8 || tb.len != nodes * 8 ||
+        lb.len != nodes * 8 || rb.len != nodes * 8 || mb.len != nodes || rootb.len != T * 8 ||
+        (T > 0 && ob.len / 8 / T != n) || ob.len != n * T * 8) {
+        PyErr_Format(PyExc_ValueError,
+                     "forest_leaves: %d features, %zd nodes, %zd trees: X %zd, feature %zd, threshold %zd, "
+                     "left %zd, right %zd, missing_left %zd, out %zd bytes do not match",
+                     n_features, nodes, T, xb.len, fb.len, tb.len, lb.len, rb.len, mb.len, ob.len);
+        goto done;
+    }
+    const float *X = xb.buf;
+    const int64_t *feature = fb.buf, *left = lb.buf, *right = rb.buf, *roots = rootb.buf;
+    const double *threshold = tb.buf;
+    const uint8_t *missing_left = mb.buf;
+    int64_t *out = ob.buf;
+    for (Py_ssize_t k = 0; k < nodes; k++) {
+        if (left[k] == -1)
+            continue;
+        if (!(left[k] > k && left[k] < nodes && right[k] > k && right[k] < nodes && feature[k] >= 0 &&
+              feature[k] < n_features)) {
+            PyErr_Format(PyExc_ValueError, "forest_leaves: node %zd has children %lld, %lld, feature %lld", k,
+                         (long long)left[k], (long long)right[k], (long long)feature[k]);
+            goto done;
+        }
+    }
+    for (Py_ssize_t t = 0; t < T; t++) {
+        if (!(roots[t] >= 0 && roots[t] < nodes)) {
+            PyErr_Format(PyExc_ValueError, "forest_leaves: root %zd is node %lld of %zd", t, (long long)roots[t],
+                         nodes);
+            goto done;
+        }
+    }
+    Py_BEGIN_ALLOW_THREADS
+    /* FOREST_LANES rows walk a tree side by side: their loads do not wait on each other, so the walk is not
+     * one chain of dependent reads */
+    for (Py_ssize_t t = 0; t < T; t++) {
+        for (Py_ssize_t i0 = 0; i0 < n; i0 += FOREST_LANES) {
+            const int m = (int)(n - i0 < FOREST_LANES ? n - i0 : FOREST_LANES);
+            int64_t k[FOREST_LANES];
+            for (int j = 0; j < m; j++)
+                k[j] = roots[t];
+            int moving = 1;
+            while (moving) {
+                moving = 0;
+                for (int j = 0; j < m; j++) {
+                    /* without branches on the data (a leaf stays where it is), so the lanes run in step */
+                    const int64_t kj = k[j], l = left[kj], r = right[kj];
+                    const float v = X[(i0 + j) * n_features + feature[kj]];
+                    const int go_left = isnan(v) ? missing_left[kj] != 0 : (double)v <= threshold[kj];
+                    const int64_t next = go_left ? l : r;
+                    k[j] = l == -1 ? kj : next;
+                    moving |= l != -1;
+                }
+            }
+            for (int j = 0; j < m; j++)
+                out[(i0 + j) * T + t] = k[j];
+        }
+    }
+    Py_END_ALLOW_THREADS
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyBuffer_Release(&xb);
+    PyBuffer_Release(&fb);
+    PyBuffer_Release(&tb);
+    PyBuffer_Release(&lb);
+    PyBuffer_Release(&rb);
+    PyBuffer_Release(&mb);
+    PyBuffer_Release(&rootb);
+    PyBuffer_Release(&ob);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"fit_concentric", fit_concentric, METH_VARARGS,
      "Edge search and concentric circle fit of every washer's rays (see vision/identify.py)."},
@@ -786,6 +876,8 @@ static PyMethodDef methods[] = {
      "Mean of each 4x4 block of a uint8 image, rounded half to even."},
     {"component_table", component_table, METH_VARARGS,
      "Box, area and centroid of the 8-connected components of a mask, from its runs."},
+    {"forest_leaves", forest_leaves, METH_VARARGS,
+     "The leaf each row reaches in each tree of a forest stored as flat node arrays (see vision/forest.py)."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -1,14 +1,15 @@
-"""The deployed random forest evaluated as arrays: each tree's leaves in one compiled call, the vote as one sum.
+"""The deployed random forest evaluated as arrays: every tree's leaves in one compiled walk, the vote as one sum.
 
 scikit-learn predicts a ``RandomForestClassifier`` inside ``CalibratedClassifierCV`` (see
 ``vision.orientation.make_classifier``) through layers of input checks, a joblib dispatch per tree and a
-lock per accumulation: about 16 ms for a feeder frame, nearly all of it overhead around the 40 tree walks,
-which themselves take microseconds. :class:`ForestVote` keeps only the arithmetic: per tree the leaf of each
-row (the tree's own compiled ``apply``, so the walk is the one scikit-learn makes, ``x <= threshold`` goes
-left, float32 rows against float64 thresholds), the leaves' class-1 fractions gathered into one
+lock per accumulation: 8..16 ms for a feeder frame, nearly all of it overhead around the 40 tree walks,
+which themselves take microseconds. :class:`ForestVote` keeps only the arithmetic. The trees' nodes are
+stored one tree after another in flat arrays; ``vision._kernels.forest_leaves`` walks every row down every
+tree as scikit-learn's tree does (``x <= threshold`` goes left, the float32 value compared as a double; a
+NaN goes where the node's ``missing_go_to_left`` says). The leaves' class-1 fractions are gathered into one
 (rows, trees) array and summed tree by tree in the forest's order (``cumsum`` along the trees is the
-forest's ``out += tree_proba`` loop), divided by the number of trees, then the Platt sigmoid. The result is
-the same bits as the pipeline's ``predict_proba`` (tests/test_fast_proba.py).
+forest's ``out += tree_proba`` loop into zeros), divided by the number of trees, then the Platt sigmoid.
+The result is the same bits as the pipeline's ``predict_proba`` (tests/test_fast_proba.py).
 """
 
 from __future__ import annotations
@@ -24,23 +25,46 @@ __all__ = ["ForestVote", "forest_vote"]
 
 @dataclass(frozen=True)
 class ForestVote:
-    """A binary forest's trees (their compiled structures) and the class-1 fractions of all their nodes."""
+    """A binary forest as flat node arrays: every tree's nodes in turn, children as indices into the whole.
 
-    trees: tuple  # sklearn.tree._tree.Tree, one a tree, in the forest's order
-    node_p1: np.ndarray  # float64: every tree's nodes in turn, the fraction of classes_[1] (read at leaves)
-    offsets: np.ndarray  # intp, one a tree: where its nodes start in node_p1
+    ``left`` is -1 at a leaf; ``roots`` says where each tree starts; ``node_p1`` is the fraction of
+    classes_[1] at each node (read at the leaves)."""
+
+    feature: np.ndarray  # int64
+    threshold: np.ndarray  # float64
+    left: np.ndarray  # int64, -1: leaf
+    right: np.ndarray  # int64
+    missing_left: np.ndarray  # uint8: where a NaN goes (scikit-learn's missing_go_to_left)
+    roots: np.ndarray  # int64, one a tree
+    node_p1: np.ndarray  # float64
     sigmoid: PlattSigmoid
 
+    def leaves(self, X: np.ndarray) -> np.ndarray:
+        """(rows, trees) the node index each row of float32 ``X`` reaches in each tree."""
+        from vision.kernels import forest_leaves
+
+        X = np.ascontiguousarray(X, np.float32)
+        out = np.empty((len(X), len(self.roots)), np.int64)
+        forest_leaves(
+            X,
+            X.shape[1],
+            self.feature,
+            self.threshold,
+            self.left,
+            self.right,
+            self.missing_left,
+            self.roots,
+            out,
+        )
+        return out
+
     def p1_uncalibrated(self, X: np.ndarray) -> np.ndarray:
-        """The forest's ``predict_proba(X)[:, 1]`` (float64, one value a row); ``X`` float32."""
+        """The forest's ``predict_proba(X)[:, 1]`` (float64, one value a row)."""
         if not len(X):
             return np.zeros(0)
-        leaves = np.empty((len(X), len(self.trees)), np.intp)
-        for k, tree in enumerate(self.trees):
-            leaves[:, k] = tree.apply(X)
-        votes = self.node_p1[leaves + self.offsets]
+        votes = self.node_p1[self.leaves(X)]
         # the forest adds the trees' probabilities into zeros one tree at a time, then divides
-        return np.cumsum(votes, axis=1)[:, -1] / len(self.trees)
+        return np.cumsum(votes, axis=1)[:, -1] / len(self.roots)
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """(n, 2) probabilities of classes_[0] and classes_[1], as ``CalibratedClassifierCV`` gives them."""
@@ -59,14 +83,33 @@ def forest_vote(forest, classes, sigmoid: PlattSigmoid) -> ForestVote | None:
         return None
     if getattr(forest, "n_outputs_", 1) != 1 or list(forest.classes_) != list(classes):
         return None
-    trees, node_p1 = [], []
+    parts: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("feature", "threshold", "left", "right", "miss", "p1")
+    }
+    roots, start = [], 0
     for est in forest.estimators_:
         if type(est) is not DecisionTreeClassifier or est.n_outputs_ != 1 or est.tree_.n_classes[0] != 2:
             return None
-        trees.append(est.tree_)
+        t = est.tree_
+        leaf = t.children_left == -1
+        roots.append(start)
+        parts["feature"].append(np.where(leaf, 0, t.feature))
+        parts["threshold"].append(t.threshold)
+        parts["left"].append(np.where(leaf, -1, t.children_left + start))
+        parts["right"].append(np.where(leaf, -1, t.children_right + start))
+        parts["miss"].append(np.asarray(t.missing_go_to_left, bool))
         # scikit-learn >= 1.4 stores class fractions at the nodes; the tree's predict_proba returns them as is
-        node_p1.append(np.asarray(est.tree_.value[:, 0, 1], np.float64))
-    if not trees:
+        parts["p1"].append(t.value[:, 0, 1])
+        start += t.node_count
+    if not roots:
         return None
-    offsets = np.cumsum([0] + [len(v) for v in node_p1[:-1]]).astype(np.intp)
-    return ForestVote(tuple(trees), np.concatenate(node_p1), offsets, sigmoid)
+    return ForestVote(
+        feature=np.concatenate(parts["feature"]).astype(np.int64),
+        threshold=np.concatenate(parts["threshold"]).astype(np.float64),
+        left=np.concatenate(parts["left"]).astype(np.int64),
+        right=np.concatenate(parts["right"]).astype(np.int64),
+        missing_left=np.concatenate(parts["miss"]).astype(np.uint8),
+        roots=np.array(roots, np.int64),
+        node_p1=np.ascontiguousarray(np.concatenate(parts["p1"]), np.float64),
+        sigmoid=sigmoid,
+    )

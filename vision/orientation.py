@@ -507,6 +507,39 @@ class ComparisonTable:
         }
 
 
+def comparison_from_dict(d: Any) -> ComparisonTable | None:
+    """The table :meth:`ComparisonTable.to_dict` wrote into a model file's metadata; None where there is none
+    or it was written in another layout (a model made before a field was added)."""
+    if not isinstance(d, dict):
+        return None
+    fields = {f.name for f in dataclasses.fields(ComparisonRow)}
+    try:
+        rows = tuple(
+            ComparisonRow(
+                **{
+                    k: (tuple(v) if k == "fold_thresholds" else float("nan") if v is None else v)
+                    for k, v in r.items()
+                    if k in fields
+                }
+            )
+            for r in d["rows"]
+        )
+        return ComparisonTable(
+            rows,
+            d["closest"],
+            d["n_train"],
+            d["n_test"],
+            d["train_images"],
+            d["test_images"],
+            d["features"],
+            d["cv_folds"],
+            tuple(d.get("warnings", ())),
+            tuple(ImageErrors(**e) for e in d.get("image_errors", ())),
+        )
+    except (KeyError, TypeError):
+        return None
+
+
 def _short_failures(r: ComparisonRow) -> list[str]:
     """The gate failures of ``r`` in table width."""
     return [short for short, _ in r.gate_checks()]
@@ -1076,7 +1109,7 @@ class OrientationModel:
             float(meta.get("min_confidence", 0.9)),
             meta.get("recipe_digest"),
             meta.get("training", {}),
-            None,
+            comparison_from_dict(meta.get("comparison")),
             meta.get("created", ""),
         )
 

@@ -19,7 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     bsub = p.add_subparsers(dest="bench", metavar="WHAT", required=True)
 
     v = bsub.add_parser(
-        "vision", help="identify+classify, inspect, polar unwrap vs the per-ray loop (one core)"
+        "vision",
+        help="the deployed model's frame time, identify+classify, inspect, polar unwrap vs the per-ray loop "
+        "(one core)",
     )
     v.add_argument(
         "--repeats",
@@ -27,6 +29,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=50,
         help="timed repetitions per measurement (default 50)",
     )
+    v.add_argument(
+        "--config", default="sim", help="the cell whose deployed model is timed: name or file (default: sim)"
+    )
+    v.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
+    v.add_argument("--model", metavar="PATH", help="time this model file instead of the cell's")
     v.add_argument("--json", action="store_true", help="print one JSON object")
     v.set_defaults(func=_vision)
 
@@ -102,7 +109,13 @@ def _print(result: dict, as_json: bool) -> None:
 def _vision(args: argparse.Namespace) -> int:
     from cell.bench_vision import run_vision_bench
 
-    run_vision_bench(repeats=args.repeats, json_out=args.json)
+    run_vision_bench(
+        repeats=args.repeats,
+        json_out=args.json,
+        config=args.config,
+        recipe=args.recipe,
+        model_path=args.model,
+    )
     return 0
 
 
