@@ -219,7 +219,8 @@ def build_real_devices(cfg: CellConfig) -> Devices:
 def model_cache_key(plan: RecipePlan, calibration: Calibration, n_images: int, seed: int) -> str:
     # The vision digest: a change of robot speed or feeder motions reuses the model. "hole-scaled": models
     # cached before the features were scaled by the hole radius are retrained; "tuned-folds": those trained
-    # on one held-out split at the recipe's threshold, before cell.training.
+    # on one held-out split at the recipe's threshold, before cell.training; "frame-time": those chosen
+    # before the choice weighed the deployed prediction time (vision.choice).
     blob = json.dumps(
         [
             plan.vision_digest,
@@ -229,6 +230,7 @@ def model_cache_key(plan: RecipePlan, calibration: Calibration, n_images: int, s
             seed,
             "hole-scaled",
             "tuned-folds",
+            "frame-time",
         ]
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
