@@ -3,8 +3,8 @@
 :func:`deployed_model` obtains the model the way the cell does (``cell.model_store.obtain_model``: the
 config's pinned file, or for a simulated cell the model trained through ``cell.training`` on rendered scenes
 and cached under ``out/models``), or loads the file given. :func:`cell_frame` renders a feeder frame of the
-cell (its calibration's camera and scale, the recipe's washer, the backlight of the simulated cell) with as
-many washers as fit, up to :data:`~vision.choice.FRAME_WASHERS`, and measures their features with the
+cell (its calibration's camera and scale, the recipe's washer, the backlight of the simulated cell) with
+:data:`~vision.choice.FRAME_WASHERS` washers, or 10 % fewer until they fit, and measures their features with the
 model's own parameters. :func:`bench_model` times the model's prediction of exactly that many washers (the
 measured washers' feature rows repeated in turn where fewer fit in the frame) per frame and per washer:
 what the cell runs (``OrientationModel.predict_features``), its classifier alone, and scikit-learn's own
@@ -77,8 +77,8 @@ def deployed_model(
 
 
 def cell_frame(deployed: DeployedModel, seed: int = 0, n_washers: int = FRAME_WASHERS) -> CellFrame:
-    """A frame of the cell's feeder camera with up to ``n_washers`` washers of the recipe (fewer where they
-    do not fit: the most that do), identified and measured with the model's parameters."""
+    """A frame of the cell's feeder camera with ``n_washers`` washers of the recipe (10 % fewer in turn where
+    they do not fit), identified and measured with the model's parameters."""
     from cell.assemble import washer_geometry
     from sim_adapters.render import random_feeder_scene
     from vision.features import feature_radii, polar_features
@@ -86,14 +86,17 @@ def cell_frame(deployed: DeployedModel, seed: int = 0, n_washers: int = FRAME_WA
 
     w, h = deployed.calibration.image_size
     geometry = washer_geometry(deployed.plan.geometry)
-    for n in range(n_washers, 0, -1):
+    n = n_washers
+    while True:
         try:
             image, _ = random_feeder_scene(
                 seed, n, geometry, px_per_mm=deployed.calibration.px_per_mm, size_rc=(h, w)
             )
             break
-        except ValueError:  # the parts do not fit: one fewer
-            continue
+        except ValueError:  # the parts do not fit: 10 % fewer (each try costs a placement search)
+            if n <= 1:
+                raise
+            n = max(1, int(n * 0.9))
     model = deployed.model
     ident = identify(image, model.identify_params or deployed.plan.feeder_identify())
     ws = ident.washers

@@ -4,7 +4,7 @@
   it, trained through ``cell.training`` for a simulated cell, or the ``--model`` file): its prediction of a
   120-washer frame per frame and per washer, against scikit-learn's own ``predict_proba``. Target <= 1 ms.
 * ``identify_classify_ms``: ``vision.identify`` + that model's ``OrientationModel.predict`` on a rendered
-  frame of the cell's feeder camera (as many of the recipe's washers as fit, up to 120). Target <= 6 ms median.
+  frame of the cell's feeder camera (120 of the recipe's washers, or 10 % fewer in turn until they fit). Target <= 6 ms median.
 * ``inspect_ms``: ``vision.teeth.inspect_closeup`` on a 1360x1024 synthetic close-up. Target <= 5 ms.
 * ``polar_ms`` vs ``polar_reference_ms``: one ``vision.polar.unwrap`` (``cv2.remap``) against the per-ray
   Python loop the prototype used (0.91 s per washer there), same 720 x 128 grid. Target speed-up >= 100.
