@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 from real_data import REAL
 
 from sim_adapters.render import random_feeder_scene
@@ -149,3 +152,33 @@ def test_the_walk_refuses_arrays_that_do_not_describe_a_forest():
         forest_leaves(X, 3, np.array([7, 0, 0], np.int64), threshold, left, right, miss, roots, out)
     with pytest.raises(ValueError, match="root 0 is node 5"):
         forest_leaves(X, 3, feature, threshold, left, right, miss, np.array([5], np.int64), out)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    rows=arrays(
+        np.float32,
+        st.tuples(st.integers(1, 40), st.just(5)),
+        elements=st.one_of(st.floats(-4, 4, width=32), st.sampled_from([0.0, -0.0, 0.5, float("nan")])),
+    ),
+)
+def test_the_walk_equals_the_trees_on_arbitrary_rows(seed, rows):
+    """Any float32 rows (values on the splits' grid, signed zeros, NaN) reach the leaves scikit-learn's trees
+    reach, and the uncalibrated vote is the forest's bits."""
+    from sklearn.ensemble import RandomForestClassifier
+
+    from vision.forest import forest_vote
+    from vision.platt import PlattSigmoid
+
+    rng = np.random.default_rng(seed)
+    X = np.round(rng.normal(size=(60, 5)), 1).astype(np.float32)  # coarse: rows often sit on a threshold
+    y = (X[:, 0] + X[:, 2] > 0).astype(int)
+    if len(np.unique(y)) < 2:
+        y[0] = 1 - y[0]
+    forest = RandomForestClassifier(6, max_depth=6, random_state=seed % 1000, n_jobs=1).fit(X, y)
+    vote = forest_vote(forest, forest.classes_, PlattSigmoid(1.0, 0.0))
+    want_leaves = np.column_stack([e.tree_.apply(rows) for e in forest.estimators_])
+    offsets = vote.roots
+    assert np.array_equal(vote.leaves(rows) - offsets, want_leaves)
+    assert np.array_equal(vote.p1_uncalibrated(rows), forest.predict_proba(rows)[:, 1])
