@@ -1,4 +1,4 @@
-"""The deployed-model bench (cell.bench_model) on a model file: the frame it times holds 120 washers of the
+"""The deployed-model bench (cell.bench.model) on a model file: the frame it times holds 120 washers of the
 cell's camera, the deployed path is the one the cell takes and gives scikit-learn's bits. Numbers are
 printed, never asserted (they are timings)."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cell.bench_model import bench_model, cell_frame, deployed_model, format_model_bench
+from cell.bench.model import bench_model, cell_frame, deployed_model, format_model_bench
 from sim_adapters.render import random_feeder_scene
 from sim_adapters.washer_model import WasherGeometry
 from vision.choice import FRAME_WASHERS

@@ -1,6 +1,6 @@
 """Vision benchmark (``cell bench vision``): timings of the three hot paths on one core.
 
-* ``model``: the orientation model the cell deploys (``cell.bench_model``: obtained as ``cell run`` obtains
+* ``model``: the orientation model the cell deploys (``cell.bench.model``: obtained as ``cell run`` obtains
   it, trained through ``cell.training`` for a simulated cell, or the ``--model`` file): its prediction of a
   120-washer frame per frame and per washer, against scikit-learn's own ``predict_proba``. Target <= 1 ms.
 * ``identify_classify_ms``: ``vision.identify`` + that model's ``OrientationModel.predict`` on a rendered
@@ -30,7 +30,7 @@ import numpy as np
 
 from vision.stages import Stages
 
-# The close-up camera of the lab cell: about 36 px/mm (the feeder frame is the cell's own: cell.bench_model).
+# The close-up camera of the lab cell: about 36 px/mm (the feeder frame is the cell's own: cell.bench.model).
 CLOSEUP_PX_PER_MM = 36.0
 #: Targets of issue 9 (one core): a 1024x768 frame with 120 washers, and one close-up.
 TARGET_IDENTIFY_CLASSIFY_MS = 6.0
@@ -167,7 +167,7 @@ def run_vision_bench(
 ) -> dict:
     """Run the benchmarks on one core and print the result (one JSON object with ``json_out``): the model cell
     ``config`` deploys for ``recipe``, or the file ``model_path``."""
-    from cell.bench_model import bench_model, cell_frame, deployed_model, format_model_bench
+    from cell.bench.model import bench_model, cell_frame, deployed_model, format_model_bench
 
     deployed = deployed_model(config, recipe, model_path)  # trained (not timed) or loaded as the cell does
     frame = cell_frame(deployed, seed)
