@@ -182,3 +182,27 @@ def test_the_walk_equals_the_trees_on_arbitrary_rows(seed, rows):
     offsets = vote.roots
     assert np.array_equal(vote.leaves(rows) - offsets, want_leaves)
     assert np.array_equal(vote.p1_uncalibrated(rows), forest.predict_proba(rows)[:, 1])
+
+
+def test_the_results_of_a_frame_are_what_the_constructor_makes():
+    from vision.orientation import OrientationResult
+
+    X, y = _data(7)
+    model = OrientationModel(_forest(X, y), "RandomForestClassifier", FeatureParams(), min_confidence=0.7)
+    rows = X[:30].copy()
+    rows[4, 2] = np.nan  # not measured: unknown, score 0
+    got = model.predict_features(rows, scaled_by=["hole"] * 30)
+    p1 = model.pipeline.predict_proba(np.delete(rows, 4, axis=0))[:, 1]
+    want = [
+        OrientationResult(
+            ("correct" if p >= 0.5 else "incorrect") if max(p, 1 - p) >= 0.7 else "unknown",
+            max(p, 1 - p),
+            "hole",
+        )
+        for p in p1.tolist()
+    ]
+    want.insert(4, OrientationResult("unknown", 0.0))
+    assert got == tuple(want) and [repr(r) for r in got] == [repr(r) for r in want]
+    assert {r.label for r in got} >= {"correct", "incorrect"}
+    with pytest.raises(AttributeError):  # still frozen
+        got[0].label = "x"

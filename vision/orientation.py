@@ -110,6 +110,20 @@ class OrientationResult:
 _RESULT_FIELDS = ("label", "score", "scaled_by")
 
 
+def _results(rows) -> list[OrientationResult]:
+    """One result per (label, score, scaled_by) row: ``vision.records.frozen_records`` with the three names
+    written out, which for three fields costs half of the generic zip (120 a frame, in the deployed
+    prediction's budget)."""
+    frozen_records(OrientationResult, _RESULT_FIELDS, ())  # the names are the dataclass's, or TypeError
+    new, set_dict = object.__new__, object.__setattr__
+    out = []
+    for label, score, scaled in rows:
+        res = new(OrientationResult)
+        set_dict(res, "__dict__", {"label": label, "score": score, "scaled_by": scaled})
+        out.append(res)
+    return out
+
+
 @dataclass(frozen=True)
 class TrainingSet:
     """Feature matrix ``X`` (n, n_features), labels ``y`` (1 = correct), ``groups`` (image index per row)."""
@@ -987,7 +1001,7 @@ class OrientationModel:
                 (name, sc, scaled_by[i] if scaled_by is not None and sc > 0 else "")
                 for i, name, sc in zip(idx, names.tolist(), score.tolist(), strict=True)
             )
-            for i, res in zip(idx, frozen_records(OrientationResult, _RESULT_FIELDS, rows), strict=True):
+            for i, res in zip(idx, _results(rows), strict=True):
                 out[i] = res
         return tuple(out)
 
