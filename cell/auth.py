@@ -2,8 +2,10 @@
 and the OPC UA server.
 
 Passwords are stored as scrypt hashes (``scrypt:N:r:p:salt:hash``, made by :func:`hash_password` /
-``cell hmi hash-password``); the config never holds a password. Roles: ``operator`` commands (PackML
-commands, mode, the physical actions, acknowledgements), ``viewer`` only reads.
+``cell hmi hash-password``); the config never holds a password. What each role may do is the table
+:data:`RIGHTS`: ``operator`` commands (PackML commands, mode, the physical actions, acknowledgements),
+``engineer`` authors, qualifies and approves recipes (the HMI's Recipes area) but commands nothing, ``viewer``
+only reads.
 """
 
 from __future__ import annotations
@@ -15,7 +17,13 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-ROLES = ("operator", "viewer")
+#: role -> (may command the cell, may author and approve recipes). One table, read by the HMI and OPC UA.
+RIGHTS: dict[str, tuple[bool, bool]] = {
+    "operator": (True, False),
+    "engineer": (False, True),
+    "viewer": (False, False),
+}
+ROLES = tuple(RIGHTS)
 _N, _R, _P = 2**14, 8, 1  # scrypt cost: ~20 ms per check on one core, 16 MiB
 
 
@@ -26,7 +34,12 @@ class User:
 
     @property
     def may_command(self) -> bool:
-        return self.role == "operator"
+        return RIGHTS[self.role][0]
+
+    @property
+    def may_author(self) -> bool:
+        """Edit, qualify and approve recipes (an engineer's right, not an operator's)."""
+        return RIGHTS[self.role][1]
 
 
 def hash_password(password: str, *, salt: bytes | None = None) -> str:

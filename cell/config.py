@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from adapters.protocols import Pose
+from cell.auth import ROLES
 from cell.core import interlocks as il
 from cell.errors import ConfigError
 from cell.packml import Command
@@ -361,10 +362,11 @@ class _Server(_Section):
 
 
 class UserSection(_Section):
-    """Someone who may log in to the HMI or the OPC UA server. ``operator`` commands, ``viewer`` only reads."""
+    """Someone who may log in to the HMI or the OPC UA server: ``operator`` commands, ``engineer`` authors and
+    approves recipes, ``viewer`` only reads (``cell.auth.RIGHTS``)."""
 
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,32}$")
-    role: Literal["operator", "viewer"]
+    role: Literal[ROLES]
     password_hash: str = Field(
         pattern=r"^scrypt:\d+:\d+:\d+:[0-9a-f]+:[0-9a-f]+$",
         description="scrypt:N:r:p:salt:hash, as printed by `cell hmi hash-password`",

@@ -420,6 +420,13 @@ class TraceDB:
         with self._read():
             yield self._conn
 
+    @contextlib.contextmanager
+    def writing(self) -> Iterator[sa.Connection]:
+        """One write transaction on the connection, for tables another module keeps in this DB (the recipe
+        releases of :mod:`cell.recipe_release`); not spooled."""
+        with self.transaction():
+            yield self._conn
+
     # --- row access: every statement is scoped to this cell; every change goes to the outbox of a spool ----
 
     def _where(self, table: sa.Table, key: Mapping[str, Any]) -> sa.ColumnElement[bool]:

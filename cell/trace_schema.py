@@ -1,6 +1,6 @@
 """The trace schema: one SQLAlchemy Core model for both engines (SQLite on the cell, PostgreSQL on a plant server).
 
-Schema 5 (Alembic revision :data:`HEAD`). Every row carries ``cell_id``, the cell config's ``name``, and every
+Schema 6 (Alembic revision :data:`HEAD`). Every row carries ``cell_id``, the cell config's ``name``, and every
 key starts with it: lot, part, alarm, intent and pallet numbers are the cell's own, so many cells write into one
 database without coordinating. Integer ids (steps, alarms, intents, ...) are given out by the writing cell as
 ``max + 1`` within its cell, which is what lets a cell's local spool and the server agree on them.
@@ -12,16 +12,17 @@ as a number for old programs and for a clear refusal of a DB newer than this pro
 History (migrations in ``cell/migrations``): 1 lots, parts, steps, alarms, states; 2 the physical state (pallets,
 slots, cell state, intents, operator actions); 3 cell ids in every key, sync marks, report indexes; 4 the
 production images kept by the cell's image ring (``images``, :mod:`cell.image_ring`); 5 the controller's lease
-of its cell (``leases``, :mod:`cell.cell_lock`).
+of its cell (``leases``, :mod:`cell.cell_lock`); 6 the recipe versions and their qualifications and approvals
+(``recipe_versions``, ``recipe_events``, :mod:`cell.recipe_release`).
 """
 
 from __future__ import annotations
 
 import sqlalchemy as sa
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 #: Alembic revision of each schema version (the migrations' revision ids).
-REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004", 5: "0005"}
+REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004", 5: "0005", 6: "0006"}
 HEAD = REVISIONS[SCHEMA_VERSION]
 
 metadata = sa.MetaData(
@@ -283,7 +284,48 @@ leases = sa.Table(
     sa.Column("t_heartbeat", Real, nullable=False),
 )
 
-#: The tables of schema 3, as migration 0003 rebuilds them (schema 4 only adds ``images``, 5 ``leases``).
+#: Every version of a recipe the cell was given (schema 6, :mod:`cell.recipe_release`): the validated recipe's
+#: canonical YAML, so an old version stays readable after its file changed. ``digest`` is the recipe digest the
+#: parts and lots of that version carry; ``version`` counts from 1 per recipe name.
+recipe_versions = sa.Table(
+    "recipe_versions",
+    metadata,
+    _cell(),
+    sa.Column("name", sa.Text, nullable=False),
+    sa.Column("version", sa.Integer, nullable=False),
+    sa.Column("digest", sa.Text, nullable=False),
+    sa.Column("yaml", sa.Text, nullable=False),
+    sa.Column("created_by", sa.Text, nullable=False),
+    sa.Column("t_created", Real, nullable=False),
+    sa.PrimaryKeyConstraint("cell_id", "name", "version"),
+    sa.UniqueConstraint("cell_id", "name", "digest", name="uq_recipe_versions_digest"),
+)
+
+#: What happened to a recipe version (schema 6): a qualification run (``passed`` 1 or 0, ``detail`` its summary
+#: as JSON) or an engineer's approval, with who (``by``) and when (``t``). Rows are only ever added.
+recipe_events = sa.Table(
+    "recipe_events",
+    metadata,
+    _cell(),
+    sa.Column("id", sa.Integer, nullable=False),
+    sa.Column("name", sa.Text, nullable=False),
+    sa.Column("version", sa.Integer, nullable=False),
+    sa.Column("kind", sa.Text, nullable=False),
+    sa.Column("passed", sa.Integer),
+    sa.Column("by", sa.Text, nullable=False),
+    sa.Column("t", Real, nullable=False),
+    sa.Column("detail", sa.Text),
+    sa.PrimaryKeyConstraint("cell_id", "id"),
+    sa.ForeignKeyConstraint(
+        ["cell_id", "name", "version"],
+        ["recipe_versions.cell_id", "recipe_versions.name", "recipe_versions.version"],
+    ),
+    sa.CheckConstraint("kind IN ('qualification', 'approval')", name="kind"),
+)
+sa.Index("ix_recipe_events_version", recipe_events.c.cell_id, recipe_events.c.name, recipe_events.c.version)
+
+#: The tables of schema 3, as migration 0003 rebuilds them (schema 4 only adds ``images``, 5 ``leases``, 6 the
+#: recipe tables).
 SCHEMA_3_CELL_TABLES: tuple[sa.Table, ...] = (
     lots,
     parts,

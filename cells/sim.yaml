@@ -56,12 +56,15 @@ packtags_modbus:
   listen: 127.0.0.1:5021
   writes_enabled: true       # the simulated cell accepts PLC commands from this machine only
   allowed_writers: [127.0.0.1]
-# Demo logins of the SIMULATED cell only (operator/operator, viewer/viewer); a real cell's config names its own,
+# Demo logins of the SIMULATED cell only (operator/operator, engineer/engineer, viewer/viewer); a real cell's config names its own,
 # hashed with `cell hmi hash-password`.
 users:
   - name: operator
     role: operator
     password_hash: scrypt:16384:8:1:d85809c4c1eb827e093d8e54b40bc519:028b4c0e506e673e2acd42b755e0f93ac897a942a249529f694bf6bae9524f54
+  - name: engineer
+    role: engineer
+    password_hash: scrypt:16384:8:1:cfa455e188d9d8fedf8e98f007ceb111:fe1d7a553fe5486a428bcc3b8eb088f06c78ff092b03725e5b67084eecfbaad3
   - name: viewer
     role: viewer
     password_hash: scrypt:16384:8:1:a2acbbd0b130dee65ffd45502d3b2fab:4c343c8af67d2a5b52d456fabec563255908e5aef36afabfe39e8cfb38032b17

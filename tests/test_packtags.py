@@ -69,8 +69,13 @@ def test_passwords_and_roles():
     assert users.check("op", "wrong") is None and users.check("nobody", "s3cret-pass") is None
     cfg, _ = load_config("sim")
     roles = {u.name: u.role for u in cfg.users}
-    assert roles == {"operator": "operator", "viewer": "viewer"}
+    assert roles == {"operator": "operator", "engineer": "engineer", "viewer": "viewer"}
     assert not Users(cfg.users).check("viewer", "viewer").may_command
+    # the engineer authors and approves recipes but commands nothing (the HMI and OPC UA read one table)
+    engineer = Users(cfg.users).check("engineer", "engineer")
+    assert engineer.may_author and not engineer.may_command
+    assert not Users(cfg.users).may_command("engineer")
+    assert not users.check("op", "s3cret-pass").may_author
 
 
 def test_same_origin_rule():

@@ -1,4 +1,4 @@
-"""`cell recipe` commands: validate, show, list and author washer recipes."""
+"""`cell recipe` commands: validate, show, list, author, qualify and release washer recipes."""
 
 from __future__ import annotations
 
@@ -90,6 +90,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--html", type=Path, metavar="OUT.html", help="write the table and the overlays as one HTML page"
     )
     q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.add_argument(
+        "--db",
+        default=None,
+        metavar="PATH|URL",
+        help="record the result for the recipe's version in this trace DB",
+    )
+    q.add_argument(
+        "--cell", default=None, metavar="NAME", help="with --db: cell id (default: the DB's one cell)"
+    )
+    q.add_argument(
+        "--by", default=None, metavar="WHO", help="with --db: who ran it (default: your login name)"
+    )
     q.set_defaults(func=_qualify)
 
     ls = rsub.add_parser("list", help="list the shipped recipes")
@@ -114,6 +126,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     n.add_argument("--force", action="store_true", help="overwrite OUT.yaml if it exists")
     n.add_argument("--json", action="store_true", help="print one JSON object: path, name, digest")
     n.set_defaults(func=_new)
+
+    from cell.cli import recipe_release
+
+    recipe_release.register(rsub)
 
 
 def _validate(args: argparse.Namespace) -> int:
@@ -201,12 +217,26 @@ def _qualify(args: argparse.Namespace) -> int:
         from cell.qualify_report import render_html
 
         write_atomic(args.html, render_html(result))
+    recorded = None
+    if args.db is not None:
+        from cell.cli.recipe_release import open_db, who
+        from cell.recipe_release import record_qualification
+
+        with open_db(args) as db:
+            recorded = record_qualification(db, recipe, result, by=who(args))
     if args.json:
-        print(json.dumps({**result.to_dict(), "html": str(args.html) if args.html else None}))
+        out = {**result.to_dict(), "html": str(args.html) if args.html else None}
+        print(
+            json.dumps(
+                out | ({"version": recorded.version, "stage": recorded.stage.value} if recorded else {})
+            )
+        )
     else:
         print(result.format_table())
         if args.html is not None:
             print(f"wrote {args.html}")
+        if recorded is not None:
+            print(f"recorded in {args.db}: {recorded.label} {recorded.stage.value}")
     for r in result.failed:
         print(f"cell: error: {r.kind} image {r.image} fails: {'; '.join(r.failures)}", file=sys.stderr)
     return 0 if result.passed else 1
