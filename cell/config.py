@@ -390,6 +390,15 @@ class HmiSection(_Server):
     )
     max_body_bytes: int = Field(default=16 * 1024, ge=1024, le=1024 * 1024)
     max_requests_per_client: int = Field(default=16, ge=1, le=1000)
+    recipes_dir: str | None = Field(
+        default=None,
+        description="where the Recipes area reads and writes recipe files (default: the shipped recipes/)",
+    )
+    samples_dir: str | None = Field(
+        default=None,
+        description="sample images per recipe for the Recipes area's qualification: NAME/feeder/, "
+        "NAME/feeder_labels.csv, NAME/closeup/, NAME/closeup_labels.csv",
+    )
 
 
 class OpcuaSection(_Server):

@@ -234,6 +234,10 @@ def summarise(qualification) -> dict[str, Any]:
         "summary": f"{n - len(failed)} of {n} images pass",
         "images": n,
         "failures": [f"{r.kind} image {r.image}: {'; '.join(r.failures)}" for r in failed],
+        "rows": [
+            {"kind": r.kind, "image": r.image, "passed": r.passed, "failures": r.failures}
+            for r in qualification.results
+        ],
         "vision_digest": qualification.vision_digest,
         "model": qualification.model,
     }

@@ -173,8 +173,8 @@ def _text(err: dict[str, Any], model: type[BaseModel], loc: tuple[Any, ...]) -> 
     return msg.removeprefix("Value error, ").removeprefix("Assertion failed, ")
 
 
-def describe(err: dict[str, Any], model: type[BaseModel]) -> str:
-    """One pydantic error dict -> ``path = value: message (description)``."""
+def _located(err: dict[str, Any], model: type[BaseModel]) -> tuple[tuple[Any, ...], Any, bool]:
+    """(loc of the field at fault, its value, whether the value is known) of one pydantic error."""
     loc = tuple(err.get("loc", ()))  # as pydantic has it, union tags included: what the model walks take
     ctx = err.get("ctx") or {}
     value_known = err["type"] != "missing"
@@ -189,12 +189,30 @@ def describe(err: dict[str, Any], model: type[BaseModel]) -> str:
         loc = (*loc, key)
         value = inp.get(key) if isinstance(inp, dict) else None
         value_known = err["type"] == "union_tag_invalid"
+    return loc, value, value_known
+
+
+def error_path(err: dict[str, Any], model: type[BaseModel]) -> str:
+    """The dotted path of the field one pydantic error is about, as :func:`describe` names it (a form puts the
+    message at that field); ``""`` for the top level."""
+    return ".".join(str(p) for p in _clean_loc(model, _located(err, model)[0]))
+
+
+def describe(err: dict[str, Any], model: type[BaseModel]) -> str:
+    """One pydantic error dict -> ``path = value: message (description)``."""
+    loc, value, value_known = _located(err, model)
     path = ".".join(str(p) for p in _clean_loc(model, loc)) or "(top level)"
     description, _ = _walk(model, loc)
     head = f"{path} = {_value(value)}" if value_known else path
     # cross-field messages already say what is allowed in terms of the other fields
     tail = f" ({description})" if description and err["type"] != CROSS_FIELD else ""
     return f"{head}: {_text(err, model, loc)}{tail}"
+
+
+def field_description(model: type[BaseModel], path: tuple[Any, ...]) -> str | None:
+    """The ``description`` of the field at ``path`` (YAML keys, list items by index), for a form's help text."""
+    description, _ = _walk(model, path)
+    return description
 
 
 def format_validation_error(exc: ValidationError, model: type[BaseModel], max_errors: int = 3) -> str:

@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import structlog
 
@@ -82,6 +83,8 @@ async def operator_servers(session, listen: Listen = Listen()) -> AsyncIterator[
                 cell_id=cfg.name,
                 session_timeout_s=cfg.hmi.session_timeout_s,
                 bounds=bounds,
+                recipes_dir=Path(cfg.hmi.recipes_dir) if cfg.hmi.recipes_dir else None,
+                samples_dir=Path(cfg.hmi.samples_dir) if cfg.hmi.samples_dir else None,
             )
             server = AsgiServer(app.asgi, *where)
             await server.start()

@@ -32,7 +32,9 @@ from cell.hmi.bridge import HubBridge
 from cell.hmi.images import Pictures
 from cell.hmi.limits import SECURITY_HEADERS, Bounded, Bounds
 from cell.hmi.security import COOKIE, Sessions, csrf_ok, own_path, same_origin
+from cell.hmi.studio import Studio
 from cell.packml import MODE_CHANGE_STATES, Command, UnitMode
+from cell.recipe import RECIPES_DIR
 from cell.report import build_report, part_cycle_times_s
 from cell.trace import TraceDB
 
@@ -55,6 +57,8 @@ class HmiApp:
         cell_id: str,
         session_timeout_s: float = 8 * 3600,
         bounds: Bounds | None = None,
+        recipes_dir: Path | None = None,
+        samples_dir: Path | None = None,
     ) -> None:
         self.hub = hub
         self.users = users
@@ -70,6 +74,7 @@ class HmiApp:
         )
         self.env.globals.update(PAGES=PAGES, Command=Command, UnitMode=UnitMode, ACTIONS=physical.ACTIONS)
         self.env.filters["clock"] = lambda t: time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+        self.studio = Studio(self, recipes_dir or RECIPES_DIR, samples_dir)  # the engineer's Recipes area
         self.app = Starlette(
             routes=[
                 Route("/login", self.login_page, methods=["GET"]),
@@ -83,6 +88,7 @@ class HmiApp:
                 Route("/command", self.command, methods=["POST"]),
                 Route("/mode", self.mode, methods=["POST"]),
                 Route("/action", self.action, methods=["POST"]),
+                *self.studio.routes,
                 Route("/{page:str}", self.page, methods=["GET"]),
                 Mount("/static", StaticFiles(directory=HERE / "static"), name="static"),
             ]
@@ -138,8 +144,9 @@ class HmiApp:
         body = (await request.body()).decode("utf-8", "replace")
         return {k: v[-1] for k, v in parse_qs(body, keep_blank_values=True).items()}
 
-    async def _authorised_post(self, request: Request):
-        """(session, form) of a POST allowed to change something, or a refusal response."""
+    async def _authorised_post(self, request: Request, *, author: bool = False):
+        """(session, form) of a POST allowed to change something, or a refusal response. ``author``: a change of
+        recipes (an engineer's right) instead of a command to the cell (an operator's)."""
         sess = self._session(request)
         form = await self._form(request)
         if not same_origin(request.headers, request.headers.get("host")):
@@ -152,15 +159,20 @@ class HmiApp:
                 form,
                 self._reply(request, 403, "refused: stale or missing form token; reload the page"),
             )
-        if not sess.user.may_command:
-            return None, form, self._reply(request, 403, f"refused: {sess.user.name} is a viewer (read-only)")
+        if not (sess.user.may_author if author else sess.user.may_command):
+            what = "recipes are changed by an engineer" if author else "the cell is commanded by an operator"
+            return (
+                None,
+                form,
+                self._reply(request, 403, f"refused: {sess.user.name} is {sess.user.role}: {what}"),
+            )
         return sess, form, None
 
     def _reply(self, request: Request, status: int, message: str) -> Response:
         """A fetch() from the page gets JSON; a plain form post goes back to its page with the message."""
         if request.headers.get("x-requested-with") == "hmi":
             return JSONResponse({"ok": status < 400, "message": message}, status, headers=HEADERS)
-        path = own_path(request.headers.get("referer"), PAGES)
+        path = own_path(request.headers.get("referer"), (*PAGES, "recipes"))
         return RedirectResponse(f"{path}?msg={quote(message)}", 303, headers=HEADERS)
 
     # ------------------------------------------------------------------ login

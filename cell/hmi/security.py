@@ -66,13 +66,13 @@ def same_origin(headers, host: str | None) -> bool:
 
 def own_path(referer: str | None, pages: tuple[str, ...]) -> str:
     """Where a plain form post is sent back to: the path of its Referer when that is one of the HMI's pages
-    (``/``, ``/PAGE``, ``/parts/ID``), else ``/``. Never another site: ``//evil.example/x`` is a path a
+    (``/``, ``/PAGE``, ``/parts/ID``, ``/recipes/NAME``), else ``/``. Never another site: ``//evil.example/x`` is a path a
     browser reads as a host."""
     path = urlsplit(referer or "/").path
     parts = path.split("/")
     ok = (
         path == "/"
         or (len(parts) == 2 and parts[1] in pages)
-        or (len(parts) == 3 and parts[1] == "parts" and parts[2] not in ("", ".", ".."))
+        or (len(parts) == 3 and parts[1] in ("parts", "recipes") and parts[2] not in ("", ".", ".."))
     )
     return path if ok and "\\" not in path else "/"

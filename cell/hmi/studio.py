@@ -1,0 +1,339 @@
+"""The HMI's Recipes area for the process engineer: the recipe list with versions, digests, stages and lots; a
+recipe's form, checked as it is typed by the recipe's own rules (:mod:`cell.recipe_form`); saving as a new
+version; qualification on the cell's sample images (:func:`cell.qualify.qualify`, as ``cell recipe qualify``)
+and approval (:mod:`cell.recipe_release`, as ``cell recipe approve``).
+
+Only a user whose role may author recipes (``cell.auth.RIGHTS``: the engineer) sees or changes anything here;
+every change is a POST with the session's CSRF token from the same origin, traced as ``hmi:USER``. Every file
+and DB access runs in a worker thread, never on the runner's loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import quote
+
+import structlog
+from starlette.requests import Request
+from starlette.responses import JSONResponse, RedirectResponse, Response
+from starlette.routing import Route
+
+from cell import recipe_release as release
+from cell.errors import InputError, RecipeError
+from cell.recipe import list_recipes, load_recipe, validate_recipe
+from cell.recipe_form import check_form, form_of
+from cell.trace import TraceDB
+
+log = structlog.get_logger("cell.hmi")
+NAME = re.compile(r"^[a-z0-9][a-z0-9-]{0,63}$")  # a recipe name (the model's pattern): never a path
+#: Plain-language advice per failed check of a qualification (the check names of :mod:`cell.qualify`).
+ADVICE = {
+    "washers": "The feeder images show another number of washers than labelled. Washers that touch form one "
+    "blob and count as one: label them so, or take images where they lie apart; check the feeder size window.",
+    "pickable": "Fewer washers are pickable than labelled: check vision.feeder.clearance_mm and the size window.",
+    "correct": "The orientation model disagrees with the labels: add images of the side it gets wrong, retrain.",
+    "incorrect": "The orientation model disagrees with the labels: add images of the side it gets wrong, retrain.",
+    "teeth": "The close-up's tooth count differs from the label: check geometry.tooth_count, pitch_deg and the "
+    "notches against the part.",
+    "notches": "The notches found differ from the label: check geometry.notch_positions_deg and pitch_deg.",
+    "verdict": "A good part was judged a defect (or a bad one good): compare the geometry and its tolerances "
+    "with the part; measure the close-up again.",
+}
+
+
+@dataclass(frozen=True)
+class Row:
+    """One recipe of the list: its file (if any) and its stored versions."""
+
+    name: str
+    file_digest: str | None
+    file_error: str | None
+    file_version: release.RecipeVersion | None
+    versions: tuple[release.RecipeVersion, ...]
+    other_lots: tuple[str, ...]  # lots of this name that ran a digest no stored version has
+
+
+def advice(failures: list[str]) -> list[str]:
+    """What to do about a failed qualification, one line per kind of failure, in the order met."""
+    out = []
+    for failure in failures:
+        for check, text in ADVICE.items():
+            if (f": {check} " in failure or f"; {check} " in failure) and text not in out:
+                out.append(text)
+    return out or ["An image could not be measured: look at its overlay with `cell recipe qualify --html`."]
+
+
+class Studio:
+    """The Recipes area of ``app`` (a :class:`cell.hmi.app.HmiApp`): ``routes`` go before the app's catch-all."""
+
+    def __init__(self, app, recipes_dir: Path, samples_dir: Path | None) -> None:
+        self.app = app
+        self.recipes_dir = Path(recipes_dir)
+        self.samples_dir = Path(samples_dir) if samples_dir is not None else None
+        self.routes = [
+            Route("/recipes", self.list_page, methods=["GET"]),
+            Route("/recipes/new", self.new, methods=["POST"]),
+            Route("/recipes/{name:str}", self.recipe_page, methods=["GET"]),
+            Route("/recipes/{name:str}/v/{version:int}", self.version_page, methods=["GET"]),
+            Route("/recipes/{name:str}/check", self.check, methods=["POST"]),
+            Route("/recipes/{name:str}/save", self.save, methods=["POST"]),
+            Route("/recipes/{name:str}/qualify", self.qualify, methods=["POST"]),
+            Route("/recipes/{name:str}/approve", self.approve, methods=["POST"]),
+        ]
+
+    # ------------------------------------------------------------------ helpers
+    def _engineer(self, request: Request):
+        """(session, refusal) of a page of the area: only an author sees it."""
+        sess = self.app._session(request)
+        if sess is None:
+            return None, RedirectResponse("/login", 303)
+        if not sess.user.may_author:
+            msg = f"the Recipes area is for engineers; {sess.user.name} is {sess.user.role}"
+            return None, self.app._html("error.html", 403, msg=msg)
+        return sess, None
+
+    def _page(self, name: str, sess, request: Request, status: int = 200, **ctx) -> Response:
+        base = self.app._live_context("recipes", sess) | {"msg": request.query_params.get("msg")}
+        return self.app._html(name, status, **(base | ctx))
+
+    def _back(self, name: str | None, message: str) -> Response:
+        where = f"/recipes/{name}" if name else "/recipes"
+        return RedirectResponse(f"{where}?msg={quote(message)}", 303)
+
+    def _db(self, *, write: bool = False) -> TraceDB | None:
+        path = self.app.db_path
+        if not write and not path.is_file():
+            return None
+        return TraceDB(path, readonly=not write, cell_id=self.app.cell_id)
+
+    def _versions(self, name: str | None = None) -> list[release.RecipeVersion]:
+        db = self._db()
+        if db is None:
+            return []
+        with db:
+            return release.versions(db, name)
+
+    def _load(self, name: str):
+        return load_recipe(name, recipes_dir=self.recipes_dir)
+
+    def _samples(self, name: str) -> Path | None:
+        return self.samples_dir / name if self.samples_dir is not None else None
+
+    # ------------------------------------------------------------------ pages
+    def _rows(self) -> list[Row]:
+        stored: dict[str, list[release.RecipeVersion]] = {}
+        for v in self._versions():
+            stored.setdefault(v.name, []).append(v)
+        other: dict[str, list[str]] = {}
+        db = self._db()
+        if db is not None:
+            with db:
+                known = {(v.name, v.digest) for vs in stored.values() for v in vs}
+                for lot in db.lots():
+                    if (lot.recipe_name, lot.recipe_digest) not in known:
+                        other.setdefault(lot.recipe_name, []).append(lot.lot_id)
+        rows = []
+        for name in sorted(set(list_recipes(self.recipes_dir)) | set(stored)):
+            digest = error = None
+            try:
+                digest = self._load(name).digest
+            except RecipeError as exc:
+                error = (
+                    exc.message
+                    if (self.recipes_dir / f"{name}.yaml").is_file()
+                    else "no file (versions only)"
+                )
+            mine = tuple(stored.get(name, ()))
+            current = next((v for v in mine if v.digest == digest), None)
+            rows.append(Row(name, digest, error, current, mine, tuple(other.get(name, ()))))
+        return rows
+
+    async def list_page(self, request: Request) -> Response:
+        sess, refusal = self._engineer(request)
+        if refusal is not None:
+            return refusal
+        rows = await asyncio.to_thread(self._rows)
+        return self._page(
+            "recipes.html", sess, request, rows=rows, names=[r.name for r in rows if r.file_digest]
+        )
+
+    def _recipe_context(self, name: str) -> dict:
+        recipe = self._load(name)
+        mine = self._versions(name)
+        current = next((v for v in mine if v.digest == recipe.digest), None)
+        samples = self._samples(name)
+        return {
+            "recipe": recipe,
+            "form": form_of(recipe.canonical()),
+            "versions": mine[::-1],
+            "current": current,
+            "refusal": release.approval_refusal(current)
+            if current
+            else "save it first: it is not a version yet",
+            "advice": advice(current.last_qualification.detail.get("failures", []))
+            if current and current.last_qualification and not current.last_qualification.passed
+            else [],
+            "samples": samples if samples is not None and samples.is_dir() else None,
+            "samples_wanted": samples,
+            "errors": {},
+        }
+
+    async def recipe_page(self, request: Request) -> Response:
+        sess, refusal = self._engineer(request)
+        if refusal is not None:
+            return refusal
+        name = request.path_params["name"]
+        if not NAME.match(name):
+            return self.app._html("error.html", 404, msg=f"no recipe {name!r}")
+        try:
+            ctx = await asyncio.to_thread(self._recipe_context, name)
+        except RecipeError as exc:
+            return self.app._html("error.html", 404, msg=str(exc))
+        return self._page("recipe.html", sess, request, **ctx)
+
+    async def version_page(self, request: Request) -> Response:
+        sess, refusal = self._engineer(request)
+        if refusal is not None:
+            return refusal
+        name, n = request.path_params["name"], request.path_params["version"]
+        found = next((v for v in await asyncio.to_thread(self._versions, name) if v.version == n), None)
+        if found is None:
+            return self.app._html("error.html", 404, msg=f"no version {n} of recipe {name!r} in the trace DB")
+        return self._page("recipe_version.html", sess, request, v=found)
+
+    # ------------------------------------------------------------------ changes
+    async def _post(self, request: Request):
+        sess, form, refusal = await self.app._authorised_post(request, author=True)
+        name = request.path_params.get("name")
+        if refusal is None and name is not None and not NAME.match(name):
+            refusal = self.app._reply(request, 404, f"no recipe {name!r}")
+        return sess, form, name, refusal
+
+    async def check(self, request: Request) -> Response:
+        """The form as typed, checked: ``{"ok": bool, "errors": {input path: the broken rule}}``; writes nothing."""
+        _sess, form, name, refusal = await self._post(request)
+        if refusal is not None:
+            return refusal
+        try:
+            base = await asyncio.to_thread(self._load, name)
+        except RecipeError as exc:
+            return JSONResponse({"ok": False, "errors": {"": str(exc)}}, 404)
+        checked = check_form(base, form)
+        return JSONResponse({"ok": checked.recipe is not None, "errors": checked.errors})
+
+    async def save(self, request: Request) -> Response:
+        sess, form, name, refusal = await self._post(request)
+        if refusal is not None:
+            return refusal
+        try:
+            base = await asyncio.to_thread(self._load, name)
+        except RecipeError as exc:
+            return self._back(None, str(exc))
+        checked = check_form(base, form)
+        if checked.recipe is None:
+            ctx = await asyncio.to_thread(self._recipe_context, name)
+            ctx |= {"form": form_of(checked.data), "errors": checked.errors}
+            msg = f"not saved: {len(checked.errors)} field(s) break a rule; nothing was written"
+            return self._page("recipe.html", sess, request, 400, **(ctx | {"msg": msg}))
+        if checked.recipe.digest == base.digest:
+            return self._back(name, "no change: nothing was written")
+        who = f"hmi:{sess.user.name}"
+        v = await asyncio.to_thread(self._write, checked.recipe, who)
+        return self._back(
+            name, f"saved {v.label} (sha256:{v.digest[:12]}), {v.stage.value}: qualify it, then approve"
+        )
+
+    def _write(self, recipe, who: str) -> release.RecipeVersion:
+        """The file and its version: the file is renamed into place only once the version is in the DB, so a
+        failure leaves the old file (and at most an unused version, never a file the DB does not know)."""
+        path = self.recipes_dir / f"{recipe.name}.yaml"
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=self.recipes_dir)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(f"# {recipe.name}, saved in the HMI's Recipes area by {who}\n" + recipe.to_yaml())
+                fh.flush()
+                os.fsync(fh.fileno())
+            with self._db(write=True) as db:
+                v = release.register(db, recipe, by=who)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        log.info("hmi.recipe_saved", recipe=recipe.name, version=v.version, by=who)
+        return v
+
+    async def new(self, request: Request) -> Response:
+        sess, form, _name, refusal = await self._post(request)
+        if refusal is not None:
+            return refusal
+        name, base_name = form.get("name", "").strip(), form.get("base", "")
+        if not NAME.match(base_name):
+            return self._back(None, f"refused: no recipe {base_name!r} to start from")
+        try:
+            base = await asyncio.to_thread(self._load, base_name)
+            recipe = validate_recipe(base.canonical() | {"name": name}, f"new recipe from {base.name}")
+        except RecipeError as exc:
+            return self._back(None, f"refused: {exc.message}")
+        if (self.recipes_dir / f"{recipe.name}.yaml").exists():
+            return self._back(None, f"refused: recipe {recipe.name} exists already; open it to change it")
+        v = await asyncio.to_thread(self._write, recipe, f"hmi:{sess.user.name}")
+        return self._back(recipe.name, f"created {v.label} from {base.name}: measure, edit, qualify, approve")
+
+    async def qualify(self, request: Request) -> Response:
+        sess, _form, name, refusal = await self._post(request)
+        if refusal is not None:
+            return refusal
+        samples = self._samples(name)
+        if samples is None or not samples.is_dir():
+            return self._back(
+                name, f"refused: no sample images for {name} (put them in {samples or 'hmi.samples_dir'})"
+            )
+        try:
+            v = await asyncio.to_thread(self._qualify, name, samples, f"hmi:{sess.user.name}")
+        except InputError as exc:
+            return self._back(name, f"refused: {exc}")
+        q = v.last_qualification
+        verdict = (
+            "qualifies: an engineer may approve it" if q.passed else "does NOT qualify: see what to do below"
+        )
+        return self._back(name, f"{v.label} {verdict} ({q.detail['summary']})")
+
+    def _qualify(self, name: str, samples: Path, who: str) -> release.RecipeVersion:
+        """``cell recipe qualify`` on ``samples`` (``feeder/`` with ``feeder_labels.csv``, ``closeup/`` with
+        ``closeup_labels.csv``), recorded for the recipe's version."""
+        from cell.qualify import qualify
+
+        recipe = self._load(name)
+        labels = {n: samples / f"{n}_labels.csv" for n in ("feeder", "closeup")}
+        result = qualify(
+            recipe,
+            feeder_dir=samples / "feeder",
+            feeder_labels=labels["feeder"] if labels["feeder"].is_file() else None,
+            closeup_dir=samples / "closeup" if (samples / "closeup").is_dir() else None,
+            closeup_labels=labels["closeup"] if labels["closeup"].is_file() else None,
+        )
+        with self._db(write=True) as db:
+            return release.record_qualification(db, recipe, result, by=who)
+
+    async def approve(self, request: Request) -> Response:
+        sess, form, name, refusal = await self._post(request)
+        if refusal is not None:
+            return refusal
+        try:
+            version = int(form.get("version", ""))
+        except ValueError:
+            return self._back(name, "refused: save the recipe first: it is not a version yet")
+        try:
+            v = await asyncio.to_thread(self._approve, name, version, f"hmi:{sess.user.name}")
+        except release.ReleaseRefused as exc:
+            return self._back(name, f"refused: {exc}")
+        return self._back(name, f"approved {v.label} for production")
+
+    def _approve(self, name: str, version: int, who: str) -> release.RecipeVersion:
+        with self._db(write=True) as db:
+            return release.approve(db, name, version, by=who)

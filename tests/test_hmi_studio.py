@@ -1,0 +1,197 @@
+"""The HMI's Recipes area over HTTP, as a client outside the cell: only an engineer sees or changes it (and
+commands nothing), the check as typed names the broken rule at its field, a bad save writes nothing, a new
+recipe and each change are versions in the trace DB, a qualification on the sample images and the approval
+are traced with who and when."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import urllib.error
+import urllib.parse
+import urllib.request
+from http.cookiejar import CookieJar
+from pathlib import Path
+
+import pytest
+from real_data import REAL
+from served_cell import served_cell
+
+from cell.recipe import RECIPES_DIR, load_recipe
+from cell.recipe_release import Stage, approved_versions, versions
+from cell.servers import Listen
+from cell.trace import TraceDB
+
+FIXTURES = Path(__file__).parent / "fixtures" / "real"
+
+
+class Client:
+    """A browser-less user of the HMI: a cookie jar, the session's CSRF token read from the pages."""
+
+    def __init__(self, base: str) -> None:
+        self.base = base.rstrip("/")
+        self.opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(CookieJar()))
+        self.csrf = None
+
+    def request(self, method: str, path: str, form: dict | None = None, *, js: bool = False):
+        data = urllib.parse.urlencode(form).encode() if form is not None else None
+        req = urllib.request.Request(self.base + path, data=data, method=method)
+        if js:
+            req.add_header("X-Requested-With", "hmi")
+        try:
+            with self.opener.open(req, timeout=20) as r:
+                status, url, body = r.status, r.url, r.read().decode()
+        except urllib.error.HTTPError as e:
+            status, url, body = e.code, e.url, e.read().decode()
+        token = re.search(r'name="csrf" value="([^"]+)"', body)
+        if token:
+            self.csrf = token.group(1)
+        return status, urllib.parse.unquote(url), body
+
+    def login(self, user: str) -> None:
+        status, url, _ = self.request("POST", "/login", {"user": user, "password": user})
+        assert status == 200 and not url.endswith("/login"), (status, url)
+        self.request("GET", "/")
+
+    def post(self, path: str, form: dict | None = None, **kw):
+        return self.request("POST", path, {"csrf": self.csrf, **(form or {})}, **kw)
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("studio")
+    recipes, samples = tmp / "recipes", tmp / "samples"
+    recipes.mkdir()
+    for name in ("ka-20", "ka-real"):
+        shutil.copy(RECIPES_DIR / f"{name}.yaml", recipes)
+    # the sample images of ka-21: the lab washer's (ka-21 is derived from ka-real below)
+    (samples / "ka-21").mkdir(parents=True)
+    for kind in ("feeder", "closeup"):
+        (samples / "ka-21" / kind).symlink_to(REAL / kind)
+        shutil.copy(FIXTURES / f"{kind}_labels.csv", samples / "ka-21")
+    hmi = {"recipes_dir": str(recipes), "samples_dir": str(samples)}
+    quick = {"model": {"train_synthetic_images": 6}}  # the Recipes area is under test, not the classifier
+    with served_cell(tmp, Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick) as cell:
+        yield cell, recipes, tmp / "cell.db"
+
+
+def _db(path: Path) -> TraceDB:
+    return TraceDB(path, readonly=True, cell_id="sim")
+
+
+def test_only_an_engineer_sees_the_recipes_and_an_engineer_commands_nothing(studio):
+    cell, _recipes, _db_path = studio
+    for user in ("operator", "viewer"):
+        c = Client(cell.urls["hmi"])
+        c.login(user)
+        status, _, body = c.request("GET", "/recipes")
+        assert status == 403 and "the Recipes area is for engineers" in body
+        status, _, body = c.post("/recipes/new", {"base": "ka-20", "name": "ka-99"}, js=True)
+        assert status == 403 and f"{user} is {user}: recipes are changed by an engineer" in body
+        status, _, body = c.request("GET", "/")
+        assert 'href="/recipes"' not in body
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    status, _, body = e.request("GET", "/")
+    assert 'id="nav-recipes"' in body
+    status, _, body = e.post("/command", {"cmd": "reset"}, js=True)
+    assert status == 403 and "the cell is commanded by an operator" in body
+    status, _, body = e.request("GET", "/recipes")
+    assert status == 200 and 'id="recipe-ka-20"' in body and "not a version yet" in body
+    assert e.request("GET", "/recipes/..%2F..%2Fetc")[0] == 404
+
+
+def test_the_form_is_checked_as_typed_with_the_rule_at_its_field(studio):
+    cell, recipes, db_path = studio
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    status, _, page = e.request("GET", "/recipes/ka-20")
+    assert status == 200
+    for section in ("geometry", "vision-feeder-polar", "feeder-strategy", "robot", "pallet"):
+        assert f'id="group-{section}"' in page
+    assert 'name="geometry.od_mm" value="20.0"' in page and 'name="feeder.strategy.3.when"' in page
+    status, _, body = e.post(
+        "/recipes/ka-20/check", {"geometry.od_mm": "21.5", "robot.speed_pct": "200"}, js=True
+    )
+    reply = json.loads(body)
+    assert status == 200 and not reply["ok"]
+    assert reply["errors"]["robot.speed_pct"].startswith("robot.speed_pct = 200: must be <= 100")
+    status, _, body = e.post(
+        "/recipes/ka-20/check", {"geometry.od_mm": "21.5", "geometry.root_d_mm": "18.9"}, js=True
+    )
+    assert json.loads(body) == {"ok": True, "errors": {}}
+    # without the form token: refused
+    status, _, body = e.request("POST", "/recipes/ka-20/check", {"geometry.od_mm": "21"}, js=True)
+    assert status == 403 and "form token" in body
+
+    # a bad save: 400, the rule at the field, nothing written
+    before = (recipes / "ka-20.yaml").read_bytes()
+    status, _, page = e.post("/recipes/ka-20/save", {"geometry.od_mm": "21.5"})
+    assert status == 400 and "nothing was written" in page
+    assert re.search(
+        r'data-for="geometry.tooth_length_mm">geometry.tooth_length_mm = 1.3: must be \(od_mm', page
+    )
+    assert 'name="geometry.od_mm" value="21.5"' in page  # the form as typed
+    assert (recipes / "ka-20.yaml").read_bytes() == before
+    with _db(db_path) as db:
+        assert versions(db, "ka-20") == []
+
+
+def test_new_recipe_change_qualify_approve(studio):
+    cell, recipes, db_path = studio
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    status, url, page = e.post("/recipes/new", {"base": "ka-real", "name": "KA 21"})
+    assert url.endswith(
+        "/recipes?msg=refused: name = 'KA 21': must match ^[a-z0-9][a-z0-9-]*$ (lower case, digits and '-')"
+    )
+    assert not (recipes / "KA 21.yaml").exists()
+    status, url, page = e.post("/recipes/new", {"base": "ka-real", "name": "ka-21"})
+    assert status == 200 and url.endswith(
+        "/recipes/ka-21?msg=created ka-21 v1 from ka-real: measure, edit, qualify, approve"
+    )
+    assert load_recipe(recipes / "ka-21.yaml").name == "ka-21"
+    assert e.post("/recipes/new", {"base": "ka-real", "name": "ka-21"})[1].endswith(
+        "exists already; open it to change it"
+    )
+
+    # not qualified: cannot be approved, and the page says why
+    assert "not yet: ka-21 v1 was never qualified" in page
+    status, url, page = e.post("/recipes/ka-21/approve", {"version": "1"})
+    assert "msg=refused: ka-21 v1 was never qualified" in url
+
+    # a wrong tooth count does not qualify; what to do is said
+    _, url, page = e.post(
+        "/recipes/ka-21/save", {"geometry.tooth_count": "16", "geometry.notch_positions_deg": "[60, 180]"}
+    )
+    assert "saved ka-21 v2" in url
+    _, url, page = e.post("/recipes/ka-21/qualify")
+    assert "ka-21 v2 does NOT qualify" in url and "(2 of 3 images pass)" in url
+    assert "check geometry.tooth_count, pitch_deg and the notches" in page or "compare the geometry" in page
+    _, url, page = e.post("/recipes/ka-21/approve", {"version": "2"})
+    assert (
+        "refused: ka-21 v2 did not qualify (2 of 3 images pass): closeup image VisionDemo_sw_closeup.png"
+        in url
+    )
+
+    # back to the lab washer's teeth: the digest of v1, so v1 again; it qualifies and is approved
+    _, url, page = e.post(
+        "/recipes/ka-21/save",
+        {"geometry.tooth_count": "15", "geometry.notch_positions_deg": "[60, 180, 300]"},
+    )
+    assert "saved ka-21 v1" in url
+    _, url, page = e.post("/recipes/ka-21/qualify")
+    assert "ka-21 v1 qualifies: an engineer may approve it (3 of 3 images pass)" in url
+    _, url, page = e.post("/recipes/ka-21/approve", {"version": "1"})
+    assert url.endswith("approved ka-21 v1 for production") and "approved by hmi:engineer" in page
+    status, _, old = e.request("GET", "/recipes/ka-21/v/2")
+    assert status == 200 and "tooth_count: 16" in old and "failed qualification" in old
+    with _db(db_path) as db:
+        (v,) = approved_versions(db, "ka-21")
+        assert (v.version, v.approval.by) == (1, "hmi:engineer")
+        assert {x.version: x.stage for x in versions(db, "ka-21")} == {1: Stage.APPROVED, 2: Stage.FAILED}
+    _, _, listing = e.request("GET", "/recipes")
+    assert re.search(
+        r'id="recipe-ka-21".*v1</a>&nbsp;<span class="stage stage-approved">approved', listing, re.S
+    )
