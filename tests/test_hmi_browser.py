@@ -259,9 +259,15 @@ def _answer_a_question(op: Operator, cell, where: str, *, dropped: bool) -> None
     wait(op.d, lambda: not c.questions, what="the answer taken")
 
 
-def _template_forms() -> set[str]:
-    """The data-form of every <form> in the templates (each has one)."""
-    text = "".join(p.read_text(encoding="utf-8") for p in sorted(TEMPLATES.glob("*.html")))
+#: The pages of the engineer's Recipes area: their forms are exercised by the engineer's test, the others by the
+#: operator's; login and logout by both.
+STUDIO_TEMPLATES = ("recipes.html", "recipe.html", "recipe_version.html")
+
+
+def _template_forms(names: tuple[str, ...] | None = None) -> set[str]:
+    """The data-form of every <form> in the templates (each has one), or in the templates ``names``."""
+    paths = sorted(TEMPLATES.glob("*.html")) if names is None else [TEMPLATES / n for n in names]
+    text = "".join(p.read_text(encoding="utf-8") for p in paths)
     forms = re.findall(r"<form\b[^>]*>", text)
     named = [re.search(r'data-form="([^"]+)"', f) for f in forms]
     assert all(named), [f for f, n in zip(forms, named, strict=True) if n is None]
@@ -408,7 +414,8 @@ def test_operator_runs_a_shift_from_the_browser_with_every_control(tmp_path, bro
         c_state = c.state
     assert c_state == State.COMPLETE
     # every form of every page was submitted, and every button of each clicked
-    assert {r.split(" ")[0].split("[")[0] for r in op.rendered if not r.startswith("#")} == _template_forms()
+    operator_forms = _template_forms() - _template_forms(STUDIO_TEMPLATES)
+    assert {r.split(" ")[0].split("[")[0] for r in op.rendered if not r.startswith("#")} == operator_forms
     assert op.clicked == op.rendered, (
         f"not exercised: {sorted(op.rendered - op.clicked)}; not rendered: {sorted(op.clicked - op.rendered)}"
     )
@@ -424,3 +431,112 @@ def test_viewer_sees_every_button_disabled(tmp_path, browser):
         assert not any(b.is_enabled() for b in buttons)
         assert {b.get_attribute("title") for b in buttons} == {"viewer: read-only"}
         assert cell.controller.state == State.STOPPED
+
+
+def _studio_dirs(tmp_path: Path) -> dict:
+    """A recipes folder (copies of ka-20 and ka-real) and the sample images of ka-21 (the lab washer's, with
+    their labels): the HMI's ``recipes_dir`` and ``samples_dir``."""
+    import shutil
+
+    from real_data import REAL
+
+    from cell.recipe import RECIPES_DIR
+
+    recipes, samples = tmp_path / "recipes", tmp_path / "samples" / "ka-21"
+    recipes.mkdir()
+    samples.mkdir(parents=True)
+    for name in ("ka-20", "ka-real"):
+        shutil.copy(RECIPES_DIR / f"{name}.yaml", recipes)
+    for kind in ("feeder", "closeup"):
+        (samples / kind).symlink_to(REAL / kind)
+        shutil.copy(Path(__file__).parent / "fixtures" / "real" / f"{kind}_labels.csv", samples)
+    return {"recipes_dir": str(recipes), "samples_dir": str(samples.parent)}
+
+
+def _type(driver, name: str, text: str) -> None:
+    el = driver.find_element("name", name)
+    el.clear()
+    el.send_keys(text)
+
+
+def _error_at(driver, path: str) -> str:
+    return driver.find_element("css selector", f'.field-error[data-for="{path}"]').text
+
+
+@pytest.mark.slow  # ~10 s: two qualifications on the real images, five pages
+def test_engineer_creates_qualifies_and_approves_a_recipe_from_the_browser(tmp_path, browser):
+    """ka-21 from ka-real: the form checked as typed (the broken rule at its field), a wrong tooth count that
+    does not qualify and cannot be approved (the page says why), the right one qualified and approved; every
+    form of the Recipes area submitted."""
+    from cell.recipe_release import approved_versions
+    from cell.trace import TraceDB
+
+    quick = {"model": {"train_synthetic_images": 6}}
+    hmi = _studio_dirs(tmp_path)
+    t0 = time.monotonic()
+    with served_cell(
+        tmp_path, Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
+    ) as cell:
+        eng = Operator(browser, cell)
+        browser.get(eng.base + "login")
+        eng.look()
+        login(browser, eng.base, "engineer", "engineer")
+        eng.clicked.add("login =")
+        assert not browser.find_element("id", "cmd-start").is_enabled()  # an engineer commands nothing
+        eng.open("recipes")
+        _check_touch_layout(eng, ["new-recipe"])
+        Select = pytest.importorskip("selenium.webdriver.support.select").Select
+        Select(browser.find_element("id", "new-base")).select_by_visible_text("ka-real")
+        _type(browser, "name", "ka-21")
+        eng.click("new-recipe")
+        wait(browser, lambda: "created ka-21 v1 from ka-real" in eng.flash(), what="ka-21 created")
+        eng.look()
+        assert "not yet: ka-21 v1 was never qualified" in browser.find_element("id", "approve-why").text
+
+        # checked as typed: the rule that broke, at its field; nothing written
+        _type(browser, "geometry.od_mm", "21.5")
+        wait(browser, lambda: "must be (od_mm - root_d_mm) / 2" in _error_at(browser, "geometry.tooth_length_mm"),
+             what="the tooth length rule at its field")  # fmt: skip
+        _type(browser, "geometry.od_mm", "20.0")
+        wait(browser, lambda: browser.find_element("id", "check-state").text == "every rule holds")
+        assert _error_at(browser, "geometry.tooth_length_mm") == ""
+
+        # not qualified: the approval is refused, and the page says why
+        eng.click("approve")
+        wait(browser, lambda: "refused: ka-21 v1 was never qualified" in eng.flash(), what="the refusal")
+
+        # a wrong tooth count: saved as v2, does not qualify, cannot be approved
+        _type(browser, "geometry.tooth_count", "16")
+        _type(browser, "geometry.notch_positions_deg", "[60, 180]")
+        eng.click("save")
+        wait(browser, lambda: "saved ka-21 v2" in eng.flash(), what="v2 saved")
+        eng.click("qualify")
+        wait(browser, lambda: "ka-21 v2 does NOT qualify" in eng.flash(), 30, "the failed qualification")
+        assert browser.find_element("id", "advice").text
+        eng.click("approve")
+        wait(browser, lambda: "refused: ka-21 v2 did not qualify" in eng.flash(), what="the refusal")
+
+        # the lab washer's teeth again (the digest of v1): qualifies, approved
+        _type(browser, "geometry.tooth_count", "15")
+        _type(browser, "geometry.notch_positions_deg", "[60, 180, 300]")
+        eng.click("save")
+        wait(browser, lambda: "saved ka-21 v1" in eng.flash(), what="back to v1")
+        eng.click("qualify")
+        wait(browser, lambda: "ka-21 v1 qualifies" in eng.flash(), 30, "the qualification")
+        eng.click("approve")
+        wait(browser, lambda: "approved ka-21 v1 for production" in eng.flash(), what="the approval")
+        assert "approved by hmi:engineer" in browser.find_element("id", "release").text
+
+        # the failed version stays readable
+        browser.find_element("css selector", 'a[href="/recipes/ka-21/v/2"]').click()
+        wait(browser, lambda: "tooth_count: 16" in browser.find_element("id", "version-yaml").text)
+        eng.look()
+        eng.click("logout")
+        wait(browser, lambda: browser.find_elements("id", "login"), what="the login page")
+        with TraceDB(tmp_path / "cell.db", readonly=True, cell_id="sim") as db:
+            (released,) = approved_versions(db, "ka-21")
+    assert released.version == 1 and released.approval.by == "hmi:engineer"
+    forms = {r for r in eng.rendered if not r.startswith("#")}  # the dialog's buttons: the operator's test
+    assert {r.split(" ")[0] for r in forms} == _template_forms(STUDIO_TEMPLATES) | {"login", "logout"}
+    assert forms <= eng.clicked, f"not exercised: {sorted(forms - eng.clicked)}"
+    print(f"{len(forms)} controls of the Recipes area exercised in {time.monotonic() - t0:.1f} s")
