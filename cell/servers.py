@@ -15,7 +15,6 @@ import asyncio
 import contextlib
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import structlog
 
@@ -72,6 +71,7 @@ async def operator_servers(session, listen: Listen = Listen()) -> AsyncIterator[
             from cell.hmi.bridge import HubBridge
             from cell.hmi.limits import Bounds
             from cell.hmi.server import AsgiServer
+            from cell.hmi.studio import StudioSettings
 
             bounds = Bounds(
                 frozenset(cfg.hmi.allowed_hosts), cfg.hmi.max_body_bytes, cfg.hmi.max_requests_per_client
@@ -83,8 +83,7 @@ async def operator_servers(session, listen: Listen = Listen()) -> AsyncIterator[
                 cell_id=cfg.name,
                 session_timeout_s=cfg.hmi.session_timeout_s,
                 bounds=bounds,
-                recipes_dir=Path(cfg.hmi.recipes_dir) if cfg.hmi.recipes_dir else None,
-                samples_dir=Path(cfg.hmi.samples_dir) if cfg.hmi.samples_dir else None,
+                studio=StudioSettings.of(cfg),
             )
             server = AsgiServer(app.asgi, *where)
             await server.start()

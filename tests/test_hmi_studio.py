@@ -195,3 +195,34 @@ def test_new_recipe_change_qualify_approve(studio):
     assert re.search(
         r'id="recipe-ka-21".*v1</a>&nbsp;<span class="stage stage-approved">approved', listing, re.S
     )
+
+
+def test_the_geometry_measured_from_a_close_up_is_proposed_in_the_form(studio):
+    cell, recipes, db_path = studio
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    e.post("/recipes/new", {"base": "ka-20", "name": "ka-lab"})
+    sample = "VisionDemo_sw_closeup.png"
+    assert e.post("/recipes/ka-lab/measure", {"closeup": sample, "px_per_mm": "29.6"})[1].endswith(
+        f"refused: no close-up '{sample}' to measure"
+    )  # ka-lab has no sample images; ka-21 has the lab washer's
+    e.post("/recipes/new", {"base": "ka-20", "name": "ka-21m"})
+    (Path(cell.session.cfg.hmi.samples_dir) / "ka-21m").symlink_to(
+        Path(cell.session.cfg.hmi.samples_dir) / "ka-21"
+    )
+    _, _, page = e.request("GET", "/recipes/ka-21m")
+    assert f'<option value="{sample}"' in page
+    before = (recipes / "ka-21m.yaml").read_bytes()
+    status, url, page = e.post("/recipes/ka-21m/measure", {"closeup": sample, "px_per_mm": "abc"})
+    assert "refused: px_per_mm = 'abc': must be a number > 0" in url
+    status, _, page = e.post("/recipes/ka-21m/measure", {"closeup": sample, "px_per_mm": "29.6"})
+    assert (
+        status == 200
+        and "geometry proposed from VisionDemo_sw_closeup.png at 29.6 px/mm: review it, then save" in page
+    )
+    assert 'name="geometry.tooth_count" value="15"' in page and 'value="[60, 180, 300]"' in page
+    assert re.search(r'name="geometry.od_mm" value="19\.\d+"', page) and 'id="measured"' in page
+    assert (recipes / "ka-21m.yaml").read_bytes() == before  # nothing written until saved
+    form = dict(re.findall(r'<input name="(geometry\.[^"]+)" value="([^"]*)"', page))
+    _, url, _ = e.post("/recipes/ka-21m/save", form)
+    assert "saved ka-21m v2" in url and load_recipe(recipes / "ka-21m.yaml").geometry.tooth_count == 15

@@ -32,9 +32,8 @@ from cell.hmi.bridge import HubBridge
 from cell.hmi.images import Pictures
 from cell.hmi.limits import SECURITY_HEADERS, Bounded, Bounds
 from cell.hmi.security import COOKIE, Sessions, csrf_ok, own_path, same_origin
-from cell.hmi.studio import Studio
+from cell.hmi.studio import Studio, StudioSettings
 from cell.packml import MODE_CHANGE_STATES, Command, UnitMode
-from cell.recipe import RECIPES_DIR
 from cell.report import build_report, part_cycle_times_s
 from cell.trace import TraceDB
 
@@ -57,8 +56,7 @@ class HmiApp:
         cell_id: str,
         session_timeout_s: float = 8 * 3600,
         bounds: Bounds | None = None,
-        recipes_dir: Path | None = None,
-        samples_dir: Path | None = None,
+        studio: StudioSettings | None = None,
     ) -> None:
         self.hub = hub
         self.users = users
@@ -74,7 +72,7 @@ class HmiApp:
         )
         self.env.globals.update(PAGES=PAGES, Command=Command, UnitMode=UnitMode, ACTIONS=physical.ACTIONS)
         self.env.filters["clock"] = lambda t: time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
-        self.studio = Studio(self, recipes_dir or RECIPES_DIR, samples_dir)  # the engineer's Recipes area
+        self.studio = Studio(self, studio or StudioSettings())  # the engineer's Recipes area
         self.app = Starlette(
             routes=[
                 Route("/login", self.login_page, methods=["GET"]),

@@ -11,6 +11,7 @@ and DB access runs in a worker thread, never on the runner's loop.
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import re
 import tempfile
@@ -25,9 +26,11 @@ from starlette.routing import Route
 
 from cell import recipe_release as release
 from cell.errors import InputError, RecipeError
-from cell.recipe import list_recipes, load_recipe, validate_recipe
-from cell.recipe_form import check_form, form_of
+from cell.qualify import IMAGE_SUFFIXES
+from cell.recipe import RECIPES_DIR, list_recipes, load_recipe, validate_recipe
+from cell.recipe_form import as_text, check_form, form_of
 from cell.trace import TraceDB
+from vision.errors import VisionInputError
 
 log = structlog.get_logger("cell.hmi")
 NAME = re.compile(r"^[a-z0-9][a-z0-9-]{0,63}$")  # a recipe name (the model's pattern): never a path
@@ -44,6 +47,25 @@ ADVICE = {
     "verdict": "A good part was judged a defect (or a bad one good): compare the geometry and its tolerances "
     "with the part; measure the close-up again.",
 }
+
+
+@dataclass(frozen=True)
+class StudioSettings:
+    """Where the area reads and writes recipes, where the sample images of each recipe are, and the inspection
+    rig's scale (the measure of a close-up)."""
+
+    recipes_dir: Path = RECIPES_DIR
+    samples_dir: Path | None = None
+    inspection_px_per_mm: float | None = None
+
+    @classmethod
+    def of(cls, cfg) -> StudioSettings:
+        """From a cell config (``hmi.recipes_dir``, ``hmi.samples_dir``, ``calibration.inspection_px_per_mm``)."""
+        return cls(
+            Path(cfg.hmi.recipes_dir) if cfg.hmi.recipes_dir else RECIPES_DIR,
+            Path(cfg.hmi.samples_dir) if cfg.hmi.samples_dir else None,
+            cfg.calibration.inspection_px_per_mm,
+        )
 
 
 @dataclass(frozen=True)
@@ -71,10 +93,11 @@ def advice(failures: list[str]) -> list[str]:
 class Studio:
     """The Recipes area of ``app`` (a :class:`cell.hmi.app.HmiApp`): ``routes`` go before the app's catch-all."""
 
-    def __init__(self, app, recipes_dir: Path, samples_dir: Path | None) -> None:
+    def __init__(self, app, settings: StudioSettings) -> None:
         self.app = app
-        self.recipes_dir = Path(recipes_dir)
-        self.samples_dir = Path(samples_dir) if samples_dir is not None else None
+        self.recipes_dir = Path(settings.recipes_dir)
+        self.samples_dir = Path(settings.samples_dir) if settings.samples_dir is not None else None
+        self.px_per_mm = settings.inspection_px_per_mm
         self.routes = [
             Route("/recipes", self.list_page, methods=["GET"]),
             Route("/recipes/new", self.new, methods=["POST"]),
@@ -84,6 +107,7 @@ class Studio:
             Route("/recipes/{name:str}/save", self.save, methods=["POST"]),
             Route("/recipes/{name:str}/qualify", self.qualify, methods=["POST"]),
             Route("/recipes/{name:str}/approve", self.approve, methods=["POST"]),
+            Route("/recipes/{name:str}/measure", self.measure, methods=["POST"]),
         ]
 
     # ------------------------------------------------------------------ helpers
@@ -180,8 +204,21 @@ class Studio:
             else [],
             "samples": samples if samples is not None and samples.is_dir() else None,
             "samples_wanted": samples,
+            "closeups": self._closeups(name),
+            "px_per_mm": self.px_per_mm,
+            "measured": None,
             "errors": {},
         }
+
+    def _closeups(self, name: str) -> list[str]:
+        """What the Measure form offers: the inspection camera's last close-up, the recipe's sample close-ups."""
+        out = ["camera"] if self.app.hub.controller.last_inspection is not None else []
+        samples = self._samples(name)
+        if samples is not None and (samples / "closeup").is_dir():
+            out += sorted(
+                p.name for p in (samples / "closeup").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES
+            )
+        return out
 
     async def recipe_page(self, request: Request) -> Response:
         sess, refusal = self._engineer(request)
@@ -337,3 +374,49 @@ class Studio:
     def _approve(self, name: str, version: int, who: str) -> release.RecipeVersion:
         with self._db(write=True) as db:
             return release.approve(db, name, version, by=who)
+
+    async def measure(self, request: Request) -> Response:
+        """Measure a close-up (the inspection camera's last, or a sample) and show the geometry it proposes in the
+        form, checked by the recipe's rules; nothing is written until the engineer saves."""
+        sess, form, name, refusal = await self._post(request)
+        if refusal is not None:
+            return refusal
+        which = form.get("closeup", "")
+        try:
+            px_per_mm = float(form.get("px_per_mm", ""))
+            if not (px_per_mm > 0 and math.isfinite(px_per_mm)):
+                raise ValueError
+        except ValueError:
+            return self._back(name, f"refused: px_per_mm = {form.get('px_per_mm')!r}: must be a number > 0")
+        if which not in self._closeups(name):
+            return self._back(name, f"refused: no close-up {which!r} to measure")
+        try:
+            ctx = await asyncio.to_thread(self._measure, name, which, px_per_mm)
+        except (VisionInputError, InputError) as exc:
+            return self._back(name, f"refused: {which} could not be measured: {exc}")
+        n = len(ctx["errors"])
+        msg = f"geometry proposed from {which} at {px_per_mm} px/mm: " + (
+            "review it, then save" if not n else f"{n} field(s) break a rule: edit them, then save"
+        )
+        return self._page("recipe.html", sess, request, **(ctx | {"msg": msg}))
+
+    def _measure(self, name: str, which: str, px_per_mm: float) -> dict:
+        from cell.geometry_proposal import propose_geometry
+        from vision.imageio import read_gray
+        from vision.teeth import InspectParams, inspect_closeup
+
+        if which == "camera":
+            image = self.app.hub.controller.last_inspection[0]
+        else:
+            image = read_gray(self._samples(name) / "closeup" / which)
+        inspection = inspect_closeup(image, InspectParams(px_per_mm=px_per_mm))
+        ctx = self._recipe_context(name)
+        base = ctx["recipe"]
+        proposal = propose_geometry(inspection, px_per_mm, base.canonical()["geometry"])
+        checked = check_form(base, {f"geometry.{k}": as_text(v) for k, v in proposal.geometry.items()})
+        return ctx | {
+            "form": form_of(checked.data),
+            "errors": checked.errors,
+            "measured": proposal.measured,
+            "measured_from": which,
+        }
