@@ -476,11 +476,13 @@ def _error_at(driver, path: str) -> str:
     return driver.find_element("css selector", f'.field-error[data-for="{path}"]').text
 
 
-@pytest.mark.slow  # ~10 s: two qualifications on the real images, five pages
-def test_engineer_creates_qualifies_and_approves_a_recipe_from_the_browser(tmp_path, browser):
-    """ka-21 from ka-real: the form checked as typed (the broken rule at its field), a wrong tooth count that
-    does not qualify and cannot be approved (the page says why), the right one qualified and approved; every
-    form of the Recipes area submitted."""
+@pytest.mark.slow  # ~15 s: two qualifications on the real images, a measurement, five pages
+def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_browser(tmp_path, browser):
+    """ka-21 from ka-20: the form checked as typed (the broken rule at its field); ka-20's tooth count does not
+    qualify on the lab washer's images and cannot be approved (the page says why); the geometry measured on the
+    sample close-up qualifies and is approved; every form of the Recipes area submitted."""
+    from selenium.webdriver.support.select import Select
+
     from cell.recipe_release import approved_versions
     from cell.trace import TraceDB
 
@@ -498,11 +500,10 @@ def test_engineer_creates_qualifies_and_approves_a_recipe_from_the_browser(tmp_p
         assert not browser.find_element("id", "cmd-start").is_enabled()  # an engineer commands nothing
         eng.open("recipes")
         _check_touch_layout(eng, ["new-recipe"])
-        Select = pytest.importorskip("selenium.webdriver.support.select").Select
-        Select(browser.find_element("id", "new-base")).select_by_visible_text("ka-real")
+        assert Select(browser.find_element("id", "new-base")).first_selected_option.text == "ka-20"
         _type(browser, "name", "ka-21")
         eng.click("new-recipe")
-        wait(browser, lambda: "created ka-21 v1 from ka-real" in eng.flash(), what="ka-21 created")
+        wait(browser, lambda: "created ka-21 v1 from ka-20" in eng.flash(), what="ka-21 created")
         eng.look()
         assert "not yet: ka-21 v1 was never qualified" in browser.find_element("id", "approve-why").text
 
@@ -514,41 +515,40 @@ def test_engineer_creates_qualifies_and_approves_a_recipe_from_the_browser(tmp_p
         wait(browser, lambda: browser.find_element("id", "check-state").text == "every rule holds")
         assert _error_at(browser, "geometry.tooth_length_mm") == ""
 
-        # not qualified: the approval is refused, and the page says why
+        # ka-20's 21 teeth against the lab washer's 15: no qualification, no approval, and the page says why
+        eng.click("qualify")
+        wait(browser, lambda: "ka-21 v1 does NOT qualify" in eng.flash(), 30, "the failed qualification")
+        assert "A good part was judged a defect" in browser.find_element("id", "advice").text
         eng.click("approve")
-        wait(browser, lambda: "refused: ka-21 v1 was never qualified" in eng.flash(), what="the refusal")
+        wait(browser, lambda: "refused: ka-21 v1 did not qualify" in eng.flash(), what="the refusal")
+        assert "verdict defect (label ok)" in eng.flash()
 
-        # a wrong tooth count: saved as v2, does not qualify, cannot be approved
-        _type(browser, "geometry.tooth_count", "16")
-        _type(browser, "geometry.notch_positions_deg", "[60, 180]")
+        # the geometry measured on the sample close-up, accepted as proposed: v2
+        Select(browser.find_element("id", "measure-closeup")).select_by_value("VisionDemo_sw_closeup.png")
+        _type(browser, "px_per_mm", "29.6")
+        eng.click("measure")
+        wait(browser, lambda: "review it, then save" in eng.flash(), 30, "the proposed geometry")
+        assert browser.find_element("name", "geometry.tooth_count").get_attribute("value") == "15"
+        assert browser.find_element("id", "measured").is_displayed()
         eng.click("save")
         wait(browser, lambda: "saved ka-21 v2" in eng.flash(), what="v2 saved")
         eng.click("qualify")
-        wait(browser, lambda: "ka-21 v2 does NOT qualify" in eng.flash(), 30, "the failed qualification")
-        assert browser.find_element("id", "advice").text
+        wait(browser, lambda: "ka-21 v2 qualifies" in eng.flash(), 30, "the qualification")
         eng.click("approve")
-        wait(browser, lambda: "refused: ka-21 v2 did not qualify" in eng.flash(), what="the refusal")
-
-        # the lab washer's teeth again (the digest of v1): qualifies, approved
-        _type(browser, "geometry.tooth_count", "15")
-        _type(browser, "geometry.notch_positions_deg", "[60, 180, 300]")
-        eng.click("save")
-        wait(browser, lambda: "saved ka-21 v1" in eng.flash(), what="back to v1")
-        eng.click("qualify")
-        wait(browser, lambda: "ka-21 v1 qualifies" in eng.flash(), 30, "the qualification")
-        eng.click("approve")
-        wait(browser, lambda: "approved ka-21 v1 for production" in eng.flash(), what="the approval")
+        wait(browser, lambda: "approved ka-21 v2 for production" in eng.flash(), what="the approval")
         assert "approved by hmi:engineer" in browser.find_element("id", "release").text
 
         # the failed version stays readable
-        browser.find_element("css selector", 'a[href="/recipes/ka-21/v/2"]').click()
-        wait(browser, lambda: "tooth_count: 16" in browser.find_element("id", "version-yaml").text)
+        browser.find_element("css selector", 'a[href="/recipes/ka-21/v/1"]').click()
+        wait(browser, lambda: "tooth_count: 21" in browser.find_element("id", "version-yaml").text)
+        assert "failed qualification" in browser.find_element("id", "version-stage").text
         eng.look()
         eng.click("logout")
         wait(browser, lambda: browser.find_elements("id", "login"), what="the login page")
         with TraceDB(tmp_path / "cell.db", readonly=True, cell_id="sim") as db:
             (released,) = approved_versions(db, "ka-21")
-    assert released.version == 1 and released.approval.by == "hmi:engineer"
+    assert released.version == 2 and released.approval.by == "hmi:engineer"
+    assert released.recipe().geometry.tooth_count == 15
     forms = {r for r in eng.rendered if not r.startswith("#")}  # the dialog's buttons: the operator's test
     assert {r.split(" ")[0] for r in forms} == _template_forms(STUDIO_TEMPLATES) | {"login", "logout"}
     assert forms <= eng.clicked, f"not exercised: {sorted(forms - eng.clicked)}"
