@@ -23,9 +23,9 @@ from typing import Any
 import sqlalchemy as sa
 import structlog
 
-from cell import trace_schema as ts
 from cell.recipe import Recipe, parse_yaml, validate_recipe
 from cell.trace import TraceDB
+from cell.trace import schema as ts
 
 log = structlog.get_logger("cell.recipe_release")
 

@@ -27,8 +27,8 @@ from cell.recipe_release import (
     versions,
 )
 from cell.trace import TraceDB
-from cell.trace_engine import make_engine, parse_target, upgrade
-from cell.trace_schema import SCHEMA_VERSION
+from cell.trace.engine import make_engine, parse_target, upgrade
+from cell.trace.schema import SCHEMA_VERSION
 
 FIXTURES = Path(__file__).parent / "fixtures" / "real"
 
