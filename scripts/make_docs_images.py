@@ -14,7 +14,11 @@ What it draws, with the same code the cell runs:
   with the labels in ``tests/fixtures/real`` (the only picture made from camera images; needs both);
 * with ``--hmi``: ``docs/hmi-{overview,pallet,cameras,lot}.png``, the web HMI at a touch panel's 1024x768 in
   headless Chromium (selenium), on a simulated lot whose pallet of 12 has filled and waits for the operator:
-  the overview with the active PALLET_FULL alarm, the full pallet, the cameras, the lot report.
+  the overview with the active PALLET_FULL alarm, the full pallet, the cameras, the lot report;
+* with ``--studio``: ``docs/studio-{list,rule,refused,measured,approved}.png``, the engineer's Recipes area at
+  1024x768 walking a new size ``ka-21`` from ``ka-20`` to production on the lab washer's real sample images
+  (``../shared/data/real``): the list, a broken rule at its field as typed, the approval refused after a failed
+  qualification, the geometry measured on the close-up, the approved version.
 
 Each mode writes only its own files, and a picture whose pixels did not change is not rewritten (the feeder
 and close-up pictures are the same on every run: seeded renders, seeded training).
@@ -24,6 +28,7 @@ Usage (from the repository root)::
     .venv/bin/python scripts/make_docs_images.py [--out-dir docs] [--seed 7] [--train-images 8]
         [--raw-dir DIR]
     .venv/bin/python scripts/make_docs_images.py --hmi        # the HMI screenshots (about 40 s)
+    .venv/bin/python scripts/make_docs_images.py --studio     # the Recipes area's screenshots (about 20 s)
 
 ``--raw-dir`` also writes the un-annotated rendered images there (for trying ``cell vision identify`` and
 ``cell vision inspect`` by hand). PNGs are written atomically (temp name + rename).
@@ -79,6 +84,11 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--hmi",
         action="store_true",
         help="only make the HMI screenshots docs/hmi-*.png (chromium and chromium-driver needed)",
+    )
+    p.add_argument(
+        "--studio",
+        action="store_true",
+        help="only make the Recipes area's screenshots docs/studio-*.png (real images, chromium needed)",
     )
     args = p.parse_args(argv)
     if not 2 <= args.train_images <= 200:
@@ -289,9 +299,83 @@ def hmi_screenshots(out_dir: Path) -> list[Path]:
     ]
 
 
+#: The steps of the engineer's path the Recipes area's screenshots show (``docs/studio-STEP.png``).
+STUDIO_STEPS = ("list", "rule", "refused", "measured", "approved")
+
+
+def studio_screenshots(out_dir: Path) -> list[Path]:
+    """The engineer's path through the Recipes area, one screenshot per step (the browser test walks it too)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from hmi_browser import available, chromium, login, studio_dirs, type_into, wait
+    from served_cell import served_cell
+
+    from cell.logs import configure_logging
+    from cell.servers import Listen
+
+    if not available():
+        raise SystemExit("needs chromium and chromium-driver (sh scripts/install-system-deps.sh)")
+    configure_logging(level="warning")
+    shots: dict[str, bytes] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        hmi = studio_dirs(Path(tmp))
+        quick = {"model": {"train_synthetic_images": 6}}
+        with served_cell(
+            Path(tmp), Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
+        ) as cell:
+            d = chromium(Path(tmp) / "profile")
+            flash = lambda: d.find_element("id", "flash").text  # noqa: E731
+
+            def click(el_id: str, then: str, timeout_s: float = 30.0) -> None:
+                d.find_element("id", el_id).click()
+                wait(d, lambda: then in flash(), timeout_s, then)
+
+            try:
+                base = cell.urls["hmi"]
+                login(d, base, "engineer", "engineer")
+                d.get(base + "recipes")
+                type_into(d, "name", "ka-21")
+                shots["list"] = d.get_screenshot_as_png()
+                click("new-recipe", "created ka-21")
+                type_into(d, "geometry.od_mm", "21.5")
+                wait(
+                    d,
+                    lambda: (
+                        d.find_element(
+                            "css selector", '.field-error[data-for="geometry.tooth_length_mm"]'
+                        ).text
+                    ),
+                )
+                d.execute_script("document.getElementById('group-geometry').scrollIntoView()")
+                shots["rule"] = d.get_screenshot_as_png()
+                d.get(base + "recipes/ka-21")
+                click("qualify", "does NOT qualify")
+                click("approve", "refused")
+                shots["refused"] = d.get_screenshot_as_png()
+                type_into(d, "px_per_mm", "29.6")
+                click("measure", "review it, then save")
+                d.execute_script("document.getElementById('measure-section').scrollIntoView()")
+                shots["measured"] = d.get_screenshot_as_png()
+                click("save", "saved ka-21 v2")
+                click("qualify", "qualifies")
+                click("approve", "approved ka-21 v2")
+                shots["approved"] = d.get_screenshot_as_png()
+            finally:
+                d.quit()
+    return [
+        write_png(
+            out_dir / f"studio-{step}.png", cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+        )
+        for step, png in shots.items()
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
     t0 = time.perf_counter()
+    if args.studio:
+        studio_screenshots(args.out_dir)
+        print(f"done in {time.perf_counter() - t0:.1f} s")
+        return 0
     if args.qualify_screenshot:
         qualify_screenshot(args.out_dir / "recipe-qualify.png")
         return 0

@@ -1,6 +1,6 @@
 """Headless Chromium driven by selenium (Debian's chromium and chromium-driver) for the web HMI: start it at a
-touch panel's 1024x768, log in, wait for what the page shows. Used by the browser test and by
-``scripts/make_docs_images.py --hmi`` (the README's screenshots)."""
+touch panel's 1024x768, log in, wait for what the page shows, type into a field; the folders of the Recipes area.
+Used by the browser test and by ``scripts/make_docs_images.py --hmi`` / ``--studio`` (the README's screenshots)."""
 
 from __future__ import annotations
 
@@ -78,3 +78,30 @@ def state_on_page(driver) -> str:
     from selenium.webdriver.common.by import By
 
     return driver.find_element(By.ID, "state").text
+
+
+def type_into(driver, name: str, text: str) -> None:
+    """Replace the text of the input named ``name``, as typed (each key an input event)."""
+    el = driver.find_element("name", name)
+    el.clear()
+    el.send_keys(text)
+
+
+def studio_dirs(tmp_path: Path) -> dict:
+    """A recipes folder (copies of ka-20 and ka-real) and the sample images of ka-21 (the lab washer's real
+    images with their labels, linked, never copied): the HMI's ``recipes_dir`` and ``samples_dir``."""
+    import shutil
+
+    from real_data import REAL
+
+    from cell.recipe import RECIPES_DIR
+
+    recipes, samples = tmp_path / "recipes", tmp_path / "samples" / "ka-21"
+    recipes.mkdir()
+    samples.mkdir(parents=True)
+    for name in ("ka-20", "ka-real"):
+        shutil.copy(RECIPES_DIR / f"{name}.yaml", recipes)
+    for kind in ("feeder", "closeup"):
+        (samples / kind).symlink_to(REAL / kind)
+        shutil.copy(Path(__file__).parent / "fixtures" / "real" / f"{kind}_labels.csv", samples)
+    return {"recipes_dir": str(recipes), "samples_dir": str(samples.parent)}

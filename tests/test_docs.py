@@ -214,6 +214,7 @@ def test_lab_example_mentions_the_papers_feeder_frame_and_how_to_calibrate():
 def test_readme_pictures_exist_are_small_pngs_and_made_by_the_script():
     pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", _readme())
     hmi = {f"docs/hmi-{page}.png" for page in ("overview", "cameras", "pallet", "lot")}
+    studio = {f"docs/studio-{step}.png" for step in ("list", "rule", "refused", "measured", "approved")}
     assert (
         set(pictures)
         == {
@@ -223,16 +224,18 @@ def test_readme_pictures_exist_are_small_pngs_and_made_by_the_script():
             "docs/report-screenshot.png",
         }
         | hmi
+        | studio
     )
     script = (REPO / "scripts" / "make_docs_images.py").read_text(encoding="utf-8")
     script += (REPO / "scripts" / "report-screenshot.sh").read_text(encoding="utf-8")  # the HTML report's
     assert {f"docs/hmi-{page}.png" for page in _docs_script().HMI_PAGES} == hmi  # made with --hmi
+    assert {f"docs/studio-{step}.png" for step in _docs_script().STUDIO_STEPS} == studio  # made with --studio
     for rel in pictures:
         p = REPO / rel
-        assert p.is_file(), f"{rel} missing: run scripts/make_docs_images.py (--hmi for the HMI's)"
+        assert p.is_file(), f"{rel} missing: run scripts/make_docs_images.py (--hmi, --studio for the HMI's)"
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert p.stat().st_size <= 300 * 1024, f"{rel} is {p.stat().st_size} bytes"
-        if rel in hmi:  # the panel's size
+        if rel in hmi | studio:  # the panel's size
             assert struct.unpack(">II", p.read_bytes()[16:24]) == (1024, 768), rel
         else:
             assert Path(rel).name in script

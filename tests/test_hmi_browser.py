@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from hmi_browser import PANEL_PX, available, chromium, login, state_on_page, wait
+from hmi_browser import PANEL_PX, available, chromium, login, state_on_page, studio_dirs, type_into, wait
 from served_cell import served_cell
 
 from adapters.errors import DeviceFault
@@ -446,32 +446,6 @@ def test_viewer_sees_every_button_disabled(tmp_path, browser):
         assert cell.controller.state == State.STOPPED
 
 
-def _studio_dirs(tmp_path: Path) -> dict:
-    """A recipes folder (copies of ka-20 and ka-real) and the sample images of ka-21 (the lab washer's, with
-    their labels): the HMI's ``recipes_dir`` and ``samples_dir``."""
-    import shutil
-
-    from real_data import REAL
-
-    from cell.recipe import RECIPES_DIR
-
-    recipes, samples = tmp_path / "recipes", tmp_path / "samples" / "ka-21"
-    recipes.mkdir()
-    samples.mkdir(parents=True)
-    for name in ("ka-20", "ka-real"):
-        shutil.copy(RECIPES_DIR / f"{name}.yaml", recipes)
-    for kind in ("feeder", "closeup"):
-        (samples / kind).symlink_to(REAL / kind)
-        shutil.copy(Path(__file__).parent / "fixtures" / "real" / f"{kind}_labels.csv", samples)
-    return {"recipes_dir": str(recipes), "samples_dir": str(samples.parent)}
-
-
-def _type(driver, name: str, text: str) -> None:
-    el = driver.find_element("name", name)
-    el.clear()
-    el.send_keys(text)
-
-
 def _error_at(driver, path: str) -> str:
     return driver.find_element("css selector", f'.field-error[data-for="{path}"]').text
 
@@ -487,7 +461,7 @@ def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_brow
     from cell.trace import TraceDB
 
     quick = {"model": {"train_synthetic_images": 6}}
-    hmi = _studio_dirs(tmp_path)
+    hmi = studio_dirs(tmp_path)
     t0 = time.monotonic()
     with served_cell(
         tmp_path, Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
@@ -501,17 +475,17 @@ def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_brow
         eng.open("recipes")
         _check_touch_layout(eng, ["new-recipe"])
         assert Select(browser.find_element("id", "new-base")).first_selected_option.text == "ka-20"
-        _type(browser, "name", "ka-21")
+        type_into(browser, "name", "ka-21")
         eng.click("new-recipe")
         wait(browser, lambda: "created ka-21 v1 from ka-20" in eng.flash(), what="ka-21 created")
         eng.look()
         assert "not yet: ka-21 v1 was never qualified" in browser.find_element("id", "approve-why").text
 
         # checked as typed: the rule that broke, at its field; nothing written
-        _type(browser, "geometry.od_mm", "21.5")
+        type_into(browser, "geometry.od_mm", "21.5")
         wait(browser, lambda: "must be (od_mm - root_d_mm) / 2" in _error_at(browser, "geometry.tooth_length_mm"),
              what="the tooth length rule at its field")  # fmt: skip
-        _type(browser, "geometry.od_mm", "20.0")
+        type_into(browser, "geometry.od_mm", "20.0")
         wait(browser, lambda: browser.find_element("id", "check-state").text == "every rule holds")
         assert _error_at(browser, "geometry.tooth_length_mm") == ""
 
@@ -525,7 +499,7 @@ def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_brow
 
         # the geometry measured on the sample close-up, accepted as proposed: v2
         Select(browser.find_element("id", "measure-closeup")).select_by_value("VisionDemo_sw_closeup.png")
-        _type(browser, "px_per_mm", "29.6")
+        type_into(browser, "px_per_mm", "29.6")
         eng.click("measure")
         wait(browser, lambda: "review it, then save" in eng.flash(), 30, "the proposed geometry")
         assert browser.find_element("name", "geometry.tooth_count").get_attribute("value") == "15"

@@ -419,4 +419,5 @@ class Studio:
             "errors": checked.errors,
             "measured": proposal.measured,
             "measured_from": which,
+            "px_per_mm": px_per_mm,
         }
