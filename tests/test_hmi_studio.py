@@ -124,6 +124,15 @@ def test_the_form_is_checked_as_typed_with_the_rule_at_its_field(studio):
     # without the form token: refused
     status, _, body = e.request("POST", "/recipes/ka-20/check", {"geometry.od_mm": "21"}, js=True)
     assert status == 403 and "form token" in body
+    # from another site, with the token: refused (the HMI's same-origin rule)
+    req = urllib.request.Request(
+        e.base + "/recipes/new",
+        data=urllib.parse.urlencode({"csrf": e.csrf, "base": "ka-20", "name": "ka-evil"}).encode(),
+        headers={"Origin": "http://evil.example", "X-Requested-With": "hmi"},
+    )
+    with pytest.raises(urllib.error.HTTPError) as refused:
+        e.opener.open(req, timeout=20)
+    assert refused.value.code == 403 and not (recipes / "ka-evil.yaml").exists()
 
     # a bad save: 400, the rule at the field, nothing written
     before = (recipes / "ka-20.yaml").read_bytes()
