@@ -304,7 +304,7 @@ class HmiApp:
         if sess is None:
             return Response("log in first", 401)
         page = request.query_params.get("page", "overview")
-        if page not in PAGES:
+        if page not in (*PAGES, "recipes"):  # the Recipes area's pages get the status bar alone
             page = "overview"
 
         async def stream():
