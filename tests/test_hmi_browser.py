@@ -450,7 +450,7 @@ def _error_at(driver, path: str) -> str:
     return driver.find_element("css selector", f'.field-error[data-for="{path}"]').text
 
 
-@pytest.mark.slow  # ~15 s: two qualifications on the real images, a measurement, five pages
+@pytest.mark.slow  # ~25 s: a training, two qualifications on the real images, a measurement, five pages
 def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_browser(tmp_path, browser):
     """ka-21 from ka-20: the form checked as typed (the broken rule at its field); ka-20's tooth count does not
     qualify on the lab washer's images and cannot be approved (the page says why); the geometry measured on the
@@ -496,6 +496,19 @@ def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_brow
         eng.click("approve")
         wait(browser, lambda: "refused: ka-21 v1 did not qualify" in eng.flash(), what="the refusal")
         assert "verdict defect (label ok)" in eng.flash()
+
+        # a training on too few rendered scenes: the table, and what to do (the model's path is the CLI's)
+        type_into(browser, "images", "2")
+        train = browser.find_element("id", "train")
+        eng.clicked.add(browser.execute_script(IDENTITY_JS, train))
+        browser.execute_script("arguments[0].click()", train)  # the page loads when the training is done
+        wait(
+            browser,
+            lambda: "no classifier qualifies on 2 rendered scenes" in eng.flash(),
+            120,
+            "the training",
+        )
+        assert "Render more scenes" in browser.find_element("id", "train-advice").text
 
         # the geometry measured on the sample close-up, accepted as proposed: v2
         Select(browser.find_element("id", "measure-closeup")).select_by_value("VisionDemo_sw_closeup.png")

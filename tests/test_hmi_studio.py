@@ -34,13 +34,13 @@ class Client:
         self.opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(CookieJar()))
         self.csrf = None
 
-    def request(self, method: str, path: str, form: dict | None = None, *, js: bool = False):
+    def request(self, method: str, path: str, form: dict | None = None, *, js: bool = False, timeout_s=20.0):
         data = urllib.parse.urlencode(form).encode() if form is not None else None
         req = urllib.request.Request(self.base + path, data=data, method=method)
         if js:
             req.add_header("X-Requested-With", "hmi")
         try:
-            with self.opener.open(req, timeout=20) as r:
+            with self.opener.open(req, timeout=timeout_s) as r:
                 status, url, body = r.status, r.url, r.read().decode()
         except urllib.error.HTTPError as e:
             status, url, body = e.code, e.url, e.read().decode()
@@ -235,3 +235,28 @@ def test_the_geometry_measured_from_a_close_up_is_proposed_in_the_form(studio):
     form = dict(re.findall(r'<input name="(geometry\.[^"]+)" value="([^"]*)"', page))
     _, url, _ = e.post("/recipes/ka-21m/save", form)
     assert "saved ka-21m v2" in url and load_recipe(recipes / "ka-21m.yaml").geometry.tooth_count == 15
+
+
+@pytest.mark.slow  # a training on rendered scenes: about 5 s of CPU
+def test_training_on_rendered_scenes_shows_the_table_and_what_to_do(studio):
+    cell, recipes, _db_path = studio
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    e.request("GET", "/recipes/ka-20")
+    assert (
+        "refused: images = '1': must be a whole number 2..64"
+        in e.post("/recipes/ka-20/train", {"images": "1"})[1]
+    )
+    status, _, page = e.post("/recipes/ka-20/train", {"images": "3"}, timeout_s=180)
+    assert (
+        status == 200 and 'id="training"' in page and "Table I on" in page
+    )  # the comparison of `vision train`
+    if "No classifier qualifies" in page:  # 3 scenes seldom do: the page says what to do, nothing is saved
+        assert (
+            "no classifier qualifies on 3 rendered scenes: nothing saved" in page
+            and "Render more scenes" in page
+        )
+        assert not (recipes / "models").exists()
+    else:  # a model that qualified is saved and proposed in the form (written when the recipe is saved)
+        (model,) = (recipes / "models").iterdir()
+        assert f'name="vision.orientation.model" value="models/{model.name}"' in page

@@ -20,7 +20,7 @@ def register(rsub: argparse._SubParsersAction) -> None:
         "qualification passed -> qualified; its last qualification failed -> failed qualification; else draft.",
     )
     s.add_argument("name", nargs="?", metavar="NAME", help="recipe name (default: every recipe in the DB)")
-    _db_args(s)
+    _db_args(s, acts=False)
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--rules", action="store_true", help="print the stage rules instead")
     s.set_defaults(func=_status)
@@ -40,12 +40,13 @@ def register(rsub: argparse._SubParsersAction) -> None:
     a.set_defaults(func=_approve)
 
 
-def _db_args(p: argparse.ArgumentParser) -> None:
+def _db_args(p: argparse.ArgumentParser, *, acts: bool = True) -> None:
     p.add_argument("--db", required=True, metavar="PATH|URL", help="the cell's trace DB")
     p.add_argument(
         "--cell", default=None, metavar="NAME", help="cell id (default: the one cell the DB holds)"
     )
-    p.add_argument("--by", default=None, metavar="WHO", help="who acts (default: your login name)")
+    if acts:
+        p.add_argument("--by", default=None, metavar="WHO", help="who acts (default: your login name)")
 
 
 def who(args: argparse.Namespace) -> str:

@@ -17,6 +17,7 @@ import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote
 
 import structlog
@@ -33,6 +34,8 @@ from cell.trace import TraceDB
 from vision.errors import VisionInputError
 
 log = structlog.get_logger("cell.hmi")
+MAX_TRAIN_IMAGES = 64  # rendered scenes per training from the HMI (each costs about a second of CPU)
+TRAIN_SEED = 1
 NAME = re.compile(r"^[a-z0-9][a-z0-9-]{0,63}$")  # a recipe name (the model's pattern): never a path
 #: Plain-language advice per failed check of a qualification (the check names of :mod:`cell.qualify`).
 ADVICE = {
@@ -57,6 +60,7 @@ class StudioSettings:
     recipes_dir: Path = RECIPES_DIR
     samples_dir: Path | None = None
     inspection_px_per_mm: float | None = None
+    cfg: Any = None  # the cell config (a recipe's plan on this cell, for training); None: no training here
 
     @classmethod
     def of(cls, cfg) -> StudioSettings:
@@ -65,6 +69,7 @@ class StudioSettings:
             Path(cfg.hmi.recipes_dir) if cfg.hmi.recipes_dir else RECIPES_DIR,
             Path(cfg.hmi.samples_dir) if cfg.hmi.samples_dir else None,
             cfg.calibration.inspection_px_per_mm,
+            cfg,
         )
 
 
@@ -98,6 +103,7 @@ class Studio:
         self.recipes_dir = Path(settings.recipes_dir)
         self.samples_dir = Path(settings.samples_dir) if settings.samples_dir is not None else None
         self.px_per_mm = settings.inspection_px_per_mm
+        self.cfg = settings.cfg
         self.routes = [
             Route("/recipes", self.list_page, methods=["GET"]),
             Route("/recipes/new", self.new, methods=["POST"]),
@@ -108,6 +114,7 @@ class Studio:
             Route("/recipes/{name:str}/qualify", self.qualify, methods=["POST"]),
             Route("/recipes/{name:str}/approve", self.approve, methods=["POST"]),
             Route("/recipes/{name:str}/measure", self.measure, methods=["POST"]),
+            Route("/recipes/{name:str}/train", self.train, methods=["POST"]),
         ]
 
     # ------------------------------------------------------------------ helpers
@@ -347,8 +354,15 @@ class Studio:
 
         recipe = self._load(name)
         labels = {n: samples / f"{n}_labels.csv" for n in ("feeder", "closeup")}
+        model = None
+        if recipe.model_path() is not None:  # the orientation counts too (cell recipe qualify --model)
+            from vision.orientation import OrientationModel
+
+            model = OrientationModel.load(recipe.model_path(), expect_recipe_digest=recipe.vision_digest)
         result = qualify(
             recipe,
+            model=model,
+            model_name=recipe.vision.orientation.model,
             feeder_dir=samples / "feeder",
             feeder_labels=labels["feeder"] if labels["feeder"].is_file() else None,
             closeup_dir=samples / "closeup" if (samples / "closeup").is_dir() else None,
@@ -421,3 +435,66 @@ class Studio:
             "measured_from": which,
             "px_per_mm": px_per_mm,
         }
+
+    async def train(self, request: Request) -> Response:
+        """Train the orientation model on feeder scenes rendered from the recipe's geometry with the simulator
+        (the cell's own path, :func:`cell.model_store.train_synthetic`, as ``cell vision train --synthetic``):
+        the comparison table and, when a classifier qualifies, the model saved beside the recipes and
+        proposed in the form (written into the recipe when the engineer saves)."""
+        sess, form, name, refusal = await self._post(request)
+        if refusal is not None:
+            return refusal
+        try:
+            n = int(form.get("images", ""))
+            if not 2 <= n <= MAX_TRAIN_IMAGES:
+                raise ValueError
+        except ValueError:
+            return self._back(
+                name,
+                f"refused: images = {form.get('images')!r}: must be a whole number 2..{MAX_TRAIN_IMAGES}",
+            )
+        if self.cfg is None:
+            return self._back(name, "refused: training needs the cell's config and feeder camera")
+        try:
+            ctx = await asyncio.to_thread(self._train, name, n)
+        except (VisionInputError, InputError) as exc:
+            return self._back(name, f"refused: training failed: {exc}")
+        t = ctx["training"]
+        if t["model"]:
+            msg = f"trained: {t['classifier']} qualifies; saved {t['model']}: save the recipe to use it, then qualify"
+        else:
+            msg = f"no classifier qualifies on {n} rendered scenes: nothing saved; see what to do below"
+        return self._page("recipe.html", sess, request, **(ctx | {"msg": msg}))
+
+    def _train(self, name: str, n: int) -> dict:
+        from cell.model_store import train_synthetic
+        from cell.plan import plan_for_cell
+
+        ctx = self._recipe_context(name)
+        recipe = ctx["recipe"]
+        calibration = self.app.hub.controller.vision.calibration
+        model = train_synthetic(plan_for_cell(recipe, self.cfg, calibration), calibration, n, TRAIN_SEED)
+        table = model.comparison
+        saved = None
+        if table.qualified:
+            saved = f"models/{recipe.name}-{recipe.vision_digest[:12]}.model"
+            (self.recipes_dir / "models").mkdir(exist_ok=True)
+            model.save(self.recipes_dir / saved)
+            checked = check_form(recipe, {"vision.orientation.model": saved})
+            ctx |= {"form": form_of(checked.data), "errors": checked.errors}
+        advice_lines = (
+            []
+            if table.qualified
+            else [
+                f"Render more scenes (now {n}; try {min(2 * n, MAX_TRAIN_IMAGES)}): each scene adds washers of both "
+                "sides under another light.",
+                *(f"The closest classifier misses a gate: {g}." for g in table.gate_failures()),
+            ]
+        )
+        training = {
+            "table": table.format_table(),
+            "classifier": model.classifier,
+            "model": saved,
+            "advice": advice_lines,
+        }
+        return ctx | {"training": training}
