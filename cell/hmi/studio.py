@@ -31,6 +31,7 @@ from cell.qualify import IMAGE_SUFFIXES
 from cell.recipe import RECIPES_DIR, list_recipes, load_recipe, validate_recipe
 from cell.recipe_form import as_text, check_form, form_of
 from cell.trace import TraceDB
+from cell.trace.db import open_reader
 from vision.errors import VisionInputError
 
 log = structlog.get_logger("cell.hmi")
@@ -138,9 +139,9 @@ class Studio:
 
     def _db(self, *, write: bool = False) -> TraceDB | None:
         path = self.app.db_path
-        if not write and not path.is_file():
-            return None
-        return TraceDB(path, readonly=not write, cell_id=self.app.cell_id)
+        if write:  # the cell's own file (the runner writes it too): short transactions, off the runner's loop
+            return TraceDB(path, cell_id=self.app.cell_id)
+        return open_reader(path, self.app.cell_id) if path.is_file() else None
 
     def _versions(self, name: str | None = None) -> list[release.RecipeVersion]:
         db = self._db()
