@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from hmi_browser import PANEL_PX, available, chromium, login, state_on_page, wait
+from hmi_browser import PANEL_PX, available, chromium, login, state_on_page, studio_dirs, type_into, wait
 from served_cell import served_cell
 
 from adapters.errors import DeviceFault
@@ -277,9 +277,15 @@ def _answer_a_question(op: Operator, cell, where: str, *, dropped: bool) -> None
     wait(op.d, lambda: not c.questions, what="the answer taken")
 
 
-def _template_forms() -> set[str]:
-    """The data-form of every <form> in the templates (each has one)."""
-    text = "".join(p.read_text(encoding="utf-8") for p in sorted(TEMPLATES.glob("*.html")))
+#: The pages of the engineer's Recipes area: their forms are exercised by the engineer's test, the others by the
+#: operator's; login and logout by both.
+STUDIO_TEMPLATES = ("recipes.html", "recipe.html", "recipe_version.html")
+
+
+def _template_forms(names: tuple[str, ...] | None = None) -> set[str]:
+    """The data-form of every <form> in the templates (each has one), or in the templates ``names``."""
+    paths = sorted(TEMPLATES.glob("*.html")) if names is None else [TEMPLATES / n for n in names]
+    text = "".join(p.read_text(encoding="utf-8") for p in paths)
     forms = re.findall(r"<form\b[^>]*>", text)
     named = [re.search(r'data-form="([^"]+)"', f) for f in forms]
     assert all(named), [f for f, n in zip(forms, named, strict=True) if n is None]
@@ -421,7 +427,8 @@ def test_operator_runs_a_shift_from_the_browser_with_every_control(tmp_path, bro
         c_state = c.state
     assert c_state == State.COMPLETE
     # every form of every page was submitted, and every button of each clicked
-    assert {r.split(" ")[0].split("[")[0] for r in op.rendered if not r.startswith("#")} == _template_forms()
+    operator_forms = _template_forms() - _template_forms(STUDIO_TEMPLATES)
+    assert {r.split(" ")[0].split("[")[0] for r in op.rendered if not r.startswith("#")} == operator_forms
     assert op.clicked == op.rendered, (
         f"not exercised: {sorted(op.rendered - op.clicked)}; not rendered: {sorted(op.clicked - op.rendered)}"
     )
@@ -437,3 +444,99 @@ def test_viewer_sees_every_button_disabled(tmp_path, browser):
         assert not any(b.is_enabled() for b in buttons)
         assert {b.get_attribute("title") for b in buttons} == {"viewer: read-only"}
         assert cell.controller.state == State.STOPPED
+
+
+def _error_at(driver, path: str) -> str:
+    return driver.find_element("css selector", f'.field-error[data-for="{path}"]').text
+
+
+@pytest.mark.slow  # ~25 s: a training, two qualifications on the real images, a measurement, five pages
+def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_browser(tmp_path, browser):
+    """ka-21 from ka-20: the form checked as typed (the broken rule at its field); ka-20's tooth count does not
+    qualify on the lab washer's images and cannot be approved (the page says why); the geometry measured on the
+    sample close-up qualifies and is approved; every form of the Recipes area submitted."""
+    from selenium.webdriver.support.select import Select
+
+    from cell.recipe_release import approved_versions
+    from cell.trace import TraceDB
+
+    quick = {"model": {"train_synthetic_images": 6}}
+    hmi = studio_dirs(tmp_path)
+    t0 = time.monotonic()
+    with served_cell(
+        tmp_path, Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
+    ) as cell:
+        eng = Operator(browser, cell)
+        browser.get(eng.base + "login")
+        eng.look()
+        login(browser, eng.base, "engineer", "engineer")
+        eng.clicked.add("login =")
+        assert not browser.find_element("id", "cmd-start").is_enabled()  # an engineer commands nothing
+        eng.open("recipes")
+        _check_touch_layout(eng, ["new-recipe"])
+        assert Select(browser.find_element("id", "new-base")).first_selected_option.text == "ka-20"
+        type_into(browser, "name", "ka-21")
+        eng.click("new-recipe")
+        wait(browser, lambda: "created ka-21 v1 from ka-20" in eng.flash(), what="ka-21 created")
+        eng.look()
+        assert "not yet: ka-21 v1 was never qualified" in browser.find_element("id", "approve-why").text
+
+        # checked as typed: the rule that broke, at its field; nothing written
+        type_into(browser, "geometry.od_mm", "21.5")
+        wait(browser, lambda: "must be (od_mm - root_d_mm) / 2" in _error_at(browser, "geometry.tooth_length_mm"),
+             what="the tooth length rule at its field")  # fmt: skip
+        type_into(browser, "geometry.od_mm", "20.0")
+        wait(browser, lambda: browser.find_element("id", "check-state").text == "every rule holds")
+        assert _error_at(browser, "geometry.tooth_length_mm") == ""
+
+        # ka-20's 21 teeth against the lab washer's 15: no qualification, no approval, and the page says why
+        eng.click("qualify")
+        wait(browser, lambda: "ka-21 v1 does NOT qualify" in eng.flash(), 30, "the failed qualification")
+        assert "A good part was judged a defect" in browser.find_element("id", "advice").text
+        eng.click("approve")
+        wait(browser, lambda: "refused: ka-21 v1 did not qualify" in eng.flash(), what="the refusal")
+        assert "verdict defect (label ok)" in eng.flash()
+
+        # a training on too few rendered scenes: the table, and what to do (the model's path is the CLI's)
+        type_into(browser, "images", "2")
+        train = browser.find_element("id", "train")
+        eng.clicked.add(browser.execute_script(IDENTITY_JS, train))
+        browser.execute_script("arguments[0].click()", train)  # the page loads when the training is done
+        wait(
+            browser,
+            lambda: "no classifier qualifies on 2 rendered scenes" in eng.flash(),
+            120,
+            "the training",
+        )
+        assert "Render more scenes" in browser.find_element("id", "train-advice").text
+
+        # the geometry measured on the sample close-up, accepted as proposed: v2
+        Select(browser.find_element("id", "measure-closeup")).select_by_value("VisionDemo_sw_closeup.png")
+        type_into(browser, "px_per_mm", "29.6")
+        eng.click("measure")
+        wait(browser, lambda: "review it, then save" in eng.flash(), 30, "the proposed geometry")
+        assert browser.find_element("name", "geometry.tooth_count").get_attribute("value") == "15"
+        assert browser.find_element("id", "measured").is_displayed()
+        eng.click("save")
+        wait(browser, lambda: "saved ka-21 v2" in eng.flash(), what="v2 saved")
+        eng.click("qualify")
+        wait(browser, lambda: "ka-21 v2 qualifies" in eng.flash(), 30, "the qualification")
+        eng.click("approve")
+        wait(browser, lambda: "approved ka-21 v2 for production" in eng.flash(), what="the approval")
+        assert "approved by hmi:engineer" in browser.find_element("id", "release").text
+
+        # the failed version stays readable
+        browser.find_element("css selector", 'a[href="/recipes/ka-21/v/1"]').click()
+        wait(browser, lambda: "tooth_count: 21" in browser.find_element("id", "version-yaml").text)
+        assert "failed qualification" in browser.find_element("id", "version-stage").text
+        eng.look()
+        eng.click("logout")
+        wait(browser, lambda: browser.find_elements("id", "login"), what="the login page")
+        with TraceDB(tmp_path / "cell.db", readonly=True, cell_id="sim") as db:
+            (released,) = approved_versions(db, "ka-21")
+    assert released.version == 2 and released.approval.by == "hmi:engineer"
+    assert released.recipe().geometry.tooth_count == 15
+    forms = {r for r in eng.rendered if not r.startswith("#")}  # the dialog's buttons: the operator's test
+    assert {r.split(" ")[0] for r in forms} == _template_forms(STUDIO_TEMPLATES) | {"login", "logout"}
+    assert forms <= eng.clicked, f"not exercised: {sorted(forms - eng.clicked)}"
+    print(f"{len(forms)} controls of the Recipes area exercised in {time.monotonic() - t0:.1f} s")
