@@ -80,6 +80,11 @@ class WasherMotions:
             self.runner.trace.settle_intent("picked")
             self.runner.trace.step(action.part_id, "identify", target.t_seen, target.t_seen)
             self.runner.trace.step(action.part_id, "pick", t0, time.time())
+        # the arm has left the feeder: its next motion is decided now, so it overlaps the move to the rig
+        seen = self.runner.last_feeder[1] if self.runner.last_feeder is not None else None
+        picked_from = seen.counts if seen is not None and seen.image_ref == target.image_ref else None
+        core = self.runner.core
+        self.runner.look.start(core.counts_after_pick(picked_from) if picked_from is not None else None)
 
     def _pick_record(self, target: Target, pose: Pose) -> dict:
         return dict(
@@ -100,7 +105,8 @@ class WasherMotions:
         t0 = time.time()
         await d.robot.move_to(self.runner.poses.inspection)
         await self.check_held()
-        self.runner.look.start()  # the arm is away from the feeder: image it while we inspect and place
+        self.runner.look.start()  # unless started at the depart already
+        self.runner.look.arm_clear()  # the arm is out of the feeder camera's view: the look-ahead may image it
         view: InspectionView | None = None
         last_error = "no washer found in the close-up"
         for attempt in range(self.runner.settings.max_vision_retries + 1):
