@@ -31,7 +31,7 @@ def test_the_growth_is_judged_after_the_warm_up():
     reason="needs node-opcua: node and tests/opcua_client/node_modules (sh scripts/setup.sh)",
 )
 def test_the_soak_command_runs_a_few_parts_and_prints_its_curve():
-    args = [sys.executable, "-m", "cell", "bench", "soak", "--parts", "3", "--sample-s", "0.2"]
+    args = [sys.executable, "-m", "cell", "bench", "soak", "--parts", "5", "--sample-s", "0.2"]
     run = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     lines = run.stdout.splitlines()
@@ -40,6 +40,6 @@ def test_the_soak_command_runs_a_few_parts_and_prints_its_curve():
     assert len(rows) >= 2 and all(len(r) == 3 and 50 < float(r[2]) < 4000 for r in rows), lines
     assert [int(r[1]) for r in rows] == sorted(int(r[1]) for r in rows)  # parts done only grow
     text = run.stdout
-    assert "parts_done: 3" in text and "end_state: Complete" in text
+    assert "parts_done: 5" in text and "end_state: Complete" in text
     assert "'session_up_at_end': True" in text and "'subscription_up_at_end': True" in text
-    assert "growth_pct:" in text and "'login': 'HTTP/1.1 303 See Other'" in text
+    assert "flat:" in text and "'login': 'HTTP/1.1 303 See Other'" in text, text[-1500:]
