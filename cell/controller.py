@@ -33,7 +33,7 @@ import asyncio
 import contextlib
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -154,9 +154,9 @@ class _Timed:
     """Wraps a device so the time spent awaiting its commands is accounted (benchmarks, OEE), and the first
     motion after a restart is announced."""
 
-    def __init__(self, device, stats: Counts, on_motion: Callable[[str, str], None]) -> None:
+    def __init__(self, device, stats: Callable[[], Counts], on_motion: Callable[[str, str], None]) -> None:
         self._device = device
-        self._stats = stats
+        self._stats = stats  # the current lot's counts (a service's next lot has its own)
         self._on_motion = on_motion
         self.name = getattr(device, "name", type(device).__name__)
 
@@ -172,7 +172,7 @@ class _Timed:
             try:
                 return await attr(*args, **kwargs)
             finally:
-                self._stats.device_s += time.perf_counter() - t0
+                self._stats().device_s += time.perf_counter() - t0
 
         return timed
 
@@ -256,6 +256,9 @@ class CellController:
         on_step: Callable[[str, int], None] | None = None,
     ) -> None:
         self.settings = settings
+        # awaited in the runner's task while the unit rests in Idle with no command queued: a service loads
+        # its next order there (begin_lot) and sends Start; None for the one-lot run
+        self.at_idle: Callable[[CellController], Awaitable[None]] | None = None
         # told (step, part number) before every step's action: a simulated cell's fault plan listens
         self.on_step = on_step
         self.trace = trace
@@ -278,7 +281,7 @@ class CellController:
             clear_alarm=self._clear_alarm_id,
             wake=lambda: self._commands.put_nowait((None, None, None)),
         )
-        timed = Devices(*(_Timed(d, self.core.counts, self._on_motion) for d in devices.all()))
+        timed = Devices(*(_Timed(d, lambda: self.core.counts, self._on_motion) for d in devices.all()))
         timed.robot = self.interlocks.guard(timed.robot, "robot")
         timed.feeder = self.interlocks.guard(timed.feeder, "feeder")
         timed.io = self.interlocks.guard(timed.io, "io")
@@ -301,6 +304,7 @@ class CellController:
         self._lookahead: asyncio.Task | None = None
         self._suspend_reason: str | None = None
         self._lot_started = resume
+        self._lot_complete = False  # Completing closed the lot (a served cell rests in Idle after it)
         self._active_alarm: tuple[str, int] | None = None
         self._trace_failed: tuple[TraceWriteFailed, float] | None = None  # a storage fault not yet traced
         self._announce_motion = self.restart_pending
@@ -442,6 +446,8 @@ class CellController:
                 else:
                     if st in exit_states and self._commands.empty():
                         break
+                    if st == State.IDLE and self.at_idle is not None and self._commands.empty():
+                        await self.at_idle(self)
                     await self._wait_command(0.1)  # wake now and then: shutdown() may have been called
         finally:
             await self._cancel_lookahead()
@@ -743,11 +749,40 @@ class CellController:
         await self._finish_in_flight()  # a Complete command may come with a washer in the gripper
         await self.devices.robot.move_to(self.poses.safe)
         self.trace.end_lot(self.settings.lot_id, end_state="complete")
+        self._lot_complete = True
         await self._light(Light.OFF)
+
+    def begin_lot(
+        self,
+        settings: RunSettings,
+        *,
+        vision: VisionStack,
+        strategy: FeederStrategy,
+        recipe_name: str,
+        recipe_digest: str,
+        model_version: str | None,
+        resume: bool = False,
+    ) -> None:
+        """Load the next lot while the unit rests (the ``at_idle`` hook, in the runner's task: no step is in
+        progress): its settings and recipe, and the core's memory anew from the trace's physical state (the
+        pallet, the bin and the gripper carry over from the lot before). Start then opens it."""
+        if self.machine.state not in (State.IDLE, State.STOPPED):
+            raise CommandRefused(self.machine.state, Command.START, "a lot is loaded only at rest (Idle)")
+        memory, counts, _ = load_memory(self.trace, settings)
+        self.settings = settings
+        self.core = Workflow(settings.workflow(), strategy, memory, counts if resume else Counts())
+        self.vision, self.strategy = vision, strategy
+        self.recipe_name, self.recipe_digest, self.model_version = recipe_name, recipe_digest, model_version
+        self._lot_started, self._lot_complete = resume, False
+        self.images.lot_id = settings.lot_id
+        self._log = log.bind(lot=settings.lot_id)
+        self._log.info("cell.lot_loaded", recipe=recipe_name, target=settings.target_parts, resume=resume)
+        if self.on_progress:
+            self.on_progress(self)
 
     def end_lot(self, end_state: str) -> None:
         """Close the lot with the state the unit ended in (any but Complete, which Completing records)."""
-        if self._lot_started and self.machine.state != State.COMPLETE:
+        if self._lot_started and self.machine.state != State.COMPLETE and not self._lot_complete:
             self.trace.end_lot(self.settings.lot_id, end_state=end_state)
 
     # ------------------------------------------------------------------ suspended (starved / blocked)

@@ -58,8 +58,9 @@ async def _edge_node(hub: Hub, session, where: tuple[str, int]):
 
 
 @contextlib.asynccontextmanager
-async def operator_servers(session, listen: Listen = Listen()) -> AsyncIterator[Served]:
-    """Start the enabled servers for ``session`` (a :class:`cell.session.Session`), stop them on exit."""
+async def operator_servers(session, listen: Listen = Listen(), *, orders=None) -> AsyncIterator[Served]:
+    """Start the enabled servers for ``session`` (a :class:`cell.session.Session`), stop them on exit.
+    ``orders``: a served cell's :class:`cell.service.OrderDesk` (the HMI's order form and the MES API)."""
     cfg = session.cfg
     hub = Hub(session.controller, ideal_cycle_s=cfg.hmi.ideal_cycle_s)
     served = Served(hub)
@@ -70,6 +71,7 @@ async def operator_servers(session, listen: Listen = Listen()) -> AsyncIterator[
             from cell.hmi.app import HmiApp
             from cell.hmi.bridge import HubBridge
             from cell.hmi.limits import Bounds
+            from cell.hmi.orders import DeskBridge
             from cell.hmi.server import AsgiServer
 
             bounds = Bounds(
@@ -82,6 +84,7 @@ async def operator_servers(session, listen: Listen = Listen()) -> AsyncIterator[
                 cell_id=cfg.name,
                 session_timeout_s=cfg.hmi.session_timeout_s,
                 bounds=bounds,
+                orders=None if orders is None else DeskBridge(orders, asyncio.get_running_loop()),
             )
             server = AsgiServer(app.asgi, *where)
             await server.start()

@@ -1,6 +1,6 @@
 """The trace schema: one SQLAlchemy Core model for both engines (SQLite on the cell, PostgreSQL on a plant server).
 
-Schema 5 (Alembic revision :data:`HEAD`). Every row carries ``cell_id``, the cell config's ``name``, and every
+Schema 6 (Alembic revision :data:`HEAD`). Every row carries ``cell_id``, the cell config's ``name``, and every
 key starts with it: lot, part, alarm, intent and pallet numbers are the cell's own, so many cells write into one
 database without coordinating. Integer ids (steps, alarms, intents, ...) are given out by the writing cell as
 ``max + 1`` within its cell, which is what lets a cell's local spool and the server agree on them.
@@ -12,16 +12,17 @@ as a number for old programs and for a clear refusal of a DB newer than this pro
 History (migrations in ``cell/migrations``): 1 lots, parts, steps, alarms, states; 2 the physical state (pallets,
 slots, cell state, intents, operator actions); 3 cell ids in every key, sync marks, report indexes; 4 the
 production images kept by the cell's image ring (``images``, :mod:`cell.image_ring`); 5 the controller's lease
-of its cell (``leases``, :mod:`cell.cell_lock`).
+of its cell (``leases``, :mod:`cell.cell_lock`); 6 the production orders of a served cell (``orders``,
+:mod:`cell.orders`).
 """
 
 from __future__ import annotations
 
 import sqlalchemy as sa
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 #: Alembic revision of each schema version (the migrations' revision ids).
-REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004", 5: "0005"}
+REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004", 5: "0005", 6: "0006"}
 HEAD = REVISIONS[SCHEMA_VERSION]
 
 metadata = sa.MetaData(
@@ -281,6 +282,28 @@ leases = sa.Table(
     sa.Column("what", sa.Text, nullable=False),
     sa.Column("t_since", Real, nullable=False),
     sa.Column("t_heartbeat", Real, nullable=False),
+)
+
+#: The production orders of a served cell (schema 6), written by :mod:`cell.orders`: who asked for which lot of
+#: which recipe, and what became of it. Kept in the cell's own file beside the lease (not spooled).
+orders = sa.Table(
+    "orders",
+    metadata,
+    _cell(),
+    sa.Column("order_id", sa.Integer, nullable=False),
+    sa.Column("lot_id", sa.Text, nullable=False),
+    sa.Column("recipe", sa.Text, nullable=False),
+    sa.Column("quantity", sa.Integer, nullable=False),
+    sa.Column("due_t", Real),
+    sa.Column("note", sa.Text, nullable=False, server_default=""),
+    sa.Column("source", sa.Text, nullable=False),
+    sa.Column("state", sa.Text, nullable=False),  # queued | running | complete | refused | cancelled
+    sa.Column("reason", sa.Text),
+    sa.Column("t_created", Real, nullable=False),
+    sa.Column("t_started", Real),
+    sa.Column("t_ended", Real),
+    sa.Column("changeover_s", Real),
+    sa.PrimaryKeyConstraint("cell_id", "order_id"),
 )
 
 #: The tables of schema 3, as migration 0003 rebuilds them (schema 4 only adds ``images``, 5 ``leases``).

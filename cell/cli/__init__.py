@@ -24,6 +24,7 @@ from cell.errors import CellBusy, InputError
 # SQLAlchemy, OpenCV, scikit-learn ...) is loaded only when the group is chosen, so ``cell --help`` starts fast.
 GROUPS: dict[str, str] = {
     "run": "run a production lot",
+    "serve": "run the cell as a service: lots from production orders (HMI, MES API, cell lot start)",
     "lot": "the cell's physical state and lots: status, resume, close, operator actions",
     "report": "production report from the trace DB (per lot, recipe, cell, shift, day; HTML, CSV)",
     "db": "trace DB schema: version, upgrade",

@@ -55,8 +55,11 @@ class HmiApp:
         cell_id: str,
         session_timeout_s: float = 8 * 3600,
         bounds: Bounds | None = None,
+        orders=None,
     ) -> None:
         self.hub = hub
+        # a served cell's cell.hmi.orders.DeskBridge: the Lot page's order form, the MES API
+        self.orders = orders
         self.users = users
         self.db_path = Path(db_path)
         self.cell_id = cell_id  # the history pages read this cell's rows only: the DB may hold other cells'
@@ -70,8 +73,14 @@ class HmiApp:
         )
         self.env.globals.update(PAGES=PAGES, Command=Command, UnitMode=UnitMode, ACTIONS=physical.ACTIONS)
         self.env.filters["clock"] = lambda t: time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+        extra = []
+        if orders is not None:
+            from cell.hmi.orders import OrderRoutes
+
+            extra = OrderRoutes(self, orders).routes()
         self.app = Starlette(
             routes=[
+                *extra,
                 Route("/login", self.login_page, methods=["GET"]),
                 Route("/login", self.login, methods=["POST"]),
                 Route("/logout", self.logout, methods=["POST"]),
@@ -215,6 +224,8 @@ class HmiApp:
             ctx["alarms"] = await asyncio.to_thread(self._alarm_history)
         elif page == "lot":
             ctx.update(await asyncio.to_thread(self._lot_report))
+            if self.orders is not None:
+                ctx["orders"] = await asyncio.to_thread(self.orders.listing)
         return self._html(f"{page}.html", **ctx)
 
     async def part_page(self, request: Request) -> Response:

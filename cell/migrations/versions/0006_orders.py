@@ -1,0 +1,22 @@
+"""Schema 6: the production orders of a served cell (table ``orders``); nothing else changes.
+
+Revision ID: 0006
+"""
+
+from alembic import op
+
+from cell.trace_schema import orders
+
+revision = "0006"
+down_revision = "0005"
+branch_labels = None
+depends_on = None
+
+
+def upgrade() -> None:
+    orders.create(op.get_bind())
+    op.execute("UPDATE meta SET value='6' WHERE key='schema_version'")
+
+
+def downgrade() -> None:
+    raise NotImplementedError("the trace is only migrated forward")

@@ -1,0 +1,236 @@
+"""Production orders of a served cell: what an order is, the checks it passes before it is queued, and the order
+book (table ``orders`` of the cell's trace file) every source writes through.
+
+An order is (lot id, recipe, quantity, optional due time, operator note) and names its source (``hmi:USER``,
+``mes:USER``, ``opcua:USER``, ``cli``). The book is the queue: orders are started first in, first out; each one's
+state and the reason of a refusal are kept, so a restarted service finds the order it was running and the ones
+still queued. Only the runner's loop touches the book (the web servers reach it through their bridge).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import sqlalchemy as sa
+import structlog
+
+from cell.trace_schema import orders as orders_table
+
+log = structlog.get_logger("cell.orders")
+
+#: What becomes of an order: state -> the states it may go to next.
+ORDER_STATES: dict[str, frozenset[str]] = {
+    "queued": frozenset({"running", "refused", "cancelled"}),
+    "running": frozenset({"complete", "refused", "cancelled"}),
+    "complete": frozenset(),
+    "refused": frozenset(),
+    "cancelled": frozenset(),
+}
+OPEN_STATES = frozenset({"queued", "running"})
+LOT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")  # as `cell run --lot` takes it
+MAX_QUANTITY = 100_000
+MAX_NOTE_CHARS = 500
+
+
+class OrderRefused(ValueError):
+    """An order that is not taken: ``field`` names what was wrong, ``reason`` says why (one line)."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class OrderRequest:
+    """What a source asks for, before the checks."""
+
+    lot_id: str
+    recipe: str
+    quantity: int
+    source: str
+    due_t: float | None = None  # epoch seconds
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class Order:
+    order_id: int
+    lot_id: str
+    recipe: str
+    quantity: int
+    due_t: float | None
+    note: str
+    source: str
+    state: str
+    reason: str | None
+    t_created: float
+    t_started: float | None = None
+    t_ended: float | None = None
+    changeover_s: float | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def check_request(
+    raw: dict, source: str, *, recipes: Iterable[str], lots_taken: Callable[[str], bool]
+) -> OrderRequest:
+    """An order request from a form or a JSON body (``raw``), checked; raises :class:`OrderRefused` naming the
+    field. ``recipes``: the recipes this cell may run; ``lots_taken(lot)``: whether a lot id is already used."""
+    lot = str(raw.get("lot_id") or "").strip()
+    if not LOT_ID.match(lot):
+        raise OrderRefused("lot_id", f"{lot!r} is not a lot id (letters, digits, . _ -; at most 64)")
+    if lots_taken(lot):
+        raise OrderRefused("lot_id", f"{lot} is already a lot or an order of this cell")
+    recipe = str(raw.get("recipe") or "").strip()
+    allowed = sorted(recipes)
+    if recipe not in allowed:
+        raise OrderRefused(
+            "recipe", f"{recipe!r} is not a qualified recipe of this cell ({', '.join(allowed)})"
+        )
+    try:
+        quantity = int(str(raw.get("quantity", "")).strip())
+    except ValueError:
+        raise OrderRefused("quantity", f"{raw.get('quantity')!r} is not a whole number") from None
+    if not 1 <= quantity <= MAX_QUANTITY:
+        raise OrderRefused("quantity", f"{quantity} is not in 1..{MAX_QUANTITY}")
+    due = raw.get("due_t")
+    due_t = None
+    if due not in (None, ""):
+        try:
+            due_t = float(due)
+        except (TypeError, ValueError):
+            raise OrderRefused("due_t", f"{due!r} is not a time (epoch seconds)") from None
+    note = str(raw.get("note") or "")
+    if len(note) > MAX_NOTE_CHARS:
+        raise OrderRefused("note", f"longer than {MAX_NOTE_CHARS} characters")
+    return OrderRequest(lot, recipe, quantity, source, due_t, note)
+
+
+def running_lot(local_trace: Path, cell_id: str) -> Order | None:
+    """The order a previous service left running (read before anything opens the trace for writing), or None."""
+    from cell.trace_engine import make_engine, parse_target
+
+    if not Path(local_trace).is_file():
+        return None
+    engine = make_engine(parse_target(local_trace), readonly=True)
+    try:
+        with engine.connect() as conn, conn.begin():
+            if not sa.inspect(conn).has_table("orders"):
+                return None
+            t = orders_table
+            row = (
+                conn.execute(sa.select(t).where(t.c.cell_id == cell_id, t.c.state == "running"))
+                .mappings()
+                .first()
+            )
+    finally:
+        engine.dispose()
+    return Order(**{k: v for k, v in row.items() if k != "cell_id"}) if row is not None else None
+
+
+class OrderBook:
+    """The orders of one cell in its trace file (migrated to schema 6 by the trace writer that opened it)."""
+
+    def __init__(self, local_trace: Path, cell_id: str) -> None:
+        from cell.trace_engine import make_engine, parse_target
+
+        self.cell_id = cell_id
+        self._engine = make_engine(parse_target(local_trace))
+        self._conn = self._engine.connect()
+
+    def close(self) -> None:
+        self._conn.close()
+        self._engine.dispose()
+
+    def _rows(self, where=None, *, order_by=None, limit: int | None = None) -> list[Order]:
+        t = orders_table
+        q = sa.select(t).where(t.c.cell_id == self.cell_id)
+        if where is not None:
+            q = q.where(where)
+        q = q.order_by(order_by if order_by is not None else t.c.order_id)
+        if limit is not None:
+            q = q.limit(limit)
+        with self._conn.begin():
+            rows = self._conn.execute(q).mappings().all()
+        return [Order(**{k: v for k, v in r.items() if k != "cell_id"}) for r in rows]
+
+    def get(self, order_id: int) -> Order:
+        found = self._rows(orders_table.c.order_id == order_id)
+        if not found:
+            raise KeyError(order_id)
+        return found[0]
+
+    def has_lot(self, lot_id: str) -> bool:
+        return bool(self._rows(orders_table.c.lot_id == lot_id))
+
+    def open_orders(self) -> list[Order]:
+        """Running first, then the queue in the order it will be started."""
+        rows = self._rows(orders_table.c.state.in_(OPEN_STATES))
+        return sorted(rows, key=lambda o: (o.state != "running", o.order_id))
+
+    def queued(self) -> list[Order]:
+        return [o for o in self.open_orders() if o.state == "queued"]
+
+    def running(self) -> Order | None:
+        return next((o for o in self.open_orders() if o.state == "running"), None)
+
+    def recent(self, n: int = 20) -> list[Order]:
+        """The last ``n`` orders that ended (complete, refused, cancelled), newest first."""
+        t = orders_table
+        return self._rows(~t.c.state.in_(OPEN_STATES), order_by=t.c.order_id.desc(), limit=n)
+
+    def add(self, req: OrderRequest) -> Order:
+        t = orders_table
+        with self._conn.begin():
+            top = self._conn.execute(
+                sa.select(sa.func.max(t.c.order_id)).where(t.c.cell_id == self.cell_id)
+            ).scalar()
+            order_id = (top or 0) + 1
+            self._conn.execute(
+                sa.insert(t).values(
+                    cell_id=self.cell_id,
+                    order_id=order_id,
+                    lot_id=req.lot_id,
+                    recipe=req.recipe,
+                    quantity=req.quantity,
+                    due_t=req.due_t,
+                    note=req.note,
+                    source=req.source,
+                    state="queued",
+                    t_created=time.time(),
+                )
+            )
+        log.info("order.queued", order=order_id, lot=req.lot_id, recipe=req.recipe, source=req.source)
+        return self.get(order_id)
+
+    def move_fields(self, order_id: int, **fields) -> None:
+        """Record an order's times (``changeover_s``, ...) without changing its state."""
+        t = orders_table
+        with self._conn.begin():
+            self._conn.execute(
+                sa.update(t).where(t.c.cell_id == self.cell_id, t.c.order_id == order_id).values(**fields)
+            )
+
+    def move(self, order_id: int, state: str, *, reason: str | None = None, **fields) -> Order:
+        """Move an order to ``state`` (as :data:`ORDER_STATES` allows), with its times or a reason."""
+        old = self.get(order_id)
+        if state not in ORDER_STATES[old.state]:
+            raise ValueError(f"order {order_id} is {old.state}: it cannot become {state}")
+        values = dict(state=state, **fields)
+        if reason is not None:
+            values["reason"] = reason
+        if state in ("complete", "refused", "cancelled") and "t_ended" not in values:
+            values["t_ended"] = time.time()
+        t = orders_table
+        with self._conn.begin():
+            self._conn.execute(
+                sa.update(t).where(t.c.cell_id == self.cell_id, t.c.order_id == order_id).values(**values)
+            )
+        log.info("order.moved", order=order_id, lot=old.lot_id, state=state, reason=reason)
+        return self.get(order_id)

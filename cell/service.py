@@ -1,0 +1,358 @@
+"""`cell serve`: one long-running controller for one cell, taking its lots from the order book.
+
+The runner, the PackML unit, the interlock monitor and the servers (HMI, OPC UA, Modbus, MQTT) are those of
+``cell run``, started once and kept across lots. Between lots the unit goes Complete -> Resetting -> Idle, and
+in Idle the runner's ``at_idle`` hook (this module's :meth:`CellService.at_idle`) loads the next queued order
+(its recipe, plan and model; a changeover to another recipe first asks for a pallet exchange where the pallet
+layout differs or the pallet is not empty) and sends Start. After a (re)start nothing moves before the
+operator's Reset; a restart finds the order it was running in the book and resumes its lot after that Reset.
+
+What the service does at each point is :data:`IDLE_RULES`, a table you can print.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import structlog
+
+from cell.errors import InputError
+from cell.orders import Order, OrderBook, OrderRefused, OrderRequest, check_request
+from cell.packml import Command, CommandRefused, State
+
+log = structlog.get_logger("cell.service")
+
+#: What the service does when the unit rests in Idle, first matching row wins.
+IDLE_RULES: tuple[tuple[str, str], ...] = (
+    ("a changeover waits for the operator's pallet exchange", "wait (alarm CHANGEOVER_PALLET shown)"),
+    (
+        "an order's lot was interrupted by a restart",
+        "Start: the lot resumes (the operator's Reset came first)",
+    ),
+    ("an order's lot was stopped or aborted", "wait for the operator's Start (it resumes the lot)"),
+    ("an order is queued", "load it (recipe, plan, model; changeover), then Start"),
+    ("nothing is queued", "wait"),
+)
+
+
+@dataclass(frozen=True)
+class LotRecipe:
+    """What a lot of one recipe runs with on this cell (loaded once per recipe)."""
+
+    plan: object  # cell.plan.RecipePlan
+    vision: object  # cell.vision_stack.VisionStack
+    model_version: str | None
+
+
+@dataclass(frozen=True)
+class Changeover:
+    """Why the next lot needs the operator before it starts (empty: it does not)."""
+
+    from_recipe: str | None
+    to_recipe: str
+    pallet_exchange: str | None  # why a pallet exchange is needed, or None
+
+    @property
+    def needed(self) -> bool:
+        return self.from_recipe is not None and self.from_recipe != self.to_recipe
+
+
+def plan_changeover(
+    from_recipe: str | None,
+    to_recipe: str,
+    *,
+    layout_from,
+    layout_to,
+    pallet_parts: int,
+    pallet_uncertain: int,
+) -> Changeover:
+    """The changeover decision: a lot of another recipe on a pallet of another layout (rows, cols, pitch), or
+    on a pallet that is not empty, needs a pallet exchange first. Same recipe: the lot goes on where the last
+    one left the pallet."""
+    if from_recipe is None or from_recipe == to_recipe:
+        return Changeover(from_recipe, to_recipe, None)
+    why = None
+    if layout_from != layout_to and (pallet_parts or pallet_uncertain):
+        why = f"the pallet layout of {to_recipe} differs from {from_recipe}'s and the pallet holds parts"
+    elif pallet_parts or pallet_uncertain:
+        why = f"the pallet holds {pallet_parts} parts of {from_recipe}"
+    return Changeover(from_recipe, to_recipe, why)
+
+
+def _layout(plan) -> tuple:
+    return (plan.pallet_rows, plan.pallet_cols, plan.pallet_pitch_x_mm, plan.pallet_pitch_y_mm)
+
+
+@dataclass
+class OrderDesk:
+    """The order book as the sources see it (in the runner's loop): submit, list, the recipes allowed."""
+
+    book: OrderBook
+    recipes: tuple[str, ...]  # qualified for this cell
+    lot_exists: object  # callable lot_id -> bool (the trace's lots)
+    on_change: list = field(default_factory=list)
+
+    def submit(self, raw: dict, source: str) -> Order:
+        """Queue an order (raises :class:`OrderRefused` naming the field)."""
+        req: OrderRequest = check_request(
+            raw,
+            source,
+            recipes=self.recipes,
+            lots_taken=lambda lot: self.book.has_lot(lot) or self.lot_exists(lot),
+        )
+        order = self.book.add(req)
+        for fn in self.on_change:
+            fn()
+        return order
+
+    def listing(self) -> dict:
+        return {
+            "running": _d(self.book.running()),
+            "queue": [o.to_dict() for o in self.book.queued()],
+            "recent": [o.to_dict() for o in self.book.recent(10)],
+            "recipes": list(self.recipes),
+        }
+
+
+def _d(o: Order | None) -> dict | None:
+    return o.to_dict() if o is not None else None
+
+
+class CellService:
+    """The hook and the bookkeeping between the runner and the order book (in the runner's loop)."""
+
+    def __init__(
+        self, session, book: OrderBook, *, cfg_path: Path, recipes: tuple[str, ...], resumed: Order | None
+    ):
+        self.session = session
+        self.cfg = session.cfg
+        self.cfg_path = cfg_path
+        self.book = book
+        self.calibration = None
+        self._recipes: dict[str, LotRecipe] = {
+            session.recipe.name: LotRecipe(
+                session.plan, session.controller.vision, session.controller.model_version
+            )
+        }
+        self.current: Order | None = resumed
+        self._resume_on_idle = resumed is not None
+        self._changeover: tuple[Order, float, int] | None = (
+            None  # (order, t0, pallet id) waiting for a pallet
+        )
+        self.hub = None  # set once the servers run: its lifetime counts follow the lot
+        self.desk = OrderDesk(book, recipes, self._lot_exists)
+        self.lots_done: list[str] = []
+        c = session.controller
+        c.at_idle = self.at_idle
+        c.machine.add_listener(self._on_state)
+
+    def _lot_exists(self, lot: str) -> bool:
+        return any(x.lot_id == lot for x in self.session.trace.lots())
+
+    # ------------------------------------------------------------------ the runner's hooks
+    def _on_state(self, _old: State, new: State, _t: float, _duration_s: float) -> None:
+        c = self.session.controller
+        if new == State.COMPLETE and self.current is not None:
+            order = self.book.move(self.current.order_id, "complete")
+            self.lots_done.append(order.lot_id)
+            log.info("service.lot_complete", order=order.order_id, lot=order.lot_id)
+            self.current = None
+            # the next lot starts from Idle: Complete -> Resetting -> Idle
+            c.send(Command.RESET, source="service").add_done_callback(
+                lambda f: f.cancelled() or f.exception()
+            )
+
+    async def at_idle(self, c) -> None:
+        """The unit rests in Idle with no command queued: :data:`IDLE_RULES`."""
+        if self._changeover is not None:
+            order, t0, pallet_id = self._changeover
+            if c.pallet.pallet_id == pallet_id:
+                return  # the operator has not exchanged the pallet yet
+            self._changeover = None
+            c._clear_alarm()
+            self._start(c, order, changeover_s=time.time() - t0)
+            return
+        if self.current is not None:
+            if self._resume_on_idle:
+                self._resume_on_idle = False
+                self._send(c, Command.START)
+            return
+        queued = self.book.queued()
+        if not queued:
+            return
+        order = queued[0]
+        t0 = time.time()
+        previous = c.recipe_name if c.lot_started else self._last_recipe()
+        try:
+            lot = await self._lot_recipe(order.recipe)
+        except (InputError, OSError, ValueError) as exc:
+            self.book.move(order.order_id, "refused", reason=f"recipe {order.recipe}: {exc}")
+            self._changed()
+            return
+        old_plan = self._recipes.get(c.recipe_name)
+        co = plan_changeover(
+            previous,
+            order.recipe,
+            layout_from=_layout(old_plan.plan) if old_plan else None,
+            layout_to=_layout(lot.plan),
+            pallet_parts=len(c.pallet.occupied),
+            pallet_uncertain=len(c.pallet.uncertain),
+        )
+        self._load(c, order, lot)
+        if co.pallet_exchange is not None:
+            self._changeover = (order, t0, c.pallet.pallet_id)
+            c._alarm(
+                "CHANGEOVER_PALLET",
+                "warning",
+                f"changeover to {order.recipe}: {co.pallet_exchange}; exchange the pallet",
+            )
+            self.book.move(order.order_id, "running", t_started=time.time())
+            self.current = self.book.get(order.order_id)
+            return
+        self.book.move(order.order_id, "running", t_started=time.time())
+        self.current = self.book.get(order.order_id)
+        self._start(c, self.current, changeover_s=time.time() - t0 if co.needed else None)
+
+    def _last_recipe(self) -> str | None:
+        done = self.book.recent(1)
+        return done[0].recipe if done else None
+
+    def _load(self, c, order: Order, lot: LotRecipe) -> None:
+        from cell.assemble import run_settings
+
+        settings = run_settings(lot.plan, order.lot_id, order.quantity)
+        settings = type(settings)(**{**settings.__dict__, "lookahead": c.settings.lookahead})
+        c.begin_lot(
+            settings,
+            vision=lot.vision,
+            strategy=lot.plan.feeder_strategy(),
+            recipe_name=lot.plan.recipe_name,
+            recipe_digest=lot.plan.recipe_digest,
+            model_version=lot.model_version,
+        )
+        self.session.lot_id, self.session.plan = order.lot_id, lot.plan
+        if self.hub is not None:
+            self.hub.acc_base = c.trace.part_counts(exclude_lot=order.lot_id)
+
+    def _start(self, c, order: Order, *, changeover_s: float | None) -> None:
+        if changeover_s is not None:
+            self.book.move_fields(order.order_id, changeover_s=changeover_s)
+            log.info("service.changeover", order=order.order_id, seconds=round(changeover_s, 3))
+        self.current = self.book.get(order.order_id)
+        self._send(c, Command.START)
+        self._changed()
+
+    def _send(self, c, cmd: Command) -> None:
+        def done(f: asyncio.Future) -> None:
+            if not f.cancelled() and isinstance(f.exception(), CommandRefused):
+                log.warning("service.command_refused", command=cmd.label, reason=f.exception().reason)
+
+        c.send(cmd, source="service").add_done_callback(done)
+
+    def _changed(self) -> None:
+        for fn in self.desk.on_change:
+            fn()
+
+    async def _lot_recipe(self, name: str) -> LotRecipe:
+        """The plan, vision stack and model of recipe ``name`` on this cell (loaded off the runner's loop)."""
+        if name in self._recipes:
+            return self._recipes[name]
+        lot = await asyncio.to_thread(self._build_lot_recipe, name)
+        self._recipes[name] = lot
+        return lot
+
+    def _build_lot_recipe(self, name: str) -> LotRecipe:
+        from cell.assemble import load_calibration
+        from cell.model_store import obtain_model
+        from cell.plan import plan_for_cell
+        from cell.recipe import load_recipe
+        from cell.vision_stack import VisionStack
+
+        calibration = load_calibration(self.cfg, self.cfg_path)
+        plan = plan_for_cell(load_recipe(name), self.cfg, calibration)
+        model, version = obtain_model(self.cfg, self.cfg_path, plan, calibration)
+        return LotRecipe(plan, VisionStack(plan, model, calibration), version)
+
+
+def qualified_recipes(cfg, cfg_path: Path) -> tuple[str, ...]:
+    """The shipped recipes that load, validate and compile for this cell (until recipes carry an approval)."""
+    from cell.assemble import load_calibration
+    from cell.plan import plan_for_cell
+    from cell.recipe import list_recipes, load_recipe
+
+    calibration = load_calibration(cfg, cfg_path)
+    good = []
+    for name in list_recipes():
+        try:
+            plan_for_cell(load_recipe(name), cfg, calibration)
+        except Exception as exc:  # noqa: BLE001 - any failure means: not qualified here, with the reason logged
+            log.warning("service.recipe_not_qualified", recipe=name, reason=str(exc))
+            continue
+        good.append(name)
+    return tuple(good)
+
+
+__all__ = ["IDLE_RULES", "CellService", "Changeover", "OrderDesk", "OrderRefused", "plan_changeover"]
+
+
+def open_service(
+    cfg, cfg_path: Path, where, *, recipe_name: str, time_scale=None, seed=None, hopper_parts=None
+):
+    """After the hold and the restart checks: the session (the order the last service left running, resumed, or
+    a standby lot that stays unopened until an order or a found washer needs it) and its service."""
+    from cell.orders import running_lot
+    from cell.recipe import load_recipe
+    from cell.session import open_session
+
+    resumed = running_lot(where.local_path, cfg.name)
+    known = set()
+    if where.exists():
+        with where.open() as db:
+            known = {x.lot_id: x.end_state for x in db.lots()}
+    resume = resumed is not None and resumed.lot_id in known
+    lot = resumed.lot_id if resumed is not None else time.strftime("STANDBY-%Y%m%d-%H%M%S")
+    recipe = load_recipe(resumed.recipe if resumed is not None else recipe_name)
+    session = open_session(
+        cfg,
+        cfg_path,
+        recipe,
+        db_path=where.db,
+        lot_id=lot,
+        parts=resumed.quantity if resumed is not None else 1,
+        seed=seed,
+        hopper_parts=hopper_parts,
+        time_scale=time_scale,
+        resume=resume,
+    )
+    book = OrderBook(where.local_path, cfg.name)
+    service = CellService(
+        session, book, cfg_path=cfg_path, recipes=qualified_recipes(cfg, cfg_path), resumed=resumed
+    )
+    return session, service
+
+
+async def serve(session, service: CellService, stopper, listen) -> State:
+    """Run the servers and the runner until a signal's Stop path has ended (or ``shutdown()``)."""
+    from cell.servers import operator_servers
+
+    c = session.controller
+    async with operator_servers(session, listen, orders=service.desk) as served:
+        service.urls = served.urls
+        service.hub = served.hub
+        service.desk.on_change.append(served.hub.changed)
+        for name, url in served.urls.items():
+            log.info("service.serving", server=name, url=url)
+        if stopper is not None:  # signals: the main thread's loop only (`cell serve`)
+            stopper.install(asyncio.get_running_loop())
+            previous = c.on_progress
+
+            def tick(ctl) -> None:
+                if previous is not None:
+                    previous(ctl)
+                stopper.watch()
+
+            c.on_progress = tick
+        return await session.run(exit_states=frozenset(), autostart=False)

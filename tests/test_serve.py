@@ -1,0 +1,135 @@
+"""`cell serve`: production orders (the checks, the book in the trace file), the changeover decision, and a served
+cell that runs lot after lot from orders given over its MES API, the twin agreeing with the trace after each."""
+
+from __future__ import annotations
+
+import base64
+import json
+import urllib.error
+import urllib.request
+
+import pytest
+from served_service import served_service
+from test_restart import assert_twin_equals_db
+
+from cell.orders import OrderBook, OrderRefused, check_request
+from cell.packml import Command, State
+from cell.servers import Listen
+from cell.service import IDLE_RULES, plan_changeover
+from cell.trace import TraceDB
+
+RECIPES = ("ka-20", "ka-26")
+
+
+def _check(raw: dict, taken=()):
+    return check_request(raw, "test", recipes=RECIPES, lots_taken=lambda lot: lot in taken)
+
+
+@pytest.mark.parametrize(
+    "raw, field",
+    [
+        ({"lot_id": "", "recipe": "ka-20", "quantity": 5}, "lot_id"),
+        ({"lot_id": "A B", "recipe": "ka-20", "quantity": 5}, "lot_id"),
+        ({"lot_id": "L1", "recipe": "ka-20", "quantity": 5}, "lot_id"),  # taken
+        ({"lot_id": "L2", "recipe": "ka-99", "quantity": 5}, "recipe"),
+        ({"lot_id": "L2", "recipe": "ka-20", "quantity": "five"}, "quantity"),
+        ({"lot_id": "L2", "recipe": "ka-20", "quantity": 0}, "quantity"),
+        ({"lot_id": "L2", "recipe": "ka-20", "quantity": 5, "due_t": "soon"}, "due_t"),
+    ],
+)
+def test_a_bad_order_is_refused_naming_the_field(raw, field):
+    with pytest.raises(OrderRefused) as exc:
+        _check(raw, taken=("L1",))
+    assert exc.value.field == field and str(exc.value).startswith(f"{field}: ")
+
+
+def test_the_order_book_keeps_the_queue_in_the_trace_file(tmp_path):
+    db = tmp_path / "cell.db"
+    TraceDB(db, cell_id="c").close()  # a new trace file is made at the schema with the orders table
+    book = OrderBook(db, "c")
+    a = book.add(_check({"lot_id": "A", "recipe": "ka-20", "quantity": 3}))
+    b = book.add(_check({"lot_id": "B", "recipe": "ka-26", "quantity": 4, "note": "rush"}))
+    assert [o.lot_id for o in book.queued()] == ["A", "B"] and book.has_lot("B")
+    book.move(a.order_id, "running", t_started=1.0)
+    with pytest.raises(ValueError, match="cannot become queued"):
+        book.move(a.order_id, "queued")
+    assert book.running().lot_id == "A" and [o.lot_id for o in book.open_orders()] == ["A", "B"]
+    book.move(a.order_id, "complete")
+    assert [o.lot_id for o in book.recent()] == ["A"] and book.get(b.order_id).note == "rush"
+    book.close()
+
+
+def test_a_changeover_asks_for_a_pallet_exchange_only_where_needed():
+    lay20, lay26 = (5, 8, 25.0, 25.0), (5, 8, 32.0, 32.0)
+    same = plan_changeover(
+        "ka-20", "ka-20", layout_from=lay20, layout_to=lay20, pallet_parts=7, pallet_uncertain=0
+    )
+    assert not same.needed and same.pallet_exchange is None
+    empty = plan_changeover(
+        "ka-20", "ka-26", layout_from=lay20, layout_to=lay26, pallet_parts=0, pallet_uncertain=0
+    )
+    assert empty.needed and empty.pallet_exchange is None
+    part = plan_changeover(
+        "ka-20", "ka-26", layout_from=lay20, layout_to=lay26, pallet_parts=3, pallet_uncertain=0
+    )
+    assert "layout" in part.pallet_exchange
+    assert len(IDLE_RULES) == 5
+
+
+def _api(url: str, body=None, *, user="operator", password="operator"):
+    req = urllib.request.Request(url, data=None if body is None else json.dumps(body).encode())
+    req.add_header("Authorization", "Basic " + base64.b64encode(f"{user}:{password}".encode()).decode())
+    req.add_header("Content-Type", "application/json")
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
+
+
+@pytest.mark.slow  # two lots through the in-process cell: a few seconds
+def test_two_orders_from_the_mes_api_run_one_after_the_other(tmp_path):
+    quick = {"model": {"train_synthetic_images": 6}}  # the service is under test, not the classifier
+    with served_service(tmp_path, Listen(hmi="127.0.0.1:0"), sections=quick) as (cell, service):
+        base = cell.urls["hmi"]
+        c = cell.controller
+        schema = json.loads(urllib.request.urlopen(base + "api/openapi.json", timeout=10).read())
+        post = schema["paths"]["/api/orders"]["post"]
+        assert post["operationId"] == "createOrder"
+        recipe = "ka-real"  # the standby lot's recipe: its model is loaded already
+        assert recipe in schema["components"]["schemas"]["OrderIn"]["properties"]["recipe"]["enum"]
+        assert _api(base + "api/orders", {"lot_id": "A", "recipe": recipe, "quantity": 6})[0] == 201
+        assert (
+            _api(base + "api/orders", {"lot_id": "A", "recipe": recipe, "quantity": 6})[1]["field"]
+            == "lot_id"
+        )
+        assert (
+            _api(base + "api/orders", {"lot_id": "X", "recipe": recipe, "quantity": 1}, password="no")[0]
+            == 401
+        )
+        assert _api(base + "api/orders", {"lot_id": "X", "recipe": recipe, "quantity": 1}, user="viewer",
+                    password="viewer")[0] == 403  # fmt: skip
+        assert (
+            _api(base + "api/orders", {"lot_id": "B", "recipe": recipe, "quantity": 4, "note": "n"})[0] == 201
+        )
+        # nothing moves before the operator's Reset
+        assert c.state == State.STOPPED and c.stats.parts_done == 0
+        cell.call(lambda: c.send(Command.RESET, source="test"))
+        cell.wait_for(lambda: len(service.lots_done) == 1, 60, "lot A complete")
+        cell.wait_for(lambda: c.state in (State.IDLE, State.EXECUTE), 20, "the next lot")
+        books = cell.call(lambda: assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db"))
+        assert books["pallet"] + books["reject_bin"] == 6
+        cell.wait_for(lambda: len(service.lots_done) == 2, 60, "lot B complete")
+        cell.wait_state(State.IDLE)
+        status, listing = _api(base + "api/orders")
+        assert status == 200 and [o["state"] for o in listing["recent"]] == ["complete", "complete"]
+        assert {o["source"] for o in listing["recent"]} == {"mes:operator"}
+        health = json.loads(urllib.request.urlopen(base + "health", timeout=10).read())
+        assert health == {"ok": True, "state": "Idle", "lot_id": "B"}
+        cell.call(lambda: c.trace.flush())
+        assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db")
+    with TraceDB(tmp_path / "cell.db", readonly=True) as db:
+        lots = {x.lot_id: x for x in db.lots()}
+        assert lots["A"].end_state == lots["B"].end_state == "complete"
+        assert lots["B"].target_parts == 4
+        assert sum(1 for p in db.parts("B") if p.status == "done") == 4
