@@ -18,7 +18,7 @@ from pathlib import Path
 import sqlalchemy as sa
 import structlog
 
-from cell.trace_schema import orders as orders_table
+from cell.trace.schema import orders as orders_table
 
 log = structlog.get_logger("cell.orders")
 
@@ -114,7 +114,7 @@ def check_request(
 
 def running_lot(local_trace: Path, cell_id: str) -> Order | None:
     """The order a previous service left running (read before anything opens the trace for writing), or None."""
-    from cell.trace_engine import make_engine, parse_target
+    from cell.trace.engine import make_engine, parse_target
 
     if not Path(local_trace).is_file():
         return None
@@ -138,7 +138,7 @@ class OrderBook:
     """The orders of one cell in its trace file (migrated to schema 6 by the trace writer that opened it)."""
 
     def __init__(self, local_trace: Path, cell_id: str) -> None:
-        from cell.trace_engine import make_engine, parse_target
+        from cell.trace.engine import make_engine, parse_target
 
         self.cell_id = cell_id
         self._engine = make_engine(parse_target(local_trace))

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from served_cell import ServedCell
 
-from cell.cell_trace import resolve
+from cell.trace import resolve
 from cell.config import load_config
 from cell.servers import Listen
 from cell.service import open_service, serve

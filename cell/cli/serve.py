@@ -44,13 +44,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from cell.cell_lock import hold_cell
-    from cell.cell_trace import resolve
+    from cell.trace import resolve
     from cell.cli.run import EXIT_NEEDS_RESET, check_restart, server_overrides
     from cell.config import load_config
     from cell.logs import check_log_path, configure_logging, lot_log_path
     from cell.orders import running_lot
     from cell.service import open_service, serve
-    from cell.trace_mark import refuse_lost
+    from cell.trace.mark import refuse_lost
 
     listen = server_overrides(args)
     cfg, cfg_path = load_config(args.config)

@@ -5,7 +5,7 @@ Revision ID: 0006
 
 from alembic import op
 
-from cell.trace_schema import orders
+from cell.trace.schema import orders
 
 revision = "0006"
 down_revision = "0005"
