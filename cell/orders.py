@@ -9,7 +9,6 @@ still queued. Only the runner's loop touches the book (the web servers reach it 
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
@@ -18,6 +17,7 @@ from pathlib import Path
 import sqlalchemy as sa
 import structlog
 
+from cell.cli.argtypes import LOT_ID_PATTERN
 from cell.trace.schema import orders as orders_table
 
 log = structlog.get_logger("cell.orders")
@@ -31,7 +31,7 @@ ORDER_STATES: dict[str, frozenset[str]] = {
     "cancelled": frozenset(),
 }
 OPEN_STATES = frozenset({"queued", "running"})
-LOT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")  # as `cell run --lot` takes it
+LOT_ID = LOT_ID_PATTERN  # as `cell run --lot` takes it
 MAX_QUANTITY = 100_000
 MAX_NOTE_CHARS = 500
 
@@ -83,7 +83,7 @@ def check_request(
     """An order request from a form or a JSON body (``raw``), checked; raises :class:`OrderRefused` naming the
     field. ``recipes``: the recipes this cell may run; ``lots_taken(lot)``: whether a lot id is already used."""
     lot = str(raw.get("lot_id") or "").strip()
-    if not LOT_ID.match(lot):
+    if not LOT_ID.fullmatch(lot) or ".." in lot:
         raise OrderRefused("lot_id", f"{lot!r} is not a lot id (letters, digits, . _ -; at most 64)")
     if lots_taken(lot):
         raise OrderRefused("lot_id", f"{lot} is already a lot or an order of this cell")

@@ -13,15 +13,17 @@ What the service does at each point is :data:`IDLE_RULES`, a table you can print
 from __future__ import annotations
 
 import asyncio
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import structlog
 
+from cell.core.packml import Command, CommandRefused, State
 from cell.errors import InputError
 from cell.orders import Order, OrderBook, OrderRefused, OrderRequest, check_request
-from cell.packml import Command, CommandRefused, State
 
 log = structlog.get_logger("cell.service")
 
@@ -334,13 +336,18 @@ def open_service(
     return session, service
 
 
-async def serve(session, service: CellService, stopper, listen) -> State:
-    """Run the servers and the runner until a signal's Stop path has ended (or ``shutdown()``)."""
+async def serve(session, service: CellService, stopper, listen, *, console: bool = False) -> State:
+    """Run the servers and the runner until a signal's Stop path has ended (or ``shutdown()``). ``console``:
+    the operator's words of ``cell run`` read from stdin (reset, start, stop, pallet, ..., quit)."""
     from cell.servers import operator_servers
 
     c = session.controller
     async with operator_servers(session, listen, orders=service.desk) as served:
         service.urls = served.urls
+        for name, url in served.urls.items():
+            print(f"serving {name}: {url}", file=sys.stderr, flush=True)
+        if console:
+            _console(c)
         service.hub = served.hub
         service.desk.on_change.append(served.hub.changed)
         for name, url in served.urls.items():
@@ -356,3 +363,21 @@ async def serve(session, service: CellService, stopper, listen) -> State:
 
             c.on_progress = tick
         return await session.run(exit_states=frozenset(), autostart=False)
+
+
+def _console(controller) -> None:
+    """Read the operator's console words from stdin in a thread; each is performed in the runner's loop."""
+    from cell.cli.run import console_word
+
+    loop = asyncio.get_running_loop()
+
+    def perform(line: str) -> None:
+        reply = console_word(controller, line)
+        if reply:
+            print(reply, file=sys.stderr, flush=True)
+
+    def read() -> None:
+        for line in sys.stdin:
+            loop.call_soon_threadsafe(perform, line)
+
+    threading.Thread(target=read, name="operator-console", daemon=True).start()

@@ -11,10 +11,10 @@ from pathlib import Path
 
 from served_cell import ServedCell
 
-from cell.trace import resolve
 from cell.config import load_config
 from cell.servers import Listen
 from cell.service import open_service, serve
+from cell.trace import resolve
 
 
 @contextlib.contextmanager

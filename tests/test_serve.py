@@ -12,8 +12,8 @@ import pytest
 from served_service import served_service
 from test_restart import assert_twin_equals_db
 
+from cell.core.packml import Command, State
 from cell.orders import OrderBook, OrderRefused, check_request
-from cell.packml import Command, State
 from cell.servers import Listen
 from cell.service import IDLE_RULES, plan_changeover
 from cell.trace import TraceDB

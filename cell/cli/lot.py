@@ -71,6 +71,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_run_options(rs, resume=False)
     rs.set_defaults(func=cmd_resume)
 
+    from cell.cli.lot_start import register_start
+
+    register_start(ss)
+
     cl = ss.add_parser("close", help="close an interrupted lot as aborted, with the reason")
     cl.add_argument("lot", metavar="LOT", type=num.lot_id)
     cl.add_argument("--reason", required=True, help="why (recorded with the alarm LOT_CLOSED)")

@@ -44,12 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from cell.cell_lock import hold_cell
-    from cell.trace import resolve
     from cell.cli.run import EXIT_NEEDS_RESET, check_restart, server_overrides
     from cell.config import load_config
     from cell.logs import check_log_path, configure_logging, lot_log_path
     from cell.orders import running_lot
     from cell.service import open_service, serve
+    from cell.trace import resolve
     from cell.trace.mark import refuse_lost
 
     listen = server_overrides(args)
@@ -92,7 +92,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         )
         stopper = ServiceStop(session.controller, args.stop_timeout_s)
         print(f"serving cell {cfg.name}: Stopped; nothing moves before the operator's Reset", file=sys.stderr)
-        final = asyncio.run(serve(session, service, stopper, listen))
+        final = asyncio.run(serve(session, service, stopper, listen, console=sys.stdin is not None))
         service.book.close()
         print(
             f"end state: {final.label}; lots completed: {', '.join(service.lots_done) or 'none'}",

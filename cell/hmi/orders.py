@@ -50,7 +50,7 @@ def openapi(recipes: tuple[str, ...]) -> dict:
         "type": "object",
         "required": ["lot_id", "recipe", "quantity"],
         "properties": {
-            "lot_id": {"type": "string", "pattern": LOT_ID.pattern},
+            "lot_id": {"type": "string", "pattern": f"^{LOT_ID.pattern}$"},
             "recipe": {"type": "string", "enum": list(recipes)},
             "quantity": {"type": "integer", "minimum": 1, "maximum": MAX_QUANTITY},
             "due_t": {"type": ["number", "null"], "description": "due time, epoch seconds"},
