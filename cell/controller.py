@@ -34,7 +34,7 @@ import contextlib
 import sys
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import structlog
@@ -309,6 +309,7 @@ class CellController:
         self._trace_failed: tuple[TraceWriteFailed, float] | None = None  # a storage fault not yet traced
         self._announce_motion = self.restart_pending
         self._reconcile_pending = False
+        self._speed_pending = False  # a new speed_pct waits for the next step
         self._halting: asyncio.Task | None = None  # a halt sent for a Hold, Stop or Abort
         self.alarms: list[tuple[str, str]] = []
         self.acknowledged: dict[int, str] = {}  # alarm id -> who acknowledged it
@@ -408,6 +409,11 @@ class CellController:
     def pallet_exchanged(self, source: str = "console") -> None:
         """The operator has put an empty pallet in place (acted on at the next safe point)."""
         self._operator_events.append(("pallet", (), source))
+
+    def set_speed(self, speed_pct: int, source: str = "console") -> None:
+        """The robot's speed from the line (MachSpeed, within the recipe's limits): applied at the next safe
+        point, before the next step's motion."""
+        self._operator_events.append(("speed", (int(speed_pct),), source))
 
     def bin_emptied(self, source: str = "console") -> None:
         self._operator_events.append(("bin", (), source))
@@ -555,6 +561,12 @@ class CellController:
                 "pallet_exchanged", {"removed": old, "loaded": new}, source=source, lot_id=lot
             )
             self._log.info("cell.pallet_exchanged", removed=old, loaded=new, source=source)
+        elif kind == "speed":
+            (speed_pct,) = args
+            self.settings = replace(self.settings, speed_pct=speed_pct)
+            self._speed_pending = True
+            self.trace.operator_action("speed_set", {"speed_pct": speed_pct}, source=source, lot_id=lot)
+            self._log.info("cell.speed_set", speed_pct=speed_pct, source=source)
         elif kind == "bin":
             self.core.bin_emptied()
             self.trace.empty_reject_bin(source=source)
@@ -850,6 +862,9 @@ class CellController:
 
     # ------------------------------------------------------------------ Execute
     async def _execute(self) -> None:
+        if self._speed_pending:  # a safe point: no motion is under way
+            self._speed_pending = False
+            await self.devices.robot.set_speed(self.settings.speed_pct)
         if self._trace_failed is not None:
             self._trace_recovered()
         if self._reconcile_pending:

@@ -84,6 +84,22 @@ def plan_changeover(
     return Changeover(from_recipe, to_recipe, why)
 
 
+def speed_for(
+    ppm: float, *, recipe_speed_pct: int, ideal_cycle_s: float | None
+) -> tuple[int | None, str | None]:
+    """The robot speed (percent) for the line's MachSpeed ``ppm``, or why it is refused. The recipe's
+    ``speed_pct`` is its qualified top speed, reached at the nameplate rate 60 / ``ideal_cycle_s``; the line may
+    slow the cell down in proportion, never speed it past the recipe."""
+    if ideal_cycle_s is None:
+        return None, "no nameplate cycle (hmi.ideal_cycle_s) to convert parts/min into a robot speed"
+    nominal_ppm = 60.0 / ideal_cycle_s
+    if ppm <= 0:
+        return None, "MachSpeed 0: stop the cell with Stop or Hold, not with its speed"
+    if ppm > nominal_ppm + 1e-9:
+        return None, f"{ppm:g} parts/min is above the recipe's {nominal_ppm:g} parts/min"
+    return max(1, round(recipe_speed_pct * ppm / nominal_ppm)), None
+
+
 def _layout(plan) -> tuple:
     return (plan.pallet_rows, plan.pallet_cols, plan.pallet_pitch_x_mm, plan.pallet_pitch_y_mm)
 
@@ -218,6 +234,17 @@ class CellService:
         self.current = self.book.get(order.order_id)
         self._start(c, self.current, changeover_s=time.time() - t0 if co.needed else None)
 
+    def apply_speed(self, ppm: float, source: str) -> str | None:
+        """The line's MachSpeed: the robot speed at the next safe point, or why not (:func:`speed_for`)."""
+        c = self.session.controller
+        recipe_pct = self._recipes[c.recipe_name].plan.speed_pct if c.recipe_name in self._recipes else 0
+        pct, reason = speed_for(ppm, recipe_speed_pct=recipe_pct, ideal_cycle_s=self.cfg.hmi.ideal_cycle_s)
+        if reason is not None:
+            log.warning("service.mach_speed_refused", ppm=ppm, source=source, reason=reason)
+            return reason
+        c.set_speed(pct, source=source)
+        return None
+
     def _last_recipe(self) -> str | None:
         done = self.book.recent(1)
         return done[0].recipe if done else None
@@ -349,6 +376,7 @@ async def serve(session, service: CellService, stopper, listen, *, console: bool
         if console:
             _console(c)
         service.hub = served.hub
+        served.hub.apply_speed = service.apply_speed
         service.desk.on_change.append(served.hub.changed)
         for name, url in served.urls.items():
             log.info("service.serving", server=name, url=url)

@@ -277,9 +277,18 @@ def _answer_a_question(op: Operator, cell, where: str, *, dropped: bool) -> None
     wait(op.d, lambda: not c.questions, what="the answer taken")
 
 
-def _template_forms() -> set[str]:
-    """The data-form of every <form> in the templates (each has one)."""
-    text = "".join(p.read_text(encoding="utf-8") for p in sorted(TEMPLATES.glob("*.html")))
+#: Templates rendered only by a served cell (`cell serve`): their forms are exercised by test_serve_browser.py.
+SERVICE_TEMPLATES = frozenset({"_orders.html"})
+
+
+def _template_forms(names=None) -> set[str]:
+    """The data-form of every <form> in the templates (each has one); ``names``: only those templates."""
+    paths = [
+        p
+        for p in sorted(TEMPLATES.glob("*.html"))
+        if (p.name in names if names else p.name not in SERVICE_TEMPLATES)
+    ]
+    text = "".join(p.read_text(encoding="utf-8") for p in paths)
     forms = re.findall(r"<form\b[^>]*>", text)
     named = [re.search(r'data-form="([^"]+)"', f) for f in forms]
     assert all(named), [f for f, n in zip(forms, named, strict=True) if n is None]

@@ -133,3 +133,14 @@ def test_two_orders_from_the_mes_api_run_one_after_the_other(tmp_path):
         assert lots["A"].end_state == lots["B"].end_state == "complete"
         assert lots["B"].target_parts == 4
         assert sum(1 for p in db.parts("B") if p.status == "done") == 4
+
+
+def test_mach_speed_is_applied_within_the_recipe_and_refused_otherwise():
+    from cell.service import speed_for
+
+    assert speed_for(30.0, recipe_speed_pct=40, ideal_cycle_s=1.0) == (20, None)  # half the nameplate rate
+    assert speed_for(60.0, recipe_speed_pct=40, ideal_cycle_s=1.0) == (40, None)
+    pct, why = speed_for(90.0, recipe_speed_pct=40, ideal_cycle_s=1.0)
+    assert pct is None and "above the recipe's 60 parts/min" in why
+    assert "nameplate" in speed_for(30.0, recipe_speed_pct=40, ideal_cycle_s=None)[1]
+    assert "Stop or Hold" in speed_for(0.0, recipe_speed_pct=40, ideal_cycle_s=1.0)[1]

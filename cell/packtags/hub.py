@@ -43,6 +43,9 @@ class Hub:
         self.ideal_cycle_s = ideal_cycle_s
         self.version = 0
         self.mach_speed_ppm = 0.0  # the PLC's speed setpoint, echoed in Status.MachSpeed
+        # a served cell's MachSpeed rule (cell.service): ppm, source -> None (applied) or why it is refused
+        self.apply_speed: Callable[[float, str], str | None] | None = None
+        self.mach_speed_refusal: str | None = None
         self.requested_parameters: dict[str, str] = {}  # Command.Parameter[] last written (for the next lot)
         self._changed = asyncio.Event()
         # callables told of every change (in the runner's loop), e.g. the HMI's bridge
@@ -98,7 +101,11 @@ class Hub:
 
     def set_mach_speed(self, ppm: float, source: str) -> None:
         self.mach_speed_ppm = max(0.0, float(ppm))
-        log.info("packtags.mach_speed", ppm=self.mach_speed_ppm, source=source)
+        if self.apply_speed is not None:
+            self.mach_speed_refusal = self.apply_speed(self.mach_speed_ppm, source)
+        log.info(
+            "packtags.mach_speed", ppm=self.mach_speed_ppm, source=source, refused=self.mach_speed_refusal
+        )
         self.changed()
 
     def set_parameter(self, name: str, value: str, source: str) -> None:
