@@ -203,7 +203,7 @@ class CellService:
             return
         order = queued[0]
         t0 = time.time()
-        previous = c.recipe_name if c.lot_started else self._last_recipe()
+        previous = c.recipe_name  # what the cell is set up for: the last lot's, or the standby lot's
         try:
             lot = await self._lot_recipe(order.recipe)
         except (InputError, OSError, ValueError) as exc:
@@ -220,6 +220,10 @@ class CellService:
             pallet_uncertain=len(c.pallet.uncertain),
         )
         self._load(c, order, lot)
+        self.book.move(order.order_id, "running", t_started=time.time())
+        self.current = self.book.get(order.order_id)
+        if co.needed:
+            await self._change_washers(c, order, old_plan.plan if old_plan else None, lot)
         if co.pallet_exchange is not None:
             self._changeover = (order, t0, c.pallet.pallet_id)
             c._alarm(
@@ -227,12 +231,44 @@ class CellService:
                 "warning",
                 f"changeover to {order.recipe}: {co.pallet_exchange}; exchange the pallet",
             )
-            self.book.move(order.order_id, "running", t_started=time.time())
-            self.current = self.book.get(order.order_id)
+            if c.operator is not None and c.operator.exchange_pallet():  # the simulated operator does it
+                c.pallet_exchanged(source="sim-operator")
             return
-        self.book.move(order.order_id, "running", t_started=time.time())
-        self.current = self.book.get(order.order_id)
         self._start(c, self.current, changeover_s=time.time() - t0 if co.needed else None)
+
+    async def _change_washers(self, c, order: Order, old_plan, lot: LotRecipe) -> None:
+        """The feeder emptied for the new size: the washers on the surface counted by the feeder camera, then
+        purged with the old recipe's purge motion; the hopper's washers are the operator's to change (the
+        simulated operator changes them in the twin). Traced as the operator action ``changeover``."""
+        from cell.core.strategy import Action
+
+        counted = None
+        try:
+            view = await c._grab_and_see()
+            counted = view.counts.total
+            if old_plan is not None:
+                reps, speed = next((r, sp) for a, r, sp in old_plan.motions if a is Action.PURGE)
+                await c.devices.feeder.run(Action.PURGE.feeder_action, reps, speed)
+        except Exception as exc:  # noqa: BLE001 - a device fault: the order goes on, the alarm says so
+            c._alarm(
+                "CHANGEOVER_PURGE_FAILED", "warning", f"changeover to {order.recipe}: purge failed: {exc}"
+            )
+        swapped = None
+        if c.operator is not None and hasattr(c.operator, "change_washers"):
+            try:
+                swapped = c.operator.change_washers(lot.plan, self.cfg.simulation.hopper_parts)
+            except (AttributeError, ValueError) as exc:  # a served twin's proxy has no changeover
+                log.warning("service.sim_changeover_failed", error=str(exc))
+        detail = {
+            "from": c.recipe_name if old_plan is None else old_plan.recipe_name,
+            "to": order.recipe,
+            "purged_counted": counted,
+            "order": order.order_id,
+        }
+        if swapped is not None:
+            detail["sim_washers_out"] = swapped
+        c.trace.operator_action("changeover", detail, source="service", lot_id=None)
+        log.info("service.changeover_purge", **detail)
 
     def apply_speed(self, ppm: float, source: str) -> str | None:
         """The line's MachSpeed: the robot speed at the next safe point, or why not (:func:`speed_for`)."""

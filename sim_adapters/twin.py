@@ -352,6 +352,28 @@ class Twin:
         with self._lock:
             return self._last_release
 
+    def change_washers(
+        self, geometry: WasherGeometry, pallet_pitch_mm: tuple[float, float], hopper_parts: int
+    ) -> int:
+        """A changeover to another washer size, by the operator: the washers left in the hopper and on the
+        surface go out (``purged``), the new size is poured into the hopper, and the pallets from now on have
+        the new slot pitch. Returns how many washers went out. Refused with a washer in the gripper."""
+        with self._lock:
+            if self._at["gripper"]:
+                raise ValueError("a washer is in the gripper: no changeover")
+            out = [*self._at["hopper"].values(), *self._at["surface"].values()]
+            for part in out:
+                self._move(part, "purged")
+            self.config = replace(
+                self.config,
+                geometry=geometry,
+                pallet_pitch_x_mm=float(pallet_pitch_mm[0]),
+                pallet_pitch_y_mm=float(pallet_pitch_mm[1]),
+            )
+            self.add_to_hopper(hopper_parts)
+            self.events.append(("washers_changed", None, f"{geometry.od_mm:g} mm, {len(out)} out"))
+            return len(out)
+
     def exchange_pallet(self) -> None:
         """The operator takes the full pallet away and puts an empty one in place."""
         with self._lock:

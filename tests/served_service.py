@@ -19,14 +19,19 @@ from cell.trace import resolve
 
 @contextlib.contextmanager
 def served_service(
-    tmp_path: Path, listen: Listen, *, time_scale: float = 0.0, sections: dict | None = None
+    tmp_path: Path,
+    listen: Listen,
+    *,
+    time_scale: float = 0.0,
+    sections: dict | None = None,
+    recipe: str = "ka-real",
 ) -> Iterator[tuple[ServedCell, object]]:
     """The served cell (as :func:`served_cell.served_cell` gives it) and its :class:`cell.service.CellService`."""
     cfg, path = load_config("sim")
     for name, changes in (sections or {}).items():
         cfg = cfg.model_copy(update={name: getattr(cfg, name).model_copy(update=changes)})
     where = resolve(tmp_path / "cell.db", cell_id=cfg.name, trace_cfg=cfg.trace)
-    session, service = open_service(cfg, path, where, recipe_name="ka-real", time_scale=time_scale)
+    session, service = open_service(cfg, path, where, recipe_name=recipe, time_scale=time_scale)
     loop = asyncio.new_event_loop()
     started, ready = threading.Event(), {}
 

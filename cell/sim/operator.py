@@ -47,6 +47,16 @@ class TwinOperator:
     def exchange_pallet(self) -> bool:
         return bool(self._do("exchange_pallet", lambda t: t.exchange_pallet() or True))
 
+    def change_washers(self, plan, hopper_parts: int) -> int | None:
+        """A changeover: the hopper emptied and filled with the washers of ``plan`` (a RecipePlan); the number of
+        washers taken out, or None (the twin unreachable)."""
+        from cell.assemble import washer_geometry
+
+        pitch = (plan.pallet_pitch_x_mm, plan.pallet_pitch_y_mm)
+        return self._do(
+            "change_washers", lambda t: t.change_washers(washer_geometry(plan.geometry), pitch, hopper_parts)
+        )
+
     def empty_bin(self) -> bool:
         # the twin's washers stay "reject_bin": the bin's contents are counted, not its capacity
         return bool(self._do("empty_bin", lambda t: True))
