@@ -147,17 +147,18 @@ def test_mach_speed_is_applied_within_the_recipe_and_refused_otherwise():
 
 
 @pytest.mark.slow  # two recipes' models and two lots: several seconds
-def test_a_changeover_from_ka_20_to_ka_26_purges_exchanges_the_pallet_and_both_lots_complete(tmp_path):
+def test_a_changeover_from_ka_20_to_ka_15_purges_exchanges_the_pallet_and_both_lots_complete(tmp_path):
+    # ka-15, not ka-26: the simulated cell's synthetic training scenes cannot hold 60 washers of ka-26's size
     quick = {"model": {"train_synthetic_images": 6}}
     with served_service(tmp_path, Listen(), sections=quick, recipe="ka-20") as (cell, service):
         c = cell.controller
-        for lot, recipe in (("L20", "ka-20"), ("L26", "ka-26")):
+        for lot, recipe in (("L20", "ka-20"), ("L15", "ka-15")):
             cell.call(lambda lot=lot, recipe=recipe: service.desk.submit(
                 {"lot_id": lot, "recipe": recipe, "quantity": 5}, "test"))  # fmt: skip
         cell.call(lambda: c.send(Command.RESET, source="test"))
         cell.wait_for(lambda: service.lots_done == ["L20"], 120, "lot L20 complete")
         try:
-            cell.wait_for(lambda: service.lots_done == ["L20", "L26"], 180, "lot L26 complete")
+            cell.wait_for(lambda: service.lots_done == ["L20", "L15"], 180, "lot L15 complete")
         except AssertionError as exc:
             raise AssertionError(f"{exc}; alarms {c.alarms[-4:]}") from None
         cell.wait_state(State.IDLE)
@@ -165,16 +166,16 @@ def test_a_changeover_from_ka_20_to_ka_26_purges_exchanges_the_pallet_and_both_l
         books = assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db")
         assert books["floor"] == 0
         orders = cell.call(lambda: service.book.recent())
-    assert [(o.lot_id, o.state) for o in orders] == [("L26", "complete"), ("L20", "complete")]
+    assert [(o.lot_id, o.state) for o in orders] == [("L15", "complete"), ("L20", "complete")]
     assert (
         orders[0].changeover_s is not None and orders[0].changeover_s > 0 and orders[1].changeover_s is None
     )
     with TraceDB(tmp_path / "cell.db", readonly=True) as db:
         actions = db.operator_actions()
-        parts = {lot: [p for p in db.parts(lot) if p.status == "done"] for lot in ("L20", "L26")}
+        parts = {lot: [p for p in db.parts(lot) if p.status == "done"] for lot in ("L20", "L15")}
     changeover = [a for a in actions if a["action"] == "changeover"]
-    assert len(changeover) == 1 and changeover[0]["detail"]["to"] == "ka-26"
-    # the pallet held ka-20 parts: it was exchanged before the ka-26 lot, which has its own pallet
+    assert len(changeover) == 1 and changeover[0]["detail"]["to"] == "ka-15"
+    # the pallet held ka-20 parts: it was exchanged before the ka-15 lot, which has its own pallet
     assert "pallet_exchanged" in [a["action"] for a in actions]
-    assert len(parts["L20"]) == len(parts["L26"]) == 5
-    assert not {p.pallet_id for p in parts["L20"]} & {p.pallet_id for p in parts["L26"] if p.pallet_id}
+    assert len(parts["L20"]) == len(parts["L15"]) == 5
+    assert not {p.pallet_id for p in parts["L20"]} & {p.pallet_id for p in parts["L15"] if p.pallet_id}
