@@ -84,6 +84,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     lot.add_argument("--json", action="store_true", help="print one JSON object")
     lot.set_defaults(func=_lot)
 
+    sv = bsub.add_parser(
+        "serve", help="a soak of cell serve: orders of alternating recipes, lot and changeover times, RSS"
+    )
+    sv.add_argument("--orders", type=num.positive_int(), default=20, help="orders queued (default 20)")
+    sv.add_argument("--parts", type=num.positive_int(), default=200, help="parts per order (default 200)")
+    sv.add_argument("--recipes", default="ka-20,ka-15", help="recipes alternating (default ka-20,ka-15)")
+    sv.add_argument("--json", action="store_true", help="print one JSON object")
+    sv.set_defaults(func=_serve)
+
     a = bsub.add_parser(
         "adapters", help="feeder command, robot command, camera trigger-to-frame, I/O round trips"
     )
@@ -117,6 +126,19 @@ def _cell(args: argparse.Namespace) -> int:
             parts=args.parts, time_scale=args.time_scale, progress=progress, trace_only=args.trace_only
         ),
         args.json,
+    )
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from cell.bench.serve import run_serve_bench
+
+    def progress(text: str) -> None:
+        print(f"bench serve: {text}", file=sys.stderr, flush=True)
+
+    recipes = tuple(r.strip() for r in args.recipes.split(",") if r.strip())
+    _print(
+        run_serve_bench(orders=args.orders, parts=args.parts, recipes=recipes, progress=progress), args.json
     )
     return 0
 
