@@ -63,7 +63,6 @@ def run_serve_bench(*, orders: int, parts: int, recipes: tuple[str, ...], progre
         t0 = time.perf_counter()
         asyncio.run(main())
         wall_s = time.perf_counter() - t0
-        c.trace.flush()
         books = session.sim.twin.conservation()
         with TraceDB(db, readonly=True) as trace:
             done = [p for p in trace.parts() if p.status == "done"]
