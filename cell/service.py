@@ -190,7 +190,7 @@ class CellService:
             if c.pallet.pallet_id == pallet_id:
                 return  # the operator has not exchanged the pallet yet
             self._changeover = None
-            c._clear_alarm()
+            c.alarm_book.clear()
             self._start(c, order, changeover_s=time.time() - t0)
             return
         if self.current is not None:
@@ -226,7 +226,7 @@ class CellService:
             await self._change_washers(c, order, old_plan.plan if old_plan else None, lot)
         if co.pallet_exchange is not None:
             self._changeover = (order, t0, c.pallet.pallet_id)
-            c._alarm(
+            c.alarm_book.alarm(
                 "CHANGEOVER_PALLET",
                 "warning",
                 f"changeover to {order.recipe}: {co.pallet_exchange}; exchange the pallet",
@@ -244,13 +244,13 @@ class CellService:
 
         counted = None
         try:
-            view = await c._grab_and_see()
+            view = await c.look._grab_and_see()
             counted = view.counts.total
             if old_plan is not None:
                 reps, speed = next((r, sp) for a, r, sp in old_plan.motions if a is Action.PURGE)
                 await c.devices.feeder.run(Action.PURGE.feeder_action, reps, speed)
         except Exception as exc:  # noqa: BLE001 - a device fault: the order goes on, the alarm says so
-            c._alarm(
+            c.alarm_book.alarm(
                 "CHANGEOVER_PURGE_FAILED", "warning", f"changeover to {order.recipe}: purge failed: {exc}"
             )
         swapped = None
