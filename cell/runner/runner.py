@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,7 +46,7 @@ from adapters.errors import DeviceError
 from adapters.protocols import Camera, CellIO, Feeder, Pose, Robot
 from cell.core.alarm_actions import device_alarm_code
 from cell.core.interlocks import InterlockSettings
-from cell.core.packml import ACTING_STATES, Command, PackMLMachine, State, UnitMode
+from cell.core.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
 from cell.core.strategy import FeederStrategy
 from cell.core.workflow import (
     STEPS,
@@ -163,9 +163,9 @@ class _Timed:
     """Wraps a device so the time spent awaiting its commands is accounted (benchmarks, OEE), and the first
     motion after a restart is announced."""
 
-    def __init__(self, device, stats: Counts, on_motion: Callable[[str, str], None]) -> None:
+    def __init__(self, device, stats: Callable[[], Counts], on_motion: Callable[[str, str], None]) -> None:
         self._device = device
-        self._stats = stats
+        self._stats = stats  # the current lot's counts (a served cell's next lot has its own)
         self._on_motion = on_motion
         self.name = getattr(device, "name", type(device).__name__)
 
@@ -181,7 +181,7 @@ class _Timed:
             try:
                 return await attr(*args, **kwargs)
             finally:
-                self._stats.device_s += time.perf_counter() - t0
+                self._stats().device_s += time.perf_counter() - t0
 
         return timed
 
@@ -251,6 +251,9 @@ class CellController:
         on_step: Callable[[str, int], None] | None = None,
     ) -> None:
         self.settings = settings
+        # awaited in the runner's task while the unit rests in Idle with no command queued: a served cell loads
+        # its next order there (begin_lot) and sends Start; None for the one-lot run
+        self.at_idle: Callable[[CellController], Awaitable[None]] | None = None
         # told (step, part number) before every step's action: a simulated cell's fault plan listens
         self.on_step = on_step
         self.trace: TracePort = trace
@@ -280,7 +283,7 @@ class CellController:
             clear_alarm=self.alarm_book.clear_id,
             wake=self.commands.wake,
         )
-        timed = Devices(*(_Timed(d, self.core.counts, self._on_motion) for d in devices.all()))
+        timed = Devices(*(_Timed(d, lambda: self.core.counts, self._on_motion) for d in devices.all()))
         timed.robot = self.interlocks.guard(timed.robot, "robot")
         timed.feeder = self.interlocks.guard(timed.feeder, "feeder")
         timed.io = self.interlocks.guard(timed.io, "io")
@@ -301,6 +304,8 @@ class CellController:
         self._view_waiting: FeederView | None = None
         self._suspend_reason: str | None = None
         self._lot_started = resume
+        self.lot_complete = False  # Completing closed the lot (a served cell rests in Idle after it)
+        self.speed_pending = False  # a new speed_pct (MachSpeed) waits for the next step
         self._announce_motion = self.restart_pending
         self.reconcile_pending = False
         # the last images and what vision made of them (feeder: image, FeederView; close-up: image,
@@ -403,6 +408,8 @@ class CellController:
                 else:
                     if st in exit_states and self.commands.empty():
                         break
+                    if st == State.IDLE and self.at_idle is not None and self.commands.empty():
+                        await self.at_idle(self)
                     await self.commands.wait(0.1)  # wake now and then: shutdown() may have been called
         finally:
             await self.look.cancel()
@@ -456,9 +463,41 @@ class CellController:
             )
             self._lot_started = True
 
+    def begin_lot(
+        self,
+        settings: RunSettings,
+        *,
+        vision: VisionStack,
+        strategy: FeederStrategy,
+        recipe_name: str,
+        recipe_digest: str,
+        model_version: str | None,
+        resume: bool = False,
+    ) -> None:
+        """Load the next lot while the unit rests (the ``at_idle`` hook, in the runner's task: no step is in
+        progress): its settings and recipe, and the core's memory anew from the trace's physical state (the
+        pallet, the bin and the gripper carry over from the lot before). Start then opens it."""
+        if self.machine.state not in (State.IDLE, State.STOPPED):
+            raise CommandRefused(self.machine.state, Command.START, "a lot is loaded only at rest (Idle)")
+        memory, counts, _ = load_memory(self.trace, settings)
+        self.settings = settings
+        self.core = Workflow(settings.workflow(), strategy, memory, counts if resume else Counts())
+        self.vision, self.strategy = vision, strategy
+        self.recipe_name, self.recipe_digest, self.model_version = recipe_name, recipe_digest, model_version
+        self._lot_started, self.lot_complete = resume, False
+        self.images.lot_id = settings.lot_id
+        self._log.info("cell.lot_loaded", next_lot=settings.lot_id, recipe=recipe_name, resume=resume)
+        if self.on_progress:
+            self.on_progress(self)
+
+    def set_speed(self, speed_pct: int, source: str = "console") -> None:
+        """The robot's speed from the line (MachSpeed, within the recipe's limits): applied at the next safe
+        point, before the next step's motion. Not an operator action: the line's, from a served cell."""
+        self.actions.queue_speed(int(speed_pct), source)
+
     def end_lot(self, end_state: str) -> None:
         """Close the lot with the state the unit ended in (any but Complete, which Completing records)."""
-        if self._lot_started and self.machine.state != State.COMPLETE:
+        if self._lot_started and self.machine.state != State.COMPLETE and not self.lot_complete:
             self.trace.end_lot(self.settings.lot_id, end_state=end_state)
 
     # ------------------------------------------------------------------ suspended (starved / blocked)
@@ -517,6 +556,9 @@ class CellController:
 
     # ------------------------------------------------------------------ Execute
     async def _execute(self) -> None:
+        if self.speed_pending:  # a safe point: no motion is under way
+            self.speed_pending = False
+            await self.devices.robot.set_speed(self.settings.speed_pct)
         if self.alarm_book.trace_failed is not None:
             self.alarm_book.trace_recovered()
         if self.reconcile_pending:

@@ -13,16 +13,17 @@ History (migrations in ``cell/trace/migrations``): 1 lots, parts, steps, alarms,
 slots, cell state, intents, operator actions); 3 cell ids in every key, sync marks, report indexes; 4 the
 production images kept by the cell's image ring (``images``, :mod:`cell.image_ring`); 5 the controller's lease
 of its cell (``leases``, :mod:`cell.cell_lock`); 6 the recipe versions and their qualifications and approvals
-(``recipe_versions``, ``recipe_events``, :mod:`cell.recipe_release`).
+(``recipe_versions``, ``recipe_events``, :mod:`cell.recipe_release`); 7 the production orders of a served cell
+(``orders``, :mod:`cell.orders`).
 """
 
 from __future__ import annotations
 
 import sqlalchemy as sa
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 #: Alembic revision of each schema version (the migrations' revision ids).
-REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004", 5: "0005", 6: "0006"}
+REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004", 5: "0005", 6: "0006", 7: "0007"}
 HEAD = REVISIONS[SCHEMA_VERSION]
 
 metadata = sa.MetaData(
@@ -324,8 +325,30 @@ recipe_events = sa.Table(
 )
 sa.Index("ix_recipe_events_version", recipe_events.c.cell_id, recipe_events.c.name, recipe_events.c.version)
 
+#: The production orders of a served cell (schema 7), written by :mod:`cell.orders`: who asked for which lot of
+#: which recipe, and what became of it. Kept in the cell's own file beside the lease (not spooled).
+orders = sa.Table(
+    "orders",
+    metadata,
+    _cell(),
+    sa.Column("order_id", sa.Integer, nullable=False),
+    sa.Column("lot_id", sa.Text, nullable=False),
+    sa.Column("recipe", sa.Text, nullable=False),
+    sa.Column("quantity", sa.Integer, nullable=False),
+    sa.Column("due_t", Real),
+    sa.Column("note", sa.Text, nullable=False, server_default=""),
+    sa.Column("source", sa.Text, nullable=False),
+    sa.Column("state", sa.Text, nullable=False),  # queued | running | complete | refused | cancelled
+    sa.Column("reason", sa.Text),
+    sa.Column("t_created", Real, nullable=False),
+    sa.Column("t_started", Real),
+    sa.Column("t_ended", Real),
+    sa.Column("changeover_s", Real),
+    sa.PrimaryKeyConstraint("cell_id", "order_id"),
+)
+
 #: The tables of schema 3, as migration 0003 rebuilds them (schema 4 only adds ``images``, 5 ``leases``, 6 the
-#: recipe tables).
+#: recipe tables, 7 ``orders``).
 SCHEMA_3_CELL_TABLES: tuple[sa.Table, ...] = (
     lots,
     parts,
