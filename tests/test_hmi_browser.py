@@ -280,11 +280,18 @@ def _answer_a_question(op: Operator, cell, where: str, *, dropped: bool) -> None
 #: The pages of the engineer's Recipes area: their forms are exercised by the engineer's test, the others by the
 #: operator's; login and logout by both.
 STUDIO_TEMPLATES = ("recipes.html", "recipe.html", "recipe_version.html")
+#: Templates rendered only by a served cell (`cell serve`): their forms are exercised by test_serve_browser.py.
+SERVICE_TEMPLATES = frozenset({"_orders.html"})
 
 
-def _template_forms(names: tuple[str, ...] | None = None) -> set[str]:
-    """The data-form of every <form> in the templates (each has one), or in the templates ``names``."""
-    paths = sorted(TEMPLATES.glob("*.html")) if names is None else [TEMPLATES / n for n in names]
+def _template_forms(names=None) -> set[str]:
+    """The data-form of every <form> in the templates (each has one) but the service's; ``names``: only those
+    templates."""
+    paths = [
+        p
+        for p in sorted(TEMPLATES.glob("*.html"))
+        if (p.name in names if names else p.name not in SERVICE_TEMPLATES)
+    ]
     text = "".join(p.read_text(encoding="utf-8") for p in paths)
     forms = re.findall(r"<form\b[^>]*>", text)
     named = [re.search(r'data-form="([^"]+)"', f) for f in forms]
