@@ -103,6 +103,91 @@ MODULES: dict[str, Module] = {
             "summarize_parts",
         ),
     ),
+    "cell_lock": Module(
+        "cell/cell_lock.py",
+        ("tests/test_one_controller.py", "-m", "not slow", "-k", "not advisory_lock"),
+        # the OS lock, who is named as holder, the lease a reader sees and the offline refusal; the server's
+        # advisory lock needs PostgreSQL, the heartbeat thread is timing and release/_open_lease are plumbing
+        # every test runs: left to a longer run (~8 mutants a minute on the shared machine)
+        functions=(
+            "lock_path",
+            "_read_holder",
+            "_busy",
+            "lease_age_s",
+            "_write_lease",
+            "_lock_file",
+            "offline_action",
+            "controller_lease",
+        ),
+    ),
+    "hmi_security": Module(
+        "cell/hmi/security.py",
+        (
+            "tests/test_hmi_security.py",
+            "tests/test_hmi_limits.py::test_redirects_go_to_the_hmi_s_own_pages",
+            "tests/test_packtags.py::test_same_origin_rule",
+        ),
+        # the served-cell tests (test_hmi_limits, test_packtags_servers) check the same rules over HTTP at
+        # seconds a test; these unit tests decide each rule in milliseconds
+    ),
+    "fault_judge": Module(
+        "cell/faults/matrix.py",
+        ("tests/test_fault_plan.py",),
+        # whether a row passes: the alarm it needs, twin against trace place by place and slot by slot
+        functions=("alarm_matches", "same_slots", "judge", "places_text"),
+    ),
+    "modbus_gate": Module(
+        "cell/packtags/modbus_server.py",
+        (
+            "tests/test_modbus_gate.py",
+            "tests/test_packtags_servers.py::test_modbus_write_gate_by_client_address_and_by_every_register",
+        ),
+        # who may write which registers (every register of a block) and what an accepted write acts on; the
+        # command handshake is mbpoll's test (30 s), left to a longer run
+        functions=("write_refusal", "_action"),
+    ),
+    "trace_mark": Module(
+        "cell/trace/mark.py",
+        ("tests/test_trace_mark.py", "tests/test_trace_durable.py", "-m", "not slow"),
+        # what the mark holds, which slot is read, when a trace is behind it, and the start check
+        functions=("db_mark", "write", "read_mark", "behind", "check"),
+    ),
+    "interlocks": Module(
+        "cell/core/interlocks.py",
+        ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
+        # which inputs open which interlock, when a motion or a command is refused, the reaction per state
+        functions=(
+            "age_s",
+            "stale_groups",
+            "with_group",
+            "io_values",
+            "robot_values",
+            "message",
+            "evaluate",
+            "motion_refusal",
+            "may_move",
+            "command_refusal",
+            "_sources_of",
+            "respond",
+            "_alarms",
+            "motion_read_ages",
+            "trip_for_fault",
+        ),
+    ),
+    "interlock_monitor": Module(
+        "cell/interlock_monitor.py",
+        ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
+        # the fresh read before a motion, the edges, the guard's refusal and the input tap
+        functions=(
+            "observe_io",
+            "_observe",
+            "fresh",
+            "_update",
+            "check_motion",
+            "read_inputs",
+            "__getattr__",
+        ),
+    ),
 }
 
 #: Mutants excluded from the score because no behaviour can tell them apart, with the reason.
@@ -209,6 +294,23 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             f"xǁTraceDBǁmax_part_number__mutmut_{n}": "rsplit without a limit, or with limit 2, still ends with "
             "the text after the last '-'"
             for n in (27, 32)
+        },
+    },
+    "hmi_security": {
+        **{
+            f"xǁSessionsǁcreate__mutmut_{n}": "token_urlsafe(None) is token_urlsafe(32) (its default), and 33 "
+            "bytes give a longer, no weaker, id or token that nothing reads the length of"
+            for n in (2, 3, 11, 12)
+        },
+        **{
+            f"xǁSessionsǁ{name}": "a missing cookie looked up as 'XXXX' instead of '': neither is ever a "
+            "session id (token_urlsafe(32) gives 43 characters)"
+            for name in ("get__mutmut_4", "drop__mutmut_5")
+        },
+        **{
+            f"x_own_path__mutmut_{n}": "a missing Referer read as 'XX/XX', or '/' not accepted as a page: both "
+            "fall back to '/', the answer for those cases"
+            for n in (4, 12)
         },
     },
 }

@@ -9,7 +9,18 @@ import pytest
 
 from cell.cli import main
 from cell.core.workflow import STEPS as CELL_STEPS
-from cell.faults.matrix import DEFINED_REST_STATES, Outcome, Row, judge, rows, sample
+from cell.faults.matrix import (
+    DEFINED_REST_STATES,
+    PLACES,
+    Outcome,
+    Row,
+    alarm_matches,
+    judge,
+    places_text,
+    rows,
+    same_slots,
+    sample,
+)
 from sim_adapters.fault_plan import (
     KINDS,
     STEPS,
@@ -226,6 +237,95 @@ def test_judge_passes_a_good_row_and_names_each_failure():
         v = judge(row, o)
         assert not v.passed and any(why in r for r in v.reasons), (why, v.reasons)
     assert "Execute" not in DEFINED_REST_STATES
+
+
+# the judge on outcomes built by hand: equal counts on other slots fail the row, every place is compared (an
+# absent count is 0), the alarm must be the row's code naming the device and its code, each failure is named
+SERVO = Row("feeder", "servo_error", "flip", "first")
+
+
+def test_equal_counts_on_different_slots_fail_the_row():
+    twin = {(1, 0, 0): 1, (1, 0, 1): 2}
+    assert same_slots(twin, {(1, 0, 0): "L-1", (1, 0, 1): "L-2"})
+    assert same_slots({}, {})
+    moved = {(1, 0, 0): "L-1", (1, 1, 0): "L-2"}  # two washers either way, one on another slot
+    assert not same_slots(twin, moved)
+    assert not same_slots(twin, {(2, 0, 0): "L-1", (2, 0, 1): "L-2"}), "the same slots of another pallet"
+    assert not same_slots(twin, {(1, 0, 0): "L-1"}) and not same_slots({(1, 0, 0): 1}, moved)
+    o = _outcome(pallet_equal=same_slots(twin, moved))
+    assert o.twin["pallet"] == o.db["pallet"]
+    v = judge(SERVO, o)
+    assert not v.passed and v.reasons == ("pallet slots differ between twin and DB",)
+
+
+def test_a_good_row_passes_with_no_reason():
+    v = judge(SERVO, _outcome())
+    assert v.passed and v.reasons == ()
+
+
+@pytest.mark.parametrize("place", PLACES)
+def test_every_place_is_compared_and_a_missing_count_is_zero(place):
+    twin = {p: 0 for p in PLACES} | {"pallet": 2, "feeder": 38}
+    v = judge(SERVO, _outcome(twin=twin, db={**twin, place: twin[place] + 1}))
+    assert not v.passed and v.reasons == (f"{place}: twin {twin[place]}, DB {twin[place] + 1}",)
+    one_side = {k: n for k, n in twin.items() if k != place}
+    v = judge(SERVO, _outcome(twin={**twin, place: 1}, db=one_side))
+    assert not v.passed and v.reasons == (f"{place}: twin 1, DB 0",)
+    v = judge(SERVO, _outcome(twin=one_side, db={**twin, place: 1}))
+    assert not v.passed and v.reasons == (f"{place}: twin 0, DB 1",)
+    # a place one side leaves out and the other counts as 0 agrees
+    assert judge(SERVO, _outcome(twin={**twin, place: 0}, db=one_side)).passed
+
+
+@pytest.mark.parametrize("state", ["Aborted", "Held", "Suspended", "Stopped", "Idle", "Complete"])
+def test_each_defined_rest_state_is_accepted_after_the_fault(state):
+    assert judge(SERVO, _outcome(fault_state=state)).passed
+
+
+def test_each_failure_is_named():
+    v = judge(SERVO, _outcome(error="boom", fired=0, fault_state="Execute", end_state="Held", alarms=()))
+    assert not v.passed
+    assert v.reasons[:4] == (
+        "error: boom",
+        "the fault never fired",
+        "after the fault the unit was in Execute",
+        "recovery ended in Held, not Complete",
+    )
+    assert v.reasons[4] == "no DEVICE_FAULT alarm naming feeder m23 (got none)"
+    got = judge(SERVO, _outcome(alarms=(("DEVICE_TIMEOUT", "feeder: m23"), ("ESTOP", "io"))))
+    assert got.reasons == ("no DEVICE_FAULT alarm naming feeder m23 (got DEVICE_TIMEOUT, ESTOP)",)
+    no_code = Row("robot", "timeout", "pick", "first")
+    assert judge(no_code, _outcome(alarms=())).reasons == ("no DEVICE_TIMEOUT alarm naming robot (got none)",)
+    assert judge(SERVO, _outcome(fired=2)).passed, "a retry row fires twice"
+    # the alarm a row needs is the one of its step: a sensor that stays off at the pick spends the pick budget
+    budget = Row("io", "part_stuck_off", "pick", "first")
+    assert judge(budget, _outcome(alarms=())).reasons == ("no PICK_BUDGET alarm naming io (got none)",)
+
+
+def test_the_alarm_must_be_the_row_s_code_naming_the_device_and_its_code():
+    assert alarm_matches(SERVO, "DEVICE_FAULT", "Feeder: M23 motor 2 servo error")  # case does not matter
+    assert not alarm_matches(SERVO, "DEVICE_TIMEOUT", "feeder: m23 motor 2 servo error")
+    assert not alarm_matches(SERVO, "DEVICE_FAULT", "robot: m23")  # another device
+    assert not alarm_matches(SERVO, "DEVICE_FAULT", "feeder: m2 servo error")
+    cam = Row("inspection_camera", "no_frames", "inspect", "first")
+    for name in ("inspection_camera", "camera.inspection", "Inspection camera"):
+        assert alarm_matches(cam, "DEVICE_TIMEOUT", f"{name}: no frame in 2 s")
+    assert not alarm_matches(cam, "DEVICE_TIMEOUT", "feeder camera: no frame in 2 s")
+    # a dropped washer is named by the part, not the robot
+    dropped = Row("robot", "dropped_washer", "palletize", "first")
+    assert alarm_matches(dropped, "PART_LOST", "part L-2 is no longer in the gripper")
+    assert not alarm_matches(dropped, "DEVICE_FAULT", "robot: part lost")
+    # a step whose alarm differs from the kind's
+    budget = Row("io", "part_stuck_off", "pick", "first")
+    assert alarm_matches(budget, "PICK_BUDGET", "io: vacuum never made on the pick")
+    assert not alarm_matches(budget, "DEVICE_PART_MISSING", "io: vacuum never made on the pick")
+    assert alarm_matches(
+        Row("io", "part_stuck_off", "palletize", "first"), "DEVICE_PART_MISSING", "io: no part"
+    )
+
+
+def test_places_print_in_order_with_missing_ones_as_zero():
+    assert places_text({"feeder": 3, "pallet": 2}) == "pallet=2 reject_bin=0 gripper=0 feeder=3 floor=0"
 
 
 def test_the_shipped_example_plan_loads_and_names_every_device_kind_it_uses():

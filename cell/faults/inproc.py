@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cell.core.packml import Command, CommandRefused, State
-from cell.faults.matrix import LOT_PARTS, Outcome, Row
+from cell.faults.matrix import LOT_PARTS, Outcome, Row, same_slots
 
 #: what the operator gives in each state to bring the unit back to a finished lot
 RECOVERY: dict[State, Command] = {
@@ -202,7 +202,7 @@ def outcome_of(d: Drive, twin, db_path: Path, *, fired: int, t0: float) -> Outco
     tw = twin_places(twin)
     with TraceDB(db_path, readonly=True) as db:
         dbp = db_places(db, tw["feeder"])
-        pallet_equal = set(twin.pallet_contents()) == set(db.pallet_map())
+        pallet_equal = same_slots(twin.pallet_contents(), db.pallet_map())
         alarms = tuple((a.code, a.message) for a in db.alarms())
     return Outcome(
         fault_state=d.fault_state or d.final.label,

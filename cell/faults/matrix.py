@@ -182,6 +182,12 @@ def alarm_matches(row: Row, code: str, message: str) -> bool:
     return spec.device_code is None or spec.device_code.lower() in text
 
 
+def same_slots(twin_slots: Iterable[tuple[int, int, int]], db_slots: Iterable[tuple[int, int, int]]) -> bool:
+    """Whether the twin's occupied pallet slots ``(pallet, row, col)`` are the trace's, slot by slot: equal counts
+    on different slots are a washer the trace has in the wrong place."""
+    return set(twin_slots) == set(db_slots)
+
+
 def judge(row: Row, o: Outcome) -> Verdict:
     why = []
     if o.error:
