@@ -188,6 +188,29 @@ MODULES: dict[str, Module] = {
             "__getattr__",
         ),
     ),
+    "qualify_gate": Module(
+        "vision/orientation.py",
+        ("tests/test_classifier_choice.py",),
+        # the model's qualification gate: the worst-fold statistics, the pick counts at a threshold, the
+        # threshold tuned on the folds, the gate's criteria and the choice
+        functions=("fold_summary", "_counts", "pick_outcome", "tune_threshold", "gate_checks", "choose"),
+    ),
+    "image_header": Module(
+        "vision/imageio.py",
+        ("tests/test_input_limits.py",),
+        # the size read from an image's header and the pixel limit checked before decoding
+        functions=("_jpeg_size", "_tiff_size", "_pnm_size", "image_size_from_header", "check_image_header"),
+    ),
+    "lot_id": Module("cell/cli/argtypes.py", ("tests/test_input_limits.py",), functions=("lot_id",)),
+    "hmi_app": Module(
+        "cell/hmi/app.py",
+        (
+            "tests/test_packtags_servers.py::test_hmi_needs_a_login_a_token_the_same_origin_and_the_operator_role",
+            "tests/test_hmi_limits.py::test_logout_ends_the_session_and_redirects_stay_on_the_hmi",
+        ),
+        # the checks of a state-changing POST (origin, login, CSRF token, role) and logout, over HTTP
+        functions=("_authorised_post", "logout"),
+    ),
 }
 
 #: Mutants excluded from the score because no behaviour can tell them apart, with the reason.
@@ -311,6 +334,13 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             f"x_own_path__mutmut_{n}": "a missing Referer read as 'XX/XX', or '/' not accepted as a page: both "
             "fall back to '/', the answer for those cases"
             for n in (4, 12)
+        },
+    },
+    "modbus_gate": {
+        **{
+            f"xǁPackTagsModbusǁ_action__mutmut_{n}": "zip(strict=None) or zip without strict: both are "
+            "strict=False"
+            for n in (29, 32)
         },
     },
 }
