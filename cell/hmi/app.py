@@ -27,6 +27,7 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from cell.auth import LoginThrottle, Users, clip
+from cell.core import operator_actions
 from cell.core.packml import MODE_CHANGE_STATES, Command, UnitMode
 from cell.hmi import drawings, physical
 from cell.hmi.bridge import HubBridge
@@ -34,9 +35,16 @@ from cell.hmi.images import Pictures
 from cell.hmi.limits import SECURITY_HEADERS, Bounded, Bounds
 from cell.hmi.security import COOKIE, Sessions, csrf_ok, own_path, same_origin
 from cell.report.production import build_report, part_cycle_times_s
-from cell.trace import TraceDB
+from cell.trace import TraceDB, open_reader
 
 log = structlog.get_logger("cell.hmi")
+
+#: How the HMI's form carries each argument of an operator action (:mod:`cell.core.operator_actions`).
+_FORM_ARGS = {
+    "part_id": lambda form: form["part_id"],
+    "there": lambda form: form.get("there") == "yes",
+    "alarm_id": lambda form: int(form["alarm_id"]),
+}
 HERE = Path(__file__).resolve().parent
 PAGES = ("overview", "cameras", "pallet", "parts", "alarms", "lot")
 LIVE_PAGES = frozenset({"overview", "cameras", "pallet"})  # pages with a part pushed by /events
@@ -231,7 +239,7 @@ class HmiApp:
         return self._html("part.html", **ctx)
 
     def _db(self) -> TraceDB | None:
-        return TraceDB(self.db_path, readonly=True, cell_id=self.cell_id) if self.db_path.is_file() else None
+        return open_reader(self.db_path, self.cell_id) if self.db_path.is_file() else None
 
     def _recent_parts(self, n: int = 50):
         db = self._db()
@@ -363,15 +371,11 @@ class HmiApp:
             return self._reply(
                 request, 400, f"refused: {what} needs the operator's confirmation (confirmed=yes)"
             )
+        action = operator_actions.BY_NAME.get(what)
+        if action is None or "hmi" not in action.who:
+            return self._reply(request, 400, f"unknown action {what!r}")
         try:
-            if what in physical.BY_NAME:
-                self.hub.physical(what, source)
-            elif what == "answer":
-                self.hub.physical("answer", source, form["part_id"], form.get("there") == "yes")
-            elif what == "ack":
-                self.hub.physical("ack", source, int(form["alarm_id"]))
-            else:
-                return self._reply(request, 400, f"unknown action {what!r}")
+            self.hub.physical(what, source, *(_FORM_ARGS[name](form) for name in action.carries))
         except (KeyError, ValueError) as exc:
             return self._reply(request, 400, f"bad {what} request: {exc}")
         return self._reply(request, 202, f"{what}: passed to the cell (acted on at its next safe point)")
