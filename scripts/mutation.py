@@ -105,20 +105,18 @@ MODULES: dict[str, Module] = {
     ),
     "cell_lock": Module(
         "cell/cell_lock.py",
-        ("tests/test_one_controller.py", "-m", "not slow", "-k", "not advisory_lock"),
+        (
+            "tests/test_cell_lock.py",
+            "tests/test_one_controller.py",
+            "-m",
+            "not slow",
+            "-k",
+            "not advisory_lock and not two_cell_runs",
+        ),
         # the OS lock, who is named as holder, the lease a reader sees and the offline refusal; the server's
         # advisory lock needs PostgreSQL, the heartbeat thread is timing and release/_open_lease are plumbing
         # every test runs: left to a longer run (~8 mutants a minute on the shared machine)
-        functions=(
-            "lock_path",
-            "_read_holder",
-            "_busy",
-            "lease_age_s",
-            "_write_lease",
-            "_lock_file",
-            "offline_action",
-            "controller_lease",
-        ),
+        functions=("lock_path", "_read_holder", "_busy", "_lock_file", "offline_action", "controller_lease"),
     ),
     "hmi_security": Module(
         "cell/hmi/security.py",
@@ -148,26 +146,21 @@ MODULES: dict[str, Module] = {
     ),
     "trace_mark": Module(
         "cell/trace/mark.py",
-        ("tests/test_trace_mark.py", "tests/test_trace_durable.py", "-m", "not slow"),
-        # what the mark holds, which slot is read, when a trace is behind it, and the start check
-        functions=("db_mark", "write", "read_mark", "behind", "check"),
+        ("tests/test_trace_mark.py", "tests/test_trace_durable.py", "-m", "not slow", "-k", "mark or behind"),
+        # which slot is read, when a trace is behind its mark, and the start check; db_mark (its three
+        # queries) and MarkFile.write are run by every test of the file, left to a longer run
+        functions=("read_mark", "behind", "check"),
     ),
     "interlocks": Module(
         "cell/core/interlocks.py",
         ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
         # which inputs open which interlock, when a motion or a command is refused, the reaction per state
         functions=(
-            "age_s",
             "stale_groups",
-            "with_group",
-            "io_values",
             "robot_values",
-            "message",
             "evaluate",
             "motion_refusal",
-            "may_move",
             "command_refusal",
-            "_sources_of",
             "respond",
             "_alarms",
             "motion_read_ages",
@@ -199,7 +192,8 @@ MODULES: dict[str, Module] = {
         "vision/imageio.py",
         ("tests/test_input_limits.py",),
         # the size read from an image's header and the pixel limit checked before decoding
-        functions=("_jpeg_size", "_tiff_size", "_pnm_size", "image_size_from_header", "check_image_header"),
+        # (the JPEG and TIFF walkers, 141 mutants, are left to a longer run)
+        functions=("_pnm_size", "image_size_from_header", "check_image_header"),
     ),
     "lot_id": Module("cell/cli/argtypes.py", ("tests/test_input_limits.py",), functions=("lot_id",)),
     "hmi_app": Module(
@@ -341,6 +335,13 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             f"xǁPackTagsModbusǁ_action__mutmut_{n}": "zip(strict=None) or zip without strict: both are "
             "strict=False"
             for n in (29, 32)
+        },
+    },
+    "image_header": {
+        **{
+            f"x__pnm_size__mutmut_{n}": "split at every '#', or at the first two, and then [0]: the text before "
+            "the first '#' either way"
+            for n in (10, 13)
         },
     },
 }

@@ -6,6 +6,7 @@ marked so."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from vision.features import FeatureParams
 from vision.orientation import (
@@ -14,6 +15,7 @@ from vision.orientation import (
     TrainingSet,
     choose,
     compare_classifiers,
+    fold_summary,
     pick_outcome,
     tune_threshold,
 )
@@ -118,3 +120,75 @@ def test_every_not_chosen_qualifier_says_which_criterion_lost():
     assert "5.0 % unknown > 1.0 % of best" in table.verdict("more_unknown")
     assert "pooled F 0.990 < 0.995 of best" in table.verdict("lower_pooled")
     assert "comes first in the list" in table.verdict("tie")
+
+
+def test_the_worst_fold_is_taken_criterion_by_criterion():
+    # fold 1 has the false pick, fold 2 the lowest F, fold 0 the most unknowns: each is the worst of its own
+    assert fold_summary([0, 2, 1], [0.99, 0.97, 0.9], [0.2, 0.0, 0.05]) == pytest.approx(
+        (2, 0.9, 0.2, np.mean([0.99, 0.97, 0.9]), np.std([0.99, 0.97, 0.9]))
+    )
+    worst_fp, worst_f, worst_unk, mean_f, std_f = fold_summary([0], [], [1.0])  # no correct washer held out
+    assert (worst_fp, worst_f, worst_unk) == (0, 0.0, 1.0) and np.isnan(mean_f) and np.isnan(std_f)
+    assert fold_summary([3, 3], [0.5, 0.5], [0.1, 0.1])[4] == 0.0
+
+
+@pytest.mark.parametrize(
+    "worst, failures",
+    [
+        (dict(fp=0, f=0.95, unk=0.10), []),  # each bound is inclusive
+        (dict(fp=1, f=1.0, unk=0.0), ["worst fold has 1 false pick (must be 0)"]),
+        (dict(fp=3, f=1.0, unk=0.0), ["worst fold has 3 false picks (must be 0)"]),
+        (dict(fp=0, f=0.949, unk=0.0), ["worst-fold F 0.949 < 0.95 (unknowns count as misses)"]),
+        (dict(fp=0, f=float("nan"), unk=0.0), ["worst-fold F nan < 0.95 (unknowns count as misses)"]),
+        (dict(fp=0, f=1.0, unk=0.101), ["worst fold leaves 10.1 % unknown (max 10 %)"]),
+        (dict(fp=0, f=1.0, unk=0.0, folds=0), ["no held-out fold could be scored"]),
+    ],
+)
+def test_the_gate_names_each_criterion_a_worst_fold_fails(worst, failures):
+    row = ComparisonRow(
+        "c", 10, 10, 0, 0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.1, 1.0,
+        worst_fp_picked=worst["fp"], worst_f_picked=worst["f"], worst_unknown_frac=worst["unk"],
+        n_folds=worst.get("folds", 4),
+    )  # fmt: skip
+    assert row.gate_failures() == failures and row.qualifies is (not failures)
+    short = [s for s, _ in row.gate_checks()]
+    assert len(short) == len(failures)
+    if worst["fp"] > 1:
+        assert short == [f"{worst['fp']} false picks"]
+
+
+def test_pick_outcome_counts_false_picks_f_and_unknowns_at_the_threshold():
+    y = np.array([1, 1, 1, 0, 0, 0])
+    p1 = np.array([0.95, 0.8, 0.6, 0.7, 0.3, 0.05])
+    # at 0.75: sure are 0.95, 0.8 (picked, correct), 0.05 (left: incorrect); unknown 0.6, 0.7, 0.3
+    fp, f, unk = pick_outcome(y, p1, 0.75)
+    assert fp == 0 and unk == 0.5 and f == pytest.approx(2 * 1.0 * (2 / 3) / (1.0 + 2 / 3))
+    fp, f, unk = pick_outcome(y, p1, 0.7)  # 0.7 reaches the threshold: a false pick
+    assert fp == 1 and unk == pytest.approx(1 / 6)  # only 0.6 stays unknown
+    assert pick_outcome(y, p1, 0.5) == (1, pytest.approx(2 * 0.75 * 1.0 / 1.75), 0.0)
+    assert pick_outcome(np.array([0, 0]), np.array([0.9, 0.1]), 0.5) == (
+        1,
+        None,
+        0.0,
+    )  # no F without a correct
+    assert pick_outcome(np.array([], int), np.array([]), 0.5) == (0, None, 0.0)
+    assert pick_outcome(np.array([1]), np.array([0.4]), 0.5) == (0, 0.0, 0.0)  # a sure miss: F 0
+
+
+def test_the_threshold_ranks_false_picks_then_f_then_unknowns_then_the_higher_threshold():
+    y = np.array([1, 1, 0, 0])
+    parts = [np.arange(4)]
+    # every threshold of the grid separates these: the highest wins the tie
+    assert tune_threshold(y, np.array([0.999, 0.995, 0.001, 0.005]), parts) == 0.99
+    # a wrong answer at 0.72 and a correct one at 0.8: 0.75 and 0.8 take the right one and skip the wrong
+    assert tune_threshold(y, np.array([0.8, 0.99, 0.72, 0.0]), parts, grid=(0.5, 0.75, 0.8, 0.9)) == 0.8
+    # the worst part decides, not the pooled rows: part 1's unknown at 0.9 costs its F
+    y2 = np.array([1, 0, 1, 0])
+    p2 = np.array([0.99, 0.01, 0.85, 0.01])
+    assert tune_threshold(y2, p2, [np.arange(2), np.arange(2, 4)], grid=(0.6, 0.8, 0.9)) == 0.8
+    # fewer unknowns break an F tie: at 0.9 the incorrect washer at 0.15 is unknown, at 0.8 it is sure
+    y3 = np.array([1, 0, 0])
+    p3 = np.array([0.99, 0.15, 0.01])
+    assert tune_threshold(y3, p3, [np.arange(3)], grid=(0.8, 0.9)) == 0.8
+    # a part without a correct washer has no F: the other part's F decides
+    assert tune_threshold(y2, p2, [np.array([1, 3]), np.arange(3)], grid=(0.8, 0.9)) == 0.8

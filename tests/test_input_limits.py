@@ -84,6 +84,8 @@ def _bmp(w: int, h: int) -> bytes:
         (b"P5\n# a comment\n640 480\n255\n", (640, 480)),
         (b"P2 12 # width\n 34\n", (12, 34)),
         (b"P6\n3 2\n255\n" + b"\x00" * 18, (3, 2)),
+        (b"P5#right after the magic number\n3 2\n255\n", (3, 2)),
+        (b"P5 7 # a comment # with a hash\n 9\n", (7, 9)),
     ],
 )
 def test_the_size_is_read_from_every_header(data, size):
@@ -143,3 +145,13 @@ def test_the_pixel_limit_is_checked_before_decoding():
         assert str(info.value) == f"empty.png: image header gives {w} x {h} pixels"
     with pytest.raises(ImageReadError, match="gives 1 x 0 pixels"):
         check_image_header(_bmp(1, 0), "flat.bmp")
+
+
+def test_a_pnm_header_is_read_within_its_first_4096_bytes():
+    def header(comment_bytes: int) -> bytes:
+        return b"P5\n#" + b"c" * comment_bytes + b"\n3 2\n255\n"
+
+    fits = 4096 - len(b"P5\n#" + b"\n3 2")  # the height's digit is the 4096th byte
+    assert header(fits)[4095:4096] == b"2"
+    assert image_size_from_header(header(fits)) == (3, 2)
+    assert image_size_from_header(header(fits + 1)) is None

@@ -4,6 +4,7 @@ devices, lots with the door opened / the E-stop pressed mid-lot (in-process and 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import sqlite3
 import subprocess
@@ -29,15 +30,18 @@ from cell.core.interlocks import (
     InterlockOpen,
     InterlockSettings,
     Reaction,
+    Response,
     Snapshot,
     command_refusal,
     evaluate,
     format_table,
     io_values,
     may_move,
+    motion_read_ages,
     motion_refusal,
     respond,
     robot_values,
+    trip_for_fault,
 )
 from cell.core.packml import Command, CommandRefused, PackMLMachine, State
 from cell.errors import ConfigError
@@ -592,3 +596,103 @@ def test_estop_mid_lot_over_the_wire(tmp_path):
     assert "Clear refused: interlock estop open" in o["recovery_refused"]
     latency_s = _check_wire(o, tmp_path / "cell.db", "ESTOP", "Aborted", 6)
     print(f"wire E-stop alarm latency {1000 * latency_s:.0f} ms")
+
+
+# ------------------------------------------------------------------------- the table's edges, pure
+
+
+def test_a_reading_is_stale_only_when_older_than_its_bound():
+    s = Snapshot().with_group("io", io_values(SAFE_IO), 1.0)
+    assert s.age_s("io", 1.5) == 0.5 and s.age_s("robot", 1.5) == float("inf")  # never read: infinitely old
+    assert s.stale_groups(("io",), 1.5, 0.5) == ()  # exactly at the bound: still good
+    assert s.stale_groups(("io",), 1.5000001, 0.5) == ("io",)
+    assert s.stale_groups(("io", "robot"), 1.0, 10.0) == ("robot",)
+    # one bound per group
+    s = s.with_group("robot", robot_values(SAFE_ROBOT), 0.5)
+    assert s.stale_groups(("io", "robot"), 1.25, {"io": 0.25, "robot": 1.0}) == ()
+    assert s.stale_groups(("io", "robot"), 1.25, {"io": 0.125, "robot": 0.5}) == ("io", "robot")
+    # a new reading of one group keeps the other group's values and time
+    t = s.with_group("io", io_values(IOInputs(False, door_closed=False, estop_ok=True)), 2.0)
+    assert t.read_at_s == {"io": 2.0, "robot": 0.5} and t.values["robot.power_on"] is True
+    assert t.values["io.door_closed"] is False and s.values["io.door_closed"] is True
+
+
+def test_a_robot_that_cannot_tell_its_state_reads_unknown_field_by_field():
+    assert robot_values(RobotState(True, power_on=True, estop=False)) == {
+        "robot.estop": False,
+        "robot.power_on": True,
+    }
+    assert robot_values(RobotState(False, power_on=True, estop=False)) == {
+        "robot.estop": None,
+        "robot.power_on": None,
+    }
+    assert robot_values(object()) == {"robot.estop": None, "robot.power_on": None}
+    assert io_values(IOInputs(True, door_closed=False, estop_ok=True)) == {
+        "io.door_closed": False,
+        "io.estop_ok": True,
+    }
+
+
+def test_an_open_interlock_names_its_input_value_device_code_and_remedy():
+    robot = evaluate(snap(robot=RobotState(True, power_on=True, estop=True)), DEFAULT_TABLE)
+    assert [t.message for t in robot] == [
+        "interlock robot_estop open (robot.estop = true, E_ESTOP): release the E-stop at the robot "
+        "controller, then Clear, Reset and Start"
+    ]
+    unknown = evaluate(snap(robot=RobotState(False)), DEFAULT_TABLE)
+    assert unknown[1].message.startswith("interlock robot_power open (robot.power_on = unknown, E_POWER_OFF)")
+    door = evaluate(snap(IOInputs(False, door_closed=False, estop_ok=False)), DEFAULT_TABLE)
+    assert [t.message for t in door] == [
+        "interlock estop open (io.estop_ok = false): release the E-stop, then Clear, Reset and Start",
+        "interlock door open (io.door_closed = false): close the guard door, then Unhold",
+    ]
+    assert motion_refusal(snap(IOInputs(False, door_closed=False, estop_ok=False)), DEFAULT_TABLE) == (
+        "; ".join(t.message for t in door)
+    )
+    assert command_refusal(Command.RESET, door) == "Reset refused: " + "; ".join(t.message for t in door)
+
+
+def test_inputs_not_read_are_named_once_each():
+    twice = (*DEFAULT_TABLE, DEFAULT_TABLE[1])  # two rows on robot.estop
+    assert motion_refusal(Snapshot(), twice) == (
+        "interlock inputs not read yet: io.estop_ok, robot.estop, robot.power_on, io.door_closed"
+    )
+    assert not may_move(Snapshot(), DEFAULT_TABLE) and may_move(snap(), DEFAULT_TABLE)
+    # a source never read is no open interlock (the monitor reads every group before the first motion)
+    only_io = Snapshot().with_group("io", io_values(SAFE_IO), 1.0)
+    assert evaluate(only_io, DEFAULT_TABLE) == []
+
+
+def test_a_command_is_refused_only_by_the_rows_that_block_it():
+    door_row = DEFAULT_TABLE[3]
+    lenient = dataclasses.replace(door_row, blocks=(Command.RESET,))
+    trips = evaluate(snap(IOInputs(False, door_closed=False, estop_ok=True)), (lenient,))
+    assert command_refusal(Command.UNHOLD, trips) is None
+    assert command_refusal(Command.RESET, trips).startswith("Reset refused: interlock door open")
+
+
+def test_a_hold_row_alarms_beside_an_abort_only_while_the_cell_moves():
+    trips = evaluate(snap(IOInputs(False, door_closed=False, estop_ok=False)), DEFAULT_TABLE)
+    assert [t.alarm for t in respond(trips, State.EXECUTE).alarms] == ["ESTOP", "DOOR_OPEN"]
+    assert [t.alarm for t in respond(trips, State.HELD).alarms] == ["ESTOP"]
+    assert respond(trips, State.HELD).event == "abort" and respond(trips, State.ABORTED) == Response(
+        None, (trips[0],)
+    )
+    # the E-stop drops high power: no power alarm while an E-stop row is open, one when power alone drops
+    both = evaluate(snap(robot=RobotState(True, power_on=False, estop=True)), DEFAULT_TABLE)
+    assert [t.alarm for t in respond(both, State.EXECUTE).alarms] == ["ESTOP"]
+
+
+def test_the_guard_s_read_ages_per_group():
+    assert motion_read_ages(InterlockSettings(poll_period_s=0.25)) == {"io": 0.005, "robot": 0.25}
+    io_only = InterlockSettings(table=(DEFAULT_TABLE[0], DEFAULT_TABLE[3]))
+    assert motion_read_ages(io_only) == {"io": 0.005} and io_only.groups() == ("io",)
+
+
+def test_a_device_fault_stands_for_the_interlock_of_its_code():
+    assert trip_for_fault(DeviceFault("robot", "E-stop", code="E_ESTOP"), DEFAULT_TABLE).name == "robot_estop"
+    assert (
+        trip_for_fault(DeviceFault("robot", "off", code="E_POWER_OFF"), DEFAULT_TABLE).name == "robot_power"
+    )
+    assert trip_for_fault(DeviceFault("robot", "unreachable", code="E_UNREACHABLE"), DEFAULT_TABLE) is None
+    assert trip_for_fault(DeviceFault("robot", "no code"), DEFAULT_TABLE) is None

@@ -588,6 +588,22 @@ def tune_threshold(
     return min(grid, key=worst)
 
 
+def fold_summary(
+    fold_fp: Sequence[int], fold_f: Sequence[float], fold_unk: Sequence[float]
+) -> tuple[int, float, float, float, float]:
+    """(false picks, F of the picks, unknown fraction) of the worst held-out fold, each criterion on its own,
+    and the mean and spread of F over the folds: what the gate and the choice read. A fold without a correct
+    washer has no F (``fold_f`` leaves it out); with no F at all the worst F is 0 and the mean NaN."""
+    cv = np.array(fold_f) if fold_f else np.array([np.nan])
+    return (
+        int(max(fold_fp)),
+        float(min(fold_f)) if fold_f else 0.0,
+        float(max(fold_unk)),
+        float(cv.mean()),
+        float(cv.std()),
+    )
+
+
 def compare_classifiers(
     train: TrainingSet,
     test: TrainingSet | None = None,
@@ -678,7 +694,7 @@ def compare_classifiers(
         yt = data.y[test_rows]
         tp, tn, fp, fn, prec, rec, f = _counts(yt, plain[test_rows])
         _, _, fp_c, _, _, _, f_c = _counts(yt, picked[test_rows])
-        cv = np.array(fold_f) if fold_f else np.array([np.nan])
+        worst_fp, worst_f, worst_unk, cv_mean, cv_std = fold_summary(fold_fp, fold_f, fold_unk)
         rows.append(
             ComparisonRow(
                 name,
@@ -689,17 +705,17 @@ def compare_classifiers(
                 prec,
                 rec,
                 f,
-                float(cv.mean()),
-                float(cv.std()),
+                cv_mean,
+                cv_std,
                 float(np.mean(fold_fit)),
                 float(np.mean(fold_pred)) * 1e3,
                 float(deployed),
                 fp_c,
                 f_c,
                 int(unknown[test_rows].sum()),
-                int(max(fold_fp)),
-                float(min(fold_f)) if fold_f else 0.0,
-                float(max(fold_unk)),
+                worst_fp,
+                worst_f,
+                worst_unk,
                 len(folds),
                 tuple(float(t) for t in thresholds),
                 tuned,
