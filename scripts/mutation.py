@@ -11,6 +11,7 @@ Usage (from the repository, with the test extra installed):
     .venv/bin/python scripts/mutation.py                 # every module, one after the other
     .venv/bin/python scripts/mutation.py strategy teeth  # chosen modules
     .venv/bin/python scripts/mutation.py --list          # the module -> tests mapping
+    .venv/bin/python scripts/mutation.py --survivors trace_mark  # after adding tests: the survivors again
 Exit 0 when every chosen module reaches ``TARGET``, 1 otherwise. The survivors are printed by name; show one
 with ``cd out/mutation/<name> && ../../../.venv/bin/mutmut show <mutant>``.
 """
@@ -344,6 +345,23 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             for n in (10, 13)
         },
     },
+    "cell_lock": {
+        "x__read_holder__mutmut_10": "4097 bytes read instead of 4096: a holder's record is a few hundred bytes "
+        "(a host name is at most 255), so both read it whole",
+        **{
+            f"x__read_holder__mutmut_{n}": "an empty lock file parsed as 'XXnullXX' or 'NULL' instead of 'null': "
+            "the parse error and the null both give 'another process'"
+            for n in (12, 13)
+        },
+        "x_controller_lease__mutmut_15": "has_table('LEASES'): SQLite's table names are case-insensitive and "
+        "the lease a reader reads is always in the local SQLite file",
+    },
+    "trace_mark": {
+        "x_read_mark__mutmut_15": "a slot of exactly its 8-byte head skipped at once instead of read: it has no "
+        "body, so it is skipped as invalid either way",
+        "x_read_mark__mutmut_16": "break instead of continue after a slot shorter than its head: the file ends "
+        "there, so the next slot is empty too",
+    },
 }
 
 
@@ -372,13 +390,14 @@ class Score:
         )
 
 
+def _ignore(_dir: str, names: list[str]) -> set[str]:
+    return {n for n in names if n in SKIP_DIRS or n.endswith(".pyc")}
+
+
 def _copy(dst: Path) -> None:
     if dst.exists():
         shutil.rmtree(dst)
-
-    def ignore(_dir: str, names: list[str]) -> set[str]:
-        return {n for n in names if n in SKIP_DIRS or n.endswith(".pyc")}
-
+    ignore = _ignore
     dst.mkdir(parents=True)
     for name in (*PACKAGES, "tests", "pyproject.toml", "README.md"):
         src = REPO / name
@@ -422,19 +441,36 @@ def _mutmut(root: Path, *args: str, log=None) -> subprocess.CompletedProcess:
 _RESULT_RE = re.compile(r"^\s*(\S+): (\w[\w ]*)$")
 
 
-def run_module(name: str) -> Score:
+def run_module(name: str, *, survivors: bool = False) -> Score:
+    """Run ``name`` in a fresh scratch copy; ``survivors``: in the copy of its last run, with the tests
+    refreshed, only the mutants that survived there (the tests only grew, so a killed mutant stays killed)."""
     module = MODULES[name]
     root = OUT / name
-    _copy(root)
-    _configure(root, module)
-    t0 = time.monotonic()
     stem = module.path.removesuffix(".py").replace("/", ".")
-    # only the scored functions' mutants are run (mutmut takes name patterns); the rest are not generated
-    # into the run at all, which keeps a large file's run to its scored part
-    patterns = [f"{stem}.{p}__mutmut_*" for f in module.functions for p in (f"x_{f}", f"xǁ*ǁ{f}")]
-    with (root / "mutmut.log").open("w") as log:
+    if survivors:
+        if not (root / "mutants").is_dir():
+            raise SystemExit(f"mutation: {name}: no earlier run in {root} to take the survivors of")
+        # mutmut copies tests/ into its mutants/ at each run and collects the stats of changed test files again
+        shutil.copytree(REPO / "tests", root / "tests", dirs_exist_ok=True, ignore=_ignore)
+        patterns = [f"{stem}.{short}" for short in _score(name, root, 0.0).survived]
+        if not patterns:
+            return _score(name, root, 0.0)
+    else:
+        _copy(root)
+        _configure(root, module)
+        # only the scored functions' mutants are run (mutmut takes name patterns); the rest are not generated
+        # into the run at all, which keeps a large file's run to its scored part
+        patterns = [f"{stem}.{p}__mutmut_*" for f in module.functions for p in (f"x_{f}", f"xǁ*ǁ{f}")]
+    t0 = time.monotonic()
+    with (root / "mutmut.log").open("a" if survivors else "w") as log:
         _mutmut(root, "run", "--max-children", "1", *patterns, log=log)
-    score = Score(name, seconds=time.monotonic() - t0)
+    return _score(name, root, time.monotonic() - t0)
+
+
+def _score(name: str, root: Path, seconds: float) -> Score:
+    module = MODULES[name]
+    stem = module.path.removesuffix(".py").replace("/", ".")
+    score = Score(name, seconds=seconds)
     listing = _mutmut(root, "results", "--all", "true").stdout
     equivalent = EQUIVALENT.get(name, {})
     for line in listing.splitlines():
@@ -461,6 +497,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="scripts/mutation.py", description=__doc__.split("\n\n")[0])
     p.add_argument("modules", nargs="*", help=f"modules to run (default: all of {', '.join(MODULES)})")
     p.add_argument("--list", action="store_true", help="print the module -> tests mapping and exit")
+    p.add_argument(
+        "--survivors",
+        action="store_true",
+        help="rerun only the last run's survivors of each module, with the tests as they are now",
+    )
     args = p.parse_args(argv)
     unknown = [m for m in args.modules if m not in MODULES]
     if unknown:
@@ -473,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     ok = True
     for name in args.modules or list(MODULES):
-        score = run_module(name)
+        score = run_module(name, survivors=args.survivors)
         print(score.line(), flush=True)
         for mutant in score.survived:
             print(f"    survived  {mutant}")

@@ -15,7 +15,7 @@ import pytest
 import sqlalchemy as sa
 
 from cell.cell_lock import CONTROLLER, controller_lease, hold_cell, lease_age_s, lock_path, offline_action
-from cell.errors import CellBusy
+from cell.errors import CellBusy, InputError
 from cell.trace import TraceDB, resolve
 
 
@@ -112,6 +112,8 @@ def test_the_lease_a_reader_sees_and_its_age(tmp_path):
     with sqlite3.connect(old) as conn:
         conn.execute("CREATE TABLE t (x)")
     assert controller_lease(resolve(old, cell_id="sim")) is None  # a file from before leases
+    with sqlite3.connect(old) as conn:  # and the reader changed nothing in it, not even its journal mode
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "delete"
     assert controller_lease(where) is None
     with (
         hold_cell(where, CONTROLLER, lease=True) as held,
@@ -131,3 +133,21 @@ def test_the_lease_a_reader_sees_and_its_age(tmp_path):
             assert lease_age_s(conn, "nobody") is None
         engine.dispose()
     assert controller_lease(where) is None and controller_lease(resolve(db, cell_id="b")) is None
+
+
+def test_the_lock_file_is_the_owner_s_to_write_and_a_symlink_is_refused_by_its_path(tmp_path):
+    db = _db(tmp_path)
+    old = os.umask(0o022)
+    try:
+        hold_cell(resolve(db, cell_id="sim"), CONTROLLER).release()
+    finally:
+        os.umask(old)
+    assert lock_path(db, "sim").stat().st_mode & 0o777 == 0o644, "never executable, nor writable by others"
+    lock_path(db, "sim").unlink()
+    lock_path(db, "sim").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(InputError) as info:
+        hold_cell(resolve(db, cell_id="sim"), CONTROLLER)
+    assert info.value.where == str(lock_path(db, "sim")) and "cannot open the cell's lock file" in str(
+        info.value
+    )
+    assert not (tmp_path / "elsewhere").exists()

@@ -696,3 +696,9 @@ def test_a_device_fault_stands_for_the_interlock_of_its_code():
     )
     assert trip_for_fault(DeviceFault("robot", "unreachable", code="E_UNREACHABLE"), DEFAULT_TABLE) is None
     assert trip_for_fault(DeviceFault("robot", "no code"), DEFAULT_TABLE) is None
+
+
+def test_an_unread_input_does_not_hide_the_open_rows_after_it():
+    door_open = Snapshot().with_group("io", io_values(IOInputs(False, door_closed=False, estop_ok=True)), 1.0)
+    # the robot rows come between the E-stop chain and the door in the table, and are not read yet
+    assert names(evaluate(door_open, DEFAULT_TABLE)) == ["door"]

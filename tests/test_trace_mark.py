@@ -5,6 +5,8 @@ occupied slots), which slot of the mark file is read after a torn write, and a D
 from __future__ import annotations
 
 import dataclasses
+import json
+import zlib
 from pathlib import Path
 
 import pytest
@@ -203,3 +205,36 @@ def test_the_start_check_reads_the_cell_s_own_rows(tmp_path):
     assert tm.check(path, cell_id="sim") is None
     assert tm.check(path, cell_id="other") is not None, "the other cell's rows are not what the mark says"
     assert mark.pallet_id == pallet
+
+
+def test_only_occupied_slots_of_the_mark_s_pallet_count(db):
+    m = db_mark(db)
+    # a place the operator must answer: its slot is uncertain, not occupied
+    db.intend("K", "K-00003", "pick")
+    db.new_part("K", part_id="K-00003", status="picked")
+    db.settle_intent("picked")
+    db.intend("K", "K-00003", "place", pallet_id=m.pallet_id, slot=(0, 2))
+    db.settle_intent("asked")
+    assert behind(db, dataclasses.replace(db_mark(db), occupied=3)) == (
+        f"pallet {m.pallet_id} has 2 occupied slots, its mark says 3"
+    )
+
+
+def test_the_slots_of_an_exchanged_pallet_are_not_the_new_one_s(db):
+    new = db.load_pallet(5, 8)
+    assert behind(db, dataclasses.replace(db_mark(db), pallet_id=new, occupied=1)) == (
+        f"pallet {new} has 0 occupied slots, its mark says 1"
+    )
+
+
+def test_a_slot_is_read_within_its_own_512_bytes(tmp_path):
+    path = tmp_path / "m"
+    # a length that runs past slot 0 into slot 1, with a checksum that matches those bytes: still torn
+    body = json.dumps({"intent_id": 9, "kind": "pick", "part_id": "K-" + "7" * 580, "seq": 5}).encode()
+    assert SLOT_BYTES < 8 + len(body) < 2 * SLOT_BYTES
+    path.write_bytes((tm._HEAD.pack(len(body), zlib.crc32(body)) + body).ljust(2 * SLOT_BYTES, b"\0"))
+    with pytest.raises(TraceLost):
+        read_mark(path)
+    # bytes past the two slots are none of the mark's
+    path.write_bytes(b"\0" * (2 * SLOT_BYTES) + b"junk")
+    assert read_mark(path) is None
