@@ -12,6 +12,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import yaml
@@ -627,6 +628,11 @@ def test_a_robot_that_cannot_tell_its_state_reads_unknown_field_by_field():
         "robot.power_on": None,
     }
     assert robot_values(object()) == {"robot.estop": None, "robot.power_on": None}
+    # a state that does not say it is known is unknown, whatever fields it carries
+    assert robot_values(SimpleNamespace(estop=False, power_on=True)) == {
+        "robot.estop": None,
+        "robot.power_on": None,
+    }
     assert io_values(IOInputs(True, door_closed=False, estop_ok=True)) == {
         "io.door_closed": False,
         "io.estop_ok": True,

@@ -145,9 +145,12 @@ def test_a_mark_with_no_valid_slot_is_a_finding_and_an_empty_one_is_none(tmp_pat
     assert read_mark(path) is None  # created, never written
     path.write_bytes(b"\0" * 3)
     assert read_mark(path) is None
-    path.write_bytes(b"\1" * 3)
-    with pytest.raises(TraceLost, match="unreadable"):
-        read_mark(path)
+    for junk in (b"\1" * 3, b"X" * (2 * SLOT_BYTES)):
+        path.write_bytes(junk)
+        with pytest.raises(TraceLost) as info:
+            read_mark(path)
+        assert info.value.where == str(path)
+        assert info.value.message == "the trace's mark is unreadable (both slots damaged)"
     f = MarkFile(path)
     f.write(Mark(intent_id=4, kind="pick"))
     f.close()
