@@ -327,6 +327,14 @@ EQUIVALENT: dict[str, dict[str, str]] = {
     "interlocks": {
         "x_robot_values__mutmut_5": "getattr default None instead of False for 'known': bool() of either is False",
     },
+    "interlock_monitor": {
+        **{
+            f"xǁInterlockMonitorǁcheck_motion__mutmut_{n}": "the refusal's detail when no interlock is open: "
+            "after fresh() every input the table reads has a value (the groups come from the table), so a "
+            "refusal always has trips; and with trips the detail and the trips' messages are the same text"
+            for n in (28, 32, 33, 34)
+        },
+    },
     "modbus_gate": {
         **{
             f"xǁPackTagsModbusǁ_action__mutmut_{n}": "zip(strict=None) or zip without strict: both are "
@@ -451,14 +459,17 @@ def run_module(name: str, *, survivors: bool = False) -> Score:
     module = MODULES[name]
     root = OUT / name
     stem = module.path.removesuffix(".py").replace("/", ".")
+    before: dict[str, str] = {}
     if survivors:
         if not (root / "mutants").is_dir():
             raise SystemExit(f"mutation: {name}: no earlier run in {root} to take the survivors of")
+        # mutmut forgets the other mutants' results when it runs a few by name: keep them to merge
+        before = _results(root, stem)
         # mutmut copies tests/ into its mutants/ at each run and collects the stats of changed test files again
         shutil.copytree(REPO / "tests", root / "tests", dirs_exist_ok=True, ignore=_ignore)
-        patterns = [f"{stem}.{short}" for short in _score(name, root, 0.0).survived]
+        patterns = [f"{stem}.{short}" for short in _score(name, before, 0.0).survived]
         if not patterns:
-            return _score(name, root, 0.0)
+            return _score(name, before, 0.0)
     else:
         _copy(root)
         _configure(root, module)
@@ -468,24 +479,37 @@ def run_module(name: str, *, survivors: bool = False) -> Score:
     t0 = time.monotonic()
     with (root / "mutmut.log").open("a" if survivors else "w") as log:
         _mutmut(root, "run", "--max-children", "1", *patterns, log=log)
-    return _score(name, root, time.monotonic() - t0)
+    seconds = time.monotonic() - t0
+    after = _results(root, stem, merged=False)
+    rerun = {p.removeprefix(stem + ".") for p in patterns} if survivors else set(after)
+    merged = {**before, **{k: v for k, v in after.items() if k in rerun}}
+    (root / "results.txt").write_text("".join(f"{k}: {v}\n" for k, v in sorted(merged.items())))
+    return _score(name, merged, seconds)
 
 
-def _score(name: str, root: Path, seconds: float) -> Score:
-    module = MODULES[name]
-    stem = module.path.removesuffix(".py").replace("/", ".")
-    score = Score(name, seconds=seconds)
-    listing = _mutmut(root, "results", "--all", "true").stdout
-    equivalent = EQUIVALENT.get(name, {})
-    for line in listing.splitlines():
+def _results(root: Path, stem: str, *, merged: bool = True) -> dict[str, str]:
+    """mutant (without the module's prefix) -> status, of the scratch copy's last run; ``merged``: as merged
+    with the runs before it where only survivors were run (``results.txt``)."""
+    path = root / "results.txt"
+    text = path.read_text() if merged and path.is_file() else _mutmut(root, "results", "--all", "true").stdout
+    out = {}
+    for line in text.splitlines():
         m = _RESULT_RE.match(line)
-        if m is None or not m.group(1).startswith(stem + "."):
+        if m is not None:
+            out[m.group(1).removeprefix(stem + ".")] = m.group(2).strip()
+    return out
+
+
+def _score(name: str, results: dict[str, str], seconds: float) -> Score:
+    module = MODULES[name]
+    score = Score(name, seconds=seconds)
+    equivalent = EQUIVALENT.get(name, {})
+    for short, status in sorted(results.items()):
+        if "__mutmut_" not in short:
             continue
-        mutant, status = m.group(1), m.group(2).strip()
-        func = mutant[len(stem) + 1 :].split("__mutmut_")[0]
+        func = short.split("__mutmut_")[0]
         if module.functions and not any(func == f"x_{f}" or func.endswith(f"ǁ{f}") for f in module.functions):
             continue
-        short = mutant[len(stem) + 1 :]
         if short in equivalent:
             score.equivalent.append(short)
         elif status == "killed":

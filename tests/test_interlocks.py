@@ -16,6 +16,7 @@ from types import SimpleNamespace
 
 import pytest
 import yaml
+from log_capture import captured_logs
 from test_cell_cycle import check_books, clear_reset_start, run, send, session, until
 
 from adapters.errors import DeviceFault
@@ -708,3 +709,40 @@ def test_an_unread_input_does_not_hide_the_open_rows_after_it():
     door_open = Snapshot().with_group("io", io_values(IOInputs(False, door_closed=False, estop_ok=True)), 1.0)
     # the robot rows come between the E-stop chain and the door in the table, and are not read yet
     assert names(evaluate(door_open, DEFAULT_TABLE)) == ["door"]
+
+
+def test_the_monitor_logs_each_edge_and_each_refused_motion_and_polls_at_its_period(sim_devices):
+    twin, d = sim_devices.twin, sim_devices.devices
+    clock = FakeClock()
+    with captured_logs() as logs:
+        mon = InterlockMonitor(d.io, d.robot, InterlockSettings(poll_period_s=0.1), clock=clock)
+        robot = MotionGuard(d.robot, mon, frozenset({"move_to"}))
+
+        async def scenario():
+            await mon.fresh()
+            clock.t += 0.05  # half a poll period: a poll's snapshot stands (only a motion re-reads the I/O)
+            await mon.fresh()
+            assert mon.reads == {"io": 1, "robot": 1}
+            clock.t += 0.06
+            await mon.fresh()
+            assert mon.reads == {"io": 2, "robot": 2}
+            twin.door_closed = False
+            clock.t += 0.01  # older than a motion accepts: the guard reads the door itself
+            with pytest.raises(InterlockOpen):
+                await robot.move_to(Pose(300.0, -200.0, 200.0))
+            twin.door_closed = True
+            clock.t += 0.2
+            await mon.fresh()
+
+        asyncio.run(scenario())
+    events = [e for e in logs if e["event"].startswith("interlock.")]
+    assert [(e["event"], e["log_level"]) for e in events] == [
+        ("interlock.open", "warning"),
+        ("interlock.motion_refused", "warning"),
+        ("interlock.closed", "info"),
+    ]
+    opened, refused, closed = events
+    assert (opened["interlock"], opened["input"], opened["value"]) == ("door", "io.door_closed", False)
+    assert (refused["device"], refused["command"]) == ("robot", "move_to")
+    assert refused["reason"].startswith("interlock door open (io.door_closed = false)")
+    assert (closed["interlock"], closed["input"]) == ("door", "io.door_closed")
