@@ -335,6 +335,12 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             for n in (28, 32, 33, 34)
         },
     },
+    "qualify_gate": {
+        "xǁComparisonRowǁgate_checks__mutmut_35": "the unknown cap computed as 101 * 10 % instead of 100 * 10 %: it "
+        "is only printed, rounded to a whole percent ('10 %') either way",
+        "x_tune_threshold__mutmut_15": "the F term 1.0 instead of 0.0 where no part has a correct washer: whether a "
+        "part has one does not depend on the threshold, so the term is the same constant for every threshold",
+    },
     "modbus_gate": {
         **{
             f"xǁPackTagsModbusǁ_action__mutmut_{n}": "zip(strict=None) or zip without strict: both are "

@@ -8,11 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from vision.errors import VisionInputError
 from vision.features import FeatureParams
 from vision.orientation import (
     ComparisonRow,
     ComparisonTable,
     TrainingSet,
+    _counts,
     choose,
     compare_classifiers,
     fold_summary,
@@ -192,3 +194,34 @@ def test_the_threshold_ranks_false_picks_then_f_then_unknowns_then_the_higher_th
     assert tune_threshold(y3, p3, [np.arange(3)], grid=(0.8, 0.9)) == 0.8
     # a part without a correct washer has no F: the other part's F decides
     assert tune_threshold(y2, p2, [np.array([1, 3]), np.arange(3)], grid=(0.8, 0.9)) == 0.8
+
+
+def test_the_worst_f_decides_where_the_unknowns_tie_and_parts_without_a_correct_washer_have_none():
+    # part A loses a correct washer to "unknown" at 0.9; part B leaves half unknown at both thresholds
+    y = np.array([1, 1, 1, 1, 0, 0])
+    p1 = np.array([0.99, 0.99, 0.99, 0.85, 0.01, 0.5])
+    parts = [np.arange(4), np.arange(4, 6)]
+    assert tune_threshold(y, p1, parts, grid=(0.8, 0.9)) == 0.8
+    # no correct washer anywhere: no F to rank, the fewest unknowns decide, then the higher threshold
+    assert tune_threshold(np.array([0, 0]), np.array([0.1, 0.3]), [np.arange(2)]) == 0.7
+
+
+def test_counts_take_an_unknown_as_a_miss_for_a_correct_washer_and_nothing_for_an_incorrect_one():
+    y_true = np.array([1, 1, 1, 0, 0, 0, 0])
+    y_pred = np.array([1, 0, -1, 1, 0, -1, 0])
+    tp, tn, fp, fn, prec, rec, f = _counts(y_true, y_pred)
+    assert (tp, tn, fp, fn) == (1, 3, 1, 2)
+    assert (prec, rec) == (0.5, 1 / 3) and f == pytest.approx(0.4)
+    assert _counts(np.array([0, 0]), np.array([0, -1])) == (0, 2, 0, 0, 0.0, 0.0, 0.0)
+
+
+def test_one_scored_fold_is_enough_and_none_is_named():
+    def row(folds):
+        return ComparisonRow(
+            "c", 10, 10, 0, 0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.1, 1.0, worst_f_picked=1.0, n_folds=folds
+        )
+
+    assert row(1).qualifies  # a separate test set is one fold
+    assert row(0).gate_checks() == [("no fold scored", "no held-out fold could be scored")]
+    with pytest.raises(VisionInputError, match="^choose: no classifiers were compared$"):
+        choose([])
