@@ -19,7 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     bsub = p.add_subparsers(dest="bench", metavar="WHAT", required=True)
 
     v = bsub.add_parser(
-        "vision", help="identify+classify, inspect, polar unwrap vs the per-ray loop (one core)"
+        "vision",
+        help="the deployed model's frame time, identify+classify, inspect, polar unwrap vs the per-ray loop "
+        "(one core)",
     )
     v.add_argument(
         "--repeats",
@@ -27,6 +29,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=50,
         help="timed repetitions per measurement (default 50)",
     )
+    v.add_argument(
+        "--config", default="sim", help="the cell whose deployed model is timed: name or file (default: sim)"
+    )
+    v.add_argument("--recipe", default="ka-real", help="recipe name or file (default: ka-real)")
+    v.add_argument("--model", metavar="PATH", help="time this model file instead of the cell's")
     v.add_argument("--json", action="store_true", help="print one JSON object")
     v.set_defaults(func=_vision)
 
@@ -47,6 +54,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     c.add_argument("--json", action="store_true", help="print one JSON object")
     c.set_defaults(func=_cell)
+
+    tp = bsub.add_parser(
+        "throughput",
+        help="one lot with the look-ahead at time scale 1 against the motion-bound limit; the robot's waits",
+    )
+    tp.add_argument("--parts", type=num.positive_int(), default=20, help="parts in the lot (default 20)")
+    tp.add_argument(
+        "--time-scale",
+        type=num.time_scale(),
+        default=1.0,
+        help="simulated device time scale (default 1: the cell's own time, host work counted once)",
+    )
+    tp.add_argument("--json", action="store_true", help="print one JSON object")
+    tp.set_defaults(func=_throughput)
 
     t = bsub.add_parser(
         "trace",
@@ -102,7 +123,13 @@ def _print(result: dict, as_json: bool) -> None:
 def _vision(args: argparse.Namespace) -> int:
     from cell.bench.vision import run_vision_bench
 
-    run_vision_bench(repeats=args.repeats, json_out=args.json)
+    run_vision_bench(
+        repeats=args.repeats,
+        json_out=args.json,
+        config=args.config,
+        recipe=args.recipe,
+        model_path=args.model,
+    )
     return 0
 
 
@@ -118,6 +145,13 @@ def _cell(args: argparse.Namespace) -> int:
         ),
         args.json,
     )
+    return 0
+
+
+def _throughput(args: argparse.Namespace) -> int:
+    from cell.bench.cell import run_throughput_bench
+
+    _print(run_throughput_bench(parts=args.parts, time_scale=args.time_scale), args.json)
     return 0
 
 
