@@ -336,6 +336,12 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         },
     },
     "qualify_gate": {
+        **{
+            f"x_pick_outcome__mutmut_{n}": "an unknown marked None or -2 instead of -1, or the labels as floats: the "
+            "counts only ask whether a prediction is 1"
+            for n in (12, 16, 20)
+        },
+        "x_fold_summary__mutmut_3": "no fold F: the mean and spread of an empty array instead of [nan]: NaN too",
         "xǁComparisonRowǁgate_checks__mutmut_35": "the unknown cap computed as 101 * 10 % instead of 100 * 10 %: it "
         "is only printed, rounded to a whole percent ('10 %') either way",
         "x_tune_threshold__mutmut_15": "the F term 1.0 instead of 0.0 where no part has a correct washer: whether a "

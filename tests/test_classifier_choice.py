@@ -278,3 +278,9 @@ def test_the_table_prints_the_rule_and_each_frame_time():
     lines = text.splitlines()
     assert "ms/frame" in lines[2] and RULE in lines
     assert "   0.300  <- chosen" in lines[3] and "  80.000  not chosen: as good" in lines[4]
+
+
+def test_counts_and_picks_at_their_edges():
+    assert _counts(np.array([1, 1]), np.array([1, 0]))[4:6] == (1.0, 0.5)  # one hit, one miss: recall 0.5
+    # a washer at exactly 0.5 is "correct" to the deployed model (predict_features): at 0.5 it is picked
+    assert pick_outcome(np.array([0]), np.array([0.5]), 0.5) == (1, None, 0.0)

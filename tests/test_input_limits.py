@@ -120,6 +120,7 @@ def test_headers_of_files_written_here_are_read_too(tmp_path):
         b"P5\n640\n",
         b"P7\n3 2\n",
         b"Pa\n3 2\n",
+        b"PX\n3 2\n",
     ],
 )
 def test_an_unreadable_or_cut_header_is_refused_by_name(data):
@@ -155,3 +156,11 @@ def test_a_pnm_header_is_read_within_its_first_4096_bytes():
     assert header(fits)[4095:4096] == b"2"
     assert image_size_from_header(header(fits)) == (3, 2)
     assert image_size_from_header(header(fits + 1)) is None
+
+
+def test_a_one_pixel_line_is_an_image_and_a_width_past_2_31_is_over_the_limit():
+    assert check_image_header(_png(1, 5), "col.png") == (1, 5)
+    assert check_image_header(_png(5, 1), "row.png") == (5, 1)
+    assert check_image_header(_png(1, 1), "dot.png") == (1, 1)
+    with pytest.raises(ImageReadError, match=r"^wide\.png: 2147483648 x 1 = 2147483648 pixels, more than"):
+        check_image_header(_png(2**31, 1), "wide.png")
