@@ -179,8 +179,8 @@ MODULES: dict[str, Module] = {
         "vision/orientation.py",
         ("tests/test_classifier_choice.py",),
         # the model's qualification gate: the worst-fold statistics, the pick counts at a threshold, the
-        # threshold tuned on the folds, the gate's criteria and the choice
-        functions=("fold_summary", "_counts", "pick_outcome", "tune_threshold", "gate_checks", "choose"),
+        # threshold tuned on the folds and the gate's criteria (the choice is vision/choice.py's rule now)
+        functions=("fold_summary", "_counts", "pick_outcome", "tune_threshold", "gate_checks"),
     ),
     "image_header": Module(
         "vision/imageio.py",
