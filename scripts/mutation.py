@@ -347,6 +347,13 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "x_tune_threshold__mutmut_15": "the F term 1.0 instead of 0.0 where no part has a correct washer: whether a "
         "part has one does not depend on the threshold, so the term is the same constant for every threshold",
     },
+    "hmi_app": {
+        **{
+            f"xǁHmiAppǁlogout__mutmut_{n}": "the logout redirect without headers=HEADERS: those are SECURITY_HEADERS, "
+            "which the Bounded layer adds to every response that lacks them"
+            for n in (6, 9)
+        },
+    },
     "modbus_gate": {
         **{
             f"xǁPackTagsModbusǁ_action__mutmut_{n}": "zip(strict=None) or zip without strict: both are "

@@ -127,7 +127,10 @@ def test_logout_ends_the_session_and_redirects_stay_on_the_hmi(hmi):
     assert status == 303 and headers["location"].startswith("/?msg="), headers
     # logout without the form token still ends the session on the server
     req = _req("POST", "/logout", host, f"Cookie: {cookie}", "Content-Length: 0")
-    assert _raw(base, req)[0] == 303
+    status, headers, _ = _raw(base, req)
+    assert status == 303 and headers["location"] == "/login"
+    gone = headers["set-cookie"]  # the browser's cookie is dropped too, for every path of the HMI
+    assert gone.startswith('cell_session="";') and "Path=/" in gone and "Max-Age=0" in gone, gone
     assert _raw(base, _req("GET", "/api/packtags", host, f"Cookie: {cookie}"))[0] == 401
 
 

@@ -153,7 +153,7 @@ def test_hmi_needs_a_login_a_token_the_same_origin_and_the_operator_role(tmp_pat
         base = cell.urls["hmi"]
         anon = _Browser(base)
         assert "Log in" in anon.get("")  # redirected to the login page
-        assert anon.post("command", "cmd=Reset")[0] == 401
+        assert anon.post("command", "cmd=Reset") == (401, '{"ok":false,"message":"refused: log in first"}')
         with pytest.raises(urllib.error.HTTPError) as exc:
             anon.opener.open(base + "login", data=b"user=operator&password=nope", timeout=10)
         assert exc.value.code == 401
@@ -165,15 +165,20 @@ def test_hmi_needs_a_login_a_token_the_same_origin_and_the_operator_role(tmp_pat
 
         op = _Browser(base)
         token = op.login("operator", "operator")
-        assert op.post("command", "cmd=Reset")[0] == 403  # no CSRF token
+        stale = '{"ok":false,"message":"refused: stale or missing form token; reload the page"}'
+        assert op.post("command", "cmd=Reset") == (403, stale)  # no CSRF token
         assert op.post("command", "csrf=forged&cmd=Reset")[0] == 403
-        assert op.post("command", f"csrf={token}&cmd=Reset", {"Origin": "http://evil.example"})[0] == 403
+        assert op.post("command", f"csrf={token}&cmd=Reset", {"Origin": "http://evil.example"}) == (
+            403,
+            '{"ok":false,"message":"refused: cross-site request"}',
+        )
         assert cell.controller.state == State.STOPPED
         status, body = op.post(
             "command", f"csrf={token}&cmd=Start"
         )  # the state table refuses Start in Stopped
         assert status == 409 and "Start is not accepted in Stopped" in body
-        status, body = op.post("command", f"csrf={token}&cmd=Reset")
+        own = base.rstrip("/")  # a browser's POST carries its page's origin: this host, which passes
+        status, body = op.post("command", f"csrf={token}&cmd=Reset", {"Origin": own})
         assert status == 200, body
         cell.wait_state(State.IDLE)
         # the mode changes at rest, through the same queue
