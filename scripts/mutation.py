@@ -348,6 +348,9 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "part has one does not depend on the threshold, so the term is the same constant for every threshold",
     },
     "hmi_app": {
+        "xǁHmiAppǁ_authorised_post__mutmut_12": "headers.get('HOST'): Starlette's request headers are "
+        "case-insensitive",
+        "xǁHmiAppǁlogout__mutmut_16": "delete_cookie without path: Starlette's default path is '/'",
         **{
             f"xǁHmiAppǁlogout__mutmut_{n}": "the logout redirect without headers=HEADERS: those are SECURITY_HEADERS, "
             "which the Bounded layer adds to every response that lacks them"
