@@ -49,6 +49,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -80,6 +81,7 @@ __all__ = [
     "random_feeder_scene",
     "render_closeup",
     "render_feeder",
+    "symmetry_deg",
 ]
 
 
@@ -526,12 +528,34 @@ def _normal_lut() -> np.ndarray:
 _NORMAL_LUT = _normal_lut()
 
 
+@functools.lru_cache(maxsize=4)
+def _noise_field(shape: tuple[int, int], sigma: float) -> np.ndarray:
+    """Gaussian sensor noise (float32, read-only) on twice a frame's rows and columns, drawn once from a
+    fixed seed as random quantiles of a 256-entry table (indistinguishable from ``standard_normal`` after
+    rounding to grey levels)."""
+    rows, cols = shape
+    u = np.random.default_rng(0x5E450).integers(0, 256, (2 * rows, 2 * cols), dtype=np.uint8)
+    field = cv2.LUT(u, _NORMAL_LUT * np.float32(sigma))
+    field.setflags(write=False)
+    return field
+
+
 def _gaussian_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> np.ndarray:
-    """Gaussian sensor noise (float32), drawn as random quantiles of a 256-entry table: several times
-    faster than ``standard_normal`` for a full frame and indistinguishable after rounding to grey levels."""
-    n = shape[0] * shape[1]
-    u = rng.integers(0, 1 << 16, (n + 1) // 2, dtype=np.uint16).view(np.uint8)[:n].reshape(shape)
-    return cv2.LUT(u, _NORMAL_LUT * np.float32(sigma))
+    """A frame's sensor noise (float32 view): the window of the noise field at an offset drawn from ``rng``.
+    Within a frame the pixels are independent; two frames share a pattern only as shifted by a random
+    offset, which no single-frame vision can tell from fresh noise. Drawing it fresh cost more than the
+    rest of a close-up (1.4 M samples a frame, several ms)."""
+    rows, cols = shape
+    field = _noise_field((rows, cols), float(sigma))
+    r0, c0 = (int(v) for v in rng.integers(0, (rows + 1, cols + 1)))
+    return field[r0 : r0 + rows, c0 : c0 + cols]
+
+
+def _lanes(c0: int, c1: int, cols: int) -> tuple[int, int]:
+    """Columns [c0, c1) widened to whole groups of 8 from column 0 (within the frame): OpenCV's blur
+    computes a row in SIMD lanes of 8 and the last few columns one by one, rounded otherwise (by an ulp),
+    so a window blurred apart equals the whole frame's blur only where its lanes fall as the frame's do."""
+    return max(0, c0) // 8 * 8, min(cols, -(-c1 // 8) * 8)
 
 
 def _blur_radius_px(sigma_px: float) -> int:
@@ -548,10 +572,17 @@ def _finish(img: np.ndarray, lighting: Lighting, rng: np.random.Generator) -> np
     return _to_mono8(img, lighting, rng)
 
 
-def _to_mono8(img: np.ndarray, lighting: Lighting, rng: np.random.Generator) -> np.ndarray:
+def _to_mono8(img: np.ndarray, lighting: Lighting, rng: np.random.Generator, windows=()) -> np.ndarray:
+    """Sensor noise, rounding with saturation to Mono8. ``windows``: (values, (r0, r1, c0, c1)) that replace
+    ``img`` there (the same bytes as pasting them into a copy of ``img`` first, without the copy)."""
     if lighting.noise_sigma > 0:
-        return cv2.add(img, _gaussian_noise(rng, img.shape, lighting.noise_sigma), dtype=cv2.CV_8U)
-    return cv2.add(img, np.zeros_like(img), dtype=cv2.CV_8U)
+        noise = _gaussian_noise(rng, img.shape, lighting.noise_sigma)
+    else:
+        noise = np.zeros_like(img)
+    out = cv2.add(img, noise, dtype=cv2.CV_8U)
+    for values, (r0, r1, c0, c1) in windows:
+        out[r0:r1, c0:c1] = cv2.add(values, noise[r0:r1, c0:c1], dtype=cv2.CV_8U)
+    return out
 
 
 def _shadow_points(rr, cc, x_mm, y_mm, z_mm, lighting: Lighting, px_per_mm: float):
@@ -577,10 +608,17 @@ def _lamp_shadow(
     rows, cols = size_rc
     sr, sc, blur = _shadow_points(rr, cc, x_mm, y_mm, z_mm, lighting, px_per_mm)
     ok = (sr >= 0) & (sr < rows) & (sc >= 0) & (sc < cols)
-    r0, r1, c0, c1 = window if window is not None else (0, rows, 0, cols)
+    return _splat_shadow(
+        sr[ok], sc[ok], alpha[ok], blur, window if window is not None else (0, rows, 0, cols)
+    )
+
+
+def _splat_shadow(sr, sc, alpha, blur: float, window) -> np.ndarray:
+    """The blocked fraction on ``window`` (r0, r1, c0, c1) from shadow points that all lie in it."""
+    r0, r1, c0, c1 = window
     h, w = r1 - r0, c1 - c0
     shadow = np.zeros(h * w, np.float32)
-    np.add.at(shadow, (sr[ok] - r0) * w + (sc[ok] - c0), alpha[ok])
+    np.add.at(shadow, (sr - r0) * w + (sc - c0), alpha)
     return cv2.GaussianBlur(np.minimum(shadow, 1.0).reshape(h, w), (0, 0), blur)
 
 
@@ -592,8 +630,7 @@ def _shadow_window(rr, cc, x_mm, y_mm, z_mm, lighting: Lighting, px_per_mm: floa
     return (
         max(0, int(sr.min()) - reach),
         min(rows, int(sr.max()) + reach + 1),
-        max(0, int(sc.min()) - reach),
-        min(cols, int(sc.max()) + reach + 1),
+        *_lanes(int(sc.min()) - reach, int(sc.max()) + reach + 1, cols),
     )
 
 
@@ -656,8 +693,11 @@ _SPRITE_CACHE_MAX = 1024
 def clear_caches() -> None:
     """Drop the memoised part rasters and surface maps (memory only; images do not change)."""
     _SPRITE_CACHE.clear()
+    with _CLOSEUP_LOCK:
+        _CLOSEUP_MEMO.clear()
     _surface_maps.cache_clear()
     _blurred_surface.cache_clear()
+    _noise_field.cache_clear()
 
 
 def _sprites(poses, geometry, px_per_mm, size_rc, camera_height_mm, metal) -> list[_Sprite]:
@@ -709,6 +749,163 @@ def _sprites(poses, geometry, px_per_mm, size_rc, camera_height_mm, metal) -> li
     return out  # type: ignore[return-value]
 
 
+@dataclass(frozen=True)
+class _Layer:
+    """The parts of one feeder frame, concatenated part after part (part k is ``bounds[k]:bounds[k + 1]``):
+    frame row/column, coverage, position in mm on the surface, height, and coverage x radiance."""
+
+    rr: np.ndarray
+    cc: np.ndarray
+    alpha: np.ndarray
+    x_mm: np.ndarray
+    y_mm: np.ndarray
+    z_mm: np.ndarray
+    weighted: np.ndarray
+    bounds: np.ndarray
+
+
+def _composite(img: np.ndarray, flat: np.ndarray, alpha: np.ndarray, weighted: np.ndarray) -> None:
+    """Parts over the surface, in place (``flat`` indexes ``img``); coverage adds up (and radiance is
+    averaged) where parts overlap. Pixels shared by two parts are written twice with the same value."""
+    cover = np.zeros(img.size, np.float32)
+    np.add.at(cover, flat, alpha)
+    radiance = np.zeros(img.size, np.float32)
+    np.add.at(radiance, flat, weighted)
+    cov = cover[flat]
+    a_hit = np.minimum(cov, 1.0)
+    flat_img = img.reshape(-1)
+    flat_img[flat] = flat_img[flat] * (1.0 - a_hit) + radiance[flat] / cov * a_hit
+
+
+def _feeder_whole_frame(layer, lighting, px_per_mm, size_rc, walls_px, debris, geometry, rng):
+    """The feeder frame before blur and noise, every step on the whole frame (walls and debris need it),
+    and the debris' truth."""
+    rows, cols = size_rc
+    wt, wb, wl, wr = walls_px
+    base, lamp_lit, lens = _surface_maps(lighting, size_rc, px_per_mm)
+    img = (base + lamp_lit).astype(np.float32)  # the empty surface
+    if layer is not None:
+        img -= lamp_lit * _lamp_shadow(
+            layer.rr, layer.cc, layer.alpha, layer.x_mm, layer.y_mm, layer.z_mm, lighting, px_per_mm, size_rc
+        )
+        _composite(img, layer.rr * cols + layer.cc, layer.alpha, layer.weighted)
+    if wt or wb or wl or wr:
+        # Wall tops: dark diffuse surfaces lit by the room and the lamp, never by the backlight.
+        wall = np.float32(0.2 * (lighting.ambient + 0.5 * lighting.lamp_gain))
+        img[:wt] = wall
+        img[rows - wb :] = wall
+        img[:, :wl] = wall
+        img[:, cols - wr :] = wall
+    debris_truth: list[tuple[float, float, float]] = []
+    if debris > 0:
+        dmask = np.zeros((rows, cols), np.uint8)
+        for _ in range(int(debris)):
+            x, y = float(rng.uniform(wl, cols - 1 - wr)), float(rng.uniform(wt, rows - 1 - wb))
+            size = float(rng.uniform(1.5, max(2.0, 0.18 * geometry.od_mm * px_per_mm)))
+            a1 = max(0.75, size / 2)
+            a2 = max(0.75, a1 * float(rng.uniform(0.35, 1.0)))
+            cv2.ellipse(dmask, ((x, y), (2 * a1, 2 * a2), float(rng.uniform(0, 180))), 255, -1, cv2.LINE_AA)
+            debris_truth.append((x, y, size))
+        img *= 1.0 - np.float32(0.75 / 255.0) * dmask
+    img *= lens
+    return img, debris_truth
+
+
+def _feeder_windowed(layer, lighting, px_per_mm, size_rc) -> list:
+    """The feeder frame after blur, before noise, computed where the parts and their shadows change it only
+    (bit for bit :func:`_feeder_whole_frame` then the blur, without walls and debris), as windows over the
+    blurred empty surface: [(values, (r0, r1, c0, c1))]. Parts closer than the blur's reach share one."""
+    rows, cols = size_rc
+    if layer is None:
+        return []
+    base, lamp_lit, lens = _surface_maps(lighting, size_rc, px_per_mm)
+    sr, sc, sblur = _shadow_points(
+        layer.rr, layer.cc, layer.x_mm, layer.y_mm, layer.z_mm, lighting, px_per_mm
+    )
+    s_reach = _blur_radius_px(sblur) + 1
+    reach = _blur_radius_px(lighting.blur_sigma_px)
+    starts = layer.bounds[:-1]
+    lo_r = np.minimum(np.minimum.reduceat(layer.rr, starts), np.minimum.reduceat(sr, starts)) - s_reach
+    hi_r = np.maximum(np.maximum.reduceat(layer.rr, starts), np.maximum.reduceat(sr, starts)) + s_reach + 1
+    lo_c = np.minimum(np.minimum.reduceat(layer.cc, starts), np.minimum.reduceat(sc, starts)) - s_reach
+    hi_c = np.maximum(np.maximum.reduceat(layer.cc, starts), np.maximum.reduceat(sc, starts)) + s_reach + 1
+    # what each part can change, merged with every other box nearer than twice the blur's reach
+    clusters = [([k], [int(lo_r[k]), int(hi_r[k]), int(lo_c[k]), int(hi_c[k])]) for k in range(len(starts))]
+    gap = 2 * reach + 1
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(clusters)):
+            bi = clusters[i][1]
+            for j in range(i + 1, len(clusters)):
+                bj = clusters[j][1]
+                if (
+                    bi[0] - gap < bj[1]
+                    and bj[0] < bi[1] + gap
+                    and bi[2] - gap < bj[3]
+                    and bj[2] < bi[3] + gap
+                ):
+                    members = clusters[i][0] + clusters.pop(j)[0]
+                    box = [min(bi[0], bj[0]), max(bi[1], bj[1]), min(bi[2], bj[2]), max(bi[3], bj[3])]
+                    clusters[i] = (members, box)
+                    merged = True
+                    break
+            if merged:
+                break
+    # Per cluster: the changed box C, the shadow's window S (C and one shadow-blur reach: as on the whole
+    # frame there), the blur's input W (C and twice its reach) and its output P (C and once its reach).
+    # Shadow points and part pixels are added up in atlases (every cluster's window back to back, one
+    # add for all, so each pixel sums in the same order as on the whole frame); blurs run per window.
+    cl = np.empty(len(starts), np.int64)
+    wins = []
+    s_off, w_off = 0, 0
+    for n, (members, (c_r0, c_r1, c_c0, c_c1)) in enumerate(clusters):
+        cl[members] = n
+        c = (max(0, c_r0), min(rows, c_r1), max(0, c_c0), min(cols, c_c1))
+        sw = (
+            max(0, c[0] - s_reach),
+            min(rows, c[1] + s_reach),
+            *_lanes(c[2] - s_reach, c[3] + s_reach, cols),
+        )
+        ww = (
+            max(0, c[0] - 2 * reach),
+            min(rows, c[1] + 2 * reach),
+            *_lanes(c[2] - 2 * reach, c[3] + 2 * reach, cols),
+        )
+        wins.append((c, sw, ww, s_off, w_off))
+        s_off += (sw[1] - sw[0]) * (sw[3] - sw[2])
+        w_off += (ww[1] - ww[0]) * (ww[3] - ww[2])
+    geo = np.array([[sw[0], sw[2], sw[3] - sw[2], so, ww[0], ww[2], ww[3] - ww[2], wo]
+                    for _, sw, ww, so, wo in wins], np.int64)[np.repeat(cl, np.diff(layer.bounds))]  # fmt: skip
+    ok = (sr >= 0) & (sr < rows) & (sc >= 0) & (sc < cols)
+    g = geo[ok]
+    blocked = np.zeros(s_off, np.float32)
+    np.add.at(blocked, (sr[ok] - g[:, 0]) * g[:, 2] + (sc[ok] - g[:, 1]) + g[:, 3], layer.alpha[ok])
+    atlas = np.empty(w_off, np.float32)
+    for c, sw, ww, so, wo in wins:
+        h_s, w_s = sw[1] - sw[0], sw[3] - sw[2]
+        shadow = cv2.GaussianBlur(
+            np.minimum(blocked[so : so + h_s * w_s].reshape(h_s, w_s), 1.0), (0, 0), sblur
+        )
+        img = atlas[wo : wo + (ww[1] - ww[0]) * (ww[3] - ww[2])].reshape(ww[1] - ww[0], ww[3] - ww[2])
+        np.add(base[ww[0] : ww[1], ww[2] : ww[3]], lamp_lit[ww[0] : ww[1], ww[2] : ww[3]], out=img)
+        img[c[0] - ww[0] : c[1] - ww[0], c[2] - ww[2] : c[3] - ww[2]] -= (
+            lamp_lit[c[0] : c[1], c[2] : c[3]]
+            * shadow[c[0] - sw[0] : c[1] - sw[0], c[2] - sw[2] : c[3] - sw[2]]
+        )
+    _composite(atlas, (layer.rr - geo[:, 4]) * geo[:, 6] + (layer.cc - geo[:, 5]) + geo[:, 7], layer.alpha,
+               layer.weighted)  # fmt: skip
+    out = []
+    for c, _, ww, _, wo in wins:
+        img = atlas[wo : wo + (ww[1] - ww[0]) * (ww[3] - ww[2])].reshape(ww[1] - ww[0], ww[3] - ww[2])
+        img = img * lens[ww[0] : ww[1], ww[2] : ww[3]]
+        if lighting.blur_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), lighting.blur_sigma_px)
+        p = (max(0, c[0] - reach), min(rows, c[1] + reach), max(0, c[2] - reach), min(cols, c[3] + reach))
+        out.append((img[p[0] - ww[0] : p[1] - ww[0], p[2] - ww[2] : p[3] - ww[2]], p))
+    return out
+
+
 def render_feeder(
     poses,
     geometry: WasherGeometry,
@@ -745,7 +942,6 @@ def render_feeder(
     poses = tuple(poses)
     px_per_mm = float(px_per_mm)
     cy, cx = (rows - 1) / 2.0, (cols - 1) / 2.0
-    base, lamp_lit, lens = _surface_maps(lighting, (rows, cols), px_per_mm)
     sprites = _sprites(poses, geometry, px_per_mm, (rows, cols), camera_height_mm, metal)
 
     truths_raw = []
@@ -773,8 +969,7 @@ def render_feeder(
         if inside.any():
             parts.append((i, inside))
 
-    n_pix = rows * cols
-    img = (base + lamp_lit).astype(np.float32)  # the empty surface
+    layer = None
     if parts:
         cat = lambda name: np.concatenate([getattr(sprites[i], name)[m] for i, m in parts])  # noqa: E731
         rr, cc, a, z = cat("rr"), cat("cc"), cat("alpha"), cat("z_mm")
@@ -784,39 +979,16 @@ def render_feeder(
         shade = _shade_metal(
             cat("nx"), cat("ny"), cat("nz"), x_mm, y_mm, z, lighting, camera_height_mm, metal
         )
-        flat = rr * cols + cc
-        img -= lamp_lit * _lamp_shadow(rr, cc, a, x_mm, y_mm, z, lighting, px_per_mm, (rows, cols))
-        # Parts over the surface; coverage adds up (and radiance is averaged) where parts overlap.
-        cover = np.zeros(n_pix, np.float32)
-        np.add.at(cover, flat, a)
-        radiance = np.zeros(n_pix, np.float32)
-        np.add.at(radiance, flat, a * shade * alb)
-        # Pixels shared by two parts are written twice with the same value.
-        cov = cover[flat]
-        a_hit = np.minimum(cov, 1.0)
-        flat_img = img.reshape(-1)
-        flat_img[flat] = flat_img[flat] * (1.0 - a_hit) + radiance[flat] / cov * a_hit
-
-    if wt or wb or wl or wr:
-        # Wall tops: dark diffuse surfaces lit by the room and the lamp, never by the backlight.
-        wall = np.float32(0.2 * (lighting.ambient + 0.5 * lighting.lamp_gain))
-        img[:wt] = wall
-        img[rows - wb :] = wall
-        img[:, :wl] = wall
-        img[:, cols - wr :] = wall
-    debris_truth: list[tuple[float, float, float]] = []
-    if debris > 0:
-        dmask = np.zeros((rows, cols), np.uint8)
-        for _ in range(int(debris)):
-            x, y = float(rng.uniform(wl, cols - 1 - wr)), float(rng.uniform(wt, rows - 1 - wb))
-            size = float(rng.uniform(1.5, max(2.0, 0.18 * geometry.od_mm * px_per_mm)))
-            a1 = max(0.75, size / 2)
-            a2 = max(0.75, a1 * float(rng.uniform(0.35, 1.0)))
-            cv2.ellipse(dmask, ((x, y), (2 * a1, 2 * a2), float(rng.uniform(0, 180))), 255, -1, cv2.LINE_AA)
-            debris_truth.append((x, y, size))
-        img *= 1.0 - np.float32(0.75 / 255.0) * dmask
-    img *= lens
-    out = _finish(img, lighting, rng)
+        sizes = np.array([len(sprites[i].rr[m]) for i, m in parts])
+        layer = _Layer(rr, cc, a, x_mm, y_mm, z, a * shade * alb, np.concatenate([[0], np.cumsum(sizes)]))
+    if wt or wb or wl or wr or debris > 0:
+        img = _feeder_whole_frame(layer, lighting, px_per_mm, (rows, cols), walls_px, debris, geometry, rng)
+        debris_truth = img[1]
+        out = _finish(img[0], lighting, rng)
+    else:
+        debris_truth = []
+        surface = _blurred_surface(lighting, (rows, cols), px_per_mm)
+        out = _to_mono8(surface, lighting, rng, _feeder_windowed(layer, lighting, px_per_mm, (rows, cols)))
     truths = _feeder_truths(truths_raw, geometry, px_per_mm, camera_height_mm)
     return out, FeederTruth(tuple(truths), px_per_mm, lighting, seed, tuple(debris_truth), camera_height_mm)
 
@@ -963,11 +1135,18 @@ def render_closeup(
     camera_height_mm: float = 150.0,
     metal: Metal | None = None,
     albedo: float = 1.0,
+    memo: bool = False,
 ) -> tuple[np.ndarray, CloseupTruth]:
     """One washer in the inspection fixture, seen from above (uint8 Mono8, ``size_rc``).
 
     The part centre is the image centre plus ``center_offset_px`` (dx, dy). ``defects`` change the teeth
     (see :class:`ToothDefect`). The fixture is a bright diffuse plate under the part; the hole shows it.
+
+    ``memo``: keep what the part adds to the image (before noise) for the next close-up of the same part in
+    the same pose, which then costs the sensor noise only. The part is drawn turned back by whole turns of
+    its symmetry (:func:`symmetry_deg`, its defects turned forward as much): the same part in the same
+    pose, so that every rotation of a good part is one of 120 / step poses. Worth it for a caller whose
+    rotations repeat (whole degrees, say); a memo hit is the very image a miss would give.
     """
     metal = metal or Metal()
     lighting = lighting or Lighting.closeup()
@@ -980,6 +1159,15 @@ def render_closeup(
         raise ValueError(f"render_closeup: camera_height_mm {camera_height_mm} is too close to the part")
     defects = tuple(defects)
     specs = tooth_specs(geometry, defects)
+    draw_rot, draw_specs = rotation_deg, specs
+    if memo:
+        turns = math.floor(rotation_deg / symmetry_deg(geometry))
+        draw_rot = rotation_deg - turns * symmetry_deg(geometry)
+        turned = tuple(
+            dataclasses.replace(d, position_deg=wrap_deg(d.position_deg + turns * symmetry_deg(geometry)))
+            for d in defects
+        )
+        draw_specs = tooth_specs(geometry, turned)
     cy, cx = (rows - 1) / 2.0, (cols - 1) / 2.0
     x_c, y_c = cx + float(center_offset_px[0]), cy + float(center_offset_px[1])
     par = np.array([[(x_c - cx) / camera_height_mm, (y_c - cy) / camera_height_mm]])
@@ -990,11 +1178,11 @@ def render_closeup(
     c0, c1 = max(0, x0), min(cols, x0 + 2 * half + 1)
     r0, r1 = max(0, y0), min(rows, y0 + 2 * half + 1)
     if not (c1 > c0 and r1 > r0):  # the part lies outside the frame: the empty fixture
-        out = _to_mono8(np.array(_blurred_surface(lighting, (rows, cols), float(px_per_mm))), lighting, rng)
+        out = _to_mono8(_blurred_surface(lighting, (rows, cols), float(px_per_mm)), lighting, rng)
     else:
         out = _closeup_composite(
-            geometry, specs, correct, rotation_deg, (x_c, y_c), par, (r0, r1, c0, c1), px_per_mm,
-            camera_height_mm, metal, albedo, lighting, (rows, cols), rng,
+            geometry, draw_specs, correct, draw_rot, (x_c, y_c), par, (r0, r1, c0, c1), px_per_mm,
+            camera_height_mm, metal, albedo, lighting, (rows, cols), rng, memo,
         )  # fmt: skip
     truth = _closeup_truth(
         geometry, specs, defects, px_per_mm, rotation_deg, (x_c, y_c), correct, camera_height_mm
@@ -1004,10 +1192,39 @@ def render_closeup(
 
 def _closeup_composite(
     geometry, specs, correct, rotation_deg, centre, par, part_box, px_per_mm, camera_height_mm, metal, albedo,
-    lighting, size_rc, rng,
+    lighting, size_rc, rng, memo=False,
 ) -> np.ndarray:  # fmt: skip
     """The close-up frame: the part, its shadow and the blur computed on the window they can change only;
-    the rest of the frame is the blurred empty fixture (the same values, computed once)."""
+    the rest of the frame is the blurred empty fixture (the same values, computed once). ``memo``: the
+    window is kept for the next close-up of the same part in the same pose (:func:`render_closeup`)."""
+    args = (geometry, specs, correct, rotation_deg, centre, par, part_box, px_per_mm, camera_height_mm, metal,
+            albedo, lighting, size_rc)  # fmt: skip
+    if memo:
+        key = args[:5] + args[6:]  # par follows from the centre
+        with _CLOSEUP_LOCK:
+            window = _CLOSEUP_MEMO.get(key)
+            if window is not None:
+                _CLOSEUP_MEMO.move_to_end(key)
+        if window is None:
+            window = _closeup_window(*args)
+            if window is not None:
+                window[0].setflags(write=False)
+            with _CLOSEUP_LOCK:
+                _CLOSEUP_MEMO[key] = window
+                while len(_CLOSEUP_MEMO) > _CLOSEUP_MEMO_MAX:
+                    _CLOSEUP_MEMO.popitem(last=False)
+    else:
+        window = _closeup_window(*args)
+    surface = _blurred_surface(lighting, size_rc, float(px_per_mm))
+    return _to_mono8(surface, lighting, rng, () if window is None else (window,))
+
+
+def _closeup_window(
+    geometry, specs, correct, rotation_deg, centre, par, part_box, px_per_mm, camera_height_mm, metal, albedo,
+    lighting, size_rc,
+):  # fmt: skip
+    """What the part changes in the blurred close-up: (float32 values, their box (r0, r1, c0, c1)), or None
+    when no pixel of the part falls in the frame."""
     rows, cols = size_rc
     cy, cx = (rows - 1) / 2.0, (cols - 1) / 2.0
     x_c, y_c = centre
@@ -1021,16 +1238,15 @@ def _closeup_composite(
     x_mm = ((cc - cx) / px_per_mm).astype(np.float32)
     y_mm = ((rr - cy) / px_per_mm).astype(np.float32)
     shade = _shade_metal(px.nx, px.ny, px.nz, x_mm, y_mm, px.z_mm, lighting, camera_height_mm, metal)
-    out = np.array(_blurred_surface(lighting, size_rc, float(px_per_mm)))
     if rr.size == 0:
-        return _to_mono8(out, lighting, rng)
+        return None
     # what the part and its shadow change (sr0..), and around it the blur's reach twice: the inner reach is
     # pasted back, the outer one feeds the blur there with the same pixels as a whole-frame blur
     sh = _shadow_window(rr, cc, x_mm, y_mm, px.z_mm, lighting, px_per_mm, size_rc)
     reach = _blur_radius_px(lighting.blur_sigma_px)
     ch = (min(r0, sh[0]), max(r1, sh[1]), min(c0, sh[2]), max(c1, sh[3]))
     wr0, wr1 = max(0, ch[0] - 2 * reach), min(rows, ch[1] + 2 * reach)
-    wc0, wc1 = max(0, ch[2] - 2 * reach), min(cols, ch[3] + 2 * reach)
+    wc0, wc1 = _lanes(ch[2] - 2 * reach, ch[3] + 2 * reach, cols)
     base, lamp_lit, lens = (m[wr0:wr1, wc0:wc1] for m in _surface_maps(lighting, size_rc, float(px_per_mm)))
     img = (base + lamp_lit).astype(np.float32)
     shadow = np.zeros_like(img)
@@ -1045,8 +1261,25 @@ def _closeup_composite(
         img = cv2.GaussianBlur(img, (0, 0), lighting.blur_sigma_px)
     ir0, ir1 = max(0, ch[0] - reach), min(rows, ch[1] + reach)
     ic0, ic1 = max(0, ch[2] - reach), min(cols, ch[3] + reach)
-    out[ir0:ir1, ic0:ic1] = img[ir0 - wr0 : ir1 - wr0, ic0 - wc0 : ic1 - wc0]
-    return _to_mono8(out, lighting, rng)
+    return np.ascontiguousarray(img[ir0 - wr0 : ir1 - wr0, ic0 - wc0 : ic1 - wc0]), (ir0, ir1, ic0, ic1)
+
+
+#: Close-up windows by part and pose (LRU, ~1.5 MB each at 29.5 px/mm), for ``render_closeup(memo=True)``;
+#: a lock because twins render close-ups in their own threads.
+_CLOSEUP_MEMO: OrderedDict = OrderedDict()
+_CLOSEUP_MEMO_MAX = 64
+_CLOSEUP_LOCK = threading.Lock()
+
+
+def symmetry_deg(geometry: WasherGeometry) -> float:
+    """The smallest rotation (deg) that maps a good part onto itself: its notches repeat with it (120 for
+    three notches 120 deg apart, the pitch when there are none)."""
+    n_pos = geometry.n_positions
+    notches = {round(wrap_deg(n) / geometry.pitch_deg) % n_pos for n in geometry.notch_positions_deg}
+    for k in range(1, n_pos + 1):
+        if n_pos % k == 0 and {(j + k) % n_pos for j in notches} == notches:
+            return k * geometry.pitch_deg
+    return 360.0
 
 
 def _closeup_truth(geometry, specs, defects, px_per_mm, rotation_deg, center, correct, camera_height_mm):

@@ -232,6 +232,17 @@ def settle_discs(
     return xy, layer
 
 
+#: the fixture's rest positions: a gripped part lies in it turned by a whole multiple of this
+FIXTURE_ROTATION_STEP_DEG = 2.0
+
+
+def _fixture_rotation_deg(uid: int) -> float:
+    """How part ``uid`` lies in the inspection fixture (image angle, deg): random per part, on the fixture's
+    rest positions, so that a good part's close-ups repeat and the renderer's memo serves them."""
+    steps = round(360.0 / FIXTURE_ROTATION_STEP_DEG)
+    return float(np.random.default_rng(uid).integers(0, steps)) * FIXTURE_ROTATION_STEP_DEG
+
+
 #: images a shared render cache keeps at most (~1 MB each): the scenes every row shares come first
 RENDER_CACHE_MAX = 96
 
@@ -668,7 +679,7 @@ class Twin:
                 math.dist(pose[:3], c.inspection_pose[:3]) <= c.inspection_tolerance_mm
             )
             defects = held.defects if held else ()
-            rot = float(np.random.default_rng(held.uid).uniform(0, 360)) if held else 0.0
+            rot = _fixture_rotation_deg(held.uid) if held else 0.0
         if held is None or not at_rig:
             # empty fixture: bright background and sensor noise only
             base = np.full((1024, 1360), 235, np.uint8)
@@ -688,7 +699,7 @@ class Twin:
     def _prepare_closeup(self, part: TwinPart) -> None:
         if not self.prerender_closeups:
             return
-        rot = float(np.random.default_rng(part.uid).uniform(0, 360))
+        rot = _fixture_rotation_deg(part.uid)
         uid, defects = part.uid, part.defects
         self._closeup_jobs[uid] = self._pool.submit(lambda: self._closeup_of_uncached(uid, defects, rot))
 
@@ -712,6 +723,7 @@ class Twin:
             px_per_mm=self.config.closeup_px_per_mm,
             rotation_deg=rot,
             rng=rng,
+            memo=not defects,  # a good part's poses repeat (see _fixture_rotation_deg); a defect's hardly
         )
         if cache is not None and len(cache) < RENDER_CACHE_MAX:
             img.flags.writeable = False  # shared between rows: a consumer that writes would fail loudly

@@ -544,3 +544,83 @@ def test_the_windowed_closeup_equals_the_whole_frame_bit_for_bit(rotation_deg, o
         g, rotation_deg=rotation_deg, center_offset_px=offset, rng=np.random.default_rng(4)
     )
     assert np.array_equal(image, _closeup_whole_frame(g, rotation_deg, offset, np.random.default_rng(4)))
+
+
+def _feeder_whole_frame(poses, geometry, px_per_mm, lighting, size_rc, rng):
+    """The feeder frame with every step on the whole frame (the path walls and debris take): what the
+    windowed render of a plain plate must equal."""
+    from sim_adapters import render as R
+
+    capture = {}
+    windowed = R._feeder_windowed
+
+    def spy(layer, *args):
+        capture["layer"] = layer
+        return windowed(layer, *args)
+
+    R._feeder_windowed = spy
+    try:
+        R.render_feeder(
+            poses, geometry, px_per_mm=px_per_mm, lighting=lighting, size_rc=size_rc,
+            rng=np.random.default_rng(),
+        )  # fmt: skip
+    finally:
+        R._feeder_windowed = windowed
+    img, _ = R._feeder_whole_frame(
+        capture["layer"], lighting, px_per_mm, size_rc, (0, 0, 0, 0), 0, geometry, None
+    )
+    return R._finish(img, lighting, rng)
+
+
+@pytest.mark.parametrize(
+    "seed, n, size_rc, px_per_mm, lighting",
+    [
+        (35, 10, (768, 1024), 2.9, Lighting.backlit()),  # a window's last columns fell out of SIMD lanes
+        (7, 30, (701, 1001), 3.2, Lighting.frontlit_grey()),
+        (12, 9, (480, 645), 3.2, Lighting.backlit()),
+    ],
+)
+def test_the_windowed_feeder_equals_the_whole_frame_bit_for_bit(seed, n, size_rc, px_per_mm, lighting):
+    """Parts cut by the frame's edges, touching pairs, frame widths off the 8-column lanes."""
+    _, truth = random_feeder_scene(
+        seed, n, G, px_per_mm=px_per_mm, lighting=lighting, n_touching_pairs=2, n_border_cut=3,
+        size_rc=size_rc,
+    )  # fmt: skip
+    poses = [w.pose for w in truth.washers]
+    image, _ = render_feeder(
+        poses, G, px_per_mm=px_per_mm, lighting=lighting, size_rc=size_rc, rng=np.random.default_rng(seed)
+    )
+    whole = _feeder_whole_frame(poses, G, px_per_mm, lighting, size_rc, np.random.default_rng(seed))
+    assert np.array_equal(image, whole)
+
+
+def test_a_memoised_closeup_is_the_part_turned_by_its_symmetry_and_a_hit_is_the_same_image():
+    assert render.symmetry_deg(G) == 120.0  # notches at 60, 180, 300 deg
+    defect = (ToothDefect(60.0, "extra"),)
+    kw = dict(px_per_mm=29.5, size_rc=(1024, 1360))
+    miss, truth = render_closeup(
+        G, defects=defect, rotation_deg=250.0, rng=np.random.default_rng(3), memo=True, **kw
+    )
+    hit, truth_hit = render_closeup(
+        G, defects=defect, rotation_deg=250.0, rng=np.random.default_rng(3), memo=True, **kw
+    )
+    drawn, _ = render_closeup(
+        G, defects=(ToothDefect(300.0, "extra"),), rotation_deg=10.0, rng=np.random.default_rng(3), **kw
+    )
+    exact, exact_truth = render_closeup(
+        G, defects=defect, rotation_deg=250.0, rng=np.random.default_rng(3), **kw
+    )
+    assert np.array_equal(miss, hit) and truth == truth_hit
+    assert np.array_equal(miss, drawn)  # turned back by two symmetry turns, the defect forward as much
+    assert truth == exact_truth  # the truth is the pose asked for
+    # the same part in the same pose: only the rounding of the turned coordinates differs
+    assert np.abs(miss.astype(int) - exact).max() <= 1 and np.mean(miss != exact) < 1e-4
+
+
+def test_sensor_noise_has_its_sigma_and_differs_between_frames():
+    lighting = Lighting.closeup()
+    flat = np.full((1024, 1360), 100.0, np.float32)
+    a = render._to_mono8(flat, lighting, np.random.default_rng(1)).astype(float) - 100
+    b = render._to_mono8(flat, lighting, np.random.default_rng(2)).astype(float) - 100
+    assert a.std() == pytest.approx(lighting.noise_sigma, rel=0.05) and abs(a.mean()) < 0.05
+    assert abs(np.corrcoef(a.ravel(), b.ravel())[0, 1]) < 0.01  # unrelated frames, pixel for pixel
