@@ -381,7 +381,10 @@ def _rasterise(
     qyc = np.take(qy.reshape(-1), w * np.int32(rows) + yy)
     # Per-part scalars per pixel (gathers cost more than arithmetic here: keep them few).
     per_part = [np.asarray(a, f32) for a in (k_px, z_ring, sigma, parx, pary, np.cos(rot), np.sin(rot))]
-    kp, zr, sg, pxw, pyw, cr, sr = (np.take(a, w) for a in per_part)
+    # One part (a close-up): its scalars broadcast, the same float32 arithmetic without the gathers.
+    spread = (lambda a, i: a[0]) if n == 1 else np.take  # noqa: E731
+    at = (lambda a, i: a) if n == 1 else (lambda a, i: a[i])  # noqa: E731
+    kp, zr, sg, pxw, pyw, cr, sr = (spread(a, w) for a in per_part)
 
     # Ring, flat at z_ring: back-project onto the ring plane, then turn into the part frame.
     rx = (qxc - pxw * zr) / kp
@@ -403,7 +406,7 @@ def _rasterise(
     keep = present.reshape(-1)[wk]
     tb, k, wk = tb[keep], k[keep], wk[keep]
     wt = w[tb]
-    kpt, zrt, sgt, pxt, pyt, crt, srt = (np.take(a, wt) for a in per_part)
+    kpt, zrt, sgt, pxt, pyt, crt, srt = (spread(a, wt) for a in per_part)
     # Root direction (angle k*pitch + rotation) and tooth axis (+ skew) by angle addition from tables.
     ck = np.take(np.cos(np.arange(n_pos) * pitch).astype(f32), k)
     sk = np.take(np.sin(np.arange(n_pos) * pitch).astype(f32), k)
@@ -441,7 +444,7 @@ def _rasterise(
     nx = np.zeros(cov.size, f32)
     ny = np.zeros(cov.size, f32)
     nz = np.ones(cov.size, f32)
-    z = zr[cov].copy()
+    z = zr[cov].copy() if n > 1 else np.full(cov.size, zr, f32)
     tooth = np.full(cov.size, -1, np.int32)
     slot = np.full(idx.size, -1, np.int64)  # annulus pixel -> its index among the tooth candidates
     slot[tb] = np.arange(tb.size)
@@ -450,10 +453,10 @@ def _rasterise(
     tc = tc[tp]
     keep = on_tooth[tc]
     tp, hit = tp[keep], tc[keep]
-    nx[tp] = -sgt[hit] * sb * ax[hit]
-    ny[tp] = -sgt[hit] * sb * ay[hit]
+    nx[tp] = -at(sgt, hit) * sb * ax[hit]
+    ny[tp] = -at(sgt, hit) * sb * ay[hit]
     nz[tp] = cb
-    z[tp] = zrt[hit] + sgt[hit] * np.clip(s_mm[hit], 0.0, None) * sb
+    z[tp] = at(zrt, hit) + at(sgt, hit) * np.clip(s_mm[hit], 0.0, None) * sb
     tooth[tp] = t_idx.reshape(-1)[wk[hit]]
 
     # Rounded edges: the normal turns towards the outward edge direction within rim_mm of the outline.
@@ -463,7 +466,7 @@ def _rasterise(
     gi = idx[cov]
     gx = grid[np.minimum(gi + 1, grid.size - 1)] - grid[np.maximum(gi - 1, 0)]
     gy = grid[np.minimum(gi + cols, grid.size - 1)] - grid[np.maximum(gi - cols, 0)]
-    rim_px = np.maximum(f32(metal.rim_mm) * kp[cov], f32(1e-3))
+    rim_px = np.maximum(f32(metal.rim_mm) * at(kp, cov), f32(1e-3))
     weight = np.clip(1.0 - np.clip(-sdc, 0.0, None) / rim_px, 0.0, 1.0)
     tilt = np.tan(f32(math.radians(metal.bevel_deg)) * weight) / (np.sqrt(gx * gx + gy * gy) + f32(1e-6))
     nx += tilt * gx
@@ -604,7 +607,7 @@ def _lamp_shadow(
     z casts its coverage along the ray from the lamp; a 1 px blur stands for the lamp's finite size.
 
     ``window`` (r0, r1, c0, c1): only that part of the frame, which must hold every shadow point and the
-    blur's reach around them (see :func:`_shadow_window`); the values there equal the whole frame's."""
+    blur's reach around them; the values there equal the whole frame's."""
     rows, cols = size_rc
     sr, sc, blur = _shadow_points(rr, cc, x_mm, y_mm, z_mm, lighting, px_per_mm)
     ok = (sr >= 0) & (sr < rows) & (sc >= 0) & (sc < cols)
@@ -620,18 +623,6 @@ def _splat_shadow(sr, sc, alpha, blur: float, window) -> np.ndarray:
     shadow = np.zeros(h * w, np.float32)
     np.add.at(shadow, (sr - r0) * w + (sc - c0), alpha)
     return cv2.GaussianBlur(np.minimum(shadow, 1.0).reshape(h, w), (0, 0), blur)
-
-
-def _shadow_window(rr, cc, x_mm, y_mm, z_mm, lighting: Lighting, px_per_mm: float, size_rc):
-    """The part of the frame (r0, r1, c0, c1) that the shadow of these pixels can darken, blur included."""
-    rows, cols = size_rc
-    sr, sc, blur = _shadow_points(rr, cc, x_mm, y_mm, z_mm, lighting, px_per_mm)
-    reach = _blur_radius_px(blur) + 1
-    return (
-        max(0, int(sr.min()) - reach),
-        min(rows, int(sr.max()) + reach + 1),
-        *_lanes(int(sc.min()) - reach, int(sc.max()) + reach + 1, cols),
-    )
 
 
 @functools.lru_cache(maxsize=4)
@@ -693,6 +684,8 @@ _SPRITE_CACHE_MAX = 1024
 def clear_caches() -> None:
     """Drop the memoised part rasters and surface maps (memory only; images do not change)."""
     _SPRITE_CACHE.clear()
+    with _WINDOW_LOCK:
+        _WINDOW_MEMO.clear()
     with _CLOSEUP_LOCK:
         _CLOSEUP_MEMO.clear()
     _surface_maps.cache_clear()
@@ -811,10 +804,11 @@ def _feeder_whole_frame(layer, lighting, px_per_mm, size_rc, walls_px, debris, g
     return img, debris_truth
 
 
-def _feeder_windowed(layer, lighting, px_per_mm, size_rc) -> list:
+def _feeder_windowed(layer, lighting, px_per_mm, size_rc, part_keys=None, frame_key=None) -> list:
     """The feeder frame after blur, before noise, computed where the parts and their shadows change it only
     (bit for bit :func:`_feeder_whole_frame` then the blur, without walls and debris), as windows over the
-    blurred empty surface: [(values, (r0, r1, c0, c1))]. Parts closer than the blur's reach share one."""
+    blurred empty surface: [(values, (r0, r1, c0, c1))]. Parts closer than the blur's reach share one.
+    ``part_keys`` (one per part, with ``frame_key`` all a window depends on): windows are memoised."""
     rows, cols = size_rc
     if layer is None:
         return []
@@ -857,10 +851,24 @@ def _feeder_windowed(layer, lighting, px_per_mm, size_rc) -> list:
     # Shadow points and part pixels are added up in atlases (every cluster's window back to back, one
     # add for all, so each pixel sums in the same order as on the whole frame); blurs run per window.
     cl = np.empty(len(starts), np.int64)
-    wins = []
-    s_off, w_off = 0, 0
-    for n, (members, (c_r0, c_r1, c_c0, c_c1)) in enumerate(clusters):
+    out: list = [None] * len(clusters)
+    keys: list = [None] * len(clusters)
+    for n, (members, _) in enumerate(clusters):
         cl[members] = n
+        if part_keys is not None:  # a cluster's window depends on its parts only (and the penumbra)
+            keys[n] = (frame_key, tuple(part_keys[k] for k in sorted(members)), sblur)
+            with _WINDOW_LOCK:
+                out[n] = _WINDOW_MEMO.get(keys[n])
+                if out[n] is not None:
+                    _WINDOW_MEMO.move_to_end(keys[n])
+    todo = [n for n in range(len(clusters)) if out[n] is None]
+    if not todo:
+        return out
+    wins = {}
+    geo = np.zeros((len(clusters), 4), np.int64)  # per cluster: shadow window width, offset; atlas the same
+    s_off, w_off = 0, 0
+    for n in todo:
+        c_r0, c_r1, c_c0, c_c1 = clusters[n][1]
         c = (max(0, c_r0), min(rows, c_r1), max(0, c_c0), min(cols, c_c1))
         sw = (
             max(0, c[0] - s_reach),
@@ -872,17 +880,22 @@ def _feeder_windowed(layer, lighting, px_per_mm, size_rc) -> list:
             min(rows, c[1] + 2 * reach),
             *_lanes(c[2] - 2 * reach, c[3] + 2 * reach, cols),
         )
-        wins.append((c, sw, ww, s_off, w_off))
+        wins[n] = (c, sw, ww, s_off, w_off)
+        geo[n] = (
+            sw[3] - sw[2],
+            s_off - sw[0] * (sw[3] - sw[2]) - sw[2],
+            ww[3] - ww[2],
+            w_off - ww[0] * (ww[3] - ww[2]) - ww[2],
+        )
         s_off += (sw[1] - sw[0]) * (sw[3] - sw[2])
         w_off += (ww[1] - ww[0]) * (ww[3] - ww[2])
-    geo = np.array([[sw[0], sw[2], sw[3] - sw[2], so, ww[0], ww[2], ww[3] - ww[2], wo]
-                    for _, sw, ww, so, wo in wins], np.int64)[np.repeat(cl, np.diff(layer.bounds))]  # fmt: skip
-    ok = (sr >= 0) & (sr < rows) & (sc >= 0) & (sc < cols)
-    g = geo[ok]
+    pix = np.repeat(geo[cl], np.diff(layer.bounds), axis=0)  # per pixel of the layer
+    mine = np.repeat(np.isin(cl, todo), np.diff(layer.bounds))
+    ok = mine & (sr >= 0) & (sr < rows) & (sc >= 0) & (sc < cols)
     blocked = np.zeros(s_off, np.float32)
-    np.add.at(blocked, (sr[ok] - g[:, 0]) * g[:, 2] + (sc[ok] - g[:, 1]) + g[:, 3], layer.alpha[ok])
+    np.add.at(blocked, sr[ok] * pix[ok, 0] + sc[ok] + pix[ok, 1], layer.alpha[ok])
     atlas = np.empty(w_off, np.float32)
-    for c, sw, ww, so, wo in wins:
+    for c, sw, ww, so, wo in wins.values():
         h_s, w_s = sw[1] - sw[0], sw[3] - sw[2]
         shadow = cv2.GaussianBlur(
             np.minimum(blocked[so : so + h_s * w_s].reshape(h_s, w_s), 1.0), (0, 0), sblur
@@ -893,17 +906,29 @@ def _feeder_windowed(layer, lighting, px_per_mm, size_rc) -> list:
             lamp_lit[c[0] : c[1], c[2] : c[3]]
             * shadow[c[0] - sw[0] : c[1] - sw[0], c[2] - sw[2] : c[3] - sw[2]]
         )
-    _composite(atlas, (layer.rr - geo[:, 4]) * geo[:, 6] + (layer.cc - geo[:, 5]) + geo[:, 7], layer.alpha,
-               layer.weighted)  # fmt: skip
-    out = []
-    for c, _, ww, _, wo in wins:
+    _composite(atlas, layer.rr[mine] * pix[mine, 2] + layer.cc[mine] + pix[mine, 3], layer.alpha[mine],
+               layer.weighted[mine])  # fmt: skip
+    for n, (c, _, ww, _, wo) in wins.items():
         img = atlas[wo : wo + (ww[1] - ww[0]) * (ww[3] - ww[2])].reshape(ww[1] - ww[0], ww[3] - ww[2])
         img = img * lens[ww[0] : ww[1], ww[2] : ww[3]]
         if lighting.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), lighting.blur_sigma_px)
         p = (max(0, c[0] - reach), min(rows, c[1] + reach), max(0, c[2] - reach), min(cols, c[3] + reach))
-        out.append((img[p[0] - ww[0] : p[1] - ww[0], p[2] - ww[2] : p[3] - ww[2]], p))
+        out[n] = (np.ascontiguousarray(img[p[0] - ww[0] : p[1] - ww[0], p[2] - ww[2] : p[3] - ww[2]]), p)
+        if keys[n] is not None:
+            out[n][0].setflags(write=False)
+            with _WINDOW_LOCK:
+                _WINDOW_MEMO[keys[n]] = out[n]
+                while len(_WINDOW_MEMO) > _WINDOW_MEMO_MAX:
+                    _WINDOW_MEMO.popitem(last=False)
     return out
+
+
+#: Finished feeder windows by the parts in them (LRU, ~30 kB each): a scene where most parts stayed put
+#: (after a pick) re-renders only the windows that changed. A lock: twins render in their own threads.
+_WINDOW_MEMO: OrderedDict = OrderedDict()
+_WINDOW_MEMO_MAX = 512
+_WINDOW_LOCK = threading.Lock()
 
 
 def render_feeder(
@@ -988,7 +1013,11 @@ def render_feeder(
     else:
         debris_truth = []
         surface = _blurred_surface(lighting, (rows, cols), px_per_mm)
-        out = _to_mono8(surface, lighting, rng, _feeder_windowed(layer, lighting, px_per_mm, (rows, cols)))
+        frame_key = (geometry, px_per_mm, (rows, cols), camera_height_mm, metal, lighting)
+        windows = _feeder_windowed(
+            layer, lighting, px_per_mm, (rows, cols), [poses[i] for i, _ in parts], frame_key
+        )
+        out = _to_mono8(surface, lighting, rng, windows)
     truths = _feeder_truths(truths_raw, geometry, px_per_mm, camera_height_mm)
     return out, FeederTruth(tuple(truths), px_per_mm, lighting, seed, tuple(debris_truth), camera_height_mm)
 
@@ -1242,20 +1271,22 @@ def _closeup_window(
         return None
     # what the part and its shadow change (sr0..), and around it the blur's reach twice: the inner reach is
     # pasted back, the outer one feeds the blur there with the same pixels as a whole-frame blur
-    sh = _shadow_window(rr, cc, x_mm, y_mm, px.z_mm, lighting, px_per_mm, size_rc)
+    sr, sc, sblur = _shadow_points(rr, cc, x_mm, y_mm, px.z_mm, lighting, px_per_mm)
+    s_reach = _blur_radius_px(sblur) + 1  # the shadow's window: its points and its blur's reach
+    sh = (max(0, int(sr.min()) - s_reach), min(rows, int(sr.max()) + s_reach + 1),
+          *_lanes(int(sc.min()) - s_reach, int(sc.max()) + s_reach + 1, cols))  # fmt: skip
     reach = _blur_radius_px(lighting.blur_sigma_px)
     ch = (min(r0, sh[0]), max(r1, sh[1]), min(c0, sh[2]), max(c1, sh[3]))
     wr0, wr1 = max(0, ch[0] - 2 * reach), min(rows, ch[1] + 2 * reach)
     wc0, wc1 = _lanes(ch[2] - 2 * reach, ch[3] + 2 * reach, cols)
     base, lamp_lit, lens = (m[wr0:wr1, wc0:wc1] for m in _surface_maps(lighting, size_rc, float(px_per_mm)))
-    img = (base + lamp_lit).astype(np.float32)
-    shadow = np.zeros_like(img)
-    shadow[sh[0] - wr0 : sh[1] - wr0, sh[2] - wc0 : sh[3] - wc0] = _lamp_shadow(
-        rr, cc, px.alpha, x_mm, y_mm, px.z_mm, lighting, px_per_mm, size_rc, window=sh
-    )
-    img -= lamp_lit * shadow
-    lr, lc = rr - wr0, cc - wc0
-    img[lr, lc] = img[lr, lc] * (1.0 - px.alpha) + shade * np.float32(albedo) * px.alpha
+    img = base + lamp_lit
+    ok = (sr >= 0) & (sr < rows) & (sc >= 0) & (sc < cols)
+    s_img = (slice(sh[0] - wr0, sh[1] - wr0), slice(sh[2] - wc0, sh[3] - wc0))
+    img[s_img] -= lamp_lit[s_img] * _splat_shadow(sr[ok], sc[ok], px.alpha[ok], sblur, sh)
+    flat = (rr - wr0) * (wc1 - wc0) + (cc - wc0)
+    f_img = img.reshape(-1)
+    f_img[flat] = f_img[flat] * (1.0 - px.alpha) + shade * np.float32(albedo) * px.alpha
     img = np.ascontiguousarray(img * lens, np.float32)
     if lighting.blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), lighting.blur_sigma_px)
