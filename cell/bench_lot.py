@@ -5,7 +5,8 @@ One lot of ``parts`` washers on the simulated cell (``cells/sim.yaml``) at time 
 wall time at every finished part gives the seconds per 100 parts over the first and the last ``window``
 parts (500, or half the lot when it is shorter) and their ratio: 1.0 is a flat cost per part, the target is
 within 1.5. The twin's surface population is sampled at every part too (it stays small when the decision
-table purges piles; a growing pile is what made long lots slow).
+table purges piles; a growing pile is what made long lots slow). CPU per part: the whole process's (cell,
+vision, trace and simulator) and the simulator's own (rendering and part physics, metered by the twin).
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ def run_lot_bench(
         if not refills_hopper(s.controller):
             end_when_starved(s.controller)
         t0 = time.perf_counter()
+        cpu0 = time.process_time()
 
         def progress(controller) -> None:
             nonlocal surface_max
@@ -69,6 +71,8 @@ def run_lot_bench(
         s.controller.on_progress = progress
         final = asyncio.run(s.run(exit_states=_EXIT_STATES))
         total_s = time.perf_counter() - t0
+        cpu_s = time.process_time() - cpu0
+        sim_cpu = twin.sim_cpu.snapshot()
         where = twin.where()
         stats = s.controller.stats
         operator = s.controller.operator
@@ -88,6 +92,14 @@ def run_lot_bench(
             "first_s_per_100": round(first, 2),
             "last_s_per_100": round(last, 2),
             "ratio_last_first": round(last / first, 3) if first > 0 else None,
+        }
+    if done:
+        sim_ms = {kind: round(1000 * sec / done, 2) for kind, (sec, _) in sorted(sim_cpu.items())}
+        result |= {
+            "cpu_ms_per_part": round(1000 * cpu_s / done, 1),
+            "sim_cpu_ms_per_part": round(sum(sec for sec, _ in sim_cpu.values()) * 1000 / done, 1),
+            "sim_cpu_ms_per_part_by_kind": sim_ms,
+            "sim_calls_per_part": {kind: round(n / done, 2) for kind, (_, n) in sorted(sim_cpu.items())},
         }
     result |= {
         "surface_max_washers": surface_max,

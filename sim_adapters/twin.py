@@ -53,6 +53,7 @@ from sim_adapters.render import (
     render_closeup,
     render_feeder,
 )
+from sim_adapters.sim_cpu import SimCpu, metered
 from sim_adapters.twin_link import connect_twin, serve_twin  # noqa: F401 - re-exported
 from vision.calibration import Calibration, zyz_to_matrix
 
@@ -280,6 +281,7 @@ class Twin:
         #: A key holds everything the image depends on, the render noise generator's state included, so a hit
         #: returns the very image a render would (and leaves the generator where the render would have).
         self.render_cache: dict | None = None
+        self.sim_cpu = SimCpu()  # what rendering and part physics cost (cell bench lot)
         self.add_to_hopper(config.hopper_parts)
 
     # ------------------------------------------------------------------ parts bookkeeping
@@ -371,6 +373,7 @@ class Twin:
             self.events.append(("pallet_exchanged", None, str(self.pallet_number)))
 
     # ------------------------------------------------------------------ feeder
+    @metered("physics")
     def feeder_action(self, action: str, reps: int, speed: int) -> None:
         """Apply a completed Anyfeed motion (``adapters.protocols.FeederAction`` value) to the surface."""
         reps = max(1, int(reps))
@@ -493,6 +496,7 @@ class Twin:
         with self._lock:
             return self._motions
 
+    @metered("physics")
     def robot_at(self, pose: tuple[float, ...]) -> None:
         with self._lock:
             self._motions += 1
@@ -514,6 +518,7 @@ class Twin:
             self.events.append(("dropped", held.uid, why))
             return True
 
+    @metered("physics")
     def robot_gripper(self, open_: bool, pose: tuple[float, ...] | None = None) -> None:
         """The gripper fingers opened (``open_``) or closed at ``pose`` (robot frame, mm); whether that takes
         or lets go of a part depends on the gripper (``grip_with_open``)."""
@@ -628,6 +633,7 @@ class Twin:
             return self._render_inspection()
         raise ValueError(f"twin: unknown camera {camera!r}")
 
+    @metered("render_feeder")
     def _render_feeder(self) -> np.ndarray:
         c = self.config
         with self._lock:
@@ -703,6 +709,7 @@ class Twin:
         uid, defects = part.uid, part.defects
         self._closeup_jobs[uid] = self._pool.submit(lambda: self._closeup_of_uncached(uid, defects, rot))
 
+    @metered("render_closeup")
     def _closeup_of_uncached(self, uid: int, defects, rot: float) -> np.ndarray:
         cache = self.render_cache
         key = (
