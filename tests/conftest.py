@@ -17,9 +17,15 @@ from __future__ import annotations
 
 import itertools
 import os
+import sys
 
 import pytest
 from real_data import REAL
+
+# pytest keeps its assertion-rewritten test modules as .pyc files only where bytecode may be written: with
+# PYTHONDONTWRITEBYTECODE (set on these machines) every collection rewrote the ~190 test modules again, 10
+# of its 15 s CPU. Cached, a second collection takes 5. Nothing else changes (git ignores __pycache__).
+sys.dont_write_bytecode = False
 
 _counter = itertools.count(1)
 
