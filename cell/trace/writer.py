@@ -1,0 +1,611 @@
+"""Trace writes off the control loop: a writer thread that owns its own ``TraceDB`` connection.
+
+The controller hands every write to the writer and goes on; the writer applies them in order, grouping what
+has queued up into one transaction. A write that fails (a bug, a full disk) is raised on the controller's next
+trace call, so it is never silent. Reads and calls that return a value (``raise_alarm``) wait for the queue to
+drain first.
+
+Durability is unchanged in substance: a crash can lose the writes still queued (milliseconds of work), and what
+they described is physical state the cell re-reads on restart (a washer found in the gripper is traced again,
+alarm PART_FOUND).
+
+A ``postgresql://`` target (a plant server) is written through the cell's local spool (``spool``, a SQLite file
+next to the cell): the writer commits there, as on a cell of its own, and a :class:`cell.trace.sync.Forwarder`
+replays the changes on the server in order. Calls that wait for their commit (the write-ahead ``intend``) are
+therefore durable on the cell's disk whether the server answers or not; reads come from the spool, which
+:meth:`~cell.trace.sync.Forwarder.sync_at_start` made the freshest of the two. While the forwarder is behind the
+writer keeps an alarm ``TRACE_BEHIND`` open in the trace (it reaches the server with the rest).
+
+Durable intents: a batch that holds an intent, its settle or a pallet exchange (:data:`TraceWriter.DURABLE`) is
+committed with ``synchronous=FULL`` (the WAL is synced, with every earlier commit in it), the rest stays NORMAL;
+then the intent mark beside the DB is written (:mod:`cell.trace.mark`). A storage fault (disk full,
+read-only, an I/O error) is a :class:`TraceWriteFailed`: the calls that wait for their commit (``intend``,
+reads) raise it, the deferred writes are kept in order and tried again with the next call, so once the fault
+clears nothing of what happened is missing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import queue
+import sqlite3
+import threading
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import sqlalchemy as sa
+
+from cell.trace.db import DEFAULT_CELL_ID, TraceDB
+from cell.trace.engine import parse_target
+from cell.trace.mark import MarkFile, TraceLost, behind, db_mark, mark_path, read_mark
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from cell.trace.db import Alarm, IntentRow, Lot, Part, PhysicalState
+
+_STOP = object()
+#: Alarm code of a cell whose trace server has not had its changes for a while.
+BEHIND_ALARM = "TRACE_BEHIND"
+
+
+class TraceWriteFailed(Exception):
+    """The trace's storage refused a write (disk full, read-only, an I/O error): alarm ``TRACE_WRITE_FAILED``.
+    ``path`` the file, ``reason`` the OS's (or SQLite's) error."""
+
+    def __init__(self, path: str | Path, reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"trace write failed: {path}: {reason}")
+
+
+#: SQLite result codes of a storage fault (a full, read-only, failing or vanished file; another's lock)
+STORAGE_CODES = (
+    "SQLITE_FULL",
+    "SQLITE_IOERR",
+    "SQLITE_READONLY",
+    "SQLITE_CANTOPEN",
+    "SQLITE_CORRUPT",
+    "SQLITE_NOTADB",
+    "SQLITE_BUSY",
+    "SQLITE_LOCKED",
+    "SQLITE_PERM",
+    "SQLITE_PROTOCOL",
+    "SQLITE_NOLFS",
+)
+
+
+def storage_reason(exc: BaseException) -> str | None:
+    """The OS's (or SQLite's) error of a storage fault, or None when ``exc`` is not one (a program error)."""
+    if isinstance(exc, OSError):
+        return f"{exc.strerror or exc} (errno {exc.errno})"
+    orig = getattr(exc, "orig", None) if isinstance(exc, sa.exc.DBAPIError) else exc
+    if type(orig) not in (sqlite3.OperationalError, sqlite3.DatabaseError):
+        return None
+    name = getattr(orig, "sqlite_errorname", None)
+    if name is not None and not name.startswith(STORAGE_CODES):
+        return None  # SQLITE_ERROR and the like: a wrong statement, not the disk
+    return str(orig).strip() + (f" ({name})" if name else "")
+
+
+class _FutureReply:
+    """A reply slot the writer thread fills for a caller awaiting on an event loop."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self.future: asyncio.Future = loop.create_future()
+
+    def put(self, result: Any) -> None:
+        self._loop.call_soon_threadsafe(self._set, result)
+
+    def _set(self, result: Any) -> None:
+        if not self.future.done():
+            self.future.set_result(result)
+
+
+def default_spool(cell_id: str, near: str | Path = "out") -> Path:
+    """Where a cell spools its trace for a server unless its config says: ``out/<cell>-spool.db``."""
+    return Path(near) / f"{cell_id}-spool.db"
+
+
+class TraceWriter:
+    #: calls handed to the writer without waiting
+    DEFERRED = frozenset(
+        {
+            "start_lot",
+            "end_lot",
+            "new_part",
+            "update_part",
+            "step",
+            "state_change",
+            "clear_alarm",
+            "settle_intent",
+            "set_gripper",
+            "operator_action",
+            "add_image",
+            "evict_images",
+        }
+    )
+    #: calls whose commit is synced (FULL) and marked: where a washer is, and the intents that move it
+    DURABLE = frozenset(
+        {"intend", "settle_intent", "load_pallet", "answer_uncertain", "empty_reject_bin", "set_gripper"}
+    )
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        cell_id: str | None = None,
+        spool: str | Path | None = None,
+        behind_alarm_s: float = 5.0,
+        drain_timeout_s: float = 5.0,
+        durable: bool = True,
+        intent_sync: str = "FULL",
+        mark_sync: bool | None = None,
+        **db_kwargs: Any,
+    ) -> None:
+        """The mark is synced only where the commit before it was not (``mark_sync=None``): after a FULL
+        commit a power cut can leave the mark behind its DB, never ahead, which the start check accepts.
+        ``durable=False`` commits intents like the rest and writes no mark; ``intent_sync="NORMAL"`` keeps the
+        intents' commits NORMAL (then only the synced mark is durable: a journal beside the DB); these and
+        ``mark_sync`` are the benchmark's comparisons."""
+        self.target = parse_target(path)
+        self.cell_id = cell_id
+        self.forwarder = None
+        if self.target.is_server:
+            from cell.trace.sync import Forwarder
+
+            cell_id = cell_id or DEFAULT_CELL_ID
+            self.path = Path(spool) if spool is not None else default_spool(cell_id)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.forwarder = Forwarder(
+                self.path, self.target.url, cell_id, behind_alarm_s=behind_alarm_s, on_behind=self._on_behind
+            )
+            db_kwargs["spool"] = True
+        else:
+            self.path = self.target.path
+        self.start_source: str | None = None  # where the physical state came from at start (a server's spool)
+        self._drain_timeout_s = drain_timeout_s
+        self._behind_alarm: int | None = None
+        db_kwargs["cell_id"] = cell_id
+        self._queue: queue.Queue = queue.Queue()
+        self._error: BaseException | None = None
+        self._ready = threading.Event()
+        self._db_kwargs = db_kwargs
+        self._group: list | None = None
+        self._durable = durable
+        self._intent_sync = intent_sync
+        self._mark_sync = intent_sync != "FULL" if mark_sync is None else mark_sync
+        self.mark: MarkFile | None = None
+        self._kept: list = []  # deferred writes a storage fault kept, tried again with the next call
+        self.fault: TraceWriteFailed | None = (
+            None  # the storage fault in force (None: the last commit worked)
+        )
+        self._thread = threading.Thread(target=self._run, name="trace-writer", daemon=True)
+        self._thread.start()
+        self._ready.wait()
+        self._raise_pending()
+
+    def _open(self) -> TraceDB:
+        db = TraceDB(self.path, **self._db_kwargs)
+        if self._durable and db.dialect == "sqlite" and self.mark is None:
+            mark = read_mark(mark_path(self.path))
+            why = behind(db, mark) if mark is not None else None
+            if why is not None:
+                db.close()
+                raise TraceLost(str(self.path), f"the trace is behind its mark: {why}")
+            self.mark = MarkFile(mark_path(self.path), sync=self._mark_sync)
+        return db
+
+    def _run(self) -> None:
+        db: TraceDB | None = None
+        try:
+            db = self._open()
+            if self.forwarder is not None:
+                self.start_source = self.forwarder.sync_at_start()
+                self.forwarder.start()
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            if db is not None:
+                db.close()
+            self._error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            while True:
+                batch = [self._queue.get()]
+                while batch[-1] is not _STOP and not self._queue.empty():
+                    batch.append(self._queue.get_nowait())
+                calls, self._kept = self._kept, []
+                for entry in batch:
+                    if entry is _STOP:
+                        continue
+                    if entry[0] == "_behind":
+                        calls.append(("_behind", entry[1], {}, None))
+                    elif entry[0] == "_group":  # one transaction() block: never split across commits
+                        calls.extend(entry[1])
+                    else:
+                        calls.append(entry)
+                db, replies = self._commit(db, calls)
+                if self.forwarder is not None:
+                    self.forwarder.kick()
+                for reply, result in replies:  # only after the commit: a reader then sees the writes
+                    reply.put(result)
+                if batch[-1] is _STOP:
+                    if self.fault is not None and self._kept:
+                        self._error = self._error or self.fault
+                    return
+        finally:
+            if db is not None:
+                db.close()
+            if self.mark is not None:
+                self.mark.close()
+
+    def _commit(self, db: TraceDB | None, calls: list, *, split: bool = True) -> tuple[TraceDB | None, list]:
+        """Apply ``calls`` in one transaction (synced and marked when one of them is durable). Returns the DB
+        (None after a storage fault: it is opened anew for the next try) and the replies. A program error
+        (a bad write) splits the batch (``split``): each call is then committed alone."""
+        durable = self._durable and any(c[0] in self.DURABLE for c in calls)
+        replies: list[tuple[Any, Any]] = []
+        committed = False
+        try:
+            if db is None:
+                db = self._open()
+            if durable:
+                db.set_synchronous(self._intent_sync)
+            try:
+                with db.transaction():
+                    for name, args, kwargs, reply in calls:
+                        result = self._apply(db, name, args, kwargs)
+                        if reply is not None:
+                            replies.append((reply, result))
+                committed = True
+            finally:
+                if durable:
+                    db.set_synchronous(self._db_kwargs.get("synchronous", "FULL"))
+            if durable and self.mark is not None:
+                self.mark.write(db_mark(db))
+            self.fault = None
+            return db, replies
+        except BaseException as exc:  # noqa: BLE001 - sorted below: a storage fault, or one bad write
+            reason = storage_reason(exc)
+            if reason is None and not committed and db is not None and split:
+                return self._one_by_one(db, calls)  # one bad write must not take its batch-mates along
+            if reason is None:  # raised on the controller's next call
+                self._error = self._error or exc
+                return db, [(c[3], exc) for c in calls if c[3] is not None]
+            self.fault = TraceWriteFailed(self.path, reason)
+            if db is not None:
+                with contextlib.suppress(Exception):
+                    db.close()
+            if not committed:
+                self._kept = [c for c in calls if c[3] is None]  # what happened stays to be written
+            return None, [(c[3], self.fault) for c in calls if c[3] is not None]
+
+    def _one_by_one(self, db: TraceDB | None, calls: list) -> tuple[TraceDB | None, list]:
+        """Apply ``calls`` each in its own transaction; the first failure is raised on the next call. After a
+        storage fault the rest is kept for the next try."""
+        replies: list = []
+        for k, call in enumerate(calls):
+            db, r = self._commit(db, [call], split=False)
+            replies += r
+            if self.fault is not None:
+                self._kept += [c for c in calls[k + 1 :] if c[3] is None]
+                replies += [(c[3], self.fault) for c in calls[k + 1 :] if c[3] is not None]
+                break
+        return db, replies
+
+    def _apply(self, db: TraceDB, name: str, args: tuple, kwargs: dict) -> Any:
+        if name != "_behind":
+            return getattr(db, name)(*args, **kwargs)
+        behind, message = args
+        if behind and self._behind_alarm is None:
+            lots = db.open_lots()
+            self._behind_alarm = db.raise_alarm(
+                lots[-1].lot_id if lots else None, BEHIND_ALARM, "warning", message
+            )
+        elif not behind and self._behind_alarm is not None:
+            db.clear_alarm(self._behind_alarm)
+            self._behind_alarm = None
+        return None
+
+    def _on_behind(self, behind: bool, message: str) -> None:
+        """From the forwarder's thread: the alarm is written by the writer thread, in order with the rest."""
+        self._queue.put(("_behind", (behind, message), {}, None))
+
+    def sync_status(self):
+        """The forwarder's :class:`cell.trace.sync.SyncStatus` (None for a trace that is not on a server)."""
+        return self.forwarder.status() if self.forwarder is not None else None
+
+    def sync(self, timeout_s: float = 10.0) -> bool:
+        """Commit the queued writes, then wait until the server has them (True; always True without a server)."""
+        self.flush()
+        return self.forwarder.drain(timeout_s) if self.forwarder is not None else True
+
+    def _raise_pending(self) -> None:
+        if self._error is not None:
+            exc, self._error = self._error, None
+            raise exc
+
+    def _call(self, name: str, args: tuple, kwargs: dict) -> Any:
+        self._raise_pending()
+        if self._group is not None:
+            if name not in self.DEFERRED:
+                raise RuntimeError(f"trace.{name} returns a value: call it outside a transaction() block")
+            self._group.append((name, args, kwargs, None))
+            return None
+        if name in self.DEFERRED:
+            self._queue.put((name, args, kwargs, None))
+            return None
+        reply: queue.Queue = queue.Queue(maxsize=1)
+        self._queue.put((name, args, kwargs, reply))
+        return self._result(reply.get())
+
+    def _result(self, result: Any) -> Any:
+        if isinstance(result, BaseException):
+            if self._error is result:
+                self._error = None
+            raise result
+        self._raise_pending()  # a write queued before this call failed
+        return result
+
+    async def intend_async(
+        self,
+        lot_id: str,
+        part_id: str,
+        kind: str,
+        *,
+        pallet_id: int | None = None,
+        slot: tuple[int, int] | None = None,
+        detail: Any = None,
+        t: float | None = None,
+    ) -> int:
+        """:meth:`cell.trace.db.TraceDB.intend` awaited: the event loop runs on while the writer commits and
+        syncs it (a few ms on a disk). Raises :class:`TraceWriteFailed` when it could not be made durable."""
+        self._raise_pending()
+        if self._group is not None:
+            raise RuntimeError("trace.intend returns a value: call it outside a transaction() block")
+        reply = _FutureReply(asyncio.get_running_loop())
+        self._queue.put(
+            (
+                "intend",
+                (lot_id, part_id, kind),
+                {"pallet_id": pallet_id, "slot": slot, "detail": detail, "t": t},
+                reply,
+            )
+        )
+        return self._result(await reply.future)
+
+    # ------------------------------------------------------------------ the trace's calls, one each
+    # The writes in DEFERRED are queued and return at once; the rest wait until the queue before them is
+    # committed and return TraceDB's answer. Named here one by one (no forwarding by name), so a reader and a
+    # type checker follow a call from the runner through the writer to its row.
+
+    def add_image(
+        self,
+        lot_id: str | None,
+        kind: str,
+        path: str,
+        *,
+        nbytes: int,
+        overlay_path: str | None = None,
+        part_id: str | None = None,
+        frame_ref: str | None = None,
+        t: float | None = None,
+    ) -> None:
+        """:meth:`TraceDB.add_image`, queued."""
+        return self._call(
+            "add_image",
+            (lot_id, kind, path),
+            {
+                "nbytes": nbytes,
+                "overlay_path": overlay_path,
+                "part_id": part_id,
+                "frame_ref": frame_ref,
+                "t": t,
+            },
+        )
+
+    def alarms(self, lot_id: str | None = None, *, active_only: bool = False) -> list[Alarm]:
+        """:meth:`TraceDB.alarms`, waits for the queue."""
+        return self._call("alarms", (lot_id,), {"active_only": active_only})
+
+    def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> str:
+        """:meth:`TraceDB.answer_uncertain`, waits for the queue."""
+        return self._call("answer_uncertain", (part_id, there), {"source": source, "t": t})
+
+    def clear_alarm(self, alarm_id: int, *, t: float | None = None) -> None:
+        """:meth:`TraceDB.clear_alarm`, queued."""
+        return self._call("clear_alarm", (alarm_id,), {"t": t})
+
+    def empty_reject_bin(self, *, source: str, t: float | None = None) -> None:
+        """:meth:`TraceDB.empty_reject_bin`, waits for the queue."""
+        return self._call("empty_reject_bin", (), {"source": source, "t": t})
+
+    def end_lot(self, lot_id: str, end_state: str, *, t: float | None = None) -> None:
+        """:meth:`TraceDB.end_lot`, queued."""
+        return self._call("end_lot", (lot_id, end_state), {"t": t})
+
+    def evict_images(self, paths: Sequence[str], *, t: float | None = None) -> None:
+        """:meth:`TraceDB.evict_images`, queued."""
+        return self._call("evict_images", (paths,), {"t": t})
+
+    def intend(
+        self,
+        lot_id: str,
+        part_id: str,
+        kind: str,
+        *,
+        pallet_id: int | None = None,
+        slot: tuple[int, int] | None = None,
+        detail: Any = None,
+        t: float | None = None,
+    ) -> int:
+        """:meth:`TraceDB.intend`, waits for the queue."""
+        return self._call(
+            "intend",
+            (lot_id, part_id, kind),
+            {"pallet_id": pallet_id, "slot": slot, "detail": detail, "t": t},
+        )
+
+    def intents(self, lot_id: str | None = None) -> list[IntentRow]:
+        """:meth:`TraceDB.intents`, waits for the queue."""
+        return self._call("intents", (lot_id,), {})
+
+    def load_pallet(
+        self, rows: int, cols: int, *, pallet_id: int | None = None, t: float | None = None
+    ) -> int:
+        """:meth:`TraceDB.load_pallet`, waits for the queue."""
+        return self._call("load_pallet", (rows, cols), {"pallet_id": pallet_id, "t": t})
+
+    def lots(self) -> list[Lot]:
+        """:meth:`TraceDB.lots`, waits for the queue."""
+        return self._call("lots", (), {})
+
+    def max_part_number(self, lot_id: str) -> int:
+        """:meth:`TraceDB.max_part_number`, waits for the queue."""
+        return self._call("max_part_number", (lot_id,), {})
+
+    def new_part(
+        self, lot_id: str, *, part_id: str | None = None, t: float | None = None, **fields: Any
+    ) -> None:
+        """:meth:`TraceDB.new_part`, queued."""
+        return self._call("new_part", (lot_id,), {"part_id": part_id, "t": t, **fields})
+
+    def operator_action(
+        self,
+        action: str,
+        detail: Any = None,
+        *,
+        source: str,
+        lot_id: str | None = None,
+        t: float | None = None,
+    ) -> None:
+        """:meth:`TraceDB.operator_action`, queued."""
+        return self._call("operator_action", (action, detail), {"source": source, "lot_id": lot_id, "t": t})
+
+    def operator_actions(self) -> list[dict[str, Any]]:
+        """:meth:`TraceDB.operator_actions`, waits for the queue."""
+        return self._call("operator_actions", (), {})
+
+    def pallet_map(self, pallet_id: int | None = None) -> dict[tuple[int, int, int], str]:
+        """:meth:`TraceDB.pallet_map`, waits for the queue."""
+        return self._call("pallet_map", (pallet_id,), {})
+
+    def part(self, part_id: str) -> Part:
+        """:meth:`TraceDB.part`, waits for the queue."""
+        return self._call("part", (part_id,), {})
+
+    def part_counts(self, *, exclude_lot: str | None = None) -> dict[str, int]:
+        """:meth:`TraceDB.part_counts`, waits for the queue."""
+        return self._call("part_counts", (), {"exclude_lot": exclude_lot})
+
+    def parts(self, lot_id: str | None = None) -> list[Part]:
+        """:meth:`TraceDB.parts`, waits for the queue."""
+        return self._call("parts", (lot_id,), {})
+
+    def physical_state(self) -> PhysicalState:
+        """:meth:`TraceDB.physical_state`, waits for the queue."""
+        return self._call("physical_state", (), {})
+
+    def raise_alarm(
+        self,
+        lot_id: str | None,
+        code: str,
+        category: str,
+        message: str,
+        *,
+        part_id: str | None = None,
+        t: float | None = None,
+    ) -> int:
+        """:meth:`TraceDB.raise_alarm`, waits for the queue."""
+        return self._call("raise_alarm", (lot_id, code, category, message), {"part_id": part_id, "t": t})
+
+    def set_gripper(self, part_id: str | None) -> None:
+        """:meth:`TraceDB.set_gripper`, queued."""
+        return self._call("set_gripper", (part_id,), {})
+
+    def settle_intent(self, outcome: str, *, t: float | None = None) -> None:
+        """:meth:`TraceDB.settle_intent`, queued."""
+        return self._call("settle_intent", (outcome,), {"t": t})
+
+    def start_lot(
+        self,
+        lot_id: str | None = None,
+        *,
+        recipe_name: str,
+        recipe_digest: str,
+        model_version: str | None = None,
+        target_parts: int | None = None,
+        ideal_cycle_s: float | None = None,
+        t: float | None = None,
+    ) -> None:
+        """:meth:`TraceDB.start_lot`, queued."""
+        return self._call(
+            "start_lot",
+            (lot_id,),
+            {
+                "recipe_name": recipe_name,
+                "recipe_digest": recipe_digest,
+                "model_version": model_version,
+                "target_parts": target_parts,
+                "ideal_cycle_s": ideal_cycle_s,
+                "t": t,
+            },
+        )
+
+    def state_change(
+        self,
+        lot_id: str | None,
+        state: int,
+        t_enter: float,
+        duration_s: float,
+        *,
+        step: str | None = None,
+        state_name: str | None = None,
+    ) -> None:
+        """:meth:`TraceDB.state_change`, queued."""
+        return self._call(
+            "state_change", (lot_id, state, t_enter, duration_s), {"step": step, "state_name": state_name}
+        )
+
+    def step(
+        self, part_id: str, step: str, t_start: float, t_end: float, ok: bool = True, detail: Any = None
+    ) -> None:
+        """:meth:`TraceDB.step`, queued."""
+        return self._call("step", (part_id, step, t_start, t_end, ok, detail), {})
+
+    def update_part(self, part_id: str, *, t: float | None = None, **fields: Any) -> None:
+        """:meth:`TraceDB.update_part`, queued."""
+        return self._call("update_part", (part_id,), {"t": t, **fields})
+
+    @contextlib.contextmanager
+    def transaction(self):
+        """The writes of the block are committed together (one queue entry: the writer cannot split them)."""
+        if self._group is not None:
+            yield  # nested: joins the outer block
+            return
+        self._group = []
+        try:
+            yield
+        except BaseException:
+            self._group = None
+            raise
+        group, self._group = self._group, None
+        if group:
+            self._queue.put(("_group", group, None, None))
+
+    def flush(self) -> None:
+        """Wait until every queued write is committed; raise a failed one."""
+        self._call("lots", (), {})
+
+    def close(self) -> None:
+        """Commit every queued write; with a server, send the spool for up to ``drain_timeout_s`` (what is left
+        is sent at the next start)."""
+        if self._thread.is_alive():
+            self._queue.put(_STOP)
+            self._thread.join()
+        if self.forwarder is not None:
+            self.forwarder.stop(self._drain_timeout_s)
+        self._raise_pending()
