@@ -8,7 +8,7 @@ import time
 from typing import TYPE_CHECKING
 
 from adapters.errors import DeviceError
-from cell.core.strategy import Decision
+from cell.core.strategy import Decision, FeederCounts
 from cell.vision_stack import FeederView
 
 if TYPE_CHECKING:
@@ -25,6 +25,7 @@ class LookAhead:
         self.runner = runner  # the runner whose devices, core and trace this part works with
         self._log = log
         self._task: asyncio.Task | None = None
+        self._arm_clear = asyncio.Event()  # set once the arm is out of the feeder camera's view
 
     def log_decision(self, view: FeederView) -> None:
         counts, decision = self.runner.core.feeder_counts(view.counts), self.runner.core.last_decision
@@ -43,10 +44,13 @@ class LookAhead:
 
     async def feed(self, decision: Decision) -> None:
         await self.settle()  # the surface is about to change: a look-ahead image would be stale
-        await self._run_feeder(decision)
+        await self._run_feeder(decision, robot_waits=True)
 
-    async def _run_feeder(self, decision: Decision) -> None:
+    async def _run_feeder(self, decision: Decision, *, robot_waits: bool = False) -> None:
+        t0 = time.perf_counter()
         await self.runner.devices.feeder.run(decision.feeder_action, decision.reps, decision.speed)
+        if robot_waits:
+            self.runner.core.counts.feeder_wait_s += time.perf_counter() - t0
         self.runner.core.fed(decision)
 
     async def see(self, fresh: bool = False) -> FeederView | None:
@@ -54,7 +58,9 @@ class LookAhead:
         if not fresh and self._task is not None:
             task, self._task = self._task, None
             try:
+                t0 = time.perf_counter()
                 view = await task
+                self.runner.core.counts.feeder_wait_s += time.perf_counter() - t0
                 self.runner.core.counts.lookahead_used += 1
                 return view
             except DeviceError as exc:
@@ -82,13 +88,43 @@ class LookAhead:
         self.runner.images.feeder_frame(frame.image, view)
         return view
 
-    def start(self) -> None:
+    def start(self, after_pick: FeederCounts | None = None) -> None:
         if self.runner.settings.lookahead and self._task is None:
-            self._task = asyncio.create_task(self._prepare_next())
+            self._arm_clear = asyncio.Event()
+            self._task = asyncio.create_task(self._prepare_next(after_pick, self._arm_clear))
 
-    async def _prepare_next(self) -> FeederView:
+    def arm_clear(self) -> None:
+        """The arm is out of the feeder camera's view (at the inspection rig): the look-ahead may image."""
+        self._arm_clear.set()
+
+    async def _prepare_next(
+        self, after_pick: FeederCounts | None, arm_clear: asyncio.Event
+    ) -> FeederView | None:
         """Runs while the robot is away from the feeder (inspection, pallet): image the feeder and, when the
-        decision table asks for a feeder motion, perform it now instead of when the robot is back."""
+        decision table asks for a feeder motion, perform it now instead of when the robot is back.
+
+        Started right after the depart from the feeder (``after_pick``: the counts of the image the washer was
+        picked from, less that washer). The first feeder motion is decided from those counts, so it runs while
+        the arm travels to the inspection rig; the arm hides part of the surface until then, and an image taken
+        now would show it, so no image is taken before ``arm_clear`` (the arm is at the rig). Honest limits: a
+        pick can nudge its neighbours, which those counts do not know; a wrong guess costs one feeder motion,
+        never a wrong pick, because every pick is decided from an image taken after the last feeder motion."""
+        if after_pick is not None and self.runner.settings.background_feeder_actions > 0:
+            decision = self.runner.core.background_decision(after_pick)
+            if decision is not None:
+                self._log.info(
+                    "cell.background_feeder",
+                    action=decision.action.value,
+                    rule=decision.rule_index,
+                    early=True,
+                )
+                await self._run_feeder(decision)
+                self.runner.core.counts.background_feeder_actions += 1
+                # not taken from the budget: that counts the motions decided from images while the robot is
+                # away, and this one used the move to the rig, which had none
+        await arm_clear.wait()
+        if self._task is not asyncio.current_task():
+            return None  # dropped (a hold, a stop) before the arm was clear: no image of an arm, no decision
         for _ in range(self.runner.settings.background_feeder_actions):
             view = await self._grab_and_see()
             decision = self.runner.core.background_decision(view.counts)
@@ -103,6 +139,7 @@ class LookAhead:
         """Let a running look-ahead finish (a feeder motion is never cut short); its image is dropped."""
         task, self._task = self._task, None
         if task is not None:
+            self._arm_clear.set()  # never wait for the arm: the image is dropped (a motion still completes)
             try:
                 await task
             except DeviceError as exc:  # its image is dropped anyway; the failure is not hidden
