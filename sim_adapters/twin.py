@@ -53,6 +53,7 @@ from sim_adapters.render import (
     render_closeup,
     render_feeder,
 )
+from sim_adapters.sim_cpu import SimCpu, metered
 from sim_adapters.twin_link import connect_twin, serve_twin  # noqa: F401 - re-exported
 from vision.calibration import Calibration, zyz_to_matrix
 
@@ -232,6 +233,17 @@ def settle_discs(
     return xy, layer
 
 
+#: the fixture's rest positions: a gripped part lies in it turned by a whole multiple of this
+FIXTURE_ROTATION_STEP_DEG = 2.0
+
+
+def _fixture_rotation_deg(uid: int) -> float:
+    """How part ``uid`` lies in the inspection fixture (image angle, deg): random per part, on the fixture's
+    rest positions, so that a good part's close-ups repeat and the renderer's memo serves them."""
+    steps = round(360.0 / FIXTURE_ROTATION_STEP_DEG)
+    return float(np.random.default_rng(uid).integers(0, steps)) * FIXTURE_ROTATION_STEP_DEG
+
+
 #: images a shared render cache keeps at most (~1 MB each): the scenes every row shares come first
 RENDER_CACHE_MAX = 96
 
@@ -269,6 +281,7 @@ class Twin:
         #: A key holds everything the image depends on, the render noise generator's state included, so a hit
         #: returns the very image a render would (and leaves the generator where the render would have).
         self.render_cache: dict | None = None
+        self.sim_cpu = SimCpu()  # what rendering and part physics cost (cell bench lot)
         self.add_to_hopper(config.hopper_parts)
 
     # ------------------------------------------------------------------ parts bookkeeping
@@ -352,6 +365,28 @@ class Twin:
         with self._lock:
             return self._last_release
 
+    def change_washers(
+        self, geometry: WasherGeometry, pallet_pitch_mm: tuple[float, float], hopper_parts: int
+    ) -> int:
+        """A changeover to another washer size, by the operator: the washers left in the hopper and on the
+        surface go out (``purged``), the new size is poured into the hopper, and the pallets from now on have
+        the new slot pitch. Returns how many washers went out. Refused with a washer in the gripper."""
+        with self._lock:
+            if self._at["gripper"]:
+                raise ValueError("a washer is in the gripper: no changeover")
+            out = [*self._at["hopper"].values(), *self._at["surface"].values()]
+            for part in out:
+                self._move(part, "purged")
+            self.config = replace(
+                self.config,
+                geometry=geometry,
+                pallet_pitch_x_mm=float(pallet_pitch_mm[0]),
+                pallet_pitch_y_mm=float(pallet_pitch_mm[1]),
+            )
+            self.add_to_hopper(hopper_parts)
+            self.events.append(("washers_changed", None, f"{geometry.od_mm:g} mm, {len(out)} out"))
+            return len(out)
+
     def exchange_pallet(self) -> None:
         """The operator takes the full pallet away and puts an empty one in place."""
         with self._lock:
@@ -360,6 +395,7 @@ class Twin:
             self.events.append(("pallet_exchanged", None, str(self.pallet_number)))
 
     # ------------------------------------------------------------------ feeder
+    @metered("physics")
     def feeder_action(self, action: str, reps: int, speed: int) -> None:
         """Apply a completed Anyfeed motion (``adapters.protocols.FeederAction`` value) to the surface."""
         reps = max(1, int(reps))
@@ -482,6 +518,7 @@ class Twin:
         with self._lock:
             return self._motions
 
+    @metered("physics")
     def robot_at(self, pose: tuple[float, ...]) -> None:
         with self._lock:
             self._motions += 1
@@ -503,6 +540,7 @@ class Twin:
             self.events.append(("dropped", held.uid, why))
             return True
 
+    @metered("physics")
     def robot_gripper(self, open_: bool, pose: tuple[float, ...] | None = None) -> None:
         """The gripper fingers opened (``open_``) or closed at ``pose`` (robot frame, mm); whether that takes
         or lets go of a part depends on the gripper (``grip_with_open``)."""
@@ -617,6 +655,7 @@ class Twin:
             return self._render_inspection()
         raise ValueError(f"twin: unknown camera {camera!r}")
 
+    @metered("render_feeder")
     def _render_feeder(self) -> np.ndarray:
         c = self.config
         with self._lock:
@@ -668,7 +707,7 @@ class Twin:
                 math.dist(pose[:3], c.inspection_pose[:3]) <= c.inspection_tolerance_mm
             )
             defects = held.defects if held else ()
-            rot = float(np.random.default_rng(held.uid).uniform(0, 360)) if held else 0.0
+            rot = _fixture_rotation_deg(held.uid) if held else 0.0
         if held is None or not at_rig:
             # empty fixture: bright background and sensor noise only
             base = np.full((1024, 1360), 235, np.uint8)
@@ -688,10 +727,11 @@ class Twin:
     def _prepare_closeup(self, part: TwinPart) -> None:
         if not self.prerender_closeups:
             return
-        rot = float(np.random.default_rng(part.uid).uniform(0, 360))
+        rot = _fixture_rotation_deg(part.uid)
         uid, defects = part.uid, part.defects
         self._closeup_jobs[uid] = self._pool.submit(lambda: self._closeup_of_uncached(uid, defects, rot))
 
+    @metered("render_closeup")
     def _closeup_of_uncached(self, uid: int, defects, rot: float) -> np.ndarray:
         cache = self.render_cache
         key = (
@@ -712,6 +752,7 @@ class Twin:
             px_per_mm=self.config.closeup_px_per_mm,
             rotation_deg=rot,
             rng=rng,
+            memo=not defects,  # a good part's poses repeat (see _fixture_rotation_deg); a defect's hardly
         )
         if cache is not None and len(cache) < RENDER_CACHE_MAX:
             img.flags.writeable = False  # shared between rows: a consumer that writes would fail loudly

@@ -177,6 +177,7 @@ class ActingStates:
         await self._finish_in_flight()  # a Complete command may come with a washer in the gripper
         await self.runner.devices.robot.move_to(self.runner.poses.safe)
         self.runner.trace.end_lot(self.runner.settings.lot_id, end_state="complete")
+        self.runner.lot_complete = True
         await self.light(Light.OFF)
 
     async def light(self, light: Light, buzzer: bool = False) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from cell.core import operator_actions
@@ -62,8 +63,20 @@ class OperatorDesk:
             "hopper": self._hopper_refilled,
             "ack": self._acknowledged,
             "answer": self._answered,
+            "speed": self._speed_set,
         }[kind]
         perform(*args, source=source, lot=self.runner.settings.lot_id if self.runner.lot_started else None)
+
+    def queue_speed(self, speed_pct: int, source: str) -> None:
+        """The line's MachSpeed as a robot speed, performed at the next safe point (not an operator action)."""
+        self._events.append(("speed", (speed_pct,), source))
+
+    def _speed_set(self, speed_pct: int, *, source: str, lot: str | None) -> None:
+        r = self.runner
+        r.settings = replace(r.settings, speed_pct=speed_pct)
+        r.speed_pending = True
+        r.trace.operator_action("speed_set", {"speed_pct": speed_pct}, source=source, lot_id=lot)
+        self._log.info("cell.speed_set", speed_pct=speed_pct, source=source)
 
     def _pallet_exchanged(self, *, source: str, lot: str | None) -> None:
         old = self.runner.core.memory.pallet.pallet_id
