@@ -11,6 +11,7 @@ Usage (from the repository, with the test extra installed):
     .venv/bin/python scripts/mutation.py                 # every module, one after the other
     .venv/bin/python scripts/mutation.py strategy teeth  # chosen modules
     .venv/bin/python scripts/mutation.py --list          # the module -> tests mapping
+    .venv/bin/python scripts/mutation.py --survivors trace_mark  # after adding tests: the survivors again
 Exit 0 when every chosen module reaches ``TARGET``, 1 otherwise. The survivors are printed by name; show one
 with ``cd out/mutation/<name> && ../../../.venv/bin/mutmut show <mutant>``.
 """
@@ -102,6 +103,101 @@ MODULES: dict[str, Module] = {
             "clear_alarm",
             "summarize_parts",
         ),
+    ),
+    "cell_lock": Module(
+        "cell/cell_lock.py",
+        (
+            "tests/test_cell_lock.py",
+            "tests/test_one_controller.py",
+            "-m",
+            "not slow",
+            "-k",
+            "not advisory_lock and not two_cell_runs",
+        ),
+        # the OS lock, who is named as holder, the lease a reader sees and the offline refusal; the server's
+        # advisory lock needs PostgreSQL, the heartbeat thread is timing and release/_open_lease are plumbing
+        # every test runs: left to a longer run (~8 mutants a minute on the shared machine)
+        functions=("lock_path", "_read_holder", "_busy", "_lock_file", "offline_action", "controller_lease"),
+    ),
+    "hmi_security": Module(
+        "cell/hmi/security.py",
+        (
+            "tests/test_hmi_security.py",
+            "tests/test_hmi_limits.py::test_redirects_go_to_the_hmi_s_own_pages",
+            "tests/test_packtags.py::test_same_origin_rule",
+        ),
+        # the served-cell tests (test_hmi_limits, test_packtags_servers) check the same rules over HTTP at
+        # seconds a test; these unit tests decide each rule in milliseconds
+    ),
+    "fault_judge": Module(
+        "cell/faults/matrix.py",
+        ("tests/test_fault_plan.py",),
+        # whether a row passes: the alarm it needs, twin against trace place by place and slot by slot
+        functions=("alarm_matches", "same_slots", "judge", "places_text"),
+    ),
+    "modbus_gate": Module(
+        "cell/packtags/modbus_server.py",
+        (
+            "tests/test_modbus_gate.py",
+            "tests/test_packtags_servers.py::test_modbus_write_gate_by_client_address_and_by_every_register",
+        ),
+        # who may write which registers (every register of a block) and what an accepted write acts on; the
+        # command handshake is mbpoll's test (30 s), left to a longer run
+        functions=("write_refusal", "_action"),
+    ),
+    "trace_mark": Module(
+        "cell/trace/mark.py",
+        ("tests/test_trace_mark.py", "tests/test_trace_durable.py", "-m", "not slow", "-k", "mark or behind"),
+        # which slot is read, when a trace is behind its mark, and the start check; db_mark (its three
+        # queries) and MarkFile.write are run by every test of the file, left to a longer run
+        functions=("read_mark", "behind", "check"),
+    ),
+    "interlocks": Module(
+        "cell/core/interlocks.py",
+        ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
+        # which inputs open which interlock, when a motion or a command is refused, the reaction per state
+        functions=(
+            "stale_groups",
+            "robot_values",
+            "evaluate",
+            "motion_refusal",
+            "command_refusal",
+            "respond",
+            "_alarms",
+            "motion_read_ages",
+            "trip_for_fault",
+        ),
+    ),
+    "interlock_monitor": Module(
+        "cell/interlock_monitor.py",
+        ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
+        # the fresh read before a motion, the edges, the guard's refusal and the input tap (the supervisor's
+        # reactions are the lot tests', minutes each: left to a longer run)
+        functions=("fresh", "_update", "check_motion", "read_inputs"),
+    ),
+    "qualify_gate": Module(
+        "vision/orientation.py",
+        ("tests/test_classifier_choice.py",),
+        # the model's qualification gate: the worst-fold statistics, the pick counts at a threshold, the
+        # threshold tuned on the folds and the gate's criteria (the choice is vision/choice.py's rule now)
+        functions=("fold_summary", "_counts", "pick_outcome", "tune_threshold", "gate_checks"),
+    ),
+    "image_header": Module(
+        "vision/imageio.py",
+        ("tests/test_input_limits.py",),
+        # the size read from an image's header and the pixel limit checked before decoding
+        # (the JPEG and TIFF walkers, 141 mutants, are left to a longer run)
+        functions=("_pnm_size", "image_size_from_header", "check_image_header"),
+    ),
+    "lot_id": Module("cell/cli/argtypes.py", ("tests/test_input_limits.py",), functions=("lot_id",)),
+    "hmi_app": Module(
+        "cell/hmi/app.py",
+        (
+            "tests/test_packtags_servers.py::test_hmi_needs_a_login_a_token_the_same_origin_and_the_operator_role",
+            "tests/test_hmi_limits.py::test_logout_ends_the_session_and_redirects_stay_on_the_hmi",
+        ),
+        # the checks of a state-changing POST (origin, login, CSRF token, role) and logout, over HTTP
+        functions=("_authorised_post", "logout"),
     ),
 }
 
@@ -211,6 +307,95 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             for n in (27, 32)
         },
     },
+    "hmi_security": {
+        **{
+            f"xǁSessionsǁcreate__mutmut_{n}": "token_urlsafe(None) is token_urlsafe(32) (its default), and 33 "
+            "bytes give a longer, no weaker, id or token that nothing reads the length of"
+            for n in (2, 3, 11, 12)
+        },
+        **{
+            f"xǁSessionsǁ{name}": "a missing cookie looked up as 'XXXX' instead of '': neither is ever a "
+            "session id (token_urlsafe(32) gives 43 characters)"
+            for name in ("get__mutmut_4", "drop__mutmut_5")
+        },
+        **{
+            f"x_own_path__mutmut_{n}": "a missing Referer read as 'XX/XX', or '/' not accepted as a page: both "
+            "fall back to '/', the answer for those cases"
+            for n in (4, 12)
+        },
+    },
+    "interlocks": {
+        "x_robot_values__mutmut_5": "getattr default None instead of False for 'known': bool() of either is False",
+    },
+    "interlock_monitor": {
+        **{
+            f"xǁInterlockMonitorǁcheck_motion__mutmut_{n}": "the refusal's detail when no interlock is open: "
+            "after fresh() every input the table reads has a value (the groups come from the table), so a "
+            "refusal always has trips; and with trips the detail and the trips' messages are the same text"
+            for n in (28, 32, 33, 34)
+        },
+    },
+    "qualify_gate": {
+        **{
+            f"x_pick_outcome__mutmut_{n}": "an unknown marked None or -2 instead of -1, or the labels as floats: the "
+            "counts only ask whether a prediction is 1"
+            for n in (12, 16, 20)
+        },
+        "x_fold_summary__mutmut_3": "no fold F: the mean and spread of an empty array instead of [nan]: NaN too",
+        "xǁComparisonRowǁgate_checks__mutmut_35": "the unknown cap computed as 101 * 10 % instead of 100 * 10 %: it "
+        "is only printed, rounded to a whole percent ('10 %') either way",
+        "x_tune_threshold__mutmut_15": "the F term 1.0 instead of 0.0 where no part has a correct washer: whether a "
+        "part has one does not depend on the threshold, so the term is the same constant for every threshold",
+    },
+    "hmi_app": {
+        "xǁHmiAppǁ_authorised_post__mutmut_12": "headers.get('HOST'): Starlette's request headers are "
+        "case-insensitive",
+        "xǁHmiAppǁlogout__mutmut_16": "delete_cookie without path: Starlette's default path is '/'",
+        **{
+            f"xǁHmiAppǁlogout__mutmut_{n}": "the logout redirect without headers=HEADERS: those are SECURITY_HEADERS, "
+            "which the Bounded layer adds to every response that lacks them"
+            for n in (6, 9)
+        },
+    },
+    "modbus_gate": {
+        **{
+            f"xǁPackTagsModbusǁ_action__mutmut_{n}": "zip(strict=None) or zip without strict: both are "
+            "strict=False"
+            for n in (29, 32)
+        },
+    },
+    "image_header": {
+        **{
+            f"x__pnm_size__mutmut_{n}": "split at every '#', or at the first two, and then [0]: the text before "
+            "the first '#' either way"
+            for n in (10, 13)
+        },
+    },
+    "cell_lock": {
+        "x_lock_path__mutmut_8": "'X' added to the characters kept in a cell's lock file name: it is a letter, "
+        "kept by isalnum() anyway",
+        "xǁCellHoldǁ_lock_file__mutmut_36": "the lock file cut to 1 byte instead of 0 before the record is written "
+        "over it from byte 0: the record is longer, so the file holds exactly the record",
+        "x_controller_lease__mutmut_29": "an age of exactly 0.0 shown as 1.0: the reader's clock would have to "
+        "equal the heartbeat to the bit (every lease is written with a heartbeat, so the age is never None)",
+        "x__read_holder__mutmut_10": "4097 bytes read instead of 4096: a holder's record is a few hundred bytes "
+        "(a host name is at most 255), so both read it whole",
+        **{
+            f"x__read_holder__mutmut_{n}": "an empty lock file parsed as 'XXnullXX' or 'NULL' instead of 'null': "
+            "the parse error and the null both give 'another process'"
+            for n in (12, 13)
+        },
+        "x_controller_lease__mutmut_15": "has_table('LEASES'): SQLite's table names are case-insensitive and "
+        "the lease a reader reads is always in the local SQLite file",
+    },
+    "trace_mark": {
+        "x_read_mark__mutmut_35": "'>=' instead of '>' between the two slots' seq: two valid slots never hold the "
+        "same seq (each write takes the next seq and the other slot)",
+        "x_read_mark__mutmut_15": "a slot of exactly its 8-byte head skipped at once instead of read: it has no "
+        "body, so it is skipped as invalid either way",
+        "x_read_mark__mutmut_16": "break instead of continue after a slot shorter than its head: the file ends "
+        "there, so the next slot is empty too",
+    },
 }
 
 
@@ -239,13 +424,14 @@ class Score:
         )
 
 
+def _ignore(_dir: str, names: list[str]) -> set[str]:
+    return {n for n in names if n in SKIP_DIRS or n.endswith(".pyc")}
+
+
 def _copy(dst: Path) -> None:
     if dst.exists():
         shutil.rmtree(dst)
-
-    def ignore(_dir: str, names: list[str]) -> set[str]:
-        return {n for n in names if n in SKIP_DIRS or n.endswith(".pyc")}
-
+    ignore = _ignore
     dst.mkdir(parents=True)
     for name in (*PACKAGES, "tests", "pyproject.toml", "README.md"):
         src = REPO / name
@@ -289,30 +475,63 @@ def _mutmut(root: Path, *args: str, log=None) -> subprocess.CompletedProcess:
 _RESULT_RE = re.compile(r"^\s*(\S+): (\w[\w ]*)$")
 
 
-def run_module(name: str) -> Score:
+def run_module(name: str, *, survivors: bool = False) -> Score:
+    """Run ``name`` in a fresh scratch copy; ``survivors``: in the copy of its last run, with the tests
+    refreshed, only the mutants that survived there (the tests only grew, so a killed mutant stays killed)."""
     module = MODULES[name]
     root = OUT / name
-    _copy(root)
-    _configure(root, module)
-    t0 = time.monotonic()
     stem = module.path.removesuffix(".py").replace("/", ".")
-    # only the scored functions' mutants are run (mutmut takes name patterns); the rest are not generated
-    # into the run at all, which keeps a large file's run to its scored part
-    patterns = [f"{stem}.{p}__mutmut_*" for f in module.functions for p in (f"x_{f}", f"xǁ*ǁ{f}")]
-    with (root / "mutmut.log").open("w") as log:
+    before: dict[str, str] = {}
+    if survivors:
+        if not (root / "mutants").is_dir():
+            raise SystemExit(f"mutation: {name}: no earlier run in {root} to take the survivors of")
+        # mutmut forgets the other mutants' results when it runs a few by name: keep them to merge
+        before = _results(root, stem)
+        # mutmut copies tests/ into its mutants/ at each run and collects the stats of changed test files again
+        shutil.copytree(REPO / "tests", root / "tests", dirs_exist_ok=True, ignore=_ignore)
+        patterns = [f"{stem}.{short}" for short in _score(name, before, 0.0).survived]
+        if not patterns:
+            return _score(name, before, 0.0)
+    else:
+        _copy(root)
+        _configure(root, module)
+        # only the scored functions' mutants are run (mutmut takes name patterns); the rest are not generated
+        # into the run at all, which keeps a large file's run to its scored part
+        patterns = [f"{stem}.{p}__mutmut_*" for f in module.functions for p in (f"x_{f}", f"xǁ*ǁ{f}")]
+    t0 = time.monotonic()
+    with (root / "mutmut.log").open("a" if survivors else "w") as log:
         _mutmut(root, "run", "--max-children", "1", *patterns, log=log)
-    score = Score(name, seconds=time.monotonic() - t0)
-    listing = _mutmut(root, "results", "--all", "true").stdout
-    equivalent = EQUIVALENT.get(name, {})
-    for line in listing.splitlines():
+    seconds = time.monotonic() - t0
+    after = _results(root, stem, merged=False)
+    rerun = {p.removeprefix(stem + ".") for p in patterns} if survivors else set(after)
+    merged = {**before, **{k: v for k, v in after.items() if k in rerun}}
+    (root / "results.txt").write_text("".join(f"{k}: {v}\n" for k, v in sorted(merged.items())))
+    return _score(name, merged, seconds)
+
+
+def _results(root: Path, stem: str, *, merged: bool = True) -> dict[str, str]:
+    """mutant (without the module's prefix) -> status, of the scratch copy's last run; ``merged``: as merged
+    with the runs before it where only survivors were run (``results.txt``)."""
+    path = root / "results.txt"
+    text = path.read_text() if merged and path.is_file() else _mutmut(root, "results", "--all", "true").stdout
+    out = {}
+    for line in text.splitlines():
         m = _RESULT_RE.match(line)
-        if m is None or not m.group(1).startswith(stem + "."):
+        if m is not None:
+            out[m.group(1).removeprefix(stem + ".")] = m.group(2).strip()
+    return out
+
+
+def _score(name: str, results: dict[str, str], seconds: float) -> Score:
+    module = MODULES[name]
+    score = Score(name, seconds=seconds)
+    equivalent = EQUIVALENT.get(name, {})
+    for short, status in sorted(results.items()):
+        if "__mutmut_" not in short:
             continue
-        mutant, status = m.group(1), m.group(2).strip()
-        func = mutant[len(stem) + 1 :].split("__mutmut_")[0]
+        func = short.split("__mutmut_")[0]
         if module.functions and not any(func == f"x_{f}" or func.endswith(f"ǁ{f}") for f in module.functions):
             continue
-        short = mutant[len(stem) + 1 :]
         if short in equivalent:
             score.equivalent.append(short)
         elif status == "killed":
@@ -328,6 +547,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="scripts/mutation.py", description=__doc__.split("\n\n")[0])
     p.add_argument("modules", nargs="*", help=f"modules to run (default: all of {', '.join(MODULES)})")
     p.add_argument("--list", action="store_true", help="print the module -> tests mapping and exit")
+    p.add_argument(
+        "--survivors",
+        action="store_true",
+        help="rerun only the last run's survivors of each module, with the tests as they are now",
+    )
     args = p.parse_args(argv)
     unknown = [m for m in args.modules if m not in MODULES]
     if unknown:
@@ -340,7 +564,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     ok = True
     for name in args.modules or list(MODULES):
-        score = run_module(name)
+        score = run_module(name, survivors=args.survivors)
         print(score.line(), flush=True)
         for mutant in score.survived:
             print(f"    survived  {mutant}")
