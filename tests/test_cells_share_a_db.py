@@ -53,7 +53,10 @@ def test_cell_lot_and_report_read_the_cell_of_their_config(tmp_path, capsys):
 @pytest.mark.slow  # a served cell with its HMI: seconds
 def test_hmi_history_pages_of_a_db_with_another_cell(tmp_path):
     _other_cell(tmp_path / "cell.db")
-    with served_cell(tmp_path, Listen(hmi="127.0.0.1:0"), parts=3, time_scale=0.0) as cell:
+    # the HMI stays up after the short lot's Complete: the pages are read after it
+    with served_cell(
+        tmp_path, Listen(hmi="127.0.0.1:0"), parts=3, time_scale=0.0, exit_states=frozenset()
+    ) as cell:
         cell.wait_for(lambda: cell.controller.stats.parts_done >= 1, what="a part done")
         op = _Browser(cell.urls["hmi"])
         op.login("viewer", "viewer")

@@ -505,13 +505,13 @@ def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_brow
         assert "verdict defect (label ok)" in eng.flash()
 
         # a training on too few rendered scenes: the table, and what to do (the model's path is the CLI's)
-        type_into(browser, "images", "2")
+        type_into(browser, "images", "3")  # 3 scenes of seed 1 do not qualify (2 happen to)
         train = browser.find_element("id", "train")
         eng.clicked.add(browser.execute_script(IDENTITY_JS, train))
         browser.execute_script("arguments[0].click()", train)  # the page loads when the training is done
         wait(
             browser,
-            lambda: "no classifier qualifies on 2 rendered scenes" in eng.flash(),
+            lambda: "no classifier qualifies on 3 rendered scenes" in eng.flash(),
             120,
             "the training",
         )
