@@ -102,5 +102,7 @@ def served_cell(
         yield cell
     finally:
         loop.call_soon_threadsafe(session.controller.shutdown)
-        thread.join(30)
+        thread.join(90)
+        # a loop that is still running cannot be closed: say what did not stop instead
+        assert not thread.is_alive(), f"the served cell did not stop in 90 s (in {session.controller.state.label})"
         loop.close()
