@@ -104,5 +104,7 @@ def served_cell(
         loop.call_soon_threadsafe(session.controller.shutdown)
         thread.join(90)
         # a loop that is still running cannot be closed: say what did not stop instead
-        assert not thread.is_alive(), f"the served cell did not stop in 90 s (in {session.controller.state.label})"
+        assert not thread.is_alive(), (
+            f"the served cell did not stop in 90 s (in {session.controller.state.label})"
+        )
         loop.close()
