@@ -117,8 +117,8 @@ def test_two_orders_from_the_mes_api_run_one_after_the_other(tmp_path):
         cell.call(lambda: c.send(Command.RESET, source="test"))
         cell.wait_for(lambda: len(service.lots_done) == 1, 60, "lot A complete")
         cell.wait_for(lambda: c.state in (State.IDLE, State.EXECUTE), 20, "the next lot")
-        books = cell.call(lambda: assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db"))
-        assert books["pallet"] + books["reject_bin"] == 6
+        # twin == DB between the lots (lot B may have begun: its parts count on both sides)
+        cell.call(lambda: assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db"))
         cell.wait_for(lambda: len(service.lots_done) == 2, 60, "lot B complete")
         cell.wait_state(State.IDLE)
         status, listing = _api(base + "api/orders")
@@ -132,6 +132,7 @@ def test_two_orders_from_the_mes_api_run_one_after_the_other(tmp_path):
         lots = {x.lot_id: x for x in db.lots()}
         assert lots["A"].end_state == lots["B"].end_state == "complete"
         assert lots["B"].target_parts == 4
+        assert sum(1 for p in db.parts("A") if p.status == "done") == 6
         assert sum(1 for p in db.parts("B") if p.status == "done") == 4
 
 
