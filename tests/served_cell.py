@@ -66,10 +66,8 @@ def served_cell(
     ``recipe``: a recipe (``cell.recipe.Recipe``) instead of ``ka-real``; ``exit_states``: where the run ends
     by itself (none: the cell serves until the test leaves, even after a Complete)."""
     cfg, path = load_config(config)
-    for name, changes in (sections or {}).items():
-        cfg = cfg.model_copy(update={name: getattr(cfg, name).model_copy(update=changes)})
     session = open_session(
-        cfg,
+        with_sections(cfg, sections),
         path,
         recipe if recipe is not None else load_recipe("ka-real"),
         db_path=tmp_path / "cell.db",
@@ -77,16 +75,38 @@ def served_cell(
         parts=parts,
         time_scale=time_scale,
     )
+
+    async def run_servers(urls_ready) -> None:
+        async with operator_servers(session, listen) as served:
+            urls_ready(served.urls)
+            await session.run(exit_states, autostart=autostart)
+
+    with in_thread(session, run_servers) as cell:
+        yield cell
+
+
+def with_sections(cfg, sections: dict | None):
+    """``cfg`` with the changes ``sections`` names, e.g. ``{"packtags_modbus": {"writes_enabled": False}}``."""
+    for name, changes in (sections or {}).items():
+        cfg = cfg.model_copy(update={name: getattr(cfg, name).model_copy(update=changes)})
+    return cfg
+
+
+@contextlib.contextmanager
+def in_thread(session, run_servers) -> Iterator[ServedCell]:
+    """Run ``run_servers(urls_ready)`` on an event loop of its own thread; it calls ``urls_ready(urls)`` once its
+    servers listen. The cell is shut down and the thread joined when the test leaves."""
     loop = asyncio.new_event_loop()
     ready: dict = {}
     started = threading.Event()
 
+    def urls_ready(urls) -> None:
+        ready["urls"] = urls
+        started.set()
+
     async def main():
         try:
-            async with operator_servers(session, listen) as served:
-                ready["urls"] = served.urls
-                started.set()
-                await session.run(exit_states, autostart=autostart)
+            await run_servers(urls_ready)
         except BaseException as exc:
             ready["error"] = exc
             started.set()
@@ -97,9 +117,8 @@ def served_cell(
     assert started.wait(60), "the served cell did not start"
     if "error" in ready:
         raise ready["error"]
-    cell = ServedCell(session, ready["urls"], loop)
     try:
-        yield cell
+        yield ServedCell(session, ready["urls"], loop)
     finally:
         loop.call_soon_threadsafe(session.controller.shutdown)
         thread.join(90)

@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from served_cell import ServedCell
+from served_cell import ServedCell, in_thread, with_sections
 
 from cell.config import load_config
 from cell.servers import Listen
@@ -28,36 +27,19 @@ def served_service(
 ) -> Iterator[tuple[ServedCell, object]]:
     """The served cell (as :func:`served_cell.served_cell` gives it) and its :class:`cell.service.CellService`."""
     cfg, path = load_config("sim")
-    for name, changes in (sections or {}).items():
-        cfg = cfg.model_copy(update={name: getattr(cfg, name).model_copy(update=changes)})
+    cfg = with_sections(cfg, sections)
     where = resolve(tmp_path / "cell.db", cell_id=cfg.name, trace_cfg=cfg.trace)
     session, service = open_service(cfg, path, where, recipe_name=recipe, time_scale=time_scale)
-    loop = asyncio.new_event_loop()
-    started, ready = threading.Event(), {}
 
-    async def main():
-        try:
-            task = asyncio.create_task(serve(session, service, None, listen))
-            while not hasattr(service, "urls"):
-                await asyncio.sleep(0.01)
-            ready["urls"] = service.urls
-            started.set()
-            await task
-        except BaseException as exc:
-            ready["error"] = exc
-            started.set()
-            raise
+    async def run_servers(urls_ready) -> None:
+        task = asyncio.create_task(serve(session, service, None, listen))
+        while not hasattr(service, "urls"):
+            await asyncio.sleep(0.01)
+        urls_ready(service.urls)
+        await task
 
-    thread = threading.Thread(target=lambda: loop.run_until_complete(main()), daemon=True)
-    thread.start()
-    assert started.wait(60), "the service did not start"
-    if "error" in ready:
-        raise ready["error"]
-    cell = ServedCell(session, ready["urls"], loop)
     try:
-        yield cell, service
+        with in_thread(session, run_servers) as cell:
+            yield cell, service
     finally:
-        loop.call_soon_threadsafe(session.controller.shutdown)
-        thread.join(30)
-        loop.close()
         service.book.close()
