@@ -58,11 +58,13 @@ def run(coro):
 
 async def _with_sim(body, *, map_data: dict | None = None, **sim_kw):
     """The adapter and the simulator each read ``map_data`` (a cell config's ``io.map``) with their own
-    parser and table: the simulator's wiring never comes from the adapter under test."""
+    parser and table: the simulator's wiring never comes from the adapter under test. The adapter waits
+    3 s for a reply: the simulator shares the test's event loop, and on a loaded machine its first
+    reply can take longer than a field coupler's; tests of a silent device set their own short timeout."""
     port = free_port()
     sim = ModbusIOSim(port=port, wiring=CouplerWiring.from_map(map_data), **sim_kw)
     await sim.start()
-    io = ModbusCellIO("127.0.0.1", port, io_map=IOMap.from_dict(map_data), name="io.test", timeout_s=0.5)
+    io = ModbusCellIO("127.0.0.1", port, io_map=IOMap.from_dict(map_data), name="io.test", timeout_s=3.0)
     try:
         await io.connect()
         return await body(sim, io)
@@ -348,7 +350,7 @@ def test_server_shutdown_gives_disconnected_then_reconnects():
     async def body():
         port = free_port()
         sim = await ModbusIOSim(port=port).start()
-        io = ModbusCellIO("127.0.0.1", port, name="io.test", timeout_s=0.5)
+        io = ModbusCellIO("127.0.0.1", port, name="io.test", timeout_s=3.0)
         try:
             await io.read_inputs()
             await sim.stop()
