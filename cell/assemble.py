@@ -135,6 +135,7 @@ def twin_config(
     *,
     seed: int | None = None,
     hopper_parts: int | None = None,
+    time_scale: float | None = None,
 ):
     from sim_adapters.twin import TwinConfig
 
@@ -163,6 +164,7 @@ def twin_config(
         # The simulated rig is the one the config describes: the twin renders at the plan's scale.
         closeup_px_per_mm=plan.inspection_px_per_mm,
         grip_with_open=plan.grip_with_open,
+        time_scale=sim.time_scale if time_scale is None else time_scale,
     )
 
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,6 +124,7 @@ def open_session(
     vision = VisionStack(plan, model, calibration)
     sim = None
     operator = None
+    device_time_scale = None
     injector = None
     if faults is not None and not cfg.all_simulated:
         from cell.errors import InputError
@@ -142,10 +144,11 @@ def open_session(
         if cfg.simulation.operator:
             operator = TwinOperator(sim.twin, refill_parts=cfg.simulation.refill_parts)
     else:
-        from cell.sim.wire_cell import served_twin_operator
+        from cell.sim.wire_cell import served_time_scale, served_twin_operator
 
         devices = assemble.build_real_devices(cfg)
         operator = served_twin_operator(cfg)  # None unless a simulated twin is served for this cell
+        device_time_scale = served_time_scale(cfg)  # likewise: a real cell waits in real time
     where = resolve(db_path, cell_id=cfg.name, trace_cfg=cfg.trace)
     # Written by a writer thread, WAL + synchronous=NORMAL: a crash or power cut can lose the last queued
     # writes of a part, which the restart reconciles (a washer in the gripper is found and re-traced). On a
@@ -169,7 +172,7 @@ def open_session(
     if injector is not None:
         controller.on_step = injector.step_entered
     if not lookahead:
-        controller.settings = type(controller.settings)(
-            **{**controller.settings.__dict__, "lookahead": False}
-        )
+        controller.settings = dataclasses.replace(controller.settings, lookahead=False)
+    if device_time_scale is not None:
+        controller.settings = dataclasses.replace(controller.settings, device_time_scale=device_time_scale)
     return Session(cfg, recipe, plan, db_path, lot_id, controller, trace, sim, injector)

@@ -5,7 +5,7 @@ lets tests kill and restart the "camera")::
 
     python -m sim_adapters.gige_sim --ip 127.0.0.1 --serial SIM01 --width 1024 --height 768 \
         [--source MODULE:CALLABLE | --image x.png | --scene-seed N | --twin /run/cell/twin.sock] \
-        [--trigger-hz 1000] [--frame-counter]
+        [--trigger-hz 250] [--frame-counter]
 
 It prints one JSON line when it is serving (``{"ready": true, "device_id": "Aravis-Fake-SIM01", ...}``),
 then reads optional knob commands from stdin, one per line, each answered with one JSON line (end of
@@ -54,6 +54,10 @@ from sim_adapters.twin_link import connect_twin
 FrameSource = Callable[[int, int], np.ndarray]
 
 # GenICam PFNC codes the fake camera offers.
+#: How often the fake camera's thread wakes to look for a software trigger while acquisition runs. Each
+#: wake-up is a poll of its sockets: at 1000 Hz two idle cameras of a wire-level cell cost a fifth of a core
+#: each (mostly kernel time, measured over a 50-part lot); at 250 Hz a grab waits at most 4 ms more.
+TRIGGER_POLL_HZ = 250.0
 PFNC_MONO8 = 0x01080001
 PFNC_MONO16 = 0x01100007
 PFNC_RGB8 = 0x02180014
@@ -181,7 +185,7 @@ class FakeGigECamera:
         height: int,
         source: FrameSource,
         *,
-        trigger_hz: float = 1000.0,
+        trigger_hz: float = TRIGGER_POLL_HZ,
         frame_counter: bool = False,
         faults=None,
         steps: tuple[str, ...] = (),
@@ -348,7 +352,10 @@ def _build_parser() -> argparse.ArgumentParser:
         help="camera rendered by the twin",
     )
     p.add_argument(
-        "--trigger-hz", type=float, default=1000.0, help="how often the fake polls for a software trigger"
+        "--trigger-hz",
+        type=float,
+        default=TRIGGER_POLL_HZ,
+        help=f"how often the fake polls for a software trigger (default {TRIGGER_POLL_HZ:g})",
     )
     p.add_argument(
         "--frame-counter", action="store_true", help="stamp the frame count into the first 4 bytes"

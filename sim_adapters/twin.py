@@ -105,6 +105,9 @@ class TwinConfig:
     feeder_lighting: Lighting | None = None
     inspection_tolerance_mm: float = 3.0
     grip_with_open: bool = True  # inner-hole gripper: opening the fingers holds the part
+    #: the device simulators' time factor over this twin (1 real time, 0 as fast as they answer): a cell
+    #: talking to them over the wire scales its own waits (gripper settle, starved retry) by it
+    time_scale: float = 1.0
 
 
 #: Discs on the plate may overlap this much (mm) after settling: the relaxation stops there.
@@ -337,6 +340,10 @@ class Twin:
     def where(self) -> Counter:
         with self._lock:
             return Counter(p.location for p in self.parts)
+
+    def time_scale(self) -> float:
+        """The device simulators' time factor (:attr:`TwinConfig.time_scale`)."""
+        return float(self.config.time_scale)
 
     def conservation(self) -> dict:
         """Counts per location; ``ok`` is False if any part is in an unknown place or counted twice."""

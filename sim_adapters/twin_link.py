@@ -111,6 +111,7 @@ SERVED: dict[str, Served] = {
     "render": Served((_camera,), "image"),
     "io_inputs": Served(),
     "conservation": Served(),
+    "time_scale": Served(),
     "pallet_contents": Served(returns="slots"),
     "where": Served(returns="counter"),
     "motions": Served(),
@@ -341,6 +342,9 @@ class TwinClient:
 
     def conservation(self) -> dict:
         return self.call("conservation")
+
+    def time_scale(self) -> float:
+        return float(self.call("time_scale"))
 
     def pallet_contents(self) -> dict:
         return self.call("pallet_contents")

@@ -218,3 +218,31 @@ def test_cell_sim_twin_refuses_a_path_it_did_not_create(tmp_path, capsys, kind):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "simulation.twin_socket" in err[0] and "not created by this run" in err[0]
     assert os.path.lexists(victim) and (kind != "file" or victim.read_text() == "keep me")
+
+
+class _ScaledTwin(_Twin):
+    def time_scale(self) -> float:
+        return 0.25
+
+
+def test_a_wire_level_cell_waits_at_its_served_twins_time_scale_and_a_real_cell_in_real_time(tmp_path):
+    """The gripper settle and the starved retry of a cell whose devices are real adapters run at the time
+    scale of the simulators its served twin stands for; with no twin served (a real cell) in real time."""
+    from cell.config import load_config
+    from cell.runner.runner import RunSettings
+    from cell.sim.wire_cell import served_time_scale
+
+    cfg, _ = load_config(REPO / "cells" / "sim-wire.yaml")
+    address = tmp_path / "twin.sock"
+    cfg = cfg.model_copy(
+        update={"simulation": cfg.simulation.model_copy(update={"twin_socket": str(address)})}
+    )
+    assert served_time_scale(cfg) is None  # nothing served: the runner keeps RunSettings' real time
+    assert RunSettings.__dataclass_fields__["device_time_scale"].default == 1.0
+    server = serve_twin(_ScaledTwin(), str(address))
+    try:
+        assert served_time_scale(cfg) == 0.25
+    finally:
+        stop_twin(server, str(address))
+    sim_cfg, _ = load_config(REPO / "cells" / "sim.yaml")
+    assert sim_cfg.all_simulated and served_time_scale(sim_cfg) is None  # its SimClock gives the scale

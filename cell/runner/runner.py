@@ -137,6 +137,9 @@ class RunSettings:
     max_vision_retries: int
     max_empty_dispenses: int
     gripper_settle_s: float = 0.0  # wait after gripping a part before lifting it (scaled with sim time)
+    #: the devices' time factor where no in-process clock gives it: 1 for a real cell; a wire-level simulated
+    #: cell's served twin gives its simulators' (cell.sim.wire_cell.served_time_scale)
+    device_time_scale: float = 1.0
     starved_retry_s: float = 2.0
     camera_timeout_s: float = 2.0
     lookahead: bool = True
@@ -547,7 +550,9 @@ class CellController:
         await self.guard(probe())
 
     def time_scale(self) -> float:
-        return float(getattr(getattr(self.raw_devices.robot, "clock", None), "time_scale", 1.0))
+        """The devices' time factor: the in-process simulators' clock, else :attr:`RunSettings.device_time_scale`."""
+        clock = getattr(self.raw_devices.robot, "clock", None)
+        return float(clock.time_scale) if clock is not None else self.settings.device_time_scale
 
     def _unsuspend(self, why: str) -> None:
         self._log.info("cell.unsuspend", reason=self._suspend_reason, why=why)

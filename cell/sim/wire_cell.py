@@ -578,6 +578,7 @@ class WireSim:
                 calibration,
                 seed=self.seed,
                 hopper_parts=self.hopper_parts,
+                time_scale=self.time_scale,
             )
         )
         try:
@@ -772,6 +773,32 @@ def _console(sim: WireSim, emit: Callable[[dict], None], stop: threading.Event) 
 # ------------------------------------------------------------------------------------ the pallet operator
 
 
+def served_time_scale(cfg: CellConfig) -> float | None:
+    """The time factor of the simulators a wire-level cell talks to, as its served twin gives it; None when no
+    twin is served at ``simulation.twin_socket`` (a real cell: its own waits run in real time)."""
+    from sim_adapters.twin_link import TwinLinkError, connect_twin
+
+    if cfg.all_simulated or not _is_socket(cfg.simulation.twin_socket):
+        return None
+    try:
+        twin = connect_twin(cfg.simulation.twin_socket)
+    except (OSError, EOFError, TwinLinkError):
+        return None
+    try:
+        return twin.time_scale()
+    except (OSError, EOFError, TwinLinkError, ValueError):
+        return None
+    finally:
+        twin.close()
+
+
+def _is_socket(path: str) -> bool:
+    try:
+        return stat.S_ISSOCK(os.stat(path).st_mode)
+    except OSError:
+        return False
+
+
 def served_twin_operator(cfg: CellConfig):
     """The simulated operator for a wire-level simulated cell: when ``simulation.operator`` is set, the devices
     are real adapters and a twin is being served at ``simulation.twin_socket``; else None (a real cell's operator
@@ -780,12 +807,7 @@ def served_twin_operator(cfg: CellConfig):
     from sim_adapters.twin_link import connect_twin
 
     sim = cfg.simulation
-    if not sim.operator or cfg.all_simulated:
-        return None
-    try:
-        if not stat.S_ISSOCK(os.stat(sim.twin_socket).st_mode):
-            return None
-    except OSError:
+    if not sim.operator or cfg.all_simulated or not _is_socket(sim.twin_socket):
         return None
     proxy: list = []
 
