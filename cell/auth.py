@@ -3,9 +3,9 @@ and the OPC UA server.
 
 Passwords are stored as scrypt hashes (``scrypt:N:r:p:salt:hash``, made by :func:`hash_password` /
 ``cell hmi hash-password``); the config never holds a password. What each role may do is the table
-:data:`RIGHTS`: ``operator`` commands (PackML commands, mode, the physical actions, acknowledgements),
-``engineer`` authors, qualifies and approves recipes (the HMI's Recipes area) but commands nothing, ``viewer``
-only reads.
+:data:`RIGHTS`: ``operator`` commands (PackML commands, mode, the physical actions, acknowledgements) and
+queues and cancels production orders, ``engineer`` authors, qualifies and approves recipes (the HMI's Recipes
+area) but commands nothing, ``viewer`` only reads.
 """
 
 from __future__ import annotations
@@ -17,11 +17,26 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-#: role -> (may command the cell, may author and approve recipes). One table, read by the HMI and OPC UA.
-RIGHTS: dict[str, tuple[bool, bool]] = {
-    "operator": (True, False),
-    "engineer": (False, True),
-    "viewer": (False, False),
+#: Each right: what it lets a user do, and how a refusal to someone without it reads.
+RIGHT_TEXT: dict[str, tuple[str, str]] = {
+    "command": (
+        "command the cell (PackML commands, mode, the physical actions, acknowledgements)",
+        "the cell is commanded by an operator",
+    ),
+    "order": (
+        "queue and cancel production orders (the Lot page, the MES API, cell lot start / cancel)",
+        "orders are given and cancelled by an operator",
+    ),
+    "author": (
+        "author, qualify and approve recipes (the Recipes area)",
+        "recipes are changed by an engineer",
+    ),
+}
+#: role -> its rights. One table of who may do what, read by the HMI, the MES API and OPC UA.
+RIGHTS: dict[str, frozenset[str]] = {
+    "operator": frozenset({"command", "order"}),
+    "engineer": frozenset({"author"}),
+    "viewer": frozenset(),
 }
 ROLES = tuple(RIGHTS)
 _N, _R, _P = 2**14, 8, 1  # scrypt cost: ~20 ms per check on one core, 16 MiB
@@ -32,14 +47,25 @@ class User:
     name: str
     role: str
 
+    def may(self, right: str) -> bool:
+        """Whether this user's role has ``right`` (a key of :data:`RIGHT_TEXT`)."""
+        if right not in RIGHT_TEXT:
+            raise KeyError(f"no right {right!r} (rights: {', '.join(RIGHT_TEXT)})")
+        return right in RIGHTS[self.role]
+
     @property
     def may_command(self) -> bool:
-        return RIGHTS[self.role][0]
+        return self.may("command")
+
+    @property
+    def may_order(self) -> bool:
+        """Queue and cancel production orders (an operator's right)."""
+        return self.may("order")
 
     @property
     def may_author(self) -> bool:
         """Edit, qualify and approve recipes (an engineer's right, not an operator's)."""
-        return RIGHTS[self.role][1]
+        return self.may("author")
 
 
 def hash_password(password: str, *, salt: bytes | None = None) -> str:

@@ -401,6 +401,16 @@ class HmiSection(_Server):
     )
 
 
+class OrdersSection(_Section):
+    """Production orders of a served cell (`cell serve`)."""
+
+    require_approved: bool = Field(
+        default=True,
+        description="an order names an approved recipe version (cell recipe approve, the Recipes area); "
+        "false: every recipe that compiles for the cell, as its file is (simulated cells only)",
+    )
+
+
 class OpcuaSection(_Server):
     """PackTags over OPC UA (OPC 30050), served by `cell run` (also `cell run --opcua [HOST:]PORT`)."""
 
@@ -525,6 +535,7 @@ class CellConfig(_Section):
     simulation: SimulationSection = Field(default_factory=SimulationSection)
     interlocks: InterlocksSection = Field(default_factory=InterlocksSection)
     hmi: HmiSection = Field(default_factory=HmiSection)
+    orders: OrdersSection = Field(default_factory=OrdersSection)
     opcua: OpcuaSection = Field(default_factory=OpcuaSection)
     packtags_modbus: PacktagsModbusSection = Field(default_factory=PacktagsModbusSection)
     mqtt: MqttSection = Field(default_factory=MqttSection)

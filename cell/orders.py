@@ -2,15 +2,18 @@
 book (table ``orders`` of the cell's trace file) every source writes through.
 
 An order is (lot id, recipe, quantity, optional due time, operator note) and names its source (``hmi:USER``,
-``mes:USER``, ``opcua:USER``, ``cli``). The book is the queue: orders are started first in, first out; each one's
-state and the reason of a refusal are kept, so a restarted service finds the order it was running and the ones
-still queued. Only the runner's loop touches the book (the web servers reach it through their bridge).
+``mes:USER``, ``opcua:USER``, ``cli``). On a cell whose config has ``orders.require_approved`` (the default) the
+recipe is an approved version (``NAME@VERSION``, or ``NAME`` for its newest approved one; :mod:`cell.recipe_release`)
+and the order keeps that version. The book is the queue: orders are started first in, first out; each one's
+state and the reason of a refusal or a cancellation are kept (a cancellation with who), so a restarted service
+finds the order it was running and the ones still queued. What may be cancelled is :func:`cancel_refusal`. Only
+the runner's loop touches the book (the web servers reach it through their bridge).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -55,6 +58,7 @@ class OrderRequest:
     source: str
     due_t: float | None = None  # epoch seconds
     note: str = ""
+    recipe_version: int | None = None  # the approved version (None: the recipe file as it is)
 
 
 @dataclass(frozen=True)
@@ -72,26 +76,60 @@ class Order:
     t_started: float | None = None
     t_ended: float | None = None
     changeover_s: float | None = None
+    recipe_version: int | None = None
+    cancelled_by: str | None = None  # who cancelled it (the reason is ``reason``, the time ``t_ended``)
+
+    @property
+    def recipe_label(self) -> str:
+        """``NAME@VERSION`` (``NAME`` when the order runs the recipe file as it is)."""
+        return self.recipe if self.recipe_version is None else f"{self.recipe}@{self.recipe_version}"
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return asdict(self) | {"recipe_label": self.recipe_label}
 
 
 def check_request(
-    raw: dict, source: str, *, recipes: Iterable[str], lots_taken: Callable[[str], bool]
+    raw: dict,
+    source: str,
+    *,
+    recipes: Iterable[str],
+    lots_taken: Callable[[str], bool],
+    approved: Mapping[str, Sequence[int]] | None = None,
 ) -> OrderRequest:
     """An order request from a form or a JSON body (``raw``), checked; raises :class:`OrderRefused` naming the
-    field. ``recipes``: the recipes this cell may run; ``lots_taken(lot)``: whether a lot id is already used."""
+    field. ``recipes``: the recipes this cell may run; ``lots_taken(lot)``: whether a lot id is already used;
+    ``approved``: each recipe's approved versions, when the cell takes only those (None: the recipe files as they
+    are). The recipe is ``NAME`` or ``NAME@VERSION`` (or ``recipe_version`` beside it)."""
     lot = str(raw.get("lot_id") or "").strip()
     if not LOT_ID.fullmatch(lot) or ".." in lot:
         raise OrderRefused("lot_id", f"{lot!r} is not a lot id (letters, digits, . _ -; at most 64)")
     if lots_taken(lot):
         raise OrderRefused("lot_id", f"{lot} is already a lot or an order of this cell")
-    recipe = str(raw.get("recipe") or "").strip()
+    recipe, version = _recipe_and_version(raw)
     allowed = sorted(recipes)
     if recipe not in allowed:
         raise OrderRefused(
             "recipe", f"{recipe!r} is not a qualified recipe of this cell ({', '.join(allowed)})"
+        )
+    if approved is not None:
+        versions = sorted(approved.get(recipe, ()))
+        if not versions:
+            raise OrderRefused(
+                "recipe",
+                f"{recipe} has no approved version on this cell: an engineer qualifies and approves it first "
+                "(cell recipe approve, the HMI's Recipes area)",
+            )
+        if version is None:
+            version = versions[-1]
+        elif version not in versions:
+            raise OrderRefused(
+                "recipe_version",
+                f"{recipe}@{version} is not approved (approved: {', '.join(f'{recipe}@{v}' for v in versions)})",
+            )
+    elif version is not None:
+        raise OrderRefused(
+            "recipe_version",
+            f"this cell runs the recipe files as they are (orders.require_approved: false): order {recipe}",
         )
     try:
         quantity = int(str(raw.get("quantity", "")).strip())
@@ -109,7 +147,42 @@ def check_request(
     note = str(raw.get("note") or "")
     if len(note) > MAX_NOTE_CHARS:
         raise OrderRefused("note", f"longer than {MAX_NOTE_CHARS} characters")
-    return OrderRequest(lot, recipe, quantity, source, due_t, note)
+    return OrderRequest(lot, recipe, quantity, source, due_t, note, version)
+
+
+def _recipe_and_version(raw: dict) -> tuple[str, int | None]:
+    """The recipe name and version of a request: ``recipe`` as ``NAME`` or ``NAME@VERSION``, or
+    ``recipe_version`` beside it."""
+    name, at, tail = str(raw.get("recipe") or "").strip().partition("@")
+    given = tail if at else raw.get("recipe_version")
+    if given in (None, ""):
+        return name, None
+    if isinstance(given, bool):
+        given = "?"  # JSON true is not a version
+    try:
+        version = int(str(given).strip())
+    except ValueError:
+        raise OrderRefused("recipe_version", f"{given!r} is not a version number") from None
+    if version < 1:
+        raise OrderRefused("recipe_version", f"{version}: versions are numbered from 1")
+    return name, version
+
+
+#: Whether an order may be cancelled, by its state: None, or why not (the first words of the refusal).
+CANCEL_RULES: dict[str, str | None] = {
+    "queued": None,
+    "running": "is running: a running lot is stopped or aborted with the PackML commands (Stop, Abort) on the "
+    "HMI, the console or the line's PLC, not cancelled",
+    "complete": "is complete already",
+    "refused": "was refused already",
+    "cancelled": "is cancelled already",
+}
+
+
+def cancel_refusal(order: Order) -> str | None:
+    """Why ``order`` may not be cancelled (one line), or None when it may (:data:`CANCEL_RULES`)."""
+    why = CANCEL_RULES[order.state]
+    return None if why is None else f"order {order.order_id} (lot {order.lot_id}) {why}"
 
 
 def running_lot(local_trace: Path, cell_id: str) -> Order | None:
@@ -201,12 +274,20 @@ class OrderBook:
                     quantity=req.quantity,
                     due_t=req.due_t,
                     note=req.note,
+                    recipe_version=req.recipe_version,
                     source=req.source,
                     state="queued",
                     t_created=time.time(),
                 )
             )
-        log.info("order.queued", order=order_id, lot=req.lot_id, recipe=req.recipe, source=req.source)
+        log.info(
+            "order.queued",
+            order=order_id,
+            lot=req.lot_id,
+            recipe=req.recipe,
+            version=req.recipe_version,
+            source=req.source,
+        )
         return self.get(order_id)
 
     def move_fields(self, order_id: int, **fields) -> None:

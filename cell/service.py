@@ -23,7 +23,15 @@ import structlog
 
 from cell.core.packml import Command, CommandRefused, State
 from cell.errors import InputError
-from cell.orders import Order, OrderBook, OrderRefused, OrderRequest, check_request
+from cell.orders import (
+    MAX_NOTE_CHARS,
+    Order,
+    OrderBook,
+    OrderRefused,
+    OrderRequest,
+    cancel_refusal,
+    check_request,
+)
 
 log = structlog.get_logger("cell.service")
 
@@ -106,12 +114,18 @@ def _layout(plan) -> tuple:
 
 @dataclass
 class OrderDesk:
-    """The order book as the sources see it (in the runner's loop): submit, list, the recipes allowed."""
+    """The order book as the sources see it (in the runner's loop): submit, cancel, list, the recipes offered."""
 
     book: OrderBook
     recipes: tuple[str, ...]  # qualified for this cell
     lot_exists: object  # callable lot_id -> bool (the trace's lots)
     on_change: list = field(default_factory=list)
+    # callable () -> {recipe: approved versions} read from the trace now, or None: the cell takes the recipe
+    # files as they are (orders.require_approved: false)
+    approved: object = None
+
+    def approvals(self) -> dict[str, tuple[int, ...]] | None:
+        return None if self.approved is None else self.approved()
 
     def submit(self, raw: dict, source: str) -> Order:
         """Queue an order (raises :class:`OrderRefused` naming the field)."""
@@ -120,11 +134,42 @@ class OrderDesk:
             source,
             recipes=self.recipes,
             lots_taken=lambda lot: self.book.has_lot(lot) or self.lot_exists(lot),
+            approved=self.approvals(),
         )
         order = self.book.add(req)
+        self._changed()
+        return order
+
+    def cancel(self, order_id: int, who: str, reason: str) -> Order:
+        """Cancel a queued order, with who and why (raises :class:`OrderRefused`: ``order_id`` unknown,
+        ``state`` not queued (:func:`cell.orders.cancel_refusal`), ``reason`` missing)."""
+        try:
+            order = self.book.get(order_id)
+        except KeyError:
+            raise OrderRefused("order_id", f"no order {order_id} on this cell") from None
+        refusal = cancel_refusal(order)
+        if refusal is not None:
+            raise OrderRefused("state", refusal)
+        why = " ".join(str(reason or "").split())
+        if not why:
+            raise OrderRefused("reason", "say why the order is cancelled")
+        if len(why) > MAX_NOTE_CHARS:
+            raise OrderRefused("reason", f"longer than {MAX_NOTE_CHARS} characters")
+        order = self.book.move(order_id, "cancelled", reason=why, cancelled_by=who)
+        log.info("service.order_cancelled", order=order_id, lot=order.lot_id, by=who, reason=why)
+        self._changed()
+        return order
+
+    def _changed(self) -> None:
         for fn in self.on_change:
             fn()
-        return order
+
+    def offered(self) -> list[str]:
+        """What an order may name: each approved version (``NAME@VERSION``, newest first), or each recipe."""
+        approvals = self.approvals()
+        if approvals is None:
+            return list(self.recipes)
+        return [f"{r}@{v}" for r in self.recipes for v in sorted(approvals.get(r, ()), reverse=True)]
 
     def listing(self) -> dict:
         return {
@@ -132,6 +177,8 @@ class OrderDesk:
             "queue": [o.to_dict() for o in self.book.queued()],
             "recent": [o.to_dict() for o in self.book.recent(10)],
             "recipes": list(self.recipes),
+            "offered": self.offered(),
+            "require_approved": self.approved is not None,
         }
 
 
@@ -143,25 +190,35 @@ class CellService:
     """The hook and the bookkeeping between the runner and the order book (in the runner's loop)."""
 
     def __init__(
-        self, session, book: OrderBook, *, cfg_path: Path, recipes: tuple[str, ...], resumed: Order | None
+        self,
+        session,
+        book: OrderBook,
+        *,
+        cfg_path: Path,
+        recipes: tuple[str, ...],
+        resumed: Order | None,
+        book_path: Path,
+        approved=None,
     ):
         self.session = session
         self.cfg = session.cfg
         self.cfg_path = cfg_path
         self.book = book
         self.calibration = None
-        self._recipes: dict[str, LotRecipe] = {
-            session.recipe.name: LotRecipe(
-                session.plan, session.controller.vision, session.controller.model_version
-            )
+        self.book_path = Path(book_path)  # the local trace file: the book, the recipe versions
+        standby = LotRecipe(session.plan, session.controller.vision, session.controller.model_version)
+        # by (recipe, version): the standby or resumed lot's is loaded already
+        self._recipes: dict[tuple[str, int | None], LotRecipe] = {
+            (session.recipe.name, resumed.recipe_version if resumed is not None else None): standby
         }
+        self._loaded = standby  # what the controller runs now
         self.current: Order | None = resumed
         self._resume_on_idle = resumed is not None
         self._changeover: tuple[Order, float, int] | None = (
             None  # (order, t0, pallet id) waiting for a pallet
         )
         self.hub = None  # set once the servers run: its lifetime counts follow the lot
-        self.desk = OrderDesk(book, recipes, self._lot_exists)
+        self.desk = OrderDesk(book, recipes, self._lot_exists, approved=approved)
         self.lots_done: list[str] = []
         c = session.controller
         c.at_idle = self.at_idle
@@ -205,12 +262,15 @@ class CellService:
         t0 = time.time()
         previous = c.recipe_name  # what the cell is set up for: the last lot's, or the standby lot's
         try:
-            lot = await self._lot_recipe(order.recipe)
+            lot = await self._lot_recipe(order.recipe, order.recipe_version)
         except (InputError, OSError, ValueError) as exc:
-            self.book.move(order.order_id, "refused", reason=f"recipe {order.recipe}: {exc}")
+            if self.book.get(order.order_id).state == "queued":
+                self.book.move(order.order_id, "refused", reason=f"recipe {order.recipe_label}: {exc}")
             self._changed()
             return
-        old_plan = self._recipes.get(c.recipe_name)
+        if self.book.get(order.order_id).state != "queued":
+            return  # cancelled while its recipe loaded: the next one is looked at in Idle again
+        old_plan = self._loaded
         co = plan_changeover(
             previous,
             order.recipe,
@@ -273,7 +333,7 @@ class CellService:
     def apply_speed(self, ppm: float, source: str) -> str | None:
         """The line's MachSpeed: the robot speed at the next safe point, or why not (:func:`speed_for`)."""
         c = self.session.controller
-        recipe_pct = self._recipes[c.recipe_name].plan.speed_pct if c.recipe_name in self._recipes else 0
+        recipe_pct = self._loaded.plan.speed_pct
         pct, reason = speed_for(ppm, recipe_speed_pct=recipe_pct, ideal_cycle_s=self.cfg.hmi.ideal_cycle_s)
         if reason is not None:
             log.warning("service.mach_speed_refused", ppm=ppm, source=source, reason=reason)
@@ -299,6 +359,7 @@ class CellService:
             model_version=lot.model_version,
         )
         self.session.lot_id, self.session.plan = order.lot_id, lot.plan
+        self._loaded = lot
         if self.hub is not None:
             self.hub.acc_base = c.trace.part_counts(exclude_lot=order.lot_id)
 
@@ -321,15 +382,17 @@ class CellService:
         for fn in self.desk.on_change:
             fn()
 
-    async def _lot_recipe(self, name: str) -> LotRecipe:
-        """The plan, vision stack and model of recipe ``name`` on this cell (loaded off the runner's loop)."""
-        if name in self._recipes:
-            return self._recipes[name]
-        lot = await asyncio.to_thread(self._build_lot_recipe, name)
-        self._recipes[name] = lot
+    async def _lot_recipe(self, name: str, version: int | None = None) -> LotRecipe:
+        """The plan, vision stack and model of recipe ``name`` (its approved ``version``, or its file) on this
+        cell (loaded off the runner's loop)."""
+        if (name, version) in self._recipes:
+            return self._recipes[(name, version)]
+        recipe = stored_version(self.book_path, self.cfg.name, name, version) if version is not None else None
+        lot = await asyncio.to_thread(self._build_lot_recipe, name, recipe)
+        self._recipes[(name, version)] = lot
         return lot
 
-    def _build_lot_recipe(self, name: str) -> LotRecipe:
+    def _build_lot_recipe(self, name: str, recipe=None) -> LotRecipe:
         from cell.assemble import load_calibration
         from cell.model_store import obtain_model
         from cell.plan import plan_for_cell
@@ -337,7 +400,7 @@ class CellService:
         from cell.vision_stack import VisionStack
 
         calibration = load_calibration(self.cfg, self.cfg_path)
-        plan = plan_for_cell(load_recipe(name), self.cfg, calibration)
+        plan = plan_for_cell(recipe if recipe is not None else load_recipe(name), self.cfg, calibration)
         model, version = obtain_model(self.cfg, self.cfg_path, plan, calibration)
         return LotRecipe(plan, VisionStack(plan, model, calibration), version)
 
@@ -379,7 +442,10 @@ def open_service(
             known = {x.lot_id: x.end_state for x in db.lots()}
     resume = resumed is not None and resumed.lot_id in known
     lot = resumed.lot_id if resumed is not None else time.strftime("STANDBY-%Y%m%d-%H%M%S")
-    recipe = load_recipe(resumed.recipe if resumed is not None else recipe_name)
+    if resumed is not None and resumed.recipe_version is not None:  # the approved version it was running
+        recipe = stored_version(where.local_path, cfg.name, resumed.recipe, resumed.recipe_version)
+    else:
+        recipe = load_recipe(resumed.recipe if resumed is not None else recipe_name)
     session = open_session(
         cfg,
         cfg_path,
@@ -393,10 +459,50 @@ def open_service(
         resume=resume,
     )
     book = OrderBook(where.local_path, cfg.name)
+    approved = None
+    if cfg.orders.require_approved:
+
+        def approved() -> dict[str, tuple[int, ...]]:
+            return approvals(where.local_path, cfg.name)
+
     service = CellService(
-        session, book, cfg_path=cfg_path, recipes=qualified_recipes(cfg, cfg_path), resumed=resumed
+        session,
+        book,
+        cfg_path=cfg_path,
+        recipes=qualified_recipes(cfg, cfg_path),
+        resumed=resumed,
+        book_path=where.local_path,
+        approved=approved,
     )
     return session, service
+
+
+def approvals(local_trace: Path, cell_id: str) -> dict[str, tuple[int, ...]]:
+    """Each recipe's approved versions in the cell's trace (:func:`cell.recipe_release.versions`)."""
+    from cell.recipe_release import Stage, versions
+    from cell.trace import open_reader
+
+    if not Path(local_trace).is_file():
+        return {}
+    out: dict[str, list[int]] = {}
+    with open_reader(local_trace, cell_id) as db:
+        for v in versions(db):
+            if v.stage is Stage.APPROVED:
+                out.setdefault(v.name, []).append(v.version)
+    return {name: tuple(vs) for name, vs in out.items()}
+
+
+def stored_version(local_trace: Path, cell_id: str, name: str, version: int):
+    """The validated recipe of approved version ``version`` of ``name`` from the cell's trace (what an order of
+    ``NAME@VERSION`` runs, whatever the recipe file says today); :class:`InputError` if it is not approved."""
+    from cell.recipe_release import approved_versions
+    from cell.trace import open_reader
+
+    with open_reader(local_trace, cell_id) as db:
+        found = next((v for v in approved_versions(db, name) if v.version == version), None)
+    if found is None:
+        raise InputError(str(local_trace), f"recipe {name}@{version} is not an approved version in the trace")
+    return found.recipe()
 
 
 async def serve(session, service: CellService, stopper, listen, *, console: bool = False) -> State:

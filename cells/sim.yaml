@@ -47,6 +47,11 @@ hmi:
   listen: 127.0.0.1:8080
   # ideal_cycle_s: the nameplate cycle (s) for the live OEE performance; none for the simulated cell, whose
   # speed is its time_scale
+# `cell serve`'s production orders: a real cell (the default, require_approved: true) takes an order only for an
+# approved recipe version (cell recipe approve, the HMI's Recipes area); the simulated cell runs its recipes as
+# their files are, approved or not, so that a fresh simulated cell takes orders at once.
+orders:
+  require_approved: false
 opcua:
   enabled: false
   listen: 127.0.0.1:4840

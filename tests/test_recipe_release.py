@@ -109,7 +109,7 @@ def test_the_migration_adds_the_recipe_tables_to_a_schema_5_db(tmp_path):
         assert "recipe_versions" not in sa.inspect(conn).get_table_names()
     engine.dispose()
     with TraceDB(path, cell_id="c1") as db:  # the cell's own file: migrated when opened for writing
-        assert db.schema_version == SCHEMA_VERSION == 7
+        assert db.schema_version == SCHEMA_VERSION == 8
         assert register(db, load_recipe("ka-20"), by="x").version == 1
 
 

@@ -11,6 +11,8 @@ is going (during a run the same actions are console words of `cell run`).
   is in its slot (or the bin).
 * ``cell lot recover``: after the trace lost commits (alarm TRACE_LOST), the operator's word on the pallet in
   place and the reject bin; the trace's mark then follows the DB.
+* ``cell lot start`` / ``cancel LOT``: queue or cancel a production order of a running ``cell serve`` (its MES
+  API, :mod:`cell.cli.lot_start`).
 
 Every action that changes the trace holds the cell (:mod:`cell.cell_lock`) while it writes, so it is refused
 while a controller runs the cell (that controller takes it at its console or HMI), never written behind it.
@@ -71,9 +73,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_run_options(rs, resume=False)
     rs.set_defaults(func=cmd_resume)
 
-    from cell.cli.lot_start import register_start
+    from cell.cli.lot_start import register_cancel, register_start
 
     register_start(ss)
+    register_cancel(ss)
 
     cl = ss.add_parser("close", help="close an interrupted lot as aborted, with the reason")
     cl.add_argument("lot", metavar="LOT", type=num.lot_id)

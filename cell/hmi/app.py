@@ -26,7 +26,7 @@ from starlette.responses import HTMLResponse, JSONResponse, RedirectResponse, Re
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from cell.auth import LoginThrottle, Users, clip
+from cell.auth import RIGHT_TEXT, LoginThrottle, Users, clip
 from cell.core import operator_actions
 from cell.core.packml import MODE_CHANGE_STATES, Command, UnitMode
 from cell.hmi import drawings, physical
@@ -34,6 +34,7 @@ from cell.hmi.bridge import HubBridge
 from cell.hmi.images import Pictures
 from cell.hmi.limits import SECURITY_HEADERS, Bounded, Bounds
 from cell.hmi.security import COOKIE, Sessions, csrf_ok, own_path, same_origin
+from cell.hmi.shift import ShiftViews
 from cell.hmi.studio import Studio, StudioSettings
 from cell.report.production import build_report, part_cycle_times_s
 from cell.trace import TraceDB, open_reader
@@ -48,7 +49,9 @@ _FORM_ARGS = {
 }
 HERE = Path(__file__).resolve().parent
 PAGES = ("overview", "cameras", "pallet", "parts", "alarms", "lot")
-LIVE_PAGES = frozenset({"overview", "cameras", "pallet"})  # pages with a part pushed by /events
+LIVE_PAGES = frozenset({"overview", "cameras", "pallet", "lot"})  # pages with a part pushed by /events
+#: Live pages whose part reads the trace (rendered in a worker thread, never on the HMI's loop).
+TRACE_LIVE_PAGES = frozenset({"lot"})
 #: The minimum time between two pushes to one browser: a burst of changes is one re-render.
 PUSH_INTERVAL_S = 0.2
 HEADERS = SECURITY_HEADERS
@@ -68,8 +71,9 @@ class HmiApp:
         orders=None,
     ) -> None:
         self.hub = hub
-        # a served cell's cell.hmi.orders.DeskBridge: the Lot page's order form, the MES API
+        # a served cell's cell.hmi.orders.DeskBridge: the Lot page's order form and shift view, the MES API
         self.orders = orders
+        self.shift_views = ShiftViews(db_path, cell_id) if orders is not None else None
         self.users = users
         self.db_path = Path(db_path)
         self.cell_id = cell_id  # the history pages read this cell's rows only: the DB may hold other cells'
@@ -146,6 +150,10 @@ class HmiApp:
             ctx["closeup_part"] = self.pictures.label("closeup")
             ctx["feeder_view"] = c.last_feeder[1] if c.last_feeder is not None else None
             ctx["closeup_view"] = c.last_inspection[1] if c.last_inspection is not None else None
+        elif page == "lot" and self.orders is not None:
+            ctx["orders"] = self.orders.listing()
+            ctx["shift"] = self.shift_views.view(ctx["orders"])
+            ctx["progress_pct"] = min(100.0, 100.0 * tags.processed / max(1, tags.target_parts))
         return ctx
 
     def _render_live(self, page: str, sess) -> dict[str, str]:
@@ -159,9 +167,10 @@ class HmiApp:
         body = (await request.body()).decode("utf-8", "replace")
         return {k: v[-1] for k, v in parse_qs(body, keep_blank_values=True).items()}
 
-    async def _authorised_post(self, request: Request, *, author: bool = False):
-        """(session, form) of a POST allowed to change something, or a refusal response. ``author``: a change of
-        recipes (an engineer's right) instead of a command to the cell (an operator's)."""
+    async def _authorised_post(self, request: Request, *, right: str = "command"):
+        """(session, form) of a POST allowed to change something, or a refusal response. ``right``: what the
+        user's role must allow (:data:`cell.auth.RIGHTS`): ``command`` the cell, ``order`` (queue or cancel an
+        order), ``author`` recipes (an engineer's)."""
         sess = self._session(request)
         form = await self._form(request)
         if not same_origin(request.headers, request.headers.get("host")):
@@ -174,8 +183,8 @@ class HmiApp:
                 form,
                 self._reply(request, 403, "refused: stale or missing form token; reload the page"),
             )
-        if not (sess.user.may_author if author else sess.user.may_command):
-            what = "recipes are changed by an engineer" if author else "the cell is commanded by an operator"
+        if not sess.user.may(right):
+            what = RIGHT_TEXT[right][1]
             return (
                 None,
                 form,
@@ -234,7 +243,10 @@ class HmiApp:
         sess = self._session(request)
         if sess is None:
             return RedirectResponse("/login", 303)
-        ctx = self._live_context(page, sess)
+        if page in TRACE_LIVE_PAGES:
+            ctx = await asyncio.to_thread(self._live_context, page, sess)
+        else:
+            ctx = self._live_context(page, sess)
         ctx["msg"] = request.query_params.get("msg")
         if page == "parts":
             ctx["parts"] = await asyncio.to_thread(self._recent_parts)
@@ -242,8 +254,6 @@ class HmiApp:
             ctx["alarms"] = await asyncio.to_thread(self._alarm_history)
         elif page == "lot":
             ctx.update(await asyncio.to_thread(self._lot_report))
-            if self.orders is not None:
-                ctx["orders"] = await asyncio.to_thread(self.orders.listing)
         return self._html(f"{page}.html", **ctx)
 
     async def part_page(self, request: Request) -> Response:
@@ -332,7 +342,11 @@ class HmiApp:
                 if await request.is_disconnected():
                     return
                 version = await self.hub.wait(version, timeout_s=2.0)  # a timeout refreshes the times shown
-                data = json.dumps(self._render_live(page, sess))
+                if page in TRACE_LIVE_PAGES:
+                    parts = await asyncio.to_thread(self._render_live, page, sess)
+                else:
+                    parts = self._render_live(page, sess)
+                data = json.dumps(parts)
                 yield f"data: {data}\n\n"
                 await asyncio.sleep(PUSH_INTERVAL_S)
 

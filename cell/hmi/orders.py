@@ -1,6 +1,7 @@
-"""Production orders on the web: the Lot page's order form (an operator's session), and the MES API (HTTP
-Basic with the HMI's users: JSON at ``/api/orders``, described by OpenAPI at ``/api/openapi.json``), and the
-service's health at ``/health``. Served by the HMI app of a served cell (``cell serve``); every order goes to
+"""Production orders on the web: the Lot page's order form and cancel buttons (an operator's session), and the
+MES API (HTTP Basic with the HMI's users: JSON at ``/api/orders``, an order cancelled by ``DELETE
+/api/orders/{id}`` or ``POST /api/orders/{id}/cancel``, described by OpenAPI at ``/api/openapi.json``), and the
+service's health at ``/health``. Who may order and cancel is the ``order`` right of :data:`cell.auth.RIGHTS`. Served by the HMI app of a served cell (``cell serve``); every order goes to
 the service's :class:`~cell.service.OrderDesk` on the runner's loop through :class:`DeskBridge`."""
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
+from cell.auth import RIGHT_TEXT
 from cell.hmi.limits import SECURITY_HEADERS
 from cell.orders import LOT_ID, MAX_NOTE_CHARS, MAX_QUANTITY, OrderRefused
 
@@ -36,6 +38,9 @@ class DeskBridge:
     def submit(self, raw: dict, source: str):
         return self._run(self._desk.submit, raw, source)
 
+    def cancel(self, order_id: int, who: str, reason: str):
+        return self._run(self._desk.cancel, order_id, who, reason)
+
     def listing(self) -> dict:
         return self._run(self._desk.listing)
 
@@ -51,7 +56,17 @@ def openapi(recipes: tuple[str, ...]) -> dict:
         "required": ["lot_id", "recipe", "quantity"],
         "properties": {
             "lot_id": {"type": "string", "pattern": f"^{LOT_ID.pattern}$"},
-            "recipe": {"type": "string", "enum": list(recipes)},
+            "recipe": {
+                "type": "string",
+                "enum": list(recipes),
+                "description": "a recipe of this cell; on a cell that takes approved versions only "
+                "(orders.require_approved), its newest approved version unless recipe_version names one",
+            },
+            "recipe_version": {
+                "type": ["integer", "null"],
+                "minimum": 1,
+                "description": "an approved version",
+            },
             "quantity": {"type": "integer", "minimum": 1, "maximum": MAX_QUANTITY},
             "due_t": {"type": ["number", "null"], "description": "due time, epoch seconds"},
             "note": {"type": "string", "maxLength": MAX_NOTE_CHARS},
@@ -70,15 +85,39 @@ def openapi(recipes: tuple[str, ...]) -> dict:
             "t_started": {"type": ["number", "null"]},
             "t_ended": {"type": ["number", "null"]},
             "changeover_s": {"type": ["number", "null"]},
+            "recipe_label": {"type": "string", "description": "NAME@VERSION, or NAME"},
+            "cancelled_by": {"type": ["string", "null"]},
         },
     }
     refusal = {"type": "object", "properties": {"error": {"type": "string"}, "field": {"type": "string"}}}
+    cancel_in = {
+        "type": "object",
+        "required": ["reason"],
+        "properties": {"reason": {"type": "string", "minLength": 1, "maxLength": MAX_NOTE_CHARS}},
+        "additionalProperties": False,
+    }
+    order_id = {"name": "order_id", "in": "path", "required": True, "schema": {"type": "integer"}}
+    cancel_responses = {
+        "200": {
+            "description": "cancelled (who, when and why kept with the order)",
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Order"}}},
+        },
+        "400": {"description": "no reason given", "content": _json_ref("Refusal")},
+        "401": {"description": "no or wrong credentials"},
+        "403": {"description": "a viewer may not cancel"},
+        "404": {"description": "no such order", "content": _json_ref("Refusal")},
+        "409": {
+            "description": "not queued: a running order is stopped or aborted with the PackML commands, an "
+            "ended one stays as it ended",
+            "content": _json_ref("Refusal"),
+        },
+    }
     return {
         "openapi": "3.1.0",
         "info": {"title": "washer cell production orders", "version": "1"},
         "components": {
             "securitySchemes": {"basic": {"type": "http", "scheme": "basic"}},
-            "schemas": {"OrderIn": order_in, "Order": order, "Refusal": refusal},
+            "schemas": {"OrderIn": order_in, "Order": order, "Refusal": refusal, "CancelIn": cancel_in},
         },
         "security": [{"basic": []}],
         "paths": {
@@ -111,11 +150,39 @@ def openapi(recipes: tuple[str, ...]) -> dict:
                     },
                 },
             },
+            "/api/orders/{order_id}": {
+                "delete": {
+                    "operationId": "deleteOrder",
+                    "description": "cancel a queued order; the reason as ?reason=... or a CancelIn body",
+                    "parameters": [
+                        order_id,
+                        {"name": "reason", "in": "query", "required": False, "schema": {"type": "string"}},
+                    ],
+                    "responses": cancel_responses,
+                },
+            },
+            "/api/orders/{order_id}/cancel": {
+                "post": {
+                    "operationId": "cancelOrder",
+                    "description": "cancel a queued order",
+                    "parameters": [order_id],
+                    "requestBody": {"required": True, "content": _json_ref("CancelIn")},
+                    "responses": cancel_responses,
+                },
+            },
             "/health": {
                 "get": {"operationId": "health", "security": [], "responses": {"200": {"description": "up"}}}
             },
         },
     }
+
+
+def _json_ref(schema: str) -> dict:
+    return {"application/json": {"schema": {"$ref": f"#/components/schemas/{schema}"}}}
+
+
+#: The HTTP status of each refused field of a cancellation.
+CANCEL_STATUS = {"order_id": 404, "state": 409, "reason": 400}
 
 
 class OrderRoutes:
@@ -128,14 +195,17 @@ class OrderRoutes:
     def routes(self) -> list[Route]:
         return [
             Route("/orders", self.form_post, methods=["POST"]),
+            Route("/orders/{order_id:int}/cancel", self.form_cancel, methods=["POST"]),
             Route("/api/orders", self.api_list, methods=["GET"]),
             Route("/api/orders", self.api_post, methods=["POST"]),
+            Route("/api/orders/{order_id:int}", self.api_cancel, methods=["DELETE"]),
+            Route("/api/orders/{order_id:int}/cancel", self.api_cancel, methods=["POST"]),
             Route("/api/openapi.json", self.api_schema, methods=["GET"]),
             Route("/health", self.health, methods=["GET"]),
         ]
 
     async def form_post(self, request: Request) -> Response:
-        sess, form, refusal = await self.app._authorised_post(request)
+        sess, form, refusal = await self.app._authorised_post(request, right="order")
         if refusal is not None:
             return refusal
         try:
@@ -143,6 +213,19 @@ class OrderRoutes:
         except OrderRefused as exc:
             return self.app._reply(request, 400, f"refused: {exc}")
         return self.app._reply(request, 200, f"order {order.order_id} queued: lot {order.lot_id}")
+
+    async def form_cancel(self, request: Request) -> Response:
+        sess, form, refusal = await self.app._authorised_post(request, right="order")
+        if refusal is not None:
+            return refusal
+        order_id = request.path_params["order_id"]
+        try:
+            order = await asyncio.to_thread(
+                self.desk.cancel, order_id, f"hmi:{sess.user.name}", form.get("reason", "")
+            )
+        except OrderRefused as exc:
+            return self.app._reply(request, CANCEL_STATUS.get(exc.field, 400), f"refused: {exc.reason}")
+        return self.app._reply(request, 200, f"order {order.order_id} cancelled: lot {order.lot_id}")
 
     async def _api_user(self, request: Request):
         """The user of HTTP Basic credentials (the HMI's users), or None."""
@@ -178,24 +261,58 @@ class OrderRoutes:
         user = await self._api_user(request)
         if user is None:
             return self._unauthorised()
-        if not user.may_command:
-            return self._json({"error": f"{user.name} is a viewer (read-only)"}, 403)
-        try:
-            raw = json.loads(await request.body())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            return self._json({"error": f"the body is not JSON: {exc}", "field": "body"}, 400)
-        if not isinstance(raw, dict):
-            return self._json({"error": "the body is not a JSON object", "field": "body"}, 400)
-        unknown = set(raw) - {"lot_id", "recipe", "quantity", "due_t", "note"}
-        if unknown:
-            return self._json(
-                {"error": f"unknown fields {sorted(unknown)}", "field": sorted(unknown)[0]}, 400
-            )
+        if not user.may_order:
+            return self._not_allowed(user)
+        raw, refusal = await self._body(
+            request, {"lot_id", "recipe", "recipe_version", "quantity", "due_t", "note"}
+        )
+        if refusal is not None:
+            return refusal
         try:
             order = await asyncio.to_thread(self.desk.submit, raw, f"mes:{user.name}")
         except OrderRefused as exc:
             return self._json({"error": str(exc), "field": exc.field}, 400)
         return self._json(order.to_dict(), 201)
+
+    def _not_allowed(self, user) -> JSONResponse:
+        return self._json({"error": f"{user.name} is {user.role}: {RIGHT_TEXT['order'][1]}"}, 403)
+
+    async def _body(self, request: Request, fields: set[str], *, empty_ok: bool = False):
+        """(the JSON object of the body, None) or (None, a 400 reply naming what is wrong)."""
+        body = await request.body()
+        if empty_ok and not body.strip():
+            return {}, None
+        try:
+            raw = json.loads(body)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            return None, self._json({"error": f"the body is not JSON: {exc}", "field": "body"}, 400)
+        if not isinstance(raw, dict):
+            return None, self._json({"error": "the body is not a JSON object", "field": "body"}, 400)
+        unknown = set(raw) - fields
+        if unknown:
+            return None, self._json(
+                {"error": f"unknown fields {sorted(unknown)}", "field": sorted(unknown)[0]}, 400
+            )
+        return raw, None
+
+    async def api_cancel(self, request: Request) -> Response:
+        """``DELETE /api/orders/{id}`` (reason in ``?reason=`` or the body) and ``POST .../cancel``."""
+        user = await self._api_user(request)
+        if user is None:
+            return self._unauthorised()
+        if not user.may_order:
+            return self._not_allowed(user)
+        raw, refusal = await self._body(request, {"reason"}, empty_ok=request.method == "DELETE")
+        if refusal is not None:
+            return refusal
+        reason = raw.get("reason", request.query_params.get("reason", ""))
+        try:
+            order = await asyncio.to_thread(
+                self.desk.cancel, request.path_params["order_id"], f"mes:{user.name}", str(reason)
+            )
+        except OrderRefused as exc:
+            return self._json({"error": str(exc), "field": exc.field}, CANCEL_STATUS.get(exc.field, 400))
+        return self._json(order.to_dict(), 200)
 
     async def api_schema(self, request: Request) -> Response:
         return self._json(openapi(self.desk.recipes))

@@ -253,7 +253,7 @@ class Studio:
 
     # ------------------------------------------------------------------ changes
     async def _post(self, request: Request):
-        sess, form, refusal = await self.app._authorised_post(request, author=True)
+        sess, form, refusal = await self.app._authorised_post(request, right="author")
         name = request.path_params.get("name")
         if refusal is None and name is not None and not NAME.match(name):
             refusal = self.app._reply(request, 404, f"no recipe {name!r}")

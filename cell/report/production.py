@@ -260,6 +260,23 @@ class _Bucketing:
         )
         return day * len(self.shifts_h) + idx
 
+    def bucket_of(self, t: float) -> int:
+        """The bucket of time ``t`` (epoch s), computed as :meth:`expr` computes it in SQL."""
+        if self.group_by == "day":
+            return int((t + self.utc_offset_s) // 86400)
+        shifted = t + self.utc_offset_s - self.shifts_h[0] * 3600
+        day = int(shifted // 86400)
+        into = shifted - day * 86400
+        later = [i for i, h in enumerate(self.shifts_h[1:]) if into < (h - self.shifts_h[0]) * 3600]
+        return day * len(self.shifts_h) + (later[0] if later else len(self.shifts_h) - 1)
+
+    def start_of(self, bucket: int) -> float:
+        """When bucket ``bucket`` begins (epoch s)."""
+        if self.group_by == "day":
+            return bucket * 86400.0 - self.utc_offset_s
+        day, idx = divmod(bucket, len(self.shifts_h))
+        return day * 86400.0 + self.shifts_h[idx] * 3600 - self.utc_offset_s
+
     def label(self, bucket: int) -> str:
         if self.group_by == "day":
             return time.strftime("%Y-%m-%d", time.gmtime(bucket * 86400))
@@ -380,9 +397,7 @@ def group_report(
         raise InputError("--group-by", f"{group_by!r}: must be one of {', '.join(GROUP_BY)}")
     check_ideal_cycle(ideal_cycle_s)
     sel = selection or Selection()
-    shifts = tuple(sorted(int(h) for h in shifts_h))
-    if not shifts or any(not 0 <= h < 24 for h in shifts) or len(set(shifts)) != len(shifts):
-        raise InputError("--shifts", f"{','.join(map(str, shifts_h))}: distinct start hours 0..23")
+    shifts = check_shifts(shifts_h)
     bucketing = (
         _Bucketing(group_by, time.localtime().tm_gmtoff, shifts) if group_by in ("shift", "day") else None
     )
@@ -460,6 +475,21 @@ def group_report(
     else:
         rows.sort(key=lambda r: r.key)
     return rows
+
+
+def check_shifts(shifts_h: Sequence[int]) -> tuple[int, ...]:
+    """The shift start hours, sorted; :class:`InputError` unless they are distinct hours 0..23."""
+    shifts = tuple(sorted(int(h) for h in shifts_h))
+    if not shifts or any(not 0 <= h < 24 for h in shifts) or len(set(shifts)) != len(shifts):
+        raise InputError("--shifts", f"{','.join(map(str, shifts_h))}: distinct start hours 0..23")
+    return shifts
+
+
+def current_shift(t: float, shifts_h: Sequence[int] = DEFAULT_SHIFTS_H) -> tuple[float, str]:
+    """The start (epoch s) and the label of the shift holding time ``t``, as ``--group-by shift`` buckets it."""
+    b = _Bucketing("shift", time.localtime().tm_gmtoff, check_shifts(shifts_h))
+    bucket = b.bucket_of(t)
+    return b.start_of(bucket), b.label(bucket)
 
 
 def _state_names(conn: sa.Connection, sel: Selection) -> list[str]:

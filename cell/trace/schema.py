@@ -14,16 +14,16 @@ slots, cell state, intents, operator actions); 3 cell ids in every key, sync mar
 production images kept by the cell's image ring (``images``, :mod:`cell.image_ring`); 5 the controller's lease
 of its cell (``leases``, :mod:`cell.cell_lock`); 6 the recipe versions and their qualifications and approvals
 (``recipe_versions``, ``recipe_events``, :mod:`cell.recipe_release`); 7 the production orders of a served cell
-(``orders``, :mod:`cell.orders`).
+(``orders``, :mod:`cell.orders`); 8 an order's approved recipe version and who cancelled it.
 """
 
 from __future__ import annotations
 
 import sqlalchemy as sa
 
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 #: Alembic revision of each schema version (the migrations' revision ids).
-REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004", 5: "0005", 6: "0006", 7: "0007"}
+REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004", 5: "0005", 6: "0006", 7: "0007", 8: "0008"}
 HEAD = REVISIONS[SCHEMA_VERSION]
 
 metadata = sa.MetaData(
@@ -325,7 +325,7 @@ recipe_events = sa.Table(
 )
 sa.Index("ix_recipe_events_version", recipe_events.c.cell_id, recipe_events.c.name, recipe_events.c.version)
 
-#: The production orders of a served cell (schema 7), written by :mod:`cell.orders`: who asked for which lot of
+#: The production orders of a served cell (schema 7; 8 their recipe versions and cancellations), written by :mod:`cell.orders`: who asked for which lot of
 #: which recipe, and what became of it. Kept in the cell's own file beside the lease (not spooled).
 orders = sa.Table(
     "orders",
@@ -344,6 +344,8 @@ orders = sa.Table(
     sa.Column("t_started", Real),
     sa.Column("t_ended", Real),
     sa.Column("changeover_s", Real),
+    sa.Column("recipe_version", sa.Integer),  # schema 8: the approved version ordered (None: the file)
+    sa.Column("cancelled_by", sa.Text),  # schema 8: who cancelled it
     sa.PrimaryKeyConstraint("cell_id", "order_id"),
 )
 
