@@ -15,6 +15,8 @@ from cell.servers import Listen
 from cell.service import open_service, serve
 from cell.trace import resolve
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 @contextlib.contextmanager
 def served_service(
@@ -43,3 +45,29 @@ def served_service(
             yield cell, service
     finally:
         service.book.close()
+
+
+def approve_recipe(db: Path, cell_id: str, name: str = "ka-real") -> int:
+    """Release recipe ``name`` into the trace file ``db`` as an engineer does: qualified on the real sample
+    images (the lab washer's, with their labels), then approved (:mod:`cell.recipe_release`). Its version."""
+    from real_data import REAL
+
+    from cell.qualify import qualify
+    from cell.recipe import load_recipe
+    from cell.recipe_release import approve, record_qualification
+    from cell.trace import TraceDB
+
+    recipe = load_recipe(name)
+    labels = REPO / "tests" / "fixtures" / "real"
+    result = qualify(
+        recipe,
+        feeder_dir=REAL / "feeder",
+        feeder_labels=labels / "feeder_labels.csv",
+        closeup_dir=REAL / "closeup",
+        closeup_labels=labels / "closeup_labels.csv",
+    )
+    assert result.passed, result.format_table()
+    with TraceDB(db, cell_id=cell_id) as tdb:
+        version = record_qualification(tdb, recipe, result, by="test:engineer").version
+        approve(tdb, name, version, by="test:engineer")
+    return version

@@ -281,7 +281,7 @@ def _answer_a_question(op: Operator, cell, where: str, *, dropped: bool) -> None
 #: operator's; login and logout by both.
 STUDIO_TEMPLATES = ("recipes.html", "recipe.html", "recipe_version.html")
 #: Templates rendered only by a served cell (`cell serve`): their forms are exercised by test_serve_browser.py.
-SERVICE_TEMPLATES = frozenset({"_orders.html"})
+SERVICE_TEMPLATES = frozenset({"_orders.html", "_orders_live.html"})
 
 
 def _template_forms(names=None) -> set[str]:

@@ -5,11 +5,15 @@ from __future__ import annotations
 
 import base64
 import json
+import os
+import subprocess
+import sys
 import urllib.error
 import urllib.request
 
 import pytest
-from served_service import served_service
+import sqlalchemy as sa
+from served_service import REPO, approve_recipe, served_service
 from test_restart import assert_twin_equals_db
 
 from cell.core.packml import Command, State
@@ -59,6 +63,87 @@ def test_the_order_book_keeps_the_queue_in_the_trace_file(tmp_path):
     book.close()
 
 
+def test_where_the_cell_takes_approved_versions_only_an_order_names_one():
+    approved = {"ka-20": (1, 3), "ka-26": ()}
+
+    def check(recipe, **extra):
+        raw = {"lot_id": "L", "recipe": recipe, "quantity": 2, **extra}
+        return check_request(raw, "t", recipes=RECIPES, lots_taken=lambda lot: False, approved=approved)
+
+    assert check("ka-20").recipe_version == 3  # the newest approved version
+    assert check("ka-20@1").recipe_version == check("ka-20", recipe_version=1).recipe_version == 1
+    for recipe, extra, field, words in [
+        ("ka-26", {}, "recipe", "recipe: ka-26 has no approved version on this cell: an engineer qualifies"),
+        (
+            "ka-20@2",
+            {},
+            "recipe_version",
+            "recipe_version: ka-20@2 is not approved (approved: ka-20@1, ka-20@3)",
+        ),
+        ("ka-20@two", {}, "recipe_version", "recipe_version: 'two' is not a version number"),
+        ("ka-20", {"recipe_version": 0}, "recipe_version", "versions are numbered from 1"),
+    ]:
+        with pytest.raises(OrderRefused) as exc:
+            check(recipe, **extra)
+        assert exc.value.field == field and words in str(exc.value) and "\n" not in str(exc.value)
+    # a cell that runs its recipe files (the simulated cell): a version is refused, the name is taken
+    assert _check({"lot_id": "L", "recipe": "ka-26", "quantity": 1}).recipe_version is None
+    with pytest.raises(OrderRefused, match="orders.require_approved: false"):
+        _check({"lot_id": "L", "recipe": "ka-26@1", "quantity": 1})
+
+
+def test_a_real_cell_takes_approved_versions_only_unless_its_config_says_otherwise():
+    from cell.config import OrdersSection, load_config
+
+    assert OrdersSection().require_approved  # the default: the safe side
+    assert load_config("lab-example")[0].orders.require_approved
+    assert load_config("sim-wire")[0].orders.require_approved
+    assert not load_config("sim")[0].orders.require_approved  # the simulated cell runs its recipe files
+
+
+def test_a_queued_order_is_cancelled_with_who_when_and_why_a_running_one_is_not(tmp_path):
+    import time
+
+    from cell.auth import RIGHTS, User
+    from cell.service import OrderDesk
+
+    db = tmp_path / "cell.db"
+    TraceDB(db, cell_id="c").close()
+    book = OrderBook(db, "c")
+    changes = []
+    desk = OrderDesk(book, RECIPES, lambda lot: False, on_change=[lambda: changes.append(1)])
+    a = desk.submit({"lot_id": "A", "recipe": "ka-20", "quantity": 3}, "mes:op")
+    b = desk.submit({"lot_id": "B", "recipe": "ka-20", "quantity": 3}, "mes:op")
+    book.move(a.order_id, "running", t_started=1.0)
+    for order_id, reason, field, words in [
+        (a.order_id, "late", "state", "order 1 (lot A) is running: a running lot is stopped or aborted with the "
+         "PackML commands (Stop, Abort)"),
+        (b.order_id, "  ", "reason", "reason: say why the order is cancelled"),
+        (99, "late", "order_id", "order_id: no order 99 on this cell"),
+    ]:  # fmt: skip
+        with pytest.raises(OrderRefused) as exc:
+            desk.cancel(order_id, "hmi:anna", reason)
+        assert exc.value.field == field and words in str(exc.value)
+    assert book.get(a.order_id).state == "running" and book.get(b.order_id).state == "queued"
+    t0 = time.time()
+    cancelled = desk.cancel(b.order_id, "hmi:anna", " the customer\n withdrew it ")
+    assert (cancelled.state, cancelled.cancelled_by, cancelled.reason) == (
+        "cancelled",
+        "hmi:anna",
+        "the customer withdrew it",
+    )
+    assert cancelled.t_ended >= t0 and len(changes) == 3  # two orders queued, one cancelled
+    with pytest.raises(OrderRefused, match="is cancelled already"):
+        desk.cancel(b.order_id, "hmi:anna", "again")
+    book.close()
+    again = OrderBook(db, "c")  # kept in the trace file
+    assert again.get(b.order_id).cancelled_by == "hmi:anna" and again.queued() == []
+    again.close()
+    # who may: the one table of rights
+    assert [r for r in RIGHTS if User("x", r).may_order] == ["operator"]
+    assert not User("v", "viewer").may_order and not User("e", "engineer").may_order
+
+
 def test_a_changeover_asks_for_a_pallet_exchange_only_where_needed():
     lay20, lay26 = (5, 8, 25.0, 25.0), (5, 8, 32.0, 32.0)
     same = plan_changeover(
@@ -76,8 +161,8 @@ def test_a_changeover_asks_for_a_pallet_exchange_only_where_needed():
     assert len(IDLE_RULES) == 5
 
 
-def _api(url: str, body=None, *, user="operator", password="operator"):
-    req = urllib.request.Request(url, data=None if body is None else json.dumps(body).encode())
+def _api(url: str, body=None, *, user="operator", password="operator", method=None):
+    req = urllib.request.Request(url, data=None if body is None else json.dumps(body).encode(), method=method)
     req.add_header("Authorization", "Basic " + base64.b64encode(f"{user}:{password}".encode()).decode())
     req.add_header("Content-Type", "application/json")
     try:
@@ -180,3 +265,76 @@ def test_a_changeover_from_ka_20_to_ka_15_purges_exchanges_the_pallet_and_both_l
     assert "pallet_exchanged" in [a["action"] for a in actions]
     assert len(parts["L20"]) == len(parts["L15"]) == 5
     assert not {p.pallet_id for p in parts["L20"]} & {p.pallet_id for p in parts["L15"] if p.pallet_id}
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "CELL_PASSWORD": "operator"}
+    return subprocess.run(
+        [sys.executable, "-m", "cell", "lot", *args, "--user", "operator"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+@pytest.mark.slow  # a served cell taking approved versions only, its API and `cell lot` three times: seconds
+def test_only_approved_versions_are_ordered_and_a_queued_order_is_cancelled_from_the_api_and_the_cli(
+    tmp_path,
+):
+    version = approve_recipe(tmp_path / "cell.db", "sim")  # as an engineer releases it
+    sections = {"model": {"train_synthetic_images": 6}, "orders": {"require_approved": True}}
+    with served_service(tmp_path, Listen(hmi="127.0.0.1:0"), sections=sections) as (cell, service):
+        base, c = cell.urls["hmi"], cell.controller
+        paths = json.loads(urllib.request.urlopen(base + "api/openapi.json", timeout=10).read())["paths"]
+        assert paths["/api/orders/{order_id}"]["delete"]["operationId"] == "deleteOrder"
+        assert paths["/api/orders/{order_id}/cancel"]["post"]["operationId"] == "cancelOrder"
+        # ka-20 compiles for this cell but has no approved version: refused, one line naming it
+        status, reply = _api(base + "api/orders", {"lot_id": "X", "recipe": "ka-20", "quantity": 1})
+        assert status == 400 and reply["field"] == "recipe"
+        assert reply["error"].startswith("recipe: ka-20 has no approved version on this cell")
+        status, reply = _api(
+            base + "api/orders", {"lot_id": "X", "recipe": f"ka-real@{version + 1}", "quantity": 1}
+        )
+        assert status == 400 and reply["field"] == "recipe_version"
+        status, a = _api(base + "api/orders", {"lot_id": "A", "recipe": "ka-real", "quantity": 30})
+        assert status == 201 and a["recipe_label"] == f"ka-real@{version}" and a["recipe_version"] == version
+        status, b = _api(base + "api/orders", {"lot_id": "B", "recipe": "ka-real", "quantity": 2})
+        assert _api(base + "api/orders")[1]["offered"] == [f"ka-real@{version}"]
+        # cancelling: a reason is needed, a viewer may not, an unknown order is 404
+        cancel_b = f"{base}api/orders/{b['order_id']}"
+        assert _api(cancel_b, method="DELETE")[:2] == (400, {"error": "reason: say why the order is cancelled",
+                                                          "field": "reason"})  # fmt: skip
+        assert _api(cancel_b + "?reason=no", user="viewer", password="viewer", method="DELETE")[0] == 403
+        assert _api(f"{base}api/orders/99/cancel", {"reason": "x"})[0] == 404
+        status, reply = _api(cancel_b + "?reason=material%20short", method="DELETE")
+        assert status == 200 and (reply["state"], reply["cancelled_by"], reply["reason"]) == (
+            "cancelled", "mes:operator", "material short")  # fmt: skip
+        # the command line: queue C, cancel it
+        r = _cli("start", "--url", base, "--lot", "C", "--recipe", "ka-real", "--quantity", "2")
+        assert r.returncode == 0 and f"2 x ka-real@{version}" in r.stdout, r.stderr
+        r = _cli("cancel", "C", "--url", base, "--reason", "rush order first")
+        assert r.returncode == 0, r.stderr
+        assert "order 3 cancelled: lot C (by mes:operator: rush order first)" in r.stdout
+        # a running order is not cancelled: the refusal says to stop or abort it (here it was stopped)
+        cell.call(lambda: c.send(Command.RESET, source="test"))
+        cell.wait_for(lambda: service.book.running() is not None, 60, "order A running")
+        cell.call(lambda: c.send(Command.STOP, source="test"))
+        cell.wait_state(State.STOPPED, 60)
+        status, reply = _api(f"{base}api/orders/{a['order_id']}/cancel", {"reason": "late"})
+        assert status == 409 and reply["field"] == "state" and "(Stop, Abort)" in reply["error"]
+        r = _cli("cancel", "A", "--url", base, "--reason", "late")
+        assert (
+            r.returncode == 2
+            and "order 1 (lot A) is running: a running lot is stopped or aborted" in r.stderr
+        )
+        assert cell.call(lambda: service.book.running()).lot_id == "A"
+    with TraceDB(tmp_path / "cell.db", readonly=True) as db, db.reading() as conn:
+        rows = {r.lot_id: r for r in conn.execute(sa.text("SELECT * FROM orders"))}
+    assert {k: (r.state, r.cancelled_by) for k, r in rows.items()} == {
+        "A": ("running", None),
+        "B": ("cancelled", "mes:operator"),
+        "C": ("cancelled", "mes:operator"),
+    }
+    assert rows["C"].reason == "rush order first" and rows["C"].t_ended >= rows["C"].t_created
