@@ -127,14 +127,15 @@ class OrderDesk:
     def approvals(self) -> dict[str, tuple[int, ...]] | None:
         return None if self.approved is None else self.approved()
 
-    def submit(self, raw: dict, source: str) -> Order:
-        """Queue an order (raises :class:`OrderRefused` naming the field)."""
+    def submit(self, raw: dict, source: str, approvals: dict | None = None) -> Order:
+        """Queue an order (raises :class:`OrderRefused` naming the field). ``approvals``: :meth:`approvals` as a
+        web server's thread read it (else read here)."""
         req: OrderRequest = check_request(
             raw,
             source,
             recipes=self.recipes,
             lots_taken=lambda lot: self.book.has_lot(lot) or self.lot_exists(lot),
-            approved=self.approvals(),
+            approved=approvals if approvals is not None else self.approvals(),
         )
         order = self.book.add(req)
         self._changed()
@@ -164,20 +165,20 @@ class OrderDesk:
         for fn in self.on_change:
             fn()
 
-    def offered(self) -> list[str]:
-        """What an order may name: each approved version (``NAME@VERSION``, newest first), or each recipe."""
-        approvals = self.approvals()
-        if approvals is None:
+    def offered(self, approvals: dict | None) -> list[str]:
+        """What an order may name, given :meth:`approvals`: each approved version (``NAME@VERSION``, newest
+        first), or each recipe where the cell takes its recipe files."""
+        if self.approved is None:
             return list(self.recipes)
-        return [f"{r}@{v}" for r in self.recipes for v in sorted(approvals.get(r, ()), reverse=True)]
+        return [f"{r}@{v}" for r in self.recipes for v in sorted((approvals or {}).get(r, ()), reverse=True)]
 
     def listing(self) -> dict:
+        """The running order, the queue and the last orders (the book's; what is offered: :meth:`offered`)."""
         return {
             "running": _d(self.book.running()),
             "queue": [o.to_dict() for o in self.book.queued()],
             "recent": [o.to_dict() for o in self.book.recent(10)],
             "recipes": list(self.recipes),
-            "offered": self.offered(),
             "require_approved": self.approved is not None,
         }
 
@@ -387,12 +388,11 @@ class CellService:
         cell (loaded off the runner's loop)."""
         if (name, version) in self._recipes:
             return self._recipes[(name, version)]
-        recipe = stored_version(self.book_path, self.cfg.name, name, version) if version is not None else None
-        lot = await asyncio.to_thread(self._build_lot_recipe, name, recipe)
+        lot = await asyncio.to_thread(self._build_lot_recipe, name, version)
         self._recipes[(name, version)] = lot
         return lot
 
-    def _build_lot_recipe(self, name: str, recipe=None) -> LotRecipe:
+    def _build_lot_recipe(self, name: str, version: int | None) -> LotRecipe:
         from cell.assemble import load_calibration
         from cell.model_store import obtain_model
         from cell.plan import plan_for_cell
@@ -400,7 +400,12 @@ class CellService:
         from cell.vision_stack import VisionStack
 
         calibration = load_calibration(self.cfg, self.cfg_path)
-        plan = plan_for_cell(recipe if recipe is not None else load_recipe(name), self.cfg, calibration)
+        recipe = (
+            load_recipe(name)
+            if version is None
+            else stored_version(self.book_path, self.cfg.name, name, version)
+        )
+        plan = plan_for_cell(recipe, self.cfg, calibration)
         model, version = obtain_model(self.cfg, self.cfg_path, plan, calibration)
         return LotRecipe(plan, VisionStack(plan, model, calibration), version)
 

@@ -106,7 +106,10 @@ def call(url: str, method: str, user: str, password: str, body: dict | None = No
 
 def cmd_start(args: argparse.Namespace) -> int:
     base = _base_url(args)
-    body = {"lot_id": args.lot, "recipe": args.recipe, "quantity": args.quantity, "note": args.note}
+    name, at, version = args.recipe.partition("@")  # the API takes NAME and recipe_version apart
+    body = {"lot_id": args.lot, "recipe": name, "quantity": args.quantity, "note": args.note}
+    if at:
+        body["recipe_version"] = int(version) if version.isdigit() else version
     if args.due is not None:
         body["due_t"] = args.due
     try:

@@ -36,13 +36,16 @@ class DeskBridge:
         return asyncio.run_coroutine_threadsafe(call(), self._loop).result(_CALL_TIMEOUT_S)
 
     def submit(self, raw: dict, source: str):
-        return self._run(self._desk.submit, raw, source)
+        # the approvals are read here, in the web server's thread: the runner's loop only checks and books
+        return self._run(self._desk.submit, raw, source, self._desk.approvals())
 
     def cancel(self, order_id: int, who: str, reason: str):
         return self._run(self._desk.cancel, order_id, who, reason)
 
     def listing(self) -> dict:
-        return self._run(self._desk.listing)
+        """The book's listing and what an order may name (the approvals read in this thread)."""
+        listing = self._run(self._desk.listing)
+        return listing | {"offered": self._desk.offered(self._desk.approvals())}
 
     @property
     def recipes(self) -> tuple[str, ...]:
