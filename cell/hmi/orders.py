@@ -1,8 +1,9 @@
 """Production orders on the web: the Lot page's order form and cancel buttons (an operator's session), and the
 MES API (HTTP Basic with the HMI's users: JSON at ``/api/orders``, an order cancelled by ``DELETE
 /api/orders/{id}`` or ``POST /api/orders/{id}/cancel``, described by OpenAPI at ``/api/openapi.json``), and the
-service's health at ``/health``. Who may order and cancel is the ``order`` right of :data:`cell.auth.RIGHTS`. Served by the HMI app of a served cell (``cell serve``); every order goes to
-the service's :class:`~cell.service.OrderDesk` on the runner's loop through :class:`DeskBridge`."""
+service's health at ``/health``. Who may order and cancel is the ``order`` right of :data:`cell.auth.RIGHTS`.
+Served by the HMI app of a served cell (``cell serve``); every order goes to the service's
+:class:`~cell.service.OrderDesk` on the runner's loop through :class:`DeskBridge`."""
 
 from __future__ import annotations
 
