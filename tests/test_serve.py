@@ -144,6 +144,31 @@ def test_a_queued_order_is_cancelled_with_who_when_and_why_a_running_one_is_not(
     assert not User("v", "viewer").may_order and not User("e", "engineer").may_order
 
 
+def test_a_schema_7_trace_gets_the_version_and_the_canceller_of_its_orders(tmp_path):
+    from cell.trace.engine import make_engine, parse_target, upgrade
+
+    path = tmp_path / "old.db"
+    engine = make_engine(parse_target(path))
+    with engine.connect() as conn, conn.begin():
+        upgrade(conn, cell_id="c", target="0007")
+        for column in ("recipe_version", "cancelled_by"):  # as schema 7 made them: 0007 reads today's model
+            conn.execute(sa.text(f"ALTER TABLE orders DROP COLUMN {column}"))
+        conn.execute(sa.text(
+            "INSERT INTO orders (cell_id, order_id, lot_id, recipe, quantity, note, source, state, t_created) "
+            "VALUES ('c', 1, 'OLD', 'ka-20', 5, '', 'cli', 'queued', 1.0)"))  # fmt: skip
+    engine.dispose()
+    TraceDB(path, cell_id="c").close()  # the cell's own file: migrated when opened for writing
+    book = OrderBook(path, "c")
+    (old,) = book.queued()
+    assert (old.lot_id, old.recipe_version, old.cancelled_by, old.recipe_label) == (
+        "OLD",
+        None,
+        None,
+        "ka-20",
+    )
+    book.close()
+
+
 def test_a_changeover_asks_for_a_pallet_exchange_only_where_needed():
     lay20, lay26 = (5, 8, 25.0, 25.0), (5, 8, 32.0, 32.0)
     same = plan_changeover(
