@@ -5,7 +5,7 @@ Passwords are stored as scrypt hashes (``scrypt:N:r:p:salt:hash``, made by :func
 ``cell hmi hash-password``); the config never holds a password. What each role may do is the table
 :data:`RIGHTS`: ``operator`` commands (PackML commands, mode, the physical actions, acknowledgements) and
 queues and cancels production orders, ``engineer`` authors, qualifies and approves recipes (the HMI's Recipes
-area) but commands nothing, ``viewer`` only reads.
+area) but commands nothing, ``viewer`` only reads. ``python -m cell.auth`` prints the table.
 """
 
 from __future__ import annotations
@@ -39,6 +39,14 @@ RIGHTS: dict[str, frozenset[str]] = {
     "viewer": frozenset(),
 }
 ROLES = tuple(RIGHTS)
+
+
+def format_rights() -> str:
+    """:data:`RIGHTS` as a table, one row per right (``python -m cell.auth``)."""
+    return "\n".join(
+        f"{right:<8} {', '.join(r for r in ROLES if right in RIGHTS[r]) or '-':<10} {what}"
+        for right, (what, _) in RIGHT_TEXT.items()
+    )
 _N, _R, _P = 2**14, 8, 1  # scrypt cost: ~20 ms per check on one core, 16 MiB
 
 
@@ -172,3 +180,7 @@ class LoginThrottle:
         self._locked_until = {k: t for k, t in self._locked_until.items() if t > now}
         while len(self._failures) >= self.MAX_KEYS:  # still full: forget the oldest
             self._failures.pop(next(iter(self._failures)))
+
+
+if __name__ == "__main__":
+    print(format_rights())

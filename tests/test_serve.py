@@ -16,6 +16,7 @@ import sqlalchemy as sa
 from served_service import REPO, approve_recipe, served_service
 from test_restart import assert_twin_equals_db
 
+from cell.cli import main
 from cell.core.packml import Command, State
 from cell.orders import OrderBook, OrderRefused, check_request
 from cell.servers import Listen
@@ -104,7 +105,7 @@ def test_a_real_cell_takes_approved_versions_only_unless_its_config_says_otherwi
 def test_a_queued_order_is_cancelled_with_who_when_and_why_a_running_one_is_not(tmp_path):
     import time
 
-    from cell.auth import RIGHTS, User
+    from cell.auth import RIGHTS, User, format_rights
     from cell.service import OrderDesk
 
     db = tmp_path / "cell.db"
@@ -139,8 +140,9 @@ def test_a_queued_order_is_cancelled_with_who_when_and_why_a_running_one_is_not(
     again = OrderBook(db, "c")  # kept in the trace file
     assert again.get(b.order_id).cancelled_by == "hmi:anna" and again.queued() == []
     again.close()
-    # who may: the one table of rights
+    # who may: the one table of rights, printed as it is
     assert [r for r in RIGHTS if User("x", r).may_order] == ["operator"]
+    assert "order    operator   queue and cancel production orders" in format_rights()
     assert not User("v", "viewer").may_order and not User("e", "engineer").may_order
 
 
@@ -292,6 +294,12 @@ def test_a_changeover_from_ka_20_to_ka_15_purges_exchanges_the_pallet_and_both_l
     assert not {p.pallet_id for p in parts["L20"]} & {p.pallet_id for p in parts["L15"] if p.pallet_id}
 
 
+def test_cell_lot_cancel_says_when_no_service_answers(monkeypatch, capsys):
+    monkeypatch.setenv("CELL_PASSWORD", "operator")
+    assert main(["lot", "cancel", "L1", "--url", "http://127.0.0.1:9/", "--reason", "late"]) == 1
+    assert "no cell serve answers at http://127.0.0.1:9/" in capsys.readouterr().err
+
+
 def _cli(*args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "CELL_PASSWORD": "operator"}
     return subprocess.run(
@@ -306,7 +314,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.slow  # a served cell taking approved versions only, its API and `cell lot` three times: seconds
 def test_only_approved_versions_are_ordered_and_a_queued_order_is_cancelled_from_the_api_and_the_cli(
-    tmp_path,
+    tmp_path, capsys
 ):
     version = approve_recipe(tmp_path / "cell.db", "sim")  # as an engineer releases it
     sections = {"model": {"train_synthetic_images": 6}, "orders": {"require_approved": True}}
@@ -336,7 +344,15 @@ def test_only_approved_versions_are_ordered_and_a_queued_order_is_cancelled_from
         status, reply = _api(cancel_b + "?reason=material%20short", method="DELETE")
         assert status == 200 and (reply["state"], reply["cancelled_by"], reply["reason"]) == (
             "cancelled", "mes:operator", "material short")  # fmt: skip
-        # the command line: queue C, cancel it
+        # the command line: an unapproved recipe refused naming --recipe (exit 2); queue C, cancel it
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("CELL_PASSWORD", "operator")
+            start = ["lot", "start", "--url", base, "--user", "operator", "--lot", "X", "--quantity", "1"]
+            assert main([*start, "--recipe", "ka-20"]) == 2
+            assert main([*start, "--recipe", f"ka-real@{version + 1}"]) == 2
+        err = capsys.readouterr().err
+        assert "--recipe: recipe: ka-20 has no approved version" in err
+        assert f"--recipe: recipe_version: ka-real@{version + 1} is not approved" in err
         r = _cli("start", "--url", base, "--lot", "C", "--recipe", "ka-real", "--quantity", "2")
         assert r.returncode == 0 and f"2 x ka-real@{version}" in r.stdout, r.stderr
         r = _cli("cancel", "C", "--url", base, "--reason", "rush order first")
