@@ -47,6 +47,8 @@ def format_rights() -> str:
         f"{right:<8} {', '.join(r for r in ROLES if right in RIGHTS[r]) or '-':<10} {what}"
         for right, (what, _) in RIGHT_TEXT.items()
     )
+
+
 _N, _R, _P = 2**14, 8, 1  # scrypt cost: ~20 ms per check on one core, 16 MiB
 
 
