@@ -274,6 +274,31 @@ def test_spool_buffers_while_the_server_is_away_and_catches_up_once(pg_server, p
     w2.close()
 
 
+def test_a_server_back_only_at_close_gets_the_rows_and_the_cleared_behind_alarm(pg_server, pg_url, tmp_path):
+    """The lot ends while the server is away; it is back when the cell closes its trace. Closing sends the
+    spool, and the forwarder's catching up then clears TRACE_BEHIND: that clear reaches the server too."""
+    assert main(["db", "upgrade", "--db", pg_url]) == 0
+    spool = tmp_path / "c3-spool.db"
+    w = TraceWriter(pg_url, cell_id="c3", spool=spool, behind_alarm_s=0.2, drain_timeout_s=15.0)
+    w.start_lot("L3", recipe_name="r", recipe_digest="d")
+    pg_server.stop()
+    try:
+        for n in range(1, 4):
+            w.new_part("L3", part_id=f"L3-{n}", status="picked")
+        deadline = time.monotonic() + 10
+        while not w.sync_status().behind and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert w.sync_status().behind
+        w.end_lot("L3", "complete")
+    finally:
+        pg_server.start()
+    w.close()  # no sync first: the forwarder is between retries when the server comes back
+    assert _counts(pg_url, "c3") == _counts(str(spool), "c3")
+    with TraceDB(pg_url, cell_id="c3", readonly=True) as db:
+        behind = [a for a in db.alarms() if a.code == BEHIND_ALARM]
+        assert len(behind) == 1 and behind[0].t_cleared is not None
+
+
 def test_a_cell_starts_with_the_server_away(pg_server, pg_url, tmp_path):
     assert main(["db", "upgrade", "--db", pg_url]) == 0
     pg_server.stop()

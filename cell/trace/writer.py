@@ -31,6 +31,7 @@ import contextlib
 import queue
 import sqlite3
 import threading
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -330,6 +331,26 @@ class TraceWriter:
         self.flush()
         return self.forwarder.drain(timeout_s) if self.forwarder is not None else True
 
+    def _send_before_stop(self) -> None:
+        """Send the spool while the writer still runs: a forwarder that catches up only now clears
+        TRACE_BEHIND through the writer (:meth:`_on_behind`), and that clear must reach the server as well."""
+        deadline = time.monotonic() + self._drain_timeout_s
+        self._committed()
+        if not self.forwarder.drain(self._drain_timeout_s):
+            return  # the server is still away: the alarm stays open, the spool is sent at the next start
+        while self.forwarder.status().behind and time.monotonic() < deadline:
+            self.forwarder.kick()  # its next round finds nothing to send and reports the catch-up
+            time.sleep(0.02)
+        self._committed()
+        self.forwarder.drain(max(0.0, deadline - time.monotonic()))
+
+    def _committed(self) -> None:
+        """Wait until the writer thread has committed what is queued; a failure stays for the caller's next
+        call (as every write's does)."""
+        reply: queue.Queue = queue.Queue(maxsize=1)
+        self._queue.put((_FLUSH, (), {}, reply))
+        reply.get()
+
     def _raise_pending(self) -> None:
         if self._error is not None:
             exc, self._error = self._error, None
@@ -615,6 +636,8 @@ class TraceWriter:
     def close(self) -> None:
         """Commit every queued write; with a server, send the spool for up to ``drain_timeout_s`` (what is left
         is sent at the next start)."""
+        if self.forwarder is not None and self._thread.is_alive() and self.fault is None:
+            self._send_before_stop()
         if self._thread.is_alive():
             self._queue.put(_STOP)
             self._thread.join()
