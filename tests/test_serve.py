@@ -341,6 +341,12 @@ def test_only_approved_versions_are_ordered_and_a_queued_order_is_cancelled_from
                                                           "field": "reason"})  # fmt: skip
         assert _api(cancel_b + "?reason=no", user="viewer", password="viewer", method="DELETE")[0] == 403
         assert _api(f"{base}api/orders/99/cancel", {"reason": "x"})[0] == 404
+        # the Lot page's cancel form takes a logged-in operator's session (and its CSRF token), never Basic
+        form = urllib.request.Request(f"{base}orders/{b['order_id']}/cancel", data=b"reason=x", method="POST")
+        form.add_header("X-Requested-With", "hmi")
+        with pytest.raises(urllib.error.HTTPError) as exc:
+            urllib.request.urlopen(form, timeout=10)
+        assert exc.value.code == 401 and json.loads(exc.value.read())["message"] == "refused: log in first"
         status, reply = _api(cancel_b + "?reason=material%20short", method="DELETE")
         assert status == 200 and (reply["state"], reply["cancelled_by"], reply["reason"]) == (
             "cancelled", "mes:operator", "material short")  # fmt: skip
