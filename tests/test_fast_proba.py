@@ -5,6 +5,8 @@ scikit-learn's path."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -52,6 +54,21 @@ def test_the_forest_as_arrays_equals_scikit_learn_bit_for_bit(seed):
         assert got.dtype == want.dtype and np.array_equal(got, want)
     assert len(np.unique(fast(wide)[:, 1])) > 10  # the frames exercise many leaves, not one
     assert fast(new[:0]).shape == (0, 2)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_one_tree_as_arrays_equals_scikit_learn_bit_for_bit(seed):
+    X, y = _data(seed)
+    pipe = make_classifier("DecisionTreeClassifier", seed).fit(X[:140], y[:140])
+    fast = compile_proba(pipe)
+    assert fast is not None and fast_path_name(pipe) == "tree as arrays"
+    tree = pipe.steps[-1][1].tree_
+    on = X[140:146].copy()
+    on[:, tree.feature[0]] = np.float32(tree.threshold[0])  # exactly on the root's split: left, as the tree
+    wide = np.random.default_rng(seed).normal(scale=3.0, size=(120, X.shape[1]))
+    for rows in (X[140:], on, X[140:141], X[:140], wide, wide[:, ::1].T.copy().T):
+        assert np.array_equal(fast(rows), pipe.predict_proba(rows))
+    assert fast(X[:0]).shape == (0, 2)
 
 
 def test_labels_other_than_0_and_1_and_a_model_saved_and_loaded(tmp_path):
@@ -206,3 +223,83 @@ def test_the_results_of_a_frame_are_what_the_constructor_makes():
     assert {r.label for r in got} >= {"correct", "incorrect"}
     with pytest.raises(AttributeError):  # still frozen
         got[0].label = "x"
+
+
+@pytest.mark.parametrize("name", ["RandomForestClassifier", "AdaBoostClassifier", "DecisionTreeClassifier"])
+def test_a_saved_model_runs_from_its_deployed_arrays_without_scikit_learn(tmp_path, name):
+    """What a cell loads: the model file carries the compiled model as arrays; loaded in a fresh process it
+    predicts the pipeline's bits without importing scikit-learn or skops (their import is most of a cell's
+    start-up), and reads the pipeline only when asked for it."""
+    import json
+    import subprocess
+    import sys
+
+    X, y = _data(5)
+    pipe = make_classifier(name, 0).fit(X[:150], y[:150])
+    assert (
+        fast_path_name(pipe)
+        == {"RandomForestClassifier": "forest", "AdaBoostClassifier": "stumps"}.get(name, "tree")
+        + " as arrays"
+    )
+    path = OrientationModel(pipe, name, FeatureParams()).save(tmp_path / "m.model")
+    rows = tmp_path / "rows.npy"
+    np.save(rows, X[150:])
+    script = (
+        "import json, sys, numpy as np\n"
+        "from vision.orientation import OrientationModel\n"
+        f"m = OrientationModel.load({str(path)!r})\n"
+        f"p = m._proba(np.load({str(rows)!r}))\n"
+        "mods = {k: k in sys.modules for k in ('sklearn', 'skops')}\n"
+        "lazy = m.fitted is None\n"
+        "same = bool(np.array_equal(p, m.pipeline.predict_proba(np.load(%r))))\n"
+        "print(json.dumps({'mods': mods, 'lazy': lazy, 'same': same, 'classes': list(m.classes), 'p': p.tolist()}))\n"
+    ) % str(rows)
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, cwd=tmp_path.parent
+    )
+    got = json.loads(out.stdout)
+    assert got["mods"] == {"sklearn": False, "skops": False} and got["lazy"]
+    assert got["same"] and got["classes"] == [0, 1]
+    assert np.array_equal(np.asarray(got["p"]), pipe.predict_proba(X[150:]))
+
+
+def test_deployed_arrays_that_do_not_match_their_metadata_are_refused(tmp_path):
+    import io
+    import zipfile
+
+    from vision.orientation import ModelMismatchError
+
+    X, y = _data(6, n=80)
+    path = OrientationModel(_forest(X, y), "RandomForestClassifier", FeatureParams()).save(
+        tmp_path / "m.model"
+    )
+
+    def rewritten(change) -> Path:
+        with zipfile.ZipFile(path) as zf:
+            members = {n: zf.read(n) for n in zf.namelist()}
+        change(members)
+        out = tmp_path / f"bad{len(list(tmp_path.iterdir()))}.model"
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as zf:
+            for n, data in members.items():
+                zf.writestr(n, data)
+        out.write_bytes(buf.getvalue())
+        return out
+
+    def flip_a_threshold(m):
+        a = np.lib.format.read_array(io.BytesIO(m["deployed/threshold.npy"]))
+        a[0] += 1.0
+        b = io.BytesIO()
+        np.lib.format.write_array(b, a)
+        m["deployed/threshold.npy"] = b.getvalue()
+
+    def extra_member(m):
+        m["deployed/evil.npy"] = m["deployed/threshold.npy"]
+
+    for change, words in (
+        (flip_a_threshold, "deployed arrays do not match their metadata"),
+        (extra_member, "deployed arrays do not match their metadata"),
+    ):
+        with pytest.raises(ModelMismatchError, match=words):
+            OrientationModel.load(rewritten(change))
+    assert OrientationModel.load(path).classes == (0, 1)  # the file as written loads

@@ -41,7 +41,7 @@ def test_labels_other_than_0_and_1():
     assert np.array_equal(fast(X[:50]), pipe.predict_proba(X[:50]))
 
 
-@pytest.mark.parametrize("name", ["SVC", "KNeighborsClassifier", "GaussianNB", "DecisionTreeClassifier"])
+@pytest.mark.parametrize("name", ["SVC", "KNeighborsClassifier", "GaussianNB"])
 def test_other_models_keep_scikit_learns_path(name):
     X, y = _data(4, n=60)
     assert compile_proba(make_classifier(name, 0).fit(X, y)) is None

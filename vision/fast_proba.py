@@ -1,6 +1,8 @@
 """The deployed classifier's ``predict_proba`` compiled from a fitted pipeline: the calibrated AdaBoost of
-stumps (``vision.stumps``) and the calibrated random forest (``vision.forest``) as arrays, the same bits as
-scikit-learn; None for every other model, which keeps scikit-learn's own path.
+stumps (``vision.stumps``), the calibrated random forest and the plain decision tree (``vision.forest``) as
+arrays, the same bits as scikit-learn; None for every other model, which keeps scikit-learn's own path.
+A model file stores these arrays beside its pipeline (:func:`deployed_form`), so that a cell loads and runs
+its classifier without importing scikit-learn or skops, which took about 2 s of every cell's start-up.
 
 Both are the ``CalibratedClassifierCV(..., method="sigmoid", ensemble=False)`` that
 ``vision.orientation.make_classifier`` builds: one calibrated classifier, one Platt sigmoid on the base
@@ -12,13 +14,22 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, fields
 
 import numpy as np
 
 from vision.choice import FRAME_WASHERS
 from vision.platt import PlattSigmoid
 
-__all__ = ["compile_proba", "deployed_proba", "fast_path_name", "frame_ms"]
+__all__ = [
+    "DeployedForm",
+    "compile_proba",
+    "deployed_form",
+    "deployed_proba",
+    "fast_path_name",
+    "form_proba",
+    "frame_ms",
+]
 
 
 def _calibrated_base(pipeline) -> tuple[list, object, PlattSigmoid] | None:
@@ -45,10 +56,13 @@ def _calibrated_base(pipeline) -> tuple[list, object, PlattSigmoid] | None:
 
 def _compiled_model(pipeline):
     """The array model of ``pipeline``'s calibrated base (a StumpEnsemble or a ForestVote) and its
-    transforms, or None."""
-    from vision.forest import forest_vote
+    transforms, or of its one uncalibrated tree (a TreeProba); or None."""
+    from vision.forest import forest_vote, tree_proba
     from vision.stumps import stump_ensemble
 
+    steps = getattr(pipeline, "steps", None)
+    if steps and len(steps) == 1 and (tree := tree_proba(steps[0][1])) is not None:
+        return [], tree
     unwrapped = _calibrated_base(pipeline)
     if unwrapped is None:
         return None
@@ -58,13 +72,12 @@ def _compiled_model(pipeline):
 
 
 def fast_path_name(pipeline) -> str:
-    """How ``pipeline`` is evaluated when deployed: "stumps as arrays", "forest as arrays" or "scikit-learn"."""
-    from vision.forest import ForestVote
-
+    """How ``pipeline`` is evaluated when deployed: "stumps as arrays", "forest as arrays", "tree as arrays"
+    or "scikit-learn"."""
     compiled = _compiled_model(pipeline)
     if compiled is None:
         return "scikit-learn"
-    return "forest as arrays" if isinstance(compiled[1], ForestVote) else "stumps as arrays"
+    return f"{_kind(compiled[1])} as arrays"
 
 
 def compile_proba(pipeline) -> Callable[[np.ndarray], np.ndarray] | None:
@@ -81,6 +94,81 @@ def compile_proba(pipeline) -> Callable[[np.ndarray], np.ndarray] | None:
         return model.predict_proba(np.asarray(X))
 
     return predict_proba
+
+
+@dataclass(frozen=True)
+class DeployedForm:
+    """A compiled model as named arrays, what a model file stores beside the pipeline so that a cell loads and
+    runs its classifier without scikit-learn: ``kind`` "stumps" or "forest"; ``classes`` the pipeline's
+    ``classes_``; ``arrays`` the model's :attr:`ARRAYS` plus the sigmoid's ``sigmoid_a`` and ``sigmoid_b``."""
+
+    kind: str
+    classes: tuple[int, ...]
+    arrays: dict[str, np.ndarray]
+
+
+def _kinds() -> dict[str, type]:
+    from vision.forest import ForestVote, TreeProba
+    from vision.stumps import StumpEnsemble
+
+    return {"stumps": StumpEnsemble, "forest": ForestVote, "tree": TreeProba}
+
+
+def _kind(model) -> str:
+    return next(k for k, cls in _kinds().items() if isinstance(model, cls))
+
+
+def _calibrated(cls: type) -> bool:
+    """Whether the compiled model ``cls`` ends in a Platt sigmoid (stored as ``sigmoid_a``, ``sigmoid_b``)."""
+    return "sigmoid" in {f.name for f in fields(cls)}
+
+
+def deployed_form(pipeline) -> DeployedForm | None:
+    """The compiled model of ``pipeline`` as arrays, for a pipeline whose calibrated classifier has no
+    transforms before it (the two :func:`compile_proba` compiles, as ``make_classifier`` builds them); None
+    for every other model, which is then always loaded and run by scikit-learn."""
+    compiled = _compiled_model(pipeline)
+    if compiled is None or compiled[0]:
+        return None
+    model = compiled[1]
+    arrays = {name: np.asarray(getattr(model, name), dtype) for name, dtype in model.ARRAYS.items()}
+    if _calibrated(type(model)):
+        arrays["sigmoid_a"] = np.asarray(model.sigmoid.a, np.float64)
+        arrays["sigmoid_b"] = np.asarray(model.sigmoid.b, np.float64)
+    return DeployedForm(_kind(model), tuple(pipeline.classes_.tolist()), arrays)
+
+
+def form_proba(form: DeployedForm) -> Callable[[np.ndarray], np.ndarray]:
+    """The ``predict_proba`` of a stored :class:`DeployedForm`; ``ValueError`` naming what is missing or of
+    the wrong shape (a forest's node links are checked again by the kernel on every call)."""
+    cls = _kinds().get(form.kind)
+    if cls is None:
+        raise ValueError(f"deployed kind {form.kind!r}: not one of {', '.join(_kinds())}")
+    if len(form.classes) != 2:
+        raise ValueError(f"deployed classes {list(form.classes)}: a binary model has two")
+    sigmoid_names = ("sigmoid_a", "sigmoid_b") if _calibrated(cls) else ()
+    need = {*cls.ARRAYS, *sigmoid_names}
+    if set(form.arrays) != need:
+        raise ValueError(f"deployed {form.kind} arrays {sorted(form.arrays)}: expected {sorted(need)}")
+    values: dict = {}
+    for name, dtype in cls.ARRAYS.items():
+        a = form.arrays[name]
+        if a.dtype != np.dtype(dtype) or a.ndim != (0 if name == "weight_sum" else 1):
+            raise ValueError(
+                f"deployed {form.kind} array {name}: {a.dtype}{a.shape}, expected {np.dtype(dtype)}"
+            )
+        values[name] = float(a) if a.ndim == 0 else np.ascontiguousarray(a)
+    for name in sigmoid_names:
+        if form.arrays[name].ndim != 0 or form.arrays[name].dtype != np.float64:
+            raise ValueError(
+                f"deployed {form.kind} {name}: {form.arrays[name].dtype}{form.arrays[name].shape}"
+            )
+    sizes = {len(v) for k, v in values.items() if k not in ("roots", "weight_sum")}
+    if len(sizes) != 1:
+        raise ValueError(f"deployed {form.kind} arrays of different lengths {sorted(sizes)}")
+    if sigmoid_names:
+        values["sigmoid"] = PlattSigmoid(a=float(form.arrays["sigmoid_a"]), b=float(form.arrays["sigmoid_b"]))
+    return cls(**values).predict_proba
 
 
 def deployed_proba(pipeline) -> Callable[[np.ndarray], np.ndarray]:

@@ -15,12 +15,26 @@ The result is the same bits as the pipeline's ``predict_proba`` (tests/test_fast
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from vision.platt import PlattSigmoid
 
-__all__ = ["ForestVote", "forest_vote"]
+__all__ = ["ForestVote", "TreeProba", "forest_vote", "tree_proba"]
+
+
+def _leaves(X: np.ndarray, walk) -> np.ndarray:
+    """(rows, trees) the node index each row of float32 ``X`` reaches in each tree of ``walk`` (a
+    :class:`ForestVote` or a :class:`TreeProba`)."""
+    from vision.kernels import forest_leaves
+
+    X = np.ascontiguousarray(X, np.float32)
+    out = np.empty((len(X), len(walk.roots)), np.int64)
+    forest_leaves(
+        X, X.shape[1], walk.feature, walk.threshold, walk.left, walk.right, walk.missing_left, walk.roots, out
+    )
+    return out
 
 
 @dataclass(frozen=True)
@@ -39,24 +53,20 @@ class ForestVote:
     node_p1: np.ndarray  # float64
     sigmoid: PlattSigmoid
 
+    #: the arrays and their types, as a model file stores them (vision.fast_proba.deployed_form)
+    ARRAYS: ClassVar[dict[str, type]] = {
+        "feature": np.int64,
+        "threshold": np.float64,
+        "left": np.int64,
+        "right": np.int64,
+        "missing_left": np.uint8,
+        "roots": np.int64,
+        "node_p1": np.float64,
+    }
+
     def leaves(self, X: np.ndarray) -> np.ndarray:
         """(rows, trees) the node index each row of float32 ``X`` reaches in each tree."""
-        from vision.kernels import forest_leaves
-
-        X = np.ascontiguousarray(X, np.float32)
-        out = np.empty((len(X), len(self.roots)), np.int64)
-        forest_leaves(
-            X,
-            X.shape[1],
-            self.feature,
-            self.threshold,
-            self.left,
-            self.right,
-            self.missing_left,
-            self.roots,
-            out,
-        )
-        return out
+        return _leaves(X, self)
 
     def p1_uncalibrated(self, X: np.ndarray) -> np.ndarray:
         """The forest's ``predict_proba(X)[:, 1]`` (float64, one value a row)."""
@@ -74,12 +84,17 @@ class ForestVote:
 
 def forest_vote(forest, classes, sigmoid: PlattSigmoid) -> ForestVote | None:
     """The arrays of a fitted binary ``RandomForestClassifier`` whose trees predict single-output classes
-    ``classes``; None where the forest's own summation order is not fixed (trees run on several threads)
-    or the trees are not plain classification trees."""
+    ``classes``, or of one ``DecisionTreeClassifier`` (a forest of one tree: its vote divided by 1 is its own
+    ``predict_proba``, bit for bit); None where the forest's own summation order is not fixed (trees run on
+    several threads) or the trees are not plain classification trees."""
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.tree import DecisionTreeClassifier
 
-    if type(forest) is not RandomForestClassifier or forest.n_jobs not in (None, 1):
+    if type(forest) is DecisionTreeClassifier:
+        trees = [forest]
+    elif type(forest) is RandomForestClassifier and forest.n_jobs in (None, 1):
+        trees = forest.estimators_
+    else:
         return None
     if getattr(forest, "n_outputs_", 1) != 1 or list(forest.classes_) != list(classes):
         return None
@@ -87,7 +102,7 @@ def forest_vote(forest, classes, sigmoid: PlattSigmoid) -> ForestVote | None:
         k: [] for k in ("feature", "threshold", "left", "right", "miss", "p1")
     }
     roots, start = [], 0
-    for est in forest.estimators_:
+    for est in trees:
         if type(est) is not DecisionTreeClassifier or est.n_outputs_ != 1 or est.tree_.n_classes[0] != 2:
             return None
         t = est.tree_
@@ -112,4 +127,57 @@ def forest_vote(forest, classes, sigmoid: PlattSigmoid) -> ForestVote | None:
         roots=np.array(roots, np.int64),
         node_p1=np.ascontiguousarray(np.concatenate(parts["p1"]), np.float64),
         sigmoid=sigmoid,
+    )
+
+
+@dataclass(frozen=True)
+class TreeProba:
+    """One uncalibrated binary classification tree (``make_classifier("DecisionTreeClassifier")``): its
+    ``predict_proba`` is the pair of class fractions stored at the leaf a row reaches, as scikit-learn's
+    ``DecisionTreeClassifier.predict_proba`` reads them (both columns stored: 1 - p1 need not be p0's bits)."""
+
+    feature: np.ndarray  # int64
+    threshold: np.ndarray  # float64
+    left: np.ndarray  # int64, -1: leaf
+    right: np.ndarray  # int64
+    missing_left: np.ndarray  # uint8
+    node_p0: np.ndarray  # float64: the fraction of classes_[0] at each node
+    node_p1: np.ndarray  # float64
+
+    ARRAYS: ClassVar[dict[str, type]] = {
+        "feature": np.int64,
+        "threshold": np.float64,
+        "left": np.int64,
+        "right": np.int64,
+        "missing_left": np.uint8,
+        "node_p0": np.float64,
+        "node_p1": np.float64,
+    }
+    roots: ClassVar[np.ndarray] = np.zeros(1, np.int64)  # one tree, starting at node 0
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        """(n, 2) fractions of classes_[0] and classes_[1] at each row's leaf."""
+        X = np.asarray(X, np.float32)
+        if not len(X):
+            return np.zeros((0, 2))
+        leaf = _leaves(X, self)[:, 0]
+        return np.stack([self.node_p0[leaf], self.node_p1[leaf]], axis=1)
+
+
+def tree_proba(tree) -> TreeProba | None:
+    """The arrays of a fitted binary single-output ``DecisionTreeClassifier``; None for anything else."""
+    from sklearn.tree import DecisionTreeClassifier
+
+    if type(tree) is not DecisionTreeClassifier or tree.n_outputs_ != 1 or len(tree.classes_) != 2:
+        return None
+    t = tree.tree_
+    leaf = t.children_left == -1
+    return TreeProba(
+        feature=np.where(leaf, 0, t.feature).astype(np.int64),
+        threshold=np.ascontiguousarray(t.threshold, np.float64),
+        left=np.where(leaf, -1, t.children_left).astype(np.int64),
+        right=np.where(leaf, -1, t.children_right).astype(np.int64),
+        missing_left=np.ascontiguousarray(t.missing_go_to_left, np.uint8),
+        node_p0=np.ascontiguousarray(t.value[:, 0, 0], np.float64),
+        node_p1=np.ascontiguousarray(t.value[:, 0, 1], np.float64),
     )

@@ -845,9 +845,10 @@ def choose(rows: Sequence[ComparisonRow]) -> str:
 
 
 def _versions() -> dict[str, str]:
-    import sklearn
+    # scikit-learn's version from its installed metadata: a cell that runs the deployed arrays never imports it
+    from importlib.metadata import version
 
-    return {"sklearn": sklearn.__version__, "numpy": np.__version__, "opencv": cv2.__version__}
+    return {"sklearn": version("scikit-learn"), "numpy": np.__version__, "opencv": cv2.__version__}
 
 
 def _major_minor(v: str) -> str:
@@ -881,7 +882,9 @@ class OrientationModel:
     ``min_confidence``: predictions whose probability is below it are "unknown" (never picked).
     """
 
-    pipeline: Any
+    fitted: (
+        Any  # the fitted scikit-learn pipeline; None until :attr:`pipeline` first needs it (a loaded model)
+    )
     classifier: str
     feature_params: FeatureParams
     identify_params: IdentifyParams | None = None
@@ -893,11 +896,25 @@ class OrientationModel:
     # the pipeline's predict_proba; for the calibrated AdaBoost of stumps and the calibrated forest, the same
     # bits from arrays (vision.fast_proba: well under a millisecond a frame instead of 16..18 ms)
     _proba: Any = field(init=False, repr=False, compare=False, default=None)
+    classes: tuple[int, ...] = field(init=False, default=())
+    # a loaded model's pipeline, kept as read (bytes, file) until something needs scikit-learn's own object
+    _stored: tuple[bytes, str] | None = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
         from vision.fast_proba import deployed_proba
 
-        self._proba = deployed_proba(self.pipeline)
+        if self.fitted is not None:
+            self._proba = deployed_proba(self.fitted)
+            self.classes = tuple(self.fitted.classes_.tolist())
+
+    @property
+    def pipeline(self) -> Any:
+        """The fitted scikit-learn pipeline. A model loaded from a file with its deployed arrays predicts from
+        those and reads the pipeline (through skops, with its type checks) only when this is first asked."""
+        if self.fitted is None and self._stored is not None:
+            self.fitted = _load_pipeline(*self._stored)
+            self._stored = None
+        return self.fitted
 
     @classmethod
     def train(
@@ -1001,12 +1018,15 @@ class OrientationModel:
         ok = np.isfinite(X).all(axis=1) if len(X) else np.zeros(0, bool)
         if ok.any():
             # One predict_proba call for the whole frame; the per-washer part is only building results.
-            import sklearn
+            if self.fitted is not None and self._proba == self.fitted.predict_proba:
+                import sklearn
 
-            # The rows are all finite (``ok``): scikit-learn's own finiteness scan of X is skipped.
-            with sklearn.config_context(assume_finite=True):
+                # The rows are all finite (``ok``): scikit-learn's own finiteness scan of X is skipped.
+                with sklearn.config_context(assume_finite=True):
+                    proba = self._proba(X[ok])
+            else:  # the deployed arrays: no scikit-learn involved
                 proba = self._proba(X[ok])
-            classes = list(self.pipeline.classes_)
+            classes = list(self.classes)
             p1 = proba[:, classes.index(1)] if 1 in classes else np.zeros(len(proba))
             lab = (p1 >= 0.5).astype(int)
             score = np.where(lab == 1, p1, 1.0 - p1)
@@ -1083,16 +1103,27 @@ class OrientationModel:
         config pins (``model.sha256``)."""
         import skops.io as sio
 
+        from vision.fast_proba import deployed_form
+
         p = Path(path)
         pipeline = sio.dumps(self.pipeline)
         meta = self.metadata()
         meta["pipeline_sha256"] = hashlib.sha256(pipeline).hexdigest()
+        form = deployed_form(self.pipeline)
+        members = _deployed_members(form) if form is not None else {}
+        if form is not None:
+            meta["deployed"] = {
+                "kind": form.kind,
+                "classes": list(form.classes),
+                "sha256": _members_sha(members),
+            }
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             # Fixed member timestamps: the same model gives the same bytes, so the same digest.
             for name, data in (
                 (_META_MEMBER, (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()),
                 (_PIPELINE_MEMBER, pipeline),
+                *sorted(members.items()),
             ):
                 zf.writestr(zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), data)
         _write_atomic(p, buf.getvalue())
@@ -1121,7 +1152,7 @@ class OrientationModel:
                 raise ModelMismatchError(
                     f"{p}: sha256 {got} does not match the pinned {expect_sha256} (another or a changed file)"
                 )
-        meta, pipeline_bytes = read_model_file(raw, str(p))
+        meta, pipeline_bytes, deployed = read_model_file(raw, str(p))
         check_metadata(
             meta, where=str(p), expect_recipe_digest=expect_recipe_digest, expect_features=expect_features
         )
@@ -1129,10 +1160,10 @@ class OrientationModel:
             raise ModelMismatchError(
                 f"{p}: pipeline_sha256 does not match its metadata (file changed or truncated)"
             )
-        pipeline = _load_pipeline(pipeline_bytes, str(p))
+        proba = _deployed_proba(meta, deployed, str(p))
         ident = meta.get("identify_params")
-        return cls(
-            pipeline,
+        model = cls(
+            None if proba is not None else _load_pipeline(pipeline_bytes, str(p)),
             meta["classifier"],
             FeatureParams.from_dict(meta["feature_params"]),
             IdentifyParams(**_identify_from_dict(ident)) if ident else None,
@@ -1142,6 +1173,53 @@ class OrientationModel:
             comparison_from_dict(meta.get("comparison")),
             meta.get("created", ""),
         )
+        if proba is not None:
+            model._proba, model.classes = proba, tuple(meta["deployed"]["classes"])
+            model._stored = (pipeline_bytes, str(p))
+        return model
+
+
+def _deployed_members(form) -> dict[str, bytes]:
+    """The model file's members of a :class:`vision.fast_proba.DeployedForm`: one ``.npy`` an array."""
+    out = {}
+    for name, a in form.arrays.items():
+        b = io.BytesIO()
+        np.lib.format.write_array(b, np.asarray(a), allow_pickle=False)
+        out[f"{_DEPLOYED_DIR}{name}.npy"] = b.getvalue()
+    return out
+
+
+def _members_sha(members: dict[str, bytes]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(members):
+        h.update(name.encode() + b"\0" + hashlib.sha256(members[name]).digest())
+    return h.hexdigest()
+
+
+def _deployed_proba(meta: dict, members: dict[str, bytes], where: str):
+    """The predict_proba of a model file's deployed arrays, or None for a file without them (it predicts
+    through its pipeline); ``ModelMismatchError`` for arrays that do not match their metadata."""
+    from vision.fast_proba import DeployedForm, form_proba
+
+    info = meta.get("deployed")
+    if info is None:
+        if members:
+            raise ModelMismatchError(f"{where}: deployed arrays without their metadata")
+        return None
+    if not isinstance(info, dict) or _members_sha(members) != info.get("sha256"):
+        raise ModelMismatchError(
+            f"{where}: deployed arrays do not match their metadata (file changed or truncated)"
+        )
+    try:
+        arrays = {
+            name[len(_DEPLOYED_DIR) : -len(".npy")]: np.lib.format.read_array(
+                io.BytesIO(data), allow_pickle=False
+            )
+            for name, data in members.items()
+        }
+        return form_proba(DeployedForm(str(info.get("kind")), tuple(info["classes"]), arrays))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelMismatchError(f"{where}: deployed arrays unreadable ({exc})") from None
 
 
 #: Types a model file may name beyond skops' defaults (scikit-learn estimators, numpy, scipy, builtins):
@@ -1154,6 +1232,8 @@ TRUSTED_TYPES = (
 )
 _META_MEMBER = "metadata.json"
 _PIPELINE_MEMBER = "pipeline.skops"
+#: the deployed arrays (vision.fast_proba.DeployedForm), one .npy a name: read with allow_pickle=False
+_DEPLOYED_DIR = "deployed/"
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -1161,9 +1241,9 @@ def file_sha256(path: str | os.PathLike) -> str:
     return _sha256(Path(path))
 
 
-def read_model_file(raw: bytes, where: str) -> tuple[dict, bytes]:
-    """(metadata, pipeline bytes) of a model file's content; ``ModelMismatchError`` for anything else
-    (a joblib pickle of an older version included: those are never loaded)."""
+def read_model_file(raw: bytes, where: str) -> tuple[dict, bytes, dict[str, bytes]]:
+    """(metadata, pipeline bytes, deployed array members) of a model file's content; ``ModelMismatchError``
+    for anything else (a joblib pickle of an older version included: those are never loaded)."""
     try:
         with zipfile.ZipFile(io.BytesIO(raw)) as zf:
             names = set(zf.namelist())
@@ -1173,6 +1253,7 @@ def read_model_file(raw: bytes, where: str) -> tuple[dict, bytes]:
                 )
             meta_text = zf.read(_META_MEMBER)
             pipeline = zf.read(_PIPELINE_MEMBER)
+            deployed = {n: zf.read(n) for n in names if n.startswith(_DEPLOYED_DIR)}
     except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError):
         raise ModelMismatchError(
             f"{where}: not an orientation model file (pickled models are not loaded: retrain with "
@@ -1184,7 +1265,7 @@ def read_model_file(raw: bytes, where: str) -> tuple[dict, bytes]:
         raise ModelMismatchError(f"{where}: unreadable model metadata ({exc})") from None
     if not isinstance(meta, dict):
         raise ModelMismatchError(f"{where}: model metadata is not a JSON object")
-    return meta, pipeline
+    return meta, pipeline, deployed
 
 
 def read_metadata(path: str | os.PathLike) -> dict:

@@ -12,6 +12,7 @@ pipeline's ``predict_proba`` (the sums run in scikit-learn's order: stump by stu
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -35,6 +36,17 @@ class StumpEnsemble:
     weight: np.ndarray  # float64, AdaBoost's estimator weights
     weight_sum: float  # estimator_weights_.sum(), as scikit-learn takes it
     sigmoid: PlattSigmoid
+
+    #: the arrays and their types, as a model file stores them (vision.fast_proba.deployed_form); weight_sum
+    #: is stored as a 0-d array
+    ARRAYS: ClassVar[dict[str, type]] = {
+        "feature": np.int64,
+        "threshold": np.float64,
+        "left_is_1": np.bool_,
+        "right_is_1": np.bool_,
+        "weight": np.float64,
+        "weight_sum": np.float64,
+    }
 
     def decision(self, X: np.ndarray) -> np.ndarray:
         """AdaBoost's ``decision_function`` of the rows of ``X`` (float64, one value a row)."""
