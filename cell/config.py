@@ -426,6 +426,15 @@ class PacktagsModbusSection(_Server):
     )
 
 
+class PlcOrdersSection(_Section):
+    """Production orders from the line PLC (OPC 30050 SetProduct / SetParameter + Start, the Modbus order
+    registers; ``cell.packtags.plc_orders``): the PLC names a product by number, the cell runs a recipe."""
+
+    products: dict[
+        Annotated[int, Field(ge=1, le=2**31 - 1)], Annotated[str, Field(min_length=1, max_length=64)]
+    ] = Field(default_factory=dict, description="ProductID -> recipe name (PackMLProductDataType.ProductID)")
+
+
 _SPARKPLUG_ID = (
     r"^[^/+#\s]{1,64}$"  # a Sparkplug group, edge node or device id: no '/', '+', '#' (topic parts)
 )
@@ -528,6 +537,7 @@ class CellConfig(_Section):
     opcua: OpcuaSection = Field(default_factory=OpcuaSection)
     packtags_modbus: PacktagsModbusSection = Field(default_factory=PacktagsModbusSection)
     mqtt: MqttSection = Field(default_factory=MqttSection)
+    plc_orders: PlcOrdersSection = Field(default_factory=PlcOrdersSection)
     users: list[UserSection] = Field(default_factory=list, description="HMI and OPC UA logins")
     trace: TraceSection = Field(default_factory=TraceSection)
     images: ImagesSection | None = None

@@ -402,6 +402,7 @@ def open_service(
 async def serve(session, service: CellService, stopper, listen, *, console: bool = False) -> State:
     """Run the servers and the runner until a signal's Stop path has ended (or ``shutdown()``). ``console``:
     the operator's words of ``cell run`` read from stdin (reset, start, stop, pallet, ..., quit)."""
+    from cell.packtags.plc_orders import PlcOrders
     from cell.servers import operator_servers
 
     c = session.controller
@@ -413,6 +414,7 @@ async def serve(session, service: CellService, stopper, listen, *, console: bool
             _console(c)
         service.hub = served.hub
         served.hub.apply_speed = service.apply_speed
+        served.hub.plc_orders = PlcOrders(service.desk, session.cfg.plc_orders.products, c.alarm_book)
         service.desk.on_change.append(served.hub.changed)
         for name, url in served.urls.items():
             log.info("service.serving", server=name, url=url)

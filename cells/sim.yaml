@@ -56,6 +56,9 @@ packtags_modbus:
   listen: 127.0.0.1:5021
   writes_enabled: true       # the simulated cell accepts PLC commands from this machine only
   allowed_writers: [127.0.0.1]
+plc_orders:
+  # the line PLC's product numbers (OPC 30050 ProductID, the Modbus OrderProductID register) -> recipes
+  products: {1: ka-real, 15: ka-15, 20: ka-20, 26: ka-26}
 # Demo logins of the SIMULATED cell only (operator/operator, engineer/engineer, viewer/viewer); a real cell's config names its own,
 # hashed with `cell hmi hash-password`.
 users:

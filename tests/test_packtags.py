@@ -49,7 +49,7 @@ def test_modbus_map_has_no_overlap_and_round_trips():
         span = set(range(r.address, r.address + r.words))
         assert not span & used, f"{r.name} overlaps"
         used |= span
-    assert {100, 101, 102, 103, 104} == mm.WRITABLE
+    assert {100, 101, 102, 103, 104, *range(120, 126)} == mm.WRITABLE  # commands, the order registers
     reg = mm.BY_NAME["ProdProcessedCount"]
     assert mm.encode(reg, 70000) == [1, 70000 - 65536]
     assert mm.decode(reg, mm.encode(reg, 70000)) == 70000

@@ -164,6 +164,13 @@ TABLE: tuple[AlarmAction, ...] = (
         "warning",
         "none: the cell runs on and keeps its telemetry; check the plant's MQTT broker and the network",
     ),
+    AlarmAction(
+        "PLC_ORDER_REFUSED",
+        602,
+        "warning",
+        "none: the line PLC's order was not queued (the message names the field and why); the PLC sends a "
+        "corrected one, which clears this",
+    ),
 )
 BY_CODE: Mapping[str, AlarmAction] = {a.code: a for a in TABLE}
 OTHER_DEVICE = AlarmAction(

@@ -21,6 +21,7 @@ import structlog
 
 from cell.core.packml import Command, CommandRefused, UnitMode
 from cell.packtags.alarm_history import AlarmHistory
+from cell.packtags.plc_orders import OrderOutcome, PlcOrders
 from cell.packtags.snapshot import PackTags, active_alarms, snapshot
 
 log = structlog.get_logger("cell.packtags")
@@ -46,7 +47,8 @@ class Hub:
         # a served cell's MachSpeed rule (cell.service): ppm, source -> None (applied) or why it is refused
         self.apply_speed: Callable[[float, str], str | None] | None = None
         self.mach_speed_refusal: str | None = None
-        self.requested_parameters: dict[str, str] = {}  # Command.Parameter[] last written (for the next lot)
+        # a served cell's way from the PLC to its order desk (cell.service); None: Start is only Start
+        self.plc_orders: PlcOrders | None = None
         self._changed = asyncio.Event()
         # callables told of every change (in the runner's loop), e.g. the HMI's bridge
         self.listeners: list[Callable[[], None]] = []
@@ -108,11 +110,23 @@ class Hub:
         )
         self.changed()
 
-    def set_parameter(self, name: str, value: str, source: str) -> None:
-        """A Command.Parameter[] write (recipe, lot ...): recorded and shown; a running lot keeps its own."""
-        self.requested_parameters[name] = value
-        log.info("packtags.parameter", name=name, value=value, source=source)
+    def stage_order(self, values: dict[str, float], source: str) -> None:
+        """Order fields a PLC sent (SetProduct, SetParameter: order field -> its number) for its next Start; a
+        running lot keeps its own. Without an order desk (``cell run``) they are only logged."""
+        if self.plc_orders is not None:
+            self.plc_orders.stage(source, values)
+        else:
+            log.info("packtags.parameter", source=source, **values)
         self.changed()
+
+    def start_order(self, source: str) -> OrderOutcome | None:
+        """``source``'s Start when it has staged an order: the order queued or refused (None: nothing staged,
+        the Start is the plain PackML command)."""
+        if self.plc_orders is None or not self.plc_orders.has_staged(source):
+            return None
+        outcome = self.plc_orders.start(source)
+        self.changed()
+        return outcome
 
     async def follow(
         self, update: Callable[[PackTags], Awaitable[None]], *, refresh_s: float, log, event: str

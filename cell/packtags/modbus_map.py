@@ -11,6 +11,12 @@ Command handshake (PackTags ``CntrlCmd`` / ``CmdChangeRequest``): write the Pack
 the request, queues the command on the runner (the same state table and interlocks as every source), writes
 ``CmdResult``, increments ``CmdAck`` and sets ``CmdChangeRequest`` back to 0: wait for that, then read
 ``CmdResult``. ``UnitMode`` / ``UnitModeChangeRequest`` work alike.
+
+Production orders (a served cell, ``cell.packtags.plc_orders``): write ``OrderProductID``, ``OrderLotNumber`` and
+``OrderQuantity``, then command Start as above. A Start with order registers that are not all 0 queues that
+order through the cell's order desk (``CmdResult`` 1) or refuses it (``CmdResult`` 4); either way the cell
+writes ``OrderResult`` and ``OrderID`` and sets the order registers back to 0 before it acknowledges. A Start
+with the order registers at 0 is the plain Start.
 """
 
 from __future__ import annotations
@@ -39,7 +45,19 @@ CMD_RESULTS: Mapping[int, str] = {
     1: "performed",
     2: "refused by the state table, the unit mode or an open interlock",
     3: "not a PackML command / unit mode number",
+    4: "Start made an order of the order registers, and it was refused: OrderResult says why",
 }
+
+#: Results in ``OrderResult``: what a Start made of the order registers (cell.packtags.plc_orders).
+ORDER_RESULTS: Mapping[int, str] = {
+    0: "no order yet",
+    1: "queued (OrderID)",
+    2: "refused: the lot (OrderLotNumber)",
+    3: "refused: the product (OrderProductID: not a product of this cell, or its recipe not qualified)",
+    4: "refused: the quantity (OrderQuantity)",
+}
+#: The OrderResult of a refusal, by the order field it names (cell.orders.OrderRefused.field).
+ORDER_REFUSED_BY_FIELD: Mapping[str, int] = {"lot_id": 2, "recipe": 3, "quantity": 4}
 
 REGISTERS: tuple[Register, ...] = (
     Register(
@@ -102,6 +120,11 @@ REGISTERS: tuple[Register, ...] = (
     Register("MachSpeedCmd", 104, 1, "rw", SPEED_SCALE, "speed setpoint, parts/min x 10"),
     Register("CmdAck", 110, 1, "r", 1, "counts up (mod 65536) each time a change request is taken"),
     Register("CmdResult", 111, 1, "r", 1, "; ".join(f"{k} {v}" for k, v in CMD_RESULTS.items())),
+    Register("OrderProductID", 120, 2, "rw", 1, "the order's product number (plc_orders.products)"),
+    Register("OrderLotNumber", 122, 2, "rw", 1, "the order's lot number (the lot id is its digits)"),
+    Register("OrderQuantity", 124, 2, "rw", 1, "the order's parts"),
+    Register("OrderResult", 130, 1, "r", 1, "; ".join(f"{k} {v}" for k, v in ORDER_RESULTS.items())),
+    Register("OrderID", 131, 2, "r", 1, "the order the last Start queued (0: none)"),
 )
 BY_NAME: Mapping[str, Register] = {r.name: r for r in REGISTERS}
 SIZE = max(r.address + r.words for r in REGISTERS)

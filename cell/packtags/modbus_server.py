@@ -3,7 +3,8 @@
 Writes are refused (Modbus exception 1, illegal function) unless ``packtags_modbus.writes_enabled`` and the
 client's address is in ``allowed_writers``; a write outside the command registers is refused with exception 2
 (illegal data address). Every accepted command goes to the runner's queue with the source
-``modbus:ADDRESS``. The status registers are refreshed whenever the hub reports a change (and every second,
+``modbus:ADDRESS``; a Start with the order registers filled in queues their order instead (the map's docstring).
+The status registers are refreshed whenever the hub reports a change (and every second,
 for the state and mode times).
 """
 
@@ -18,7 +19,9 @@ import structlog
 
 from cell.core.packml import Command, UnitMode
 from cell.packtags import modbus_map as mm
+from cell.packtags import plc_orders
 from cell.packtags.hub import Hub, cancel_tasks
+from cell.packtags.plc_orders import OrderOutcome
 from cell.packtags.snapshot import PackTags
 
 log = structlog.get_logger("cell.packtags_modbus")
@@ -181,6 +184,27 @@ class PackTagsModbus:
             block[reg.address : reg.address + reg.words] = mm.encode(reg, value)
         await self._write(0, block[: mm.BY_NAME["TargetParts"].address + 2])
 
+    async def _start_order(self, source: str) -> OrderOutcome | None:
+        """A Start with order registers not all 0: their order queued or refused (``OrderResult``,
+        ``OrderID``), the registers set back to 0. None: no order in them (or no order desk), a plain Start."""
+        if self.hub.plc_orders is None:
+            return None
+        numbers = {tag.field: await self._get(tag.modbus) for tag in plc_orders.ORDER_TAGS}
+        if not any(numbers.values()):
+            return None
+        # 0 is "not given": the refusal names the register
+        self.hub.stage_order({k: float(v) for k, v in numbers.items() if v}, source)
+        outcome = self.hub.start_order(source)
+        if outcome.order is not None:
+            await self._set("OrderResult", 1)
+            await self._set("OrderID", outcome.order.order_id)
+        else:
+            await self._set("OrderResult", mm.ORDER_REFUSED_BY_FIELD.get(outcome.refusal.field, 0))
+            await self._set("OrderID", 0)
+        for tag in plc_orders.ORDER_TAGS:
+            await self._set(tag.modbus, 0)
+        return outcome
+
     # ------------------------------------------------------------------ requests
     def write_refusal(self, client: str | None, address: int, count: int) -> tuple[int, str] | None:
         """(Modbus exception code, why) when a write from ``client`` is refused, else None."""
@@ -233,8 +257,12 @@ class PackTagsModbus:
         except ValueError:
             result, reason = 3, f"{raw} is no {value_reg} number"
         else:
-            reason = await self.hub.command(what, source)
-            result = 2 if reason else 1
+            outcome = await self._start_order(source) if what is Command.START else None
+            if outcome is not None:
+                result, reason = (1, None) if outcome.order is not None else (4, outcome.text)
+            else:
+                reason = await self.hub.command(what, source)
+                result = 2 if reason else 1
         log.info(
             "packtags_modbus.command", request=request, value=raw, source=source, result=result, reason=reason
         )

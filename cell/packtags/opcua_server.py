@@ -52,6 +52,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from cell.auth import LoginThrottle, Users, clip
 from cell.core.packml import MODE_STATES, TRANSITIONS, Command, State, UnitMode, settles_in
+from cell.packtags import plc_orders
 from cell.packtags.alarm_history import HISTORY_SIZE
 from cell.packtags.hub import Hub, cancel_tasks
 from cell.packtags.snapshot import AlarmTag, PackTags
@@ -527,9 +528,13 @@ class PackTagsOpcUa:
             "Status.EquipmentBlocked": (t.blocked, V.Boolean),
             "Status.EquipmentStarved": (t.starved, V.Boolean),
             "Status.Parameter": (params, EO),
-            # recipes have names, not numbers: ProductID 0, the recipe's name in Lot.Recipe
+            # the recipe's number of plc_orders.products (0: none), its name in Lot.Recipe
             "Status.Product": (
-                [ua.PackMLProductDataType(ProductID=0, ProcessVariables=params, Ingredients=[])],
+                [
+                    ua.PackMLProductDataType(
+                        ProductID=self._product_id(t.recipe), ProcessVariables=params, Ingredients=[]
+                    )
+                ],
                 EO,
             ),
             "Status.RemoteParameter": ([], EO),
@@ -576,31 +581,49 @@ class PackTagsOpcUa:
         for key, (value, vtype) in values.items():
             await self._write(key, value, vtype)
 
+    def _product_id(self, recipe: str) -> int:
+        return self.hub.plc_orders.product_id(recipe) if self.hub.plc_orders is not None else 0
+
     # ------------------------------------------------------------------ methods in
     @staticmethod
     def _source() -> str:
         return f"opcua:{_caller.get() or 'unknown'}"
 
-    async def _queue(self, what: Command | UnitMode, source: str) -> str:
-        reason = await self.hub.command(what, source)
-        result = f"refused: {reason}" if reason else f"{what.label}: done"
+    async def _queue(self, what: Command | UnitMode, source: str) -> tuple[str, ua.StatusCode | None]:
+        """Perform ``what`` for ``source``: (CommandResult text, None or the Bad StatusCode of a refusal). A Start
+        after SetProduct / SetParameter queues the staged order instead (cell.packtags.plc_orders)."""
+        outcome = self.hub.start_order(source) if what is Command.START else None
+        if outcome is not None:
+            result = f"Start: {outcome.text}"
+            bad = None if outcome.order is not None else ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+        else:
+            reason = await self.hub.command(what, source)
+            result = f"refused: {reason}" if reason else f"{what.label}: done"
+            bad = ua.StatusCode(ua.StatusCodes.BadInvalidState) if reason else None
         await self._write("Command.CommandResult", result, ua.VariantType.String)
-        return result
+        return result, bad
 
-    async def _command_method(self, cmd: Command, parent: ua.NodeId) -> ua.StatusCode | list:
+    async def _command_method(
+        self, cmd: Command, parent: ua.NodeId, *args: ua.Variant
+    ) -> ua.StatusCode | list:
         source = self._source()
-        result = await self._queue(cmd, source)
+        if cmd is Command.START and args and args[0].Value:  # Start(Parameter[]), OPC 30050 6.7.10
+            staged = self._order_parameters(args[0].Value)
+            if staged is None:
+                return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+            self.hub.stage_order(staged, source)
+        result, bad = await self._queue(cmd, source)
         log.info("opcua.method", command=cmd.label, source=source, result=result)
-        return ua.StatusCode(ua.StatusCodes.BadInvalidState) if result.startswith("refused") else []
+        return bad if bad is not None else []
 
     async def _set_unit_mode(self, parent, requested: ua.Variant) -> ua.StatusCode | list:
         try:
             mode = UnitMode(int(requested.Value))
         except (TypeError, ValueError):
             return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
-        result = await self._queue(mode, self._source())
+        result, bad = await self._queue(mode, self._source())
         log.info("opcua.method", command="SetUnitMode", mode=mode.label, source=self._source(), result=result)
-        return ua.StatusCode(ua.StatusCodes.BadInvalidState) if result.startswith("refused") else []
+        return bad if bad is not None else []
 
     async def _set_mach_speed(self, parent, requested: ua.Variant) -> ua.StatusCode | list:
         ppm = float(requested.Value)
@@ -609,20 +632,29 @@ class PackTagsOpcUa:
         self.hub.set_mach_speed(ppm, self._source())
         return []
 
+    @staticmethod
+    def _order_parameters(descriptors) -> dict[str, float] | None:
+        """The order fields of PackMLDescriptorDataType[] by their IDs (:data:`plc_orders.ORDER_TAGS`), or None
+        when one ID is not an order parameter (then nothing is taken)."""
+        if any(getattr(p, "ID", None) not in plc_orders.BY_PARAMETER_ID for p in descriptors):
+            return None
+        return {plc_orders.BY_PARAMETER_ID[p.ID].field: float(p.Value) for p in descriptors}
+
     async def _set_parameter(self, parent, parameters: ua.Variant) -> ua.StatusCode | list:
-        known = {p.ID: p.Name for p in self._descriptors(self.hub.snapshot())}
-        given = parameters.Value or []
-        if any(p.ID not in known for p in given):
-            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)  # nothing is taken if one is unknown
-        for p in given:
-            self.hub.set_parameter(known[p.ID], f"{p.Value:g}", self._source())
+        staged = self._order_parameters(parameters.Value or [])
+        if staged is None:
+            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+        self.hub.stage_order(staged, self._source())
         return []
 
     async def _set_product(self, parent, products: ua.Variant) -> ua.StatusCode | list:
         given = products.Value or []
         if len(given) != 1:
             return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)  # the cell makes one product at a time
-        self.hub.set_parameter("ProductID", str(given[0].ProductID), self._source())
+        staged = self._order_parameters(given[0].ProcessVariables or [])
+        if staged is None:
+            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+        self.hub.stage_order({"recipe": float(given[0].ProductID), **staged}, self._source())
         return []
 
     # ------------------------------------------------------------------ the TR88 handshake
@@ -659,7 +691,7 @@ class PackTagsOpcUa:
             result = f"refused: {raw} is no {'CntrlCmd' if kind is Command else 'UnitMode'}"
             await self._write("Command.CommandResult", result, ua.VariantType.String)
         else:
-            result = await self._queue(what, source)
+            result, _ = await self._queue(what, source)
         log.info("opcua.command", request=key, value=raw, source=source, result=result)
         # handshake: the request has been taken (written directly: a client wrote it, the cache does not know)
         self._last.pop(f"Command.{key}", None)

@@ -34,6 +34,11 @@ class AlarmTag:
     active: bool = True  # false in the history once cleared
 
 
+#: PackTags ``Parameter[].ID`` of the lot's parameters (Status.Parameter[]); a PLC's order sets Lot and
+#: TargetParts by these IDs (``cell.packtags.plc_orders``).
+PARAMETER_IDS: dict[str, int] = {"Recipe": 1, "Lot": 2, "TargetParts": 3, "RobotSpeed": 4}
+
+
 @dataclass(frozen=True)
 class Parameter:
     """PackTags ``Parameter[]``: ID, Name, Unit, Value."""
@@ -214,11 +219,14 @@ def snapshot(
         command_refusals=tuple((c, why) for c, why in refusals.items() if why is not None),
         mode_change_allowed=m.state in MODE_CHANGE_STATES,
         oee=oee(times, c.parts_done, c.good, ideal_cycle_s),
-        parameters=(
-            Parameter(1, "Recipe", "", controller.recipe_name),
-            Parameter(2, "Lot", "", s.lot_id),
-            Parameter(3, "TargetParts", "parts", str(s.target_parts)),
-            Parameter(4, "RobotSpeed", "%", str(s.speed_pct)),
+        parameters=tuple(
+            Parameter(PARAMETER_IDS[name], name, unit, value)
+            for name, unit, value in (
+                ("Recipe", "", controller.recipe_name),
+                ("Lot", "", s.lot_id),
+                ("TargetParts", "parts", str(s.target_parts)),
+                ("RobotSpeed", "%", str(s.speed_pct)),
+            )
         ),
         pallet_id=pallet.pallet_id,
         pallet_rows=pallet.rows,
