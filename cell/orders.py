@@ -2,7 +2,7 @@
 book (table ``orders`` of the cell's trace file) every source writes through.
 
 An order is (lot id, recipe, quantity, optional due time, operator note) and names its source (``hmi:USER``,
-``mes:USER``, ``opcua:USER``, ``cli``). The book is the queue: orders are started first in, first out; each one's
+``mes:USER``, ``opcua:USER``, ``modbus:ADDRESS``, ``cli``). The book is the queue: orders are started first in, first out; each one's
 state and the reason of a refusal are kept, so a restarted service finds the order it was running and the ones
 still queued. Only the runner's loop touches the book (the web servers reach it through their bridge).
 """

@@ -29,6 +29,18 @@ def _client_certificate(tmp_path: Path) -> tuple[Path, Path]:
     return client_certificate(tmp_path, "node-opcua-check")
 
 
+def start_node_client(script: str, cert: Path, key: Path) -> subprocess.Popen:
+    """A node-opcua script of tests/opcua_client, started before the cell: node loads node-opcua while the cell
+    starts, then reads the endpoint from the first line of its stdin."""
+    return subprocess.Popen(
+        ["node", str(CLIENT / script), str(cert), str(key)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
 def _earlier_lot(db: Path) -> None:
     """A finished lot already in the trace DB: 3 parts done (1 rejected) and 1 lost."""
     trace = TraceDB(db, cell_id="sim")
@@ -48,14 +60,7 @@ def test_node_opcua_finds_the_packml_unit_reads_it_and_commands_it_by_methods(tm
     _earlier_lot(tmp_path / "cell.db")
     cert, key = _client_certificate(tmp_path)
     sections = {"opcua": {"certificate_dir": str(tmp_path / "pki")}}
-    # started first: node loads node-opcua while the cell starts, then reads the endpoint from stdin
-    node = subprocess.Popen(
-        ["node", str(CLIENT / "check_cell.js"), str(cert), str(key)],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    node = start_node_client("check_cell.js", cert, key)
     try:
         with served_cell(tmp_path, Listen(opcua="127.0.0.1:0"), sections=sections) as cell:
             cell.wait_for(lambda: cell.controller.stats.parts_done >= 2, what="2 parts")

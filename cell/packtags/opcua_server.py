@@ -15,7 +15,9 @@ optional nodes of the types the cell fills in):
 * ``Admin``: the counts as ``PackMLCountDataType[]`` (``Count`` this lot, ``AccCount`` every lot of the trace
   DB), ``Alarm[]``, ``Warning[]``, ``AlarmHistory[]``, ``StopReason`` with their extents, the state and mode
   times ([mode, state] arrays, s), ``AccTimeSinceReset``, ``MachDesignSpeed``.
-* Methods ``SetUnitMode``, ``SetMachSpeed``, ``SetParameter``, ``SetProduct``.
+* Methods ``SetUnitMode``, ``SetMachSpeed``, ``SetParameter``, ``SetProduct``; the last two (and Start's own
+  ``Parameter[]``) stage a production order that the caller's next Start queues (``cell.packtags.plc_orders``;
+  a refused order answers ``BadInvalidArgument``, the reason in ``Command.CommandResult``).
 * ``Command`` (this cell's namespace, not OPC 30050): the ISA-TR88 handshake for PLCs that use it. Write
   ``CntrlCmd`` (``cell packml table``) then ``CmdChangeRequest = true`` (or both in one Write); the server
   queues the command, writes ``CommandResult`` and resets ``CmdChangeRequest``. ``UnitMode`` +

@@ -8,10 +8,6 @@
 // Prints one JSON object with what it saw; the pytest test asserts on it.
 "use strict";
 const {
-    OPCUAClient,
-    MessageSecurityMode,
-    SecurityPolicy,
-    UserTokenType,
     AttributeIds,
     BrowseDirection,
     NodeClassMask,
@@ -21,9 +17,8 @@ const {
     TimestampsToReturn,
     ClientSubscription,
     ClientMonitoredItem,
-    DataTypeExtractStrategy,
 } = require("node-opcua-client");
-const { OPCUACertificateManager } = require("node-opcua-certificate-manager");
+const { makeClient, openSession, firstLine, report } = require("./cell_client");
 const os = require("os");
 const path = require("path");
 const fs = require("fs");
@@ -37,46 +32,14 @@ const out = { ms: {} };
 let t0 = Date.now();
 const mark = (what) => (out.ms[what] = Date.now() - t0);
 
-function client() {
-    return OPCUAClient.create({
-        applicationName: "washer-cell-check",
-        applicationUri: "urn:washer-cell:node-opcua-check",
-        securityMode: MessageSecurityMode.SignAndEncrypt,
-        securityPolicy: SecurityPolicy.Basic256Sha256,
-        endpointMustExist: false,
-        connectionStrategy: { maxRetry: 0, initialDelay: 100 },
-        requestedSessionTimeout: 30000,
-        certificateFile,
-        privateKeyFile,
-        // read the PackML structures' DataTypeDefinition when first met, not every type of the server up front
-        dataTypeExtractStrategy: DataTypeExtractStrategy.Lazy,
-        clientCertificateManager: new OPCUACertificateManager({
-            rootFolder: pkiDir,
-            automaticallyAcceptUnknownCertificate: true, // the cell's certificate is self-signed
-        }),
-    });
-}
+const client = () => makeClient(certificateFile, privateKeyFile, pkiDir);
 
 // The refused logins and the operator share one secure channel (each new channel costs RSA work on both
 // sides); the viewer has its own (the server keeps one session per channel).
 const channel = client();
-async function open(user, password = user, via = channel) {
-    const identity = user
-        ? { type: UserTokenType.UserName, userName: user, password }
-        : { type: UserTokenType.Anonymous };
-    return { session: await via.createSession(identity) };
-}
+const open = (user, password = user, via = channel) => openSession(via, user, password);
 
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
-
-async function firstLine() {
-    let text = "";
-    for await (const chunk of process.stdin) {
-        text += chunk;
-        if (text.includes("\n")) break;
-    }
-    return text.split("\n")[0].trim();
-}
 
 async function main() {
     endpoint = endpoint || (await firstLine());
@@ -330,14 +293,4 @@ async function main() {
     }
 }
 
-main()
-    .finally(() => fs.rmSync(pkiDir, { recursive: true, force: true }))
-    .then(() => {
-        console.log(JSON.stringify(out));
-        process.exit(0);
-    })
-    .catch((err) => {
-        out.error = String(err && err.stack ? err.stack : err);
-        console.log(JSON.stringify(out));
-        process.exit(1);
-    });
+report(main, out, pkiDir);

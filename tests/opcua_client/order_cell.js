@@ -1,0 +1,121 @@
+// Orders lots from the served cell as a line PLC would over OPC 30050, with node-opcua (a stack other than the
+// server's asyncua): SetProduct (ProductID, TargetParts among its ProcessVariables) and SetParameter (Lot) then
+// the ExecuteState's Start; Start(Parameter[]) with the lot in its argument; each refused order's StatusCode,
+// Command/CommandResult and the unit's Admin/Warning[]; a viewer's SetProduct refused.
+// Usage: node order_cell.js CERT.pem KEY.pem < ENDPOINT-LINE  (users operator/operator and viewer/viewer).
+// Prints one JSON object with what it saw; the pytest test asserts on it.
+"use strict";
+const { AttributeIds, DataType, StatusCodes, makeBrowsePath } = require("node-opcua-client");
+const { makeClient, openSession, firstLine, report } = require("./cell_client");
+const os = require("os");
+const path = require("path");
+const fs = require("fs");
+
+const PACKML = "http://opcfoundation.org/UA/PackML/";
+const CELL = "urn:washer-cell:packml";
+const LOT = 2, TARGET_PARTS = 3; // Parameter[].ID of the lot and the quantity (the cell's Status.Parameter[])
+const [certificateFile, privateKeyFile] = process.argv.slice(2);
+const pkiDir = fs.mkdtempSync(path.join(os.tmpdir(), "cell-opcua-order-pki-"));
+const out = { orders: {}, ms: {} };
+const t0 = Date.now();
+const mark = (what) => (out.ms[what] = Date.now() - t0);
+
+async function main() {
+    const endpoint = await firstLine();
+    mark("endpoint");
+    const channel = makeClient(certificateFile, privateKeyFile, pkiDir);
+    await channel.connect(endpoint);
+    const { session } = await openSession(channel, "operator");
+    try {
+        const nsArray = (await session.read({ nodeId: "i=2255", attributeId: AttributeIds.Value })).value.value;
+        const pml = nsArray.indexOf(PACKML), cell = nsArray.indexOf(CELL);
+        const unit = `ns=${cell};s=WasherCell`;
+        const resolve = async (from, p) => {
+            const rel = p.split("/").map((x) => (x.includes(":") ? x : `${pml}:${x}`)).join("/");
+            const r = await session.translateBrowsePath(makeBrowsePath(from, "/" + rel));
+            if (r.statusCode !== StatusCodes.Good) throw new Error(`no node ${p}: ${r.statusCode.name}`);
+            return r.targets[0].targetId.toString();
+        };
+        const typeOf = async (name) =>
+            (await session.translateBrowsePath(makeBrowsePath("i=22", `/${pml}:${name}`))).targets[0].targetId;
+        const EXEC = await resolve(unit, "BaseStateMachine/MachineState/ExecuteState");
+        const nodes = {
+            setProduct: await resolve(unit, "SetProduct"),
+            setParameter: await resolve(unit, "SetParameter"),
+            start: await resolve(EXEC, "Start"),
+            result: await resolve(unit, `${cell}:Command/${cell}:CommandResult`),
+            warning: await resolve(unit, "Admin/Warning"),
+        };
+        const descriptorType = await typeOf("PackMLDescriptorDataType");
+        const productType = await typeOf("PackMLProductDataType");
+        // node-opcua keeps an all-capitals field name (ID) as it is and lowers the first letter of the others
+        const descriptor = (id, name, value) => session.constructExtensionObject(descriptorType, { ID: id, name, value });
+        const descriptors = async (pairs) => ({
+            dataType: DataType.ExtensionObject,
+            arrayType: 1,
+            value: await Promise.all(pairs.map(([id, name, value]) => descriptor(id, name, value))),
+        });
+        const product = async (productID, pairs, via = session) => ({
+            dataType: DataType.ExtensionObject,
+            arrayType: 1,
+            value: [
+                await via.constructExtensionObject(productType, {
+                    productID,
+                    processVariables: await Promise.all(pairs.map(([id, name, value]) => descriptor(id, name, value))),
+                    ingredients: [],
+                }),
+            ],
+        });
+        const call = async (objectId, methodId, inputArguments = [], via = session) =>
+            (await via.call({ objectId, methodId, inputArguments })).statusCode.name;
+        const read = async (nodeId) => (await session.read({ nodeId, attributeId: AttributeIds.Value })).value.value;
+        const warnings = async () =>
+            (await read(nodes.warning)).filter((w) => w.trigger ?? w.Trigger).map((w) => w.message ?? w.Message);
+
+        // an order as a PLC sends it: SetProduct, SetParameter, then Start
+        const order = async (productID, lot, quantity) => {
+            const r = {};
+            r.setProduct = await call(unit, nodes.setProduct, [await product(productID, [[TARGET_PARTS, "TargetParts", quantity]])]);
+            r.setParameter = await call(unit, nodes.setParameter, [await descriptors([[LOT, "Lot", lot]])]);
+            r.start = await call(EXEC, nodes.start);
+            r.result = await read(nodes.result);
+            r.warnings = await warnings();
+            return r;
+        };
+        mark("session");
+        out.orders.unknownProduct = await order(99, 4712, 3);
+        out.orders.accepted = await order(1, 4711, 3);
+        // Start(Parameter[]) (OPC 30050 6.7.10): the lot and quantity in Start's own argument; a taken lot id
+        out.orders.duplicateLot = {
+            setProduct: await call(unit, nodes.setProduct, [await product(1, [])]),
+            start: await call(EXEC, nodes.start, [await descriptors([[LOT, "Lot", 4711], [TARGET_PARTS, "TargetParts", 3]])]),
+            result: await read(nodes.result),
+            warnings: await warnings(),
+        };
+        out.orders.badQuantity = await order(1, 4713, 2.5);
+        // a parameter that is no order field: refused, nothing staged
+        out.setParameterRobotSpeed = await call(unit, nodes.setParameter, [await descriptors([[4, "RobotSpeed", 50]])]);
+
+        mark("orders");
+        // a viewer may not order
+        const viewerChannel = makeClient(certificateFile, privateKeyFile, pkiDir);
+        await viewerChannel.connect(endpoint);
+        const viewer = await openSession(viewerChannel, "viewer");
+        // the server answers a refused call with a service fault, which node-opcua throws
+        const refused = (p) => p.catch((err) => "refused: " + String(err.message).split("\n")[0]);
+        try {
+            const args = [await product(1, [[TARGET_PARTS, "TargetParts", 3]], viewer.session)];
+            out.viewerSetProduct = await refused(call(unit, nodes.setProduct, args, viewer.session));
+            out.viewerStart = await refused(call(EXEC, nodes.start, [], viewer.session));
+        } finally {
+            await viewer.session.close();
+            await viewerChannel.disconnect();
+        }
+        mark("viewer");
+    } finally {
+        await session.close().catch(() => {});
+        await channel.disconnect().catch(() => {});
+    }
+}
+
+report(main, out, pkiDir);

@@ -1,0 +1,199 @@
+"""Production orders from the line PLC: the staged numbers turned into an order request (the one table's rules),
+and a served cell ordered by clients we did not write, node-opcua (OPC 30050 SetProduct / SetParameter + Start)
+and mbpoll (the Modbus order registers + CntrlCmd Start): each order completes a short lot with the twin
+agreeing with the trace, each refused one answers its reason to the PLC and shows it in the HMI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from types import SimpleNamespace
+
+import pytest
+from served_service import served_service
+from test_opcua_packml import _client_certificate, needs_node_client, start_node_client
+from test_packtags_servers import _Browser, _mbpoll, _ref, _registers
+from test_restart import assert_twin_equals_db
+
+from cell.core.packml import Command, State
+from cell.orders import OrderRefused
+from cell.packtags import modbus_map as mm
+from cell.packtags import plc_orders
+from cell.packtags.modbus_server import PackTagsModbus
+from cell.servers import Listen
+from cell.trace import TraceDB
+
+PRODUCTS = {1: "ka-real", 20: "ka-20"}
+QUICK = {"model": {"train_synthetic_images": 6}}  # the order path is under test, not the classifier
+
+
+def test_the_staged_numbers_become_the_order_request_every_source_hands_the_desk():
+    raw = plc_orders.order_request({"recipe": 20.0, "lot_id": 4711.0, "quantity": 5.0}, PRODUCTS)
+    assert raw == {"recipe": "ka-20", "lot_id": "4711", "quantity": 5}
+
+
+@pytest.mark.parametrize(
+    "staged, field, words",
+    [
+        ({"lot_id": 1.0, "quantity": 5.0}, "recipe", "no ProductID given (OPC UA SetProduct ProductID, Modbus OrderProductID)"),
+        ({"recipe": 7.0, "lot_id": 1.0, "quantity": 5.0}, "recipe", "ProductID 7 is no product of this cell (plc_orders.products: 1 ka-real, 20 ka-20)"),
+        ({"recipe": 1.0, "quantity": 5.0}, "lot_id", "no Lot given (OPC UA Parameter ID 2, Modbus OrderLotNumber)"),
+        ({"recipe": 1.0, "lot_id": 47.5, "quantity": 5.0}, "lot_id", "Lot 47.5 is not a whole number"),
+        ({"recipe": 1.0, "lot_id": 2.0**24, "quantity": 5.0}, "lot_id", "Lot 16777216 is not in 1..16777215"),
+        ({"recipe": 1.0, "lot_id": 1.0}, "quantity", "no TargetParts given (OPC UA Parameter ID 3, Modbus OrderQuantity)"),
+        ({"recipe": 1.0, "lot_id": 1.0, "quantity": float("nan")}, "quantity", "TargetParts nan is not a whole number"),
+    ],
+)  # fmt: skip
+def test_a_missing_or_wrong_number_is_refused_naming_the_field_and_where_it_came_from(staged, field, words):
+    with pytest.raises(OrderRefused) as exc:
+        plc_orders.order_request(staged, PRODUCTS)
+    assert exc.value.field == field and words in exc.value.reason
+
+
+def test_every_order_field_has_one_row_and_a_register_of_the_modbus_map():
+    assert [t.field for t in plc_orders.ORDER_TAGS] == ["recipe", "lot_id", "quantity"]
+    for tag in plc_orders.ORDER_TAGS:
+        reg = mm.BY_NAME[tag.modbus]
+        assert reg.access == "rw" and reg.words == 2  # DINT-sized, as TR88's ProductID
+    assert set(mm.ORDER_REFUSED_BY_FIELD) == set(plc_orders.BY_FIELD)
+    # credentials: the order registers are command registers, behind the same write gate
+    section = SimpleNamespace(device_id=1, writes_enabled=True, allowed_writers=["127.0.0.1"])
+    gate = PackTagsModbus(None, "127.0.0.1", 0, section=section)
+    first = mm.BY_NAME["OrderProductID"].address
+    assert gate.write_refusal("127.0.0.1", first, 6) is None
+    assert gate.write_refusal("127.0.0.9", first, 6) == (
+        1,
+        "client 127.0.0.9 is not in packtags_modbus.allowed_writers",
+    )
+    assert gate.write_refusal("127.0.0.1", first, 7)[0] == 2  # one past OrderQuantity
+    assert (
+        "OPC 30050" in plc_orders.format_table()
+        and "Command.Product[0].ProductID" in plc_orders.format_table()
+    )
+
+
+def _hmi_alarms(base: str) -> dict[str, str]:
+    op = _Browser(base)
+    op.login("viewer", "viewer")
+    return {a["code"]: a["message"] for a in json.loads(op.get("api/packtags"))["alarms"]}
+
+
+def _finish(cell, service, tmp_path, lot: str, parts: int) -> None:
+    """Reset (the operator's), the lot runs and completes, and the twin agrees with the trace."""
+    c = cell.controller
+    cell.call(lambda: c.send(Command.RESET, source="test"))
+    cell.wait_for(lambda: service.lots_done == [lot], 60, f"lot {lot} complete")
+    cell.wait_state(State.IDLE)
+    cell.call(lambda: c.trace.flush())
+    assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db")
+    with TraceDB(tmp_path / "cell.db", readonly=True) as db:
+        lots = {x.lot_id: x for x in db.lots()}
+        assert lots[lot].end_state == "complete" and lots[lot].target_parts == parts
+        assert sum(1 for p in db.parts(lot) if p.status == "done") == parts
+
+
+@pytest.mark.slow  # a served cell, node-opcua's two sessions and a 3-part lot: several seconds
+@needs_node_client
+def test_node_opcua_orders_a_lot_by_set_product_set_parameter_and_start(tmp_path):
+    cert, key = _client_certificate(tmp_path)
+    sections = {**QUICK, "opcua": {"certificate_dir": str(tmp_path / "pki")}}
+    node = start_node_client("order_cell.js", cert, key)
+    try:
+        listen = Listen(opcua="127.0.0.1:0", hmi="127.0.0.1:0")
+        with served_service(tmp_path, listen, sections=sections) as (cell, service):
+            stdout, stderr = node.communicate(cell.urls["opcua"] + "\n", timeout=120)
+            assert node.returncode == 0, stdout[-3000:] + stderr[-3000:]
+            out = json.loads(stdout.strip().splitlines()[-1])
+            hmi = _hmi_alarms(cell.urls["hmi"])
+            _finish(cell, service, tmp_path, "4711", 3)
+            orders = cell.call(lambda: service.book.recent())
+    finally:
+        node.kill()
+        node.wait()
+    o = out["orders"]
+    # the accepted order: staged, then Start queued it through the order desk
+    assert o["accepted"]["setProduct"] == o["accepted"]["setParameter"] == o["accepted"]["start"] == "Good"
+    assert o["accepted"]["result"] == "Start: order 1 queued: lot 4711, ka-real x 3"
+    assert o["accepted"]["warnings"] == []  # an accepted order clears the last refusal's warning
+    assert [(x.lot_id, x.recipe, x.quantity, x.source, x.state) for x in orders] == [
+        ("4711", "ka-real", 3, "opcua:operator", "complete")
+    ]  # the refused ones were queued nowhere
+    # refused: the StatusCode, the reason in CommandResult and in Admin.Warning[]
+    unknown = o["unknownProduct"]
+    assert unknown["setProduct"] == "Good" and unknown["start"] == "BadInvalidArgument"
+    assert unknown["result"].startswith("Start: refused: recipe: ProductID 99 is no product of this cell")
+    assert any("order from opcua:operator refused: recipe: ProductID 99" in w for w in unknown["warnings"])
+    dup = o["duplicateLot"]
+    assert dup["start"] == "BadInvalidArgument"
+    assert dup["result"] == "Start: refused: lot_id: 4711 is already a lot or an order of this cell"
+    assert o["badQuantity"]["start"] == "BadInvalidArgument"
+    assert "quantity: TargetParts 2.5 is not a whole number" in o["badQuantity"]["result"]
+    assert out["setParameterRobotSpeed"] == "BadInvalidArgument"
+    # the HMI shows the last refusal (the status bar's first alarm, the alarms list)
+    assert "quantity: TargetParts 2.5" in hmi["PLC_ORDER_REFUSED"]
+    # credentials: a viewer may neither stage nor start an order
+    assert "BadUserAccessDenied" in out["viewerSetProduct"] and "BadUserAccessDenied" in out["viewerStart"]
+
+
+def _order_registers(port: int, product: int, lot: int, quantity: int) -> None:
+    words = [w for n in (product, lot, quantity) for w in mm.encode(mm.BY_NAME["OrderQuantity"], n)]
+    r = _mbpoll(port, "-r", str(_ref("OrderProductID")), "127.0.0.1", *map(str, words))
+    assert r.returncode == 0, r.stderr
+
+
+def _start(port: int) -> dict[int, int]:
+    """CntrlCmd Start + CmdChangeRequest (mbpoll), then the registers once the cell has taken it."""
+    r = _mbpoll(port, "-r", str(_ref("CntrlCmd")), "127.0.0.1", str(int(Command.START)), "1")
+    assert r.returncode == 0, r.stderr
+    t_end = time.monotonic() + 20
+    while time.monotonic() < t_end:
+        regs = _registers(_mbpoll(port, "-r", "1", "-c", "24", "127.0.0.1").stdout)  # the status
+        regs |= _registers(_mbpoll(port, "-r", "101", "-c", str(mm.SIZE - 100), "127.0.0.1").stdout)
+        if regs[_ref("CmdChangeRequest")] == 0:
+            return regs
+        time.sleep(0.05)
+    raise AssertionError("the cell did not take the Start")
+
+
+def _u32(regs: dict[int, int], name: str) -> int:
+    return int(mm.decode(mm.BY_NAME[name], [regs[_ref(name)], regs[_ref(name) + 1]]))
+
+
+@pytest.mark.slow  # a served cell, mbpoll runs and a 3-part lot: a few seconds
+@pytest.mark.skipif(shutil.which("mbpoll") is None, reason="needs mbpoll (sh scripts/install-system-deps.sh)")
+def test_mbpoll_orders_a_lot_by_the_order_registers_and_start(tmp_path):
+    listen = Listen(packtags_modbus="127.0.0.1:0", hmi="127.0.0.1:0")
+    with served_service(tmp_path, listen, sections=QUICK) as (cell, service):
+        port = int(cell.urls["packtags_modbus"].rsplit(":", 1)[1])
+        # a product the cell does not know: refused, nothing queued, the reason readable
+        _order_registers(port, 99, 4712, 3)
+        regs = _start(port)
+        assert (
+            regs[_ref("CmdResult")] == 4 and regs[_ref("OrderResult")] == mm.ORDER_REFUSED_BY_FIELD["recipe"]
+        )
+        assert regs[_ref("WarningCount")] == 1 and regs[_ref("FirstAlarm")] == 602  # PLC_ORDER_REFUSED
+        assert "ProductID 99 is no product" in _hmi_alarms(cell.urls["hmi"])["PLC_ORDER_REFUSED"]
+        # the order: queued with its id; the order registers back at 0, the warning cleared
+        _order_registers(port, 1, 4711, 3)
+        regs = _start(port)
+        assert (regs[_ref("CmdResult")], regs[_ref("OrderResult")], _u32(regs, "OrderID")) == (1, 1, 1)
+        assert [_u32(regs, t.modbus) for t in plc_orders.ORDER_TAGS] == [0, 0, 0]
+        assert regs[_ref("WarningCount")] == 0
+        # the same lot again: refused by the order's own check
+        _order_registers(port, 1, 4711, 3)
+        regs = _start(port)
+        assert (
+            regs[_ref("CmdResult")] == 4 and regs[_ref("OrderResult")] == mm.ORDER_REFUSED_BY_FIELD["lot_id"]
+        )
+        why = _hmi_alarms(cell.urls["hmi"])["PLC_ORDER_REFUSED"]
+        assert (
+            why
+            == "order from modbus:127.0.0.1 refused: lot_id: 4711 is already a lot or an order of this cell"
+        )
+        # a Start with the order registers at 0 is the plain Start: refused in Stopped by the state table
+        regs = _start(port)
+        assert regs[_ref("CmdResult")] == 2 and cell.controller.state == State.STOPPED
+        _finish(cell, service, tmp_path, "4711", 3)
+        orders = cell.call(lambda: service.book.recent())
+    assert [(x.lot_id, x.source, x.state) for x in orders] == [("4711", "modbus:127.0.0.1", "complete")]
