@@ -89,6 +89,11 @@ BAD = [
         ["workspace.z_mm", "700.0", "min < max"],
     ),
     ("no model source", _set("model", {"seed": 3}), ["model.file", "exactly one of"]),
+    (
+        "PLC product number 0",
+        _set("plc_orders", {"products": {0: "ka-20"}}),
+        ["plc_orders.products.0", "= 0", "must be >= 1"],
+    ),
 ]
 
 

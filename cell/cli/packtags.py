@@ -44,7 +44,7 @@ def _map(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
     from cell.core import alarm_actions
-    from cell.packtags import modbus_map
+    from cell.packtags import modbus_map, plc_orders
 
     if args.opcua:
         from cell.packtags import opcua_server
@@ -67,6 +67,8 @@ def _map(args: argparse.Namespace) -> int:
                 {
                     "registers": [asdict(r) for r in modbus_map.REGISTERS],
                     "cmd_results": modbus_map.CMD_RESULTS,
+                    "order_results": modbus_map.ORDER_RESULTS,
+                    "order_tags": [asdict(t) for t in plc_orders.ORDER_TAGS],
                     "alarms": [asdict(a) for a in alarm_actions.TABLE],
                 }
             )
@@ -82,6 +84,13 @@ def _map(args: argparse.Namespace) -> int:
         "Command handshake: write CntrlCmd and CmdChangeRequest = 1 (e.g. mbpoll -t 4 -r 101 HOST 4 1 for Hold);"
     )
     print("the cell sets CmdChangeRequest back to 0, counts CmdAck up and writes CmdResult.")
+    print(
+        "Production orders (cell serve): write OrderProductID, OrderLotNumber, OrderQuantity, then Start; the cell"
+    )
+    print(
+        "writes OrderResult and OrderID and sets the order registers back to 0. Where each field comes from:"
+    )
+    print(plc_orders.format_table())
     print()
     print("Alarm numbers (StopReason, FirstAlarm, OPC UA Admin.Alarm[].ID):")
     print(alarm_actions.format_table())
