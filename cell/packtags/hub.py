@@ -7,7 +7,8 @@ servers. Nothing polls the trace DB.
 
 Every command from any of them goes through :meth:`Hub.command`, i.e. the runner's own safe-point queue
 (``CellController.send``) with the source named, so the PackML state table and the interlocks decide alike
-for the console, the HMI and the PLC.
+for the console, the HMI and the PLC. A PLC's production order (fields staged by :meth:`Hub.stage_order`, then
+its Start, :meth:`Hub.start_order`) goes to a served cell's order desk (``cell.packtags.plc_orders``).
 """
 
 from __future__ import annotations
