@@ -73,6 +73,19 @@ def test_every_order_field_has_one_row_and_a_register_of_the_modbus_map():
     )
 
 
+def test_opc_ua_parameters_are_taken_by_their_order_ids_or_not_at_all():
+    from cell.packtags.opcua_server import PackTagsOpcUa
+
+    def p(id_, value):
+        return SimpleNamespace(ID=id_, Value=value)  # as asyncua decodes a PackMLDescriptorDataType
+
+    assert PackTagsOpcUa._order_parameters([p(2, 4711.0), p(3, 5.0)]) == {"lot_id": 4711.0, "quantity": 5.0}
+    assert PackTagsOpcUa._order_parameters([]) == {}
+    assert PackTagsOpcUa._order_parameters([p(2, 4711.0), p(4, 50.0)]) is None  # RobotSpeed: no order field
+    assert PackTagsOpcUa._order_parameters([p(2, "4711")]) is None
+    assert PackTagsOpcUa._order_parameters(p(2, 4711.0)) is None  # not an array
+
+
 def _hmi_alarms(base: str) -> dict[str, str]:
     op = _Browser(base)
     op.login("viewer", "viewer")

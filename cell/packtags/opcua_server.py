@@ -638,7 +638,10 @@ class PackTagsOpcUa:
     def _order_parameters(descriptors) -> dict[str, float] | None:
         """The order fields of PackMLDescriptorDataType[] by their IDs (:data:`plc_orders.ORDER_TAGS`), or None
         when one ID is not an order parameter (then nothing is taken)."""
-        if any(getattr(p, "ID", None) not in plc_orders.BY_PARAMETER_ID for p in descriptors):
+        if not isinstance(descriptors, list) or any(
+            getattr(p, "ID", None) not in plc_orders.BY_PARAMETER_ID or not isinstance(p.Value, float | int)
+            for p in descriptors
+        ):
             return None
         return {plc_orders.BY_PARAMETER_ID[p.ID].field: float(p.Value) for p in descriptors}
 
@@ -651,12 +654,15 @@ class PackTagsOpcUa:
 
     async def _set_product(self, parent, products: ua.Variant) -> ua.StatusCode | list:
         given = products.Value or []
-        if len(given) != 1:
+        if not isinstance(given, list) or len(given) != 1:
             return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)  # the cell makes one product at a time
-        staged = self._order_parameters(given[0].ProcessVariables or [])
-        if staged is None:
-            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
-        self.hub.stage_order({"recipe": float(given[0].ProductID), **staged}, self._source())
+        product_id = getattr(given[0], "ProductID", None)
+        staged = self._order_parameters(getattr(given[0], "ProcessVariables", None) or [])
+        if not isinstance(product_id, int) or staged is None:
+            return ua.StatusCode(
+                ua.StatusCodes.BadInvalidArgument
+            )  # not a PackMLProductDataType of order fields
+        self.hub.stage_order({"recipe": float(product_id), **staged}, self._source())
         return []
 
     # ------------------------------------------------------------------ the TR88 handshake
