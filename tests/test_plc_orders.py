@@ -84,6 +84,10 @@ def test_opc_ua_parameters_are_taken_by_their_order_ids_or_not_at_all():
     assert PackTagsOpcUa._order_parameters([p(2, 4711.0), p(4, 50.0)]) is None  # RobotSpeed: no order field
     assert PackTagsOpcUa._order_parameters([p(2, "4711")]) is None
     assert PackTagsOpcUa._order_parameters(p(2, 4711.0)) is None  # not an array
+    product = SimpleNamespace(ProductID=20, ProcessVariables=[p(3, 5.0)], Ingredients=[])
+    assert PackTagsOpcUa._product_fields([product]) == {"recipe": 20.0, "quantity": 5.0}
+    assert PackTagsOpcUa._product_fields([product, product]) is None  # one product at a time
+    assert PackTagsOpcUa._product_fields([SimpleNamespace(ProductID=1, ProcessVariables=[p(9, 1.0)])]) is None
 
 
 def _hmi_alarms(base: str) -> dict[str, str]:
@@ -92,18 +96,20 @@ def _hmi_alarms(base: str) -> dict[str, str]:
     return {a["code"]: a["message"] for a in json.loads(op.get("api/packtags"))["alarms"]}
 
 
-def _finish(cell, service, tmp_path, lot: str, parts: int) -> None:
-    """Reset (the operator's), the lot runs and completes, and the twin agrees with the trace."""
+def _finish(cell, service, tmp_path, parts_of: dict[str, int]) -> None:
+    """Reset (the operator's), the lots run one after the other and complete, and the twin agrees with the
+    trace."""
     c = cell.controller
     cell.call(lambda: c.send(Command.RESET, source="test"))
-    cell.wait_for(lambda: service.lots_done == [lot], 60, f"lot {lot} complete")
+    cell.wait_for(lambda: service.lots_done == list(parts_of), 60, f"lots {list(parts_of)} complete")
     cell.wait_state(State.IDLE)
     cell.call(lambda: c.trace.flush())
     assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db")
     with TraceDB(tmp_path / "cell.db", readonly=True) as db:
         lots = {x.lot_id: x for x in db.lots()}
-        assert lots[lot].end_state == "complete" and lots[lot].target_parts == parts
-        assert sum(1 for p in db.parts(lot) if p.status == "done") == parts
+        for lot, parts in parts_of.items():
+            assert lots[lot].end_state == "complete" and lots[lot].target_parts == parts
+            assert sum(1 for p in db.parts(lot) if p.status == "done") == parts
 
 
 @pytest.mark.slow  # a served cell, node-opcua's two sessions and a 3-part lot: several seconds
@@ -119,7 +125,7 @@ def test_node_opcua_orders_a_lot_by_set_product_set_parameter_and_start(tmp_path
             assert node.returncode == 0, stdout[-3000:] + stderr[-3000:]
             out = json.loads(stdout.strip().splitlines()[-1])
             hmi = _hmi_alarms(cell.urls["hmi"])
-            _finish(cell, service, tmp_path, "4711", 3)
+            _finish(cell, service, tmp_path, {"4711": 3, "4714": 2})
             orders = cell.call(lambda: service.book.recent())
     finally:
         node.kill()
@@ -130,8 +136,15 @@ def test_node_opcua_orders_a_lot_by_set_product_set_parameter_and_start(tmp_path
     assert o["accepted"]["result"] == "Start: order 1 queued: lot 4711, ka-real x 3"
     assert o["accepted"]["warnings"] == []  # an accepted order clears the last refusal's warning
     assert [(x.lot_id, x.recipe, x.quantity, x.source, x.state) for x in orders] == [
-        ("4711", "ka-real", 3, "opcua:operator", "complete")
+        ("4714", "ka-real", 2, "opcua:operator", "complete"),
+        ("4711", "ka-real", 3, "opcua:operator", "complete"),
     ]  # the refused ones were queued nowhere
+    # the TR88 tags: written in one Write with the Start, taken (and emptied) by it
+    assert o["tr88"]["write"] == ["Good"] * 4
+    assert (
+        o["tr88"]["result"] == "Start: order 2 queued: lot 4714, ka-real x 2"
+        and o["tr88"]["productAfter"] == 0
+    )
     # refused: the StatusCode, the reason in CommandResult and in Admin.Warning[]
     unknown = o["unknownProduct"]
     assert unknown["setProduct"] == "Good" and unknown["start"] == "BadInvalidArgument"
@@ -207,6 +220,6 @@ def test_mbpoll_orders_a_lot_by_the_order_registers_and_start(tmp_path):
         # a Start with the order registers at 0 is the plain Start: refused in Stopped by the state table
         regs = _start(port)
         assert regs[_ref("CmdResult")] == 2 and cell.controller.state == State.STOPPED
-        _finish(cell, service, tmp_path, "4711", 3)
+        _finish(cell, service, tmp_path, {"4711": 3})
         orders = cell.call(lambda: service.book.recent())
     assert [(x.lot_id, x.source, x.state) for x in orders] == [("4711", "modbus:127.0.0.1", "complete")]

@@ -21,7 +21,9 @@ optional nodes of the types the cell fills in):
 * ``Command`` (this cell's namespace, not OPC 30050): the ISA-TR88 handshake for PLCs that use it. Write
   ``CntrlCmd`` (``cell packml table``) then ``CmdChangeRequest = true`` (or both in one Write); the server
   queues the command, writes ``CommandResult`` and resets ``CmdChangeRequest``. ``UnitMode`` +
-  ``UnitModeChangeRequest`` change the mode alike. ``Lot`` holds the lot id and the recipe name.
+  ``UnitModeChangeRequest`` change the mode alike; ``Product`` / ``Parameter`` (TR88 ``Command.Product[]`` /
+  ``Command.Parameter[]``) stage a production order as the methods do, and a Start takes and empties them.
+  ``Lot`` holds the lot id and the recipe name.
 
 Every command, method or handshake, goes through the hub to the runner's one queue (the same state table and
 interlocks decide as for every source); a method the state table refuses answers ``BadInvalidState``.
@@ -424,6 +426,7 @@ class PackTagsOpcUa:
     async def _own_nodes(self, unit: Node) -> None:
         """The TR88 handshake and the lot, in this cell's namespace."""
         V = ua.VariantType
+        structures = self.server.get_node(ua.ObjectIds.Structure)
         command = await unit.add_object(
             ua.NodeId(f"{UNIT}.Command", self._ns), ua.QualifiedName("Command", self._ns)
         )
@@ -442,6 +445,22 @@ class PackTagsOpcUa:
             )
             if writable:
                 await node.set_writable()
+        for name, type_name in (
+            ("Product", "PackMLProductDataType"),
+            ("Parameter", "PackMLDescriptorDataType"),
+        ):
+            # TR88 Command.Product[] / Command.Parameter[]: a production order's fields (cell.packtags.plc_orders)
+            data_type = await structures.get_child(f"{self._pml}:{type_name}")
+            node = await command.add_variable(
+                ua.NodeId(f"{UNIT}.Command.{name}", self._ns),
+                ua.QualifiedName(name, self._ns),
+                ua.Variant([], V.ExtensionObject),
+                datatype=data_type.nodeid,
+            )
+            await node.write_attribute(
+                ua.AttributeIds.ValueRank, ua.DataValue(ua.Variant(ua.ValueRank.OneDimension, V.Int32))
+            )
+            await node.set_writable()
         lot = await unit.add_object(ua.NodeId(f"{UNIT}.Lot", self._ns), ua.QualifiedName("Lot", self._ns))
         for name in ("LotID", "Recipe"):
             await lot.add_variable(
@@ -596,6 +615,9 @@ class PackTagsOpcUa:
         after SetProduct / SetParameter queues the staged order instead (cell.packtags.plc_orders)."""
         outcome = self.hub.start_order(source) if what is Command.START else None
         if outcome is not None:
+            for key in ("Product", "Parameter"):  # taken, whatever came of them
+                self._last.pop(f"Command.{key}", None)
+                await self._write(f"Command.{key}", [], ua.VariantType.ExtensionObject)
             result = f"Start: {outcome.text}"
             bad = None if outcome.order is not None else ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
         else:
@@ -652,17 +674,23 @@ class PackTagsOpcUa:
         self.hub.stage_order(staged, self._source())
         return []
 
-    async def _set_product(self, parent, products: ua.Variant) -> ua.StatusCode | list:
-        given = products.Value or []
-        if not isinstance(given, list) or len(given) != 1:
-            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)  # the cell makes one product at a time
-        product_id = getattr(given[0], "ProductID", None)
-        staged = self._order_parameters(getattr(given[0], "ProcessVariables", None) or [])
+    @classmethod
+    def _product_fields(cls, products) -> dict[str, float] | None:
+        """The order fields of a PackMLProductDataType[] of one product (the cell makes one at a time): its
+        ProductID and the order parameters among its ProcessVariables; None when it is not that."""
+        if not isinstance(products, list) or len(products) != 1:
+            return None
+        product_id = getattr(products[0], "ProductID", None)
+        staged = cls._order_parameters(getattr(products[0], "ProcessVariables", None) or [])
         if not isinstance(product_id, int) or staged is None:
-            return ua.StatusCode(
-                ua.StatusCodes.BadInvalidArgument
-            )  # not a PackMLProductDataType of order fields
-        self.hub.stage_order({"recipe": float(product_id), **staged}, self._source())
+            return None
+        return {"recipe": float(product_id), **staged}
+
+    async def _set_product(self, parent, products: ua.Variant) -> ua.StatusCode | list:
+        staged = self._product_fields(products.Value or [])
+        if staged is None:
+            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+        self.hub.stage_order(staged, self._source())
         return []
 
     # ------------------------------------------------------------------ the TR88 handshake
@@ -680,6 +708,16 @@ class PackTagsOpcUa:
         ]
         if "MachSpeed" in written:
             self.hub.set_mach_speed(await self.node("Command.MachSpeed").read_value(), source)
+        for key, fields in (("Product", self._product_fields), ("Parameter", self._order_parameters)):
+            if key in written:  # the TR88 tags of an order, staged for the next Start
+                value = await self.node(f"Command.{key}").read_value()
+                staged = fields(value) if value else {}
+                if staged is None:
+                    why = "one PackMLProductDataType" if key == "Product" else "PackMLDescriptorDataType[]"
+                    refusal = f"refused: Command.{key} is not {why} of order parameters (cell packtags map)"
+                    await self._write("Command.CommandResult", refusal, ua.VariantType.String)
+                elif staged:
+                    self.hub.stage_order(staged, source)
         for key in ("CmdChangeRequest", "UnitModeChangeRequest"):
             if key in written and await self.node(f"Command.{key}").read_value():
                 task = asyncio.create_task(self._change_request(key, source))

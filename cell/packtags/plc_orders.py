@@ -1,8 +1,9 @@
 """Production orders from the line PLC: which PackML input carries which order field (:data:`ORDER_TAGS`, the one
 table; ``python -m cell.packtags.plc_orders`` prints it), and the fields a PLC staged turned into an order.
 
-A PLC stages an order's fields (OPC 30050 ``SetProduct`` / ``SetParameter``, or the Modbus order registers of
-``cell.packtags.modbus_map``), then commands Start. A served cell (``cell serve``) turns the staged fields into an
+A PLC stages an order's fields (OPC 30050 ``SetProduct`` / ``SetParameter``, the TR88 tags ``Command.Product`` /
+``Command.Parameter`` of the OPC UA server, or the Modbus order registers of ``cell.packtags.modbus_map``), then
+commands Start. A served cell (``cell serve``) turns the staged fields into an
 order request and hands it to the service's order desk, the same ``check_request`` / ``OrderBook`` path as the
 HMI's and the MES API's, with the source ``opcua:USER`` or ``modbus:ADDRESS``. The PLC's Start queues the order;
 the service starts it from Idle as it starts every order. A refused order is queued nowhere: the reason goes back
@@ -59,7 +60,7 @@ ORDER_TAGS: tuple[OrderTag, ...] = (
         "ProductID",
         None,
         "SetProduct(Product[]) (6.7.4): one PackMLProductDataType (6.5.6), its ProductID Int32",
-        "Command.Product[0].ProductID (DINT)",
+        "Command.Product[0].ProductID (DINT); over OPC UA the cell's Command.Product",
         "OrderProductID",
         "the recipe the cell config's plc_orders.products names for that number",
     ),
@@ -68,7 +69,7 @@ ORDER_TAGS: tuple[OrderTag, ...] = (
         "Lot",
         PARAMETER_IDS["Lot"],
         _PARAMETERS.format(id=PARAMETER_IDS["Lot"]),
-        f"Command.Parameter[].Value (REAL) with ID {PARAMETER_IDS['Lot']}",
+        f"Command.Parameter[].Value (REAL) with ID {PARAMETER_IDS['Lot']}; over OPC UA the cell's Command.Parameter",
         "OrderLotNumber",
         f"a whole number 1..{LOT_NUMBER_MAX} (exact in a Float); the lot id is its decimal digits",
     ),
@@ -77,7 +78,8 @@ ORDER_TAGS: tuple[OrderTag, ...] = (
         "TargetParts",
         PARAMETER_IDS["TargetParts"],
         _PARAMETERS.format(id=PARAMETER_IDS["TargetParts"]),
-        f"Command.Parameter[].Value (REAL) with ID {PARAMETER_IDS['TargetParts']}",
+        f"Command.Parameter[].Value (REAL) with ID {PARAMETER_IDS['TargetParts']} (or Command.Product[0]."
+        "ProcessVariables[])",
         "OrderQuantity",
         f"a whole number of parts (the order's own check: 1..{MAX_QUANTITY})",
     ),

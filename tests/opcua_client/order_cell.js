@@ -1,7 +1,8 @@
 // Orders lots from the served cell as a line PLC would over OPC 30050, with node-opcua (a stack other than the
 // server's asyncua): SetProduct (ProductID, TargetParts among its ProcessVariables) and SetParameter (Lot) then
 // the ExecuteState's Start; Start(Parameter[]) with the lot in its argument; each refused order's StatusCode,
-// Command/CommandResult and the unit's Admin/Warning[]; a viewer's SetProduct refused.
+// Command/CommandResult and the unit's Admin/Warning[]; the ISA-TR88 way (Command.Product[] / Parameter[]
+// written, then CntrlCmd Start with CmdChangeRequest); a viewer's SetProduct refused.
 // Usage: node order_cell.js CERT.pem KEY.pem < ENDPOINT-LINE  (users operator/operator and viewer/viewer).
 // Prints one JSON object with what it saw; the pytest test asserts on it.
 "use strict";
@@ -17,6 +18,7 @@ const LOT = 2, TARGET_PARTS = 3; // Parameter[].ID of the lot and the quantity (
 const [certificateFile, privateKeyFile] = process.argv.slice(2);
 const pkiDir = fs.mkdtempSync(path.join(os.tmpdir(), "cell-opcua-order-pki-"));
 const out = { orders: {}, ms: {} };
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 const t0 = Date.now();
 const mark = (what) => (out.ms[what] = Date.now() - t0);
 
@@ -44,6 +46,10 @@ async function main() {
             setParameter: await resolve(unit, "SetParameter"),
             start: await resolve(EXEC, "Start"),
             result: await resolve(unit, `${cell}:Command/${cell}:CommandResult`),
+            tr88Product: await resolve(unit, `${cell}:Command/${cell}:Product`),
+            tr88Parameter: await resolve(unit, `${cell}:Command/${cell}:Parameter`),
+            cntrlCmd: await resolve(unit, `${cell}:Command/${cell}:CntrlCmd`),
+            cmdChangeRequest: await resolve(unit, `${cell}:Command/${cell}:CmdChangeRequest`),
             warning: await resolve(unit, "Admin/Warning"),
         };
         const descriptorType = await typeOf("PackMLDescriptorDataType");
@@ -91,6 +97,22 @@ async function main() {
             start: await call(EXEC, nodes.start, [await descriptors([[LOT, "Lot", 4711], [TARGET_PARTS, "TargetParts", 3]])]),
             result: await read(nodes.result),
             warnings: await warnings(),
+        };
+        // the ISA-TR88 way: Command.Product[] and Command.Parameter[] written, then CntrlCmd 2 (Start) with
+        // CmdChangeRequest, all in one Write
+        const value = (v) => ({ value: v });
+        const written = await session.write([
+            { nodeId: nodes.tr88Product, attributeId: AttributeIds.Value, value: value(await product(1, [[TARGET_PARTS, "TargetParts", 2]])) },
+            { nodeId: nodes.tr88Parameter, attributeId: AttributeIds.Value, value: value(await descriptors([[LOT, "Lot", 4714]])) },
+            { nodeId: nodes.cntrlCmd, attributeId: AttributeIds.Value, value: value({ dataType: DataType.Int32, value: 2 }) },
+            { nodeId: nodes.cmdChangeRequest, attributeId: AttributeIds.Value, value: value({ dataType: DataType.Boolean, value: true }) },
+        ]);
+        const t1 = Date.now();
+        while ((await read(nodes.cmdChangeRequest)) !== false && Date.now() - t1 < 10000) await sleep(30);
+        out.orders.tr88 = {
+            write: written.map((st) => st.name),
+            result: await read(nodes.result),
+            productAfter: (await read(nodes.tr88Product)).length,
         };
         out.orders.badQuantity = await order(1, 4713, 2.5);
         // a parameter that is no order field: refused, nothing staged
