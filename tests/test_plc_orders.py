@@ -11,6 +11,7 @@ import time
 from types import SimpleNamespace
 
 import pytest
+import sqlalchemy.exc
 from served_service import served_service
 from test_opcua_packml import _client_certificate, needs_node_client, start_node_client
 from test_packtags_servers import _Browser, _mbpoll, _ref, _registers
@@ -56,7 +57,7 @@ def test_every_order_field_has_one_row_and_a_register_of_the_modbus_map():
     for tag in plc_orders.ORDER_TAGS:
         reg = mm.BY_NAME[tag.modbus]
         assert reg.access == "rw" and reg.words == 2  # DINT-sized, as TR88's ProductID
-    assert set(mm.ORDER_REFUSED_BY_FIELD) == set(plc_orders.BY_FIELD)
+    assert set(mm.ORDER_REFUSED_BY_FIELD) == {*plc_orders.BY_FIELD, "order"}
     # credentials: the order registers are command registers, behind the same write gate
     section = SimpleNamespace(device_id=1, writes_enabled=True, allowed_writers=["127.0.0.1"])
     gate = PackTagsModbus(None, "127.0.0.1", 0, section=section)
@@ -71,6 +72,54 @@ def test_every_order_field_has_one_row_and_a_register_of_the_modbus_map():
         "OPC 30050" in plc_orders.format_table()
         and "Command.Product[0].ProductID" in plc_orders.format_table()
     )
+
+
+class _Alarms:
+    def __init__(self) -> None:
+        self.open: dict[str, str] = {}
+
+    def link_alarm(self, code: str, message: str | None) -> None:  # as cell.runner.alarms.AlarmBook
+        if message is None:
+            self.open.pop(code, None)
+        else:
+            self.open.setdefault(code, message)
+
+
+def test_a_start_takes_what_its_source_staged_and_a_refusal_is_the_warning_until_an_order_is_taken(tmp_path):
+    from cell.orders import OrderBook
+    from cell.service import OrderDesk
+
+    TraceDB(tmp_path / "cell.db", cell_id="c").close()
+    book = OrderBook(tmp_path / "cell.db", "c")
+    alarms = _Alarms()
+    plc = plc_orders.PlcOrders(OrderDesk(book, ("ka-real",), lambda lot: False), PRODUCTS, alarms)
+    try:
+        plc.stage("opcua:plc", {"recipe": 20.0, "lot_id": 7.0})  # ka-20: not qualified on this cell
+        plc.stage("opcua:plc", {"quantity": 4.0})
+        assert not plc.has_staged("modbus:10.0.0.5")  # each source stages its own
+        refused = plc.start("opcua:plc")
+        assert refused.order is None and refused.refusal.field == "recipe" and not plc.has_staged("opcua:plc")
+        assert alarms.open["PLC_ORDER_REFUSED"].startswith(
+            "order from opcua:plc refused: recipe: 'ka-20' is not"
+        )
+        assert book.open_orders() == []  # nothing half-written
+        plc.stage("opcua:plc", {"recipe": 1.0, "lot_id": 7.0, "quantity": 4.0})
+        taken = plc.start("opcua:plc")
+        assert taken.text == "order 1 queued: lot 7, ka-real x 4" and alarms.open == {}
+        assert [(o.lot_id, o.source) for o in book.queued()] == [("7", "opcua:plc")]
+        assert plc.product_id("ka-real") == 1 and plc.product_id("ka-15") == 0
+
+        class Broken:
+            def submit(self, raw, source):
+                raise sqlalchemy.exc.OperationalError("INSERT", {}, OSError("disk I/O error"))
+
+        plc.desk = Broken()
+        plc.stage("modbus:10.0.0.5", {"recipe": 1.0, "lot_id": 8.0, "quantity": 4.0})
+        failed = plc.start("modbus:10.0.0.5")
+        assert failed.refusal.field == "order" and "could not record it" in failed.text
+        assert mm.ORDER_REFUSED_BY_FIELD[failed.refusal.field] == 5
+    finally:
+        book.close()
 
 
 def test_opc_ua_parameters_are_taken_by_their_order_ids_or_not_at_all():

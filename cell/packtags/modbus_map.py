@@ -55,9 +55,10 @@ ORDER_RESULTS: Mapping[int, str] = {
     2: "refused: the lot (OrderLotNumber)",
     3: "refused: the product (OrderProductID: not a product of this cell, or its recipe not qualified)",
     4: "refused: the quantity (OrderQuantity)",
+    5: "refused: the cell could not record it (the warning PLC_ORDER_REFUSED says why)",
 }
 #: The OrderResult of a refusal, by the order field it names (cell.orders.OrderRefused.field).
-ORDER_REFUSED_BY_FIELD: Mapping[str, int] = {"lot_id": 2, "recipe": 3, "quantity": 4}
+ORDER_REFUSED_BY_FIELD: Mapping[str, int] = {"lot_id": 2, "recipe": 3, "quantity": 4, "order": 5}
 
 REGISTERS: tuple[Register, ...] = (
     Register(

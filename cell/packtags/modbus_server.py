@@ -199,7 +199,7 @@ class PackTagsModbus:
             await self._set("OrderResult", 1)
             await self._set("OrderID", outcome.order.order_id)
         else:
-            await self._set("OrderResult", mm.ORDER_REFUSED_BY_FIELD.get(outcome.refusal.field, 0))
+            await self._set("OrderResult", mm.ORDER_REFUSED_BY_FIELD.get(outcome.refusal.field, 5))
             await self._set("OrderID", 0)
         for tag in plc_orders.ORDER_TAGS:
             await self._set(tag.modbus, 0)

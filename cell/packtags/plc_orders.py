@@ -24,6 +24,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import structlog
+from sqlalchemy.exc import SQLAlchemyError
 
 from cell.orders import MAX_QUANTITY, Order, OrderRefused
 from cell.packtags.snapshot import PARAMETER_IDS
@@ -161,7 +162,10 @@ class PlcOrders:
         """``source``'s Start: its staged fields (taken, whatever comes of them) become an order of the desk."""
         values = self.staged.pop(source, {})
         try:
-            order = self.desk.submit(order_request(values, self.products), source)
+            try:
+                order = self.desk.submit(order_request(values, self.products), source)
+            except (SQLAlchemyError, OSError) as exc:  # the book's transaction rolled back: nothing queued
+                raise OrderRefused("order", f"the order book could not record it: {exc}") from exc
         except OrderRefused as exc:
             outcome = OrderOutcome(None, exc)
             self.alarm_book.link_alarm(REFUSED_ALARM, None)  # a new refusal replaces the last one's message
