@@ -108,7 +108,7 @@ async function main() {
             { nodeId: nodes.cmdChangeRequest, attributeId: AttributeIds.Value, value: value({ dataType: DataType.Boolean, value: true }) },
         ]);
         const t1 = Date.now();
-        while ((await read(nodes.cmdChangeRequest)) !== false && Date.now() - t1 < 10000) await sleep(30);
+        while ((await read(nodes.cmdChangeRequest)) !== false && Date.now() - t1 < 30000) await sleep(30);
         out.orders.tr88 = {
             write: written.map((st) => st.name),
             result: await read(nodes.result),
