@@ -252,3 +252,31 @@ def test_alarm_history_dates_raise_acknowledge_and_clear():
     h.observe([tag(8, "ESTOP")], 120.0)
     h.observe([tag(9, "ESTOP")], 130.0)
     assert [a.alarm_id for a in h.recent] == [9, 8]  # newest first, the oldest dropped beyond the size
+
+
+def test_a_server_stop_that_never_ends_is_cut_short_and_its_connections_aborted(monkeypatch):
+    """asyncua's stop waits until every client connection is gone; a client that connects while it closes
+    (a reconnecting one) would keep the cell from stopping. The stop is bounded and aborts what is left."""
+    import asyncio
+
+    import cell.packtags.opcua_server as ops
+    from cell.auth import Users
+
+    aborted = []
+
+    class _Transport:
+        def abort(self) -> None:
+            aborted.append(self)
+
+    opc = ops.PackTagsOpcUa(None, Users([]), "127.0.0.1", 0)
+
+    async def never_ends() -> None:
+        await asyncio.Event().wait()
+
+    monkeypatch.setattr(opc.server, "stop", never_ends)
+    monkeypatch.setattr(opc.server, "bserver", type("B", (), {"iserver": type("I", (), {})()})())
+    opc.server.bserver.iserver.asyncio_transports = [_Transport(), _Transport()]
+    monkeypatch.setattr(ops, "STOP_TIMEOUT_S", 0.2)
+    t0 = time.monotonic()
+    asyncio.run(opc.stop())
+    assert time.monotonic() - t0 < 2.0 and len(aborted) == 2

@@ -37,7 +37,6 @@ only the ``Command`` nodes are writable at all.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import contextvars
 import datetime as dt
 import functools
@@ -62,6 +61,8 @@ from cell.packtags.hub import Hub, cancel_tasks
 from cell.packtags.snapshot import AlarmTag, PackTags
 
 log = structlog.get_logger("cell.opcua")
+#: how long the server's own stop may take before the connections still open are aborted
+STOP_TIMEOUT_S = 5.0
 NAMESPACE = "urn:washer-cell:packml"  # the instance's NodeIds; the types' browse names are PACKML_NS
 PACKML_NS = "http://opcfoundation.org/UA/PackML/"
 NODESET = Path(__file__).with_name("nodesets") / "Opc.Ua.PackML.NodeSet2.xml"
@@ -308,8 +309,18 @@ class PackTagsOpcUa:
     async def stop(self) -> None:
         await cancel_tasks(self._task, self._pending)
         self._task = None
-        with contextlib.suppress(Exception):
-            await self.server.stop()
+        try:
+            await asyncio.wait_for(self.server.stop(), STOP_TIMEOUT_S)
+        except TimeoutError:
+            # asyncua closes its clients' transports, then waits in asyncio's Server.wait_closed() until every
+            # connection is gone: a client that connected meanwhile (a reconnecting one) keeps it waiting
+            bserver = self.server.bserver
+            left = list(bserver.iserver.asyncio_transports) if bserver is not None else []
+            for transport in left:
+                transport.abort()
+            log.warning("opcua.stop_timeout", after_s=STOP_TIMEOUT_S, connections_aborted=len(left))
+        except Exception as exc:  # noqa: BLE001 - the cell stops whatever its OPC UA server does
+            log.warning("opcua.stop_failed", error=str(exc))
 
     async def _certificate(self) -> tuple[Path, Path]:
         from asyncua.crypto.cert_gen import setup_self_signed_certificate
