@@ -2,12 +2,13 @@
 book (table ``orders`` of the cell's trace file) every source writes through.
 
 An order is (lot id, recipe, quantity, optional due time, operator note) and names its source (``hmi:USER``,
-``mes:USER``, ``opcua:USER``, ``cli``). On a cell whose config has ``orders.require_approved`` (the default) the
-recipe is an approved version (``NAME@VERSION``, or ``NAME`` for its newest approved one; :mod:`cell.recipe_release`)
-and the order keeps that version. The book is the queue: orders are started first in, first out; each one's
-state and the reason of a refusal or a cancellation are kept (a cancellation with who), so a restarted service
-finds the order it was running and the ones still queued. What may be cancelled is :func:`cancel_refusal`. Only
-the runner's loop touches the book (the web servers reach it through their bridge).
+``mes:USER``, ``opcua:USER``, ``modbus:ADDRESS``, ``cli``). On a cell whose config has ``orders.require_approved``
+(the default) the recipe is an approved version (``NAME@VERSION``, or ``NAME`` for its newest approved one;
+:mod:`cell.recipe_release`) and the order keeps that version. The book is the queue: orders are started first
+in, first out; each one's state and the reason of a refusal or a cancellation are kept (a cancellation with
+who), so a restarted service finds the order it was running and the ones still queued. What may be cancelled
+is :func:`cancel_refusal`. Only the runner's loop touches the book (the web servers reach it through their
+bridge).
 """
 
 from __future__ import annotations
