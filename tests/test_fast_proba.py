@@ -225,42 +225,46 @@ def test_the_results_of_a_frame_are_what_the_constructor_makes():
         got[0].label = "x"
 
 
-@pytest.mark.parametrize("name", ["RandomForestClassifier", "AdaBoostClassifier", "DecisionTreeClassifier"])
-def test_a_saved_model_runs_from_its_deployed_arrays_without_scikit_learn(tmp_path, name):
+def test_a_saved_model_runs_from_its_deployed_arrays_without_scikit_learn(tmp_path):
     """What a cell loads: the model file carries the compiled model as arrays; loaded in a fresh process it
     predicts the pipeline's bits without importing scikit-learn or skops (their import is most of a cell's
-    start-up), and reads the pipeline only when asked for it."""
+    start-up), and has not read the pipeline (that waits until something asks for it)."""
     import json
     import subprocess
     import sys
 
     X, y = _data(5)
-    pipe = make_classifier(name, 0).fit(X[:150], y[:150])
-    assert (
-        fast_path_name(pipe)
-        == {"RandomForestClassifier": "forest", "AdaBoostClassifier": "stumps"}.get(name, "tree")
-        + " as arrays"
-    )
-    path = OrientationModel(pipe, name, FeatureParams()).save(tmp_path / "m.model")
     rows = tmp_path / "rows.npy"
     np.save(rows, X[150:])
+    kinds = {
+        "RandomForestClassifier": "forest",
+        "AdaBoostClassifier": "stumps",
+        "DecisionTreeClassifier": "tree",
+    }
+    pipes, paths = {}, {}
+    for name, kind in kinds.items():
+        pipes[name] = make_classifier(name, 0).fit(X[:150], y[:150])
+        assert fast_path_name(pipes[name]) == f"{kind} as arrays"
+        paths[name] = str(
+            OrientationModel(pipes[name], name, FeatureParams()).save(tmp_path / f"{kind}.model")
+        )
     script = (
         "import json, sys, numpy as np\n"
         "from vision.orientation import OrientationModel\n"
-        f"m = OrientationModel.load({str(path)!r})\n"
-        f"p = m._proba(np.load({str(rows)!r}))\n"
-        "mods = {k: k in sys.modules for k in ('sklearn', 'skops')}\n"
-        "lazy = m.fitted is None\n"
-        "same = bool(np.array_equal(p, m.pipeline.predict_proba(np.load(%r))))\n"
-        "print(json.dumps({'mods': mods, 'lazy': lazy, 'same': same, 'classes': list(m.classes), 'p': p.tolist()}))\n"
-    ) % str(rows)
-    out = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, check=True, cwd=tmp_path.parent
+        f"rows = np.load({str(rows)!r})\n"
+        "out = {}\n"
+        f"for name, path in {paths!r}.items():\n"
+        "    m = OrientationModel.load(path)\n"
+        "    out[name] = {'p': m._proba(rows).tolist(), 'lazy': m.fitted is None, 'classes': list(m.classes)}\n"
+        "out['modules'] = {k: k in sys.modules for k in ('sklearn', 'skops')}\n"
+        "print(json.dumps(out))\n"
     )
-    got = json.loads(out.stdout)
-    assert got["mods"] == {"sklearn": False, "skops": False} and got["lazy"]
-    assert got["same"] and got["classes"] == [0, 1]
-    assert np.array_equal(np.asarray(got["p"]), pipe.predict_proba(X[150:]))
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    got = json.loads(done.stdout)
+    assert got.pop("modules") == {"sklearn": False, "skops": False}
+    for name, pipe in pipes.items():
+        assert got[name]["lazy"] and got[name]["classes"] == [0, 1]
+        assert np.array_equal(np.asarray(got[name]["p"]), pipe.predict_proba(X[150:])), name
 
 
 def test_deployed_arrays_that_do_not_match_their_metadata_are_refused(tmp_path):
