@@ -33,6 +33,8 @@ from vision.orientation import (
 
 #: The renderer's default frame (rows, cols): the lab's 1024x768 feeder camera.
 RENDER_SIZE_RC = (768, 1024)
+#: washers in a rendered training scene, where they fit (sim_adapters.render.washers_that_fit)
+SCENE_WASHERS = 60
 #: An image whose held-out answers disagree with its labels this often is named in the advice.
 SUSPECT_LABEL_FRAC = 0.25
 
@@ -113,7 +115,7 @@ def synthetic_scenes(
     *,
     geometry=None,
     px_per_mm: float = 2.9,
-    n_washers: int = 60,
+    n_washers: int | None = None,
     lighting: str = "mixed",
     size_rc: tuple[int, int] = RENDER_SIZE_RC,
 ) -> tuple[list, list, Any]:
@@ -121,12 +123,15 @@ def synthetic_scenes(
 
     ``lighting="mixed"`` alternates the backlit and front-lit presets and moves the lamp, its gain and the
     ambient level per image (seeded), so the model does not learn one light; ``"backlit"`` renders every
-    image with the backlit preset. Returns (images, truths, geometry); the default geometry is a 16.4 mm
-    KArtridge washer."""
-    from sim_adapters.render import Lighting, random_feeder_scene
+    image with the backlit preset. ``n_washers`` per image: 60, or as many as fit apart where the washers are
+    large in the image (a 26 mm washer at 3.2 px/mm: 37). Returns (images, truths, geometry); the default
+    geometry is a 16.4 mm KArtridge washer."""
+    from sim_adapters.render import Lighting, random_feeder_scene, washers_that_fit
     from sim_adapters.washer_model import WasherGeometry
 
     geometry = geometry or WasherGeometry.kartridge(16.4)
+    if n_washers is None:
+        n_washers = min(SCENE_WASHERS, washers_that_fit(geometry, px_per_mm, size_rc))
     rng = np.random.default_rng(seed)
     images, truths = [], []
     for k in range(n_images):

@@ -1045,6 +1045,23 @@ def _feeder_truths(raw, geometry, px_per_mm, camera_height_mm) -> list[WasherTru
     ]
 
 
+def _placement_px(geometry: WasherGeometry, px_per_mm: float) -> tuple[float, float]:
+    """(radius a washer takes, centre spacing that keeps two apart: 1 px gap at least after blur), px."""
+    r = geometry.tip_radius_mm * px_per_mm * 1.01 + 1.0
+    return r, 2 * r + 3.0
+
+
+#: the share of the plate that the washers' keep-apart discs may cover when they are dropped at random one
+#: after another: random placement jams near half; at this share every try finds room (4000 draws a washer)
+PLACEABLE_FILL = 0.30
+
+
+def washers_that_fit(geometry: WasherGeometry, px_per_mm: float, size_rc: tuple[int, int]) -> int:
+    """How many washers :func:`random_feeder_scene` places apart on a plate of ``size_rc`` with room to spare."""
+    _, clear = _placement_px(geometry, px_per_mm)
+    return int(PLACEABLE_FILL * size_rc[0] * size_rc[1] / (math.pi * (clear / 2) ** 2))
+
+
 def random_feeder_scene(
     seed: int,
     n_washers: int,
@@ -1080,8 +1097,7 @@ def random_feeder_scene(
     rows, cols = size_rc
     wt, wb, wl, wr = walls_px
     x0, x1, y0, y1 = wl, cols - 1 - wr, wt, rows - 1 - wb  # visible plate, pixel centres
-    r = geometry.tip_radius_mm * px_per_mm * 1.01 + 1.0
-    clear = 2 * r + 3.0  # centre spacing that keeps parts apart (1 px gap at least after blur)
+    r, clear = _placement_px(geometry, px_per_mm)
     centres: list[tuple[float, float]] = []
 
     def free(x: float, y: float, spacing: float = clear, skip: int = -1) -> bool:

@@ -624,3 +624,17 @@ def test_sensor_noise_has_its_sigma_and_differs_between_frames():
     b = render._to_mono8(flat, lighting, np.random.default_rng(2)).astype(float) - 100
     assert a.std() == pytest.approx(lighting.noise_sigma, rel=0.05) and abs(a.mean()) < 0.05
     assert abs(np.corrcoef(a.ravel(), b.ravel())[0, 1]) < 0.01  # unrelated frames, pixel for pixel
+
+
+def test_training_scenes_of_a_large_washer_hold_as_many_as_fit_apart():
+    """60 washers of 26 mm do not fit apart on a 1024x768 frame at 3.2 px/mm (random placement jams): the
+    training scenes take as many as fit with room to spare, and a 20 mm washer keeps its 60."""
+    from cell.training import SCENE_WASHERS, synthetic_scenes
+    from sim_adapters.render import washers_that_fit
+
+    big, small = WasherGeometry.kartridge(26.0), WasherGeometry.kartridge(20.0)
+    assert washers_that_fit(small, 3.2, (768, 1024)) >= SCENE_WASHERS
+    n = washers_that_fit(big, 3.2, (768, 1024))
+    assert 20 <= n < SCENE_WASHERS
+    images, truths, _ = synthetic_scenes(2, 3, geometry=big, px_per_mm=3.2, lighting="backlit")
+    assert [len(t.washers) for t in truths] == [n, n] and images[0].shape == (768, 1024)
