@@ -40,6 +40,8 @@ MAX_REQUEST_BYTES = 64 * 1024
 #: Largest image a client accepts (a 1360x1024 mono8 close-up is 1.4 MB).
 MAX_IMAGE_BYTES = 64 * 1024 * 1024
 CAMERAS = ("feeder", "inspection")
+#: how often the serving thread looks whether it is to stop (what stop_twin waits at most)
+SHUTDOWN_POLL_S = 0.05
 
 
 class TwinLinkError(PermissionError):
@@ -253,7 +255,13 @@ def serve_twin(twin: Any, address: str) -> TwinServer:
         server = _TwinServer(twin, address)
     except OSError as exc:
         raise TwinLinkError(f"{address}: cannot serve the twin there ({exc.strerror or exc})") from None
-    thread = threading.Thread(target=server.serve_forever, name="twin-server", daemon=True)
+    # socketserver's shutdown() waits for the serving loop's next poll: 0.5 s by default, a tenth here
+    thread = threading.Thread(
+        target=server.serve_forever,
+        kwargs={"poll_interval": SHUTDOWN_POLL_S},
+        name="twin-server",
+        daemon=True,
+    )
     thread.start()
     return TwinServer(server, thread)
 
