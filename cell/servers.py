@@ -1,6 +1,6 @@
 """The servers a running cell offers the operator and the line: the web HMI, PackTags over OPC UA and over
 Modbus TCP, and the plant's Sparkplug B telemetry (an MQTT client of the plant's broker). They read and command
-the runner through one :class:`~cell.packtags.hub.Hub`; all run in the runner's event loop but the HMI, which
+the runner through one :class:`~cell.ports.hub.Hub`; all run in the runner's event loop but the HMI, which
 runs in a thread of its own (through a :class:`~cell.hmi.bridge.HubBridge`).
 
 Which ones run is the cell config's (``hmi:``, ``opcua:``, ``packtags_modbus:``; each ``enabled`` and its
@@ -20,7 +20,7 @@ import structlog
 
 from cell.auth import Users
 from cell.config import parse_listen
-from cell.packtags.hub import Hub
+from cell.ports.hub import Hub
 
 log = structlog.get_logger("cell.servers")
 

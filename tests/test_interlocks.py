@@ -48,8 +48,8 @@ from cell.core.interlocks import (
 from cell.core.packml import Command, CommandRefused, PackMLMachine, State
 from cell.errors import ConfigError
 from cell.interlock_monitor import InputTap, InterlockMonitor, InterlockSupervisor, MotionGuard
-from cell.packtags.snapshot import snapshot
 from cell.plan import plan_for_cell
+from cell.ports.snapshot import snapshot
 from cell.recipe import load_recipe
 
 REPO = Path(__file__).resolve().parents[1]

@@ -228,8 +228,8 @@ def test_every_packml_state_sits_in_the_nodesets_state_machines_with_its_number(
 
 
 def test_alarm_history_dates_raise_acknowledge_and_clear():
-    from cell.packtags.alarm_history import AlarmHistory
-    from cell.packtags.snapshot import AlarmTag
+    from cell.ports.alarm_history import AlarmHistory
+    from cell.ports.snapshot import AlarmTag
 
     h = AlarmHistory(size=2)
 

@@ -15,7 +15,7 @@ from cell.core.interlocks import DEFAULT_TABLE
 from cell.core.packml import Command, State
 from cell.hmi.security import same_origin
 from cell.packtags import modbus_map as mm
-from cell.packtags.hub import Hub
+from cell.ports.hub import Hub
 from cell.recipe import load_recipe
 from cell.session import open_session
 

@@ -458,7 +458,7 @@ def _certificates(folder: Path) -> Path:
 @pytest.mark.slow  # an in-process lot, two RSA keys and a broker started late: ~10 s alone
 def test_tls_broker_and_a_broker_away_never_stops_the_lot(tmp_path):
     from cell.config import MqttTlsSection
-    from cell.packtags.snapshot import snapshot
+    from cell.ports.snapshot import snapshot
     from cell.servers import Listen
     from tests.served_cell import served_cell
 

@@ -14,7 +14,7 @@ from test_cell_cycle import cell_files, check_books, run, session, until  # noqa
 from adapters.vplus import VPlusRobot, VPlusTimeouts
 from cell import assemble
 from cell.core.packml import Command, State
-from cell.packtags.hub import Hub
+from cell.ports.hub import Hub
 from sim_adapters.vplus_vm import VPlusVM
 
 

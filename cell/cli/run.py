@@ -433,7 +433,7 @@ class _Progress:
         self._news: tuple | None = None
 
     def __call__(self, controller) -> None:
-        from cell.packtags.snapshot import active_alarms
+        from cell.ports.snapshot import active_alarms
 
         s = controller.stats
         dt = time.perf_counter() - self.t0

@@ -10,8 +10,8 @@ import threading
 import time
 
 from cell.core.packml import Command, UnitMode
-from cell.packtags.hub import Hub
-from cell.packtags.snapshot import PackTags
+from cell.ports.hub import Hub
+from cell.ports.snapshot import PackTags
 
 #: Snapshots built per second at most for the HMI (unless something changed): a flood of page loads and
 #: /api/packtags requests costs the runner's loop at most this many.

@@ -1,2 +1,2 @@
-"""PackTags (OPC 30050 / ISA-TR88.00.02) of the running cell: one snapshot, served over OPC UA and Modbus TCP
-and shown by the web HMI."""
+"""PackTags (OPC 30050 / ISA-TR88.00.02) of the running cell served over OPC UA and Modbus TCP: the servers and
+the register map; the snapshot they serve and the hub they command through are cell.ports."""

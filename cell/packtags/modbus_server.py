@@ -18,8 +18,8 @@ import structlog
 
 from cell.core.packml import Command, UnitMode
 from cell.packtags import modbus_map as mm
-from cell.packtags.hub import Hub, cancel_tasks
-from cell.packtags.snapshot import PackTags
+from cell.ports.hub import Hub, cancel_tasks
+from cell.ports.snapshot import PackTags
 
 log = structlog.get_logger("cell.packtags_modbus")
 FC_READ_HOLDING = 3

@@ -52,9 +52,9 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from cell.auth import LoginThrottle, Users, clip
 from cell.core.packml import MODE_STATES, TRANSITIONS, Command, State, UnitMode, settles_in
-from cell.packtags.alarm_history import HISTORY_SIZE
-from cell.packtags.hub import Hub, cancel_tasks
-from cell.packtags.snapshot import AlarmTag, PackTags
+from cell.ports.alarm_history import HISTORY_SIZE
+from cell.ports.hub import Hub, cancel_tasks
+from cell.ports.snapshot import AlarmTag, PackTags
 
 log = structlog.get_logger("cell.opcua")
 NAMESPACE = "urn:washer-cell:packml"  # the instance's NodeIds; the types' browse names are PACKML_NS

@@ -35,8 +35,8 @@ import structlog
 
 from cell.core.packml import Command, State, UnitMode
 from cell.errors import ConfigError
-from cell.packtags.hub import Hub, cancel_tasks
-from cell.packtags.snapshot import PackTags
+from cell.ports.hub import Hub, cancel_tasks
+from cell.ports.snapshot import PackTags
 from cell.sparkplug import metrics as mt
 from cell.sparkplug.payload import SEQ_MODULUS, BadCommand, Sample, Sequence, Topics, decode_command, encode
 

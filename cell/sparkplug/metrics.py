@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from cell.packtags.snapshot import PackTags
+    from cell.ports.snapshot import PackTags
     from cell.runner import FinishedPart
 
 

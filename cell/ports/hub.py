@@ -20,8 +20,8 @@ from collections.abc import Awaitable, Callable
 import structlog
 
 from cell.core.packml import Command, CommandRefused, UnitMode
-from cell.packtags.alarm_history import AlarmHistory
-from cell.packtags.snapshot import PackTags, active_alarms, snapshot
+from cell.ports.alarm_history import AlarmHistory
+from cell.ports.snapshot import PackTags, active_alarms, snapshot
 
 log = structlog.get_logger("cell.packtags")
 

@@ -29,7 +29,7 @@ class AlarmTag:
     action: str  # what the operator does about it, in the words of the HMI (cell.core.alarm_actions)
     acknowledged_by: str | None
     console_action: str  # the same in the words typed at the terminal
-    raised_t_s: float | None = None  # wall time it became active (cell.packtags.alarm_history)
+    raised_t_s: float | None = None  # wall time it became active (cell.ports.alarm_history)
     acked_t_s: float | None = None  # wall time it was acknowledged
     active: bool = True  # false in the history once cleared
 
@@ -161,7 +161,7 @@ def snapshot(
 ) -> PackTags:
     """The PackTags of ``controller`` (a :class:`cell.runner.CellController`) now. ``mode_since_s``: the
     monotonic time the unit mode changed (default: the machine's). ``history``: an
-    :class:`~cell.packtags.alarm_history.AlarmHistory` that dates the alarms; ``acc_base``: the trace's
+    :class:`~cell.ports.alarm_history.AlarmHistory` that dates the alarms; ``acc_base``: the trace's
     counts of the other lots (:meth:`cell.trace.db.TraceDB.part_counts`), to which this lot's are added."""
     m, c, s = controller.machine, controller.stats, controller.settings
     now = time.monotonic()

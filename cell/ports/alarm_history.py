@@ -11,7 +11,7 @@ import dataclasses
 from collections import OrderedDict
 from collections.abc import Iterable
 
-from cell.packtags.snapshot import AlarmTag
+from cell.ports.snapshot import AlarmTag
 
 HISTORY_SIZE = 16  # Admin.AlarmHistoryExtent: the last alarms kept, newest first
 
