@@ -591,8 +591,8 @@ class RecordingTransport:
         self.recorder = recorder
         self.name = inner.name
 
-    def __getattr__(self, attr: str):
-        return getattr(self.inner, attr)  # port, host ... of the wrapped transport
+    def __repr__(self) -> str:
+        return f"RecordingTransport({self.inner!r})"
 
     @property
     def is_open(self) -> bool:
