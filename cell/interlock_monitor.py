@@ -6,12 +6,13 @@ The decisions are ``cell.core.interlocks`` (pure); this module does the reading 
   per read: a robot query that waits behind a long motion never delays the door), keeps the latest
   :class:`~cell.core.interlocks.Snapshot` and calls ``on_trip(trip)`` when an interlock opens and
   ``on_close(trip)`` when it closes (edges).
-* :class:`MotionGuard` wraps a device: every motion method (``MOTION_METHODS``) first checks the snapshot,
-  re-reads a source older than ``MOTION_READ_MAX_AGE_S`` (the I/O inputs: a few ms, i.e. every motion), and
-  raises ``InterlockOpen`` instead of sending. A robot motion in progress when an interlock opens is stopped
+* :class:`MotionGuard` guards a device (``robot_guard``, ``feeder_guard``; ``cell.device_calls``): every
+  motion method (``MOTION_METHODS``) first checks the snapshot, re-reads a source older than
+  ``MOTION_READ_MAX_AGE_S`` (the I/O inputs: a few ms, i.e. every motion), and raises ``InterlockOpen``
+  instead of sending. A robot motion in progress when an interlock opens is stopped
   (the robot's ``halt()``, where it has one); the motion then fails with ``STOPPED_CODE`` and the
   interlock's reaction applies.
-  :class:`InputTap` wraps the I/O device: the runner's own input reads (part present) update the snapshot too.
+  :class:`InputTap` taps the I/O device (``input_tap``): the runner's own input reads (part present) update the snapshot too.
 * :class:`InterlockSupervisor` is what a runner holds: the monitor and guard for its devices, the alarms raised
   at once on a trip, and the PackML reaction applied when the runner calls :meth:`~InterlockSupervisor.react`
   at a safe point.
@@ -22,11 +23,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
+from typing import ParamSpec, TypeVar
 
 import structlog
 
 from adapters.errors import DeviceError
+from adapters.protocols import CellIO, Feeder, Robot
 from cell.core.interlocks import (
     MOTION_METHODS,
     STOPPED_CODE,
@@ -45,8 +48,12 @@ from cell.core.interlocks import (
     trip_for_fault,
 )
 from cell.core.packml import Command, PackMLMachine, State
+from cell.device_calls import FeederCalls, IOCalls, RobotCalls
 
 log = structlog.get_logger("cell.interlocks")
+
+P = ParamSpec("P")
+T = TypeVar("T")
 
 
 class InterlockMonitor:
@@ -189,50 +196,74 @@ class InterlockMonitor:
 
 
 class MotionGuard:
-    """A device whose motion methods ask the monitor first; everything else passes through unchanged."""
+    """The hook of a guarded device: a command in ``motions`` asks the monitor first and is counted as in motion
+    while it runs (a trip then halts it); any other command (``halt`` too) goes straight to the device."""
 
-    def __init__(self, device, monitor: InterlockMonitor, motions: frozenset[str]) -> None:
-        self._device = device
+    def __init__(self, monitor: InterlockMonitor, motions: frozenset[str]) -> None:
         self._monitor = monitor
         self._motions = motions
-        self.name = getattr(device, "name", type(device).__name__)
 
-    def __getattr__(self, item):
-        attr = getattr(self._device, item)
-        if item not in self._motions:
-            return attr
+    async def __call__(
+        self,
+        device: str,
+        command: str,
+        method: Callable[P, Awaitable[T]],
+        /,
+        *args: P.args,
+        **kwargs: P.kwargs,
+    ) -> T:
+        if command not in self._motions:
+            return await method(*args, **kwargs)
+        await self._monitor.check_motion(device, command)
+        moving = self._monitor.in_motion
+        moving[device] = moving.get(device, 0) + 1
+        try:
+            return await method(*args, **kwargs)
+        finally:
+            moving[device] -= 1
 
-        async def guarded(*args, **kwargs):
-            await self._monitor.check_motion(self.name, item)
-            moving = self._monitor.in_motion
-            moving[self.name] = moving.get(self.name, 0) + 1
-            try:
-                return await attr(*args, **kwargs)
-            finally:
-                moving[self.name] -= 1
 
-        return guarded
+def robot_guard(
+    device: Robot, monitor: InterlockMonitor, motions: frozenset[str] | None = None
+) -> RobotCalls:
+    """The robot, its motions (``MOTION_METHODS["robot"]`` unless told) checked against the interlocks."""
+    return RobotCalls(device, MotionGuard(monitor, MOTION_METHODS["robot"] if motions is None else motions))
+
+
+def feeder_guard(
+    device: Feeder, monitor: InterlockMonitor, motions: frozenset[str] | None = None
+) -> FeederCalls:
+    """The feeder, its motions (``MOTION_METHODS["feeder"]`` unless told) checked against the interlocks."""
+    return FeederCalls(device, MotionGuard(monitor, MOTION_METHODS["feeder"] if motions is None else motions))
 
 
 class InputTap:
-    """The I/O device of the runner: every ``read_inputs`` result also goes to the monitor
+    """The hook of the runner's I/O device: every ``read_inputs`` result also goes to the monitor
     (:meth:`InterlockMonitor.observe_io`). Without it, a reading taken for the part-present check that saw the
     door open would leave the snapshot at its older, closed reading, and the guard would let a motion start
     within the poll period."""
 
-    def __init__(self, device, monitor: InterlockMonitor) -> None:
-        self._device = device
+    def __init__(self, monitor: InterlockMonitor) -> None:
         self._monitor = monitor
-        self.name = getattr(device, "name", type(device).__name__)
 
-    def __getattr__(self, item):
-        return getattr(self._device, item)
+    async def __call__(
+        self,
+        device: str,
+        command: str,
+        method: Callable[P, Awaitable[T]],
+        /,
+        *args: P.args,
+        **kwargs: P.kwargs,
+    ) -> T:
+        result = await method(*args, **kwargs)
+        if command == "read_inputs" and "io" in self._monitor.settings.groups():
+            self._monitor.observe_io(result)
+        return result
 
-    async def read_inputs(self):
-        inputs = await self._device.read_inputs()
-        if "io" in self._monitor.settings.groups():
-            self._monitor.observe_io(inputs)
-        return inputs
+
+def input_tap(device: CellIO, monitor: InterlockMonitor) -> IOCalls:
+    """The I/O device, its input readings told to the monitor (:class:`InputTap`)."""
+    return IOCalls(device, InputTap(monitor))
 
 
 class InterlockSupervisor:
@@ -277,9 +308,12 @@ class InterlockSupervisor:
         """``device`` wrapped by the motion guard when ``role`` (``robot``/``feeder``) has motion methods, and
         the ``io`` device by the input tap (its readings update the snapshot)."""
         if role == "io":
-            return InputTap(device, self.monitor)
-        motions = MOTION_METHODS.get(role)
-        return MotionGuard(device, self.monitor, motions) if motions else device
+            return input_tap(device, self.monitor)
+        if role == "robot":
+            return robot_guard(device, self.monitor)
+        if role == "feeder":
+            return feeder_guard(device, self.monitor)
+        return device
 
     async def start(self) -> None:
         await self.monitor.start()

@@ -47,7 +47,7 @@ from cell.core.interlocks import (
 )
 from cell.core.packml import Command, CommandRefused, PackMLMachine, State
 from cell.errors import ConfigError
-from cell.interlock_monitor import InputTap, InterlockMonitor, InterlockSupervisor, MotionGuard
+from cell.interlock_monitor import InterlockMonitor, InterlockSupervisor, feeder_guard, input_tap, robot_guard
 from cell.plan import plan_for_cell
 from cell.ports.snapshot import snapshot
 from cell.recipe import load_recipe
@@ -227,8 +227,8 @@ def test_a_door_seen_open_by_the_part_present_read_stops_the_next_motion_at_once
     mon = InterlockMonitor(
         d.io, d.robot, InterlockSettings(), on_trip=lambda t: events.append(("open", t.name)), clock=clock
     )
-    robot = MotionGuard(d.robot, mon, frozenset({"move_to"}))
-    io = InputTap(d.io, mon)
+    robot = robot_guard(d.robot, mon, frozenset({"move_to"}))
+    io = input_tap(d.io, mon)
 
     async def scenario():
         await mon.fresh()
@@ -254,8 +254,8 @@ def test_monitor_reports_edges_and_the_guard_refuses_before_sending(sim_devices)
         on_close=lambda t: events.append(("close", t.name)),
         clock=clock,
     )
-    robot = MotionGuard(d.robot, mon, frozenset({"move_to", "gripper"}))
-    feeder = MotionGuard(d.feeder, mon, frozenset({"run"}))
+    robot = robot_guard(d.robot, mon, frozenset({"move_to", "gripper"}))
+    feeder = feeder_guard(d.feeder, mon, frozenset({"run"}))
 
     async def scenario():
         await mon.fresh()
@@ -301,7 +301,7 @@ def test_the_guard_rereads_the_io_inputs_before_every_motion(sim_devices):
     twin, d = sim_devices.twin, sim_devices.devices
     clock = FakeClock()
     mon = InterlockMonitor(d.io, d.robot, InterlockSettings(), clock=clock)
-    robot = MotionGuard(d.robot, mon, frozenset({"move_to"}))
+    robot = robot_guard(d.robot, mon, frozenset({"move_to"}))
     max_age_s = MOTION_READ_MAX_AGE_S["io"]
     assert 0 < max_age_s <= 0.005 and MOTION_READ_MAX_AGE_S["robot"] is None
 
@@ -716,7 +716,7 @@ def test_the_monitor_logs_each_edge_and_each_refused_motion_and_polls_at_its_per
     clock = FakeClock()
     with captured_logs() as logs:
         mon = InterlockMonitor(d.io, d.robot, InterlockSettings(poll_period_s=0.1), clock=clock)
-        robot = MotionGuard(d.robot, mon, frozenset({"move_to"}))
+        robot = robot_guard(d.robot, mon, frozenset({"move_to"}))
 
         async def scenario():
             await mon.fresh()

@@ -43,7 +43,7 @@ import numpy as np
 import structlog
 
 from adapters.errors import DeviceError
-from adapters.protocols import Camera, CellIO, Feeder, Pose, Robot
+from adapters.protocols import Pose
 from cell.core.alarm_actions import device_alarm_code
 from cell.core.interlocks import InterlockSettings
 from cell.core.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
@@ -75,6 +75,8 @@ from cell.interlock_monitor import InterlockSupervisor
 from cell.runner.acting import ActingStates
 from cell.runner.alarms import AlarmBook
 from cell.runner.commands import CommandQueue
+from cell.runner.devices import Devices
+from cell.runner.devices import timed as timed_devices
 from cell.runner.lookahead import LookAhead
 from cell.runner.motions import FinishedPart, WasherMotions
 from cell.runner.operator import OperatorDesk
@@ -105,18 +107,6 @@ class CellPoses:
     inspection: Pose  # the held washer in front of the close-up camera
     pallet_origin: Pose  # slot (row 0, col 0); +x along columns, +y along rows in the pallet frame
     reject_drop: Pose  # above the reject bin
-
-
-@dataclass
-class Devices:
-    feeder: Feeder
-    robot: Robot
-    feeder_camera: Camera
-    inspection_camera: Camera
-    io: CellIO
-
-    def all(self):
-        return (self.feeder, self.robot, self.feeder_camera, self.inspection_camera, self.io)
 
 
 @dataclass(frozen=True)
@@ -156,37 +146,6 @@ class RunSettings:
             max_failed_picks=self.max_failed_picks,
             max_empty_dispenses=self.max_empty_dispenses,
         )
-
-
-#: device methods that move something physical (the first one after a restart is announced)
-MOTIONS = frozenset({"move_to", "approach", "depart", "gripper", "run"})
-
-
-class _Timed:
-    """Wraps a device so the time spent awaiting its commands is accounted (benchmarks, OEE), and the first
-    motion after a restart is announced."""
-
-    def __init__(self, device, stats: Callable[[], Counts], on_motion: Callable[[str, str], None]) -> None:
-        self._device = device
-        self._stats = stats  # the current lot's counts (a served cell's next lot has its own)
-        self._on_motion = on_motion
-        self.name = getattr(device, "name", type(device).__name__)
-
-    def __getattr__(self, item):
-        attr = getattr(self._device, item)
-        if not asyncio.iscoroutinefunction(attr):
-            return attr
-
-        async def timed(*args, **kwargs):
-            if item in MOTIONS:
-                self._on_motion(self.name, item)
-            t0 = time.perf_counter()
-            try:
-                return await attr(*args, **kwargs)
-            finally:
-                self._stats().device_s += time.perf_counter() - t0
-
-        return timed
 
 
 def load_memory(trace: TracePort, settings: RunSettings) -> tuple[CellMemory, Counts, bool]:
@@ -286,7 +245,7 @@ class CellController:
             clear_alarm=self.alarm_book.clear_id,
             wake=self.commands.wake,
         )
-        timed = Devices(*(_Timed(d, lambda: self.core.counts, self._on_motion) for d in devices.all()))
+        timed = timed_devices(devices, lambda: self.core.counts, self._on_motion)
         timed.robot = self.interlocks.guard(timed.robot, "robot")
         timed.feeder = self.interlocks.guard(timed.feeder, "feeder")
         timed.io = self.interlocks.guard(timed.io, "io")
