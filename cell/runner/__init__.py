@@ -4,7 +4,9 @@
 the HMI and the PackTags servers hold; it composes ``commands.CommandQueue`` (the safe-point command queue),
 ``operator.OperatorDesk`` (the operator's actions), ``lookahead.LookAhead`` (feeder images and the
 look-ahead), ``alarms.AlarmBook``, ``motions.WasherMotions`` (pick, inspect, place) and
-``acting.ActingStates`` (the acting states' work and the reconcile).
+``acting.ActingStates`` (the acting states' work and the reconcile). Each part names what it uses of the
+runner in a Protocol of its own (``commands.QueueRunner`` ...), so no part imports the runner module. Below
+them all: ``settings`` (the taught poses, the lot's run settings) and ``devices`` (the devices, timed).
 """
 
 from cell.runner.motions import FinishedPart

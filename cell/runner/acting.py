@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from adapters.errors import DeviceError
 from adapters.protocols import Light
@@ -12,17 +12,54 @@ from cell.core.packml import State
 from cell.core.workflow import Finding, Inspect, Place, Reject
 
 if TYPE_CHECKING:
+    from collections.abc import Awaitable
+
     from structlog.typing import FilteringBoundLogger
 
-    from cell.runner.runner import CellController
+    from cell.core.packml import PackMLMachine
+    from cell.core.workflow import InFlight, Workflow
+    from cell.runner.alarms import AlarmBook
+    from cell.runner.devices import Devices
+    from cell.runner.lookahead import LookAhead
+    from cell.runner.operator import OperatorDesk
+    from cell.runner.settings import CellPoses, RunSettings
+    from cell.trace import TracePort
+
+
+class ActingRunner(Protocol):
+    """What the acting states' work uses of the runner."""
+
+    machine: PackMLMachine
+    devices: Devices
+    core: Workflow
+    trace: TracePort
+    settings: RunSettings
+    poses: CellPoses
+    look: LookAhead
+    alarm_book: AlarmBook
+    actions: OperatorDesk
+    recipe_name: str
+    recipe_digest: str
+    model_version: str | None
+    reconcile_pending: bool
+    lot_complete: bool  # set: Completing closed the lot
+
+    @property
+    def in_flight(self) -> InFlight | None: ...
+
+    def ensure_lot(self) -> None: ...
+
+    async def guard(self, coro: Awaitable[None]) -> None: ...
+
+    async def perform(self, action: Inspect | Place | Reject) -> None: ...
 
 
 class ActingStates:
     """The work of each acting state, and the reconcile that asks the part-present sensor where the washer in
     flight is."""
 
-    def __init__(self, runner: CellController, log: FilteringBoundLogger) -> None:
-        self.runner = runner  # the runner whose devices, core and trace this part works with
+    def __init__(self, runner: ActingRunner, log: FilteringBoundLogger) -> None:
+        self.runner = runner  # this part uses only what its Protocol above lists
         self._log = log
 
     async def act(self, st: State) -> None:

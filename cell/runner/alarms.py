@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol
 
 from adapters.errors import DeviceError
 from cell.core.alarm_actions import device_alarm_code
@@ -14,15 +15,35 @@ from cell.trace import TraceWriteFailed
 if TYPE_CHECKING:
     from structlog.typing import FilteringBoundLogger
 
-    from cell.runner.runner import CellController
+    from cell.core.packml import PackMLMachine
+    from cell.core.workflow import InFlight, Workflow
+    from cell.runner.settings import RunSettings
+    from cell.trace import TracePort
+
+
+class BookRunner(Protocol):
+    """What the alarm book uses of the runner."""
+
+    machine: PackMLMachine
+    core: Workflow
+    trace: TracePort
+    settings: RunSettings
+    on_progress: Callable[[Any], None] | None  # told the runner itself
+    reconcile_pending: bool  # set when a storage fault left an intent open
+
+    @property
+    def in_flight(self) -> InFlight | None: ...
+
+    @property
+    def lot_started(self) -> bool: ...
 
 
 class AlarmBook:
     """The runner's alarms: the active one, every one raised (for the screens), acknowledgements, the plant
     links' warnings and a trace storage fault not yet traced."""
 
-    def __init__(self, runner: CellController, log: FilteringBoundLogger) -> None:
-        self.runner = runner  # the runner whose devices, core and trace this part works with
+    def __init__(self, runner: BookRunner, log: FilteringBoundLogger) -> None:
+        self.runner = runner  # this part uses only what its Protocol above lists
         self._log = log
         self._active_alarm: tuple[str, int] | None = None
         self._trace_failed: tuple[TraceWriteFailed, float] | None = None  # a storage fault not yet traced

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import asyncio
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from adapters.errors import DeviceError
 from cell.core.packml import ACTING_STATES, Command, CommandRefused, State, UnitMode
@@ -11,7 +11,11 @@ from cell.core.packml import ACTING_STATES, Command, CommandRefused, State, Unit
 if TYPE_CHECKING:
     from structlog.typing import FilteringBoundLogger
 
-    from cell.runner.runner import CellController
+    from cell.core.packml import PackMLMachine
+    from cell.interlock_monitor import InterlockSupervisor
+    from cell.runner.alarms import AlarmBook
+    from cell.runner.devices import Devices
+    from cell.runner.operator import OperatorDesk
 
 #: commands that stop a running motion at once, and the states in which the cell moves the robot
 HALTING_COMMANDS = frozenset({Command.HOLD, Command.STOP, Command.ABORT})
@@ -20,12 +24,22 @@ MOTION_STATES = frozenset(
 )
 
 
+class QueueRunner(Protocol):
+    """What the command queue uses of the runner."""
+
+    machine: PackMLMachine
+    devices: Devices  # their halt, for a Hold, Stop or Abort
+    interlocks: InterlockSupervisor
+    actions: OperatorDesk
+    alarm_book: AlarmBook
+
+
 class CommandQueue:
     """Operator commands (console, HMI, PLC), queued and performed at the runner's next safe point; a Hold,
     Stop or Abort also halts a running motion at once."""
 
-    def __init__(self, runner: CellController, log: FilteringBoundLogger) -> None:
-        self.runner = runner  # the runner whose devices, core and trace this part works with
+    def __init__(self, runner: QueueRunner, log: FilteringBoundLogger) -> None:
+        self.runner = runner  # this part uses only what its Protocol above lists
         self._log = log
         # (command or unit mode, its future, who sent it); (None, None, None) only wakes the runner
         self._commands: asyncio.Queue[tuple[Command | UnitMode | None, asyncio.Future | None, str | None]] = (

@@ -5,24 +5,42 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from adapters.errors import DeviceError
 from cell.core.strategy import Decision, FeederCounts
 from cell.vision_stack import FeederView
 
 if TYPE_CHECKING:
+    import numpy as np
     from structlog.typing import FilteringBoundLogger
 
-    from cell.runner.runner import CellController
+    from cell.core.workflow import Workflow
+    from cell.image_ring import ImageRing
+    from cell.runner.alarms import AlarmBook
+    from cell.runner.devices import Devices
+    from cell.runner.settings import RunSettings
+    from cell.vision_stack import VisionStack
+
+
+class LookRunner(Protocol):
+    """What the look-ahead uses of the runner."""
+
+    devices: Devices  # the feeder and its camera
+    core: Workflow
+    settings: RunSettings
+    vision: VisionStack
+    images: ImageRing
+    alarm_book: AlarmBook
+    last_feeder: tuple[np.ndarray, FeederView] | None  # set: what the operator's camera page shows
 
 
 class LookAhead:
     """The feeder view and feeder motions; while the robot carries a part away, the next feeder image is taken
     (and a feeder motion the table asks for is run) in the background."""
 
-    def __init__(self, runner: CellController, log: FilteringBoundLogger) -> None:
-        self.runner = runner  # the runner whose devices, core and trace this part works with
+    def __init__(self, runner: LookRunner, log: FilteringBoundLogger) -> None:
+        self.runner = runner  # this part uses only what its Protocol above lists
         self._log = log
         self._task: asyncio.Task | None = None
         self._arm_clear = asyncio.Event()  # set once the arm is out of the feeder camera's view

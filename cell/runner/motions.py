@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -17,7 +18,14 @@ from vision.calibration import zyz_to_matrix
 if TYPE_CHECKING:
     from structlog.typing import FilteringBoundLogger
 
-    from cell.runner.runner import CellController
+    from cell.core.workflow import Workflow
+    from cell.image_ring import ImageRing
+    from cell.runner.alarms import AlarmBook
+    from cell.runner.devices import Devices
+    from cell.runner.lookahead import LookAhead
+    from cell.runner.settings import CellPoses, RunSettings
+    from cell.trace import TracePort
+    from cell.vision_stack import FeederView, VisionStack
 
 
 @dataclass(frozen=True)
@@ -34,12 +42,37 @@ class FinishedPart:
     t_done_s: float
 
 
+class MotionRunner(Protocol):
+    """What the washer motions use of the runner."""
+
+    devices: Devices
+    core: Workflow
+    trace: TracePort
+    settings: RunSettings
+    poses: CellPoses
+    vision: VisionStack
+    images: ImageRing
+    look: LookAhead
+    alarm_book: AlarmBook
+    recipe_name: str
+    recipe_digest: str
+    model_version: str | None
+    last_feeder: tuple[np.ndarray, FeederView] | None
+    last_inspection: tuple[np.ndarray, InspectionView, str] | None  # set: the close-up the screens show
+    part_listeners: list[Callable[[FinishedPart], None]]
+    on_progress: Callable[[Any], None] | None  # told the runner itself
+
+    def time_scale(self) -> float: ...
+
+    async def machine_action(self, action: Hold | Fault) -> None: ...
+
+
 class WasherMotions:
     """Pick, inspect and release (pallet or reject bin) one washer: the intent is committed before the
     motion and settled after."""
 
-    def __init__(self, runner: CellController, log: FilteringBoundLogger) -> None:
-        self.runner = runner  # the runner whose devices, core and trace this part works with
+    def __init__(self, runner: MotionRunner, log: FilteringBoundLogger) -> None:
+        self.runner = runner  # this part uses only what its Protocol above lists
         self._log = log
 
     async def pick(self, action: Pick) -> None:

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
 from cell.core import operator_actions
 from cell.core.workflow import Question
@@ -12,15 +13,50 @@ from cell.trace import TraceWriteFailed
 if TYPE_CHECKING:
     from structlog.typing import FilteringBoundLogger
 
-    from cell.runner.runner import CellController
+    from cell.core.packml import PackMLMachine
+    from cell.core.workflow import Workflow
+    from cell.runner.alarms import AlarmBook
+    from cell.runner.settings import RunSettings
+    from cell.trace import TracePort
+
+
+class SimulatedOperator(Protocol):
+    """The simulated operator some configs have (cell.sim.operator): each returns whether it did it."""
+
+    def exchange_pallet(self) -> bool: ...
+
+    def empty_bin(self) -> bool: ...
+
+    def refill_hopper(self) -> bool: ...
+
+    def answer(self, question: Question) -> bool | None: ...
+
+
+class DeskRunner(Protocol):
+    """What the operator's desk uses of the runner."""
+
+    machine: PackMLMachine
+    core: Workflow
+    trace: TracePort
+    settings: RunSettings  # replaced by a new speed
+    alarm_book: AlarmBook
+    operator: SimulatedOperator | None
+    on_progress: Callable[[Any], None] | None  # told the runner itself
+    speed_pending: bool
+
+    @property
+    def questions(self) -> list[Question]: ...
+
+    @property
+    def lot_started(self) -> bool: ...
 
 
 class OperatorDesk:
     """The operator's actions (pallet exchanged, bin emptied, hopper refilled, answers, acknowledgements):
     checked against the table when asked, performed at the runner's next safe point; the simulated operator's too."""
 
-    def __init__(self, runner: CellController, log: FilteringBoundLogger) -> None:
-        self.runner = runner  # the runner whose devices, core and trace this part works with
+    def __init__(self, runner: DeskRunner, log: FilteringBoundLogger) -> None:
+        self.runner = runner  # this part uses only what its Protocol above lists
         self._log = log
         self._events: list[tuple[str, tuple, str]] = []
 

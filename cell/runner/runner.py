@@ -37,13 +37,11 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
 
 import numpy as np
 import structlog
 
 from adapters.errors import DeviceError
-from adapters.protocols import Pose
 from cell.core.alarm_actions import device_alarm_code
 from cell.core.interlocks import InterlockSettings
 from cell.core.packml import ACTING_STATES, Command, CommandRefused, PackMLMachine, State, UnitMode
@@ -68,7 +66,6 @@ from cell.core.workflow import (
     RejectBin,
     Suspend,
     Workflow,
-    WorkflowSettings,
 )
 from cell.image_ring import ImageRing
 from cell.interlock_monitor import InterlockSupervisor
@@ -79,7 +76,8 @@ from cell.runner.devices import Devices
 from cell.runner.devices import timed as timed_devices
 from cell.runner.lookahead import LookAhead
 from cell.runner.motions import FinishedPart, WasherMotions
-from cell.runner.operator import OperatorDesk
+from cell.runner.operator import OperatorDesk, SimulatedOperator
+from cell.runner.settings import CellPoses, RunSettings
 from cell.trace import TracePort, TraceWriteFailed
 from cell.vision_stack import FeederView, InspectionView, VisionStack
 
@@ -97,55 +95,6 @@ __all__ = [
 ]
 
 Stats = Counts  # the lot's numbers, kept by the core
-
-
-@dataclass(frozen=True)
-class CellPoses:
-    """Taught poses of the cell (robot world frame)."""
-
-    safe: Pose  # clear of the feeder camera's field of view
-    inspection: Pose  # the held washer in front of the close-up camera
-    pallet_origin: Pose  # slot (row 0, col 0); +x along columns, +y along rows in the pallet frame
-    reject_drop: Pose  # above the reject bin
-
-
-@dataclass(frozen=True)
-class RunSettings:
-    lot_id: str
-    target_parts: int
-    pallet_rows: int
-    pallet_cols: int
-    pallet_pitch_x_mm: float
-    pallet_pitch_y_mm: float
-    reject_capacity: int
-    speed_pct: int
-    approach_dz_mm: float
-    pick_dz_mm: float  # gripper height above the feeder plane when gripping
-    grip_with_open: bool  # inner-hole grip: opening the fingers holds the part
-    max_flips_without_pick: int
-    max_failed_picks: int
-    max_vision_retries: int
-    max_empty_dispenses: int
-    gripper_settle_s: float = 0.0  # wait after gripping a part before lifting it (scaled with sim time)
-    #: the devices' time factor where no in-process clock gives it: 1 for a real cell; a wire-level simulated
-    #: cell's served twin gives its simulators' (cell.sim.wire_cell.served_time_scale)
-    device_time_scale: float = 1.0
-    starved_retry_s: float = 2.0
-    camera_timeout_s: float = 2.0
-    lookahead: bool = True
-    background_feeder_actions: int = 2  # feeder motions the look-ahead may run while the robot is away
-
-    def workflow(self) -> WorkflowSettings:
-        return WorkflowSettings(
-            lot_id=self.lot_id,
-            target_parts=self.target_parts,
-            pallet_rows=self.pallet_rows,
-            pallet_cols=self.pallet_cols,
-            reject_capacity=self.reject_capacity,
-            max_flips_without_pick=self.max_flips_without_pick,
-            max_failed_picks=self.max_failed_picks,
-            max_empty_dispenses=self.max_empty_dispenses,
-        )
 
 
 def load_memory(trace: TracePort, settings: RunSettings) -> tuple[CellMemory, Counts, bool]:
@@ -206,7 +155,7 @@ class CellController:
         model_version: str | None,
         mode: UnitMode = UnitMode.PRODUCTION,
         on_progress: Callable[[CellController], None] | None = None,
-        operator=None,
+        operator: SimulatedOperator | None = None,
         resume: bool = False,
         interlocks: InterlockSettings | None = None,
         images: ImageRing | None = None,
@@ -225,7 +174,7 @@ class CellController:
         self.core = Workflow(settings.workflow(), strategy, memory, counts)
         self.machine = PackMLMachine(steps=STEPS, mode=mode, on_enter=None)
         self._log = log.bind(lot=settings.lot_id)
-        # the parts the runner composes; each is given the runner and works with its devices, core and trace
+        # the parts the runner composes; each is given the runner and uses of it what its Protocol lists
         self.commands = CommandQueue(self, self._log)
         self.alarm_book = AlarmBook(self, self._log)
         self.actions = OperatorDesk(self, self._log)
