@@ -74,106 +74,51 @@ MODULES: dict[str, Module] = {
     ),
     "modbus_io": Module("adapters/modbus_io.py", ("tests/test_modbus_io.py", "-m", "not slow")),
     "workflow": Module("cell/core/workflow.py", ("tests/test_workflow_core.py",)),
-    "trace": Module(
-        "cell/trace/db.py",
-        (
-            "tests/test_trace_report.py",
-            "tests/test_trace_plant.py",
-            "tests/test_trace_physical.py",
-            "-m",
-            "not slow",
-            "-k",
-            "not postgresql",
-        ),
-        # what decides where a washer is and which number it gets; the engine, schema, spool and field
-        # plumbing are exercised by every test of the file, their mutants mostly crash it
-        functions=(
-            "new_part",
-            "reconcile",
-            "physical_state",
-            "load_pallet",
-            "intend",
-            "settle_intent",
-            "answer_uncertain",
-            "empty_reject_bin",
-            "max_part_number",
-            "reopen_lot",
-            "_bin_add",
-            "_occupy",
-            "clear_alarm",
-            "summarize_parts",
-        ),
-    ),
-    "cell_lock": Module(
-        "cell/cell_lock.py",
-        (
-            "tests/test_cell_lock.py",
-            "tests/test_one_controller.py",
-            "-m",
-            "not slow",
-            "-k",
-            "not advisory_lock and not two_cell_runs",
-        ),
-        # the OS lock, who is named as holder, the lease a reader sees and the offline refusal; the server's
-        # advisory lock needs PostgreSQL, the heartbeat thread is timing and release/_open_lease are plumbing
-        # every test runs: left to a longer run (~8 mutants a minute on the shared machine)
-        functions=("lock_path", "_read_holder", "_busy", "_lock_file", "offline_action", "controller_lease"),
-    ),
-    "hmi_security": Module(
-        "cell/hmi/security.py",
-        (
-            "tests/test_hmi_security.py",
-            "tests/test_hmi_limits.py::test_redirects_go_to_the_hmi_s_own_pages",
-            "tests/test_packtags.py::test_same_origin_rule",
-        ),
-        # the served-cell tests (test_hmi_limits, test_packtags_servers) check the same rules over HTTP at
-        # seconds a test; these unit tests decide each rule in milliseconds
-    ),
-    "fault_judge": Module(
-        "cell/faults/matrix.py",
-        ("tests/test_fault_plan.py",),
-        # whether a row passes: the alarm it needs, twin against trace place by place and slot by slot
-        functions=("alarm_matches", "same_slots", "judge", "places_text"),
-    ),
-    "modbus_gate": Module(
-        "cell/packtags/modbus_server.py",
-        (
-            "tests/test_modbus_gate.py",
-            "tests/test_packtags_servers.py::test_modbus_write_gate_by_client_address_and_by_every_register",
-        ),
-        # who may write which registers (every register of a block) and what an accepted write acts on; the
-        # command handshake is mbpoll's test (30 s), left to a longer run
-        functions=("write_refusal", "_action"),
-    ),
-    "trace_mark": Module(
-        "cell/trace/mark.py",
-        ("tests/test_trace_mark.py", "tests/test_trace_durable.py", "-m", "not slow", "-k", "mark or behind"),
-        # which slot is read, when a trace is behind its mark, and the start check; db_mark (its three
-        # queries) and MarkFile.write are run by every test of the file, left to a longer run
-        functions=("read_mark", "behind", "check"),
-    ),
-    "interlocks": Module(
-        "cell/core/interlocks.py",
-        ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
-        # which inputs open which interlock, when a motion or a command is refused, the reaction per state
-        functions=(
-            "stale_groups",
-            "robot_values",
-            "evaluate",
-            "motion_refusal",
-            "command_refusal",
-            "respond",
-            "_alarms",
-            "motion_read_ages",
-            "trip_for_fault",
-        ),
-    ),
+    # what decides where a washer is and which number it gets (TraceDB's jobs, one file each since the split);
+    # the engine, schema, spool and field plumbing are exercised by every test of these files, their mutants
+    # mostly crash it
+    **{
+        name: Module(
+            path,
+            (
+                "tests/test_trace_report.py",
+                "tests/test_trace_plant.py",
+                "tests/test_trace_physical.py",
+                "-m",
+                "not slow",
+                "-k",
+                "not postgresql",
+            ),
+            functions=functions,
+        )
+        for name, path, functions in (
+            ("trace_parts", "cell/trace/parts.py", ("new_part", "reconcile", "max_part_number")),
+            (
+                "trace_physical",
+                "cell/trace/physical.py",
+                (
+                    "physical_state",
+                    "load_pallet",
+                    "intend",
+                    "settle_intent",
+                    "answer_uncertain",
+                    "empty_reject_bin",
+                ),
+            ),
+            ("trace_lots", "cell/trace/lots.py", ("reopen_lot",)),
+        )
+    },
     "interlock_monitor": Module(
         "cell/interlock_monitor.py",
         ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
         # the fresh read before a motion, the edges, the guard's refusal and the input tap (the supervisor's
         # reactions are the lot tests', minutes each: left to a longer run)
-        functions=("fresh", "_update", "check_motion", "read_inputs"),
+        functions=(
+            "fresh",
+            "_update",
+            "check_motion",
+            "__call__",
+        ),  # __call__: the guard's and the tap's hooks
     ),
     "qualify_gate": Module(
         "vision/orientation.py",
@@ -288,24 +233,27 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "it is answered, and answering removes the question",
         "xǁWorkflowǁanswer__mutmut_10": "the bin's uncertain part '' instead of None: only its truth is read",
     },
-    "trace": {
+    "trace_parts": {
         **{
-            f"xǁTraceDBǁnew_part__mutmut_{n}": "the taken check without `part_id == part_id`: a part id is "
+            f"xǁPartRecordsǁnew_part__mutmut_{n}": "the taken check without `part_id == part_id`: a part id is "
             "'<lot>-<digits>' split at its last '-', so an equal id has the same lot and number, which the "
             "(lot, n) clause finds"
             for n in (42, 44)
         },
-        "xǁTraceDBǁphysical_state__mutmut_7": "the pallet in place without ordering: load_pallet removes every "
-        "pallet in place before it inserts one, so at most one row has no t_removed",
-        "xǁTraceDBǁintend__mutmut_43": "detail None stored as JSON 'null' instead of NULL: both read back as None",
-        "xǁTraceDBǁempty_reject_bin__mutmut_8": "the emptied bin's count NULL instead of '0': every reader takes "
-        "`int(value or 0)`",
-        "xǁTraceDBǁempty_reject_bin__mutmut_18": "operator_action's detail defaults to None",
         **{
-            f"xǁTraceDBǁmax_part_number__mutmut_{n}": "rsplit without a limit, or with limit 2, still ends with "
-            "the text after the last '-'"
+            f"xǁPartRecordsǁmax_part_number__mutmut_{n}": "rsplit without a limit, or with limit 2, still ends "
+            "with the text after the last '-'"
             for n in (27, 32)
         },
+    },
+    "trace_physical": {
+        "xǁPhysicalRecordsǁphysical_state__mutmut_7": "the pallet in place without ordering: load_pallet removes "
+        "every pallet in place before it inserts one, so at most one row has no t_removed",
+        "xǁPhysicalRecordsǁintend__mutmut_43": "detail None stored as JSON 'null' instead of NULL: both read back "
+        "as None",
+        "xǁPhysicalRecordsǁempty_reject_bin__mutmut_8": "the emptied bin's count NULL instead of '0': every "
+        "reader takes `int(value or 0)`",
+        "xǁPhysicalRecordsǁempty_reject_bin__mutmut_18": "operator_action's detail defaults to None",
     },
     "hmi_security": {
         **{

@@ -80,7 +80,7 @@ PLANTED: tuple[Planted, ...] = (
     ),
     Planted(
         "trace-part-number-count",
-        "cell/trace/db.py",
+        "cell/trace/store.py",
         "stmt = sa.select(sa.func.coalesce(sa.func.max(col), 0) + 1)",
         "stmt = sa.select(sa.func.count() + 1)",
         ("tests/test_trace_report.py", "-k", "never_given_out_twice and sqlite"),

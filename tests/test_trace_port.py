@@ -8,7 +8,15 @@ from cell.trace.writer import TraceWriter
 
 
 def _calls(cls) -> dict[str, inspect.Signature]:
-    return {n: inspect.signature(v) for n, v in vars(cls).items() if not n.startswith("_") and callable(v)}
+    """The public calls of ``cls`` and of the classes it is composed of (TraceDB: its jobs' mixins)."""
+    found: dict[str, inspect.Signature] = {}
+    for base in reversed(cls.__mro__):
+        if base is object or base.__module__ == "typing":
+            continue
+        found |= {
+            n: inspect.signature(v) for n, v in vars(base).items() if not n.startswith("_") and callable(v)
+        }
+    return found
 
 
 def test_the_writer_implements_every_call_of_the_port_with_its_signature():

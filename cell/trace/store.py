@@ -1,0 +1,375 @@
+"""One cell's connection to the trace DB: the schema check (and the migration of an older file), transactions,
+the statements compiled once, and the row primitives every job of :class:`cell.trace.db.TraceDB` writes through
+(each scoped to this cell; each change also goes to the outbox of a spool)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Self
+
+import sqlalchemy as sa
+import structlog
+
+from cell.errors import InputError
+from cell.trace import schema as ts
+from cell.trace.engine import (
+    create_current,
+    make_engine,
+    newer_message,
+    older_message,
+    parse_target,
+    schema_state,
+    upgrade,
+)
+from cell.trace.prepared import StatementCache, typed
+from cell.trace.records import DEFAULT_CELL_ID, TraceError
+
+log = structlog.get_logger("cell.trace")
+
+
+class TraceStore:
+    """The trace of cell ``cell_id`` at ``path`` (a SQLite file, created with the current schema if absent, or a
+    ``postgresql://`` URL of a database made by ``cell db upgrade``). Without ``cell_id``: the one cell the DB
+    holds (``cell`` for an empty one); a DB of several cells must be given one.
+
+    ``readonly=True`` opens an existing DB for reports without taking write locks. An older SQLite file is
+    migrated in place when opened for writing (it is the cell's own); a shared server is migrated only by
+    ``cell db upgrade``.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        readonly: bool = False,
+        clock: Callable[[], float] = time.time,
+        synchronous: str = "FULL",
+        cell_id: str | None = None,
+        spool: bool = False,
+    ) -> None:
+        self.target = parse_target(path)
+        self.path = self.target.path if self.target.path is not None else str(self.target)
+        self.cell_id = cell_id or DEFAULT_CELL_ID
+        self._clock = clock
+        self._depth = 0
+        self.readonly = readonly
+        self._spool = spool
+        self._seq = 0  # the spool's last sequence number, read once its tables exist
+        if readonly and not self.target.is_server and not self.target.path.is_file():
+            raise InputError(str(self.path), "no such trace DB")
+        self._engine = make_engine(self.target, readonly=readonly, synchronous=synchronous)
+        self._stmts = StatementCache(self._engine.dialect)
+        # (recipe name, digest, model version) of each lot a part was recorded for: a lot's recipe never changes,
+        # so a part's record reads its lot once per lot, not once per part (forgotten on a rollback)
+        self._lot_defaults: dict[str, tuple[str, str, str | None]] = {}
+        self._synchronous = synchronous
+        try:
+            self._conn = self._engine.connect()
+            self._check_schema()
+        except sa.exc.OperationalError as exc:
+            self._engine.dispose()
+            reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
+            raise InputError(str(self.path), f"trace DB not reachable ({reason})") from None
+        except sa.exc.DatabaseError as exc:
+            self._engine.dispose()
+            raise InputError(str(self.path), f"not a usable trace DB ({exc.orig})") from None
+        except BaseException:
+            self._engine.dispose()
+            raise
+        if cell_id is None:
+            self.cell_id = self._only_cell()
+        self._seq = self._spool_seq() if spool else 0
+        self._log = log.bind(db=str(self.path), cell=self.cell_id)
+
+    def _only_cell(self) -> str:
+        """The cell of a DB opened without a cell id: the one cell whose trace it holds (a cell's own file)."""
+        q = sa.union(*(sa.select(t.c.cell_id).distinct() for t in (ts.lots, ts.pallets, ts.cell_state)))
+        with self._read():
+            cells = sorted(r[0] for r in self._conn.execute(q))
+        if len(cells) > 1:
+            self.close()
+            raise InputError(str(self.path), f"holds the traces of cells {', '.join(cells)}: name the cell")
+        return cells[0] if cells else DEFAULT_CELL_ID
+
+    def _check_schema(self) -> None:
+        with self._begin(write=False):
+            state, version = schema_state(self._conn)
+        if state == "current":
+            return
+        if state == "empty" and not self.readonly:
+            with self.transaction():
+                create_current(self._conn, self._clock())
+        elif state in ("empty", "foreign"):
+            raise InputError(str(self.path), "not a trace DB (no meta table)")
+        elif state == "newer":
+            raise InputError(str(self.path), newer_message(version, None))
+        elif self.readonly or self.target.is_server:
+            raise InputError(str(self.path), older_message(version, self.target))
+        else:
+            with self.transaction():
+                upgrade(self._conn, cell_id=self.cell_id)
+        if self._spool and not self.readonly:
+            with self.transaction():
+                ts.spool_metadata.create_all(self._conn)
+
+    @contextlib.contextmanager
+    def _begin(self, *, write: bool) -> Iterator[None]:
+        if self._depth:
+            self._depth += 1
+            try:
+                yield
+            finally:
+                self._depth -= 1
+            return
+        self._conn.info["immediate"] = write and not self.readonly
+        tx = self._conn.begin()
+        seq = self._seq
+        self._depth = 1
+        try:
+            yield
+            if self._spool and self._seq != seq:
+                self._upsert_spool_state("last_seq", str(self._seq))
+        except BaseException:
+            self._depth = 0
+            self._seq = seq
+            self._lot_defaults.clear()
+            tx.rollback()
+            raise
+        self._depth = 0
+        tx.commit()
+
+    def set_synchronous(self, level: str) -> None:
+        """The durability of this connection's next commits (SQLite's ``PRAGMA synchronous``; ``FULL`` syncs the
+        WAL at each commit). A server keeps its own; inside a transaction SQLite ignores it, so it is refused."""
+        if self.dialect != "sqlite" or level == self._synchronous or self.readonly:
+            return
+        if self._depth:
+            raise TraceError("synchronous can change only between transactions")
+        if level not in ("FULL", "NORMAL"):
+            raise ValueError(f"synchronous = {level!r}: must be FULL or NORMAL")
+        self._conn.connection.dbapi_connection.execute(f"PRAGMA synchronous={level}")
+        self._synchronous = level
+
+    def transaction(self) -> contextlib.AbstractContextManager[None]:
+        """Group writes into one commit; nested blocks join the outer one."""
+        return self._begin(write=True)
+
+    def _read(self) -> contextlib.AbstractContextManager[None]:
+        return self._begin(write=False)
+
+    def close(self) -> None:
+        self._conn.close()
+        self._engine.dispose()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def schema_version(self) -> int:
+        with self._read():
+            return int(self._scalar(sa.select(ts.meta.c.value).where(ts.meta.c.key == "schema_version")))
+
+    @property
+    def dialect(self) -> str:
+        return self._engine.dialect.name
+
+    @contextlib.contextmanager
+    def reading(self) -> Iterator[sa.Connection]:
+        """One read transaction over the whole DB (every cell's rows), for reports and exports."""
+        with self._read():
+            yield self._conn
+
+    @contextlib.contextmanager
+    def writing(self) -> Iterator[sa.Connection]:
+        """One write transaction on the connection, for tables another module keeps in this DB (the recipe
+        releases of :mod:`cell.recipe_release`); not spooled."""
+        with self.transaction():
+            yield self._conn
+
+    def _where(self, table: sa.Table, key: Mapping[str, Any]) -> sa.ColumnElement[bool]:
+        return sa.and_(table.c.cell_id == self.cell_id, *(table.c[k] == v for k, v in key.items()))
+
+    def _select(self, table: sa.Table, *conds: Any, order_by: Sequence[Any] = ()) -> list[sa.RowMapping]:
+        stmt = sa.select(table).where(table.c.cell_id == self.cell_id, *conds).order_by(*order_by)
+        with self._read():
+            return list(self._conn.execute(stmt).mappings())
+
+    def _first(self, table: sa.Table, *conds: Any, order_by: Sequence[Any] = ()) -> sa.RowMapping | None:
+        stmt = sa.select(table).where(table.c.cell_id == self.cell_id, *conds).order_by(*order_by).limit(1)
+        with self._read():
+            return self._conn.execute(stmt).mappings().first()
+
+    def _scalar(self, stmt: sa.Executable) -> Any:
+        with self._read():
+            return self._conn.execute(stmt).scalar()
+
+    def _next_id(self, table: sa.Table, column: str = "id", *conds: Any) -> int:
+        col = table.c[column]
+        stmt = sa.select(sa.func.coalesce(sa.func.max(col), 0) + 1).where(
+            table.c.cell_id == self.cell_id, *conds
+        )
+        return int(self._scalar(stmt))
+
+    def _cursor(self, key: Any, build: Callable[[], sa.Executable] | None, values: Mapping[str, Any]):
+        if not self._depth:
+            raise TraceError(
+                "a trace statement outside a transaction"
+            )  # a program error: every call opens one
+        return self._stmts.get(key, build).run(self._conn, values)
+
+    def _execute(self, key: Any, build: Callable[[], sa.Executable] | None, /, **values: Any) -> int:
+        """Run a compiled statement; its row count."""
+        cur = self._cursor(key, build, values)
+        n = cur.rowcount
+        cur.close()
+        return n
+
+    def prepared_rows(
+        self, key: Any, build: Callable[[], sa.Executable] | None = None, /, **values: Any
+    ) -> list:
+        """The rows (tuples) of a read compiled once for this DB (``build()`` makes it the first time; without
+        it ``key`` is the statement), inside a read transaction."""
+        with self._read():
+            cur = self._cursor(key, build, values)
+            rows = cur.fetchall()
+            cur.close()
+        return rows
+
+    def _record(self, op: str, table: sa.Table, **change: Any) -> None:
+        if self._spool:
+            self._seq += 1
+            payload = json.dumps({"op": op, "table": table.name, **change}, separators=(",", ":"))
+            self._execute(_OUTBOX_INSERT, None, seq=self._seq, change=payload)
+
+    def _insert(self, table: sa.Table, **row: Any) -> None:
+        row["cell_id"] = self.cell_id
+        cols = tuple(row)
+        self._execute(("insert", table.name, cols), lambda: _insert_stmt(table, cols), **row)
+        self._record("insert", table, row=row)
+
+    def _insert_new(self, table: sa.Table, **row: Any) -> bool:
+        """Insert ``row`` unless its key (or another unique constraint) is taken: False then, and nothing
+        written. The database says so in the one statement: no SELECT before."""
+        row["cell_id"] = self.cell_id
+        cols = tuple(row)
+        key = ("insert_new", table.name, cols)
+        if not self._execute(key, lambda: _insert_stmt(table, cols, self.dialect), **row):
+            return False
+        self._record("insert", table, row=row)
+        return True
+
+    def _insert_id(self, table: sa.Table, id_col: str = "id", **row: Any) -> int:
+        """Insert ``row`` with the next id of this cell in ``id_col``, given out by the database within the
+        statement (``max + 1`` of the cell's ids: a cell's spool and the server agree on them). Returns it."""
+        row["cell_id"] = self.cell_id
+        cols = tuple(row)
+        cur = self._cursor(
+            ("insert_id", table.name, id_col, cols), lambda: _insert_id_stmt(table, id_col, cols), row
+        )
+        new_id = int(cur.fetchone()[0])
+        cur.close()
+        row[id_col] = new_id
+        self._record("insert", table, row=row)
+        return new_id
+
+    def _update(self, table: sa.Table, key: Mapping[str, Any], **values: Any) -> int:
+        names, cols = tuple(key), tuple(values)
+        params = {"k_cell_id": self.cell_id}
+        params.update({"k_" + k: v for k, v in key.items()})
+        params.update({"v_" + c: v for c, v in values.items()})
+        n = self._execute(
+            ("update", table.name, names, cols), lambda: _update_stmt(table, names, cols), **params
+        )
+        if n:
+            self._record("update", table, key={"cell_id": self.cell_id, **key}, values=values)
+        return n
+
+    def _delete(self, table: sa.Table, key: Mapping[str, Any]) -> None:
+        if self._conn.execute(table.delete().where(self._where(table, key))).rowcount:
+            self._record("delete", table, key={"cell_id": self.cell_id, **key})
+
+    def _spool_seq(self) -> int:
+        with self._read():
+            value = self._conn.execute(
+                sa.select(ts.spool_state.c.value).where(ts.spool_state.c.key == "last_seq")
+            ).scalar()
+        return int(value or 0)
+
+    def _upsert_spool_state(self, key: str, value: str) -> None:
+        self._execute(_SPOOL_STATE_UPSERT, None, key=key, value=value)
+
+    def _state(self, key: str) -> str | None:
+        with self._read():
+            cur = self._cursor(_STATE, None, {"cell_id": self.cell_id, "key": key})
+            row = cur.fetchone()
+            cur.close()
+        return row[0] if row else None
+
+    def _set_state(self, key: str, value: str | None) -> None:
+        if not self._update(ts.cell_state, {"key": key}, value=value):
+            self._insert(ts.cell_state, key=key, value=value)
+
+
+def sqlite_insert(table: sa.Table):
+    from sqlalchemy.dialects.sqlite import insert
+
+    return insert(table)
+
+
+def _insert_stmt(table: sa.Table, cols: Sequence[str], skip_taken_on: str | None = None) -> sa.Insert:
+    """``INSERT`` of ``cols``; with a dialect name, one that skips a row whose key is taken (ON CONFLICT DO
+    NOTHING, the same words in SQLite and PostgreSQL)."""
+    values = {c: typed(table.c[c]) for c in cols}
+    if skip_taken_on is None:
+        return table.insert().values(values)
+    if skip_taken_on == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert
+    else:
+        from sqlalchemy.dialects.sqlite import insert
+    return insert(table).values(values).on_conflict_do_nothing()
+
+
+def _next_of_cell(table: sa.Table, id_col: str) -> sa.ScalarSelect:
+    col = table.c[id_col]
+    return (
+        sa.select(sa.func.coalesce(sa.func.max(col), 0) + 1)
+        .where(table.c.cell_id == typed(table.c.cell_id))
+        .scalar_subquery()
+    )
+
+
+def _insert_id_stmt(table: sa.Table, id_col: str, cols: Sequence[str]) -> sa.Insert:
+    values = {c: typed(table.c[c]) for c in cols}
+    values[id_col] = _next_of_cell(table, id_col)
+    return table.insert().values(values).returning(table.c[id_col])
+
+
+def _update_stmt(table: sa.Table, key: Sequence[str], cols: Sequence[str]) -> sa.Update:
+    where = [table.c.cell_id == sa.bindparam("k_cell_id", type_=table.c.cell_id.type)]
+    where += [table.c[k] == sa.bindparam("k_" + k, type_=table.c[k].type) for k in key]
+    return (
+        table.update().where(*where).values({c: sa.bindparam("v_" + c, type_=table.c[c].type) for c in cols})
+    )
+
+
+_STATE = sa.select(ts.cell_state.c.value).where(
+    ts.cell_state.c.cell_id == typed(ts.cell_state.c.cell_id),
+    ts.cell_state.c.key == typed(ts.cell_state.c.key),
+)
+
+
+_OUTBOX_INSERT = ts.outbox.insert().values(seq=typed(ts.outbox.c.seq), change=typed(ts.outbox.c.change))
+
+
+_SPOOL_STATE_UPSERT = (
+    sqlite_insert(ts.spool_state)
+    .values(key=typed(ts.spool_state.c.key), value=typed(ts.spool_state.c.value))
+    .on_conflict_do_update(index_elements=["key"], set_={"value": sa.literal_column("excluded.value")})
+)
