@@ -29,6 +29,18 @@ def _client_certificate(tmp_path: Path) -> tuple[Path, Path]:
     return client_certificate(tmp_path, "node-opcua-check")
 
 
+def start_node_client(script: str, cert: Path, key: Path) -> subprocess.Popen:
+    """A node-opcua script of tests/opcua_client, started before the cell: node loads node-opcua while the cell
+    starts, then reads the endpoint from the first line of its stdin."""
+    return subprocess.Popen(
+        ["node", str(CLIENT / script), str(cert), str(key)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
 def _earlier_lot(db: Path) -> None:
     """A finished lot already in the trace DB: 3 parts done (1 rejected) and 1 lost."""
     trace = TraceDB(db, cell_id="sim")
@@ -48,14 +60,7 @@ def test_node_opcua_finds_the_packml_unit_reads_it_and_commands_it_by_methods(tm
     _earlier_lot(tmp_path / "cell.db")
     cert, key = _client_certificate(tmp_path)
     sections = {"opcua": {"certificate_dir": str(tmp_path / "pki")}}
-    # started first: node loads node-opcua while the cell starts, then reads the endpoint from stdin
-    node = subprocess.Popen(
-        ["node", str(CLIENT / "check_cell.js"), str(cert), str(key)],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    node = start_node_client("check_cell.js", cert, key)
     try:
         with served_cell(tmp_path, Listen(opcua="127.0.0.1:0"), sections=sections) as cell:
             cell.wait_for(lambda: cell.controller.stats.parts_done >= 2, what="2 parts")
@@ -247,3 +252,31 @@ def test_alarm_history_dates_raise_acknowledge_and_clear():
     h.observe([tag(8, "ESTOP")], 120.0)
     h.observe([tag(9, "ESTOP")], 130.0)
     assert [a.alarm_id for a in h.recent] == [9, 8]  # newest first, the oldest dropped beyond the size
+
+
+def test_a_server_stop_that_never_ends_is_cut_short_and_its_connections_aborted(monkeypatch):
+    """asyncua's stop waits until every client connection is gone; a client that connects while it closes
+    (a reconnecting one) would keep the cell from stopping. The stop is bounded and aborts what is left."""
+    import asyncio
+
+    import cell.packtags.opcua_server as ops
+    from cell.auth import Users
+
+    aborted = []
+
+    class _Transport:
+        def abort(self) -> None:
+            aborted.append(self)
+
+    opc = ops.PackTagsOpcUa(None, Users([]), "127.0.0.1", 0)
+
+    async def never_ends() -> None:
+        await asyncio.Event().wait()
+
+    monkeypatch.setattr(opc.server, "stop", never_ends)
+    monkeypatch.setattr(opc.server, "bserver", type("B", (), {"iserver": type("I", (), {})()})())
+    opc.server.bserver.iserver.asyncio_transports = [_Transport(), _Transport()]
+    monkeypatch.setattr(ops, "STOP_TIMEOUT_S", 0.2)
+    t0 = time.monotonic()
+    asyncio.run(opc.stop())
+    assert time.monotonic() - t0 < 2.0 and len(aborted) == 2

@@ -15,11 +15,15 @@ optional nodes of the types the cell fills in):
 * ``Admin``: the counts as ``PackMLCountDataType[]`` (``Count`` this lot, ``AccCount`` every lot of the trace
   DB), ``Alarm[]``, ``Warning[]``, ``AlarmHistory[]``, ``StopReason`` with their extents, the state and mode
   times ([mode, state] arrays, s), ``AccTimeSinceReset``, ``MachDesignSpeed``.
-* Methods ``SetUnitMode``, ``SetMachSpeed``, ``SetParameter``, ``SetProduct``.
+* Methods ``SetUnitMode``, ``SetMachSpeed``, ``SetParameter``, ``SetProduct``; the last two (and Start's own
+  ``Parameter[]``) stage a production order that the caller's next Start queues (``cell.packtags.plc_orders``;
+  a refused order answers ``BadInvalidArgument``, the reason in ``Command.CommandResult``).
 * ``Command`` (this cell's namespace, not OPC 30050): the ISA-TR88 handshake for PLCs that use it. Write
   ``CntrlCmd`` (``cell packml table``) then ``CmdChangeRequest = true`` (or both in one Write); the server
   queues the command, writes ``CommandResult`` and resets ``CmdChangeRequest``. ``UnitMode`` +
-  ``UnitModeChangeRequest`` change the mode alike. ``Lot`` holds the lot id and the recipe name.
+  ``UnitModeChangeRequest`` change the mode alike; ``Product`` / ``Parameter`` (TR88 ``Command.Product[]`` /
+  ``Command.Parameter[]``) stage a production order as the methods do, and a Start takes and empties them.
+  ``Lot`` holds the lot id and the recipe name.
 
 Every command, method or handshake, goes through the hub to the runner's one queue (the same state table and
 interlocks decide as for every source); a method the state table refuses answers ``BadInvalidState``.
@@ -33,7 +37,6 @@ only the ``Command`` nodes are writable at all.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import contextvars
 import datetime as dt
 import functools
@@ -52,11 +55,14 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from cell.auth import LoginThrottle, Users, clip
 from cell.core.packml import MODE_STATES, TRANSITIONS, Command, State, UnitMode, settles_in
+from cell.packtags import plc_orders
 from cell.ports.alarm_history import HISTORY_SIZE
 from cell.ports.hub import Hub, cancel_tasks
 from cell.ports.snapshot import AlarmTag, PackTags
 
 log = structlog.get_logger("cell.opcua")
+#: how long the server's own stop may take before the connections still open are aborted
+STOP_TIMEOUT_S = 5.0
 NAMESPACE = "urn:washer-cell:packml"  # the instance's NodeIds; the types' browse names are PACKML_NS
 PACKML_NS = "http://opcfoundation.org/UA/PackML/"
 NODESET = Path(__file__).with_name("nodesets") / "Opc.Ua.PackML.NodeSet2.xml"
@@ -303,8 +309,18 @@ class PackTagsOpcUa:
     async def stop(self) -> None:
         await cancel_tasks(self._task, self._pending)
         self._task = None
-        with contextlib.suppress(Exception):
-            await self.server.stop()
+        try:
+            await asyncio.wait_for(self.server.stop(), STOP_TIMEOUT_S)
+        except TimeoutError:
+            # asyncua closes its clients' transports, then waits in asyncio's Server.wait_closed() until every
+            # connection is gone: a client that connected meanwhile (a reconnecting one) keeps it waiting
+            bserver = self.server.bserver
+            left = list(bserver.iserver.asyncio_transports) if bserver is not None else []
+            for transport in left:
+                transport.abort()
+            log.warning("opcua.stop_timeout", after_s=STOP_TIMEOUT_S, connections_aborted=len(left))
+        except Exception as exc:  # noqa: BLE001 - the cell stops whatever its OPC UA server does
+            log.warning("opcua.stop_failed", error=str(exc))
 
     async def _certificate(self) -> tuple[Path, Path]:
         from asyncua.crypto.cert_gen import setup_self_signed_certificate
@@ -421,6 +437,7 @@ class PackTagsOpcUa:
     async def _own_nodes(self, unit: Node) -> None:
         """The TR88 handshake and the lot, in this cell's namespace."""
         V = ua.VariantType
+        structures = self.server.get_node(ua.ObjectIds.Structure)
         command = await unit.add_object(
             ua.NodeId(f"{UNIT}.Command", self._ns), ua.QualifiedName("Command", self._ns)
         )
@@ -439,6 +456,22 @@ class PackTagsOpcUa:
             )
             if writable:
                 await node.set_writable()
+        for name, type_name in (
+            ("Product", "PackMLProductDataType"),
+            ("Parameter", "PackMLDescriptorDataType"),
+        ):
+            # TR88 Command.Product[] / Command.Parameter[]: a production order's fields (cell.packtags.plc_orders)
+            data_type = await structures.get_child(f"{self._pml}:{type_name}")
+            node = await command.add_variable(
+                ua.NodeId(f"{UNIT}.Command.{name}", self._ns),
+                ua.QualifiedName(name, self._ns),
+                ua.Variant([], V.ExtensionObject),
+                datatype=data_type.nodeid,
+            )
+            await node.write_attribute(
+                ua.AttributeIds.ValueRank, ua.DataValue(ua.Variant(ua.ValueRank.OneDimension, V.Int32))
+            )
+            await node.set_writable()
         lot = await unit.add_object(ua.NodeId(f"{UNIT}.Lot", self._ns), ua.QualifiedName("Lot", self._ns))
         for name in ("LotID", "Recipe"):
             await lot.add_variable(
@@ -527,9 +560,13 @@ class PackTagsOpcUa:
             "Status.EquipmentBlocked": (t.blocked, V.Boolean),
             "Status.EquipmentStarved": (t.starved, V.Boolean),
             "Status.Parameter": (params, EO),
-            # recipes have names, not numbers: ProductID 0, the recipe's name in Lot.Recipe
+            # the recipe's number of plc_orders.products (0: none), its name in Lot.Recipe
             "Status.Product": (
-                [ua.PackMLProductDataType(ProductID=0, ProcessVariables=params, Ingredients=[])],
+                [
+                    ua.PackMLProductDataType(
+                        ProductID=self._product_id(t.recipe), ProcessVariables=params, Ingredients=[]
+                    )
+                ],
                 EO,
             ),
             "Status.RemoteParameter": ([], EO),
@@ -576,31 +613,52 @@ class PackTagsOpcUa:
         for key, (value, vtype) in values.items():
             await self._write(key, value, vtype)
 
+    def _product_id(self, recipe: str) -> int:
+        return self.hub.plc_orders.product_id(recipe) if self.hub.plc_orders is not None else 0
+
     # ------------------------------------------------------------------ methods in
     @staticmethod
     def _source() -> str:
         return f"opcua:{_caller.get() or 'unknown'}"
 
-    async def _queue(self, what: Command | UnitMode, source: str) -> str:
-        reason = await self.hub.command(what, source)
-        result = f"refused: {reason}" if reason else f"{what.label}: done"
+    async def _queue(self, what: Command | UnitMode, source: str) -> tuple[str, ua.StatusCode | None]:
+        """Perform ``what`` for ``source``: (CommandResult text, None or the Bad StatusCode of a refusal). A Start
+        after SetProduct / SetParameter queues the staged order instead (cell.packtags.plc_orders)."""
+        outcome = self.hub.start_order(source) if what is Command.START else None
+        if outcome is not None:
+            for key in ("Product", "Parameter"):  # taken, whatever came of them
+                self._last.pop(f"Command.{key}", None)
+                await self._write(f"Command.{key}", [], ua.VariantType.ExtensionObject)
+            result = f"Start: {outcome.text}"
+            bad = None if outcome.order is not None else ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+        else:
+            reason = await self.hub.command(what, source)
+            result = f"refused: {reason}" if reason else f"{what.label}: done"
+            bad = ua.StatusCode(ua.StatusCodes.BadInvalidState) if reason else None
         await self._write("Command.CommandResult", result, ua.VariantType.String)
-        return result
+        return result, bad
 
-    async def _command_method(self, cmd: Command, parent: ua.NodeId) -> ua.StatusCode | list:
+    async def _command_method(
+        self, cmd: Command, parent: ua.NodeId, *args: ua.Variant
+    ) -> ua.StatusCode | list:
         source = self._source()
-        result = await self._queue(cmd, source)
+        if cmd is Command.START and args and args[0].Value:  # Start(Parameter[]), OPC 30050 6.7.10
+            staged = self._order_parameters(args[0].Value)
+            if staged is None:
+                return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+            self.hub.stage_order(staged, source)
+        result, bad = await self._queue(cmd, source)
         log.info("opcua.method", command=cmd.label, source=source, result=result)
-        return ua.StatusCode(ua.StatusCodes.BadInvalidState) if result.startswith("refused") else []
+        return bad if bad is not None else []
 
     async def _set_unit_mode(self, parent, requested: ua.Variant) -> ua.StatusCode | list:
         try:
             mode = UnitMode(int(requested.Value))
         except (TypeError, ValueError):
             return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
-        result = await self._queue(mode, self._source())
+        result, bad = await self._queue(mode, self._source())
         log.info("opcua.method", command="SetUnitMode", mode=mode.label, source=self._source(), result=result)
-        return ua.StatusCode(ua.StatusCodes.BadInvalidState) if result.startswith("refused") else []
+        return bad if bad is not None else []
 
     async def _set_mach_speed(self, parent, requested: ua.Variant) -> ua.StatusCode | list:
         ppm = float(requested.Value)
@@ -609,20 +667,41 @@ class PackTagsOpcUa:
         self.hub.set_mach_speed(ppm, self._source())
         return []
 
+    @staticmethod
+    def _order_parameters(descriptors) -> dict[str, float] | None:
+        """The order fields of PackMLDescriptorDataType[] by their IDs (:data:`plc_orders.ORDER_TAGS`), or None
+        when one ID is not an order parameter (then nothing is taken)."""
+        if not isinstance(descriptors, list) or any(
+            getattr(p, "ID", None) not in plc_orders.BY_PARAMETER_ID or not isinstance(p.Value, float | int)
+            for p in descriptors
+        ):
+            return None
+        return {plc_orders.BY_PARAMETER_ID[p.ID].field: float(p.Value) for p in descriptors}
+
     async def _set_parameter(self, parent, parameters: ua.Variant) -> ua.StatusCode | list:
-        known = {p.ID: p.Name for p in self._descriptors(self.hub.snapshot())}
-        given = parameters.Value or []
-        if any(p.ID not in known for p in given):
-            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)  # nothing is taken if one is unknown
-        for p in given:
-            self.hub.set_parameter(known[p.ID], f"{p.Value:g}", self._source())
+        staged = self._order_parameters(parameters.Value or [])
+        if staged is None:
+            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+        self.hub.stage_order(staged, self._source())
         return []
 
+    @classmethod
+    def _product_fields(cls, products) -> dict[str, float] | None:
+        """The order fields of a PackMLProductDataType[] of one product (the cell makes one at a time): its
+        ProductID and the order parameters among its ProcessVariables; None when it is not that."""
+        if not isinstance(products, list) or len(products) != 1:
+            return None
+        product_id = getattr(products[0], "ProductID", None)
+        staged = cls._order_parameters(getattr(products[0], "ProcessVariables", None) or [])
+        if not isinstance(product_id, int) or staged is None:
+            return None
+        return {"recipe": float(product_id), **staged}
+
     async def _set_product(self, parent, products: ua.Variant) -> ua.StatusCode | list:
-        given = products.Value or []
-        if len(given) != 1:
-            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)  # the cell makes one product at a time
-        self.hub.set_parameter("ProductID", str(given[0].ProductID), self._source())
+        staged = self._product_fields(products.Value or [])
+        if staged is None:
+            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+        self.hub.stage_order(staged, self._source())
         return []
 
     # ------------------------------------------------------------------ the TR88 handshake
@@ -640,6 +719,16 @@ class PackTagsOpcUa:
         ]
         if "MachSpeed" in written:
             self.hub.set_mach_speed(await self.node("Command.MachSpeed").read_value(), source)
+        for key, fields in (("Product", self._product_fields), ("Parameter", self._order_parameters)):
+            if key in written:  # the TR88 tags of an order, staged for the next Start
+                value = await self.node(f"Command.{key}").read_value()
+                staged = fields(value) if value else {}
+                if staged is None:
+                    why = "one PackMLProductDataType" if key == "Product" else "PackMLDescriptorDataType[]"
+                    refusal = f"refused: Command.{key} is not {why} of order parameters (cell packtags map)"
+                    await self._write("Command.CommandResult", refusal, ua.VariantType.String)
+                elif staged:
+                    self.hub.stage_order(staged, source)
         for key in ("CmdChangeRequest", "UnitModeChangeRequest"):
             if key in written and await self.node(f"Command.{key}").read_value():
                 task = asyncio.create_task(self._change_request(key, source))
@@ -659,7 +748,7 @@ class PackTagsOpcUa:
             result = f"refused: {raw} is no {'CntrlCmd' if kind is Command else 'UnitMode'}"
             await self._write("Command.CommandResult", result, ua.VariantType.String)
         else:
-            result = await self._queue(what, source)
+            result, _ = await self._queue(what, source)
         log.info("opcua.command", request=key, value=raw, source=source, result=result)
         # handshake: the request has been taken (written directly: a client wrote it, the cache does not know)
         self._last.pop(f"Command.{key}", None)
