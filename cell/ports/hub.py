@@ -16,14 +16,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping
+from typing import TYPE_CHECKING, Protocol
 
 import structlog
 
 from cell.core.packml import Command, CommandRefused, UnitMode
-from cell.packtags.plc_orders import OrderOutcome, PlcOrders
 from cell.ports.alarm_history import AlarmHistory
 from cell.ports.snapshot import PackTags, active_alarms, snapshot
+
+if TYPE_CHECKING:
+    from cell.packtags.plc_orders import OrderOutcome
 
 log = structlog.get_logger("cell.packtags")
 
@@ -39,6 +42,19 @@ async def cancel_tasks(follower: asyncio.Task | None, pending: set[asyncio.Task]
         t.cancel()
 
 
+class PlcOrderDesk(Protocol):
+    """What the hub and the PLC's servers ask of a served cell's way from the PLC to its order desk
+    (:class:`cell.packtags.plc_orders.PlcOrders`: the hub is below the PLC's servers, so it names no more)."""
+
+    def stage(self, source: str, values: Mapping[str, float]) -> None: ...
+
+    def has_staged(self, source: str) -> bool: ...
+
+    def start(self, source: str) -> OrderOutcome: ...
+
+    def product_id(self, recipe: str) -> int: ...
+
+
 class Hub:
     def __init__(self, controller, *, ideal_cycle_s: float | None = None) -> None:
         self.controller = controller
@@ -49,7 +65,7 @@ class Hub:
         self.apply_speed: Callable[[float, str], str | None] | None = None
         self.mach_speed_refusal: str | None = None
         # a served cell's way from the PLC to its order desk (cell.service); None: Start is only Start
-        self.plc_orders: PlcOrders | None = None
+        self.plc_orders: PlcOrderDesk | None = None
         self._changed = asyncio.Event()
         # callables told of every change (in the runner's loop), e.g. the HMI's bridge
         self.listeners: list[Callable[[], None]] = []
