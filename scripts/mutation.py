@@ -103,22 +103,86 @@ MODULES: dict[str, Module] = {
                     "settle_intent",
                     "answer_uncertain",
                     "empty_reject_bin",
+                    "_bin_add",
+                    "_occupy",
                 ),
             ),
             ("trace_lots", "cell/trace/lots.py", ("reopen_lot",)),
+            ("trace_events", "cell/trace/events.py", ("clear_alarm",)),
+            ("trace_records", "cell/trace/records.py", ("summarize_parts",)),
         )
     },
+    "cell_lock": Module(
+        "cell/cell_lock.py",
+        (
+            "tests/test_cell_lock.py",
+            "tests/test_one_controller.py",
+            "-m",
+            "not slow",
+            "-k",
+            "not advisory_lock and not two_cell_runs",
+        ),
+        # the OS lock, who is named as holder, the lease a reader sees and the offline refusal; the server's
+        # advisory lock needs PostgreSQL, the heartbeat thread is timing and release/_open_lease are plumbing
+        # every test runs: left to a longer run (~8 mutants a minute on the shared machine)
+        functions=("lock_path", "_read_holder", "_busy", "_lock_file", "offline_action", "controller_lease"),
+    ),
+    "hmi_security": Module(
+        "cell/hmi/security.py",
+        (
+            "tests/test_hmi_security.py",
+            "tests/test_hmi_limits.py::test_redirects_go_to_the_hmi_s_own_pages",
+            "tests/test_packtags.py::test_same_origin_rule",
+        ),
+        # the served-cell tests (test_hmi_limits, test_packtags_servers) check the same rules over HTTP at
+        # seconds a test; these unit tests decide each rule in milliseconds
+    ),
+    "fault_judge": Module(
+        "cell/faults/matrix.py",
+        ("tests/test_fault_plan.py",),
+        # whether a row passes: the alarm it needs, twin against trace place by place and slot by slot
+        functions=("alarm_matches", "same_slots", "judge", "places_text"),
+    ),
+    "modbus_gate": Module(
+        "cell/packtags/modbus_server.py",
+        (
+            "tests/test_modbus_gate.py",
+            "tests/test_packtags_servers.py::test_modbus_write_gate_by_client_address_and_by_every_register",
+        ),
+        # who may write which registers (every register of a block) and what an accepted write acts on; the
+        # command handshake is mbpoll's test (30 s), left to a longer run
+        functions=("write_refusal", "_action"),
+    ),
+    "trace_mark": Module(
+        "cell/trace/mark.py",
+        ("tests/test_trace_mark.py", "tests/test_trace_durable.py", "-m", "not slow", "-k", "mark or behind"),
+        # which slot is read, when a trace is behind its mark, and the start check; db_mark (its three
+        # queries) and MarkFile.write are run by every test of the file, left to a longer run
+        functions=("read_mark", "behind", "check"),
+    ),
+    "interlocks": Module(
+        "cell/core/interlocks.py",
+        ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
+        # which inputs open which interlock, when a motion or a command is refused, the reaction per state
+        functions=(
+            "stale_groups",
+            "robot_values",
+            "evaluate",
+            "motion_refusal",
+            "command_refusal",
+            "respond",
+            "_alarms",
+            "motion_read_ages",
+            "trip_for_fault",
+        ),
+    ),
     "interlock_monitor": Module(
         "cell/interlock_monitor.py",
         ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
         # the fresh read before a motion, the edges, the guard's refusal and the input tap (the supervisor's
         # reactions are the lot tests', minutes each: left to a longer run)
-        functions=(
-            "fresh",
-            "_update",
-            "check_motion",
-            "__call__",
-        ),  # __call__: the guard's and the tap's hooks
+        # __call__: the guard's and the tap's hooks (cell.device_calls sends every device command through them)
+        functions=("fresh", "_update", "check_motion", "__call__"),
     ),
     "qualify_gate": Module(
         "vision/orientation.py",
