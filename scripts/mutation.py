@@ -178,7 +178,14 @@ MODULES: dict[str, Module] = {
     ),
     "interlock_monitor": Module(
         "cell/interlock_monitor.py",
-        ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
+        (
+            "tests/test_interlocks.py",
+            "tests/test_runner_devices.py",
+            "-m",
+            "not slow",
+            "-k",
+            "not mid_lot and not lot_does_not_start",
+        ),
         # the fresh read before a motion, the edges, the guard's refusal and the input tap (the supervisor's
         # reactions are the lot tests', minutes each: left to a longer run)
         # __call__: the guard's and the tap's hooks (cell.device_calls sends every device command through them)
@@ -340,6 +347,18 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "x_robot_values__mutmut_5": "getattr default None instead of False for 'known': bool() of either is False",
     },
     "interlock_monitor": {
+        **{
+            f"xǁ{hook}ǁ__call____mutmut_3": "the hook drops the keyword arguments of a command that has none: "
+            + why
+            for hook, why in (
+                ("InputTap", "cell.device_calls.IOCalls passes every I/O command's arguments by position"),
+                (
+                    "MotionGuard",
+                    "the robot's and the feeder's commands that are no motion (connect, set_speed, pose, "
+                    "state, close, halt) take no keyword argument",
+                ),
+            )
+        },
         **{
             f"xǁInterlockMonitorǁcheck_motion__mutmut_{n}": "the refusal's detail when no interlock is open: "
             "after fresh() every input the table reads has a value (the groups come from the table), so a "

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+from types import SimpleNamespace
 
 import pytest
 
@@ -23,7 +24,7 @@ from adapters.protocols import (
 from cell.core.interlocks import MOTION_METHODS, InterlockOpen
 from cell.core.workflow import Counts
 from cell.device_calls import CameraCalls, FeederCalls, IOCalls, RobotCalls
-from cell.interlock_monitor import feeder_guard, robot_guard
+from cell.interlock_monitor import feeder_guard, input_tap, robot_guard
 from cell.runner.devices import MOTIONS, Devices, timed
 
 PAUSE_S = 0.02
@@ -172,3 +173,71 @@ def test_the_guard_refuses_a_motion_before_the_timed_device_hears_of_it():
     assert mon.checked == [("robot", "move_to"), ("feeder", "init")]
     assert [c[1] for c in log.calls] == ["state", "halt"] and motions == []
     assert MOTION_METHODS["feeder"] >= {"init"}
+
+
+class _OpenMonitor:
+    """A monitor whose interlocks are closed (every motion may go), with the I/O group read."""
+
+    def __init__(self, groups=("io", "robot")) -> None:
+        self.settings = SimpleNamespace(groups=lambda: set(groups))
+        self.in_motion: dict[str, int] = {}
+        self.seen: list[IOInputs] = []
+        self.checked: list[tuple[str, str]] = []
+
+    async def check_motion(self, device: str, command: str) -> None:
+        self.checked.append((device, command))
+
+    def observe_io(self, inputs: IOInputs) -> None:
+        self.seen.append(inputs)
+
+
+def test_the_guard_passes_every_argument_and_counts_the_motions_in_flight():
+    log, mon = _Log(), _OpenMonitor()
+    robot = robot_guard(_devices(log).robot, mon)
+    pose = Pose(0.0, 0.0, 0.0)
+
+    async def go():
+        await robot.move_to(pose, straight=True)
+        await robot.approach(pose, 5.0)
+        await robot.set_speed(30)  # not a motion: straight through, its argument too
+        both = asyncio.gather(robot.depart(7.0), robot.depart(8.0))
+        await asyncio.sleep(PAUSE_S / 2)
+        in_flight = dict(mon.in_motion)
+        await both
+        return in_flight
+
+    in_flight = asyncio.run(go())
+    assert [c[1:] for c in log.calls] == [
+        ("move_to", (pose, True)),
+        ("approach", (pose, 5.0)),
+        ("set_speed", (30,)),
+        ("depart", (7.0,)),
+        ("depart", (8.0,)),
+    ]
+    assert mon.checked == [
+        ("robot", "move_to"),
+        ("robot", "approach"),
+        ("robot", "depart"),
+        ("robot", "depart"),
+    ]
+    assert in_flight == {"robot": 2} and mon.in_motion == {"robot": 0}
+
+
+@pytest.mark.parametrize("groups", [("io", "robot"), ("robot",)])
+def test_the_input_tap_tells_the_monitor_each_input_reading_and_nothing_else(groups):
+    log, mon = _Log(), _OpenMonitor(groups)
+    io = input_tap(_devices(log).io, mon)
+
+    async def go():
+        await io.set_light_tower(Light.AMBER, True)
+        await io.set_gripper_valve(False)
+        return await io.read_inputs()
+
+    inputs = asyncio.run(go())
+    assert [c[1:] for c in log.calls] == [
+        ("set_light_tower", (Light.AMBER, True)),
+        ("set_gripper_valve", (False,)),
+        ("read_inputs", ()),
+    ]
+    # only a reading, and only while the monitor reads the I/O group
+    assert mon.seen == ([inputs] if "io" in groups else [])
