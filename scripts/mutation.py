@@ -74,36 +74,44 @@ MODULES: dict[str, Module] = {
     ),
     "modbus_io": Module("adapters/modbus_io.py", ("tests/test_modbus_io.py", "-m", "not slow")),
     "workflow": Module("cell/core/workflow.py", ("tests/test_workflow_core.py",)),
-    "trace": Module(
-        "cell/trace/db.py",
-        (
-            "tests/test_trace_report.py",
-            "tests/test_trace_plant.py",
-            "tests/test_trace_physical.py",
-            "-m",
-            "not slow",
-            "-k",
-            "not postgresql",
-        ),
-        # what decides where a washer is and which number it gets; the engine, schema, spool and field
-        # plumbing are exercised by every test of the file, their mutants mostly crash it
-        functions=(
-            "new_part",
-            "reconcile",
-            "physical_state",
-            "load_pallet",
-            "intend",
-            "settle_intent",
-            "answer_uncertain",
-            "empty_reject_bin",
-            "max_part_number",
-            "reopen_lot",
-            "_bin_add",
-            "_occupy",
-            "clear_alarm",
-            "summarize_parts",
-        ),
-    ),
+    # what decides where a washer is and which number it gets (TraceDB's jobs, one file each since the split);
+    # the engine, schema, spool and field plumbing are exercised by every test of these files, their mutants
+    # mostly crash it
+    **{
+        name: Module(
+            path,
+            (
+                "tests/test_trace_report.py",
+                "tests/test_trace_plant.py",
+                "tests/test_trace_physical.py",
+                "-m",
+                "not slow",
+                "-k",
+                "not postgresql",
+            ),
+            functions=functions,
+        )
+        for name, path, functions in (
+            ("trace_parts", "cell/trace/parts.py", ("new_part", "reconcile", "max_part_number")),
+            (
+                "trace_physical",
+                "cell/trace/physical.py",
+                (
+                    "physical_state",
+                    "load_pallet",
+                    "intend",
+                    "settle_intent",
+                    "answer_uncertain",
+                    "empty_reject_bin",
+                    "_bin_add",
+                    "_occupy",
+                ),
+            ),
+            ("trace_lots", "cell/trace/lots.py", ("reopen_lot",)),
+            ("trace_events", "cell/trace/events.py", ("clear_alarm",)),
+            ("trace_records", "cell/trace/records.py", ("summarize_parts",)),
+        )
+    },
     "cell_lock": Module(
         "cell/cell_lock.py",
         (
@@ -170,10 +178,18 @@ MODULES: dict[str, Module] = {
     ),
     "interlock_monitor": Module(
         "cell/interlock_monitor.py",
-        ("tests/test_interlocks.py", "-m", "not slow", "-k", "not mid_lot and not lot_does_not_start"),
+        (
+            "tests/test_interlocks.py",
+            "tests/test_runner_devices.py",
+            "-m",
+            "not slow",
+            "-k",
+            "not mid_lot and not lot_does_not_start",
+        ),
         # the fresh read before a motion, the edges, the guard's refusal and the input tap (the supervisor's
         # reactions are the lot tests', minutes each: left to a longer run)
-        functions=("fresh", "_update", "check_motion", "read_inputs"),
+        # __call__: the guard's and the tap's hooks (cell.device_calls sends every device command through them)
+        functions=("fresh", "_update", "check_motion", "__call__"),
     ),
     "qualify_gate": Module(
         "vision/orientation.py",
@@ -288,24 +304,27 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "it is answered, and answering removes the question",
         "xǁWorkflowǁanswer__mutmut_10": "the bin's uncertain part '' instead of None: only its truth is read",
     },
-    "trace": {
+    "trace_parts": {
         **{
-            f"xǁTraceDBǁnew_part__mutmut_{n}": "the taken check without `part_id == part_id`: a part id is "
+            f"xǁPartRecordsǁnew_part__mutmut_{n}": "the taken check without `part_id == part_id`: a part id is "
             "'<lot>-<digits>' split at its last '-', so an equal id has the same lot and number, which the "
             "(lot, n) clause finds"
             for n in (42, 44)
         },
-        "xǁTraceDBǁphysical_state__mutmut_7": "the pallet in place without ordering: load_pallet removes every "
-        "pallet in place before it inserts one, so at most one row has no t_removed",
-        "xǁTraceDBǁintend__mutmut_43": "detail None stored as JSON 'null' instead of NULL: both read back as None",
-        "xǁTraceDBǁempty_reject_bin__mutmut_8": "the emptied bin's count NULL instead of '0': every reader takes "
-        "`int(value or 0)`",
-        "xǁTraceDBǁempty_reject_bin__mutmut_18": "operator_action's detail defaults to None",
         **{
-            f"xǁTraceDBǁmax_part_number__mutmut_{n}": "rsplit without a limit, or with limit 2, still ends with "
-            "the text after the last '-'"
+            f"xǁPartRecordsǁmax_part_number__mutmut_{n}": "rsplit without a limit, or with limit 2, still ends "
+            "with the text after the last '-'"
             for n in (27, 32)
         },
+    },
+    "trace_physical": {
+        "xǁPhysicalRecordsǁphysical_state__mutmut_7": "the pallet in place without ordering: load_pallet removes "
+        "every pallet in place before it inserts one, so at most one row has no t_removed",
+        "xǁPhysicalRecordsǁintend__mutmut_43": "detail None stored as JSON 'null' instead of NULL: both read back "
+        "as None",
+        "xǁPhysicalRecordsǁempty_reject_bin__mutmut_8": "the emptied bin's count NULL instead of '0': every "
+        "reader takes `int(value or 0)`",
+        "xǁPhysicalRecordsǁempty_reject_bin__mutmut_18": "operator_action's detail defaults to None",
     },
     "hmi_security": {
         **{
@@ -328,6 +347,18 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "x_robot_values__mutmut_5": "getattr default None instead of False for 'known': bool() of either is False",
     },
     "interlock_monitor": {
+        **{
+            f"xǁ{hook}ǁ__call____mutmut_3": "the hook drops the keyword arguments of a command that has none: "
+            + why
+            for hook, why in (
+                ("InputTap", "cell.device_calls.IOCalls passes every I/O command's arguments by position"),
+                (
+                    "MotionGuard",
+                    "the robot's and the feeder's commands that are no motion (connect, set_speed, pose, "
+                    "state, close, halt) take no keyword argument",
+                ),
+            )
+        },
         **{
             f"xǁInterlockMonitorǁcheck_motion__mutmut_{n}": "the refusal's detail when no interlock is open: "
             "after fresh() every input the table reads has a value (the groups come from the table), so a "
