@@ -1,5 +1,8 @@
 """Trace writes off the control loop: a writer thread that owns its own ``TraceDB`` connection.
 
+:class:`TraceWriter` is that thread, its queue and its commits (:class:`TraceCommitter`) with the trace's calls
+mixed in, named one by one, one class a job as ``TraceDB``'s (:mod:`cell.trace.calls`).
+
 The controller hands every write to the writer and goes on; the writer applies them in order, grouping what
 has queued up into one transaction. A write that fails (a bug, a full disk) is raised on the controller's next
 trace call, so it is never silent. Reads and calls that return a value (``raise_alarm``) wait for the queue to
@@ -16,9 +19,9 @@ therefore durable on the cell's disk whether the server answers or not; reads co
 :meth:`~cell.trace.sync.Forwarder.sync_at_start` made the freshest of the two. While the forwarder is behind the
 writer keeps an alarm ``TRACE_BEHIND`` open in the trace (it reaches the server with the rest).
 
-Durable intents: a batch that holds an intent, its settle or a pallet exchange (:data:`TraceWriter.DURABLE`) is
-committed with ``synchronous=FULL`` (the WAL is synced, with every earlier commit in it), the rest stays NORMAL;
-then the intent mark beside the DB is written (:mod:`cell.trace.mark`). A storage fault (disk full,
+Durable intents: a batch that holds an intent, its settle or a pallet exchange (:data:`TraceCommitter.DURABLE`)
+is committed with ``synchronous=FULL`` (the WAL is synced, with every earlier commit in it), the rest stays
+NORMAL; then the intent mark beside the DB is written (:mod:`cell.trace.mark`). A storage fault (disk full,
 read-only, an I/O error) is a :class:`TraceWriteFailed`: the calls that wait for their commit (``intend``,
 reads) raise it, the deferred writes are kept in order and tried again with the next call, so once the fault
 clears nothing of what happened is missing.
@@ -33,18 +36,14 @@ import sqlite3
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import sqlalchemy as sa
 
+from cell.trace.calls import EventCalls, LotCalls, PartCalls, PhysicalCalls
 from cell.trace.db import DEFAULT_CELL_ID, TraceDB
 from cell.trace.engine import parse_target
 from cell.trace.mark import MarkFile, TraceLost, behind, db_mark, mark_path, read_mark
-
-if TYPE_CHECKING:
-    from collections.abc import Sequence
-
-    from cell.trace.db import Alarm, IntentRow, Lot, Part, PhysicalState
 
 _STOP = object()
 #: A queue entry that writes nothing: its reply comes once what was queued before it is committed.
@@ -112,7 +111,11 @@ def default_spool(cell_id: str, near: str | Path = "out") -> Path:
     return Path(near) / f"{cell_id}-spool.db"
 
 
-class TraceWriter:
+class TraceCommitter:
+    """The writer thread and its queue: one ``TraceDB`` connection of its own, the calls applied in order, what has
+    queued up committed in one transaction. The named calls (:mod:`cell.trace.calls`) go through :meth:`_call`
+    and :meth:`_call_async`."""
+
     #: calls handed to the writer without waiting
     DEFERRED = frozenset(
         {
@@ -378,235 +381,15 @@ class TraceWriter:
         self._raise_pending()  # a write queued before this call failed
         return result
 
-    async def intend_async(
-        self,
-        lot_id: str,
-        part_id: str,
-        kind: str,
-        *,
-        pallet_id: int | None = None,
-        slot: tuple[int, int] | None = None,
-        detail: Any = None,
-        t: float | None = None,
-    ) -> int:
-        """:meth:`cell.trace.db.TraceDB.intend` awaited: the event loop runs on while the writer commits and
-        syncs it (a few ms on a disk). Raises :class:`TraceWriteFailed` when it could not be made durable."""
+    async def _call_async(self, name: str, args: tuple, kwargs: dict) -> Any:
+        """:meth:`_call` of a call that waits, awaited: the event loop runs on while the writer commits (and
+        syncs) it."""
         self._raise_pending()
         if self._group is not None:
-            raise RuntimeError("trace.intend returns a value: call it outside a transaction() block")
+            raise RuntimeError(f"trace.{name} returns a value: call it outside a transaction() block")
         reply = _FutureReply(asyncio.get_running_loop())
-        self._queue.put(
-            (
-                "intend",
-                (lot_id, part_id, kind),
-                {"pallet_id": pallet_id, "slot": slot, "detail": detail, "t": t},
-                reply,
-            )
-        )
+        self._queue.put((name, args, kwargs, reply))
         return self._result(await reply.future)
-
-    # ------------------------------------------------------------------ the trace's calls, one each
-    # The writes in DEFERRED are queued and return at once; the rest wait until the queue before them is
-    # committed and return TraceDB's answer. Named here one by one (no forwarding by name), so a reader and a
-    # type checker follow a call from the runner through the writer to its row.
-
-    def add_image(
-        self,
-        lot_id: str | None,
-        kind: str,
-        path: str,
-        *,
-        nbytes: int,
-        overlay_path: str | None = None,
-        part_id: str | None = None,
-        frame_ref: str | None = None,
-        t: float | None = None,
-    ) -> None:
-        """:meth:`TraceDB.add_image`, queued."""
-        return self._call(
-            "add_image",
-            (lot_id, kind, path),
-            {
-                "nbytes": nbytes,
-                "overlay_path": overlay_path,
-                "part_id": part_id,
-                "frame_ref": frame_ref,
-                "t": t,
-            },
-        )
-
-    def alarms(self, lot_id: str | None = None, *, active_only: bool = False) -> list[Alarm]:
-        """:meth:`TraceDB.alarms`, waits for the queue."""
-        return self._call("alarms", (lot_id,), {"active_only": active_only})
-
-    def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> str:
-        """:meth:`TraceDB.answer_uncertain`, waits for the queue."""
-        return self._call("answer_uncertain", (part_id, there), {"source": source, "t": t})
-
-    def clear_alarm(self, alarm_id: int, *, t: float | None = None) -> None:
-        """:meth:`TraceDB.clear_alarm`, queued."""
-        return self._call("clear_alarm", (alarm_id,), {"t": t})
-
-    def empty_reject_bin(self, *, source: str, t: float | None = None) -> None:
-        """:meth:`TraceDB.empty_reject_bin`, waits for the queue."""
-        return self._call("empty_reject_bin", (), {"source": source, "t": t})
-
-    def end_lot(self, lot_id: str, end_state: str, *, t: float | None = None) -> None:
-        """:meth:`TraceDB.end_lot`, queued."""
-        return self._call("end_lot", (lot_id, end_state), {"t": t})
-
-    def evict_images(self, paths: Sequence[str], *, t: float | None = None) -> None:
-        """:meth:`TraceDB.evict_images`, queued."""
-        return self._call("evict_images", (paths,), {"t": t})
-
-    def intend(
-        self,
-        lot_id: str,
-        part_id: str,
-        kind: str,
-        *,
-        pallet_id: int | None = None,
-        slot: tuple[int, int] | None = None,
-        detail: Any = None,
-        t: float | None = None,
-    ) -> int:
-        """:meth:`TraceDB.intend`, waits for the queue."""
-        return self._call(
-            "intend",
-            (lot_id, part_id, kind),
-            {"pallet_id": pallet_id, "slot": slot, "detail": detail, "t": t},
-        )
-
-    def intents(self, lot_id: str | None = None) -> list[IntentRow]:
-        """:meth:`TraceDB.intents`, waits for the queue."""
-        return self._call("intents", (lot_id,), {})
-
-    def load_pallet(
-        self, rows: int, cols: int, *, pallet_id: int | None = None, t: float | None = None
-    ) -> int:
-        """:meth:`TraceDB.load_pallet`, waits for the queue."""
-        return self._call("load_pallet", (rows, cols), {"pallet_id": pallet_id, "t": t})
-
-    def lots(self) -> list[Lot]:
-        """:meth:`TraceDB.lots`, waits for the queue."""
-        return self._call("lots", (), {})
-
-    def max_part_number(self, lot_id: str) -> int:
-        """:meth:`TraceDB.max_part_number`, waits for the queue."""
-        return self._call("max_part_number", (lot_id,), {})
-
-    def new_part(
-        self, lot_id: str, *, part_id: str | None = None, t: float | None = None, **fields: Any
-    ) -> None:
-        """:meth:`TraceDB.new_part`, queued."""
-        return self._call("new_part", (lot_id,), {"part_id": part_id, "t": t, **fields})
-
-    def operator_action(
-        self,
-        action: str,
-        detail: Any = None,
-        *,
-        source: str,
-        lot_id: str | None = None,
-        t: float | None = None,
-    ) -> None:
-        """:meth:`TraceDB.operator_action`, queued."""
-        return self._call("operator_action", (action, detail), {"source": source, "lot_id": lot_id, "t": t})
-
-    def operator_actions(self) -> list[dict[str, Any]]:
-        """:meth:`TraceDB.operator_actions`, waits for the queue."""
-        return self._call("operator_actions", (), {})
-
-    def pallet_map(self, pallet_id: int | None = None) -> dict[tuple[int, int, int], str]:
-        """:meth:`TraceDB.pallet_map`, waits for the queue."""
-        return self._call("pallet_map", (pallet_id,), {})
-
-    def part(self, part_id: str) -> Part:
-        """:meth:`TraceDB.part`, waits for the queue."""
-        return self._call("part", (part_id,), {})
-
-    def part_counts(self, *, exclude_lot: str | None = None) -> dict[str, int]:
-        """:meth:`TraceDB.part_counts`, waits for the queue."""
-        return self._call("part_counts", (), {"exclude_lot": exclude_lot})
-
-    def parts(self, lot_id: str | None = None) -> list[Part]:
-        """:meth:`TraceDB.parts`, waits for the queue."""
-        return self._call("parts", (lot_id,), {})
-
-    def physical_state(self) -> PhysicalState:
-        """:meth:`TraceDB.physical_state`, waits for the queue."""
-        return self._call("physical_state", (), {})
-
-    def raise_alarm(
-        self,
-        lot_id: str | None,
-        code: str,
-        category: str,
-        message: str,
-        *,
-        part_id: str | None = None,
-        t: float | None = None,
-    ) -> int:
-        """:meth:`TraceDB.raise_alarm`, waits for the queue."""
-        return self._call("raise_alarm", (lot_id, code, category, message), {"part_id": part_id, "t": t})
-
-    def set_gripper(self, part_id: str | None) -> None:
-        """:meth:`TraceDB.set_gripper`, queued."""
-        return self._call("set_gripper", (part_id,), {})
-
-    def settle_intent(self, outcome: str, *, t: float | None = None) -> None:
-        """:meth:`TraceDB.settle_intent`, queued."""
-        return self._call("settle_intent", (outcome,), {"t": t})
-
-    def start_lot(
-        self,
-        lot_id: str | None = None,
-        *,
-        recipe_name: str,
-        recipe_digest: str,
-        model_version: str | None = None,
-        target_parts: int | None = None,
-        ideal_cycle_s: float | None = None,
-        t: float | None = None,
-    ) -> None:
-        """:meth:`TraceDB.start_lot`, queued."""
-        return self._call(
-            "start_lot",
-            (lot_id,),
-            {
-                "recipe_name": recipe_name,
-                "recipe_digest": recipe_digest,
-                "model_version": model_version,
-                "target_parts": target_parts,
-                "ideal_cycle_s": ideal_cycle_s,
-                "t": t,
-            },
-        )
-
-    def state_change(
-        self,
-        lot_id: str | None,
-        state: int,
-        t_enter: float,
-        duration_s: float,
-        *,
-        step: str | None = None,
-        state_name: str | None = None,
-    ) -> None:
-        """:meth:`TraceDB.state_change`, queued."""
-        return self._call(
-            "state_change", (lot_id, state, t_enter, duration_s), {"step": step, "state_name": state_name}
-        )
-
-    def step(
-        self, part_id: str, step: str, t_start: float, t_end: float, ok: bool = True, detail: Any = None
-    ) -> None:
-        """:meth:`TraceDB.step`, queued."""
-        return self._call("step", (part_id, step, t_start, t_end, ok, detail), {})
-
-    def update_part(self, part_id: str, *, t: float | None = None, **fields: Any) -> None:
-        """:meth:`TraceDB.update_part`, queued."""
-        return self._call("update_part", (part_id,), {"t": t, **fields})
 
     @contextlib.contextmanager
     def transaction(self):
@@ -644,3 +427,11 @@ class TraceWriter:
         if self.forwarder is not None:
             self.forwarder.stop(self._drain_timeout_s)
         self._raise_pending()
+
+
+class TraceWriter(LotCalls, PartCalls, EventCalls, PhysicalCalls, TraceCommitter):
+    """The trace behind the :class:`~cell.trace.port.TracePort`: the writer thread (:class:`TraceCommitter`) with
+    the calls of the lots (:class:`~cell.trace.calls.LotCalls`), the parts and their steps
+    (:class:`~cell.trace.calls.PartCalls`), the alarms, state visits, images and operator actions
+    (:class:`~cell.trace.calls.EventCalls`) and the physical state with its intents
+    (:class:`~cell.trace.calls.PhysicalCalls`). Opening it: :class:`TraceCommitter`."""
