@@ -544,7 +544,7 @@ async def serve(session, service: CellService, stopper, listen, *, console: bool
 
 def _console(controller) -> None:
     """Read the operator's console words from stdin in a thread; each is performed in the runner's loop."""
-    from cell.cli.run import console_word
+    from cell.ports.console import console_word
 
     loop = asyncio.get_running_loop()
 

@@ -13,6 +13,7 @@ from adapters.errors import DeviceError
 from cell.cli import GROUPS
 from cell.cli import argtypes as num
 from cell.errors import InputError
+from cell.ports.console import CONSOLE_HELP, console_word
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -385,40 +386,6 @@ async def _run_lot(session, attended: bool, stopper: _SignalStop, *, autostart: 
     threading.Thread(target=console, name="operator-console", daemon=True).start()
     print(f"operator: {CONSOLE_HELP}", file=sys.stderr)
     return await session.run(autostart=autostart)
-
-
-CONSOLE_HELP = (
-    "type hold, unhold, stop, abort, clear, reset, start, suspend, unsuspend, complete; pallet (exchanged), "
-    "bin (emptied), hopper (refilled), slot occupied|empty, part ID there|gone; quit"
-)
-
-
-def console_word(controller, line: str) -> str | None:
-    """Perform one console line on ``controller``; returns a message for the operator or None."""
-    from cell.core.operator_actions import parse_console
-    from cell.core.packml import Command
-
-    words = line.strip().lower().split()
-    if not words:
-        return None
-    word = words[0]
-    action = parse_console(line)
-    if word == "quit":
-        controller.shutdown()
-    elif action is not None:
-        try:
-            controller.operator_action(action[0].name, *action[1], source="console")
-        except ValueError as exc:
-            return str(exc)
-    else:
-        try:
-            fut = controller.send(Command.parse(word))
-        except ValueError as exc:
-            return f"{exc}; {CONSOLE_HELP}"
-        fut.add_done_callback(
-            lambda f: f.cancelled() or (f.exception() and print(f"\n{f.exception()}", file=sys.stderr))
-        )
-    return None
 
 
 class _Progress:
