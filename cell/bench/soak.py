@@ -12,7 +12,6 @@ lot's end.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import os
@@ -247,54 +246,6 @@ def hmi_client(url: str, user: str = "viewer", password: str = "viewer") -> dict
                 out["bytes"] += len(chunk)
                 out["events"] += chunk.count(b"data: ")
     return out
-
-
-# ---------------------------------------------------------------------------------------------- the command
-def register(bsub) -> None:
-    """``cell bench soak``: added to ``cell bench``'s subcommands."""
-    from cell.cli import argtypes as num
-
-    p = bsub.add_parser(
-        "soak", help="a long lot with an HMI live stream and an OPC UA subscription: the cell's RSS curve"
-    )
-    p.add_argument("--parts", type=num.positive_int(), default=2000, help="parts in the lot (default 2000)")
-    p.add_argument("--sample-s", type=float, default=5.0, help="seconds between RSS samples (default 5)")
-    p.add_argument(
-        "--warmup-pct",
-        type=float,
-        default=10.0,
-        help="the first %% of the parts that are warm-up (default 10)",
-    )
-    p.add_argument("--seed", type=num.seed(), help="seed of the simulated cell (default from cells/sim.yaml)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_cmd)
-
-
-def _cmd(args: argparse.Namespace) -> int:
-    from cell.errors import InputError
-
-    if not 0.05 <= args.sample_s <= 600:
-        raise InputError("--sample-s", f"{args.sample_s}: must be within 0.05..600")
-    if not 0 <= args.warmup_pct < 100:
-        raise InputError("--warmup-pct", f"{args.warmup_pct}: must be within 0..<100")
-    result = run_soak_bench(
-        parts=args.parts,
-        sample_s=args.sample_s,
-        warmup_pct=args.warmup_pct,
-        seed=args.seed,
-        progress=lambda text: print(f"bench soak: {text}", file=sys.stderr, flush=True),
-    )
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print("t_s  parts  rss_mib")
-        for t_s, done, rss in result["curve"]:
-            print(f"{t_s:7.1f}  {done:5d}  {rss:7.1f}")
-        for k, v in result.items():
-            if k != "curve":
-                print(f"{k}: {v}")
-    ok = result["end_state"] == "Complete" and result["opcua"]["session_up_at_end"] is True
-    return 0 if ok else 1
 
 
 if (

@@ -120,9 +120,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--json", action="store_true", help="print one JSON object")
     a.set_defaults(func=_adapters)
 
-    from cell.bench.soak import register as soak
-
-    soak(bsub)
+    sk = bsub.add_parser(
+        "soak", help="a long lot with an HMI live stream and an OPC UA subscription: the cell's RSS curve"
+    )
+    sk.add_argument("--parts", type=num.positive_int(), default=2000, help="parts in the lot (default 2000)")
+    sk.add_argument("--sample-s", type=float, default=5.0, help="seconds between RSS samples (default 5)")
+    sk.add_argument(
+        "--warmup-pct",
+        type=float,
+        default=10.0,
+        help="the first %% of the parts that are warm-up (default 10)",
+    )
+    sk.add_argument(
+        "--seed", type=num.seed(), help="seed of the simulated cell (default from cells/sim.yaml)"
+    )
+    sk.add_argument("--json", action="store_true", help="print one JSON object")
+    sk.set_defaults(func=_soak)
 
 
 def _print(result: dict, as_json: bool) -> None:
@@ -209,3 +222,31 @@ def _adapters(args: argparse.Namespace) -> int:
 
     _print(run_adapter_bench(json_out=False), args.json)
     return 0
+
+
+def _soak(args: argparse.Namespace) -> int:
+    from cell.bench.soak import run_soak_bench
+    from cell.errors import InputError
+
+    if not 0.05 <= args.sample_s <= 600:
+        raise InputError("--sample-s", f"{args.sample_s}: must be within 0.05..600")
+    if not 0 <= args.warmup_pct < 100:
+        raise InputError("--warmup-pct", f"{args.warmup_pct}: must be within 0..<100")
+    result = run_soak_bench(
+        parts=args.parts,
+        sample_s=args.sample_s,
+        warmup_pct=args.warmup_pct,
+        seed=args.seed,
+        progress=lambda text: print(f"bench soak: {text}", file=sys.stderr, flush=True),
+    )
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print("t_s  parts  rss_mib")
+        for t_s, done, rss in result["curve"]:
+            print(f"{t_s:7.1f}  {done:5d}  {rss:7.1f}")
+        for k, v in result.items():
+            if k != "curve":
+                print(f"{k}: {v}")
+    ok = result["end_state"] == "Complete" and result["opcua"]["session_up_at_end"] is True
+    return 0 if ok else 1
