@@ -21,8 +21,8 @@ from pathlib import Path
 import sqlalchemy as sa
 import structlog
 
-from cell.cli.argtypes import LOT_ID_PATTERN
 from cell.trace.schema import orders as orders_table
+from inputs.names import LOT_ID_PATTERN
 
 log = structlog.get_logger("cell.orders")
 

@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import re
 from collections.abc import Callable
 from pathlib import Path
+
+from inputs.names import LOT_ID_PATTERN
 
 #: Simulated device time scale: 0 = as fast as possible, 1 = real time, 10 = ten times slower.
 TIME_SCALE_RANGE = (0.0, 10.0)
@@ -25,8 +26,6 @@ TIME_SCALE_RANGE = (0.0, 10.0)
 PORT_RANGE = (1, 65535)
 #: Longest time budget an option may give (a day): beyond that a typo, not a plan.
 MAX_TIMEOUT_S = 86400.0
-#: A lot id: it names files (out/logs/<cell>-<lot>.jsonl) and DB rows, so it is a plain name, never a path.
-LOT_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 #: Seeds of the simulators and of numpy generators are non-negative 32-bit integers.
 SEED_RANGE = (0, 2**32 - 1)
 
