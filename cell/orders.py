@@ -208,6 +208,21 @@ def running_lot(local_trace: Path, cell_id: str) -> Order | None:
     return Order(**{k: v for k, v in row.items() if k != "cell_id"}) if row is not None else None
 
 
+@dataclass(frozen=True)
+class OrderOutcome:
+    """What a PLC's Start made of its staged order: the order queued, or why it was refused."""
+
+    order: Order | None
+    refusal: OrderRefused | None
+
+    @property
+    def text(self) -> str:
+        if self.order is not None:
+            o = self.order
+            return f"order {o.order_id} queued: lot {o.lot_id}, {o.recipe} x {o.quantity}"
+        return f"refused: {self.refusal}"
+
+
 class OrderBook:
     """The orders of one cell in its trace file (migrated to the current schema by the trace writer that opened it)."""
 

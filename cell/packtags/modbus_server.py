@@ -18,9 +18,9 @@ from collections import Counter
 import structlog
 
 from cell.core.packml import Command, UnitMode
+from cell.orders import OrderOutcome
 from cell.packtags import modbus_map as mm
 from cell.packtags import plc_orders
-from cell.packtags.plc_orders import OrderOutcome
 from cell.ports.hub import Hub, cancel_tasks
 from cell.ports.snapshot import PackTags
 

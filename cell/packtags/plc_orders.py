@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import structlog
 from sqlalchemy.exc import SQLAlchemyError
 
-from cell.orders import MAX_QUANTITY, Order, OrderRefused
+from cell.orders import MAX_QUANTITY, OrderOutcome, OrderRefused
 from cell.ports.snapshot import PARAMETER_IDS
 
 log = structlog.get_logger("cell.plc_orders")
@@ -123,21 +123,6 @@ def order_request(staged: Mapping[str, float], products: Mapping[int, str]) -> d
         else:
             raw[tag.field] = n
     return raw
-
-
-@dataclass(frozen=True)
-class OrderOutcome:
-    """What a PLC's Start made of its staged order: the order queued, or why it was refused."""
-
-    order: Order | None
-    refusal: OrderRefused | None
-
-    @property
-    def text(self) -> str:
-        if self.order is not None:
-            o = self.order
-            return f"order {o.order_id} queued: lot {o.lot_id}, {o.recipe} x {o.quantity}"
-        return f"refused: {self.refusal}"
 
 
 @dataclass

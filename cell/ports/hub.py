@@ -26,7 +26,7 @@ from cell.ports.alarm_history import AlarmHistory
 from cell.ports.snapshot import PackTags, active_alarms, snapshot
 
 if TYPE_CHECKING:
-    from cell.packtags.plc_orders import OrderOutcome
+    from cell.orders import OrderOutcome
 
 log = structlog.get_logger("cell.packtags")
 
