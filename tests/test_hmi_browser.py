@@ -210,11 +210,12 @@ def _check_touch_layout(op: Operator, must_see: list[str]) -> None:
         assert min(left, top) >= 0 and right <= width and bottom <= height, f"#{name} at {box}: scroll needed"
 
 
-def _lose_next_confirmation(cell, where: str, *, dropped: bool) -> None:
+def _lose_next_confirmation(cell, where: str, *, dropped: bool) -> dict:
     """The part-present read after the next release onto the pallet (``where`` "slot") or into the reject bin
     ("bin") fails with a Modbus exception: the cell cannot tell where the washer went, aborts, and asks the
     operator. ``dropped``: the washer slipped from the fingers just before (it lies on the floor), so the true
-    answer is "not there"."""
+    answer is "not there". Returns what is known once that release has come: ``bin_before``, the washers in
+    the bin just before it (a reject released meanwhile is counted)."""
     s = cell.session
     robot, io, twin = s.sim.devices.robot, s.sim.devices.io, s.sim.twin
     kind = "place" if where == "slot" else "reject"
@@ -230,6 +231,7 @@ def _lose_next_confirmation(cell, where: str, *, dropped: bool) -> None:
             if dropped:
                 assert twin.drop_held("slipped from the fingers")
             armed["by"] = asyncio.current_task()
+            armed["bin_before"] = twin.where()["reject_bin"]
         return await gripper(open_)
 
     def for_the_guard() -> bool:
@@ -251,14 +253,14 @@ def _lose_next_confirmation(cell, where: str, *, dropped: bool) -> None:
         robot.gripper, io.read_inputs = gripper_once, read_once
 
     cell.call(arm)
+    return armed
 
 
 def _answer_a_question(op: Operator, cell, where: str, *, dropped: bool) -> None:
     """A release the cell cannot confirm, the Abort, the operator's Clear, Reset, Start from the HMI, and the
     true answer from the pallet page."""
     c, twin = cell.controller, cell.session.sim.twin
-    in_bin = cell.call(lambda: twin.where()["reject_bin"])
-    _lose_next_confirmation(cell, where, dropped=dropped)
+    lost = _lose_next_confirmation(cell, where, dropped=dropped)
     op.until(lambda: c.state == State.ABORTED, f"the unconfirmed {where}")
     op.open("overview")
     op.sees_state(State.ABORTED)
@@ -269,8 +271,8 @@ def _answer_a_question(op: Operator, cell, where: str, *, dropped: bool) -> None
     assert q.where == where
     if where == "slot":
         there = cell.call(lambda: (q.pallet_id, *q.slot) in twin.pallet_contents())
-    else:  # no other washer reached the bin since: a drop into it is unconfirmed
-        there = cell.call(lambda: twin.where()["reject_bin"]) == in_bin + 1
+    else:  # the cell is stopped since: the bin holds one more than just before the unconfirmed drop, or not
+        there = cell.call(lambda: twin.where()["reject_bin"]) == lost["bin_before"] + 1
     assert there is not dropped
     op.open("pallet")
     op.click(f"form[data-form=answer][data-where={where}] button[value={'yes' if there else 'no'}]")
