@@ -23,13 +23,14 @@ def model_version(model: OrientationModel, path: Path | None) -> str:
     return f"{stem}:{model.classifier}:{model.created}"
 
 
-def train_synthetic(plan: RecipePlan, calibration: Calibration, n_images: int, seed: int) -> OrientationModel:
-    """Train on ``n_images`` rendered feeder scenes (both orientations in every image, truth labels) through
-    :mod:`cell.training`, the path ``cell vision train`` takes: grouped folds over the images, the threshold
-    tuned there. The scenes are rendered with the calibration's camera under the simulated cell's backlight;
-    the identification and the features (aligned to the calibration's principal point) are the plan's."""
+def rendered_scenes(
+    plan: RecipePlan, calibration: Calibration, n_images: int, seed: int
+) -> tuple[list, list]:
+    """Feeder scenes of the plan's part rendered with the calibration's camera under the simulated cell's
+    backlight, both orientations in each, and their truths (what a cell trains on, and the Recipes area
+    labels from)."""
     from cell.assemble import washer_geometry
-    from cell.training import setup_for_plan, synthetic_scenes, train, training_set
+    from cell.training import synthetic_scenes
 
     w, h = calibration.image_size
     images, truths, _ = synthetic_scenes(
@@ -40,6 +41,17 @@ def train_synthetic(plan: RecipePlan, calibration: Calibration, n_images: int, s
         lighting="backlit",
         size_rc=(h, w),
     )
+    return images, truths
+
+
+def train_synthetic(plan: RecipePlan, calibration: Calibration, n_images: int, seed: int) -> OrientationModel:
+    """Train on ``n_images`` rendered feeder scenes (both orientations in every image, truth labels) through
+    :mod:`cell.training`, the path ``cell vision train`` takes: grouped folds over the images, the threshold
+    tuned there. The scenes are rendered with the calibration's camera under the simulated cell's backlight;
+    the identification and the features (aligned to the calibration's principal point) are the plan's."""
+    from cell.training import setup_for_plan, train, training_set
+
+    images, truths = rendered_scenes(plan, calibration, n_images, seed)
     setup = setup_for_plan(plan)
     names = [f"synthetic seed {seed} #{k}" for k in range(n_images)]
     data = training_set(setup, images, truths, names)

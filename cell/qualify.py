@@ -231,6 +231,21 @@ def read_labels(path: Path, columns: tuple[str, ...], required: str) -> dict[str
     return out
 
 
+def write_labels(path: Path, rows: dict[str, dict[str, Any]], columns: tuple[str, ...]) -> None:
+    """A labels CSV as ``read_labels`` reads it (None: a blank cell), rows by image name, replaced atomically."""
+    import csv
+    import io
+
+    from vision.imageio import write_bytes_atomic
+
+    buf = io.StringIO()
+    out = csv.writer(buf, lineterminator="\n")
+    out.writerow(("image", *columns))
+    for image in sorted(rows):
+        out.writerow((image, *("" if rows[image].get(c) is None else rows[image][c] for c in columns)))
+    write_bytes_atomic(path, buf.getvalue().encode())
+
+
 def _parse(raw: str, col: str, where: str) -> Any:
     if col == "verdict":
         return choice(raw, col, where, InputError, VERDICTS)

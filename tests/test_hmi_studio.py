@@ -260,3 +260,167 @@ def test_training_on_rendered_scenes_shows_the_table_and_what_to_do(studio):
     else:  # a model that qualified is saved and proposed in the form (written when the recipe is saved)
         (model,) = (recipes / "models").iterdir()
         assert f'name="vision.orientation.model" value="models/{model.name}"' in page
+
+
+# ---------------------------------------------------------------------------------- sample images
+
+
+def _closeup_png(px_per_mm: float = 30.0) -> bytes:
+    """A close-up of the lab washer rendered by the simulator, as a camera would give it (a PNG of ~1 MB)."""
+    import numpy as np
+
+    from cell.assemble import washer_geometry
+    from sim_adapters.render import render_closeup
+    from vision.imageio import encode_image
+
+    geometry = washer_geometry(load_recipe("ka-real").geometry)
+    image, _ = render_closeup(geometry, px_per_mm=px_per_mm, rng=np.random.default_rng(3), size_rc=(700, 900))
+    return encode_image(image, ".png")
+
+
+def _upload(c: Client, path: str, data: bytes, *, csrf: bool = True, timeout_s: float = 20.0):
+    req = urllib.request.Request(c.base + path, data=data, method="POST")
+    req.add_header("X-Requested-With", "hmi")
+    if csrf:
+        req.add_header("X-CSRF-Token", c.csrf)
+    try:
+        with c.opener.open(req, timeout=timeout_s) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+def _raw_post(base: str, path: str, headers: dict, chunks) -> int:
+    """A POST whose body streams as ``chunks`` (chunked when no Content-Length is given): the status, read
+    once the server answers (a refused upload is answered before the body ends)."""
+    import http.client
+
+    host, port = urllib.parse.urlsplit(base).netloc.split(":")
+    conn = http.client.HTTPConnection(host, int(port), timeout=20)
+    conn.putrequest("POST", path, skip_host=True, skip_accept_encoding=True)
+    for k, v in headers.items():
+        conn.putheader(k, v)
+    conn.endheaders()
+    try:
+        for chunk in chunks:
+            conn.send(chunk)
+    except (BrokenPipeError, ConnectionResetError):
+        pass  # the server answered and closed: read its answer
+    status = conn.getresponse().status
+    conn.close()
+    return status
+
+
+def test_an_image_upload_is_streamed_checked_and_kept_with_the_draft(studio):
+    from cell.qualify import CLOSEUP_COLUMNS, read_labels
+
+    cell, recipes, _db_path = studio
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    e.post("/recipes/new", {"base": "ka-20", "name": "ka-up"})
+    e.request("GET", "/recipes/ka-up")
+    folder = Path(cell.session.cfg.hmi.samples_dir) / "ka-up"
+    up = "/recipes/ka-up/upload/closeup?file=lab.png&px_per_mm=30&verdict=ok"
+    png = _closeup_png()
+    assert len(png) > 16 * 1024  # over the HMI's body limit for every other route
+    assert _upload(e, up, png, csrf=False) == (
+        403,
+        {"ok": False, "message": "refused: stale or missing form token; reload the page"},
+    )
+    status, reply = _upload(e, up.replace("px_per_mm=30", "px_per_mm=x"), png)
+    assert status == 400 and reply["message"] == "refused: px_per_mm = 'x': must be a number > 0"
+    status, reply = _upload(e, up, b"GIF89a" + b"\0" * 100)
+    assert (
+        status == 400
+        and "lab.png: not a readable image (PNG, JPEG, TIFF, BMP, PGM/PPM); nothing kept" in reply["message"]
+    )
+    import numpy as np
+
+    from vision.imageio import encode_image
+
+    status, reply = _upload(e, up, encode_image(np.zeros((20, 30), np.uint8), ".png"))
+    assert status == 400 and "lab.png: 30 x 20 px: each side must be 64..8192 px" in reply["message"]
+    assert not folder.joinpath("closeup").exists() or not any(folder.joinpath("closeup").iterdir())
+
+    # over the limit: refused from the Content-Length, and while streaming without one; nothing kept
+    headers = {"Host": urllib.parse.urlsplit(e.base).netloc, "X-CSRF-Token": e.csrf, "Cookie": _cookie(e)}
+    big = 8 * 1024 * 1024 + 1
+    assert _raw_post(e.base, up, headers | {"Content-Length": str(big)}, ()) == 413
+    chunk = b"\0" * 65536
+    streamed = (f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n" for _ in range(big // len(chunk) + 2))
+    assert _raw_post(e.base, up, headers | {"Transfer-Encoding": "chunked"}, streamed) == 413
+    assert not any(folder.joinpath("closeup").iterdir())  # not even the spool file
+    # every other route keeps its 16 KB
+    assert _raw_post(e.base, "/recipes/ka-up/check", headers | {"Content-Length": str(17 * 1024)}, ()) == 413
+
+    status, reply = _upload(e, up, png)
+    assert status == 200 and reply["message"].startswith(
+        "uploaded lab.png (900 x 700 px, a good part at 30.0 px/mm)"
+    )
+    assert [p.name for p in folder.joinpath("closeup").iterdir()] == ["lab.png"]
+    labels = read_labels(folder / "closeup_labels.csv", CLOSEUP_COLUMNS, "teeth")  # qualify's own reader
+    assert labels == {"lab.png": {"teeth": None, "notches": None, "verdict": "ok", "px_per_mm": 30.0}}
+    assert (
+        _upload(e, up, png)[1]["message"] == "refused: lab.png exists already in closeup/: give another name"
+    )
+    _, _, page = e.request("GET", "/recipes/ka-up")
+    assert '<option value="lab.png"' in page  # offered to Measure
+    # the lab washer's shared images (a link) are read, never written
+    status, reply = _upload(e, "/recipes/ka-21/upload/closeup?file=x.png&px_per_mm=30", png)
+    assert status in (404, 409)
+    assert not (REAL / "closeup" / "x.png").exists()
+    assert recipes.joinpath("ka-up.yaml").is_file() and not any(recipes.glob("*.png"))
+
+
+def _cookie(c: Client) -> str:
+    """The session cookie of ``c``, for a request sent without its opener."""
+    jars = [h.cookiejar for h in c.opener.handlers if hasattr(h, "cookiejar")]
+    return "; ".join(f"{k.name}={k.value}" for jar in jars for k in jar)
+
+
+@pytest.mark.slow  # a rendered feeder scene and its identification: a few s
+def test_rendered_feeder_images_are_labelled_by_clicks_in_the_training_format(studio):
+    from cell.feeder_labels import POINTS_CSV, read_points
+    from cell.qualify import FEEDER_COLUMNS, read_labels
+
+    cell, _recipes, _db_path = studio
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    e.post("/recipes/new", {"base": "ka-real", "name": "ka-lab2"})
+    folder = Path(cell.session.cfg.hmi.samples_dir) / "ka-lab2"
+    assert "must be a whole number 1..8" in e.post("/recipes/ka-lab2/render", {"images": "0"})[1]
+    status, url, page = e.post("/recipes/ka-lab2/render", {"images": "1"}, timeout_s=120)
+    assert "rendered rendered-1.png from the geometry, labelled with the simulator's truth" in url
+    assert 'href="/recipes/ka-lab2/feeder/rendered-1.png"' in page
+    points = read_points(folder / POINTS_CSV)  # the reader of `cell vision train --labels`
+    (truth,) = points.values()
+    assert {lab for _x, _y, lab in truth} == {0, 1}
+    counts = read_labels(folder / "feeder_labels.csv", FEEDER_COLUMNS, "washers")["rendered-1.png"]
+    status, _, page = e.request("GET", "/recipes/ka-lab2/feeder/rendered-1.png")
+    circles = re.findall(
+        r'<circle class="washer label-([a-z-]+)( unpickable)?" id="washer-(\d+)" cx="([\d.]+)" cy="([\d.]+)"',
+        page,
+    )
+    assert status == 200 and len(circles) == counts["washers"] >= 10
+    assert sum(not c[1] for c in circles) == counts["pickable"]
+    assert counts["correct"] + counts["incorrect"] == counts["pickable"]
+    word, _unp, _i, x, y = next(c for c in circles if not c[1] and c[0] == "correct")
+    status, _, body = e.post(
+        "/recipes/ka-lab2/feeder/rendered-1.png/label", {"x": x, "y": y, "label": "incorrect"}, js=True
+    )
+    reply = json.loads(body)
+    assert status == 200 and reply["ok"] and "upside down" in reply["message"]
+    after = read_labels(folder / "feeder_labels.csv", FEEDER_COLUMNS, "washers")["rendered-1.png"]
+    assert (after["correct"], after["incorrect"]) == (counts["correct"] - 1, counts["incorrect"] + 1)
+    e.post("/recipes/ka-lab2/feeder/rendered-1.png/label", {"x": x, "y": y, "label": "not-a-washer"}, js=True)
+    after = read_labels(folder / "feeder_labels.csv", FEEDER_COLUMNS, "washers")["rendered-1.png"]
+    assert after["washers"] == counts["washers"] - 1 and after["pickable"] == counts["pickable"] - 1
+    assert (float(x), float(y), -2) in next(iter(read_points(folder / POINTS_CSV).values()))
+    status, _, body = e.post(
+        "/recipes/ka-lab2/feeder/rendered-1.png/label", {"x": "1", "y": "1", "label": "correct"}, js=True
+    )
+    assert status == 400 and json.loads(body)["message"] == "refused: label: no washer at x=1, y=1 px"
+    status, _, body = e.post(
+        "/recipes/ka-lab2/feeder/rendered-1.png/label", {"x": x, "y": y, "label": "maybe"}, js=True
+    )
+    assert status == 400 and "one of correct, incorrect, not-a-washer, none" in json.loads(body)["message"]

@@ -131,11 +131,17 @@ def read_gray(path: str | os.PathLike) -> np.ndarray:
         raise ImageReadError(f"{p}: empty file")
     if len(raw) > MAX_IMAGE_BYTES:
         raise ImageReadError(f"{p}: larger than {MAX_IMAGE_BYTES // (1024 * 1024)} MiB; not decoded")
-    check_image_header(raw, str(p))
+    return decode_gray(raw, str(p))
+
+
+def decode_gray(raw: bytes, where: str) -> np.ndarray:
+    """The bytes of an image file as a 2-D uint8 array: the header checked first (format, pixel count), then
+    decoded; ImageReadError naming ``where`` otherwise."""
+    check_image_header(raw, where)
     img = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ImageReadError(f"{p}: not a readable image (PNG, JPEG, TIFF, BMP ...)")
-    return as_gray(img, where=str(p))
+        raise ImageReadError(f"{where}: not a readable image (PNG, JPEG, TIFF, BMP ...)")
+    return as_gray(img, where=where)
 
 
 def as_gray(img: np.ndarray, *, where: str = "image") -> np.ndarray:

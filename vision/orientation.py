@@ -75,6 +75,11 @@ from vision.stages import Stages
 
 LABELS = ("incorrect", "correct")  # class 0, class 1 (positive: pickable side up)
 UNKNOWN = "unknown"
+#: A point label that says: what the identification found here is not a washer (debris, a glint). Never trained
+#: on (only labels >= 0 are); -1 is a washer with no label.
+NOT_A_WASHER = -2
+#: The words of a point label (``image,x,y,label`` files), by value: what a labels file is written with.
+LABEL_WORDS = {1: "correct", 0: "incorrect", NOT_A_WASHER: "not-a-washer"}
 #: The seven classifiers of the paper's Table I.
 PAPER_CLASSIFIERS = (
     "SVC",
@@ -160,14 +165,18 @@ def parse_label(value: Any, where: str) -> int:
     """``"correct"/"1"/True -> 1``, ``"incorrect"/"0"/False -> 0``; anything else is a VisionInputError."""
     if isinstance(value, bool | np.bool_):
         return int(bool(value))
-    if isinstance(value, int | np.integer) and int(value) in (0, 1):
+    if isinstance(value, int | np.integer) and int(value) in (0, 1, NOT_A_WASHER):
         return int(value)
     s = str(value).strip().lower()
     if s in ("correct", "1", "true", "up", "good"):
         return 1
     if s in ("incorrect", "0", "false", "down", "flipped"):
         return 0
-    raise VisionInputError(f"{where}: label {value!r} must be 'correct' or 'incorrect' (or 1 / 0)")
+    if s == LABEL_WORDS[NOT_A_WASHER]:
+        return NOT_A_WASHER
+    raise VisionInputError(
+        f"{where}: label {value!r} must be 'correct', 'incorrect' (or 1 / 0) or '{LABEL_WORDS[NOT_A_WASHER]}'"
+    )
 
 
 def read_labels_csv(path: str | os.PathLike) -> list[tuple[float, float, int]]:
@@ -191,8 +200,9 @@ def _input_error(where: str, message: str) -> VisionInputError:
     return VisionInputError(f"{where}: {message}")
 
 
-def _labels_for(ident: Identification, labels: Any, where: str) -> np.ndarray:
-    """Label per washer of ``ident`` (1, 0, or -1 = unlabelled)."""
+def labels_for(ident: Identification, labels: Any, where: str) -> np.ndarray:
+    """Label per washer of ``ident`` (1, 0, -1 = unlabelled, or NOT_A_WASHER): a label for the whole image,
+    the renderer's truth, or points ``(x, y, label)`` each matched to the washer it lies on."""
     n = len(ident.washers)
     if isinstance(labels, str | bool | int | np.integer | np.bool_):
         return np.full(n, parse_label(labels, where), int)
@@ -234,7 +244,7 @@ def build_training_set(
     chosen: list[tuple[int, list, np.ndarray]] = []
     for i, (img, lab) in enumerate(zip(images, labels, strict=True)):
         ident = identify(img, identify_params[i])
-        y = _labels_for(ident, lab, names[i])
+        y = labels_for(ident, lab, names[i])
         keep = (
             np.array([w.pickable for w in ident.washers], bool) & (y >= 0)
             if ident.washers

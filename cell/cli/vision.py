@@ -158,26 +158,6 @@ def _cmd_identify(args) -> int:
 # ------------------------------------------------------------------------------------------- train
 
 
-def _read_labels_table(path: str) -> dict[Path, list[tuple[float, float, int]]]:
-    """CSV with columns image,x,y,label (image path relative to the CSV's folder or absolute)."""
-    from inputs.csv_table import number, read_csv
-    from vision.orientation import parse_label
-
-    p = Path(path)
-    rows = read_csv(p, required=("image", "x", "y", "label"), allowed=(), error=InputError, what="a label")
-    out: dict[Path, list[tuple[float, float, int]]] = {}
-    for row in rows:
-        c = row.cells
-        x, y = (number(c[k], k, row.where, InputError, lo=0, hi=100_000) for k in ("x", "y"))
-        img = Path(c["image"])
-        if not img.is_absolute():
-            img = p.parent / img
-        out.setdefault(img, []).append((x, y, parse_label(c["label"], row.where)))
-    if not out:
-        raise InputError(str(p), "no labelled washers")
-    return out
-
-
 def _camera(args, synthetic: bool) -> tuple[float | None, tuple[float, float] | None, tuple[int, int]]:
     """(px/mm, principal point, rendered frame rows x cols) of the training camera: the flags, else the
     feeder calibration of ``--config``; rendered scenes have the renderer's principal point."""
@@ -208,6 +188,7 @@ def _camera(args, synthetic: bool) -> tuple[float | None, tuple[float, float] | 
 
 
 def _cmd_train(args) -> int:
+    from cell.feeder_labels import read_points
     from cell.training import (
         next_steps,
         setup_for_plan,
@@ -276,7 +257,7 @@ def _cmd_train(args) -> int:
             labels.append("incorrect")
             names.append(str(path))
         for csv_path in args.labels or ():
-            for img_path, pts in _read_labels_table(csv_path).items():
+            for img_path, pts in read_points(Path(csv_path)).items():
                 images.append(read_gray(img_path))
                 labels.append(pts)
                 names.append(str(img_path))

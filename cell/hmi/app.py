@@ -108,7 +108,8 @@ class HmiApp:
                 Mount("/static", StaticFiles(directory=HERE / "static"), name="static"),
             ]
         )
-        self.asgi = Bounded(self.app, bounds or Bounds())  # what is served: the app behind its bounds
+        # what is served: the app behind its bounds (the Recipes area's image uploads take a larger body)
+        self.asgi = Bounded(self.app, bounds or Bounds(), upload_paths=self.studio.images.UPLOAD_PATHS)
 
     # ------------------------------------------------------------------ helpers
     def _session(self, request: Request):

@@ -2,6 +2,10 @@
 request bodies (413 from the Content-Length or the streamed size, before the app sees a byte), requests in
 flight per client address, and the security headers on every response (pages, static files, camera images).
 
+A few routes take a larger body (an image upload of the Recipes area, ``max_upload_bytes``): their body is not
+read here but streamed to the app, counted as it streams, and cut off with :class:`BodyTooLarge` at the limit,
+so the app can spool it to a file without holding it in memory or reading past the limit.
+
 Header sizes are bounded here and below this layer, by the HTTP parser (``cell.hmi.server``), for headers
 that trickle in. Each refusal costs a
 few microseconds of the event loop, so a flood of them cannot delay the runner's safe points.
@@ -9,6 +13,7 @@ few microseconds of the event loop, so a flood of them cannot delay the runner's
 
 from __future__ import annotations
 
+import re
 import time
 from collections import Counter
 from collections.abc import Iterable
@@ -38,6 +43,7 @@ class Bounds:
     max_body_bytes: int = 16 * 1024
     max_requests_per_client: int = 16
     max_header_bytes: int = 16 * 1024
+    max_upload_bytes: int = 8 * 1024 * 1024  # the body of an upload route (an image of a few MB)
 
 
 def allowed_hosts(listen_host: str, port: int, extra: Iterable[str] = ()) -> frozenset[str]:
@@ -58,13 +64,25 @@ class _TooLarge(Exception):
     pass
 
 
+class BodyTooLarge(Exception):
+    """Raised by ``receive()`` of an upload route when the body streams past its limit (the app answers 413)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(f"request body over {limit} bytes")
+        self.limit = limit
+
+
 class Bounded:
     """ASGI middleware: ``Bounded(app, bounds)``. The server's own address comes from each request's scope
-    (the port of a ``port=0`` server is known only once bound)."""
+    (the port of a ``port=0`` server is known only once bound). ``upload_paths``: regular expressions of the
+    POST paths whose body may be up to ``bounds.max_upload_bytes``, streamed to the app."""
 
-    def __init__(self, app, bounds: Bounds, *, clock=time.monotonic) -> None:
+    def __init__(
+        self, app, bounds: Bounds, *, upload_paths: tuple[str, ...] = (), clock=time.monotonic
+    ) -> None:
         self.app = app
         self.bounds = bounds
+        self._uploads = [re.compile(p) for p in upload_paths]
         self.in_flight: Counter[str] = Counter()
         self._clock = clock
         self._logged: dict[tuple[int, str], float] = {}  # (status, client) -> when last logged
@@ -109,8 +127,12 @@ class Bounded:
             if self.in_flight[client] <= 0:
                 del self.in_flight[client]
 
+    def _is_upload(self, scope) -> bool:
+        return scope["method"] == "POST" and any(p.fullmatch(scope["path"]) for p in self._uploads)
+
     async def _bounded(self, scope, receive, send, headers, client: str) -> None:
-        limit = self.bounds.max_body_bytes
+        upload = self._is_upload(scope)
+        limit = self.bounds.max_upload_bytes if upload else self.bounds.max_body_bytes
         length = headers.get(b"content-length")
         if length is not None:
             try:
@@ -122,6 +144,9 @@ class Bounded:
                 # answered before the body is read; the server then closes the connection
                 await self._refusal(413, client, f"request body over {limit} bytes")(send)
                 return
+        if upload:  # streamed on to the app, counted; the app spools it (never held in memory whole)
+            await self.app(scope, _counted(receive, limit), self._with_headers(send))
+            return
         # Read the (small) body here, counting what streams in without a Content-Length, then replay it.
         try:
             body = await _read_body(receive, limit) if scope["method"] not in ("GET", "HEAD") else None
@@ -142,6 +167,10 @@ class Bounded:
         else:
             app_receive = receive
 
+        await self.app(scope, app_receive, self._with_headers(send))
+
+    @staticmethod
+    def _with_headers(send):
         async def send_with_headers(message):
             if message["type"] == "http.response.start":
                 have = {k.lower() for k, _ in message.get("headers", [])}
@@ -149,7 +178,23 @@ class Bounded:
                 message = {**message, "headers": [*message.get("headers", []), *extra]}
             await send(message)
 
-        await self.app(scope, app_receive, send_with_headers)
+        return send_with_headers
+
+
+def _counted(receive, limit: int):
+    """``receive`` that raises :class:`BodyTooLarge` once the body has streamed past ``limit`` bytes."""
+    size = 0
+
+    async def counted():
+        nonlocal size
+        message = await receive()
+        if message["type"] == "http.request":
+            size += len(message.get("body", b""))
+            if size > limit:
+                raise BodyTooLarge(limit)
+        return message
+
+    return counted
 
 
 async def _read_body(receive, limit: int) -> bytes:

@@ -103,6 +103,8 @@ class Studio:
         self.app = app
         self.recipes_dir = Path(settings.recipes_dir)
         self.samples_dir = Path(settings.samples_dir) if settings.samples_dir is not None else None
+        if self.samples_dir is None and self.recipes_dir.resolve() != RECIPES_DIR.resolve():
+            self.samples_dir = self.recipes_dir / "samples"  # with the drafts; never in the shipped recipes/
         self.px_per_mm = settings.inspection_px_per_mm
         self.cfg = settings.cfg
         self.routes = [
@@ -117,6 +119,10 @@ class Studio:
             Route("/recipes/{name:str}/measure", self.measure, methods=["POST"]),
             Route("/recipes/{name:str}/train", self.train, methods=["POST"]),
         ]
+        from cell.hmi.studio_images import SampleImages
+
+        self.images = SampleImages(self)  # uploads, rendered feeder images, labels by clicks
+        self.routes += self.images.routes
 
     # ------------------------------------------------------------------ helpers
     def _engineer(self, request: Request):
@@ -152,6 +158,9 @@ class Studio:
 
     def _load(self, name: str):
         return load_recipe(name, recipes_dir=self.recipes_dir)
+
+    def exists(self, name: str) -> bool:
+        return bool(NAME.match(name)) and (self.recipes_dir / f"{name}.yaml").is_file()
 
     def _samples(self, name: str) -> Path | None:
         return self.samples_dir / name if self.samples_dir is not None else None
@@ -213,6 +222,7 @@ class Studio:
             "samples": samples if samples is not None and samples.is_dir() else None,
             "samples_wanted": samples,
             "closeups": self._closeups(name),
+            "feeder_images": self.images.feeder_images(name),
             "px_per_mm": self.px_per_mm,
             "measured": None,
             "errors": {},
@@ -354,6 +364,7 @@ class Studio:
         from cell.qualify import qualify
 
         recipe = self._load(name)
+        self.images.recount_all(name)  # the counts as the recipe's identification finds the washers now
         labels = {n: samples / f"{n}_labels.csv" for n in ("feeder", "closeup")}
         model = None
         if recipe.model_path() is not None:  # the orientation counts too (cell recipe qualify --model)
@@ -445,6 +456,19 @@ class Studio:
         sess, form, name, refusal = await self._post(request)
         if refusal is not None:
             return refusal
+        if form.get("source") == "labelled":
+            if self.cfg is None:
+                return self._back(name, "refused: training needs the cell's config and feeder camera")
+            try:
+                ctx = await asyncio.to_thread(self._train, name, None)
+            except (VisionInputError, InputError) as exc:
+                return self._back(name, f"refused: training failed: {exc}")
+            t = ctx["training"]
+            if t["model"]:
+                msg = f"trained on the labelled images: {t['classifier']} qualifies; saved {t['model']}: save the recipe to use it, then qualify"
+            else:
+                msg = "no classifier qualifies on the labelled images: nothing saved; see what to do below"
+            return self._page("recipe.html", sess, request, **(ctx | {"msg": msg}))
         try:
             n = int(form.get("images", ""))
             if not 2 <= n <= MAX_TRAIN_IMAGES:
@@ -467,14 +491,28 @@ class Studio:
             msg = f"no classifier qualifies on {n} rendered scenes: nothing saved; see what to do below"
         return self._page("recipe.html", sess, request, **(ctx | {"msg": msg}))
 
-    def _train(self, name: str, n: int) -> dict:
+    def _train(self, name: str, n: int | None) -> dict:
+        """``n`` rendered scenes (``cell vision train --synthetic``), or None: the labelled feeder images of
+        the recipe's samples (``cell vision train --labels``), through the same training code."""
         from cell.model_store import train_synthetic
         from cell.plan import plan_for_cell
+        from cell.training import next_steps, setup_for_plan, train, training_set
+        from vision.orientation import training_warnings
 
         ctx = self._recipe_context(name)
         recipe = ctx["recipe"]
         calibration = self.app.hub.controller.vision.calibration
-        model = train_synthetic(plan_for_cell(recipe, self.cfg, calibration), calibration, n, TRAIN_SEED)
+        plan = plan_for_cell(recipe, self.cfg, calibration)
+        if n is None:
+            setup = setup_for_plan(plan)
+            images, labels, names = self.images.labelled_training(name)
+            data = training_set(setup, images, labels, names)
+            warned = training_warnings(data)
+            if warned:
+                raise InputError("train", "; ".join(warned) + ": label more images")
+            model = train(setup, data, seed=TRAIN_SEED, description=f"{len(images)} labelled feeder images")
+        else:
+            model = train_synthetic(plan, calibration, n, TRAIN_SEED)
         table = model.comparison
         saved = None
         if table.qualified:
@@ -486,6 +524,8 @@ class Studio:
         advice_lines = (
             []
             if table.qualified
+            else next_steps(table, data, setup)
+            if n is None
             else [
                 f"Render more scenes (now {n}; try {min(2 * n, MAX_TRAIN_IMAGES)}): each scene adds washers of both "
                 "sides under another light.",

@@ -1,45 +1,133 @@
-// The Recipes area's form: each change is checked by the server (the recipe's own rules, nothing written) and
-// every broken rule is shown at its field. The form posts as a plain form; the server checks again on save.
+// The Recipes area's pages. The recipe form: each change is checked by the server (the recipe's own rules,
+// nothing written) and every broken rule is shown at its field; the form posts as a plain form and the server
+// checks again on save. An upload form (data-upload) sends its file as the request body, the form token in a
+// header. A feeder image's page (svg[data-label]) labels the washer clicked with the chosen brush.
 "use strict";
 (function () {
-  const form = document.querySelector("form[data-check]");
-  if (!form) return;
-  const state = document.getElementById("check-state");
-  let timer = null;
-  let asked = 0;
+  const flash = document.getElementById("flash");
 
-  function show(errors) {
-    for (const el of form.querySelectorAll(".field-error")) {
-      const text = errors[el.dataset.for] || "";
-      el.textContent = text;
-      const label = el.closest("label");
-      if (label) label.classList.toggle("bad", !!text);
-      const input = label && label.querySelector("input, textarea");
-      if (input) input.toggleAttribute("aria-invalid", !!text);
-    }
-    const n = Object.keys(errors).length;
-    state.textContent = n ? n + " field(s) break a rule" : "every rule holds";
-    state.className = "help " + (n ? "refused" : "ok");
+  function say(text, ok) {
+    flash.textContent = text;
+    flash.className = "flash " + (ok ? "ok" : "refused");
   }
 
-  async function check() {
-    const mine = ++asked;
-    try {
-      const r = await fetch(form.dataset.check, {
-        method: "POST",
-        body: new URLSearchParams(new FormData(form)),
-        headers: { "X-Requested-With": "hmi" },
-        credentials: "same-origin",
+  function checkAsTyped(form) {
+    const state = document.getElementById("check-state");
+    let timer = null;
+    let asked = 0;
+
+    function show(errors) {
+      for (const el of form.querySelectorAll(".field-error")) {
+        const text = errors[el.dataset.for] || "";
+        el.textContent = text;
+        const label = el.closest("label");
+        if (label) label.classList.toggle("bad", !!text);
+        const input = label && label.querySelector("input, textarea");
+        if (input) input.toggleAttribute("aria-invalid", !!text);
+      }
+      const n = Object.keys(errors).length;
+      state.textContent = n ? n + " field(s) break a rule" : "every rule holds";
+      state.className = "help " + (n ? "refused" : "ok");
+    }
+
+    async function check() {
+      const mine = ++asked;
+      try {
+        const r = await fetch(form.dataset.check, {
+          method: "POST",
+          body: new URLSearchParams(new FormData(form)),
+          headers: { "X-Requested-With": "hmi" },
+          credentials: "same-origin",
+        });
+        const reply = await r.json();
+        if (mine === asked) show(reply.errors || { "": reply.message || "no answer" });
+      } catch (err) {
+        state.textContent = "no answer from the cell: " + err;
+      }
+    }
+
+    form.addEventListener("input", function () {
+      clearTimeout(timer);
+      timer = setTimeout(check, 250);
+    });
+  }
+
+  // The file as the body (streamed by the browser, never a form of 16 KB); the other fields in the query.
+  function upload(form) {
+    form.addEventListener("submit", async function (e) {
+      e.preventDefault();
+      const input = form.querySelector("input[type=file]");
+      const file = input.files[0];
+      if (!file) {
+        say("refused: choose a file first", false);
+        return;
+      }
+      const query = new URLSearchParams({ file: file.name });
+      for (const el of form.querySelectorAll("input:not([type=file]):not([type=hidden]), select")) query.set(el.name, el.value);
+      say("uploading " + file.name + " (" + Math.round(file.size / 1024) + " kB) ...", true);
+      try {
+        const r = await fetch(form.getAttribute("action") + "?" + query, {
+          method: "POST",
+          body: file,
+          headers: {
+            "X-Requested-With": "hmi",
+            "X-CSRF-Token": form.querySelector("input[name=csrf]").value,
+            "Content-Type": "application/octet-stream",
+          },
+          credentials: "same-origin",
+        });
+        const reply = await r.json();
+        if (reply.ok && reply.next) window.location.assign(reply.next);
+        else say(reply.message, reply.ok);
+      } catch (err) {
+        say("no answer from the cell: " + err, false);
+      }
+    });
+  }
+
+  function labelling(svg) {
+    let brush = "correct";
+    for (const b of document.querySelectorAll("button[data-brush]")) {
+      b.addEventListener("click", function () {
+        brush = b.dataset.brush;
+        for (const o of document.querySelectorAll("button[data-brush]")) {
+          o.classList.toggle("chosen", o === b);
+          o.setAttribute("aria-pressed", o === b ? "true" : "false");
+        }
       });
-      const reply = await r.json();
-      if (mine === asked) show(reply.errors || { "": reply.message || "no answer" });
-    } catch (err) {
-      state.textContent = "no answer from the cell: " + err;
     }
+    const circles = [...svg.querySelectorAll("circle.washer")];
+    svg.addEventListener("click", async function (e) {
+      const c = e.target.closest("circle.washer");
+      if (!c) return;
+      const body = new URLSearchParams({
+        csrf: svg.dataset.csrf, x: c.getAttribute("cx"), y: c.getAttribute("cy"), label: brush,
+      });
+      try {
+        const r = await fetch(svg.dataset.label, {
+          method: "POST", body: body, headers: { "X-Requested-With": "hmi" }, credentials: "same-origin",
+        });
+        const reply = await r.json();
+        if (reply.ok) {
+          reply.washers.forEach(function (word, i) {
+            const el = circles[i];
+            if (!el) return;
+            for (const k of [...el.classList]) if (k.startsWith("label-")) el.classList.remove(k);
+            el.classList.add("label-" + word);
+            el.querySelector("title").textContent = word;
+          });
+          document.getElementById("label-summary").textContent = reply.message;
+        }
+        say(reply.message, reply.ok);
+      } catch (err) {
+        say("no answer from the cell: " + err, false);
+      }
+    });
   }
 
-  form.addEventListener("input", function () {
-    clearTimeout(timer);
-    timer = setTimeout(check, 250);
-  });
+  const form = document.querySelector("form[data-check]");
+  if (form) checkAsTyped(form);
+  for (const f of document.querySelectorAll("form[data-upload]")) upload(f);
+  const svg = document.querySelector("svg[data-label]");
+  if (svg) labelling(svg);
 })();
