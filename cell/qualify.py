@@ -2,8 +2,8 @@
 like a feeder vendor's test mode. ``cell recipe qualify`` prints the table; :mod:`cell.report.qualify_page`
 writes the HTML with the overlays.
 
-Per feeder image: washers found, pickable, orientation counts (with ``--model``), each compared with its
-label where the labels CSV gives one. Per close-up: tooth count, notches and verdict against the labels, and
+Per feeder image: washers found, pickable, orientation counts of the pickable washers (with ``--model``),
+each compared with its label where the labels CSV gives one. Per close-up: tooth count, notches and verdict against the labels, and
 each measurement's margin to its tolerance (worst tooth; negative = out of tolerance).
 
 Labels CSVs (one row per image, ``image`` is the file name in the folder; a blank cell is not checked):
@@ -313,8 +313,8 @@ def qualify_feeder(
         Check("washers", found, labels.get("washers")),
         Check("pickable", sum(w.pickable for w in ident.washers), labels.get("pickable")),
     ]
-    if model is not None:
-        got = [o.label for o in orient]
+    if model is not None:  # the orientation the cell acts on: of the washers it may pick
+        got = [o.label for o, w in zip(orient, ident.washers, strict=True) if w.pickable]
         checks += [
             Check("correct", got.count("correct"), labels.get("correct")),
             Check("incorrect", got.count("incorrect"), labels.get("incorrect")),

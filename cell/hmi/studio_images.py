@@ -352,9 +352,11 @@ class SampleImages:
         for seed in range(max(taken, default=0) + 1, max(taken, default=0) + 1 + n):
             (image,), (truth,) = rendered_scenes(plan, calibration, 1, seed)
             path = write_image_atomic(folder / f"rendered-{seed}.png", image)
-            table[path] = [
-                (round(w.pose.x_px, 1), round(w.pose.y_px, 1), int(bool(w.pose.correct)))
-                for w in truth.washers
+            h, w = image.shape
+            table[path] = [  # the truth of the washers in the frame (a border-cut one may lie outside)
+                (round(t.pose.x_px, 1), round(t.pose.y_px, 1), int(bool(t.pose.correct)))
+                for t in truth.washers
+                if 0 <= t.pose.x_px < w and 0 <= t.pose.y_px < h
             ]
             made.append(path.name)
         fl.write_points(self._points_path(name), table)
