@@ -61,6 +61,7 @@ def served_cell(
     sections: dict | None = None,
     recipe=None,
     exit_states: frozenset[State] = frozenset({State.COMPLETE}),
+    lot_id: str = "LOT-SRV",
 ) -> Iterator[ServedCell]:
     """``sections``: changes to config sections, e.g. ``{"packtags_modbus": {"writes_enabled": False}}``;
     ``recipe``: a recipe (``cell.recipe.Recipe``) instead of ``ka-real``; ``exit_states``: where the run ends
@@ -71,7 +72,7 @@ def served_cell(
         path,
         recipe if recipe is not None else load_recipe("ka-real"),
         db_path=tmp_path / "cell.db",
-        lot_id="LOT-SRV",
+        lot_id=lot_id,
         parts=parts,
         time_scale=time_scale,
     )

@@ -14,7 +14,16 @@ import time
 from pathlib import Path
 
 import pytest
-from hmi_browser import PANEL_PX, available, chromium, login, state_on_page, studio_dirs, type_into, wait
+from hmi_browser import (
+    PANEL_PX,
+    available,
+    chromium,
+    login,
+    state_on_page,
+    studio_draft_dirs,
+    type_into,
+    wait,
+)
 from served_cell import served_cell
 
 from adapters.errors import DeviceFault
@@ -279,7 +288,7 @@ def _answer_a_question(op: Operator, cell, where: str, *, dropped: bool) -> None
 
 #: The pages of the engineer's Recipes area: their forms are exercised by the engineer's test, the others by the
 #: operator's; login and logout by both.
-STUDIO_TEMPLATES = ("recipes.html", "recipe.html", "recipe_version.html")
+STUDIO_TEMPLATES = ("recipes.html", "recipe.html", "recipe_version.html", "recipe_label.html")
 #: Templates rendered only by a served cell (`cell serve`): their forms are exercised by test_serve_browser.py.
 SERVICE_TEMPLATES = frozenset({"_orders.html"})
 
@@ -457,18 +466,63 @@ def _error_at(driver, path: str) -> str:
     return driver.find_element("css selector", f'.field-error[data-for="{path}"]').text
 
 
-@pytest.mark.slow  # ~25 s: a training, two qualifications on the real images, a measurement, five pages
-def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_browser(tmp_path, browser):
-    """ka-21 from ka-20: the form checked as typed (the broken rule at its field); ka-20's tooth count does not
-    qualify on the lab washer's images and cannot be approved (the page says why); the geometry measured on the
-    sample close-up qualifies and is approved; every form of the Recipes area submitted."""
-    from selenium.webdriver.support.select import Select
+def _truth_brush(truth, x: float, y: float) -> str:
+    """The brush of the rendered washer nearest (x, y): what the engineer sees on the part."""
+    w = min(truth.washers, key=lambda w: (w.pose.x_px - x) ** 2 + (w.pose.y_px - y) ** 2)
+    return "correct" if w.pose.correct else "incorrect"
 
-    from cell.recipe_release import approved_versions
+
+def _rendered_images(tmp_path: Path) -> tuple[Path, Path, object]:
+    """What the engineer brings to the HMI for the new washer (the lab washer's geometry, rendered by the
+    simulator as the cell's cameras would take it): a close-up at the inspection camera's 29.5 px/mm, and a feeder
+    image of 8 washers at the feeder camera's 3.2 px/mm with its truth."""
+    import numpy as np
+
+    from cell.assemble import washer_geometry
+    from sim_adapters.render import Lighting, random_feeder_scene, render_closeup
+    from vision.imageio import write_image_atomic
+
+    geometry = washer_geometry(load_recipe("ka-real").geometry)
+    closeup, _ = render_closeup(geometry, px_per_mm=29.5, rng=np.random.default_rng(3), size_rc=(700, 900))
+    feeder, truth = random_feeder_scene(
+        7, 8, geometry, px_per_mm=3.2, lighting=Lighting.backlit(), size_rc=(768, 1024)
+    )
+    return (
+        write_image_atomic(tmp_path / "upload" / "part-closeup.png", closeup),
+        write_image_atomic(tmp_path / "upload" / "feeder-8.png", feeder),
+        truth,
+    )
+
+
+def _circles(driver) -> list[tuple[str, float, float, bool]]:
+    """(label, x, y, pickable) of each washer drawn on a feeder image's page."""
+    return [
+        (next(k for k in classes if k.startswith("label-")).removeprefix("label-"), float(c.get_attribute("cx")),
+         float(c.get_attribute("cy")), "unpickable" not in classes)
+        for c in driver.find_elements("css selector", "circle.washer")
+        for classes in [c.get_attribute("class").split()]
+    ]  # fmt: skip
+
+
+@pytest.mark.slow  # ~60 s: two trainings, renders, an upload labelled by clicks, two qualifications, a lot
+def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tmp_path, browser):
+    """ka-21 from ka-20: the form checked as typed (the broken rule at its field); a training on too few
+    rendered scenes says what to do; the geometry measured from an uploaded close-up (rendered by the simulator);
+    feeder images rendered from that geometry (labelled with the simulator's truth) and one uploaded and
+    labelled washer by washer by clicks; a model trained on them; a washer marked "not a washer" fails the
+    qualification and the approval is refused with the reason; relabelled, it qualifies and is approved; every
+    form of the Recipes area submitted. Then an operator runs a lot of ka-21 with that model on the simulated
+    cell: it completes and the twin agrees with the trace DB."""
+    from selenium.webdriver.support.select import Select
+    from test_restart import assert_twin_equals_db
+
+    from cell.recipe_release import approved_versions, versions
     from cell.trace import TraceDB
+    from vision.orientation import file_sha256
 
     quick = {"model": {"train_synthetic_images": 6}}
-    hmi = studio_dirs(tmp_path)
+    hmi = studio_draft_dirs(tmp_path)
+    closeup_png, feeder_png, feeder_truth = _rendered_images(tmp_path)
     t0 = time.monotonic()
     with served_cell(
         tmp_path, Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
@@ -496,14 +550,6 @@ def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_brow
         wait(browser, lambda: browser.find_element("id", "check-state").text == "every rule holds")
         assert _error_at(browser, "geometry.tooth_length_mm") == ""
 
-        # ka-20's 21 teeth against the lab washer's 15: no qualification, no approval, and the page says why
-        eng.click("qualify")
-        wait(browser, lambda: "ka-21 v1 does NOT qualify" in eng.flash(), 30, "the failed qualification")
-        assert "A good part was judged a defect" in browser.find_element("id", "advice").text
-        eng.click("approve")
-        wait(browser, lambda: "refused: ka-21 v1 did not qualify" in eng.flash(), what="the refusal")
-        assert "verdict defect (label ok)" in eng.flash()
-
         # a training on too few rendered scenes: the table, and what to do (the model's path is the CLI's)
         type_into(browser, "images", "3")  # 3 scenes of seed 1 do not qualify (2 happen to)
         train = browser.find_element("id", "train")
@@ -517,33 +563,123 @@ def test_engineer_creates_measures_qualifies_and_approves_a_recipe_from_the_brow
         )
         assert "Render more scenes" in browser.find_element("id", "train-advice").text
 
-        # the geometry measured on the sample close-up, accepted as proposed: v2
-        Select(browser.find_element("id", "measure-closeup")).select_by_value("VisionDemo_sw_closeup.png")
-        type_into(browser, "px_per_mm", "29.6")
+        # the close-up of the new part, uploaded; its geometry measured, accepted as proposed: v2
+        browser.find_element("id", "upload-closeup-file").send_keys(str(closeup_png))
+        type_into(browser, "px_per_mm", "29.5")
+        eng.click("upload-closeup")
+        wait(
+            browser,
+            lambda: "uploaded part-closeup.png (900 x 700 px, a good part" in eng.flash(),
+            30,
+            "the upload",
+        )
+        eng.look()
+        Select(browser.find_element("id", "measure-closeup")).select_by_value("part-closeup.png")
+        type_into(browser, "px_per_mm", "29.5")
         eng.click("measure")
         wait(browser, lambda: "review it, then save" in eng.flash(), 30, "the proposed geometry")
         assert browser.find_element("name", "geometry.tooth_count").get_attribute("value") == "15"
-        assert browser.find_element("id", "measured").is_displayed()
         eng.click("save")
         wait(browser, lambda: "saved ka-21 v2" in eng.flash(), what="v2 saved")
+
+        # feeder images: 4 rendered from the geometry (the simulator's truth as labels), 1 uploaded
+        type_into(browser, "images", "4")
+        eng.click("render")
+        wait(browser, lambda: "rendered rendered-1.png, rendered-2.png" in eng.flash(), 60, "the rendering")
+        browser.find_element("id", "upload-feeder-file").send_keys(str(feeder_png))
+        eng.click("upload-feeder")
+        wait(browser, lambda: "click each washer to label it" in eng.flash(), 30, "the feeder image's page")
+        assert all(label == "unlabelled" for label, *_ in _circles(browser))
+        for k, (_label, x, y, _pickable) in enumerate(_circles(browser)):  # as the engineer sees each part
+            brush = _truth_brush(feeder_truth, x, y)
+            browser.find_element("id", f"brush-{brush}").click()
+            browser.find_element("id", f"washer-{k}").click()
+            wait(browser, lambda: _circles(browser)[k][0] == brush, what=f"washer {k} labelled {brush}")  # noqa: B023
+        assert "0 unlabelled" in browser.find_element("id", "label-summary").text
+        browser.find_element("id", "back-to-recipe").click()
+        wait(browser, lambda: browser.find_elements("id", "train-labelled"), what="the recipe page")
+        eng.look()
+        eng.click("train-labelled", timeout_s=120)
+        wait(
+            browser,
+            lambda: "trained on the labelled images" in eng.flash(),
+            180,
+            "the training on the labels",
+        )
+        assert "qualifies; saved models/ka-21-" in eng.flash()
+        eng.click("save")
+        wait(browser, lambda: "saved ka-21 v3" in eng.flash(), what="v3 saved with its model")
+
+        # a washer of a rendered image marked "not a washer": the count no longer agrees, no approval
+        browser.find_element("css selector", 'a[href="/recipes/ka-21/feeder/rendered-1.png"]').click()
+        wait(browser, lambda: _circles(browser), what="the rendered image's washers")
+        k, (was, *_rest) = next((k, c) for k, c in enumerate(_circles(browser)) if c[3])
+        browser.find_element("id", "brush-not-a-washer").click()
+        browser.find_element("id", f"washer-{k}").click()
+        wait(browser, lambda: _circles(browser)[k][0] == "not-a-washer", what="marked not a washer")
+        browser.find_element("id", "back-to-recipe").click()
+        wait(browser, lambda: browser.find_elements("id", "qualify"), what="the recipe page")
         eng.click("qualify")
-        wait(browser, lambda: "ka-21 v2 qualifies" in eng.flash(), 30, "the qualification")
+        wait(browser, lambda: "ka-21 v3 does NOT qualify" in eng.flash(), 60, "the failed qualification")
+        assert "another number of washers than labelled" in browser.find_element("id", "advice").text
         eng.click("approve")
-        wait(browser, lambda: "approved ka-21 v2 for production" in eng.flash(), what="the approval")
+        wait(browser, lambda: "refused: ka-21 v3 did not qualify" in eng.flash(), what="the refusal")
+        assert re.search(r"feeder image rendered-1.png: washers (\d+) \(label (\d+)\)", eng.flash())
+
+        # relabelled as it is: qualified and approved
+        browser.find_element("css selector", 'a[href="/recipes/ka-21/feeder/rendered-1.png"]').click()
+        wait(browser, lambda: _circles(browser), what="the rendered image's washers")
+        browser.find_element("id", f"brush-{was}").click()
+        browser.find_element("id", f"washer-{k}").click()
+        wait(browser, lambda: _circles(browser)[k][0] == was, what="relabelled")
+        browser.find_element("id", "back-to-recipe").click()
+        wait(browser, lambda: browser.find_elements("id", "qualify"), what="the recipe page")
+        eng.click("qualify")
+        wait(browser, lambda: "ka-21 v3 qualifies" in eng.flash(), 60, "the qualification")
+        eng.click("approve")
+        wait(browser, lambda: "approved ka-21 v3 for production" in eng.flash(), what="the approval")
         assert "approved by hmi:engineer" in browser.find_element("id", "release").text
 
-        # the failed version stays readable
+        # the first version stays readable
         browser.find_element("css selector", 'a[href="/recipes/ka-21/v/1"]').click()
         wait(browser, lambda: "tooth_count: 21" in browser.find_element("id", "version-yaml").text)
-        assert "failed qualification" in browser.find_element("id", "version-stage").text
         eng.look()
         eng.click("logout")
         wait(browser, lambda: browser.find_elements("id", "login"), what="the login page")
-        with TraceDB(tmp_path / "cell.db", readonly=True, cell_id="sim") as db:
-            (released,) = approved_versions(db, "ka-21")
-    assert released.version == 2 and released.approval.by == "hmi:engineer"
+    with TraceDB(tmp_path / "cell.db", readonly=True, cell_id="sim") as db:
+        (released,) = approved_versions(db, "ka-21")
+    assert released.version == 3 and released.approval.by == "hmi:engineer"
     assert released.recipe().geometry.tooth_count == 15
     forms = {r for r in eng.rendered if not r.startswith("#")}  # the dialog's buttons: the operator's test
     assert {r.split(" ")[0] for r in forms} == _template_forms(STUDIO_TEMPLATES) | {"login", "logout"}
     assert forms <= eng.clicked, f"not exercised: {sorted(forms - eng.clicked)}"
     print(f"{len(forms)} controls of the Recipes area exercised in {time.monotonic() - t0:.1f} s")
+
+    # an operator runs a lot of the approved ka-21 on the simulated cell, with the model the engineer trained
+    recipe = load_recipe(Path(hmi["recipes_dir"]) / "ka-21.yaml")
+    assert recipe.digest == released.digest
+    model = recipe.model_path()
+    pinned = {"model": {"file": str(model), "sha256": file_sha256(model)}}
+    with served_cell(
+        tmp_path,
+        Listen(hmi="127.0.0.1:0"),
+        parts=3,
+        autostart=False,
+        recipe=recipe,
+        sections=pinned,
+        lot_id="LOT-KA21",
+    ) as cell:
+        op = Operator(browser, cell)
+        login(browser, op.base, "operator", "operator")
+        op.command(Command.RESET, State.IDLE)
+        op.command(Command.START, State.EXECUTE)
+        op.until(lambda: cell.controller.state == State.COMPLETE, "the lot of ka-21", 120)
+        op.sees_state(State.COMPLETE)
+        books = cell.call(lambda: assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db"))
+    assert books["pallet"] + books["reject_bin"] == 3 and books["floor"] == 0
+    with TraceDB(tmp_path / "cell.db", readonly=True, cell_id="sim") as db:
+        (lot,) = [x for x in db.lots() if x.lot_id == "LOT-KA21"]
+        ran = {v.version: v.lots for v in versions(db, "ka-21")}
+    assert (lot.recipe_name, lot.recipe_digest, lot.end_state) == ("ka-21", released.digest, "complete")
+    assert "LOT-KA21" in ran[3]
+    print(f"the lot of ka-21 done at {time.monotonic() - t0:.1f} s")
