@@ -15,10 +15,11 @@ What it draws, with the same code the cell runs:
 * with ``--hmi``: ``docs/hmi-{overview,pallet,cameras,lot}.png``, the web HMI at a touch panel's 1024x768 in
   headless Chromium (selenium), on a simulated lot whose pallet of 12 has filled and waits for the operator:
   the overview with the active PALLET_FULL alarm, the full pallet, the cameras, the lot report;
-* with ``--studio``: ``docs/studio-{list,rule,refused,measured,approved}.png``, the engineer's Recipes area at
-  1024x768 walking a new size ``ka-21`` from ``ka-20`` to production on the lab washer's real sample images
-  (``../shared/data/real``): the list, a broken rule at its field as typed, the approval refused after a failed
-  qualification, the geometry measured on the close-up, the approved version.
+* with ``--studio``: ``docs/studio-{list,rule,measured,rendered,label,refused,approved,lot}.png``, the
+  engineer's Recipes area at 1024x768 walking a new size ``ka-21`` from ``ka-20`` to production on images the
+  simulator renders of the lab washer: the list, a broken rule at its field as typed, the geometry measured on
+  an uploaded close-up, feeder images rendered from it, an uploaded one labelled by clicks, the approval
+  refused after a failed qualification, the approved version, and the operator's lot of it.
 
 Each mode writes only its own files, and a picture whose pixels did not change is not rewritten (the feeder
 and close-up pictures are the same on every run: seeded renders, seeded training).
@@ -28,7 +29,7 @@ Usage (from the repository root)::
     .venv/bin/python scripts/make_docs_images.py [--out-dir docs] [--seed 7] [--train-images 8]
         [--raw-dir DIR]
     .venv/bin/python scripts/make_docs_images.py --hmi        # the HMI screenshots (about 40 s)
-    .venv/bin/python scripts/make_docs_images.py --studio     # the Recipes area's screenshots (about 20 s)
+    .venv/bin/python scripts/make_docs_images.py --studio     # the Recipes area's screenshots (about 90 s)
 
 ``--raw-dir`` also writes the un-annotated rendered images there (for trying ``cell vision identify`` and
 ``cell vision inspect`` by hand). PNGs are written atomically (temp name + rename).
@@ -299,37 +300,57 @@ def hmi_screenshots(out_dir: Path) -> list[Path]:
     ]
 
 
-#: The steps of the engineer's path the Recipes area's screenshots show (``docs/studio-STEP.png``).
-STUDIO_STEPS = ("list", "rule", "refused", "measured", "approved")
+#: The steps of the engineer's path the Recipes area's screenshots show (``docs/studio-STEP.png``), and the
+#: operator's lot of the new recipe.
+STUDIO_STEPS = ("list", "rule", "measured", "rendered", "label", "refused", "approved", "lot")
 
 
 def studio_screenshots(out_dir: Path) -> list[Path]:
-    """The engineer's path through the Recipes area, one screenshot per step (the browser test walks it too)."""
+    """The engineer's path through the Recipes area, one screenshot per step (the browser test walks it too):
+    ka-21 from ka-20, measured from an uploaded close-up, feeder images rendered and one uploaded and labelled
+    by clicks, a model trained, qualified, approved; then the operator's lot of ka-21."""
     sys.path.insert(0, str(REPO / "tests"))
-    from hmi_browser import available, chromium, login, studio_dirs, type_into, wait
+    from hmi_browser import (
+        available,
+        chromium,
+        label_as_seen,
+        login,
+        new_part_images,
+        studio_draft_dirs,
+        type_into,
+        wait,
+        washers_on_page,
+    )
     from served_cell import served_cell
 
+    from cell.core.packml import State
     from cell.logs import configure_logging
+    from cell.recipe import load_recipe
     from cell.servers import Listen
+    from vision.orientation import file_sha256
 
     if not available():
         raise SystemExit("needs chromium and chromium-driver (sh scripts/install-system-deps.sh)")
     configure_logging(level="warning")
     shots: dict[str, bytes] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        hmi = studio_dirs(Path(tmp))
+        hmi = studio_draft_dirs(Path(tmp))
+        closeup_png, feeder_png, truth = new_part_images(Path(tmp))
         quick = {"model": {"train_synthetic_images": 6}}
-        with served_cell(
-            Path(tmp), Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
-        ) as cell:
-            d = chromium(Path(tmp) / "profile")
-            flash = lambda: d.find_element("id", "flash").text  # noqa: E731
+        d = chromium(Path(tmp) / "profile")
+        flash = lambda: d.find_element("id", "flash").text  # noqa: E731
 
-            def click(el_id: str, then: str, timeout_s: float = 30.0) -> None:
-                d.find_element("id", el_id).click()
-                wait(d, lambda: then in flash(), timeout_s, then)
+        def click(el_id: str, then: str, timeout_s: float = 30.0) -> None:
+            d.find_element("id", el_id).click()
+            wait(d, lambda: then in flash(), timeout_s, then)
 
-            try:
+        def show(el_id: str) -> None:
+            d.execute_script(f"document.getElementById('{el_id}').scrollIntoView()")
+
+        try:
+            with served_cell(
+                Path(tmp), Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
+            ) as cell:
                 base = cell.urls["hmi"]
                 login(d, base, "engineer", "engineer")
                 d.get(base + "recipes")
@@ -345,22 +366,72 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
                         ).text
                     ),
                 )
-                d.execute_script("document.getElementById('group-geometry').scrollIntoView()")
+                show("group-geometry")
                 shots["rule"] = d.get_screenshot_as_png()
                 d.get(base + "recipes/ka-21")
-                click("qualify", "does NOT qualify")
-                click("approve", "refused")
-                shots["refused"] = d.get_screenshot_as_png()
-                type_into(d, "px_per_mm", "29.6")
+                d.find_element("id", "upload-closeup-file").send_keys(str(closeup_png))
+                type_into(d, "px_per_mm", "29.5")
+                click("upload-closeup", "uploaded part-closeup.png")
+                type_into(d, "px_per_mm", "29.5")
                 click("measure", "review it, then save")
-                d.execute_script("document.getElementById('measure-section').scrollIntoView()")
+                show("measure-section")
                 shots["measured"] = d.get_screenshot_as_png()
                 click("save", "saved ka-21 v2")
-                click("qualify", "qualifies")
-                click("approve", "approved ka-21 v2")
+                type_into(d, "images", "4")
+                click("render", "rendered rendered-1.png", 60)
+                show("feeder-section")
+                shots["rendered"] = d.get_screenshot_as_png()
+                d.find_element("id", "upload-feeder-file").send_keys(str(feeder_png))
+                click("upload-feeder", "click each washer to label it")
+                label_as_seen(d, truth, upto=5)
+                shots["label"] = d.get_screenshot_as_png()
+                label_as_seen(d, truth)
+                d.find_element("id", "back-to-recipe").click()
+                wait(d, lambda: d.find_elements("id", "train-labelled"))
+                click("train-labelled", "trained on the labelled images", 180)
+                click("save", "saved ka-21 v3")
+                d.get(base + "recipes/ka-21/feeder/rendered-1.png")
+                k, (was, *_rest) = next((k, c) for k, c in enumerate(washers_on_page(d)) if c[3])
+                d.find_element("id", "brush-not-a-washer").click()
+                d.find_element("id", f"washer-{k}").click()
+                wait(d, lambda: washers_on_page(d)[k][0] == "not-a-washer")
+                d.get(base + "recipes/ka-21")
+                click("qualify", "does NOT qualify", 60)
+                click("approve", "refused")
+                shots["refused"] = d.get_screenshot_as_png()
+                d.get(base + "recipes/ka-21/feeder/rendered-1.png")
+                d.find_element("id", f"brush-{was}").click()
+                d.find_element("id", f"washer-{k}").click()
+                wait(d, lambda: washers_on_page(d)[k][0] == was)
+                d.get(base + "recipes/ka-21")
+                click("qualify", "qualifies", 60)
+                click("approve", "approved ka-21 v3")
                 shots["approved"] = d.get_screenshot_as_png()
-            finally:
-                d.quit()
+                d.find_element("id", "logout").click()
+            recipe = load_recipe(Path(hmi["recipes_dir"]) / "ka-21.yaml")
+            pinned = {"model": {"file": str(recipe.model_path()), "sha256": file_sha256(recipe.model_path())}}
+            with served_cell(
+                Path(tmp), Listen(hmi="127.0.0.1:0"), parts=3, autostart=False, recipe=recipe,
+                sections=pinned, lot_id="LOT-KA21",
+            ) as cell:  # fmt: skip
+                base = cell.urls["hmi"]
+                login(d, base, "operator", "operator")
+                for cmd, then in (("reset", State.IDLE), ("start", State.EXECUTE)):
+                    # enabled once the live push has shown the state it is allowed in
+                    wait(d, lambda: d.find_element("id", f"cmd-{cmd}").is_enabled(), what=cmd)  # noqa: B023
+                    click(f"cmd-{cmd}", f"{cmd.title()}: done")
+                    cell.wait_for(lambda: cell.controller.state in (then, State.COMPLETE), 30)  # noqa: B023
+                cell.wait_state(State.COMPLETE, 120)
+                d.get(base + "lot")
+                # the report drawn with its stylesheet (the header's background is the sheet's)
+                styled = "return getComputedStyle(document.querySelector('header')).backgroundColor"
+                wait(d, lambda: "LOT-KA21" in d.find_element("tag name", "body").text)
+                wait(
+                    d, lambda: d.execute_script(styled) not in ("", "rgba(0, 0, 0, 0)"), what="the stylesheet"
+                )
+                shots["lot"] = d.get_screenshot_as_png()
+        finally:
+            d.quit()
     return [
         write_png(
             out_dir / f"studio-{step}.png", cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)

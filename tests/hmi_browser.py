@@ -120,3 +120,47 @@ def studio_draft_dirs(tmp_path: Path) -> dict:
     for name in ("ka-20", "ka-real"):
         shutil.copy(RECIPES_DIR / f"{name}.yaml", recipes)
     return {"recipes_dir": str(recipes), "samples_dir": str(samples)}
+
+
+def new_part_images(tmp_path: Path) -> tuple[Path, Path, object]:
+    """What the engineer brings to the HMI for a new washer (the lab washer's geometry, rendered by the
+    simulator as the cell's cameras would take it): a close-up at the inspection camera's 29.5 px/mm, and a
+    feeder image of 8 washers at the feeder camera's 3.2 px/mm, with its truth."""
+    import numpy as np
+
+    from cell.assemble import washer_geometry
+    from cell.recipe import load_recipe
+    from sim_adapters.render import Lighting, random_feeder_scene, render_closeup
+    from vision.imageio import write_image_atomic
+
+    geometry = washer_geometry(load_recipe("ka-real").geometry)
+    closeup, _ = render_closeup(geometry, px_per_mm=29.5, rng=np.random.default_rng(3), size_rc=(700, 900))
+    feeder, truth = random_feeder_scene(
+        7, 8, geometry, px_per_mm=3.2, lighting=Lighting.backlit(), size_rc=(768, 1024)
+    )
+    return (
+        write_image_atomic(tmp_path / "upload" / "part-closeup.png", closeup),
+        write_image_atomic(tmp_path / "upload" / "feeder-8.png", feeder),
+        truth,
+    )
+
+
+def washers_on_page(driver) -> list[tuple[str, float, float, bool]]:
+    """(label, x, y, pickable) of each washer drawn on a feeder image's page."""
+    return [
+        (next(k for k in classes if k.startswith("label-")).removeprefix("label-"), float(c.get_attribute("cx")),
+         float(c.get_attribute("cy")), "unpickable" not in classes)
+        for c in driver.find_elements("css selector", "circle.washer")
+        for classes in [c.get_attribute("class").split()]
+    ]  # fmt: skip
+
+
+def label_as_seen(driver, truth, upto: int | None = None) -> None:
+    """On a feeder image's page: each washer (the first ``upto``) labelled by a click with the brush of the
+    rendered washer nearest it (what the engineer sees on the part)."""
+    for k, (_label, x, y, _pickable) in enumerate(washers_on_page(driver)[:upto]):
+        w = min(truth.washers, key=lambda w: (w.pose.x_px - x) ** 2 + (w.pose.y_px - y) ** 2)  # noqa: B023
+        brush = "correct" if w.pose.correct else "incorrect"
+        driver.find_element("id", f"brush-{brush}").click()
+        driver.find_element("id", f"washer-{k}").click()
+        wait(driver, lambda: washers_on_page(driver)[k][0] == brush, what=f"washer {k} labelled {brush}")  # noqa: B023

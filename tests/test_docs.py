@@ -214,7 +214,10 @@ def test_lab_example_mentions_the_papers_feeder_frame_and_how_to_calibrate():
 def test_readme_pictures_exist_are_small_pngs_and_made_by_the_script():
     pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", _readme())
     hmi = {f"docs/hmi-{page}.png" for page in ("overview", "cameras", "pallet", "lot")}
-    studio = {f"docs/studio-{step}.png" for step in ("list", "rule", "refused", "measured", "approved")}
+    studio = {
+        f"docs/studio-{step}.png"
+        for step in ("list", "rule", "measured", "rendered", "label", "refused", "approved", "lot")
+    }
     assert (
         set(pictures)
         == {

@@ -18,11 +18,14 @@ from hmi_browser import (
     PANEL_PX,
     available,
     chromium,
+    label_as_seen,
     login,
+    new_part_images,
     state_on_page,
     studio_draft_dirs,
     type_into,
     wait,
+    washers_on_page,
 )
 from served_cell import served_cell
 
@@ -466,44 +469,6 @@ def _error_at(driver, path: str) -> str:
     return driver.find_element("css selector", f'.field-error[data-for="{path}"]').text
 
 
-def _truth_brush(truth, x: float, y: float) -> str:
-    """The brush of the rendered washer nearest (x, y): what the engineer sees on the part."""
-    w = min(truth.washers, key=lambda w: (w.pose.x_px - x) ** 2 + (w.pose.y_px - y) ** 2)
-    return "correct" if w.pose.correct else "incorrect"
-
-
-def _rendered_images(tmp_path: Path) -> tuple[Path, Path, object]:
-    """What the engineer brings to the HMI for the new washer (the lab washer's geometry, rendered by the
-    simulator as the cell's cameras would take it): a close-up at the inspection camera's 29.5 px/mm, and a feeder
-    image of 8 washers at the feeder camera's 3.2 px/mm with its truth."""
-    import numpy as np
-
-    from cell.assemble import washer_geometry
-    from sim_adapters.render import Lighting, random_feeder_scene, render_closeup
-    from vision.imageio import write_image_atomic
-
-    geometry = washer_geometry(load_recipe("ka-real").geometry)
-    closeup, _ = render_closeup(geometry, px_per_mm=29.5, rng=np.random.default_rng(3), size_rc=(700, 900))
-    feeder, truth = random_feeder_scene(
-        7, 8, geometry, px_per_mm=3.2, lighting=Lighting.backlit(), size_rc=(768, 1024)
-    )
-    return (
-        write_image_atomic(tmp_path / "upload" / "part-closeup.png", closeup),
-        write_image_atomic(tmp_path / "upload" / "feeder-8.png", feeder),
-        truth,
-    )
-
-
-def _circles(driver) -> list[tuple[str, float, float, bool]]:
-    """(label, x, y, pickable) of each washer drawn on a feeder image's page."""
-    return [
-        (next(k for k in classes if k.startswith("label-")).removeprefix("label-"), float(c.get_attribute("cx")),
-         float(c.get_attribute("cy")), "unpickable" not in classes)
-        for c in driver.find_elements("css selector", "circle.washer")
-        for classes in [c.get_attribute("class").split()]
-    ]  # fmt: skip
-
-
 @pytest.mark.slow  # ~60 s: two trainings, renders, an upload labelled by clicks, two qualifications, a lot
 def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tmp_path, browser):
     """ka-21 from ka-20: the form checked as typed (the broken rule at its field); a training on too few
@@ -522,7 +487,7 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
 
     quick = {"model": {"train_synthetic_images": 6}}
     hmi = studio_draft_dirs(tmp_path)
-    closeup_png, feeder_png, feeder_truth = _rendered_images(tmp_path)
+    closeup_png, feeder_png, feeder_truth = new_part_images(tmp_path)
     t0 = time.monotonic()
     with served_cell(
         tmp_path, Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
@@ -589,12 +554,8 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         browser.find_element("id", "upload-feeder-file").send_keys(str(feeder_png))
         eng.click("upload-feeder")
         wait(browser, lambda: "click each washer to label it" in eng.flash(), 30, "the feeder image's page")
-        assert all(label == "unlabelled" for label, *_ in _circles(browser))
-        for k, (_label, x, y, _pickable) in enumerate(_circles(browser)):  # as the engineer sees each part
-            brush = _truth_brush(feeder_truth, x, y)
-            browser.find_element("id", f"brush-{brush}").click()
-            browser.find_element("id", f"washer-{k}").click()
-            wait(browser, lambda: _circles(browser)[k][0] == brush, what=f"washer {k} labelled {brush}")  # noqa: B023
+        assert all(label == "unlabelled" for label, *_ in washers_on_page(browser))
+        label_as_seen(browser, feeder_truth)  # washer by washer, as the engineer sees each part
         assert "0 unlabelled" in browser.find_element("id", "label-summary").text
         browser.find_element("id", "back-to-recipe").click()
         wait(browser, lambda: browser.find_elements("id", "train-labelled"), what="the recipe page")
@@ -612,11 +573,11 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
 
         # a washer of a rendered image marked "not a washer": the count no longer agrees, no approval
         browser.find_element("css selector", 'a[href="/recipes/ka-21/feeder/rendered-1.png"]').click()
-        wait(browser, lambda: _circles(browser), what="the rendered image's washers")
-        k, (was, *_rest) = next((k, c) for k, c in enumerate(_circles(browser)) if c[3])
+        wait(browser, lambda: washers_on_page(browser), what="the rendered image's washers")
+        k, (was, *_rest) = next((k, c) for k, c in enumerate(washers_on_page(browser)) if c[3])
         browser.find_element("id", "brush-not-a-washer").click()
         browser.find_element("id", f"washer-{k}").click()
-        wait(browser, lambda: _circles(browser)[k][0] == "not-a-washer", what="marked not a washer")
+        wait(browser, lambda: washers_on_page(browser)[k][0] == "not-a-washer", what="marked not a washer")
         browser.find_element("id", "back-to-recipe").click()
         wait(browser, lambda: browser.find_elements("id", "qualify"), what="the recipe page")
         eng.click("qualify")
@@ -628,10 +589,10 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
 
         # relabelled as it is: qualified and approved
         browser.find_element("css selector", 'a[href="/recipes/ka-21/feeder/rendered-1.png"]').click()
-        wait(browser, lambda: _circles(browser), what="the rendered image's washers")
+        wait(browser, lambda: washers_on_page(browser), what="the rendered image's washers")
         browser.find_element("id", f"brush-{was}").click()
         browser.find_element("id", f"washer-{k}").click()
-        wait(browser, lambda: _circles(browser)[k][0] == was, what="relabelled")
+        wait(browser, lambda: washers_on_page(browser)[k][0] == was, what="relabelled")
         browser.find_element("id", "back-to-recipe").click()
         wait(browser, lambda: browser.find_elements("id", "qualify"), what="the recipe page")
         eng.click("qualify")

@@ -450,45 +450,35 @@ class Studio:
 
     async def train(self, request: Request) -> Response:
         """Train the orientation model on feeder scenes rendered from the recipe's geometry with the simulator
-        (the cell's own path, :func:`cell.model_store.train_synthetic`, as ``cell vision train --synthetic``):
+        (the cell's own path, :func:`cell.model_store.train_synthetic`, as ``cell vision train --synthetic``),
+        or (``source=labelled``) on the recipe's labelled feeder images (as ``cell vision train --labels``):
         the comparison table and, when a classifier qualifies, the model saved beside the recipes and
         proposed in the form (written into the recipe when the engineer saves)."""
         sess, form, name, refusal = await self._post(request)
         if refusal is not None:
             return refusal
-        if form.get("source") == "labelled":
-            if self.cfg is None:
-                return self._back(name, "refused: training needs the cell's config and feeder camera")
+        n = None  # the labelled images
+        if form.get("source") != "labelled":
             try:
-                ctx = await asyncio.to_thread(self._train, name, None)
-            except (VisionInputError, InputError) as exc:
-                return self._back(name, f"refused: training failed: {exc}")
-            t = ctx["training"]
-            if t["model"]:
-                msg = f"trained on the labelled images: {t['classifier']} qualifies; saved {t['model']}: save the recipe to use it, then qualify"
-            else:
-                msg = "no classifier qualifies on the labelled images: nothing saved; see what to do below"
-            return self._page("recipe.html", sess, request, **(ctx | {"msg": msg}))
-        try:
-            n = int(form.get("images", ""))
-            if not 2 <= n <= MAX_TRAIN_IMAGES:
-                raise ValueError
-        except ValueError:
-            return self._back(
-                name,
-                f"refused: images = {form.get('images')!r}: must be a whole number 2..{MAX_TRAIN_IMAGES}",
-            )
+                n = int(form.get("images", ""))
+                if not 2 <= n <= MAX_TRAIN_IMAGES:
+                    raise ValueError
+            except ValueError:
+                return self._back(
+                    name,
+                    f"refused: images = {form.get('images')!r}: must be a whole number 2..{MAX_TRAIN_IMAGES}",
+                )
         if self.cfg is None:
             return self._back(name, "refused: training needs the cell's config and feeder camera")
         try:
             ctx = await asyncio.to_thread(self._train, name, n)
         except (VisionInputError, InputError) as exc:
             return self._back(name, f"refused: training failed: {exc}")
-        t = ctx["training"]
+        t, on = ctx["training"], "the labelled images" if n is None else f"{n} rendered scenes"
         if t["model"]:
-            msg = f"trained: {t['classifier']} qualifies; saved {t['model']}: save the recipe to use it, then qualify"
+            msg = f"trained on {on}: {t['classifier']} qualifies; saved {t['model']}: save the recipe to use it, then qualify"
         else:
-            msg = f"no classifier qualifies on {n} rendered scenes: nothing saved; see what to do below"
+            msg = f"no classifier qualifies on {on}: nothing saved; see what to do below"
         return self._page("recipe.html", sess, request, **(ctx | {"msg": msg}))
 
     def _train(self, name: str, n: int | None) -> dict:
