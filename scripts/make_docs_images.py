@@ -411,9 +411,15 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
             recipe = load_recipe(Path(hmi["recipes_dir"]) / "ka-21.yaml")
             pinned = {"model": {"file": str(recipe.model_path()), "sha256": file_sha256(recipe.model_path())}}
             with served_cell(
-                Path(tmp), Listen(hmi="127.0.0.1:0"), parts=3, autostart=False, recipe=recipe,
-                sections=pinned, lot_id="LOT-KA21",
-            ) as cell:  # fmt: skip
+                Path(tmp),
+                Listen(hmi="127.0.0.1:0"),
+                parts=3,
+                autostart=False,
+                recipe=recipe,
+                sections=pinned,
+                lot_id="LOT-KA21",
+                exit_states=frozenset(),
+            ) as cell:  # the HMI stays up after the Complete, for the lot page
                 base = cell.urls["hmi"]
                 login(d, base, "operator", "operator")
                 for cmd, then in (("reset", State.IDLE), ("start", State.EXECUTE)):

@@ -87,26 +87,6 @@ def type_into(driver, name: str, text: str) -> None:
     el.send_keys(text)
 
 
-def studio_dirs(tmp_path: Path) -> dict:
-    """A recipes folder (copies of ka-20 and ka-real) and the sample images of ka-21 (the lab washer's real
-    images with their labels, linked, never copied): the HMI's ``recipes_dir`` and ``samples_dir``."""
-    import shutil
-
-    from real_data import REAL
-
-    from cell.recipe import RECIPES_DIR
-
-    recipes, samples = tmp_path / "recipes", tmp_path / "samples" / "ka-21"
-    recipes.mkdir()
-    samples.mkdir(parents=True)
-    for name in ("ka-20", "ka-real"):
-        shutil.copy(RECIPES_DIR / f"{name}.yaml", recipes)
-    for kind in ("feeder", "closeup"):
-        (samples / kind).symlink_to(REAL / kind)
-        shutil.copy(Path(__file__).parent / "fixtures" / "real" / f"{kind}_labels.csv", samples)
-    return {"recipes_dir": str(recipes), "samples_dir": str(samples.parent)}
-
-
 def studio_draft_dirs(tmp_path: Path) -> dict:
     """A recipes folder (copies of ka-20 and ka-real) and an empty sample folder, where the Recipes area keeps
     what is uploaded, rendered and labelled: the HMI's ``recipes_dir`` and ``samples_dir``."""

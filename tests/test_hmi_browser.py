@@ -629,6 +629,7 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         recipe=recipe,
         sections=pinned,
         lot_id="LOT-KA21",
+        exit_states=frozenset(),  # the HMI stays up after the Complete while its page is read
     ) as cell:
         op = Operator(browser, cell)
         login(browser, op.base, "operator", "operator")

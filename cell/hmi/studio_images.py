@@ -108,7 +108,7 @@ class SampleImages:
             )
         file = q.get("file", "")
         stem = Path(file).stem
-        if kind not in KINDS or not self.studio.exists(name):
+        if kind not in KINDS or not await asyncio.to_thread(self.studio.exists, name):
             return self._refuse(404, f"no recipe {name!r} with {kind!r} images")
         if not FILE_NAME.match(file) or not FILE_NAME.match(stem):
             return self._refuse(400, f"refused: file name {file!r}: letters, digits, '.', '_', '-' only")
@@ -211,19 +211,23 @@ class SampleImages:
         return washers
 
     def recount_all(self, name: str) -> None:
-        """Every feeder image's counts again (the identification follows the recipe: a new geometry or size
-        window finds other washers), before a qualification."""
-        if (
-            self.studio.cfg is None
-            or not self.feeder_images(name)
-            or (self.folder(name) / "feeder").is_symlink()
-        ):
+        """The counts of every feeder image labelled here again (the identification follows the recipe: a new
+        geometry or size window finds other washers), before a qualification. Counts typed by hand for an
+        image without points are the engineer's, never replaced; a linked folder is never written."""
+        if self.studio.cfg is None:
             return
+        try:
+            self._writable(name, "feeder")
+        except InputError:
+            return
+        labelled = {p.name for p in self._points(name)}
         rows = {}
         for file in self.feeder_images(name):
-            washers, _points, px_per_mm = self._identified(name, file)
-            rows[file] = fl.counts(washers, px_per_mm)
-        fl.update_counts(self.folder(name) / fl.COUNTS_CSV, rows)
+            if file in labelled:
+                washers, _points, px_per_mm = self._identified(name, file)
+                rows[file] = fl.counts(washers, px_per_mm)
+        if rows:
+            fl.update_counts(self.folder(name) / fl.COUNTS_CSV, rows)
 
     async def label_page(self, request: Request) -> Response:
         sess, refusal = self.studio._engineer(request)
@@ -308,7 +312,7 @@ class SampleImages:
         if refusal is not None:
             return refusal
         name, kind, file = (request.path_params[k] for k in ("name", "kind", "file"))
-        base = self.folder(name) if self.studio.exists(name) else None
+        base = self.folder(name) if await asyncio.to_thread(self.studio.exists, name) else None
         path = base / kind / file if base is not None and kind in KINDS and FILE_NAME.match(file) else None
         if path is None or path.suffix.lower() != ".png" or not await asyncio.to_thread(path.is_file):
             return Response("no such image", 404)
