@@ -377,7 +377,7 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
                 show("measure-section")
                 shots["measured"] = d.get_screenshot_as_png()
                 click("save", "saved ka-21 v2")
-                type_into(d, "images", "4")
+                type_into(d, "feeder_images", "4")
                 click("render", "rendered rendered-1.png", 60)
                 show("feeder-section")
                 shots["rendered"] = d.get_screenshot_as_png()

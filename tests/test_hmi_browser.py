@@ -469,15 +469,14 @@ def _error_at(driver, path: str) -> str:
     return driver.find_element("css selector", f'.field-error[data-for="{path}"]').text
 
 
-@pytest.mark.slow  # ~60 s: two trainings, renders, an upload labelled by clicks, two qualifications, a lot
+@pytest.mark.slow  # ~45 s: renders, uploads labelled by clicks, a training, a qualification, a lot
 def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tmp_path, browser):
-    """ka-21 from ka-20: the form checked as typed (the broken rule at its field); a training on too few
-    rendered scenes says what to do; the geometry measured from an uploaded close-up (rendered by the simulator);
-    feeder images rendered from that geometry (labelled with the simulator's truth) and one uploaded and
-    labelled washer by washer by clicks; a model trained on them; a washer marked "not a washer" fails the
-    qualification and the approval is refused with the reason; relabelled, it qualifies and is approved; every
-    form of the Recipes area submitted. Then an operator runs a lot of ka-21 with that model on the simulated
-    cell: it completes and the twin agrees with the trace DB."""
+    """ka-21 from ka-20: the form checked as typed (the broken rule at its field); the geometry measured from
+    an uploaded close-up (rendered by the simulator); feeder images rendered from that geometry (labelled with
+    the simulator's truth) and one uploaded and labelled washer by washer by clicks; a model trained on them;
+    the approval refused before a qualification; qualified and approved; every form of the Recipes area
+    submitted. Then an operator runs a lot of ka-21 with that model on the simulated cell: it completes and
+    the twin agrees with the trace DB."""
     from selenium.webdriver.support.select import Select
     from test_restart import assert_twin_equals_db
 
@@ -515,18 +514,14 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         wait(browser, lambda: browser.find_element("id", "check-state").text == "every rule holds")
         assert _error_at(browser, "geometry.tooth_length_mm") == ""
 
-        # a training on too few rendered scenes: the table, and what to do (the model's path is the CLI's)
-        type_into(browser, "images", "3")  # 3 scenes of seed 1 do not qualify (2 happen to)
-        train = browser.find_element("id", "train")
-        eng.clicked.add(browser.execute_script(IDENTITY_JS, train))
-        browser.execute_script("arguments[0].click()", train)  # the page loads when the training is done
+        # a training on rendered scenes is bounded (the training itself: test_hmi_studio.py)
+        type_into(browser, "images", "1")
+        eng.click("train")
         wait(
             browser,
-            lambda: "no classifier qualifies on 3 rendered scenes" in eng.flash(),
-            120,
-            "the training",
+            lambda: "refused: images = '1': must be a whole number 2..64" in eng.flash(),
+            what="the bound",
         )
-        assert "Render more scenes" in browser.find_element("id", "train-advice").text
 
         # the close-up of the new part, uploaded; its geometry measured, accepted as proposed: v2
         browser.find_element("id", "upload-closeup-file").send_keys(str(closeup_png))
@@ -548,7 +543,7 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         wait(browser, lambda: "saved ka-21 v2" in eng.flash(), what="v2 saved")
 
         # feeder images: 4 rendered from the geometry (the simulator's truth as labels), 1 uploaded
-        type_into(browser, "images", "4")
+        type_into(browser, "feeder_images", "4")
         eng.click("render")
         wait(browser, lambda: "rendered rendered-1.png, rendered-2.png" in eng.flash(), 60, "the rendering")
         browser.find_element("id", "upload-feeder-file").send_keys(str(feeder_png))
@@ -571,30 +566,9 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         eng.click("save")
         wait(browser, lambda: "saved ka-21 v3" in eng.flash(), what="v3 saved with its model")
 
-        # a washer of a rendered image marked "not a washer": the count no longer agrees, no approval
-        browser.find_element("css selector", 'a[href="/recipes/ka-21/feeder/rendered-1.png"]').click()
-        wait(browser, lambda: washers_on_page(browser), what="the rendered image's washers")
-        k, (was, *_rest) = next((k, c) for k, c in enumerate(washers_on_page(browser)) if c[3])
-        browser.find_element("id", "brush-not-a-washer").click()
-        browser.find_element("id", f"washer-{k}").click()
-        wait(browser, lambda: washers_on_page(browser)[k][0] == "not-a-washer", what="marked not a washer")
-        browser.find_element("id", "back-to-recipe").click()
-        wait(browser, lambda: browser.find_elements("id", "qualify"), what="the recipe page")
-        eng.click("qualify")
-        wait(browser, lambda: "ka-21 v3 does NOT qualify" in eng.flash(), 60, "the failed qualification")
-        assert "another number of washers than labelled" in browser.find_element("id", "advice").text
+        # not qualified yet: no approval, and the page says why (a failed qualification: test_hmi_studio.py)
         eng.click("approve")
-        wait(browser, lambda: "refused: ka-21 v3 did not qualify" in eng.flash(), what="the refusal")
-        assert re.search(r"feeder image rendered-1.png: washers (\d+) \(label (\d+)\)", eng.flash())
-
-        # relabelled as it is: qualified and approved
-        browser.find_element("css selector", 'a[href="/recipes/ka-21/feeder/rendered-1.png"]').click()
-        wait(browser, lambda: washers_on_page(browser), what="the rendered image's washers")
-        browser.find_element("id", f"brush-{was}").click()
-        browser.find_element("id", f"washer-{k}").click()
-        wait(browser, lambda: washers_on_page(browser)[k][0] == was, what="relabelled")
-        browser.find_element("id", "back-to-recipe").click()
-        wait(browser, lambda: browser.find_elements("id", "qualify"), what="the recipe page")
+        wait(browser, lambda: "refused: ka-21 v3 was never qualified" in eng.flash(), what="the refusal")
         eng.click("qualify")
         wait(browser, lambda: "ka-21 v3 qualifies" in eng.flash(), 60, "the qualification")
         eng.click("approve")

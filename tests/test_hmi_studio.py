@@ -388,8 +388,8 @@ def test_rendered_feeder_images_are_labelled_by_clicks_in_the_training_format(st
     e.login("engineer")
     e.post("/recipes/new", {"base": "ka-real", "name": "ka-lab2"})
     folder = Path(cell.session.cfg.hmi.samples_dir) / "ka-lab2"
-    assert "must be a whole number 1..8" in e.post("/recipes/ka-lab2/render", {"images": "0"})[1]
-    status, url, page = e.post("/recipes/ka-lab2/render", {"images": "1"}, timeout_s=120)
+    assert "must be a whole number 1..8" in e.post("/recipes/ka-lab2/render", {"feeder_images": "0"})[1]
+    status, url, page = e.post("/recipes/ka-lab2/render", {"feeder_images": "1"}, timeout_s=120)
     assert "rendered rendered-1.png from the geometry, labelled with the simulator's truth" in url
     assert 'href="/recipes/ka-lab2/feeder/rendered-1.png"' in page
     points = read_points(folder / POINTS_CSV)  # the reader of `cell vision train --labels`

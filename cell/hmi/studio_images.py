@@ -325,13 +325,13 @@ class SampleImages:
         if refusal is not None:
             return refusal
         try:
-            n = int(form.get("images", ""))
+            n = int(form.get("feeder_images", ""))
             if not 1 <= n <= MAX_RENDER_IMAGES:
                 raise ValueError
         except ValueError:
             return self.studio._back(
                 name,
-                f"refused: images = {form.get('images')!r}: must be a whole number 1..{MAX_RENDER_IMAGES}",
+                f"refused: feeder_images = {form.get('feeder_images')!r}: must be a whole number 1..{MAX_RENDER_IMAGES}",
             )
         if self.studio.cfg is None:
             return self.studio._back(name, "refused: rendering needs the cell's config and feeder camera")
