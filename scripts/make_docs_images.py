@@ -316,6 +316,7 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
         label_as_seen,
         login,
         new_part_images,
+        new_recipe_lot,
         studio_draft_dirs,
         type_into,
         wait,
@@ -325,9 +326,7 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
 
     from cell.core.packml import State
     from cell.logs import configure_logging
-    from cell.recipe import load_recipe
     from cell.servers import Listen
-    from vision.orientation import file_sha256
 
     if not available():
         raise SystemExit("needs chromium and chromium-driver (sh scripts/install-system-deps.sh)")
@@ -408,18 +407,8 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
                 click("approve", "approved ka-21 v3")
                 shots["approved"] = d.get_screenshot_as_png()
                 d.find_element("id", "logout").click()
-            recipe = load_recipe(Path(hmi["recipes_dir"]) / "ka-21.yaml")
-            pinned = {"model": {"file": str(recipe.model_path()), "sha256": file_sha256(recipe.model_path())}}
-            with served_cell(
-                Path(tmp),
-                Listen(hmi="127.0.0.1:0"),
-                parts=3,
-                autostart=False,
-                recipe=recipe,
-                sections=pinned,
-                lot_id="LOT-KA21",
-                exit_states=frozenset(),
-            ) as cell:  # the HMI stays up after the Complete, for the lot page
+            # the HMI stays up after the Complete, for the lot page
+            with new_recipe_lot(Path(tmp), Path(hmi["recipes_dir"]) / "ka-21.yaml") as cell:
                 base = cell.urls["hmi"]
                 login(d, base, "operator", "operator")
                 for cmd, then in (("reset", State.IDLE), ("start", State.EXECUTE)):

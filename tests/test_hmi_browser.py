@@ -21,6 +21,7 @@ from hmi_browser import (
     label_as_seen,
     login,
     new_part_images,
+    new_recipe_lot,
     state_on_page,
     studio_draft_dirs,
     type_into,
@@ -482,7 +483,6 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
 
     from cell.recipe_release import approved_versions, versions
     from cell.trace import TraceDB
-    from vision.orientation import file_sha256
 
     quick = {"model": {"train_synthetic_images": 6}}
     hmi = studio_draft_dirs(tmp_path)
@@ -591,20 +591,9 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
     print(f"{len(forms)} controls of the Recipes area exercised in {time.monotonic() - t0:.1f} s")
 
     # an operator runs a lot of the approved ka-21 on the simulated cell, with the model the engineer trained
-    recipe = load_recipe(Path(hmi["recipes_dir"]) / "ka-21.yaml")
-    assert recipe.digest == released.digest
-    model = recipe.model_path()
-    pinned = {"model": {"file": str(model), "sha256": file_sha256(model)}}
-    with served_cell(
-        tmp_path,
-        Listen(hmi="127.0.0.1:0"),
-        parts=3,
-        autostart=False,
-        recipe=recipe,
-        sections=pinned,
-        lot_id="LOT-KA21",
-        exit_states=frozenset(),  # the HMI stays up after the Complete while its page is read
-    ) as cell:
+    recipe_file = Path(hmi["recipes_dir"]) / "ka-21.yaml"
+    assert load_recipe(recipe_file).digest == released.digest
+    with new_recipe_lot(tmp_path, recipe_file) as cell:
         op = Operator(browser, cell)
         login(browser, op.base, "operator", "operator")
         op.command(Command.RESET, State.IDLE)
@@ -617,5 +606,8 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         (lot,) = [x for x in db.lots() if x.lot_id == "LOT-KA21"]
         ran = {v.version: v.lots for v in versions(db, "ka-21")}
     assert (lot.recipe_name, lot.recipe_digest, lot.end_state) == ("ka-21", released.digest, "complete")
+    assert lot.model_version.startswith(
+        load_recipe(recipe_file).model_path().stem + ":"
+    )  # the engineer's model
     assert "LOT-KA21" in ran[3]
     print(f"the lot of ka-21 done at {time.monotonic() - t0:.1f} s")

@@ -1,7 +1,8 @@
 """The HMI's Recipes area over HTTP, as a client outside the cell: only an engineer sees or changes it (and
 commands nothing), the check as typed names the broken rule at its field, a bad save writes nothing, a new
 recipe and each change are versions in the trace DB, a qualification on the sample images and the approval
-are traced with who and when."""
+are traced with who and when; an image upload is streamed with its own limit, checked and kept with the draft,
+and the washers of a rendered feeder image are labelled by clicks in the training's CSV."""
 
 from __future__ import annotations
 
