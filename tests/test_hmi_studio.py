@@ -425,3 +425,37 @@ def test_rendered_feeder_images_are_labelled_by_clicks_in_the_training_format(st
         "/recipes/ka-lab2/feeder/rendered-1.png/label", {"x": x, "y": y, "label": "maybe"}, js=True
     )
     assert status == 400 and "one of correct, incorrect, not-a-washer, none" in json.loads(body)["message"]
+
+
+def test_an_upload_in_flight_holds_neither_the_runner_nor_the_other_pages(studio):
+    """A client that sends an image slowly (half its body, then nothing) holds its own request only: the
+    runner's loop and the HMI's other pages answer meanwhile; when the client goes, nothing is kept."""
+    import socket
+    import time
+
+    cell, _recipes, _db_path = studio
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    e.post("/recipes/new", {"base": "ka-20", "name": "ka-slow"})
+    e.request("GET", "/recipes/ka-slow")
+    folder = Path(cell.session.cfg.hmi.samples_dir) / "ka-slow" / "closeup"
+    netloc = urllib.parse.urlsplit(e.base).netloc
+    host, port = netloc.split(":")
+    head = (
+        "POST /recipes/ka-slow/upload/closeup?file=slow.png&px_per_mm=30 HTTP/1.1\r\n"
+        f"Host: {netloc}\r\nCookie: {_cookie(e)}\r\nX-CSRF-Token: {e.csrf}\r\nContent-Length: {1 << 20}\r\n\r\n"
+    )
+    with socket.create_connection((host, int(port)), timeout=10) as s:
+        s.sendall(head.encode() + b"\x89PNG" + b"\0" * (1 << 19))
+        deadline = time.monotonic() + 10
+        while not (folder.is_dir() and any(folder.iterdir())):  # the spool file: the body is being read
+            assert time.monotonic() < deadline, "the upload was not being spooled"
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        cell.call(lambda: None)  # a round trip through the runner's loop
+        status, _, _ = e.request("GET", "/recipes/ka-slow")
+        assert status == 200 and time.monotonic() - t0 < 2.0
+    deadline = time.monotonic() + 10
+    while any(folder.iterdir()):  # the client went: the spool file is removed, no image kept
+        assert time.monotonic() < deadline, f"left behind: {list(folder.iterdir())}"
+        time.sleep(0.05)

@@ -21,7 +21,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 import structlog
-from starlette.requests import Request
+from starlette.requests import ClientDisconnect, Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
@@ -141,6 +141,9 @@ class SampleImages:
                 return self._refuse(
                     413, f"refused: {file} is over {limit // (1024 * 1024)} MiB; nothing kept"
                 )
+            except ClientDisconnect:  # the client went before its body ended: nothing kept
+                log.info("hmi.upload_abandoned", recipe=name, image=file)
+                return self._refuse(400, f"refused: {file} ended before its body; nothing kept")
             who = f"hmi:{sess.user.name}"
             msg = await asyncio.to_thread(self._accept, name, kind, tmp, file, target, scale, verdict, who)
         except (InputError, VisionInputError) as exc:
