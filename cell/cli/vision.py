@@ -365,7 +365,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--correct", nargs="+", metavar="IMG", help="images where every washer is correct side up"
     )
     pt.add_argument("--incorrect", nargs="+", metavar="IMG", help="images where every washer is upside down")
-    pt.add_argument("--labels", nargs="+", metavar="CSV", help="CSV files with columns image,x,y,label")
+    pt.add_argument(
+        "--labels",
+        nargs="+",
+        metavar="CSV",
+        help="CSV files with columns image,x,y,label (correct, incorrect or not-a-washer)",
+    )
     pt.add_argument(
         "--synthetic", type=num.positive_int(), metavar="N_IMAGES", help="train on N rendered scenes instead"
     )

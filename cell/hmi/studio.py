@@ -1,7 +1,8 @@
 """The HMI's Recipes area for the process engineer: the recipe list with versions, digests, stages and lots; a
 recipe's form, checked as it is typed by the recipe's own rules (:mod:`cell.recipe_form`); saving as a new
 version; qualification on the cell's sample images (:func:`cell.qualify.qualify`, as ``cell recipe qualify``)
-and approval (:mod:`cell.recipe_release`, as ``cell recipe approve``).
+and approval (:mod:`cell.recipe_release`, as ``cell recipe approve``); the recipe's sample images (uploaded,
+rendered, labelled by clicks) are :mod:`cell.hmi.studio_images`.
 
 Only a user whose role may author recipes (``cell.auth.RIGHTS``: the engineer) sees or changes anything here;
 every change is a POST with the session's CSRF token from the same origin, traced as ``hmi:USER``. Every file
