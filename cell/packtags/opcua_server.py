@@ -56,9 +56,9 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 from cell.auth import LoginThrottle, Users, clip
 from cell.core.packml import MODE_STATES, TRANSITIONS, Command, State, UnitMode, settles_in
 from cell.packtags import plc_orders
-from cell.packtags.alarm_history import HISTORY_SIZE
-from cell.packtags.hub import Hub, cancel_tasks
-from cell.packtags.snapshot import AlarmTag, PackTags
+from cell.ports.alarm_history import HISTORY_SIZE
+from cell.ports.hub import Hub, cancel_tasks
+from cell.ports.snapshot import AlarmTag, PackTags
 
 log = structlog.get_logger("cell.opcua")
 #: how long the server's own stop may take before the connections still open are aborted

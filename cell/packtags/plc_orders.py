@@ -14,7 +14,7 @@ nothing staged stays the plain PackML Start (it resumes a stopped lot).
 Where the specifications leave the mapping open (OPC 30050 and ISA-TR88.00.02 carry numbers, the cell's lots and
 recipes have names), the table's choices are: the product is a number the cell config maps to a recipe
 (``plc_orders.products``), the lot is a whole number whose decimal digits are the lot id, both parameters take
-the IDs ``Status.Parameter[]`` reports them by (``cell.packtags.snapshot.PARAMETER_IDS``).
+the IDs ``Status.Parameter[]`` reports them by (``cell.ports.snapshot.PARAMETER_IDS``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import structlog
 from sqlalchemy.exc import SQLAlchemyError
 
 from cell.orders import MAX_QUANTITY, Order, OrderRefused
-from cell.packtags.snapshot import PARAMETER_IDS
+from cell.ports.snapshot import PARAMETER_IDS
 
 log = structlog.get_logger("cell.plc_orders")
 
