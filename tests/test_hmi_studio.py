@@ -459,3 +459,19 @@ def test_an_upload_in_flight_holds_neither_the_runner_nor_the_other_pages(studio
     while any(folder.iterdir()):  # the client went: the spool file is removed, no image kept
         assert time.monotonic() < deadline, f"left behind: {list(folder.iterdir())}"
         time.sleep(0.05)
+
+
+@pytest.mark.slow  # a served cell of its own: a few s
+def test_uploads_are_never_kept_in_the_shipped_recipes(tmp_path):
+    """A cell whose Recipes area works on the shipped recipes/ (no hmi.recipes_dir, no hmi.samples_dir) keeps no
+    image anywhere: an upload is refused, saying what to set, and nothing is written in the repository."""
+    before = sorted(p.name for p in RECIPES_DIR.iterdir())
+    with served_cell(tmp_path, Listen(hmi="127.0.0.1:0"), autostart=False) as cell:
+        e = Client(cell.urls["hmi"])
+        e.login("engineer")
+        e.request("GET", "/recipes/ka-20")
+        status, reply = _upload(e, "/recipes/ka-20/upload/closeup?file=a.png&px_per_mm=30", _closeup_png())
+    assert status == 409 and reply["message"] == (
+        "refused: no sample folder: set hmi.samples_dir (images are not kept in recipes/)"
+    )
+    assert sorted(p.name for p in RECIPES_DIR.iterdir()) == before
