@@ -87,21 +87,85 @@ def type_into(driver, name: str, text: str) -> None:
     el.send_keys(text)
 
 
-def studio_dirs(tmp_path: Path) -> dict:
-    """A recipes folder (copies of ka-20 and ka-real) and the sample images of ka-21 (the lab washer's real
-    images with their labels, linked, never copied): the HMI's ``recipes_dir`` and ``samples_dir``."""
+def studio_draft_dirs(tmp_path: Path) -> dict:
+    """A recipes folder (copies of ka-20 and ka-real) and an empty sample folder, where the Recipes area keeps
+    what is uploaded, rendered and labelled: the HMI's ``recipes_dir`` and ``samples_dir``."""
     import shutil
-
-    from real_data import REAL
 
     from cell.recipe import RECIPES_DIR
 
-    recipes, samples = tmp_path / "recipes", tmp_path / "samples" / "ka-21"
+    recipes, samples = tmp_path / "recipes", tmp_path / "samples"
     recipes.mkdir()
-    samples.mkdir(parents=True)
+    samples.mkdir()
     for name in ("ka-20", "ka-real"):
         shutil.copy(RECIPES_DIR / f"{name}.yaml", recipes)
-    for kind in ("feeder", "closeup"):
-        (samples / kind).symlink_to(REAL / kind)
-        shutil.copy(Path(__file__).parent / "fixtures" / "real" / f"{kind}_labels.csv", samples)
-    return {"recipes_dir": str(recipes), "samples_dir": str(samples.parent)}
+    return {"recipes_dir": str(recipes), "samples_dir": str(samples)}
+
+
+def new_part_images(tmp_path: Path) -> tuple[Path, Path, object]:
+    """What the engineer brings to the HMI for a new washer (the lab washer's geometry, rendered by the
+    simulator as the cell's cameras would take it): a close-up at the inspection camera's 29.5 px/mm, and a
+    feeder image of 8 washers at the feeder camera's 3.2 px/mm, with its truth."""
+    import numpy as np
+
+    from cell.assemble import washer_geometry
+    from cell.recipe import load_recipe
+    from sim_adapters.render import Lighting, random_feeder_scene, render_closeup
+    from vision.imageio import write_image_atomic
+
+    geometry = washer_geometry(load_recipe("ka-real").geometry)
+    closeup, _ = render_closeup(geometry, px_per_mm=29.5, rng=np.random.default_rng(3), size_rc=(700, 900))
+    feeder, truth = random_feeder_scene(
+        7, 8, geometry, px_per_mm=3.2, lighting=Lighting.backlit(), size_rc=(768, 1024)
+    )
+    return (
+        write_image_atomic(tmp_path / "upload" / "part-closeup.png", closeup),
+        write_image_atomic(tmp_path / "upload" / "feeder-8.png", feeder),
+        truth,
+    )
+
+
+def washers_on_page(driver) -> list[tuple[str, float, float, bool]]:
+    """(label, x, y, pickable) of each washer drawn on a feeder image's page."""
+    return [
+        (next(k for k in classes if k.startswith("label-")).removeprefix("label-"), float(c.get_attribute("cx")),
+         float(c.get_attribute("cy")), "unpickable" not in classes)
+        for c in driver.find_elements("css selector", "circle.washer")
+        for classes in [c.get_attribute("class").split()]
+    ]  # fmt: skip
+
+
+def label_as_seen(driver, truth, upto: int | None = None) -> None:
+    """On a feeder image's page: each washer (the first ``upto``) labelled by a click with the brush of the
+    rendered washer nearest it (what the engineer sees on the part)."""
+    for k, (_label, x, y, _pickable) in enumerate(washers_on_page(driver)[:upto]):
+        w = min(truth.washers, key=lambda w: (w.pose.x_px - x) ** 2 + (w.pose.y_px - y) ** 2)  # noqa: B023
+        brush = "correct" if w.pose.correct else "incorrect"
+        driver.find_element("id", f"brush-{brush}").click()
+        driver.find_element("id", f"washer-{k}").click()
+        wait(driver, lambda: washers_on_page(driver)[k][0] == brush, what=f"washer {k} labelled {brush}")  # noqa: B023
+
+
+def new_recipe_lot(tmp_path: Path, recipe_file: Path, *, parts: int = 3, lot_id: str = "LOT-KA21"):
+    """A simulated cell (its trace ``tmp_path/cell.db``) ready to run a lot of the recipe in ``recipe_file``
+    with the orientation model the recipe names (pinned by its sha256), not started, its HMI up after the
+    Complete: ``with new_recipe_lot(...) as cell``."""
+    from served_cell import served_cell
+
+    from cell.recipe import load_recipe
+    from cell.servers import Listen
+    from vision.orientation import file_sha256
+
+    recipe = load_recipe(recipe_file)
+    model = recipe.model_path()
+    pinned = {"model": {"file": str(model), "sha256": file_sha256(model)}}
+    return served_cell(
+        tmp_path,
+        Listen(hmi="127.0.0.1:0"),
+        parts=parts,
+        autostart=False,
+        recipe=recipe,
+        sections=pinned,
+        lot_id=lot_id,
+        exit_states=frozenset(),
+    )
