@@ -1,7 +1,8 @@
 """The HMI's Recipes area for the process engineer: the recipe list with versions, digests, stages and lots; a
 recipe's form, checked as it is typed by the recipe's own rules (:mod:`cell.recipe_form`); saving as a new
 version; qualification on the cell's sample images (:func:`cell.qualify.qualify`, as ``cell recipe qualify``)
-and approval (:mod:`cell.recipe_release`, as ``cell recipe approve``).
+and approval (:mod:`cell.recipe_release`, as ``cell recipe approve``); the recipe's sample images (uploaded,
+rendered, labelled by clicks) are :mod:`cell.hmi.studio_images`.
 
 Only a user whose role may author recipes (``cell.auth.RIGHTS``: the engineer) sees or changes anything here;
 every change is a POST with the session's CSRF token from the same origin, traced as ``hmi:USER``. Every file
@@ -103,6 +104,8 @@ class Studio:
         self.app = app
         self.recipes_dir = Path(settings.recipes_dir)
         self.samples_dir = Path(settings.samples_dir) if settings.samples_dir is not None else None
+        if self.samples_dir is None and self.recipes_dir.resolve() != RECIPES_DIR.resolve():
+            self.samples_dir = self.recipes_dir / "samples"  # with the drafts; never in the shipped recipes/
         self.px_per_mm = settings.inspection_px_per_mm
         self.cfg = settings.cfg
         self.routes = [
@@ -117,6 +120,10 @@ class Studio:
             Route("/recipes/{name:str}/measure", self.measure, methods=["POST"]),
             Route("/recipes/{name:str}/train", self.train, methods=["POST"]),
         ]
+        from cell.hmi.studio_images import SampleImages
+
+        self.images = SampleImages(self)  # uploads, rendered feeder images, labels by clicks
+        self.routes += self.images.routes
 
     # ------------------------------------------------------------------ helpers
     def _engineer(self, request: Request):
@@ -152,6 +159,9 @@ class Studio:
 
     def _load(self, name: str):
         return load_recipe(name, recipes_dir=self.recipes_dir)
+
+    def exists(self, name: str) -> bool:
+        return bool(NAME.match(name)) and (self.recipes_dir / f"{name}.yaml").is_file()
 
     def _samples(self, name: str) -> Path | None:
         return self.samples_dir / name if self.samples_dir is not None else None
@@ -213,6 +223,7 @@ class Studio:
             "samples": samples if samples is not None and samples.is_dir() else None,
             "samples_wanted": samples,
             "closeups": self._closeups(name),
+            "feeder_images": self.images.feeder_images(name),
             "px_per_mm": self.px_per_mm,
             "measured": None,
             "errors": {},
@@ -354,6 +365,7 @@ class Studio:
         from cell.qualify import qualify
 
         recipe = self._load(name)
+        self.images.recount_all(name)  # the counts as the recipe's identification finds the washers now
         labels = {n: samples / f"{n}_labels.csv" for n in ("feeder", "closeup")}
         model = None
         if recipe.model_path() is not None:  # the orientation counts too (cell recipe qualify --model)
@@ -439,42 +451,59 @@ class Studio:
 
     async def train(self, request: Request) -> Response:
         """Train the orientation model on feeder scenes rendered from the recipe's geometry with the simulator
-        (the cell's own path, :func:`cell.model_store.train_synthetic`, as ``cell vision train --synthetic``):
+        (the cell's own path, :func:`cell.model_store.train_synthetic`, as ``cell vision train --synthetic``),
+        or (``source=labelled``) on the recipe's labelled feeder images (as ``cell vision train --labels``):
         the comparison table and, when a classifier qualifies, the model saved beside the recipes and
         proposed in the form (written into the recipe when the engineer saves)."""
         sess, form, name, refusal = await self._post(request)
         if refusal is not None:
             return refusal
-        try:
-            n = int(form.get("images", ""))
-            if not 2 <= n <= MAX_TRAIN_IMAGES:
-                raise ValueError
-        except ValueError:
-            return self._back(
-                name,
-                f"refused: images = {form.get('images')!r}: must be a whole number 2..{MAX_TRAIN_IMAGES}",
-            )
+        n = None  # the labelled images
+        if form.get("source") != "labelled":
+            try:
+                n = int(form.get("images", ""))
+                if not 2 <= n <= MAX_TRAIN_IMAGES:
+                    raise ValueError
+            except ValueError:
+                return self._back(
+                    name,
+                    f"refused: images = {form.get('images')!r}: must be a whole number 2..{MAX_TRAIN_IMAGES}",
+                )
         if self.cfg is None:
             return self._back(name, "refused: training needs the cell's config and feeder camera")
         try:
             ctx = await asyncio.to_thread(self._train, name, n)
         except (VisionInputError, InputError) as exc:
             return self._back(name, f"refused: training failed: {exc}")
-        t = ctx["training"]
+        t, on = ctx["training"], "the labelled images" if n is None else f"{n} rendered scenes"
         if t["model"]:
-            msg = f"trained: {t['classifier']} qualifies; saved {t['model']}: save the recipe to use it, then qualify"
+            msg = f"trained on {on}: {t['classifier']} qualifies; saved {t['model']}: save the recipe to use it, then qualify"
         else:
-            msg = f"no classifier qualifies on {n} rendered scenes: nothing saved; see what to do below"
+            msg = f"no classifier qualifies on {on}: nothing saved; see what to do below"
         return self._page("recipe.html", sess, request, **(ctx | {"msg": msg}))
 
-    def _train(self, name: str, n: int) -> dict:
+    def _train(self, name: str, n: int | None) -> dict:
+        """``n`` rendered scenes (``cell vision train --synthetic``), or None: the labelled feeder images of
+        the recipe's samples (``cell vision train --labels``), through the same training code."""
         from cell.model_store import train_synthetic
         from cell.plan import plan_for_cell
+        from cell.training import next_steps, setup_for_plan, train, training_set
+        from vision.orientation import training_warnings
 
         ctx = self._recipe_context(name)
         recipe = ctx["recipe"]
         calibration = self.app.hub.controller.vision.calibration
-        model = train_synthetic(plan_for_cell(recipe, self.cfg, calibration), calibration, n, TRAIN_SEED)
+        plan = plan_for_cell(recipe, self.cfg, calibration)
+        if n is None:
+            setup = setup_for_plan(plan)
+            images, labels, names = self.images.labelled_training(name)
+            data = training_set(setup, images, labels, names)
+            warned = training_warnings(data)
+            if warned:
+                raise InputError("train", "; ".join(warned) + ": label more images")
+            model = train(setup, data, seed=TRAIN_SEED, description=f"{len(images)} labelled feeder images")
+        else:
+            model = train_synthetic(plan, calibration, n, TRAIN_SEED)
         table = model.comparison
         saved = None
         if table.qualified:
@@ -486,6 +515,8 @@ class Studio:
         advice_lines = (
             []
             if table.qualified
+            else next_steps(table, data, setup)
+            if n is None
             else [
                 f"Render more scenes (now {n}; try {min(2 * n, MAX_TRAIN_IMAGES)}): each scene adds washers of both "
                 "sides under another light.",
