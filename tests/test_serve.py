@@ -229,8 +229,11 @@ def test_two_orders_from_the_mes_api_run_one_after_the_other(tmp_path):
         cell.call(lambda: c.send(Command.RESET, source="test"))
         cell.wait_for(lambda: len(service.lots_done) == 1, 60, "lot A complete")
         cell.wait_for(lambda: c.state in (State.IDLE, State.EXECUTE), 20, "the next lot")
-        # twin == DB between the lots (lot B may have begun: its parts count on both sides)
-        cell.call(lambda: assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db"))
+        # twin == DB between the lots (lot B may have begun: its parts count on both sides), once the writes
+        # queued so far are committed: a place's settle is queued, and a loaded writer commits it a little later
+        cell.call(
+            lambda: (c.trace.flush(), assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db"))
+        )
         cell.wait_for(lambda: len(service.lots_done) == 2, 60, "lot B complete")
         cell.wait_state(State.IDLE)
         status, listing = _api(base + "api/orders")
