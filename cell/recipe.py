@@ -478,11 +478,12 @@ def derive_recipe(base: Recipe, sets: list[str]) -> Recipe:
         path = key.split(".")
         if any(not p for p in path):
             raise RecipeError("--set", f"{spec!r}: empty part in key path")
-        try:
-            value = yaml.safe_load(raw) if raw.strip() else ""
-        except yaml.YAMLError as exc:
-            problem = getattr(exc, "problem", None) or type(exc).__name__
-            raise RecipeError("--set", f"{spec!r}: value is not valid YAML ({problem})") from None
+
+        def refused(_where: str, message: str, spec=spec) -> RecipeError:
+            return RecipeError("--set", f"{spec!r}: value is not valid YAML ({message})")
+
+        # the one YAML reader (inputs.yaml_text), with its limits, for a value typed on the command line too
+        value = load_yaml_text(raw, "--set", refused) if raw.strip() else ""
         _set_path(data, path, value, spec)
     where = f"{base.source or base.name} with --set " + " ".join(sets)
     recipe = validate_recipe(data, where)
