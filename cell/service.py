@@ -531,14 +531,6 @@ async def serve(session, service: CellService, stopper, listen, *, console: bool
             log.info("service.serving", server=name, url=url)
         if stopper is not None:  # signals: the main thread's loop only (`cell serve`)
             stopper.install(asyncio.get_running_loop())
-            previous = c.on_progress
-
-            def tick(ctl) -> None:
-                if previous is not None:
-                    previous(ctl)
-                stopper.watch()
-
-            c.on_progress = tick
         return await session.run(exit_states=frozenset(), autostart=False)
 
 

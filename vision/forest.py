@@ -24,6 +24,16 @@ from vision.platt import PlattSigmoid
 __all__ = ["ForestVote", "TreeProba", "forest_vote", "tree_proba"]
 
 
+#: the node arrays the kernel walks (vision._kernels.forest_leaves) and the types it reads them as
+_WALK_ARRAYS: dict[str, type] = {
+    "feature": np.int64,
+    "threshold": np.float64,
+    "left": np.int64,
+    "right": np.int64,
+    "missing_left": np.uint8,
+}
+
+
 def _leaves(X: np.ndarray, walk) -> np.ndarray:
     """(rows, trees) the node index each row of float32 ``X`` reaches in each tree of ``walk`` (a
     :class:`ForestVote` or a :class:`TreeProba`)."""
@@ -54,15 +64,7 @@ class ForestVote:
     sigmoid: PlattSigmoid
 
     #: the arrays and their types, as a model file stores them (vision.fast_proba.deployed_form)
-    ARRAYS: ClassVar[dict[str, type]] = {
-        "feature": np.int64,
-        "threshold": np.float64,
-        "left": np.int64,
-        "right": np.int64,
-        "missing_left": np.uint8,
-        "roots": np.int64,
-        "node_p1": np.float64,
-    }
+    ARRAYS: ClassVar[dict[str, type]] = {**_WALK_ARRAYS, "roots": np.int64, "node_p1": np.float64}
 
     def leaves(self, X: np.ndarray) -> np.ndarray:
         """(rows, trees) the node index each row of float32 ``X`` reaches in each tree."""
@@ -144,15 +146,7 @@ class TreeProba:
     node_p0: np.ndarray  # float64: the fraction of classes_[0] at each node
     node_p1: np.ndarray  # float64
 
-    ARRAYS: ClassVar[dict[str, type]] = {
-        "feature": np.int64,
-        "threshold": np.float64,
-        "left": np.int64,
-        "right": np.int64,
-        "missing_left": np.uint8,
-        "node_p0": np.float64,
-        "node_p1": np.float64,
-    }
+    ARRAYS: ClassVar[dict[str, type]] = {**_WALK_ARRAYS, "node_p0": np.float64, "node_p1": np.float64}
     roots: ClassVar[np.ndarray] = np.zeros(1, np.int64)  # one tree, starting at node 0
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:

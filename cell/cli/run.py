@@ -300,10 +300,19 @@ class _SignalStop:
         self._timer: asyncio.TimerHandle | None = None
 
     def install(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Handle the signals on ``loop`` and look at every progress tick of the controller (:meth:`watch`)."""
         import signal
 
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self._on_signal, sig, loop)
+        previous = self.controller.on_progress
+
+        def tick(c) -> None:
+            if previous is not None:
+                previous(c)
+            self.watch()
+
+        self.controller.on_progress = tick
 
     def _on_signal(self, sig: int, loop: asyncio.AbstractEventLoop) -> None:
         from cell.core.packml import Command
@@ -361,14 +370,6 @@ async def _run_lot(session, attended: bool, stopper: _SignalStop, *, autostart: 
     loop = asyncio.get_running_loop()
     stopper.install(loop)
     controller = session.controller
-    previous = controller.on_progress
-
-    def tick(c) -> None:
-        if previous is not None:
-            previous(c)
-        stopper.watch()
-
-    controller.on_progress = tick
     if not attended:
         return await session.run_unattended(autostart=autostart)
 

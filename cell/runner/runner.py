@@ -83,16 +83,6 @@ from cell.vision_stack import FeederView, InspectionView, VisionStack
 
 log = structlog.get_logger("cell.controller")
 
-__all__ = [
-    "STEPS",
-    "CellController",
-    "CellPoses",
-    "Devices",
-    "FinishedPart",
-    "RunSettings",
-    "Stats",
-    "load_memory",
-]
 
 Stats = Counts  # the lot's numbers, kept by the core
 
