@@ -312,6 +312,19 @@ EQUIVALENT: dict[str, dict[str, str]] = {
             for n in (42, 44)
         },
         **{
+            f"xǁPartRecordsǁnew_part__mutmut_{n}": "the lot defaults never taken from the cache (None, or the "
+            "entry of lot None): the lot's row is read instead, and a lot's recipe name, digest and model "
+            "version are never updated (cell/trace/lots.py writes only its end), so the defaults are the same"
+            for n in (8, 9)
+        },
+        **{
+            f"xǁPartRecordsǁnew_part__mutmut_{n}": "zip of the lot defaults with strict None, False or left "
+            "out: the defaults are always the 3-tuple built above"
+            for n in (49, 52, 59)
+        },
+        "xǁPartRecordsǁnew_part__mutmut_109": "the stale lot dropped from the cache without a default: it is in "
+        "the cache at that point (read from it, or put there earlier in the call)",
+        **{
             f"xǁPartRecordsǁmax_part_number__mutmut_{n}": "rsplit without a limit, or with limit 2, still ends "
             "with the text after the last '-'"
             for n in (27, 32)

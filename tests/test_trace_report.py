@@ -259,6 +259,50 @@ def test_caller_chosen_part_ids(trace_db: str):
         assert db.reconcile() == ["L7-00001", "L7-2"]
 
 
+def test_a_part_takes_its_own_lots_recipe_and_model_also_after_the_lot_was_replaced(trace_db: str):
+    """Each part defaults to the recipe and model of its own lot (not of another lot of the cell). Another
+    connection may replace a lot under this one (as a spool refreshed from the plant server is): a part of a lot
+    that is gone is refused, and once the lot is back, its parts take the new row's recipe, not the one read
+    before."""
+    with TraceDB(trace_db) as db, TraceDB(trace_db) as other:
+        db.start_lot("LA", recipe_name="ka-20", recipe_digest="a", model_version="m1")
+        db.start_lot("LB", recipe_name="ka-15", recipe_digest="b", model_version="m2")
+
+        def defaults(part_id: str) -> tuple[str, str, str | None]:
+            p = db.part(part_id)
+            return p.recipe_name, p.recipe_digest, p.model_version
+
+        assert defaults(db.new_part("LB")) == ("ka-15", "b", "m2")
+        assert defaults(db.new_part("LA")) == ("ka-20", "a", "m1")
+        with other.transaction():
+            for table in reversed(ts.CELL_TABLES):
+                if "lot_id" in table.c:
+                    other._conn.execute(table.delete().where(table.c.lot_id == "LB"))
+        with pytest.raises(TraceError, match=r"^no lot 'LB'$"):
+            db.new_part("LB")
+        other.start_lot("LB", recipe_name="ka-26", recipe_digest="c", model_version="m3")
+        assert defaults(db.new_part("LB")) == ("ka-26", "c", "m3")
+        assert defaults(db.new_part("LA")) == ("ka-20", "a", "m1")
+
+
+def test_a_lot_replaced_inside_a_transaction_gives_its_parts_the_new_recipe(tmp_path: Path):
+    """On SQLite a refused part leaves the caller's transaction going (a failed statement is undone alone): the
+    lot's old recipe must not outlive the refusal there either. (PostgreSQL aborts the whole transaction.)"""
+    with TraceDB(str(tmp_path / "cell.db")) as db, TraceDB(str(tmp_path / "cell.db")) as other:
+        db.start_lot("LB", recipe_name="ka-15", recipe_digest="b", model_version="m2")
+        db.new_part("LB")
+        with other.transaction():
+            for table in reversed(ts.CELL_TABLES):
+                if "lot_id" in table.c:
+                    other._conn.execute(table.delete().where(table.c.lot_id == "LB"))
+        with db.transaction():
+            with pytest.raises(TraceError, match=r"^no lot 'LB'$"):
+                db.new_part("LB")
+            db.start_lot("LB", recipe_name="ka-26", recipe_digest="c", model_version="m3")
+            part = db.part(db.new_part("LB"))
+        assert (part.recipe_name, part.recipe_digest, part.model_version) == ("ka-26", "c", "m3")
+
+
 def test_part_numbers_are_never_given_out_twice(trace_db: str):
     """A part number is above every number the lot gave out, whatever happened to the parts in between: a
     reserved number whose pick was aborted leaves a gap, and the next part must not land on a taken one."""
