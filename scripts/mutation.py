@@ -19,6 +19,7 @@ with ``cd out/mutation/<name> && ../../../.venv/bin/mutmut show <mutant>``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import shutil
@@ -40,6 +41,9 @@ class Module:
     path: str  # the file mutated
     tests: tuple[str, ...]  # pytest arguments selecting the tests that cover it
     functions: tuple[str, ...] = ()  # scored functions (mutmut's "x_<name>" / "xǁClassǁmethod"); () = all
+    server: bool = (
+        False  # one throwaway PostgreSQL server for the whole run, not one per mutant (CELL_TEST_PG_SERVER)
+    )
 
 
 MODULES: dict[str, Module] = {
@@ -206,6 +210,33 @@ MODULES: dict[str, Module] = {
         functions=("_pnm_size", "image_size_from_header", "check_image_header"),
     ),
     "lot_id": Module("cell/cli/argtypes.py", ("tests/test_input_limits.py",), functions=("lot_id",)),
+    "trace_forwarder": Module(
+        "cell/trace/sync.py",
+        (
+            "tests/test_trace_forwarder.py",
+            "tests/test_trace_plant.py::test_a_cell_starts_with_the_server_away",
+        ),
+        # the plant forwarder: applying a batch, the server's mark, one send (a failed commit keeps the
+        # batch), the start's choice between spool and server, the refresh from the server, the retry loop and
+        # the behind report, draining and stopping. The server is not stopped for it (a deferred trigger
+        # fails its commits); test_trace_plant.py's outages of the server (4 s and 2 s) are left to a longer run
+        functions=(
+            "retry_wait_s",
+            "apply_changes",
+            "server_mark",
+            "_pending",
+            "_forget",
+            "_local_seq",
+            "send_once",
+            "sync_at_start",
+            "_copy_from_server",
+            "_failed",
+            "_run",
+            "drain",
+            "stop",
+        ),
+        server=True,
+    ),
     "hmi_app": Module(
         "cell/hmi/app.py",
         (
@@ -543,7 +574,7 @@ def run_module(name: str, *, survivors: bool = False) -> Score:
         # into the run at all, which keeps a large file's run to its scored part
         patterns = [f"{stem}.{p}__mutmut_*" for f in module.functions for p in (f"x_{f}", f"xǁ*ǁ{f}")]
     t0 = time.monotonic()
-    with (root / "mutmut.log").open("a" if survivors else "w") as log:
+    with (root / "mutmut.log").open("a" if survivors else "w") as log, _test_server(module.server):
         _mutmut(root, "run", "--max-children", "1", *patterns, log=log)
     seconds = time.monotonic() - t0
     after = _results(root, stem, merged=False)
@@ -551,6 +582,24 @@ def run_module(name: str, *, survivors: bool = False) -> Score:
     merged = {**before, **{k: v for k, v in after.items() if k in rerun}}
     (root / "results.txt").write_text("".join(f"{k}: {v}\n" for k, v in sorted(merged.items())))
     return _score(name, merged, seconds)
+
+
+@contextlib.contextmanager
+def _test_server(wanted: bool):
+    """A throwaway PostgreSQL server that every mutant's test session uses (tests/conftest.py), so that a
+    mutant's tests do not each start one (4 s)."""
+    if not wanted:
+        yield
+        return
+    from cell.trace.pgserver import ThrowawayPostgres
+
+    server = ThrowawayPostgres().start()
+    os.environ["CELL_TEST_PG_SERVER"] = server.spec
+    try:
+        yield
+    finally:
+        del os.environ["CELL_TEST_PG_SERVER"]
+        server.stop(remove=True)
 
 
 def _results(root: Path, stem: str, *, merged: bool = True) -> dict[str, str]:

@@ -2,6 +2,7 @@
 skips of the tests that need the real images, the wire-level cell or GigE.
 
 The server (cell/trace/pgserver.py) starts once per test session, on first use; each test gets its own database.
+``CELL_TEST_PG_SERVER`` (``<root>:<port>``) names a running one to use instead, left running at the end.
 Where PostgreSQL is not installed the PostgreSQL variants are skipped with the reason, except in CI
 (``CI=true``), where a missing server fails them.
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import secrets
 import sys
 
 import pytest
@@ -79,6 +81,10 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
 def pg_server():
     from cell.trace.pgserver import PostgresUnavailable, ThrowawayPostgres
 
+    shared = os.environ.get("CELL_TEST_PG_SERVER")  # one server for many test runs (scripts/mutation.py)
+    if shared:
+        yield ThrowawayPostgres.attach(shared)
+        return
     try:
         server = ThrowawayPostgres().start()
     except PostgresUnavailable as exc:
@@ -92,7 +98,8 @@ def pg_server():
 @pytest.fixture
 def pg_url(pg_server) -> str:
     """The URL of a new, empty database on the throwaway server."""
-    return pg_server.create_database(f"t{os.getpid()}_{next(_counter)}")
+    # the pid and a count are unique within one server's life unless the server outlives the session
+    return pg_server.create_database(f"t{os.getpid()}_{next(_counter)}_{secrets.token_hex(4)}")
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

@@ -215,6 +215,27 @@ def test_a_threshold_outside_the_grey_levels_marks_what_the_reference_marks():
         _assert_fit_close(grey, threshold, centres, radii)
 
 
+def test_a_sample_exactly_at_the_threshold_or_at_the_top_grey_level_is_at_or_below_it():
+    """Grey washers (ring 250 on a plate and holes of 255, no blur): the half level is the frame's threshold,
+    and the samples sit exactly on it, or exactly on the top grey level, 255. A threshold of 250 finds both
+    edges and the hole; 254.5 still leaves the plate bright; from 255 up every sample is dark, nothing fits."""
+    img = np.full((160, 180), 255, np.uint8)
+    discs = ((44, 42, 26), (124, 80, 30), (60, 120, 22))
+    for x, y, r in discs:
+        cv2.circle(img, (x, y), r, 250, -1)
+        cv2.circle(img, (x, y), r // 2, 255, -1)
+    centres = np.array([(x + 1.5, y - 1.0) for x, y, _ in discs])
+    radii = np.array([r * 1.1 for *_, r in discs])
+    for threshold in (250.0, 250.5, 254.0, 254.5):
+        ok, hole = _assert_fit_close(img, threshold, centres, radii)
+        assert ok.all() and not np.isnan(hole).any(), threshold
+    for threshold in (255.0, 255.5, 300.0):
+        ok, _ = _assert_fit_close(img, threshold, centres, radii)
+        assert not ok.any(), threshold
+    ok, _ = _assert_fit_close(img, 249.5, centres, radii)  # the rings are bright now
+    assert not ok.any()
+
+
 def test_the_centre_fit_takes_the_radii_the_reference_takes():
     """float32 estimates (r_scan in float32, 4 bytes per washer) and an infinite one (its scan clipped to
     400 samples) ran in the reference and failed the fast path."""

@@ -41,12 +41,13 @@ def _free_port() -> int:
 
 
 class ThrowawayPostgres:
-    def __init__(self, *, durable: bool = False) -> None:
+    def __init__(self, *, durable: bool = False, root: Path | None = None, port: int | None = None) -> None:
+        """A new server in a new temporary directory; with ``root`` and ``port``: the server already there."""
         self.bindir = _bindir()
         self.durable = durable
-        self.root = Path(tempfile.mkdtemp(prefix="cell-pg-"))
+        self.root = Path(tempfile.mkdtemp(prefix="cell-pg-")) if root is None else root
         self.data = self.root / "data"
-        self.port = _free_port()
+        self.port = _free_port() if port is None else port
         self._as: list[str] = []
         if os.geteuid() == 0:
             if shutil.which("runuser") is None:
@@ -94,6 +95,17 @@ class ThrowawayPostgres:
         self._run(str(self.bindir / "pg_ctl"), "-D", str(self.data), "-m", "fast", "-w", "stop", check=False)
         if remove:
             shutil.rmtree(self.root, ignore_errors=True)
+
+    @property
+    def spec(self) -> str:
+        """``<root>:<port>``, what :meth:`attach` takes in another process."""
+        return f"{self.root}:{self.port}"
+
+    @classmethod
+    def attach(cls, spec: str) -> ThrowawayPostgres:
+        """The running server another process started (its :attr:`spec`), to use, stop and start again."""
+        root, _, port = spec.rpartition(":")
+        return cls(root=Path(root), port=int(port))
 
     def url(self, dbname: str = "postgres") -> str:
         return f"postgresql://cell@127.0.0.1:{self.port}/{dbname}"
