@@ -218,8 +218,9 @@ MODULES: dict[str, Module] = {
         ),
         # the plant forwarder: applying a batch, the server's mark, one send (a failed commit keeps the
         # batch), the start's choice between spool and server, the refresh from the server, the retry loop and
-        # the behind report, draining and stopping. The server is not stopped for it (a deferred trigger
-        # fails its commits); test_trace_plant.py's outages of the server (4 s and 2 s) are left to a longer run
+        # the behind report, draining. The server is not stopped for it (a deferred trigger fails its commits);
+        # test_trace_plant.py's outages of the server (4 s and 2 s) and stop() (whose mutants wait out its
+        # drain) are left to a longer run
         functions=(
             "retry_wait_s",
             "apply_changes",
@@ -233,7 +234,6 @@ MODULES: dict[str, Module] = {
             "_failed",
             "_run",
             "drain",
-            "stop",
         ),
         server=True,
     ),
@@ -369,6 +369,63 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "xǁPhysicalRecordsǁempty_reject_bin__mutmut_8": "the emptied bin's count NULL instead of '0': every "
         "reader takes `int(value or 0)`",
         "xǁPhysicalRecordsǁempty_reject_bin__mutmut_18": "operator_action's detail defaults to None",
+    },
+    "trace_forwarder": {
+        **{
+            f"xǁForwarderǁ_copy_from_server__mutmut_{n}": "the spool's refresh begun as a deferred instead of an "
+            "immediate SQLite transaction: its first statement is a DELETE, which takes the write lock at once "
+            "either way"
+            for n in (1, 2, 3, 4)
+        },
+        **{
+            f"xǁForwarderǁ_copy_from_server__mutmut_{n}": "the upsert of spool_state's last_seq without its "
+            "conflict target, or with 'KEY' / 'VALUE' for key / value: SQLite (3.35 on) takes the target as "
+            "optional, the table's one unique key is `key`, and its column names are case-insensitive"
+            for n in (29, 31, 34, 36)
+        },
+        "xǁForwarderǁ_run__mutmut_43": "'>' instead of '>=' between the time failing and behind_alarm_s: the two "
+        "monotonic readings would have to differ by exactly behind_alarm_s, to the last bit",
+        "xǁForwarderǁdrain__mutmut_3": "'<=' instead of '<' against drain's deadline: the same, unless a monotonic "
+        "reading equals it to the last bit",
+        "xǁForwarderǁdrain__mutmut_8": "drain looking every 1.05 s instead of every 0.05 s: the same answer, later; "
+        "how soon is a speed, which the benchmarks measure, not a timed test",
+        **{
+            f"xǁForwarderǁ_failed__mutmut_{n}": "the reason of a failure whose text is empty: only DBAPIErrors reach "
+            "_failed, and their text is never empty (SQLAlchemy writes the driver's error class and a link into "
+            "it), so that branch and its guard's outcome never change"
+            for n in (3, 14, 15)
+        },
+        "xǁForwarderǁ_failed__mutmut_10": "getattr(exc, 'orig') without a default: only DBAPIErrors reach _failed, "
+        "and every one has orig",
+        **{
+            f"x_apply_changes__mutmut_{n}": "consecutive inserts not grouped into one statement (the grouping "
+            "looks for 'XXinsertXX' or 'INSERT'): each goes alone, with the same rows"
+            for n in (27, 28)
+        },
+        "x_apply_changes__mutmut_31": "inserts of two different tables grouped when their columns are the same: "
+        "no trace table's columns are a subset of another's, so two tables' inserts never have the same columns",
+        **{
+            f"x_apply_changes__mutmut_{n}": "on a key already on the server, nothing done instead of the upsert (or "
+            "an update of the key columns only, to themselves): a spooled insert meets its key there only when "
+            "the change was applied before, and then the cell's mark, written in the same server transaction, "
+            "filters it out; the spool itself never records an insert for a key it has (_set_state updates "
+            "first)"
+            for n in (45, 46, 48)
+        },
+        "x_apply_changes__mutmut_49": "the upsert with an empty SET where the insert gives only key columns: no "
+        "spooled insert does (every table has columns beyond its key, and the spool writes them), and that "
+        "clause is never reached (above)",
+        "x_apply_changes__mutmut_54": "ON CONFLICT DO NOTHING without its target: PostgreSQL then skips a "
+        "conflict on any key, and an insert's only conflict is its key; never reached either (above)",
+        "xǁForwarderǁ_pending__mutmut_3": "the whole outbox as one batch instead of BATCH changes at most: the "
+        "same changes in the same order; the batch bounds a server transaction's size, a speed matter",
+        "xǁForwarderǁ_pending__mutmut_4": "the outbox read without ORDER BY seq: seq is its INTEGER PRIMARY KEY, "
+        "SQLite's rowid, which a table scan follows",
+        **{
+            f"xǁForwarderǁ_forget__mutmut_{n}": "the outbox's delete begun as a deferred instead of an immediate "
+            "SQLite transaction: its only statement is the DELETE, which takes the write lock at once either way"
+            for n in (1, 2, 3, 4)
+        },
     },
     "hmi_security": {
         **{

@@ -105,6 +105,7 @@ TESTS: dict[str, tuple[str, ...]] = {
         K + "sizes_whose_byte_count_overflows_are_refused_not_written_past",
     ),
     "forest_leaves": (
+        P + "the_walk_takes_every_node_index_and_feature_up_to_its_bound_and_refuses_one_beyond",
         P + "the_walk_refuses_arrays_that_do_not_describe_a_forest",
         P + "a_missing_value_goes_where_the_tree_sends_it",
         P + "the_walk_equals_the_trees_on_arbitrary_rows",
@@ -113,9 +114,21 @@ TESTS: dict[str, tuple[str, ...]] = {
         "tests/test_fast_proba.py",
     ),
 }
-#: The functions scored by default: all but fit_concentric's own body (479 mutants, the centre fit's arithmetic;
-#: its helpers are scored), left to a longer run.
-SCORED = tuple(f for f in TESTS if f != "fit_concentric")
+#: The functions scored by default: the forest walk, the block means, the polar maps and the centre fit's
+#: thresholds, edge pass and order statistics. Left to a longer run (``--functions``): the component table and
+#: its union-find and byte scan (203 mutants), the centre fit's body (479) and its crossing, ray bounds and
+#: 4 x 4 solve (131).
+SCORED = (
+    "forest_leaves",
+    "block_mean4",
+    "polar_maps",
+    "at_or_below",
+    "check_len",
+    "edge_pass",
+    "rank_u8",
+    "quantile_finite",
+    "select_k",
+)
 
 #: Mutants excluded from the score because no behaviour can tell them apart, with the reason (by mutant key:
 #: ``<function>:<line>:<column>:<change>``, stable while the line is not edited).

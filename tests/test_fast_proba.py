@@ -171,6 +171,68 @@ def test_the_walk_refuses_arrays_that_do_not_describe_a_forest():
         forest_leaves(X, 3, feature, threshold, left, right, miss, np.array([5], np.int64), out)
 
 
+def test_the_walk_takes_every_node_index_and_feature_up_to_its_bound_and_refuses_one_beyond():
+    """Each bound of the forest check at its edge: children after their parent and inside the forest, features
+    and roots inside their ranges, every buffer's byte count (raw bytes give the counts numpy never makes)."""
+    from vision.kernels import forest_leaves
+
+    def walk(n_features=3, feature=(0, 2, 0, 0, 0), left=(1, 3, -1, -1, -1), right=(2, 4, -1, -1, -1),
+             roots=(0,), X=None, out=None, threshold=None, miss=None):  # fmt: skip
+        X = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, -1.0]], np.float32) if X is None else X
+        nodes = len(feature)
+        threshold = np.zeros(nodes) if threshold is None else threshold
+        miss = np.zeros(nodes, np.uint8) if miss is None else miss
+        out = np.empty((len(X), len(roots)), np.int64) if out is None else out
+        args = [np.array(a, np.int64) for a in (feature, left, right, roots)]
+        forest_leaves(X, n_features, args[0], threshold, args[1], args[2], miss, args[3], out)
+        return out.tolist()
+
+    # row 0: x0 = 0 <= 0 left to node 1, x2 = 1 > 0 right to leaf 4; row 1: x0 = 1 > 0, right to leaf 2
+    assert walk() == [[4], [2]]
+    assert walk(roots=(0, 4, 2)) == [[4, 4, 2], [2, 4, 2]]  # the last node is a root (a one-leaf tree)
+    assert walk(roots=()) == [[], []]  # no trees
+    assert walk(X=np.empty((0, 3), np.float32)) == []  # no rows
+    nine = np.tile(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, -1.0]], np.float32), (9, 1))  # over a lane group
+    assert walk(X=nine) == [[4], [2]] * 9
+    for bad, match in (
+        (dict(left=(1, 1, -1, -1, -1)), "node 1 has children 1, 4"),  # a child that is its parent
+        (dict(left=(1, 5, -1, -1, -1)), "node 1 has children 5, 4"),  # beyond the last node
+        (dict(right=(2, 1, -1, -1, -1)), "node 1 has children 3, 1"),
+        (dict(right=(2, 5, -1, -1, -1)), "node 1 has children 3, 5"),
+        (dict(feature=(0, -1, 0, 0, 0)), "feature -1"),
+        (dict(feature=(0, 3, 0, 0, 0)), "feature 3"),
+        (dict(roots=(-1,)), "root 0 is node -1 of 5"),
+        (dict(roots=(0, 5)), "root 1 is node 5 of 5"),
+        (dict(n_features=0), "0 features"),
+        (dict(n_features=-3), "-3 features"),
+        (dict(n_features=4), "4 features"),  # X's 24 bytes are not rows of 4 floats
+        (dict(n_features=2), "2 features"),  # 24 bytes are 3 rows of 2: out holds 2
+        (dict(threshold=np.zeros(4)), "threshold 32"),
+        (dict(threshold=b"\0" * 41), "threshold 41"),
+        (dict(miss=np.zeros(4, np.uint8)), "missing_left 4"),
+        (dict(out=np.empty((2, 2), np.int64)), "out 32 bytes"),
+        (dict(out=np.empty((3, 1), np.int64)), "out 24 bytes"),
+        (dict(out=np.empty(17, np.uint8)), "out 17 bytes"),
+        (dict(X=np.zeros(5, np.float32)), "X 20"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            walk(**bad)
+    feature = np.zeros(5, np.int64)
+    for name, value in (
+        ("feature", b"\0" * 41),
+        ("left", b"\0" * 41),
+        ("right", b"\0" * 41),
+        ("roots", b"\0" * 9),
+    ):
+        arrays = dict(feature=feature, left=np.array([1, 3, -1, -1, -1], np.int64),
+                      right=np.array([2, 4, -1, -1, -1], np.int64), roots=np.array([0], np.int64))  # fmt: skip
+        arrays[name] = value
+        X = np.zeros((2, 3), np.float32)
+        with pytest.raises(ValueError, match="do not match"):
+            forest_leaves(X, 3, arrays["feature"], np.zeros(5), arrays["left"], arrays["right"],
+                          np.zeros(5, np.uint8), arrays["roots"], np.empty((2, 1), np.int64))  # fmt: skip
+
+
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**31 - 1),

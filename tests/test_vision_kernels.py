@@ -93,6 +93,50 @@ def test_block_means_refuse_what_opencvs_area_downscale_refuses():
         vi._block_mean4(img)
 
 
+def test_block_means_take_the_smallest_image_round_half_to_even_and_refuse_sizes_one_off():
+    img = np.zeros((4, 8), np.uint8)
+    img[:2, :4] = 1  # sum 8: a mean of 0.5, to 0
+    img[:2, 4:] = 3  # sum 24: 1.5, to 2
+    out = np.empty(2, np.uint8)
+    kernels.block_mean4(img, 4, 8, out)
+    assert out.tolist() == [0, 2] == cv2.resize(img, (2, 1), interpolation=cv2.INTER_AREA).ravel().tolist()
+    img = np.full((4, 4), 255, np.uint8)
+    img[0, :3] = (5, 5, 6)  # a mean of 208.1875: 208, as OpenCV gives
+    kernels.block_mean4(img, 4, 4, out[:1])
+    assert out[0] == cv2.resize(img, (1, 1), interpolation=cv2.INTER_AREA)[0, 0]
+    kernels.block_mean4(np.full((4, 4), 255, np.uint8), 4, 4, out[:1])
+    assert out[0] == 255
+    for h, w, src, dst in ((3, 4, 12, 1), (4, 3, 12, 1), (8, 6, 48, 2), (6, 8, 48, 2), (0, 4, 0, 0),
+                           (4, 8, 31, 2), (4, 8, 33, 2), (4, 8, 32, 1), (4, 8, 32, 3)):  # fmt: skip
+        with pytest.raises(ValueError, match="block_mean4"):
+            kernels.block_mean4(np.zeros(src, np.uint8), h, w, np.empty(dst, np.uint8))
+
+
+def test_polar_maps_take_empty_and_exact_outputs_and_refuse_a_float_more_or_less():
+    f3, f2 = np.ones(3, np.float32), np.ones(2, np.float32)
+    none = np.empty(0, np.float32)
+    kernels.polar_maps(none, none, none, f3, f2, f2, True, np.empty(0, np.float32))  # no discs
+    kernels.polar_maps(f3, f3, f3, none, f2, f2, False, np.empty(0, np.float32))  # no samples
+    out = np.full(2 * 3 * 3 * 2, np.nan, np.float32)
+    kernels.polar_maps(f3, f3, f3 * 2, f3, f2, f2 * 0, True, out)
+    assert out[:18].tolist() == [3.0] * 18 and out[18:].tolist() == [1.0] * 18  # x = 1 + 1 * 2, y = 1 + 0
+    for args in (
+        (none, none, none, f3, f2, f2, np.empty(1, np.float32)),
+        (f3, f3, f3, f3, f2, f2, np.empty(2 * 3 * 3 * 2 + 1, np.float32)),
+        (f3, f3, f3, f3, f2, f2, np.empty(2 * 3 * 3 * 2 - 1, np.float32)),
+        (f3, f3, f3, f3, f2, f2, np.empty(2 * 3 * 3 * 3, np.float32)),
+        (f3, f2, f3, f3, f2, f2, np.empty(36, np.float32)),
+        (f2, f3, f3, f3, f2, f2, np.empty(36, np.float32)),
+        (f3, f3, f3, f3, f2, f3, np.empty(36, np.float32)),
+        (b"\0" * 13, b"\0" * 13, b"\0" * 13, f3, f2, f2, np.empty(36, np.float32)),
+        (f3, f3, f3, b"\0" * 13, f2, f2, np.empty(36, np.float32)),
+        (f3, f3, f3, f3, b"\0" * 9, b"\0" * 9, np.empty(36, np.float32)),
+        (f3, f3, f3, f3, f2, f2, bytearray(145)),
+    ):
+        with pytest.raises(ValueError, match="polar_maps: buffer sizes do not match"):
+            kernels.polar_maps(*args[:6], True, args[6])
+
+
 def _run_isolated(code: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=120
