@@ -417,6 +417,12 @@ EQUIVALENT: dict[str, dict[str, str]] = {
         "clause is never reached (above)",
         "x_apply_changes__mutmut_54": "ON CONFLICT DO NOTHING without its target: PostgreSQL then skips a "
         "conflict on any key, and an insert's only conflict is its key; never reached either (above)",
+        **{
+            f"x_server_mark__mutmut_{n}": "the mark read FOR UPDATE also at start (lock by default, or always): "
+            "that transaction only reads and ends at once, so a concurrent send waits a moment, with the same "
+            "outcome"
+            for n in (1, 8)
+        },
         "xǁForwarderǁ_pending__mutmut_3": "the whole outbox as one batch instead of BATCH changes at most: the "
         "same changes in the same order; the batch bounds a server transaction's size, a speed matter",
         "xǁForwarderǁ_pending__mutmut_4": "the outbox read without ORDER BY seq: seq is its INTEGER PRIMARY KEY, "

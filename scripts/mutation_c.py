@@ -56,6 +56,7 @@ P = "tests/test_fast_proba.py::test_"
 _REFUSE = (F + "the_compiled_loops_refuse_buffers_that_do_not_match_their_shape",)
 _FIT = (
     *_REFUSE,
+    K + "a_sample_exactly_at_the_threshold_or_at_the_top_grey_level_is_at_or_below_it",
     K + "the_fit_refuses_more_samples_than_its_int16_indices_hold_before_sizing_anything",
     K + "the_centre_fit_takes_the_radii_the_reference_takes",
     K + "a_threshold_outside_the_grey_levels_marks_what_the_reference_marks",
@@ -95,11 +96,13 @@ TESTS: dict[str, tuple[str, ...]] = {
     **dict.fromkeys(("find_root", "unite", "next_byte", "comp_order", "component_table"), _COMPONENTS),
     "block_mean4": (
         *_REFUSE,
+        K + "block_means_take_the_smallest_image_round_half_to_even_and_refuse_sizes_one_off",
         K + "block_means_refuse_what_opencvs_area_downscale_refuses",
         F + "block_means_equal_opencv_area_downscale",
     ),
     "polar_maps": (
         *_REFUSE,
+        K + "polar_maps_take_empty_and_exact_outputs_and_refuse_a_float_more_or_less",
         F + "polar_maps_are_the_numpy_float32_arithmetic_bit_for_bit",
         F + "radius_major_rays_are_the_samples_of_unwrap_stack",
         K + "sizes_whose_byte_count_overflows_are_refused_not_written_past",
@@ -133,6 +136,35 @@ SCORED = (
 #: Mutants excluded from the score because no behaviour can tell them apart, with the reason (by mutant key:
 #: ``<function>:<line>:<column>:<change>``, stable while the line is not edited).
 EQUIVALENT: dict[str, str] = {
+    **{
+        f"quantile_finite:{key}": "the clamp of the quantile's index, or its bound: q is in [0, 1], so "
+        "floor(q (count - 1)) is already in [0, count - 1] and the clamp never changes it"
+        for key in (
+            "64:13:0->1",
+            "65:11:>->>=",
+            "65:19:-->+",
+            "65:21:1->2",
+            "65:21:1->0",
+            "66:19:-->+",
+            "66:21:1->2",
+            "66:21:1->0",
+        )
+    },
+    **{
+        f"rank_u8:{key}": "the histogram walk's bound, or the value after it: the counts sum to n > mid, so the "
+        "walk returns by grey level 255 at the latest and the return after it is never reached"
+        for key in ("78:23:<-><=", "78:25:256->257", "78:25:256->255", "83:12:255->256", "83:12:255->254")
+    },
+    "rank_u8:73:14:256->257": "a histogram of 257 counts instead of 256: the one more is never used",
+    **{
+        f"block_mean4:682:{col}:4->3": "a side of 3 let past the 'at least 4' test: 3 % 4 refuses it next"
+        for col in (13, 22)
+    },
+    "forest_leaves:834:36:<-><=": "one more lane group at i0 == n: it holds m = 0 rows, so it walks nothing",
+    "forest_leaves:835:40:<-><=": "the rows of the last lane group with '<=': at n - i0 == FOREST_LANES both "
+    "give FOREST_LANES",
+    "forest_leaves:801:14:0->1": "the out check by division skipped for one tree: for T = 1 it says what the "
+    "next check says (ob.len / 8 != n exactly when ob.len != 8 n, or ob.len is no multiple of 8)",
     "select_k:26:15:<-><=": "the selection loop once more over a range of one element (lo == hi): its pass "
     "swaps the element with itself and leaves k outside [lo, hi], so the break ends it with v[k] the same",
     "at_or_below:162:16:0.0f->-1.0f": "a threshold in [-1, 0) taken on to the floor: floorf gives -1, what the "

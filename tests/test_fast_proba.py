@@ -194,6 +194,8 @@ def test_the_walk_takes_every_node_index_and_feature_up_to_its_bound_and_refuses
     assert walk(X=np.empty((0, 3), np.float32)) == []  # no rows
     nine = np.tile(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, -1.0]], np.float32), (9, 1))  # over a lane group
     assert walk(X=nine) == [[4], [2]] * 9
+    one = np.array([[0.0], [1.0]], np.float32)  # one feature: node 1 splits on it too
+    assert walk(n_features=1, feature=(0, 0, 0, 0, 0), X=one) == [[3], [2]]
     for bad, match in (
         (dict(left=(1, 1, -1, -1, -1)), "node 1 has children 1, 4"),  # a child that is its parent
         (dict(left=(1, 5, -1, -1, -1)), "node 1 has children 5, 4"),  # beyond the last node
@@ -204,6 +206,7 @@ def test_the_walk_takes_every_node_index_and_feature_up_to_its_bound_and_refuses
         (dict(roots=(-1,)), "root 0 is node -1 of 5"),
         (dict(roots=(0, 5)), "root 1 is node 5 of 5"),
         (dict(n_features=0), "0 features"),
+        (dict(n_features=0, X=np.empty((0, 3), np.float32)), "0 features"),  # no rows either
         (dict(n_features=-3), "-3 features"),
         (dict(n_features=4), "4 features"),  # X's 24 bytes are not rows of 4 floats
         (dict(n_features=2), "2 features"),  # 24 bytes are 3 rows of 2: out holds 2

@@ -220,9 +220,9 @@ def test_inserts_of_other_columns_updates_and_deletes_reach_the_server_as_the_sp
     spool = tmp_path / "spool.db"
     with TraceDB(spool, cell_id="c", spool=True) as db:
         db.start_lot("L", recipe_name="ka-20", recipe_digest="d")
-        db.new_part("L", part_id="L-1", status="picked")
-        db.new_part("L", part_id="L-2", status="picked", verdict="good")  # one more column than L-1
-        db.new_part("L", part_id="L-3", status="picked")
+        db.new_part("L", part_id="L-1", status="picked", verdict="good")  # one column more than L-2
+        db.new_part("L", part_id="L-2", status="picked")
+        db.new_part("L", part_id="L-3", status="picked", verdict="good")
         db.update_part("L-1", verdict="reject", status="done")
         db.load_pallet(2, 3)
         db.confirm_physical_state(occupied=[(0, 0), (1, 2)], bin_count=1, source="test")

@@ -102,8 +102,10 @@ def test_block_means_take_the_smallest_image_round_half_to_even_and_refuse_sizes
     assert out.tolist() == [0, 2] == cv2.resize(img, (2, 1), interpolation=cv2.INTER_AREA).ravel().tolist()
     img = np.full((4, 4), 255, np.uint8)
     img[0, :3] = (5, 5, 6)  # a mean of 208.1875: 208, as OpenCV gives
+    out[1] = 77
     kernels.block_mean4(img, 4, 4, out[:1])
     assert out[0] == cv2.resize(img, (1, 1), interpolation=cv2.INTER_AREA)[0, 0]
+    assert out[1] == 77  # nothing written past the output
     kernels.block_mean4(np.full((4, 4), 255, np.uint8), 4, 4, out[:1])
     assert out[0] == 255
     for h, w, src, dst in ((3, 4, 12, 1), (4, 3, 12, 1), (8, 6, 48, 2), (6, 8, 48, 2), (0, 4, 0, 0),
@@ -117,6 +119,8 @@ def test_polar_maps_take_empty_and_exact_outputs_and_refuse_a_float_more_or_less
     none = np.empty(0, np.float32)
     kernels.polar_maps(none, none, none, f3, f2, f2, True, np.empty(0, np.float32))  # no discs
     kernels.polar_maps(f3, f3, f3, none, f2, f2, False, np.empty(0, np.float32))  # no samples
+    one = np.ones(1, np.float32)
+    kernels.polar_maps(f3, f3, f3, f3, one, one, True, np.empty(2 * 3 * 3, np.float32))  # a single ray
     out = np.full(2 * 3 * 3 * 2, np.nan, np.float32)
     kernels.polar_maps(f3, f3, f3 * 2, f3, f2, f2 * 0, True, out)
     assert out[:18].tolist() == [3.0] * 18 and out[18:].tolist() == [1.0] * 18  # x = 1 + 1 * 2, y = 1 + 0
