@@ -247,6 +247,42 @@ def test_large_washers_near_each_other_and_near_the_edge_are_found(preset):
     assert n_false == 0 and n_wrong == 0, (n_false, n_wrong)
 
 
+@pytest.mark.parametrize("preset", ["backlit", "frontlit_grey"])
+def test_an_empty_plate_has_no_washers_and_no_piles(preset):
+    """An empty plate is only sensor noise around the flat level, and Otsu still splits it in two: the noise
+    specks, closed together, read as washers and piles at the size window of a 26.5 mm washer at 3.2 px/mm
+    (the simulated cell's ka-26), so the feeder purged and flipped an empty surface instead of dispensing
+    until FLIP_BUDGET held the lot. Foreground must be clearly darker than the plate."""
+    from sim_adapters.washer_model import WasherGeometry
+
+    lighting = getattr(render.Lighting, preset)()
+    for od_mm in (15.0, 20.0, 26.5):
+        for seed in range(3):
+            img, _truth = render.render_feeder(
+                [],
+                WasherGeometry.kartridge(od_mm),
+                px_per_mm=3.2,
+                lighting=lighting,
+                rng=np.random.default_rng(seed),
+            )
+            res = identify(img, IdentifyParams.from_mm(od_mm, 3.2, 0.2))
+            assert (len(res.washers), len(res.clusters)) == (0, 0), (
+                f"{preset}, {od_mm} mm, seed {seed}: {len(res.washers)} washers and "
+                f"{[(c.kind, c.est_washers) for c in res.clusters]} on an empty plate (threshold {res.threshold})"
+            )
+    # one washer on the plate is still found at the threshold its contrast gives
+    g = WasherGeometry.kartridge(26.5)
+    img, _truth = render.render_feeder(
+        [render.WasherPose(512.0, 384.0, 0.0, True)],
+        g,
+        px_per_mm=3.2,
+        lighting=lighting,
+        rng=np.random.default_rng(0),
+    )
+    res = identify(img, IdentifyParams.from_mm(26.5, 3.2, 0.2))
+    assert [w.pickable for w in res.washers] == [True] and res.threshold < 180
+
+
 def test_mixed_lighting_large_and_bright_washers_are_found():
     """Seeded scenes with a moved lamp: a reflective washer whose ring is grey under the front lamp, and
     large ones 3 px from the image edge."""

@@ -89,6 +89,12 @@ class IdentifyParams:
     of the washer size, i.e. 3 px for 38..87 px washers; 0 or 1 disables). It fills gaps narrower than the
     kernel, so washers closer than that merge and are reported as touching (the safe side, but a lost
     pick): a kernel of 11 % merged 70 px washers whose tooth tips were 6..8 px apart.
+    ``min_contrast_grey``: with ``flatten`` and Otsu, foreground is at least this much darker than the
+    flattened plate (``FLAT_LEVEL``): Otsu always splits the histogram in two, and on an empty plate, whose
+    flattened grey levels are only sensor noise (197..201), it put the threshold inside the noise; the
+    closing then joined the noise specks into washer- and pile-sized blobs, and the feeder was told to purge
+    and flip an empty surface instead of dispensing. Real washers are 40 and more below the plate (Otsu at
+    about 150 on the paper's feeder images), so 20 never moves a threshold that has parts to find.
     ``grey_ring_frac``: with ``flatten`` and Otsu, the foreground threshold is raised from Otsu's ``t`` to
     ``t + grey_ring_frac * (FLAT_LEVEL - t)``: a very reflective washer under a front lamp has a grey ring
     (about 160 where the plate is 200 and other rings 60) and only its teeth fall below Otsu, so the ring
@@ -111,6 +117,7 @@ class IdentifyParams:
     flatten: bool = True
     close_px: int | None = None
     grey_ring_frac: float = 0.2
+    min_contrast_grey: int = 20
     px_per_mm: float | None = None
 
     def __post_init__(self) -> None:
@@ -130,6 +137,10 @@ class IdentifyParams:
             raise VisionInputError(f"blur_ksize = {self.blur_ksize}: must be 0, 1 or an odd number")
         if self.clearance_px < 0:
             raise VisionInputError(f"clearance_px = {self.clearance_px}: must be >= 0")
+        if not (0 <= int(self.min_contrast_grey) < FLAT_LEVEL):
+            raise VisionInputError(
+                f"min_contrast_grey = {self.min_contrast_grey}: must be in [0, {FLAT_LEVEL})"
+            )
         if not (0 <= self.grey_ring_frac < 1):
             raise VisionInputError(f"grey_ring_frac = {self.grey_ring_frac}: must be in [0, 1)")
         if self.border_radius_scale < 1:
@@ -483,10 +494,13 @@ def identify(
     lap("background")
     if params.threshold is None:
         thr, mask = cv2.threshold(src, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+        max_thr = FLAT_LEVEL - int(params.min_contrast_grey)
+        if params.flatten and thr > max_thr:  # no dark mode: Otsu split the plate's noise
+            thr, mask = cv2.threshold(src, max_thr, 255, cv2.THRESH_BINARY_INV)
         # The clearance check keeps the Otsu mask: what stops a finger is the dark, solid stuff.
         raw_mask = mask
         if params.flatten and params.grey_ring_frac > 0 and thr < FLAT_LEVEL:
-            thr = float(int(thr + params.grey_ring_frac * (FLAT_LEVEL - thr)))
+            thr = float(min(int(thr + params.grey_ring_frac * (FLAT_LEVEL - thr)), max_thr))
             _, mask = cv2.threshold(src, thr, 255, cv2.THRESH_BINARY_INV)
     else:
         thr, mask = cv2.threshold(src, int(params.threshold), 255, cv2.THRESH_BINARY_INV)
