@@ -3,7 +3,8 @@ recipe version offered, types lot ids and quantities, starts two orders, cancels
 after Reset, watches the shift view follow the lot in place (the running order, the last orders with their
 yield, the shift's totals) until it completes; the HMI stays up after it, and the twin agrees with the trace.
 Exercises every form of the service's templates (``SERVICE_TEMPLATES`` of the shift test). Then a changeover
-ordered from the Lot page: two recipes, the feeder purged, the pallet exchanged from the pallet page."""
+ordered from the Lot page: a ka-20 lot, then a ka-26 one, the feeder purged, the pallet exchanged from the
+pallet page."""
 
 from __future__ import annotations
 
@@ -91,11 +92,12 @@ def test_operator_orders_cancels_and_watches_the_shift_on_the_lot_page(tmp_path,
 def test_a_changeover_ordered_from_the_lot_page_purges_asks_for_the_pallet_and_both_lots_complete(
     tmp_path, browser
 ):
-    """The operator orders a lot of ka-20, then one of ka-15 (ka-26's simulated lots do not run yet), typing
-    both lot ids; after the first completes, the cell purges the feeder and asks for the pallet, which still
-    holds ka-20 washers; the operator exchanges it and says so on the pallet page; the ka-15 lot completes on
-    the new pallet; the HMI stays up throughout and the twin agrees with the trace. The simulated operator
-    changes the hopper's washers; the pallet is the operator's at the browser."""
+    """The operator orders a lot of ka-20, typing its lot id, and lets it complete; then, from the Lot page
+    again, one of ka-26 (another washer size, a pallet of another pitch): the cell purges the feeder and
+    asks for the pallet, which still holds ka-20 washers; the operator exchanges it and says so on the
+    pallet page; the ka-26 lot completes on the new pallet; the HMI stays up throughout and the twin agrees
+    with the trace. The simulated operator changes the hopper's washers; the pallet is the operator's at the
+    browser."""
     from selenium.webdriver.support.ui import Select
 
     quick = {"model": {"train_synthetic_images": 6}}
@@ -109,46 +111,54 @@ def test_a_changeover_ordered_from_the_lot_page_purges_asks_for_the_pallet_and_b
         )  # the pallet is the operator's
         op = Operator(browser, cell)
         login(browser, op.base, "operator", "operator")
-        op.open("lot")
-        for n, (lot, recipe) in enumerate((("CH-20", "ka-20"), ("CH-15", "ka-15")), start=1):
+
+        def order(n: int, lot: str, recipe: str) -> None:
+            op.open("lot")
             Select(browser.find_element("id", "order-recipe")).select_by_value(recipe)
             browser.find_element("id", "order-lot").send_keys(lot)
             quantity = browser.find_element("id", "order-quantity")
             quantity.clear()
             quantity.send_keys("3")
             op.click("order-start")
-            wait(
-                browser,
-                lambda lot=lot, n=n: f"order {n} queued: lot {lot}" in op.flash(),
-                what=f"{lot} queued",
-            )
+            wait(browser, lambda: f"order {n} queued: lot {lot}" in op.flash(), what=f"{lot} queued")
+
+        order(1, "CH-20", "ka-20")
         op.open("overview")
         op.command(Command.RESET, State.IDLE)  # the first order starts from Idle
         cell.wait_for(lambda: service.lots_done == ["CH-20"], 120, "the ka-20 lot complete")
+        cell.wait_state(State.IDLE)
+        assert cell.call(lambda: service.book.queued()) == []  # nothing ordered yet: the cell rests in Idle
+        pallet_id, on_pallet = c.pallet.pallet_id, len(c.pallet.occupied)
+        assert on_pallet == 3
+        order(2, "CH-26", "ka-26")
         wait(browser, lambda: "CHANGEOVER_PALLET" in op.text("alarm-badge"), 120, "the changeover's pallet")
-        assert c.pallet.occupied and service.lots_done == [
-            "CH-20"
-        ]  # nothing of ka-15 runs onto ka-20's pallet
+        assert service.lots_done == ["CH-20"] and len(c.pallet.occupied) == on_pallet  # nothing of ka-26 yet
+        assert twin.surface_parts() == []  # the feeder purged before the new size
         op.open("pallet")
-        pallet_id = c.pallet.pallet_id
         cell.call(twin.exchange_pallet)  # the full pallet away, an empty one in
         op.confirm("act-pallet", yes=True)
         wait(browser, lambda: "passed to the cell" in op.flash(), what="the exchange taken")
-        cell.wait_for(lambda: service.lots_done == ["CH-20", "CH-15"], 180, "the ka-15 lot complete")
+        try:
+            cell.wait_for(lambda: service.lots_done == ["CH-20", "CH-26"], 180, "the ka-26 lot complete")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; alarms {c.alarms[-4:]}") from None
         cell.wait_state(State.IDLE)
         op.open("lot")  # the HMI is still up after both lots
         rows = {r.split("\t")[1]: r.split("\t") for r in op.text("order-table").splitlines()[1:] if "\t" in r}
-        assert rows["CH-20"][3:5] == ["3", "complete"] and rows["CH-15"][3:5] == ["3", "complete"], rows
+        assert rows["CH-20"][3:5] == ["3", "complete"] and rows["CH-26"][3:5] == ["3", "complete"], rows
         cell.call(lambda: c.trace.flush())
         books = assert_twin_equals_db(twin, tmp_path / "cell.db")
         assert books["floor"] == 0
         orders = cell.call(lambda: service.book.recent())
     by_lot = {o.lot_id: o for o in orders}
-    assert by_lot["CH-15"].changeover_s is not None and by_lot["CH-15"].changeover_s > 0
+    assert by_lot["CH-26"].changeover_s is not None and by_lot["CH-26"].changeover_s > 0
+    assert by_lot["CH-20"].source == by_lot["CH-26"].source == "hmi:operator"
     assert c.pallet.pallet_id == pallet_id + 1
     with TraceDB(tmp_path / "cell.db", readonly=True) as db:
         actions = db.operator_actions()
+        pallets = {lot: {p.pallet_id for p in db.parts(lot) if p.pallet_id} for lot in ("CH-20", "CH-26")}
     (changeover,) = [a for a in actions if a["action"] == "changeover"]
     detail = changeover["detail"]
-    assert (detail["from"], detail["to"]) == ("ka-20", "ka-15") and isinstance(detail["purged_counted"], int)
+    assert (detail["from"], detail["to"]) == ("ka-20", "ka-26") and isinstance(detail["purged_counted"], int)
     assert any(a["action"] == "pallet_exchanged" and "hmi:operator" in str(a) for a in actions), actions
+    assert pallets["CH-20"] and pallets["CH-26"] and not pallets["CH-20"] & pallets["CH-26"]
