@@ -71,3 +71,42 @@ def approve_recipe(db: Path, cell_id: str, name: str = "ka-real") -> int:
         version = record_qualification(tdb, recipe, result, by="test:engineer").version
         approve(tdb, name, version, by="test:engineer")
     return version
+
+
+def check_changeover(db: Path, lots: dict[str, str], quantity: int, source: str) -> dict:
+    """After two lots ordered by ``source`` (``lots``: lot id -> recipe, in order) of two recipes whose pallets
+    differ: both complete with ``quantity`` parts done, one changeover traced from the first recipe to the
+    second with the feeder's washers counted before its purge, the pallet exchange asked for and confirmed,
+    the two lots on pallets of their own, the changeover time kept with the second order. The changeover's
+    trace record."""
+    from cell.orders import OrderBook
+    from cell.trace import TraceDB
+
+    (lot_a, recipe_a), (lot_b, recipe_b) = lots.items()
+    with TraceDB(db, readonly=True) as tdb:
+        ended = {x.lot_id: x for x in tdb.lots()}
+        done = {lot: [p for p in tdb.parts(lot) if p.status == "done"] for lot in lots}
+        actions = tdb.operator_actions()
+        alarms = [a.code for a in tdb.alarms()]
+    for lot in lots:
+        assert ended[lot].end_state == "complete" and ended[lot].target_parts == quantity, ended[lot]
+        assert len(done[lot]) == quantity
+    (changeover,) = [a for a in actions if a["action"] == "changeover"]
+    detail = changeover["detail"]
+    assert (detail["from"], detail["to"]) == (recipe_a, recipe_b) and isinstance(
+        detail["purged_counted"], int
+    )
+    assert "CHANGEOVER_PALLET" in alarms and "pallet_exchanged" in [a["action"] for a in actions]
+    pallets = {lot: {p.pallet_id for p in done[lot] if p.pallet_id} for lot in lots}
+    assert not pallets[lot_a] & pallets[lot_b], pallets
+    book = OrderBook(db, "sim")
+    try:
+        orders = {o.lot_id: o for o in book.recent()}
+    finally:
+        book.close()
+    assert [(orders[lot].recipe, orders[lot].state, orders[lot].source) for lot in lots] == [
+        (recipe_a, "complete", source),
+        (recipe_b, "complete", source),
+    ]
+    assert orders[lot_b].changeover_s is not None and orders[lot_b].changeover_s > 0
+    return changeover

@@ -29,11 +29,11 @@ def _client_certificate(tmp_path: Path) -> tuple[Path, Path]:
     return client_certificate(tmp_path, "node-opcua-check")
 
 
-def start_node_client(script: str, cert: Path, key: Path) -> subprocess.Popen:
+def start_node_client(script: str, cert: Path, key: Path, *args: str) -> subprocess.Popen:
     """A node-opcua script of tests/opcua_client, started before the cell: node loads node-opcua while the cell
     starts, then reads the endpoint from the first line of its stdin."""
     return subprocess.Popen(
-        ["node", str(CLIENT / script), str(cert), str(key)],
+        ["node", str(CLIENT / script), str(cert), str(key), *args],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

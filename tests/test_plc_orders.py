@@ -1,7 +1,8 @@
 """Production orders from the line PLC: the staged numbers turned into an order request (the one table's rules),
 and a served cell ordered by clients we did not write, node-opcua (OPC 30050 SetProduct / SetParameter + Start)
 and mbpoll (the Modbus order registers + CntrlCmd Start): each order completes a short lot with the twin
-agreeing with the trace, each refused one answers its reason to the PLC and shows it in the HMI."""
+agreeing with the trace, each refused one answers its reason to the PLC and shows it in the HMI; and a
+changeover ordered by node-opcua, a lot of ka-20 then one of ka-26."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from types import SimpleNamespace
 
 import pytest
 import sqlalchemy.exc
-from served_service import served_service
+from served_service import check_changeover, served_service
 from test_opcua_packml import _client_certificate, needs_node_client, start_node_client
 from test_packtags_servers import _Browser, _mbpoll, _ref, _registers
 from test_restart import assert_twin_equals_db
@@ -209,6 +210,39 @@ def test_node_opcua_orders_a_lot_by_set_product_set_parameter_and_start(tmp_path
     assert "quantity: TargetParts 2.5" in hmi["PLC_ORDER_REFUSED"]
     # credentials: a viewer may neither stage nor start an order
     assert "BadUserAccessDenied" in out["viewerSetProduct"] and "BadUserAccessDenied" in out["viewerStart"]
+
+
+@pytest.mark.slow  # a served cell, node-opcua and two 3-part lots of two recipes: several seconds
+@needs_node_client
+def test_node_opcua_orders_ka_20_then_ka_26_and_the_cell_changes_over(tmp_path):
+    """The PLC orders a ka-20 lot (ProductID 20), resets the unit, watches the lot to its end, then orders a
+    ka-26 lot (ProductID 26): the cell purges the feeder, asks for the pallet exchange (the simulated
+    operator confirms it), and the second lot completes; the twin agrees with the trace."""
+    cert, key = _client_certificate(tmp_path)
+    sections = {**QUICK, "opcua": {"certificate_dir": str(tmp_path / "pki")}}
+    node = start_node_client("changeover_cell.js", cert, key, "20:2001:3", "26:2601:3")
+    try:
+        with served_service(tmp_path, Listen(opcua="127.0.0.1:0"), sections=sections, recipe="ka-20") as (
+            cell,
+            service,
+        ):
+            stdout, stderr = node.communicate(cell.urls["opcua"] + "\n", timeout=300)
+            assert node.returncode == 0, stdout[-3000:] + stderr[-3000:]
+            out = json.loads(stdout.strip().splitlines()[-1])
+            cell.wait_for(lambda: service.lots_done == ["2001", "2601"], 30, "both lots complete")
+            cell.wait_state(State.IDLE)
+            cell.call(lambda: cell.controller.trace.flush())
+            assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db")
+    finally:
+        node.kill()
+        node.wait()
+    first, second = out["orders"]
+    assert first["result"] == "Start: order 1 queued: lot 2001, ka-20 x 3" and first["reset"] == "Good"
+    assert second["result"] == "Start: order 2 queued: lot 2601, ka-26 x 3"
+    assert all(o[k] == "Good" for o in (first, second) for k in ("setProduct", "setParameter", "start"))
+    assert "Execute" in first["seen"] and "Execute" in second["seen"]  # each lot ran, then rested in Idle
+    assert second["processed"] - first["processed"] == 3
+    check_changeover(tmp_path / "cell.db", {"2001": "ka-20", "2601": "ka-26"}, 3, "opcua:operator")
 
 
 def _order_registers(port: int, product: int, lot: int, quantity: int) -> None:

@@ -6,15 +6,13 @@
 // Usage: node order_cell.js CERT.pem KEY.pem < ENDPOINT-LINE  (users operator/operator and viewer/viewer).
 // Prints one JSON object with what it saw; the pytest test asserts on it.
 "use strict";
-const { AttributeIds, DataType, StatusCodes, makeBrowsePath } = require("node-opcua-client");
+const { AttributeIds, DataType } = require("node-opcua-client");
 const { makeClient, openSession, firstLine, report } = require("./cell_client");
+const { orderTools } = require("./order_tools");
 const os = require("os");
 const path = require("path");
 const fs = require("fs");
 
-const PACKML = "http://opcfoundation.org/UA/PackML/";
-const CELL = "urn:washer-cell:packml";
-const LOT = 2, TARGET_PARTS = 3; // Parameter[].ID of the lot and the quantity (the cell's Status.Parameter[])
 const [certificateFile, privateKeyFile] = process.argv.slice(2);
 const pkiDir = fs.mkdtempSync(path.join(os.tmpdir(), "cell-opcua-order-pki-"));
 const out = { orders: {}, ms: {} };
@@ -29,65 +27,8 @@ async function main() {
     await channel.connect(endpoint);
     const { session } = await openSession(channel, "operator");
     try {
-        const nsArray = (await session.read({ nodeId: "i=2255", attributeId: AttributeIds.Value })).value.value;
-        const pml = nsArray.indexOf(PACKML), cell = nsArray.indexOf(CELL);
-        const unit = `ns=${cell};s=WasherCell`;
-        const resolve = async (from, p) => {
-            const rel = p.split("/").map((x) => (x.includes(":") ? x : `${pml}:${x}`)).join("/");
-            const r = await session.translateBrowsePath(makeBrowsePath(from, "/" + rel));
-            if (r.statusCode !== StatusCodes.Good) throw new Error(`no node ${p}: ${r.statusCode.name}`);
-            return r.targets[0].targetId.toString();
-        };
-        const typeOf = async (name) =>
-            (await session.translateBrowsePath(makeBrowsePath("i=22", `/${pml}:${name}`))).targets[0].targetId;
-        const EXEC = await resolve(unit, "BaseStateMachine/MachineState/ExecuteState");
-        const nodes = {
-            setProduct: await resolve(unit, "SetProduct"),
-            setParameter: await resolve(unit, "SetParameter"),
-            start: await resolve(EXEC, "Start"),
-            result: await resolve(unit, `${cell}:Command/${cell}:CommandResult`),
-            tr88Product: await resolve(unit, `${cell}:Command/${cell}:Product`),
-            tr88Parameter: await resolve(unit, `${cell}:Command/${cell}:Parameter`),
-            cntrlCmd: await resolve(unit, `${cell}:Command/${cell}:CntrlCmd`),
-            cmdChangeRequest: await resolve(unit, `${cell}:Command/${cell}:CmdChangeRequest`),
-            warning: await resolve(unit, "Admin/Warning"),
-        };
-        const descriptorType = await typeOf("PackMLDescriptorDataType");
-        const productType = await typeOf("PackMLProductDataType");
-        // node-opcua keeps an all-capitals field name (ID) as it is and lowers the first letter of the others
-        const descriptor = (id, name, value) => session.constructExtensionObject(descriptorType, { ID: id, name, value });
-        const descriptors = async (pairs) => ({
-            dataType: DataType.ExtensionObject,
-            arrayType: 1,
-            value: await Promise.all(pairs.map(([id, name, value]) => descriptor(id, name, value))),
-        });
-        const product = async (productID, pairs, via = session) => ({
-            dataType: DataType.ExtensionObject,
-            arrayType: 1,
-            value: [
-                await via.constructExtensionObject(productType, {
-                    productID,
-                    processVariables: await Promise.all(pairs.map(([id, name, value]) => descriptor(id, name, value))),
-                    ingredients: [],
-                }),
-            ],
-        });
-        const call = async (objectId, methodId, inputArguments = [], via = session) =>
-            (await via.call({ objectId, methodId, inputArguments })).statusCode.name;
-        const read = async (nodeId) => (await session.read({ nodeId, attributeId: AttributeIds.Value })).value.value;
-        const warnings = async () =>
-            (await read(nodes.warning)).filter((w) => w.trigger ?? w.Trigger).map((w) => w.message ?? w.Message);
-
-        // an order as a PLC sends it: SetProduct, SetParameter, then Start
-        const order = async (productID, lot, quantity) => {
-            const r = {};
-            r.setProduct = await call(unit, nodes.setProduct, [await product(productID, [[TARGET_PARTS, "TargetParts", quantity]])]);
-            r.setParameter = await call(unit, nodes.setParameter, [await descriptors([[LOT, "Lot", lot]])]);
-            r.start = await call(EXEC, nodes.start);
-            r.result = await read(nodes.result);
-            r.warnings = await warnings();
-            return r;
-        };
+        const { unit, EXEC, nodes, descriptors, product, call, read, warnings, order, LOT, TARGET_PARTS } =
+            await orderTools(session);
         mark("session");
         out.orders.unknownProduct = await order(99, 4712, 3);
         out.orders.accepted = await order(1, 4711, 3);
