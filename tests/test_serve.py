@@ -8,12 +8,13 @@ import json
 import os
 import subprocess
 import sys
+import time
 import urllib.error
 import urllib.request
 
 import pytest
 import sqlalchemy as sa
-from served_service import REPO, approve_recipe, served_service
+from served_service import REPO, approve_recipe, check_changeover, served_service
 from test_restart import assert_twin_equals_db
 
 from cell.cli import main
@@ -263,38 +264,53 @@ def test_mach_speed_is_applied_within_the_recipe_and_refused_otherwise():
 
 
 @pytest.mark.slow  # two recipes' models and two lots: several seconds
-def test_a_changeover_from_ka_20_to_ka_15_purges_exchanges_the_pallet_and_both_lots_complete(tmp_path):
-    # ka-15, not ka-26: the simulated cell's synthetic training scenes cannot hold 60 washers of ka-26's size
+def test_an_mes_orders_ka_20_then_ka_26_from_the_openapi_document_and_the_cell_changes_over(tmp_path):
+    """An MES client built from the served OpenAPI document alone (:mod:`mes_client`) orders a ka-20 lot,
+    follows it to its end through the API, then orders a ka-26 lot: the cell purges the feeder, asks for the
+    pallet exchange (the simulated operator confirms it), and the second lot completes; the twin agrees with
+    the trace."""
+    from jsonschema.exceptions import ValidationError
+    from mes_client import MesClient
+
     quick = {"model": {"train_synthetic_images": 6}}
-    with served_service(tmp_path, Listen(), sections=quick, recipe="ka-20") as (cell, service):
+    with served_service(tmp_path, Listen(hmi="127.0.0.1:0"), sections=quick, recipe="ka-20") as (
+        cell,
+        service,
+    ):
         c = cell.controller
-        for lot, recipe in (("L20", "ka-20"), ("L15", "ka-15")):
-            cell.call(lambda lot=lot, recipe=recipe: service.desk.submit(
-                {"lot_id": lot, "recipe": recipe, "quantity": 5}, "test"))  # fmt: skip
-        cell.call(lambda: c.send(Command.RESET, source="test"))
-        cell.wait_for(lambda: service.lots_done == ["L20"], 120, "lot L20 complete")
-        try:
-            cell.wait_for(lambda: service.lots_done == ["L20", "L15"], 180, "lot L15 complete")
-        except AssertionError as exc:
-            raise AssertionError(f"{exc}; alarms {c.alarms[-4:]}") from None
+        mes = MesClient(cell.urls["hmi"], "operator", "operator")
+        assert {"ka-20", "ka-26"} <= set(mes.schema("OrderIn")["properties"]["recipe"]["enum"])
+        with pytest.raises(
+            ValidationError, match="'ka-99' is not one of"
+        ):  # the document's enum, checked here
+            mes.call("createOrder", {"lot_id": "M99", "recipe": "ka-99", "quantity": 3})
+
+        def until_complete(lot: str, timeout_s: float = 120.0) -> None:
+            """Polled through the API from this thread (the API answers from the cell's loop)."""
+            t_end = time.monotonic() + timeout_s
+            while time.monotonic() < t_end:
+                status, listing = mes.call("listOrders")
+                assert status == 200
+                if any(o["lot_id"] == lot and o["state"] == "complete" for o in listing["recent"]):
+                    return
+                time.sleep(0.1)
+            raise AssertionError(f"lot {lot} not complete in {timeout_s} s; alarms {c.alarms[-4:]}")
+
+        status, first = mes.call("createOrder", {"lot_id": "M20", "recipe": "ka-20", "quantity": 3})
+        assert status == 201 and first["state"] == "queued"
+        cell.call(lambda: c.send(Command.RESET, source="console"))  # the operator's Reset at the cell
+        until_complete("M20")
+        assert service.lots_done == ["M20"]
+        status, second = mes.call("createOrder", {"lot_id": "M26", "recipe": "ka-26", "quantity": 3})
+        assert status == 201 and second["order_id"] == first["order_id"] + 1
+        until_complete("M26")
         cell.wait_state(State.IDLE)
+        assert mes.call("health") == (200, {"ok": True, "state": "Idle", "lot_id": "M26"})
         cell.call(lambda: c.trace.flush())
         books = assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db")
         assert books["floor"] == 0
-        orders = cell.call(lambda: service.book.recent())
-    assert [(o.lot_id, o.state) for o in orders] == [("L15", "complete"), ("L20", "complete")]
-    assert (
-        orders[0].changeover_s is not None and orders[0].changeover_s > 0 and orders[1].changeover_s is None
-    )
-    with TraceDB(tmp_path / "cell.db", readonly=True) as db:
-        actions = db.operator_actions()
-        parts = {lot: [p for p in db.parts(lot) if p.status == "done"] for lot in ("L20", "L15")}
-    changeover = [a for a in actions if a["action"] == "changeover"]
-    assert len(changeover) == 1 and changeover[0]["detail"]["to"] == "ka-15"
-    # the pallet held ka-20 parts: it was exchanged before the ka-15 lot, which has its own pallet
-    assert "pallet_exchanged" in [a["action"] for a in actions]
-    assert len(parts["L20"]) == len(parts["L15"]) == 5
-    assert not {p.pallet_id for p in parts["L20"]} & {p.pallet_id for p in parts["L15"] if p.pallet_id}
+    change = check_changeover(tmp_path / "cell.db", {"M20": "ka-20", "M26": "ka-26"}, 3, "mes:operator")
+    assert change["detail"]["order"] == second["order_id"]
 
 
 def test_cell_lot_cancel_says_when_no_service_answers(monkeypatch, capsys):
