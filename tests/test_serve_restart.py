@@ -1,16 +1,19 @@
 """`cell serve` as systemd runs it: an order queued with `cell lot start`, SIGTERM mid-lot (the Stop path, exit
 143), a restart that finds the order, waits for the operator's Reset and resumes the lot; the twin (served by
-`cell sim twin`, so it outlives the cell process) and the trace agree after each."""
+`cell sim twin`, so it outlives the cell process) and the trace agree after each; and the unit file as
+systemd-analyze verifies it."""
 
 from __future__ import annotations
 
 import os
 import re
+import shutil
 import signal
 import sqlite3
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from test_restart import REPO, assert_twin_equals_db, parts_done, served  # noqa: F401 - served: a fixture
@@ -88,8 +91,9 @@ def test_sigterm_mid_lot_stops_and_the_restart_resumes_after_reset(served, tmp_p
     assert 3 <= done < 12 and _order_state(db, "L1") == "running"
 
     proc, url = _serve(cfg, db)  # as systemd's Restart= would
+    moves = twin.motions()
     time.sleep(1.0)
-    assert parts_done(db) == done  # the restart waits for the operator's Reset
+    assert parts_done(db) == done and twin.motions() == moves  # the restart waits for the operator's Reset
     proc.stdin.write("reset\n")
     proc.stdin.flush()
     _until(lambda: _order_state(db, "L1") == "complete", 120, "order L1 complete")
@@ -98,3 +102,18 @@ def test_sigterm_mid_lot_stops_and_the_restart_resumes_after_reset(served, tmp_p
     assert proc.wait(30) == 0
     books = assert_twin_equals_db(twin, db)
     assert parts_done(db) == 12 and books["floor"] == 0
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="needs systemd-analyze (systemd)")
+def test_the_unit_file_passes_systemd_analyze_verify(tmp_path):
+    """systemd's own check of deploy/washer-cell@.service, as an instance; the ExecStart binary is this
+    checkout's `cell` (the unit names the cell PC's install path, which this machine has not), the rest as
+    shipped. The clean stop's exit status is the one `cell serve` gives on SIGTERM (the test above)."""
+    unit = (REPO / "deploy" / "washer-cell@.service").read_text()
+    installed = "/opt/washer-cell/.venv/bin/cell"
+    assert f"ExecStart={installed} serve --config /etc/washer-cell/%i.yaml" in unit
+    assert "KillSignal=SIGTERM" in unit and f"SuccessExitStatus={128 + signal.SIGTERM}" in unit
+    here = tmp_path / "washer-cell@lab.service"
+    here.write_text(unit.replace(installed, str(Path(sys.executable).parent / "cell")))
+    r = subprocess.run(["systemd-analyze", "verify", str(here)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
