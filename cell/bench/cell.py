@@ -300,18 +300,63 @@ def trace_cpu(d: Path, parts: int = 200, floors: dict | None = None) -> dict:
     }
 
 
-def _lot(cfg, path, recipe, db: Path, parts: int, time_scale: float, lookahead: bool):
+def _record_robot(robot, timeline: list) -> None:
+    """Each motion and gripper action of the simulated robot as (host start, host end, is_grip) in ``timeline``."""
+    move_to, gripper = robot.move_to, robot.gripper
+
+    async def timed_move_to(pose, *, straight: bool = False):
+        t0 = time.perf_counter()
+        try:
+            return await move_to(pose, straight=straight)
+        finally:
+            timeline.append((t0, time.perf_counter(), None))
+
+    async def timed_gripper(open_: bool):
+        t0 = time.perf_counter()
+        try:
+            return await gripper(open_)
+        finally:
+            timeline.append((t0, time.perf_counter(), open_))
+
+    robot.move_to, robot.gripper = timed_move_to, timed_gripper
+
+
+def _lot(cfg, path, recipe, db: Path, parts: int, time_scale: float, lookahead: bool, timeline=None):
     s = open_session(
         cfg, path, recipe, db_path=db, lot_id=db.stem, parts=parts, time_scale=time_scale, lookahead=lookahead
     )
     # A sequential run measures the orchestration: the twin must not render close-ups on another thread meanwhile.
     s.sim.twin.prerender_closeups = lookahead
+    if timeline is not None:
+        _record_robot(s.sim.devices.robot, timeline)
     t0 = time.perf_counter()
     final = asyncio.run(s.run())
     wall = time.perf_counter() - t0
     if final.label != "Complete":
         raise RuntimeError(f"benchmark lot ended {final.label}: {s.controller.alarms}")
     return s, wall
+
+
+def _cycles(s, timeline: list, time_scale: float) -> dict:
+    """The production cycles alone: from the first grip of a washer to the last, so the lot's start (reset, the
+    first dispense and image) and end are outside. The robot-bound time in that window is the robot's motions
+    and gripper actions plus the recipe's dwell after each grip (``robot.settle_s``: the robot holds still by
+    the recipe, so it belongs to the robot's cycle); the rest is the robot waiting for the cell."""
+    grip_open = s.controller.settings.grip_with_open
+    grips = [t0 for t0, _t1, open_ in timeline if open_ is grip_open]
+    if len(grips) < 2:
+        return {}
+    start, end = grips[0], grips[-1]
+    busy = sum(min(t1, end) - max(t0, start) for t0, t1, _ in timeline if t1 > start and t0 < end)
+    dwell = (len(grips) - 1) * s.controller.settings.gripper_settle_s * time_scale
+    window = end - start
+    return {
+        "cycles": len(grips) - 1,
+        "cycle_s": round(window / (len(grips) - 1) / time_scale, 3),
+        "robot_bound_cycle_s": round((busy + dwell) / (len(grips) - 1) / time_scale, 3),
+        "cycle_ratio": round((busy + dwell) / window, 3),
+        "dwell_s_per_cycle": s.controller.settings.gripper_settle_s,
+    }
 
 
 def _throughput(s, parts: int, wall_s: float, time_scale: float) -> dict:
@@ -342,9 +387,12 @@ def run_throughput_bench(parts: int = 20, time_scale: float = 1.0, recipe_name: 
     configure_logging(os.devnull, level="warning")
     cfg, path = load_config("sim")
     recipe = load_recipe(recipe_name)
+    timeline: list = []
     with tempfile.TemporaryDirectory(dir=os.environ.get("CELL_BENCH_DIR")) as tmp:
-        s, wall = _lot(cfg, path, recipe, Path(tmp) / "tp.db", parts, time_scale, lookahead=True)
-        return {"parts": parts} | _throughput(s, parts, wall, time_scale)
+        s, wall = _lot(
+            cfg, path, recipe, Path(tmp) / "tp.db", parts, time_scale, lookahead=True, timeline=timeline
+        )
+        return {"parts": parts} | _throughput(s, parts, wall, time_scale) | _cycles(s, timeline, time_scale)
 
 
 def run_cell_bench(

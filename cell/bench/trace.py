@@ -4,6 +4,9 @@
   defect, PackML state visits and an alarm per lot), bulk-loaded with COPY, then ANALYZE.
 * Grouped report: ``group_report(url, "cell")``, what ``cell report --group-by cell`` prints; the median of three.
   Target: under 5 s for 1 million parts.
+* The command against its query: ``cell report --group-by cell`` as a process (start-up, imports, connect, query,
+  print) against the SQL it sends, captured once and sent again through the bare driver; the median of three
+  each, side by side. Target: the command within 1.5x of its query.
 * Write rate: ``cells`` TraceWriters at once, each writing ``write_parts`` parts as the runner does (pick intent,
   part record, steps, place intent, settlement), through its spool and forwarder; the time until the server has
   them all. A cell makes a part every few seconds, so ``cells`` cells need about ``cells / 6.5`` parts/s.
@@ -16,6 +19,8 @@ from __future__ import annotations
 
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -93,6 +98,55 @@ def _fill(url: str, parts: int, cells: int) -> float:
     return time.perf_counter() - t0
 
 
+def _report_sql(url: str) -> list[tuple[str, object]]:
+    """The statements (and their parameters) ``group_report(url, "cell")`` sends to the server."""
+    sent: list[tuple[str, object]] = []
+
+    def record(_conn, _cursor, statement, parameters, _context, _many) -> None:
+        sent.append((statement, parameters))
+
+    sa.event.listen(sa.engine.Engine, "before_cursor_execute", record)
+    try:
+        group_report(url, "cell")
+    finally:
+        sa.event.remove(sa.engine.Engine, "before_cursor_execute", record)
+    return sent
+
+
+def _command_vs_query(url: str, runs: int = 3) -> dict:
+    """``cell report --group-by cell`` as a process against its own SQL through the bare driver (psycopg)."""
+    import psycopg
+
+    sent = _report_sql(url)
+    dsn = url.replace("postgresql+psycopg://", "postgresql://", 1)
+    query_s, command_s = [], []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        with psycopg.connect(dsn) as conn, conn.cursor() as cur:
+            for statement, parameters in sent:
+                cur.execute(statement, parameters or None)
+                if cur.description is not None:
+                    cur.fetchall()
+        query_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "-m", "cell", "report", "--db", url, "--group-by", "cell"],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
+        command_s.append(time.perf_counter() - t0)
+    query, command = statistics.median(query_s), statistics.median(command_s)
+    return {
+        "statements": len(sent),
+        "query_s": round(query, 3),
+        "query_runs_s": [round(t, 3) for t in query_s],
+        "command_s": round(command, 3),
+        "command_runs_s": [round(t, 3) for t in command_s],
+        "command_over_query": round(command / query, 2),
+        "target_ratio": 1.5,
+    }
+
+
 def _write(url: str, cells: int, parts_each: int, spool_dir: Path) -> dict:
     def one_cell(k: int, out: dict) -> None:
         w = TraceWriter(url, cell_id=f"writer-{k:02d}", spool=spool_dir / f"w{k}.db", synchronous="NORMAL")
@@ -162,6 +216,7 @@ def run_trace_bench(
             t0 = time.perf_counter()
             rows = group_report(url, "cell")
             timings.append(time.perf_counter() - t0)
+        versus = _command_vs_query(url)
         with tempfile.TemporaryDirectory() as tmp:
             writes = _write(url, cells, write_parts, Path(tmp))
         return {
@@ -172,6 +227,7 @@ def run_trace_bench(
             "report_group_by_cell_s": round(statistics.median(timings), 3),
             "report_group_by_cell_runs_s": [round(t, 3) for t in timings],
             "report_target_s": 5.0,
+            "report_command_vs_query": versus,
             "write": writes,
             "server": "throwaway (fsync on)" if server else str(parse_target(url)),
         }

@@ -44,6 +44,7 @@ class LookAhead:
         self._log = log
         self._task: asyncio.Task | None = None
         self._arm_clear = asyncio.Event()  # set once the arm is out of the feeder camera's view
+        self._robot_back = asyncio.Event()  # set once the robot is back and asks for the view
 
     def log_decision(self, view: FeederView) -> None:
         counts, decision = self.runner.core.feeder_counts(view.counts), self.runner.core.last_decision
@@ -74,6 +75,7 @@ class LookAhead:
     async def see(self, fresh: bool = False) -> FeederView | None:
         """The current feeder view: the look-ahead result if one is ready, else a new image (with retries)."""
         if not fresh and self._task is not None:
+            self._robot_back.set()  # no further feeder motion in the background: the main path decides now
             task, self._task = self._task, None
             try:
                 t0 = time.perf_counter()
@@ -108,18 +110,26 @@ class LookAhead:
 
     def start(self, after_pick: FeederCounts | None = None) -> None:
         if self.runner.settings.lookahead and self._task is None:
-            self._arm_clear = asyncio.Event()
-            self._task = asyncio.create_task(self._prepare_next(after_pick, self._arm_clear))
+            self._arm_clear, self._robot_back = asyncio.Event(), asyncio.Event()
+            self._task = asyncio.create_task(
+                self._prepare_next(after_pick, self._arm_clear, self._robot_back)
+            )
 
     def arm_clear(self) -> None:
         """The arm is out of the feeder camera's view (at the inspection rig): the look-ahead may image."""
         self._arm_clear.set()
 
     async def _prepare_next(
-        self, after_pick: FeederCounts | None, arm_clear: asyncio.Event
+        self, after_pick: FeederCounts | None, arm_clear: asyncio.Event, robot_back: asyncio.Event
     ) -> FeederView | None:
-        """Runs while the robot is away from the feeder (inspection, pallet): image the feeder and, when the
+        """Runs while the robot is away from the feeder (inspection, pallet): image the feeder and, while the
         decision table asks for a feeder motion, perform it now instead of when the robot is back.
+
+        Motions go on, one after the other, until the table asks for a pick or the robot is back (``robot_back``:
+        from then on the main path decides from the last image, as it would have without a look-ahead). A motion
+        run early is never a loss: the robot would have waited for the same motion, decided from the same image.
+        ``background_feeder_actions`` bounds them per trip, and the table's flip budget holds as on the main
+        path (``Workflow.background_decision``).
 
         Started right after the depart from the feeder (``after_pick``: the counts of the image the washer was
         picked from, less that washer). The first feeder motion is decided from those counts, so it runs while
@@ -145,6 +155,8 @@ class LookAhead:
             return None  # dropped (a hold, a stop) before the arm was clear: no image of an arm, no decision
         for _ in range(self.runner.settings.background_feeder_actions):
             view = await self._grab_and_see()
+            if robot_back.is_set():
+                return view
             decision = self.runner.core.background_decision(view.counts)
             if decision is None:
                 return view

@@ -42,7 +42,7 @@ class RunSettings:
     starved_retry_s: float = 2.0
     camera_timeout_s: float = 2.0
     lookahead: bool = True
-    background_feeder_actions: int = 2  # feeder motions the look-ahead may run while the robot is away
+    background_feeder_actions: int = 6  # at most this many feeder motions per trip while the robot is away
 
     def workflow(self) -> WorkflowSettings:
         return WorkflowSettings(
