@@ -110,7 +110,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     sv.add_argument("--orders", type=num.positive_int(), default=20, help="orders queued (default 20)")
     sv.add_argument("--parts", type=num.positive_int(), default=200, help="parts per order (default 200)")
-    sv.add_argument("--recipes", default="ka-20,ka-15", help="recipes alternating (default ka-20,ka-15)")
+    sv.add_argument("--recipes", default="ka-20,ka-26", help="recipes alternating (default ka-20,ka-26)")
     sv.add_argument("--json", action="store_true", help="print one JSON object")
     sv.set_defaults(func=_serve)
 
