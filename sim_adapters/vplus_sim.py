@@ -59,17 +59,14 @@ import argparse
 import asyncio
 import contextlib
 import json
-import logging
 import math
 import signal
-import statistics
 import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import structlog
 
 from sim_adapters import timing
@@ -83,16 +80,12 @@ from sim_adapters.control_channel import (
 )
 from sim_adapters.fault_plan import FaultPlanError
 from sim_adapters.twin_link import connect_twin
+from sim_adapters.vplus_arm import DEFAULT_HOME_POSE, HOME_JOINTS_DEG, ReachBox, Vec6, compose_tool
 from sim_adapters.wire_faults import RobotSteps, add_faults_argument, wire_faults_from_args
-from vision.calibration import matrix_to_zyz, zyz_to_matrix
 
-__all__ = ["ReachBox", "VPlusSim", "bench_roundtrip", "connect_twin", "main"]
-
-Vec6 = tuple[float, float, float, float, float, float]
+__all__ = ["VPlusSim", "connect_twin", "main"]
 
 HOST = "127.0.0.1"
-HOME_JOINTS_DEG: Vec6 = (0.0, -90.0, 180.0, 0.0, 90.0, 0.0)  # AdeptServer movehome precision point
-DEFAULT_HOME_POSE: Vec6 = (400.0, 0.0, 300.0, 0.0, 180.0, 0.0)
 
 # The skill tables, written from the protocol reference (shared/reference/protocols.md, sections 2.3 and
 # 2.7) and not imported from the adapter under test, so a wrong table on either side fails a test
@@ -136,39 +129,6 @@ SIG_AIR, SIG_GRIP_CLOSE, SIG_GRIP_OPEN = 8, 99, 100
 
 _DROP = object()  # reply sentinel: close the connection instead of replying
 _GO_ON = object()  # fault-plan sentinel: nothing replaces the request, execute it
-
-
-@dataclass(frozen=True)
-class ReachBox:
-    """Poses the simulated robot can reach (mm). Outside -> ``E_UNREACHABLE`` (legacy: the task dies)."""
-
-    x_min_mm: float = -850.0
-    x_max_mm: float = 850.0
-    y_min_mm: float = -850.0
-    y_max_mm: float = 850.0
-    z_min_mm: float = -300.0
-    z_max_mm: float = 1050.0
-
-    def contains(self, pose: Vec6) -> bool:
-        x, y, z = pose[:3]
-        return (
-            self.x_min_mm <= x <= self.x_max_mm
-            and self.y_min_mm <= y <= self.y_max_mm
-            and self.z_min_mm <= z <= self.z_max_mm
-        )
-
-
-# -- ZYZ' transformations: the V+ TRANS / DECOMPOSE conventions of vision.calibration --------------------
-
-
-def compose_tool(pose: Vec6, rel: Vec6) -> Vec6:
-    """``pose : TRANS(rel)`` - ``rel`` expressed in the tool frame of ``pose``."""
-    r = zyz_to_matrix(*pose[3:])
-    p = np.array(pose[:3]) + r @ np.array(rel[:3])
-    # A pure translation keeps the Euler angles as given (no decomposition at the pitch 0/180 singularity).
-    pure_translation = all(abs(a) < 1e-12 for a in rel[3:])
-    angles = pose[3:] if pure_translation else matrix_to_zyz(r @ zyz_to_matrix(*rel[3:]))
-    return (float(p[0]), float(p[1]), float(p[2]), *(float(a) for a in angles))  # type: ignore[return-value]
 
 
 @dataclass
@@ -824,69 +784,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vplus_sim: error: {exc}", file=sys.stderr)
         return 2
     return 0
-
-
-# -- benchmark ------------------------------------------------------------------------------------------
-
-
-def _summary(samples_s: list[float]) -> tuple[float, float]:
-    ms = sorted(s * 1000.0 for s in samples_s)
-    p95 = ms[min(len(ms) - 1, int(math.ceil(0.95 * len(ms))) - 1)]
-    return statistics.median(ms), p95
-
-
-async def _bench(n: int, interpreter: bool) -> dict:
-    from adapters.protocols import Pose
-    from adapters.vplus import VPlusRobot
-
-    if interpreter:  # cellserver.V2 itself, run by the V+ interpreter (which imports this module)
-        from sim_adapters.vplus_vm import VPlusVM
-
-        sim: Any = VPlusVM(time_scale=0.0)
-    else:
-        sim = VPlusSim(time_scale=0.0)
-    await sim.start()
-    robot = VPlusRobot("127.0.0.1", sim.port)
-    try:
-        await robot.connect()
-        pose_s, move_s = [], []
-        for _ in range(n):
-            t = time.perf_counter()
-            await robot.pose()
-            pose_s.append(time.perf_counter() - t)
-        targets = (Pose(400.0, 0.0, 300.0), Pose(450.0, 50.0, 250.0))
-        for i in range(n):
-            t = time.perf_counter()
-            await robot.move_to(targets[i % 2])
-            move_s.append(time.perf_counter() - t)
-    finally:
-        await robot.close()
-        await sim.stop()
-    pose_med, pose_p95 = _summary(pose_s)
-    move_med, move_p95 = _summary(move_s)
-    return {
-        "n": n,
-        "get_pose_median_ms": round(pose_med, 3),
-        "get_pose_p95_ms": round(pose_p95, 3),
-        "move_break_median_ms": round(move_med, 3),
-        "move_break_p95_ms": round(move_p95, 3),
-    }
-
-
-def bench_roundtrip(n: int = 200, *, interpreter: bool = False) -> dict:
-    """Round trips through the real adapter over loopback TCP at ``time_scale=0``: ``get_pose`` and
-    ``move_to`` + ``break``. Returns median/p95 in ms (adapter and simulator share one event loop; with
-    ``interpreter`` the server is cellserver.V2 in ``sim_adapters.vplus_vm``, on a thread of its own)."""
-    if n < 1:
-        raise ValueError(f"n = {n} must be >= 1")
-    # Per-line debug logs would dominate a sub-millisecond round trip: measure with warnings only and put
-    # the caller's logging configuration back afterwards.
-    saved = structlog.get_config()
-    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
-    try:
-        return asyncio.run(_bench(n, interpreter))
-    finally:
-        structlog.configure(**saved)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -56,13 +56,12 @@ from sim_adapters.control_channel import (
     write_token_file,
 )
 from sim_adapters.twin_link import connect_twin
+from sim_adapters.vplus_arm import DEFAULT_HOME_POSE, HOME_JOINTS_DEG, ReachBox, Vec6, compose_tool
 from sim_adapters.vplus_lang import Module, Node, Program, parse_module
-from sim_adapters.vplus_sim import DEFAULT_HOME_POSE, HOME_JOINTS_DEG, ReachBox, compose_tool
 from vision.calibration import matrix_to_zyz, zyz_to_matrix
 
 __all__ = ["DEFAULT_PROGRAM", "Loc", "PPoint", "VPlusError", "VPlusVM", "main"]
 
-Vec6 = tuple[float, float, float, float, float, float]
 HOST = "127.0.0.1"
 DEFAULT_PROGRAM = Path(__file__).resolve().parents[1] / "adapters" / "vplus" / "cellserver.V2"
 STRING_MAX = 128

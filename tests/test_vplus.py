@@ -50,7 +50,9 @@ from adapters.vplus import (
 )
 from cell.errors import InputError
 from sim_adapters.control_channel import send_control
-from sim_adapters.vplus_sim import ReachBox, VPlusSim, bench_roundtrip, compose_tool
+from sim_adapters.vplus_arm import ReachBox, compose_tool
+from sim_adapters.vplus_bench import bench_roundtrip
+from sim_adapters.vplus_sim import VPlusSim
 from sim_adapters.vplus_vm import VPlusVM
 
 REPO = Path(__file__).resolve().parents[1]

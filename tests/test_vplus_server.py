@@ -14,7 +14,8 @@ import pytest
 
 import adapters.vplus as adapter
 import sim_adapters.vplus_sim as sim_tables
-from sim_adapters.vplus_sim import ReachBox, VPlusSim
+from sim_adapters.vplus_arm import ReachBox
+from sim_adapters.vplus_sim import VPlusSim
 
 PROGRAM = (Path(__file__).resolve().parents[1] / "adapters" / "vplus" / "cellserver.V2").read_text()
 CODE = "\n".join(line.split(";", 1)[0] for line in PROGRAM.splitlines())  # comments stripped

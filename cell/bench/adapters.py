@@ -4,10 +4,10 @@ numbers are the cost of the protocol, the transport and the driver, not of a mod
 =============================  ==========================================================================
 ``feeder_command_ms``          one Anyfeed command (``x=5``: echo + four tokens) over a pty, simulator in its
                                own process (``sim_adapters.anyfeed_sim.bench_roundtrip``)
-``robot_command_ms``           one V+ query (``get_pose``) over loopback TCP (``vplus_sim.bench_roundtrip``)
+``robot_command_ms``           one V+ query (``get_pose``) over loopback TCP (``vplus_bench.bench_roundtrip``)
 ``robot_move_break_ms``        ``move_to`` + ``break`` (motion done) over loopback TCP, same run
 ``robot_vm_command_ms``        ``get_pose`` answered by cellserver.V2 in the V+ interpreter
-                               (``vplus_sim.bench_roundtrip(interpreter=True)``)
+                               (``vplus_bench.bench_roundtrip(interpreter=True)``)
 ``robot_vm_move_break_ms``     ``move_to`` + ``break`` through the interpreted program, same run
 ``camera_trigger_to_frame_ms`` software trigger to frame in Python, 1024x768 Mono8, fake GigE camera process
                                (``gige_sim.bench_roundtrip``)
@@ -54,7 +54,7 @@ def bench_feeder(n: int = 200) -> dict[str, Any]:
 
 
 def bench_robot(n: int = 200, *, interpreter: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
-    from sim_adapters.vplus_sim import bench_roundtrip
+    from sim_adapters.vplus_bench import bench_roundtrip
 
     r = bench_roundtrip(n, interpreter=interpreter)
     return (
