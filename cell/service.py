@@ -293,7 +293,7 @@ class CellService:
                 f"changeover to {order.recipe}: {co.pallet_exchange}; exchange the pallet",
             )
             if c.operator is not None and c.operator.exchange_pallet():  # the simulated operator does it
-                c.pallet_exchanged(source="sim-operator")
+                c.actions.action("pallet", source="sim-operator")
             return
         self._start(c, self.current, changeover_s=time.time() - t0 if co.needed else None)
 

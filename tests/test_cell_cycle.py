@@ -201,7 +201,7 @@ def test_full_pallet_suspends_blocked_and_resumes_after_exchange(cell_files, tmp
             assert c.alarms[-1][0] == "PALLET_FULL"
             assert c.in_flight is not None and c.in_flight.verdict == "good"  # held, with a defined next step
             twin.exchange_pallet()
-            c.pallet_exchanged()
+            c.actions.action("pallet", source="console")
             exchanges.append(c.stats.parts_done)
             await until(c, lambda c: c.state != State.SUSPENDED)
 
@@ -560,7 +560,7 @@ def test_without_an_operator_the_pallet_waits_for_the_answer(cell_files, tmp_pat
         await until(c, lambda c: c.state == State.SUSPENDED and c.active_alarm == "PLACE_UNCONFIRMED", 60)
         assert c.in_flight is not None and c.stats.good == done_before - c.stats.reject
         truth = (q.pallet_id, *q.slot) in s.sim.twin.pallet_contents()
-        c.answer(q.part_id, truth, source="console")
+        c.actions.action("answer", q.part_id, truth, source="console")
 
     assert run(s, scenario) == State.COMPLETE
     books, parts = check_books(s)
@@ -642,11 +642,11 @@ def test_an_answer_that_fills_the_pallet_asks_for_the_exchange(cell_files, tmp_p
         await until(c, lambda c: c.state == State.SUSPENDED and c.active_alarm == "PLACE_UNCONFIRMED", 60)
         # the unconfirmed slot is the second of two: the true answer, yes, fills the pallet
         assert len(c.pallet.occupied) == 1 and (q.pallet_id, *q.slot) in twin.pallet_contents()
-        c.answer(q.part_id, True, source="console")
+        c.actions.action("answer", q.part_id, True, source="console")
         await until(c, lambda c: c.active_alarm == "PALLET_FULL", 10)
         assert c.state == State.SUSPENDED
         twin.exchange_pallet()
-        c.pallet_exchanged(source="console")
+        c.actions.action("pallet", source="console")
 
     assert run(s, scenario) == State.COMPLETE
     books, parts = check_books(s)

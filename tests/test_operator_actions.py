@@ -57,8 +57,9 @@ class _Runner:
 
     def __init__(self) -> None:
         self.calls: list[tuple] = []
+        self.actions = self  # the operator's desk the console hands an action to
 
-    def operator_action(self, name, *args, source):
+    def action(self, name, *args, source):
         self.calls.append(("action", name, args, source))
 
     def send(self, cmd):
@@ -90,3 +91,38 @@ def test_a_console_line_becomes_an_action_a_command_or_quit_and_a_bad_word_is_an
     reply = console_word(runner, "jump")
     assert reply is not None and reply.endswith(CONSOLE_HELP) and "jump" in reply
     assert runner.calls[-1] == ("quit",), "a word the console does not know performs nothing"
+
+
+def test_cell_lot_performs_its_actions_through_the_runners_dispatch_and_trace_port(
+    tmp_path, capsys, monkeypatch
+):
+    """`cell lot pallet|hopper` write the rows a running cell's desk writes, through the writer the runner
+    writes through: its intent mark beside the DB follows the exchange, as after a running cell's."""
+    from cell.cli import main
+    from cell.runner import operator
+    from cell.trace import TraceDB
+    from cell.trace.mark import mark_path, read_mark
+
+    db = tmp_path / "c.db"
+    with TraceDB(db, cell_id="sim") as trace:
+        trace.load_pallet(2, 3)
+    performed = []
+    real = operator.perform  # the one dispatch, watched
+
+    def spy(name, args, **kw):
+        performed.append((name, args, kw["source"], type(kw["trace"]).__name__))
+        return real(name, args, **kw)
+
+    monkeypatch.setattr(operator, "perform", spy)
+    assert main(["lot", "pallet", "--db", str(db)]) == 0
+    assert main(["lot", "hopper", "--db", str(db)]) == 0
+    assert capsys.readouterr().out == "pallet 1 removed, pallet 2 in place\nhopper refilled\n"
+    assert performed == [("pallet", (), "cli", "TraceWriter"), ("hopper", (), "cli", "TraceWriter")]
+    mark = read_mark(mark_path(db))
+    assert (mark.pallet_id, mark.rows, mark.cols) == (2, 2, 3)
+    with TraceDB(db, readonly=True) as trace:
+        rows = [(a["action"], a["detail"], a["source"]) for a in trace.operator_actions()]
+    assert rows == [
+        ("pallet_exchanged", {"removed": 1, "loaded": 2}, "cli"),
+        ("hopper_refilled", None, "cli"),
+    ]

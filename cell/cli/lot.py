@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import time
 from collections.abc import Iterator
 
 from cell.cli import GROUPS
@@ -253,51 +252,46 @@ def cmd_close(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_action(args: argparse.Namespace) -> int:
-    """An operator action of :mod:`cell.core.operator_actions` taken offline (``cell lot pallet|bin|hopper``)."""
-    from cell.core.operator_actions import lookup
+@contextlib.contextmanager
+def _port(args: argparse.Namespace, verb: str) -> Iterator:
+    """The cell's trace port as the runner writes it (its writer, :class:`cell.trace.TracePort`), held against a
+    running controller, which refuses the action (exit 4): it takes it at its console or HMI instead."""
+    from cell.cell_lock import offline_action
+
+    where = _where(args)
+    with offline_action(where, f"cell lot {verb}"):
+        if not where.exists():
+            raise InputError("--db", f"{where.target}: no such trace DB")
+        writer = where.writer()
+        try:
+            yield writer
+        finally:
+            writer.close()
+
+
+def _offline(args: argparse.Namespace, verb: str, action: str, what: str, *carries) -> int:
+    """An operator action of :mod:`cell.core.operator_actions` taken offline (``cell lot VERB``): checked
+    against the table and performed by the runner's own dispatch (:func:`cell.runner.operator.perform_offline`)
+    on the trace port; a refusal is an error naming ``what``."""
+    from cell.runner.operator import perform_offline
     from cell.trace import TraceError
 
-    action = lookup(args.action)
-    action.check("cli", ())
-    with _db(args, args.action) as db:
+    with _port(args, verb) as port:
         try:
-            if args.action == "pallet":
-                ps = db.physical_state()
-                new = db.load_pallet(ps.pallet_rows or 1, ps.pallet_cols or 1)
-                db.operator_action(action.record, {"removed": ps.pallet_id, "loaded": new}, source="cli")
-                print(f"pallet {ps.pallet_id} removed, pallet {new} in place")
-            elif args.action == "bin":
-                db.empty_reject_bin(source="cli")
-                print("reject bin emptied")
-            else:
-                db.operator_action(action.record, {"t": time.time()}, source="cli")
-                print("hopper refilled")
-        except TraceError as exc:
-            raise InputError(args.action, str(exc)) from None
+            print(perform_offline(action, carries, port))
+        except (TraceError, ValueError) as exc:
+            raise InputError(what, str(exc)) from None
     return 0
+
+
+def cmd_action(args: argparse.Namespace) -> int:
+    """``cell lot pallet|bin|hopper``."""
+    return _offline(args, args.action, args.action, args.action)
 
 
 def cmd_confirm(args: argparse.Namespace) -> int:
-    """The operator's answer (:mod:`cell.core.operator_actions`) taken offline (``cell lot confirm``)."""
-    from cell.core.operator_actions import lookup
-    from cell.trace import TraceError
-
-    lookup("answer").check("cli", (args.part, args.there))
-
-    with _db(args, "confirm") as db:
-        try:
-            with db.transaction():
-                db.answer_uncertain(args.part, args.there, source="cli")
-                if not args.there:
-                    lot = db.part(args.part).lot_id
-                    db.raise_alarm(
-                        lot, "PART_LOST", "fault", f"operator: {args.part} is gone", part_id=args.part
-                    )
-        except TraceError as exc:
-            raise InputError(args.part, str(exc)) from None
-    print(f"{args.part}: {'there' if args.there else 'gone (traced lost)'}")
-    return 0
+    """``cell lot confirm PART --there|--gone``: the operator's answer."""
+    return _offline(args, "confirm", "answer", args.part, args.part, args.there)
 
 
 def cmd_recover(args: argparse.Namespace) -> int:

@@ -25,7 +25,7 @@ def console_word(controller, line: str) -> str | None:
         controller.shutdown()
     elif action is not None:
         try:
-            controller.operator_action(action[0].name, *action[1], source="console")
+            controller.actions.action(action[0].name, *action[1], source="console")
         except ValueError as exc:
             return str(exc)
     else:

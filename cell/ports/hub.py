@@ -160,5 +160,5 @@ class Hub:
 
     def physical(self, action: str, source: str, *args) -> None:
         """An operator's action of :mod:`cell.core.operator_actions` (pallet, bin, hopper, answer, ack)."""
-        self.controller.operator_action(action, *args, source=source)  # the table checks it
+        self.controller.actions.action(action, *args, source=source)  # the table checks it
         # the runner performs it at its next safe point (it passes one at least every 0.1 s), then notifies

@@ -266,18 +266,6 @@ class CellController:
         """Queue an operator command (:meth:`CommandQueue.send`)."""
         return self.commands.send(cmd, source)
 
-    def operator_action(self, name: str, *args, source: str = "console") -> None:
-        """The operator's action ``name`` (:meth:`OperatorDesk.action`); raises ValueError when refused."""
-        self.actions.action(name, *args, source=source)
-
-    def pallet_exchanged(self, source: str = "console") -> None:
-        """The operator has put an empty pallet in place (acted on at the next safe point)."""
-        self.operator_action("pallet", source=source)
-
-    def answer(self, part_id: str, there: bool, source: str = "console") -> None:
-        """The operator's answer to a question about ``part_id`` (is it in the slot / the bin?)."""
-        self.operator_action("answer", part_id, there, source=source)
-
     def shutdown(self) -> None:
         self.finished.set()
 
@@ -431,7 +419,7 @@ class CellController:
             and self.operator is not None
             and self.operator.refill_hopper()
         ):
-            self.operator_action("hopper", source="sim-operator")
+            self.actions.action("hopper", source="sim-operator")
             self.actions.perform_queued()
         await self.commands.wait(self.settings.starved_retry_s * max(self.time_scale(), 0.0))
         if not self.commands.empty() or self.machine.state != State.SUSPENDED:
