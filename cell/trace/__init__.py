@@ -1,13 +1,13 @@
 """The trace wing: what the cell remembers (parts, steps, alarms, pallets) on SQLite or PostgreSQL.
 
 The face below is what the rest of the cell uses; the rooms behind it are ``db`` (:class:`TraceDB`, composed of
-its jobs: ``store`` the connection and transactions, ``records`` the typed rows, ``lots``, ``parts``, ``events``
-and ``physical``), ``port`` (the calls the runner makes, :class:`TracePort`),
-``schema`` (the one SQLAlchemy model), ``engine`` (where a trace lives and how it is opened), ``writer`` (the
-writer thread off the control loop, with ``calls`` the calls it takes, one class a job), ``mark`` (the intent
-mark), ``sync`` (the plant spool and forwarder), ``legacy`` (schemas 1 and 2 as history), ``where`` (one cell's
-trace from its config), ``pgserver`` (a throwaway PostgreSQL for tests and benchmarks) and ``migrations/`` (the
-Alembic revisions).
+its jobs: ``store`` the connection and transactions, with ``outbox`` a spool's changes numbered for its
+forwarder, ``records`` the typed rows, ``lots``, ``parts``, ``events`` and ``physical``), ``port`` (the calls
+the runner makes, :class:`TracePort`), ``schema`` (the one SQLAlchemy model), ``engine`` (where a trace lives
+and how it is opened), ``writer`` (the writer thread off the control loop, with ``calls`` the calls it takes,
+one class a job), ``mark`` (the intent mark), ``sync`` (the plant spool and forwarder), ``legacy`` (schemas 1
+and 2 as history), ``where`` (one cell's trace from its config), ``pgserver`` (a throwaway PostgreSQL for tests
+and benchmarks) and ``migrations/`` (the Alembic revisions).
 """
 
 from cell.trace.db import TraceDB, TraceError, open_reader

@@ -110,7 +110,7 @@ class PhysicalRecords(PartRecords, EventRecords):
             if got is None:
                 raise TraceError(f"an intent is still open: {kind} {part_id} must wait for its confirmation")
             row["id"] = intent_id = int(got[0])
-            self._record("insert", ts.intents, row=row)
+            self.outbox.record("insert", ts.intents, row=row)
         return intent_id
 
     def settle_intent(self, outcome: str, *, t: float | None = None) -> None:

@@ -5,7 +5,6 @@ the statements compiled once, and the row primitives every job of :class:`cell.t
 from __future__ import annotations
 
 import contextlib
-import json
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -25,6 +24,7 @@ from cell.trace.engine import (
     schema_state,
     upgrade,
 )
+from cell.trace.outbox import Outbox
 from cell.trace.prepared import StatementCache, typed
 from cell.trace.records import DEFAULT_CELL_ID, TraceError
 
@@ -58,7 +58,7 @@ class TraceStore:
         self._depth = 0
         self.readonly = readonly
         self._spool = spool
-        self._seq = 0  # the spool's last sequence number, read once its tables exist
+        self.outbox = Outbox(self._execute, self._scalar, on=spool)  # a spool's changes, for its forwarder
         if readonly and not self.target.is_server and not self.target.path.is_file():
             raise InputError(str(self.path), "no such trace DB")
         self._engine = make_engine(self.target, readonly=readonly, synchronous=synchronous)
@@ -82,7 +82,7 @@ class TraceStore:
             raise
         if cell_id is None:
             self.cell_id = self._only_cell()
-        self._seq = self._spool_seq() if spool else 0
+        self.outbox.resume()
         self._log = log.bind(db=str(self.path), cell=self.cell_id)
 
     def _only_cell(self) -> str:
@@ -127,15 +127,14 @@ class TraceStore:
             return
         self._conn.info["immediate"] = write and not self.readonly
         tx = self._conn.begin()
-        seq = self._seq
+        seq = self.outbox.seq
         self._depth = 1
         try:
             yield
-            if self._spool and self._seq != seq:
-                self._upsert_spool_state("last_seq", str(self._seq))
+            self.outbox.committing(seq)
         except BaseException:
             self._depth = 0
-            self._seq = seq
+            self.outbox.seq = seq
             self._lot_defaults.clear()
             tx.rollback()
             raise
@@ -242,17 +241,11 @@ class TraceStore:
             cur.close()
         return rows
 
-    def _record(self, op: str, table: sa.Table, **change: Any) -> None:
-        if self._spool:
-            self._seq += 1
-            payload = json.dumps({"op": op, "table": table.name, **change}, separators=(",", ":"))
-            self._execute(_OUTBOX_INSERT, None, seq=self._seq, change=payload)
-
     def _insert(self, table: sa.Table, **row: Any) -> None:
         row["cell_id"] = self.cell_id
         cols = tuple(row)
         self._execute(("insert", table.name, cols), lambda: _insert_stmt(table, cols), **row)
-        self._record("insert", table, row=row)
+        self.outbox.record("insert", table, row=row)
 
     def _insert_new(self, table: sa.Table, **row: Any) -> bool:
         """Insert ``row`` unless its key (or another unique constraint) is taken: False then, and nothing
@@ -262,7 +255,7 @@ class TraceStore:
         key = ("insert_new", table.name, cols)
         if not self._execute(key, lambda: _insert_stmt(table, cols, self.dialect), **row):
             return False
-        self._record("insert", table, row=row)
+        self.outbox.record("insert", table, row=row)
         return True
 
     def _insert_id(self, table: sa.Table, id_col: str = "id", **row: Any) -> int:
@@ -276,7 +269,7 @@ class TraceStore:
         new_id = int(cur.fetchone()[0])
         cur.close()
         row[id_col] = new_id
-        self._record("insert", table, row=row)
+        self.outbox.record("insert", table, row=row)
         return new_id
 
     def _update(self, table: sa.Table, key: Mapping[str, Any], **values: Any) -> int:
@@ -288,22 +281,12 @@ class TraceStore:
             ("update", table.name, names, cols), lambda: _update_stmt(table, names, cols), **params
         )
         if n:
-            self._record("update", table, key={"cell_id": self.cell_id, **key}, values=values)
+            self.outbox.record("update", table, key={"cell_id": self.cell_id, **key}, values=values)
         return n
 
     def _delete(self, table: sa.Table, key: Mapping[str, Any]) -> None:
         if self._conn.execute(table.delete().where(self._where(table, key))).rowcount:
-            self._record("delete", table, key={"cell_id": self.cell_id, **key})
-
-    def _spool_seq(self) -> int:
-        with self._read():
-            value = self._conn.execute(
-                sa.select(ts.spool_state.c.value).where(ts.spool_state.c.key == "last_seq")
-            ).scalar()
-        return int(value or 0)
-
-    def _upsert_spool_state(self, key: str, value: str) -> None:
-        self._execute(_SPOOL_STATE_UPSERT, None, key=key, value=value)
+            self.outbox.record("delete", table, key={"cell_id": self.cell_id, **key})
 
     def _state(self, key: str) -> str | None:
         with self._read():
@@ -315,12 +298,6 @@ class TraceStore:
     def _set_state(self, key: str, value: str | None) -> None:
         if not self._update(ts.cell_state, {"key": key}, value=value):
             self._insert(ts.cell_state, key=key, value=value)
-
-
-def sqlite_insert(table: sa.Table):
-    from sqlalchemy.dialects.sqlite import insert
-
-    return insert(table)
 
 
 def _insert_stmt(table: sa.Table, cols: Sequence[str], skip_taken_on: str | None = None) -> sa.Insert:
@@ -362,14 +339,4 @@ def _update_stmt(table: sa.Table, key: Sequence[str], cols: Sequence[str]) -> sa
 _STATE = sa.select(ts.cell_state.c.value).where(
     ts.cell_state.c.cell_id == typed(ts.cell_state.c.cell_id),
     ts.cell_state.c.key == typed(ts.cell_state.c.key),
-)
-
-
-_OUTBOX_INSERT = ts.outbox.insert().values(seq=typed(ts.outbox.c.seq), change=typed(ts.outbox.c.change))
-
-
-_SPOOL_STATE_UPSERT = (
-    sqlite_insert(ts.spool_state)
-    .values(key=typed(ts.spool_state.c.key), value=typed(ts.spool_state.c.value))
-    .on_conflict_do_update(index_elements=["key"], set_={"value": sa.literal_column("excluded.value")})
 )
