@@ -1,5 +1,6 @@
-"""Where a cell's orientation classifier comes from: a trained model file, or (simulated cells) one trained
-at start-up on rendered feeder scenes and cached by what it depends on."""
+"""Where a cell's orientation classifier comes from: the model an approved recipe version pinned, the cell's
+trained model file, or (simulated cells) one trained at start-up on rendered feeder scenes and cached by what it
+depends on."""
 
 from __future__ import annotations
 
@@ -8,9 +9,10 @@ from pathlib import Path
 import structlog
 
 from cell.config import CellConfig, resolve_path
-from cell.errors import ConfigError
+from cell.errors import ConfigError, InputError
 from cell.plan import RecipePlan
 from vision.calibration import Calibration
+from vision.errors import VisionInputError
 from vision.orientation import OrientationModel
 
 log = structlog.get_logger("cell.model_store")
@@ -60,10 +62,45 @@ def train_synthetic(plan: RecipePlan, calibration: Calibration, n_images: int, s
     )
 
 
+def pin_refusal(pin) -> str | None:
+    """Why the model an approval pinned (a :class:`cell.recipe_release.ModelPin`) cannot be used, or None."""
+    from vision.orientation import file_sha256
+
+    path = Path(pin.file)
+    if not path.is_file():
+        return f"the model its approval pinned, {path}, is missing: qualify and approve it again"
+    got = file_sha256(path)
+    if got != pin.sha256:
+        return (
+            f"the model its approval pinned, {path}, has sha256 {got[:12]}..., not the pinned "
+            f"{pin.sha256[:12]}... (another or a changed file): qualify and approve it again"
+        )
+    return None
+
+
+def pinned_model(pin, plan: RecipePlan, where: str) -> tuple[OrientationModel, str]:
+    """The model an approval pinned (``pin``: a :class:`cell.recipe_release.ModelPin`), checked against its
+    sha256 and the plan's vision digest; :class:`InputError` naming ``where`` (the recipe's field) and the file if
+    it is missing or another."""
+    why = pin_refusal(pin)
+    if why is not None:
+        raise InputError(where, why)
+    path = Path(pin.file)
+    try:
+        model = OrientationModel.load(path, expect_recipe_digest=plan.vision_digest, expect_sha256=pin.sha256)
+    except VisionInputError as exc:
+        raise InputError(where, f"the model its approval pinned is refused: {exc}") from None
+    return model, model_version(model, path)
+
+
 def obtain_model(
-    cfg: CellConfig, cfg_path: Path, plan: RecipePlan, calibration: Calibration
+    cfg: CellConfig, cfg_path: Path, plan: RecipePlan, calibration: Calibration, *, release=None
 ) -> tuple[OrientationModel, str]:
-    """The orientation model of this cell and recipe plan, and its version string for the trace."""
+    """The orientation model of this cell and recipe plan, and its version string for the trace. ``release``:
+    the approved :class:`cell.recipe_release.RecipeVersion` the lot runs; the model its approval pinned comes
+    before the cell config's (:func:`pinned_model`)."""
+    if release is not None and release.model_pin is not None:
+        return pinned_model(release.model_pin, plan, "vision.orientation.model")
     if cfg.model.file is not None:
         path = resolve_path(cfg_path, cfg.model.file)
         if cfg.model.sha256 is None:

@@ -96,11 +96,13 @@ def check_request(
     recipes: Iterable[str],
     lots_taken: Callable[[str], bool],
     approved: Mapping[str, Sequence[int]] | None = None,
+    unavailable: Mapping[str, str] | None = None,
 ) -> OrderRequest:
     """An order request from a form or a JSON body (``raw``), checked; raises :class:`OrderRefused` naming the
     field. ``recipes``: the recipes this cell may run; ``lots_taken(lot)``: whether a lot id is already used;
     ``approved``: each recipe's approved versions, when the cell takes only those (None: the recipe files as they
-    are). The recipe is ``NAME`` or ``NAME@VERSION`` (or ``recipe_version`` beside it)."""
+    are); ``unavailable``: approved versions (``NAME@VERSION``) that cannot run here, and why. The recipe is
+    ``NAME`` or ``NAME@VERSION`` (or ``recipe_version`` beside it)."""
     lot = str(raw.get("lot_id") or "").strip()
     if not LOT_ID.fullmatch(lot) or ".." in lot:
         raise OrderRefused("lot_id", f"{lot!r} is not a lot id (letters, digits, . _ -; at most 64)")
@@ -127,6 +129,9 @@ def check_request(
                 "recipe_version",
                 f"{recipe}@{version} is not approved (approved: {', '.join(f'{recipe}@{v}' for v in versions)})",
             )
+        why = (unavailable or {}).get(f"{recipe}@{version}")
+        if why is not None:
+            raise OrderRefused("recipe_version", f"{recipe}@{version} is approved but cannot run here: {why}")
     elif version is not None:
         raise OrderRefused(
             "recipe_version",

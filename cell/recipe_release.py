@@ -8,6 +8,10 @@ qualify --db``, the HMI's Recipes area), passed or failed. The stage of a versio
 top to bottom (``cell recipe status --rules`` prints it); :func:`approval_refusal` says why a version may not be
 approved yet.
 
+A qualification run with an orientation model records that model's file and sha256 (:class:`ModelPin`); the
+approval keeps the pin of the qualification it approves, and a lot of the version runs with that model
+(``cell.model_store.obtain_model``), whatever the cell config names.
+
 The operator's lot selection reads :func:`approved_versions`.
 """
 
@@ -18,11 +22,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
+from pathlib import Path
 from typing import Any
 
 import sqlalchemy as sa
 import structlog
 
+from cell.errors import InputError
 from cell.recipe import Recipe, parse_yaml, validate_recipe
 from cell.trace import TraceDB
 from cell.trace import schema as ts
@@ -39,6 +45,31 @@ class Stage(StrEnum):
 
 class ReleaseRefused(Exception):
     """An approval the release rules do not allow (not qualified, already approved): nothing was written."""
+
+
+@dataclass(frozen=True)
+class ModelPin:
+    """The orientation model a qualification ran with: its file (absolute) and the file's sha256."""
+
+    file: str
+    sha256: str
+
+    @classmethod
+    def of(cls, path: Path) -> ModelPin:
+        from vision.orientation import file_sha256
+
+        p = Path(path).resolve()
+        if not p.is_file():
+            raise InputError(str(path), "no such model file")
+        return cls(str(p), file_sha256(p))
+
+    @classmethod
+    def from_detail(cls, detail: dict) -> ModelPin | None:
+        pin = detail.get("model_pin")
+        return cls(pin["file"], pin["sha256"]) if pin else None
+
+    def to_dict(self) -> dict[str, str]:
+        return {"file": self.file, "sha256": self.sha256}
 
 
 @dataclass(frozen=True)
@@ -68,6 +99,12 @@ class RecipeVersion:
     @property
     def last_qualification(self) -> RecipeEvent | None:
         return next((e for e in reversed(self.events) if e.kind == "qualification"), None)
+
+    @property
+    def model_pin(self) -> ModelPin | None:
+        """The model the approval pinned (the one its qualification ran with); None: the cell's own model."""
+        a = self.approval
+        return ModelPin.from_detail(a.detail) if a is not None else None
 
     @property
     def stage(self) -> Stage:
@@ -226,9 +263,9 @@ def register(db: TraceDB, recipe: Recipe, *, by: str, t: float | None = None) ->
     return next(v for v in versions(db, recipe.name) if v.version == n)
 
 
-def summarise(qualification) -> dict[str, Any]:
+def summarise(qualification, model_pin: ModelPin | None = None) -> dict[str, Any]:
     """What a qualification run (:class:`cell.qualify.Qualification`) leaves in the trace: the counts, the failing
-    images and why, the vision digest and model it ran with."""
+    images and why, the vision digest and model it ran with (``model_pin``: that model's file and sha256)."""
     n, failed = len(qualification.results), qualification.failed
     return {
         "summary": f"{n - len(failed)} of {n} images pass",
@@ -240,15 +277,23 @@ def summarise(qualification) -> dict[str, Any]:
         ],
         "vision_digest": qualification.vision_digest,
         "model": qualification.model,
+        "model_pin": model_pin.to_dict() if model_pin is not None else None,
     }
 
 
 def record_qualification(
-    db: TraceDB, recipe: Recipe, qualification, *, by: str, t: float | None = None
+    db: TraceDB,
+    recipe: Recipe,
+    qualification,
+    *,
+    by: str,
+    t: float | None = None,
+    model_pin: ModelPin | None = None,
 ) -> RecipeVersion:
-    """Store a qualification run of ``recipe`` (registering its version if new): one transaction."""
+    """Store a qualification run of ``recipe`` (registering its version if new): one transaction.
+    ``model_pin``: the orientation model file it ran with (loaded with that sha256)."""
     t = time.time() if t is None else t
-    detail = summarise(qualification)
+    detail = summarise(qualification, model_pin)
     passed = qualification.passed and detail["images"] > 0
     with db.writing() as conn:
         n, _ = _register(conn, db, recipe, by, t)
@@ -285,6 +330,7 @@ def approve(db: TraceDB, name: str, version: int, *, by: str, t: float | None = 
             raise ReleaseRefused(reason)
         with db.writing() as conn:
             q = found.last_qualification
-            _event(conn, db, name, version, "approval", by=by, t=t, detail=json.dumps({"qualified_at": q.t}))
+            detail = {"qualified_at": q.t, "model_pin": q.detail.get("model_pin")}
+            _event(conn, db, name, version, "approval", by=by, t=t, detail=json.dumps(detail))
     log.info("recipe.approved", recipe=name, version=version, digest=found.digest[:16], by=by)
     return next(v for v in versions(db, name) if v.version == version)

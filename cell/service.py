@@ -32,6 +32,7 @@ from cell.orders import (
     cancel_refusal,
     check_request,
 )
+from cell.recipe_offer import Offer, RecipeOffer
 
 log = structlog.get_logger("cell.service")
 
@@ -117,25 +118,30 @@ class OrderDesk:
     """The order book as the sources see it (in the runner's loop): submit, cancel, list, the recipes offered."""
 
     book: OrderBook
-    recipes: tuple[str, ...]  # qualified for this cell
+    # what an order may name now: a cell.recipe_offer.Offer, or a callable giving it (RecipeOffer.current: the
+    # recipe files and the approved versions as they are when asked)
+    offer: object
     lot_exists: object  # callable lot_id -> bool (the trace's lots)
     on_change: list = field(default_factory=list)
-    # callable () -> {recipe: approved versions} read from the trace now, or None: the cell takes the recipe
-    # files as they are (orders.require_approved: false)
-    approved: object = None
 
-    def approvals(self) -> dict[str, tuple[int, ...]] | None:
-        return None if self.approved is None else self.approved()
+    def current_offer(self) -> Offer:
+        return self.offer() if callable(self.offer) else self.offer
 
-    def submit(self, raw: dict, source: str, approvals: dict | None = None) -> Order:
-        """Queue an order (raises :class:`OrderRefused` naming the field). ``approvals``: :meth:`approvals` as a
+    @property
+    def recipes(self) -> tuple[str, ...]:
+        return self.current_offer().recipes
+
+    def submit(self, raw: dict, source: str, offer: Offer | None = None) -> Order:
+        """Queue an order (raises :class:`OrderRefused` naming the field). ``offer``: :meth:`current_offer` as a
         web server's thread read it (else read here)."""
+        offer = offer if offer is not None else self.current_offer()
         req: OrderRequest = check_request(
             raw,
             source,
-            recipes=self.recipes,
+            recipes=offer.recipes,
             lots_taken=lambda lot: self.book.has_lot(lot) or self.lot_exists(lot),
-            approved=approvals if approvals is not None else self.approvals(),
+            approved=offer.approved,
+            unavailable=offer.unavailable,
         )
         order = self.book.add(req)
         self._changed()
@@ -165,21 +171,18 @@ class OrderDesk:
         for fn in self.on_change:
             fn()
 
-    def offered(self, approvals: dict | None) -> list[str]:
-        """What an order may name, given :meth:`approvals`: each approved version (``NAME@VERSION``, newest
-        first), or each recipe where the cell takes its recipe files."""
-        if self.approved is None:
-            return list(self.recipes)
-        return [f"{r}@{v}" for r in self.recipes for v in sorted((approvals or {}).get(r, ()), reverse=True)]
-
-    def listing(self) -> dict:
-        """The running order, the queue and the last orders (the book's; what is offered: :meth:`offered`)."""
+    def listing(self, offer: Offer | None = None) -> dict:
+        """The running order, the queue and the last orders (the book's), and what is offered (``offer`` as a web
+        server's thread read it, else read here)."""
+        offer = offer if offer is not None else self.current_offer()
         return {
             "running": _d(self.book.running()),
             "queue": [o.to_dict() for o in self.book.queued()],
             "recent": [o.to_dict() for o in self.book.recent(10)],
-            "recipes": list(self.recipes),
-            "require_approved": self.approved is not None,
+            "recipes": list(offer.recipes),
+            "require_approved": offer.approved is not None,
+            "offered": offer.offered(),
+            "unavailable": dict(offer.unavailable),
         }
 
 
@@ -196,10 +199,9 @@ class CellService:
         book: OrderBook,
         *,
         cfg_path: Path,
-        recipes: tuple[str, ...],
+        offer,
         resumed: Order | None,
         book_path: Path,
-        approved=None,
     ):
         self.session = session
         self.cfg = session.cfg
@@ -219,7 +221,7 @@ class CellService:
             None  # (order, t0, pallet id) waiting for a pallet
         )
         self.hub = None  # set once the servers run: its lifetime counts follow the lot
-        self.desk = OrderDesk(book, recipes, self._lot_exists, approved=approved)
+        self.desk = OrderDesk(book, offer, self._lot_exists)
         self.lots_done: list[str] = []
         c = session.controller
         c.at_idle = self.at_idle
@@ -400,32 +402,11 @@ class CellService:
         from cell.vision_stack import VisionStack
 
         calibration = load_calibration(self.cfg, self.cfg_path)
-        recipe = (
-            load_recipe(name)
-            if version is None
-            else stored_version(self.book_path, self.cfg.name, name, version)
-        )
+        release = None if version is None else stored_version(self.book_path, self.cfg.name, name, version)
+        recipe = load_recipe(name) if release is None else release.recipe()
         plan = plan_for_cell(recipe, self.cfg, calibration)
-        model, version = obtain_model(self.cfg, self.cfg_path, plan, calibration)
-        return LotRecipe(plan, VisionStack(plan, model, calibration), version)
-
-
-def qualified_recipes(cfg, cfg_path: Path) -> tuple[str, ...]:
-    """The shipped recipes that load, validate and compile for this cell (until recipes carry an approval)."""
-    from cell.assemble import load_calibration
-    from cell.plan import plan_for_cell
-    from cell.recipe import list_recipes, load_recipe
-
-    calibration = load_calibration(cfg, cfg_path)
-    good = []
-    for name in list_recipes():
-        try:
-            plan_for_cell(load_recipe(name), cfg, calibration)
-        except Exception as exc:  # noqa: BLE001 - any failure means: not qualified here, with the reason logged
-            log.warning("service.recipe_not_qualified", recipe=name, reason=str(exc))
-            continue
-        good.append(name)
-    return tuple(good)
+        model, model_version = obtain_model(self.cfg, self.cfg_path, plan, calibration, release=release)
+        return LotRecipe(plan, VisionStack(plan, model, calibration), model_version)
 
 
 __all__ = ["IDLE_RULES", "CellService", "Changeover", "OrderDesk", "OrderRefused", "plan_changeover"]
@@ -447,8 +428,10 @@ def open_service(
             known = {x.lot_id: x.end_state for x in db.lots()}
     resume = resumed is not None and resumed.lot_id in known
     lot = resumed.lot_id if resumed is not None else time.strftime("STANDBY-%Y%m%d-%H%M%S")
+    release = None
     if resumed is not None and resumed.recipe_version is not None:  # the approved version it was running
-        recipe = stored_version(where.local_path, cfg.name, resumed.recipe, resumed.recipe_version)
+        release = stored_version(where.local_path, cfg.name, resumed.recipe, resumed.recipe_version)
+        recipe = release.recipe()
     else:
         recipe = load_recipe(resumed.recipe if resumed is not None else recipe_name)
     session = open_session(
@@ -462,44 +445,24 @@ def open_service(
         hopper_parts=hopper_parts,
         time_scale=time_scale,
         resume=resume,
+        release=release,
     )
     book = OrderBook(where.local_path, cfg.name)
-    approved = None
-    if cfg.orders.require_approved:
-
-        def approved() -> dict[str, tuple[int, ...]]:
-            return approvals(where.local_path, cfg.name)
-
     service = CellService(
         session,
         book,
         cfg_path=cfg_path,
-        recipes=qualified_recipes(cfg, cfg_path),
+        offer=RecipeOffer(cfg, cfg_path, where.local_path).current,
         resumed=resumed,
         book_path=where.local_path,
-        approved=approved,
     )
     return session, service
 
 
-def approvals(local_trace: Path, cell_id: str) -> dict[str, tuple[int, ...]]:
-    """Each recipe's approved versions in the cell's trace (:func:`cell.recipe_release.versions`)."""
-    from cell.recipe_release import Stage, versions
-    from cell.trace import open_reader
-
-    if not Path(local_trace).is_file():
-        return {}
-    out: dict[str, list[int]] = {}
-    with open_reader(local_trace, cell_id) as db:
-        for v in versions(db):
-            if v.stage is Stage.APPROVED:
-                out.setdefault(v.name, []).append(v.version)
-    return {name: tuple(vs) for name, vs in out.items()}
-
-
 def stored_version(local_trace: Path, cell_id: str, name: str, version: int):
-    """The validated recipe of approved version ``version`` of ``name`` from the cell's trace (what an order of
-    ``NAME@VERSION`` runs, whatever the recipe file says today); :class:`InputError` if it is not approved."""
+    """Approved version ``version`` of ``name`` from the cell's trace (a :class:`cell.recipe_release.RecipeVersion`:
+    its ``recipe()`` is what an order of ``NAME@VERSION`` runs, whatever the recipe file says today, with the model
+    its approval pinned); :class:`InputError` if it is not approved."""
     from cell.recipe_release import approved_versions
     from cell.trace import open_reader
 
@@ -507,7 +470,7 @@ def stored_version(local_trace: Path, cell_id: str, name: str, version: int):
         found = next((v for v in approved_versions(db, name) if v.version == version), None)
     if found is None:
         raise InputError(str(local_trace), f"recipe {name}@{version} is not an approved version in the trace")
-    return found.recipe()
+    return found
 
 
 async def serve(session, service: CellService, stopper, listen, *, console: bool = False) -> State:

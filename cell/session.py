@@ -114,13 +114,15 @@ def open_session(
     resume: bool = False,
     faults=None,
     model=None,
+    release=None,
 ) -> Session:
     """``faults``: a ``sim_adapters.fault_plan.FaultPlan`` applied to the in-process simulated devices;
     ``model``: the ``(model, version)`` :func:`obtain_model` gave for this cell and recipe (many short
-    sessions, e.g. the fault matrix's rows, load it once)."""
+    sessions, e.g. the fault matrix's rows, load it once); ``release``: the approved recipe version the lot
+    runs (``recipe`` is its recipe), whose pinned model :func:`obtain_model` takes."""
     calibration = assemble.load_calibration(cfg, cfg_path)
     plan = plan_for_cell(recipe, cfg, calibration)  # compiled once: everything below reads it
-    model, model_version = model or obtain_model(cfg, cfg_path, plan, calibration)
+    model, model_version = model or obtain_model(cfg, cfg_path, plan, calibration, release=release)
     vision = VisionStack(plan, model, calibration)
     sim = None
     operator = None

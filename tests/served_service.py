@@ -47,17 +47,13 @@ def served_service(
         service.book.close()
 
 
-def approve_recipe(db: Path, cell_id: str, name: str = "ka-real") -> int:
-    """Release recipe ``name`` into the trace file ``db`` as an engineer does: qualified on the real sample
-    images (the lab washer's, with their labels), then approved (:mod:`cell.recipe_release`). Its version."""
+def qualified_on_real(recipe, **model):
+    """``cell recipe qualify`` of ``recipe`` on the real sample images (the lab washer's, with their labels;
+    ``model``: ``model=`` and ``model_name=`` of :func:`cell.qualify.qualify`), asserted to pass."""
     from real_data import REAL
 
     from cell.qualify import qualify
-    from cell.recipe import load_recipe
-    from cell.recipe_release import approve, record_qualification
-    from cell.trace import TraceDB
 
-    recipe = load_recipe(name)
     labels = REPO / "tests" / "fixtures" / "real"
     result = qualify(
         recipe,
@@ -65,8 +61,21 @@ def approve_recipe(db: Path, cell_id: str, name: str = "ka-real") -> int:
         feeder_labels=labels / "feeder_labels.csv",
         closeup_dir=REAL / "closeup",
         closeup_labels=labels / "closeup_labels.csv",
+        **model,
     )
     assert result.passed, result.format_table()
+    return result
+
+
+def approve_recipe(db: Path, cell_id: str, name: str = "ka-real") -> int:
+    """Release recipe ``name`` into the trace file ``db`` as an engineer does: qualified on the real sample
+    images (:func:`qualified_on_real`), then approved (:mod:`cell.recipe_release`). Its version."""
+    from cell.recipe import load_recipe
+    from cell.recipe_release import approve, record_qualification
+    from cell.trace import TraceDB
+
+    recipe = load_recipe(name)
+    result = qualified_on_real(recipe)
     with TraceDB(db, cell_id=cell_id) as tdb:
         version = record_qualification(tdb, recipe, result, by="test:engineer").version
         approve(tdb, name, version, by="test:engineer")

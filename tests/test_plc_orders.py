@@ -87,12 +87,13 @@ class _Alarms:
 
 def test_a_start_takes_what_its_source_staged_and_a_refusal_is_the_warning_until_an_order_is_taken(tmp_path):
     from cell.orders import OrderBook
+    from cell.recipe_offer import Offer
     from cell.service import OrderDesk
 
     TraceDB(tmp_path / "cell.db", cell_id="c").close()
     book = OrderBook(tmp_path / "cell.db", "c")
     alarms = _Alarms()
-    plc = plc_orders.PlcOrders(OrderDesk(book, ("ka-real",), lambda lot: False), PRODUCTS, alarms)
+    plc = plc_orders.PlcOrders(OrderDesk(book, Offer(("ka-real",)), lambda lot: False), PRODUCTS, alarms)
     try:
         plc.stage("opcua:plc", {"recipe": 20.0, "lot_id": 7.0})  # ka-20: not qualified on this cell
         plc.stage("opcua:plc", {"quantity": 4.0})

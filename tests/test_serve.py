@@ -106,13 +106,14 @@ def test_a_queued_order_is_cancelled_with_who_when_and_why_a_running_one_is_not(
     import time
 
     from cell.auth import RIGHTS, User, format_rights
+    from cell.recipe_offer import Offer
     from cell.service import OrderDesk
 
     db = tmp_path / "cell.db"
     TraceDB(db, cell_id="c").close()
     book = OrderBook(db, "c")
     changes = []
-    desk = OrderDesk(book, RECIPES, lambda lot: False, on_change=[lambda: changes.append(1)])
+    desk = OrderDesk(book, Offer(RECIPES), lambda lot: False, on_change=[lambda: changes.append(1)])
     a = desk.submit({"lot_id": "A", "recipe": "ka-20", "quantity": 3}, "mes:op")
     b = desk.submit({"lot_id": "B", "recipe": "ka-20", "quantity": 3}, "mes:op")
     book.move(a.order_id, "running", t_started=1.0)

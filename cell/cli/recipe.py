@@ -197,11 +197,15 @@ def _qualify(args: argparse.Namespace) -> int:
     if args.html is not None and not (args.html.parent if str(args.html.parent) else Path(".")).is_dir():
         raise InputError("--html", f"{args.html}: directory {args.html.parent} does not exist")
     recipe = load_recipe(args.recipe, recipes_dir=args.recipes_dir)
-    model = None
+    model = pin = None
     if args.model is not None:
+        from cell.recipe_release import ModelPin
         from vision.orientation import OrientationModel
 
-        model = OrientationModel.load(args.model, expect_recipe_digest=recipe.vision_digest)
+        pin = ModelPin.of(args.model)  # what an approval of this qualification pins: these bytes
+        model = OrientationModel.load(
+            pin.file, expect_recipe_digest=recipe.vision_digest, expect_sha256=pin.sha256
+        )
     result = qualify(
         recipe,
         feeder_dir=args.feeder,
@@ -223,7 +227,7 @@ def _qualify(args: argparse.Namespace) -> int:
         from cell.recipe_release import record_qualification
 
         with open_db(args) as db:
-            recorded = record_qualification(db, recipe, result, by=who(args))
+            recorded = record_qualification(db, recipe, result, by=who(args), model_pin=pin)
     if args.json:
         out = {**result.to_dict(), "html": str(args.html) if args.html else None}
         print(

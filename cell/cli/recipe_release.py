@@ -70,6 +70,7 @@ def version_dict(v) -> dict:
         "t_created": v.t_created,
         "approved_by": a.by if a else None,
         "t_approved": a.t if a else None,
+        "model_pin": v.model_pin.to_dict() if v.model_pin else None,
         "qualification": None if q is None else {"passed": q.passed, "by": q.by, "t": q.t, **q.detail},
         "lots": list(v.lots),
     }

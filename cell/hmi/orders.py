@@ -37,16 +37,15 @@ class DeskBridge:
         return asyncio.run_coroutine_threadsafe(call(), self._loop).result(_CALL_TIMEOUT_S)
 
     def submit(self, raw: dict, source: str):
-        # the approvals are read here, in the web server's thread: the runner's loop only checks and books
-        return self._run(self._desk.submit, raw, source, self._desk.approvals())
+        # what is offered is read here, in the web server's thread: the runner's loop only checks and books
+        return self._run(self._desk.submit, raw, source, self._desk.current_offer())
 
     def cancel(self, order_id: int, who: str, reason: str):
         return self._run(self._desk.cancel, order_id, who, reason)
 
     def listing(self) -> dict:
-        """The book's listing and what an order may name (the approvals read in this thread)."""
-        listing = self._run(self._desk.listing)
-        return listing | {"offered": self._desk.offered(self._desk.approvals())}
+        """The book's listing and what an order may name (the offer read in this thread)."""
+        return self._run(self._desk.listing, self._desk.current_offer())
 
     @property
     def recipes(self) -> tuple[str, ...]:

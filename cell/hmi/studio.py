@@ -367,11 +367,14 @@ class Studio:
         recipe = self._load(name)
         self.images.recount_all(name)  # the counts as the recipe's identification finds the washers now
         labels = {n: samples / f"{n}_labels.csv" for n in ("feeder", "closeup")}
-        model = None
+        model = pin = None
         if recipe.model_path() is not None:  # the orientation counts too (cell recipe qualify --model)
             from vision.orientation import OrientationModel
 
-            model = OrientationModel.load(recipe.model_path(), expect_recipe_digest=recipe.vision_digest)
+            pin = release.ModelPin.of(recipe.model_path())  # what an approval pins: these bytes
+            model = OrientationModel.load(
+                pin.file, expect_recipe_digest=recipe.vision_digest, expect_sha256=pin.sha256
+            )
         result = qualify(
             recipe,
             model=model,
@@ -382,7 +385,7 @@ class Studio:
             closeup_labels=labels["closeup"] if labels["closeup"].is_file() else None,
         )
         with self._db(write=True) as db:
-            return release.record_qualification(db, recipe, result, by=who)
+            return release.record_qualification(db, recipe, result, by=who, model_pin=pin)
 
     async def approve(self, request: Request) -> Response:
         sess, form, name, refusal = await self._post(request)
