@@ -399,6 +399,15 @@ class HmiSection(_Server):
         description="sample images per recipe for the Recipes area's qualification: NAME/feeder/, "
         "NAME/feeder_labels.csv, NAME/closeup/, NAME/closeup_labels.csv",
     )
+    max_draft_images: int = Field(
+        default=64,
+        ge=1,
+        le=10_000,
+        description="images (feeder and close-up) the Recipes area keeps per recipe",
+    )
+    max_draft_mib: int = Field(
+        default=256, ge=1, le=64 * 1024, description="MiB of images the Recipes area keeps per recipe"
+    )
 
 
 class OrdersSection(_Section):

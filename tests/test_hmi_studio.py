@@ -25,6 +25,7 @@ from cell.servers import Listen
 from cell.trace import TraceDB
 
 FIXTURES = Path(__file__).parent / "fixtures" / "real"
+DRAFT_CAP = 4  # images per draft on the cell under test (hmi.max_draft_images)
 
 
 class Client:
@@ -71,7 +72,7 @@ def studio(tmp_path_factory):
     for kind in ("feeder", "closeup"):
         (samples / "ka-21" / kind).symlink_to(REAL / kind)
         shutil.copy(FIXTURES / f"{kind}_labels.csv", samples / "ka-21")
-    hmi = {"recipes_dir": str(recipes), "samples_dir": str(samples)}
+    hmi = {"recipes_dir": str(recipes), "samples_dir": str(samples), "max_draft_images": DRAFT_CAP}
     quick = {"model": {"train_synthetic_images": 6}}  # the Recipes area is under test, not the classifier
     with served_cell(tmp, Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick) as cell:
         yield cell, recipes, tmp / "cell.db"
@@ -312,15 +313,20 @@ def _raw_post(base: str, path: str, headers: dict, chunks) -> int:
     return status
 
 
+def _new_draft(cell, name: str, base: str = "ka-20") -> tuple[Client, Path]:
+    """An engineer's client on the page of a new recipe ``name`` (from ``base``), and its sample folder."""
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    e.post("/recipes/new", {"base": base, "name": name})
+    e.request("GET", f"/recipes/{name}")
+    return e, Path(cell.session.cfg.hmi.samples_dir) / name
+
+
 def test_an_image_upload_is_streamed_checked_and_kept_with_the_draft(studio):
     from cell.qualify import CLOSEUP_COLUMNS, read_labels
 
     cell, recipes, _db_path = studio
-    e = Client(cell.urls["hmi"])
-    e.login("engineer")
-    e.post("/recipes/new", {"base": "ka-20", "name": "ka-up"})
-    e.request("GET", "/recipes/ka-up")
-    folder = Path(cell.session.cfg.hmi.samples_dir) / "ka-up"
+    e, folder = _new_draft(cell, "ka-up")
     up = "/recipes/ka-up/upload/closeup?file=lab.png&px_per_mm=30&verdict=ok"
     png = _closeup_png()
     assert len(png) > 16 * 1024  # over the HMI's body limit for every other route
@@ -371,6 +377,69 @@ def test_an_image_upload_is_streamed_checked_and_kept_with_the_draft(studio):
     assert status in (404, 409)
     assert not (REAL / "closeup" / "x.png").exists()
     assert recipes.joinpath("ka-up.yaml").is_file() and not any(recipes.glob("*.png"))
+
+
+def test_a_draft_keeps_so_many_images_and_an_engineer_deletes_one_with_its_labels(studio):
+    import numpy as np
+
+    from cell.qualify import CLOSEUP_COLUMNS, FEEDER_COLUMNS, read_labels
+    from vision.imageio import encode_image
+
+    cell, _recipes, _db_path = studio
+    e, folder = _new_draft(cell, "ka-cap")
+    small = encode_image(np.full((64, 80), 200, np.uint8), ".png")
+    for k in range(DRAFT_CAP - 1):
+        assert _upload(e, f"/recipes/ka-cap/upload/closeup?file=c{k}.png&px_per_mm=30", small)[0] == 200
+    assert _upload(e, "/recipes/ka-cap/upload/feeder?file=f.png", small)[0] == 200
+    # full: an upload and a rendering are refused, saying so; nothing kept
+    status, reply = _upload(e, "/recipes/ka-cap/upload/closeup?file=c9.png&px_per_mm=30", small)
+    assert (status, reply["message"]) == (
+        409,
+        f"refused: ka-cap keeps {DRAFT_CAP} images and may keep {DRAFT_CAP} (hmi.max_draft_images); "
+        "delete some first",
+    )
+    _, url, page = e.post("/recipes/ka-cap/render", {"feeder_images": "1"})
+    assert f"refused: cap: ka-cap keeps {DRAFT_CAP} images" in url
+    assert sorted(p.name for p in folder.rglob("*.png")) == ["c0.png", "c1.png", "c2.png", "f.png"]
+    assert f"the draft keeps {DRAFT_CAP} of {DRAFT_CAP} images" in page
+    # delete: a POST with the form token, an image of this draft only, its label rows with it
+    status, _, body = e.request("POST", "/recipes/ka-cap/images/delete", {"image": "closeup/c0.png"}, js=True)
+    assert status == 403 and "form token" in body and (folder / "closeup" / "c0.png").is_file()
+    for bad in ("closeup/../../ka-20.yaml", "feeder/c0.png", ""):
+        _, url, _ = e.post("/recipes/ka-cap/images/delete", {"image": bad})
+        assert f"refused: no image {bad!r} of recipe ka-cap to delete" in url
+    v = Client(cell.urls["hmi"])
+    v.login("operator")
+    status, _, body = v.post("/recipes/ka-cap/images/delete", {"image": "closeup/c0.png"}, js=True)
+    assert status == 403 and (folder / "closeup" / "c0.png").is_file()
+    assert "f.png" in read_labels(folder / "feeder_labels.csv", FEEDER_COLUMNS, "washers")
+    _, url, page = e.post("/recipes/ka-cap/images/delete", {"image": "feeder/f.png"})
+    assert "deleted feeder/f.png and its labels; the draft keeps 3 of 4 images" in url
+    assert not (folder / "feeder" / "f.png").exists()
+    assert "f.png" not in read_labels(folder / "feeder_labels.csv", FEEDER_COLUMNS, "washers")
+    e.post("/recipes/ka-cap/images/delete", {"image": "closeup/c0.png"})
+    labels = read_labels(folder / "closeup_labels.csv", CLOSEUP_COLUMNS, "teeth")
+    assert sorted(labels) == ["c1.png", "c2.png"] and not (folder / "closeup" / "c0.png").exists()
+    # room again
+    assert _upload(e, "/recipes/ka-cap/upload/closeup?file=c9.png&px_per_mm=30", small)[0] == 200
+    # the shared images of a link are never deleted
+    _, url, _ = e.post("/recipes/ka-21/images/delete", {"image": "closeup/VisionDemo_sw_closeup.png"})
+    assert "is a link to shared images: read, never written" in url
+    assert (REAL / "closeup" / "VisionDemo_sw_closeup.png").is_file()
+
+
+def test_the_draft_cap_counts_images_and_bytes():
+    from cell.hmi.studio_images import DraftCap
+
+    cap = DraftCap(images=3, bytes=10 * 1024 * 1024)
+    assert cap.refusal("ka-x", (2, 0), (1, 5)) is None
+    assert cap.refusal("ka-x", (1, 0), (3, 5)) == (
+        "ka-x keeps 1 images and may keep 3 (hmi.max_draft_images): 2 more fit; delete some first"
+    )
+    assert cap.refusal("ka-x", (1, 9 * 1024 * 1024), (1, 2 * 1024 * 1024)) == (
+        "ka-x's images take 9.0 MiB; 2.0 MiB more would pass the 10.0 MiB it may keep (hmi.max_draft_mib); "
+        "delete some first"
+    )
 
 
 def _cookie(c: Client) -> str:
@@ -425,6 +494,11 @@ def test_rendered_feeder_images_are_labelled_by_clicks_in_the_training_format(st
         "/recipes/ka-lab2/feeder/rendered-1.png/label", {"x": x, "y": y, "label": "maybe"}, js=True
     )
     assert status == 400 and "one of correct, incorrect, not-a-washer, none" in json.loads(body)["message"]
+    # deleted: the image, its points and its counts
+    _, url, _ = e.post("/recipes/ka-lab2/images/delete", {"image": "feeder/rendered-1.png"})
+    assert "deleted feeder/rendered-1.png and its labels" in url
+    assert not (folder / POINTS_CSV).exists() and not (folder / "feeder" / "rendered-1.png").exists()
+    assert read_labels(folder / "feeder_labels.csv", FEEDER_COLUMNS, "washers") == {}
 
 
 def test_an_upload_in_flight_holds_neither_the_runner_nor_the_other_pages(studio):

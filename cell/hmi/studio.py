@@ -63,15 +63,20 @@ class StudioSettings:
     samples_dir: Path | None = None
     inspection_px_per_mm: float | None = None
     cfg: Any = None  # the cell config (a recipe's plan on this cell, for training); None: no training here
+    max_draft_images: int = 64  # images kept per recipe (hmi.max_draft_images)
+    max_draft_bytes: int = 256 * 1024 * 1024  # bytes of images kept per recipe (hmi.max_draft_mib)
 
     @classmethod
     def of(cls, cfg) -> StudioSettings:
-        """From a cell config (``hmi.recipes_dir``, ``hmi.samples_dir``, ``calibration.inspection_px_per_mm``)."""
+        """From a cell config (``hmi.recipes_dir``, ``hmi.samples_dir``, ``calibration.inspection_px_per_mm``,
+        ``hmi.max_draft_images``, ``hmi.max_draft_mib``)."""
         return cls(
             Path(cfg.hmi.recipes_dir) if cfg.hmi.recipes_dir else RECIPES_DIR,
             Path(cfg.hmi.samples_dir) if cfg.hmi.samples_dir else None,
             cfg.calibration.inspection_px_per_mm,
             cfg,
+            cfg.hmi.max_draft_images,
+            cfg.hmi.max_draft_mib * 1024 * 1024,
         )
 
 
@@ -120,9 +125,10 @@ class Studio:
             Route("/recipes/{name:str}/measure", self.measure, methods=["POST"]),
             Route("/recipes/{name:str}/train", self.train, methods=["POST"]),
         ]
-        from cell.hmi.studio_images import SampleImages
+        from cell.hmi.studio_images import DraftCap, SampleImages
 
-        self.images = SampleImages(self)  # uploads, rendered feeder images, labels by clicks
+        # uploads, rendered feeder images, labels by clicks; at most so many images and bytes per recipe
+        self.images = SampleImages(self, DraftCap(settings.max_draft_images, settings.max_draft_bytes))
         self.routes += self.images.routes
 
     # ------------------------------------------------------------------ helpers
@@ -224,6 +230,8 @@ class Studio:
             "samples_wanted": samples,
             "closeups": self._closeups(name),
             "feeder_images": self.images.feeder_images(name),
+            "draft_images": self.images.images(name),
+            "draft_usage": self.images.usage_text(name),
             "px_per_mm": self.px_per_mm,
             "measured": None,
             "errors": {},

@@ -7,7 +7,9 @@ train --labels``).
 The images and labels are kept with the recipe's draft, in its sample folder (``hmi.samples_dir/NAME``, else
 ``recipes_dir/samples/NAME``; never the shipped recipes), as ``cell recipe qualify`` reads them: ``feeder/``,
 ``feeder_labels.csv`` (counts), ``feeder_washers.csv`` (points, as ``cell vision train --labels``), ``closeup/``,
-``closeup_labels.csv``. A folder that is a link (shared sample images) is read, never written.
+``closeup_labels.csv``. A folder that is a link (shared sample images) is read, never written. A draft keeps at
+most so many images and bytes (:class:`DraftCap`, ``hmi.max_draft_images`` and ``hmi.max_draft_mib``): an
+upload or a rendering past it is refused, saying so; an image is deleted with its label rows.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import math
 import os
 import re
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
 
@@ -48,15 +51,47 @@ UPLOAD_PATHS = (r"/recipes/[a-z0-9][a-z0-9-]{0,63}/upload/(feeder|closeup)",)
 RENDERED = re.compile(r"^rendered-(\d+)\.png$")
 
 
+@dataclass(frozen=True)
+class DraftCap:
+    """How many images, and how many bytes of them, one recipe's sample folder keeps."""
+
+    images: int = 64
+    bytes: int = 256 * 1024 * 1024
+
+    def refusal(self, name: str, have: tuple[int, int], adding: tuple[int, int]) -> str | None:
+        """Why adding ``adding`` (images, bytes) to the ``have`` (images, bytes) of recipe ``name`` is refused, or
+        None when it fits."""
+        (n, size), (more, more_bytes) = have, adding
+        if n + more > self.images:
+            room = max(0, self.images - n)
+            return (
+                f"{name} keeps {n} images and may keep {self.images} (hmi.max_draft_images)"
+                + (f": {room} more fit" if room else "")
+                + "; delete some first"
+            )
+        if size + more_bytes > self.bytes:
+            return (
+                f"{name}'s images take {_mib(size)} MiB; {_mib(more_bytes)} MiB more would pass the "
+                f"{_mib(self.bytes)} MiB it may keep (hmi.max_draft_mib); delete some first"
+            )
+        return None
+
+
+def _mib(n: int) -> str:
+    return f"{n / (1024 * 1024):.1f}"
+
+
 class SampleImages:
     """The image routes of ``studio`` (a :class:`cell.hmi.studio.Studio`)."""
 
     UPLOAD_PATHS = UPLOAD_PATHS  # the paths whose body may be an image (cell.hmi.limits.Bounded)
 
-    def __init__(self, studio) -> None:
+    def __init__(self, studio, cap: DraftCap | None = None) -> None:
         self.studio = studio
         self.app = studio.app
+        self.cap = cap or DraftCap()
         self.routes = [
+            Route("/recipes/{name:str}/images/delete", self.delete, methods=["POST"]),
             Route("/recipes/{name:str}/upload/{kind:str}", self.upload, methods=["POST"]),
             Route("/recipes/{name:str}/render", self.render, methods=["POST"]),
             Route("/recipes/{name:str}/image/{kind:str}/{file:str}", self.image, methods=["GET"]),
@@ -81,10 +116,33 @@ class SampleImages:
         return base / kind
 
     def feeder_images(self, name: str) -> list[str]:
+        return self._files(name, "feeder")
+
+    def _files(self, name: str, kind: str) -> list[str]:
         base = self.folder(name)
-        if base is None or not (base / "feeder").is_dir():
+        if base is None or not (base / kind).is_dir():
             return []
-        return sorted(p.name for p in (base / "feeder").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        return sorted(p.name for p in (base / kind).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+    def images(self, name: str) -> list[str]:
+        """Every image of the draft as ``KIND/FILE`` (what the Delete form offers)."""
+        return [f"{kind}/{f}" for kind in KINDS for f in self._files(name, kind)]
+
+    def usage(self, name: str) -> tuple[int, int]:
+        """(images, bytes) the draft's sample folder keeps."""
+        base = self.folder(name)
+        files = [base / i for i in self.images(name)] if base is not None else []
+        return len(files), sum(p.stat().st_size for p in files)
+
+    def usage_text(self, name: str) -> str:
+        n, size = self.usage(name)
+        return f"{n} of {self.cap.images} images, {_mib(size)} of {_mib(self.cap.bytes)} MiB"
+
+    def _room(self, name: str, images: int, size: int = 0) -> None:
+        """InputError when ``images`` more images of ``size`` bytes would pass the draft's cap."""
+        why = self.cap.refusal(name, self.usage(name), (images, size))
+        if why is not None:
+            raise InputError("cap", why)
 
     # ------------------------------------------------------------------ upload
     def _refuse(self, status: int, message: str) -> Response:
@@ -124,6 +182,7 @@ class SampleImages:
                 return self._refuse(400, f"refused: verdict = {verdict!r}: must be ok or defect")
         try:
             folder = await asyncio.to_thread(self._writable, name, kind)
+            await asyncio.to_thread(self._room, name, 1)
             target = folder / f"{stem}.png"
             if await asyncio.to_thread(target.exists):
                 raise InputError("upload", f"{target.name} exists already in {kind}/: give another name")
@@ -166,6 +225,7 @@ class SampleImages:
         raw = tmp.read_bytes()
         if not raw:
             raise InputError(file, "empty file")
+        self._room(name, 1, len(raw))
         image = decode_gray(raw, file)
         h, w = image.shape
         if min(w, h) < MIN_SIDE_PX or max(w, h) > MAX_SIDE_PX:
@@ -321,6 +381,43 @@ class SampleImages:
             return Response("no such image", 404)
         return Response(await asyncio.to_thread(path.read_bytes), media_type="image/png")
 
+    # ------------------------------------------------------------------ delete
+    async def delete(self, request: Request) -> Response:
+        """Delete one image of the draft (``image`` = ``KIND/FILE``) and its rows in the label files."""
+        sess, form, name, refusal = await self.studio._post(request)
+        if refusal is not None:
+            return refusal
+        image = form.get("image", "")
+        if image not in await asyncio.to_thread(self.images, name):
+            return self.studio._back(name, f"refused: no image {image!r} of recipe {name} to delete")
+        kind, _, file = image.partition("/")
+        try:
+            await asyncio.to_thread(self._delete, name, kind, file, f"hmi:{sess.user.name}")
+        except InputError as exc:
+            return self.studio._back(name, f"refused: {exc.message}")
+        usage = await asyncio.to_thread(self.usage_text, name)
+        return self.studio._back(name, f"deleted {image} and its labels; the draft keeps {usage}")
+
+    def _delete(self, name: str, kind: str, file: str, who: str) -> None:
+        """The label rows first, then the file: a failure in between leaves an image without labels (shown,
+        labelled again), never labels the qualification reads for a missing image."""
+        folder = self._writable(name, kind)
+        base = folder.parent
+        if kind == "closeup":
+            path = base / "closeup_labels.csv"
+            if path.is_file():
+                rows = read_labels(path, CLOSEUP_COLUMNS, "teeth")
+                if rows.pop(file, None) is not None:
+                    write_labels(path, rows, (*CLOSEUP_COLUMNS, "px_per_mm"))
+        else:
+            table = self._points(name)
+            if table.pop(folder / file, None) is not None:
+                fl.write_points(self._points_path(name), table)
+            if (base / fl.COUNTS_CSV).is_file():
+                fl.update_counts(base / fl.COUNTS_CSV, {file: None})
+        (folder / file).unlink()
+        log.info("hmi.image_deleted", recipe=name, kind=kind, image=file, by=who)
+
     # ------------------------------------------------------------------ render
     async def render(self, request: Request) -> Response:
         """Feeder scenes rendered from the recipe's geometry with the cell's camera, labelled with the truth."""
@@ -352,6 +449,7 @@ class SampleImages:
         from cell.plan import plan_for_cell
 
         folder = self._writable(name, "feeder")
+        self._room(name, n)
         calibration = self.app.hub.controller.vision.calibration
         plan = plan_for_cell(self.studio._load(name), self.studio.cfg, calibration)
         taken = [int(m.group(1)) for f in self.feeder_images(name) if (m := RENDERED.match(f))]
