@@ -308,7 +308,8 @@ STUDIO_STEPS = ("list", "rule", "measured", "rendered", "label", "refused", "app
 def studio_screenshots(out_dir: Path) -> list[Path]:
     """The engineer's path through the Recipes area, one screenshot per step (the browser test walks it too):
     ka-21 from ka-20, measured from an uploaded close-up, feeder images rendered and one uploaded and labelled
-    by clicks, a model trained, qualified, approved; then the operator's lot of ka-21."""
+    by clicks, a model trained, qualified, approved; then, on the same served cell, the operator's lot of ka-21
+    ordered on the Lot page."""
     sys.path.insert(0, str(REPO / "tests"))
     from hmi_browser import (
         available,
@@ -316,13 +317,12 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
         label_as_seen,
         login,
         new_part_images,
-        new_recipe_lot,
         studio_draft_dirs,
         type_into,
         wait,
         washers_on_page,
     )
-    from served_cell import served_cell
+    from served_service import served_service
 
     from cell.core.packml import State
     from cell.logs import configure_logging
@@ -335,7 +335,7 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
     with tempfile.TemporaryDirectory() as tmp:
         hmi = studio_draft_dirs(Path(tmp))
         closeup_png, feeder_png, truth = new_part_images(Path(tmp))
-        quick = {"model": {"train_synthetic_images": 6}}
+        quick = {"model": {"train_synthetic_images": 6}, "orders": {"require_approved": True}}
         d = chromium(Path(tmp) / "profile")
         flash = lambda: d.find_element("id", "flash").text  # noqa: E731
 
@@ -347,9 +347,10 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
             d.execute_script(f"document.getElementById('{el_id}').scrollIntoView()")
 
         try:
-            with served_cell(
-                Path(tmp), Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
-            ) as cell:
+            with served_service(Path(tmp), Listen(hmi="127.0.0.1:0"), sections={"hmi": hmi} | quick) as (
+                cell,
+                service,
+            ):
                 base = cell.urls["hmi"]
                 login(d, base, "engineer", "engineer")
                 d.get(base + "recipes")
@@ -407,16 +408,18 @@ def studio_screenshots(out_dir: Path) -> list[Path]:
                 click("approve", "approved ka-21 v3")
                 shots["approved"] = d.get_screenshot_as_png()
                 d.find_element("id", "logout").click()
-            # the HMI stays up after the Complete, for the lot page
-            with new_recipe_lot(Path(tmp), Path(hmi["recipes_dir"]) / "ka-21.yaml") as cell:
-                base = cell.urls["hmi"]
+                # the same cell, not restarted: the operator orders a lot of ka-21 on the Lot page
                 login(d, base, "operator", "operator")
-                for cmd, then in (("reset", State.IDLE), ("start", State.EXECUTE)):
-                    # enabled once the live push has shown the state it is allowed in
-                    wait(d, lambda: d.find_element("id", f"cmd-{cmd}").is_enabled(), what=cmd)  # noqa: B023
-                    click(f"cmd-{cmd}", f"{cmd.title()}: done")
-                    cell.wait_for(lambda: cell.controller.state in (then, State.COMPLETE), 30)  # noqa: B023
-                cell.wait_state(State.COMPLETE, 120)
+                d.get(base + "lot")
+                d.find_element("id", "order-lot").send_keys("LOT-KA21")
+                d.find_element("id", "order-quantity").clear()
+                d.find_element("id", "order-quantity").send_keys("3")
+                click("order-start", "order 1 queued: lot LOT-KA21")
+                d.get(base)
+                wait(d, lambda: d.find_element("id", "cmd-reset").is_enabled(), what="reset")
+                click("cmd-reset", "Reset: done")
+                cell.wait_for(lambda: service.lots_done == ["LOT-KA21"], 120, "the lot of ka-21")
+                cell.wait_state(State.IDLE)
                 d.get(base + "lot")
                 # the report drawn with its stylesheet (the header's background is the sheet's)
                 styled = "return getComputedStyle(document.querySelector('header')).backgroundColor"

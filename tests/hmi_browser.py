@@ -144,28 +144,3 @@ def label_as_seen(driver, truth, upto: int | None = None) -> None:
         driver.find_element("id", f"brush-{brush}").click()
         driver.find_element("id", f"washer-{k}").click()
         wait(driver, lambda: washers_on_page(driver)[k][0] == brush, what=f"washer {k} labelled {brush}")  # noqa: B023
-
-
-def new_recipe_lot(tmp_path: Path, recipe_file: Path, *, parts: int = 3, lot_id: str = "LOT-KA21"):
-    """A simulated cell (its trace ``tmp_path/cell.db``) ready to run a lot of the recipe in ``recipe_file``
-    with the orientation model the recipe names (pinned by its sha256), not started, its HMI up after the
-    Complete: ``with new_recipe_lot(...) as cell``."""
-    from served_cell import served_cell
-
-    from cell.recipe import load_recipe
-    from cell.servers import Listen
-    from vision.orientation import file_sha256
-
-    recipe = load_recipe(recipe_file)
-    model = recipe.model_path()
-    pinned = {"model": {"file": str(model), "sha256": file_sha256(model)}}
-    return served_cell(
-        tmp_path,
-        Listen(hmi="127.0.0.1:0"),
-        parts=parts,
-        autostart=False,
-        recipe=recipe,
-        sections=pinned,
-        lot_id=lot_id,
-        exit_states=frozenset(),
-    )

@@ -21,7 +21,6 @@ from hmi_browser import (
     label_as_seen,
     login,
     new_part_images,
-    new_recipe_lot,
     state_on_page,
     studio_draft_dirs,
     type_into,
@@ -474,25 +473,28 @@ def _error_at(driver, path: str) -> str:
 
 @pytest.mark.slow  # ~45 s: renders, uploads labelled by clicks, a training, a qualification, a lot
 def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tmp_path, browser):
-    """ka-21 from ka-20: the form checked as typed (the broken rule at its field); the geometry measured from
-    an uploaded close-up (rendered by the simulator); feeder images rendered from that geometry (labelled with
-    the simulator's truth) and one uploaded and labelled washer by washer by clicks; a model trained on them;
-    the approval refused before a qualification; qualified and approved; every form of the Recipes area
-    submitted. Then an operator runs a lot of ka-21 with that model on the simulated cell: it completes and
-    the twin agrees with the trace DB."""
+    """On a served cell (`cell serve`, approved versions only): ka-21 from ka-20, the form checked as typed (the
+    broken rule at its field); the geometry measured from an uploaded close-up (rendered by the simulator);
+    feeder images rendered from that geometry (labelled with the simulator's truth, one too many deleted) and
+    one uploaded and labelled washer by washer by clicks; a model trained on them; the approval refused before
+    a qualification; qualified and approved; every form of the Recipes area submitted. Then, with no restart,
+    an operator finds ka-21's approved version offered on the Lot page, orders a lot of it, and the lot runs
+    with the model the approval pinned: it completes and the twin agrees with the trace DB."""
     from selenium.webdriver.support.select import Select
+    from served_service import served_service
     from test_restart import assert_twin_equals_db
 
     from cell.recipe_release import approved_versions, versions
     from cell.trace import TraceDB
 
-    quick = {"model": {"train_synthetic_images": 6}}
+    quick = {"model": {"train_synthetic_images": 6}, "orders": {"require_approved": True}}
     hmi = studio_draft_dirs(tmp_path)
     closeup_png, feeder_png, feeder_truth = new_part_images(tmp_path)
     t0 = time.monotonic()
-    with served_cell(
-        tmp_path, Listen(hmi="127.0.0.1:0"), autostart=False, sections={"hmi": hmi} | quick
-    ) as cell:
+    with served_service(tmp_path, Listen(hmi="127.0.0.1:0"), sections={"hmi": hmi} | quick) as (
+        cell,
+        service,
+    ):
         eng = Operator(browser, cell)
         browser.get(eng.base + "login")
         eng.look()
@@ -544,10 +546,15 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         eng.click("save")
         wait(browser, lambda: "saved ka-21 v2" in eng.flash(), what="v2 saved")
 
-        # feeder images: 4 rendered from the geometry (the simulator's truth as labels), 1 uploaded
-        type_into(browser, "feeder_images", "4")
+        # feeder images: 4 rendered from the geometry (the simulator's truth as labels; a fifth deleted), 1
+        # uploaded
+        type_into(browser, "feeder_images", "5")
         eng.click("render")
         wait(browser, lambda: "rendered rendered-1.png, rendered-2.png" in eng.flash(), 60, "the rendering")
+        Select(browser.find_element("id", "delete-image")).select_by_value("feeder/rendered-5.png")
+        eng.click("delete-image-button")
+        wait(browser, lambda: "deleted feeder/rendered-5.png and its labels" in eng.flash(), what="deleted")
+        assert "rendered-5.png" not in browser.find_element("id", "feeder-images").text
         browser.find_element("id", "upload-feeder-file").send_keys(str(feeder_png))
         eng.click("upload-feeder")
         wait(browser, lambda: "click each washer to label it" in eng.flash(), 30, "the feeder image's page")
@@ -576,6 +583,7 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         eng.click("approve")
         wait(browser, lambda: "approved ka-21 v3 for production" in eng.flash(), what="the approval")
         assert "approved by hmi:engineer" in browser.find_element("id", "release").text
+        assert "/models/ka-21-" in browser.find_element("id", "model-pin").text  # its lots' model
 
         # the first version stays readable
         browser.find_element("css selector", 'a[href="/recipes/ka-21/v/1"]').click()
@@ -583,33 +591,47 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         eng.look()
         eng.click("logout")
         wait(browser, lambda: browser.find_elements("id", "login"), what="the login page")
-    with TraceDB(tmp_path / "cell.db", readonly=True, cell_id="sim") as db:
-        (released,) = approved_versions(db, "ka-21")
-    assert released.version == 3 and released.approval.by == "hmi:engineer"
-    assert released.recipe().geometry.tooth_count == 15
-    forms = {r for r in eng.rendered if not r.startswith("#")}  # the dialog's buttons: the operator's test
-    assert {r.split(" ")[0] for r in forms} == _template_forms(STUDIO_TEMPLATES) | {"login", "logout"}
-    assert forms <= eng.clicked, f"not exercised: {sorted(forms - eng.clicked)}"
-    print(f"{len(forms)} controls of the Recipes area exercised in {time.monotonic() - t0:.1f} s")
+        with TraceDB(tmp_path / "cell.db", readonly=True, cell_id="sim") as db:
+            (released,) = approved_versions(db, "ka-21")
+        assert released.version == 3 and released.approval.by == "hmi:engineer"
+        assert released.recipe().geometry.tooth_count == 15
+        forms = {
+            r for r in eng.rendered if not r.startswith("#")
+        }  # the dialog's buttons: the operator's test
+        assert {r.split(" ")[0] for r in forms} == _template_forms(STUDIO_TEMPLATES) | {"login", "logout"}
+        assert forms <= eng.clicked, f"not exercised: {sorted(forms - eng.clicked)}"
+        print(f"{len(forms)} controls of the Recipes area exercised in {time.monotonic() - t0:.1f} s")
 
-    # an operator runs a lot of the approved ka-21 on the simulated cell, with the model the engineer trained
-    recipe_file = Path(hmi["recipes_dir"]) / "ka-21.yaml"
-    assert load_recipe(recipe_file).digest == released.digest
-    with new_recipe_lot(tmp_path, recipe_file) as cell:
+        # the same cell, not restarted: the operator orders a lot of the approved ka-21 on the Lot page
         op = Operator(browser, cell)
         login(browser, op.base, "operator", "operator")
-        op.command(Command.RESET, State.IDLE)
-        op.command(Command.START, State.EXECUTE)
-        op.until(lambda: cell.controller.state == State.COMPLETE, "the lot of ka-21", 120)
-        op.sees_state(State.COMPLETE)
-        books = cell.call(lambda: assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db"))
+        op.open("lot")
+        offered = Select(browser.find_element("id", "order-recipe"))
+        assert [o.get_attribute("value") for o in offered.options] == ["ka-21@3"]
+        browser.find_element("id", "order-lot").send_keys("LOT-KA21")
+        quantity = browser.find_element("id", "order-quantity")
+        quantity.clear()
+        quantity.send_keys("3")
+        op.click("order-start")
+        wait(browser, lambda: "order 1 queued: lot LOT-KA21" in op.flash(), what="the order")
+        op.open("overview")
+        op.command(Command.RESET, State.IDLE)  # the service starts the queued lot from Idle
+        op.until(lambda: service.lots_done == ["LOT-KA21"], "the lot of ka-21", 120)
+        cell.wait_state(State.IDLE)
+        books = cell.call(
+            lambda: (
+                cell.controller.trace.flush(),
+                assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db"),
+            )
+        )[1]
     assert books["pallet"] + books["reject_bin"] == 3 and books["floor"] == 0
     with TraceDB(tmp_path / "cell.db", readonly=True, cell_id="sim") as db:
         (lot,) = [x for x in db.lots() if x.lot_id == "LOT-KA21"]
         ran = {v.version: v.lots for v in versions(db, "ka-21")}
     assert (lot.recipe_name, lot.recipe_digest, lot.end_state) == ("ka-21", released.digest, "complete")
+    recipe_file = Path(hmi["recipes_dir"]) / "ka-21.yaml"
     assert lot.model_version.startswith(
         load_recipe(recipe_file).model_path().stem + ":"
-    )  # the engineer's model
+    )  # the model the engineer trained, pinned by the approval (the cell config names none)
     assert "LOT-KA21" in ran[3]
     print(f"the lot of ka-21 done at {time.monotonic() - t0:.1f} s")
