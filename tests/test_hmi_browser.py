@@ -555,6 +555,13 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         eng.click("delete-image-button")
         wait(browser, lambda: "deleted feeder/rendered-5.png and its labels" in eng.flash(), what="deleted")
         assert "rendered-5.png" not in browser.find_element("id", "feeder-images").text
+        # the preview: a feeder image identified by the server with the recipe as the form holds it
+        Select(browser.find_element("id", "preview-image")).select_by_value("rendered-2.png")
+        shown = (
+            "const i = document.getElementById('preview-img'); return [i.src, i.complete && i.naturalWidth]"
+        )
+        wait(browser, lambda: (lambda src, w: "image=rendered-2.png" in src and w > 0)(*browser.execute_script(shown)),
+             what="the preview of rendered-2.png")  # fmt: skip
         browser.find_element("id", "upload-feeder-file").send_keys(str(feeder_png))
         eng.click("upload-feeder")
         wait(browser, lambda: "click each washer to label it" in eng.flash(), 30, "the feeder image's page")

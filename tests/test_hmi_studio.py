@@ -428,6 +428,46 @@ def test_a_draft_keeps_so_many_images_and_an_engineer_deletes_one_with_its_label
     assert (REAL / "closeup" / "VisionDemo_sw_closeup.png").is_file()
 
 
+def test_the_preview_identifies_a_feeder_image_with_the_recipe_as_typed(studio):
+    import cv2
+    import numpy as np
+
+    cell, _recipes, _db_path = studio
+    e, folder = _new_draft(cell, "ka-prev", base="ka-real")
+    folder.symlink_to(folder.parent / "ka-21")  # the lab washer's feeder images
+    _, _, page = e.request("GET", "/recipes/ka-prev")
+    assert 'id="preview-img"' in page and 'src="/recipes/ka-prev/preview.png?image=' in page
+
+    def preview(**fields):
+        query = urllib.parse.urlencode({"image": "VisionDemo_sw_on_feeder.png", **fields})
+        req = urllib.request.Request(f"{e.base}/recipes/ka-prev/preview.png?{query}")
+        try:
+            with e.opener.open(req, timeout=20) as r:
+                return r.status, r.headers, r.read()
+        except urllib.error.HTTPError as err:
+            return err.code, err.headers, err.read()
+
+    status, headers, png = preview()
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert status == 200 and headers["Content-Type"] == "image/png" and headers["Cache-Control"] == "no-store"
+    assert image.shape[:2] == cv2.imread(str(REAL / "feeder" / "VisionDemo_sw_on_feeder.png")).shape[:2]
+    labels = (FIXTURES / "feeder_labels.csv").read_text()
+    assert "VisionDemo_sw_on_feeder.png,4,4," in labels  # 4 washers, all pickable: as the preview finds them
+    assert (headers["X-Washers-Found"], headers["X-Washers-Pickable"]) == ("4", "4")
+    # a size window too small for the washers, as typed: none found, the window drawn as typed
+    status, headers, narrow = preview(**{"vision.feeder.size_px": "[10, 20]"})
+    assert status == 200 and headers["X-Size-Window-Px"] == "10.0..20.0" and headers["X-Washers-Found"] == "0"
+    assert narrow != png
+    # a broken rule: no preview, the rule named
+    status, _, body = preview(**{"vision.feeder.size_tol_frac": "0.9"})
+    assert status == 400 and "vision.feeder.size_tol_frac = 0.9: must be < 0.5" in body.decode()
+    for path in ("/recipes/ka-prev/preview.png?image=nope.png", "/recipes/../preview.png?image=x.png"):
+        assert e.request("GET", path)[0] == 404
+    op = Client(cell.urls["hmi"])
+    op.login("operator")
+    assert op.request("GET", "/recipes/ka-prev/preview.png?image=VisionDemo_sw_on_feeder.png")[0] == 403
+
+
 def test_the_draft_cap_counts_images_and_bytes():
     from cell.hmi.studio_images import DraftCap
 

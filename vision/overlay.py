@@ -75,3 +75,29 @@ def draw_identification(
                 cv2.LINE_AA,
             )
     return out
+
+
+def draw_size_window(
+    image: np.ndarray, identification: Identification, size_px: tuple[float, float]
+) -> np.ndarray:
+    """:func:`draw_identification` of ``image`` with the size window drawn to scale in its top-left corner (a
+    blob is a single washer when its box side lies between the inner square, ``size_px[0]``, and the outer one,
+    ``size_px[1]``) and a caption: the window and what was found, as a recipe's feeder fields are tuned."""
+    out = draw_identification(image, identification)
+    lo, hi = (float(v) for v in size_px)
+    scale = max(0.4, min(out.shape[:2]) / 1400.0)
+    text = (
+        f"size window {lo:.0f}..{hi:.0f} px: {len(identification.washers)} found, "
+        f"{len(identification.pickable)} pickable, {len(identification.clusters)} clusters"
+    )
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    pad = 6
+    cv2.rectangle(out, (0, 0), (tw + 2 * pad, th + base + 2 * pad), (40, 40, 40), -1)
+    cv2.putText(out, text, (pad, pad + th), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    top = th + base + 3 * pad
+    colour = (230, 120, 0)
+    for side in (hi, lo):
+        s = round(side)
+        x0, y0 = pad + round((hi - side) / 2), top + round((hi - side) / 2)
+        cv2.rectangle(out, (x0, y0), (x0 + s - 1, y0 + s - 1), colour, 1)
+    return out

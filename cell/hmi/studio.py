@@ -2,7 +2,8 @@
 recipe's form, checked as it is typed by the recipe's own rules (:mod:`cell.recipe_form`); saving as a new
 version; qualification on the cell's sample images (:func:`cell.qualify.qualify`, as ``cell recipe qualify``)
 and approval (:mod:`cell.recipe_release`, as ``cell recipe approve``); the recipe's sample images (uploaded,
-rendered, labelled by clicks) are :mod:`cell.hmi.studio_images`.
+rendered, labelled by clicks) are :mod:`cell.hmi.studio_images`, the live preview of the identification as the
+form is typed :mod:`cell.hmi.studio_preview`.
 
 Only a user whose role may author recipes (``cell.auth.RIGHTS``: the engineer) sees or changes anything here;
 every change is a POST with the session's CSRF token from the same origin, traced as ``hmi:USER``. Every file
@@ -130,6 +131,9 @@ class Studio:
         # uploads, rendered feeder images, labels by clicks; at most so many images and bytes per recipe
         self.images = SampleImages(self, DraftCap(settings.max_draft_images, settings.max_draft_bytes))
         self.routes += self.images.routes
+        from cell.hmi.studio_preview import Preview
+
+        self.routes += Preview(self).routes  # the feeder image identified with the recipe as typed
 
     # ------------------------------------------------------------------ helpers
     def _engineer(self, request: Request):

@@ -1,7 +1,9 @@
 // The Recipes area's pages. The recipe form: each change is checked by the server (the recipe's own rules,
 // nothing written) and every broken rule is shown at its field; the form posts as a plain form and the server
 // checks again on save. An upload form (data-upload) sends its file as the request body, the form token in a
-// header. A feeder image's page (svg[data-label]) labels the washer clicked with the chosen brush.
+// header. A feeder image's page (svg[data-label]) labels the washer clicked with the chosen brush. The preview
+// (figure[data-preview]) is the chosen feeder image identified by the server with the geometry and vision
+// fields as typed: a GET of a PNG, asked again after each change.
 "use strict";
 (function () {
   const flash = document.getElementById("flash");
@@ -125,8 +127,39 @@
     });
   }
 
+  function previewAsTyped(figure, form) {
+    const select = document.getElementById("preview-image");
+    const img = document.getElementById("preview-img");
+    const state = document.getElementById("preview-state");
+    const idle = state.textContent;
+    let timer = null;
+
+    function ask() {
+      const query = new URLSearchParams({ image: select.value });
+      if (form) {
+        for (const [k, v] of new FormData(form)) if (k.startsWith("geometry.") || k.startsWith("vision.")) query.set(k, v);
+      }
+      img.src = figure.dataset.preview + "?" + query;
+    }
+
+    img.addEventListener("load", function () { state.textContent = idle; state.className = "help"; });
+    img.addEventListener("error", function () {
+      state.textContent = "no preview: the form breaks a rule, or the image cannot be identified";
+      state.className = "help refused";
+    });
+    select.addEventListener("change", ask);
+    if (form) {
+      form.addEventListener("input", function () {
+        clearTimeout(timer);
+        timer = setTimeout(ask, 400);
+      });
+    }
+  }
+
   const form = document.querySelector("form[data-check]");
   if (form) checkAsTyped(form);
+  const figure = document.querySelector("figure[data-preview]");
+  if (figure) previewAsTyped(figure, form);
   for (const f of document.querySelectorAll("form[data-upload]")) upload(f);
   const svg = document.querySelector("svg[data-label]");
   if (svg) labelling(svg);
