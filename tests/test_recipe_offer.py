@@ -179,6 +179,9 @@ def test_a_version_approved_while_the_cell_serves_is_offered_and_its_lot_runs_wi
         shutil.move(model, kept)
         status, refused = _api(base + "api/orders", {"lot_id": "X", "recipe": "ka-21", "quantity": 1})
         assert status == 400 and refused["field"] == "recipe_version" and "is missing" in refused["error"]
+        _, _, page = op.request("GET", "/lot")
+        assert f"<li>ka-21@{v21} is approved but not offered: the model its approval pinned" in page
+        assert f'<option value="ka-21@{v21}">' not in page
         cell.call(lambda: c.send(Command.RESET, source="test"))
         cell.wait_for(lambda: service.book.get(a["order_id"]).state == "refused", 60, "order A refused")
         reason = service.book.get(a["order_id"]).reason
