@@ -2,7 +2,8 @@
 recipe's form, checked as it is typed by the recipe's own rules (:mod:`cell.recipe_form`); saving as a new
 version; qualification on the cell's sample images (:func:`cell.qualify.qualify`, as ``cell recipe qualify``)
 and approval (:mod:`cell.recipe_release`, as ``cell recipe approve``); the recipe's sample images (uploaded,
-rendered, labelled by clicks) are :mod:`cell.hmi.studio_images`.
+rendered, labelled by clicks) are :mod:`cell.hmi.studio_images`, the live preview of the identification as the
+form is typed :mod:`cell.hmi.studio_preview`.
 
 Only a user whose role may author recipes (``cell.auth.RIGHTS``: the engineer) sees or changes anything here;
 every change is a POST with the session's CSRF token from the same origin, traced as ``hmi:USER``. Every file
@@ -63,15 +64,20 @@ class StudioSettings:
     samples_dir: Path | None = None
     inspection_px_per_mm: float | None = None
     cfg: Any = None  # the cell config (a recipe's plan on this cell, for training); None: no training here
+    max_draft_images: int = 64  # images kept per recipe (hmi.max_draft_images)
+    max_draft_bytes: int = 256 * 1024 * 1024  # bytes of images kept per recipe (hmi.max_draft_mib)
 
     @classmethod
     def of(cls, cfg) -> StudioSettings:
-        """From a cell config (``hmi.recipes_dir``, ``hmi.samples_dir``, ``calibration.inspection_px_per_mm``)."""
+        """From a cell config (``hmi.recipes_dir``, ``hmi.samples_dir``, ``calibration.inspection_px_per_mm``,
+        ``hmi.max_draft_images``, ``hmi.max_draft_mib``)."""
         return cls(
             Path(cfg.hmi.recipes_dir) if cfg.hmi.recipes_dir else RECIPES_DIR,
             Path(cfg.hmi.samples_dir) if cfg.hmi.samples_dir else None,
             cfg.calibration.inspection_px_per_mm,
             cfg,
+            cfg.hmi.max_draft_images,
+            cfg.hmi.max_draft_mib * 1024 * 1024,
         )
 
 
@@ -120,10 +126,14 @@ class Studio:
             Route("/recipes/{name:str}/measure", self.measure, methods=["POST"]),
             Route("/recipes/{name:str}/train", self.train, methods=["POST"]),
         ]
-        from cell.hmi.studio_images import SampleImages
+        from cell.hmi.studio_images import DraftCap, SampleImages
 
-        self.images = SampleImages(self)  # uploads, rendered feeder images, labels by clicks
+        # uploads, rendered feeder images, labels by clicks; at most so many images and bytes per recipe
+        self.images = SampleImages(self, DraftCap(settings.max_draft_images, settings.max_draft_bytes))
         self.routes += self.images.routes
+        from cell.hmi.studio_preview import Preview
+
+        self.routes += Preview(self).routes  # the feeder image identified with the recipe as typed
 
     # ------------------------------------------------------------------ helpers
     def _engineer(self, request: Request):
@@ -224,6 +234,8 @@ class Studio:
             "samples_wanted": samples,
             "closeups": self._closeups(name),
             "feeder_images": self.images.feeder_images(name),
+            "draft_images": self.images.images(name),
+            "draft_usage": self.images.usage_text(name),
             "px_per_mm": self.px_per_mm,
             "measured": None,
             "errors": {},
@@ -367,11 +379,14 @@ class Studio:
         recipe = self._load(name)
         self.images.recount_all(name)  # the counts as the recipe's identification finds the washers now
         labels = {n: samples / f"{n}_labels.csv" for n in ("feeder", "closeup")}
-        model = None
+        model = pin = None
         if recipe.model_path() is not None:  # the orientation counts too (cell recipe qualify --model)
             from vision.orientation import OrientationModel
 
-            model = OrientationModel.load(recipe.model_path(), expect_recipe_digest=recipe.vision_digest)
+            pin = release.ModelPin.of(recipe.model_path())  # what an approval pins: these bytes
+            model = OrientationModel.load(
+                pin.file, expect_recipe_digest=recipe.vision_digest, expect_sha256=pin.sha256
+            )
         result = qualify(
             recipe,
             model=model,
@@ -382,7 +397,7 @@ class Studio:
             closeup_labels=labels["closeup"] if labels["closeup"].is_file() else None,
         )
         with self._db(write=True) as db:
-            return release.record_qualification(db, recipe, result, by=who)
+            return release.record_qualification(db, recipe, result, by=who, model_pin=pin)
 
     async def approve(self, request: Request) -> Response:
         sess, form, name, refusal = await self._post(request)
