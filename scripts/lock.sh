@@ -14,4 +14,4 @@ trap 'rm -rf "$tools"' EXIT
 "$tools/venv/bin/uv" pip compile pyproject.toml scripts/build-requirements.in \
     --extra test --extra gige --generate-hashes --universal --python-version 3.11 \
     --no-header --annotation-style line ${1:+"$1"} -o requirements.lock
-echo "lock: requirements.lock written; run the suite (sh scripts/setup.sh && .venv/bin/python -m pytest -q)"
+echo "lock: requirements.lock written; run the suite (sh scripts/setup.sh && .venv/bin/python -m pytest -q -n 2 --dist loadfile)"

@@ -103,6 +103,18 @@ def trace_db(request, tmp_path) -> str:
     return request.getfixturevalue("pg_url")
 
 
+def pytest_sessionfinish(session):
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:  # a worker of pytest-xdist (-n): the controller prints the summary
+        workeroutput["excused"] = list(_excused)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    """pytest-xdist's controller: the real-image tests a worker excused, for the summary below."""
+    _excused.extend(getattr(node, "workeroutput", {}).get("excused", ()))
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     if _excused:
         terminalreporter.write_line(

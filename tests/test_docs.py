@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
 LAB = REPO / "cells" / "lab-example.yaml"
 SETUP_RUN = "sh scripts/setup.sh && .venv/bin/cell run --sim --parts 100"
-SETUP_TEST = "sh scripts/setup.sh && .venv/bin/python -m pytest -q"
+SETUP_TEST = "sh scripts/setup.sh && .venv/bin/python -m pytest -q -n 2 --dist loadfile"
 
 
 def _readme() -> str:
