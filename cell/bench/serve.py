@@ -1,6 +1,8 @@
 """`cell bench serve`: a soak of `cell serve` on the in-process simulated cell: orders queued with recipes
 alternating, run one after the other in one service; per lot its time, the changeover time and the process's
-resident memory, and whether the twin and the trace agree at the end."""
+resident memory, and whether the twin and the trace agree at the end. A hold (a lot's feeder that the
+decision table did not clear in its flip budget, say) is answered as the alarm table tells the operator,
+Unhold, and listed with its alarm: the soak goes on and says how often a person was needed."""
 
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ def _rss_mb() -> float:
 
 def run_serve_bench(*, orders: int, parts: int, recipes: tuple[str, ...], progress=None) -> dict:
     from cell.config import load_config
-    from cell.core.packml import Command
+    from cell.core.packml import Command, State
     from cell.servers import Listen
     from cell.service import open_service, serve
     from cell.trace import TraceDB, resolve
@@ -32,6 +34,7 @@ def run_serve_bench(*, orders: int, parts: int, recipes: tuple[str, ...], progre
         session, service = open_service(cfg, path, where, recipe_name=recipes[0], time_scale=0.0)
         c = session.controller
         lots: list[dict] = []
+        holds: list[dict] = []
 
         async def main():
             for i in range(orders):
@@ -45,6 +48,12 @@ def run_serve_bench(*, orders: int, parts: int, recipes: tuple[str, ...], progre
             t_lot = time.perf_counter()
             while len(service.lots_done) < orders and not runner.done():
                 await asyncio.sleep(0.2)
+                if c.state == State.HELD:
+                    code = c.alarms[-1][0] if c.alarms else None
+                    holds.append({"lot": session.lot_id, "alarm": code, "parts_done": c.stats.parts_done})
+                    if progress:
+                        progress(f"held: {holds[-1]}; Unhold")
+                    await c.send(Command.UNHOLD, source="bench")
                 if len(service.lots_done) > len(lots):
                     now = time.perf_counter()
                     lots.append(
@@ -80,6 +89,7 @@ def run_serve_bench(*, orders: int, parts: int, recipes: tuple[str, ...], progre
         "changeover_s": [
             round(o.changeover_s, 3) for o in reversed(all_orders) if o.changeover_s is not None
         ],
+        "holds_unheld": holds,
         "rss_mb_first_last_max": [rss[0], rss[-1], max(rss)] if rss else [],
         "twin_equals_db": bool(books["ok"])
         and books["pallet"] == len(slots)
