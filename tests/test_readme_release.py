@@ -1,8 +1,10 @@
 """The README's release walk, read from README.md itself and run as written (``out/`` in a temporary folder):
-the measured recipe is created, qualifies on the lab washer's real images, shows as qualified, is approved."""
+the measured recipe is created, qualifies on the lab washer's real images, shows as qualified, is approved; and
+the walk on sample images rendered from the geometry: render, train, qualify with the model, approve (pinning it)."""
 
 from __future__ import annotations
 
+import json
 import shlex
 import subprocess
 import sys
@@ -15,12 +17,25 @@ REPO = Path(__file__).resolve().parents[1]
 CELL = Path(sys.executable).parent / "cell"
 
 
-def readme_release_commands() -> list[list[str]]:
-    """The ``cell ...`` lines (continuations joined) of the code block of the README's release section."""
+def readme_release_commands(block: int = 0) -> list[list[str]]:
+    """The ``cell ...`` lines (continuations joined) of code block ``block`` of the README's release section:
+    0 the walk on the lab washer's real images, 1 the walk on images rendered from the geometry."""
     text = (REPO / "README.md").read_text(encoding="utf-8")
     section = text.split("\n### Releasing a recipe: versions, qualification and approval\n", 1)[1]
-    block = section.split("```sh\n", 1)[1].split("```", 1)[0].replace("\\\n", " ")
-    return [shlex.split(line, comments=True) for line in block.splitlines() if line.startswith("cell ")]
+    section = section.split("\n### ", 1)[0].split("\n## ", 1)[0]
+    code = section.split("```sh\n")[1 + block].split("```", 1)[0].replace("\\\n", " ")
+    return [shlex.split(line, comments=True) for line in code.splitlines() if line.startswith("cell ")]
+
+
+def run_walk(commands: list[list[str]], tmp_path: Path) -> list[str]:
+    """Each command run as written from the repository root, ``out/`` being ``tmp_path``; their stdouts."""
+    outputs = []
+    for argv in commands:
+        argv = [str(CELL), *(a.replace("out/", f"{tmp_path}/") for a in argv[1:])]
+        p = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, (argv, p.stdout[-1500:], p.stderr[-1500:])
+        outputs.append(p.stdout)
+    return outputs
 
 
 def test_the_walk_is_found():
@@ -32,14 +47,42 @@ def test_the_walk_is_found():
 @pytest.mark.slow  # five commands, each a new process: ~10 s
 @pytest.mark.skipif(not (REAL / "closeup").is_dir(), reason=f"needs the real images in {REAL}")
 def test_the_readme_release_walk_runs_as_written(tmp_path):
-    outputs = []
-    for argv in readme_release_commands():
-        argv = [str(CELL), *(a.replace("out/", f"{tmp_path}/") for a in argv[1:])]
-        p = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
-        assert p.returncode == 0, (argv, p.stdout[-1500:], p.stderr[-1500:])
-        outputs.append(p.stdout)
-    inspect, _new, qualify, status, approve = outputs
+    inspect, _new, qualify, status, approve = run_walk(readme_release_commands(), tmp_path)
     assert "15 teeth, notches at 64.8, 184.8, 304.8 deg" in inspect and "tip r 294.8" in inspect
     assert "3 of 3 images pass" in qualify and "recorded in" in qualify and "ka-21 v1 qualified" in qualify
     assert "ka-21 v1" in status and " qualified " in status
     assert approve.startswith("approved ka-21 v1")
+
+
+def test_the_rendered_walk_is_found():
+    verbs = [argv[1:3] for argv in readme_release_commands(1)]
+    assert verbs == [["recipe", "new"], ["vision", "render"], ["vision", "render"], ["vision", "train"],
+                     ["recipe", "qualify"], ["recipe", "status"], ["recipe", "approve"]]  # fmt: skip
+
+
+@pytest.mark.slow  # seven commands, each a new process, a training among them: ~20 s
+def test_the_readme_rendered_walk_runs_as_written(tmp_path):
+    _new, render_train, render_samples, train, qualify, status, approve = run_walk(
+        readme_release_commands(1), tmp_path
+    )
+    assert "feeder/ 4 scenes" in render_train and "2 good and 2 defective" in render_samples
+    samples = tmp_path / "ka-21-samples"
+    assert sorted(p.name for p in (samples / "feeder").iterdir()) == ["rendered-101.png", "rendered-102.png"]
+    assert (samples / "closeup_labels.csv").read_text().splitlines()[1:] == [
+        "closeup-1.png,21,3,ok,29.5",
+        "closeup-2.png,20,3,defect,29.5",  # the missing tooth
+        "closeup-3.png,21,3,ok,29.5",
+        "closeup-4.png,21,3,defect,29.5",  # the bent one
+    ]
+    assert not [p for p in tmp_path.iterdir() if ".rendering-" in p.name]  # no temporary folder left
+    assert "saved " in train and (tmp_path / "ka-21.model").is_file()
+    assert "6 of 6 images pass" in qualify and "ka-21 v1 qualified" in qualify
+    assert "ka-21 v1" in status and " qualified " in status
+    assert approve.startswith("approved ka-21 v1")
+    pin = json.loads(
+        subprocess.run(
+            [str(CELL), "recipe", "status", "ka-21", "--db", str(tmp_path / "ka-21-sim.db"), "--cell", "sim", "--json"],
+            capture_output=True, text=True, timeout=60, check=True,
+        ).stdout
+    )["versions"][0]["model_pin"]  # fmt: skip
+    assert Path(pin["file"]).resolve() == (tmp_path / "ka-21.model").resolve()

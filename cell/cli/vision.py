@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cell.cli import GROUPS
+from cell.cli import GROUPS, vision_render
 from cell.cli import argtypes as num
 from cell.errors import InputError
 from cell.plan import compile_plan
@@ -395,6 +395,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     _common(pt)
     pt.set_defaults(func=_cmd_train)
+    vision_render.register(vsub)
 
     try:
         vision_inspect = importlib.import_module("cell.cli.vision_inspect")

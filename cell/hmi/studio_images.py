@@ -1,6 +1,7 @@
 """The Recipes area's sample images of a recipe: close-ups and feeder images uploaded (a few MB, streamed to a
 file with the limit enforced while reading, decoded and checked off the event loop), feeder images rendered
-from the geometry with the simulator (labelled with its truth), the labelling of feeder images by clicks on
+from the geometry with the simulator (labelled with its truth: :mod:`cell.sample_render`, as ``cell vision
+render``), the labelling of feeder images by clicks on
 the washers the cell's identification finds, and a training on the labelled images (the path of ``cell vision
 train --labels``).
 
@@ -48,7 +49,6 @@ MAX_RENDER_IMAGES = 8  # feeder scenes rendered per click (about a second of CPU
 #: A label as the page names it -> its value in the labels file.
 BRUSHES = {"correct": 1, "incorrect": 0, "not-a-washer": NOT_A_WASHER, "none": fl.UNLABELLED}
 UPLOAD_PATHS = (r"/recipes/[a-z0-9][a-z0-9-]{0,63}/upload/(feeder|closeup)",)
-RENDERED = re.compile(r"^rendered-(\d+)\.png$")
 
 
 @dataclass(frozen=True)
@@ -256,8 +256,7 @@ class SampleImages:
         """(labelled washers, the points of the image, px/mm) of feeder image ``file``: the identification the
         cell uses for the recipe (its plan on this cell)."""
         from cell.plan import plan_for_cell
-        from vision.identify import identify
-        from vision.imageio import read_gray
+        from cell.sample_render import identified
 
         if self.studio.cfg is None:
             raise InputError("label", "labelling needs the cell's config and feeder camera")
@@ -265,8 +264,7 @@ class SampleImages:
         plan = plan_for_cell(self.studio._load(name), self.studio.cfg, calibration)
         path = self.folder(name) / "feeder" / file
         points = self._points(name).get(path, [])
-        ident = identify(read_gray(path), plan.feeder_identify())
-        return fl.labelled(ident, points, file), points, calibration.px_per_mm
+        return identified(plan, path, points), points, calibration.px_per_mm
 
     def _recount(self, name: str, file: str) -> list[fl.Labelled]:
         washers, _points, px_per_mm = self._identified(name, file)
@@ -445,28 +443,14 @@ class SampleImages:
         )
 
     def _render(self, name: str, n: int, who: str) -> list[str]:
-        from cell.model_store import rendered_scenes
         from cell.plan import plan_for_cell
+        from cell.sample_render import render_feeder
 
-        folder = self._writable(name, "feeder")
+        self._writable(name, "feeder")
         self._room(name, n)
         calibration = self.app.hub.controller.vision.calibration
         plan = plan_for_cell(self.studio._load(name), self.studio.cfg, calibration)
-        taken = [int(m.group(1)) for f in self.feeder_images(name) if (m := RENDERED.match(f))]
-        table, made = self._points(name), []
-        for seed in range(max(taken, default=0) + 1, max(taken, default=0) + 1 + n):
-            (image,), (truth,) = rendered_scenes(plan, calibration, 1, seed)
-            path = write_image_atomic(folder / f"rendered-{seed}.png", image)
-            h, w = image.shape
-            table[path] = [  # the truth of the washers in the frame (a border-cut one may lie outside)
-                (round(t.pose.x_px, 1), round(t.pose.y_px, 1), int(bool(t.pose.correct)))
-                for t in truth.washers
-                if 0 <= t.pose.x_px < w and 0 <= t.pose.y_px < h
-            ]
-            made.append(path.name)
-        fl.write_points(self._points_path(name), table)
-        for file in made:
-            self._recount(name, file)
+        made = render_feeder(plan, calibration, self.folder(name), n)
         log.info("hmi.images_rendered", recipe=name, images=made, by=who)
         return made
 
