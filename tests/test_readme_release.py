@@ -4,7 +4,6 @@ the walk on sample images rendered from the geometry: render, train, qualify wit
 
 from __future__ import annotations
 
-import json
 import shlex
 import subprocess
 import sys
@@ -12,6 +11,9 @@ from pathlib import Path
 
 import pytest
 from real_data import REAL
+
+from cell.recipe_release import versions
+from cell.trace import TraceDB
 
 REPO = Path(__file__).resolve().parents[1]
 CELL = Path(sys.executable).parent / "cell"
@@ -79,10 +81,9 @@ def test_the_readme_rendered_walk_runs_as_written(tmp_path):
     assert "6 of 6 images pass" in qualify and "ka-21 v1 qualified" in qualify
     assert "ka-21 v1" in status and " qualified " in status
     assert approve.startswith("approved ka-21 v1")
-    pin = json.loads(
-        subprocess.run(
-            [str(CELL), "recipe", "status", "ka-21", "--db", str(tmp_path / "ka-21-sim.db"), "--cell", "sim", "--json"],
-            capture_output=True, text=True, timeout=60, check=True,
-        ).stdout
-    )["versions"][0]["model_pin"]  # fmt: skip
-    assert Path(pin["file"]).resolve() == (tmp_path / "ka-21.model").resolve()
+    with TraceDB(str(tmp_path / "ka-21-sim.db"), cell_id="sim", readonly=True) as db:
+        (v,) = versions(db, "ka-21")
+    assert (
+        v.stage.value == "approved"
+        and Path(v.model_pin.file).resolve() == (tmp_path / "ka-21.model").resolve()
+    )
