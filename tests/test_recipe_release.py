@@ -77,6 +77,16 @@ def test_a_version_is_released_only_after_it_qualified_and_an_engineer_approved_
     assert old.recipe().robot.speed_pct == r.robot.speed_pct and old.stage is Stage.APPROVED
 
 
+def test_a_db_of_recipe_versions_only_is_opened_as_its_cell_without_naming_it(tmp_path, capsys):
+    r = load_recipe("ka-20")
+    with TraceDB(tmp_path / "q.db", cell_id="c1") as d:  # what `cell recipe qualify --db --cell c1` leaves
+        record_qualification(d, r, _run(True, r), by="hmi:anna", t=100.0)
+    with TraceDB(tmp_path / "q.db", readonly=True) as d:
+        assert d.cell_id == "c1" and [v.label for v in versions(d)] == ["ka-20 v1"]
+    assert main(["recipe", "status", "--db", str(tmp_path / "q.db")]) == 0
+    assert "ka-20 v1" in capsys.readouterr().out
+
+
 def test_lots_are_listed_under_the_version_they_ran(db):
     r = load_recipe("ka-20")
     register(db, r, by="x")

@@ -87,7 +87,9 @@ class TraceStore:
 
     def _only_cell(self) -> str:
         """The cell of a DB opened without a cell id: the one cell whose trace it holds (a cell's own file)."""
-        q = sa.union(*(sa.select(t.c.cell_id).distinct() for t in (ts.lots, ts.pallets, ts.cell_state)))
+        # the recipe versions too: a DB of `cell recipe qualify --db` holds no lot yet
+        tables = (ts.lots, ts.pallets, ts.cell_state, ts.recipe_versions)
+        q = sa.union(*(sa.select(t.c.cell_id).distinct() for t in tables))
         with self._read():
             cells = sorted(r[0] for r in self._conn.execute(q))
         if len(cells) > 1:
