@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from real_data import REAL
 
+from cell.cli import main
 from cell.recipe_release import versions
 from cell.trace import TraceDB
 
@@ -29,14 +30,21 @@ def readme_release_commands(block: int = 0) -> list[list[str]]:
     return [shlex.split(line, comments=True) for line in code.splitlines() if line.startswith("cell ")]
 
 
-def run_walk(commands: list[list[str]], tmp_path: Path) -> list[str]:
-    """Each command run as written from the repository root, ``out/`` being ``tmp_path``; their stdouts."""
+def run_walk(commands: list[list[str]], tmp_path: Path, capsys=None) -> list[str]:
+    """Each command run as written from the repository root, ``out/`` being ``tmp_path``; their stdouts. Each
+    in a new process, or with ``capsys`` through the CLI's ``main`` in this one (the same argv, without a
+    second of start-up per command)."""
     outputs = []
     for argv in commands:
-        argv = [str(CELL), *(a.replace("out/", f"{tmp_path}/") for a in argv[1:])]
-        p = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
-        assert p.returncode == 0, (argv, p.stdout[-1500:], p.stderr[-1500:])
-        outputs.append(p.stdout)
+        args = [a.replace("out/", f"{tmp_path}/") for a in argv[1:]]
+        if capsys is None:
+            p = subprocess.run([str(CELL), *args], cwd=REPO, capture_output=True, text=True, timeout=120)
+            code, out, err = p.returncode, p.stdout, p.stderr
+        else:
+            code = main(args)
+            out, err = capsys.readouterr()
+        assert code == 0, (args, out[-1500:], err[-1500:])
+        outputs.append(out)
     return outputs
 
 
@@ -62,10 +70,11 @@ def test_the_rendered_walk_is_found():
                      ["recipe", "qualify"], ["recipe", "status"], ["recipe", "approve"]]  # fmt: skip
 
 
-@pytest.mark.slow  # seven commands, each a new process, a training among them: ~20 s
-def test_the_readme_rendered_walk_runs_as_written(tmp_path):
+@pytest.mark.slow  # seven commands, a training among them: ~10 s
+def test_the_readme_rendered_walk_runs_as_written(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(REPO)
     _new, render_train, render_samples, train, qualify, status, approve = run_walk(
-        readme_release_commands(1), tmp_path
+        readme_release_commands(1), tmp_path, capsys
     )
     assert "feeder/ 4 scenes" in render_train and "2 good and 2 defective" in render_samples
     samples = tmp_path / "ka-21-samples"
