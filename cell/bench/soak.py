@@ -185,6 +185,8 @@ def _subscribed(proc: subprocess.Popen) -> dict:
     """The subscriber's first report with its subscription up (or its last, if it gave up first)."""
     report: dict = {}
     for line in proc.stdout:
+        if not line.startswith("{"):
+            continue  # node-opcua's own warnings share the client's stdout with its JSON reports
         report = json.loads(line)
         if report.get("subscription_up") or report.get("final"):
             break
