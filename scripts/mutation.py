@@ -649,7 +649,7 @@ def run_module(name: str, *, survivors: bool = False) -> Score:
 
 @contextlib.contextmanager
 def _test_server(wanted: bool):
-    """A throwaway PostgreSQL server that every mutant's test session uses (tests/conftest.py), so that a
+    """A throwaway PostgreSQL server that every mutant's pytest run uses (tests/conftest.py), so that a
     mutant's tests do not each start one (4 s)."""
     if not wanted:
         yield

@@ -98,7 +98,7 @@ def pg_server():
 @pytest.fixture
 def pg_url(pg_server) -> str:
     """The URL of a new, empty database on the throwaway server."""
-    # the pid and a count are unique within one server's life unless the server outlives the session
+    # the pid and a count are unique within one server's life unless the server outlives this pytest run
     return pg_server.create_database(f"t{os.getpid()}_{next(_counter)}_{secrets.token_hex(4)}")
 
 
