@@ -222,7 +222,6 @@ MODULES: dict[str, Module] = {
         # test_trace_plant.py's outages of the server (4 s and 2 s) and stop() (whose mutants wait out its
         # drain) are left to a longer run
         functions=(
-            "retry_wait_s",
             "apply_changes",
             "server_mark",
             "_pending",
