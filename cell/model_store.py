@@ -4,6 +4,10 @@ depends on."""
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import structlog
@@ -116,17 +120,31 @@ def obtain_model(
 
     n, seed = cfg.model.train_synthetic_images, cfg.model.seed
     path = CACHE_DIR / f"{plan.recipe_name}-{model_cache_key(plan, calibration, n, seed)}.model"
-    if path.exists():
-        try:
-            model = OrientationModel.load(path, expect_recipe_digest=plan.vision_digest)
-            return model, model_version(model, path)
-        except Exception as exc:  # noqa: BLE001 - a stale cache entry is retrained, never trusted
-            log.warning("model_store.cache_refused", path=str(path), error=str(exc))
-    log.info("model_store.training", recipe=plan.recipe_name, images=n, seed=seed)
-    model = train_synthetic(plan, calibration, n, seed)
-    failures = model.comparison.gate_failures() if model.comparison else []
-    if failures:  # simulated cells only: the lot runs, but the log says the model would not qualify
-        log.warning("model_store.not_qualified", classifier=model.classifier, reasons=failures)
     path.parent.mkdir(parents=True, exist_ok=True)
-    model.save(path)
+    # Two processes that need the same model (two simulated cells starting at once) train it once: the second
+    # waits for the first and loads its file.
+    with _training_lock(path):
+        if path.exists():
+            try:
+                model = OrientationModel.load(path, expect_recipe_digest=plan.vision_digest)
+                return model, model_version(model, path)
+            except Exception as exc:  # noqa: BLE001 - a stale cache entry is retrained, never trusted
+                log.warning("model_store.cache_refused", path=str(path), error=str(exc))
+        log.info("model_store.training", recipe=plan.recipe_name, images=n, seed=seed)
+        model = train_synthetic(plan, calibration, n, seed)
+        failures = model.comparison.gate_failures() if model.comparison else []
+        if failures:  # simulated cells only: the lot runs, but the log says the model would not qualify
+            log.warning("model_store.not_qualified", classifier=model.classifier, reasons=failures)
+        model.save(path)
     return model, model_version(model, path)
+
+
+@contextlib.contextmanager
+def _training_lock(path: Path) -> Iterator[None]:
+    """Hold the cache entry ``path`` (an OS lock on ``path.lock``, released when the process ends)."""
+    fd = os.open(f"{path}.lock", os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)

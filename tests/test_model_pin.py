@@ -84,3 +84,36 @@ def test_pin_is_validated(tmp_path):
         _config(tmp_path, {"file": "m.model", "sha256": "not-hex"})
     with pytest.raises(ConfigError, match="give 'file' too"):
         _config(tmp_path, {"train_synthetic_images": 4, "sha256": "0" * 64})
+
+
+def test_a_cache_entry_is_trained_by_one_process_at_a_time(tmp_path):
+    """Two cells that need the same simulated model train it once: the second waits for the first's lock (an
+    OS lock on the entry, which separate opens contend for even within one process)."""
+    import threading
+    import time
+
+    from cell.model_store import _training_lock
+
+    entry = tmp_path / "ka-20-x.model"
+    held = threading.Event()
+    spans: dict[str, tuple[float, float]] = {}
+
+    def first():
+        with _training_lock(entry):
+            held.set()
+            t0 = time.monotonic()
+            time.sleep(0.3)
+            spans["first"] = (t0, time.monotonic())
+
+    def second():
+        held.wait(5)
+        with _training_lock(entry):
+            spans["second"] = (time.monotonic(), time.monotonic())
+
+    threads = [threading.Thread(target=first), threading.Thread(target=second)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert spans["second"][0] >= spans["first"][1]  # in only after the first let go
+    assert (tmp_path / "ka-20-x.model.lock").is_file()
