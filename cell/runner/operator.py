@@ -181,14 +181,15 @@ class TraceCell:
         ps = self.trace.physical_state()
         return ps.pallet_id, ps.pallet_rows or 1, ps.pallet_cols or 1
 
+    # No memory besides the trace: what these change is the trace's rows, which perform() writes.
     def pallet_loaded(self, pallet_id: int) -> None:
-        pass
+        return None
 
     def bin_emptied(self) -> None:
-        pass
+        return None  # the trace refuses an emptied bin while a reject is unconfirmed
 
     def hopper_refilled(self) -> None:
-        pass
+        return None
 
     def answered(self, part_id: str, there: bool) -> str:
         return f"operator: {part_id} is gone"
