@@ -230,12 +230,15 @@ def test_two_orders_from_the_mes_api_run_one_after_the_other(tmp_path):
         assert c.state == State.STOPPED and c.stats.parts_done == 0
         cell.call(lambda: c.send(Command.RESET, source="test"))
         cell.wait_for(lambda: len(service.lots_done) == 1, 60, "lot A complete")
-        cell.wait_for(lambda: c.state in (State.IDLE, State.EXECUTE), 20, "the next lot")
-        # twin == DB between the lots (lot B may have begun: its parts count on both sides), once the writes
-        # queued so far are committed: a place's settle is queued, and a loaded writer commits it a little later
+        cell.wait_for(lambda: c.state == State.EXECUTE and c.settings.lot_id == "B", 20, "lot B under way")
+        # twin == DB once lot B has begun, at rest: Held, and the writes queued so far committed. While a motion
+        # is in flight the simulated arm may have released a washer whose settle the runner has not yet written.
+        cell.call(lambda: c.send(Command.HOLD, source="test"))
+        cell.wait_state(State.HELD)
         cell.call(
             lambda: (c.trace.flush(), assert_twin_equals_db(cell.session.sim.twin, tmp_path / "cell.db"))
         )
+        cell.call(lambda: c.send(Command.UNHOLD, source="test"))
         cell.wait_for(lambda: len(service.lots_done) == 2, 60, "lot B complete")
         cell.wait_state(State.IDLE)
         status, listing = _api(base + "api/orders")
