@@ -6,6 +6,8 @@
 * ``identify_classify_ms``: ``vision.identify`` + that model's ``OrientationModel.predict`` on a rendered
   frame of the cell's feeder camera (120 of the recipe's washers, or 10 % fewer in turn until they fit). Target <= 6 ms median.
 * ``inspect_ms``: ``vision.teeth.inspect_closeup`` on a 1360x1024 synthetic close-up. Target <= 5 ms.
+  ``inspect_vs_floor``: its thread CPU against that of its bare OpenCV steps (:func:`inspect_floor`), the two
+  run in turns in the same loop. Target <= 2x.
 * ``polar_ms`` vs ``polar_reference_ms``: one ``vision.polar.unwrap`` (``cv2.remap``) against the per-ray
   Python loop the prototype used (0.91 s per washer there), same 720 x 128 grid. Target speed-up >= 100.
 
@@ -35,6 +37,8 @@ CLOSEUP_PX_PER_MM = 36.0
 #: Targets of issue 9 (one core): a 1024x768 frame with 120 washers, and one close-up.
 TARGET_IDENTIFY_CLASSIFY_MS = 6.0
 TARGET_INSPECT_MS = 5.0
+#: inspect against its bare OpenCV steps (``inspect_floor``), thread CPU of the two run in turns
+TARGET_INSPECT_VS_FLOOR = 2.0
 
 
 def _timings_ms(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> dict[str, float]:
@@ -128,14 +132,94 @@ def _bench_inspect(repeats: int, seed: int) -> dict[str, Any]:
     stages = Stages()
     for _ in range(repeats):
         inspect_closeup(image, params, stages=stages)
+    floor = inspect_floor(image, params, result)
+    # inspect and its floor in turns, each run's thread CPU: the ratio of two neighbours in time is what a
+    # shared machine's load moves least
+    cpu = _cpu_pairs_ms(lambda: inspect_closeup(image, params), floor, max(repeats, 50))
     return {
         "timing": _timings_ms(lambda: inspect_closeup(image, params), repeats),
+        "cpu": cpu["a"],
+        "floor_cpu": cpu["b"],
+        "vs_floor": round(cpu["a"]["median"] / cpu["b"]["median"], 2),
         "stages_ms": stages.mean_ms(),
         "image": f"{image.shape[1]}x{image.shape[0]}",
         "tooth_count": result.tooth_count,
         "center_xy_px": result.center_xy_px,
         "radius_px": result.radius_px,
     }
+
+
+def inspect_floor(image: np.ndarray, params, result) -> Callable[[], Any]:
+    """The bare OpenCV steps of ``inspect_closeup`` on ``image``, as one call: what the close-up check costs
+    with no Python around its image operations. Where inspect found the washer (``result``) fixes the
+    sizes; the sampling maps are made before (geometry, not image work). The steps, in inspect's order:
+
+    * segment: the subsampled copy, its Otsu threshold and its connected components with statistics;
+    * centre: the coarse polar image the hole fit reads (240 rays, 2 px steps, 1.25 x the washer's half size);
+    * polar: the fine polar image (``params.polar``);
+    * threshold: Otsu of the polar image, the angular closing and opening of the ring cut, the histogram of
+      the teeth band and, for each of its two cuts, the 3 x 5 closing, the flood fill from the outside and
+      the angular closing and opening;
+    * teeth: the connected components of each of the two cuts of the teeth band.
+    """
+    from vision.polar import PolarParams, sample_maps
+
+    s = params.downscale
+    half = result.radius_px  # the coarse rays reach past the tips, as inspect's do (1.25 x the half size)
+    coarse = PolarParams(n_angles=240, n_pixels=int(np.ceil(half * 1.25 / 2.0)), l_ignored_frac=0.0)
+    cmx, cmy = sample_maps(result.center_xy_px, half * 1.25, coarse)
+    fmx, fmy = sample_maps(result.center_xy_px, result.radius_px, params.polar)
+    line = cv2.getStructuringElement(cv2.MORPH_RECT, (1, 3))
+    rect = cv2.getStructuringElement(cv2.MORPH_RECT, (5, 3))
+    band_from = result.j_last + 1
+
+    def steps() -> None:
+        small = np.ascontiguousarray(image[s // 2 :: s, s // 2 :: s])
+        _, binary = cv2.threshold(small, 0, 255, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
+        cv2.connectedComponentsWithStats(binary, connectivity=8)
+        cv2.remap(image, cmx, cmy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        pol = cv2.remap(image, fmx, fmy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        t, ring = cv2.threshold(pol, 0, 1, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
+        cv2.morphologyEx(cv2.morphologyEx(ring, cv2.MORPH_CLOSE, line), cv2.MORPH_OPEN, line)
+        band = np.ascontiguousarray(pol[:, band_from:])
+        cv2.calcHist([band], [0], None, [256], [0, 256])
+        for cut in (t, t + 8):
+            _, b = cv2.threshold(band, cut, 1, cv2.THRESH_BINARY_INV)
+            closed = cv2.morphologyEx(b, cv2.MORPH_CLOSE, rect)
+            mask = np.zeros((closed.shape[0] + 2, closed.shape[1] + 2), np.uint8)
+            cv2.floodFill(closed, mask, (closed.shape[1] - 1, 0), 2, flags=4)
+            b = cv2.morphologyEx(cv2.morphologyEx(b, cv2.MORPH_CLOSE, line), cv2.MORPH_OPEN, line)
+            cv2.connectedComponentsWithStats(b, connectivity=8)
+
+    return steps
+
+
+def _cpu_pairs_ms(a: Callable[[], Any], b: Callable[[], Any], repeats: int, warmup: int = 3) -> dict:
+    """Thread CPU (ms) of ``a`` and ``b`` run in turns ``repeats`` times: median, 95th percentile, least."""
+    for _ in range(warmup):
+        a()
+        b()
+    ta, tb = [], []
+    for _ in range(repeats):
+        t0 = time.thread_time()
+        a()
+        t1 = time.thread_time()
+        b()
+        t2 = time.thread_time()
+        ta.append((t1 - t0) * 1000.0)
+        tb.append((t2 - t1) * 1000.0)
+
+    def summary(times: list[float]) -> dict[str, float]:
+        times = sorted(times)
+        p95 = times[min(len(times) - 1, int(round(0.95 * (len(times) - 1))))]
+        return {
+            "median": round(statistics.median(times), 3),
+            "p95": round(p95, 3),
+            "min": round(times[0], 3),
+            "n": len(times),
+        }
+
+    return {"a": summary(ta), "b": summary(tb)}
 
 
 def _bench_polar(repeats: int, seed: int, center_xy: tuple[float, float], radius_px: float) -> dict[str, Any]:
@@ -183,6 +267,9 @@ def run_vision_bench(
         "identify_ms": ident["identify"],
         "classify_ms": ident["classify"],
         "inspect_ms": insp["timing"],
+        "inspect_cpu_ms": insp["cpu"],
+        "inspect_floor_cpu_ms": insp["floor_cpu"],
+        "inspect_vs_floor": insp["vs_floor"],
         "polar_ms": polar["fast"],
         "polar_reference_ms": polar["reference"],
         "polar_speedup": round(speedup, 1),
@@ -195,6 +282,7 @@ def run_vision_bench(
             "model_predict_ms": model["budget_ms"],
             "identify_classify_ms": TARGET_IDENTIFY_CLASSIFY_MS,
             "inspect_ms": TARGET_INSPECT_MS,
+            "inspect_vs_floor": TARGET_INSPECT_VS_FLOOR,
             "polar_speedup": 100.0,
         },
         "cpu": _cpu(),
@@ -214,6 +302,12 @@ def run_vision_bench(
             t = result[key]
             tgt = f"  (target <= {target:g} ms)" if target else ""
             print(f"  {key:22s} median {t['median']:8.3f}  p95 {t['p95']:8.3f}{tgt}")
+        ic, fc = result["inspect_cpu_ms"], result["inspect_floor_cpu_ms"]
+        print(
+            f"  {'inspect CPU vs floor':22s} median {ic['median']:8.3f}  against its bare OpenCV steps "
+            f"{fc['median']:.3f} ms CPU (in turns, {ic['n']} each): {result['inspect_vs_floor']:.2f}x "
+            f"(target <= {TARGET_INSPECT_VS_FLOOR:g}x)"
+        )
         print(f"  {'  of which identify':22s} median {ident['identify']['median']:8.3f}")
         print(
             f"  {'  of which classify':22s} median {ident['classify']['median']:8.3f}  ({ident['classifier']})"
