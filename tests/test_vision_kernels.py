@@ -321,3 +321,34 @@ def test_a_checkout_whose_extension_was_never_built_says_how_to_build_it():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "vision/_kernels.c is not compiled" in done.stdout and "scripts/setup.sh" in done.stdout
+
+
+# ------------------------------------------------------------------------------------- line morphology
+
+LINE_OPS = st.lists(
+    st.tuples(st.integers(1, 9), st.integers(0, 1), st.booleans()), min_size=0, max_size=5
+).map(tuple)
+
+
+@PROPERTY
+@given(
+    st.integers(1, 12).flatmap(lambda h: st.integers(1, 40).flatmap(lambda w: arrays(np.bool_, (h, w)))),
+    LINE_OPS,
+)
+def test_the_compiled_line_morphology_equals_the_shifted_array_operations(mask, ops):
+    from vision.teeth import _lines, _window
+
+    slow = mask
+    for k, axis, is_max in ops:
+        slow = _window(slow, k, axis, np.maximum if is_max else np.minimum)
+    assert np.array_equal(_lines(mask, ops), slow), (mask, ops)
+
+
+def test_the_line_morphology_refuses_a_size_that_is_not_its_buffers_and_a_bad_op():
+    src = np.zeros((4, 5), np.uint8)
+    with pytest.raises(ValueError, match="line_morph"):
+        kernels.line_morph(src, 4, 6, ((3, 0, 1),), np.zeros((4, 5), np.uint8))
+    with pytest.raises(ValueError, match="line_morph"):
+        kernels.line_morph(src, 4, 5, ((3, 2, 1),), np.zeros((4, 5), np.uint8))
+    with pytest.raises(ValueError, match="line_morph"):
+        kernels.line_morph(src, 4, 5, ((0, 0, 1),), np.zeros((4, 5), np.uint8))

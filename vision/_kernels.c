@@ -868,6 +868,118 @@ done:
     return result;
 }
 
+
+/* ---------------------------------------------------------------------------------- line morphology */
+
+/* o[x] = o[x] | s[x] (is_max) or o[x] & s[x] over n bytes: on 0/1 samples the max and the min. */
+static void fold_row(uint8_t *restrict o, const uint8_t *restrict s, int n, int is_max)
+{
+    if (is_max)
+        for (int x = 0; x < n; x++)
+            o[x] |= s[x];
+    else
+        for (int x = 0; x < n; x++)
+            o[x] &= s[x];
+}
+
+/* One dilation (is_max) or erosion of the 0/1 image src (h x w, C order) by a line of k pixels (centred)
+ * along rows (axis 0) or columns (axis 1) into dst: each output is the max (min) of the samples within
+ * k / 2 of it, the window clipped at the image's edges. */
+static void line_pass(const uint8_t *src, uint8_t *dst, int h, int w, int k, int axis, int is_max)
+{
+    int r = k / 2;
+    if (axis == 0) {
+        if (r > h - 1)
+            r = h - 1;
+        for (int i = 0; i < h; i++) {
+            int lo = i - r < 0 ? 0 : i - r, hi = i + r > h - 1 ? h - 1 : i + r;
+            uint8_t *o = dst + (Py_ssize_t)i * w;
+            memcpy(o, src + (Py_ssize_t)lo * w, (size_t)w);
+            for (int j = lo + 1; j <= hi; j++)
+                fold_row(o, src + (Py_ssize_t)j * w, w, is_max);
+        }
+        return;
+    }
+    if (r > w - 1)
+        r = w - 1;
+    for (int i = 0; i < h; i++) {
+        const uint8_t *s = src + (Py_ssize_t)i * w;
+        uint8_t *o = dst + (Py_ssize_t)i * w;
+        /* the columns whose window is whole: shifted rows folded together; then the clipped edges */
+        int n_in = w - 2 * r;
+        if (n_in > 0) {
+            memcpy(o + r, s, (size_t)n_in);
+            for (int d = 1; d <= 2 * r; d++)
+                fold_row(o + r, s + d, n_in, is_max);
+        }
+        /* the edge columns: [0, r) and [w - r, w), or all of them when no window is whole */
+        int left = n_in > 0 ? r : w, right = n_in > 0 ? w - r : w;
+        for (int side = 0; side < 2; side++) {
+            for (int x = side ? right : 0; x < (side ? w : left); x++) {
+                int lo = x - r < 0 ? 0 : x - r, hi = x + r > w - 1 ? w - 1 : x + r;
+                uint8_t v = s[lo];
+                for (int j = lo + 1; j <= hi; j++)
+                    v = is_max ? (uint8_t)(v | s[j]) : (uint8_t)(v & s[j]);
+                o[x] = v;
+            }
+        }
+    }
+}
+
+/* line_morph(src, h, w, ops, out): the passes of ops (a tuple of (k, axis, is_max) triples) one after
+ * the other, from src into out (both h x w uint8). vision/teeth.py's _window is the array version. */
+static PyObject *line_morph(PyObject *self, PyObject *args)
+{
+    Py_buffer sb, ob;
+    int h, w;
+    PyObject *ops;
+    if (!PyArg_ParseTuple(args, "y*iiO!w*", &sb, &h, &w, &PyTuple_Type, &ops, &ob))
+        return NULL;
+    PyObject *result = NULL;
+    uint8_t *tmp = NULL;
+    Py_ssize_t n_ops = PyTuple_GET_SIZE(ops);
+    int *spec = NULL;
+    if (h < 1 || w < 1 || sb.len != (Py_ssize_t)h * w || ob.len != sb.len) {
+        PyErr_Format(PyExc_ValueError, "line_morph: %d x %d from %zd into %zd bytes", w, h, sb.len, ob.len);
+        goto done;
+    }
+    spec = PyMem_RawMalloc(sizeof(int) * 3 * (size_t)(n_ops ? n_ops : 1));
+    tmp = PyMem_RawMalloc((size_t)sb.len);
+    if (!spec || !tmp) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < n_ops; i++) {
+        PyObject *op = PyTuple_GET_ITEM(ops, i);
+        if (!PyArg_ParseTuple(op, "iii", &spec[3 * i], &spec[3 * i + 1], &spec[3 * i + 2]))
+            goto done;
+        if (spec[3 * i] < 1 || (spec[3 * i + 1] != 0 && spec[3 * i + 1] != 1)) {
+            PyErr_SetString(PyExc_ValueError, "line_morph: an op is (k >= 1, axis 0 or 1, is_max)");
+            goto done;
+        }
+    }
+    Py_BEGIN_ALLOW_THREADS
+    /* the passes alternate between tmp and out, so that the last one writes out and none reads the
+     * buffer it writes */
+    const uint8_t *cur = sb.buf;
+    for (Py_ssize_t i = 0; i < n_ops; i++) {
+        uint8_t *dst = ((n_ops - 1 - i) % 2 == 0) ? (uint8_t *)ob.buf : tmp;
+        line_pass(cur, dst, h, w, spec[3 * i], spec[3 * i + 1], spec[3 * i + 2]);
+        cur = dst;
+    }
+    if (n_ops == 0)
+        memcpy(ob.buf, sb.buf, (size_t)sb.len);
+    Py_END_ALLOW_THREADS
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyMem_RawFree(spec);
+    PyMem_RawFree(tmp);
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&ob);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"fit_concentric", fit_concentric, METH_VARARGS,
      "Edge search and concentric circle fit of every washer's rays (see vision/identify.py)."},
@@ -876,6 +988,8 @@ static PyMethodDef methods[] = {
      "Mean of each 4x4 block of a uint8 image, rounded half to even."},
     {"component_table", component_table, METH_VARARGS,
      "Box, area and centroid of the 8-connected components of a mask, from its runs."},
+    {"line_morph", line_morph, METH_VARARGS,
+     "Dilations and erosions of a 0/1 uint8 image by lines along rows or columns, windows clipped at the edges."},
     {"forest_leaves", forest_leaves, METH_VARARGS,
      "The leaf each row reaches in each tree of a forest stored as flat node arrays (see vision/forest.py)."},
     {NULL, NULL, 0, NULL},

@@ -170,7 +170,13 @@ def unwrap(
     if not radius_px > 0:
         raise VisionInputError(f"unwrap: radius_px = {radius_px}: must be > 0")
     map_x, map_y = sample_maps(center_xy, radius_px, params)
-    valid = _inside(map_x, map_y, image.shape)
+    h, w = image.shape[:2]
+    # Four reductions tell whether every sample is inside (the usual case); the mask is then all True
+    # without four comparisons and three ands over the maps. NaN fails the test and takes the full mask.
+    if map_x.min() >= 0 and map_y.min() >= 0 and map_x.max() <= w - 1 and map_y.max() <= h - 1:
+        valid = np.ones(map_x.shape, bool)
+    else:
+        valid = _inside(map_x, map_y, image.shape)
     if outside == "raise" and not valid.all():
         raise RayOutsideImage(
             f"polar rays around ({center_xy[0]:.1f}, {center_xy[1]:.1f}) px with radius {radius_px:.1f} px "

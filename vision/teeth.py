@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from vision import kernels
 from vision.components import component_table
 from vision.errors import VisionInputError
 from vision.polar import PolarImage, PolarParams, RayOutsideImage, unwrap
@@ -300,6 +301,31 @@ def _median(values) -> float:
     return float(srt[m]) if n % 2 else float((srt[m - 1] + srt[m]) / 2)
 
 
+def _median_sorted(srt: np.ndarray) -> float:
+    """:func:`_median` of values already sorted (float64, no NaN)."""
+    n = srt.size
+    if n == 0:
+        return math.nan
+    m = n // 2
+    return float(srt[m]) if n % 2 else float((srt[m - 1] + srt[m]) / 2)
+
+
+def _percentile_sorted(srt: np.ndarray, q: float) -> float:
+    """``np.percentile(values, 100 * q)`` (its default, linear method) of float64 values already sorted, the
+    same float: index ``(n - 1) * q``, and numpy's interpolation, which from the upper neighbour
+    subtracts where the weight is >= 0.5. Without numpy's per-call machinery, which cost more than the
+    rest of the ring edge's estimate."""
+    n = srt.size
+    at = (n - 1) * q
+    if at >= n - 1:
+        return float(srt[-1])
+    lo = math.floor(at)
+    t = at - lo
+    a, b = float(srt[lo]), float(srt[lo + 1])
+    d = b - a
+    return b - d * (1 - t) if t >= 0.5 else a + d * t
+
+
 def fit_circle(xy: np.ndarray, *, iterations: int = 3) -> tuple[float, float, float, np.ndarray]:
     """Least-squares (Kasa) circle fit with outlier rejection at 3 robust sigmas.
 
@@ -333,7 +359,10 @@ def fit_circle(xy: np.ndarray, *, iterations: int = 3) -> tuple[float, float, fl
 
 def grey_histogram(values: np.ndarray) -> np.ndarray:
     """Counts of ``values`` clipped to 0..255 and truncated to whole levels, float64 (256,)."""
-    v = np.clip(np.asarray(values, dtype=np.float64), 0, 255).astype(np.uint8)
+    a = np.asarray(values)
+    # float32 (the polar images) is clipped and truncated as it is: the same levels as through float64,
+    # which holds every float32 exactly, without the copy
+    v = np.clip(a if a.dtype == np.float32 else a.astype(np.float64), 0, 255).astype(np.uint8)
     v = v.reshape(len(v), -1) if v.ndim else v.reshape(1, 1)
     # calcHist counts exactly (float32 holds counts up to 2^24) and needs no int64 copy of the values
     return cv2.calcHist([v], [0], None, [256], [0, 256]).ravel().astype(np.float64)
@@ -391,7 +420,11 @@ def teeth_threshold(band: np.ndarray, hist: np.ndarray | None = None) -> float:
 
 def _row_background(values: np.ndarray, outer_cols: int = 4) -> np.ndarray:
     """Fixture level per ray: median of the outermost samples, then a running median over 15 rays."""
-    bg = np.median(values[:, -outer_cols:], axis=1)
+    # np.median per ray, as the middle of the sorted few (or the mean of the two middle ones, in the values'
+    # own precision, as numpy takes it): numpy's median machinery cost more than the sort
+    srt = np.sort(values[:, -outer_cols:], axis=1)
+    m = outer_cols // 2
+    bg = srt[:, m] if outer_cols % 2 else (srt[:, m - 1] + srt[:, m]) / 2
     padded = np.concatenate([bg[-7:], bg, bg[:7]])
     windows = np.lib.stride_tricks.sliding_window_view(padded, 15)
     return np.maximum(np.partition(windows, 7, axis=1)[:, 7], 1.0)
@@ -403,8 +436,8 @@ def _morph_angle(binary: np.ndarray, k_rows: int) -> np.ndarray:
         return binary
     pad = k_rows
     b = np.concatenate([binary[-pad:], binary, binary[:pad]])
-    b = _window(_window(b, k_rows, 0, np.maximum), k_rows, 0, np.minimum)  # closing
-    b = _window(_window(b, k_rows, 0, np.minimum), k_rows, 0, np.maximum)  # opening
+    # closing, then opening
+    b = _lines(b, ((k_rows, 0, True), (k_rows, 0, False), (k_rows, 0, False), (k_rows, 0, True)))
     return b[pad:-pad]
 
 
@@ -415,7 +448,8 @@ def _window(b: np.ndarray, k: int, axis: int, extreme) -> np.ndarray:
     The same pixels as ``cv2.dilate``/``cv2.erode`` with a ``k`` x 1 kernel and a replicated or the default
     border (an edge pixel already lies in the clipped window, so repeating it changes no maximum or
     minimum), in a few shifted array operations: OpenCV's filter set-up cost more than the filtering on
-    these small polar images."""
+    these small polar images. The array version of ``vision/_kernels.c``'s ``line_morph`` (:func:`_lines`),
+    which inspect uses; ``tests/test_vision_kernels.py`` compares the two."""
     out = b.copy()
     n = b.shape[axis]
     for d in range(1, min(k // 2, n - 1) + 1):
@@ -424,6 +458,19 @@ def _window(b: np.ndarray, k: int, axis: int, extreme) -> np.ndarray:
         lo[axis], hi[axis] = slice(d, None), slice(None, -d)
         extreme(out[tuple(lo)], b[tuple(hi)], out=out[tuple(lo)])
         extreme(out[tuple(hi)], b[tuple(lo)], out=out[tuple(hi)])
+    return out
+
+
+def _lines(b: np.ndarray, ops: tuple[tuple[int, int, bool], ...]) -> np.ndarray:
+    """The dilations and erosions ``ops`` (``(k, axis, is_max)``: :func:`_window` with ``np.maximum`` or
+    ``np.minimum``) of the boolean image ``b``, one after the other, in one compiled call: the shifted array
+    operations and their temporaries were a tenth of inspect."""
+    src = np.ascontiguousarray(b, dtype=np.bool_)
+    out = np.empty_like(src)
+    h, w = src.shape
+    kernels.line_morph(
+        src.view(np.uint8), h, w, tuple((int(k), int(a), int(m)) for k, a, m in ops), out.view(np.uint8)
+    )
     return out
 
 
@@ -491,8 +538,9 @@ def _fill_enclosed(band: np.ndarray, k_rows: int = 3, k_cols: int = 5) -> np.nda
     pad = k_rows  # rows wrap around (0 deg follows 360 deg); image borders would bias the closing
     wrapped = np.concatenate([band[-pad:], band, band[:pad]])
     # closing by the k_rows x k_cols rectangle: a rectangle's dilation (erosion) is its rows' then columns'
-    dilated = _window(_window(wrapped, k_rows, 0, np.maximum), k_cols, 1, np.maximum)
-    closed = _window(_window(dilated, k_rows, 0, np.minimum), k_cols, 1, np.minimum).astype(np.uint8)
+    closed = _lines(
+        wrapped, ((k_rows, 0, True), (k_cols, 1, True), (k_rows, 0, False), (k_cols, 1, False))
+    ).view(np.uint8)
     # One extra zero column outside the band joins every outside region; flood it from there.
     padded = np.zeros((closed.shape[0], closed.shape[1] + 1), np.uint8)
     padded[:, :-1] = closed
@@ -528,8 +576,9 @@ def robust_j_right(binary: np.ndarray, j_last: int) -> tuple[int, float]:
     teeth = first[first > split]
     if len(gap) == 0 or len(teeth) == 0:
         raise VisionInputError("teeth: cannot tell teeth from the ring edge in the polar image")
-    root = _median(gap)
-    edge = float(np.percentile(gap, 90))
+    gap = np.sort(gap)
+    root = _median_sorted(gap)
+    edge = _percentile_sorted(gap, 0.9)
     tip = _median(teeth)
     margin = max(2.0, 0.15 * (tip - root))
     j_right = int(round(start + edge + margin))
@@ -661,9 +710,13 @@ def _measure_teeth(
     win0 = r_lo - 1
     idx = np.mod(win0[:, None] + k, n_ang)  # (T, R)
     interior = (k >= 1) & (k[None, :] <= (r_hi - r_lo + 1)[:, None])  # (T, R)
-    stack = np.stack(binaries) if len(binaries) > 1 else binaries[0][None]
-    patch = values[idx[:, :, None], cc[:, None, :]]  # (T, R, C)
-    inside = stack[which[:, None, None], idx[:, :, None], cc[:, None, :]]
+    # One flat index of the (T, R, C) window into the polar images, taken from each (no stacked copy of
+    # the whole cuts: the windows are a few thousand samples of them)
+    at = idx[:, :, None] * values.shape[1] + cc[:, None, :]
+    patch = values.ravel().take(at)  # (T, R, C)
+    inside = binaries[0].ravel().take(at)
+    for b in range(1, len(binaries)):
+        np.copyto(inside, binaries[b].ravel().take(at), where=(which == b)[:, None, None])
     inside &= interior[:, :, None]
     inside &= keep[:, None, :]
     sel = inside.any(axis=1)  # (T, C): columns measured
@@ -928,14 +981,14 @@ def inspect_closeup(
     # Teeth of the valley cut; a component of the Otsu cut that is mostly not in the valley cut is a tooth
     # with a bright face, and replaces the rim fragments of it that the valley cut found.
     pieces: dict[int, tuple[np.ndarray, np.ndarray, int, float]] = {}  # rows, cols, cut, threshold
-    lab_v = np.zeros(binary.shape, np.int32)
+    lab_v = np.zeros((n_ang, binary.shape[1] - j_right), np.int32)  # labels of P_R (columns from j_right)
     comps_v = _components_wrapped(binary[:, j_right:])
     if comps_v:
         # All components painted at once (they do not overlap): label i on the pixels of the i-th.
         sizes_v = [len(r_) for r_, _ in comps_v]
         ids = np.repeat(np.arange(1, len(comps_v) + 1, dtype=np.int32), sizes_v)
         rr = np.concatenate([r_ for r_, _ in comps_v])
-        lab_v[np.mod(rr, n_ang), np.concatenate([c_ for _, c_ in comps_v]) + j_right] = ids
+        lab_v[np.mod(rr, n_ang), np.concatenate([c_ for _, c_ in comps_v])] = ids
     for i, (r_, c_) in enumerate(comps_v, start=1):
         pieces[i] = (r_, c_, 0, thr_valley)
     chosen = binary.copy()
@@ -945,13 +998,13 @@ def inspect_closeup(
         sizes_o = np.array([len(r_) for r_, _ in comps_o])
         under_all = lab_v[
             np.mod(np.concatenate([r_ for r_, _ in comps_o]), n_ang),
-            np.concatenate([c_ for _, c_ in comps_o]) + j_right,
+            np.concatenate([c_ for _, c_ in comps_o]),
         ]
         starts_o = np.concatenate([[0], np.cumsum(sizes_o)[:-1]])
         share = np.add.reduceat(under_all > 0, starts_o) / sizes_o
         comps_o = [comp for comp, sh in zip(comps_o, share.tolist(), strict=True) if sh < 0.5]
     for extra, (r_, c_) in enumerate(comps_o, start=1):
-        under = lab_v[np.mod(r_, n_ang), c_ + j_right]
+        under = lab_v[np.mod(r_, n_ang), c_]
         for i in np.unique(under[under > 0]).tolist():
             pieces.pop(i, None)
         # Its tip is the outermost dark rim the valley cut saw, where there is one: the Otsu cut also takes
