@@ -248,7 +248,10 @@ class SimCamera:
         self.faults.check("grab")
         # exposure + readout; the image itself is rendered from the twin at trigger time
         await self.clock.device_op(self.exposure_us * 1e-6 + 0.03)
-        image = self.twin.render(self.camera)
+        job = self.twin.render_job(self.camera)
+        # a frame rendered in another process is awaited without holding up the cell (a real camera's
+        # frame arrives while the cell goes on); one rendered already is taken at once, as before
+        image = job.result() if job.done() else await asyncio.wrap_future(job)
         return Frame(
             image=image,
             camera=self.name,

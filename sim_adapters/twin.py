@@ -42,6 +42,7 @@ import threading
 from collections import Counter
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -56,6 +57,9 @@ from sim_adapters.render import (
 from sim_adapters.sim_cpu import SimCpu, metered
 from sim_adapters.twin_link import connect_twin, serve_twin  # noqa: F401 - re-exported
 from vision.calibration import Calibration, zyz_to_matrix
+
+if TYPE_CHECKING:  # started on demand: an in-process twin never imports multiprocessing's machinery
+    from sim_adapters.render_process import RenderProcess
 
 DEFECT_KINDS = ("missing", "short", "narrow", "wide", "bent", "extra")
 LOCATIONS = ("hopper", "surface", "gripper", "pallet", "reject_bin", "purged", "floor")
@@ -240,6 +244,13 @@ def settle_discs(
 FIXTURE_ROTATION_STEP_DEG = 2.0
 
 
+def _done(image: np.ndarray) -> Future:
+    """A frame rendered already, as a finished ``Future``."""
+    f: Future = Future()
+    f.set_result(image)
+    return f
+
+
 def _fixture_rotation_deg(uid: int) -> float:
     """How part ``uid`` lies in the inspection fixture (image angle, deg): random per part, on the fixture's
     rest positions, so that a good part's close-ups repeat and the renderer's memo serves them."""
@@ -285,6 +296,7 @@ class Twin:
         #: returns the very image a render would (and leaves the generator where the render would have).
         self.render_cache: dict | None = None
         self.sim_cpu = SimCpu()  # what rendering and part physics cost (cell bench lot)
+        self._renderer: RenderProcess | None = None  # render_elsewhere(): frames rendered in another process
         self.add_to_hopper(config.hopper_parts)
 
     # ------------------------------------------------------------------ parts bookkeeping
@@ -656,14 +668,58 @@ class Twin:
 
     def render(self, camera: str) -> np.ndarray:
         """Mono8 frame of camera ``"feeder"`` (1024x768) or ``"inspection"`` (1360x1024)."""
+        return self.render_job(camera).result()
+
+    def render_job(self, camera: str) -> Future:
+        """The frame of ``camera`` (see :meth:`render`) as a ``Future``: already done when the twin renders
+        in-process, running when it renders in a process of its own (:meth:`render_elsewhere`), so that a
+        simulated camera can wait for it without holding up the cell. The scene is the one at this call."""
         if camera == "feeder":
-            return self._render_feeder()
+            if self._renderer is None:
+                return _done(self._render_feeder())
+            poses, lighting, size_rc = self._feeder_scene()
+            c = self.config
+            job = self._renderer.feeder(poses, c.geometry, c.calibration.px_per_mm, lighting, size_rc)
+            self._closeups_ahead()
+            return self._from_worker("render_feeder", job)
         if camera == "inspection":
-            return self._render_inspection()
+            return self._inspection_job()
         raise ValueError(f"twin: unknown camera {camera!r}")
 
-    @metered("render_feeder")
-    def _render_feeder(self) -> np.ndarray:
+    def render_elsewhere(self) -> None:
+        """From now on render every frame in a process of its own (``sim_adapters.render_process``): the same
+        images, on another core than the cell's. The shared ``render_cache`` is then not used. :meth:`close`
+        ends that process."""
+        if self._renderer is None:
+            from sim_adapters.render_process import RenderProcess
+
+            self._renderer = RenderProcess(self._render_rng.bit_generator.state)
+
+    def close(self) -> None:
+        """End the render process, if there is one (an in-process twin holds nothing to release)."""
+        renderer, self._renderer = self._renderer, None
+        if renderer is not None:
+            renderer.close()
+
+    def _from_worker(self, kind: str | None, job: Future) -> Future:
+        """The image of a render process job, its CPU metered under ``kind`` (None: not metered)."""
+        out: Future = Future()
+
+        def done(f: Future) -> None:
+            try:
+                img, cpu_s = f.result()
+            except BaseException as exc:  # noqa: BLE001 - handed to whoever waits for the frame
+                out.set_exception(exc)
+                return
+            if kind is not None:
+                self.sim_cpu.add(kind, cpu_s)
+            out.set_result(img)
+
+        job.add_done_callback(done)
+        return out
+
+    def _feeder_scene(self) -> tuple[list[WasherPose], Lighting, tuple[int, int]]:
+        """What a feeder frame shows now: the washers' poses in the image, the lighting, the size (rows, cols)."""
         c = self.config
         with self._lock:
             surf = [replace(p) for p in self._surface()]
@@ -676,7 +732,12 @@ class Twin:
             for p, q in zip(surf, px, strict=True)
         ]
         w, h = c.calibration.image_size
-        lighting = c.feeder_lighting or Lighting.backlit()
+        return poses, c.feeder_lighting or Lighting.backlit(), (h, w)
+
+    @metered("render_feeder")
+    def _render_feeder(self) -> np.ndarray:
+        c = self.config
+        poses, lighting, (h, w) = self._feeder_scene()
         cache = self.render_cache
         if cache is not None:
             key = (
@@ -705,7 +766,7 @@ class Twin:
             cache[key] = (img, self._render_rng.bit_generator.state)
         return img
 
-    def _render_inspection(self) -> np.ndarray:
+    def _inspection_job(self) -> Future:
         c = self.config
         with self._lock:
             held = self.held_part()
@@ -717,26 +778,60 @@ class Twin:
             rot = _fixture_rotation_deg(held.uid) if held else 0.0
         if held is None or not at_rig:
             # empty fixture: bright background and sensor noise only
+            if self._renderer is not None:
+                return self._from_worker(None, self._renderer.empty_fixture((1024, 1360)))
             base = np.full((1024, 1360), 235, np.uint8)
             noise = self._render_rng.normal(0, 3, base.shape)
-            return np.clip(base + noise, 0, 255).astype(np.uint8)
+            return _done(np.clip(base + noise, 0, 255).astype(np.uint8))
         return self._closeup_of(held.uid, defects, rot)
 
-    def _closeup_of(self, uid: int, defects, rot: float) -> np.ndarray:
+    def _closeup_of(self, uid: int, defects, rot: float) -> Future:
         """The close-up of part ``uid``, prepared in the background since it was gripped (rendering is a cost
         of the simulator, not of the cell: it must not stretch the simulated cycle)."""
         with self._lock:
             job = self._closeup_jobs.pop(uid, None)
         if job is not None:
-            return job.result()
-        return self._closeup_of_uncached(uid, defects, rot)
+            return job
+        if self._renderer is not None:
+            return self._closeup_remote(uid, defects, rot)
+        return _done(self._closeup_of_uncached(uid, defects, rot))
 
     def _prepare_closeup(self, part: TwinPart) -> None:
         if not self.prerender_closeups:
             return
         rot = _fixture_rotation_deg(part.uid)
         uid, defects = part.uid, part.defects
+        if self._renderer is not None:
+            with self._lock:
+                if uid not in self._closeup_jobs:  # prepared ahead when the feeder camera saw it
+                    self._closeup_jobs[uid] = self._closeup_remote(uid, defects, rot)
+            return
         self._closeup_jobs[uid] = self._pool.submit(lambda: self._closeup_of_uncached(uid, defects, rot))
+
+    def _closeups_ahead(self) -> None:
+        """With a render process: a close-up for every washer the feeder camera sees that has none yet (each
+        one is picked sooner or later, and its close-up depends on the washer alone), so the close-up is
+        ready when the washer reaches the rig; those of washers no longer on the surface or held are
+        dropped."""
+        if not self.prerender_closeups:
+            return
+        with self._lock:
+            live = {p.uid: p for p in self._surface()}
+            held = self.held_part()
+            if held is not None:
+                live[held.uid] = held
+            for uid in [u for u in self._closeup_jobs if u not in live]:
+                del self._closeup_jobs[uid]  # a purged washer's: its render, if still running, is wasted
+            todo = [p for uid, p in live.items() if uid not in self._closeup_jobs]
+            for part in todo:
+                self._closeup_jobs[part.uid] = self._closeup_remote(
+                    part.uid, part.defects, _fixture_rotation_deg(part.uid)
+                )
+
+    def _closeup_remote(self, uid: int, defects, rot: float) -> Future:
+        c = self.config
+        job = self._renderer.closeup(c.geometry, tuple(defects), c.closeup_px_per_mm, rot, c.seed, uid)
+        return self._from_worker("render_closeup", job)
 
     @metered("render_closeup")
     def _closeup_of_uncached(self, uid: int, defects, rot: float) -> np.ndarray:

@@ -30,6 +30,7 @@ import stat
 import struct
 import threading
 from collections import Counter
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -344,6 +345,16 @@ class TwinClient:
 
     def render(self, camera: str) -> np.ndarray:
         return self.call("render", camera)
+
+    def render_job(self, camera: str) -> Future:
+        """:meth:`render` as a finished ``Future`` (the served twin's frame comes over the link now), as an
+        in-process twin's ``render_job`` gives it."""
+        job: Future = Future()
+        try:
+            job.set_result(self.render(camera))
+        except Exception as exc:  # noqa: BLE001 - raised where the frame is taken, as render() would
+            job.set_exception(exc)
+        return job
 
     def io_inputs(self) -> dict:
         return self.call("io_inputs")
