@@ -5,8 +5,14 @@ One lot of ``parts`` washers on the simulated cell (``cells/sim.yaml``) at time 
 wall time at every finished part gives the seconds per 100 parts over the first and the last ``window``
 parts (500, or half the lot when it is shorter) and their ratio: 1.0 is a flat cost per part, the target is
 within 1.5. The twin's surface population is sampled at every part too (it stays small when the decision
-table purges piles; a growing pile is what made long lots slow). CPU per part: the whole process's (cell,
-vision, trace and simulator) and the simulator's own (rendering and part physics, metered by the twin).
+table purges piles; a growing pile is what made long lots slow). CPU per part: the cell process's (cell,
+vision, trace, the twin's part physics, and the frames when they are rendered there) and the simulator's own
+(rendering, in its render processes or in the cell's, and part physics, metered by the twin).
+
+The twin renders the frames in processes of its own (``Twin.render_elsewhere``; ``render_process=False``,
+``cell bench lot --render-in-cell``, renders them in the cell's process): a real cell's scenes cost its
+computer nothing, and on two cores the cell and the simulator then run side by side. At the end the twin and
+the closed lot's trace must agree on where every washer is (``twin_equals_db``).
 """
 
 from __future__ import annotations
@@ -30,8 +36,16 @@ def _per_100(times_s: list[float], lo: int, hi: int) -> float:
 
 
 def run_lot_bench(
-    parts: int = 5000, recipe_name: str = "ka-real", seed: int | None = None, window: int = 500
+    parts: int = 5000,
+    recipe_name: str = "ka-real",
+    seed: int | None = None,
+    window: int = 500,
+    *,
+    render_process: bool = True,
 ) -> dict:
+    """``render_process``: the twin renders the cameras' frames in processes of its own
+    (``Twin.render_elsewhere``), as a real cell's scenes are no load on its computer; False renders them in
+    the cell's process, as ``cell run --sim`` does."""
     if parts < 2:
         raise ValueError(f"parts = {parts}: the benchmark needs at least 2")
     configure_logging(os.devnull, level="warning")
@@ -51,6 +65,8 @@ def run_lot_bench(
             time_scale=0.0,
         )
         twin = s.sim.twin
+        if render_process:
+            twin.render_elsewhere()
         t0 = time.perf_counter()
         cpu0 = time.process_time()
 
@@ -70,6 +86,8 @@ def run_lot_bench(
         stats = s.controller.stats
         operator = s.controller.operator
         refills = operator.actions.count("refill_hopper") if operator is not None else 0
+        twin.close()
+        agree = twin_vs_db(twin, Path(tmp) / "lot.db")
     done = len(times_s)
     w = min(window, done // 2)
     result: dict = {
@@ -101,5 +119,27 @@ def run_lot_bench(
         "hopper_refills": refills,
         "feeder_actions": dict(sorted(stats.feeder_actions.items())),
         "alarms": sorted({code for code, _ in s.controller.alarms}),
+        "renders": "render processes" if render_process else "in the cell's process",
+        **agree,
     }
     return result
+
+
+def twin_vs_db(twin, db_path: Path) -> dict:
+    """Where the twin says the washers are against where the closed lot's trace says (per place, and pallet
+    slot by slot): ``twin_equals_db`` and, when they differ, what differs."""
+    from cell.faults.inproc import db_places, twin_places
+    from cell.faults.matrix import same_slots
+    from cell.trace import TraceDB
+
+    tw = twin_places(twin)
+    with TraceDB(db_path, readonly=True) as db:
+        dbp = db_places(db, tw["feeder"])
+        slots_equal = same_slots(twin.pallet_contents(), db.pallet_map())
+    differ = {
+        place: {"twin": n, "db": dbp.get(place, 0)} for place, n in tw.items() if dbp.get(place, 0) != n
+    }
+    out: dict = {"twin_equals_db": not differ and slots_equal and bool(twin.conservation()["ok"])}
+    if not out["twin_equals_db"]:
+        out["twin_db_differ"] = {**differ, "pallet_slots_equal": slots_equal}
+    return out
