@@ -816,13 +816,13 @@ class Twin:
         if not self.prerender_closeups:
             return
         with self._lock:
-            live = {p.uid: p for p in self._surface()}
+            on_surface = {p.uid: p for p in self._surface()}
             held = self.held_part()
-            if held is not None:
-                live[held.uid] = held
-            for uid in [u for u in self._closeup_jobs if u not in live]:
+            keep = set(on_surface) | ({held.uid} if held is not None else set())
+            for uid in [u for u in self._closeup_jobs if u not in keep]:
                 del self._closeup_jobs[uid]  # a purged washer's: its render, if still running, is wasted
-            todo = [p for uid, p in live.items() if uid not in self._closeup_jobs]
+            # not the held washer's: its close-up was prepared, and may have been taken already
+            todo = [p for uid, p in on_surface.items() if uid not in self._closeup_jobs]
             for part in todo:
                 self._closeup_jobs[part.uid] = self._closeup_remote(
                     part.uid, part.defects, _fixture_rotation_deg(part.uid)
