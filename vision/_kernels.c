@@ -872,57 +872,68 @@ done:
 /* ---------------------------------------------------------------------------------- line morphology */
 
 /* o[x] = o[x] | s[x] (is_max) or o[x] & s[x] over n bytes: on 0/1 samples the max and the min. */
-static void fold_row(uint8_t *restrict o, const uint8_t *restrict s, int n, int is_max)
+static void fold_row(uint8_t *restrict o, const uint8_t *restrict s, Py_ssize_t n, int is_max)
 {
     if (is_max)
-        for (int x = 0; x < n; x++)
+        for (Py_ssize_t x = 0; x < n; x++)
             o[x] |= s[x];
     else
-        for (int x = 0; x < n; x++)
+        for (Py_ssize_t x = 0; x < n; x++)
             o[x] &= s[x];
+}
+
+/* dst[i][x] for x in [x0, x1) of row i: the max (min) of src[i'][x'] over the window of half size r
+ * (along rows when axis is 0, else along the row), clipped at the image's edges. */
+static void clipped(const uint8_t *src, uint8_t *dst, int h, int w, int r, int axis, int is_max, int i, int x0,
+                    int x1)
+{
+    for (int x = x0; x < x1; x++) {
+        int c = axis ? x : i, n = axis ? w : h;
+        int lo = c - r < 0 ? 0 : c - r, hi = c + r > n - 1 ? n - 1 : c + r;
+        const uint8_t *p = axis ? src + (Py_ssize_t)i * w : src + x;
+        Py_ssize_t step = axis ? 1 : w;
+        uint8_t v = p[lo * step];
+        for (int j = lo + 1; j <= hi; j++)
+            v = is_max ? (uint8_t)(v | p[j * step]) : (uint8_t)(v & p[j * step]);
+        dst[(Py_ssize_t)i * w + x] = v;
+    }
 }
 
 /* One dilation (is_max) or erosion of the 0/1 image src (h x w, C order) by a line of k pixels (centred)
  * along rows (axis 0) or columns (axis 1) into dst: each output is the max (min) of the samples within
- * k / 2 of it, the window clipped at the image's edges. */
+ * k / 2 of it, the window clipped at the image's edges. Where the window is whole, the image is one flat
+ * run folded with its shifts (long loops, no per-row overhead); the clipped rows or columns after. */
 static void line_pass(const uint8_t *src, uint8_t *dst, int h, int w, int k, int axis, int is_max)
 {
+    int n = axis ? w : h;
     int r = k / 2;
-    if (axis == 0) {
-        if (r > h - 1)
-            r = h - 1;
-        for (int i = 0; i < h; i++) {
-            int lo = i - r < 0 ? 0 : i - r, hi = i + r > h - 1 ? h - 1 : i + r;
-            uint8_t *o = dst + (Py_ssize_t)i * w;
-            memcpy(o, src + (Py_ssize_t)lo * w, (size_t)w);
-            for (int j = lo + 1; j <= hi; j++)
-                fold_row(o, src + (Py_ssize_t)j * w, w, is_max);
-        }
+    if (r > n - 1)
+        r = n - 1;
+    const Py_ssize_t size = (Py_ssize_t)h * w;
+    if (r == 0) {
+        memcpy(dst, src, (size_t)size);
         return;
     }
-    if (r > w - 1)
-        r = w - 1;
-    for (int i = 0; i < h; i++) {
-        const uint8_t *s = src + (Py_ssize_t)i * w;
-        uint8_t *o = dst + (Py_ssize_t)i * w;
-        /* the columns whose window is whole: shifted rows folded together; then the clipped edges */
-        int n_in = w - 2 * r;
-        if (n_in > 0) {
-            memcpy(o + r, s, (size_t)n_in);
-            for (int d = 1; d <= 2 * r; d++)
-                fold_row(o + r, s + d, n_in, is_max);
+    if (n - 2 * r <= 0) { /* no window is whole */
+        for (int i = 0; i < h; i++)
+            clipped(src, dst, h, w, r, axis, is_max, i, 0, w);
+        return;
+    }
+    const Py_ssize_t step = axis ? 1 : w;              /* the flat offset of one sample along the axis */
+    const Py_ssize_t run = size - 2 * (Py_ssize_t)r * step; /* outputs from r * step on */
+    memcpy(dst + r * step, src, (size_t)run);
+    for (int d = 1; d <= 2 * r; d++)
+        fold_row(dst + r * step, src + d * step, run, is_max);
+    if (axis) { /* the first and last r columns of every row: the flat run crossed rows there */
+        for (int i = 0; i < h; i++) {
+            clipped(src, dst, h, w, r, axis, is_max, i, 0, r);
+            clipped(src, dst, h, w, r, axis, is_max, i, w - r, w);
         }
-        /* the edge columns: [0, r) and [w - r, w), or all of them when no window is whole */
-        int left = n_in > 0 ? r : w, right = n_in > 0 ? w - r : w;
-        for (int side = 0; side < 2; side++) {
-            for (int x = side ? right : 0; x < (side ? w : left); x++) {
-                int lo = x - r < 0 ? 0 : x - r, hi = x + r > w - 1 ? w - 1 : x + r;
-                uint8_t v = s[lo];
-                for (int j = lo + 1; j <= hi; j++)
-                    v = is_max ? (uint8_t)(v | s[j]) : (uint8_t)(v & s[j]);
-                o[x] = v;
-            }
-        }
+    } else { /* the first and last r rows */
+        for (int i = 0; i < r; i++)
+            clipped(src, dst, h, w, r, axis, is_max, i, 0, w);
+        for (int i = h - r; i < h; i++)
+            clipped(src, dst, h, w, r, axis, is_max, i, 0, w);
     }
 }
 

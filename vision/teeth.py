@@ -649,6 +649,13 @@ def _components_wrapped(p_r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def _seam_rows(rows: np.ndarray, n_rows: int) -> np.ndarray:
+    """``np.mod(rows, n_rows)`` for the rows of :func:`_components_wrapped` (in ``(-n_rows, n_rows)``: a
+    component straddling the seam has rows before row 0), by an addition where one is negative: numpy's
+    integer remainder divides every element, which cost more than the gathers it indexes."""
+    return rows + n_rows * (rows < 0)
+
+
 def _measure_teeth(
     pieces: list[tuple[np.ndarray, np.ndarray, int, float]],
     *,
@@ -794,7 +801,8 @@ def _refine_centre(
     n_pix = int(math.ceil(r_max / 2.0))  # 2 px steps; the edge is interpolated between samples
     coarse = PolarParams(n_angles=240, n_pixels=n_pix, l_ignored_frac=0.0)  # 1.5 deg: plenty for a circle fit
     pol = unwrap(img, (cx, cy), r_max, coarse, outside="mask")
-    vals = np.where(pol.valid, pol.values, 255.0)
+    # samples outside the image read as bright fixture (none are, most of the time: then no copy)
+    vals = pol.values if pol.valid.all() else np.where(pol.valid, pol.values, 255.0)
     dark = vals < thr
     radii = coarse.radii_px(r_max)
     theta = np.radians(coarse.angles_deg())
@@ -950,7 +958,8 @@ def inspect_closeup(
     # pulling Otsu down; see teeth_threshold), cleaned the same way, and its enclosed highlights filled.
     bg_rows = _row_background(pol.values)
     gain = _median(bg_rows) / bg_rows[:, None]  # flattens lighting that varies around the part
-    band_vals = pol.values[:, j_last + 1 :] * gain
+    norm_vals = pol.values * gain
+    band_vals = norm_vals[:, j_last + 1 :]  # the same products as the band's own, computed once
     n_ang = params.polar.n_angles
     # Two cuts of the teeth band (see teeth_threshold): at the valley above the metal, which keeps the soft
     # shadows out, and at Otsu, which also takes teeth whose lit faces are brighter than that valley. Each
@@ -977,7 +986,6 @@ def inspect_closeup(
     j_right_paper = algorithm1_j_right_vectorised(binary[:, :tip_col], j_last)
     lap("threshold")
 
-    norm_vals = pol.values * gain
     # Teeth of the valley cut; a component of the Otsu cut that is mostly not in the valley cut is a tooth
     # with a bright face, and replaces the rim fragments of it that the valley cut found.
     pieces: dict[int, tuple[np.ndarray, np.ndarray, int, float]] = {}  # rows, cols, cut, threshold
@@ -988,7 +996,7 @@ def inspect_closeup(
         sizes_v = [len(r_) for r_, _ in comps_v]
         ids = np.repeat(np.arange(1, len(comps_v) + 1, dtype=np.int32), sizes_v)
         rr = np.concatenate([r_ for r_, _ in comps_v])
-        lab_v[np.mod(rr, n_ang), np.concatenate([c_ for _, c_ in comps_v])] = ids
+        lab_v[_seam_rows(rr, n_ang), np.concatenate([c_ for _, c_ in comps_v])] = ids
     for i, (r_, c_) in enumerate(comps_v, start=1):
         pieces[i] = (r_, c_, 0, thr_valley)
     chosen = binary.copy()
@@ -997,14 +1005,14 @@ def inspect_closeup(
         # The share of each Otsu component under the valley cut, all components in one gather.
         sizes_o = np.array([len(r_) for r_, _ in comps_o])
         under_all = lab_v[
-            np.mod(np.concatenate([r_ for r_, _ in comps_o]), n_ang),
+            _seam_rows(np.concatenate([r_ for r_, _ in comps_o]), n_ang),
             np.concatenate([c_ for _, c_ in comps_o]),
         ]
         starts_o = np.concatenate([[0], np.cumsum(sizes_o)[:-1]])
         share = np.add.reduceat(under_all > 0, starts_o) / sizes_o
         comps_o = [comp for comp, sh in zip(comps_o, share.tolist(), strict=True) if sh < 0.5]
     for extra, (r_, c_) in enumerate(comps_o, start=1):
-        under = lab_v[np.mod(r_, n_ang), c_]
+        under = lab_v[_seam_rows(r_, n_ang), c_]
         for i in np.unique(under[under > 0]).tolist():
             pieces.pop(i, None)
         # Its tip is the outermost dark rim the valley cut saw, where there is one: the Otsu cut also takes
@@ -1014,7 +1022,7 @@ def inspect_closeup(
             keep = c_ <= rim_cols.max() + 1
             r_, c_ = r_[keep], c_[keep]
         pieces[-extra] = (r_, c_, 1, thr_otsu)
-        chosen[np.mod(r_, n_ang), c_ + j_right] = True
+        chosen[_seam_rows(r_, n_ang), c_ + j_right] = True
     binary_v, binary = binary, chosen
     measured = _measure_teeth(
         list(pieces.values()),
