@@ -9,10 +9,12 @@ table purges piles; a growing pile is what made long lots slow). CPU per part: t
 vision, trace, the twin's part physics, and the frames when they are rendered there) and the simulator's own
 (rendering, in its render processes or in the cell's, and part physics, metered by the twin).
 
-The twin renders the frames in processes of its own (``Twin.render_elsewhere``; ``render_process=False``,
-``cell bench lot --render-in-cell``, renders them in the cell's process): a real cell's scenes cost its
-computer nothing, and on two cores the cell and the simulator then run side by side. At the end the twin and
-the closed lot's trace must agree on where every washer is (``twin_equals_db``).
+The frames are rendered in the cell's process, as ``cell run --sim`` renders them (its close-ups in the
+twin's thread); ``render_process=True`` (``cell bench lot --render-process``) renders them in processes of
+their own (``Twin.render_elsewhere``). That takes a third of the cell process's CPU off it, but at time scale 0
+the cell waits for each frame it asks for, and on this 2-core machine the lot took longer that way (README,
+Benchmarks). At the end the twin and the closed lot's trace must agree on where every washer is
+(``twin_equals_db``).
 """
 
 from __future__ import annotations
@@ -41,11 +43,10 @@ def run_lot_bench(
     seed: int | None = None,
     window: int = 500,
     *,
-    render_process: bool = True,
+    render_process: bool = False,
 ) -> dict:
     """``render_process``: the twin renders the cameras' frames in processes of its own
-    (``Twin.render_elsewhere``), as a real cell's scenes are no load on its computer; False renders them in
-    the cell's process, as ``cell run --sim`` does."""
+    (``Twin.render_elsewhere``) instead of the cell's, as ``cell run --sim`` renders them."""
     if parts < 2:
         raise ValueError(f"parts = {parts}: the benchmark needs at least 2")
     configure_logging(os.devnull, level="warning")

@@ -103,10 +103,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--seed", type=num.seed(), help="seed of the simulated cell (default from cells/sim.yaml)"
     )
     lot.add_argument(
-        "--render-in-cell",
+        "--render-process",
         action="store_true",
-        help="render the simulated cameras' frames in the cell's process (default: in render processes of "
-        "their own, as a real cell's scenes are no load on its computer)",
+        help="render the simulated cameras' frames in processes of their own (default: in the cell's "
+        "process, as cell run --sim does)",
     )
     lot.add_argument("--json", action="store_true", help="print one JSON object")
     lot.set_defaults(func=_lot)
@@ -219,7 +219,7 @@ def _lot(args: argparse.Namespace) -> int:
     if args.parts < 2:
         raise InputError("--parts", f"{args.parts}: must be >= 2")
     result = run_lot_bench(
-        parts=args.parts, recipe_name=args.recipe, seed=args.seed, render_process=not args.render_in_cell
+        parts=args.parts, recipe_name=args.recipe, seed=args.seed, render_process=args.render_process
     )
     _print(result, args.json)
     return 0 if result["end_state"] == "Complete" and result["twin_equals_db"] else 1
