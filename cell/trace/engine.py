@@ -98,7 +98,10 @@ def make_engine(
         # a writer takes the write lock up front, so a transaction never fails half-way on a busy file
         # on the driver's connection: a BEGIN needs none of SQLAlchemy's statement handling (a third of a
         # small transaction's cost through exec_driver_sql)
-        conn.connection.dbapi_connection.execute("BEGIN IMMEDIATE" if conn.info.get("immediate") else "BEGIN")
+        dbapi_conn = conn.connection.dbapi_connection
+        if dbapi_conn.in_transaction:  # begun on the driver by the trace's store: the statement joins it
+            return
+        dbapi_conn.execute("BEGIN IMMEDIATE" if conn.info.get("immediate") else "BEGIN")
 
     return engine
 

@@ -61,44 +61,61 @@ def mark_path(db_path: str | Path) -> Path:
     return Path(f"{db_path}.mark")
 
 
-def _mark_reads() -> tuple[sa.Select, sa.Select, sa.Select]:
+def _mark_read() -> sa.Select:
+    """The mark of the DB in one statement (it follows every durable commit of the writer): the last intent, the
+    pallet in place and its occupied slots, one row (NULLs where there is none)."""
     i, p, s = ts.intents, ts.pallets, ts.pallet_slots
     cell = sa.bindparam("cell_id", type_=sa.Text)
-    last = sa.select(i.c.id, i.c.kind, i.c.part_id, i.c.outcome).where(i.c.cell_id == cell)
-    cur = sa.select(p.c.pallet_id, p.c.rows, p.c.cols).where(p.c.cell_id == cell, p.c.t_removed.is_(None))
-    occupied = sa.select(sa.func.count()).where(
-        s.c.cell_id == cell,
-        s.c.pallet_id == sa.bindparam("pallet_id", type_=sa.Integer),
-        s.c.state == "occupied",
+    last = (
+        sa.select(i.c.id, i.c.kind, i.c.part_id, i.c.outcome)
+        .where(i.c.cell_id == cell)
+        .order_by(i.c.id.desc())
+        .limit(1)
+        .subquery("last")
     )
-    return (
-        last.order_by(i.c.id.desc()).limit(1),
-        cur.order_by(p.c.pallet_id.desc()).limit(1),
+    cur = (
+        sa.select(p.c.pallet_id, p.c.rows, p.c.cols)
+        .where(p.c.cell_id == cell, p.c.t_removed.is_(None))
+        .order_by(p.c.pallet_id.desc())
+        .limit(1)
+        .subquery("cur")
+    )
+    occupied = (
+        sa.select(sa.func.count())
+        .where(s.c.cell_id == cell, s.c.pallet_id == cur.c.pallet_id, s.c.state == "occupied")
+        .scalar_subquery()
+    )
+    one = sa.select(sa.literal_column("1").label("one")).subquery("one")
+    return sa.select(
+        last.c.id,
+        last.c.kind,
+        last.c.part_id,
+        last.c.outcome,
+        cur.c.pallet_id,
+        cur.c.rows,
+        cur.c.cols,
         occupied,
-    )
+    ).select_from(one.outerjoin(last, sa.true()).outerjoin(cur, sa.true()))
 
 
-#: The mark's three reads, compiled once per DB (they follow every durable commit of the writer).
-_LAST_INTENT, _PALLET_IN_PLACE, _OCCUPIED = _mark_reads()
+#: The mark's read, compiled once per DB.
+_MARK = _mark_read()
 
 
 def db_mark(db) -> Mark:
-    """The mark of what the open :class:`cell.trace.db.TraceDB` ``db`` holds now (three small reads)."""
-    cell = db.cell_id
-    with db.reading():
-        last = next(iter(db.prepared_rows(_LAST_INTENT, cell_id=cell)), None)
-        cur = next(iter(db.prepared_rows(_PALLET_IN_PLACE, cell_id=cell)), None)
-        pallet = cur[0] if cur else None
-        occupied = db.prepared_rows(_OCCUPIED, cell_id=cell, pallet_id=pallet)[0][0]
+    """The mark of what the open :class:`cell.trace.db.TraceDB` ``db`` holds now (one small read)."""
+    intent_id, kind, part_id, outcome, pallet, rows, cols, occupied = db.prepared_rows(
+        _MARK, cell_id=db.cell_id
+    )[0]
     return Mark(
-        intent_id=last[0] if last else 0,
-        kind=last[1] if last else None,
-        part_id=last[2] if last else None,
-        outcome=last[3] if last else None,
+        intent_id=intent_id or 0,
+        kind=kind,
+        part_id=part_id,
+        outcome=outcome,
         pallet_id=pallet,
         occupied=int(occupied or 0),
-        rows=cur[1] if cur else None,
-        cols=cur[2] if cur else None,
+        rows=rows,
+        cols=cols,
     )
 
 

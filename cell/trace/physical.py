@@ -120,23 +120,25 @@ class PhysicalRecords(PartRecords, EventRecords):
         (the operator must tell), ``lost``."""
         t = self._clock() if t is None else t
         with self.transaction():
-            row = self._open_intent()
-            if row is None:
+            # what the settle needs of the open intent (not its detail: a settle parses no JSON)
+            rows = self.prepared_rows(_OPEN_INTENT_WHERE, cell_id=self.cell_id)
+            if not rows:
                 raise TraceError(f"no open intent to settle as {outcome!r}")
-            it = _intent(row)
+            intent_id, kind, part_id, pallet_id, slot_row, slot_col = rows[0]
+            slot = None if slot_row is None else (slot_row, slot_col)
             if outcome == "picked":
-                self._set_state("gripper", it.part_id)
+                self._set_state("gripper", part_id)
             elif outcome == "placed":
-                self._occupy(it.pallet_id, it.slot, it.part_id, "occupied", t)
+                self._occupy(pallet_id, slot, part_id, "occupied", t)
                 self._set_state("gripper", None)
             elif outcome == "rejected":
                 self._bin_add(1)
                 self._set_state("gripper", None)
             elif outcome == "asked":
-                if it.kind == "place":
-                    self._occupy(it.pallet_id, it.slot, it.part_id, "uncertain", t)
+                if kind == "place":
+                    self._occupy(pallet_id, slot, part_id, "uncertain", t)
                 else:
-                    self._set_state("reject_bin_uncertain", it.part_id)
+                    self._set_state("reject_bin_uncertain", part_id)
                 self._set_state("gripper", None)
             elif outcome == "lost":
                 self._set_state("gripper", None)
@@ -145,7 +147,7 @@ class PhysicalRecords(PartRecords, EventRecords):
                     f"intent outcome {outcome!r} is not one of picked, missed, placed, rejected, "
                     "not_done, asked, lost"
                 )
-            self._update(ts.intents, {"id": it.intent_id}, t_done=t, outcome=outcome)
+            self._update(ts.intents, {"id": intent_id}, t_done=t, outcome=outcome)
 
     def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> str:
         """The operator's answer for an unconfirmed placement or drop of ``part_id``: the part's record and
@@ -296,6 +298,14 @@ _INTEND = _intend_stmt()
 
 _OPEN_INTENT = (
     sa.select(ts.intents)
+    .where(ts.intents.c.cell_id == typed(ts.intents.c.cell_id), ts.intents.c.t_done.is_(None))
+    .order_by(ts.intents.c.id.desc())
+    .limit(1)
+)
+
+#: The open intent as a settle reads it: where the washer goes, not the detail.
+_OPEN_INTENT_WHERE = (
+    sa.select(*(ts.intents.c[c] for c in ("id", "kind", "part_id", "pallet_id", "slot_row", "slot_col")))
     .where(ts.intents.c.cell_id == typed(ts.intents.c.cell_id), ts.intents.c.t_done.is_(None))
     .order_by(ts.intents.c.id.desc())
     .limit(1)

@@ -14,7 +14,8 @@ listeners (logging, a test's injected storage fault) still see every statement (
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import operator
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import sqlalchemy as sa
@@ -23,7 +24,7 @@ import sqlalchemy as sa
 class Prepared:
     """One statement compiled for one dialect: its SQL text and how to order its parameters."""
 
-    __slots__ = ("sql", "_names", "_defaults", "_dbapi_error")
+    __slots__ = ("sql", "_names", "_order", "_defaults", "_dbapi_error")
 
     def __init__(self, stmt: sa.Executable, dialect: sa.Dialect) -> None:
         compiled = stmt.compile(dialect=dialect)
@@ -32,6 +33,8 @@ class Prepared:
         self._names: tuple[str, ...] | None = (
             tuple(compiled.positiontup) if compiled.positiontup is not None else None
         )
+        # the positional values picked from a mapping in C (a statement of a part takes ten of them)
+        self._order = _tuple_getter(self._names) if self._names is not None else None
         # values SQLAlchemy bound itself (a LIMIT's number): the caller gives the rest
         self._defaults = {k: v for k, v in compiled.params.items() if v is not None}
         self._dbapi_error = dialect.loaded_dbapi.Error
@@ -39,15 +42,17 @@ class Prepared:
     def params(self, values: Mapping[str, Any]) -> tuple | dict:
         if self._defaults:
             values = {**self._defaults, **values}
-        if self._names is None:
+        if self._order is None:
             return dict(values)
-        return tuple(values[n] for n in self._names)
+        return self._order(values)
 
-    def run(self, conn: sa.Connection, values: Mapping[str, Any]):
-        """Execute on the DB-API connection of ``conn`` (in its transaction) and return the cursor (rows,
-        ``rowcount``)."""
+    def run(self, conn: sa.Connection, values: Mapping[str, Any], dbapi_conn: Any = None):
+        """Execute on the DB-API connection of ``conn`` (in its transaction; ``dbapi_conn`` when the caller
+        holds it already) and return the cursor (rows, ``rowcount``)."""
         params = self.params(values)
-        cur = conn.connection.dbapi_connection.cursor()
+        if dbapi_conn is None:
+            dbapi_conn = conn.connection.dbapi_connection
+        cur = dbapi_conn.cursor()
         try:
             listeners = conn.engine.dispatch.before_cursor_execute
             if listeners:
@@ -58,6 +63,17 @@ class Prepared:
             cur.close()
             raise sa.exc.DBAPIError.instance(self.sql, params, exc, self._dbapi_error) from exc
         return cur
+
+
+def _tuple_getter(names: tuple[str, ...]) -> Callable[[Mapping[str, Any]], tuple]:
+    """``values -> tuple(values[n] for n in names)``, an ``itemgetter`` where it returns a tuple (two names or
+    more)."""
+    if len(names) > 1:
+        return operator.itemgetter(*names)
+    if names:
+        name = names[0]
+        return lambda values: (values[name],)
+    return lambda values: ()
 
 
 class StatementCache:

@@ -183,6 +183,7 @@ _PLAIN = (
 
 
 PART_FIELDS: tuple[str, ...] = (*_PLAIN, *_PAIR, *_JSON)
+_FIELD_SET = frozenset(PART_FIELDS)
 
 
 _TEXT = frozenset(
@@ -190,7 +191,20 @@ _TEXT = frozenset(
 )
 
 
+#: Types whose values JSON takes as they are (the exact types: a subclass goes the long way below)
+_PLAIN_TYPES = frozenset({str, int, float, bool, type(None)})
+
+
 def _jsonable(value: Any) -> Any:
+    # the plain shapes first, by exact type: a part's teeth are dozens of small values, and the generic checks
+    # below (a dataclass? a Mapping ABC?) cost ten times the conversion
+    kind = type(value)
+    if kind in _PLAIN_TYPES:
+        return value
+    if kind is dict:
+        return {k if type(k) is str else str(k): _jsonable(v) for k, v in value.items()}
+    if kind is list or kind is tuple:
+        return [_jsonable(v) for v in value]
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return dataclasses.asdict(value)
     if isinstance(value, Mapping):
@@ -211,8 +225,8 @@ def _loads(text: str | None) -> Any:
 
 
 def _columns(fields: Mapping[str, Any]) -> dict[str, Any]:
-    unknown = sorted(set(fields) - set(PART_FIELDS))
-    if unknown:
+    if not _FIELD_SET.issuperset(fields):
+        unknown = sorted(set(fields) - _FIELD_SET)
         raise TraceError(f"unknown part field(s) {', '.join(unknown)}; allowed: {', '.join(PART_FIELDS)}")
     cols: dict[str, Any] = {}
     for key, value in fields.items():

@@ -67,8 +67,14 @@ class TraceStore:
         # so a part's record reads its lot once per lot, not once per part (forgotten on a rollback)
         self._lot_defaults: dict[str, tuple[str, str, str | None]] = {}
         self._synchronous = synchronous
+        self._raw = None  # SQLite's driver connection (set once connected): transactions go straight to it
+        self._tx: sa.RootTransaction | None = None
+        self._seq_at_begin = 0
         try:
             self._conn = self._engine.connect()
+            if self.target.path is not None:
+                self._raw = self._conn.connection.dbapi_connection
+                self._raw_error = self._engine.dialect.loaded_dbapi.Error
             self._check_schema()
         except sa.exc.OperationalError as exc:
             self._engine.dispose()
@@ -118,30 +124,57 @@ class TraceStore:
             with self.transaction():
                 ts.spool_metadata.create_all(self._conn)
 
-    @contextlib.contextmanager
-    def _begin(self, *, write: bool) -> Iterator[None]:
-        if self._depth:
-            self._depth += 1
+    def _begin(self, *, write: bool) -> _Scope:
+        return _Scope(self, write)
+
+    def _open_tx(self, write: bool) -> None:
+        """Begin the outermost transaction. On SQLite on the driver's connection (SQLAlchemy's begin and commit
+        cost more than the small transactions of a part themselves); a Core statement run inside it joins it
+        (the engine's ``begin`` listener sees the driver already in a transaction and sends no BEGIN)."""
+        immediate = write and not self.readonly
+        self._seq_at_begin = self.outbox.seq
+        if self._raw is not None:
             try:
-                yield
-            finally:
-                self._depth -= 1
+                self._raw.execute("BEGIN IMMEDIATE" if immediate else "BEGIN")
+            except self._raw_error as exc:
+                raise sa.exc.DBAPIError.instance("BEGIN", None, exc, self._raw_error) from exc
+            self._depth = 1
             return
-        self._conn.info["immediate"] = write and not self.readonly
-        tx = self._conn.begin()
-        seq = self.outbox.seq
+        self._conn.info["immediate"] = immediate
+        self._tx = self._conn.begin()
         self._depth = 1
+
+    def _commit_tx(self) -> None:
         try:
-            yield
-            self.outbox.committing(seq)
+            self.outbox.committing(self._seq_at_begin)
         except BaseException:
-            self._depth = 0
-            self.outbox.seq = seq
-            self._lot_defaults.clear()
-            tx.rollback()
+            self._rollback_tx()
             raise
         self._depth = 0
-        tx.commit()
+        if self._raw is None:
+            tx, self._tx = self._tx, None
+            tx.commit()
+        elif self._conn.in_transaction():  # a Core statement joined the transaction: SQLAlchemy ends it
+            self._conn.commit()
+        else:
+            try:
+                self._raw.commit()
+            except self._raw_error as exc:
+                with contextlib.suppress(self._raw_error):
+                    self._raw.rollback()
+                raise sa.exc.DBAPIError.instance("COMMIT", None, exc, self._raw_error) from exc
+
+    def _rollback_tx(self) -> None:
+        self._depth = 0
+        self.outbox.seq = self._seq_at_begin
+        self._lot_defaults.clear()
+        if self._raw is None:
+            tx, self._tx = self._tx, None
+            tx.rollback()
+        elif self._conn.in_transaction():
+            self._conn.rollback()
+        else:
+            self._raw.rollback()
 
     def set_synchronous(self, level: str) -> None:
         """The durability of this connection's next commits (SQLite's ``PRAGMA synchronous``; ``FULL`` syncs the
@@ -223,7 +256,7 @@ class TraceStore:
             raise TraceError(
                 "a trace statement outside a transaction"
             )  # a program error: every call opens one
-        return self._stmts.get(key, build).run(self._conn, values)
+        return self._stmts.get(key, build).run(self._conn, values, self._raw)
 
     def _execute(self, key: Any, build: Callable[[], sa.Executable] | None, /, **values: Any) -> int:
         """Run a compiled statement; its row count."""
@@ -336,6 +369,34 @@ def _update_stmt(table: sa.Table, key: Sequence[str], cols: Sequence[str]) -> sa
     return (
         table.update().where(*where).values({c: sa.bindparam("v_" + c, type_=table.c[c].type) for c in cols})
     )
+
+
+class _Scope:
+    """One ``with`` block of a store's transaction: the outermost begins and commits (or rolls back), the nested
+    ones join it. A class, not a generator: a part's writes open some thirty of them."""
+
+    __slots__ = ("_store", "_write")
+
+    def __init__(self, store: TraceStore, write: bool) -> None:
+        self._store = store
+        self._write = write
+
+    def __enter__(self) -> None:
+        store = self._store
+        if store._depth:
+            store._depth += 1
+        else:
+            store._open_tx(self._write)
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        store = self._store
+        if store._depth > 1:
+            store._depth -= 1
+        elif exc_type is None:
+            store._commit_tx()
+        else:
+            store._rollback_tx()
+        return False
 
 
 _STATE = sa.select(ts.cell_state.c.value).where(

@@ -91,6 +91,26 @@ def storage_reason(exc: BaseException) -> str | None:
     return str(orig).strip() + (f" ({name})" if name else "")
 
 
+class _Reply:
+    """A reply slot the writer thread fills once for a caller that waits: a lock held until then (every waiting
+    call makes one; a ``queue.Queue`` would cost ten times as much to make)."""
+
+    __slots__ = ("_lock", "_result")
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._lock.acquire()
+        self._result: Any = None
+
+    def put(self, result: Any) -> None:
+        self._result = result
+        self._lock.release()
+
+    def get(self) -> Any:
+        self._lock.acquire()
+        return self._result
+
+
 class _FutureReply:
     """A reply slot the writer thread fills for a caller awaiting on an event loop."""
 
@@ -175,7 +195,7 @@ class TraceCommitter:
         self._drain_timeout_s = drain_timeout_s
         self._behind_alarm: int | None = None
         db_kwargs["cell_id"] = cell_id
-        self._queue: queue.Queue = queue.Queue()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()  # its C put and get: the writer's hot path
         self._error: BaseException | None = None
         self._ready = threading.Event()
         self._db_kwargs = db_kwargs
@@ -350,7 +370,7 @@ class TraceCommitter:
     def _committed(self) -> None:
         """Wait until the writer thread has committed what is queued; a failure stays for the caller's next
         call (as every write's does)."""
-        reply: queue.Queue = queue.Queue(maxsize=1)
+        reply = _Reply()
         self._queue.put((_FLUSH, (), {}, reply))
         reply.get()
 
@@ -369,7 +389,7 @@ class TraceCommitter:
         if name in self.DEFERRED:
             self._queue.put((name, args, kwargs, None))
             return None
-        reply: queue.Queue = queue.Queue(maxsize=1)
+        reply = _Reply()
         self._queue.put((name, args, kwargs, reply))
         return self._result(reply.get())
 
@@ -412,7 +432,7 @@ class TraceCommitter:
         self._raise_pending()
         if self._group is not None:
             raise RuntimeError("trace.flush waits for its commit: call it outside a transaction() block")
-        reply: queue.Queue = queue.Queue(maxsize=1)
+        reply = _Reply()
         self._queue.put((_FLUSH, (), {}, reply))
         self._result(reply.get())
 
