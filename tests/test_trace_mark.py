@@ -223,6 +223,32 @@ def test_only_occupied_slots_of_the_mark_s_pallet_count(db):
     )
 
 
+def test_the_mark_counts_the_slots_anew_after_a_slot_write_a_rollback_or_another_connection_s_commit(db):
+    """The occupied count is kept between marks while nothing can have changed it; each way it can change is
+    seen (the count then read again matches a fresh connection's)."""
+
+    def fresh() -> int:
+        with TraceDB(db.path, readonly=True, cell_id="sim") as other:
+            return db_mark(other).occupied
+
+    assert db_mark(db).occupied == 2
+    pid = _part(db, 3, db_mark(db).pallet_id)  # a slot written on this connection
+    assert db_mark(db).occupied == fresh() == 3
+    with pytest.raises(RuntimeError), db.transaction():  # a slot written, its mark read, then rolled back
+        db.intend("K", "K-00004", "pick")
+        db.new_part("K", part_id="K-00004", status="picked")
+        db.settle_intent("picked")
+        db.intend("K", "K-00004", "place", pallet_id=db_mark(db).pallet_id, slot=(0, 3))
+        db.settle_intent("placed")
+        assert db_mark(db).occupied == 4
+        raise RuntimeError("rolled back")
+    assert db_mark(db).occupied == fresh() == 3
+    with TraceDB(db.path, cell_id="sim") as other:  # another connection takes a washer off the pallet
+        other.confirm_physical_state(occupied=[(0, 0)], bin_count=0, source="test")
+    assert db_mark(db).occupied == fresh() == 1
+    assert pid == "K-00003"
+
+
 def test_the_slots_of_an_exchanged_pallet_are_not_the_new_one_s(db):
     new = db.load_pallet(5, 8)
     assert behind(db, dataclasses.replace(db_mark(db), pallet_id=new, occupied=1)) == (

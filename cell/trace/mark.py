@@ -31,6 +31,8 @@ from cell.errors import InputError
 from cell.trace import schema as ts
 
 SLOT_BYTES = 512
+#: a mark's JSON (one encoder for every write: ``json.dumps`` with options makes one per call)
+_ENCODER = json.JSONEncoder(separators=(",", ":"))
 _HEAD = struct.Struct("<II")
 #: Alarm code of a trace found behind its mark (or failing SQLite's integrity check) at start.
 LOST_ALARM = "TRACE_LOST"
@@ -61,59 +63,62 @@ def mark_path(db_path: str | Path) -> Path:
     return Path(f"{db_path}.mark")
 
 
-def _mark_read() -> sa.Select:
-    """The mark of the DB in one statement (it follows every durable commit of the writer): the last intent, the
-    pallet in place and its occupied slots, one row (NULLs where there is none)."""
+def _mark_reads() -> tuple[sa.Select, sa.Select]:
+    """The mark's two reads (they follow every durable commit of the writer): the last intent and the pallet in
+    place in one row (NULLs where there is none), each found by its key (the highest id: SQLite materializes
+    nothing); and the occupied slots of a pallet (a scan of its slots)."""
     i, p, s = ts.intents, ts.pallets, ts.pallet_slots
     cell = sa.bindparam("cell_id", type_=sa.Text)
-    last = (
-        sa.select(i.c.id, i.c.kind, i.c.part_id, i.c.outcome)
-        .where(i.c.cell_id == cell)
-        .order_by(i.c.id.desc())
-        .limit(1)
-        .subquery("last")
-    )
-    cur = (
-        sa.select(p.c.pallet_id, p.c.rows, p.c.cols)
+    last_id = sa.select(sa.func.max(i.c.id)).where(i.c.cell_id == cell).scalar_subquery().correlate(None)
+    in_place = (
+        sa.select(sa.func.max(p.c.pallet_id))
         .where(p.c.cell_id == cell, p.c.t_removed.is_(None))
-        .order_by(p.c.pallet_id.desc())
-        .limit(1)
-        .subquery("cur")
-    )
-    occupied = (
-        sa.select(sa.func.count())
-        .where(s.c.cell_id == cell, s.c.pallet_id == cur.c.pallet_id, s.c.state == "occupied")
         .scalar_subquery()
+        .correlate(None)
     )
     one = sa.select(sa.literal_column("1").label("one")).subquery("one")
-    return sa.select(
-        last.c.id,
-        last.c.kind,
-        last.c.part_id,
-        last.c.outcome,
-        cur.c.pallet_id,
-        cur.c.rows,
-        cur.c.cols,
-        occupied,
-    ).select_from(one.outerjoin(last, sa.true()).outerjoin(cur, sa.true()))
+    found = one.outerjoin(i, sa.and_(i.c.cell_id == cell, i.c.id == last_id)).outerjoin(
+        p, sa.and_(p.c.cell_id == cell, p.c.pallet_id == in_place)
+    )
+    head = sa.select(
+        i.c.id, i.c.kind, i.c.part_id, i.c.outcome, p.c.pallet_id, p.c.rows, p.c.cols
+    ).select_from(found)
+    occupied = sa.select(sa.func.count()).where(
+        s.c.cell_id == cell,
+        s.c.pallet_id == sa.bindparam("pallet_id", type_=sa.Integer),
+        s.c.state == "occupied",
+    )
+    return head, occupied
 
 
-#: The mark's read, compiled once per DB.
-_MARK = _mark_read()
+#: The mark's reads, compiled once per DB.
+_LAST_AND_PALLET, _OCCUPIED = _mark_reads()
 
 
 def db_mark(db) -> Mark:
-    """The mark of what the open :class:`cell.trace.db.TraceDB` ``db`` holds now (one small read)."""
-    intent_id, kind, part_id, outcome, pallet, rows, cols, occupied = db.prepared_rows(
-        _MARK, cell_id=db.cell_id
-    )[0]
+    """The mark of what the open :class:`cell.trace.db.TraceDB` ``db`` holds now. The occupied slots are
+    counted again only when their count may have changed since the last count on this connection
+    (:meth:`~cell.trace.store.TraceStore.occupied_key`: another pallet in place, a slot written or a transaction
+    rolled back here, another connection's commit); a part's commits mostly do not touch a slot."""
+    cell = db.cell_id
+    with db.reading():
+        intent_id, kind, part_id, outcome, pallet, rows, cols = db.prepared_rows(
+            _LAST_AND_PALLET, cell_id=cell
+        )[0]
+        key = db.occupied_key(pallet)
+        cached = db.occupied_cache
+        if key is not None and cached is not None and cached[0] == key:
+            occupied = cached[1]
+        else:
+            occupied = int(db.prepared_rows(_OCCUPIED, cell_id=cell, pallet_id=pallet)[0][0] or 0)
+            db.occupied_cache = (key, occupied)
     return Mark(
         intent_id=intent_id or 0,
         kind=kind,
         part_id=part_id,
         outcome=outcome,
         pallet_id=pallet,
-        occupied=int(occupied or 0),
+        occupied=occupied,
         rows=rows,
         cols=cols,
     )
@@ -138,7 +143,7 @@ class MarkFile:
     def write(self, mark: Mark) -> None:
         self.seq += 1
         fields = vars(mark) | {"seq": self.seq, "t": time.time()}  # flat values: no deep copy (asdict) needed
-        body = json.dumps(fields, separators=(",", ":")).encode()
+        body = _ENCODER.encode(fields).encode()
         if len(body) > SLOT_BYTES - _HEAD.size:
             body = json.dumps(  # a very long part id: the id and the counts are what the check needs
                 fields | {"part_id": None}, separators=(",", ":")

@@ -217,7 +217,11 @@ def _jsonable(value: Any) -> Any:
 
 
 def _dumps(value: Any) -> str:
-    return json.dumps(_jsonable(value), separators=(",", ":"), allow_nan=False)
+    return _ENCODER.encode(_jsonable(value))
+
+
+#: ``json.dumps`` with options makes an encoder per call; the trace's JSON columns share this one
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
 
 
 def _loads(text: str | None) -> Any:

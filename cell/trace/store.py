@@ -68,6 +68,10 @@ class TraceStore:
         self._lot_defaults: dict[str, tuple[str, str, str | None]] = {}
         self._synchronous = synchronous
         self._raw = None  # SQLite's driver connection (set once connected): transactions go straight to it
+        # writes to pallet_slots and rollbacks on this connection, counted: the mark's count of occupied slots
+        # (:func:`cell.trace.mark.db_mark`) is kept with this number and stands while it does
+        self.slot_writes = 0
+        self.occupied_cache: tuple[Any, int] | None = None
         self._tx: sa.RootTransaction | None = None
         self._seq_at_begin = 0
         try:
@@ -160,12 +164,14 @@ class TraceStore:
             try:
                 self._raw.commit()
             except self._raw_error as exc:
+                self.slot_writes += 1
                 with contextlib.suppress(self._raw_error):
                     self._raw.rollback()
                 raise sa.exc.DBAPIError.instance("COMMIT", None, exc, self._raw_error) from exc
 
     def _rollback_tx(self) -> None:
         self._depth = 0
+        self.slot_writes += 1  # what was read in the transaction may be undone
         self.outbox.seq = self._seq_at_begin
         self._lot_defaults.clear()
         if self._raw is None:
@@ -187,6 +193,14 @@ class TraceStore:
             raise ValueError(f"synchronous = {level!r}: must be FULL or NORMAL")
         self._conn.connection.dbapi_connection.execute(f"PRAGMA synchronous={level}")
         self._synchronous = level
+
+    def occupied_key(self, pallet_id: int | None) -> tuple | None:
+        """What a count of ``pallet_id``'s occupied slots read now stands on: the pallet, this connection's
+        slot writes and rollbacks, and SQLite's ``data_version`` (it changes with another connection's commit).
+        None on a server (it has no such number: counted each time)."""
+        if self._raw is None:
+            return None
+        return (pallet_id, self.slot_writes, self._raw.execute("PRAGMA data_version").fetchone()[0])
 
     def transaction(self) -> contextlib.AbstractContextManager[None]:
         """Group writes into one commit; nested blocks join the outer one."""
@@ -279,6 +293,8 @@ class TraceStore:
     def _insert(self, table: sa.Table, **row: Any) -> None:
         row["cell_id"] = self.cell_id
         cols = tuple(row)
+        if table is ts.pallet_slots:
+            self.slot_writes += 1
         self._execute(("insert", table.name, cols), lambda: _insert_stmt(table, cols), **row)
         self.outbox.record("insert", table, row=row)
 
@@ -288,6 +304,8 @@ class TraceStore:
         row["cell_id"] = self.cell_id
         cols = tuple(row)
         key = ("insert_new", table.name, cols)
+        if table is ts.pallet_slots:
+            self.slot_writes += 1
         if not self._execute(key, lambda: _insert_stmt(table, cols, self.dialect), **row):
             return False
         self.outbox.record("insert", table, row=row)
@@ -312,6 +330,8 @@ class TraceStore:
         params = {"k_cell_id": self.cell_id}
         params.update({"k_" + k: v for k, v in key.items()})
         params.update({"v_" + c: v for c, v in values.items()})
+        if table is ts.pallet_slots:
+            self.slot_writes += 1
         n = self._execute(
             ("update", table.name, names, cols), lambda: _update_stmt(table, names, cols), **params
         )
@@ -320,6 +340,8 @@ class TraceStore:
         return n
 
     def _delete(self, table: sa.Table, key: Mapping[str, Any]) -> None:
+        if table is ts.pallet_slots:
+            self.slot_writes += 1
         if self._conn.execute(table.delete().where(self._where(table, key))).rowcount:
             self.outbox.record("delete", table, key={"cell_id": self.cell_id, **key})
 
