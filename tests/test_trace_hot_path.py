@@ -25,12 +25,13 @@ def test_a_parts_writes_read_nothing_but_the_open_intent_and_the_mark(tmp_path, 
     written = [" ".join(s.upper().split()) for s in statements[start:]]
     selects = [s for s in written if s.startswith("SELECT")]
     # the mark after each durable commit reads the last intent and the pallet in one statement, and counts the
-    # pallet's occupied slots after a place (no other commit of a part writes a slot); settle reads the open intent
+    # pallet's occupied slots after a place (no other commit of a part writes a slot); nothing else is read (a
+    # settle's UPDATE returns the intent it closed)
     marks = [s for s in selects if " FROM INTENTS " in s and " FROM PALLETS " in s]
     counts = [s for s in selects if s.startswith("SELECT COUNT(*) AS COUNT_1 FROM PALLET_SLOTS ")]
     assert marks and len(counts) == 3, selects
     others = sorted({s.split(" FROM ", 1)[1].split()[0] for s in selects if s not in marks + counts})
-    assert others == ["INTENTS"], selects
+    assert others == [], selects
     assert not [s for s in selects if "MAX(" in s and s not in marks], "ids from the INSERT"
     assert sum(s.startswith("INSERT INTO PART_STEPS") for s in written) == 9
     with TraceDB(tmp_path / "t.db", readonly=True) as db:

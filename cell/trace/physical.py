@@ -120,11 +120,14 @@ class PhysicalRecords(PartRecords, EventRecords):
         (the operator must tell), ``lost``."""
         t = self._clock() if t is None else t
         with self.transaction():
-            # what the settle needs of the open intent (not its detail: a settle parses no JSON)
-            rows = self.prepared_rows(_OPEN_INTENT_WHERE, cell_id=self.cell_id)
-            if not rows:
+            # one statement closes the open intent and says where its washer goes (no SELECT before; a wrong
+            # outcome below rolls it back)
+            cur = self._cursor(_SETTLE, None, {"cell_id": self.cell_id, "t_done": t, "outcome": outcome})
+            got = cur.fetchone()
+            cur.close()
+            if got is None:
                 raise TraceError(f"no open intent to settle as {outcome!r}")
-            intent_id, kind, part_id, pallet_id, slot_row, slot_col = rows[0]
+            intent_id, kind, part_id, pallet_id, slot_row, slot_col = got
             slot = None if slot_row is None else (slot_row, slot_col)
             if outcome == "picked":
                 self._set_state("gripper", part_id)
@@ -147,7 +150,9 @@ class PhysicalRecords(PartRecords, EventRecords):
                     f"intent outcome {outcome!r} is not one of picked, missed, placed, rejected, "
                     "not_done, asked, lost"
                 )
-            self._update(ts.intents, {"id": intent_id}, t_done=t, outcome=outcome)
+            # the spool's change after the washer's, as the books were written before
+            key = {"cell_id": self.cell_id, "id": intent_id}
+            self.outbox.record("update", ts.intents, key=key, values={"t_done": t, "outcome": outcome})
 
     def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> str:
         """The operator's answer for an unconfirmed placement or drop of ``part_id``: the part's record and
@@ -303,10 +308,22 @@ _OPEN_INTENT = (
     .limit(1)
 )
 
-#: The open intent as a settle reads it: where the washer goes, not the detail.
-_OPEN_INTENT_WHERE = (
-    sa.select(*(ts.intents.c[c] for c in ("id", "kind", "part_id", "pallet_id", "slot_row", "slot_col")))
-    .where(ts.intents.c.cell_id == typed(ts.intents.c.cell_id), ts.intents.c.t_done.is_(None))
-    .order_by(ts.intents.c.id.desc())
-    .limit(1)
-)
+
+def _settle_stmt() -> sa.Update:
+    """The open intent (the cell's newest) closed with its outcome; returns where its washer goes."""
+    i = ts.intents
+    open_ = i.alias("open_intent")
+    newest_open = (
+        sa.select(sa.func.max(open_.c.id))
+        .where(open_.c.cell_id == typed(i.c.cell_id), open_.c.t_done.is_(None))
+        .scalar_subquery()
+    )
+    return (
+        i.update()
+        .where(i.c.cell_id == typed(i.c.cell_id), i.c.id == newest_open)
+        .values(t_done=typed(i.c.t_done), outcome=typed(i.c.outcome))
+        .returning(*(i.c[c] for c in ("id", "kind", "part_id", "pallet_id", "slot_row", "slot_col")))
+    )
+
+
+_SETTLE = _settle_stmt()
