@@ -83,7 +83,7 @@ class EventRecords(TraceStore):
         """Record one visit of PackML ``state`` (number; a ``State`` enum gives its name too)."""
         name = state_name or getattr(state, "label", None) or getattr(state, "name", None) or str(int(state))
         with self.transaction():
-            self._insert_id(
+            self._insert_next(
                 ts.state_changes,
                 lot_id=lot_id,
                 state=int(state),
@@ -128,7 +128,7 @@ class EventRecords(TraceStore):
         """Record a kept image; a reject close-up also becomes its part's ``inspection_image_ref``."""
         t = self._clock() if t is None else t
         with self.transaction():
-            self._insert_id(
+            self._insert_next(
                 ts.images,
                 lot_id=lot_id,
                 part_id=part_id,
@@ -181,7 +181,7 @@ class EventRecords(TraceStore):
         confirmed) with its source (console, cli, hmi, plc, sim-operator)."""
         t = self._clock() if t is None else t
         with self.transaction():
-            self._insert_id(
+            self._insert_next(
                 ts.operator_actions,
                 action=action,
                 detail=None if detail is None else _dumps(detail),

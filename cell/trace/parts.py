@@ -126,7 +126,7 @@ class PartRecords(TraceStore):
             raise TraceError(f"step {step!r} of {part_id}: t_end {t_end} < t_start {t_start}")
         with self.transaction():
             try:
-                self._insert_id(
+                self._insert_next(
                     ts.part_steps,
                     part_id=part_id,
                     step=step,

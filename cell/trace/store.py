@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Self
 
@@ -67,6 +67,7 @@ class TraceStore:
         # so a part's record reads its lot once per lot, not once per part (forgotten on a rollback)
         self._lot_defaults: dict[str, tuple[str, str, str | None]] = {}
         self._synchronous = synchronous
+        self._scopes = {True: _Scope(self, True), False: _Scope(self, False)}  # kept: a part opens thirty
         self._raw = None  # SQLite's driver connection (set once connected): transactions go straight to it
         # writes to pallet_slots and rollbacks on this connection, counted: the mark's count of occupied slots
         # (:func:`cell.trace.mark.db_mark`) is kept with this number and stands while it does
@@ -129,7 +130,7 @@ class TraceStore:
                 ts.spool_metadata.create_all(self._conn)
 
     def _begin(self, *, write: bool) -> _Scope:
-        return _Scope(self, write)
+        return self._scopes[write]
 
     def _open_tx(self, write: bool) -> None:
         """Begin the outermost transaction. On SQLite on the driver's connection (SQLAlchemy's begin and commit
@@ -202,11 +203,11 @@ class TraceStore:
             return None
         return (pallet_id, self.slot_writes, self._raw.execute("PRAGMA data_version").fetchone()[0])
 
-    def transaction(self) -> contextlib.AbstractContextManager[None]:
+    def transaction(self) -> contextlib.AbstractContextManager[sa.Connection]:
         """Group writes into one commit; nested blocks join the outer one."""
         return self._begin(write=True)
 
-    def _read(self) -> contextlib.AbstractContextManager[None]:
+    def _read(self) -> contextlib.AbstractContextManager[sa.Connection]:
         return self._begin(write=False)
 
     def close(self) -> None:
@@ -228,18 +229,14 @@ class TraceStore:
     def dialect(self) -> str:
         return self._engine.dialect.name
 
-    @contextlib.contextmanager
-    def reading(self) -> Iterator[sa.Connection]:
+    def reading(self) -> contextlib.AbstractContextManager[sa.Connection]:
         """One read transaction over the whole DB (every cell's rows), for reports and exports."""
-        with self._read():
-            yield self._conn
+        return self._read()
 
-    @contextlib.contextmanager
-    def writing(self) -> Iterator[sa.Connection]:
+    def writing(self) -> contextlib.AbstractContextManager[sa.Connection]:
         """One write transaction on the connection, for tables another module keeps in this DB (the recipe
         releases of :mod:`cell.recipe_release`); not spooled."""
-        with self.transaction():
-            yield self._conn
+        return self.transaction()
 
     def _where(self, table: sa.Table, key: Mapping[str, Any]) -> sa.ColumnElement[bool]:
         return sa.and_(table.c.cell_id == self.cell_id, *(table.c[k] == v for k, v in key.items()))
@@ -325,6 +322,17 @@ class TraceStore:
         self.outbox.record("insert", table, row=row)
         return new_id
 
+    def _insert_next(self, table: sa.Table, id_col: str = "id", **row: Any) -> None:
+        """:meth:`_insert_id` where the caller needs no id: RETURNING only where a spool's outbox records the
+        row with it (SQLite returns rows through a table of its own)."""
+        if self.outbox.on:
+            self._insert_id(table, id_col, **row)
+            return
+        row["cell_id"] = self.cell_id
+        cols = tuple(row)
+        key = ("insert_next", table.name, id_col, cols)
+        self._execute(key, lambda: _insert_id_stmt(table, id_col, cols, returning=False), **row)
+
     def _update(self, table: sa.Table, key: Mapping[str, Any], **values: Any) -> int:
         names, cols = tuple(key), tuple(values)
         params = {"k_cell_id": self.cell_id}
@@ -379,10 +387,13 @@ def _next_of_cell(table: sa.Table, id_col: str) -> sa.ScalarSelect:
     )
 
 
-def _insert_id_stmt(table: sa.Table, id_col: str, cols: Sequence[str]) -> sa.Insert:
+def _insert_id_stmt(
+    table: sa.Table, id_col: str, cols: Sequence[str], *, returning: bool = True
+) -> sa.Insert:
     values = {c: typed(table.c[c]) for c in cols}
     values[id_col] = _next_of_cell(table, id_col)
-    return table.insert().values(values).returning(table.c[id_col])
+    stmt = table.insert().values(values)
+    return stmt.returning(table.c[id_col]) if returning else stmt
 
 
 def _update_stmt(table: sa.Table, key: Sequence[str], cols: Sequence[str]) -> sa.Update:
@@ -394,8 +405,9 @@ def _update_stmt(table: sa.Table, key: Sequence[str], cols: Sequence[str]) -> sa
 
 
 class _Scope:
-    """One ``with`` block of a store's transaction: the outermost begins and commits (or rolls back), the nested
-    ones join it. A class, not a generator: a part's writes open some thirty of them."""
+    """A ``with`` block of a store's transaction (its connection is what it gives): the outermost begins and
+    commits (or rolls back), the nested ones join it. A class, not a generator, and one of each kind per store,
+    kept (the state is the store's depth): a part's writes open some thirty of them."""
 
     __slots__ = ("_store", "_write")
 
@@ -403,12 +415,13 @@ class _Scope:
         self._store = store
         self._write = write
 
-    def __enter__(self) -> None:
+    def __enter__(self) -> sa.Connection:
         store = self._store
         if store._depth:
             store._depth += 1
         else:
             store._open_tx(self._write)
+        return store._conn
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         store = self._store
