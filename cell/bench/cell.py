@@ -221,10 +221,11 @@ def _per_call(d: Path, parts: int) -> dict:
             self.tx.__enter__()
 
         def __exit__(self, *exc):
-            m = timed("mark", db_mark, db) if self.durable else None  # in the transaction, as the writer
+            # read and framed in the transaction, written after the commit, as the writer does
+            m = timed("mark", lambda: mark.frame(db_mark(db))) if self.durable else None
             timed("commit_full" if self.durable else "commit_normal", self.tx.__exit__, *exc)
             if m is not None:
-                timed("mark", mark.write, m)
+                timed("mark", mark.put, m)
 
     detail = {"status": "picked", "recipe_name": "r", "pick_px": [1.0, 2.0], "pick_robot": [1.0] * 6}
     for n in range(1, parts + 1):

@@ -63,10 +63,11 @@ def mark_path(db_path: str | Path) -> Path:
     return Path(f"{db_path}.mark")
 
 
-def _mark_reads() -> tuple[sa.Select, sa.Select]:
-    """The mark's two reads (they follow every durable commit of the writer): the last intent and the pallet in
-    place in one row (NULLs where there is none), each found by its key (the highest id: SQLite materializes
-    nothing); and the occupied slots of a pallet (a scan of its slots)."""
+def _mark_reads() -> tuple[sa.Select, sa.Select, sa.Select]:
+    """The mark's reads (they follow every durable commit of the writer): the last intent and the pallet in place
+    in one row (NULLs where there is none), each found by its key (the highest id: SQLite materializes nothing);
+    the same with SQLite's ``data_version`` (it changes with another connection's commit); and the occupied
+    slots of a pallet (a scan of its slots)."""
     i, p, s = ts.intents, ts.pallets, ts.pallet_slots
     cell = sa.bindparam("cell_id", type_=sa.Text)
     last_id = sa.select(sa.func.max(i.c.id)).where(i.c.cell_id == cell).scalar_subquery().correlate(None)
@@ -80,19 +81,19 @@ def _mark_reads() -> tuple[sa.Select, sa.Select]:
     found = one.outerjoin(i, sa.and_(i.c.cell_id == cell, i.c.id == last_id)).outerjoin(
         p, sa.and_(p.c.cell_id == cell, p.c.pallet_id == in_place)
     )
-    head = sa.select(
-        i.c.id, i.c.kind, i.c.part_id, i.c.outcome, p.c.pallet_id, p.c.rows, p.c.cols
-    ).select_from(found)
+    head = sa.select(i.c.id, i.c.kind, i.c.part_id, i.c.outcome, p.c.pallet_id, p.c.rows, p.c.cols)
+    head = head.select_from(found)
+    version = sa.select(sa.literal_column("data_version")).select_from(sa.text("pragma_data_version()"))
     occupied = sa.select(sa.func.count()).where(
         s.c.cell_id == cell,
         s.c.pallet_id == sa.bindparam("pallet_id", type_=sa.Integer),
         s.c.state == "occupied",
     )
-    return head, occupied
+    return head, head.add_columns(version.scalar_subquery()), occupied
 
 
 #: The mark's reads, compiled once per DB.
-_LAST_AND_PALLET, _OCCUPIED = _mark_reads()
+_LAST_AND_PALLET, _LAST_AND_PALLET_VERSION, _OCCUPIED = _mark_reads()
 
 
 def db_mark(db) -> Mark:
@@ -102,10 +103,12 @@ def db_mark(db) -> Mark:
     rolled back here, another connection's commit); a part's commits mostly do not touch a slot."""
     cell = db.cell_id
     with db.reading():
-        intent_id, kind, part_id, outcome, pallet, rows, cols = db.prepared_rows(
-            _LAST_AND_PALLET, cell_id=cell
-        )[0]
-        key = db.occupied_key(pallet)
+        if db.dialect == "sqlite":
+            row = db.prepared_rows(_LAST_AND_PALLET_VERSION, cell_id=cell)[0]
+        else:  # a server has no data_version: its count is read each time
+            row = (*db.prepared_rows(_LAST_AND_PALLET, cell_id=cell)[0], None)
+        intent_id, kind, part_id, outcome, pallet, rows, cols, version = row
+        key = db.occupied_key(pallet, version)
         cached = db.occupied_cache
         if key is not None and cached is not None and cached[0] == key:
             occupied = cached[1]
@@ -141,15 +144,23 @@ class MarkFile:
         self.seq = current.seq if current is not None else 0
 
     def write(self, mark: Mark) -> None:
-        self.seq += 1
-        fields = vars(mark) | {"seq": self.seq, "t": time.time()}  # flat values: no deep copy (asdict) needed
+        self.put(self.frame(mark))
+
+    def frame(self, mark: Mark) -> bytes:
+        """The slot ``mark`` is written as next (the writer frames it before its commit, while what it needs is
+        at hand; the first work after a synced commit costs several times as much CPU)."""
+        fields = vars(mark) | {"seq": self.seq + 1, "t": time.time()}  # flat values: no deep copy (asdict)
         body = _ENCODER.encode(fields).encode()
         if len(body) > SLOT_BYTES - _HEAD.size:
             body = json.dumps(  # a very long part id: the id and the counts are what the check needs
                 fields | {"part_id": None}, separators=(",", ":")
             ).encode()
-        data = _HEAD.pack(len(body), zlib.crc32(body)) + body
-        os.pwrite(self._fd, data.ljust(SLOT_BYTES, b"\0"), (self.seq % 2) * SLOT_BYTES)
+        return (_HEAD.pack(len(body), zlib.crc32(body)) + body).ljust(SLOT_BYTES, b"\0")
+
+    def put(self, slot: bytes) -> None:
+        """Write a slot :meth:`frame` made (the next one: framed after the last ``put``)."""
+        self.seq += 1
+        os.pwrite(self._fd, slot, (self.seq % 2) * SLOT_BYTES)
         if self.sync:
             os.fdatasync(self._fd)
             self.syncs += 1

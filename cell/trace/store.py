@@ -195,13 +195,13 @@ class TraceStore:
         self._conn.connection.dbapi_connection.execute(f"PRAGMA synchronous={level}")
         self._synchronous = level
 
-    def occupied_key(self, pallet_id: int | None) -> tuple | None:
+    def occupied_key(self, pallet_id: int | None, data_version: int | None) -> tuple | None:
         """What a count of ``pallet_id``'s occupied slots read now stands on: the pallet, this connection's
-        slot writes and rollbacks, and SQLite's ``data_version`` (it changes with another connection's commit).
-        None on a server (it has no such number: counted each time)."""
-        if self._raw is None:
+        slot writes and rollbacks, and SQLite's ``data_version`` read with it (it changes with another
+        connection's commit). None without one (a server: counted each time)."""
+        if data_version is None:
             return None
-        return (pallet_id, self.slot_writes, self._raw.execute("PRAGMA data_version").fetchone()[0])
+        return (pallet_id, self.slot_writes, data_version)
 
     def transaction(self) -> contextlib.AbstractContextManager[sa.Connection]:
         """Group writes into one commit; nested blocks join the outer one."""

@@ -291,10 +291,12 @@ class TraceCommitter:
                     if reply is not None:
                         replies.append((reply, result))
                 if durable and self.mark is not None:
-                    mark = db_mark(db)  # read in the transaction it describes: no transaction of its own
+                    # read in the transaction it describes (no transaction of its own), framed before the
+                    # commit, written after it
+                    mark = self.mark.frame(db_mark(db))
             committed = True
             if mark is not None:
-                self.mark.write(mark)
+                self.mark.put(mark)
             self.fault = None
             return db, replies
         except BaseException as exc:  # noqa: BLE001 - sorted below: a storage fault, or one bad write
