@@ -73,3 +73,27 @@ def test_the_database_refuses_what_the_selects_used_to(trace_db):
         assert [i.intent_id for i in db.intents()] == [1, 2, 3]
         assert len(db.part_steps()) == 2
         assert db.physical_state().slots == {(0, 0): ("K-1", "occupied")}
+
+
+def test_json_columns_keep_their_text_for_every_kind_of_value():
+    """The fast way to JSON (its own types straight to the encoder) writes what the long way wrote."""
+    import dataclasses
+
+    import numpy as np
+
+    from cell.trace.records import _dumps
+
+    @dataclasses.dataclass
+    class Spot:
+        x_mm: float
+        label: str
+
+    assert _dumps([{"angle_deg": 24.0, "ok": True}]) == '[{"angle_deg":24.0,"ok":true}]'
+    assert _dumps({"at": Spot(1.5, "a"), "n": np.int64(3), "v": [np.float32(0.5)]}) == (
+        '{"at":{"x_mm":1.5,"label":"a"},"n":3,"v":[0.5]}'
+    )
+    assert _dumps({(1, 2): "t", 3: (None, "ü")}) == '{"(1, 2)":"t","3":[null,"\\u00fc"]}'
+    with pytest.raises(TypeError, match="set is not JSON serializable"):
+        _dumps({"s": {1}})
+    with pytest.raises(ValueError, match="Out of range float"):
+        _dumps([float("nan")])

@@ -216,12 +216,26 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _not_json(value: Any) -> Any:
+    """A value of no JSON type (a dataclass, another Mapping, a numpy scalar) as :func:`_jsonable` makes it."""
+    out = _jsonable(value)
+    if out is value:
+        raise TypeError(f"Object of type {type(value).__name__} is not JSON serializable")
+    return out
+
+
 def _dumps(value: Any) -> str:
-    return _ENCODER.encode(_jsonable(value))
+    # JSON's own types straight to its C encoder (a part's teeth: walking them first cost as much as the
+    # encoding); the rest through _jsonable on the way. A key JSON refuses (a tuple) takes the whole long way.
+    try:
+        return _ENCODER_DIRECT.encode(value)
+    except TypeError:
+        return _ENCODER.encode(_jsonable(value))
 
 
-#: ``json.dumps`` with options makes an encoder per call; the trace's JSON columns share this one
+#: ``json.dumps`` with options makes an encoder per call; the trace's JSON columns share these
 _ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+_ENCODER_DIRECT = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_not_json)
 
 
 def _loads(text: str | None) -> Any:
