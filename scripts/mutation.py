@@ -160,8 +160,9 @@ MODULES: dict[str, Module] = {
     "trace_mark": Module(
         "cell/trace/mark.py",
         ("tests/test_trace_mark.py", "tests/test_trace_durable.py", "-m", "not slow", "-k", "mark or behind"),
-        # which slot is read, when a trace is behind its mark, and the start check; db_mark (its three
-        # queries) and MarkFile.write are run by every test of the file, left to a longer run
+        # which slot is read, when a trace is behind its mark, and the start check; db_mark (its reads and
+        # the kept count of occupied slots) and MarkFile.write are run by every test of the file, left to a
+        # longer run
         functions=("read_mark", "behind", "check"),
     ),
     "interlocks": Module(

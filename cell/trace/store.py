@@ -186,13 +186,13 @@ class TraceStore:
     def set_synchronous(self, level: str) -> None:
         """The durability of this connection's next commits (SQLite's ``PRAGMA synchronous``; ``FULL`` syncs the
         WAL at each commit). A server keeps its own; inside a transaction SQLite ignores it, so it is refused."""
-        if self.dialect != "sqlite" or level == self._synchronous or self.readonly:
+        if level == self._synchronous or self._raw is None or self.readonly:  # no driver connection: a server
             return
         if self._depth:
             raise TraceError("synchronous can change only between transactions")
         if level not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous = {level!r}: must be FULL or NORMAL")
-        self._conn.connection.dbapi_connection.execute(f"PRAGMA synchronous={level}")
+        self._raw.execute(f"PRAGMA synchronous={level}")  # SQLite only (above): its driver connection
         self._synchronous = level
 
     def occupied_key(self, pallet_id: int | None, data_version: int | None) -> tuple | None:
