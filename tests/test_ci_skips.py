@@ -83,6 +83,11 @@ def run_tiny(
             "-rA",
             "-p",
             "no:cacheprovider",
+            # the tiny file needs neither: their start-up (0.7 s CPU) is most of each run
+            "-p",
+            "no:hypothesispytest",
+            "-p",
+            "no:anyio",
             f"--junitxml={junit}",
             "test_tiny.py",
         ],

@@ -6,6 +6,7 @@ pictures exist, are small and come from the docs script."""
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import re
 import struct
@@ -46,6 +47,12 @@ def _code_lines(text: str) -> list[str]:
     return lines
 
 
+@functools.cache
+def _parser() -> argparse.ArgumentParser:
+    """The CLI's parser, built once: these tests read it (and print help from it) hundreds of times."""
+    return build_parser()
+
+
 def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
@@ -56,7 +63,7 @@ def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentP
 def _command_path(tokens: list[str]) -> tuple[str, ...]:
     """The nested sub-commands of ``cell`` named in ``tokens``, skipping the options (and their values) given
     between them, e.g. ``device robot --host H state`` -> ``("device", "robot", "state")``."""
-    parser, path = build_parser(), []
+    parser, path = _parser(), []
     it = iter(tokens)
     for tok in it:
         if tok.startswith("-"):
@@ -83,7 +90,7 @@ def _all_leaf_commands() -> set[tuple[str, ...]]:
         for name, sub in subs.items():
             walk(sub, (*path, name))
 
-    walk(build_parser(), ())
+    walk(_parser(), ())
     return out
 
 
@@ -112,7 +119,7 @@ def _shown_commands() -> list[list[str]]:
 
 def _help_exit_code(args: list[str], capsys) -> int:
     with pytest.raises(SystemExit) as exc:
-        build_parser().parse_args([*args, "--help"])
+        _parser().parse_args([*args, "--help"])
     out = capsys.readouterr().out
     assert out.startswith("usage: cell"), f"cell {' '.join(args)} --help printed no usage"
     return exc.value.code

@@ -36,14 +36,29 @@ IP = IdentifyParams.from_mm(16.4, 2.9, 0.2)
 FP_RENDER = FeatureParams.for_camera(((1024 - 1) / 2, (768 - 1) / 2))
 
 
-@pytest.fixture(scope="module")
-def trained() -> OrientationModel:
+#: What the comparison of the seven chooses on these scenes (checked by the slow comparison test).
+CHOSEN = "SVC"
+
+
+def _train(names) -> OrientationModel:
     images, truths, _ = synthetic_scenes(24, seed=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return OrientationModel.train(
-            images, truths, identify_params=IP, feature_params=FP_RENDER, min_confidence=0.8, seed=0
+            images, truths, identify_params=IP, feature_params=FP_RENDER, min_confidence=0.8, seed=0, names=names
         )
+
+
+@pytest.fixture(scope="module")
+def trained() -> OrientationModel:
+    """The model the comparison deploys, trained alone: the same data, seed and refit, in a sixth of the time."""
+    return _train((CHOSEN,))
+
+
+@pytest.fixture(scope="module")
+def compared() -> OrientationModel:
+    """All seven compared (AdaBoost's and the forest's nested folds: most of 15 s)."""
+    return _train(CLASSIFIERS)
 
 
 def _picked_counts(model, images, truths, ip):
@@ -76,8 +91,9 @@ def _picked_counts(model, images, truths, ip):
     }
 
 
-def test_comparison_table_has_the_seven_classifiers(trained):
-    table = trained.comparison
+@pytest.mark.slow  # seven classifiers over four folds, two of them nested: about 15 s
+def test_comparison_table_has_the_seven_classifiers(compared, trained):
+    table = compared.comparison
     assert [r.name for r in table.rows] == list(CLASSIFIERS)
     assert (
         list(CLASSIFIERS[: len(PAPER_CLASSIFIERS)]) == list(PAPER_CLASSIFIERS) and len(PAPER_CLASSIFIERS) == 7
@@ -89,10 +105,15 @@ def test_comparison_table_has_the_seven_classifiers(trained):
     chosen = table.row(table.chosen)
     assert chosen.worst_fp_picked == min(r.worst_fp_picked for r in table.rows)
     assert chosen.gate_failures() == [], text
-    assert trained.feature_params.tip_hole_ratio == pytest.approx(1.4, abs=0.2)
+    assert compared.feature_params.tip_hole_ratio == pytest.approx(1.4, abs=0.2)
     assert chosen.min_confidence == pytest.approx(0.8)
     print(text)
-    assert trained.classifier == table.chosen
+    assert compared.classifier == table.chosen == CHOSEN
+    # the quick tests' model (CHOSEN trained alone) is the one this comparison deploys
+    images, _truths, _ = synthetic_scenes(2, seed=5)
+    for image in images:
+        ident = identify(image, IP)
+        assert compared.predict(image, ident) == trained.predict(image, ident)
     # Every washer is scored once, by a fold that did not train on its image; unknowns are counted.
     assert table.test_images == table.train_images == 24 and table.cv_folds == 4
     for r in table.rows:
