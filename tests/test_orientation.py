@@ -45,7 +45,13 @@ def _train(names) -> OrientationModel:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return OrientationModel.train(
-            images, truths, identify_params=IP, feature_params=FP_RENDER, min_confidence=0.8, seed=0, names=names
+            images,
+            truths,
+            identify_params=IP,
+            feature_params=FP_RENDER,
+            min_confidence=0.8,
+            seed=0,
+            names=names,
         )
 
 
