@@ -86,6 +86,60 @@ class _Alarms:
             self.open.setdefault(code, message)
 
 
+def test_a_plc_start_reads_the_offer_outside_the_runners_loop(tmp_path):
+    """What may be ordered can take a fraction of a second to recompute (every recipe compiled after a release
+    changed): a PLC's Start reads it in a worker thread while the runner's loop goes on."""
+    import asyncio
+    import threading
+
+    from cell.orders import OrderBook
+    from cell.ports.hub import Hub
+    from cell.recipe_offer import Offer
+    from cell.service import OrderDesk
+
+    TraceDB(tmp_path / "cell.db", cell_id="c").close()
+    book = OrderBook(tmp_path / "cell.db", "c")
+    read_in: list[threading.Thread] = []
+
+    def slow_offer() -> Offer:
+        read_in.append(threading.current_thread())
+        time.sleep(0.3)
+        return Offer(("ka-real",))
+
+    controller = SimpleNamespace(
+        trace=SimpleNamespace(part_counts=lambda exclude_lot: {}),
+        settings=SimpleNamespace(lot_id="L"),
+        on_progress=None,
+    )
+
+    async def main():
+        hub = Hub(controller)
+        hub.plc_orders = plc_orders.PlcOrders(
+            OrderDesk(book, slow_offer, lambda lot: False), PRODUCTS, _Alarms()
+        )
+        ticks = 0
+
+        async def loop_work() -> None:
+            nonlocal ticks
+            while True:
+                ticks += 1
+                await asyncio.sleep(0.01)
+
+        work = asyncio.create_task(loop_work())
+        hub.stage_order({"recipe": 1.0, "lot_id": 9.0, "quantity": 2.0}, "opcua:plc")
+        outcome = await hub.start_order("opcua:plc")
+        work.cancel()
+        return outcome, ticks, threading.current_thread()
+
+    try:
+        outcome, ticks, loop_thread = asyncio.run(main())
+    finally:
+        book.close()
+    assert outcome.text == "order 1 queued: lot 9, ka-real x 2"
+    assert read_in and loop_thread not in read_in
+    assert ticks >= 5, f"the loop ran {ticks} times in the 0.3 s the offer took"
+
+
 def test_a_start_takes_what_its_source_staged_and_a_refusal_is_the_warning_until_an_order_is_taken(tmp_path):
     from cell.orders import OrderBook
     from cell.recipe_offer import Offer
@@ -112,7 +166,7 @@ def test_a_start_takes_what_its_source_staged_and_a_refusal_is_the_warning_until
         assert plc.product_id("ka-real") == 1 and plc.product_id("ka-15") == 0
 
         class Broken:
-            def submit(self, raw, source):
+            def submit(self, raw, source, offer=None):
                 raise sqlalchemy.exc.OperationalError("INSERT", {}, OSError("disk I/O error"))
 
         plc.desk = Broken()
@@ -258,10 +312,10 @@ def _start(port: int) -> dict[int, int]:
     assert r.returncode == 0, r.stderr
     t_end = time.monotonic() + 20
     while time.monotonic() < t_end:
-        regs = _registers(_mbpoll(port, "-r", "1", "-c", "24", "127.0.0.1").stdout)  # the status
-        regs |= _registers(_mbpoll(port, "-r", "101", "-c", str(mm.SIZE - 100), "127.0.0.1").stdout)
+        regs = _registers(_mbpoll(port, "-r", "101", "-c", str(mm.SIZE - 100), "127.0.0.1").stdout)
         if regs[_ref("CmdChangeRequest")] == 0:
-            return regs
+            # the status read after the handshake was seen: one read before it may predate the command
+            return regs | _registers(_mbpoll(port, "-r", "1", "-c", "24", "127.0.0.1").stdout)
         time.sleep(0.05)
     raise AssertionError("the cell did not take the Start")
 

@@ -10,7 +10,8 @@ Command handshake (PackTags ``CntrlCmd`` / ``CmdChangeRequest``): write the Pack
 ``CntrlCmd`` and 1 to ``CmdChangeRequest`` (both in one write-multiple, or one after the other). The cell takes
 the request, queues the command on the runner (the same state table and interlocks as every source), writes
 ``CmdResult``, increments ``CmdAck`` and sets ``CmdChangeRequest`` back to 0: wait for that, then read
-``CmdResult``. ``UnitMode`` / ``UnitModeChangeRequest`` work alike.
+``CmdResult``. The status registers are written as the command left them before that handshake, so a read
+after it sees the command's effect (its state, an order's refusal warning). ``UnitMode`` / ``UnitModeChangeRequest`` work alike.
 
 Production orders (a served cell, ``cell.packtags.plc_orders``): write ``OrderProductID``, ``OrderLotNumber`` and
 ``OrderQuantity``, then command Start as above. A Start with order registers that are not all 0 queues that

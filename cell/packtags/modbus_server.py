@@ -194,7 +194,7 @@ class PackTagsModbus:
             return None
         # 0 is "not given": the refusal names the register
         self.hub.stage_order({k: float(v) for k, v in numbers.items() if v}, source)
-        outcome = self.hub.start_order(source)
+        outcome = await self.hub.start_order(source)
         if outcome.order is not None:
             await self._set("OrderResult", 1)
             await self._set("OrderID", outcome.order.order_id)
@@ -266,6 +266,9 @@ class PackTagsModbus:
         log.info(
             "packtags_modbus.command", request=request, value=raw, source=source, result=result, reason=reason
         )
+        # the status as the command left it (a state, an order's warning) before the handshake: a PLC that
+        # reads the status once it sees the request taken must not read the one from before
+        await self._update(self.hub.snapshot())
         self._ack = (self._ack + 1) & 0xFFFF
         await self._set("CmdResult", result)
         await self._set("CmdAck", self._ack)

@@ -624,7 +624,7 @@ class PackTagsOpcUa:
     async def _queue(self, what: Command | UnitMode, source: str) -> tuple[str, ua.StatusCode | None]:
         """Perform ``what`` for ``source``: (CommandResult text, None or the Bad StatusCode of a refusal). A Start
         after SetProduct / SetParameter queues the staged order instead (cell.packtags.plc_orders)."""
-        outcome = self.hub.start_order(source) if what is Command.START else None
+        outcome = await self.hub.start_order(source) if what is Command.START else None
         if outcome is not None:
             for key in ("Product", "Parameter"):  # taken, whatever came of them
                 self._last.pop(f"Command.{key}", None)

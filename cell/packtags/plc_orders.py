@@ -22,12 +22,16 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import structlog
 from sqlalchemy.exc import SQLAlchemyError
 
 from cell.orders import MAX_QUANTITY, OrderOutcome, OrderRefused
 from cell.ports.snapshot import PARAMETER_IDS
+
+if TYPE_CHECKING:
+    from cell.recipe_offer import Offer
 
 log = structlog.get_logger("cell.plc_orders")
 
@@ -143,12 +147,18 @@ class PlcOrders:
     def has_staged(self, source: str) -> bool:
         return bool(self.staged.get(source))
 
-    def start(self, source: str) -> OrderOutcome:
-        """``source``'s Start: its staged fields (taken, whatever comes of them) become an order of the desk."""
+    def current_offer(self) -> Offer:
+        """What may be ordered now (the desk's offer; it may read the recipe files and the trace: safe to ask
+        from any thread)."""
+        return self.desk.current_offer()
+
+    def start(self, source: str, offer: Offer | None = None) -> OrderOutcome:
+        """``source``'s Start: its staged fields (taken, whatever comes of them) become an order of the desk.
+        ``offer``: what may be ordered, as read outside the runner's loop (else the desk reads it)."""
         values = self.staged.pop(source, {})
         try:
             try:
-                order = self.desk.submit(order_request(values, self.products), source)
+                order = self.desk.submit(order_request(values, self.products), source, offer)
             except (SQLAlchemyError, OSError) as exc:  # the book's transaction rolled back: nothing queued
                 raise OrderRefused("order", f"the order book could not record it: {exc}") from exc
         except OrderRefused as exc:

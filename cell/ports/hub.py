@@ -27,6 +27,7 @@ from cell.ports.snapshot import PackTags, active_alarms, snapshot
 
 if TYPE_CHECKING:
     from cell.orders import OrderOutcome
+    from cell.recipe_offer import Offer
 
 log = structlog.get_logger("cell.packtags")
 
@@ -50,7 +51,9 @@ class PlcOrderDesk(Protocol):
 
     def has_staged(self, source: str) -> bool: ...
 
-    def start(self, source: str) -> OrderOutcome: ...
+    def current_offer(self) -> Offer: ...
+
+    def start(self, source: str, offer: Offer | None = None) -> OrderOutcome: ...
 
     def product_id(self, recipe: str) -> int: ...
 
@@ -136,12 +139,19 @@ class Hub:
             log.info("packtags.parameter", source=source, **values)
         self.changed()
 
-    def start_order(self, source: str) -> OrderOutcome | None:
+    async def start_order(self, source: str) -> OrderOutcome | None:
         """``source``'s Start when it has staged an order: the order queued or refused (None: nothing staged,
         the Start is the plain PackML command)."""
         if self.plc_orders is None or not self.plc_orders.has_staged(source):
             return None
-        outcome = self.plc_orders.start(source)
+        # What may be ordered is recomputed after a recipe file or a release changed (every recipe compiled:
+        # a fraction of a second): read in a worker thread, so the runner's loop goes on meanwhile. If that
+        # read fails, the desk reads it again and refuses the order naming the failure.
+        try:
+            offer = await asyncio.to_thread(self.plc_orders.current_offer)
+        except Exception:  # noqa: BLE001 - the desk's own read reports it (OrderRefused "order")
+            offer = None
+        outcome = self.plc_orders.start(source, offer)
         self.changed()
         return outcome
 
