@@ -42,6 +42,7 @@ feeder:
     - {when: {pickable_correct: ">=1"}, then: pick}
     - {when: {total: 0, empty_dispenses: ">=1"}, then: dispense, reps: 6}   # hopper running low: dispense longer
     - {when: {total: 0}, then: dispense}
+    - {when: {total: "<=3", flips_since_dispense: ">=4"}, then: dispense}  # a few that flips do not free: bring more
     - {when: {total: ">40"}, then: purge, reps: 5}                          # too many to separate (piles count with their size)
     - {when: {piled: ">=12"}, then: purge, reps: 3}                         # a big pile: move it back, the rear ones out
     - {when: {clusters: ">=1"}, then: flip}                                 # touching groups, small piles: toss them apart

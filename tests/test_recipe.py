@@ -110,17 +110,17 @@ BAD = [
     (
         "bad-strategy-action",
         _replace("then: feed-backward", "then: shake"),
-        ["feeder.strategy.6.then = 'shake'", "must be 'pick'"],
+        ["feeder.strategy.7.then = 'shake'", "must be 'pick'"],
     ),
     (
         "bad-strategy-condition",
         _replace('{total: ">40"}', '{total: "about 40"}'),
-        ["feeder.strategy.3.when.total = 'about 40'", "<op><count>"],
+        ["feeder.strategy.4.when.total = 'about 40'", "<op><count>"],
     ),
     (
         "strategy-without-default-row",
         _replace("    - {when: {}, then: flip}\n", ""),
-        ["feeder.strategy.9.when", "last row must be the default"],
+        ["feeder.strategy.10.when", "last row must be the default"],
     ),
     (
         "pallet-pitch-below-od",

@@ -31,18 +31,25 @@ DEFAULT_CASES = [
     (FeederCounts(pickable_correct=1, correct=1, total=9, clusters=2, piled=8), Action.PICK, 0),
     (FeederCounts(total=0, empty_dispenses=1), Action.DISPENSE, 1),
     (FeederCounts(total=0), Action.DISPENSE, 2),
-    (FeederCounts(correct=5, incorrect=30, unknown=6, total=41), Action.PURGE, 3),
+    # two washers that four flips have not separated: bring more rather than flip on to the budget
+    (
+        FeederCounts(total=2, clusters=1, piled=2, flips_since_pick=4, flips_since_dispense=4),
+        Action.DISPENSE,
+        3,
+    ),
+    (FeederCounts(correct=1, incorrect=2, total=3, flips_since_dispense=5), Action.DISPENSE, 3),
+    (FeederCounts(correct=5, incorrect=30, unknown=6, total=41), Action.PURGE, 4),
     # a pile the washer list cannot count: total holds its estimated washers, so the purge row sees it
-    (FeederCounts(correct=1, incorrect=2, total=43, clusters=1, piled=40), Action.PURGE, 3),
-    (FeederCounts(incorrect=1, total=13, clusters=1, piled=12), Action.PURGE, 4),
-    (FeederCounts(correct=2, incorrect=3, total=9, clusters=2, piled=5), Action.FLIP, 5),
-    (FeederCounts(total=2, clusters=1, piled=2), Action.FLIP, 5),  # nothing but one touching pair
-    (FeederCounts(correct=2, incorrect=19, total=21), Action.FEED_BACKWARD, 6),
-    (FeederCounts(correct=2, incorrect=18, total=20), Action.FEED_FORWARD, 7),
-    (FeederCounts(correct=1, total=1), Action.FEED_FORWARD, 7),
-    (FeederCounts(incorrect=4, unknown=1, total=5, flips_since_pick=3), Action.FLIP, 8),
-    (FeederCounts(unknown=2, total=2), Action.FLIP, 9),
-    (FeederCounts(total=3), Action.FLIP, 10),  # blobs none of which was classified
+    (FeederCounts(correct=1, incorrect=2, total=43, clusters=1, piled=40), Action.PURGE, 4),
+    (FeederCounts(incorrect=1, total=13, clusters=1, piled=12), Action.PURGE, 5),
+    (FeederCounts(correct=2, incorrect=3, total=9, clusters=2, piled=5), Action.FLIP, 6),
+    (FeederCounts(total=2, clusters=1, piled=2), Action.FLIP, 6),  # nothing but one touching pair
+    (FeederCounts(correct=2, incorrect=19, total=21), Action.FEED_BACKWARD, 7),
+    (FeederCounts(correct=2, incorrect=18, total=20), Action.FEED_FORWARD, 8),
+    (FeederCounts(correct=1, total=1), Action.FEED_FORWARD, 8),
+    (FeederCounts(incorrect=4, unknown=1, total=5, flips_since_pick=3), Action.FLIP, 9),
+    (FeederCounts(unknown=2, total=2), Action.FLIP, 10),
+    (FeederCounts(total=3), Action.FLIP, 11),  # blobs none of which was classified
 ]
 
 

@@ -661,7 +661,7 @@ def test_budget_holds_name_the_count_and_start_both_budgets_afresh():
     for _ in range(2):
         c.seen(ONLY_WRONG_SIDE, ())
         c.fed(c.next_action().decision)
-    assert c.seen(ONLY_WRONG_SIDE, ()) == Hold("FLIP_BUDGET", "2 feeder motions without a pickable washer")
+    assert c.seen(ONLY_WRONG_SIDE, ()) == Hold("FLIP_BUDGET", "2 flips without a pickable washer")
     c.seen(PICKABLE, (TARGET,))
     c.next_action()
     assert c.picked(False) is None  # the failed pick before the hold is not counted again
@@ -869,3 +869,27 @@ def test_the_surface_after_a_pick_is_the_image_less_the_picked_washer():
     assert after == FeederCounts(incorrect=2, total=2)
     assert c.background_decision(after) == c.strategy.decide(c.feeder_counts(after))
     assert c.counts_after_pick(FeederCounts(incorrect=1, total=1)) == FeederCounts(incorrect=1, total=1)
+
+
+def test_a_few_washers_that_flips_do_not_free_get_a_dispense_then_the_flip_budget_holds():
+    """Two washers that stay touching: four flips, then the table tops the surface up (row 3) instead of
+    flipping on to the budget; a dispense that brought nothing (an empty hopper) leaves the budget to end it."""
+    pair = FeederCounts(total=2, clusters=1, piled=2)
+    c = core(flips=10)
+    actions = []
+    for _ in range(13):
+        out = c.seen(pair, ())
+        if out is not None:
+            actions.append(out)
+            break
+        decision = c.next_action().decision
+        actions.append(decision.action)
+        c.fed(decision)
+    flip, dispense = Action.FLIP, Action.DISPENSE
+    assert actions[:10] == [flip] * 4 + [dispense] + [flip] * 4 + [dispense]
+    assert actions[10:] == [flip, flip, Hold("FLIP_BUDGET", "10 flips without a pickable washer")]
+    # a pick starts the count afresh: the next stuck pair is flipped four times again before a dispense
+    c.seen(PICKABLE, (TARGET,))
+    c.next_action()
+    c.picked(True)
+    assert c.flips_since_dispense == 0 and c.flips_since_pick == 0

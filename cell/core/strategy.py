@@ -14,8 +14,8 @@ Inputs (:class:`FeederCounts`): ``pickable_correct`` (right side up, free of nei
 confident), ``total`` (every washer the image shows: the washer-sized blobs plus the estimated washers in
 clusters, so a pile counts with its size), ``clusters`` (blobs holding several washers: touching groups
 and piles, see ``vision.identify.Cluster``), ``piled`` (estimated washers in those clusters; they are
-never pickable), and the context counters ``flips_since_pick`` and ``empty_dispenses`` kept by the
-controller.
+never pickable), and the context counters ``flips_since_pick``, ``flips_since_dispense`` (flips since the
+last dispense or pick) and ``empty_dispenses`` kept by the controller.
 
 A condition is an integer (equality) or a string ``"<op><n>"`` with op one of ``== != >= <= > <``.
 """
@@ -65,6 +65,7 @@ class FeederCounts:
     clusters: int = 0
     piled: int = 0
     flips_since_pick: int = 0
+    flips_since_dispense: int = 0
     empty_dispenses: int = 0
 
     def __post_init__(self) -> None:
@@ -226,6 +227,7 @@ DEFAULT_TABLE: tuple[dict[str, Any], ...] = (
     {"when": {"pickable_correct": ">=1"}, "then": "pick"},
     {"when": {"total": 0, "empty_dispenses": ">=1"}, "then": "dispense", "reps": 6},
     {"when": {"total": 0}, "then": "dispense"},
+    {"when": {"total": "<=3", "flips_since_dispense": ">=4"}, "then": "dispense"},
     {"when": {"total": ">40"}, "then": "purge", "reps": 5},
     {"when": {"piled": ">=12"}, "then": "purge", "reps": 3},
     {"when": {"clusters": ">=1"}, "then": "flip"},

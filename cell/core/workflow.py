@@ -306,6 +306,7 @@ class Workflow:
         self.last_decision: Decision | None = None  # the table's last answer (for the log)
         self.target: Any = None
         self.flips_since_pick = 0
+        self.flips_since_dispense = 0
         self.moves_since_pick = 0
         self.failed_picks = 0
         self.empty_dispenses = 0
@@ -334,7 +335,10 @@ class Workflow:
     def feeder_counts(self, image_counts: FeederCounts) -> FeederCounts:
         """The image's counts plus the core's context counters (what the decision table reads)."""
         return dataclasses.replace(
-            image_counts, flips_since_pick=self.flips_since_pick, empty_dispenses=self.empty_dispenses
+            image_counts,
+            flips_since_pick=self.flips_since_pick,
+            flips_since_dispense=self.flips_since_dispense,
+            empty_dispenses=self.empty_dispenses,
         )
 
     # --- the step choice -----------------------------------------------------------------------------------
@@ -421,8 +425,8 @@ class Workflow:
         decision = self.strategy.decide(self.feeder_counts(image_counts))
         self.last_decision = decision
         if decision.action is not Action.PICK and self.flips_since_pick >= s.max_flips_without_pick:
-            msg = f"{self.flips_since_pick} feeder motions without a pickable washer"
-            self.flips_since_pick = 0
+            msg = f"{self.flips_since_pick} flips without a pickable washer"
+            self.flips_since_pick = self.flips_since_dispense = 0
             self.failed_picks = 0
             return Hold("FLIP_BUDGET", msg)
         self.decision = decision
@@ -467,6 +471,9 @@ class Workflow:
         self.moves_since_pick += 1
         if decision.action in (Action.FLIP, Action.FLIP_FORWARD, Action.FLIP_BACKWARD):
             self.flips_since_pick += 1
+            self.flips_since_dispense += 1
+        elif decision.action is Action.DISPENSE:
+            self.flips_since_dispense = 0
         self.last_feeder_action = decision.action
         if self.decision is decision:
             self.decision = None
@@ -493,12 +500,12 @@ class Workflow:
             self.step = "identify"
             if self.failed_picks >= self.settings.max_failed_picks:
                 msg = f"{self.failed_picks} picks in a row found no part in the gripper (io part_present off)"
-                self.flips_since_pick = 0
+                self.flips_since_pick = self.flips_since_dispense = 0
                 self.failed_picks = 0
                 return Hold("PICK_BUDGET", msg)
             return None
         record = (self.failed_picks + 1, self.flips_since_pick, self.moves_since_pick)
-        self.failed_picks = self.flips_since_pick = self.moves_since_pick = 0
+        self.failed_picks = self.flips_since_pick = self.flips_since_dispense = self.moves_since_pick = 0
         self._confirm_pick(part)
         self.step = "inspect"
         return record
