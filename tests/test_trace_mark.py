@@ -44,6 +44,20 @@ def test_the_mark_of_a_trace_is_its_last_intent_and_its_pallet(db):
     assert behind(db, m) is None
 
 
+def test_the_mark_is_read_alike_on_both_engines(trace_db):
+    with TraceDB(trace_db, cell_id="sim") as t:
+        assert db_mark(t) == Mark()
+        t.start_lot("K", recipe_name="r", recipe_digest="d" * 64)
+        pallet = t.load_pallet(5, 8)
+        _part(t, 1, pallet)
+        _part(t, 2, pallet)
+        m = db_mark(t)
+        assert (m.intent_id, m.kind, m.part_id, m.outcome) == (4, "place", "K-00002", "placed")
+        assert (m.pallet_id, m.occupied, m.rows, m.cols) == (pallet, 2, 5, 8)
+        t.intend("K", "K-00003", "pick")
+        assert (db_mark(t).intent_id, db_mark(t).outcome, db_mark(t).occupied) == (5, None, 2)
+
+
 def test_an_empty_trace_has_an_empty_mark(tmp_path):
     with TraceDB(tmp_path / "new.db", cell_id="sim") as t:
         assert db_mark(t) == Mark()
