@@ -5,8 +5,9 @@
 * Grouped report: ``group_report(url, "cell")``, what ``cell report --group-by cell`` prints; the median of three.
   Target: under 5 s for 1 million parts.
 * The command against its query: ``cell report --group-by cell`` as a process (start-up, imports, connect, query,
-  print) against the SQL it sends, captured once and sent again through the bare driver; the median of three
-  each, side by side. Target: the command within 1.5x of its query.
+  print) against the SQL it sends, captured once from the report's own reader and sent again by a bare psycopg
+  process (start-up, the driver's import, connect, query); the median of three each, side by side. Target: the
+  command within 1.5x of its query.
 * Write rate: ``cells`` TraceWriters at once, each writing ``write_parts`` parts as the runner does (pick intent,
   part record, steps, place intent, settlement), through its spool and forwarder; the time until the server has
   them all. A cell makes a part every few seconds, so ``cells`` cells need about ``cells / 6.5`` parts/s.
@@ -17,6 +18,7 @@ directory and removed afterwards.
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import subprocess
@@ -30,8 +32,10 @@ import sqlalchemy as sa
 
 from cell.logs import configure_logging
 from cell.report.production import group_report
+from cell.report.reader import TraceReader
 from cell.trace import TraceWriter
 from cell.trace.engine import make_engine, parse_target, upgrade
+from cell.trace_target import APPLICATION_NAME, CONNECT_TIMEOUT_S
 
 LOT_PARTS = 1000
 CYCLE_S = 6.5
@@ -98,35 +102,46 @@ def _fill(url: str, parts: int, cells: int) -> float:
     return time.perf_counter() - t0
 
 
-def _report_sql(url: str) -> list[tuple[str, object]]:
-    """The statements (and their parameters) ``group_report(url, "cell")`` sends to the server."""
-    sent: list[tuple[str, object]] = []
-
-    def record(_conn, _cursor, statement, parameters, _context, _many) -> None:
-        sent.append((statement, parameters))
-
-    sa.event.listen(sa.engine.Engine, "before_cursor_execute", record)
-    try:
-        group_report(url, "cell")
-    finally:
-        sa.event.remove(sa.engine.Engine, "before_cursor_execute", record)
+def _report_sql(url: str) -> list[tuple[str, tuple]]:
+    """The statements (and their parameters) ``group_report(url, "cell")`` sends to the server, recorded by the
+    report's own reader: the schema version read, the lots, the aggregates."""
+    sent: list[tuple[str, tuple]] = []
+    with TraceReader(url, record=sent) as reader:
+        group_report(reader, "cell")
     return sent
 
 
-def _command_vs_query(url: str, runs: int = 3) -> dict:
-    """``cell report --group-by cell`` as a process against its own SQL through the bare driver (psycopg)."""
-    import psycopg
+#: The bare query as a process of its own: the interpreter's start, the driver's import and the connection (as
+#: the report's reader makes it) are counted on both sides, so the ratio is what the command adds to its SQL.
+_BARE_QUERY = """
+import json, sys
+import psycopg
+job = json.load(sys.stdin)
+with psycopg.connect(job["url"], **job["connect"]) as conn, conn.cursor() as cur:
+    for statement, parameters in job["statements"]:
+        if parameters:
+            cur.execute(statement, parameters)
+        else:
+            cur.execute(statement)
+        if cur.description is not None:
+            cur.fetchall()
+"""
 
+
+def _command_vs_query(url: str, runs: int = 3) -> dict:
+    """``cell report --group-by cell`` as a process against its own SQL sent by a bare psycopg process."""
     sent = _report_sql(url)
-    dsn = url.replace("postgresql+psycopg://", "postgresql://", 1)
+    job = json.dumps(
+        {
+            "url": parse_target(url).libpq_url,
+            "connect": {"connect_timeout": CONNECT_TIMEOUT_S, "application_name": APPLICATION_NAME},
+            "statements": sent,
+        }
+    )
     query_s, command_s = [], []
     for _ in range(runs):
         t0 = time.perf_counter()
-        with psycopg.connect(dsn) as conn, conn.cursor() as cur:
-            for statement, parameters in sent:
-                cur.execute(statement, parameters or None)
-                if cur.description is not None:
-                    cur.fetchall()
+        subprocess.run([sys.executable, "-c", _BARE_QUERY], input=job, text=True, check=True)
         query_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         subprocess.run(

@@ -86,11 +86,14 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)  # --help and usage errors end here, before logging is even loaded
-    from cell.logs import configure_logging
-
     # stdout carries results (one JSON object with --json); the one-line error is the message on stderr, so
-    # only errors are logged there unless a command logs to a file (cell run: out/logs/<cell>-<lot>.jsonl)
-    configure_logging(level="error")
+    # only errors are logged there unless a command logs to a file (cell run: out/logs/<cell>-<lot>.jsonl).
+    # A command whose fast path loads nothing that logs (cell report) sets own_logging and configures it itself
+    # before it loads such code: structlog (and rich behind it) take longer to load than a report's query.
+    if not getattr(args, "own_logging", False):
+        from cell.logs import configure_logging
+
+        configure_logging(level="error")
     try:
         code = args.func(args)
     except (

@@ -25,6 +25,7 @@ from cell.report.production import (
     load_detail,
     summarize,
 )
+from cell.report.reader import TraceReader
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -73,7 +74,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--csv", type=Path, metavar="DIR", help="also export parts, steps and alarms as CSV into DIR"
     )
-    p.set_defaults(func=_report)
+    p.set_defaults(func=_report, own_logging=True)  # see _logging
+
+
+def _logging() -> None:
+    """Errors logged as JSON on stderr, as :func:`cell.cli.main` sets up for other commands: called before the
+    report loads code that logs (the trace wing and the config, the charts, the CSV model); the grouped report itself
+    reads through the bare driver and logs nothing."""
+    from cell.logs import configure_logging
+
+    configure_logging(level="error")
 
 
 def parse_time(text: str | None, option: str) -> float | None:
@@ -95,10 +105,11 @@ def parse_time(text: str | None, option: str) -> float | None:
 def _cell(args: argparse.Namespace) -> str | None:
     """The cell reported on (None: every cell): ``--cell`` (``all``: every one), else the ``--config``'s name; a
     report grouped by cell without either compares every cell."""
-    from cell.trace.where import cell_name
-
     if args.cell == "all" or (args.cell is None and args.config is None and args.group_by == "cell"):
         return None
+    _logging()
+    from cell.trace.where import cell_name  # the config's name; loads the trace wing and the config model
+
     return cell_name(args.config, args.cell)[0]
 
 
@@ -124,31 +135,34 @@ def _report(args: argparse.Namespace) -> int:
     if args.csv is not None and args.csv.exists() and not args.csv.is_dir():
         raise InputError("--csv", f"{args.csv}: exists and is not a directory")
     t0 = time.perf_counter()
-    groups = group_report(
-        args.db, args.group_by, sel, ideal_cycle_s=args.ideal_cycle_s, shifts_h=_shifts(args.shifts)
-    )
-    query_s = time.perf_counter() - t0
-    if not groups and sel.cell is not None:
-        others = [c for c in cells_of(args.db) if c != sel.cell]
-        if others:  # not an error: say where the rows are
-            print(
-                f"cell: {args.db} holds no lots of cell {sel.cell}; its cells: {', '.join(others)} "
-                "(--cell NAME, --cell all)",
-                file=sys.stderr,
-            )
-    single_lot = args.lot is not None or (args.group_by == "lot" and len(groups) == 1)
-    detail = load_detail(args.db, sel) if (single_lot or args.html or args.csv) else None
+    with TraceReader(args.db) as db:  # one connection for every read of the report
+        groups = group_report(
+            db, args.group_by, sel, ideal_cycle_s=args.ideal_cycle_s, shifts_h=_shifts(args.shifts)
+        )
+        query_s = time.perf_counter() - t0
+        if not groups and sel.cell is not None:
+            others = [c for c in cells_of(db) if c != sel.cell]
+            if others:  # not an error: say where the rows are
+                print(
+                    f"cell: {args.db} holds no lots of cell {sel.cell}; its cells: {', '.join(others)} "
+                    "(--cell NAME, --cell all)",
+                    file=sys.stderr,
+                )
+        single_lot = args.lot is not None or (args.group_by == "lot" and len(groups) == 1)
+        detail = load_detail(db, sel) if (single_lot or args.html or args.csv) else None
+        lot_rows = (
+            groups
+            if args.html is None or args.group_by == "lot"
+            else group_report(db, "lot", sel, ideal_cycle_s=args.ideal_cycle_s)
+        )
     report = (
         summarize(detail, ideal_cycle_s=args.ideal_cycle_s) if detail is not None and single_lot else None
     )
+    if args.html is not None or args.csv is not None:
+        _logging()
     if args.html is not None:
         from cell.report.html_page import write_html
 
-        lot_rows = (
-            groups
-            if args.group_by == "lot"
-            else group_report(args.db, "lot", sel, ideal_cycle_s=args.ideal_cycle_s)
-        )
         write_html(
             args.html, detail, groups, lot_rows, args.group_by, sel, args.db, ideal_cycle_s=args.ideal_cycle_s
         )

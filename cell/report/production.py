@@ -36,13 +36,13 @@ from collections import Counter, defaultdict
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import sqlalchemy as sa
+from typing import TYPE_CHECKING, Any
 
 from cell.errors import InputError
-from cell.trace import schema as ts
-from cell.trace.db import VERDICTS, PartStep, TraceDB, open_reader
+from cell.report.reader import TraceReader, reading
+
+if TYPE_CHECKING:
+    from cell.trace.records import PartStep
 
 NOT_PLANNED = frozenset({"Stopped", "Idle", "Complete"})
 GROUP_BY = ("lot", "recipe", "cell", "shift", "day")
@@ -237,6 +237,12 @@ def detail_cycle_times_s(d: Detail) -> dict[tuple[str, str], tuple[float, bool]]
 
 
 # --- queries --------------------------------------------------------------------------------------------------
+# SQL text for the DB-API driver (cell.report.reader): both dialects take the same text but for the placeholder
+# (``r.ph``) and the floor of a division. Table and column names and the integers of the bucketing are ours; every
+# value from the command line is a parameter.
+
+#: The verdicts a grouped row counts in the database (``unknown`` is the rest of its parts).
+_COUNTED = ("good", "reject", "lost")
 
 
 @dataclass(frozen=True)
@@ -247,18 +253,19 @@ class _Bucketing:
     utc_offset_s: int
     shifts_h: tuple[int, ...]
 
-    def expr(self, col: sa.ColumnElement, dialect: str) -> sa.ColumnElement:
+    def expr(self, col: str, dialect: str) -> str:
         if self.group_by == "day":
-            return _floor_div(col + self.utc_offset_s, 86400, dialect)
+            return _floor_div(f"{col} + {int(self.utc_offset_s)}", 86400, dialect)
         start0 = self.shifts_h[0] * 3600
-        shifted = col + (self.utc_offset_s - start0)
+        shifted = f"({col} + {int(self.utc_offset_s - start0)})"
         day = _floor_div(shifted, 86400, dialect)
-        into = shifted - day * 86400
-        idx = sa.case(
-            *((into < (h - self.shifts_h[0]) * 3600, i) for i, h in enumerate(self.shifts_h[1:])),
-            else_=len(self.shifts_h) - 1,
+        into = f"({shifted} - {day} * 86400)"
+        whens = " ".join(
+            f"WHEN {into} < {(h - self.shifts_h[0]) * 3600} THEN {i}" for i, h in enumerate(self.shifts_h[1:])
         )
-        return day * len(self.shifts_h) + idx
+        last = len(self.shifts_h) - 1
+        idx = f"CASE {whens} ELSE {last} END" if whens else str(last)
+        return f"{day} * {len(self.shifts_h)} + {idx}"
 
     def bucket_of(self, t: float) -> int:
         """The bucket of time ``t`` (epoch s), computed as :meth:`expr` computes it in SQL."""
@@ -285,52 +292,65 @@ class _Bucketing:
         return time.strftime("%Y-%m-%d ", time.gmtime(start)) + f"S{idx + 1} {self.shifts_h[idx]:02d}:00"
 
 
-def _floor_div(expr: sa.ColumnElement, divisor: int, dialect: str) -> sa.ColumnElement:
+def _floor_div(expr: str, divisor: int, dialect: str) -> str:
     if dialect == "postgresql":
-        return sa.cast(sa.func.floor(expr / divisor), sa.BigInteger)
+        return f"CAST(floor(({expr}) / {divisor}.0) AS BIGINT)"
     # SQLite has no floor() in every build; epoch times are positive, where truncation is floor
-    return sa.cast(expr / divisor, sa.Integer)
+    return f"CAST(({expr}) / {divisor}.0 AS INTEGER)"
 
 
-def _time_conds(col: sa.ColumnElement, sel: Selection) -> list[sa.ColumnElement[bool]]:
-    conds = []
-    if sel.since is not None:
-        conds.append(col >= sel.since)
-    if sel.until is not None:
-        conds.append(col < sel.until)
-    return conds
+class _Where:
+    """The conditions of one statement and their parameters, in the reader's placeholder style."""
+
+    def __init__(self, r: TraceReader) -> None:
+        self.ph = r.ph
+        self.conds: list[str] = []
+        self.params: list[Any] = []
+
+    def add(self, cond: str, *values: Any) -> _Where:
+        """``cond`` holds one placeholder ``{}`` per value."""
+        self.conds.append(cond.format(*([self.ph] * len(values))))
+        self.params.extend(values)
+        return self
+
+    def cell_lot(self, sel: Selection, table: str = "") -> _Where:
+        prefix = f"{table}." if table else ""
+        if sel.cell is not None:
+            self.add(f"{prefix}cell_id = {{}}", sel.cell)
+        if sel.lot is not None:
+            self.add(f"{prefix}lot_id = {{}}", sel.lot)
+        return self
+
+    def times(self, col: str, sel: Selection) -> _Where:
+        if sel.since is not None:
+            self.add(f"{col} >= {{}}", sel.since)
+        if sel.until is not None:
+            self.add(f"{col} < {{}}", sel.until)
+        return self
+
+    @property
+    def sql(self) -> str:
+        return " WHERE " + " AND ".join(self.conds) if self.conds else ""
 
 
-def _cell_lot_conds(table: sa.Table, sel: Selection) -> list[sa.ColumnElement[bool]]:
-    conds = []
-    if sel.cell is not None:
-        conds.append(table.c.cell_id == sel.cell)
-    if sel.lot is not None:
-        conds.append(table.c.lot_id == sel.lot)
-    return conds
-
-
-def _open(db: str | Path) -> TraceDB:
-    return open_reader(db)  # every cell's rows are read through TraceDB.reading()
-
-
-def cells_of(db: str | Path) -> list[str]:
+def cells_of(db: str | Path | TraceReader) -> list[str]:
     """The cells that have lots in ``db``."""
-    with _open(db) as tdb, tdb.reading() as conn:
-        return sorted(r[0] for r in conn.execute(sa.select(ts.lots.c.cell_id).distinct()))
+    with reading(db) as r:
+        return sorted(row[0] for row in r.rows("SELECT DISTINCT cell_id FROM lots"))
 
 
-def _lots(conn: sa.Connection, sel: Selection) -> dict[tuple[str, str], sa.RowMapping]:
-    lt = ts.lots
-    conds = _cell_lot_conds(lt, sel) + ([lt.c.recipe_name == sel.recipe] if sel.recipe is not None else [])
-    rows = conn.execute(sa.select(lt).where(*conds).order_by(lt.c.t_started, lt.c.cell_id, lt.c.lot_id))
-    return {(r["cell_id"], r["lot_id"]): r for r in rows.mappings()}
+def _lots(r: TraceReader, sel: Selection) -> dict[tuple[str, str], dict[str, Any]]:
+    w = _Where(r).cell_lot(sel)
+    if sel.recipe is not None:
+        w.add("recipe_name = {}", sel.recipe)
+    rows = r.dicts(f"SELECT * FROM lots{w.sql} ORDER BY t_started, cell_id, lot_id", w.params)
+    return {(row["cell_id"], row["lot_id"]): row for row in rows}
 
 
-def _no_lot_error(conn: sa.Connection, db: str | Path, sel: Selection) -> InputError:
-    known = sorted({r[0] for r in conn.execute(sa.select(ts.lots.c.lot_id).limit(50))})
+def _no_lot_error(r: TraceReader, sel: Selection) -> InputError:
+    known = sorted({row[0] for row in r.rows("SELECT lot_id FROM lots LIMIT 50")})
     what = f"no lot {sel.lot!r}" + (f" ({sel.describe()})" if sel != Selection(lot=sel.lot) else "")
-    return InputError(str(db), f"{what} (lots: {', '.join(known) or 'none'})")
+    return InputError(r.given, f"{what} (lots: {', '.join(known) or 'none'})")
 
 
 class _Acc:
@@ -339,7 +359,7 @@ class _Acc:
     def __init__(self) -> None:
         self.cells: set[str] = set()
         self.lots: set[tuple[str, str]] = set()
-        self.counts = dict.fromkeys(VERDICTS, 0)
+        self.counts = dict.fromkeys(_COUNTED, 0)
         self.parts = 0
         self.ideal_total: float | None = 0.0
         self.ideals: set[float | None] = set()
@@ -385,7 +405,7 @@ class _Acc:
 
 
 def group_report(
-    db: str | Path,
+    db: str | Path | TraceReader,
     group_by: str = "lot",
     selection: Selection | None = None,
     *,
@@ -401,26 +421,26 @@ def group_report(
     bucketing = (
         _Bucketing(group_by, time.localtime().tm_gmtoff, shifts) if group_by in ("shift", "day") else None
     )
-    with _open(db) as tdb, tdb.reading() as conn:
-        dialect = conn.dialect.name
-        lots = _lots(conn, sel)
+    with reading(db) as r:
+        lots = _lots(r, sel)
         if sel.lot is not None and not lots:
-            raise _no_lot_error(conn, db, sel)
+            raise _no_lot_error(r, sel)
         by_lot_only = sel.lot is not None or sel.recipe is not None or group_by in ("lot", "recipe")
         accs: dict[Any, _Acc] = defaultdict(_Acc)
 
-        def grouped(table: sa.Table, tcol: str, *aggs: sa.ColumnElement, where=()) -> Iterator[tuple]:
-            keys = [table.c.cell_id, table.c.lot_id]
+        def grouped(table: str, tcol: str, aggs: str, w: _Where | None = None) -> Iterator[tuple]:
+            keys = ["cell_id", "lot_id"]
             if bucketing is not None:
-                keys.append(bucketing.expr(table.c[tcol], dialect).label("bucket"))
-            conds = _cell_lot_conds(table, sel) + _time_conds(table.c[tcol], sel) + list(where)
-            stmt = sa.select(*keys, *aggs).where(*conds).group_by(*keys)
-            for r in conn.execute(stmt):
-                cell, lot = r[0], r[1]
+                keys.append(bucketing.expr(tcol, r.dialect))
+            w = (w or _Where(r)).cell_lot(sel).times(tcol, sel)
+            columns = ", ".join([*keys[:2], *(f"{k} AS bucket" for k in keys[2:])])
+            stmt = f"SELECT {columns}, {aggs} FROM {table}{w.sql} GROUP BY {', '.join(keys)}"
+            for row in r.rows(stmt, w.params):
+                cell, lot = row[0], row[1]
                 info = lots.get((cell, lot))
                 if info is None and (lot is not None or by_lot_only):
                     continue  # a lot outside the selection (or, grouping by lot, a record of no lot)
-                b = r[2] if bucketing is not None else None
+                b = row[2] if bucketing is not None else None
                 key = {
                     "lot": (cell, lot),
                     "recipe": info["recipe_name"] if info is not None else None,
@@ -430,14 +450,11 @@ def group_report(
                 acc.cells.add(cell)
                 if lot is not None:
                     acc.lots.add((cell, lot))
-                yield acc, info, r[3 if bucketing is not None else 2 :]
+                yield acc, info, row[3 if bucketing is not None else 2 :]
 
-        p = ts.parts
-        verdict_sums = [
-            sa.func.sum(sa.case((p.c.verdict == v, 1), else_=0)) for v in ("good", "reject", "lost")
-        ]
+        verdict_sums = ", ".join(f"sum(CASE WHEN verdict = '{v}' THEN 1 ELSE 0 END)" for v in _COUNTED)
         for acc, info, (n, good, reject, lost, t_first) in grouped(
-            p, "t_created", sa.func.count(), *verdict_sums, sa.func.min(p.c.t_created)
+            "parts", "t_created", f"count(*), {verdict_sums}, min(t_created)"
         ):
             acc.parts += n
             acc.counts["good"] += good or 0
@@ -449,16 +466,14 @@ def group_report(
             acc.ideal_total = (
                 None if ideal is None or acc.ideal_total is None else acc.ideal_total + ideal * n
             )
-        sc = ts.state_changes
-        for state_name in _state_names(conn, sel):
+        for state_name in _state_names(r, sel):
             for acc, _info, (dur, t_first) in grouped(
-                sc, "t_enter", sa.func.sum(sc.c.duration_s), sa.func.min(sc.c.t_enter),
-                where=[sc.c.state_name == state_name],
+                "state_changes", "t_enter", "sum(duration_s), min(t_enter)",
+                _Where(r).add("state_name = {}", state_name),
             ):  # fmt: skip
                 acc.state_s[state_name] += dur or 0.0
                 acc.first(t_first)
-        al = ts.alarms
-        for acc, _info, (n,) in grouped(al, "t_raised", sa.func.count()):
+        for acc, _info, (n,) in grouped("alarms", "t_raised", "count(*)"):
             acc.alarms += n
     rows = []
     for key, acc in accs.items():
@@ -492,51 +507,48 @@ def current_shift(t: float, shifts_h: Sequence[int] = DEFAULT_SHIFTS_H) -> tuple
     return b.start_of(bucket), b.label(bucket)
 
 
-def _state_names(conn: sa.Connection, sel: Selection) -> list[str]:
-    sc = ts.state_changes
-    conds = _cell_lot_conds(sc, sel)
-    return [r[0] for r in conn.execute(sa.select(sc.c.state_name).where(*conds).distinct())]
+def _state_names(r: TraceReader, sel: Selection) -> list[str]:
+    w = _Where(r).cell_lot(sel)
+    return [row[0] for row in r.rows(f"SELECT DISTINCT state_name FROM state_changes{w.sql}", w.params)]
 
 
 @dataclass(frozen=True)
 class Detail:
-    """The selected records themselves, for the detailed report, the charts and the CSV export."""
+    """The selected records themselves (each a dict by column name), for the detailed report, the charts and the
+    CSV export."""
 
-    lots: list[sa.RowMapping]
-    parts: list[sa.RowMapping]
-    steps: list[sa.RowMapping]
-    states: list[sa.RowMapping]
-    alarms: list[sa.RowMapping]
+    lots: list[dict[str, Any]]
+    parts: list[dict[str, Any]]
+    steps: list[dict[str, Any]]
+    states: list[dict[str, Any]]
+    alarms: list[dict[str, Any]]
 
 
-def load_detail(db: str | Path, selection: Selection | None = None) -> Detail:
+def load_detail(db: str | Path | TraceReader, selection: Selection | None = None) -> Detail:
     sel = selection or Selection()
-    with _open(db) as tdb, tdb.reading() as conn:
-        lots = _lots(conn, sel)
+    with reading(db) as r:
+        lots = _lots(r, sel)
         if sel.lot is not None and not lots:
-            raise _no_lot_error(conn, db, sel)
+            raise _no_lot_error(r, sel)
         keep_no_lot = sel.lot is None and sel.recipe is None
 
-        def rows(table: sa.Table, tcol: str, *, order: Sequence[str]) -> list[sa.RowMapping]:
-            conds = _cell_lot_conds(table, sel) + _time_conds(table.c[tcol], sel)
-            stmt = sa.select(table).where(*conds).order_by(*(table.c[c] for c in order))
+        def rows(table: str, tcol: str, *, order: str) -> list[dict[str, Any]]:
+            w = _Where(r).cell_lot(sel).times(tcol, sel)
             return [
-                r
-                for r in conn.execute(stmt).mappings()
-                if (r["cell_id"], r["lot_id"]) in lots or (r["lot_id"] is None and keep_no_lot)
+                row
+                for row in r.dicts(f"SELECT * FROM {table}{w.sql} ORDER BY {order}", w.params)
+                if (row["cell_id"], row["lot_id"]) in lots or (row["lot_id"] is None and keep_no_lot)
             ]
 
-        parts = rows(ts.parts, "t_created", order=("cell_id", "lot_id", "n"))
-        s, p = ts.part_steps, ts.parts
+        parts = rows("parts", "t_created", order="cell_id, lot_id, n")
+        w = _Where(r).cell_lot(sel, "p").times("p.t_created", sel)
         stmt = (
-            sa.select(s, p.c.lot_id)
-            .join(p, sa.and_(p.c.cell_id == s.c.cell_id, p.c.part_id == s.c.part_id))
-            .where(*_cell_lot_conds(p, sel), *_time_conds(p.c.t_created, sel))
-            .order_by(s.c.cell_id, s.c.id)
+            "SELECT s.*, p.lot_id FROM part_steps AS s JOIN parts AS p ON p.cell_id = s.cell_id AND p.part_id = "
+            f"s.part_id{w.sql} ORDER BY s.cell_id, s.id"
         )
-        steps = [r for r in conn.execute(stmt).mappings() if (r["cell_id"], r["lot_id"]) in lots]
-        states = rows(ts.state_changes, "t_enter", order=("cell_id", "id"))
-        alarms = rows(ts.alarms, "t_raised", order=("cell_id", "id"))
+        steps = [row for row in r.dicts(stmt, w.params) if (row["cell_id"], row["lot_id"]) in lots]
+        states = rows("state_changes", "t_enter", order="cell_id, id")
+        alarms = rows("alarms", "t_raised", order="cell_id, id")
     return Detail(list(lots.values()), parts, steps, states, alarms)
 
 

@@ -1,14 +1,12 @@
-"""Where a trace lives and how it is opened: a SQLite file or a PostgreSQL URL, the engine for it, the schema check.
+"""How a trace is opened through SQLAlchemy: the engine for a SQLite file or a PostgreSQL URL, the schema check.
 
-``--db`` and the cell config's ``trace.url`` take either a path (SQLite, the cell's embedded default) or a
-``postgresql://user@host/db`` URL (psycopg 3 is the driver; ``postgresql+psycopg://`` works too). The schema
+Where a trace lives (``--db``, the cell config's ``trace.url``) is parsed by :mod:`cell.trace_target`. The schema
 version is Alembic's revision; a DB from an older program is upgraded by :func:`upgrade` (``cell db upgrade``),
 a DB from a newer one is refused.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import sqlalchemy as sa
@@ -16,6 +14,14 @@ import structlog
 
 from cell.errors import InputError
 from cell.trace.schema import HEAD, REVISIONS, SCHEMA_VERSION
+from cell.trace_target import (  # noqa: F401 - where a trace lives is part of this module's interface
+    APPLICATION_NAME,
+    CONNECT_TIMEOUT_S,
+    TraceTarget,
+    newer_message,
+    older_message,
+    parse_target,
+)
 
 log = structlog.get_logger("cell.trace")
 
@@ -28,38 +34,6 @@ alembic_version = sa.Table(
     sa.Column("version_num", sa.String(32), nullable=False),
     sa.PrimaryKeyConstraint("version_num", name="alembic_version_pkc"),
 )
-#: A PostgreSQL server that does not answer gives up after this long (the cell then spools locally).
-CONNECT_TIMEOUT_S = 2
-
-
-@dataclass(frozen=True)
-class TraceTarget:
-    """A parsed ``--db`` value: ``url`` for SQLAlchemy, ``path`` for a SQLite file (None for a server)."""
-
-    url: str
-    path: Path | None
-
-    @property
-    def is_server(self) -> bool:
-        return self.path is None
-
-    def __str__(self) -> str:  # for messages: never the password
-        return str(self.path) if self.path is not None else sa.engine.make_url(self.url).render_as_string()
-
-
-def parse_target(db: str | Path) -> TraceTarget:
-    text = str(db)
-    if text.startswith(("postgresql://", "postgresql+psycopg://", "postgres://")):
-        url = sa.engine.make_url(text.replace("postgres://", "postgresql://", 1))
-        return TraceTarget(
-            url.set(drivername="postgresql+psycopg").render_as_string(hide_password=False), None
-        )
-    if "://" in text:
-        raise InputError(
-            text.split("://")[0] + "://...", "trace DB must be a file path or a postgresql:// URL"
-        )
-    path = Path(db)
-    return TraceTarget(f"sqlite:///{path}", path)
 
 
 def make_engine(
@@ -71,7 +45,7 @@ def make_engine(
         return sa.create_engine(
             target.url,
             pool_pre_ping=True,
-            connect_args={"connect_timeout": CONNECT_TIMEOUT_S, "application_name": "washer-cell"},
+            connect_args={"connect_timeout": CONNECT_TIMEOUT_S, "application_name": APPLICATION_NAME},
         )
     if synchronous not in ("FULL", "NORMAL"):
         raise ValueError(f"synchronous = {synchronous!r}: must be FULL or NORMAL")
@@ -114,20 +88,6 @@ def db_version(conn: sa.Connection) -> tuple[int | None, str | None, set[str]]:
         row = conn.execute(sa.select(alembic_version.c.version_num)).first()
         revision = row[0] if row else None
     return version, revision, tables
-
-
-def newer_message(version: int | None, revision: str | None) -> str:
-    return (
-        f"trace DB schema version {version if version is not None else revision}, this cell reads "
-        f"{SCHEMA_VERSION}: a newer program made it; upgrade the cell software"
-    )
-
-
-def older_message(version: int, target: TraceTarget) -> str:
-    return (
-        f"trace DB schema version {version}, this cell reads {SCHEMA_VERSION}: "
-        f"run `cell db upgrade --db {target}` first"
-    )
 
 
 def schema_state(conn: sa.Connection) -> tuple[str, int | None]:

@@ -21,9 +21,8 @@ from __future__ import annotations
 
 import sqlalchemy as sa
 
-SCHEMA_VERSION = 8
-#: Alembic revision of each schema version (the migrations' revision ids).
-REVISIONS = {1: "0001", 2: "0002", 3: "0003", 4: "0004", 5: "0005", 6: "0006", 7: "0007", 8: "0008"}
+from cell.trace_target import REVISIONS, SCHEMA_VERSION  # noqa: F401 - one fact, readable without SQLAlchemy
+
 HEAD = REVISIONS[SCHEMA_VERSION]
 
 metadata = sa.MetaData(
