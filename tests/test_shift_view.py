@@ -34,6 +34,22 @@ def test_the_current_shift_is_the_one_the_report_puts_a_record_in(tmp_path, hour
     assert current_shift(start, SHIFTS) == (start, label) and current_shift(start - 1, SHIFTS)[1] != label
 
 
+def test_one_shift_a_day_runs_from_its_start_to_the_next_days(trace_db):
+    day = time.mktime((2026, 12, 23, 0, 0, 0, 0, 0, -1))  # local midnight
+    with TraceDB(trace_db, cell_id="c") as db:
+        _lot(db, "L", day + 7 * 3600, ["good"])
+        _lot(
+            db, "M", day + 29.9 * 3600, ["good", "reject"]
+        )  # 05:54 the next day: still the shift of the 23rd
+        _lot(db, "N", day + 30.1 * 3600, ["good"])
+    rows = group_report(trace_db, "shift", shifts_h=(6,))
+    assert [(r.key, r.parts, r.lots) for r in rows] == [
+        ("2026-12-23 S1 06:00", 3, 2),
+        ("2026-12-24 S1 06:00", 1, 1),
+    ]
+    assert current_shift(day + 29.9 * 3600, (6,)) == (day + 6 * 3600, "2026-12-23 S1 06:00")
+
+
 def test_the_shift_totals_and_the_orders_yield_come_from_the_report(tmp_path):
     now = time.time()
     start, label = current_shift(now, SHIFTS)
