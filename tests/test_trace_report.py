@@ -417,6 +417,53 @@ def test_wal_and_refused_files(tmp_path: Path):
         TraceDB(other)
 
 
+def _store_refusal(db: str | Path) -> str:
+    with pytest.raises(InputError) as info:
+        TraceDB(db, readonly=True)
+    return str(info.value)
+
+
+def _report_refusal(db: str | Path, capsys) -> str:
+    assert main(["report", "--db", str(db), "--group-by", "cell"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("cell: error: ") and err.count("\n") == 1, err
+    return err.removeprefix("cell: error: ").rstrip("\n")
+
+
+@pytest.mark.parametrize("version", [SCHEMA_VERSION - 1, 99])
+def test_the_report_refuses_an_older_or_newer_db_as_the_trace_does(trace_db: str, version: int, capsys):
+    """`cell report` reads through the bare driver (cell/report/reader.py), checking only the version in meta."""
+    with TraceDB(trace_db) as db, db.transaction():
+        db._conn.execute(
+            sa.update(ts.meta).where(ts.meta.c.key == "schema_version").values(value=str(version))
+        )
+    message = _store_refusal(trace_db)
+    assert ("cell db upgrade" in message) if version < SCHEMA_VERSION else ("a newer program" in message)
+    assert _report_refusal(trace_db, capsys) == message
+
+
+def test_the_report_refuses_what_holds_no_trace_as_the_trace_does(tmp_path: Path, pg_url: str, capsys):
+    junk, other, empty = tmp_path / "junk.db", tmp_path / "other.db", tmp_path / "empty.db"
+    junk.write_bytes(b"this is not sqlite" * 100)
+    with sqlite3.connect(other) as conn:
+        conn.execute("CREATE TABLE x(a)")
+    conn.close()
+    empty.touch()
+    unreachable = "postgresql://cell:secret@127.0.0.1:1/x"
+    expected = {
+        junk: "not a usable trace DB",
+        other: "no meta table",
+        empty: "no meta table",
+        pg_url: "no meta table",  # a database without tables
+        unreachable: "trace DB not reachable",
+        tmp_path / "missing.db": "no such trace DB",
+    }
+    for db, what in expected.items():
+        message = _store_refusal(db)
+        assert what in message and "secret" not in message
+        assert _report_refusal(db, capsys) == message
+
+
 def test_committed_steps_survive_a_crash_and_reconcile(trace_db: str):
     path = trace_db
     script = f"""
