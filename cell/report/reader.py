@@ -80,25 +80,27 @@ class TraceReader:
             raise InputError(self.where, f"trace DB not reachable ({exc})") from None
         return conn
 
-    def _driver_errors(self) -> tuple[type[Exception], type[Exception]]:
-        """(no such table, any database error) of this driver."""
+    def _driver_errors(self) -> tuple[type[Exception], type[Exception], type[Exception]]:
+        """(no such table, the server or file not usable now, any other database error) of this driver; SQLite
+        names a missing table only in the message of its OperationalError."""
         if self.target.is_server:
             import psycopg
 
-            return psycopg.errors.UndefinedTable, psycopg.DatabaseError
+            return psycopg.errors.UndefinedTable, psycopg.OperationalError, psycopg.DatabaseError
         import sqlite3
 
-        return sqlite3.OperationalError, sqlite3.DatabaseError
+        return sqlite3.OperationalError, sqlite3.OperationalError, sqlite3.DatabaseError
 
     def _check_schema(self) -> None:
-        no_table, db_error = self._driver_errors()
+        no_table, unreachable, db_error = self._driver_errors()
         try:
             with self.reading():
                 row = self.rows(VERSION_SQL)
-        except no_table as exc:
-            if self.dialect == "sqlite" and "no such table" not in str(exc):
-                raise InputError(self.where, f"trace DB not reachable ({exc})") from None
-            raise InputError(self.where, "not a trace DB (no meta table)") from None
+        except (no_table, unreachable) as exc:
+            if isinstance(exc, no_table) and (self.dialect != "sqlite" or "no such table" in str(exc)):
+                raise InputError(self.where, "not a trace DB (no meta table)") from None
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InputError(self.where, f"trace DB not reachable ({reason})") from None
         except db_error as exc:
             raise InputError(self.where, f"not a usable trace DB ({exc})") from None
         if not row:
