@@ -36,6 +36,12 @@ VERSION_SQL = "SELECT value FROM meta WHERE key='schema_version'"
 SQLITE_BUSY_TIMEOUT_MS = 30000
 
 
+def _reason(exc: Exception) -> str:
+    """The driver's reason in one line (libpq's messages run over several)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 class TraceReader:
     """An open, checked, read-only trace. ``dialect`` is ``"sqlite"`` or ``"postgresql"``; ``ph`` the driver's
     placeholder for one parameter (``?`` or ``%s``)."""
@@ -66,8 +72,7 @@ class TraceReader:
                     application_name=APPLICATION_NAME,
                 )
             except psycopg.OperationalError as exc:
-                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                raise InputError(self.where, f"trace DB not reachable ({reason})") from None
+                raise InputError(self.where, f"trace DB not reachable ({_reason(exc)})") from None
         import sqlite3
 
         path = self.target.path
@@ -99,8 +104,7 @@ class TraceReader:
         except (no_table, unreachable) as exc:
             if isinstance(exc, no_table) and (self.dialect != "sqlite" or "no such table" in str(exc)):
                 raise InputError(self.where, "not a trace DB (no meta table)") from None
-            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise InputError(self.where, f"trace DB not reachable ({reason})") from None
+            raise InputError(self.where, f"trace DB not reachable ({_reason(exc)})") from None
         except db_error as exc:
             raise InputError(self.where, f"not a usable trace DB ({exc})") from None
         if not row:
