@@ -19,6 +19,7 @@ from cell.report.production import (
     GROUP_BY,
     Selection,
     cells_of,
+    check_shifts,
     format_groups,
     format_report,
     group_report,
@@ -134,11 +135,10 @@ def _report(args: argparse.Namespace) -> int:
         raise InputError("--html", f"{args.html}: the output file must end in .html")
     if args.csv is not None and args.csv.exists() and not args.csv.is_dir():
         raise InputError("--csv", f"{args.csv}: exists and is not a directory")
+    shifts_h = check_shifts(_shifts(args.shifts))  # a bad option is named before the DB is opened
     t0 = time.perf_counter()
     with TraceReader(args.db) as db:  # one connection for every read of the report
-        groups = group_report(
-            db, args.group_by, sel, ideal_cycle_s=args.ideal_cycle_s, shifts_h=_shifts(args.shifts)
-        )
+        groups = group_report(db, args.group_by, sel, ideal_cycle_s=args.ideal_cycle_s, shifts_h=shifts_h)
         query_s = time.perf_counter() - t0
         if not groups and sel.cell is not None:
             others = [c for c in cells_of(db) if c != sel.cell]
