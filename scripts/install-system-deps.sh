@@ -10,11 +10,13 @@
 #   postgresql                          initdb/pg_ctl: the tests start a throwaway PostgreSQL server of their own
 #   mosquitto, mosquitto-clients        an MQTT broker and its command-line clients: the tests start a throwaway broker
 #                                       and read the Sparkplug B telemetry from it
+#   strace, systemd                     the tests trace a served cell and hold its system calls against the
+#                                       service unit's filters (systemd-analyze)
 # Idempotent: installs only what is missing, runs `apt-get update` only then, exits 0 when all is present.
 # Runs as root, or through sudo when that is available.
 set -eu
 
-PACKAGES="gir1.2-aravis-0.8 libaravis-0.8-0 aravis-tools-cli libcairo2-dev libgirepository1.0-dev gcc pkg-config chromium chromium-driver mbpoll postgresql mosquitto mosquitto-clients"
+PACKAGES="gir1.2-aravis-0.8 libaravis-0.8-0 aravis-tools-cli libcairo2-dev libgirepository1.0-dev gcc pkg-config chromium chromium-driver mbpoll postgresql mosquitto mosquitto-clients strace systemd"
 
 if ! command -v dpkg-query >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1; then
     echo "install-system-deps: this script needs a Debian-based system (dpkg-query and apt-get)." >&2

@@ -41,6 +41,8 @@ CI_REQUIRED_REASONS: tuple[str, ...] = (
     "Aravis/GI not importable",
     "needs mosquitto",
     "needs node-opcua",
+    "needs strace",
+    "needs systemd-analyze",
 )
 #: The markers and reasons of the real-image tests (excused in CI only while the folder is absent).
 REAL_DATA_MARKER = "real_data"
