@@ -2,8 +2,8 @@
 
 systemd-analyze scores the unit's exposure (at or below :data:`MAX_EXPOSURE`). Then the cell is traced with
 strace: `cell serve` on the simulated cell with its HMI, OPC UA and Modbus TCP servers, running an order to its
-end, and the device side of the adapters (the Anyfeed's serial line on a pty, a V+ style TCP line client, GigE
-discovery through Aravis). Every system call they make must be one the unit's SystemCallFilter= lines allow, as
+end and stopped by SIGTERM; the device side of the adapters (the Anyfeed's serial line on a pty, a V+ style TCP
+line client, GigE discovery through Aravis); the trace on a PostgreSQL server. Every system call they make must be one the unit's SystemCallFilter= lines allow, as
 systemd expands its groups (`systemd-analyze syscall-filter`), and every socket family one of
 RestrictAddressFamilies=: a call or family the unit forbids fails here, not at the plant.
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import socket
 import sqlite3
 import subprocess
@@ -128,7 +129,7 @@ class Trace:
                 continue  # signals, exits, "<... resumed>" halves of calls already counted
             name = m.group(1)
             self.calls[name] = self.calls.get(name, 0) + 1
-            if name == "socket":
+            if name == "socket":  # socketpair() is not filtered by RestrictAddressFamilies= (systemd.exec(5))
                 self.families.add(line[m.end() :].split(",")[0])
             if name == "fchown":
                 self.fchowns.append(line)
@@ -290,14 +291,16 @@ def test_a_served_cell_makes_only_calls_and_sockets_the_unit_allows(tmp_path):
         while _order_state(db) != "complete" and time.monotonic() < t_end:
             time.sleep(0.2)
         assert _order_state(db) == "complete", "the traced cell did not finish its 3-part order"
-        proc.stdin.write("quit\n")
-        proc.stdin.flush()
-        assert proc.wait(60) == 0
+        # stopped as systemd stops it: SIGTERM to the cell (strace's child, the pid of the trace's first line),
+        # the Stop path, exit 143 (which strace passes on)
+        cell_pid = int(out.read_text().split(None, 1)[0])
+        os.kill(cell_pid, signal.SIGTERM)
+        assert proc.wait(60) == 128 + signal.SIGTERM
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
-    _check(Trace(out), "cell serve (sim, 3-part order, HMI + OPC UA + Modbus TCP)")
+    _check(Trace(out), "cell serve (sim, 3-part order, HMI + OPC UA + Modbus TCP, SIGTERM)")
 
 
 #: The device side of the adapters, run under strace by the test below: argv = pty path, TCP port.
@@ -387,3 +390,33 @@ def test_the_check_catches_a_call_and_a_family_the_unit_forbids(tmp_path):
     trace.calls.pop("setpriority")
     with pytest.raises(AssertionError, match=r"RestrictAddressFamilies= forbids: \['AF_PACKET'\]"):
         _check(trace, "a packet socket")
+
+
+#: The trace on a plant's PostgreSQL server, run under strace by the test below: argv = the database URL.
+POSTGRES_SCRIPT = """
+import sys
+from cell.trace import TraceDB
+
+with TraceDB(sys.argv[1], cell_id="harden") as db:
+    print("lots", len(list(db.lots())))
+"""
+
+
+@needs_analyze
+@pytest.mark.slow  # the schema made under strace: ~3-4 s, with the throwaway server's start on first use
+def test_the_trace_on_postgresql_makes_only_calls_and_sockets_the_unit_allows(tmp_path, pg_url):
+    """The trace DB on a PostgreSQL server (psycopg and libpq: the schema made, a query answered)."""
+    problem = _strace_problem()
+    if problem:
+        pytest.skip(problem)
+    out = tmp_path / "postgres.strace"
+    proc = _strace(
+        [sys.executable, "-c", POSTGRES_SCRIPT, pg_url],
+        out,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0 and "lots 0" in stdout, stderr[-2000:]
+    _check(Trace(out), "the trace on PostgreSQL")
