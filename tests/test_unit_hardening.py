@@ -1,8 +1,8 @@
 """deploy/washer-cell@.service's confinement, judged by systemd and held against what the cell really does.
 
 systemd-analyze scores the unit's exposure (at or below :data:`MAX_EXPOSURE`). Then the cell is traced with
-strace: `cell serve` on the simulated cell with its HMI, OPC UA and Modbus TCP servers, running an order to its
-end and stopped by SIGTERM; the device side of the adapters (the Anyfeed's serial line on a pty, a V+ style TCP
+strace: `cell serve` on the simulated cell with its HMI, OPC UA and Modbus TCP servers (and its Sparkplug B
+client where mosquitto is), running an order to its end and stopped by SIGTERM; the device side of the adapters (the Anyfeed's serial line on a pty, a V+ style TCP
 line client, GigE discovery through Aravis); the trace on a PostgreSQL server. Every system call they make must be one the unit's SystemCallFilter= lines allow, as
 systemd expands its groups (`systemd-analyze syscall-filter`), and every socket family one of
 RestrictAddressFamilies=: a call or family the unit forbids fails here, not at the plant.
@@ -142,7 +142,7 @@ class Trace:
         if (
             os.geteuid() == 0
             and self.fchowns
-            and all(re.search(r"fchown\(\d+, 0, 0\)", x) for x in self.fchowns)
+            and all(re.search(r"fchown\(\d+, 0, 0\b", x) for x in self.fchowns)
         ):
             names.discard("fchown")
         return names
@@ -238,6 +238,13 @@ def test_a_served_cell_makes_only_calls_and_sockets_the_unit_allows(tmp_path):
     db, out = tmp_path / "cell.db", tmp_path / "serve.strace"
     serve = [sys.executable, "-m", "cell", "serve", "--config", "sim", "--db", str(db), "--time-scale", "0"]
     servers = ["--hmi", "127.0.0.1:0", "--opcua", "127.0.0.1:0", "--packtags-modbus", "127.0.0.1:0"]
+    broker = None
+    if shutil.which("mosquitto") is not None:  # the Sparkplug B telemetry too, to a broker of the test's own
+        from test_sparkplug import Broker
+
+        broker = Broker(tmp_path)
+        broker.start()
+        servers += ["--mqtt", f"127.0.0.1:{broker.port}"]
     proc = _strace(
         [*serve, *servers, "--log", str(tmp_path / "serve.jsonl")],
         out,
@@ -300,7 +307,12 @@ def test_a_served_cell_makes_only_calls_and_sockets_the_unit_allows(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
-    _check(Trace(out), "cell serve (sim, 3-part order, HMI + OPC UA + Modbus TCP, SIGTERM)")
+        if broker is not None:
+            broker.stop()
+    if broker is not None:
+        assert "New client connected" in broker.log.read_text(), broker.log.read_text()[-1000:]
+    what = "HMI + OPC UA + Modbus TCP" + (" + MQTT" if broker is not None else " (no mosquitto: no MQTT)")
+    _check(Trace(out), f"cell serve (sim, 3-part order, {what}, SIGTERM)")
 
 
 #: The device side of the adapters, run under strace by the test below: argv = pty path, TCP port.
