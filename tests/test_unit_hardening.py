@@ -28,8 +28,9 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 UNIT = REPO / "deploy" / "washer-cell@.service"
 #: The highest overall exposure `systemd-analyze security` may give the unit (0 best, 10 worst; "OK" below 4).
-#: systemd 252 scores it 1.8: what remains is the network it serves, its one capability, the serial ports,
-#: libffi's W+X pages and the plant-specific IP addresses (the unit's comments say why each stays).
+#: systemd 252 scores it 1.8. What remains (the unit's comments say why each stays): the network it serves and
+#: its four families, its one capability, the serial ports and dialout, libffi's W+X pages, mbind, the host's
+#: users and /proc files, a group-readable umask and no IP address list of the plant's.
 MAX_EXPOSURE = 2.0
 
 needs_analyze = pytest.mark.skipif(
@@ -293,7 +294,10 @@ def test_a_served_cell_makes_only_calls_and_sockets_the_unit_allows(tmp_path):
             pass
         with socket.create_connection(_host_port(urls["packtags_modbus"]), timeout=30) as s:
             s.sendall(bytes([0, 1, 0, 0, 0, 6, 1, 3, 0, 0, 0, 1]))
-            assert s.recv(64)[7] == 3  # a read holding registers reply
+            reply = b""
+            while len(reply) < 9 and (chunk := s.recv(64)):
+                reply += chunk
+            assert reply[7:8] == b"\x03", reply  # a read holding registers reply, not an exception
         t_end = time.monotonic() + 180
         while _order_state(db) != "complete" and time.monotonic() < t_end:
             time.sleep(0.2)
