@@ -5,7 +5,8 @@ strace: `cell serve` on the simulated cell with its HMI, OPC UA and Modbus TCP s
 client where mosquitto is), running an order to its end and stopped by SIGTERM; the device side of the adapters (the Anyfeed's serial line on a pty, a V+ style TCP
 line client, GigE discovery through Aravis); the trace on a PostgreSQL server. Every system call they make must be one the unit's SystemCallFilter= lines allow, as
 systemd expands its groups (`systemd-analyze syscall-filter`), and every socket family one of
-RestrictAddressFamilies=: a call or family the unit forbids fails here, not at the plant.
+RestrictAddressFamilies=: a call or family the unit forbids fails here, not at the plant. The served cell's
+writes must land where ProtectSystem=strict lets them (its working directory, the paths its command line names).
 """
 
 from __future__ import annotations
@@ -119,11 +120,17 @@ class Trace:
     address family."""
 
     CALL = re.compile(r"^\d+\s+([a-z_0-9]+)\(")
+    #: the calls that change a file system at the paths they name (openat and open only when opened to write)
+    WRITES = frozenset(
+        ("mkdir", "mkdirat", "unlink", "unlinkat", "rename", "renameat", "renameat2", "rmdir", "link")
+        + ("linkat", "symlink", "symlinkat", "chmod", "fchmodat", "truncate", "mknod", "mknodat", "creat")
+    )
 
     def __init__(self, path: Path) -> None:
         self.calls: dict[str, int] = {}
         self.families: set[str] = set()
         self.fchowns: list[str] = []
+        self.written: set[str] = set()  # every path a call wrote, or tried to write, as the call named it
         for line in path.read_text(errors="replace").splitlines():
             m = self.CALL.match(line)
             if m is None:
@@ -134,6 +141,9 @@ class Trace:
                 self.families.add(line[m.end() :].split(",")[0])
             if name == "fchown":
                 self.fchowns.append(line)
+            opened_to_write = name in ("open", "openat") and re.search(r"O_(WRONLY|RDWR|CREAT|TRUNC)", line)
+            if name in self.WRITES or opened_to_write:
+                self.written.update(re.findall(r'"([^"]*)"', line[m.end() :]))
 
     def made_as_the_service_user(self) -> set[str]:
         """The calls, less those only a root process makes: SQLite hands the owner of a database to its
@@ -316,7 +326,22 @@ def test_a_served_cell_makes_only_calls_and_sockets_the_unit_allows(tmp_path):
     if broker is not None:
         assert "New client connected" in broker.log.read_text(), broker.log.read_text()[-1000:]
     what = "HMI + OPC UA + Modbus TCP" + (" + MQTT" if broker is not None else " (no mosquitto: no MQTT)")
-    _check(Trace(out), f"cell serve (sim, 3-part order, {what}, SIGTERM)")
+    trace = Trace(out)
+    _check(trace, f"cell serve (sim, 3-part order, {what}, SIGTERM)")
+    # ProtectSystem=strict: the cell writes where the unit lets it, nowhere else. A relative path lands in the
+    # working directory (WorkingDirectory=/var/lib/washer-cell); tmp_path stands for the --db and --log paths
+    # the unit names there; /tmp is the service's own (PrivateTmp=); /dev holds /dev/null and the serial
+    # ports. The program's own tree (this checkout, /opt/washer-cell at the plant) is read-only: Python's
+    # bytecode cache alone may try it, and carries on where it cannot write.
+    outside = sorted(
+        p
+        for p in trace.written
+        if p.startswith("/")
+        and not p.startswith((str(tmp_path), "/tmp/", "/var/tmp/", "/dev/"))
+        and "/__pycache__/" not in p
+    )
+    assert trace.written and not outside, f"the served cell writes where the unit forbids it: {outside}"
+    assert any(not p.startswith("/") for p in trace.written), "nothing written in the working directory?"
 
 
 #: The device side of the adapters, run under strace by the test below: argv = pty path, TCP port.
