@@ -94,6 +94,8 @@ interlocks:
 images:
   # Production images: every reject close-up and every 50th feeder frame with what vision saw drawn over it,
   # in a ring of at most 2 GB (the oldest go first); referenced from the trace (table images).
+  # served by systemd (deploy/washer-cell@.service) this file is /etc/washer-cell/<cell>.yaml, read-only to the
+  # service: there name a folder it may write, /var/lib/washer-cell/images
   dir: images              # relative to this file's folder: cells/images
   max_mb: 2000
   feeder_every_n: 50
