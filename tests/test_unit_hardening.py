@@ -216,7 +216,8 @@ def test_the_filter_keeps_the_privileged_calls_out_and_the_families_few():
     forbidden = "setuid setgroups capset chown mount init_module settimeofday ptrace reboot"
     forbidden += " setpriority sched_setscheduler"
     assert not set(forbidden.split()) & allowed, sorted(set(forbidden.split()) & allowed)
-    needed = "read openat socket accept4 epoll_wait futex mbind flock ioctl"
+    # clone too: under RestrictNamespaces= systemd answers clone3 with ENOSYS and glibc starts threads with clone
+    needed = "read openat socket accept4 epoll_wait futex mbind flock ioctl clone clone3"
     assert set(needed.split()) <= allowed, sorted(set(needed.split()) - allowed)
     assert allowed_families(directives) == {"AF_UNIX", "AF_INET", "AF_INET6", "AF_NETLINK"}
     caps = dict(directives)
