@@ -11,6 +11,7 @@ writes must land where ProtectSystem=strict lets them (its working directory, th
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -164,6 +165,20 @@ def _strace(args: list[str], out: Path, **popen) -> subprocess.Popen:
     return subprocess.Popen(["strace", "-f", "-qq", "-s", "0", "-o", str(out), *args], cwd=REPO, **popen)
 
 
+def _traced_pid(out: Path) -> int:
+    """The traced command's pid: that of the trace's first line (its execve)."""
+    return int(out.read_text().split(None, 1)[0])
+
+
+def _stop_traced(proc: subprocess.Popen, out: Path) -> None:
+    """A failed test's clean-up: a killed strace leaves its tracee running, so the traced process goes first."""
+    if proc.poll() is None:
+        with contextlib.suppress(ValueError, IndexError, OSError):
+            os.kill(_traced_pid(out), signal.SIGKILL)
+        proc.kill()
+        proc.wait(10)
+
+
 def _check(trace: Trace, what: str) -> None:
     directives = service_directives(UNIT.read_text())
     allowed = allowed_syscalls(directives, syscall_groups())
@@ -315,13 +330,10 @@ def test_a_served_cell_makes_only_calls_and_sockets_the_unit_allows(tmp_path):
         assert _order_state(db) == "complete", "the traced cell did not finish its 3-part order"
         # stopped as systemd stops it: SIGTERM to the cell (strace's child, the pid of the trace's first line),
         # the Stop path, exit 143 (which strace passes on)
-        cell_pid = int(out.read_text().split(None, 1)[0])
-        os.kill(cell_pid, signal.SIGTERM)
+        os.kill(_traced_pid(out), signal.SIGTERM)
         assert proc.wait(60) == 128 + signal.SIGTERM
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
+        _stop_traced(proc, out)
         if broker is not None:
             broker.stop()
     if broker is not None:
@@ -400,7 +412,10 @@ def test_the_adapters_device_side_makes_only_calls_and_sockets_the_unit_allows(t
             stderr=subprocess.PIPE,
             text=True,
         )
-        stdout, stderr = proc.communicate(timeout=120)
+        try:
+            stdout, stderr = proc.communicate(timeout=120)
+        finally:
+            _stop_traced(proc, out)
     finally:
         os.close(master)
         os.close(slave)
@@ -459,6 +474,9 @@ def test_the_trace_on_postgresql_makes_only_calls_and_sockets_the_unit_allows(tm
         stderr=subprocess.PIPE,
         text=True,
     )
-    stdout, stderr = proc.communicate(timeout=120)
+    try:
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        _stop_traced(proc, out)
     assert proc.returncode == 0 and "lots 0" in stdout, stderr[-2000:]
     _check(Trace(out), "the trace on PostgreSQL")
