@@ -387,6 +387,7 @@ except Exception as exc:  # Aravis missing: the serial and TCP paths are still t
 
 
 @needs_analyze
+@pytest.mark.slow  # three adapters under strace: 2-3 s
 def test_the_adapters_device_side_makes_only_calls_and_sockets_the_unit_allows(tmp_path):
     """The Anyfeed's serial port (pyserial, exclusive: flock and termios ioctls) on a pty, a TCP line client as
     the V+ robot's, and GigE discovery (Aravis: netlink for the interfaces, UDP broadcast) where Aravis is."""
