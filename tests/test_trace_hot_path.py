@@ -24,10 +24,15 @@ def test_a_parts_writes_read_nothing_but_the_open_intent_and_the_mark(tmp_path, 
     w.close()
     written = [" ".join(s.upper().split()) for s in statements[start:]]
     selects = [s for s in written if s.startswith("SELECT")]
-    tables = sorted({s.split(" FROM ", 1)[1].split()[0] for s in selects})
-    # settle reads the open intent; the mark after each durable commit reads intents, pallets, slots
-    assert tables == ["INTENTS", "PALLETS", "PALLET_SLOTS"], selects
-    assert not [s for s in selects if "MAX(" in s], "ids from the INSERT"
+    # the mark after each durable commit reads the last intent and the pallet in one statement, and counts the
+    # pallet's occupied slots after a place (no other commit of a part writes a slot); nothing else is read (a
+    # settle's UPDATE returns the intent it closed)
+    marks = [s for s in selects if " FROM INTENTS " in s and " FROM PALLETS " in s]
+    counts = [s for s in selects if s.startswith("SELECT COUNT(*) AS COUNT_1 FROM PALLET_SLOTS ")]
+    assert marks and len(counts) == 3, selects
+    others = sorted({s.split(" FROM ", 1)[1].split()[0] for s in selects if s not in marks + counts})
+    assert others == [], selects
+    assert not [s for s in selects if "MAX(" in s and s not in marks], "ids from the INSERT"
     assert sum(s.startswith("INSERT INTO PART_STEPS") for s in written) == 9
     with TraceDB(tmp_path / "t.db", readonly=True) as db:
         assert [i.intent_id for i in db.intents()] == list(range(1, 9))
@@ -68,3 +73,27 @@ def test_the_database_refuses_what_the_selects_used_to(trace_db):
         assert [i.intent_id for i in db.intents()] == [1, 2, 3]
         assert len(db.part_steps()) == 2
         assert db.physical_state().slots == {(0, 0): ("K-1", "occupied")}
+
+
+def test_json_columns_keep_their_text_for_every_kind_of_value():
+    """The fast way to JSON (its own types straight to the encoder) writes what the long way wrote."""
+    import dataclasses
+
+    import numpy as np
+
+    from cell.trace.records import _dumps
+
+    @dataclasses.dataclass
+    class Spot:
+        x_mm: float
+        label: str
+
+    assert _dumps([{"angle_deg": 24.0, "ok": True}]) == '[{"angle_deg":24.0,"ok":true}]'
+    assert _dumps({"at": Spot(1.5, "a"), "n": np.int64(3), "v": [np.float32(0.5)]}) == (
+        '{"at":{"x_mm":1.5,"label":"a"},"n":3,"v":[0.5]}'
+    )
+    assert _dumps({(1, 2): "t", 3: (None, "ü")}) == '{"(1, 2)":"t","3":[null,"\\u00fc"]}'
+    with pytest.raises(TypeError, match="set is not JSON serializable"):
+        _dumps({"s": {1}})
+    with pytest.raises(ValueError, match="Out of range float"):
+        _dumps([float("nan")])

@@ -44,6 +44,20 @@ def test_the_mark_of_a_trace_is_its_last_intent_and_its_pallet(db):
     assert behind(db, m) is None
 
 
+def test_the_mark_is_read_alike_on_both_engines(trace_db):
+    with TraceDB(trace_db, cell_id="sim") as t:
+        assert db_mark(t) == Mark()
+        t.start_lot("K", recipe_name="r", recipe_digest="d" * 64)
+        pallet = t.load_pallet(5, 8)
+        _part(t, 1, pallet)
+        _part(t, 2, pallet)
+        m = db_mark(t)
+        assert (m.intent_id, m.kind, m.part_id, m.outcome) == (4, "place", "K-00002", "placed")
+        assert (m.pallet_id, m.occupied, m.rows, m.cols) == (pallet, 2, 5, 8)
+        t.intend("K", "K-00003", "pick")
+        assert (db_mark(t).intent_id, db_mark(t).outcome, db_mark(t).occupied) == (5, None, 2)
+
+
 def test_an_empty_trace_has_an_empty_mark(tmp_path):
     with TraceDB(tmp_path / "new.db", cell_id="sim") as t:
         assert db_mark(t) == Mark()
@@ -221,6 +235,32 @@ def test_only_occupied_slots_of_the_mark_s_pallet_count(db):
     assert behind(db, dataclasses.replace(db_mark(db), occupied=3)) == (
         f"pallet {m.pallet_id} has 2 occupied slots, its mark says 3"
     )
+
+
+def test_the_mark_counts_the_slots_anew_after_a_slot_write_a_rollback_or_another_connection_s_commit(db):
+    """The occupied count is kept between marks while nothing can have changed it; each way it can change is
+    seen (the count then read again matches a fresh connection's)."""
+
+    def fresh() -> int:
+        with TraceDB(db.path, readonly=True, cell_id="sim") as other:
+            return db_mark(other).occupied
+
+    assert db_mark(db).occupied == 2
+    pid = _part(db, 3, db_mark(db).pallet_id)  # a slot written on this connection
+    assert db_mark(db).occupied == fresh() == 3
+    with pytest.raises(RuntimeError), db.transaction():  # a slot written, its mark read, then rolled back
+        db.intend("K", "K-00004", "pick")
+        db.new_part("K", part_id="K-00004", status="picked")
+        db.settle_intent("picked")
+        db.intend("K", "K-00004", "place", pallet_id=db_mark(db).pallet_id, slot=(0, 3))
+        db.settle_intent("placed")
+        assert db_mark(db).occupied == 4
+        raise RuntimeError("rolled back")
+    assert db_mark(db).occupied == fresh() == 3
+    with TraceDB(db.path, cell_id="sim") as other:  # another connection takes a washer off the pallet
+        other.confirm_physical_state(occupied=[(0, 0)], bin_count=0, source="test")
+    assert db_mark(db).occupied == fresh() == 1
+    assert pid == "K-00003"
 
 
 def test_the_slots_of_an_exchanged_pallet_are_not_the_new_one_s(db):

@@ -120,23 +120,28 @@ class PhysicalRecords(PartRecords, EventRecords):
         (the operator must tell), ``lost``."""
         t = self._clock() if t is None else t
         with self.transaction():
-            row = self._open_intent()
-            if row is None:
+            # one statement closes the open intent and says where its washer goes (no SELECT before; a wrong
+            # outcome below rolls it back)
+            cur = self._cursor(_SETTLE, None, {"cell_id": self.cell_id, "t_done": t, "outcome": outcome})
+            got = cur.fetchone()
+            cur.close()
+            if got is None:
                 raise TraceError(f"no open intent to settle as {outcome!r}")
-            it = _intent(row)
+            intent_id, kind, part_id, pallet_id, slot_row, slot_col = got
+            slot = None if slot_row is None else (slot_row, slot_col)
             if outcome == "picked":
-                self._set_state("gripper", it.part_id)
+                self._set_state("gripper", part_id)
             elif outcome == "placed":
-                self._occupy(it.pallet_id, it.slot, it.part_id, "occupied", t)
+                self._occupy(pallet_id, slot, part_id, "occupied", t)
                 self._set_state("gripper", None)
             elif outcome == "rejected":
                 self._bin_add(1)
                 self._set_state("gripper", None)
             elif outcome == "asked":
-                if it.kind == "place":
-                    self._occupy(it.pallet_id, it.slot, it.part_id, "uncertain", t)
+                if kind == "place":
+                    self._occupy(pallet_id, slot, part_id, "uncertain", t)
                 else:
-                    self._set_state("reject_bin_uncertain", it.part_id)
+                    self._set_state("reject_bin_uncertain", part_id)
                 self._set_state("gripper", None)
             elif outcome == "lost":
                 self._set_state("gripper", None)
@@ -145,7 +150,9 @@ class PhysicalRecords(PartRecords, EventRecords):
                     f"intent outcome {outcome!r} is not one of picked, missed, placed, rejected, "
                     "not_done, asked, lost"
                 )
-            self._update(ts.intents, {"id": it.intent_id}, t_done=t, outcome=outcome)
+            # the spool's change after the washer's, as the books were written before
+            key = {"cell_id": self.cell_id, "id": intent_id}
+            self.outbox.record("update", ts.intents, key=key, values={"t_done": t, "outcome": outcome})
 
     def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> str:
         """The operator's answer for an unconfirmed placement or drop of ``part_id``: the part's record and
@@ -300,3 +307,23 @@ _OPEN_INTENT = (
     .order_by(ts.intents.c.id.desc())
     .limit(1)
 )
+
+
+def _settle_stmt() -> sa.Update:
+    """The open intent (the cell's newest) closed with its outcome; returns where its washer goes."""
+    i = ts.intents
+    open_ = i.alias("open_intent")
+    newest_open = (
+        sa.select(sa.func.max(open_.c.id))
+        .where(open_.c.cell_id == typed(i.c.cell_id), open_.c.t_done.is_(None))
+        .scalar_subquery()
+    )
+    return (
+        i.update()
+        .where(i.c.cell_id == typed(i.c.cell_id), i.c.id == newest_open)
+        .values(t_done=typed(i.c.t_done), outcome=typed(i.c.outcome))
+        .returning(*(i.c[c] for c in ("id", "kind", "part_id", "pallet_id", "slot_row", "slot_col")))
+    )
+
+
+_SETTLE = _settle_stmt()

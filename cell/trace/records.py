@@ -183,6 +183,7 @@ _PLAIN = (
 
 
 PART_FIELDS: tuple[str, ...] = (*_PLAIN, *_PAIR, *_JSON)
+_FIELD_SET = frozenset(PART_FIELDS)
 
 
 _TEXT = frozenset(
@@ -190,7 +191,20 @@ _TEXT = frozenset(
 )
 
 
+#: Types whose values JSON takes as they are (the exact types: a subclass goes the long way below)
+_PLAIN_TYPES = frozenset({str, int, float, bool, type(None)})
+
+
 def _jsonable(value: Any) -> Any:
+    # the plain shapes first, by exact type: a part's teeth are dozens of small values, and the generic checks
+    # below (a dataclass? a Mapping ABC?) cost ten times the conversion
+    kind = type(value)
+    if kind in _PLAIN_TYPES:
+        return value
+    if kind is dict:
+        return {k if type(k) is str else str(k): _jsonable(v) for k, v in value.items()}
+    if kind is list or kind is tuple:
+        return [_jsonable(v) for v in value]
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return dataclasses.asdict(value)
     if isinstance(value, Mapping):
@@ -202,8 +216,26 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _not_json(value: Any) -> Any:
+    """A value of no JSON type (a dataclass, another Mapping, a numpy scalar) as :func:`_jsonable` makes it."""
+    out = _jsonable(value)
+    if out is value:
+        raise TypeError(f"Object of type {type(value).__name__} is not JSON serializable")
+    return out
+
+
 def _dumps(value: Any) -> str:
-    return json.dumps(_jsonable(value), separators=(",", ":"), allow_nan=False)
+    # JSON's own types straight to its C encoder (a part's teeth: walking them first cost as much as the
+    # encoding); the rest through _jsonable on the way. A key JSON refuses (a tuple) takes the whole long way.
+    try:
+        return _ENCODER_DIRECT.encode(value)
+    except TypeError:
+        return _ENCODER.encode(_jsonable(value))
+
+
+#: ``json.dumps`` with options makes an encoder per call; the trace's JSON columns share these
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+_ENCODER_DIRECT = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_not_json)
 
 
 def _loads(text: str | None) -> Any:
@@ -211,8 +243,8 @@ def _loads(text: str | None) -> Any:
 
 
 def _columns(fields: Mapping[str, Any]) -> dict[str, Any]:
-    unknown = sorted(set(fields) - set(PART_FIELDS))
-    if unknown:
+    if not _FIELD_SET.issuperset(fields):
+        unknown = sorted(set(fields) - _FIELD_SET)
         raise TraceError(f"unknown part field(s) {', '.join(unknown)}; allowed: {', '.join(PART_FIELDS)}")
     cols: dict[str, Any] = {}
     for key, value in fields.items():

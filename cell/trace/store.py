@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Self
 
@@ -67,8 +67,19 @@ class TraceStore:
         # so a part's record reads its lot once per lot, not once per part (forgotten on a rollback)
         self._lot_defaults: dict[str, tuple[str, str, str | None]] = {}
         self._synchronous = synchronous
+        self._scopes = {True: _Scope(self, True), False: _Scope(self, False)}  # kept: a part opens thirty
+        self._raw = None  # SQLite's driver connection (set once connected): transactions go straight to it
+        # writes to pallet_slots and rollbacks on this connection, counted: the mark's count of occupied slots
+        # (:func:`cell.trace.mark.db_mark`) is kept with this number and stands while it does
+        self.slot_writes = 0
+        self.occupied_cache: tuple[Any, int] | None = None
+        self._tx: sa.RootTransaction | None = None
+        self._seq_at_begin = 0
         try:
             self._conn = self._engine.connect()
+            if self.target.path is not None:
+                self._raw = self._conn.connection.dbapi_connection
+                self._raw_error = self._engine.dialect.loaded_dbapi.Error
             self._check_schema()
         except sa.exc.OperationalError as exc:
             self._engine.dispose()
@@ -118,48 +129,85 @@ class TraceStore:
             with self.transaction():
                 ts.spool_metadata.create_all(self._conn)
 
-    @contextlib.contextmanager
-    def _begin(self, *, write: bool) -> Iterator[None]:
-        if self._depth:
-            self._depth += 1
+    def _begin(self, *, write: bool) -> _Scope:
+        return self._scopes[write]
+
+    def _open_tx(self, write: bool) -> None:
+        """Begin the outermost transaction. On SQLite on the driver's connection (SQLAlchemy's begin and commit
+        cost more than the small transactions of a part themselves); a Core statement run inside it joins it
+        (the engine's ``begin`` listener sees the driver already in a transaction and sends no BEGIN)."""
+        immediate = write and not self.readonly
+        self._seq_at_begin = self.outbox.seq
+        if self._raw is not None:
             try:
-                yield
-            finally:
-                self._depth -= 1
+                self._raw.execute("BEGIN IMMEDIATE" if immediate else "BEGIN")
+            except self._raw_error as exc:
+                raise sa.exc.DBAPIError.instance("BEGIN", None, exc, self._raw_error) from exc
+            self._depth = 1
             return
-        self._conn.info["immediate"] = write and not self.readonly
-        tx = self._conn.begin()
-        seq = self.outbox.seq
+        self._conn.info["immediate"] = immediate
+        self._tx = self._conn.begin()
         self._depth = 1
+
+    def _commit_tx(self) -> None:
         try:
-            yield
-            self.outbox.committing(seq)
+            self.outbox.committing(self._seq_at_begin)
         except BaseException:
-            self._depth = 0
-            self.outbox.seq = seq
-            self._lot_defaults.clear()
-            tx.rollback()
+            self._rollback_tx()
             raise
         self._depth = 0
-        tx.commit()
+        if self._raw is None:
+            tx, self._tx = self._tx, None
+            tx.commit()
+        elif self._conn.in_transaction():  # a Core statement joined the transaction: SQLAlchemy ends it
+            self._conn.commit()
+        else:
+            try:
+                self._raw.commit()
+            except self._raw_error as exc:
+                self.slot_writes += 1
+                with contextlib.suppress(self._raw_error):
+                    self._raw.rollback()
+                raise sa.exc.DBAPIError.instance("COMMIT", None, exc, self._raw_error) from exc
+
+    def _rollback_tx(self) -> None:
+        self._depth = 0
+        self.slot_writes += 1  # what was read in the transaction may be undone
+        self.outbox.seq = self._seq_at_begin
+        self._lot_defaults.clear()
+        if self._raw is None:
+            tx, self._tx = self._tx, None
+            tx.rollback()
+        elif self._conn.in_transaction():
+            self._conn.rollback()
+        else:
+            self._raw.rollback()
 
     def set_synchronous(self, level: str) -> None:
         """The durability of this connection's next commits (SQLite's ``PRAGMA synchronous``; ``FULL`` syncs the
         WAL at each commit). A server keeps its own; inside a transaction SQLite ignores it, so it is refused."""
-        if self.dialect != "sqlite" or level == self._synchronous or self.readonly:
+        if level == self._synchronous or self._raw is None or self.readonly:  # no driver connection: a server
             return
         if self._depth:
             raise TraceError("synchronous can change only between transactions")
         if level not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous = {level!r}: must be FULL or NORMAL")
-        self._conn.connection.dbapi_connection.execute(f"PRAGMA synchronous={level}")
+        self._raw.execute(f"PRAGMA synchronous={level}")  # SQLite only (above): its driver connection
         self._synchronous = level
 
-    def transaction(self) -> contextlib.AbstractContextManager[None]:
+    def occupied_key(self, pallet_id: int | None, data_version: int | None) -> tuple | None:
+        """What a count of ``pallet_id``'s occupied slots read now stands on: the pallet, this connection's
+        slot writes and rollbacks, and SQLite's ``data_version`` read with it (it changes with another
+        connection's commit). None without one (a server: counted each time)."""
+        if data_version is None:
+            return None
+        return (pallet_id, self.slot_writes, data_version)
+
+    def transaction(self) -> contextlib.AbstractContextManager[sa.Connection]:
         """Group writes into one commit; nested blocks join the outer one."""
         return self._begin(write=True)
 
-    def _read(self) -> contextlib.AbstractContextManager[None]:
+    def _read(self) -> contextlib.AbstractContextManager[sa.Connection]:
         return self._begin(write=False)
 
     def close(self) -> None:
@@ -181,18 +229,14 @@ class TraceStore:
     def dialect(self) -> str:
         return self._engine.dialect.name
 
-    @contextlib.contextmanager
-    def reading(self) -> Iterator[sa.Connection]:
+    def reading(self) -> contextlib.AbstractContextManager[sa.Connection]:
         """One read transaction over the whole DB (every cell's rows), for reports and exports."""
-        with self._read():
-            yield self._conn
+        return self._read()
 
-    @contextlib.contextmanager
-    def writing(self) -> Iterator[sa.Connection]:
+    def writing(self) -> contextlib.AbstractContextManager[sa.Connection]:
         """One write transaction on the connection, for tables another module keeps in this DB (the recipe
         releases of :mod:`cell.recipe_release`); not spooled."""
-        with self.transaction():
-            yield self._conn
+        return self.transaction()
 
     def _where(self, table: sa.Table, key: Mapping[str, Any]) -> sa.ColumnElement[bool]:
         return sa.and_(table.c.cell_id == self.cell_id, *(table.c[k] == v for k, v in key.items()))
@@ -223,7 +267,7 @@ class TraceStore:
             raise TraceError(
                 "a trace statement outside a transaction"
             )  # a program error: every call opens one
-        return self._stmts.get(key, build).run(self._conn, values)
+        return self._stmts.get(key, build).run(self._conn, values, self._raw)
 
     def _execute(self, key: Any, build: Callable[[], sa.Executable] | None, /, **values: Any) -> int:
         """Run a compiled statement; its row count."""
@@ -246,6 +290,8 @@ class TraceStore:
     def _insert(self, table: sa.Table, **row: Any) -> None:
         row["cell_id"] = self.cell_id
         cols = tuple(row)
+        if table is ts.pallet_slots:
+            self.slot_writes += 1
         self._execute(("insert", table.name, cols), lambda: _insert_stmt(table, cols), **row)
         self.outbox.record("insert", table, row=row)
 
@@ -255,6 +301,8 @@ class TraceStore:
         row["cell_id"] = self.cell_id
         cols = tuple(row)
         key = ("insert_new", table.name, cols)
+        if table is ts.pallet_slots:
+            self.slot_writes += 1
         if not self._execute(key, lambda: _insert_stmt(table, cols, self.dialect), **row):
             return False
         self.outbox.record("insert", table, row=row)
@@ -274,11 +322,24 @@ class TraceStore:
         self.outbox.record("insert", table, row=row)
         return new_id
 
+    def _insert_next(self, table: sa.Table, id_col: str = "id", **row: Any) -> None:
+        """:meth:`_insert_id` where the caller needs no id: RETURNING only where a spool's outbox records the
+        row with it (SQLite returns rows through a table of its own)."""
+        if self.outbox.on:
+            self._insert_id(table, id_col, **row)
+            return
+        row["cell_id"] = self.cell_id
+        cols = tuple(row)
+        key = ("insert_next", table.name, id_col, cols)
+        self._execute(key, lambda: _insert_id_stmt(table, id_col, cols, returning=False), **row)
+
     def _update(self, table: sa.Table, key: Mapping[str, Any], **values: Any) -> int:
         names, cols = tuple(key), tuple(values)
         params = {"k_cell_id": self.cell_id}
         params.update({"k_" + k: v for k, v in key.items()})
         params.update({"v_" + c: v for c, v in values.items()})
+        if table is ts.pallet_slots:
+            self.slot_writes += 1
         n = self._execute(
             ("update", table.name, names, cols), lambda: _update_stmt(table, names, cols), **params
         )
@@ -287,6 +348,8 @@ class TraceStore:
         return n
 
     def _delete(self, table: sa.Table, key: Mapping[str, Any]) -> None:
+        if table is ts.pallet_slots:
+            self.slot_writes += 1
         if self._conn.execute(table.delete().where(self._where(table, key))).rowcount:
             self.outbox.record("delete", table, key={"cell_id": self.cell_id, **key})
 
@@ -324,10 +387,13 @@ def _next_of_cell(table: sa.Table, id_col: str) -> sa.ScalarSelect:
     )
 
 
-def _insert_id_stmt(table: sa.Table, id_col: str, cols: Sequence[str]) -> sa.Insert:
+def _insert_id_stmt(
+    table: sa.Table, id_col: str, cols: Sequence[str], *, returning: bool = True
+) -> sa.Insert:
     values = {c: typed(table.c[c]) for c in cols}
     values[id_col] = _next_of_cell(table, id_col)
-    return table.insert().values(values).returning(table.c[id_col])
+    stmt = table.insert().values(values)
+    return stmt.returning(table.c[id_col]) if returning else stmt
 
 
 def _update_stmt(table: sa.Table, key: Sequence[str], cols: Sequence[str]) -> sa.Update:
@@ -336,6 +402,36 @@ def _update_stmt(table: sa.Table, key: Sequence[str], cols: Sequence[str]) -> sa
     return (
         table.update().where(*where).values({c: sa.bindparam("v_" + c, type_=table.c[c].type) for c in cols})
     )
+
+
+class _Scope:
+    """A ``with`` block of a store's transaction (its connection is what it gives): the outermost begins and
+    commits (or rolls back), the nested ones join it. A class, not a generator, and one of each kind per store,
+    kept (the state is the store's depth): a part's writes open some thirty of them."""
+
+    __slots__ = ("_store", "_write")
+
+    def __init__(self, store: TraceStore, write: bool) -> None:
+        self._store = store
+        self._write = write
+
+    def __enter__(self) -> sa.Connection:
+        store = self._store
+        if store._depth:
+            store._depth += 1
+        else:
+            store._open_tx(self._write)
+        return store._conn
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        store = self._store
+        if store._depth > 1:
+            store._depth -= 1
+        elif exc_type is None:
+            store._commit_tx()
+        else:
+            store._rollback_tx()
+        return False
 
 
 _STATE = sa.select(ts.cell_state.c.value).where(
