@@ -125,6 +125,7 @@ def _train_argv(paths, correct, incorrect, out, *extra):
     ]  # fmt: skip
 
 
+@pytest.mark.slow  # three trainings of the seven classifiers through the CLI: about 7 s
 def test_train_from_one_class_images_guards_and_gate(capsys, tmp_path):
     """The paper's way (all-correct and all-incorrect images) on frames of an independent renderer: one
     image per class is refused without --force; 2 + 2 images qualify with --force; images whose labels

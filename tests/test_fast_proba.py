@@ -71,6 +71,7 @@ def test_the_one_tree_as_arrays_equals_scikit_learn_bit_for_bit(seed):
     assert fast(X[:0]).shape == (0, 2)
 
 
+@pytest.mark.slow  # two forests trained, one saved and loaded: about 4 s
 def test_labels_other_than_0_and_1_and_a_model_saved_and_loaded(tmp_path):
     X, y = _data(3)
     pipe = _forest(X, np.where(y == 1, 1, 0))
@@ -290,6 +291,7 @@ def test_the_results_of_a_frame_are_what_the_constructor_makes():
         got[0].label = "x"
 
 
+@pytest.mark.slow  # three models trained and saved, then loaded in a fresh interpreter: about 4 s
 def test_a_saved_model_runs_from_its_deployed_arrays_without_scikit_learn(tmp_path):
     """What a cell loads: the model file carries the compiled model as arrays; loaded in a fresh process it
     predicts the pipeline's bits without importing scikit-learn or skops (their import is most of a cell's

@@ -149,6 +149,7 @@ def test_the_form_is_checked_as_typed_with_the_rule_at_its_field(studio):
         assert versions(db, "ka-20") == []
 
 
+@pytest.mark.slow  # a recipe drafted, qualified on images and approved through the HMI: about 2 s
 def test_new_recipe_change_qualify_approve(studio):
     cell, recipes, db_path = studio
     e = Client(cell.urls["hmi"])

@@ -346,6 +346,7 @@ def test_exception_responses_are_typed_and_name_the_address():
     assert set(EXCEPTION_ERRORS) >= {1, 2, 3, 4, 6, 10, 11}
 
 
+@pytest.mark.slow  # waits for a real reconnect after a server restart: about 3 s
 def test_server_shutdown_gives_disconnected_then_reconnects():
     async def body():
         port = free_port()

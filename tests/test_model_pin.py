@@ -56,6 +56,7 @@ def test_vision_digest_covers_only_what_the_vision_reads():
         assert derive_recipe(base, [change]).vision_digest != base.vision_digest, change
 
 
+@pytest.mark.slow  # two models trained and a session opened with each: about 2.5 s
 def test_cell_loads_only_the_pinned_model(tmp_path):
     recipe = load_recipe("ka-real")
     path = _model(recipe).save(tmp_path / "ka-real.model")

@@ -100,6 +100,7 @@ def test_bad_labels_file_is_refused(capsys, tmp_path):
     assert f"{bad}:2" in err and "washers 'seven'" in err
 
 
+@pytest.mark.slow  # a headless chromium started: about 2 s
 @pytest.mark.real_data
 def test_page_renders_in_headless_chromium(capsys, tmp_path):
     real = _real()

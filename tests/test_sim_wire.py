@@ -203,6 +203,7 @@ def _serve_in_netns(cfg: Path, tmp_path: Path) -> subprocess.Popen:
     )
 
 
+@pytest.mark.slow  # `cell sim serve` started and stopped as a process: about 4 s
 @pytest.mark.gige
 def test_serve_stops_every_simulator_on_sigterm_and_removes_the_socket(netns_ok, wire_cfg, tmp_path):
     proc = _serve_in_netns(wire_cfg, tmp_path)
@@ -236,6 +237,7 @@ def test_serve_stops_every_simulator_on_sigterm_and_removes_the_socket(netns_ok,
     assert _wait_gone(ready["pids"].values(), 5.0) == []
 
 
+@pytest.mark.slow  # `cell sim serve` started and killed as a process: about 3 s
 @pytest.mark.gige
 def test_a_killed_serve_leaves_no_simulator_behind(netns_ok, wire_cfg, tmp_path):
     proc = _serve_in_netns(wire_cfg, tmp_path)

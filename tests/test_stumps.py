@@ -16,7 +16,8 @@ def _data(seed: int, n: int = 160, d: int = 16):
     return X, y
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+# a second seed in the whole suite only
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_the_compiled_stumps_equal_scikit_learn_bit_for_bit(seed):
     X, y = _data(seed)
     pipe = make_classifier("AdaBoostClassifier", seed).fit(X[:110], y[:110])
