@@ -179,6 +179,16 @@ def _stop_traced(proc: subprocess.Popen, out: Path) -> None:
         proc.wait(10)
 
 
+def _run_traced(args: list[str], out: Path) -> tuple[subprocess.Popen, str, str]:
+    """Run ``args`` to its end under strace (trace in ``out``): the process, its stdout and its stderr."""
+    proc = _strace(args, out, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        _stop_traced(proc, out)
+    return proc, stdout, stderr
+
+
 def _check(trace: Trace, what: str) -> None:
     directives = service_directives(UNIT.read_text())
     allowed = allowed_syscalls(directives, syscall_groups())
@@ -406,17 +416,9 @@ def test_the_adapters_device_side_makes_only_calls_and_sockets_the_unit_allows(t
     threading.Thread(target=robot, daemon=True).start()
     out = tmp_path / "devices.strace"
     try:
-        proc = _strace(
-            [sys.executable, "-c", DEVICES_SCRIPT, os.ttyname(slave), str(listener.getsockname()[1])],
-            out,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
+        proc, stdout, stderr = _run_traced(
+            [sys.executable, "-c", DEVICES_SCRIPT, os.ttyname(slave), str(listener.getsockname()[1])], out
         )
-        try:
-            stdout, stderr = proc.communicate(timeout=120)
-        finally:
-            _stop_traced(proc, out)
     finally:
         os.close(master)
         os.close(slave)
@@ -468,16 +470,6 @@ def test_the_trace_on_postgresql_makes_only_calls_and_sockets_the_unit_allows(tm
     if problem:
         pytest.skip(problem)
     out = tmp_path / "postgres.strace"
-    proc = _strace(
-        [sys.executable, "-c", POSTGRES_SCRIPT, pg_url],
-        out,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        _stop_traced(proc, out)
+    proc, stdout, stderr = _run_traced([sys.executable, "-c", POSTGRES_SCRIPT, pg_url], out)
     assert proc.returncode == 0 and "lots 0" in stdout, stderr[-2000:]
     _check(Trace(out), "the trace on PostgreSQL")
