@@ -109,7 +109,7 @@ class TraceStore:
         return cells[0] if cells else DEFAULT_CELL_ID
 
     def _check_schema(self) -> None:
-        with self._begin(write=False):
+        with self._read():
             state, version = schema_state(self._conn)
         if state == "current":
             return
@@ -128,60 +128,6 @@ class TraceStore:
         if self._spool and not self.readonly:
             with self.transaction():
                 ts.spool_metadata.create_all(self._conn)
-
-    def _begin(self, *, write: bool) -> _Scope:
-        return self._scopes[write]
-
-    def _open_tx(self, write: bool) -> None:
-        """Begin the outermost transaction. On SQLite on the driver's connection (SQLAlchemy's begin and commit
-        cost more than the small transactions of a part themselves); a Core statement run inside it joins it
-        (the engine's ``begin`` listener sees the driver already in a transaction and sends no BEGIN)."""
-        immediate = write and not self.readonly
-        self._seq_at_begin = self.outbox.seq
-        if self._raw is not None:
-            try:
-                self._raw.execute("BEGIN IMMEDIATE" if immediate else "BEGIN")
-            except self._raw_error as exc:
-                raise sa.exc.DBAPIError.instance("BEGIN", None, exc, self._raw_error) from exc
-            self._depth = 1
-            return
-        self._conn.info["immediate"] = immediate
-        self._tx = self._conn.begin()
-        self._depth = 1
-
-    def _commit_tx(self) -> None:
-        try:
-            self.outbox.committing(self._seq_at_begin)
-        except BaseException:
-            self._rollback_tx()
-            raise
-        self._depth = 0
-        if self._raw is None:
-            tx, self._tx = self._tx, None
-            tx.commit()
-        elif self._conn.in_transaction():  # a Core statement joined the transaction: SQLAlchemy ends it
-            self._conn.commit()
-        else:
-            try:
-                self._raw.commit()
-            except self._raw_error as exc:
-                self.slot_writes += 1
-                with contextlib.suppress(self._raw_error):
-                    self._raw.rollback()
-                raise sa.exc.DBAPIError.instance("COMMIT", None, exc, self._raw_error) from exc
-
-    def _rollback_tx(self) -> None:
-        self._depth = 0
-        self.slot_writes += 1  # what was read in the transaction may be undone
-        self.outbox.seq = self._seq_at_begin
-        self._lot_defaults.clear()
-        if self._raw is None:
-            tx, self._tx = self._tx, None
-            tx.rollback()
-        elif self._conn.in_transaction():
-            self._conn.rollback()
-        else:
-            self._raw.rollback()
 
     def set_synchronous(self, level: str) -> None:
         """The durability of this connection's next commits (SQLite's ``PRAGMA synchronous``; ``FULL`` syncs the
@@ -205,10 +151,10 @@ class TraceStore:
 
     def transaction(self) -> contextlib.AbstractContextManager[sa.Connection]:
         """Group writes into one commit; nested blocks join the outer one."""
-        return self._begin(write=True)
+        return self._scopes[True]
 
     def _read(self) -> contextlib.AbstractContextManager[sa.Connection]:
-        return self._begin(write=False)
+        return self._scopes[False]
 
     def close(self) -> None:
         self._conn.close()
@@ -420,7 +366,7 @@ class _Scope:
         if store._depth:
             store._depth += 1
         else:
-            store._open_tx(self._write)
+            self._open()
         return store._conn
 
     def __exit__(self, exc_type, exc, tb) -> bool:
@@ -428,10 +374,64 @@ class _Scope:
         if store._depth > 1:
             store._depth -= 1
         elif exc_type is None:
-            store._commit_tx()
+            self._commit()
         else:
-            store._rollback_tx()
+            self._rollback()
         return False
+
+    def _open(self) -> None:
+        """Begin the outermost transaction. On SQLite on the driver's connection (SQLAlchemy's begin and commit
+        cost more than the small transactions of a part themselves); a Core statement run inside it joins it
+        (the engine's ``begin`` listener sees the driver already in a transaction and sends no BEGIN)."""
+        store = self._store
+        immediate = self._write and not store.readonly
+        store._seq_at_begin = store.outbox.seq
+        if store._raw is not None:
+            try:
+                store._raw.execute("BEGIN IMMEDIATE" if immediate else "BEGIN")
+            except store._raw_error as exc:
+                raise sa.exc.DBAPIError.instance("BEGIN", None, exc, store._raw_error) from exc
+            store._depth = 1
+            return
+        store._conn.info["immediate"] = immediate
+        store._tx = store._conn.begin()
+        store._depth = 1
+
+    def _commit(self) -> None:
+        store = self._store
+        try:
+            store.outbox.committing(store._seq_at_begin)
+        except BaseException:
+            self._rollback()
+            raise
+        store._depth = 0
+        if store._raw is None:
+            tx, store._tx = store._tx, None
+            tx.commit()
+        elif store._conn.in_transaction():  # a Core statement joined the transaction: SQLAlchemy ends it
+            store._conn.commit()
+        else:
+            try:
+                store._raw.commit()
+            except store._raw_error as exc:
+                store.slot_writes += 1
+                with contextlib.suppress(store._raw_error):
+                    store._raw.rollback()
+                raise sa.exc.DBAPIError.instance("COMMIT", None, exc, store._raw_error) from exc
+
+    def _rollback(self) -> None:
+        store = self._store
+        store._depth = 0
+        store.slot_writes += 1  # what was read in the transaction may be undone
+        store.outbox.seq = store._seq_at_begin
+        store._lot_defaults.clear()
+        if store._raw is None:
+            tx, store._tx = store._tx, None
+            tx.rollback()
+        elif store._conn.in_transaction():
+            store._conn.rollback()
+        else:
+            store._raw.rollback()
 
 
 _STATE = sa.select(ts.cell_state.c.value).where(
