@@ -5,6 +5,7 @@ response (pages, static files, camera images, refusals)."""
 
 from __future__ import annotations
 
+import contextlib
 import re
 import socket
 import time
@@ -117,6 +118,13 @@ def _upload(base: str, host: str, total: int, out: list) -> None:
             time.sleep(0.001)
         except OSError:
             break  # the server closed the connection: the rest of the body is never read
+    # the answer may have arrived between the last read and the send the closed connection refused
+    s.settimeout(1.0)
+    with contextlib.suppress(OSError):
+        while b"\r\n" not in reply and (more := s.recv(4096)):
+            reply += more
+            if b"\r\n" in reply and answered is None:
+                answered = time.monotonic() - t0
     s.close()
     out.append((reply.split(b"\r\n")[0].decode(), answered, sent))
 
