@@ -13,6 +13,7 @@ from types import SimpleNamespace
 
 import pytest
 import sqlalchemy.exc
+from loop_ticks import LoopTicks
 from served_service import check_changeover, served_service
 from test_opcua_packml import _client_certificate, needs_node_client, start_node_client
 from test_packtags_servers import _Browser, _mbpoll, _ref, _registers
@@ -117,19 +118,10 @@ def test_a_plc_start_reads_the_offer_outside_the_runners_loop(tmp_path):
         hub.plc_orders = plc_orders.PlcOrders(
             OrderDesk(book, slow_offer, lambda lot: False), PRODUCTS, _Alarms()
         )
-        ticks = 0
-
-        async def loop_work() -> None:
-            nonlocal ticks
-            while True:
-                ticks += 1
-                await asyncio.sleep(0.01)
-
-        work = asyncio.create_task(loop_work())
         hub.stage_order({"recipe": 1.0, "lot_id": 9.0, "quantity": 2.0}, "opcua:plc")
-        outcome = await hub.start_order("opcua:plc")
-        work.cancel()
-        return outcome, ticks, threading.current_thread()
+        async with LoopTicks(0.01) as ticks:
+            outcome = await hub.start_order("opcua:plc")
+        return outcome, ticks.count, threading.current_thread()
 
     try:
         outcome, ticks, loop_thread = asyncio.run(main())

@@ -8,6 +8,7 @@ import asyncio
 
 import numpy as np
 import pytest
+from loop_ticks import LoopTicks
 
 from sim_adapters.inproc import SimCamera, SimClock
 from sim_adapters.twin import Twin
@@ -53,20 +54,11 @@ def test_frames_rendered_elsewhere_are_the_frames_rendered_in_process():
         assert kinds["render_feeder"][1] == 2 and kinds["render_closeup"][1] >= 1, kinds
 
         async def grab() -> tuple[np.ndarray, int]:
-            ticks = 0
-
-            async def tick() -> None:
-                nonlocal ticks
-                while True:
-                    ticks += 1
-                    await asyncio.sleep(0)
-
-            ticker = asyncio.create_task(tick())
             camera = SimCamera(there, SimClock(0.0), "feeder")
             await camera.open()
-            frame = await camera.grab()
-            ticker.cancel()
-            return frame.image, ticks
+            async with LoopTicks() as ticks:
+                frame = await camera.grab()
+            return frame.image, ticks.count
 
         image, ticks = asyncio.run(grab())
         assert np.array_equal(image, here.render("feeder"))
