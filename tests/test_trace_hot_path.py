@@ -11,7 +11,7 @@ from cell.trace.db import TraceError
 CELL = "hot"
 
 
-def test_a_parts_writes_read_nothing_but_the_open_intent_and_the_mark(tmp_path, statements):  # noqa: F811
+def test_a_parts_writes_read_nothing(tmp_path, statements):  # noqa: F811
     w = TraceWriter(tmp_path / "t.db", cell_id=CELL, synchronous="NORMAL")
     w.start_lot("K", recipe_name="r", recipe_digest="d" * 64)
     pallet = w.load_pallet(5, 8)
@@ -24,15 +24,12 @@ def test_a_parts_writes_read_nothing_but_the_open_intent_and_the_mark(tmp_path, 
     w.close()
     written = [" ".join(s.upper().split()) for s in statements[start:]]
     selects = [s for s in written if s.startswith("SELECT")]
-    # the mark after each durable commit reads the last intent and the pallet in one statement, and counts the
-    # pallet's occupied slots after a place (no other commit of a part writes a slot); nothing else is read (a
-    # settle's UPDATE returns the intent it closed)
-    marks = [s for s in selects if " FROM INTENTS " in s and " FROM PALLETS " in s]
-    counts = [s for s in selects if s.startswith("SELECT COUNT(*) AS COUNT_1 FROM PALLET_SLOTS ")]
-    assert marks and len(counts) == 3, selects
-    others = sorted({s.split(" FROM ", 1)[1].split()[0] for s in selects if s not in marks + counts})
-    assert others == [], selects
-    assert not [s for s in selects if "MAX(" in s and s not in marks], "ids from the INSERT"
+    # nothing is read: a settle's UPDATE returns the intent it closed, and the mark after each durable commit is
+    # what the connection's own intents and settles made of it (the INSERT of a place's slot counts it), checked
+    # only against another connection's commit (SQLite's data_version, once a durable commit)
+    assert selects == [], selects
+    versions = [k for k, s in enumerate(written) if s == "PRAGMA DATA_VERSION"]
+    assert versions and all(written[k + 1] == "COMMIT" for k in versions), written
     assert sum(s.startswith("INSERT INTO PART_STEPS") for s in written) == 9
     with TraceDB(tmp_path / "t.db", readonly=True) as db:
         assert [i.intent_id for i in db.intents()] == list(range(1, 9))

@@ -13,7 +13,7 @@ import pytest
 
 from cell.trace import TraceDB
 from cell.trace import mark as tm
-from cell.trace.mark import SLOT_BYTES, Mark, MarkFile, TraceLost, behind, db_mark, read_mark
+from cell.trace.mark import SLOT_BYTES, Mark, MarkFile, TraceLost, behind, db_mark, known_mark, read_mark
 
 
 def _part(db: TraceDB, n: int, pallet: int) -> str:
@@ -237,29 +237,35 @@ def test_only_occupied_slots_of_the_mark_s_pallet_count(db):
     )
 
 
-def test_the_mark_counts_the_slots_anew_after_a_slot_write_a_rollback_or_another_connection_s_commit(db):
-    """The occupied count is kept between marks while nothing can have changed it; each way it can change is
-    seen (the count then read again matches a fresh connection's)."""
+def test_the_kept_mark_is_the_read_one_after_every_kind_of_write_a_rollback_or_another_connection_s_commit(
+    db,
+):
+    """The writer's mark is kept by the connection's own intents and settles, without reading it; each way it can
+    change otherwise is seen (a write of another kind, a rollback, another connection's commit): the kept mark
+    is then what a fresh connection reads."""
 
-    def fresh() -> int:
+    def fresh() -> Mark:
         with TraceDB(db.path, readonly=True, cell_id="sim") as other:
-            return db_mark(other).occupied
+            return db_mark(other)
 
-    assert db_mark(db).occupied == 2
-    pid = _part(db, 3, db_mark(db).pallet_id)  # a slot written on this connection
-    assert db_mark(db).occupied == fresh() == 3
-    with pytest.raises(RuntimeError), db.transaction():  # a slot written, its mark read, then rolled back
+    assert known_mark(db) == db_mark(db) == fresh()
+    pid = _part(db, 3, known_mark(db).pallet_id)  # intents, settles and a slot written on this connection
+    assert known_mark(db) == fresh() and known_mark(db).occupied == 3
+    with pytest.raises(RuntimeError), db.transaction():  # a slot written, its mark kept, then rolled back
         db.intend("K", "K-00004", "pick")
         db.new_part("K", part_id="K-00004", status="picked")
+        assert known_mark(db).intent_id == db_mark(db).intent_id and known_mark(db).outcome is None
         db.settle_intent("picked")
-        db.intend("K", "K-00004", "place", pallet_id=db_mark(db).pallet_id, slot=(0, 3))
+        db.intend("K", "K-00004", "place", pallet_id=known_mark(db).pallet_id, slot=(0, 3))
         db.settle_intent("placed")
-        assert db_mark(db).occupied == 4
+        assert known_mark(db) == db_mark(db) and known_mark(db).occupied == 4
         raise RuntimeError("rolled back")
-    assert db_mark(db).occupied == fresh() == 3
+    assert known_mark(db) == fresh() and known_mark(db).occupied == 3
     with TraceDB(db.path, cell_id="sim") as other:  # another connection takes a washer off the pallet
         other.confirm_physical_state(occupied=[(0, 0)], bin_count=0, source="test")
-    assert db_mark(db).occupied == fresh() == 1
+    assert known_mark(db) == fresh() and known_mark(db).occupied == 1
+    db.confirm_physical_state(occupied=None, bin_count=0, source="test")  # a write of another kind here
+    assert known_mark(db) == fresh() and known_mark(db).occupied == 0
     assert pid == "K-00003"
 
 

@@ -197,7 +197,7 @@ def _per_call(d: Path, parts: int) -> dict:
     """CPU per part of each trace call, in one thread on a ``TraceDB`` as the writer thread applies them (the
     groups' commits timed apart, FULL where the writer makes them FULL)."""
     from cell.trace.db import TraceDB
-    from cell.trace.mark import MarkFile, db_mark, mark_path
+    from cell.trace.mark import MarkFile, known_mark, mark_path
 
     db = TraceDB(d / "trace-calls.db", cell_id="bench", synchronous="NORMAL")
     mark = MarkFile(mark_path(d / "trace-calls.db"), sync=False)
@@ -222,7 +222,7 @@ def _per_call(d: Path, parts: int) -> dict:
 
         def __exit__(self, *exc):
             # read and framed in the transaction, written after the commit, as the writer does
-            m = timed("mark", lambda: mark.frame(db_mark(db))) if self.durable else None
+            m = timed("mark", lambda: mark.frame(known_mark(db))) if self.durable else None
             timed("commit_full" if self.durable else "commit_normal", self.tx.__exit__, *exc)
             if m is not None:
                 timed("mark", mark.put, m)

@@ -58,16 +58,33 @@ class Mark:
     seq: int = 0
     t: float = 0.0
 
+    def intended(self, intent_id: int, kind: str, part_id: str) -> Mark:
+        """This mark after a new (open) intent."""
+        return Mark(intent_id, kind, part_id, None, self.pallet_id, self.occupied, self.rows, self.cols)
+
+    def settled(self, outcome: str, *, occupied: int = 0) -> Mark:
+        """This mark after its intent was settled with ``outcome``, ``occupied`` more slots of its pallet
+        occupied."""
+        return Mark(
+            self.intent_id,
+            self.kind,
+            self.part_id,
+            outcome,
+            self.pallet_id,
+            self.occupied + occupied,
+            self.rows,
+            self.cols,
+        )
+
 
 def mark_path(db_path: str | Path) -> Path:
     return Path(f"{db_path}.mark")
 
 
-def _mark_reads() -> tuple[sa.Select, sa.Select, sa.Select]:
-    """The mark's reads (they follow every durable commit of the writer): the last intent and the pallet in place
-    in one row (NULLs where there is none), each found by its key (the highest id: SQLite materializes nothing);
-    the same with SQLite's ``data_version`` (it changes with another connection's commit); and the occupied
-    slots of a pallet (a scan of its slots)."""
+def _mark_reads() -> tuple[sa.Select, sa.Select]:
+    """The mark's reads: the last intent and the pallet in place in one row (NULLs where there is none), each
+    found by its key (the highest id: SQLite materializes nothing); and the occupied slots of a pallet (a scan
+    of its slots)."""
     i, p, s = ts.intents, ts.pallets, ts.pallet_slots
     cell = sa.bindparam("cell_id", type_=sa.Text)
     last_id = sa.select(sa.func.max(i.c.id)).where(i.c.cell_id == cell).scalar_subquery().correlate(None)
@@ -82,39 +99,26 @@ def _mark_reads() -> tuple[sa.Select, sa.Select, sa.Select]:
         p, sa.and_(p.c.cell_id == cell, p.c.pallet_id == in_place)
     )
     head = sa.select(i.c.id, i.c.kind, i.c.part_id, i.c.outcome, p.c.pallet_id, p.c.rows, p.c.cols)
-    head = head.select_from(found)
-    version = sa.select(sa.literal_column("data_version")).select_from(sa.text("pragma_data_version()"))
     occupied = sa.select(sa.func.count()).where(
         s.c.cell_id == cell,
         s.c.pallet_id == sa.bindparam("pallet_id", type_=sa.Integer),
         s.c.state == "occupied",
     )
-    return head, head.add_columns(version.scalar_subquery()), occupied
+    return head.select_from(found), occupied
 
 
 #: The mark's reads, compiled once per DB.
-_LAST_AND_PALLET, _LAST_AND_PALLET_VERSION, _OCCUPIED = _mark_reads()
+_LAST_AND_PALLET, _OCCUPIED = _mark_reads()
 
 
 def db_mark(db) -> Mark:
-    """The mark of what the open :class:`cell.trace.db.TraceDB` ``db`` holds now. The occupied slots are
-    counted again only when their count may have changed since the last count on this connection
-    (:meth:`~cell.trace.store.TraceStore.occupied_key`: another pallet in place, a slot written or a transaction
-    rolled back here, another connection's commit); a part's commits mostly do not touch a slot."""
+    """The mark of what the open :class:`cell.trace.db.TraceDB` ``db`` holds now, read from its tables."""
     cell = db.cell_id
     with db.reading():
-        if db.dialect == "sqlite":
-            row = db.prepared_rows(_LAST_AND_PALLET_VERSION, cell_id=cell)[0]
-        else:  # a server has no data_version: its count is read each time
-            row = (*db.prepared_rows(_LAST_AND_PALLET, cell_id=cell)[0], None)
-        intent_id, kind, part_id, outcome, pallet, rows, cols, version = row
-        key = db.occupied_key(pallet, version)
-        cached = db.occupied_cache
-        if key is not None and cached is not None and cached[0] == key:
-            occupied = cached[1]
-        else:
-            occupied = int(db.prepared_rows(_OCCUPIED, cell_id=cell, pallet_id=pallet)[0][0] or 0)
-            db.occupied_cache = (key, occupied)
+        intent_id, kind, part_id, outcome, pallet, rows, cols = db.prepared_rows(
+            _LAST_AND_PALLET, cell_id=cell
+        )[0]
+        occupied = int(db.prepared_rows(_OCCUPIED, cell_id=cell, pallet_id=pallet)[0][0] or 0)
     return Mark(
         intent_id=intent_id or 0,
         kind=kind,
@@ -125,6 +129,19 @@ def db_mark(db) -> Mark:
         rows=rows,
         cols=cols,
     )
+
+
+def known_mark(db) -> Mark:
+    """:func:`db_mark` in the writer's transaction, without reading the tables where the connection knows the
+    answer: its own writes kept it since it last read it (a part's intents and settles,
+    :mod:`cell.trace.physical`) and SQLite's ``data_version`` says no other connection committed meanwhile. Any
+    other write to the intents, pallets or slots, a rollback or another connection's commit: read again."""
+    version = db.data_version()
+    mark = db.known_mark(version)
+    if mark is None:
+        mark = db_mark(db)
+        db.know_mark(mark, version)
+    return mark
 
 
 class MarkFile:

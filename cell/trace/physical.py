@@ -110,6 +110,8 @@ class PhysicalRecords(PartRecords, EventRecords):
             if got is None:
                 raise TraceError(f"an intent is still open: {kind} {part_id} must wait for its confirmation")
             row["id"] = intent_id = int(got[0])
+            if self._known is not None:  # the mark's intent is this one now: no read of it after the write
+                self._known = self._known.intended(intent_id, kind, part_id)
             self.outbox.record("insert", ts.intents, row=row)
         return intent_id
 
@@ -129,6 +131,9 @@ class PhysicalRecords(PartRecords, EventRecords):
                 raise TraceError(f"no open intent to settle as {outcome!r}")
             intent_id, kind, part_id, pallet_id, slot_row, slot_col = got
             slot = None if slot_row is None else (slot_row, slot_col)
+            known = self._known  # the mark, kept below where the intent closed is its last intent
+            if known is not None and known.intent_id != intent_id:
+                known = None
             if outcome == "picked":
                 self._set_state("gripper", part_id)
             elif outcome == "placed":
@@ -150,6 +155,9 @@ class PhysicalRecords(PartRecords, EventRecords):
                     f"intent outcome {outcome!r} is not one of picked, missed, placed, rejected, "
                     "not_done, asked, lost"
                 )
+            # a place that went in (the INSERT took the slot: it was free) is one more occupied slot
+            more = int(outcome == "placed" and known is not None and pallet_id == known.pallet_id)
+            self._known = None if known is None else known.settled(outcome, occupied=more)
             # the spool's change after the washer's, as the books were written before
             key = {"cell_id": self.cell_id, "id": intent_id}
             self.outbox.record("update", ts.intents, key=key, values={"t_done": t, "outcome": outcome})

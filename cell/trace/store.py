@@ -24,6 +24,7 @@ from cell.trace.engine import (
     schema_state,
     upgrade,
 )
+from cell.trace.mark import Mark
 from cell.trace.outbox import Outbox
 from cell.trace.prepared import StatementCache, typed
 from cell.trace.records import DEFAULT_CELL_ID, TraceError
@@ -69,10 +70,10 @@ class TraceStore:
         self._synchronous = synchronous
         self._scopes = {True: _Scope(self, True), False: _Scope(self, False)}  # kept: a part opens thirty
         self._raw = None  # SQLite's driver connection (set once connected): transactions go straight to it
-        # writes to pallet_slots and rollbacks on this connection, counted: the mark's count of occupied slots
-        # (:func:`cell.trace.mark.db_mark`) is kept with this number and stands while it does
-        self.slot_writes = 0
-        self.occupied_cache: tuple[Any, int] | None = None
+        # the intent mark of what this connection holds (:func:`cell.trace.mark.known_mark`), kept by its own
+        # writes; valid while SQLite's data_version is ``_known_version`` (no other connection committed since)
+        self._known: Mark | None = None
+        self._known_version: int | None = None
         self._tx: sa.RootTransaction | None = None
         self._seq_at_begin = 0
         try:
@@ -141,13 +142,27 @@ class TraceStore:
         self._raw.execute(f"PRAGMA synchronous={level}")  # SQLite only (above): its driver connection
         self._synchronous = level
 
-    def occupied_key(self, pallet_id: int | None, data_version: int | None) -> tuple | None:
-        """What a count of ``pallet_id``'s occupied slots read now stands on: the pallet, this connection's
-        slot writes and rollbacks, and SQLite's ``data_version`` read with it (it changes with another
-        connection's commit). None without one (a server: counted each time)."""
-        if data_version is None:
+    def data_version(self) -> int | None:
+        """SQLite's ``data_version`` of this connection: it changes with another connection's commit, never with
+        its own. None on a server."""
+        if self._raw is None:
             return None
-        return (pallet_id, self.slot_writes, data_version)
+        return self._raw.execute("PRAGMA data_version").fetchone()[0]
+
+    def known_mark(self, data_version: int | None) -> Mark | None:
+        """The intent mark of what this connection holds, as its own writes since the last read of it left it
+        (:meth:`know_mark`); None when it is not known (never read, forgotten by a write of another kind or a
+        rollback, or another connection committed: ``data_version`` differs)."""
+        if data_version is None or data_version != self._known_version:
+            return None
+        return self._known
+
+    def know_mark(self, mark: Mark | None, data_version: int | None = None) -> None:
+        """What the mark is now (None: not known), read with ``data_version``, or kept by a write here (the
+        version stays)."""
+        self._known = mark
+        if data_version is not None:
+            self._known_version = data_version
 
     def transaction(self) -> contextlib.AbstractContextManager[sa.Connection]:
         """Group writes into one commit; nested blocks join the outer one."""
@@ -236,8 +251,8 @@ class TraceStore:
     def _insert(self, table: sa.Table, **row: Any) -> None:
         row["cell_id"] = self.cell_id
         cols = tuple(row)
-        if table is ts.pallet_slots:
-            self.slot_writes += 1
+        if table in _MARKED:
+            self._known = None
         self._execute(("insert", table.name, cols), lambda: _insert_stmt(table, cols), **row)
         self.outbox.record("insert", table, row=row)
 
@@ -247,8 +262,8 @@ class TraceStore:
         row["cell_id"] = self.cell_id
         cols = tuple(row)
         key = ("insert_new", table.name, cols)
-        if table is ts.pallet_slots:
-            self.slot_writes += 1
+        if table in _MARKED:
+            self._known = None
         if not self._execute(key, lambda: _insert_stmt(table, cols, self.dialect), **row):
             return False
         self.outbox.record("insert", table, row=row)
@@ -259,6 +274,8 @@ class TraceStore:
         statement (``max + 1`` of the cell's ids: a cell's spool and the server agree on them). Returns it."""
         row["cell_id"] = self.cell_id
         cols = tuple(row)
+        if table in _MARKED:
+            self._known = None
         cur = self._cursor(
             ("insert_id", table.name, id_col, cols), lambda: _insert_id_stmt(table, id_col, cols), row
         )
@@ -284,8 +301,8 @@ class TraceStore:
         params = {"k_cell_id": self.cell_id}
         params.update({"k_" + k: v for k, v in key.items()})
         params.update({"v_" + c: v for c, v in values.items()})
-        if table is ts.pallet_slots:
-            self.slot_writes += 1
+        if table in _MARKED:
+            self._known = None
         n = self._execute(
             ("update", table.name, names, cols), lambda: _update_stmt(table, names, cols), **params
         )
@@ -294,8 +311,8 @@ class TraceStore:
         return n
 
     def _delete(self, table: sa.Table, key: Mapping[str, Any]) -> None:
-        if table is ts.pallet_slots:
-            self.slot_writes += 1
+        if table in _MARKED:
+            self._known = None
         if self._conn.execute(table.delete().where(self._where(table, key))).rowcount:
             self.outbox.record("delete", table, key={"cell_id": self.cell_id, **key})
 
@@ -414,7 +431,7 @@ class _Scope:
             try:
                 store._raw.commit()
             except store._raw_error as exc:
-                store.slot_writes += 1
+                store._known = None
                 with contextlib.suppress(store._raw_error):
                     store._raw.rollback()
                 raise sa.exc.DBAPIError.instance("COMMIT", None, exc, store._raw_error) from exc
@@ -422,7 +439,7 @@ class _Scope:
     def _rollback(self) -> None:
         store = self._store
         store._depth = 0
-        store.slot_writes += 1  # what was read in the transaction may be undone
+        store._known = None  # what the transaction's writes made of it is undone
         store.outbox.seq = store._seq_at_begin
         store._lot_defaults.clear()
         if store._raw is None:
@@ -433,6 +450,10 @@ class _Scope:
         else:
             store._raw.rollback()
 
+
+#: The tables the intent mark describes: a write to one through the row primitives forgets the known mark (the
+#: intents and slots a part's intents and settles write keep it themselves, :mod:`cell.trace.physical`)
+_MARKED = frozenset({ts.intents, ts.pallets, ts.pallet_slots})
 
 _STATE = sa.select(ts.cell_state.c.value).where(
     ts.cell_state.c.cell_id == typed(ts.cell_state.c.cell_id),

@@ -43,7 +43,7 @@ import sqlalchemy as sa
 from cell.trace.calls import EventCalls, LotCalls, PartCalls, PhysicalCalls
 from cell.trace.db import DEFAULT_CELL_ID, TraceDB
 from cell.trace.engine import parse_target
-from cell.trace.mark import MarkFile, TraceLost, behind, db_mark, mark_path, read_mark
+from cell.trace.mark import MarkFile, TraceLost, behind, known_mark, mark_path, read_mark
 
 _STOP = object()
 #: A queue entry that writes nothing: its reply comes once what was queued before it is committed.
@@ -291,9 +291,9 @@ class TraceCommitter:
                     if reply is not None:
                         replies.append((reply, result))
                 if durable and self.mark is not None:
-                    # read in the transaction it describes (no transaction of its own), framed before the
+                    # of the transaction it describes (kept by its writes, or read in it), framed before the
                     # commit, written after it
-                    mark = self.mark.frame(db_mark(db))
+                    mark = self.mark.frame(known_mark(db))
             committed = True
             if mark is not None:
                 self.mark.put(mark)
