@@ -158,9 +158,9 @@ class PhysicalRecords(PartRecords, EventRecords):
             # a place that went in (the INSERT took the slot: it was free) is one more occupied slot
             more = int(outcome == "placed" and known is not None and pallet_id == known.pallet_id)
             self._known = None if known is None else known.settled(outcome, occupied=more)
-            # the spool's change after the washer's, as the books were written before
-            key = {"cell_id": self.cell_id, "id": intent_id}
-            self.outbox.record("update", ts.intents, key=key, values={"t_done": t, "outcome": outcome})
+            if self.outbox.on:  # the spool's change after the washer's, as the books were written before
+                key = {"cell_id": self.cell_id, "id": intent_id}
+                self.outbox.record("update", ts.intents, key=key, values={"t_done": t, "outcome": outcome})
 
     def answer_uncertain(self, part_id: str, there: bool, *, source: str, t: float | None = None) -> str:
         """The operator's answer for an unconfirmed placement or drop of ``part_id``: the part's record and

@@ -49,7 +49,10 @@ class Prepared:
     def run(self, conn: sa.Connection, values: Mapping[str, Any], dbapi_conn: Any = None):
         """Execute on the DB-API connection of ``conn`` (in its transaction; ``dbapi_conn`` when the caller
         holds it already) and return the cursor (rows, ``rowcount``)."""
-        params = self.params(values)
+        # a part's statements run this some twenty times: the positional values straight from the getter
+        params = (
+            self._order(values) if self._order is not None and not self._defaults else self.params(values)
+        )
         if dbapi_conn is None:
             dbapi_conn = conn.connection.dbapi_connection
         cur = dbapi_conn.cursor()

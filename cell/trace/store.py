@@ -232,6 +232,10 @@ class TraceStore:
 
     def _execute(self, key: Any, build: Callable[[], sa.Executable] | None, /, **values: Any) -> int:
         """Run a compiled statement; its row count."""
+        return self._count(key, build, values)
+
+    def _count(self, key: Any, build: Callable[[], sa.Executable] | None, values: Mapping[str, Any]) -> int:
+        """:meth:`_execute` of values the caller has in a mapping already (no second copy of them)."""
         cur = self._cursor(key, build, values)
         n = cur.rowcount
         cur.close()
@@ -253,7 +257,7 @@ class TraceStore:
         cols = tuple(row)
         if table in _MARKED:
             self._known = None
-        self._execute(("insert", table.name, cols), lambda: _insert_stmt(table, cols), **row)
+        self._count(("insert", table.name, cols), lambda: _insert_stmt(table, cols), row)
         self.outbox.record("insert", table, row=row)
 
     def _insert_new(self, table: sa.Table, **row: Any) -> bool:
@@ -264,7 +268,7 @@ class TraceStore:
         key = ("insert_new", table.name, cols)
         if table in _MARKED:
             self._known = None
-        if not self._execute(key, lambda: _insert_stmt(table, cols, self.dialect), **row):
+        if not self._count(key, lambda: _insert_stmt(table, cols, self.dialect), row):
             return False
         self.outbox.record("insert", table, row=row)
         return True
@@ -294,18 +298,18 @@ class TraceStore:
         row["cell_id"] = self.cell_id
         cols = tuple(row)
         key = ("insert_next", table.name, id_col, cols)
-        self._execute(key, lambda: _insert_id_stmt(table, id_col, cols, returning=False), **row)
+        self._count(key, lambda: _insert_id_stmt(table, id_col, cols, returning=False), row)
 
     def _update(self, table: sa.Table, key: Mapping[str, Any], **values: Any) -> int:
         names, cols = tuple(key), tuple(values)
         params = {"k_cell_id": self.cell_id}
-        params.update({"k_" + k: v for k, v in key.items()})
-        params.update({"v_" + c: v for c, v in values.items()})
+        for k, v in key.items():
+            params["k_" + k] = v
+        for c, v in values.items():
+            params["v_" + c] = v
         if table in _MARKED:
             self._known = None
-        n = self._execute(
-            ("update", table.name, names, cols), lambda: _update_stmt(table, names, cols), **params
-        )
+        n = self._count(("update", table.name, names, cols), lambda: _update_stmt(table, names, cols), params)
         if n:
             self.outbox.record("update", table, key={"cell_id": self.cell_id, **key}, values=values)
         return n
