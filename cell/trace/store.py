@@ -360,7 +360,9 @@ def _insert_id_stmt(
     values = {c: typed(table.c[c]) for c in cols}
     values[id_col] = _next_of_cell(table, id_col)
     stmt = table.insert().values(values)
-    return stmt.returning(table.c[id_col]) if returning else stmt
+    # inline: else SQLAlchemy adds RETURNING of a key given by an expression by itself, and SQLite then returns
+    # the row through a table of its own
+    return stmt.returning(table.c[id_col]) if returning else stmt.inline()
 
 
 def _update_stmt(table: sa.Table, key: Sequence[str], cols: Sequence[str]) -> sa.Update:
