@@ -58,8 +58,16 @@ def _deep_flow(depth: int) -> str:
     return "schema_version: 1\nname: deep\ngeometry: " + "[" * depth + "]" * depth + "\n"
 
 
-def _deep_block(depth: int) -> str:
-    return "".join("  " * i + f"k{i}:\n" for i in range(depth)) + "  " * depth + "v\n"
+def _deep_block(depth: int, max_chars: int | None = None) -> str:
+    """A mapping nested ``depth`` levels in block style, its first ``max_chars`` only (20000 levels would be
+    400 MB: made only as far as it is written)."""
+    lines, size = [], 0
+    for i in range(depth):
+        lines.append("  " * i + f"k{i}:\n")
+        size += len(lines[-1])
+        if max_chars is not None and size >= max_chars:
+            return "".join(lines)[:max_chars]
+    return "".join(lines) + "  " * depth + "v\n"
 
 
 def _laughs(levels: int) -> str:
@@ -126,7 +134,7 @@ CASES = [
         "recipe nested 20000 deep, block style",
         ["recipe", "validate", "deep.yaml"],
         ("deep.yaml", "larger than"),  # 20000 indented levels are 400 MB: the size limit comes first
-        {"deep.yaml": _text(_deep_block(20_000)[: MAX_RECIPE_BYTES + 10])},
+        {"deep.yaml": _text(_deep_block(20_000, MAX_RECIPE_BYTES + 10))},
     ),
     Case(
         "recipe nested 40 deep, block style",
