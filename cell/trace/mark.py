@@ -21,7 +21,6 @@ import os
 import struct
 import time
 import zlib
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +28,7 @@ import sqlalchemy as sa
 
 from cell.errors import InputError
 from cell.trace import schema as ts
+from cell.trace.records import Mark  # noqa: F401 - the mark's record, part of this module's interface
 
 SLOT_BYTES = 512
 #: a mark's JSON (one encoder for every write: ``json.dumps`` with options makes one per call)
@@ -41,40 +41,6 @@ LOST_ALARM = "TRACE_LOST"
 class TraceLost(InputError):
     """The trace is behind its mark or damaged: nothing may move until the operator confirms the physical
     state (``cell lot recover``)."""
-
-
-@dataclass(frozen=True)
-class Mark:
-    """How far the trace had got: its last intent and the pallet in place."""
-
-    intent_id: int = 0
-    kind: str | None = None
-    part_id: str | None = None
-    outcome: str | None = None
-    pallet_id: int | None = None
-    occupied: int = 0  # occupied slots of that pallet (its high-water mark: slots are only ever added)
-    rows: int | None = None  # that pallet's size
-    cols: int | None = None
-    seq: int = 0
-    t: float = 0.0
-
-    def intended(self, intent_id: int, kind: str, part_id: str) -> Mark:
-        """This mark after a new (open) intent."""
-        return Mark(intent_id, kind, part_id, None, self.pallet_id, self.occupied, self.rows, self.cols)
-
-    def settled(self, outcome: str, *, occupied: int = 0) -> Mark:
-        """This mark after its intent was settled with ``outcome``, ``occupied`` more slots of its pallet
-        occupied."""
-        return Mark(
-            self.intent_id,
-            self.kind,
-            self.part_id,
-            outcome,
-            self.pallet_id,
-            self.occupied + occupied,
-            self.rows,
-            self.cols,
-        )
 
 
 def mark_path(db_path: str | Path) -> Path:

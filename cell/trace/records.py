@@ -1,5 +1,5 @@
-"""The trace's typed rows (lots, parts, steps, alarms, intents, the physical state, state visits, images), its
-error, and the conversions between a part's fields and its columns."""
+"""The trace's typed rows (lots, parts, steps, alarms, intents, the physical state, the intent mark, state visits,
+images), its error, and the conversions between a part's fields and its columns."""
 
 from __future__ import annotations
 
@@ -113,6 +113,40 @@ class IntentRow:
     t_intent: float
     t_done: float | None
     outcome: str | None
+
+
+@dataclass(frozen=True)
+class Mark:
+    """How far the trace had got: its last intent and the pallet in place (the intent mark, :mod:`cell.trace.mark`)."""
+
+    intent_id: int = 0
+    kind: str | None = None
+    part_id: str | None = None
+    outcome: str | None = None
+    pallet_id: int | None = None
+    occupied: int = 0  # occupied slots of that pallet (its high-water mark: slots are only ever added)
+    rows: int | None = None  # that pallet's size
+    cols: int | None = None
+    seq: int = 0
+    t: float = 0.0
+
+    def intended(self, intent_id: int, kind: str, part_id: str) -> Mark:
+        """This mark after a new (open) intent."""
+        return Mark(intent_id, kind, part_id, None, self.pallet_id, self.occupied, self.rows, self.cols)
+
+    def settled(self, outcome: str, *, occupied: int = 0) -> Mark:
+        """This mark after its intent was settled with ``outcome``, ``occupied`` more slots of its pallet
+        occupied."""
+        return Mark(
+            self.intent_id,
+            self.kind,
+            self.part_id,
+            outcome,
+            self.pallet_id,
+            self.occupied + occupied,
+            self.rows,
+            self.cols,
+        )
 
 
 @dataclass(frozen=True)

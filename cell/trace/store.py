@@ -24,10 +24,9 @@ from cell.trace.engine import (
     schema_state,
     upgrade,
 )
-from cell.trace.mark import Mark
 from cell.trace.outbox import Outbox
 from cell.trace.prepared import StatementCache, typed
-from cell.trace.records import DEFAULT_CELL_ID, TraceError
+from cell.trace.records import DEFAULT_CELL_ID, Mark, TraceError
 
 log = structlog.get_logger("cell.trace")
 
