@@ -1165,6 +1165,16 @@ def random_feeder_scene(
 
 # ----------------------------------------------------------------------------------------- close-up
 
+#: The inspection camera's frame (rows, cols)
+CLOSEUP_SIZE_RC = (1024, 1360)
+
+
+def render_empty_fixture(rng: np.random.Generator, size_rc: tuple[int, int] = CLOSEUP_SIZE_RC) -> np.ndarray:
+    """The inspection camera's frame with nothing in the fixture: bright background and sensor noise only."""
+    base = np.full(size_rc, 235, np.uint8)
+    noise = rng.normal(0, 3, base.shape)
+    return np.clip(base + noise, 0, 255).astype(np.uint8)
+
 
 def render_closeup(
     geometry: WasherGeometry,
@@ -1175,7 +1185,7 @@ def render_closeup(
     center_offset_px: tuple[float, float] = (0.0, 0.0),
     lighting: Lighting | None = None,
     rng: np.random.Generator,
-    size_rc: tuple[int, int] = (1024, 1360),
+    size_rc: tuple[int, int] = CLOSEUP_SIZE_RC,
     correct: bool = True,
     camera_height_mm: float = 150.0,
     metal: Metal | None = None,

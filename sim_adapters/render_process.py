@@ -40,11 +40,11 @@ def _feeder(poses, geometry, px_per_mm, lighting, size_rc) -> tuple[np.ndarray, 
     return img, time.process_time() - t0
 
 
-def _empty_fixture(shape: tuple[int, int]) -> tuple[np.ndarray, float]:
+def _empty_fixture() -> tuple[np.ndarray, float]:
+    from sim_adapters.render import render_empty_fixture
+
     t0 = time.process_time()
-    base = np.full(shape, 235, np.uint8)
-    noise = _worker_rng[0].normal(0, 3, base.shape)
-    return np.clip(base + noise, 0, 255).astype(np.uint8), time.process_time() - t0
+    return render_empty_fixture(_worker_rng[0]), time.process_time() - t0
 
 
 def _closeup(geometry, defects, px_per_mm, rotation_deg, seed, uid) -> tuple[np.ndarray, float]:
@@ -79,8 +79,8 @@ class RenderProcess:
     def feeder(self, poses, geometry, px_per_mm: float, lighting, size_rc: tuple[int, int]) -> Future:
         return self._frames.submit(_feeder, poses, geometry, px_per_mm, lighting, size_rc)
 
-    def empty_fixture(self, shape: tuple[int, int]) -> Future:
-        return self._frames.submit(_empty_fixture, shape)
+    def empty_fixture(self) -> Future:
+        return self._frames.submit(_empty_fixture)
 
     def closeup(
         self, geometry, defects, px_per_mm: float, rotation_deg: float, seed: int, uid: int

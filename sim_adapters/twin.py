@@ -52,10 +52,11 @@ from sim_adapters.render import (
     WasherGeometry,
     WasherPose,
     render_closeup,
+    render_empty_fixture,
     render_feeder,
 )
 from sim_adapters.sim_cpu import SimCpu, metered
-from sim_adapters.twin_link import connect_twin, serve_twin  # noqa: F401 - re-exported
+from sim_adapters.twin_link import connect_twin, finished, serve_twin  # noqa: F401 - re-exported
 from vision.calibration import Calibration, zyz_to_matrix
 
 if TYPE_CHECKING:  # started on demand: an in-process twin never imports multiprocessing's machinery
@@ -242,13 +243,6 @@ def settle_discs(
 
 #: the fixture's rest positions: a gripped part lies in it turned by a whole multiple of this
 FIXTURE_ROTATION_STEP_DEG = 2.0
-
-
-def _done(image: np.ndarray) -> Future:
-    """A frame rendered already, as a finished ``Future``."""
-    f: Future = Future()
-    f.set_result(image)
-    return f
 
 
 def _fixture_rotation_deg(uid: int) -> float:
@@ -676,7 +670,7 @@ class Twin:
         simulated camera can wait for it without holding up the cell. The scene is the one at this call."""
         if camera == "feeder":
             if self._renderer is None:
-                return _done(self._render_feeder())
+                return finished(self._render_feeder)
             poses, lighting, size_rc = self._feeder_scene()
             c = self.config
             job = self._renderer.feeder(poses, c.geometry, c.calibration.px_per_mm, lighting, size_rc)
@@ -779,10 +773,8 @@ class Twin:
         if held is None or not at_rig:
             # empty fixture: bright background and sensor noise only
             if self._renderer is not None:
-                return self._from_worker(None, self._renderer.empty_fixture((1024, 1360)))
-            base = np.full((1024, 1360), 235, np.uint8)
-            noise = self._render_rng.normal(0, 3, base.shape)
-            return _done(np.clip(base + noise, 0, 255).astype(np.uint8))
+                return self._from_worker(None, self._renderer.empty_fixture())
+            return finished(render_empty_fixture, self._render_rng)
         return self._closeup_of(held.uid, defects, rot)
 
     def _closeup_of(self, uid: int, defects, rot: float) -> Future:
@@ -794,7 +786,7 @@ class Twin:
             return job
         if self._renderer is not None:
             return self._closeup_remote(uid, defects, rot)
-        return _done(self._closeup_of_uncached(uid, defects, rot))
+        return finished(self._closeup_of_uncached, uid, defects, rot)
 
     def _prepare_closeup(self, part: TwinPart) -> None:
         if not self.prerender_closeups:

@@ -277,6 +277,17 @@ def stop_twin(served: TwinServer, address: str | None = None) -> None:
 # ---------------------------------------------------------------------------------------------- the client
 
 
+def finished(fn, *args) -> Future:
+    """``fn(*args)`` called now, as a finished ``Future``: its result, or the exception it raised (raised where
+    the result is taken, as the call itself would)."""
+    job: Future = Future()
+    try:
+        job.set_result(fn(*args))
+    except Exception as exc:  # noqa: BLE001 - handed to whoever takes the result
+        job.set_exception(exc)
+    return job
+
+
 class TwinClient:
     """The twin served at ``address``, called over the link: the methods of :data:`SERVED`. One connection
     per calling thread, made on first use (so a client built before the twin is served fails only when
@@ -349,12 +360,7 @@ class TwinClient:
     def render_job(self, camera: str) -> Future:
         """:meth:`render` as a finished ``Future`` (the served twin's frame comes over the link now), as an
         in-process twin's ``render_job`` gives it."""
-        job: Future = Future()
-        try:
-            job.set_result(self.render(camera))
-        except Exception as exc:  # noqa: BLE001 - raised where the frame is taken, as render() would
-            job.set_exception(exc)
-        return job
+        return finished(self.render, camera)
 
     def io_inputs(self) -> dict:
         return self.call("io_inputs")

@@ -326,8 +326,8 @@ def test_a_served_cell_makes_only_calls_and_sockets_the_unit_allows(tmp_path):
         proc.stdin.flush()
         # the other two servers answer a client too: OPC UA accepts a connection, Modbus TCP a read of
         # holding register 0 (PackTags' state) from unit 1
-        with socket.create_connection(_host_port(urls["opcua"]), timeout=30):
-            pass
+        with socket.create_connection(_host_port(urls["opcua"]), timeout=30) as s:
+            assert s.getpeername()[1] == _host_port(urls["opcua"])[1]  # accepted by the OPC UA server's port
         with socket.create_connection(_host_port(urls["packtags_modbus"]), timeout=30) as s:
             s.sendall(bytes([0, 1, 0, 0, 0, 6, 1, 3, 0, 0, 0, 1]))
             reply = b""

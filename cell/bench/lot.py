@@ -12,8 +12,8 @@ vision, trace, the twin's part physics, and the frames when they are rendered th
 The frames are rendered in the cell's process, as ``cell run --sim`` renders them (its close-ups in the
 twin's thread); ``render_process=True`` (``cell bench lot --render-process``) renders them in processes of
 their own (``Twin.render_elsewhere``). That takes a third of the cell process's CPU off it, but at time scale 0
-the cell waits for each frame it asks for, and on this 2-core machine the lot took longer that way (README,
-Benchmarks). At the end the twin and the closed lot's trace must agree on where every washer is
+the cell waits for each frame it asks for: on a 2-core machine the lot's time either way stays within the
+spread from one run to the next (README, Benchmarks). At the end the twin and the closed lot's trace must agree on where every washer is
 (``twin_equals_db``).
 """
 
