@@ -64,6 +64,8 @@ return form + ' ' + (b.name || '') + '=' + (b.value || '');
 """
 TEXT_JS = "const e = document.getElementById(arguments[0]); return e ? e.innerText.trim() : ''"
 CLEAR_FLASH_JS = "document.getElementById('flash').textContent = ''"
+#: how the flash ends between a post and the cell's reply
+SENT = ": sent, waiting for the cell"
 IMAGES_JS = "return [...document.images].map(i => i.complete && i.naturalWidth > 0)"
 #: Boxes of the controls (buttons, text inputs, links) and of the elements that must be above the fold.
 BOXES_JS = """
@@ -148,8 +150,12 @@ class Operator:
             self.d.execute_script(CLEAR_FLASH_JS)
             if not self.click(f"cmd-{cmd.label.lower()}", unless=self.pallet_full):
                 continue
+            try:  # the page says at once what it sent
+                wait(self.d, self.flash, 5.0, what=f"{cmd.label} sent")
+            except AssertionError:
+                continue  # the tap fell on the button just as a push disabled it (the state moved on)
             reply = wait(
-                self.d, self.flash, timeout_s, what=f"the reply to {cmd.label} (cell in {c.state.label})"
+                self.d, self.answered, timeout_s, what=f"the reply to {cmd.label} (cell in {c.state.label})"
             )
             if reply.startswith("refused") and self.pallet_full():
                 continue
@@ -185,6 +191,11 @@ class Operator:
 
     def flash(self) -> str:
         return self.text("flash")
+
+    def answered(self) -> str | None:
+        """The cell's reply in the flash; None while the page only says what it sent."""
+        text = self.flash()
+        return None if not text or text.endswith(SENT) else text
 
     def text(self, element_id: str) -> str:
         """The text of ``element_id`` as the page holds it now (read in one step: no element to go stale)."""

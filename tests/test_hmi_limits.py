@@ -229,7 +229,8 @@ def test_failed_logins_lock_the_address_out_and_are_logged_truncated(hmi):
     # last of the served tests: it leaves 127.0.0.1 locked out of logins for a minute
     _, base, host = hmi
     with captured_logs() as logs:
-        answers = [_login(base, host, "y" * 5000, "guess")[0] for _ in range(5)]
+        # five names (each failing once: none is locked), one address (locked)
+        answers = [_login(base, host, f"{i}" + "y" * 5000, "guess")[0] for i in range(5)]
         assert _login(base, host, "operator", "operator")[0] == 429  # locked: not even checked
     assert 401 in answers  # (an earlier test failed once from this address: the lock may come at the 5th)
     failed = [e for e in logs if e["event"] == "hmi.login_failed"]

@@ -54,9 +54,10 @@
     };
   }
 
+  // ok: true (taken), false (refused), null (sent, no answer yet)
   function say(text, ok) {
     flash.textContent = text;
-    flash.className = "flash " + (ok ? "ok" : "refused");
+    flash.className = "flash " + (ok === null ? "pending" : ok ? "ok" : "refused");
   }
 
   async function post(form, submitter, confirmed) {
@@ -64,6 +65,8 @@
     if (submitter && submitter.name) body.set(submitter.name, submitter.value);
     if (confirmed) body.set("confirmed", "yes");
     if (submitter) submitter.disabled = true;  // one click, one command; the push re-enables it
+    // said at once: a tap that sent something is told from one that fell on a button a push had just disabled
+    say((submitter ? submitter.textContent.trim() : "request") + ": sent, waiting for the cell", null);
     try {
       // getAttribute: form.action would be a <button name="action"> of the form, not the URL
       const r = await fetch(form.getAttribute("action"), {
