@@ -301,8 +301,9 @@ def trace_cpu(d: Path, parts: int = 200, floors: dict | None = None) -> dict:
     }
 
 
-def _record_robot(robot, timeline: list) -> None:
-    """Each motion and gripper action of the simulated robot as (host start, host end, is_grip) in ``timeline``."""
+def _record_robot(robot, timeline: list, feeder_wait_s) -> None:
+    """Each motion and gripper action of the simulated robot as (host start, host end, gripper open or None
+    for a motion, the robot's feeder waits so far in s: ``feeder_wait_s()``) in ``timeline``."""
     move_to, gripper = robot.move_to, robot.gripper
 
     async def timed_move_to(pose, *, straight: bool = False):
@@ -310,14 +311,14 @@ def _record_robot(robot, timeline: list) -> None:
         try:
             return await move_to(pose, straight=straight)
         finally:
-            timeline.append((t0, time.perf_counter(), None))
+            timeline.append((t0, time.perf_counter(), None, feeder_wait_s()))
 
     async def timed_gripper(open_: bool):
         t0 = time.perf_counter()
         try:
             return await gripper(open_)
         finally:
-            timeline.append((t0, time.perf_counter(), open_))
+            timeline.append((t0, time.perf_counter(), open_, feeder_wait_s()))
 
     robot.move_to, robot.gripper = timed_move_to, timed_gripper
 
@@ -329,7 +330,7 @@ def _lot(cfg, path, recipe, db: Path, parts: int, time_scale: float, lookahead: 
     # A sequential run measures the orchestration: the twin must not render close-ups on another thread meanwhile.
     s.sim.twin.prerender_closeups = lookahead
     if timeline is not None:
-        _record_robot(s.sim.devices.robot, timeline)
+        _record_robot(s.sim.devices.robot, timeline, lambda: s.controller.core.counts.feeder_wait_s)
     t0 = time.perf_counter()
     final = asyncio.run(s.run())
     wall = time.perf_counter() - t0
@@ -342,21 +343,25 @@ def _cycles(s, timeline: list, time_scale: float) -> dict:
     """The production cycles alone: from the first grip of a washer to the last, so the lot's start (reset, the
     first dispense and image) and end are outside. The robot-bound time in that window is the robot's motions
     and gripper actions plus the recipe's dwell after each grip (``robot.settle_s``: the robot holds still by
-    the recipe, so it belongs to the robot's cycle); the rest is the robot waiting for the cell."""
+    the recipe, so it belongs to the robot's cycle); the rest is the robot waiting for the cell, of which
+    ``feeder_wait_s_in_cycles`` for the feeder (its motions and images the robot waited for)."""
     grip_open = s.controller.settings.grip_with_open
-    grips = [t0 for t0, _t1, open_ in timeline if open_ is grip_open]
+    grips = [(t1, waited) for _t0, t1, open_, waited in timeline if open_ is grip_open]
     if len(grips) < 2:
         return {}
-    start, end = grips[0], grips[-1]
-    busy = sum(min(t1, end) - max(t0, start) for t0, t1, _ in timeline if t1 > start and t0 < end)
+    (start, waited_at_start), (end, waited_at_end) = grips[0], grips[-1]
+    busy = sum(min(t1, end) - max(t0, start) for t0, t1, _, _ in timeline if t1 > start and t0 < end)
     dwell = (len(grips) - 1) * s.controller.settings.gripper_settle_s * time_scale
     window = end - start
+    feeder_wait = waited_at_end - waited_at_start
     return {
         "cycles": len(grips) - 1,
         "cycle_s": round(window / (len(grips) - 1) / time_scale, 3),
         "robot_bound_cycle_s": round((busy + dwell) / (len(grips) - 1) / time_scale, 3),
         "cycle_ratio": round((busy + dwell) / window, 3),
         "dwell_s_per_cycle": s.controller.settings.gripper_settle_s,
+        "feeder_wait_s_in_cycles": round(feeder_wait / time_scale, 3),
+        "feeder_wait_share_of_cycles": round(feeder_wait / window, 4),
     }
 
 
@@ -378,7 +383,7 @@ def _throughput(s, parts: int, wall_s: float, time_scale: float) -> dict:
         "feeder_actions": feeder,
         "background_feeder_actions": st.background_feeder_actions,
         "robot_waited_for_feeder_s": None if wait_s is None else round(wait_s / time_scale, 3),
-        "robot_wait_share_of_cycle": None if wait_s is None else round(wait_s / wall_s, 4),
+        "robot_wait_share_of_lot": None if wait_s is None else round(wait_s / wall_s, 4),
     }
 
 
