@@ -40,7 +40,14 @@ def test_a_group_loads_what_it_needs_only(group):
     assert "sklearn" not in names and "matplotlib" not in names
 
 
-@pytest.mark.parametrize("args", [("--group-by", "cell"), ("--cell", "all", "--lot", "L1", "--json")])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("--group-by", "cell"),
+        ("--cell", "all", "--lot", "L1", "--json"),
+        ("--cell", "A", "--group-by", "cell"),
+    ],
+)
 def test_a_report_loads_its_driver_only(trace_db, args):
     from cell.trace import TraceDB
 

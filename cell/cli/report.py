@@ -108,6 +108,8 @@ def _cell(args: argparse.Namespace) -> str | None:
     report grouped by cell without either compares every cell."""
     if args.cell == "all" or (args.cell is None and args.config is None and args.group_by == "cell"):
         return None
+    if args.cell is not None:
+        return args.cell  # named: no config to read for its name
     _logging()
     from cell.trace.where import cell_name  # the config's name; loads the trace wing and the config model
 
