@@ -25,8 +25,6 @@ CLOSEUP_LABELS = "closeup_labels.csv"
 #: The defects of the rendered defective parts, in turn (kind, amount): the amounts the simulated cell's
 #: hopper gives its defective parts (sim_adapters.twin), each clearly outside a recipe's tolerances.
 CLOSEUP_DEFECTS = (("missing", 1.0), ("bent", 25.0), ("short", 0.45))
-#: The inspection rig's frame (rows, cols), as the simulated inspection camera renders it.
-CLOSEUP_SIZE_RC = (1024, 1360)
 
 
 def _next(folder: Path, pattern: re.Pattern) -> int:
@@ -106,8 +104,7 @@ def render_closeups(plan: RecipePlan, base: Path, n: int, seed: int) -> list[str
             px_per_mm=plan.inspection_px_per_mm,
             rotation_deg=float(rng.uniform(0, 360)),
             rng=rng,
-            size_rc=CLOSEUP_SIZE_RC,
-        )
+        )  # in the inspection rig's frame, as the simulated inspection camera renders it
         path = write_image_atomic(folder / f"closeup-{k}.png", image)
         rows[path.name] = {
             "teeth": truth.tooth_count,
