@@ -556,6 +556,11 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         assert browser.find_element("name", "geometry.tooth_count").get_attribute("value") == "15"
         eng.click("save")
         wait(browser, lambda: "saved ka-21 v2" in eng.flash(), what="v2 saved")
+        # close-ups of v2's geometry, a good part and a defective one, labelled for the qualification below
+        type_into(browser, "closeups", "2")
+        eng.click("render-closeups")
+        wait(browser, lambda: "rendered closeup-1.png, closeup-2.png" in eng.flash(), 60, "the close-ups")
+        assert "closeup-2.png" in browser.find_element("id", "measure-closeup").text
 
         # feeder images: 4 rendered from the geometry (the simulator's truth as labels; a fifth deleted), 1
         # uploaded

@@ -590,3 +590,34 @@ def test_uploads_are_never_kept_in_the_shipped_recipes(tmp_path):
         "refused: no sample folder: set hmi.samples_dir (images are not kept in recipes/)"
     )
     assert sorted(p.name for p in RECIPES_DIR.iterdir()) == before
+
+
+@pytest.mark.slow  # two rendered close-ups and a measurement: a few s
+def test_rendered_close_ups_are_labelled_with_their_truth_and_offered_to_measure(studio):
+    from cell.qualify import CLOSEUP_COLUMNS, read_labels
+    from cell.recipe import load_recipe as load
+
+    cell, recipes, _db_path = studio
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    e.post("/recipes/new", {"base": "ka-real", "name": "ka-lab3"})
+    folder = Path(cell.session.cfg.hmi.samples_dir) / "ka-lab3"
+    assert "refused: closeups = '9': must be a whole number 1..8" in e.post(
+        "/recipes/ka-lab3/render-closeups", {"closeups": "9"}
+    )[1]
+    assert not (folder / "closeup").exists()  # a refusal writes nothing
+    _, url, page = e.post("/recipes/ka-lab3/render-closeups", {"closeups": "2"}, timeout_s=120)
+    assert "rendered closeup-1.png, closeup-2.png from the geometry, labelled with the simulator's truth" in url
+    labels = read_labels(folder / "closeup_labels.csv", CLOSEUP_COLUMNS, "teeth")  # qualification's reader
+    geometry = load(recipes / "ka-lab3.yaml").geometry
+    scale = cell.session.cfg.calibration.inspection_px_per_mm
+    assert labels["closeup-1.png"]["verdict"] == "ok" and labels["closeup-2.png"]["verdict"] == "defect"
+    assert all(float(row["px_per_mm"]) == scale for row in labels.values())
+    assert labels["closeup-1.png"]["teeth"] == geometry.tooth_count
+    assert '<option value="closeup-1.png"' in page and '<option value="closeup-2.png"' in page
+    # the good one measured at its scale gives back the recipe's geometry
+    _, _, page = e.post("/recipes/ka-lab3/measure", {"closeup": "closeup-1.png", "px_per_mm": str(scale)})
+    assert f'name="geometry.tooth_count" value="{geometry.tooth_count}"' in page
+    # a next click renders new parts after them
+    _, url, _ = e.post("/recipes/ka-lab3/render-closeups", {"closeups": "1"}, timeout_s=120)
+    assert "rendered closeup-3.png from the geometry" in url

@@ -45,7 +45,9 @@ KINDS = ("feeder", "closeup")
 FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
 #: The sides an uploaded image may have, px: a washer needs some pixels; the cameras give 5 Mpx.
 MIN_SIDE_PX, MAX_SIDE_PX = 64, 8192
-MAX_RENDER_IMAGES = 8  # feeder scenes rendered per click (about a second of CPU each)
+MAX_RENDER_IMAGES = 8  # feeder scenes or close-ups rendered per click (about a second of CPU each at most)
+#: The seed of the rendered close-ups: the K-th is the simulator's part (SEED, K), so each click renders new ones
+CLOSEUP_SEED = 0
 #: A label as the page names it -> its value in the labels file.
 BRUSHES = {"correct": 1, "incorrect": 0, "not-a-washer": NOT_A_WASHER, "none": fl.UNLABELLED}
 UPLOAD_PATHS = (r"/recipes/[a-z0-9][a-z0-9-]{0,63}/upload/(feeder|closeup)",)
@@ -94,6 +96,7 @@ class SampleImages:
             Route("/recipes/{name:str}/images/delete", self.delete, methods=["POST"]),
             Route("/recipes/{name:str}/upload/{kind:str}", self.upload, methods=["POST"]),
             Route("/recipes/{name:str}/render", self.render, methods=["POST"]),
+            Route("/recipes/{name:str}/render-closeups", self.render_closeups, methods=["POST"]),
             Route("/recipes/{name:str}/image/{kind:str}/{file:str}", self.image, methods=["GET"]),
             Route("/recipes/{name:str}/feeder/{file:str}", self.label_page, methods=["GET"]),
             Route("/recipes/{name:str}/feeder/{file:str}/label", self.label, methods=["POST"]),
@@ -419,22 +422,29 @@ class SampleImages:
     # ------------------------------------------------------------------ render
     async def render(self, request: Request) -> Response:
         """Feeder scenes rendered from the recipe's geometry with the cell's camera, labelled with the truth."""
+        return await self._render_request(request, "feeder", "feeder_images")
+
+    async def render_closeups(self, request: Request) -> Response:
+        """Close-ups of good and defective parts (in turn) rendered from the recipe's geometry at the inspection
+        camera's scale, labelled with their truth (teeth, notches, verdict): what qualification reads."""
+        return await self._render_request(request, "closeup", "closeups")
+
+    async def _render_request(self, request: Request, kind: str, field: str) -> Response:
         sess, form, name, refusal = await self.studio._post(request)
         if refusal is not None:
             return refusal
         try:
-            n = int(form.get("feeder_images", ""))
+            n = int(form.get(field, ""))
             if not 1 <= n <= MAX_RENDER_IMAGES:
                 raise ValueError
         except ValueError:
             return self.studio._back(
-                name,
-                f"refused: feeder_images = {form.get('feeder_images')!r}: must be a whole number 1..{MAX_RENDER_IMAGES}",
+                name, f"refused: {field} = {form.get(field)!r}: must be a whole number 1..{MAX_RENDER_IMAGES}"
             )
         if self.studio.cfg is None:
-            return self.studio._back(name, "refused: rendering needs the cell's config and feeder camera")
+            return self.studio._back(name, "refused: rendering needs the cell's config and its cameras")
         try:
-            made = await asyncio.to_thread(self._render, name, n, f"hmi:{sess.user.name}")
+            made = await asyncio.to_thread(self._render, name, kind, n, f"hmi:{sess.user.name}")
         except (InputError, VisionInputError) as exc:
             return self.studio._back(name, f"refused: {exc}")
         return self.studio._back(
@@ -442,16 +452,23 @@ class SampleImages:
             f"rendered {', '.join(made)} from the geometry, labelled with the simulator's truth: check them",
         )
 
-    def _render(self, name: str, n: int, who: str) -> list[str]:
+    def _render(self, name: str, kind: str, n: int, who: str) -> list[str]:
         from cell.plan import plan_for_cell
-        from cell.sample_render import render_feeder
+        from cell.sample_render import render_closeups, render_feeder
 
-        self._writable(name, "feeder")
+        self._writable(name, kind)
         self._room(name, n)
         calibration = self.app.hub.controller.vision.calibration
         plan = plan_for_cell(self.studio._load(name), self.studio.cfg, calibration)
-        made = render_feeder(plan, calibration, self.folder(name), n)
-        log.info("hmi.images_rendered", recipe=name, images=made, by=who)
+        if kind == "feeder":
+            made = render_feeder(plan, calibration, self.folder(name), n)
+        elif plan.inspection_px_per_mm is None:
+            raise InputError(
+                "render", "close-ups need the inspection camera's scale: calibration.inspection_px_per_mm"
+            )
+        else:
+            made = render_closeups(plan, self.folder(name), n, CLOSEUP_SEED)
+        log.info("hmi.images_rendered", recipe=name, kind=kind, images=made, by=who)
         return made
 
     # ------------------------------------------------------------------ training
