@@ -602,12 +602,15 @@ def test_rendered_close_ups_are_labelled_with_their_truth_and_offered_to_measure
     e.login("engineer")
     e.post("/recipes/new", {"base": "ka-real", "name": "ka-lab3"})
     folder = Path(cell.session.cfg.hmi.samples_dir) / "ka-lab3"
-    assert "refused: closeups = '9': must be a whole number 1..8" in e.post(
-        "/recipes/ka-lab3/render-closeups", {"closeups": "9"}
-    )[1]
+    assert (
+        "refused: closeups = '9': must be a whole number 1..8"
+        in e.post("/recipes/ka-lab3/render-closeups", {"closeups": "9"})[1]
+    )
     assert not (folder / "closeup").exists()  # a refusal writes nothing
     _, url, page = e.post("/recipes/ka-lab3/render-closeups", {"closeups": "2"}, timeout_s=120)
-    assert "rendered closeup-1.png, closeup-2.png from the geometry, labelled with the simulator's truth" in url
+    assert (
+        "rendered closeup-1.png, closeup-2.png from the geometry, labelled with the simulator's truth" in url
+    )
     labels = read_labels(folder / "closeup_labels.csv", CLOSEUP_COLUMNS, "teeth")  # qualification's reader
     geometry = load(recipes / "ka-lab3.yaml").geometry
     scale = cell.session.cfg.calibration.inspection_px_per_mm
