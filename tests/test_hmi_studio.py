@@ -489,16 +489,21 @@ def _cookie(c: Client) -> str:
     return "; ".join(f"{k.name}={k.value}" for jar in jars for k in jar)
 
 
+def _engineers_draft(cell, name: str) -> tuple[Client, Path]:
+    """An engineer logged in, with a new draft ``name`` of ka-real; (their client, the draft's sample folder)."""
+    e = Client(cell.urls["hmi"])
+    e.login("engineer")
+    e.post("/recipes/new", {"base": "ka-real", "name": name})
+    return e, Path(cell.session.cfg.hmi.samples_dir) / name
+
+
 @pytest.mark.slow  # a rendered feeder scene and its identification: a few s
 def test_rendered_feeder_images_are_labelled_by_clicks_in_the_training_format(studio):
     from cell.feeder_labels import POINTS_CSV, read_points
     from cell.qualify import FEEDER_COLUMNS, read_labels
 
     cell, _recipes, _db_path = studio
-    e = Client(cell.urls["hmi"])
-    e.login("engineer")
-    e.post("/recipes/new", {"base": "ka-real", "name": "ka-lab2"})
-    folder = Path(cell.session.cfg.hmi.samples_dir) / "ka-lab2"
+    e, folder = _engineers_draft(cell, "ka-lab2")
     assert "must be a whole number 1..8" in e.post("/recipes/ka-lab2/render", {"feeder_images": "0"})[1]
     status, url, page = e.post("/recipes/ka-lab2/render", {"feeder_images": "1"}, timeout_s=120)
     assert "rendered rendered-1.png from the geometry, labelled with the simulator's truth" in url
@@ -595,13 +600,9 @@ def test_uploads_are_never_kept_in_the_shipped_recipes(tmp_path):
 @pytest.mark.slow  # two rendered close-ups and a measurement: a few s
 def test_rendered_close_ups_are_labelled_with_their_truth_and_offered_to_measure(studio):
     from cell.qualify import CLOSEUP_COLUMNS, read_labels
-    from cell.recipe import load_recipe as load
 
     cell, recipes, _db_path = studio
-    e = Client(cell.urls["hmi"])
-    e.login("engineer")
-    e.post("/recipes/new", {"base": "ka-real", "name": "ka-lab3"})
-    folder = Path(cell.session.cfg.hmi.samples_dir) / "ka-lab3"
+    e, folder = _engineers_draft(cell, "ka-lab3")
     assert (
         "refused: closeups = '9': must be a whole number 1..8"
         in e.post("/recipes/ka-lab3/render-closeups", {"closeups": "9"})[1]
@@ -612,7 +613,7 @@ def test_rendered_close_ups_are_labelled_with_their_truth_and_offered_to_measure
         "rendered closeup-1.png, closeup-2.png from the geometry, labelled with the simulator's truth" in url
     )
     labels = read_labels(folder / "closeup_labels.csv", CLOSEUP_COLUMNS, "teeth")  # qualification's reader
-    geometry = load(recipes / "ka-lab3.yaml").geometry
+    geometry = load_recipe(recipes / "ka-lab3.yaml").geometry
     scale = cell.session.cfg.calibration.inspection_px_per_mm
     assert labels["closeup-1.png"]["verdict"] == "ok" and labels["closeup-2.png"]["verdict"] == "defect"
     assert all(float(row["px_per_mm"]) == scale for row in labels.values())
