@@ -154,9 +154,10 @@ class Operator:
                 wait(self.d, self.flash, 5.0, what=f"{cmd.label} sent")
             except AssertionError:
                 continue  # the tap fell on the button just as a push disabled it (the state moved on)
-            reply = wait(
-                self.d, self.answered, timeout_s, what=f"the reply to {cmd.label} (cell in {c.state.label})"
-            )
+            try:
+                reply = wait(self.d, self.answered, timeout_s, what=f"the reply to {cmd.label}")
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}; {self.diagnosis()}") from None
             if reply.startswith("refused") and self.pallet_full():
                 continue
             assert reply == f"{cmd.label}: done", f"{cmd.label} answered {reply!r} in {c.state.label}"
@@ -164,6 +165,18 @@ class Operator:
                  what=f"{cmd.label} -> {then.label} (cell in {c.state.label}, alarm {c.active_alarm})")  # fmt: skip
             return
         raise AssertionError(f"{cmd.label}: the pallet filled at each try")
+
+    def diagnosis(self) -> str:
+        """What the page and the cell say now: for a failure's message."""
+        c = self.cell.controller
+        try:
+            pending = self.cell.call(lambda: not c.commands.empty(), timeout_s=5.0)
+        except Exception as exc:  # noqa: BLE001 - a loop that does not answer is the finding
+            pending = f"unknown: the cell's loop did not answer ({type(exc).__name__})"
+        return (
+            f"flash {self.flash()!r}; cell in {c.state.label}, alarm {c.active_alarm}, commands pending {pending}, "
+            f"the last states {[s.label for s in self.states[-8:]]}"
+        )
 
     def until(self, predicate, what: str, timeout_s: float = 60.0) -> None:
         """Wait for ``predicate()``, exchanging each pallet that fills meanwhile, as an operator would."""
