@@ -574,6 +574,19 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
         eng.click("render-closeups")
         wait(browser, lambda: "rendered closeup-1.png, closeup-2.png" in eng.flash(), 60, "the close-ups")
         assert "closeup-2.png" in browser.find_element("id", "measure-closeup").text
+        # each inspected with the recipe as the form holds it: the defective one is judged so, as its label says
+        Select(browser.find_element("id", "inspection-image")).select_by_value("closeup-2.png")
+        wait(
+            browser,
+            lambda: (
+                lambda t: t.startswith("closeup-2.png: defective") and t.endswith("agrees with its label")
+            )(eng.text("inspection-state")),
+            30,
+            "closeup-2.png inspected",
+        )
+        shown = "const i = document.getElementById('inspection-img'); return [i.src, i.complete && i.naturalWidth]"
+        wait(browser, lambda: (lambda src, w: "image=closeup-2.png" in src and w == 1360)(*browser.execute_script(shown)),
+             what="the drawing of closeup-2.png")  # fmt: skip
 
         # feeder images: 4 rendered from the geometry (the simulator's truth as labels; a fifth deleted), 1
         # uploaded

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import struct
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -625,3 +626,37 @@ def test_rendered_close_ups_are_labelled_with_their_truth_and_offered_to_measure
     # a next click renders new parts after them
     _, url, _ = e.post("/recipes/ka-lab3/render-closeups", {"closeups": "1"}, timeout_s=120)
     assert "rendered closeup-3.png from the geometry" in url
+
+
+@pytest.mark.slow  # two rendered close-ups inspected a few times: a few s
+def test_a_sample_close_up_is_inspected_with_the_recipe_as_typed(studio):
+    cell, _recipes, _db_path = studio
+    e, _folder = _engineers_draft(cell, "ka-lab4")
+    e.post("/recipes/ka-lab4/render-closeups", {"closeups": "2"}, timeout_s=120)
+    _, _, page = e.request("GET", "/recipes/ka-lab4")
+    assert 'data-inspection="/recipes/ka-lab4/inspection"' in page and '<option value="closeup-2.png"' in page
+
+    def inspected(image: str, **fields) -> tuple[int, dict]:
+        query = urllib.parse.urlencode({"image": image, **fields})
+        status, _, body = e.request("GET", f"/recipes/ka-lab4/inspection.json?{query}")
+        return status, json.loads(body)
+
+    status, good = inspected("closeup-1.png")
+    assert status == 200 and good["verdict"] == "ok" and good["label_agrees"]
+    assert good["message"].startswith("good: 15 teeth") and good["message"].endswith("agrees with its label")
+    status, bad = inspected("closeup-2.png")  # the first defective part of sample_render: a missing tooth
+    assert (
+        status == 200 and bad["verdict"] == "defect" and bad["label_agrees"] and "missing" in bad["defects"]
+    )
+    # typed, not saved: teeth 2.4 mm wide (+-0.3) make the good part's 1.8 mm ones defective, against its label
+    status, typed = inspected("closeup-1.png", **{"geometry.tooth_width_mm": "2.4"})
+    assert status == 200 and typed["verdict"] == "defect" and not typed["label_agrees"]
+    assert "its label says otherwise: verdict defect (label ok)" in typed["message"]
+    status, broken = inspected("closeup-1.png", **{"geometry.tooth_count": "14"})  # 14 + 3 notches != 18
+    assert status == 400 and broken["message"].startswith("no inspection: form: 1 field(s) break a rule")
+    assert inspected("nosuch.png")[0] == 404
+    # the drawing: a PNG of the close-up's size
+    with e.opener.open(f"{e.base}/recipes/ka-lab4/inspection.png?image=closeup-1.png", timeout=30) as r:
+        png = r.read()
+    assert r.headers["Content-Type"] == "image/png" and png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert struct.unpack(">II", png[16:24]) == (1360, 1024)  # width, height of the rig's frame

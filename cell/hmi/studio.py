@@ -234,6 +234,7 @@ class Studio:
             "samples_wanted": samples,
             "closeups": self._closeups(name),
             "feeder_images": self.images.feeder_images(name),
+            "sample_closeups": self.images.closeup_images(name),
             "draft_images": self.images.images(name),
             "draft_usage": self.images.usage_text(name),
             "px_per_mm": self.px_per_mm,

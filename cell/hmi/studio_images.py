@@ -34,6 +34,7 @@ from cell.errors import InputError
 from cell.hmi.limits import BodyTooLarge
 from cell.hmi.security import csrf_ok, same_origin
 from cell.qualify import CLOSEUP_COLUMNS, IMAGE_SUFFIXES, read_labels, write_labels
+from cell.sample_render import CLOSEUP_LABELS
 from vision.errors import VisionInputError
 from vision.imageio import decode_gray, write_image_atomic
 from vision.orientation import NOT_A_WASHER
@@ -120,6 +121,14 @@ class SampleImages:
 
     def feeder_images(self, name: str) -> list[str]:
         return self._files(name, "feeder")
+
+    def closeup_images(self, name: str) -> list[str]:
+        return self._files(name, "closeup")
+
+    def closeup_label(self, name: str, file: str) -> dict:
+        """The label row of sample close-up ``file`` (teeth, notches, verdict, px_per_mm; {} without one)."""
+        path = self.folder(name) / CLOSEUP_LABELS
+        return (read_labels(path, CLOSEUP_COLUMNS, "teeth") if path.is_file() else {}).get(file, {})
 
     def _files(self, name: str, kind: str) -> list[str]:
         base = self.folder(name)
@@ -236,7 +245,7 @@ class SampleImages:
         write_image_atomic(target, image)
         base = target.parent.parent
         if kind == "closeup":
-            path = base / "closeup_labels.csv"
+            path = base / CLOSEUP_LABELS
             rows = read_labels(path, CLOSEUP_COLUMNS, "teeth") if path.is_file() else {}
             rows[target.name] = {"verdict": verdict, "px_per_mm": scale}
             write_labels(path, rows, (*CLOSEUP_COLUMNS, "px_per_mm"))
@@ -405,7 +414,7 @@ class SampleImages:
         folder = self._writable(name, kind)
         base = folder.parent
         if kind == "closeup":
-            path = base / "closeup_labels.csv"
+            path = base / CLOSEUP_LABELS
             if path.is_file():
                 rows = read_labels(path, CLOSEUP_COLUMNS, "teeth")
                 if rows.pop(file, None) is not None:

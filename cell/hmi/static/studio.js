@@ -156,10 +156,49 @@
     }
   }
 
+  // The sample close-up inspected by the server with the recipe as typed: the drawing (inspection.png) and, in
+  // the caption, the verdict and whether it agrees with the close-up's label (inspection.json).
+  function inspectionAsTyped(figure, form) {
+    const select = document.getElementById("inspection-image");
+    const img = document.getElementById("inspection-img");
+    const state = document.getElementById("inspection-state");
+    let timer = null;
+    let asked = 0;
+
+    async function ask() {
+      const query = new URLSearchParams({ image: select.value });
+      if (form) {
+        for (const [k, v] of new FormData(form)) if (k.startsWith("geometry.") || k.startsWith("vision.")) query.set(k, v);
+      }
+      const mine = ++asked;  // a later question's answer wins over an earlier one still on its way
+      img.src = figure.dataset.inspection + ".png?" + query;
+      try {
+        const r = await fetch(figure.dataset.inspection + ".json?" + query, { credentials: "same-origin" });
+        const reply = await r.json();
+        if (mine !== asked) return;
+        state.textContent = select.value + ": " + reply.message;
+        state.className = "help " + (reply.ok && reply.label_agrees ? "ok" : "refused");
+      } catch (err) {
+        if (mine === asked) { state.textContent = "no answer from the cell: " + err; state.className = "help refused"; }
+      }
+    }
+
+    select.addEventListener("change", ask);
+    if (form) {
+      form.addEventListener("input", function () {
+        clearTimeout(timer);
+        timer = setTimeout(ask, 400);
+      });
+    }
+    ask();
+  }
+
   const form = document.querySelector("form[data-check]");
   if (form) checkAsTyped(form);
   const figure = document.querySelector("figure[data-preview]");
   if (figure) previewAsTyped(figure, form);
+  const inspection = document.querySelector("figure[data-inspection]");
+  if (inspection) inspectionAsTyped(inspection, form);
   for (const f of document.querySelectorAll("form[data-upload]")) upload(f);
   const svg = document.querySelector("svg[data-label]");
   if (svg) labelling(svg);
