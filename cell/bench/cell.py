@@ -67,10 +67,22 @@ def _floors(d: Path, n: int = 40) -> dict:
 TEETH = [{"angle_deg": k * 24.0, "length_mm": 1.2, "width_mm": 0.8, "ok": True} for k in range(15)]
 
 
+#: Commits of a part's trace as the controller's calls reach the writer (:func:`_trace_part`): three batches, each
+#: with an intent or a settle, so FULL. The bench counts the writer's commits and prints them beside.
+FULL_COMMITS_PER_PART, NORMAL_COMMITS_PER_PART = 3, 0
+
+
 def _trace_part(w: TraceWriter, lot: str, n: int, pallet: int, slot: tuple[int, int]) -> float:
-    """The trace calls of one part as the controller makes them, each group committed before the next (the
-    motions between them give the writer that time). Returns the wall time the two intents waited, in s."""
+    """The trace calls of part ``n`` in the batches the controller's calls reach the writer in (counted on lots at
+    time scale 1 and 0.2: three a part, each with an intent or a settle, so each FULL): the last part's
+    placement settled with this part's pick intent, the pick's record, the inspection's record with the place
+    intent. A batch's deferred writes are queued just before its intent, which waits; the writer takes both (the
+    caller holds the GIL until it waits, as the controller's loop does). Each batch is committed before the next
+    (the motions between them give the writer that time). :func:`_last_settle` settles the last part. Returns
+    the wall time the two intents waited, in s."""
     pid = f"{lot}-{n:05d}"
+    if n > 1:
+        _settle_placed(w, f"{lot}-{n - 1:05d}", pallet, (slot[0] - 1, slot[1]))
     t0 = time.perf_counter()
     w.intend(lot, pid, "pick", detail={"status": "picked", "recipe_name": "r"})
     waited = time.perf_counter() - t0
@@ -83,14 +95,23 @@ def _trace_part(w: TraceWriter, lot: str, n: int, pallet: int, slot: tuple[int, 
     with w.transaction():
         w.update_part(pid, verdict="good", defects=[], teeth=TEETH, tooth_count=15, status="inspected")
         w.step(pid, "inspect", 2.0, 3.0)
-    w.flush()
     t0 = time.perf_counter()
     w.intend(lot, pid, "place", pallet_id=pallet, slot=slot)
-    waited += time.perf_counter() - t0
+    return waited + time.perf_counter() - t0
+
+
+def _settle_placed(w: TraceWriter, pid: str, pallet: int, slot: tuple[int, int]) -> None:
     with w.transaction():
         w.settle_intent("placed")
         w.update_part(pid, status="done", pallet_id=str(pallet), slot_row=slot[0], slot_col=slot[1])
         w.step(pid, "palletize", 3.0, 4.0)
+
+
+def _trace_lot(w: TraceWriter, lot: str, parts: int, pallet: int) -> float:
+    """:func:`_trace_part` of ``parts`` parts in column 0 of ``pallet``, the last one settled and committed;
+    the intents' wait, in s."""
+    waited = sum(_trace_part(w, lot, n, pallet, (n - 1, 0)) for n in range(1, parts + 1))
+    _settle_placed(w, f"{lot}-{parts:05d}", pallet, (parts - 1, 0))
     w.flush()
     return waited
 
@@ -159,10 +180,8 @@ def trace_durability(d: Path, parts: int = 40) -> dict:
             w.start_lot("B", recipe_name="r", recipe_digest="d" * 64, target_parts=parts)
             pallet = w.load_pallet(parts, 1)
             w.flush()
-            waited = 0.0
             t0 = time.perf_counter()
-            for n in range(1, parts + 1):
-                waited += _trace_part(w, "B", n, pallet, (n - 1, 0))
+            waited = _trace_lot(w, "B", parts, pallet)
             wall = time.perf_counter() - t0
             syncs = w.mark.syncs if w.mark is not None else 0
             w.close()
@@ -178,19 +197,14 @@ def trace_durability(d: Path, parts: int = 40) -> dict:
         result[name] = rows[0] | {"ms_per_part_runs": [r["ms_per_part"] for r in rows]}
     floors = result["floors"]
     durable = result["full_commits"]["ms_per_part"]
-    # a part makes 4 durable commits (2 intents, 2 settles), each one FULL commit
-    result["durable_floor_ms_per_part"] = round(4 * floors["sqlite_commit_full_ms"], 3)
+    # a part's durable commits, each one FULL commit
+    result["durable_floor_ms_per_part"] = round(FULL_COMMITS_PER_PART * floors["sqlite_commit_full_ms"], 3)
     result["durable_cost_ms_per_part"] = round(durable - result["normal_only"]["ms_per_part"], 3)
     result["durable_cost_vs_floor"] = round(
         result["durable_cost_ms_per_part"] / result["durable_floor_ms_per_part"], 2
     )
     result["event_loop_stall_per_intent"] = _loop_block(d)
     return result
-
-
-#: Commits of a part's trace as the controller groups it: the two intents and the two groups with a settle are
-#: FULL, the inspection's group NORMAL.
-FULL_COMMITS_PER_PART, NORMAL_COMMITS_PER_PART = 4, 1
 
 
 def _per_call(d: Path, parts: int) -> dict:
@@ -227,17 +241,26 @@ def _per_call(d: Path, parts: int) -> dict:
             if m is not None:
                 timed("mark", mark.put, m)
 
+    def settle_placed(n: int) -> None:
+        pid = f"C-{n:05d}"
+        timed("settle_intent", db.settle_intent, "placed")
+        timed("update_part", db.update_part, pid, status="done", pallet_id=str(pallet), slot_row=n - 1)
+        timed("step", db.step, pid, "palletize", 3.0, 4.0)
+
+    # the batches of _trace_part
     detail = {"status": "picked", "recipe_name": "r", "pick_px": [1.0, 2.0], "pick_robot": [1.0] * 6}
     for n in range(1, parts + 1):
         pid = f"C-{n:05d}"
         with group(True):
+            if n > 1:
+                settle_placed(n - 1)
             timed("intend", db.intend, "C", pid, "pick", detail=detail)
         with group(True):
             timed("new_part", db.new_part, "C", part_id=pid, status="picked", pick_px=(1.0, 2.0))
             timed("settle_intent", db.settle_intent, "picked")
             timed("step", db.step, pid, "identify", 1.0, 1.0)
             timed("step", db.step, pid, "pick", 1.0, 2.0)
-        with group(False):
+        with group(True):
             timed(
                 "update_part",
                 db.update_part,
@@ -249,12 +272,9 @@ def _per_call(d: Path, parts: int) -> dict:
                 status="inspected",
             )
             timed("step", db.step, pid, "inspect", 2.0, 3.0)
-        with group(True):
             timed("intend", db.intend, "C", pid, "place", pallet_id=pallet, slot=(n - 1, 0))
-        with group(True):
-            timed("settle_intent", db.settle_intent, "placed")
-            timed("update_part", db.update_part, pid, status="done", pallet_id=str(pallet), slot_row=n - 1)
-            timed("step", db.step, pid, "palletize", 3.0, 4.0)
+    with group(True):
+        settle_placed(parts)
     mark.close()
     db.close()
     out = {name: round(v / parts * 1e3, 3) for name, v in sorted(cpu.items())}
@@ -281,10 +301,11 @@ def trace_cpu(d: Path, parts: int = 200, floors: dict | None = None) -> dict:
         w.start_lot("B", recipe_name="r", recipe_digest="d" * 64, target_parts=parts)
         pallet = w.load_pallet(parts, 1)
         w.flush()
+        before = dict(w.commits)
         c0, t0 = time.process_time(), time.perf_counter()
-        for n in range(1, parts + 1):
-            _trace_part(w, "B", n, pallet, (n - 1, 0))
+        _trace_lot(w, "B", parts, pallet)
         runs.append(((time.process_time() - c0) / parts * 1e3, (time.perf_counter() - t0) / parts * 1e3))
+        counted = {level: round((n - before[level]) / parts, 2) for level, n in w.commits.items()}
         w.close()
     cpu_ms, wall_ms = min(runs)
     return {
@@ -295,6 +316,7 @@ def trace_cpu(d: Path, parts: int = 200, floors: dict | None = None) -> dict:
         "commit_floor_cpu_ms_per_part": round(floor_cpu, 3),
         "commit_floor_wall_ms_per_part": round(floor_wall, 3),
         "commits_per_part": f"{FULL_COMMITS_PER_PART} FULL + {NORMAL_COMMITS_PER_PART} NORMAL",
+        "commits_per_part_counted": counted,  # the writer's own count in the last run
         "trace_cpu_over_floor_ms_per_part": round(cpu_ms - floor_cpu, 3),
         "trace_cpu_vs_floor": round(cpu_ms / floor_cpu, 2) if floor_cpu else None,
         "per_call_cpu_ms_per_part": _per_call(d, parts),

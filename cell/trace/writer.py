@@ -205,6 +205,7 @@ class TraceCommitter:
         self._mark_sync = intent_sync != "FULL" if mark_sync is None else mark_sync
         self.mark: MarkFile | None = None
         self._kept: list = []  # deferred writes a storage fault kept, tried again with the next call
+        self.commits = {"FULL": 0, "NORMAL": 0}  # the writer's commits so far, durable (FULL) and not
         self.fault: TraceWriteFailed | None = (
             None  # the storage fault in force (None: the last commit worked)
         )
@@ -295,6 +296,7 @@ class TraceCommitter:
                     # commit, written after it
                     mark = self.mark.frame(known_mark(db))
             committed = True
+            self.commits["FULL" if durable else "NORMAL"] += 1
             if mark is not None:
                 self.mark.put(mark)
             self.fault = None
