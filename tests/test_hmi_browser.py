@@ -551,6 +551,16 @@ def test_engineer_makes_a_recipe_from_images_and_an_operator_runs_a_lot_of_it(tm
             what="the bound",
         )
 
+        # a file over the upload limit is refused by the page itself, saying both sizes (sent, it would be cut off)
+        too_big = tmp_path / "too-big.png"
+        too_big.write_bytes(b"\0" * (9 * 1024 * 1024))
+        browser.find_element("id", "upload-closeup-file").send_keys(str(too_big))
+        eng.click("upload-closeup")
+        wait(
+            browser,
+            lambda: eng.flash() == "refused: too-big.png is 9.0 MiB; an image may be at most 8.0 MiB",
+            what="the size refused",
+        )
         # the close-up of the new part, uploaded; its geometry measured, accepted as proposed: v2
         browser.find_element("id", "upload-closeup-file").send_keys(str(closeup_png))
         type_into(browser, "px_per_mm", "29.5")

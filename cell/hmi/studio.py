@@ -235,6 +235,7 @@ class Studio:
             "closeups": self._closeups(name),
             "feeder_images": self.images.feeder_images(name),
             "sample_closeups": self.images.closeup_images(name),
+            "max_upload_bytes": self.app.asgi.bounds.max_upload_bytes,  # the page refuses a larger file itself
             "draft_images": self.images.images(name),
             "draft_usage": self.images.usage_text(name),
             "px_per_mm": self.px_per_mm,

@@ -60,6 +60,18 @@
     flash.className = "flash " + (ok === null ? "pending" : ok ? "ok" : "refused");
   }
 
+  // The cell's JSON reply; a refusal a layer below the app sends as plain text (a size limit, too many requests
+  // at once) is shown with its status rather than lost in a parse error. Also studio.js's (window.hmi).
+  async function answer(r) {
+    const text = await r.text();
+    try {
+      return JSON.parse(text);
+    } catch (err) {
+      return { ok: false, message: "refused (" + r.status + "): " + text.trim() };
+    }
+  }
+  window.hmi = { answer: answer };
+
   async function post(form, submitter, confirmed) {
     const body = new URLSearchParams(new FormData(form));
     if (submitter && submitter.name) body.set(submitter.name, submitter.value);
@@ -75,7 +87,7 @@
         headers: { "X-Requested-With": "hmi" },
         credentials: "same-origin",
       });
-      const reply = await r.json();
+      const reply = await answer(r);
       say(reply.message, reply.ok);
     } catch (err) {
       say("no answer from the cell: " + err, false);

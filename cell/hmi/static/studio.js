@@ -3,10 +3,12 @@
 // checks again on save. An upload form (data-upload) sends its file as the request body, the form token in a
 // header. A feeder image's page (svg[data-label]) labels the washer clicked with the chosen brush. The preview
 // (figure[data-preview]) is the chosen feeder image identified by the server with the geometry and vision
-// fields as typed: a GET of a PNG, asked again after each change.
+// fields as typed: a GET of a PNG, asked again after each change; the inspection (figure[data-inspection]) is a
+// sample close-up inspected so, its drawing and its verdict in the caption.
 "use strict";
 (function () {
   const flash = document.getElementById("flash");
+  const answer = window.hmi.answer;  // the reply read as hmi.js reads it (loaded first)
 
   function say(text, ok) {
     flash.textContent = text;
@@ -41,7 +43,7 @@
           headers: { "X-Requested-With": "hmi" },
           credentials: "same-origin",
         });
-        const reply = await r.json();
+        const reply = await answer(r);
         if (mine === asked) show(reply.errors || { "": reply.message || "no answer" });
       } catch (err) {
         state.textContent = "no answer from the cell: " + err;
@@ -55,6 +57,10 @@
   }
 
   // The file as the body (streamed by the browser, never a form of 16 KB); the other fields in the query.
+  function mib(n) {
+    return (n / (1024 * 1024)).toFixed(1);
+  }
+
   function upload(form) {
     form.addEventListener("submit", async function (e) {
       e.preventDefault();
@@ -62,6 +68,11 @@
       const file = input.files[0];
       if (!file) {
         say("refused: choose a file first", false);
+        return;
+      }
+      const max = Number(form.dataset.maxBytes || 0);
+      if (max && file.size > max) {  // told here: sent, it would be cut off by the server at its limit
+        say("refused: " + file.name + " is " + mib(file.size) + " MiB; an image may be at most " + mib(max) + " MiB", false);
         return;
       }
       const query = new URLSearchParams({ file: file.name });
@@ -78,7 +89,7 @@
           },
           credentials: "same-origin",
         });
-        const reply = await r.json();
+        const reply = await answer(r);
         if (reply.ok && reply.next) window.location.assign(reply.next);
         else say(reply.message, reply.ok);
       } catch (err) {
@@ -109,7 +120,7 @@
         const r = await fetch(svg.dataset.label, {
           method: "POST", body: body, headers: { "X-Requested-With": "hmi" }, credentials: "same-origin",
         });
-        const reply = await r.json();
+        const reply = await answer(r);
         if (reply.ok) {
           reply.washers.forEach(function (word, i) {
             const el = circles[i];
@@ -174,7 +185,7 @@
       img.src = figure.dataset.inspection + ".png?" + query;
       try {
         const r = await fetch(figure.dataset.inspection + ".json?" + query, { credentials: "same-origin" });
-        const reply = await r.json();
+        const reply = await answer(r);
         if (mine !== asked) return;
         state.textContent = select.value + ": " + reply.message;
         state.className = "help " + (reply.ok && reply.label_agrees ? "ok" : "refused");
