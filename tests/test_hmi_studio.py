@@ -655,6 +655,12 @@ def test_a_sample_close_up_is_inspected_with_the_recipe_as_typed(studio):
     status, broken = inspected("closeup-1.png", **{"geometry.tooth_count": "14"})  # 14 + 3 notches != 18
     assert status == 400 and broken["message"].startswith("no inspection: form: 1 field(s) break a rule")
     assert inspected("nosuch.png")[0] == 404
+    # saved, the wider teeth are the recipe's: the same question is answered anew, not from the last answer
+    assert inspected("closeup-1.png")[1]["verdict"] == "ok"
+    _, _, page = e.request("GET", "/recipes/ka-lab4")
+    form = dict(re.findall(r'<input name="(geometry\.[^"]+)" value="([^"]*)"', page))
+    assert "saved ka-lab4 v2" in e.post("/recipes/ka-lab4/save", form | {"geometry.tooth_width_mm": "2.4"})[1]
+    assert inspected("closeup-1.png")[1]["verdict"] == "defect"
     # the drawing: a PNG of the close-up's size
     with e.opener.open(f"{e.base}/recipes/ka-lab4/inspection.png?image=closeup-1.png", timeout=30) as r:
         png = r.read()

@@ -170,8 +170,11 @@ class Studio:
     def _load(self, name: str):
         return load_recipe(name, recipes_dir=self.recipes_dir)
 
+    def recipe_file(self, name: str) -> Path:
+        return self.recipes_dir / f"{name}.yaml"
+
     def exists(self, name: str) -> bool:
-        return bool(NAME.match(name)) and (self.recipes_dir / f"{name}.yaml").is_file()
+        return bool(NAME.match(name)) and self.recipe_file(name).is_file()
 
     def _samples(self, name: str) -> Path | None:
         return self.samples_dir / name if self.samples_dir is not None else None
@@ -195,11 +198,7 @@ class Studio:
             try:
                 digest = self._load(name).digest
             except RecipeError as exc:
-                error = (
-                    exc.message
-                    if (self.recipes_dir / f"{name}.yaml").is_file()
-                    else "no file (versions only)"
-                )
+                error = exc.message if self.recipe_file(name).is_file() else "no file (versions only)"
             mine = tuple(stored.get(name, ()))
             current = next((v for v in mine if v.digest == digest), None)
             rows.append(Row(name, digest, error, current, mine, tuple(other.get(name, ()))))
@@ -321,7 +320,7 @@ class Studio:
     def _write(self, recipe, who: str) -> release.RecipeVersion:
         """The file and its version: the file is renamed into place only once the version is in the DB, so a
         failure leaves the old file (and at most an unused version, never a file the DB does not know)."""
-        path = self.recipes_dir / f"{recipe.name}.yaml"
+        path = self.recipe_file(recipe.name)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=self.recipes_dir)
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as fh:
@@ -349,7 +348,7 @@ class Studio:
             recipe = validate_recipe(base.canonical() | {"name": name}, f"new recipe from {base.name}")
         except RecipeError as exc:
             return self._back(None, f"refused: {exc.message}")
-        if (self.recipes_dir / f"{recipe.name}.yaml").exists():
+        if self.recipe_file(recipe.name).exists():
             return self._back(None, f"refused: recipe {recipe.name} exists already; open it to change it")
         v = await asyncio.to_thread(self._write, recipe, f"hmi:{sess.user.name}")
         return self._back(recipe.name, f"created {v.label} from {base.name}: measure, edit, qualify, approve")

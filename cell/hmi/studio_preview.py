@@ -22,6 +22,7 @@ from starlette.routing import Route
 
 from cell.errors import InputError, RecipeError
 from cell.recipe_form import check_form
+from cell.sample_render import CLOSEUP_LABELS
 from vision.errors import VisionInputError
 
 #: The form fields a preview takes: those the identification reads.
@@ -33,6 +34,8 @@ class Preview:
 
     def __init__(self, studio) -> None:
         self.studio = studio
+        # the last inspection and what it was of: the page asks for its drawing and its verdict at once
+        self._last_inspection: tuple = (None, None)
         self.routes = [
             Route("/recipes/{name:str}/preview.png", self.preview, methods=["GET"]),
             Route("/recipes/{name:str}/inspection.{fmt:str}", self.inspection, methods=["GET"]),
@@ -109,6 +112,17 @@ class Preview:
         its label row gives (else the cell's inspection camera's)."""
         from cell.qualify import qualify_closeup
 
+        path = self.studio.images.folder(name) / "closeup" / image
+        labels = self.studio.images.folder(name) / CLOSEUP_LABELS
+        # of the same recipe file, image and label rows as they are now
+        changed = [
+            p.stat().st_mtime_ns if p.is_file() else None
+            for p in (path, labels, self.studio.recipe_file(name))
+        ]
+        key = (name, image, tuple(sorted(fields.items())), *changed)
+        last_key, last = self._last_inspection
+        if key == last_key:
+            return last
         recipe = self._typed(name, fields)
         row = self.studio.images.closeup_label(name, image)
         cfg = self.studio.cfg
@@ -117,9 +131,10 @@ class Preview:
             raise InputError(
                 image, "no px/mm: give it in its label row, or set calibration.inspection_px_per_mm"
             )
-        result = qualify_closeup(self.studio.images.folder(name) / "closeup" / image, row, recipe, scale)
+        result = qualify_closeup(path, row, recipe, scale)
         if result.error is not None:
             raise InputError(image, result.error)
+        self._last_inspection = (key, result)
         return result
 
     def _typed(self, name: str, fields: dict[str, str]):
