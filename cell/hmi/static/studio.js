@@ -56,11 +56,11 @@
     });
   }
 
-  // The file as the body (streamed by the browser, never a form of 16 KB); the other fields in the query.
   function mib(n) {
     return (n / (1024 * 1024)).toFixed(1);
   }
 
+  // The file as the body (streamed by the browser, never a form of 16 KB); the other fields in the query.
   function upload(form) {
     form.addEventListener("submit", async function (e) {
       e.preventDefault();
