@@ -78,8 +78,8 @@ def _trace_part(w: TraceWriter, lot: str, n: int, pallet: int, slot: tuple[int, 
     placement settled with this part's pick intent, the pick's record, the inspection's record with the place
     intent. A batch's deferred writes are queued just before its intent, which waits; the writer takes both (the
     caller holds the GIL until it waits, as the controller's loop does). Each batch is committed before the next
-    (the motions between them give the writer that time). :func:`_last_settle` settles the last part. Returns
-    the wall time the two intents waited, in s."""
+    (the motions between them give the writer that time); :func:`_trace_lot` settles the last part. Returns the
+    wall time the two intents waited (with the batches they closed), in s."""
     pid = f"{lot}-{n:05d}"
     if n > 1:
         _settle_placed(w, f"{lot}-{n - 1:05d}", pallet, (slot[0] - 1, slot[1]))
