@@ -333,13 +333,22 @@ def qualify_feeder(
     return ImageResult("feeder", path.name, path, tuple(checks), (), error, scale, ident, orient, None, image)
 
 
-def qualify_closeup(path: Path, labels: dict | None, recipe: Recipe, px_per_mm: float | None) -> ImageResult:
+def qualify_closeup(
+    path: Path,
+    labels: dict | None,
+    recipe: Recipe,
+    px_per_mm: float | None,
+    *,
+    pixels: np.ndarray | None = None,
+) -> ImageResult:
+    """The close-up at ``path`` (or its ``pixels``, already read: a camera's frame) inspected with ``recipe`` at
+    its label row's scale (else ``px_per_mm``) and checked against that row."""
     if labels is None:
         return ImageResult("closeup", path.name, path, (), error=NO_ROW, px_per_mm=px_per_mm)
     scale = labels.get("px_per_mm") or px_per_mm
     plan = _plan(recipe, None, scale)
     try:
-        image = read_gray(path)
+        image = read_gray(path) if pixels is None else pixels
         res = inspect_closeup(image, plan.inspect, plan.nominal)
     except (VisionInputError, InputError) as exc:
         return ImageResult("closeup", path.name, path, (), error=str(exc), px_per_mm=scale)

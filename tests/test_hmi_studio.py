@@ -631,7 +631,7 @@ def test_rendered_close_ups_are_labelled_with_their_truth_and_offered_to_measure
 @pytest.mark.slow  # two rendered close-ups inspected a few times: a few s
 def test_a_sample_close_up_is_inspected_with_the_recipe_as_typed(studio):
     cell, _recipes, _db_path = studio
-    e, _folder = _engineers_draft(cell, "ka-lab4")
+    e, folder = _engineers_draft(cell, "ka-lab4")
     e.post("/recipes/ka-lab4/render-closeups", {"closeups": "2"}, timeout_s=120)
     _, _, page = e.request("GET", "/recipes/ka-lab4")
     assert 'data-inspection="/recipes/ka-lab4/inspection"' in page and '<option value="closeup-2.png"' in page
@@ -661,6 +661,18 @@ def test_a_sample_close_up_is_inspected_with_the_recipe_as_typed(studio):
     form = dict(re.findall(r'<input name="(geometry\.[^"]+)" value="([^"]*)"', page))
     assert "saved ka-lab4 v2" in e.post("/recipes/ka-lab4/save", form | {"geometry.tooth_width_mm": "2.4"})[1]
     assert inspected("closeup-1.png")[1]["verdict"] == "defect"
+    # the inspection camera's last close-up (here a rendered one put where the cell keeps it): at the cell's scale
+    assert inspected("camera")[0] == 404  # none taken yet
+    from vision.imageio import read_gray
+
+    part = read_gray(folder / "closeup" / "closeup-2.png")
+    cell.call(lambda: setattr(cell.controller, "last_inspection", (part, None, "LOT-SRV-00007")))
+    status, last = inspected("camera")
+    assert status == 200 and last["verdict"] == "defect" and last["message"].endswith("no label row")
+    assert last["px_per_mm"] == cell.session.cfg.calibration.inspection_px_per_mm
+    _, _, page = e.request("GET", "/recipes/ka-lab4")
+    assert '<option value="camera">the inspection camera&#39;s last</option>' in page
+    cell.call(lambda: setattr(cell.controller, "last_inspection", None))
     # the drawing: a PNG of the close-up's size
     with e.opener.open(f"{e.base}/recipes/ka-lab4/inspection.png?image=closeup-1.png", timeout=30) as r:
         png = r.read()

@@ -106,6 +106,9 @@ def advice(failures: list[str]) -> list[str]:
 class Studio:
     """The Recipes area of ``app`` (a :class:`cell.hmi.app.HmiApp`): ``routes`` go before the app's catch-all."""
 
+    #: The close-up named so is the inspection camera's last (the Measure form's and the inspection's choice).
+    CAMERA = "camera"
+
     def __init__(self, app, settings: StudioSettings) -> None:
         self.app = app
         self.recipes_dir = Path(settings.recipes_dir)
@@ -231,9 +234,9 @@ class Studio:
             else [],
             "samples": samples if samples is not None and samples.is_dir() else None,
             "samples_wanted": samples,
-            "closeups": self._closeups(name),
+            "closeups": self.closeups(name),
+            "camera": self.CAMERA,
             "feeder_images": self.images.feeder_images(name),
-            "sample_closeups": self.images.closeup_images(name),
             "max_upload_bytes": self.app.asgi.bounds.max_upload_bytes,  # the page refuses a larger file itself
             "draft_images": self.images.images(name),
             "draft_usage": self.images.usage_text(name),
@@ -242,9 +245,9 @@ class Studio:
             "errors": {},
         }
 
-    def _closeups(self, name: str) -> list[str]:
+    def closeups(self, name: str) -> list[str]:
         """What the Measure form offers: the inspection camera's last close-up, the recipe's sample close-ups."""
-        out = ["camera"] if self.app.hub.controller.last_inspection is not None else []
+        out = [self.CAMERA] if self.app.hub.controller.last_inspection is not None else []
         samples = self._samples(name)
         if samples is not None and (samples / "closeup").is_dir():
             out += sorted(
@@ -431,7 +434,7 @@ class Studio:
                 raise ValueError
         except ValueError:
             return self._back(name, f"refused: px_per_mm = {form.get('px_per_mm')!r}: must be a number > 0")
-        if which not in self._closeups(name):
+        if which not in self.closeups(name):
             return self._back(name, f"refused: no close-up {which!r} to measure")
         try:
             ctx = await asyncio.to_thread(self._measure, name, which, px_per_mm)
@@ -448,7 +451,7 @@ class Studio:
         from vision.imageio import read_gray
         from vision.teeth import InspectParams, inspect_closeup
 
-        if which == "camera":
+        if which == self.CAMERA:
             image = self.app.hub.controller.last_inspection[0]
         else:
             image = read_gray(self._samples(name) / "closeup" / which)

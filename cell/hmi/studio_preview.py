@@ -81,9 +81,9 @@ class Preview:
         if fmt not in ("png", "json"):
             return PlainTextResponse(f"no inspection.{fmt}: png or json", 404)
         if not await asyncio.to_thread(self.studio.exists, name) or image not in await asyncio.to_thread(
-            self.studio.images.closeup_images, name
+            self.studio.closeups, name
         ):
-            return _refused(fmt, 404, f"no sample close-up {image!r} of recipe {name!r}")
+            return _refused(fmt, 404, f"no close-up {image!r} for recipe {name!r}")
         fields = {k: v for k, v in q.items() if k.startswith(PREVIEW_FIELDS)}
         try:
             result = await asyncio.to_thread(self._inspect, name, image, fields)
@@ -108,30 +108,40 @@ class Preview:
         )
 
     def _inspect(self, name: str, image: str, fields: dict[str, str]):
-        """The :class:`cell.qualify.ImageResult` of sample close-up ``image`` with the recipe as typed, at the scale
-        its label row gives (else the cell's inspection camera's)."""
+        """The :class:`cell.qualify.ImageResult` of close-up ``image`` (a sample's file name, or ``camera``: the
+        inspection camera's last) with the recipe as typed, at the scale its label row gives (else the cell's
+        inspection camera's)."""
         from cell.qualify import qualify_closeup
 
+        camera = self.studio.app.hub.controller.last_inspection if image == self.studio.CAMERA else None
         path = self.studio.images.folder(name) / "closeup" / image
         labels = self.studio.images.folder(name) / CLOSEUP_LABELS
-        # of the same recipe file, image and label rows as they are now
+        # of the same recipe file, image (the camera's: the same frame) and label rows as they are now
         changed = [
             p.stat().st_mtime_ns if p.is_file() else None
             for p in (path, labels, self.studio.recipe_file(name))
         ]
-        key = (name, image, tuple(sorted(fields.items())), *changed)
+        key = (
+            name,
+            image,
+            tuple(sorted(fields.items())),
+            *changed,
+            (camera[2], id(camera[0])) if camera else None,
+        )
         last_key, last = self._last_inspection
         if key == last_key:
             return last
+        if image == self.studio.CAMERA and camera is None:
+            raise InputError(image, "the inspection camera has taken no close-up yet")
         recipe = self._typed(name, fields)
-        row = self.studio.images.closeup_label(name, image)
+        row = {} if camera else self.studio.images.closeup_label(name, image)
         cfg = self.studio.cfg
         scale = row.get("px_per_mm") or (cfg.calibration.inspection_px_per_mm if cfg is not None else None)
         if scale is None:
             raise InputError(
                 image, "no px/mm: give it in its label row, or set calibration.inspection_px_per_mm"
             )
-        result = qualify_closeup(path, row, recipe, scale)
+        result = qualify_closeup(path, row, recipe, scale, pixels=camera[0] if camera else None)
         if result.error is not None:
             raise InputError(image, result.error)
         self._last_inspection = (key, result)
