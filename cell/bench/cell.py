@@ -35,9 +35,9 @@ from cell.session import open_session
 from cell.trace import TraceWriter
 
 
-def _floors(d: Path, n: int = 40) -> dict:
-    """The disk's floors in ``d``: ms per plain sqlite3 WAL commit (NORMAL, FULL; wall and CPU) and per small
-    synced write."""
+def _floors(d: Path, n: int = 100) -> dict:
+    """The disk's floors in ``d``: ms per plain sqlite3 WAL commit (NORMAL, FULL; wall and CPU: each the least of
+    three runs of ``n``, as the trace's own figure is the least of its three) and per small synced write."""
     out = {}
     for level in ("NORMAL", "FULL"):
         path = d / f"floor-{level}.db"
@@ -45,13 +45,16 @@ def _floors(d: Path, n: int = 40) -> dict:
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute(f"PRAGMA synchronous={level}")
         conn.execute("CREATE TABLE t (id INTEGER PRIMARY KEY, v TEXT)")
-        t0, c0 = time.perf_counter(), time.thread_time()
-        for k in range(n):
-            conn.execute("BEGIN IMMEDIATE")
-            conn.execute("INSERT INTO t (v) VALUES (?)", (f"row {k}",))
-            conn.execute("COMMIT")
-        out[f"sqlite_commit_{level.lower()}_ms"] = round((time.perf_counter() - t0) / n * 1e3, 3)
-        out[f"sqlite_commit_{level.lower()}_cpu_ms"] = round((time.thread_time() - c0) / n * 1e3, 3)
+        runs = []
+        for rep in range(3):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            for k in range(n):
+                conn.execute("BEGIN IMMEDIATE")
+                conn.execute("INSERT INTO t (v) VALUES (?)", (f"row {rep} {k}",))
+                conn.execute("COMMIT")
+            runs.append(((time.perf_counter() - t0) / n * 1e3, (time.thread_time() - c0) / n * 1e3))
+        out[f"sqlite_commit_{level.lower()}_ms"] = round(min(r[0] for r in runs), 3)
+        out[f"sqlite_commit_{level.lower()}_cpu_ms"] = round(min(r[1] for r in runs), 3)
         conn.close()
     fd = os.open(d / "floor.sync", os.O_RDWR | os.O_CREAT, 0o644)
     t0 = time.perf_counter()
