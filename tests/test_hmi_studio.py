@@ -16,6 +16,7 @@ import urllib.request
 from http.cookiejar import CookieJar
 from pathlib import Path
 
+import numpy as np
 import pytest
 from real_data import REAL
 from served_cell import served_cell
@@ -592,9 +593,22 @@ def test_uploads_are_never_kept_in_the_shipped_recipes(tmp_path):
         e.login("engineer")
         e.request("GET", "/recipes/ka-20")
         status, reply = _upload(e, "/recipes/ka-20/upload/closeup?file=a.png&px_per_mm=30", _closeup_png())
+        _, url, _ = e.post("/recipes/ka-20/render-closeups", {"closeups": "1"})
+        # without a sample folder the inspection camera's last close-up is still inspected as typed
+        from cell.assemble import washer_geometry
+        from sim_adapters.render import render_closeup
+
+        scale = cell.session.cfg.calibration.inspection_px_per_mm
+        geometry = washer_geometry(load_recipe("ka-20").geometry)
+        part, _truth = render_closeup(geometry, px_per_mm=scale, rng=np.random.default_rng(3))
+        cell.call(lambda: setattr(cell.controller, "last_inspection", (part, None, "LOT-SRV-00001")))
+        status_i, _, body = e.request("GET", "/recipes/ka-20/inspection.json?image=camera")
     assert status == 409 and reply["message"] == (
         "refused: no sample folder: set hmi.samples_dir (images are not kept in recipes/)"
     )
+    assert "refused: render: no sample folder: set hmi.samples_dir" in url
+    inspected = json.loads(body)
+    assert status_i == 200 and inspected["verdict"] == "ok" and inspected["px_per_mm"] == scale
     assert sorted(p.name for p in RECIPES_DIR.iterdir()) == before
 
 

@@ -107,16 +107,16 @@ class SampleImages:
     def folder(self, name: str) -> Path | None:
         return self.studio._samples(name)
 
-    def _writable(self, name: str, kind: str) -> Path:
-        """The folder an image of ``kind`` is written to; InputError if it may not be written."""
+    def _writable(self, name: str, kind: str, action: str = "upload") -> Path:
+        """The folder an image of ``kind`` is written to; InputError naming ``action`` if it may not be written."""
         base = self.folder(name)
         if base is None:
             raise InputError(
-                "upload", "no sample folder: set hmi.samples_dir (images are not kept in recipes/)"
+                action, "no sample folder: set hmi.samples_dir (images are not kept in recipes/)"
             )
         for p in (base, base / kind):
             if p.is_symlink():
-                raise InputError("upload", f"{p} is a link to shared images: read, never written")
+                raise InputError(action, f"{p} is a link to shared images: read, never written")
         return base / kind
 
     def feeder_images(self, name: str) -> list[str]:
@@ -127,8 +127,9 @@ class SampleImages:
 
     def closeup_label(self, name: str, file: str) -> dict:
         """The label row of sample close-up ``file`` (teeth, notches, verdict, px_per_mm; {} without one)."""
-        path = self.folder(name) / CLOSEUP_LABELS
-        return (read_labels(path, CLOSEUP_COLUMNS, "teeth") if path.is_file() else {}).get(file, {})
+        base = self.folder(name)
+        path = base / CLOSEUP_LABELS if base is not None else None
+        return (read_labels(path, CLOSEUP_COLUMNS, "teeth") if path and path.is_file() else {}).get(file, {})
 
     def _files(self, name: str, kind: str) -> list[str]:
         base = self.folder(name)
@@ -373,7 +374,7 @@ class SampleImages:
         )
 
     def _label(self, name: str, file: str, x: float, y: float, label: int) -> list[fl.Labelled]:
-        self._writable(name, "feeder")
+        self._writable(name, "feeder", "label")
         washers, points, _ppm = self._identified(name, file)
         table = self._points(name)
         table[self.folder(name) / "feeder" / file] = fl.relabel(washers, points, x, y, label)
@@ -411,7 +412,7 @@ class SampleImages:
     def _delete(self, name: str, kind: str, file: str, who: str) -> None:
         """The label rows first, then the file: a failure in between leaves an image without labels (shown,
         labelled again), never labels the qualification reads for a missing image."""
-        folder = self._writable(name, kind)
+        folder = self._writable(name, kind, "delete")
         base = folder.parent
         if kind == "closeup":
             path = base / CLOSEUP_LABELS
@@ -465,7 +466,7 @@ class SampleImages:
         from cell.plan import plan_for_cell
         from cell.sample_render import render_closeups, render_feeder
 
-        self._writable(name, kind)
+        self._writable(name, kind, "render")
         self._room(name, n)
         calibration = self.app.hub.controller.vision.calibration
         plan = plan_for_cell(self.studio._load(name), self.studio.cfg, calibration)

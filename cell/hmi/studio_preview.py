@@ -15,6 +15,7 @@ Reads: a GET with the fields in the query (nothing is written, so no form token)
 from __future__ import annotations
 
 import asyncio
+from pathlib import Path
 
 from starlette.requests import Request
 from starlette.responses import JSONResponse, PlainTextResponse, Response
@@ -114,11 +115,12 @@ class Preview:
         from cell.qualify import qualify_closeup
 
         camera = self.studio.app.hub.controller.last_inspection if image == self.studio.CAMERA else None
-        path = self.studio.images.folder(name) / "closeup" / image
-        labels = self.studio.images.folder(name) / CLOSEUP_LABELS
+        folder = self.studio.images.folder(name)  # None: no sample folder (only the camera's close-up)
+        path = folder / "closeup" / image if folder is not None else Path(image)
+        labels = folder / CLOSEUP_LABELS if folder is not None else None
         # of the same recipe file, image (the camera's: the same frame) and label rows as they are now
         changed = [
-            p.stat().st_mtime_ns if p.is_file() else None
+            p.stat().st_mtime_ns if p is not None and p.is_file() else None
             for p in (path, labels, self.studio.recipe_file(name))
         ]
         key = (
